@@ -1,7 +1,18 @@
-//! plant-sim: the simulated KUKA LBR iiwa 14 and its world, on MuJoCo.
+//! plant-sim: the simulated KUKA LBR iiwa 14 and its world, on MuJoCo, behaving like a
+//! torque-controlled arm behind its real-time interface.
 //!
-//! Today this crate builds the simulated world ([`scene`]) from the robot URDF and the scene
-//! description. The 1 kHz plant process (stepping, torque commands, brakes, motion capture,
-//! RGB-D rendering) is built on it by the plant-sim issue.
+//! - [`scene`]: the world (URDF plus floor, table, target cube, obstacle, camera) and the
+//!   sensor and plant settings, from TOML.
+//! - [`scenario`]: scripted or seeded-random target motion, obstacle and pushes over time.
+//! - [`plant`]: one physics step with command checks and brakes (no IPC, no timing).
+//! - [`mocap`]: the emulated motion-capture system (rate, noise, latency).
+//! - [`camera`]: the ray-cast RGB-D camera.
+//! - [`process`]: the process: 1 kHz deadlines or lockstep, channels, threads, heartbeat.
 
+pub mod camera;
+mod mailbox;
+pub mod mocap;
+pub mod plant;
+pub mod process;
+pub mod scenario;
 pub mod scene;

@@ -1,14 +1,22 @@
-//! plant-sim binary. For now it builds the scene and prints what MuJoCo made of it, which
-//! checks a robot description and a scene file; the 1 kHz plant loop is not written yet.
+//! plant-sim binary: runs the simulated arm and its sensors on the stack's channels until
+//! stopped (SIGINT/SIGTERM), a step count, or the scenario's end; then prints its timing
+//! report (and writes it as JSON with --stats-out).
 
 use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
 
 use anyhow::Context;
 use clap::Parser;
 use mujoco_rs::prelude::*;
+use plant_sim::process::{PlantOptions, RunReport, run};
+use plant_sim::scenario::Scenario;
+use plant_sim::scene::{SceneConfig, scene_model};
+use shm_schema::StackNames;
 
 #[derive(Parser)]
-#[command(about = "Build the MuJoCo scene around the robot URDF and describe it")]
+#[command(
+    about = "The simulated KUKA LBR iiwa 14 (MuJoCo) with motion capture and an RGB-D camera"
+)]
 struct Args {
     /// Robot description (URDF).
     #[arg(long, default_value = "assets/iiwa14.urdf")]
@@ -16,12 +24,135 @@ struct Args {
     /// Scene description (TOML).
     #[arg(long, default_value = "assets/scene.toml")]
     scene: PathBuf,
+    /// Scenario script (TOML); without one the cube holds still where the scene puts it.
+    #[arg(long)]
+    scenario: Option<PathBuf>,
+    /// iceoryx2 prefix of the stack's shared-memory files.
+    #[arg(long, default_value = "vocam_")]
+    prefix: String,
+    /// Root of the stack's service names.
+    #[arg(long, default_value = "vocam")]
+    root: String,
+    /// Step only when the command answering the latest state arrived (or after the
+    /// scene's lockstep timeout): deterministic and as fast as the stack can go.
+    #[arg(long)]
+    lockstep: bool,
+    /// Stop after this many physics steps.
+    #[arg(long)]
+    max_steps: Option<u64>,
+    /// Seed of the sensor noise and of the scenario's random mode (default: the scenario's).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Do not render camera frames.
+    #[arg(long)]
+    no_camera: bool,
+    /// Write the run report (timing percentiles, counts) as JSON to this file.
+    #[arg(long)]
+    stats_out: Option<PathBuf>,
+    /// Describe the MuJoCo scene and exit.
+    #[arg(long)]
+    describe: bool,
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> std::process::ExitCode {
+    match run_main() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("plant-sim: error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run_main() -> anyhow::Result<()> {
     let args = Args::parse();
-    let scene = plant_sim::scene::SceneConfig::from_file(&args.scene)?;
-    let model = plant_sim::scene::scene_model(&args.urdf, &scene).context("building the scene")?;
+    let scene = SceneConfig::from_file(&args.scene)?;
+    let mut scenario = match &args.scenario {
+        Some(path) => Scenario::from_file(path, &scene)?,
+        None => Scenario::hold(&scene),
+    };
+    if args.describe {
+        return describe(&args, &scenario.apply_to_scene(&scene));
+    }
+    if let Some(seed) = args.seed {
+        scenario.seed = seed;
+    }
+    let options = PlantOptions {
+        urdf: args.urdf.clone(),
+        seed: scenario.seed,
+        scene,
+        scenario,
+        names: StackNames::new(args.prefix.clone(), args.root.clone()),
+        lockstep: args.lockstep,
+        max_steps: args.max_steps,
+        camera: !args.no_camera,
+    };
+    eprintln!(
+        "plant-sim: {} mode, prefix '{}', root '{}'{}",
+        if args.lockstep {
+            "lockstep"
+        } else {
+            "real-time 1 kHz"
+        },
+        args.prefix,
+        args.root,
+        args.scenario
+            .as_ref()
+            .map(|p| format!(", scenario {}", p.display()))
+            .unwrap_or_default()
+    );
+    let stop = AtomicBool::new(false);
+    let report = run(&options, &stop, &mut |line| eprintln!("plant-sim: {line}"))?;
+    print_report(&report);
+    if let Some(path) = &args.stats_out {
+        let json = serde_json::to_string_pretty(&report_json(&report))?;
+        realtime::report::write_atomically(path, json.as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+fn print_report(r: &RunReport) {
+    println!(
+        "plant-sim: stopped ({:?}) after {} steps ({:.3} s simulated): {} frames, {} motion-capture measurements, {} rejected commands, brakes engaged {} times",
+        r.stop,
+        r.steps,
+        r.sim_time_s,
+        r.frames,
+        r.mocap_measurements,
+        r.rejected_commands,
+        r.brake_engagements
+    );
+    println!("  wake-up latency  {}", r.physics.wake_latency_ns);
+    println!("  step period      {}", r.physics.period_ns);
+    println!("  step compute     {}", r.physics.compute_ns);
+    println!("  missed deadlines {}", r.physics.missed_deadlines);
+    println!("  frame render     {}", r.render_ns);
+    if r.dropped_events > 0 {
+        println!(
+            "  {} log events dropped (event queue full)",
+            r.dropped_events
+        );
+    }
+}
+
+fn report_json(r: &RunReport) -> serde_json::Value {
+    serde_json::json!({
+        "stop": format!("{:?}", r.stop),
+        "steps": r.steps,
+        "sim_time_s": r.sim_time_s,
+        "frames": r.frames,
+        "mocap_measurements": r.mocap_measurements,
+        "rejected_commands": r.rejected_commands,
+        "brake_engagements": r.brake_engagements,
+        "dropped_events": r.dropped_events,
+        "physics": r.physics,
+        "render_ns": r.render_ns,
+    })
+}
+
+fn describe(args: &Args, scene: &SceneConfig) -> anyhow::Result<()> {
+    let model = scene_model(&args.urdf, scene).context("building the scene")?;
     println!(
         "MuJoCo {}: {} bodies, {} geoms, {} joints (nq {}), {} cameras, {} mocap bodies, timestep {} s",
         mujoco_rs::mujoco_version(),
@@ -42,6 +173,5 @@ fn main() -> anyhow::Result<()> {
             model.body_mass()[body]
         );
     }
-    eprintln!("plant-sim: the 1 kHz plant loop is not implemented yet (see the plant-sim issue)");
     Ok(())
 }

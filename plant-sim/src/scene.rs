@@ -9,6 +9,7 @@ use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_editing::MjsBody;
 use nalgebra::Vector3;
 use serde::Deserialize;
+use shm_schema::messages::{IMAGE_MAX_HEIGHT, IMAGE_MAX_WIDTH};
 
 /// Name of the mocap body of the target cube, and of the obstacle body, in the MuJoCo model.
 pub const TARGET_BODY: &str = "target";
@@ -48,6 +49,57 @@ pub struct SceneConfig {
     pub target: Target,
     pub obstacle: Obstacle,
     pub camera: Camera,
+    #[serde(default)]
+    pub plant: PlantSettings,
+    #[serde(default)]
+    pub motion_capture: MotionCapture,
+}
+
+/// How the plant protects itself and paces lockstep runs.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlantSettings {
+    /// Brakes engage after this long (simulated time) without a fresh valid command.
+    pub brake_timeout_s: f64,
+    /// Natural frequency of the stiff position hold the brakes apply (critically damped).
+    pub brake_frequency_hz: f64,
+    /// In lockstep mode, wall time to wait for the command answering the latest state
+    /// before stepping without it.
+    pub lockstep_timeout_s: f64,
+}
+
+impl Default for PlantSettings {
+    fn default() -> Self {
+        Self {
+            brake_timeout_s: 0.010,
+            brake_frequency_hz: 10.0,
+            lockstep_timeout_s: 0.1,
+        }
+    }
+}
+
+/// The emulated motion-capture system that tracks the target cube.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MotionCapture {
+    pub rate_hz: f64,
+    /// Delay between the moment a pose is true and its publication (simulated time).
+    pub latency_s: f64,
+    /// Standard deviation of Gaussian noise per axis on position (m) and, as a small
+    /// rotation about a random axis, on orientation (rad).
+    pub position_noise_m: f64,
+    pub orientation_noise_rad: f64,
+}
+
+impl Default for MotionCapture {
+    fn default() -> Self {
+        Self {
+            rate_hz: 200.0,
+            latency_s: 0.0,
+            position_noise_m: 0.0,
+            orientation_noise_rad: 0.0,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
@@ -106,6 +158,50 @@ pub struct Camera {
     pub fovy_deg: f64,
     pub width: u32,
     pub height: u32,
+    /// Frames per second (simulated time).
+    #[serde(default = "defaults::camera_rate_hz")]
+    pub rate_hz: f64,
+    /// Depth range of the sensor: closer or farther returns are invalid (depth 0).
+    #[serde(default = "defaults::camera_min_range_m")]
+    pub min_range_m: f64,
+    #[serde(default = "defaults::camera_max_range_m")]
+    pub max_range_m: f64,
+    /// Depth noise standard deviation: `depth_noise_m + depth_noise_quadratic * z^2`
+    /// (structured-light and stereo sensors get worse with the square of the distance).
+    #[serde(default = "defaults::camera_depth_noise_m")]
+    pub depth_noise_m: f64,
+    #[serde(default = "defaults::camera_depth_noise_quadratic")]
+    pub depth_noise_quadratic: f64,
+    /// Fraction of pixels that randomly return nothing.
+    #[serde(default = "defaults::camera_invalid_fraction")]
+    pub invalid_fraction: f64,
+    /// Surfaces seen more obliquely than this (angle between ray and normal) return nothing.
+    #[serde(default = "defaults::camera_grazing_angle_deg")]
+    pub grazing_angle_deg: f64,
+}
+
+mod defaults {
+    pub fn camera_rate_hz() -> f64 {
+        30.0
+    }
+    pub fn camera_min_range_m() -> f64 {
+        0.2
+    }
+    pub fn camera_max_range_m() -> f64 {
+        4.0
+    }
+    pub fn camera_depth_noise_m() -> f64 {
+        0.001
+    }
+    pub fn camera_depth_noise_quadratic() -> f64 {
+        0.0019
+    }
+    pub fn camera_invalid_fraction() -> f64 {
+        0.005
+    }
+    pub fn camera_grazing_angle_deg() -> f64 {
+        80.0
+    }
 }
 
 impl SceneConfig {
@@ -153,6 +249,13 @@ impl SceneConfig {
                 Err(invalid(field, format!("{values:?}"), "must be finite"))
             }
         };
+        let non_negative = |field, value: f64| {
+            if value.is_finite() && value >= 0.0 {
+                Ok(())
+            } else {
+                Err(invalid(field, value.to_string(), "must be finite and >= 0"))
+            }
+        };
         positive("physics.timestep", &[self.physics.timestep])?;
         positive("floor.half_size", &self.floor.half_size)?;
         finite("table.center", &self.table.center)?;
@@ -178,13 +281,55 @@ impl SceneConfig {
                 "must be in (0, 180)",
             ));
         }
-        if self.camera.width == 0 || self.camera.height == 0 {
+        let (w, h) = (self.camera.width as usize, self.camera.height as usize);
+        if w == 0 || h == 0 || w > IMAGE_MAX_WIDTH || h > IMAGE_MAX_HEIGHT {
             return Err(invalid(
                 "camera.width/height",
-                format!("{}x{}", self.camera.width, self.camera.height),
-                "must be > 0",
+                format!("{w}x{h}"),
+                "must be between 1x1 and the schema's maximum 128x128",
             ));
         }
+        positive("camera.rate_hz", &[self.camera.rate_hz])?;
+        positive("camera.min_range_m", &[self.camera.min_range_m])?;
+        if !(self.camera.max_range_m > self.camera.min_range_m) {
+            return Err(invalid(
+                "camera.max_range_m",
+                self.camera.max_range_m.to_string(),
+                "must be finite and > camera.min_range_m",
+            ));
+        }
+        non_negative("camera.depth_noise_m", self.camera.depth_noise_m)?;
+        non_negative(
+            "camera.depth_noise_quadratic",
+            self.camera.depth_noise_quadratic,
+        )?;
+        if !(0.0..1.0).contains(&self.camera.invalid_fraction) {
+            return Err(invalid(
+                "camera.invalid_fraction",
+                self.camera.invalid_fraction.to_string(),
+                "must be in [0, 1)",
+            ));
+        }
+        if !(self.camera.grazing_angle_deg > 0.0 && self.camera.grazing_angle_deg <= 90.0) {
+            return Err(invalid(
+                "camera.grazing_angle_deg",
+                self.camera.grazing_angle_deg.to_string(),
+                "must be in (0, 90]",
+            ));
+        }
+        positive("plant.brake_timeout_s", &[self.plant.brake_timeout_s])?;
+        positive("plant.brake_frequency_hz", &[self.plant.brake_frequency_hz])?;
+        positive("plant.lockstep_timeout_s", &[self.plant.lockstep_timeout_s])?;
+        positive("motion_capture.rate_hz", &[self.motion_capture.rate_hz])?;
+        non_negative("motion_capture.latency_s", self.motion_capture.latency_s)?;
+        non_negative(
+            "motion_capture.position_noise_m",
+            self.motion_capture.position_noise_m,
+        )?;
+        non_negative(
+            "motion_capture.orientation_noise_rad",
+            self.motion_capture.orientation_noise_rad,
+        )?;
         Ok(())
     }
 }

@@ -149,6 +149,21 @@ impl StackNames {
         Ok(config)
     }
 
+    /// Removes the shared-memory files of this stack's prefix (`/dev/shm/<prefix>*`) and
+    /// returns how many went. Only for when no process of the stack runs any more (after
+    /// tests, or a supervisor's final cleanup): iceoryx2 leaves one management file per
+    /// prefix, and the files of processes killed with SIGKILL.
+    pub fn remove_shared_memory_files(&self) -> usize {
+        let Ok(entries) = std::fs::read_dir("/dev/shm") else {
+            return 0;
+        };
+        entries
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with(&self.prefix))
+            .filter(|e| std::fs::remove_file(e.path()).is_ok())
+            .count()
+    }
+
     /// A node of this stack (one per process).
     pub fn node(&self) -> Result<Node<ipc::Service>, ChannelError> {
         NodeBuilder::new()

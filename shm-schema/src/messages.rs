@@ -165,6 +165,28 @@ pub struct CameraFrame {
     pub depth_m: [f32; IMAGE_MAX_PIXELS],
 }
 
+impl CameraFrame {
+    /// A zeroed frame on the heap, built in place (the frame is too large for a stack).
+    pub fn boxed() -> Box<Self> {
+        let layout = std::alloc::Layout::new::<Self>();
+        // SAFETY: the layout is non-zero-sized; placement_default initialises every field
+        // before the Box takes ownership of the allocation.
+        unsafe {
+            let ptr = std::alloc::alloc(layout) as *mut Self;
+            if ptr.is_null() {
+                std::alloc::handle_alloc_error(layout);
+            }
+            Self::placement_default(ptr);
+            Box::from_raw(ptr)
+        }
+    }
+
+    /// Valid pixels (`width * height`, clamped to the maximum).
+    pub fn pixels(&self) -> usize {
+        (self.width as usize * self.height as usize).min(IMAGE_MAX_PIXELS)
+    }
+}
+
 /// Image embedding from the perception encoder, with the frame it came from.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]

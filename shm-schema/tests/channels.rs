@@ -16,23 +16,16 @@ fn stack(tag: &str) -> StackNames {
 
 /// Removes the one management file iceoryx2 leaves in /dev/shm per prefix, once the test's
 /// nodes are gone (declare it before them so it drops after them).
-struct RemoveLeftovers(String);
+struct RemoveLeftovers(StackNames);
 
 impl Drop for RemoveLeftovers {
     fn drop(&mut self) {
-        let Ok(entries) = std::fs::read_dir("/dev/shm") else {
-            return;
-        };
-        for entry in entries.flatten() {
-            if entry.file_name().to_string_lossy().starts_with(&self.0) {
-                let _ = std::fs::remove_file(entry.path());
-            }
-        }
+        self.0.remove_shared_memory_files();
     }
 }
 
 fn cleanup(names: &StackNames) -> RemoveLeftovers {
-    RemoveLeftovers(names.prefix.clone())
+    RemoveLeftovers(names.clone())
 }
 
 fn state(seq: u64) -> RobotState {

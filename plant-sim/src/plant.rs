@@ -1,0 +1,430 @@
+//! The physics core of the plant, free of any IPC or timing: one [`Plant::step`] applies the
+//! latest torque command (zero-order hold) or the brakes, drives the scenario (cube pose,
+//! pushes), advances MuJoCo by one timestep and fills the robot state. The process
+//! ([`crate::process`]) calls it on real-time deadlines or in lockstep; tests call it
+//! directly. A step allocates nothing.
+//!
+//! Safety behaviour, as on a torque-controlled arm behind its real-time interface:
+//! - commands that are NaN, infinite or beyond a joint's effort limit are rejected whole and
+//!   never reach the physics; the previous valid command stays applied;
+//! - without a fresh valid command for `brake_timeout_s` the brakes engage: a stiff,
+//!   critically damped computed-torque hold of the position where they engaged. They are
+//!   engaged from the start (no command yet) and release at the first fresh valid command.
+
+use mujoco_rs::mujoco_c;
+use mujoco_rs::prelude::*;
+use shm_schema::messages::{JOINTS, RobotState, TorqueCommand, status};
+
+use crate::scenario::Scenario;
+use crate::scene::{OBSTACLE_BODY, PlantSettings, TARGET_BODY};
+
+/// Why a command was rejected.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RejectReason {
+    NotFinite { joint: usize },
+    BeyondEffort { joint: usize, tau: f64, limit: f64 },
+}
+
+impl std::fmt::Display for RejectReason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            RejectReason::NotFinite { joint } => {
+                write!(f, "torque of joint {} is not finite", joint + 1)
+            }
+            RejectReason::BeyondEffort { joint, tau, limit } => write!(
+                f,
+                "torque of joint {} is {tau:.3} N m, beyond its effort limit {limit:.3} N m",
+                joint + 1
+            ),
+        }
+    }
+}
+
+/// Something the plant's log should say (once, not every cycle).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PlantEvent {
+    BrakesEngaged {
+        step: u64,
+        steps_without_command: u64,
+    },
+    BrakesReleased {
+        step: u64,
+        command_seq: u64,
+    },
+    /// First rejected command after valid ones (or at start): a rejection episode begins.
+    RejectionStarted {
+        step: u64,
+        command_seq: u64,
+        reason: RejectReason,
+    },
+    /// A valid command again, after `rejected` rejected ones.
+    RejectionEnded {
+        step: u64,
+        rejected: u64,
+    },
+}
+
+/// Checks a command against the joints' effort limits; `Ok` means it may reach the physics.
+pub fn validate_command(tau: &[f64; JOINTS], effort: &[f64; JOINTS]) -> Result<(), RejectReason> {
+    for joint in 0..JOINTS {
+        if !tau[joint].is_finite() {
+            return Err(RejectReason::NotFinite { joint });
+        }
+    }
+    for joint in 0..JOINTS {
+        if tau[joint].abs() > effort[joint] {
+            return Err(RejectReason::BeyondEffort {
+                joint,
+                tau: tau[joint],
+                limit: effort[joint],
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Why a plant could not be set up.
+#[derive(Debug, thiserror::Error)]
+pub enum PlantError {
+    #[error("the MuJoCo model has {found} degrees of freedom, the plant drives exactly {JOINTS}")]
+    WrongDof { found: usize },
+    #[error("the MuJoCo model has no mocap body '{0}'")]
+    MissingBody(&'static str),
+    #[error("scenario push[{index}]: body '{body}' is not in the model")]
+    UnknownPushBody { index: usize, body: String },
+    #[error("effort limit of joint {joint} is {value}: must be finite and > 0")]
+    BadEffort { joint: usize, value: f64 },
+}
+
+#[derive(Debug, Clone, Copy)]
+struct ResolvedPush {
+    body: usize,
+    start_s: f64,
+    end_s: f64,
+    wrench: [f64; 6],
+}
+
+pub struct Plant<'m> {
+    model: &'m MjModel,
+    data: MjData<&'m MjModel>,
+    scenario: Scenario,
+    pushes: Vec<ResolvedPush>,
+    target_mocap: usize,
+    obstacle_mocap: Option<usize>,
+    effort: [f64; JOINTS],
+    damping: [f64; JOINTS],
+    brake_steps: u64,
+    brake_kp: f64,
+    brake_kd: f64,
+    timestep_ns: u64,
+    // command gate
+    tau_command: [f64; JOINTS],
+    last_command_seq: Option<u64>,
+    steps_since_fresh: u64,
+    brake_hold: Option<[f64; JOINTS]>,
+    rejected_total: u64,
+    rejected_in_episode: u64,
+    latest_rejected: bool,
+    lockstep: bool,
+    steps: u64,
+    state: RobotState,
+    scratch_a: [f64; JOINTS],
+    scratch_tau: [f64; JOINTS],
+}
+
+impl<'m> Plant<'m> {
+    /// A plant on `model` (a scene built by [`crate::scene::scene_model`]) with the arm at
+    /// the scenario's initial posture, at rest, brakes engaged. `effort` comes from the URDF.
+    pub fn new(
+        model: &'m MjModel,
+        settings: &PlantSettings,
+        scenario: Scenario,
+        effort: [f64; JOINTS],
+    ) -> Result<Self, PlantError> {
+        if model.nv() as usize != JOINTS || model.nq() as usize != JOINTS {
+            return Err(PlantError::WrongDof {
+                found: model.nv() as usize,
+            });
+        }
+        for (joint, &value) in effort.iter().enumerate() {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(PlantError::BadEffort {
+                    joint: joint + 1,
+                    value,
+                });
+            }
+        }
+        let mocap_of = |name: &'static str| -> Option<usize> {
+            let body = model.name_to_id(MjtObjBase::mjOBJ_BODY, name)?;
+            let id = model.body_mocapid()[body];
+            (id >= 0).then_some(id as usize)
+        };
+        let target_mocap = mocap_of(TARGET_BODY).ok_or(PlantError::MissingBody(TARGET_BODY))?;
+        let obstacle_mocap = mocap_of(OBSTACLE_BODY);
+        let mut pushes = Vec::with_capacity(scenario.pushes.len());
+        for (index, push) in scenario.pushes.iter().enumerate() {
+            let body = model
+                .name_to_id(MjtObjBase::mjOBJ_BODY, &push.body)
+                .ok_or_else(|| PlantError::UnknownPushBody {
+                    index,
+                    body: push.body.clone(),
+                })?;
+            let f = push.force;
+            let t = push.torque;
+            pushes.push(ResolvedPush {
+                body,
+                start_s: push.start_s,
+                end_s: push.start_s + push.duration_s,
+                wrench: [f[0], f[1], f[2], t[0], t[1], t[2]],
+            });
+        }
+        let timestep = model.opt().timestep;
+        let omega = std::f64::consts::TAU * settings.brake_frequency_hz;
+        let mut damping = [0.0; JOINTS];
+        damping.copy_from_slice(&model.dof_damping()[..JOINTS]);
+        let mut plant = Self {
+            model,
+            data: model.make_data(),
+            pushes,
+            target_mocap,
+            obstacle_mocap,
+            effort,
+            damping,
+            brake_steps: ((settings.brake_timeout_s / timestep).round() as u64).max(1),
+            brake_kp: omega * omega,
+            brake_kd: 2.0 * omega,
+            timestep_ns: (timestep * 1e9).round() as u64,
+            tau_command: [0.0; JOINTS],
+            last_command_seq: None,
+            steps_since_fresh: 0,
+            brake_hold: Some(scenario.initial_q),
+            rejected_total: 0,
+            rejected_in_episode: 0,
+            latest_rejected: false,
+            lockstep: false,
+            steps: 0,
+            state: zero_state(),
+            scratch_a: [0.0; JOINTS],
+            scratch_tau: [0.0; JOINTS],
+            scenario,
+        };
+        plant
+            .data
+            .qpos_mut()
+            .copy_from_slice(&plant.scenario.initial_q);
+        plant.data.qvel_mut().fill(0.0);
+        plant.apply_scenario(0.0);
+        plant.data.forward();
+        plant.fill_state();
+        Ok(plant)
+    }
+
+    /// Steps the brakes engage after without a fresh valid command.
+    pub fn brake_steps(&self) -> u64 {
+        self.brake_steps
+    }
+
+    pub fn set_lockstep(&mut self, lockstep: bool) {
+        self.lockstep = lockstep;
+        self.fill_state();
+    }
+
+    pub fn model(&self) -> &'m MjModel {
+        self.model
+    }
+
+    pub fn data(&self) -> &MjData<&'m MjModel> {
+        &self.data
+    }
+
+    /// The state after the latest step (`publish_time_ns` is left to the publisher).
+    pub fn state(&self) -> &RobotState {
+        &self.state
+    }
+
+    pub fn scenario(&self) -> &Scenario {
+        &self.scenario
+    }
+
+    pub fn sim_time(&self) -> f64 {
+        self.data.ffi().time
+    }
+
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    /// Advances one timestep. `new_command` is a command received since the previous step
+    /// (None: nothing new). Events worth logging go to `on_event`. Allocation-free.
+    pub fn step(
+        &mut self,
+        new_command: Option<&TorqueCommand>,
+        on_event: &mut impl FnMut(PlantEvent),
+    ) {
+        let step = self.steps;
+        let mut fresh = false;
+        match new_command {
+            Some(command) if Some(command.seq) != self.last_command_seq => {
+                match validate_command(&command.tau, &self.effort) {
+                    Ok(()) => {
+                        if self.rejected_in_episode > 0 {
+                            on_event(PlantEvent::RejectionEnded {
+                                step,
+                                rejected: self.rejected_in_episode,
+                            });
+                            self.rejected_in_episode = 0;
+                        }
+                        self.tau_command = command.tau;
+                        self.last_command_seq = Some(command.seq);
+                        self.latest_rejected = false;
+                        fresh = true;
+                    }
+                    Err(reason) => {
+                        if self.rejected_in_episode == 0 {
+                            on_event(PlantEvent::RejectionStarted {
+                                step,
+                                command_seq: command.seq,
+                                reason,
+                            });
+                        }
+                        self.rejected_in_episode += 1;
+                        self.rejected_total += 1;
+                        self.latest_rejected = true;
+                    }
+                }
+            }
+            _ => {}
+        }
+        if fresh {
+            self.steps_since_fresh = 0;
+            if self.brake_hold.take().is_some() {
+                on_event(PlantEvent::BrakesReleased {
+                    step,
+                    command_seq: self.last_command_seq.unwrap_or(0),
+                });
+            }
+        } else {
+            self.steps_since_fresh += 1;
+            if self.brake_hold.is_none() && self.steps_since_fresh >= self.brake_steps {
+                let mut hold = [0.0; JOINTS];
+                hold.copy_from_slice(self.data.qpos());
+                self.brake_hold = Some(hold);
+                on_event(PlantEvent::BrakesEngaged {
+                    step,
+                    steps_without_command: self.steps_since_fresh,
+                });
+            }
+        }
+
+        let t = self.sim_time();
+        self.apply_scenario(t);
+        // step1 evaluates the current state (mass matrix, bias forces) for the brakes; the
+        // applied torque is then set before step2 integrates.
+        self.data.step1();
+        let tau = match self.brake_hold {
+            Some(hold) => self.brake_torque(&hold),
+            None => self.tau_command,
+        };
+        self.data.qfrc_applied_mut().copy_from_slice(&tau);
+        self.data.step2();
+        self.steps += 1;
+        self.fill_state();
+    }
+
+    /// Computed-torque position hold: tau = M (kp (q_hold - q) - kd v) + bias, clamped to the
+    /// effort limits.
+    fn brake_torque(&mut self, hold: &[f64; JOINTS]) -> [f64; JOINTS] {
+        let q = self.data.qpos();
+        let v = self.data.qvel();
+        for j in 0..JOINTS {
+            self.scratch_a[j] = self.brake_kp * (hold[j] - q[j]) - self.brake_kd * v[j];
+        }
+        let model = self.model();
+        // SAFETY: both pointers hold nv = JOINTS values; qM is current after step1.
+        unsafe {
+            mujoco_c::mj_mulM(
+                model.ffi(),
+                self.data.ffi(),
+                self.scratch_tau.as_mut_ptr(),
+                self.scratch_a.as_ptr(),
+            );
+        }
+        let bias = self.data.qfrc_bias();
+        let mut tau = [0.0; JOINTS];
+        for j in 0..JOINTS {
+            tau[j] = (self.scratch_tau[j] + bias[j]).clamp(-self.effort[j], self.effort[j]);
+        }
+        tau
+    }
+
+    /// Puts the cube where the scenario says and applies the pushes active at `t`.
+    fn apply_scenario(&mut self, t: f64) {
+        let (position, orientation) = self.scenario.target_at(t);
+        self.data.mocap_pos_mut()[self.target_mocap] = position;
+        self.data.mocap_quat_mut()[self.target_mocap] = orientation;
+        if let (Some(id), Some(obstacle)) = (self.obstacle_mocap, self.scenario.obstacle) {
+            self.data.mocap_pos_mut()[id] = obstacle.position;
+        }
+        let xfrc = self.data.xfrc_applied_mut();
+        for push in &self.pushes {
+            xfrc[push.body] = [0.0; 6];
+        }
+        for push in &self.pushes {
+            if t >= push.start_s && t < push.end_s {
+                for k in 0..6 {
+                    xfrc[push.body][k] += push.wrench[k];
+                }
+            }
+        }
+    }
+
+    fn fill_state(&mut self) {
+        let applied = self.data.qfrc_applied();
+        let s = &mut self.state;
+        s.seq = self.steps;
+        s.sim_time_ns = self.steps * self.timestep_ns;
+        s.q.copy_from_slice(self.data.qpos());
+        s.v.copy_from_slice(self.data.qvel());
+        for j in 0..JOINTS {
+            s.tau_applied[j] = applied[j];
+            s.tau_measured[j] = applied[j] - self.damping[j] * s.v[j];
+        }
+        s.last_command_seq = self.last_command_seq.unwrap_or(0);
+        s.rejected_commands = self.rejected_total;
+        let mut bits = 0;
+        if self.brake_hold.is_some() {
+            bits |= status::BRAKES_ENGAGED;
+        }
+        if self.latest_rejected {
+            bits |= status::COMMAND_REJECTED;
+        }
+        if self.lockstep {
+            bits |= status::LOCKSTEP;
+        }
+        s.status = bits;
+    }
+
+    /// The scenario's target pose now (position, orientation w, x, y, z).
+    pub fn target_pose(&self) -> ([f64; 3], [f64; 4]) {
+        (
+            self.data.mocap_pos()[self.target_mocap],
+            self.data.mocap_quat()[self.target_mocap],
+        )
+    }
+}
+
+fn zero_state() -> RobotState {
+    RobotState {
+        seq: 0,
+        sim_time_ns: 0,
+        publish_time_ns: 0,
+        q: [0.0; JOINTS],
+        v: [0.0; JOINTS],
+        tau_measured: [0.0; JOINTS],
+        tau_applied: [0.0; JOINTS],
+        last_command_seq: 0,
+        rejected_commands: 0,
+        status: 0,
+        _reserved: 0,
+    }
+}

@@ -1,0 +1,462 @@
+//! The plant's physics core, in one process: brakes counted in steps, invalid commands never
+//! reaching the physics, pushes, the motion-capture emulator and scenarios.
+
+use std::path::{Path, PathBuf};
+
+use mujoco_rs::prelude::*;
+use plant_sim::mocap::MotionCaptureEmulator;
+use plant_sim::plant::{Plant, PlantEvent, RejectReason};
+use plant_sim::scenario::{Scenario, ScenarioError};
+use plant_sim::scene::{MotionCapture, SceneConfig, scene_model};
+use shm_schema::messages::{JOINTS, TorqueCommand, command_mode, status};
+
+fn asset(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../assets")
+        .join(name)
+}
+
+struct World {
+    scene: SceneConfig,
+    model: MjModel,
+    robot: robot_model::Model,
+}
+
+fn world() -> World {
+    let scene = SceneConfig::from_file(asset("scene.toml")).unwrap();
+    let model = scene_model(&asset("iiwa14.urdf"), &scene).unwrap();
+    let robot = robot_model::Model::from_urdf_file(asset("iiwa14.urdf")).unwrap();
+    World {
+        scene,
+        model,
+        robot,
+    }
+}
+
+fn effort(robot: &robot_model::Model) -> [f64; JOINTS] {
+    std::array::from_fn(|j| robot.limits[j].effort)
+}
+
+fn plant<'m>(w: &'m World, scenario: Scenario) -> Plant<'m> {
+    Plant::new(&w.model, &w.scene.plant, scenario, effort(&w.robot)).unwrap()
+}
+
+/// Gravity compensation plus a light spring to `q_ref` (the joints' own damping damps it).
+struct Controller {
+    robot: robot_model::Model,
+    data: robot_model::Data,
+    seq: u64,
+}
+
+impl Controller {
+    fn new(robot: &robot_model::Model) -> Self {
+        Self {
+            robot: robot.clone(),
+            data: robot_model::Data::new(robot),
+            seq: 0,
+        }
+    }
+
+    fn command(&mut self, plant: &Plant, q_ref: &[f64; JOINTS]) -> TorqueCommand {
+        let s = plant.state();
+        let g = robot_model::gravity_torques(&self.robot, &mut self.data, &s.q);
+        self.seq += 1;
+        TorqueCommand {
+            seq: self.seq,
+            state_seq: s.seq,
+            publish_time_ns: 0,
+            tau: std::array::from_fn(|j| g[j] + 10.0 * (q_ref[j] - s.q[j])),
+            mode: command_mode::TRACK,
+            _reserved: 0,
+        }
+    }
+}
+
+fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn brakes_hold_from_start_engage_after_timeout_and_release_on_fresh_commands() {
+    let w = world();
+    let scenario = Scenario::hold(&w.scene);
+    let q0 = scenario.initial_q;
+    let mut plant = plant(&w, scenario);
+    let mut events = Vec::new();
+    let brake_steps = plant.brake_steps();
+    assert_eq!(brake_steps, 10, "default 10 ms at 1 kHz");
+
+    // No command yet: braked, and the arm does not fall under gravity.
+    assert_ne!(plant.state().status & status::BRAKES_ENGAGED, 0);
+    for _ in 0..500 {
+        plant.step(None, &mut |e| events.push(e));
+    }
+    assert_ne!(plant.state().status & status::BRAKES_ENGAGED, 0);
+    assert!(
+        max_abs_diff(&plant.state().q, &q0) < 2e-3,
+        "{:?}",
+        plant.state().q
+    );
+    assert!(events.is_empty(), "{events:?}");
+
+    // Fresh commands release the brakes at once.
+    let mut controller = Controller::new(&w.robot);
+    for i in 0..100 {
+        let c = controller.command(&plant, &q0);
+        plant.step(Some(&c), &mut |e| events.push(e));
+        assert_eq!(plant.state().status & status::BRAKES_ENGAGED, 0, "step {i}");
+        assert_eq!(
+            plant.state().last_command_seq,
+            c.seq,
+            "{events:?} {:?}",
+            c.tau
+        );
+    }
+    assert!(matches!(
+        events.as_slice(),
+        [PlantEvent::BrakesReleased {
+            step: 500,
+            command_seq: 1
+        }]
+    ));
+    events.clear();
+
+    // Commands stop: the last one is held for brake_steps - 1 steps, then the brakes engage.
+    let last_tau = plant.state().tau_applied;
+    for k in 1..=brake_steps + 20 {
+        plant.step(None, &mut |e| events.push(e));
+        let braked = plant.state().status & status::BRAKES_ENGAGED != 0;
+        assert_eq!(braked, k >= brake_steps, "step {k} without command");
+        if !braked {
+            assert_eq!(plant.state().tau_applied, last_tau, "zero-order hold");
+        }
+    }
+    assert_eq!(
+        events,
+        vec![PlantEvent::BrakesEngaged {
+            step: 600 + brake_steps - 1,
+            steps_without_command: brake_steps
+        }]
+    );
+    let held = plant.state().q;
+    for _ in 0..1000 {
+        plant.step(None, &mut |_| {});
+    }
+    assert!(max_abs_diff(&plant.state().q, &held) < 2e-3);
+
+    // A resent command (same sequence number) is not fresh; a new one releases.
+    let c = controller.command(&plant, &q0);
+    plant.step(Some(&c), &mut |_| {});
+    assert_eq!(plant.state().status & status::BRAKES_ENGAGED, 0);
+    for _ in 0..brake_steps {
+        plant.step(Some(&c), &mut |_| {});
+    }
+    assert_ne!(plant.state().status & status::BRAKES_ENGAGED, 0);
+}
+
+#[test]
+fn invalid_commands_never_reach_the_physics() {
+    let w = world();
+    let scenario = Scenario::hold(&w.scene);
+    let q0 = scenario.initial_q;
+    let mut plant = plant(&w, scenario.clone());
+    let mut twin = self::plant(&w, scenario);
+    let mut controller = Controller::new(&w.robot);
+    let mut events = Vec::new();
+
+    let good = controller.command(&plant, &q0);
+    plant.step(Some(&good), &mut |_| {});
+    twin.step(Some(&good), &mut |_| {});
+
+    let limit = w.robot.limits[2].effort;
+    let mut bad = Vec::new();
+    for (k, value) in [
+        f64::NAN,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        limit * 1.01,
+        -limit * 5.0,
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let mut c = good;
+        c.seq = 100 + k as u64;
+        c.tau[2] = value;
+        bad.push(c);
+    }
+    // Fewer than brake_steps bad commands: the good one stays applied, bit for bit like a
+    // twin plant that never received them.
+    for c in &bad {
+        plant.step(Some(c), &mut |e| events.push(e));
+        twin.step(None, &mut |_| {});
+        let s = plant.state();
+        assert_ne!(s.status & status::COMMAND_REJECTED, 0);
+        assert_eq!(s.tau_applied, good.tau);
+        assert!(s.tau_applied.iter().all(|t| t.is_finite()));
+        assert_eq!(s.q, twin.state().q);
+        assert_eq!(s.v, twin.state().v);
+    }
+    assert_eq!(plant.state().rejected_commands, bad.len() as u64);
+    assert_eq!(plant.state().last_command_seq, good.seq);
+    // One log event for the whole episode, naming the first reason.
+    assert_eq!(events.len(), 1, "{events:?}");
+    assert!(matches!(
+        events[0],
+        PlantEvent::RejectionStarted {
+            command_seq: 100,
+            reason: RejectReason::NotFinite { joint: 2 },
+            ..
+        }
+    ));
+
+    // Only rejected commands for a while: brakes engage (rejected is not fresh).
+    for k in 0..20 {
+        let mut c = bad[k % bad.len()];
+        c.seq = 200 + k as u64;
+        plant.step(Some(&c), &mut |e| events.push(e));
+    }
+    assert_ne!(plant.state().status & status::BRAKES_ENGAGED, 0);
+    assert!(plant.state().tau_applied.iter().all(|t| t.is_finite()));
+
+    // A valid command ends the episode and releases the brakes.
+    let c = controller.command(&plant, &q0);
+    plant.step(Some(&c), &mut |e| events.push(e));
+    let s = plant.state();
+    assert_eq!(
+        s.status & (status::COMMAND_REJECTED | status::BRAKES_ENGAGED),
+        0
+    );
+    assert_eq!(s.rejected_commands, bad.len() as u64 + 20);
+    assert!(
+        events
+            .iter()
+            .any(|e| matches!(e, PlantEvent::RejectionEnded { rejected: 25, .. }))
+    );
+    assert_eq!(
+        events
+            .iter()
+            .filter(|e| matches!(e, PlantEvent::RejectionStarted { .. }))
+            .count(),
+        1
+    );
+}
+
+#[test]
+fn a_scripted_push_moves_the_arm_and_stops_at_its_end() {
+    let w = world();
+    let text = r#"
+        [[push]]
+        start_s = 0.1
+        duration_s = 0.2
+        body = "iiwa_link_4"
+        force = [0.0, 60.0, 0.0]
+    "#;
+    let pushed = Scenario::from_toml(text, Path::new("push.toml"), &w.scene).unwrap();
+    let still = Scenario::hold(&w.scene);
+    let q0 = still.initial_q;
+    let mut a = plant(&w, pushed);
+    let mut b = plant(&w, still);
+    let (mut ca, mut cb) = (Controller::new(&w.robot), Controller::new(&w.robot));
+    let mut deviation: f64 = 0.0;
+    for step in 0..600 {
+        let c = ca.command(&a, &q0);
+        a.step(Some(&c), &mut |_| {});
+        let c = cb.command(&b, &q0);
+        b.step(Some(&c), &mut |_| {});
+        let link4 = w
+            .model
+            .name_to_id(MjtObjBase::mjOBJ_BODY, "iiwa_link_4")
+            .unwrap();
+        let applied = a.data().xfrc_applied()[link4][1];
+        let t = step as f64 * 0.001;
+        assert_eq!(
+            applied,
+            if (0.1..0.3).contains(&t) { 60.0 } else { 0.0 },
+            "t {t}"
+        );
+        deviation = deviation.max(max_abs_diff(&a.state().q, &b.state().q));
+    }
+    assert!(
+        deviation > 0.01,
+        "the push moved the arm by {deviation} rad only"
+    );
+}
+
+#[test]
+fn push_on_an_unknown_body_is_refused_by_name() {
+    let w = world();
+    let text = "[[push]]\nstart_s = 0.0\nduration_s = 1.0\nbody = \"iiwa_link_9\"\nforce = [1.0, 0.0, 0.0]\n";
+    let scenario = Scenario::from_toml(text, Path::new("push.toml"), &w.scene).unwrap();
+    let err = Plant::new(&w.model, &w.scene.plant, scenario, effort(&w.robot))
+        .err()
+        .unwrap();
+    assert!(err.to_string().contains("iiwa_link_9"), "{err}");
+}
+
+#[test]
+fn motion_capture_samples_at_its_rate_after_its_latency() {
+    let settings = MotionCapture {
+        rate_hz: 200.0,
+        latency_s: 0.020,
+        position_noise_m: 0.0,
+        orientation_noise_rad: 0.0,
+    };
+    let mut mocap = MotionCaptureEmulator::new(&settings, 1).unwrap();
+    let mut released = Vec::new();
+    for step in 0..1000u64 {
+        let t = step * 1_000_000;
+        let position = [t as f64 * 1e-9, 0.0, 0.0];
+        mocap.on_step(t, position, [1.0, 0.0, 0.0, 0.0], |m| {
+            released.push((step, *m))
+        });
+    }
+    // One sample every 5 ms, each released 20 ms after it was true.
+    assert_eq!(released.len(), 200 - 4);
+    for (i, (step, m)) in released.iter().enumerate() {
+        assert_eq!(m.seq, i as u64 + 1);
+        assert_eq!(m.sim_time_ns, i as u64 * 5_000_000);
+        assert_eq!(*step, i as u64 * 5 + 20);
+        assert_eq!(m.position[0], m.sim_time_ns as f64 * 1e-9);
+    }
+}
+
+#[test]
+fn motion_capture_noise_has_the_configured_spread_and_a_seed_repeats_it() {
+    let settings = MotionCapture {
+        rate_hz: 1000.0,
+        latency_s: 0.0,
+        position_noise_m: 0.002,
+        orientation_noise_rad: 0.01,
+    };
+    let run = |seed| {
+        let mut mocap = MotionCaptureEmulator::new(&settings, seed).unwrap();
+        let mut out = Vec::new();
+        for step in 0..20_000u64 {
+            mocap.on_step(
+                step * 1_000_000,
+                [0.5, 0.0, 0.5],
+                [1.0, 0.0, 0.0, 0.0],
+                |m| out.push(*m),
+            );
+        }
+        out
+    };
+    let a = run(7);
+    assert_eq!(a, run(7));
+    assert_ne!(a, run(8));
+    let n = a.len() as f64;
+    let dx: Vec<f64> = a.iter().map(|m| m.position[0] - 0.5).collect();
+    let mean = dx.iter().sum::<f64>() / n;
+    let std = (dx.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / n).sqrt();
+    assert!(mean.abs() < 1e-4, "{mean}");
+    assert!((std - 0.002).abs() < 1e-4, "{std}");
+    let angle_std = (a
+        .iter()
+        .map(|m| (2.0 * m.orientation_wxyz[0].clamp(-1.0, 1.0).acos()).powi(2))
+        .sum::<f64>()
+        / n)
+        .sqrt();
+    assert!((angle_std - 0.01).abs() < 1e-3, "{angle_std}");
+}
+
+#[test]
+fn too_long_a_motion_capture_latency_is_refused() {
+    let settings = MotionCapture {
+        rate_hz: 1000.0,
+        latency_s: 1.0,
+        ..MotionCapture::default()
+    };
+    let err = MotionCaptureEmulator::new(&settings, 0).err().unwrap();
+    assert!(err.to_string().contains("latency_s = 1"), "{err}");
+}
+
+#[test]
+fn scenario_targets_step_or_interpolate_and_random_mode_is_seeded() {
+    let w = world();
+    let step = r#"
+        seed = 3
+        [[target]]
+        t = 0.0
+        position = [0.5, 0.0, 0.5]
+        [[target]]
+        t = 1.0
+        position = [0.6, 0.2, 0.4]
+        [random]
+        count = 5
+        interval_s = 2.0
+        region_min = [0.3, -0.3, 0.3]
+        region_max = [0.7, 0.3, 0.8]
+    "#;
+    let s = Scenario::from_toml(step, Path::new("s.toml"), &w.scene).unwrap();
+    assert_eq!(s.target_at(0.999).0, [0.5, 0.0, 0.5]);
+    assert_eq!(s.target_at(1.0).0, [0.6, 0.2, 0.4]);
+    assert_eq!(s.targets.len(), 7);
+    assert_eq!(s.targets[6].t, 11.0);
+    for t in &s.targets[2..] {
+        for k in 0..3 {
+            assert!((-0.3..=0.8).contains(&t.position[k]));
+        }
+    }
+    let again = Scenario::from_toml(step, Path::new("s.toml"), &w.scene).unwrap();
+    assert_eq!(s, again);
+    let other = Scenario::from_toml(
+        &step.replace("seed = 3", "seed = 4"),
+        Path::new("s.toml"),
+        &w.scene,
+    )
+    .unwrap();
+    assert_ne!(s.targets[2..], other.targets[2..]);
+
+    let linear = step.replace("seed = 3", "seed = 3\ninterpolation = \"linear\"");
+    let s = Scenario::from_toml(&linear, Path::new("s.toml"), &w.scene).unwrap();
+    let (p, q) = s.target_at(0.5);
+    assert!(max_abs_diff(&p, &[0.55, 0.1, 0.45]) < 1e-12);
+    assert_eq!(q, [1.0, 0.0, 0.0, 0.0]);
+}
+
+#[test]
+fn bad_scenarios_are_refused_naming_file_and_field() {
+    let w = world();
+    let cases = [
+        (
+            "[[target]]\nt = 1.0\nposition = [0.5, 0.0, 0.5]\n[[target]]\nt = 0.5\nposition = [0.5, 0.0, 0.5]\n",
+            "target[1].t",
+        ),
+        (
+            "[[target]]\nt = 0.0\nposition = [0.5, nan, 0.5]\n",
+            "target[0].position",
+        ),
+        (
+            "[[target]]\nt = 0.0\nposition = [0.5, 0.0, 0.5]\norientation_wxyz = [0.0, 0.0, 0.0, 0.0]\n",
+            "orientation_wxyz",
+        ),
+        ("duration_s = -1.0\n", "duration_s"),
+        (
+            "[[push]]\nstart_s = 0.0\nduration_s = 0.0\nbody = \"iiwa_link_3\"\nforce = [1.0, 0.0, 0.0]\n",
+            "push[0].duration_s",
+        ),
+        (
+            "[obstacle]\nposition = [0.5, 0.0, 0.5]\nradius = 0.0\n",
+            "obstacle.radius",
+        ),
+        (
+            "[random]\ncount = 1\ninterval_s = 1.0\nregion_min = [1.0, 0.0, 0.0]\nregion_max = [0.0, 1.0, 1.0]\n",
+            "random.region_max",
+        ),
+        ("speed = 3\n", "unknown field"),
+    ];
+    for (text, field) in cases {
+        let err = Scenario::from_toml(text, Path::new("bad.toml"), &w.scene).unwrap_err();
+        let message = err.to_string();
+        assert!(message.contains("bad.toml"), "{message}");
+        assert!(message.contains(field), "{field}: {message}");
+        assert!(matches!(
+            err,
+            ScenarioError::Invalid { .. } | ScenarioError::Parse { .. }
+        ));
+    }
+}

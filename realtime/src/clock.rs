@@ -1,0 +1,43 @@
+//! The monotonic clock (CLOCK_MONOTONIC, nanoseconds, comparable across the processes of one
+//! machine) and sleeping to an absolute point on it. Absolute deadlines
+//! (clock_nanosleep TIMER_ABSTIME) do not drift: an oversleep in one cycle does not push
+//! every later cycle back.
+
+/// Now on the monotonic clock, in nanoseconds.
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid timespec; CLOCK_MONOTONIC always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Sleeps until the monotonic clock reads `deadline_ns` (returns at once if it has passed).
+/// Signals do not cut the sleep short.
+pub fn sleep_until_ns(deadline_ns: u64) {
+    let ts = libc::timespec {
+        tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
+        tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
+    };
+    loop {
+        // SAFETY: `ts` is valid; the remaining-time pointer may be null with TIMER_ABSTIME.
+        let rc = unsafe {
+            libc::clock_nanosleep(
+                libc::CLOCK_MONOTONIC,
+                libc::TIMER_ABSTIME,
+                &ts,
+                std::ptr::null_mut(),
+            )
+        };
+        if rc != libc::EINTR {
+            return;
+        }
+    }
+}
+
+/// Sleeps for `ns` nanoseconds (relative), e.g. between polls.
+pub fn sleep_ns(ns: u64) {
+    sleep_until_ns(monotonic_ns() + ns);
+}

@@ -1,0 +1,59 @@
+//! A periodic timer on absolute deadlines: cycle `k` is due at `start + k * period`. When a
+//! cycle runs so late that whole periods have passed, the missed deadlines are counted and
+//! skipped rather than run back to back (a burst of catch-up cycles is worse for a plant or
+//! a controller than one long cycle).
+
+use crate::clock::{monotonic_ns, sleep_until_ns};
+
+/// One wake-up of a [`CycleTimer`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Wake {
+    /// The deadline this cycle was due at.
+    pub deadline_ns: u64,
+    /// When the thread actually woke up.
+    pub woke_ns: u64,
+    /// Deadlines skipped because the previous cycle overran them.
+    pub missed: u64,
+}
+
+impl Wake {
+    /// Wake-up latency: how late after its deadline the cycle started.
+    pub fn latency_ns(&self) -> u64 {
+        self.woke_ns.saturating_sub(self.deadline_ns)
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct CycleTimer {
+    period_ns: u64,
+    next_deadline_ns: u64,
+}
+
+impl CycleTimer {
+    /// A timer whose first deadline is one period from now.
+    pub fn new(period_ns: u64) -> Self {
+        assert!(period_ns > 0, "period must be positive");
+        Self {
+            period_ns,
+            next_deadline_ns: monotonic_ns() + period_ns,
+        }
+    }
+
+    pub fn period_ns(&self) -> u64 {
+        self.period_ns
+    }
+
+    /// Sleeps to the next deadline and reports the wake-up.
+    pub fn wait(&mut self) -> Wake {
+        let deadline_ns = self.next_deadline_ns;
+        sleep_until_ns(deadline_ns);
+        let woke_ns = monotonic_ns();
+        let behind = woke_ns.saturating_sub(deadline_ns) / self.period_ns;
+        self.next_deadline_ns = deadline_ns + (behind + 1) * self.period_ns;
+        Wake {
+            deadline_ns,
+            woke_ns,
+            missed: behind,
+        }
+    }
+}
