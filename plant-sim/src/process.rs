@@ -495,8 +495,10 @@ fn physics_thread(
         Ok(())
     };
 
-    publish_state(plant.state())?;
+    // Sensors first, then the state: whoever reacts to state k finds the measurements
+    // of step k already published.
     sense(&plant, &mut mocap, &mut inline_camera)?;
+    publish_state(plant.state())?;
     let stop = loop {
         if shared.stop.load(Ordering::Relaxed) {
             break StopReason::Requested;
@@ -556,8 +558,8 @@ fn physics_thread(
                 shared.dropped_events.fetch_add(1, Ordering::Relaxed);
             }
         });
-        publish_state(plant.state())?;
         sense(&plant, &mut mocap, &mut inline_camera)?;
+        publish_state(plant.state())?;
         stats.record_compute(monotonic_ns() - started);
         shared.steps.store(plant.steps(), Ordering::Relaxed);
     };

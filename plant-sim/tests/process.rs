@@ -1,0 +1,378 @@
+//! plant-sim as a process, driven by this test as its controller over the stack's channels:
+//! brakes engage and release counted in steps, lockstep runs repeat bit for bit, and two
+//! stacks with different prefixes run side by side without seeing each other.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use shm_schema::messages::{
+    CameraFrame, Heartbeat, JOINTS, RobotState, TargetMeasurement, TorqueCommand, command_mode,
+    status,
+};
+use shm_schema::{Channel, StackNames, open_channel};
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn names(tag: &str) -> StackNames {
+    StackNames::new(format!("vt{}_{tag}_", std::process::id()), "vocam")
+}
+
+/// The plant process; killed if the test fails, its shared-memory files removed.
+struct PlantProcess {
+    child: Child,
+    names: StackNames,
+}
+
+impl PlantProcess {
+    fn start(names: &StackNames, args: &[&str]) -> Self {
+        let child = Command::new(env!("CARGO_BIN_EXE_plant-sim"))
+            .current_dir(repo())
+            .args(["--prefix", &names.prefix, "--root", &names.root])
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        Self {
+            child,
+            names: names.clone(),
+        }
+    }
+
+    fn exited(&mut self) -> bool {
+        self.child.try_wait().unwrap().is_some()
+    }
+
+    /// Waits for a clean exit and returns stdout and stderr.
+    fn finish(&mut self) -> String {
+        use std::io::Read as _;
+        let mut out = String::new();
+        self.child.stdout.take().unwrap().read_to_string(&mut out).unwrap();
+        self.child.stderr.take().unwrap().read_to_string(&mut out).unwrap();
+        let status = self.child.wait().unwrap();
+        assert!(status.success(), "plant-sim failed: {out}");
+        out
+    }
+}
+
+impl Drop for PlantProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        self.names.remove_shared_memory_files();
+    }
+}
+
+struct ControllerPorts {
+    states: Subscriber<ipc::Service, RobotState, ()>,
+    commands: Publisher<ipc::Service, TorqueCommand, ()>,
+    _node: Node<ipc::Service>,
+}
+
+fn controller_ports(names: &StackNames) -> ControllerPorts {
+    let node = names.node().unwrap();
+    let states = open_channel::<RobotState>(&node, names, Channel::RobotState)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    let commands = open_channel::<TorqueCommand>(&node, names, Channel::TorqueCommand)
+        .unwrap()
+        .publisher()
+        .unwrap();
+    ControllerPorts {
+        states,
+        commands,
+        _node: node,
+    }
+}
+
+/// Gravity compensation plus a soft spring to the start posture.
+struct Controller {
+    robot: robot_model::Model,
+    data: robot_model::Data,
+    seq: u64,
+}
+
+impl Controller {
+    fn new() -> Self {
+        let robot = robot_model::Model::from_urdf_file(repo().join("assets/iiwa14.urdf")).unwrap();
+        Self {
+            data: robot_model::Data::new(&robot),
+            robot,
+            seq: 0,
+        }
+    }
+
+    fn answer(&mut self, s: &RobotState) -> TorqueCommand {
+        let q_ref = plant_sim::scenario::DEFAULT_INITIAL_Q;
+        let g = robot_model::gravity_torques(&self.robot, &mut self.data, &s.q);
+        self.seq += 1;
+        TorqueCommand {
+            seq: self.seq,
+            state_seq: s.seq,
+            publish_time_ns: 0,
+            tau: std::array::from_fn(|j| g[j] + 10.0 * (q_ref[j] - s.q[j])),
+            mode: command_mode::TRACK,
+            _reserved: 0,
+        }
+    }
+}
+
+fn next_state(ports: &ControllerPorts, plant: &mut PlantProcess) -> Option<RobotState> {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        if let Some(sample) = ports.states.receive().unwrap() {
+            return Some(*sample.payload());
+        }
+        if plant.exited() {
+            return None;
+        }
+        assert!(Instant::now() < deadline, "no robot state for 30 s");
+        std::thread::sleep(Duration::from_micros(20));
+    }
+}
+
+#[test]
+fn brakes_engage_when_commands_stop_and_release_when_they_resume_counted_in_steps() {
+    let names = names("brakes");
+    let ports = controller_ports(&names);
+    let mut plant = PlantProcess::start(&names, &["--no-camera", "--max-steps", "3000"]);
+    let mut controller = Controller::new();
+    let mut states = Vec::new();
+    let mut last_of_first_phase = None;
+    let mut first_of_second_phase = None;
+    while let Some(s) = next_state(&ports, &mut plant) {
+        states.push(s);
+        let answering = s.seq < 1000 || s.seq >= 1100;
+        if answering {
+            let c = controller.answer(&s);
+            if s.seq < 1000 {
+                last_of_first_phase = Some(c.seq);
+            } else if first_of_second_phase.is_none() {
+                first_of_second_phase = Some(c.seq);
+            }
+            ports.commands.send_copy(c).unwrap();
+        }
+    }
+    let report = plant.finish();
+    assert!(report.contains("stopped (MaxSteps) after 3000 steps"), "{report}");
+    let (last, first) = (last_of_first_phase.unwrap(), first_of_second_phase.unwrap());
+
+    // The plant's log names the steps: engaged after 10 steps without a command, released
+    // by the first command of phase two.
+    let step_after = |prefix: &str| -> u64 {
+        // The last such line: the first release is the one at start-up.
+        let line = report
+            .lines()
+            .filter(|l| l.contains(prefix))
+            .last()
+            .unwrap_or_else(|| panic!("{report}"));
+        let rest = &line[line.find(prefix).unwrap() + prefix.len()..];
+        rest.split(|c: char| !c.is_ascii_digit()).next().unwrap().parse().unwrap()
+    };
+    assert_eq!(report.matches("brakes engaged at step").count(), 1, "{report}");
+    assert!(report.contains("no fresh valid command for 10 steps"), "{report}");
+    let engaged = step_after("brakes engaged at step ");
+    let released = step_after("brakes released at step ");
+    assert!(report.contains(&format!("fresh command {first}")), "{report}");
+    // Step k produces state k + 1. The step that applied the last command of phase one
+    // produced the first state carrying its sequence number; ten steps later the brakes.
+    let by_seq = |seq: u64| states.iter().find(|s| s.seq == seq);
+    let applied = states.iter().find(|s| s.last_command_seq == last).unwrap();
+    if by_seq(applied.seq - 1).is_some() {
+        // Seen without a gap, so this is exactly the state of the applying step.
+        assert_eq!(engaged, applied.seq + 9);
+    }
+    assert!(engaged >= applied.seq + 9);
+    for s in &states {
+        let braked = s.status & status::BRAKES_ENGAGED != 0;
+        if s.seq > states[0].seq + 5 && s.last_command_seq != 0 {
+            assert_eq!(braked, s.seq > engaged && s.seq <= released, "state {}", s.seq);
+        }
+        if s.seq > engaged && s.seq <= released {
+            assert_eq!(s.last_command_seq, last, "no command reached the plant meanwhile");
+        }
+    }
+    // Meanwhile the arm held its position.
+    let held: Vec<&RobotState> = states
+        .iter()
+        .filter(|s| s.seq > engaged && s.seq <= released)
+        .collect();
+    assert!(held.len() > 50, "{} braked states seen", held.len());
+    for s in &held {
+        for j in 0..JOINTS {
+            assert!((s.q[j] - held[0].q[j]).abs() < 2e-3, "joint {j} drifted while braked");
+        }
+    }
+}
+
+/// One lockstep run: (state trajectory bits, target measurement bits, frame depth checksums).
+fn lockstep_run(tag: &str, scene: &Path, scenario: &Path) -> (Vec<u64>, Vec<u64>, Vec<u64>) {
+    let names = names(tag);
+    let ports = controller_ports(&names);
+    let node = names.node().unwrap();
+    let targets = open_channel::<TargetMeasurement>(&node, &names, Channel::Target)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    let frames = open_channel::<CameraFrame>(&node, &names, Channel::CameraFrame)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    let scene = scene.to_str().unwrap();
+    let scenario = scenario.to_str().unwrap();
+    let mut plant = PlantProcess::start(
+        &names,
+        &["--lockstep", "--max-steps", "400", "--scene", scene, "--scenario", scenario],
+    );
+    let mut controller = Controller::new();
+    let (mut trajectory, mut measured, mut depth) = (Vec::new(), Vec::new(), Vec::new());
+    let mut expected_seq = 0;
+    while let Some(s) = next_state(&ports, &mut plant) {
+        assert_eq!(s.seq, expected_seq, "lockstep must not skip states");
+        assert_ne!(s.status & status::LOCKSTEP, 0);
+        expected_seq += 1;
+        trajectory.push(s.sim_time_ns);
+        trajectory.extend(s.q.iter().chain(&s.v).chain(&s.tau_applied).map(|x| x.to_bits()));
+        while let Some(m) = targets.receive().unwrap() {
+            measured.push(m.sim_time_ns);
+            measured.extend(m.position.iter().chain(&m.orientation_wxyz).map(|x| x.to_bits()));
+        }
+        while let Some(f) = frames.receive().unwrap() {
+            let n = f.pixels();
+            let sum = f.depth_m[..n]
+                .iter()
+                .fold(f.seq, |h, d| h.rotate_left(5) ^ d.to_bits() as u64);
+            depth.push(sum);
+        }
+        if s.seq < 400 {
+            ports.commands.send_copy(controller.answer(&s)).unwrap();
+        }
+    }
+    let report = plant.finish();
+    assert!(report.contains("after 400 steps"), "{report}");
+    assert_eq!(expected_seq, 401);
+    (trajectory, measured, depth)
+}
+
+#[test]
+fn lockstep_runs_with_the_same_seed_are_bit_identical() {
+    let dir = std::env::temp_dir().join(format!("vocam-lockstep-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    // Sensor noise on, a push, random targets, and a patient lockstep timeout (a slow test
+    // machine must not make the plant step without its command).
+    let scene = std::fs::read_to_string(repo().join("assets/scene.toml"))
+        .unwrap()
+        .replace("position_noise_m = 0.0", "position_noise_m = 0.002")
+        .replace("orientation_noise_rad = 0.0", "orientation_noise_rad = 0.01")
+        .replace("lockstep_timeout_s = 0.1", "lockstep_timeout_s = 10.0");
+    let scene_path = dir.join("scene.toml");
+    std::fs::write(&scene_path, scene).unwrap();
+    let scenario_path = dir.join("scenario.toml");
+    std::fs::write(
+        &scenario_path,
+        r#"
+seed = 42
+[[push]]
+start_s = 0.1
+duration_s = 0.1
+body = "iiwa_link_5"
+force = [0.0, 40.0, 10.0]
+[random]
+count = 4
+interval_s = 0.08
+region_min = [0.4, -0.3, 0.3]
+region_max = [0.7, 0.3, 0.7]
+"#,
+    )
+    .unwrap();
+    let a = lockstep_run("lock_a", &scene_path, &scenario_path);
+    let b = lockstep_run("lock_b", &scene_path, &scenario_path);
+    let _ = std::fs::remove_dir_all(&dir);
+    assert_eq!(a.0.len(), 401 * (1 + 3 * JOINTS));
+    assert!(a.0 == b.0, "state trajectories differ");
+    assert_eq!(a.1.len() / 8, 81, "200 Hz motion capture over 0.4 s");
+    assert!(a.1 == b.1, "motion-capture measurements differ");
+    assert_eq!(a.2.len(), 13, "30 Hz camera over 0.4 s");
+    assert!(a.2 == b.2, "camera frames differ");
+}
+
+#[test]
+fn two_stacks_with_different_prefixes_run_side_by_side() {
+    let dir = std::env::temp_dir().join(format!("vocam-side-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut stacks = Vec::new();
+    for (tag, y) in [("side_a", 0.2), ("side_b", -0.2)] {
+        let scenario = dir.join(format!("{tag}.toml"));
+        std::fs::write(
+            &scenario,
+            format!("[[target]]\nt = 0.0\nposition = [0.6, {y}, 0.5]\n"),
+        )
+        .unwrap();
+        let names = names(tag);
+        let node = names.node().unwrap();
+        let targets = open_channel::<TargetMeasurement>(&node, &names, Channel::Target)
+            .unwrap()
+            .subscriber()
+            .unwrap();
+        let frames = open_channel::<CameraFrame>(&node, &names, Channel::CameraFrame)
+            .unwrap()
+            .subscriber()
+            .unwrap();
+        let beats = open_channel::<Heartbeat>(&node, &names, Channel::Heartbeat)
+            .unwrap()
+            .subscriber()
+            .unwrap();
+        let ports = controller_ports(&names);
+        let plant = PlantProcess::start(
+            &names,
+            &["--max-steps", "1500", "--scenario", scenario.to_str().unwrap()],
+        );
+        stacks.push((y, plant, ports, targets, frames, beats, node));
+    }
+    let mut seen = [(0u64, 0u64, 0u64, 0u32); 2]; // states, targets, frames, heartbeat pid
+    loop {
+        let mut running = false;
+        for (k, (y, plant, ports, targets, frames, beats, _)) in stacks.iter_mut().enumerate() {
+            running |= !plant.exited();
+            while let Some(s) = ports.states.receive().unwrap() {
+                assert!(s.seq >= seen[k].0, "state sequence went back");
+                seen[k].0 = s.seq;
+            }
+            while let Some(m) = targets.receive().unwrap() {
+                assert_eq!(m.position, [0.6, *y, 0.5], "stack {k} saw another stack's cube");
+                seen[k].1 += 1;
+            }
+            while let Some(f) = frames.receive().unwrap() {
+                assert_eq!((f.width, f.height), (64, 64));
+                assert!(f.depth_m[..f.pixels()].iter().any(|d| *d > 0.0));
+                seen[k].2 += 1;
+            }
+            while let Some(h) = beats.receive().unwrap() {
+                seen[k].3 = h.pid;
+            }
+        }
+        if !running {
+            break;
+        }
+        std::thread::sleep(Duration::from_micros(200));
+    }
+    let pids: Vec<u32> = stacks.iter().map(|s| s.1.child.id()).collect();
+    for (_, plant, ..) in &mut stacks {
+        plant.finish();
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    for k in 0..2 {
+        let (states, targets, frames, pid) = seen[k];
+        assert_eq!(states, 1500, "stack {k}: last state");
+        assert!(targets > 100, "stack {k}: {targets} target measurements");
+        assert!(frames > 10, "stack {k}: {frames} frames");
+        assert_eq!(pid, pids[k], "stack {k}: heartbeat from its own plant");
+    }
+}
