@@ -7,10 +7,11 @@
 //! - [`plant`]: one physics step with command checks and brakes (no IPC, no timing).
 //! - [`mocap`]: the emulated motion-capture system (rate, noise, latency).
 //! - [`camera`]: the ray-cast RGB-D camera.
+//! - [`mailbox`]: hands scene snapshots from the physics thread to the render thread.
 //! - [`process`]: the process: 1 kHz deadlines or lockstep, channels, threads, heartbeat.
 
 pub mod camera;
-mod mailbox;
+pub mod mailbox;
 pub mod mocap;
 pub mod plant;
 pub mod process;

@@ -414,6 +414,8 @@ fn physics_thread(
     shared: &Shared,
     events: SyncSender<PlantEvent>,
 ) -> Result<PhysicsReport, PlantProcessError> {
+    // Best effort: a larger slack only makes wake-ups later, it breaks nothing.
+    let _ = realtime::clock::set_timer_slack_ns(1_000);
     let names = &options.names;
     let node = names.node()?;
     let state_pub = open_channel::<RobotState>(&node, names, Channel::RobotState)?.publisher()?;

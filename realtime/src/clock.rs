@@ -41,3 +41,15 @@ pub fn sleep_until_ns(deadline_ns: u64) {
 pub fn sleep_ns(ns: u64) {
     sleep_until_ns(monotonic_ns() + ns);
 }
+
+/// Sets the calling thread's timer slack (how much later than asked the kernel may wake it,
+/// to batch wake-ups; 50 us by default). Periodic loops want it near zero.
+pub fn set_timer_slack_ns(ns: u64) -> std::io::Result<()> {
+    // SAFETY: PR_SET_TIMERSLACK takes one unsigned long argument.
+    let rc = unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, ns as libc::c_ulong, 0, 0, 0) };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error())
+    }
+}
