@@ -9,7 +9,7 @@
 
 use mujoco_rs::mujoco_c;
 use mujoco_rs::prelude::*;
-use shm_schema::messages::{CameraFrame, JOINTS};
+use shm_schema::messages::{CameraFrame, IMAGE_MAX_HEIGHT, IMAGE_MAX_WIDTH, JOINTS};
 
 use crate::scenario::SplitMix64;
 use crate::scene::{CAMERA, Camera};
@@ -55,6 +55,8 @@ pub enum CameraError {
     MissingCamera,
     #[error("the MuJoCo model has {0} mocap bodies; snapshots carry at most {SNAPSHOT_MOCAP_MAX}")]
     TooManyMocapBodies(usize),
+    #[error("camera image {0}x{1}: must be between 1x1 and {IMAGE_MAX_WIDTH}x{IMAGE_MAX_HEIGHT}")]
+    BadSize(u32, u32),
 }
 
 /// Pinhole intrinsics of the rendered image (pixels; pixel (u, v) covers [u, u+1) x [v, v+1)).
@@ -121,6 +123,9 @@ impl<'m> RgbdCamera<'m> {
             return Err(CameraError::TooManyMocapBodies(model.nmocap() as usize));
         }
         let (width, height) = (settings.width as usize, settings.height as usize);
+        if width == 0 || height == 0 || width > IMAGE_MAX_WIDTH || height > IMAGE_MAX_HEIGHT {
+            return Err(CameraError::BadSize(settings.width, settings.height));
+        }
         let intrinsics = Intrinsics::from_fovy(width, height, settings.fovy_deg);
         let mut rays_camera = Vec::with_capacity(width * height);
         for v in 0..height {

@@ -460,3 +460,28 @@ fn bad_scenarios_are_refused_naming_file_and_field() {
         ));
     }
 }
+
+#[test]
+fn every_scenario_in_the_repository_loads_and_runs() {
+    let w = world();
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios");
+    let mut count = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_none_or(|e| e != "toml") {
+            continue;
+        }
+        let scenario = Scenario::from_file(&path, &w.scene)
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let scene = scenario.apply_to_scene(&w.scene);
+        let model = scene_model(&asset("iiwa14.urdf"), &scene).unwrap();
+        let mut plant = Plant::new(&model, &scene.plant, scenario, effort(&w.robot))
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        for _ in 0..100 {
+            plant.step(None, &mut |_| {});
+        }
+        assert!(plant.state().q.iter().all(|q| q.is_finite()));
+        count += 1;
+    }
+    assert!(count >= 5, "{count} scenarios in {}", dir.display());
+}

@@ -1,7 +1,9 @@
 //! tools: the `vocam` command line (model inspection, benchmarks; later data generation,
 //! training, evaluation and the stack supervisor), as a library so tests can call it.
 
+pub mod bench_ipc;
 pub mod bench_model;
+pub mod bench_render;
 pub mod model_report;
 
 pub use realtime::report::write_atomically;

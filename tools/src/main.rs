@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use robot_model::Model;
+use tools::bench_ipc::{IpcBenchConfig, Kind, bench_ipc, ipc_peer};
 use tools::bench_model::{BenchConfig, bench_model};
 use tools::model_report::model_report;
 
@@ -71,6 +72,65 @@ enum Bench {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// Latency of state and image messages between two processes, with a raw iceoryx2
+    /// reference in the same run.
+    Ipc {
+        /// Messages per kind (after the warm-up).
+        #[arg(long, default_value_t = 100_000)]
+        messages: u64,
+        #[arg(long, default_value_t = 2_000)]
+        warmup: u64,
+        /// Kinds to measure, comma separated.
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "raw-state,schema-state,raw-image,schema-image-16,schema-image-64,schema-image-128"
+        )]
+        kinds: Vec<String>,
+        /// Also write the figures as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// The peer process of `vocam bench ipc` (started by it).
+    #[command(hide = true)]
+    IpcPeer {
+        #[arg(long)]
+        kind: String,
+        #[arg(long)]
+        prefix: String,
+    },
+    /// Ray-cast RGB-D render time per frame, with a physics step as the reference.
+    Render {
+        #[arg(long, default_value = "assets/iiwa14.urdf")]
+        urdf: PathBuf,
+        #[arg(long, default_value = "assets/scene.toml")]
+        scene: PathBuf,
+        /// Square image sizes, comma separated.
+        #[arg(long, value_delimiter = ',', default_value = "32,64,128")]
+        sizes: Vec<u32>,
+        #[arg(long, default_value_t = 500)]
+        frames: usize,
+        #[arg(long, default_value_t = 5000)]
+        steps: usize,
+        /// Also write the figures as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+}
+
+fn warn_if_debug() {
+    if cfg!(debug_assertions) {
+        eprintln!("vocam: warning: this is a debug build; benchmark figures need --release");
+    }
+}
+
+fn write_json(path: Option<PathBuf>, value: &impl serde::Serialize) -> anyhow::Result<()> {
+    if let Some(path) = path {
+        let text = serde_json::to_string_pretty(value)?;
+        tools::write_atomically(&path, text.as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -103,11 +163,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 },
         } => {
             anyhow::ensure!(states > 0 && batch > 0, "--states and --batch must be > 0");
-            if cfg!(debug_assertions) {
-                eprintln!(
-                    "vocam: warning: this is a debug build; benchmark figures need --release"
-                );
-            }
+            warn_if_debug();
             let model = Model::from_urdf_file(&urdf)?;
             let physics = plant_sim::scene::Physics {
                 timestep: 0.001,
@@ -125,11 +181,57 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 report.mujoco_version
             );
             print!("{}", report.to_markdown());
-            if let Some(path) = json {
-                let text = serde_json::to_string_pretty(&report)?;
-                tools::write_atomically(&path, text.as_bytes())
-                    .with_context(|| format!("writing {}", path.display()))?;
-            }
+            write_json(json, &report)?;
+        }
+        Command::Bench {
+            what:
+                Bench::Ipc {
+                    messages,
+                    warmup,
+                    kinds,
+                    json,
+                },
+        } => {
+            anyhow::ensure!(messages > 0, "--messages must be > 0");
+            warn_if_debug();
+            let kinds = kinds
+                .iter()
+                .map(|k| Kind::parse(k))
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let cfg = IpcBenchConfig {
+                messages,
+                warmup,
+                kinds,
+                peer_exe: std::env::current_exe().context("locating the vocam binary")?,
+            };
+            let rows = bench_ipc(&cfg)?;
+            println!(
+                "bench ipc: {messages} messages per kind after {warmup} warm-up, ping-pong between two processes, busy-polling; microseconds\n"
+            );
+            print!("{}", tools::bench_ipc::to_markdown(&rows));
+            write_json(json, &rows)?;
+        }
+        Command::Bench {
+            what: Bench::IpcPeer { kind, prefix },
+        } => ipc_peer(Kind::parse(&kind)?, &prefix)?,
+        Command::Bench {
+            what:
+                Bench::Render {
+                    urdf,
+                    scene,
+                    sizes,
+                    frames,
+                    steps,
+                    json,
+                },
+        } => {
+            anyhow::ensure!(frames > 0 && steps > 0, "--frames and --steps must be > 0");
+            warn_if_debug();
+            let scene = plant_sim::scene::SceneConfig::from_file(&scene)?;
+            let rows = tools::bench_render::bench_render(&urdf, &scene, &sizes, frames, steps)?;
+            println!("bench render: {frames} frames per size, {steps} physics steps\n");
+            print!("{}", tools::bench_render::to_markdown(&rows));
+            write_json(json, &rows)?;
         }
     }
     Ok(())
