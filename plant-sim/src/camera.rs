@@ -233,8 +233,8 @@ impl<'m> RgbdCamera<'m> {
                 ([c[0] * light, c[1] * light, c[2] * light], depth)
             };
             frame.depth_m[i] = depth;
-            for k in 0..3 {
-                frame.rgb[3 * i + k] = (color[k].clamp(0.0, 1.0) * 255.0).round() as u8;
+            for (byte, c) in frame.rgb[3 * i..3 * i + 3].iter_mut().zip(color) {
+                *byte = (c.clamp(0.0, 1.0) * 255.0).round() as u8;
             }
         }
         let k = self.intrinsics;

@@ -66,19 +66,15 @@ pub enum PlantEvent {
 
 /// Checks a command against the joints' effort limits; `Ok` means it may reach the physics.
 pub fn validate_command(tau: &[f64; JOINTS], effort: &[f64; JOINTS]) -> Result<(), RejectReason> {
-    for joint in 0..JOINTS {
-        if !tau[joint].is_finite() {
-            return Err(RejectReason::NotFinite { joint });
-        }
+    if let Some(joint) = tau.iter().position(|t| !t.is_finite()) {
+        return Err(RejectReason::NotFinite { joint });
     }
-    for joint in 0..JOINTS {
-        if tau[joint].abs() > effort[joint] {
-            return Err(RejectReason::BeyondEffort {
-                joint,
-                tau: tau[joint],
-                limit: effort[joint],
-            });
-        }
+    if let Some(joint) = (0..JOINTS).find(|&j| tau[j].abs() > effort[j]) {
+        return Err(RejectReason::BeyondEffort {
+            joint,
+            tau: tau[joint],
+            limit: effort[joint],
+        });
     }
     Ok(())
 }
@@ -371,8 +367,8 @@ impl<'m> Plant<'m> {
         }
         for push in &self.pushes {
             if t >= push.start_s && t < push.end_s {
-                for k in 0..6 {
-                    xfrc[push.body][k] += push.wrench[k];
+                for (f, w) in xfrc[push.body].iter_mut().zip(push.wrench) {
+                    *f += w;
                 }
             }
         }
@@ -385,9 +381,9 @@ impl<'m> Plant<'m> {
         s.sim_time_ns = self.steps * self.timestep_ns;
         s.q.copy_from_slice(self.data.qpos());
         s.v.copy_from_slice(self.data.qvel());
-        for j in 0..JOINTS {
-            s.tau_applied[j] = applied[j];
-            s.tau_measured[j] = applied[j] - self.damping[j] * s.v[j];
+        s.tau_applied.copy_from_slice(applied);
+        for (j, measured) in s.tau_measured.iter_mut().enumerate() {
+            *measured = applied[j] - self.damping[j] * s.v[j];
         }
         s.last_command_seq = self.last_command_seq.unwrap_or(0);
         s.rejected_commands = self.rejected_total;

@@ -67,7 +67,7 @@ pub enum PlantProcessError {
     Robot {
         path: PathBuf,
         #[source]
-        source: robot_model::ModelError,
+        source: Box<robot_model::ModelError>,
     },
     #[error(transparent)]
     Plant(#[from] PlantError),
@@ -152,7 +152,7 @@ pub fn run(
     let robot = robot_model::Model::from_urdf_file(&options.urdf).map_err(|source| {
         PlantProcessError::Robot {
             path: options.urdf.clone(),
-            source,
+            source: Box::new(source),
         }
     })?;
     let mut effort = [0.0; JOINTS];

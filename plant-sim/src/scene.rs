@@ -291,7 +291,9 @@ impl SceneConfig {
         }
         positive("camera.rate_hz", &[self.camera.rate_hz])?;
         positive("camera.min_range_m", &[self.camera.min_range_m])?;
-        if !(self.camera.max_range_m > self.camera.min_range_m) {
+        if !self.camera.max_range_m.is_finite()
+            || self.camera.max_range_m <= self.camera.min_range_m
+        {
             return Err(invalid(
                 "camera.max_range_m",
                 self.camera.max_range_m.to_string(),

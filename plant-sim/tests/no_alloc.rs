@@ -70,14 +70,21 @@ fn the_plant_hot_path_allocates_nothing() {
     let names = StackNames::new(format!("vt{}_noalloc_", std::process::id()), "vocam");
     let node = names.node().unwrap();
     let state_chan = open_channel::<RobotState>(&node, &names, Channel::RobotState).unwrap();
-    let command_chan = open_channel::<TorqueCommand>(&node, &names, Channel::TorqueCommand).unwrap();
+    let command_chan =
+        open_channel::<TorqueCommand>(&node, &names, Channel::TorqueCommand).unwrap();
     let frame_chan = open_channel::<CameraFrame>(&node, &names, Channel::CameraFrame).unwrap();
-    let (state_pub, state_sub) = (state_chan.publisher().unwrap(), state_chan.subscriber().unwrap());
+    let (state_pub, state_sub) = (
+        state_chan.publisher().unwrap(),
+        state_chan.subscriber().unwrap(),
+    );
     let (command_pub, command_sub) = (
         command_chan.publisher().unwrap(),
         command_chan.subscriber().unwrap(),
     );
-    let (frame_pub, frame_sub) = (frame_chan.publisher().unwrap(), frame_chan.subscriber().unwrap());
+    let (frame_pub, frame_sub) = (
+        frame_chan.publisher().unwrap(),
+        frame_chan.subscriber().unwrap(),
+    );
 
     let mut gravity = robot_model::Data::new(&robot);
     let mut tau = [[0.0; JOINTS]; 2];
@@ -129,7 +136,7 @@ fn the_plant_hot_path_allocates_nothing() {
         mocap.on_step(plant.state().sim_time_ns, p, q, |_| {});
         let snapshot = SceneSnapshot::capture(plant.data(), plant.state().sim_time_ns);
         mailbox.post(&snapshot);
-        if k % 33 == 0 {
+        if k.is_multiple_of(33) {
             let (_, snapshot) = mailbox.take_newer(0).unwrap();
             let mut loaned = None;
             ipc(&mut || {
@@ -166,12 +173,28 @@ fn the_plant_hot_path_allocates_nothing() {
         cycle(k, &mut plant, &mut ipc);
     }
     let total = ALLOCATIONS.load(Ordering::SeqCst) - before;
-    drop(cycle);
-    let (ipc_allocs, sent) = (ipc_allocations.get() - ipc_before, sends.get() - sends_before);
+    let (ipc_allocs, sent) = (
+        ipc_allocations.get() - ipc_before,
+        sends.get() - sends_before,
+    );
     assert!(plant.state().rejected_commands > 100);
-    assert_eq!(total - ipc_allocs, 0, "vocam allocations in 950 plant cycles");
-    assert_eq!(ipc_allocs, sent, "iceoryx2: one handle per loaned sample, no more");
-    drop((state_pub, state_sub, command_pub, command_sub, frame_pub, frame_sub));
+    assert_eq!(
+        total - ipc_allocs,
+        0,
+        "vocam allocations in 950 plant cycles"
+    );
+    assert_eq!(
+        ipc_allocs, sent,
+        "iceoryx2: one handle per loaned sample, no more"
+    );
+    drop((
+        state_pub,
+        state_sub,
+        command_pub,
+        command_sub,
+        frame_pub,
+        frame_sub,
+    ));
     drop((state_chan, command_chan, frame_chan, node));
     names.remove_shared_memory_files();
 }

@@ -53,8 +53,18 @@ impl PlantProcess {
     fn finish(&mut self) -> String {
         use std::io::Read as _;
         let mut out = String::new();
-        self.child.stdout.take().unwrap().read_to_string(&mut out).unwrap();
-        self.child.stderr.take().unwrap().read_to_string(&mut out).unwrap();
+        self.child
+            .stdout
+            .take()
+            .unwrap()
+            .read_to_string(&mut out)
+            .unwrap();
+        self.child
+            .stderr
+            .take()
+            .unwrap()
+            .read_to_string(&mut out)
+            .unwrap();
         let status = self.child.wait().unwrap();
         assert!(status.success(), "plant-sim failed: {out}");
         out
@@ -161,7 +171,10 @@ fn brakes_engage_when_commands_stop_and_release_when_they_resume_counted_in_step
         }
     }
     let report = plant.finish();
-    assert!(report.contains("stopped (MaxSteps) after 3000 steps"), "{report}");
+    assert!(
+        report.contains("stopped (MaxSteps) after 3000 steps"),
+        "{report}"
+    );
     let (last, first) = (last_of_first_phase.unwrap(), first_of_second_phase.unwrap());
 
     // The plant's log names the steps: engaged after 10 steps without a command, released
@@ -170,17 +183,30 @@ fn brakes_engage_when_commands_stop_and_release_when_they_resume_counted_in_step
         // The last such line: the first release is the one at start-up.
         let line = report
             .lines()
-            .filter(|l| l.contains(prefix))
-            .last()
+            .rfind(|l| l.contains(prefix))
             .unwrap_or_else(|| panic!("{report}"));
         let rest = &line[line.find(prefix).unwrap() + prefix.len()..];
-        rest.split(|c: char| !c.is_ascii_digit()).next().unwrap().parse().unwrap()
+        rest.split(|c: char| !c.is_ascii_digit())
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap()
     };
-    assert_eq!(report.matches("brakes engaged at step").count(), 1, "{report}");
-    assert!(report.contains("no fresh valid command for 10 steps"), "{report}");
+    assert_eq!(
+        report.matches("brakes engaged at step").count(),
+        1,
+        "{report}"
+    );
+    assert!(
+        report.contains("no fresh valid command for 10 steps"),
+        "{report}"
+    );
     let engaged = step_after("brakes engaged at step ");
     let released = step_after("brakes released at step ");
-    assert!(report.contains(&format!("fresh command {first}")), "{report}");
+    assert!(
+        report.contains(&format!("fresh command {first}")),
+        "{report}"
+    );
     // Step k produces state k + 1. The step that applied the last command of phase one
     // produced the first state carrying its sequence number; ten steps later the brakes.
     let by_seq = |seq: u64| states.iter().find(|s| s.seq == seq);
@@ -193,10 +219,18 @@ fn brakes_engage_when_commands_stop_and_release_when_they_resume_counted_in_step
     for s in &states {
         let braked = s.status & status::BRAKES_ENGAGED != 0;
         if s.seq > states[0].seq + 5 && s.last_command_seq != 0 {
-            assert_eq!(braked, s.seq > engaged && s.seq <= released, "state {}", s.seq);
+            assert_eq!(
+                braked,
+                s.seq > engaged && s.seq <= released,
+                "state {}",
+                s.seq
+            );
         }
         if s.seq > engaged && s.seq <= released {
-            assert_eq!(s.last_command_seq, last, "no command reached the plant meanwhile");
+            assert_eq!(
+                s.last_command_seq, last,
+                "no command reached the plant meanwhile"
+            );
         }
     }
     // Meanwhile the arm held its position.
@@ -207,7 +241,10 @@ fn brakes_engage_when_commands_stop_and_release_when_they_resume_counted_in_step
     assert!(held.len() > 50, "{} braked states seen", held.len());
     for s in &held {
         for j in 0..JOINTS {
-            assert!((s.q[j] - held[0].q[j]).abs() < 2e-3, "joint {j} drifted while braked");
+            assert!(
+                (s.q[j] - held[0].q[j]).abs() < 2e-3,
+                "joint {j} drifted while braked"
+            );
         }
     }
 }
@@ -229,7 +266,15 @@ fn lockstep_run(tag: &str, scene: &Path, scenario: &Path) -> (Vec<u64>, Vec<u64>
     let scenario = scenario.to_str().unwrap();
     let mut plant = PlantProcess::start(
         &names,
-        &["--lockstep", "--max-steps", "400", "--scene", scene, "--scenario", scenario],
+        &[
+            "--lockstep",
+            "--max-steps",
+            "400",
+            "--scene",
+            scene,
+            "--scenario",
+            scenario,
+        ],
     );
     let mut controller = Controller::new();
     let (mut trajectory, mut measured, mut depth) = (Vec::new(), Vec::new(), Vec::new());
@@ -239,10 +284,20 @@ fn lockstep_run(tag: &str, scene: &Path, scenario: &Path) -> (Vec<u64>, Vec<u64>
         assert_ne!(s.status & status::LOCKSTEP, 0);
         expected_seq += 1;
         trajectory.push(s.sim_time_ns);
-        trajectory.extend(s.q.iter().chain(&s.v).chain(&s.tau_applied).map(|x| x.to_bits()));
+        trajectory.extend(
+            s.q.iter()
+                .chain(&s.v)
+                .chain(&s.tau_applied)
+                .map(|x| x.to_bits()),
+        );
         while let Some(m) = targets.receive().unwrap() {
             measured.push(m.sim_time_ns);
-            measured.extend(m.position.iter().chain(&m.orientation_wxyz).map(|x| x.to_bits()));
+            measured.extend(
+                m.position
+                    .iter()
+                    .chain(&m.orientation_wxyz)
+                    .map(|x| x.to_bits()),
+            );
         }
         while let Some(f) = frames.receive().unwrap() {
             let n = f.pixels();
@@ -270,7 +325,10 @@ fn lockstep_runs_with_the_same_seed_are_bit_identical() {
     let scene = std::fs::read_to_string(repo().join("assets/scene.toml"))
         .unwrap()
         .replace("position_noise_m = 0.0", "position_noise_m = 0.002")
-        .replace("orientation_noise_rad = 0.0", "orientation_noise_rad = 0.01")
+        .replace(
+            "orientation_noise_rad = 0.0",
+            "orientation_noise_rad = 0.01",
+        )
         .replace("lockstep_timeout_s = 0.1", "lockstep_timeout_s = 10.0");
     let scene_path = dir.join("scene.toml");
     std::fs::write(&scene_path, scene).unwrap();
@@ -332,7 +390,12 @@ fn two_stacks_with_different_prefixes_run_side_by_side() {
         let ports = controller_ports(&names);
         let plant = PlantProcess::start(
             &names,
-            &["--max-steps", "1500", "--scenario", scenario.to_str().unwrap()],
+            &[
+                "--max-steps",
+                "1500",
+                "--scenario",
+                scenario.to_str().unwrap(),
+            ],
         );
         stacks.push((y, plant, ports, targets, frames, beats, node));
     }
@@ -346,7 +409,11 @@ fn two_stacks_with_different_prefixes_run_side_by_side() {
                 seen[k].0 = s.seq;
             }
             while let Some(m) = targets.receive().unwrap() {
-                assert_eq!(m.position, [0.6, *y, 0.5], "stack {k} saw another stack's cube");
+                assert_eq!(
+                    m.position,
+                    [0.6, *y, 0.5],
+                    "stack {k} saw another stack's cube"
+                );
                 seen[k].1 += 1;
             }
             while let Some(f) = frames.receive().unwrap() {

@@ -108,6 +108,65 @@ fn bad_scene_files_are_named_with_the_field() {
     assert_eq!(field(&err), "camera.look_at", "{err}");
     let err = refused("width = 64", "width = 0");
     assert_eq!(field(&err), "camera.width/height", "{err}");
+    for (from, to, name) in [
+        ("width = 64", "width = 129", "camera.width/height"),
+        ("rate_hz = 30.0", "rate_hz = 0.0", "camera.rate_hz"),
+        (
+            "max_range_m = 4.0",
+            "max_range_m = 0.1",
+            "camera.max_range_m",
+        ),
+        (
+            "depth_noise_m = 0.001",
+            "depth_noise_m = -0.001",
+            "camera.depth_noise_m",
+        ),
+        (
+            "invalid_fraction = 0.005",
+            "invalid_fraction = 1.0",
+            "camera.invalid_fraction",
+        ),
+        (
+            "grazing_angle_deg = 80.0",
+            "grazing_angle_deg = 95.0",
+            "camera.grazing_angle_deg",
+        ),
+        (
+            "brake_timeout_s = 0.010",
+            "brake_timeout_s = 0.0",
+            "plant.brake_timeout_s",
+        ),
+        (
+            "brake_frequency_hz = 10.0",
+            "brake_frequency_hz = nan",
+            "plant.brake_frequency_hz",
+        ),
+        (
+            "lockstep_timeout_s = 0.1",
+            "lockstep_timeout_s = -1.0",
+            "plant.lockstep_timeout_s",
+        ),
+        ("rate_hz = 200.0", "rate_hz = 0.0", "motion_capture.rate_hz"),
+        (
+            "latency_s = 0.0",
+            "latency_s = inf",
+            "motion_capture.latency_s",
+        ),
+        (
+            "position_noise_m = 0.0",
+            "position_noise_m = -1.0",
+            "motion_capture.position_noise_m",
+        ),
+    ] {
+        let err = refused(from, to);
+        assert_eq!(field(&err), name, "{err}");
+    }
+    // Sections the plant adds have defaults: a scene file without them still loads.
+    let text = default_scene();
+    let without = &text[..text.find("# How the plant protects the arm.").unwrap()];
+    let scene = SceneConfig::from_toml(without, Path::new("old.toml")).unwrap();
+    assert_eq!(scene.plant.brake_timeout_s, 0.010);
+    assert_eq!(scene.motion_capture.rate_hz, 200.0);
     let err = SceneConfig::from_file("/no/such/scene.toml").unwrap_err();
     assert!(matches!(err, SceneError::Read { .. }), "{err}");
 }

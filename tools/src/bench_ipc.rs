@@ -187,7 +187,9 @@ fn send_probe<T: Probe>(
     seq: u64,
     width: u32,
 ) -> anyhow::Result<()> {
-    let mut sample = publisher.loan_uninit().map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
+    let mut sample = publisher
+        .loan_uninit()
+        .map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
     T::stamp(sample.payload_mut(), seq, monotonic_ns(), width);
     // SAFETY: iceoryx2 zero-fills its shared memory at creation and chunks only ever hold
     // earlier payloads, so every byte of the payload is initialised.
@@ -209,7 +211,9 @@ struct PeerPorts<T: Probe, A: Probe> {
 fn raw_service<T: Probe>(
     node: &Node<ipc::Service>,
     name: &str,
-) -> anyhow::Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>> {
+) -> anyhow::Result<
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
+> {
     let name: ServiceName = name.try_into().map_err(|e| anyhow::anyhow!("{e:?}"))?;
     node.service_builder(&name)
         .publish_subscribe::<T>()
@@ -256,15 +260,23 @@ pub fn bench_ipc(cfg: &IpcBenchConfig) -> anyhow::Result<Vec<IpcRow>> {
             match kind {
                 Kind::RawState => {
                     let ports = Ports::<RawState, RawState> {
-                        ping: raw_service(&node, "bench/raw_ping")?.publisher_builder().create()?,
-                        pong: raw_service(&node, "bench/raw_pong")?.subscriber_builder().create()?,
+                        ping: raw_service(&node, "bench/raw_ping")?
+                            .publisher_builder()
+                            .create()?,
+                        pong: raw_service(&node, "bench/raw_pong")?
+                            .subscriber_builder()
+                            .create()?,
                     };
                     run_ping(cfg, kind, 0, &ports, &prefix, &bar)
                 }
                 Kind::RawImage => {
                     let ports = Ports::<RawImage, RawState> {
-                        ping: raw_service(&node, "bench/raw_ping")?.publisher_builder().create()?,
-                        pong: raw_service(&node, "bench/raw_pong")?.subscriber_builder().create()?,
+                        ping: raw_service(&node, "bench/raw_ping")?
+                            .publisher_builder()
+                            .create()?,
+                        pong: raw_service(&node, "bench/raw_pong")?
+                            .subscriber_builder()
+                            .create()?,
                     };
                     run_ping(cfg, kind, 0, &ports, &prefix, &bar)
                 }
@@ -310,7 +322,14 @@ fn run_ping<T: Probe, A: Probe>(
 ) -> anyhow::Result<IpcRow> {
     let mut peer = PeerGuard(
         Command::new(&cfg.peer_exe)
-            .args(["bench", "ipc-peer", "--kind", &kind.name(), "--prefix", prefix])
+            .args([
+                "bench",
+                "ipc-peer",
+                "--kind",
+                &kind.name(),
+                "--prefix",
+                prefix,
+            ])
             .stdout(Stdio::null())
             .spawn()
             .with_context(|| format!("starting the peer {}", cfg.peer_exe.display()))?,
@@ -329,7 +348,7 @@ fn run_ping<T: Probe, A: Probe>(
             one_way.saturating_record(ack.max(1));
             round_trip.saturating_record(rtt.max(1));
         }
-        if seq % 1000 == 0 {
+        if seq.is_multiple_of(1000) {
             bar.inc(1000.min(cfg.warmup + cfg.messages - seq));
         }
     }
@@ -364,7 +383,7 @@ fn wait_for<T: Probe, A: Probe>(
             return Ok(ack.stamp_ns());
         }
         spins += 1;
-        if spins % 4096 == 0 {
+        if spins.is_multiple_of(4096) {
             if update {
                 let _ = ports.ping.update_connections();
             }
@@ -389,12 +408,20 @@ pub fn ipc_peer(kind: Kind, prefix: &str) -> anyhow::Result<()> {
     let node = ping.node()?;
     match kind {
         Kind::RawState => peer_loop(&PeerPorts::<RawState, RawState> {
-            ping: raw_service(&node, "bench/raw_ping")?.subscriber_builder().create()?,
-            pong: raw_service(&node, "bench/raw_pong")?.publisher_builder().create()?,
+            ping: raw_service(&node, "bench/raw_ping")?
+                .subscriber_builder()
+                .create()?,
+            pong: raw_service(&node, "bench/raw_pong")?
+                .publisher_builder()
+                .create()?,
         }),
         Kind::RawImage => peer_loop(&PeerPorts::<RawImage, RawState> {
-            ping: raw_service(&node, "bench/raw_ping")?.subscriber_builder().create()?,
-            pong: raw_service(&node, "bench/raw_pong")?.publisher_builder().create()?,
+            ping: raw_service(&node, "bench/raw_ping")?
+                .subscriber_builder()
+                .create()?,
+            pong: raw_service(&node, "bench/raw_pong")?
+                .publisher_builder()
+                .create()?,
         }),
         Kind::SchemaState => peer_loop(&PeerPorts::<RobotState, RobotState> {
             ping: open_channel(&node, &ping, Channel::RobotState)?.subscriber()?,
@@ -409,7 +436,10 @@ pub fn ipc_peer(kind: Kind, prefix: &str) -> anyhow::Result<()> {
 
 fn peer_loop<T: Probe, A: Probe>(ports: &PeerPorts<T, A>) -> anyhow::Result<()> {
     let ack = |seq: u64, latency: u64| -> anyhow::Result<()> {
-        let mut sample = ports.pong.loan_uninit().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let mut sample = ports
+            .pong
+            .loan_uninit()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
         A::stamp(sample.payload_mut(), seq, latency, 0);
         // SAFETY: as in `send_probe`.
         let sample = unsafe { sample.assume_init() };
@@ -429,7 +459,7 @@ fn peer_loop<T: Probe, A: Probe>(ports: &PeerPorts<T, A>) -> anyhow::Result<()> 
             continue;
         }
         spins += 1;
-        if spins % 65536 == 0 && monotonic_ns() > give_up {
+        if spins.is_multiple_of(65536) && monotonic_ns() > give_up {
             bail!("no stop message within 10 minutes");
         }
         std::hint::spin_loop();

@@ -36,9 +36,11 @@ pub fn bench_render(
     let effort: [f64; JOINTS] = std::array::from_fn(|j| robot.limits[j].effort);
     let bar = ProgressBar::new((sizes.len() * frames + steps) as u64);
     bar.set_style(
-        ProgressStyle::with_template("{msg:14} [{bar:30}] {human_pos}/{human_len} {per_sec} ETA {eta}")
-            .expect("constant template")
-            .progress_chars("=> "),
+        ProgressStyle::with_template(
+            "{msg:14} [{bar:30}] {human_pos}/{human_len} {per_sec} ETA {eta}",
+        )
+        .expect("constant template")
+        .progress_chars("=> "),
     );
     let mut rows = Vec::new();
 
