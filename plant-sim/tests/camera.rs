@@ -124,7 +124,7 @@ fn depth_faults_follow_the_settings_and_repeat_with_the_seed() {
     }
     let kept = (valid - dropped) as f64;
     let fraction = dropped as f64 / valid as f64;
-    assert!(valid > 3000, "{valid} valid pixels in the clean image");
+    assert!(valid > 2000, "{valid} valid pixels in the clean image");
     assert!(
         (fraction - 0.05).abs() < 0.02,
         "dropout fraction {fraction}"

@@ -5,5 +5,6 @@ pub mod bench_ipc;
 pub mod bench_model;
 pub mod bench_render;
 pub mod model_report;
+pub mod snapshot;
 
 pub use realtime::report::write_atomically;

@@ -44,6 +44,28 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Render what the plant's RGB-D camera sees at one moment of a scenario, as a PNG
+    /// (colour left, depth right).
+    Snapshot {
+        #[arg(long, default_value = "assets/iiwa14.urdf")]
+        urdf: PathBuf,
+        #[arg(long, default_value = "assets/scene.toml")]
+        scene: PathBuf,
+        /// Scenario (default: the scene's cube, holding still).
+        #[arg(long)]
+        scenario: Option<PathBuf>,
+        /// Simulated time in the scenario (s).
+        #[arg(long, default_value_t = 0.0)]
+        t: f64,
+        /// Seed of the depth noise.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Screen pixels per camera pixel.
+        #[arg(long, default_value_t = 6)]
+        scale: u32,
+        #[arg(long, default_value = "runs/snapshot.png")]
+        out: PathBuf,
+    },
     /// Benchmarks (figures for BENCHMARKS.md).
     Bench {
         #[command(subcommand)]
@@ -150,6 +172,37 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             } else {
                 print!("{}", report.to_text());
             }
+        }
+        Command::Snapshot {
+            urdf,
+            scene,
+            scenario,
+            t,
+            seed,
+            scale,
+            out,
+        } => {
+            anyhow::ensure!(t.is_finite() && t >= 0.0, "--t must be finite and >= 0");
+            anyhow::ensure!((1..=32).contains(&scale), "--scale must be 1..=32");
+            let scene = plant_sim::scene::SceneConfig::from_file(&scene)?;
+            let scenario = match scenario {
+                Some(path) => plant_sim::scenario::Scenario::from_file(path, &scene)?,
+                None => plant_sim::scenario::Scenario::hold(&scene),
+            };
+            if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir)
+                    .with_context(|| format!("creating {}", dir.display()))?;
+            }
+            let s = tools::snapshot::snapshot(&urdf, &scene, &scenario, t, seed, scale, &out)?;
+            println!(
+                "{}: {}x{} frame, {} valid depth pixels, depth {:.3}..{:.3} m",
+                out.display(),
+                s.width,
+                s.height,
+                s.valid_depth_pixels,
+                s.min_depth_m,
+                s.max_depth_m
+            );
         }
         Command::Bench {
             what:
