@@ -128,6 +128,12 @@ fn print_report(r: &RunReport) {
     println!("  step compute     {}", r.physics.compute_ns);
     println!("  missed deadlines {}", r.physics.missed_deadlines);
     println!("  frame render     {}", r.render_ns);
+    if r.foreign_commands > 0 {
+        println!(
+            "  {} commands ignored as meant for another run",
+            r.foreign_commands
+        );
+    }
     if r.dropped_events > 0 {
         println!(
             "  {} log events dropped (event queue full)",
@@ -144,6 +150,7 @@ fn report_json(r: &RunReport) -> serde_json::Value {
         "frames": r.frames,
         "mocap_measurements": r.mocap_measurements,
         "rejected_commands": r.rejected_commands,
+        "foreign_commands": r.foreign_commands,
         "brake_engagements": r.brake_engagements,
         "dropped_events": r.dropped_events,
         "physics": r.physics,

@@ -106,6 +106,8 @@ pub struct RunReport {
     pub frames: u64,
     pub mocap_measurements: u64,
     pub rejected_commands: u64,
+    /// Commands ignored as meant for another run.
+    pub foreign_commands: u64,
     pub brake_engagements: u64,
     pub dropped_events: u64,
     pub physics: CycleSummary,
@@ -113,6 +115,8 @@ pub struct RunReport {
 }
 
 struct Shared {
+    /// When this run started (monotonic): older commands belong to another run.
+    run_start_ns: u64,
     stop: AtomicBool,
     steps: AtomicU64,
     missed: AtomicU64,
@@ -126,6 +130,7 @@ struct PhysicsReport {
     sim_time_s: f64,
     mocap_measurements: u64,
     rejected_commands: u64,
+    foreign_commands: u64,
     brake_engagements: u64,
     frames: u64,
     stats: CycleStats,
@@ -147,6 +152,7 @@ pub fn run(
     stop: &AtomicBool,
     log: &mut dyn FnMut(&str),
 ) -> Result<RunReport, PlantProcessError> {
+    let run_start_ns = monotonic_ns();
     let scene = options.scenario.apply_to_scene(&options.scene);
     let model = scene_model(&options.urdf, &scene)?;
     let robot = robot_model::Model::from_urdf_file(&options.urdf).map_err(|source| {
@@ -176,13 +182,14 @@ pub fn run(
         .map_err(|e| transfer("send", "obstacles", e))?;
 
     let shared = Shared {
+        run_start_ns,
         stop: AtomicBool::new(false),
         steps: AtomicU64::new(0),
         missed: AtomicU64::new(0),
         dropped_events: AtomicU64::new(0),
         mailbox: SnapshotMailbox::default(),
     };
-    let (event_tx, event_rx) = sync_channel::<PlantEvent>(256);
+    let (event_tx, event_rx) = sync_channel::<LogEvent>(256);
     let model = &model;
     let scene = &scene;
     let shared = &shared;
@@ -223,8 +230,21 @@ pub fn run(
             process: process_name("plant-sim"),
         };
         let mut next_heartbeat = 0;
+        let mut render = render;
+        let mut render_report = None;
         while !physics.is_finished() {
             drain_events(&event_rx, log);
+            if render.as_ref().is_some_and(|h| h.is_finished()) {
+                // The camera failed; the arm must not stop for it. Say so and go on.
+                match render.take().map(|h| h.join()) {
+                    Some(Ok(Err(e))) => log(&format!("camera stopped, no more frames: {e}")),
+                    Some(Err(_)) => {
+                        log("camera stopped, no more frames: the render thread panicked")
+                    }
+                    Some(Ok(Ok(report))) => render_report = Some(report),
+                    None => {}
+                }
+            }
             let now = monotonic_ns();
             if now >= next_heartbeat {
                 hb.seq += 1;
@@ -245,16 +265,15 @@ pub fn run(
         let physics = physics
             .join()
             .map_err(|_| PlantProcessError::Panicked("physics"))??;
-        let render = match render {
-            Some(handle) => Some(
+        if let Some(handle) = render {
+            render_report = Some(
                 handle
                     .join()
                     .map_err(|_| PlantProcessError::Panicked("render"))??,
-            ),
-            None => None,
-        };
+            );
+        }
         drain_events(&event_rx, log);
-        let (frames, render_ns) = match &render {
+        let (frames, render_ns) = match &render_report {
             Some(r) => (r.frames, percentiles(&r.render)),
             None => (physics.frames, percentiles(&physics.render)),
         };
@@ -265,6 +284,7 @@ pub fn run(
             frames,
             mocap_measurements: physics.mocap_measurements,
             rejected_commands: physics.rejected_commands,
+            foreign_commands: physics.foreign_commands,
             brake_engagements: physics.brake_engagements,
             dropped_events: shared.dropped_events.load(Ordering::Relaxed),
             physics: physics.stats.summary(),
@@ -273,7 +293,7 @@ pub fn run(
     })
 }
 
-fn drain_events(events: &Receiver<PlantEvent>, log: &mut dyn FnMut(&str)) {
+fn drain_events(events: &Receiver<LogEvent>, log: &mut dyn FnMut(&str)) {
     loop {
         match events.try_recv() {
             Ok(event) => log(&describe(&event)),
@@ -282,8 +302,30 @@ fn drain_events(events: &Receiver<PlantEvent>, log: &mut dyn FnMut(&str)) {
     }
 }
 
+/// What the physics thread tells the main thread to log.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum LogEvent {
+    Plant(PlantEvent),
+    /// First command of the run that was meant for another plant run (ignored).
+    ForeignCommand {
+        command_seq: u64,
+        state_seq: u64,
+    },
+}
+
 /// The log line of an event.
-pub fn describe(event: &PlantEvent) -> String {
+pub fn describe(event: &LogEvent) -> String {
+    let event = match event {
+        LogEvent::Plant(event) => event,
+        LogEvent::ForeignCommand {
+            command_seq,
+            state_seq,
+        } => {
+            return format!(
+                "ignoring torque command {command_seq} (answers state {state_seq}): published before this run started or for a state it has not reached; such commands never count as fresh"
+            );
+        }
+    };
     match event {
         PlantEvent::BrakesEngaged {
             step,
@@ -412,7 +454,7 @@ fn physics_thread(
     scene: &SceneConfig,
     effort: [f64; JOINTS],
     shared: &Shared,
-    events: SyncSender<PlantEvent>,
+    events: SyncSender<LogEvent>,
 ) -> Result<PhysicsReport, PlantProcessError> {
     // Best effort: a larger slack only makes wake-ups later, it breaks nothing.
     let _ = realtime::clock::set_timer_slack_ns(1_000);
@@ -453,6 +495,7 @@ fn physics_thread(
     let mut brake_engagements = 0;
     let mut any_command = false;
     let mut timer = CycleTimer::new(timestep_ns);
+    let mut foreign_commands = 0u64;
 
     let publish_state = |state: &RobotState| {
         let mut s = *state;
@@ -550,13 +593,32 @@ fn physics_thread(
                 new_command = Some(*sample.payload());
             }
         }
+        // A command published before this run started, or answering a state this run has
+        // not produced, was meant for another plant (e.g. left in the channel's history by
+        // a controller of an earlier run): it must not release the brakes.
+        if let Some(c) = new_command
+            && (c.publish_time_ns < shared.run_start_ns || c.state_seq > plant.state().seq)
+        {
+            new_command = None;
+            foreign_commands += 1;
+            if foreign_commands == 1
+                && events
+                    .try_send(LogEvent::ForeignCommand {
+                        command_seq: c.seq,
+                        state_seq: c.state_seq,
+                    })
+                    .is_err()
+            {
+                shared.dropped_events.fetch_add(1, Ordering::Relaxed);
+            }
+        }
         any_command |= new_command.is_some();
 
         plant.step(new_command.as_ref(), &mut |event| {
             if matches!(event, PlantEvent::BrakesEngaged { .. }) {
                 brake_engagements += 1;
             }
-            if events.try_send(event).is_err() {
+            if events.try_send(LogEvent::Plant(event)).is_err() {
                 shared.dropped_events.fetch_add(1, Ordering::Relaxed);
             }
         });
@@ -571,6 +633,7 @@ fn physics_thread(
         sim_time_s: plant.sim_time(),
         mocap_measurements: mocap_count,
         rejected_commands: plant.state().rejected_commands,
+        foreign_commands,
         brake_engagements,
         frames,
         stats,

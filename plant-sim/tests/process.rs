@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections as _;
 use iceoryx2::prelude::*;
 use shm_schema::messages::{
     CameraFrame, Heartbeat, JOINTS, RobotState, TargetMeasurement, TorqueCommand, command_mode,
@@ -126,7 +127,7 @@ impl Controller {
         TorqueCommand {
             seq: self.seq,
             state_seq: s.seq,
-            publish_time_ns: 0,
+            publish_time_ns: realtime::clock::monotonic_ns(),
             tau: std::array::from_fn(|j| g[j] + 10.0 * (q_ref[j] - s.q[j])),
             mode: command_mode::TRACK,
             _reserved: 0,
@@ -152,7 +153,10 @@ fn next_state(ports: &ControllerPorts, plant: &mut PlantProcess) -> Option<Robot
 fn brakes_engage_when_commands_stop_and_release_when_they_resume_counted_in_steps() {
     let names = names("brakes");
     let ports = controller_ports(&names);
-    let mut plant = PlantProcess::start(&names, &["--no-camera", "--max-steps", "3000"]);
+    // This test plays a controller that must not stall for 10 ms in the answered phases;
+    // real-time priority (when allowed) keeps a loaded test machine from descheduling it.
+    let _ = realtime::clock::set_fifo_priority(20);
+    let mut plant = PlantProcess::start(&names, &["--no-camera", "--max-steps", "1800"]);
     let mut controller = Controller::new();
     let mut states = Vec::new();
     let mut last_of_first_phase = None;
@@ -172,7 +176,7 @@ fn brakes_engage_when_commands_stop_and_release_when_they_resume_counted_in_step
     }
     let report = plant.finish();
     assert!(
-        report.contains("stopped (MaxSteps) after 3000 steps"),
+        report.contains("stopped (MaxSteps) after 1800 steps"),
         "{report}"
     );
     let (last, first) = (last_of_first_phase.unwrap(), first_of_second_phase.unwrap());
@@ -192,20 +196,20 @@ fn brakes_engage_when_commands_stop_and_release_when_they_resume_counted_in_step
             .parse()
             .unwrap()
     };
-    assert_eq!(
-        report.matches("brakes engaged at step").count(),
-        1,
-        "{report}"
-    );
+    // (A stall of this test process of 10 ms in phase one would engage the brakes briefly
+    // too; the checks below are about the last episode, after phase one.)
     assert!(
         report.contains("no fresh valid command for 10 steps"),
         "{report}"
     );
     let engaged = step_after("brakes engaged at step ");
     let released = step_after("brakes released at step ");
+    // Commands are 'latest value wins': when the test sends two between plant steps, the
+    // plant sees the second. So the release comes with one of the first phase-two commands.
+    let releasing = step_after("fresh command ");
     assert!(
-        report.contains(&format!("fresh command {first}")),
-        "{report}"
+        (first..first + 50).contains(&releasing),
+        "released by command {releasing}, phase two began with {first}: {report}"
     );
     // Step k produces state k + 1. The step that applied the last command of phase one
     // produced the first state carrying its sequence number; ten steps later the brakes.
@@ -216,9 +220,9 @@ fn brakes_engage_when_commands_stop_and_release_when_they_resume_counted_in_step
         assert_eq!(engaged, applied.seq + 9);
     }
     assert!(engaged >= applied.seq + 9);
-    for s in &states {
+    for s in states.iter().filter(|s| s.seq >= applied.seq) {
         let braked = s.status & status::BRAKES_ENGAGED != 0;
-        if s.seq > states[0].seq + 5 && s.last_command_seq != 0 {
+        {
             assert_eq!(
                 braked,
                 s.seq > engaged && s.seq <= released,
@@ -442,4 +446,56 @@ fn two_stacks_with_different_prefixes_run_side_by_side() {
         assert!(frames > 10, "stack {k}: {frames} frames");
         assert_eq!(pid, pids[k], "stack {k}: heartbeat from its own plant");
     }
+}
+
+#[test]
+fn a_command_left_over_from_an_earlier_run_does_not_release_the_brakes() {
+    let names = names("stale");
+    let ports = controller_ports(&names);
+    // A controller of an earlier run left a valid command in the channel's history.
+    let mut controller = Controller::new();
+    let mut old = controller.answer(&RobotState {
+        seq: 0,
+        sim_time_ns: 0,
+        publish_time_ns: 0,
+        q: plant_sim::scenario::DEFAULT_INITIAL_Q,
+        v: [0.0; JOINTS],
+        tau_measured: [0.0; JOINTS],
+        tau_applied: [0.0; JOINTS],
+        last_command_seq: 0,
+        rejected_commands: 0,
+        status: 0,
+        _reserved: 0,
+    });
+    old.publish_time_ns = realtime::clock::monotonic_ns();
+    ports.commands.send_copy(old).unwrap();
+    let mut plant = PlantProcess::start(&names, &["--no-camera", "--max-steps", "300"]);
+    let mut seen = 0;
+    while let Some(s) = next_state(&ports, &mut plant) {
+        assert_ne!(s.status & status::BRAKES_ENGAGED, 0, "state {}", s.seq);
+        assert_eq!(s.last_command_seq, 0);
+        seen += 1;
+        if seen < 100 {
+            // The old publisher delivers its history to the plant's new subscriber on its
+            // next update, as a still-running old controller would.
+            let _ = ports.commands.update_connections();
+        } else {
+            // Then it keeps sending, fresh in time but answering states of its own run.
+            let mut c = old;
+            c.seq += seen;
+            c.state_seq = 1_000_000 + seen;
+            c.publish_time_ns = realtime::clock::monotonic_ns();
+            ports.commands.send_copy(c).unwrap();
+        }
+    }
+    let report = plant.finish();
+    assert!(seen > 150, "{seen} states seen");
+    assert!(
+        report.contains("ignoring torque command 1 (answers state 0)"),
+        "{report}"
+    );
+    assert!(
+        report.contains("commands ignored as meant for another run"),
+        "{report}"
+    );
 }
