@@ -49,6 +49,9 @@ struct Args {
     /// Write the run report (timing percentiles, counts) as JSON to this file.
     #[arg(long)]
     stats_out: Option<PathBuf>,
+    /// Folder for the timing interval log (`plant-sim.hlog`, one interval a second).
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
     /// Describe the MuJoCo scene and exit.
     #[arg(long)]
     describe: bool,
@@ -86,7 +89,11 @@ fn run_main() -> anyhow::Result<()> {
         lockstep: args.lockstep,
         max_steps: args.max_steps,
         camera: !args.no_camera,
+        run_dir: args.run_dir.clone(),
     };
+    if let Some(dir) = &args.run_dir {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
     eprintln!(
         "plant-sim: {} mode, prefix '{}', root '{}'{}",
         if args.lockstep {
@@ -123,15 +130,25 @@ fn print_report(r: &RunReport) {
         r.rejected_commands,
         r.brake_engagements
     );
-    println!("  wake-up latency  {}", r.physics.wake_latency_ns);
-    println!("  step period      {}", r.physics.period_ns);
-    println!("  step compute     {}", r.physics.compute_ns);
-    println!("  missed deadlines {}", r.physics.missed_deadlines);
-    println!("  frame render     {}", r.render_ns);
+    for (name, p) in &r.metrics {
+        if p.count > 0 {
+            println!("  {name:18} {p}");
+        }
+    }
+    println!(
+        "  missed deadlines {} (longest streak {})",
+        r.missed_deadlines.total, r.missed_deadlines.longest_streak
+    );
     if r.foreign_commands > 0 {
         println!(
             "  {} commands ignored as meant for another run",
             r.foreign_commands
+        );
+    }
+    if r.dropped_samples > 0 {
+        println!(
+            "  {} timing samples dropped (metrics queue full)",
+            r.dropped_samples
         );
     }
     if r.dropped_events > 0 {
@@ -153,8 +170,9 @@ fn report_json(r: &RunReport) -> serde_json::Value {
         "foreign_commands": r.foreign_commands,
         "brake_engagements": r.brake_engagements,
         "dropped_events": r.dropped_events,
-        "physics": r.physics,
-        "render_ns": r.render_ns,
+        "dropped_samples": r.dropped_samples,
+        "missed_deadlines": r.missed_deadlines,
+        "metrics_ns": r.metrics.iter().map(|(name, p)| (name.to_string(), serde_json::to_value(p).unwrap_or_default())).collect::<serde_json::Map<_, _>>(),
     })
 }
 

@@ -18,12 +18,12 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TryRecvError, sync_channel};
 use std::time::Duration;
 
-use hdrhistogram::Histogram;
 use iceoryx2::port::update_connections::UpdateConnections as _;
 use iceoryx2::prelude::*;
 use mujoco_rs::prelude::*;
 use realtime::clock::{monotonic_ns, sleep_ns};
-use realtime::{CycleStats, CycleSummary, CycleTimer, Percentiles, percentiles};
+use realtime::metrics::{MetricsLog, NO_VALUE};
+use realtime::{CycleTimer, MissedDeadlines, Percentiles};
 use shm_schema::messages::{
     CameraFrame, Heartbeat, JOINTS, OBSTACLES_MAX, ObstacleDescription, PROCESS_NAME_MAX,
     RobotState, TargetMeasurement, TorqueCommand,
@@ -43,6 +43,29 @@ pub mod heartbeat_mode {
     pub const LOCKSTEP: u32 = 1;
 }
 
+/// The plant's timing metrics (ns), in the order of a sample.
+pub const PLANT_METRICS: [&str; 6] = [
+    // How late after its deadline a step started (real-time mode).
+    "wake_latency",
+    // Time between the starts of consecutive steps (real-time mode).
+    "step_period",
+    // Receive command, step, sensors, publish state.
+    "step_compute",
+    // From publishing a state to receiving the command that answers it.
+    "command_round_trip",
+    // From publishing a state to the answering command's own publish stamp.
+    "command_response",
+    // One RGB-D frame, on whichever thread renders it.
+    "frame_render",
+];
+const WAKE: usize = 0;
+const PERIOD: usize = 1;
+const COMPUTE: usize = 2;
+const ROUND_TRIP: usize = 3;
+const RESPONSE: usize = 4;
+const RENDER: usize = 5;
+type Sample = [u64; PLANT_METRICS.len()];
+
 /// How to run the plant.
 #[derive(Debug, Clone)]
 pub struct PlantOptions {
@@ -57,6 +80,9 @@ pub struct PlantOptions {
     pub seed: u64,
     /// Render and publish camera frames.
     pub camera: bool,
+    /// Where to write the timing metrics as an interval log (`plant-sim.hlog`, one interval
+    /// a second); none: only the exit report.
+    pub run_dir: Option<PathBuf>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -87,6 +113,8 @@ pub enum PlantProcessError {
     Spawn(&'static str, std::io::Error),
     #[error("the {0} thread panicked")]
     Panicked(&'static str),
+    #[error(transparent)]
+    Metrics(#[from] realtime::metrics::MetricsLogError),
 }
 
 /// Why the plant stopped.
@@ -110,8 +138,11 @@ pub struct RunReport {
     pub foreign_commands: u64,
     pub brake_engagements: u64,
     pub dropped_events: u64,
-    pub physics: CycleSummary,
-    pub render_ns: Percentiles,
+    /// Samples lost because the metrics queue was full.
+    pub dropped_samples: u64,
+    pub missed_deadlines: MissedDeadlines,
+    /// Percentiles over the run of each of [`PLANT_METRICS`].
+    pub metrics: Vec<(&'static str, Percentiles)>,
 }
 
 struct Shared {
@@ -121,7 +152,16 @@ struct Shared {
     steps: AtomicU64,
     missed: AtomicU64,
     dropped_events: AtomicU64,
+    dropped_samples: AtomicU64,
     mailbox: SnapshotMailbox,
+}
+
+impl Shared {
+    fn send_sample(&self, samples: &SyncSender<Sample>, sample: Sample) {
+        if samples.try_send(sample).is_err() {
+            self.dropped_samples.fetch_add(1, Ordering::Relaxed);
+        }
+    }
 }
 
 struct PhysicsReport {
@@ -133,13 +173,11 @@ struct PhysicsReport {
     foreign_commands: u64,
     brake_engagements: u64,
     frames: u64,
-    stats: CycleStats,
-    render: Histogram<u64>,
+    missed_deadlines: MissedDeadlines,
 }
 
 struct RenderReport {
     frames: u64,
-    render: Histogram<u64>,
 }
 
 /// Stack size of threads that create iceoryx2 nodes (creation alone needs > 230 KiB).
@@ -187,9 +225,21 @@ pub fn run(
         steps: AtomicU64::new(0),
         missed: AtomicU64::new(0),
         dropped_events: AtomicU64::new(0),
+        dropped_samples: AtomicU64::new(0),
         mailbox: SnapshotMailbox::default(),
     };
     let (event_tx, event_rx) = sync_channel::<LogEvent>(256);
+    let (sample_tx, sample_rx) = sync_channel::<Sample>(8192);
+    let render_samples = sample_tx.clone();
+    let mut metrics = MetricsLog::create(
+        options
+            .run_dir
+            .as_ref()
+            .map(|dir| dir.join("plant-sim.hlog"))
+            .as_deref(),
+        PLANT_METRICS,
+        &format!("plant-sim pid {}", std::process::id()),
+    )?;
     let model = &model;
     let scene = &scene;
     let shared = &shared;
@@ -199,7 +249,7 @@ pub fn run(
             .name("plant-physics".into())
             .stack_size(THREAD_STACK)
             .spawn_scoped(s, move || {
-                physics_thread(options, model, scene, effort, shared, event_tx)
+                physics_thread(options, model, scene, effort, shared, event_tx, sample_tx)
             })
             .map_err(|e| PlantProcessError::Spawn("physics", e))?;
         let render = if options.camera && !options.lockstep {
@@ -207,7 +257,9 @@ pub fn run(
                 std::thread::Builder::new()
                     .name("plant-render".into())
                     .stack_size(THREAD_STACK)
-                    .spawn_scoped(s, move || render_thread(options, model, scene, shared))
+                    .spawn_scoped(s, move || {
+                        render_thread(options, model, scene, shared, render_samples)
+                    })
                     .map_err(|e| PlantProcessError::Spawn("render", e))?,
             )
         } else {
@@ -234,6 +286,12 @@ pub fn run(
         let mut render_report = None;
         while !physics.is_finished() {
             drain_events(&event_rx, log);
+            while let Ok(sample) = sample_rx.try_recv() {
+                metrics.record(&sample);
+            }
+            if metrics.interval_due(Duration::from_secs(1)) {
+                metrics.write_interval()?;
+            }
             if render.as_ref().is_some_and(|h| h.is_finished()) {
                 // The camera failed; the arm must not stop for it. Say so and go on.
                 match render.take().map(|h| h.join()) {
@@ -273,10 +331,11 @@ pub fn run(
             );
         }
         drain_events(&event_rx, log);
-        let (frames, render_ns) = match &render_report {
-            Some(r) => (r.frames, percentiles(&r.render)),
-            None => (physics.frames, percentiles(&physics.render)),
-        };
+        while let Ok(sample) = sample_rx.try_recv() {
+            metrics.record(&sample);
+        }
+        metrics.write_interval()?;
+        let frames = render_report.map_or(physics.frames, |r| r.frames);
         Ok(RunReport {
             stop: physics.stop,
             steps: physics.steps,
@@ -287,8 +346,9 @@ pub fn run(
             foreign_commands: physics.foreign_commands,
             brake_engagements: physics.brake_engagements,
             dropped_events: shared.dropped_events.load(Ordering::Relaxed),
-            physics: physics.stats.summary(),
-            render_ns,
+            dropped_samples: shared.dropped_samples.load(Ordering::Relaxed),
+            missed_deadlines: physics.missed_deadlines,
+            metrics: metrics.summary(),
         })
     })
 }
@@ -385,12 +445,6 @@ fn transfer(
     }
 }
 
-fn render_histogram() -> Histogram<u64> {
-    let mut h = Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("constant bounds");
-    h.auto(false);
-    h
-}
-
 /// Renders `snapshot` straight into a loaned camera sample and sends it; returns the render
 /// time in ns.
 fn render_and_send(
@@ -421,13 +475,13 @@ fn render_thread(
     model: &MjModel,
     scene: &SceneConfig,
     shared: &Shared,
+    samples: SyncSender<Sample>,
 ) -> Result<RenderReport, PlantProcessError> {
     let node = options.names.node()?;
     let publisher =
         open_channel::<CameraFrame>(&node, &options.names, Channel::CameraFrame)?.publisher()?;
     let mut camera = RgbdCamera::new(model, &scene.camera, options.seed)?;
     let frame_period_ns = (1e9 / scene.camera.rate_hz).round() as u64;
-    let mut histogram = render_histogram();
     let mut seen = 0;
     let mut frames = 0;
     while !shared.stop.load(Ordering::Relaxed) {
@@ -436,16 +490,15 @@ fn render_thread(
                 seen = version;
                 let seq = snapshot.sim_time_ns / frame_period_ns;
                 let ns = render_and_send(&mut camera, &publisher, &snapshot, seq)?;
-                let _ = histogram.record(ns.max(1));
+                let mut sample = [NO_VALUE; PLANT_METRICS.len()];
+                sample[RENDER] = ns;
+                shared.send_sample(&samples, sample);
                 frames += 1;
             }
             None => sleep_ns(500_000),
         }
     }
-    Ok(RenderReport {
-        frames,
-        render: histogram,
-    })
+    Ok(RenderReport { frames })
 }
 
 fn physics_thread(
@@ -455,9 +508,10 @@ fn physics_thread(
     effort: [f64; JOINTS],
     shared: &Shared,
     events: SyncSender<LogEvent>,
+    samples: SyncSender<Sample>,
 ) -> Result<PhysicsReport, PlantProcessError> {
     // Best effort: a larger slack only makes wake-ups later, it breaks nothing.
-    let _ = realtime::clock::set_timer_slack_ns(1_000);
+    let _ = realtime::setup::set_timer_slack_ns(1_000);
     let names = &options.names;
     let node = names.node()?;
     let state_pub = open_channel::<RobotState>(&node, names, Channel::RobotState)?.publisher()?;
@@ -487,8 +541,10 @@ fn physics_thread(
         .map(|d| (d * 1e9).round() as u64);
     let lockstep_timeout_ns = (scene.plant.lockstep_timeout_s * 1e9).round() as u64;
 
-    let mut stats = CycleStats::new();
-    let mut render_hist = render_histogram();
+    let mut missed = MissedDeadlines::default();
+    let mut last_wake_ns = None;
+    // Publish times of recent states, by sequence number, for the command round trip.
+    let mut state_published_ns = [0u64; 1024];
     let mut next_frame_ns = 0;
     let mut frames = 0;
     let mut mocap_count = 0;
@@ -497,9 +553,10 @@ fn physics_thread(
     let mut timer = CycleTimer::new(timestep_ns);
     let mut foreign_commands = 0u64;
 
-    let publish_state = |state: &RobotState| {
+    let publish_state = |state: &RobotState, published: &mut [u64; 1024]| {
         let mut s = *state;
         s.publish_time_ns = monotonic_ns();
+        published[(s.seq % 1024) as usize] = s.publish_time_ns;
         state_pub
             .send_copy(s)
             .map(|_| ())
@@ -531,7 +588,9 @@ fn physics_thread(
             match inline_camera {
                 Some((camera, publisher)) => {
                     let ns = render_and_send(camera, publisher, &snapshot, seq)?;
-                    let _ = render_hist.record(ns.max(1));
+                    let mut sample = [NO_VALUE; PLANT_METRICS.len()];
+                    sample[RENDER] = ns;
+                    shared.send_sample(&samples, sample);
                     frames += 1;
                 }
                 None => shared.mailbox.post(&snapshot),
@@ -543,7 +602,7 @@ fn physics_thread(
     // Sensors first, then the state: whoever reacts to state k finds the measurements
     // of step k already published.
     sense(&plant, &mut mocap, &mut inline_camera)?;
-    publish_state(plant.state())?;
+    publish_state(plant.state(), &mut state_published_ns)?;
     let stop = loop {
         if shared.stop.load(Ordering::Relaxed) {
             break StopReason::Requested;
@@ -556,6 +615,7 @@ fn physics_thread(
         }
 
         let mut new_command = None;
+        let mut sample = [NO_VALUE; PLANT_METRICS.len()];
         let started;
         if options.lockstep {
             // Wait for the command answering the state just published; before the first
@@ -581,10 +641,13 @@ fn physics_thread(
             started = monotonic_ns();
         } else {
             let wake = timer.wait();
-            stats.record_wake(&wake);
-            shared
-                .missed
-                .store(stats.missed_deadlines, Ordering::Relaxed);
+            missed.record(&wake);
+            shared.missed.store(missed.total, Ordering::Relaxed);
+            sample[WAKE] = wake.latency_ns();
+            if let Some(last) = last_wake_ns {
+                sample[PERIOD] = wake.woke_ns - last;
+            }
+            last_wake_ns = Some(wake.woke_ns);
             started = monotonic_ns();
             while let Some(sample) = command_sub
                 .receive()
@@ -613,6 +676,13 @@ fn physics_thread(
             }
         }
         any_command |= new_command.is_some();
+        if let Some(c) = new_command {
+            let published = state_published_ns[(c.state_seq % 1024) as usize];
+            if plant.state().seq - c.state_seq < 1024 && published > 0 {
+                sample[ROUND_TRIP] = started.saturating_sub(published);
+                sample[RESPONSE] = c.publish_time_ns.saturating_sub(published);
+            }
+        }
 
         plant.step(new_command.as_ref(), &mut |event| {
             if matches!(event, PlantEvent::BrakesEngaged { .. }) {
@@ -623,8 +693,9 @@ fn physics_thread(
             }
         });
         sense(&plant, &mut mocap, &mut inline_camera)?;
-        publish_state(plant.state())?;
-        stats.record_compute(monotonic_ns() - started);
+        publish_state(plant.state(), &mut state_published_ns)?;
+        sample[COMPUTE] = monotonic_ns() - started;
+        shared.send_sample(&samples, sample);
         shared.steps.store(plant.steps(), Ordering::Relaxed);
     };
     Ok(PhysicsReport {
@@ -636,7 +707,6 @@ fn physics_thread(
         foreign_commands,
         brake_engagements,
         frames,
-        stats,
-        render: render_hist,
+        missed_deadlines: missed,
     })
 }

@@ -1,6 +1,6 @@
 //! The plant's hot path allocates nothing once set up: physics steps with command checks
 //! and brakes, the motion-capture emulator, the camera render, the snapshot mailbox, the
-//! event queue, cycle statistics, and the iceoryx2 transfers of state, commands and frames.
+//! event and timing-sample queues, missed-deadline accounting, and the iceoryx2 transfers of state, commands and frames.
 //! A counting global allocator sees zero Rust allocations over many cycles in vocam's code.
 //! (MuJoCo's own C code works inside the arena of its mjData and does not go through this
 //! allocator.)
@@ -22,7 +22,7 @@ use plant_sim::mocap::MotionCaptureEmulator;
 use plant_sim::plant::{Plant, PlantEvent};
 use plant_sim::scenario::Scenario;
 use plant_sim::scene::{SceneConfig, scene_model};
-use realtime::{CycleStats, Wake};
+use realtime::{MissedDeadlines, Wake};
 use shm_schema::messages::{CameraFrame, JOINTS, RobotState, TorqueCommand, command_mode};
 use shm_schema::{Channel, StackNames, open_channel};
 
@@ -64,7 +64,8 @@ fn the_plant_hot_path_allocates_nothing() {
     let mut mocap = MotionCaptureEmulator::new(&scene.motion_capture, 1).unwrap();
     let mut camera = RgbdCamera::new(&model, &scene.camera, 1).unwrap();
     let mailbox = SnapshotMailbox::default();
-    let mut stats = CycleStats::new();
+    let mut missed = MissedDeadlines::default();
+    let (samples, sample_rx) = std::sync::mpsc::sync_channel::<[u64; 6]>(64);
     let (events, event_rx) = std::sync::mpsc::sync_channel::<PlantEvent>(64);
 
     let names = StackNames::new(format!("vt{}_noalloc_", std::process::id()), "vocam");
@@ -159,8 +160,9 @@ fn the_plant_hot_path_allocates_nothing() {
             woke_ns: k * 1_000_000 + 20_000,
             missed: 0,
         };
-        stats.record_wake(&wake);
-        stats.record_compute(15_000 + k);
+        missed.record(&wake);
+        let _ = samples.try_send([wake.latency_ns(), 1_000_000, 15_000 + k, 0, 0, 0]);
+        while sample_rx.try_recv().is_ok() {}
         while event_rx.try_recv().is_ok() {}
     };
     // Warm up (first-use initialisation inside iceoryx2 and std), then count.

@@ -155,7 +155,7 @@ fn brakes_engage_when_commands_stop_and_release_when_they_resume_counted_in_step
     let ports = controller_ports(&names);
     // This test plays a controller that must not stall for 10 ms in the answered phases;
     // real-time priority (when allowed) keeps a loaded test machine from descheduling it.
-    let _ = realtime::clock::set_fifo_priority(20);
+    let _ = realtime::setup::set_fifo_priority(20);
     let mut plant = PlantProcess::start(&names, &["--no-camera", "--max-steps", "1800"]);
     let mut controller = Controller::new();
     let mut states = Vec::new();

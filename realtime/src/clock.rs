@@ -41,30 +41,3 @@ pub fn sleep_until_ns(deadline_ns: u64) {
 pub fn sleep_ns(ns: u64) {
     sleep_until_ns(monotonic_ns() + ns);
 }
-
-/// Sets the calling thread's timer slack (how much later than asked the kernel may wake it,
-/// to batch wake-ups; 50 us by default). Periodic loops want it near zero.
-pub fn set_timer_slack_ns(ns: u64) -> std::io::Result<()> {
-    // SAFETY: PR_SET_TIMERSLACK takes one unsigned long argument.
-    let rc = unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, ns as libc::c_ulong, 0, 0, 0) };
-    if rc == 0 {
-        Ok(())
-    } else {
-        Err(std::io::Error::last_os_error())
-    }
-}
-
-/// Puts the calling thread under SCHED_FIFO at `priority` (1..=99). Needs CAP_SYS_NICE (or
-/// root, or an rtprio limit); callers decide whether running without it is acceptable.
-pub fn set_fifo_priority(priority: i32) -> std::io::Result<()> {
-    let param = libc::sched_param {
-        sched_priority: priority,
-    };
-    // SAFETY: pid 0 is the calling thread; `param` is a valid sched_param.
-    let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
-    if rc == 0 {
-        Ok(())
-    } else {
-        Err(std::io::Error::last_os_error())
-    }
-}

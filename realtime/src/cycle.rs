@@ -57,3 +57,25 @@ impl CycleTimer {
         }
     }
 }
+
+/// Deadlines a loop missed: in all, and the longest run of them without an on-time cycle
+/// in between.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct MissedDeadlines {
+    pub total: u64,
+    pub longest_streak: u64,
+    #[serde(skip)]
+    current_streak: u64,
+}
+
+impl MissedDeadlines {
+    pub fn record(&mut self, wake: &Wake) {
+        if wake.missed == 0 {
+            self.current_streak = 0;
+            return;
+        }
+        self.total += wake.missed;
+        self.current_streak += wake.missed;
+        self.longest_streak = self.longest_streak.max(self.current_streak);
+    }
+}

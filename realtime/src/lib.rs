@@ -1,12 +1,15 @@
 //! realtime: what every periodic vocam loop needs from the operating system and nothing
-//! else: the monotonic clock, sleeping to an absolute deadline ([`clock`]), a periodic
-//! cycle timer that never drifts ([`CycleTimer`]), and cycle-timing histograms
-//! ([`CycleStats`]) that record without allocating.
+//! else: the monotonic clock and sleeping to an absolute deadline ([`clock`]), a periodic
+//! cycle timer that never drifts ([`CycleTimer`]), the real-time set-up of a loop thread
+//! ([`setup`]: memory lock, pinning, SCHED_FIFO), and timing metrics recorded off the
+//! loop and saved as interval logs ([`metrics`]).
 
 pub mod clock;
 mod cycle;
+pub mod metrics;
 pub mod report;
+pub mod setup;
 mod stats;
 
-pub use cycle::{CycleTimer, Wake};
-pub use stats::{CycleStats, CycleSummary, Percentiles, percentiles};
+pub use cycle::{CycleTimer, MissedDeadlines, Wake};
+pub use stats::{Percentiles, percentiles};

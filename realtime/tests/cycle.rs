@@ -1,8 +1,13 @@
-//! The cycle timer keeps to its grid of absolute deadlines and never wakes early; the
-//! statistics report what they were given.
+//! The cycle timer keeps to its grid of absolute deadlines and never wakes early; missed
+//! deadlines and metrics report what they were given, and the interval log reads back.
 
+use base64::prelude::*;
+use hdrhistogram::Histogram;
+use hdrhistogram::serialization::Deserializer;
+use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
 use realtime::clock::{monotonic_ns, sleep_ns};
-use realtime::{CycleStats, CycleTimer, Wake};
+use realtime::metrics::{MetricsLog, NO_VALUE};
+use realtime::{CycleTimer, MissedDeadlines, Wake};
 
 #[test]
 fn deadlines_stay_on_the_grid_and_overruns_are_skipped_not_bursted() {
@@ -42,22 +47,63 @@ fn sleeping_to_a_past_deadline_returns_at_once_and_the_clock_moves_forward() {
 }
 
 #[test]
-fn statistics_summarise_the_recorded_wakes() {
-    let mut stats = CycleStats::new();
-    for k in 0..100u64 {
-        stats.record_wake(&Wake {
-            deadline_ns: k * 1_000_000,
-            woke_ns: k * 1_000_000 + 10_000 + k,
-            missed: u64::from(k == 50),
-        });
-        stats.record_compute(20_000);
+fn missed_deadlines_count_all_and_the_longest_streak() {
+    let mut missed = MissedDeadlines::default();
+    let wake = |missed| Wake {
+        deadline_ns: 0,
+        woke_ns: 0,
+        missed,
+    };
+    for m in [0, 2, 1, 0, 0, 4, 0, 1, 1, 1, 1] {
+        missed.record(&wake(m));
     }
-    let s = stats.summary();
-    assert_eq!(s.wake_latency_ns.count, 100);
-    assert_eq!(s.period_ns.count, 99);
-    assert_eq!(s.missed_deadlines, 1);
-    assert!((10_000..=10_010).contains(&s.wake_latency_ns.min));
-    assert!((10_090..=10_110).contains(&s.wake_latency_ns.max));
-    assert!((999_000..=1_001_000).contains(&s.period_ns.p50));
-    assert!((19_980..=20_020).contains(&s.compute_ns.p50));
+    assert_eq!(missed.total, 11);
+    assert_eq!(missed.longest_streak, 4);
+}
+
+#[test]
+fn metrics_are_summarised_and_saved_one_interval_at_a_time() {
+    let dir = std::env::temp_dir().join(format!("vocam-metrics-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("loop.hlog");
+    let mut log = MetricsLog::create(Some(&path), ["wake", "compute"], "test loop").unwrap();
+    for k in 0..1000u64 {
+        log.record(&[10_000 + k, if k % 2 == 0 { 20_000 } else { NO_VALUE }]);
+    }
+    log.write_interval().unwrap();
+    for _ in 0..10 {
+        log.record(&[50_000, 30_000]);
+    }
+    log.write_interval().unwrap();
+    let summary = log.summary();
+    assert_eq!(summary[0].0, "wake");
+    assert_eq!(summary[0].1.count, 1010);
+    assert_eq!(summary[1].1.count, 510);
+    assert!((49_900..=50_100).contains(&summary[0].1.max));
+
+    // The file is a standard interval log: two intervals of two tagged histograms each.
+    let text = std::fs::read(&path).unwrap();
+    let intervals: Vec<_> = IntervalLogIterator::new(&text)
+        .filter_map(|e| match e.unwrap() {
+            LogEntry::Interval(h) => Some(h),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(intervals.len(), 4);
+    let tags: Vec<&str> = intervals
+        .iter()
+        .map(|h| h.tag().unwrap().as_str())
+        .collect();
+    assert_eq!(tags, ["wake", "compute", "wake", "compute"]);
+    let mut decoder = Deserializer::new();
+    let first: Histogram<u64> = decoder
+        .deserialize(
+            &mut BASE64_STANDARD
+                .decode(intervals[0].encoded_histogram())
+                .unwrap()
+                .as_slice(),
+        )
+        .unwrap();
+    assert_eq!(first.len(), 1000);
+    std::fs::remove_dir_all(&dir).unwrap();
 }

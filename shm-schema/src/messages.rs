@@ -203,6 +203,18 @@ pub struct ImageEmbedding {
     pub values: [f32; EMBEDDING_MAX],
 }
 
+/// Bits of [`Heartbeat::flags`].
+pub mod heartbeat_flags {
+    /// The loop thread runs without SCHED_FIFO (timing figures are not real-time ones).
+    pub const RT_SCHEDULING_REFUSED: u32 = 1 << 0;
+    /// The loop thread could not be pinned to its core.
+    pub const PINNING_REFUSED: u32 = 1 << 1;
+    /// Memory could not be locked (page faults possible in the loop).
+    pub const MEMORY_LOCK_REFUSED: u32 = 1 << 2;
+    /// The process is in a degraded mode (e.g. the controller holds instead of tracking).
+    pub const DEGRADED: u32 = 1 << 3;
+}
+
 /// Liveness and health of one process, published about once per second and on change.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -216,7 +228,7 @@ pub struct Heartbeat {
     /// Cycles completed and deadline overruns since start.
     pub cycles: u64,
     pub overruns: u64,
-    /// Process-specific flags (e.g. "real-time scheduling refused").
+    /// [`heartbeat_flags`] bits.
     pub flags: u32,
     pub _reserved: u32,
     /// Process name, UTF-8, zero padded.

@@ -1,0 +1,189 @@
+//! Timing metrics of a real-time loop, recorded off its critical path and saved as they go.
+//!
+//! The loop sends one fixed-size sample per cycle (`[u64; N]`, one value per metric,
+//! [`NO_VALUE`] where a metric has nothing this cycle) through a bounded channel it only
+//! `try_send`s to; a housekeeping thread owns a [`MetricsLog`], records the samples into
+//! HdrHistograms and, once per interval (a second), appends each metric's interval
+//! histogram to an HdrHistogram interval log (the standard `.hlog` text format, one line per
+//! metric and interval, tagged with the metric's name; readable with HdrHistogram's
+//! HistogramLogProcessor or `hdrhistogram::serialization::interval_log`). A killed process
+//! loses at most the interval in progress. Totals stay in memory for the exit summary.
+
+use std::fs::File;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use hdrhistogram::Histogram;
+use hdrhistogram::serialization::V2DeflateSerializer;
+use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
+
+use crate::{Percentiles, percentiles};
+
+/// A sample entry without a value this cycle.
+pub const NO_VALUE: u64 = u64::MAX;
+
+const MAX_NS: u64 = 10_000_000_000;
+
+fn histogram() -> Histogram<u64> {
+    let mut h = Histogram::new_with_bounds(1, MAX_NS, 3).expect("constant bounds are valid");
+    h.auto(false);
+    h
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum MetricsLogError {
+    #[error("cannot write the metrics log {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("cannot encode a histogram for {path}: {detail}")]
+    Encode { path: PathBuf, detail: String },
+}
+
+pub struct MetricsLog<const N: usize> {
+    names: [&'static str; N],
+    interval: [Histogram<u64>; N],
+    total: [Histogram<u64>; N],
+    file: Option<(PathBuf, File)>,
+    log_start: Instant,
+    interval_start: Instant,
+    intervals_written: u64,
+    serializer: V2DeflateSerializer,
+}
+
+impl<const N: usize> MetricsLog<N> {
+    /// A log of the metrics `names` (values in ns), written to `path` if given (created or
+    /// truncated; its header names the metrics and the process).
+    pub fn create(
+        path: Option<&Path>,
+        names: [&'static str; N],
+        comment: &str,
+    ) -> Result<Self, MetricsLogError> {
+        let now = SystemTime::now();
+        let file = match path {
+            Some(path) => {
+                let io = |source| MetricsLogError::Io {
+                    path: path.to_path_buf(),
+                    source,
+                };
+                let mut file = File::create(path).map_err(io)?;
+                let mut header = Vec::new();
+                let mut serializer = V2DeflateSerializer::new();
+                let mut builder = IntervalLogWriterBuilder::new();
+                builder
+                    .add_comment(comment)
+                    .add_comment(&format!("metrics (ns): {}", names.join(", ")))
+                    .with_start_time(now)
+                    .with_base_time(now);
+                builder
+                    .begin_log_with(&mut header, &mut serializer)
+                    .map_err(io)?;
+                file.write_all(&header).map_err(io)?;
+                file.flush().map_err(io)?;
+                Some((path.to_path_buf(), file))
+            }
+            None => None,
+        };
+        let start = Instant::now();
+        Ok(Self {
+            names,
+            interval: std::array::from_fn(|_| histogram()),
+            total: std::array::from_fn(|_| histogram()),
+            file,
+            log_start: start,
+            interval_start: start,
+            intervals_written: 0,
+            serializer: V2DeflateSerializer::new(),
+        })
+    }
+
+    pub fn names(&self) -> &[&'static str; N] {
+        &self.names
+    }
+
+    /// Records one cycle's sample (values in ns; [`NO_VALUE`] entries are skipped).
+    pub fn record(&mut self, sample: &[u64; N]) {
+        for (k, &value) in sample.iter().enumerate() {
+            if value != NO_VALUE {
+                let v = value.clamp(1, MAX_NS);
+                self.interval[k].saturating_record(v);
+                self.total[k].saturating_record(v);
+            }
+        }
+    }
+
+    /// Whether the current interval has lasted `length` or more.
+    pub fn interval_due(&self, length: Duration) -> bool {
+        self.interval_start.elapsed() >= length
+    }
+
+    /// Appends the current interval's histograms to the log file (flushed) and starts a new
+    /// interval.
+    pub fn write_interval(&mut self) -> Result<(), MetricsLogError> {
+        let now = Instant::now();
+        let start = self.interval_start - self.log_start;
+        let length = now - self.interval_start;
+        if let Some((path, file)) = &mut self.file {
+            let mut buf = Vec::new();
+            {
+                let mut writer = IntervalLogWriterBuilder::new()
+                    .begin_log_with(&mut buf, &mut self.serializer)
+                    .map_err(|source| MetricsLogError::Io {
+                        path: path.clone(),
+                        source,
+                    })?;
+                for (name, h) in self.names.iter().zip(&self.interval) {
+                    writer
+                        .write_histogram(h, start, length, Tag::new(name))
+                        .map_err(|e| MetricsLogError::Encode {
+                            path: path.clone(),
+                            detail: format!("{e:?}"),
+                        })?;
+                }
+            }
+            let io = |source| MetricsLogError::Io {
+                path: path.clone(),
+                source,
+            };
+            file.write_all(&buf).map_err(io)?;
+            file.flush().map_err(io)?;
+        }
+        for h in &mut self.interval {
+            h.reset();
+        }
+        self.interval_start = now;
+        self.intervals_written += 1;
+        Ok(())
+    }
+
+    pub fn intervals_written(&self) -> u64 {
+        self.intervals_written
+    }
+
+    /// Percentiles of every metric over the whole run.
+    pub fn summary(&self) -> Vec<(&'static str, Percentiles)> {
+        self.names
+            .iter()
+            .zip(&self.total)
+            .map(|(name, h)| (*name, percentiles(h)))
+            .collect()
+    }
+
+    /// The whole run's histogram of one metric.
+    pub fn total(&self, name: &str) -> Option<&Histogram<u64>> {
+        self.names
+            .iter()
+            .position(|n| *n == name)
+            .map(|k| &self.total[k])
+    }
+}
+
+/// Seconds since the Unix epoch (for report headers).
+pub fn unix_time_s() -> f64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
