@@ -97,8 +97,8 @@ pub fn prefault_stack(bytes: usize) {
 }
 
 /// The usual set-up of a loop thread: pin (if `cpu` is given), SCHED_FIFO (if `priority`
-/// > 0), timer slack 1 us, 512 KiB of stack pre-faulted. Memory locking is process-wide:
-/// call [`lock_memory`] once before starting threads and pass its result in.
+/// is above 0), timer slack 1 us, 512 KiB of stack pre-faulted. Memory locking is
+/// process-wide: call [`lock_memory`] once before starting threads and pass its result in.
 pub fn prepare_loop_thread(
     cpu: Option<usize>,
     priority: i32,

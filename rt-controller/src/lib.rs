@@ -1,3 +1,11 @@
-//! rt-controller: the pinned 1 kHz inverse-dynamics torque loop that tracks the planner's trajectory on the plant, with watchdogs and jitter accounting.
+//! rt-controller: the 1 kHz inverse-dynamics torque loop that tracks the planner's
+//! trajectory on the plant, with watchdogs and jitter accounting.
 //!
-//! Not written yet: this crate reserves its place in the workspace; its issue builds it.
+//! - [`config`]: the settings file (gains, watchdogs, real-time set-up), checked by field.
+//! - [`controller`]: one control cycle (plan interpolation, control law, watchdogs,
+//!   blending), no IPC and no timing, so tests run it against an in-process plant.
+//! - [`process`]: the process: the real-time loop thread, channels, metrics, heartbeat.
+
+pub mod config;
+pub mod controller;
+pub mod process;

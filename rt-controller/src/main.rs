@@ -1,6 +1,113 @@
-//! rt-controller binary (thin: the logic will live in the library).
+//! rt-controller binary: runs the 1 kHz loop on the stack's channels until stopped
+//! (SIGINT/SIGTERM) or a cycle count, then prints its timing report.
+
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+
+use anyhow::Context;
+use clap::Parser;
+use rt_controller::config::ControllerConfig;
+use rt_controller::process::{ControllerOptions, run};
+use shm_schema::StackNames;
+
+#[derive(Parser)]
+#[command(about = "The 1 kHz inverse-dynamics torque loop of the vocam stack")]
+struct Args {
+    /// Robot description (URDF).
+    #[arg(long, default_value = "assets/iiwa14.urdf")]
+    urdf: PathBuf,
+    /// Controller settings (TOML).
+    #[arg(long, default_value = "assets/controller.toml")]
+    config: PathBuf,
+    /// iceoryx2 prefix of the stack's shared-memory files.
+    #[arg(long, default_value = "vocam_")]
+    prefix: String,
+    /// Root of the stack's service names.
+    #[arg(long, default_value = "vocam")]
+    root: String,
+    /// One cycle per new robot state (with `plant-sim --lockstep`) instead of on the clock.
+    #[arg(long)]
+    lockstep: bool,
+    /// Stop after this many cycles.
+    #[arg(long)]
+    max_cycles: Option<u64>,
+    /// Pin the loop to this CPU (overrides loop.cpu).
+    #[arg(long)]
+    cpu: Option<usize>,
+    /// SCHED_FIFO priority, 0 for none (overrides loop.priority).
+    #[arg(long)]
+    priority: Option<i32>,
+    /// Folder for rt-controller.hlog (timing, one interval a second), the event log and
+    /// the summary.
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+}
 
 fn main() -> std::process::ExitCode {
-    eprintln!("rt-controller: not implemented yet; this process is built by its own issue");
-    std::process::ExitCode::from(2)
+    match run_main() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("rt-controller: error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run_main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    let mut config = ControllerConfig::from_file(&args.config)?;
+    if let Some(cpu) = args.cpu {
+        config.timing.cpu = Some(cpu);
+    }
+    if let Some(priority) = args.priority {
+        anyhow::ensure!((0..=99).contains(&priority), "--priority must be 0..=99");
+        config.timing.priority = priority;
+    }
+    if let Some(dir) = &args.run_dir {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let options = ControllerOptions {
+        urdf: args.urdf.clone(),
+        config,
+        names: StackNames::new(args.prefix.clone(), args.root.clone()),
+        lockstep: args.lockstep,
+        max_cycles: args.max_cycles,
+        run_dir: args.run_dir.clone(),
+    };
+    eprintln!(
+        "rt-controller: {} mode, prefix '{}', root '{}'",
+        if args.lockstep {
+            "lockstep"
+        } else {
+            "real-time"
+        },
+        args.prefix,
+        args.root
+    );
+    let stop = AtomicBool::new(false);
+    let report = run(&options, &stop, &mut |line| {
+        eprintln!("rt-controller: {line}")
+    })?;
+    println!(
+        "rt-controller: stopped after {} cycles, {} commands, mode {}; {} plans and {} states rejected, {} mode changes",
+        report.cycles,
+        report.commands,
+        report.final_mode,
+        report.rejected_plans,
+        report.rejected_states,
+        report.mode_changes
+    );
+    for (name, p) in &report.metrics_ns {
+        if p.count > 0 {
+            println!("  {name:14} {p}");
+        }
+    }
+    println!(
+        "  missed deadlines {} (longest streak {})",
+        report.missed_deadlines.total, report.missed_deadlines.longest_streak
+    );
+    for line in &report.realtime_refusals {
+        println!("  WARNING: {line}");
+    }
+    Ok(())
 }

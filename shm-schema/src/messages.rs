@@ -110,6 +110,47 @@ pub struct Plan {
     pub a: [[f64; JOINTS]; PLAN_MAX_KNOTS],
 }
 
+impl Plan {
+    /// A plan from `state` whose knots follow the QP's discretisation, the contract every
+    /// plan keeps: `v_{k+1} = v_k + a_k dt`, `q_{k+1} = q_k + v_{k+1} dt`, knot 0 = the
+    /// state. `accelerations` gives a_0..a_{n-1}, so the plan has n + 1 knots (at most
+    /// [`PLAN_MAX_KNOTS`]; extra accelerations are ignored).
+    pub fn from_accelerations(
+        seq: u64,
+        state: &RobotState,
+        dt: f64,
+        accelerations: &[[f64; JOINTS]],
+        source: u32,
+    ) -> Self {
+        let n = accelerations.len().min(PLAN_MAX_KNOTS - 1);
+        let mut plan = Plan {
+            seq,
+            state_seq: state.seq,
+            state_sim_time_ns: state.sim_time_ns,
+            publish_time_ns: 0,
+            measurement_time_ns: 0,
+            network_ns: 0,
+            qp_ns: 0,
+            dt,
+            knots: n as u32 + 1,
+            source,
+            q: [[0.0; JOINTS]; PLAN_MAX_KNOTS],
+            v: [[0.0; JOINTS]; PLAN_MAX_KNOTS],
+            a: [[0.0; JOINTS]; PLAN_MAX_KNOTS],
+        };
+        plan.q[0] = state.q;
+        plan.v[0] = state.v;
+        for (k, a) in accelerations.iter().take(n).enumerate() {
+            plan.a[k] = *a;
+            for j in 0..JOINTS {
+                plan.v[k + 1][j] = plan.v[k][j] + plan.a[k][j] * dt;
+                plan.q[k + 1][j] = plan.q[k][j] + plan.v[k + 1][j] * dt;
+            }
+        }
+        plan
+    }
+}
+
 /// Pose of the target cube as the (emulated) motion-capture system measured it.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]

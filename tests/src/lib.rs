@@ -1,9 +1,133 @@
-//! Integration tests of vocam that run several crates (and later several processes)
-//! together; this library holds what those tests share.
+//! Integration tests of vocam that run several crates and processes together; this library
+//! holds what those tests share: paths, the stack's binaries, and a guard for a running
+//! process that cleans up after it.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+
+use shm_schema::StackNames;
+
+/// The repository's root.
+pub fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
 
 /// Absolute path of a file under the repository's `assets/` folder.
 pub fn asset(name: &str) -> PathBuf {
-    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../assets")).join(name)
+    repo().join("assets").join(name)
+}
+
+/// A binary of the workspace, built next to this test (`cargo test --workspace` builds
+/// every process; a lone `cargo test -p vocam-tests` needs `cargo build` first).
+pub fn binary(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("the test knows its own path");
+    // target/<profile>/deps/<test> -> target/<profile>/<name>
+    let path = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("test binaries live in target/<profile>/deps")
+        .join(name);
+    assert!(
+        path.exists(),
+        "{} is not built; run `cargo build --bins` (or the whole `cargo test --workspace`)",
+        path.display()
+    );
+    path
+}
+
+/// Stack names private to this test process and tag.
+pub fn stack_names(tag: &str) -> StackNames {
+    StackNames::new(format!("vt{}_{tag}_", std::process::id()), "vocam")
+}
+
+/// A running process of a stack; killed if the test fails, its stack's shared-memory files
+/// removed when it is dropped.
+pub struct StackProcess {
+    pub child: Child,
+    names: StackNames,
+}
+
+impl StackProcess {
+    /// Starts binary `name` with `--prefix`/`--root` of `names` and `args`, from the
+    /// repository's root (so default asset paths resolve).
+    pub fn start(name: &str, names: &StackNames, args: &[&str]) -> Self {
+        let mut all = vec![
+            "--prefix",
+            names.prefix.as_str(),
+            "--root",
+            names.root.as_str(),
+        ];
+        all.extend_from_slice(args);
+        Self::start_raw(name, names, &all)
+    }
+
+    /// Starts binary `name` with exactly `args` (for commands whose stack flags come after
+    /// a subcommand); `names` is the stack it works on, cleaned up at the end.
+    pub fn start_raw(name: &str, names: &StackNames, args: &[&str]) -> Self {
+        let child = Command::new(binary(name))
+            .current_dir(repo())
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap_or_else(|e| panic!("starting {name}: {e}"));
+        Self {
+            child,
+            names: names.clone(),
+        }
+    }
+
+    pub fn exited(&mut self) -> bool {
+        self.child.try_wait().expect("waiting on a child").is_some()
+    }
+
+    /// Sends SIGTERM (an orderly stop).
+    pub fn terminate(&self) {
+        // SAFETY: kill(2) with a pid we own and a valid signal.
+        unsafe { libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM) };
+    }
+
+    /// Waits for a clean exit; returns stdout followed by stderr.
+    pub fn finish(&mut self) -> String {
+        use std::io::Read as _;
+        let mut out = String::new();
+        if let Some(mut stdout) = self.child.stdout.take() {
+            stdout.read_to_string(&mut out).expect("reading stdout");
+        }
+        if let Some(mut stderr) = self.child.stderr.take() {
+            stderr.read_to_string(&mut out).expect("reading stderr");
+        }
+        let status = self.child.wait().expect("waiting on a child");
+        assert!(status.success(), "process failed ({status}): {out}");
+        out
+    }
+}
+
+impl Drop for StackProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        self.names.remove_shared_memory_files();
+    }
+}
+
+/// A temporary folder removed when dropped.
+pub struct TempDir(pub PathBuf);
+
+impl TempDir {
+    pub fn new(tag: &str) -> Self {
+        let dir = std::env::temp_dir().join(format!("vocam-{tag}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("creating a temporary folder");
+        Self(dir)
+    }
+
+    pub fn path(&self, name: &str) -> PathBuf {
+        self.0.join(name)
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
 }

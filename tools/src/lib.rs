@@ -4,6 +4,7 @@
 pub mod bench_ipc;
 pub mod bench_model;
 pub mod bench_render;
+pub mod hand_plan;
 pub mod model_report;
 pub mod snapshot;
 

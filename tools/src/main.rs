@@ -66,6 +66,36 @@ enum Command {
         #[arg(long, default_value = "runs/snapshot.png")]
         out: PathBuf,
     },
+    /// Publish hand-given plans (a smooth joint swing from the current posture) in place
+    /// of the planner, for running the plant and controller on their own.
+    HandPlan {
+        #[arg(long, default_value = "vocam_")]
+        prefix: String,
+        #[arg(long, default_value = "vocam")]
+        root: String,
+        /// Plans per second.
+        #[arg(long, default_value_t = 20.0)]
+        rate_hz: f64,
+        /// Knot spacing (s) and knot count of each plan.
+        #[arg(long, default_value_t = 0.05)]
+        dt: f64,
+        #[arg(long, default_value_t = 16)]
+        knots: usize,
+        /// Swing amplitude per joint (rad), comma separated.
+        #[arg(
+            long,
+            value_delimiter = ',',
+            allow_negative_numbers = true,
+            default_value = "0.25,0,0,-0.1,0,0.2,0"
+        )]
+        amplitude: Vec<f64>,
+        /// Swing period (s).
+        #[arg(long, default_value_t = 2.0)]
+        period_s: f64,
+        /// Stop after this many seconds (default: until Ctrl-C).
+        #[arg(long)]
+        duration_s: Option<f64>,
+    },
     /// Benchmarks (figures for BENCHMARKS.md).
     Bench {
         #[command(subcommand)]
@@ -172,6 +202,31 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             } else {
                 print!("{}", report.to_text());
             }
+        }
+        Command::HandPlan {
+            prefix,
+            root,
+            rate_hz,
+            dt,
+            knots,
+            amplitude,
+            period_s,
+            duration_s,
+        } => {
+            let amplitude: [f64; 7] = amplitude.as_slice().try_into().map_err(|_| {
+                anyhow::anyhow!("--amplitude needs 7 values, got {}", amplitude.len())
+            })?;
+            let cfg = tools::hand_plan::HandPlanConfig {
+                names: shm_schema::StackNames::new(prefix, root),
+                rate_hz,
+                dt,
+                knots,
+                amplitude,
+                period_s,
+                duration_s,
+            };
+            let sent = tools::hand_plan::run_hand_plan(&cfg)?;
+            eprintln!("vocam hand-plan: {sent} plans published");
         }
         Command::Snapshot {
             urdf,

@@ -2,8 +2,7 @@
 //! brakes engage and release counted in steps, lockstep runs repeat bit for bit, and two
 //! stacks with different prefixes run side by side without seeing each other.
 
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::publisher::Publisher;
@@ -15,70 +14,7 @@ use shm_schema::messages::{
     status,
 };
 use shm_schema::{Channel, StackNames, open_channel};
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn names(tag: &str) -> StackNames {
-    StackNames::new(format!("vt{}_{tag}_", std::process::id()), "vocam")
-}
-
-/// The plant process; killed if the test fails, its shared-memory files removed.
-struct PlantProcess {
-    child: Child,
-    names: StackNames,
-}
-
-impl PlantProcess {
-    fn start(names: &StackNames, args: &[&str]) -> Self {
-        let child = Command::new(env!("CARGO_BIN_EXE_plant-sim"))
-            .current_dir(repo())
-            .args(["--prefix", &names.prefix, "--root", &names.root])
-            .args(args)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
-        Self {
-            child,
-            names: names.clone(),
-        }
-    }
-
-    fn exited(&mut self) -> bool {
-        self.child.try_wait().unwrap().is_some()
-    }
-
-    /// Waits for a clean exit and returns stdout and stderr.
-    fn finish(&mut self) -> String {
-        use std::io::Read as _;
-        let mut out = String::new();
-        self.child
-            .stdout
-            .take()
-            .unwrap()
-            .read_to_string(&mut out)
-            .unwrap();
-        self.child
-            .stderr
-            .take()
-            .unwrap()
-            .read_to_string(&mut out)
-            .unwrap();
-        let status = self.child.wait().unwrap();
-        assert!(status.success(), "plant-sim failed: {out}");
-        out
-    }
-}
-
-impl Drop for PlantProcess {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-        self.names.remove_shared_memory_files();
-    }
-}
+use vocam_tests::{StackProcess, TempDir, repo, stack_names as names};
 
 struct ControllerPorts {
     states: Subscriber<ipc::Service, RobotState, ()>,
@@ -135,7 +71,7 @@ impl Controller {
     }
 }
 
-fn next_state(ports: &ControllerPorts, plant: &mut PlantProcess) -> Option<RobotState> {
+fn next_state(ports: &ControllerPorts, plant: &mut StackProcess) -> Option<RobotState> {
     let deadline = Instant::now() + Duration::from_secs(30);
     loop {
         if let Some(sample) = ports.states.receive().unwrap() {
@@ -156,7 +92,8 @@ fn brakes_engage_when_commands_stop_and_release_when_they_resume_counted_in_step
     // This test plays a controller that must not stall for 10 ms in the answered phases;
     // real-time priority (when allowed) keeps a loaded test machine from descheduling it.
     let _ = realtime::setup::set_fifo_priority(20);
-    let mut plant = PlantProcess::start(&names, &["--no-camera", "--max-steps", "1800"]);
+    let mut plant =
+        StackProcess::start("plant-sim", &names, &["--no-camera", "--max-steps", "1800"]);
     let mut controller = Controller::new();
     let mut states = Vec::new();
     let mut last_of_first_phase = None;
@@ -268,7 +205,8 @@ fn lockstep_run(tag: &str, scene: &Path, scenario: &Path) -> (Vec<u64>, Vec<u64>
         .unwrap();
     let scene = scene.to_str().unwrap();
     let scenario = scenario.to_str().unwrap();
-    let mut plant = PlantProcess::start(
+    let mut plant = StackProcess::start(
+        "plant-sim",
         &names,
         &[
             "--lockstep",
@@ -322,8 +260,7 @@ fn lockstep_run(tag: &str, scene: &Path, scenario: &Path) -> (Vec<u64>, Vec<u64>
 
 #[test]
 fn lockstep_runs_with_the_same_seed_are_bit_identical() {
-    let dir = std::env::temp_dir().join(format!("vocam-lockstep-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = TempDir::new("lockstep");
     // Sensor noise on, a push, random targets, and a patient lockstep timeout (a slow test
     // machine must not make the plant step without its command).
     let scene = std::fs::read_to_string(repo().join("assets/scene.toml"))
@@ -334,9 +271,9 @@ fn lockstep_runs_with_the_same_seed_are_bit_identical() {
             "orientation_noise_rad = 0.01",
         )
         .replace("lockstep_timeout_s = 0.1", "lockstep_timeout_s = 10.0");
-    let scene_path = dir.join("scene.toml");
+    let scene_path = dir.path("scene.toml");
     std::fs::write(&scene_path, scene).unwrap();
-    let scenario_path = dir.join("scenario.toml");
+    let scenario_path = dir.path("scenario.toml");
     std::fs::write(
         &scenario_path,
         r#"
@@ -356,7 +293,6 @@ region_max = [0.7, 0.3, 0.7]
     .unwrap();
     let a = lockstep_run("lock_a", &scene_path, &scenario_path);
     let b = lockstep_run("lock_b", &scene_path, &scenario_path);
-    let _ = std::fs::remove_dir_all(&dir);
     assert_eq!(a.0.len(), 401 * (1 + 3 * JOINTS));
     assert!(a.0 == b.0, "state trajectories differ");
     assert_eq!(a.1.len() / 8, 81, "200 Hz motion capture over 0.4 s");
@@ -367,11 +303,10 @@ region_max = [0.7, 0.3, 0.7]
 
 #[test]
 fn two_stacks_with_different_prefixes_run_side_by_side() {
-    let dir = std::env::temp_dir().join(format!("vocam-side-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = TempDir::new("side");
     let mut stacks = Vec::new();
     for (tag, y) in [("side_a", 0.2), ("side_b", -0.2)] {
-        let scenario = dir.join(format!("{tag}.toml"));
+        let scenario = dir.path(&format!("{tag}.toml"));
         std::fs::write(
             &scenario,
             format!("[[target]]\nt = 0.0\nposition = [0.6, {y}, 0.5]\n"),
@@ -392,7 +327,8 @@ fn two_stacks_with_different_prefixes_run_side_by_side() {
             .subscriber()
             .unwrap();
         let ports = controller_ports(&names);
-        let plant = PlantProcess::start(
+        let plant = StackProcess::start(
+            "plant-sim",
             &names,
             &[
                 "--max-steps",
@@ -438,7 +374,6 @@ fn two_stacks_with_different_prefixes_run_side_by_side() {
     for (_, plant, ..) in &mut stacks {
         plant.finish();
     }
-    let _ = std::fs::remove_dir_all(&dir);
     for k in 0..2 {
         let (states, targets, frames, pid) = seen[k];
         assert_eq!(states, 1500, "stack {k}: last state");
@@ -469,7 +404,8 @@ fn a_command_left_over_from_an_earlier_run_does_not_release_the_brakes() {
     });
     old.publish_time_ns = realtime::clock::monotonic_ns();
     ports.commands.send_copy(old).unwrap();
-    let mut plant = PlantProcess::start(&names, &["--no-camera", "--max-steps", "300"]);
+    let mut plant =
+        StackProcess::start("plant-sim", &names, &["--no-camera", "--max-steps", "300"]);
     let mut seen = 0;
     while let Some(s) = next_state(&ports, &mut plant) {
         assert_ne!(s.status & status::BRAKES_ENGAGED, 0, "state {}", s.seq);

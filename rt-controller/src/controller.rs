@@ -1,0 +1,402 @@
+//! One control cycle, free of IPC and timing: take the newest robot state and plan, check
+//! them, run the watchdogs, and compute the torque command.
+//!
+//! - Tracking: the plan is read at `tau = t_state - t_planned_from` (its own clock, so the
+//!   planner's latency does not shift it) by [`interpolate`], consistently with the QP's
+//!   semi-implicit Euler discretisation, and tracked with
+//!   `tau = RNEA(q, v, a_des) + kp (q_des - q) + kd (v_des - v)` (RNEA with the joints'
+//!   viscous damping, which the plant has), saturated to the effort limits.
+//! - Hold (no plan, or the plan has run out): gravity compensation plus a damped spring to
+//!   the position where the hold began.
+//! - Stale state (no new state for `state_stale_cycles`): nothing is integrated from the
+//!   old state; the command is the hold at the last known position with zero velocity.
+//! - Rejected input: a state or plan with NaN/inf or impossible sizes is counted and
+//!   ignored; the last good behaviour goes on.
+//! - Every mode change blends the torque over `blend_cycles`, and while blending the
+//!   command changes by at most `max_torque_step` per cycle.
+//!
+//! A cycle allocates nothing.
+
+use robot_model::{Data, Model, gravity_torques, rnea_with_damping};
+use shm_schema::messages::{JOINTS, PLAN_MAX_KNOTS, Plan, RobotState, TorqueCommand, command_mode};
+
+use crate::config::ControllerConfig;
+
+/// What the controller is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// Tracking a plan.
+    Track,
+    /// Damped hold: no usable plan.
+    Hold,
+    /// The robot state stopped coming: zero-velocity hold at the last known position.
+    StaleStateHold,
+}
+
+impl Mode {
+    /// The [`command_mode`] value sent with the command and in the heartbeat.
+    pub fn command_mode(self) -> u32 {
+        match self {
+            Mode::Track => command_mode::TRACK,
+            Mode::Hold => command_mode::HOLD,
+            Mode::StaleStateHold => command_mode::STALE_STATE_HOLD,
+        }
+    }
+}
+
+/// Why the mode changed, or what was rejected.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Reason {
+    NoPlanYet,
+    PlanRanOut,
+    FreshPlan,
+    StateStale,
+    StateBack,
+    NotFinite,
+    BadKnots,
+    BadDt,
+}
+
+impl std::fmt::Display for Reason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Reason::NoPlanYet => "no plan yet",
+            Reason::PlanRanOut => "the plan ran past its horizon",
+            Reason::FreshPlan => "a fresh plan",
+            Reason::StateStale => "no new robot state",
+            Reason::StateBack => "robot states again",
+            Reason::NotFinite => "NaN or infinite values",
+            Reason::BadKnots => "knot count outside 2..=16",
+            Reason::BadDt => "dt not finite and in (0, 1] s",
+        })
+    }
+}
+
+/// What the controller's log should say (once, not every cycle).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ControllerEvent {
+    ModeChanged {
+        cycle: u64,
+        from: Mode,
+        to: Mode,
+        why: Reason,
+    },
+    /// First rejected plan of an episode (later ones are counted).
+    PlanRejected {
+        cycle: u64,
+        plan_seq: u64,
+        why: Reason,
+    },
+    /// First rejected state of an episode.
+    StateRejected {
+        cycle: u64,
+        state_seq: u64,
+        why: Reason,
+    },
+}
+
+/// Counters since start.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Counters {
+    pub cycles: u64,
+    pub commands: u64,
+    pub rejected_plans: u64,
+    pub rejected_states: u64,
+    pub mode_changes: u64,
+}
+
+/// The desired state read from a plan.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Desired {
+    pub q: [f64; JOINTS],
+    pub v: [f64; JOINTS],
+    pub a: [f64; JOINTS],
+}
+
+/// Duration a plan covers: from its first to its last knot.
+pub fn horizon_s(plan: &Plan) -> f64 {
+    plan.dt * (plan.knots.saturating_sub(1)) as f64
+}
+
+/// Reads a plan at `t` seconds after the state it was planned from, consistently with the
+/// QP's discretisation (`v_{k+1} = v_k + a_k dt`, `q_{k+1} = q_k + v_{k+1} dt`): within
+/// interval k, `a = a_k`, `v = v_k + a_k s` and `q = q_k + v_{k+1} s` (s = t - k dt), which
+/// meets every knot exactly. Before the first knot it reads the first; past the last it
+/// holds the last knot with zero acceleration. `None` if `t` is past the horizon.
+pub fn interpolate(plan: &Plan, t: f64) -> Option<Desired> {
+    let knots = plan.knots as usize;
+    let horizon = horizon_s(plan);
+    if t > horizon + 1e-9 {
+        return None;
+    }
+    let t = t.clamp(0.0, horizon);
+    let k = ((t / plan.dt).floor() as usize).min(knots - 2);
+    let s = t - k as f64 * plan.dt;
+    Some(Desired {
+        q: std::array::from_fn(|j| plan.q[k][j] + plan.v[k + 1][j] * s),
+        v: std::array::from_fn(|j| plan.v[k][j] + plan.a[k][j] * s),
+        a: plan.a[k],
+    })
+}
+
+/// Checks a plan's numbers; `Ok` means it may be tracked.
+pub fn validate_plan(plan: &Plan) -> Result<(), Reason> {
+    let knots = plan.knots as usize;
+    if !(2..=PLAN_MAX_KNOTS).contains(&knots) {
+        return Err(Reason::BadKnots);
+    }
+    if !(plan.dt.is_finite() && plan.dt > 0.0 && plan.dt <= 1.0) {
+        return Err(Reason::BadDt);
+    }
+    let finite = |rows: &[[f64; JOINTS]]| rows.iter().flatten().all(|x| x.is_finite());
+    if !finite(&plan.q[..knots]) || !finite(&plan.v[..knots]) || !finite(&plan.a[..knots - 1]) {
+        return Err(Reason::NotFinite);
+    }
+    Ok(())
+}
+
+fn validate_state(state: &RobotState) -> Result<(), Reason> {
+    if state.q.iter().chain(&state.v).all(|x| x.is_finite()) {
+        Ok(())
+    } else {
+        Err(Reason::NotFinite)
+    }
+}
+
+pub struct Controller {
+    model: Model,
+    data: Data,
+    config: ControllerConfig,
+    effort: [f64; JOINTS],
+    period_ns: u64,
+    state: Option<RobotState>,
+    cycles_since_state: u64,
+    plan: Option<Plan>,
+    mode: Mode,
+    hold_q: [f64; JOINTS],
+    blend_from: [f64; JOINTS],
+    blend_left: u64,
+    tau_prev: Option<[f64; JOINTS]>,
+    rejecting_plans: bool,
+    rejecting_states: bool,
+    counters: Counters,
+    desired: Option<Desired>,
+    command: TorqueCommand,
+}
+
+impl Controller {
+    /// A controller for `model` (its URDF's effort limits bound every command).
+    pub fn new(model: Model, config: ControllerConfig) -> Self {
+        let effort = std::array::from_fn(|j| model.limits[j].effort);
+        Self {
+            data: Data::new(&model),
+            model,
+            period_ns: config.period_ns(),
+            config,
+            effort,
+            state: None,
+            cycles_since_state: 0,
+            plan: None,
+            mode: Mode::Hold,
+            hold_q: [0.0; JOINTS],
+            blend_from: [0.0; JOINTS],
+            blend_left: 0,
+            tau_prev: None,
+            rejecting_plans: false,
+            rejecting_states: false,
+            counters: Counters::default(),
+            desired: None,
+            command: TorqueCommand {
+                seq: 0,
+                state_seq: 0,
+                publish_time_ns: 0,
+                tau: [0.0; JOINTS],
+                mode: command_mode::HOLD,
+                _reserved: 0,
+            },
+        }
+    }
+
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    pub fn counters(&self) -> Counters {
+        self.counters
+    }
+
+    /// The desired state of the last tracking cycle (None when not tracking).
+    pub fn desired(&self) -> Option<&Desired> {
+        self.desired.as_ref()
+    }
+
+    /// Whether the torque is still blending after a mode change.
+    pub fn blending(&self) -> bool {
+        self.blend_left > 0
+    }
+
+    /// Runs one cycle with what arrived since the previous one and returns the command to
+    /// send (None until a first valid state arrived). `publish_time_ns` stamps it.
+    pub fn cycle(
+        &mut self,
+        new_state: Option<&RobotState>,
+        new_plan: Option<&Plan>,
+        publish_time_ns: u64,
+        on_event: &mut impl FnMut(ControllerEvent),
+    ) -> Option<&TorqueCommand> {
+        let cycle = self.counters.cycles;
+        self.counters.cycles += 1;
+
+        let mut fresh_state = false;
+        if let Some(state) = new_state
+            && self.state.is_none_or(|s| s.seq != state.seq)
+        {
+            match validate_state(state) {
+                Ok(()) => {
+                    self.state = Some(*state);
+                    self.rejecting_states = false;
+                    fresh_state = true;
+                }
+                Err(why) => {
+                    self.counters.rejected_states += 1;
+                    if !self.rejecting_states {
+                        self.rejecting_states = true;
+                        on_event(ControllerEvent::StateRejected {
+                            cycle,
+                            state_seq: state.seq,
+                            why,
+                        });
+                    }
+                }
+            }
+        }
+        self.cycles_since_state = if fresh_state {
+            0
+        } else {
+            self.cycles_since_state + 1
+        };
+        let mut fresh_plan = false;
+        if let Some(plan) = new_plan
+            && self.plan.is_none_or(|p| p.seq != plan.seq)
+        {
+            match validate_plan(plan) {
+                Ok(()) => {
+                    self.plan = Some(*plan);
+                    self.rejecting_plans = false;
+                    fresh_plan = true;
+                }
+                Err(why) => {
+                    self.counters.rejected_plans += 1;
+                    if !self.rejecting_plans {
+                        self.rejecting_plans = true;
+                        on_event(ControllerEvent::PlanRejected {
+                            cycle,
+                            plan_seq: plan.seq,
+                            why,
+                        });
+                    }
+                }
+            }
+        }
+
+        let state = self.state?;
+        let stale = self.cycles_since_state >= self.config.watchdog.state_stale_cycles;
+        // The plan, read at the time of the state it is tracked against.
+        self.desired = if stale {
+            None
+        } else {
+            self.plan.as_ref().and_then(|plan| {
+                // In integer ns, so the watchdog fires on an exact cycle.
+                let elapsed_ns = state.sim_time_ns as i64 - plan.state_sim_time_ns as i64;
+                let horizon_ns = (horizon_s(plan) * 1e9).round() as i64;
+                let grace_ns = (self.config.watchdog.plan_grace_cycles * self.period_ns) as i64;
+                // Within the grace period past the horizon, the last knot is held.
+                (elapsed_ns <= horizon_ns + grace_ns)
+                    .then(|| interpolate(plan, elapsed_ns.min(horizon_ns) as f64 * 1e-9))
+                    .flatten()
+            })
+        };
+        let (mode, why) = match (stale, self.desired.is_some()) {
+            (true, _) => (Mode::StaleStateHold, Reason::StateStale),
+            (false, true) => (
+                Mode::Track,
+                if fresh_plan {
+                    Reason::FreshPlan
+                } else {
+                    Reason::StateBack
+                },
+            ),
+            (false, false) => (
+                Mode::Hold,
+                if self.plan.is_some() {
+                    Reason::PlanRanOut
+                } else if self.mode == Mode::StaleStateHold {
+                    Reason::StateBack
+                } else {
+                    Reason::NoPlanYet
+                },
+            ),
+        };
+        if mode != self.mode || self.tau_prev.is_none() {
+            if mode != Mode::Track {
+                self.hold_q = state.q;
+            }
+            if let Some(prev) = self.tau_prev {
+                self.blend_from = prev;
+                self.blend_left = self.config.watchdog.blend_cycles;
+                self.counters.mode_changes += 1;
+                on_event(ControllerEvent::ModeChanged {
+                    cycle,
+                    from: self.mode,
+                    to: mode,
+                    why,
+                });
+            }
+            self.mode = mode;
+        }
+
+        let mut tau = match (self.mode, self.desired) {
+            (Mode::Track, Some(d)) => {
+                let id = rnea_with_damping(&self.model, &mut self.data, &state.q, &state.v, &d.a);
+                let g = &self.config.gains;
+                std::array::from_fn(|j| {
+                    id[j] + g.kp[j] * (d.q[j] - state.q[j]) + g.kd[j] * (d.v[j] - state.v[j])
+                })
+            }
+            (Mode::StaleStateHold, _) => self.hold_torque(&state.q, &[0.0; JOINTS]),
+            _ => self.hold_torque(&state.q, &state.v),
+        };
+        if self.blend_left > 0 {
+            let n = self.config.watchdog.blend_cycles as f64;
+            let alpha = 1.0 - (self.blend_left - 1) as f64 / n;
+            let prev = self.tau_prev.unwrap_or(self.blend_from);
+            let step = &self.config.watchdog.max_torque_step;
+            for j in 0..JOINTS {
+                let blended = (1.0 - alpha) * self.blend_from[j] + alpha * tau[j];
+                tau[j] = blended.clamp(prev[j] - step[j], prev[j] + step[j]);
+            }
+            self.blend_left -= 1;
+        }
+        for (t, e) in tau.iter_mut().zip(&self.effort) {
+            *t = t.clamp(-e, *e);
+        }
+        self.tau_prev = Some(tau);
+        self.counters.commands += 1;
+        self.command = TorqueCommand {
+            seq: self.counters.commands,
+            state_seq: state.seq,
+            publish_time_ns,
+            tau,
+            mode: self.mode.command_mode(),
+            _reserved: 0,
+        };
+        Some(&self.command)
+    }
+
+    /// Gravity compensation plus a damped spring to the hold position.
+    fn hold_torque(&mut self, q: &[f64; JOINTS], v: &[f64; JOINTS]) -> [f64; JOINTS] {
+        let g = gravity_torques(&self.model, &mut self.data, q);
+        let h = &self.config.hold;
+        std::array::from_fn(|j| g[j] + h.kp[j] * (self.hold_q[j] - q[j]) - h.kd[j] * v[j])
+    }
+}

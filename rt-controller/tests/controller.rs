@@ -1,0 +1,332 @@
+//! The control law and the watchdogs against an in-process plant, counted in cycles:
+//! holding still, tracking plans, the plan and state watchdogs with their blends, and
+//! rejected input.
+
+mod common;
+
+use common::{cycle, plan_from, swing, world};
+use rt_controller::controller::{ControllerEvent, Mode, Reason, interpolate};
+use shm_schema::messages::{JOINTS, command_mode, status};
+
+fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn gravity_compensation_holds_a_static_posture() {
+    let w = world();
+    let mut plant = w.plant();
+    let mut controller = w.controller();
+    let q0 = plant.state().q;
+    let mut events = Vec::new();
+    for k in 0..3000 {
+        let command = cycle(&mut controller, &mut plant, None, &mut events).unwrap();
+        assert_eq!(command.mode, command_mode::HOLD);
+        if k > 0 {
+            // The controller's commands are fresh: the plant's brakes stay off.
+            assert_eq!(plant.state().status & status::BRAKES_ENGAGED, 0);
+        }
+    }
+    let drift = max_abs_diff(&plant.state().q, &q0);
+    assert!(drift < 1e-3, "drifted {drift} rad in 3 s of hold");
+    assert!(events.is_empty(), "{events:?}");
+    assert_eq!(controller.mode(), Mode::Hold);
+}
+
+#[test]
+fn interpolation_meets_every_knot_and_follows_the_discretisation() {
+    let w = world();
+    let plant = w.plant();
+    let plan = plan_from(plant.state(), 1, 0.05, 6, swing);
+    for k in 0..6 {
+        let d = interpolate(&plan, k as f64 * 0.05).unwrap();
+        assert!(max_abs_diff(&d.q, &plan.q[k]) < 1e-12, "knot {k}");
+        assert!(max_abs_diff(&d.v, &plan.v[k]) < 1e-12, "knot {k}");
+    }
+    let mid = interpolate(&plan, 0.075).unwrap();
+    for j in 0..JOINTS {
+        assert!((mid.q[j] - (plan.q[1][j] + plan.v[2][j] * 0.025)).abs() < 1e-12);
+        assert!((mid.v[j] - (plan.v[1][j] + plan.a[1][j] * 0.025)).abs() < 1e-12);
+        assert_eq!(mid.a[j], plan.a[1][j]);
+    }
+    assert!(interpolate(&plan, 0.2501).is_none(), "past the horizon");
+}
+
+#[test]
+fn the_arm_tracks_replanned_plans_within_tolerance() {
+    let w = world();
+    let mut plant = w.plant();
+    let mut controller = w.controller();
+    let mut events = Vec::new();
+    let start_ns = plant.state().sim_time_ns;
+    let mut plan = None;
+    let (mut worst, mut sum_sq, mut n) = (0.0f64, 0.0, 0);
+    for k in 0..3000u64 {
+        // A new plan from the current state every 50 cycles (20 Hz), 16 knots 50 ms apart.
+        if k.is_multiple_of(50) {
+            let s = *plant.state();
+            let t0 = (s.sim_time_ns - start_ns) as f64 * 1e-9;
+            plan = Some(plan_from(&s, k / 50 + 1, 0.05, 16, |t| swing(t0 + t)));
+        }
+        cycle(&mut controller, &mut plant, plan.as_ref(), &mut events);
+        assert_eq!(controller.mode(), Mode::Track, "cycle {k}");
+        let desired = controller.desired().unwrap();
+        // The command of cycle k acts during step k; compare the resulting state with the
+        // next cycle's desired position instead of this one's: use this one's error on the
+        // state the command was computed from.
+        let state = plant.state();
+        if k > 20 {
+            let e = max_abs_diff(&state.q, &desired.q);
+            worst = worst.max(e);
+            sum_sq += e * e;
+            n += 1;
+        }
+    }
+    let rms = (sum_sq / n as f64).sqrt();
+    eprintln!("tracking error over 3 s: worst {worst:.5} rad, rms {rms:.5} rad");
+    // Joint 1 swings 0.5 rad peak to peak at 0.5 Hz (up to 0.8 rad/s).
+    assert!(
+        worst < 0.005,
+        "worst tracking error {worst} rad (rms {rms})"
+    );
+    assert!(rms < 0.002, "rms tracking error {rms} rad");
+    assert!(
+        events
+            .iter()
+            .all(|e| !matches!(e, ControllerEvent::ModeChanged { to: Mode::Hold, .. })),
+        "{events:?}"
+    );
+}
+
+#[test]
+fn a_plan_that_runs_out_ends_in_a_hold_and_a_fresh_plan_blends_back() {
+    let w = world();
+    let mut plant = w.plant();
+    let mut controller = w.controller();
+    let step = w.config.watchdog.max_torque_step;
+    let blend = w.config.watchdog.blend_cycles;
+    let mut events = Vec::new();
+    let plan = plan_from(plant.state(), 1, 0.05, 16, swing); // 0.75 s = 750 cycles
+    let mut modes = Vec::new();
+    let mut taus: Vec<[f64; JOINTS]> = Vec::new();
+    for k in 0..1500u64 {
+        // The plan arrives once; a second one at cycle 1200.
+        let fresh = if k == 1200 {
+            Some(plan_from(plant.state(), 2, 0.05, 16, swing))
+        } else {
+            None
+        };
+        let offered = if k == 0 { Some(plan) } else { fresh };
+        let command = cycle(&mut controller, &mut plant, offered.as_ref(), &mut events).unwrap();
+        modes.push(controller.mode());
+        taus.push(command.tau);
+    }
+    // Track while the plan lasts (states 0..=750 are within its 0.75 s), then hold.
+    assert!(modes[..=750].iter().all(|m| *m == Mode::Track));
+    assert!(modes[751..1200].iter().all(|m| *m == Mode::Hold));
+    assert!(modes[1200..].iter().all(|m| *m == Mode::Track));
+    let changes: Vec<_> = events
+        .iter()
+        .filter_map(|e| match e {
+            ControllerEvent::ModeChanged { cycle, to, why, .. } => Some((*cycle, *to, *why)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        changes,
+        vec![
+            (751, Mode::Hold, Reason::PlanRanOut),
+            (1200, Mode::Track, Reason::FreshPlan)
+        ]
+    );
+    // No torque step beyond the bound around either change, and the blends end.
+    for start in [751usize, 1200] {
+        for k in start..start + blend as usize + 5 {
+            for j in 0..JOINTS {
+                let d = (taus[k][j] - taus[k - 1][j]).abs();
+                assert!(
+                    d <= step[j] + 1e-9,
+                    "cycle {k} joint {j}: step {d} > {}",
+                    step[j]
+                );
+            }
+        }
+    }
+    assert!(!controller.blending());
+}
+
+#[test]
+fn the_grace_period_delays_the_hold_by_its_cycles() {
+    let mut w = world();
+    w.config.watchdog.plan_grace_cycles = 40;
+    let mut plant = w.plant();
+    let mut controller = w.controller();
+    let mut events = Vec::new();
+    let plan = plan_from(plant.state(), 1, 0.05, 6, swing); // 0.25 s
+    for k in 0..400u64 {
+        let offered = (k == 0).then_some(plan);
+        cycle(&mut controller, &mut plant, offered.as_ref(), &mut events);
+        let expected = if k <= 250 + 40 {
+            Mode::Track
+        } else {
+            Mode::Hold
+        };
+        assert_eq!(controller.mode(), expected, "cycle {k}");
+    }
+}
+
+#[test]
+fn nan_and_malformed_plans_are_rejected_and_change_nothing() {
+    let w = world();
+    let mut plant = w.plant();
+    let mut twin_plant = w.plant();
+    let mut controller = w.controller();
+    let mut twin = w.controller();
+    let mut events = Vec::new();
+    let good = plan_from(plant.state(), 1, 0.05, 16, swing);
+    let mut bad = Vec::new();
+    let mut nan = plan_from(plant.state(), 2, 0.05, 16, swing);
+    nan.a[3][2] = f64::NAN;
+    bad.push((nan, Reason::NotFinite));
+    let mut inf = plan_from(plant.state(), 3, 0.05, 16, swing);
+    inf.q[15][0] = f64::INFINITY;
+    bad.push((inf, Reason::NotFinite));
+    let mut one_knot = plan_from(plant.state(), 4, 0.05, 16, swing);
+    one_knot.knots = 1;
+    bad.push((one_knot, Reason::BadKnots));
+    let mut too_many = plan_from(plant.state(), 5, 0.05, 16, swing);
+    too_many.knots = 17;
+    bad.push((too_many, Reason::BadKnots));
+    let mut zero_dt = plan_from(plant.state(), 6, 0.05, 16, swing);
+    zero_dt.dt = 0.0;
+    bad.push((zero_dt, Reason::BadDt));
+    let mut twin_events = Vec::new();
+    for k in 0..300usize {
+        let offered = match k {
+            0 => Some(good),
+            100..=104 => Some(bad[k - 100].0),
+            _ => None,
+        };
+        let a = cycle(&mut controller, &mut plant, offered.as_ref(), &mut events).unwrap();
+        let twin_offered = (k == 0).then_some(good);
+        let b = cycle(
+            &mut twin,
+            &mut twin_plant,
+            twin_offered.as_ref(),
+            &mut twin_events,
+        )
+        .unwrap();
+        assert_eq!(
+            a.tau, b.tau,
+            "cycle {k}: a rejected plan changed the command"
+        );
+    }
+    assert_eq!(controller.counters().rejected_plans, 5);
+    assert_eq!(controller.mode(), Mode::Track);
+    // One event for the episode, naming the first reason.
+    let rejections: Vec<_> = events
+        .iter()
+        .filter(|e| matches!(e, ControllerEvent::PlanRejected { .. }))
+        .collect();
+    assert_eq!(
+        rejections,
+        vec![&ControllerEvent::PlanRejected {
+            cycle: 100,
+            plan_seq: 2,
+            why: Reason::NotFinite
+        }]
+    );
+}
+
+#[test]
+fn a_stale_state_gives_a_zero_velocity_hold_and_bad_states_are_rejected() {
+    let w = world();
+    let mut plant = w.plant();
+    let mut controller = w.controller();
+    let stale_after = w.config.watchdog.state_stale_cycles;
+    let mut events = Vec::new();
+    let plan = plan_from(plant.state(), 1, 0.05, 16, swing);
+    for k in 0..100 {
+        let offered = (k == 0).then_some(plan);
+        cycle(&mut controller, &mut plant, offered.as_ref(), &mut events);
+    }
+    assert_eq!(controller.mode(), Mode::Track);
+    // The states stop: the same one is offered again (the plant keeps stepping on the
+    // controller's commands).
+    let frozen = *plant.state();
+    let mut taus = Vec::new();
+    for k in 0..200u64 {
+        let command = *controller
+            .cycle(Some(&frozen), None, 0, &mut |e| events.push(e))
+            .unwrap();
+        plant.step(Some(&command), &mut |_| {});
+        let expected = if k < stale_after {
+            Mode::Track
+        } else {
+            Mode::StaleStateHold
+        };
+        assert_eq!(controller.mode(), expected, "cycle {k} without a new state");
+        assert_eq!(command.state_seq, frozen.seq);
+        if controller.mode() == Mode::StaleStateHold && !controller.blending() {
+            taus.push(command.tau);
+        }
+    }
+    // Past the blend the command is constant: gravity at the last known q, nothing
+    // integrated from the frozen state.
+    assert!(!taus.is_empty());
+    assert!(taus.windows(2).all(|w| w[0] == w[1]));
+    let mut data = robot_model::Data::new(&w.robot);
+    let g = robot_model::gravity_torques(&w.robot, &mut data, &frozen.q);
+    assert!(max_abs_diff(&taus[0], g) < 1e-9);
+
+    // A NaN state is rejected; the good ones bring tracking back.
+    let mut nan = *plant.state();
+    nan.q[4] = f64::NAN;
+    controller.cycle(Some(&nan), None, 0, &mut |e| events.push(e));
+    assert_eq!(controller.counters().rejected_states, 1);
+    for _ in 0..10 {
+        cycle(&mut controller, &mut plant, None, &mut events);
+    }
+    // The plan ran on meanwhile; within its horizon tracking resumes.
+    assert_eq!(controller.mode(), Mode::Track);
+    assert!(events.iter().any(|e| matches!(
+        e,
+        ControllerEvent::StateRejected {
+            why: Reason::NotFinite,
+            ..
+        }
+    )));
+    assert!(events.iter().any(|e| matches!(
+        e,
+        ControllerEvent::ModeChanged {
+            to: Mode::StaleStateHold,
+            why: Reason::StateStale,
+            ..
+        }
+    )));
+}
+
+#[test]
+fn commands_stay_within_the_effort_limits() {
+    let w = world();
+    let mut plant = w.plant();
+    let mut controller = w.controller();
+    let mut events = Vec::new();
+    // A plan that asks for far too much acceleration.
+    let wild = plan_from(plant.state(), 1, 0.05, 16, |_| [200.0; JOINTS]);
+    for k in 0..200 {
+        let offered = (k == 0).then_some(wild);
+        let c = cycle(&mut controller, &mut plant, offered.as_ref(), &mut events).unwrap();
+        for j in 0..JOINTS {
+            assert!(
+                c.tau[j].abs() <= w.robot.limits[j].effort,
+                "cycle {k} joint {j}"
+            );
+        }
+    }
+    // Saturated, never rejected by the plant.
+    assert_eq!(plant.state().rejected_commands, 0);
+}

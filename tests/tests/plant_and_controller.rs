@@ -1,0 +1,237 @@
+//! plant-sim and rt-controller together in real time, as separate processes: the arm holds
+//! still without a plan, tracks hand-given plans (`vocam hand-plan`), and goes back to a
+//! damped hold when they stop; both processes leave readable interval logs.
+
+use std::time::{Duration, Instant};
+
+use base64::prelude::*;
+use hdrhistogram::Histogram;
+use hdrhistogram::serialization::Deserializer;
+use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
+use rt_controller::controller::interpolate;
+use shm_schema::messages::{Heartbeat, Plan, RobotState, command_mode, heartbeat_flags, status};
+use shm_schema::{Channel, open_channel};
+use vocam_tests::{StackProcess, TempDir, stack_names};
+
+/// Counts per tag in an interval log, and the number of intervals per tag.
+fn interval_counts(path: &std::path::Path) -> Vec<(String, u64, u64)> {
+    let text = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut decoder = Deserializer::new();
+    let mut out: Vec<(String, u64, u64)> = Vec::new();
+    for entry in IntervalLogIterator::new(&text) {
+        if let LogEntry::Interval(h) = entry.unwrap() {
+            let tag = h.tag().unwrap().as_str().to_string();
+            let bytes = BASE64_STANDARD.decode(h.encoded_histogram()).unwrap();
+            let hist: Histogram<u64> = decoder.deserialize(&mut bytes.as_slice()).unwrap();
+            match out.iter_mut().find(|(t, ..)| *t == tag) {
+                Some(row) => {
+                    row.1 += hist.len();
+                    row.2 += 1;
+                }
+                None => out.push((tag, hist.len(), 1)),
+            }
+        }
+    }
+    out
+}
+
+fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn the_stack_holds_tracks_hand_given_plans_and_holds_again_in_real_time() {
+    let names = stack_names("stack");
+    let dir = TempDir::new("stack");
+    let node = names.node().unwrap();
+    let states = open_channel::<RobotState>(&node, &names, Channel::RobotState)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    let plans = open_channel::<Plan>(&node, &names, Channel::Plan)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    let beats = open_channel::<Heartbeat>(&node, &names, Channel::Heartbeat)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    let plant_dir = dir.path("plant");
+    let controller_dir = dir.path("controller");
+    let mut plant = StackProcess::start(
+        "plant-sim",
+        &names,
+        &["--no-camera", "--run-dir", plant_dir.to_str().unwrap()],
+    );
+    let mut controller = StackProcess::start(
+        "rt-controller",
+        &names,
+        &["--run-dir", controller_dir.to_str().unwrap()],
+    );
+
+    let mut seen_states: Vec<RobotState> = Vec::new();
+    let mut seen_plans: Vec<Plan> = Vec::new();
+    let mut controller_beat = None;
+    let mut poll = |seen_states: &mut Vec<RobotState>, seen_plans: &mut Vec<Plan>| {
+        while let Some(s) = states.receive().unwrap() {
+            seen_states.push(*s.payload());
+        }
+        while let Some(p) = plans.receive().unwrap() {
+            seen_plans.push(*p.payload());
+        }
+        while let Some(h) = beats.receive().unwrap() {
+            if h.process.starts_with(b"rt-controller") {
+                controller_beat = Some(*h.payload());
+            }
+        }
+    };
+    let sim_s = |seen: &Vec<RobotState>| seen.last().map_or(0.0, |s| s.sim_time_ns as f64 * 1e-9);
+    let wait_until = |t: f64,
+                      poll: &mut dyn FnMut(&mut Vec<RobotState>, &mut Vec<Plan>),
+                      seen_states: &mut Vec<RobotState>,
+                      seen_plans: &mut Vec<Plan>| {
+        let give_up = Instant::now() + Duration::from_secs(60);
+        while sim_s(seen_states) < t {
+            assert!(
+                Instant::now() < give_up,
+                "the plant stopped at {} s",
+                sim_s(seen_states)
+            );
+            poll(seen_states, seen_plans);
+            std::thread::sleep(Duration::from_micros(100));
+        }
+    };
+
+    // Hold: no plan yet.
+    wait_until(1.5, &mut poll, &mut seen_states, &mut seen_plans);
+    // Track: hand-given plans for 3 s.
+    let mut hand = StackProcess::start_raw(
+        "vocam",
+        &names,
+        &[
+            "hand-plan",
+            "--prefix",
+            &names.prefix,
+            "--root",
+            &names.root,
+            "--duration-s",
+            "3",
+        ],
+    );
+    let give_up = Instant::now() + Duration::from_secs(60);
+    while !hand.exited() {
+        assert!(Instant::now() < give_up);
+        poll(&mut seen_states, &mut seen_plans);
+        std::thread::sleep(Duration::from_micros(100));
+    }
+    let hand_out = hand.finish();
+    // Hold again once the last plan has run out (0.75 s horizon).
+    let after = sim_s(&seen_states) + 2.0;
+    wait_until(after, &mut poll, &mut seen_states, &mut seen_plans);
+    let beat = controller_beat.expect("a heartbeat from rt-controller");
+    controller.terminate();
+    let controller_out = controller.finish();
+    plant.terminate();
+    let plant_out = plant.finish();
+
+    // 1. Hold: still, brakes off.
+    let hold: Vec<&RobotState> = seen_states
+        .iter()
+        .filter(|s| (0.3..1.4).contains(&(s.sim_time_ns as f64 * 1e-9)))
+        .collect();
+    assert!(hold.len() > 500, "{} hold states seen", hold.len());
+    for s in &hold {
+        assert_eq!(s.status & status::BRAKES_ENGAGED, 0, "state {}", s.seq);
+        assert!(
+            max_abs_diff(&s.q, &hold[0].q) < 2e-3,
+            "drift at state {}",
+            s.seq
+        );
+    }
+
+    // 2. Track: each state against the newest plan the controller could have had.
+    assert!(
+        seen_plans.len() > 40,
+        "{} plans seen; hand-plan said {hand_out}",
+        seen_plans.len()
+    );
+    let first_plan_ns = seen_plans[0].state_sim_time_ns;
+    let last_plan_ns = seen_plans.last().unwrap().state_sim_time_ns;
+    let (mut worst, mut compared) = (0.0f64, 0);
+    for s in &seen_states {
+        if s.sim_time_ns < first_plan_ns + 200_000_000 || s.sim_time_ns > last_plan_ns {
+            continue;
+        }
+        let Some(plan) = seen_plans
+            .iter()
+            .rev()
+            .find(|p| p.state_sim_time_ns + 5_000_000 <= s.sim_time_ns)
+        else {
+            continue;
+        };
+        let t = (s.sim_time_ns - plan.state_sim_time_ns) as f64 * 1e-9;
+        if let Some(d) = interpolate(plan, t) {
+            worst = worst.max(max_abs_diff(&s.q, &d.q));
+            compared += 1;
+        }
+    }
+    eprintln!("real-time tracking: worst error {worst:.5} rad over {compared} states");
+    assert!(compared > 1000, "{compared} states compared");
+    assert!(worst < 0.02, "worst tracking error {worst} rad");
+    let swing = seen_states
+        .iter()
+        .filter(|s| s.sim_time_ns > first_plan_ns)
+        .map(|s| (s.q[0] - hold[0].q[0]).abs())
+        .fold(0.0, f64::max);
+    assert!(swing > 0.2, "joint 1 swung by {swing} rad only");
+
+    // 3. Hold again: the controller says so, and the arm stays where it stopped.
+    assert_eq!(beat.mode, command_mode::HOLD, "{controller_out}");
+    assert_ne!(beat.flags & heartbeat_flags::DEGRADED, 0);
+    let end = sim_s(&seen_states);
+    let tail: Vec<&RobotState> = seen_states
+        .iter()
+        .filter(|s| s.sim_time_ns as f64 * 1e-9 > end - 0.8)
+        .collect();
+    for s in &tail {
+        assert!(
+            max_abs_diff(&s.q, &tail[0].q) < 2e-3,
+            "drift at state {}",
+            s.seq
+        );
+        assert_eq!(s.status & status::BRAKES_ENGAGED, 0);
+    }
+    assert!(
+        controller_out.contains("hold -> track (a fresh plan)"),
+        "{controller_out}"
+    );
+    assert!(
+        controller_out.contains("track -> hold (the plan ran past its horizon)"),
+        "{controller_out}"
+    );
+
+    // 4. The interval logs read back, one interval a second.
+    let c = interval_counts(&controller_dir.join("rt-controller.hlog"));
+    let wake = c.iter().find(|(t, ..)| t == "wake_latency").unwrap();
+    assert!(
+        wake.1 > 4000 && wake.2 >= 4,
+        "controller wake_latency {wake:?}"
+    );
+    let p = interval_counts(&plant_dir.join("plant-sim.hlog"));
+    let round_trip = p.iter().find(|(t, ..)| t == "command_round_trip").unwrap();
+    assert!(
+        round_trip.1 > 4000,
+        "plant command_round_trip {round_trip:?}; {plant_out}"
+    );
+    let summary: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(controller_dir.join("rt-controller-summary.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(summary["cycles"].as_u64().unwrap() > 4000);
+    assert_eq!(summary["final_mode"], "hold");
+    let events = std::fs::read_to_string(controller_dir.join("rt-controller-events.log")).unwrap();
+    assert!(events.contains("hold -> track"), "{events}");
+}
