@@ -69,6 +69,15 @@ pub struct MissedDeadlines {
 }
 
 impl MissedDeadlines {
+    /// Figures read back from a report.
+    pub fn from_counts(total: u64, longest_streak: u64) -> Self {
+        Self {
+            total,
+            longest_streak,
+            current_streak: 0,
+        }
+    }
+
     pub fn record(&mut self, wake: &Wake) {
         if wake.missed == 0 {
             self.current_streak = 0;

@@ -8,9 +8,11 @@ use base64::prelude::*;
 use hdrhistogram::Histogram;
 use hdrhistogram::serialization::Deserializer;
 use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
+use iceoryx2::port::update_connections::UpdateConnections as _;
 use rt_controller::controller::interpolate;
 use shm_schema::messages::{Heartbeat, Plan, RobotState, command_mode, heartbeat_flags, status};
 use shm_schema::{Channel, open_channel};
+use tools::hand_plan::swing_acceleration;
 use vocam_tests::{StackProcess, TempDir, stack_names};
 
 /// Counts per tag in an interval log, and the number of intervals per tag.
@@ -234,4 +236,105 @@ fn the_stack_holds_tracks_hand_given_plans_and_holds_again_in_real_time() {
     assert_eq!(summary["final_mode"], "hold");
     let events = std::fs::read_to_string(controller_dir.join("rt-controller-events.log")).unwrap();
     assert!(events.contains("hold -> track"), "{events}");
+}
+
+#[test]
+fn in_lockstep_the_arm_tracks_a_plan_over_its_horizon_then_holds() {
+    let names = stack_names("lockstep_ctl");
+    let node = names.node().unwrap();
+    let states = open_channel::<RobotState>(&node, &names, Channel::RobotState)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    let plans = open_channel::<Plan>(&node, &names, Channel::Plan)
+        .unwrap()
+        .publisher()
+        .unwrap();
+    let beats = open_channel::<Heartbeat>(&node, &names, Channel::Heartbeat)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    // The plan is made from the plant's known first state (the start posture, at rest, at
+    // t = 0) and is in place before the plant starts: lockstep runs far faster than this
+    // test could answer the first state.
+    let first = RobotState {
+        seq: 0,
+        sim_time_ns: 0,
+        publish_time_ns: 0,
+        q: plant_sim::scenario::DEFAULT_INITIAL_Q,
+        v: [0.0; 7],
+        tau_measured: [0.0; 7],
+        tau_applied: [0.0; 7],
+        last_command_seq: 0,
+        rejected_commands: 0,
+        status: 0,
+        _reserved: 0,
+    };
+    let amplitude = [0.25, 0.0, 0.0, -0.1, 0.0, 0.2, 0.0];
+    let accelerations: Vec<[f64; 7]> = (0..15)
+        .map(|k| swing_acceleration(&amplitude, 2.0, k as f64 * 0.05))
+        .collect();
+    let plan = Plan::from_accelerations(1, &first, 0.05, &accelerations, 0);
+    plans.send_copy(plan).unwrap();
+    let mut controller = StackProcess::start("rt-controller", &names, &["--lockstep"]);
+    // Once the controller is up, keep offering the plan (history reaches a new subscriber
+    // on the publisher's next update) for a moment before the plant starts.
+    let give_up = Instant::now() + Duration::from_secs(30);
+    while beats.receive().unwrap().is_none() {
+        assert!(Instant::now() < give_up, "no heartbeat from rt-controller");
+        let _ = plans.update_connections();
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    for _ in 0..300 {
+        let _ = plans.update_connections();
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let mut plant = StackProcess::start(
+        "plant-sim",
+        &names,
+        &["--lockstep", "--no-camera", "--max-steps", "1500"],
+    );
+    let mut seen: Vec<RobotState> = Vec::new();
+    let give_up = Instant::now() + Duration::from_secs(60);
+    while !plant.exited() {
+        assert!(Instant::now() < give_up, "lockstep run did not finish");
+        while let Some(s) = states.receive().unwrap() {
+            seen.push(*s.payload());
+        }
+        std::thread::sleep(Duration::from_micros(50));
+    }
+    while let Some(s) = states.receive().unwrap() {
+        seen.push(*s.payload());
+    }
+    plant.finish();
+    controller.terminate();
+    let out = controller.finish();
+    // Tracked from the first cycle: no hold before it.
+    assert!(!out.contains("hold -> track"), "{out}");
+    // The plant and the controller run in lockstep; this observer is not part of it and
+    // may miss states, but sees the run to its last step.
+    assert_eq!(seen.last().unwrap().seq, 1500);
+    assert!(seen.len() > 300, "{} states seen", seen.len());
+    let mut worst = 0.0f64;
+    for s in seen.iter().filter(|s| s.seq <= 740) {
+        let t = (s.sim_time_ns - plan.state_sim_time_ns) as f64 * 1e-9;
+        let d = interpolate(&plan, t).unwrap();
+        worst = worst.max(max_abs_diff(&s.q, &d.q));
+    }
+    eprintln!("lockstep tracking: worst error {worst:.5} rad");
+    // One plan, no replanning; the plan's own discretisation (q moves with v_{k+1} inside
+    // an interval while v ramps from v_k) accounts for a few mrad. Measured: 5.6 mrad.
+    assert!(worst < 0.008, "worst tracking error {worst} rad");
+    assert!(
+        out.contains("track -> hold (the plan ran past its horizon)"),
+        "{out}"
+    );
+    let tail: Vec<&RobotState> = seen.iter().filter(|s| s.seq >= 1250).collect();
+    for s in &tail {
+        assert!(
+            max_abs_diff(&s.q, &tail[0].q) < 2e-3,
+            "drift in the hold at {}",
+            s.seq
+        );
+    }
 }

@@ -2,6 +2,7 @@
 //! training, evaluation and the stack supervisor), as a library so tests can call it.
 
 pub mod bench_ipc;
+pub mod bench_jitter;
 pub mod bench_model;
 pub mod bench_render;
 pub mod hand_plan;

@@ -151,6 +151,32 @@ enum Bench {
         #[arg(long)]
         prefix: String,
     },
+    /// Wake-up lateness of rt-controller running with the plant, beside a sleep-only
+    /// SCHED_FIFO 1 kHz loop (the machine's floor), idle and with the other cores busy.
+    Jitter {
+        /// Seconds per loop and load condition (four in all).
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
+        /// Rounds the loops take turns in (noise bursts then hit both alike).
+        #[arg(long, default_value_t = 6)]
+        rounds: u32,
+        /// Core of the loops (the load goes to every other core).
+        #[arg(long, default_value_t = 1)]
+        cpu: usize,
+        #[arg(long, default_value_t = 80)]
+        priority: i32,
+        /// Folder for the run logs, jitter.json and jitter.svg.
+        #[arg(long, default_value = "runs/bench-jitter")]
+        out: PathBuf,
+    },
+    /// Busy loop pinned to a core (the load of `bench jitter`).
+    #[command(hide = true)]
+    Burn {
+        #[arg(long)]
+        cpu: usize,
+        #[arg(long)]
+        seconds: f64,
+    },
     /// Ray-cast RGB-D render time per frame, with a physics step as the reference.
     Render {
         #[arg(long, default_value = "assets/iiwa14.urdf")]
@@ -322,6 +348,49 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench {
             what: Bench::IpcPeer { kind, prefix },
         } => ipc_peer(Kind::parse(&kind)?, &prefix)?,
+        Command::Bench {
+            what: Bench::Burn { cpu, seconds },
+        } => tools::bench_jitter::burn(cpu, seconds)?,
+        Command::Bench {
+            what:
+                Bench::Jitter {
+                    seconds,
+                    rounds,
+                    cpu,
+                    priority,
+                    out,
+                },
+        } => {
+            anyhow::ensure!(
+                seconds.is_finite() && seconds >= 1.0,
+                "--seconds must be >= 1"
+            );
+            anyhow::ensure!((1..=99).contains(&priority), "--priority must be 1..=99");
+            warn_if_debug();
+            let exe = std::env::current_exe().context("locating the vocam binary")?;
+            anyhow::ensure!(rounds >= 1, "--rounds must be >= 1");
+            let cfg = tools::bench_jitter::JitterConfig {
+                seconds,
+                rounds,
+                cpu,
+                priority,
+                bin_dir: exe.parent().map(PathBuf::from).unwrap_or_default(),
+                out_dir: out.clone(),
+            };
+            let result = tools::bench_jitter::bench_jitter(&cfg)?;
+            println!(
+                "bench jitter: {seconds} s per loop and load condition in {rounds} alternating rounds, loops on CPU {cpu} at SCHED_FIFO {priority}\n"
+            );
+            print!("{}", tools::bench_jitter::to_markdown(&result.rows));
+            for row in &result.rows {
+                for line in &row.realtime_refusals {
+                    println!("WARNING ({}): {line}", row.what);
+                }
+            }
+            write_json(Some(out.join("jitter.json")), &result.rows)?;
+            tools::bench_jitter::plot(&result.histograms, &out.join("jitter.svg"))?;
+            println!("plot: {}", out.join("jitter.svg").display());
+        }
         Command::Bench {
             what:
                 Bench::Render {

@@ -1,0 +1,71 @@
+//! The controller's settings file: the shipped one loads, bad values are refused with the
+//! file and the field named.
+
+use std::path::Path;
+
+use rt_controller::config::{ConfigError, ControllerConfig};
+
+fn shipped() -> String {
+    std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/controller.toml"))
+        .unwrap()
+}
+
+#[test]
+fn the_shipped_settings_load() {
+    let c = ControllerConfig::from_toml(&shipped(), Path::new("controller.toml")).unwrap();
+    assert_eq!(c.period_ns(), 1_000_000);
+    assert_eq!(c.timing.cpu, Some(1));
+    assert!(c.gains.kp.iter().all(|k| *k > 0.0));
+}
+
+#[test]
+fn bad_settings_are_refused_by_field() {
+    let cases = [
+        ("period_s = 0.001", "period_s = 0.0", "loop.period_s"),
+        ("priority = 80", "priority = 120", "loop.priority"),
+        ("kp = [900.0,", "kp = [-900.0,", "gains.kp"),
+        (
+            "max_torque_step = [4.0,",
+            "max_torque_step = [0.0,",
+            "watchdog.max_torque_step",
+        ),
+        (
+            "state_stale_cycles = 3",
+            "state_stale_cycles = 0",
+            "watchdog.state_stale_cycles",
+        ),
+    ];
+    for (from, to, field) in cases {
+        let text = shipped();
+        assert!(text.contains(from), "{from}");
+        let err = ControllerConfig::from_toml(&text.replacen(from, to, 1), Path::new("bad.toml"))
+            .unwrap_err();
+        let message = err.to_string();
+        assert!(
+            message.contains("bad.toml") && message.contains(field),
+            "{message}"
+        );
+    }
+    let err = ControllerConfig::from_toml(
+        &shipped().replace("blend_cycles = 100", "blend_cycles = 100\nblend = 3"),
+        Path::new("bad.toml"),
+    )
+    .unwrap_err();
+    assert!(
+        matches!(err, ConfigError::Parse { .. }) && err.to_string().contains("blend"),
+        "{err}"
+    );
+    let err = ControllerConfig::from_toml(
+        &shipped().replace(
+            "kd = [90.0, 140.0, 30.0, 30.0, 2.0, 2.0, 0.4]",
+            "kd = [90.0]",
+        ),
+        Path::new("bad.toml"),
+    )
+    .unwrap_err();
+    assert!(matches!(err, ConfigError::Parse { .. }), "{err}");
+    assert!(matches!(
+        ControllerConfig::from_file("/no/such.toml").unwrap_err(),
+        ConfigError::Read { .. }
+    ));
+}
