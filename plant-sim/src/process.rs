@@ -25,8 +25,8 @@ use realtime::clock::{monotonic_ns, sleep_ns};
 use realtime::metrics::{MetricsLog, NO_VALUE};
 use realtime::{CycleTimer, MissedDeadlines, Percentiles};
 use shm_schema::messages::{
-    CameraFrame, Heartbeat, JOINTS, OBSTACLES_MAX, ObstacleDescription, PROCESS_NAME_MAX,
-    RobotState, TargetMeasurement, TorqueCommand,
+    CameraFrame, Heartbeat, JOINTS, OBSTACLES_MAX, ObstacleDescription, RobotState,
+    TargetMeasurement, TorqueCommand,
 };
 use shm_schema::{Channel, ChannelError, StackNames, open_channel};
 
@@ -279,7 +279,7 @@ pub fn run(
             overruns: 0,
             flags: 0,
             _reserved: 0,
-            process: process_name("plant-sim"),
+            process: Heartbeat::encode_process_name("plant-sim"),
         };
         let mut next_heartbeat = 0;
         let mut render = render;
@@ -407,13 +407,6 @@ pub fn describe(event: &LogEvent) -> String {
             format!("valid torque commands again at step {step}, after {rejected} rejected")
         }
     }
-}
-
-fn process_name(name: &str) -> [u8; PROCESS_NAME_MAX] {
-    let mut bytes = [0u8; PROCESS_NAME_MAX];
-    let n = name.len().min(PROCESS_NAME_MAX);
-    bytes[..n].copy_from_slice(&name.as_bytes()[..n]);
-    bytes
 }
 
 fn obstacle_description(scene: &SceneConfig) -> ObstacleDescription {

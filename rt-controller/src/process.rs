@@ -25,7 +25,7 @@ use realtime::setup::{RealtimeGrants, lock_memory, prepare_loop_thread};
 use realtime::{CycleTimer, MissedDeadlines, Percentiles};
 use serde::Serialize;
 use shm_schema::messages::{
-    Heartbeat, PROCESS_NAME_MAX, Plan, RobotState, TorqueCommand, command_mode, heartbeat_flags,
+    Heartbeat, Plan, RobotState, TorqueCommand, command_mode, heartbeat_flags,
 };
 use shm_schema::{Channel, ChannelError, StackNames, open_channel};
 
@@ -256,7 +256,7 @@ pub fn run(
             overruns: 0,
             flags: 0,
             _reserved: 0,
-            process: process_name("rt-controller"),
+            process: Heartbeat::encode_process_name("rt-controller"),
         };
         let mut next_heartbeat = 0;
         let mut say = |line: &str, events_file: &mut Option<std::fs::File>| {
@@ -368,13 +368,6 @@ fn drain(
             LoopMessage::Event(event) => log(&describe(&event)),
         }
     }
-}
-
-fn process_name(name: &str) -> [u8; PROCESS_NAME_MAX] {
-    let mut bytes = [0u8; PROCESS_NAME_MAX];
-    let n = name.len().min(PROCESS_NAME_MAX);
-    bytes[..n].copy_from_slice(&name.as_bytes()[..n]);
-    bytes
 }
 
 fn loop_thread(

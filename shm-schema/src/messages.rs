@@ -256,6 +256,20 @@ pub mod heartbeat_flags {
     pub const DEGRADED: u32 = 1 << 3;
 }
 
+impl Heartbeat {
+    /// A process name as the heartbeat carries it (UTF-8, cut at [`PROCESS_NAME_MAX`] bytes
+    /// on a character boundary, zero padded).
+    pub fn encode_process_name(name: &str) -> [u8; PROCESS_NAME_MAX] {
+        let mut bytes = [0u8; PROCESS_NAME_MAX];
+        let mut n = name.len().min(PROCESS_NAME_MAX);
+        while !name.is_char_boundary(n) {
+            n -= 1;
+        }
+        bytes[..n].copy_from_slice(&name.as_bytes()[..n]);
+        bytes
+    }
+}
+
 /// Liveness and health of one process, published about once per second and on change.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]

@@ -338,3 +338,43 @@ fn in_lockstep_the_arm_tracks_a_plan_over_its_horizon_then_holds() {
         );
     }
 }
+
+#[test]
+fn a_refused_real_time_set_up_is_said_loudly_and_flagged_in_the_heartbeat() {
+    let names = stack_names("refused");
+    let node = names.node().unwrap();
+    let beats = open_channel::<Heartbeat>(&node, &names, Channel::Heartbeat)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    // No CPU 99 to pin to, and no SCHED_FIFO asked for: the loop runs anyway.
+    let mut controller = StackProcess::start(
+        "rt-controller",
+        &names,
+        &["--cpu", "99", "--priority", "0", "--max-cycles", "3000"],
+    );
+    let mut flags = None;
+    let give_up = Instant::now() + Duration::from_secs(60);
+    while !controller.exited() {
+        assert!(Instant::now() < give_up);
+        while let Some(h) = beats.receive().unwrap() {
+            flags = Some(h.flags);
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let out = controller.finish();
+    let flags = flags.expect("a heartbeat");
+    assert_ne!(flags & heartbeat_flags::PINNING_REFUSED, 0, "{flags:b}");
+    assert_ne!(
+        flags & heartbeat_flags::RT_SCHEDULING_REFUSED,
+        0,
+        "{flags:b}"
+    );
+    assert!(
+        out.contains("WARNING: running WITHOUT full real-time set-up"),
+        "{out}"
+    );
+    assert!(out.contains("pinning refused: no CPU 99"), "{out}");
+    assert!(out.contains("SCHED_FIFO refused"), "{out}");
+    assert!(out.contains("stopped after 3000 cycles"), "{out}");
+}
