@@ -1,3 +1,11 @@
-//! planner: QPNet -> QP -> plan; predicts the cost of a small trajectory QP from the robot state and a sensor measurement and solves it each cycle.
+//! planner: QPNet -> QP -> plan. This crate holds the lower-level trajectory QP of the
+//! paper and its differentiation; the network, the data generation and the planner
+//! process come with the rest of the learning-pipeline and planner issues.
 //!
-//! Not written yet: this crate reserves its place in the workspace; its issue builds it.
+//! - [`qp`]: the double-integrator trajectory QP and its cost parameterisation, solved by
+//!   clarabel in the full space ([`qp::ClarabelQp`]).
+//! - [`condensed`]: the same QP on the accelerations only, solved exactly by an active-set
+//!   method, and its implicit-differentiation backward pass.
+
+pub mod condensed;
+pub mod qp;
