@@ -187,13 +187,13 @@ impl CondensedQp {
     }
 }
 
+/// What [`box_qp`] returns: the solution, the active bounds, their multipliers and the
+/// iterations it took.
+type BoxSolution = (DVector<f64>, Vec<Bound>, Vec<f64>, usize);
+
 /// `min 1/2 a'Ha + f'a` s.t. `|a_k| <= u_k`, by a primal active-set method from a = 0
-/// (feasible). Returns the solution, the active bounds, their multipliers and iterations.
-fn box_qp(
-    h: &DMatrix<f64>,
-    f: &DVector<f64>,
-    u: &[f64],
-) -> Result<(DVector<f64>, Vec<Bound>, Vec<f64>, usize), QpError> {
+/// (feasible).
+fn box_qp(h: &DMatrix<f64>, f: &DVector<f64>, u: &[f64]) -> Result<BoxSolution, QpError> {
     let n = f.len();
     let mut a = DVector::zeros(n);
     let mut bounds = vec![Bound::Free; n];

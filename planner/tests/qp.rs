@@ -249,3 +249,83 @@ fn bad_input_is_refused_with_a_typed_error() {
     // The solver keeps working after refused input.
     assert!(qp.solve(&zeros, &zeros, &w, &x).is_ok());
 }
+
+fn iiwa() -> robot_model::Model {
+    robot_model::Model::from_urdf_file(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../assets/iiwa14.urdf"
+    ))
+    .unwrap()
+}
+
+#[test]
+fn the_reaching_loss_gradient_matches_finite_differences() {
+    let model = iiwa();
+    let spec = QpSpec::default();
+    let mut rng = StdRng::seed_from_u64(4);
+    let n = spec.vars();
+    for trial in 0..5 {
+        let goal = [
+            rng.random_range(0.3..0.8),
+            rng.random_range(-0.4..0.4),
+            rng.random_range(0.2..0.7),
+        ];
+        let mut task = planner::task::ReachingLoss::new(&model, goal);
+        let x: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let mut grad = vec![0.0; n];
+        let loss = task.loss_and_gradient(&model, &spec, &x, &mut grad);
+        assert!(loss.is_finite() && loss > 0.0);
+        let mut scratch = vec![0.0; n];
+        let h = 1e-6;
+        for i in 0..n {
+            let mut xp = x.clone();
+            let mut xm = x.clone();
+            xp[i] += h;
+            xm[i] -= h;
+            let fd = (task.loss_and_gradient(&model, &spec, &xp, &mut scratch)
+                - task.loss_and_gradient(&model, &spec, &xm, &mut scratch))
+                / (2.0 * h);
+            let err = (fd - grad[i]).abs() / grad[i].abs().max(1.0);
+            assert!(err < 1e-5, "trial {trial} x[{i}]: fd {fd} vs {}", grad[i]);
+        }
+    }
+}
+
+#[test]
+fn the_task_gradient_through_the_qp_matches_finite_differences() {
+    // The whole upper-level gradient: loss(x*(w, x_nom)) with x* from the QP.
+    let model = iiwa();
+    let spec = QpSpec::default();
+    let qp = CondensedQp::new(spec.clone()).unwrap();
+    let mut rng = StdRng::seed_from_u64(5);
+    let n = spec.vars();
+    let inst = instance(&spec, &mut rng, 1.5);
+    let mut task = planner::task::ReachingLoss::new(&model, [0.6, 0.2, 0.45]);
+    let sol = qp.solve(&inst.q0, &inst.v0, &inst.w, &inst.x_nom).unwrap();
+    let mut g = vec![0.0; n];
+    task.loss_and_gradient(&model, &spec, &sol.x, &mut g);
+    let grad = qp.backward(&inst.w, &inst.x_nom, &sol, &g);
+    let mut scratch = vec![0.0; n];
+    let mut at = |w: &[f64], x_nom: &[f64]| {
+        let s = qp.solve(&inst.q0, &inst.v0, w, x_nom).unwrap();
+        assert_eq!(s.bounds, sol.bounds, "the step changed the active set");
+        task.loss_and_gradient(&model, &spec, &s.x, &mut scratch)
+    };
+    let h = 1e-6;
+    for i in (0..n).step_by(2) {
+        let mut xp = inst.x_nom.clone();
+        let mut xm = inst.x_nom.clone();
+        xp[i] += h;
+        xm[i] -= h;
+        let fd = (at(&inst.w, &xp) - at(&inst.w, &xm)) / (2.0 * h);
+        let err = (fd - grad.x_nom[i]).abs() / grad.x_nom[i].abs().max(1e-2);
+        assert!(err < 1e-4, "dL/dx_nom[{i}]: fd {fd} vs {}", grad.x_nom[i]);
+        let mut wp = inst.w.clone();
+        let mut wm = inst.w.clone();
+        wp[i] += h;
+        wm[i] -= h;
+        let fd = (at(&wp, &inst.x_nom) - at(&wm, &inst.x_nom)) / (2.0 * h);
+        let err = (fd - grad.w[i]).abs() / grad.w[i].abs().max(1e-2);
+        assert!(err < 1e-4, "dL/dw[{i}]: fd {fd} vs {}", grad.w[i]);
+    }
+}

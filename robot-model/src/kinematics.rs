@@ -1,6 +1,6 @@
 //! Forward kinematics, frame Jacobians and frame velocities.
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{Matrix3, Matrix3xX, Vector3};
 
 use crate::Jacobian;
 use crate::model::{Data, FrameId, Model};
@@ -90,4 +90,46 @@ pub fn frame_velocity(model: &Model, data: &Data, frame: FrameId, v: &[f64]) -> 
         }
     }
     Twist::new(lin.x, lin.y, lin.z, ang.x, ang.y, ang.z)
+}
+
+/// Derivative with respect to q of the world-aligned linear velocity of `frame`,
+/// `d (J_lin(q) v) / dq` (3 x nv), at the configuration of the last [`forward_kinematics`]
+/// call: what a gradient of a velocity cost needs (Pinocchio's frame velocity derivatives,
+/// linear part). With `J_i = z_i x (p - p_i)` for the joints `i` supporting the frame,
+/// `dJ_i/dq_k = (z_k x z_i) x (p - p_i) + z_i x (z_k x (p - p_i))` when joint k comes before
+/// joint i on the chain, and `z_i x J_k` otherwise (`J_k` = column k of the linear
+/// Jacobian). Allocation-free.
+pub fn frame_linear_velocity_dq(
+    model: &Model,
+    data: &Data,
+    frame: FrameId,
+    v: &[f64],
+    out: &mut Matrix3xX<f64>,
+) {
+    model.check_len("v", v.len());
+    model.check_len("derivative columns", out.ncols());
+    out.fill(0.0);
+    let Some(body) = model.frame(frame).parent else {
+        return;
+    };
+    let p = data.frame_in_world[frame.0].translation;
+    let axis = |j: usize| data.body_in_world[j].rotation * model.bodies[j].axis;
+    for (pos_k, k) in model.support(body).enumerate() {
+        let z_k = axis(k);
+        let j_k = z_k.cross(&(p - data.body_in_world[k].translation));
+        let mut column = Vector3::zeros();
+        for (pos_i, i) in model.support(body).enumerate() {
+            let z_i = axis(i);
+            let r_i = p - data.body_in_world[i].translation;
+            // `support` runs from the frame's body towards the root: k is an ancestor of
+            // i (it comes before i on the chain) when it is further along.
+            let d = if pos_k > pos_i {
+                z_k.cross(&z_i).cross(&r_i) + z_i.cross(&z_k.cross(&r_i))
+            } else {
+                z_i.cross(&j_k)
+            };
+            column += d * v[i];
+        }
+        out.set_column(k, &column);
+    }
 }

@@ -24,7 +24,9 @@ mod urdf;
 
 pub use dynamics::{crba, gravity_torques, rnea, rnea_with_damping};
 pub use error::ModelError;
-pub use kinematics::{forward_kinematics, frame_jacobian, frame_velocity};
+pub use kinematics::{
+    forward_kinematics, frame_jacobian, frame_linear_velocity_dq, frame_velocity,
+};
 pub use model::{Body, Data, Frame, FrameId, JointLimits, Model};
 pub use pose::{Pose, Twist, pose_error, se3_exp, se3_log};
 

@@ -6,8 +6,8 @@ use nalgebra::{DVector, Vector3};
 use rand::rngs::StdRng;
 use rand::{Rng as _, SeedableRng};
 use robot_model::{
-    Data, Jacobian, Model, Pose, crba, forward_kinematics, frame_jacobian, frame_velocity,
-    gravity_torques, pose_error, rnea, rnea_with_damping,
+    Data, Jacobian, Model, Pose, crba, forward_kinematics, frame_jacobian,
+    frame_linear_velocity_dq, frame_velocity, gravity_torques, pose_error, rnea, rnea_with_damping,
 };
 
 fn iiwa() -> Model {
@@ -105,6 +105,36 @@ fn jacobian_matches_finite_differences_of_forward_kinematics() {
                     (col.fixed_rows::<3>(3) - w).norm() < 1e-8,
                     "frame {f} joint {j}"
                 );
+            }
+        }
+    }
+}
+
+#[test]
+fn the_velocity_derivative_matches_central_finite_differences() {
+    let m = iiwa();
+    let mut d = Data::new(&m);
+    let mut rng = Rng::new(9);
+    let mut got = nalgebra::Matrix3xX::zeros(m.nv());
+    for frame in [m.tip_frame(), m.frame_id("iiwa_link_4").unwrap()] {
+        for _ in 0..20 {
+            let q = rng.q(&m);
+            let v = rng.vec(7, 2.0);
+            forward_kinematics(&m, &mut d, &q);
+            frame_linear_velocity_dq(&m, &d, frame, &v, &mut got);
+            let h = 1e-6;
+            for k in 0..7 {
+                let mut lin = |dq: f64| {
+                    let mut qk = q.clone();
+                    qk[k] += dq;
+                    forward_kinematics(&m, &mut d, &qk);
+                    frame_velocity(&m, &d, frame, &v)
+                        .fixed_rows::<3>(0)
+                        .into_owned()
+                };
+                let fd = (lin(h) - lin(-h)) / (2.0 * h);
+                let err = (fd - got.column(k)).norm();
+                assert!(err < 1e-7, "column {k}: fd {fd:?} vs {:?}", got.column(k));
             }
         }
     }

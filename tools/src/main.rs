@@ -177,6 +177,18 @@ enum Bench {
         #[arg(long)]
         seconds: f64,
     },
+    /// Trajectory-QP solve time (clarabel and the condensed solver) and backward pass.
+    Qp {
+        #[arg(long, default_value_t = 10_000)]
+        calls: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Range of the random nominal trajectories (larger: more active bounds).
+        #[arg(long, default_value_t = 2.0)]
+        reach: f64,
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Ray-cast RGB-D render time per frame, with a physics step as the reference.
     Render {
         #[arg(long, default_value = "assets/iiwa14.urdf")]
@@ -351,6 +363,23 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench {
             what: Bench::Burn { cpu, seconds },
         } => tools::bench_jitter::burn(cpu, seconds)?,
+        Command::Bench {
+            what:
+                Bench::Qp {
+                    calls,
+                    seed,
+                    reach,
+                    json,
+                },
+        } => {
+            anyhow::ensure!(calls > 0, "--calls must be > 0");
+            anyhow::ensure!(reach.is_finite() && reach > 0.0, "--reach must be > 0");
+            warn_if_debug();
+            let report = tools::bench_qp::bench_qp(calls, seed, reach)?;
+            println!("bench qp: {calls} random instances, seed {seed}, reach {reach}\n");
+            print!("{}", tools::bench_qp::to_markdown(&report));
+            write_json(json, &report)?;
+        }
         Command::Bench {
             what:
                 Bench::Jitter {

@@ -1,0 +1,179 @@
+//! Task losses of the bi-level problem, as functions of the QP's trajectory with analytic
+//! gradients (kinematics from `robot-model`).
+//!
+//! Reaching (the reference weights; every term a Euclidean norm, not squared), with
+//! `ee(q)` the flange position, `J` its linear Jacobian and `g` the goal:
+//! - each knot t < n: `2 |ee(q_t) - g| + 0.5 |J v_t| + 1e-2 |a_t| + 0.2 |v_t| + 3e-3 |q_t|
+//!   + 2e-3 |q_t[3..7]| + 4e-3 |q_t[5]|`, plus `5e-2 |a_t - a_{t+1}|` for t < n - 1;
+//! - the last knot n: `60 |ee(q_n) - g| + 2.5 |J v_n| + 1e-2 |q_n|`.
+//!
+//! The obstacle and 6D-pose losses of the issue are not written yet.
+
+use nalgebra::{Matrix3xX, Vector3};
+use robot_model::{
+    Data, FrameId, Jacobian, Model, forward_kinematics, frame_jacobian, frame_linear_velocity_dq,
+};
+
+use crate::qp::QpSpec;
+
+/// Weights of the reaching loss (the reference values by default).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReachWeights {
+    pub position: f64,
+    pub ee_velocity: f64,
+    pub acceleration: f64,
+    pub velocity: f64,
+    pub posture: f64,
+    pub wrist_posture: f64,
+    pub joint6_posture: f64,
+    pub acceleration_change: f64,
+    pub terminal_position: f64,
+    pub terminal_ee_velocity: f64,
+    pub terminal_posture: f64,
+}
+
+impl Default for ReachWeights {
+    fn default() -> Self {
+        Self {
+            position: 2.0,
+            ee_velocity: 0.5,
+            acceleration: 1e-2,
+            velocity: 0.2,
+            posture: 3e-3,
+            wrist_posture: 2e-3,
+            joint6_posture: 4e-3,
+            acceleration_change: 5e-2,
+            terminal_position: 60.0,
+            terminal_ee_velocity: 2.5,
+            terminal_posture: 1e-2,
+        }
+    }
+}
+
+/// `weight * |u|` added to the loss, and its gradient `weight * u / |u|` handed to `add`
+/// (none at u = 0, where the norm has no gradient).
+fn norm_term(weight: f64, u: &[f64], add: &mut dyn FnMut(usize, f64)) -> f64 {
+    let n = u.iter().map(|x| x * x).sum::<f64>().sqrt();
+    if n > 1e-12 {
+        for (k, x) in u.iter().enumerate() {
+            add(k, weight * x / n);
+        }
+    }
+    weight * n
+}
+
+/// The reaching loss with its workspace (kinematics buffers sized once).
+pub struct ReachingLoss {
+    pub weights: ReachWeights,
+    pub goal: [f64; 3],
+    frame: FrameId,
+    data: Data,
+    jacobian: Jacobian,
+    velocity_dq: Matrix3xX<f64>,
+}
+
+impl ReachingLoss {
+    /// The loss for reaching `goal` with the model's tip frame (the flange).
+    pub fn new(model: &Model, goal: [f64; 3]) -> Self {
+        Self {
+            weights: ReachWeights::default(),
+            goal,
+            frame: model.tip_frame(),
+            data: Data::new(model),
+            jacobian: Jacobian::zeros(model.nv()),
+            velocity_dq: Matrix3xX::zeros(model.nv()),
+        }
+    }
+
+    /// Distance of the flange from the goal at joint positions `q`.
+    pub fn distance(&mut self, model: &Model, q: &[f64]) -> f64 {
+        forward_kinematics(model, &mut self.data, q);
+        (self.data.frame_in_world[self.frame.0].translation - Vector3::from(self.goal)).norm()
+    }
+
+    /// The loss of trajectory `x` (the QP's layout) and its gradient, written to `grad`.
+    pub fn loss_and_gradient(
+        &mut self,
+        model: &Model,
+        spec: &QpSpec,
+        x: &[f64],
+        grad: &mut [f64],
+    ) -> f64 {
+        let w = self.weights;
+        let nq = spec.joints;
+        let n = spec.steps;
+        grad.fill(0.0);
+        let mut loss = 0.0;
+        for t in 0..=n {
+            let last = t == n;
+            let qi = spec.q(t, 0);
+            let vi = spec.v(t, 0);
+            let q = &x[qi..qi + nq];
+            let v = &x[vi..vi + nq];
+            forward_kinematics(model, &mut self.data, q);
+            frame_jacobian(model, &self.data, self.frame, &mut self.jacobian);
+            let p = self.data.frame_in_world[self.frame.0].translation;
+            let e = p - Vector3::from(self.goal);
+            let (w_pos, w_vel, w_post) = if last {
+                (
+                    w.terminal_position,
+                    w.terminal_ee_velocity,
+                    w.terminal_posture,
+                )
+            } else {
+                (w.position, w.ee_velocity, w.posture)
+            };
+            // |ee - g|: d/dq = J' e/|e|.
+            let jac = &self.jacobian;
+            loss += norm_term(w_pos, e.as_slice(), &mut |r, gr| {
+                for j in 0..nq {
+                    grad[qi + j] += jac[(r, j)] * gr;
+                }
+            });
+            // |J v|: d/dv = J' u, d/dq = (d(Jv)/dq)' u.
+            let mut ee_vel = Vector3::zeros();
+            for j in 0..nq {
+                for r in 0..3 {
+                    ee_vel[r] += jac[(r, j)] * v[j];
+                }
+            }
+            frame_linear_velocity_dq(model, &self.data, self.frame, v, &mut self.velocity_dq);
+            let dv = &self.velocity_dq;
+            loss += norm_term(w_vel, ee_vel.as_slice(), &mut |r, gr| {
+                for j in 0..nq {
+                    grad[vi + j] += jac[(r, j)] * gr;
+                    grad[qi + j] += dv[(r, j)] * gr;
+                }
+            });
+            loss += norm_term(w_post, q, &mut |k, gr| grad[qi + k] += gr);
+            if last {
+                continue;
+            }
+            let ai = spec.a(t, 0);
+            loss += norm_term(w.acceleration, &x[ai..ai + nq], &mut |k, gr| {
+                grad[ai + k] += gr
+            });
+            loss += norm_term(w.velocity, v, &mut |k, gr| grad[vi + k] += gr);
+            loss += norm_term(w.wrist_posture, &q[3..7], &mut |k, gr| {
+                grad[qi + 3 + k] += gr
+            });
+            loss += norm_term(w.joint6_posture, &q[5..6], &mut |_, gr| grad[qi + 5] += gr);
+            if t + 1 < n {
+                let next = spec.a(t + 1, 0);
+                let norm = (0..nq)
+                    .map(|j| (x[ai + j] - x[next + j]).powi(2))
+                    .sum::<f64>()
+                    .sqrt();
+                loss += w.acceleration_change * norm;
+                if norm > 1e-12 {
+                    for j in 0..nq {
+                        let gr = w.acceleration_change * (x[ai + j] - x[next + j]) / norm;
+                        grad[ai + j] += gr;
+                        grad[next + j] -= gr;
+                    }
+                }
+            }
+        }
+        loss
+    }
+}
