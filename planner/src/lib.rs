@@ -6,7 +6,8 @@
 //!   clarabel in the full space ([`qp::ClarabelQp`]).
 //! - [`condensed`]: the same QP on the accelerations only, solved exactly by an active-set
 //!   method, and its implicit-differentiation backward pass.
-//! - [`task`]: task losses of the trajectory with analytic gradients (reaching so far).
+//! - [`task`]: task losses of the trajectory with analytic gradients (reaching, and the
+//!   obstacle barrier).
 
 pub mod condensed;
 pub mod qp;

@@ -7,7 +7,8 @@
 //!   + 2e-3 |q_t[3..7]| + 4e-3 |q_t[5]|`, plus `5e-2 |a_t - a_{t+1}|` for t < n - 1;
 //! - the last knot n: `60 |ee(q_n) - g| + 2.5 |J v_n| + 1e-2 |q_n|`.
 //!
-//! The obstacle and 6D-pose losses of the issue are not written yet.
+//! Obstacle avoidance adds [`ObstacleBarrier`] to it. The 6D-pose loss of the issue is
+//! not written yet.
 
 use nalgebra::{Matrix3xX, Vector3};
 use robot_model::{
@@ -170,6 +171,89 @@ impl ReachingLoss {
                         let gr = w.acceleration_change * (x[ai + j] - x[next + j]) / norm;
                         grad[ai + j] += gr;
                         grad[next + j] -= gr;
+                    }
+                }
+            }
+        }
+        loss
+    }
+}
+
+/// Obstacles for the avoidance task: ellipsoids given by centre and semi-axes (a sphere has
+/// three equal ones), kept away from the flange and the links of joints 3..7 by the
+/// reference's exponential barrier `weight * exp(-d / scale)` per obstacle, frame and knot,
+/// where `d` is the frame's distance outside the ellipsoid (exact for a sphere:
+/// `|p - o| - r`; for an ellipsoid `(|(p - o) / s| - 1) * min(s)`).
+pub struct ObstacleBarrier {
+    pub obstacles: Vec<([f64; 3], [f64; 3])>,
+    pub weight: f64,
+    pub scale: f64,
+    frames: Vec<FrameId>,
+    data: Data,
+    jacobian: Jacobian,
+}
+
+/// Links whose origins the barrier keeps clear: those of joints 3..7, and the flange.
+pub const BARRIER_FRAMES: [&str; 6] = [
+    "iiwa_link_3",
+    "iiwa_link_4",
+    "iiwa_link_5",
+    "iiwa_link_6",
+    "iiwa_link_7",
+    "iiwa_link_ee",
+];
+
+impl ObstacleBarrier {
+    /// The barrier with the reference weight (1e3) and scale (0.01 m); `None` if the model
+    /// lacks one of [`BARRIER_FRAMES`].
+    pub fn new(model: &Model, obstacles: Vec<([f64; 3], [f64; 3])>) -> Option<Self> {
+        let frames = BARRIER_FRAMES
+            .iter()
+            .map(|name| model.frame_id(name))
+            .collect::<Option<Vec<_>>>()?;
+        Some(Self {
+            obstacles,
+            weight: 1e3,
+            scale: 0.01,
+            frames,
+            data: Data::new(model),
+            jacobian: Jacobian::zeros(model.nv()),
+        })
+    }
+
+    /// Adds the barrier over every knot of `x` to `grad` and returns its value.
+    pub fn add_loss_and_gradient(
+        &mut self,
+        model: &Model,
+        spec: &QpSpec,
+        x: &[f64],
+        grad: &mut [f64],
+    ) -> f64 {
+        let nq = spec.joints;
+        let mut loss = 0.0;
+        for t in 0..=spec.steps {
+            let qi = spec.q(t, 0);
+            forward_kinematics(model, &mut self.data, &x[qi..qi + nq]);
+            for &frame in &self.frames {
+                let p = self.data.frame_in_world[frame.0].translation;
+                let mut jacobian_ready = false;
+                for (center, axes) in &self.obstacles {
+                    let rel = p - Vector3::from(*center);
+                    let s = Vector3::from(*axes);
+                    let u = rel.component_div(&s);
+                    let norm = u.norm().max(1e-12);
+                    let m = s.min();
+                    let d = (norm - 1.0) * m;
+                    let value = self.weight * (-d / self.scale).exp();
+                    loss += value;
+                    // d value / dp = value * (-1/scale) * m * (u / |u|) / s
+                    let dp = (u / norm).component_div(&s) * (-value / self.scale * m);
+                    if !jacobian_ready {
+                        frame_jacobian(model, &self.data, frame, &mut self.jacobian);
+                        jacobian_ready = true;
+                    }
+                    for j in 0..nq {
+                        grad[qi + j] += (0..3).map(|r| self.jacobian[(r, j)] * dp[r]).sum::<f64>();
                     }
                 }
             }

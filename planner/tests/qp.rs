@@ -329,3 +329,55 @@ fn the_task_gradient_through_the_qp_matches_finite_differences() {
         assert!(err < 1e-4, "dL/dw[{i}]: fd {fd} vs {}", grad.w[i]);
     }
 }
+
+#[test]
+fn the_obstacle_barrier_gradient_matches_finite_differences() {
+    let model = iiwa();
+    let spec = QpSpec::default();
+    let mut rng = StdRng::seed_from_u64(6);
+    let n = spec.vars();
+    // A sphere and an ellipsoid near the arm's reach, so the barrier is not negligible.
+    let mut barrier = planner::task::ObstacleBarrier::new(
+        &model,
+        vec![
+            ([0.5, 0.0, 0.7], [0.15; 3]),
+            ([0.3, 0.3, 0.5], [0.1, 0.2, 0.15]),
+        ],
+    )
+    .unwrap();
+    for trial in 0..4 {
+        let x: Vec<f64> = (0..n).map(|_| rng.random_range(-0.8..0.8)).collect();
+        let mut grad = vec![0.0; n];
+        let value = barrier.add_loss_and_gradient(&model, &spec, &x, &mut grad);
+        assert!(value.is_finite() && value > 0.0);
+        let mut scratch = vec![0.0; n];
+        let h = 1e-7;
+        for i in 0..n {
+            if grad[i] == 0.0 {
+                continue; // velocities and accelerations do not enter the barrier
+            }
+            let mut xp = x.clone();
+            let mut xm = x.clone();
+            xp[i] += h;
+            xm[i] -= h;
+            let fd = (barrier.add_loss_and_gradient(&model, &spec, &xp, &mut scratch)
+                - barrier.add_loss_and_gradient(&model, &spec, &xm, &mut scratch))
+                / (2.0 * h);
+            let err = (fd - grad[i]).abs() / grad[i].abs().max(1e-3 * value);
+            assert!(err < 1e-4, "trial {trial} x[{i}]: fd {fd} vs {}", grad[i]);
+        }
+        // Only positions carry a gradient.
+        for t in 0..spec.steps {
+            for j in 0..7 {
+                assert_eq!(grad[spec.v(t, j)], 0.0);
+                assert_eq!(grad[spec.a(t, j)], 0.0);
+            }
+        }
+    }
+    // Moving the arm away from an obstacle lowers the barrier.
+    let far = planner::task::ObstacleBarrier::new(&model, vec![([3.0, 3.0, 3.0], [0.15; 3])]);
+    let mut far = far.unwrap();
+    let x = vec![0.0; n];
+    let mut g = vec![0.0; n];
+    assert!(far.add_loss_and_gradient(&model, &spec, &x, &mut g) < 1e-50);
+}
