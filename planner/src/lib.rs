@@ -6,9 +6,12 @@
 //!   clarabel in the full space ([`qp::ClarabelQp`]).
 //! - [`condensed`]: the same QP on the accelerations only, solved exactly by an active-set
 //!   method, and its implicit-differentiation backward pass.
+//! - [`bilevel`]: Adam on the QP cost through the differentiable QP, and tasks run in
+//!   MPC fashion (the samples of the data set).
 //! - [`task`]: task losses of the trajectory with analytic gradients (reaching, and the
 //!   obstacle barrier).
 
+pub mod bilevel;
 pub mod condensed;
 pub mod qp;
 pub mod task;
