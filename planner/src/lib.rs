@@ -8,10 +8,12 @@
 //!   method, and its implicit-differentiation backward pass.
 //! - [`bilevel`]: Adam on the QP cost through the differentiable QP, and tasks run in
 //!   MPC fashion (the samples of the data set).
+//! - [`dataset`]: the QPNet data set file (safetensors + metadata), written atomically.
 //! - [`task`]: task losses of the trajectory with analytic gradients (reaching, and the
 //!   obstacle barrier).
 
 pub mod bilevel;
 pub mod condensed;
+pub mod dataset;
 pub mod qp;
 pub mod task;

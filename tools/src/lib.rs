@@ -6,6 +6,7 @@ pub mod bench_jitter;
 pub mod bench_model;
 pub mod bench_qp;
 pub mod bench_render;
+pub mod datagen;
 pub mod hand_plan;
 pub mod model_report;
 pub mod snapshot;

@@ -96,6 +96,23 @@ enum Command {
         #[arg(long)]
         duration_s: Option<f64>,
     },
+    /// Generate the QPNet data set by solving the bi-level problem (tasks in MPC fashion).
+    Datagen {
+        /// reach (obstacle and pose are not implemented yet).
+        #[arg(long, default_value = "reach")]
+        task: String,
+        #[arg(long, default_value_t = 10_000)]
+        samples: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Independent chains of tasks (the result depends on it, not on the threads).
+        #[arg(long, default_value_t = 32)]
+        chains: usize,
+        #[arg(long, default_value = "assets/iiwa14.urdf")]
+        urdf: PathBuf,
+        #[arg(long, default_value = "runs/dataset-reach.safetensors")]
+        out: PathBuf,
+    },
     /// Benchmarks (figures for BENCHMARKS.md).
     Bench {
         #[command(subcommand)]
@@ -265,6 +282,45 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             let sent = tools::hand_plan::run_hand_plan(&cfg)?;
             eprintln!("vocam hand-plan: {sent} plans published");
+        }
+        Command::Datagen {
+            task,
+            samples,
+            seed,
+            chains,
+            urdf,
+            out,
+        } => {
+            warn_if_debug();
+            let model = Model::from_urdf_file(&urdf)?;
+            if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir)
+                    .with_context(|| format!("creating {}", dir.display()))?;
+            }
+            let cfg = tools::datagen::DatagenConfig {
+                task,
+                samples,
+                seed,
+                chains,
+                spec: planner::qp::QpSpec::default(),
+                bilevel: planner::bilevel::BilevelConfig::default(),
+            };
+            let s = tools::datagen::datagen(&model, &cfg, &out)?;
+            println!(
+                "{}: {} tasks accepted, {} rejected, mean final distance {:.4} m, {:.1} s ({:.1} samples/s){}",
+                out.display(),
+                s.accepted_tasks,
+                s.rejected_tasks,
+                s.mean_final_distance,
+                s.seconds,
+                (s.accepted_tasks * cfg.bilevel.mpc_steps).min(samples) as f64
+                    / s.seconds.max(1e-9),
+                if s.interrupted {
+                    "; INTERRUPTED, the samples finished are written"
+                } else {
+                    ""
+                }
+            );
         }
         Command::Snapshot {
             urdf,
