@@ -9,6 +9,8 @@
 //! - [`bilevel`]: Adam on the QP cost through the differentiable QP, and tasks run in
 //!   MPC fashion (the samples of the data set).
 //! - [`dataset`]: the QPNet data set file (safetensors + metadata), written atomically.
+//! - [`qpnet`]: the network (candle for training; folded batch norms and plain f32 for
+//!   inference), saved as safetensors with metadata checked at load.
 //! - [`task`]: task losses of the trajectory with analytic gradients (reaching, and the
 //!   obstacle barrier).
 
@@ -16,4 +18,5 @@ pub mod bilevel;
 pub mod condensed;
 pub mod dataset;
 pub mod qp;
+pub mod qpnet;
 pub mod task;

@@ -113,10 +113,34 @@ enum Command {
         #[arg(long, default_value = "runs/dataset-reach.safetensors")]
         out: PathBuf,
     },
+    /// Train a network.
+    Train {
+        #[command(subcommand)]
+        what: Train,
+    },
     /// Benchmarks (figures for BENCHMARKS.md).
     Bench {
         #[command(subcommand)]
         what: Bench,
+    },
+}
+
+#[derive(Subcommand)]
+enum Train {
+    /// QPNet on a data set from `vocam datagen` (L1 loss, Adam, validation split).
+    Qpnet {
+        #[arg(long, default_value = "runs/dataset-reach.safetensors")]
+        data: PathBuf,
+        #[arg(long, default_value = "runs/qpnet-reach.safetensors")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 40)]
+        epochs: usize,
+        #[arg(long, default_value_t = 256)]
+        batch_size: usize,
+        #[arg(long, default_value_t = 1e-3)]
+        learning_rate: f64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
     },
 }
 
@@ -320,6 +344,68 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 } else {
                     ""
                 }
+            );
+        }
+        Command::Train {
+            what:
+                Train::Qpnet {
+                    data,
+                    out,
+                    epochs,
+                    batch_size,
+                    learning_rate,
+                    seed,
+                },
+        } => {
+            anyhow::ensure!(
+                epochs > 0 && batch_size >= 2,
+                "--epochs > 0 and --batch-size >= 2"
+            );
+            anyhow::ensure!(
+                learning_rate.is_finite() && learning_rate > 0.0,
+                "--learning-rate must be > 0"
+            );
+            warn_if_debug();
+            let set = planner::dataset::Dataset::load(&data)?;
+            let cfg = planner::qpnet::TrainConfig {
+                epochs,
+                batch_size,
+                learning_rate,
+                validation_fraction: 0.1,
+                seed,
+            };
+            let bar = indicatif::ProgressBar::new(epochs as u64);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "epoch {pos}/{len} [{bar:30}] {msg} ETA {eta}",
+                )
+                .expect("constant template")
+                .progress_chars("=> "),
+            );
+            let model = planner::qpnet::train(&set, &cfg, |e| {
+                bar.set_message(format!(
+                    "train L1 {:.4}, validation L1 {:.4}",
+                    e.train_l1, e.validation_l1
+                ));
+                bar.println(format!(
+                    "epoch {:3}: train L1 {:.4}, validation L1 {:.4}",
+                    e.epoch, e.train_l1, e.validation_l1
+                ));
+                bar.inc(1);
+            })?;
+            bar.finish_and_clear();
+            if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir)
+                    .with_context(|| format!("creating {}", dir.display()))?;
+            }
+            model.save(&out)?;
+            println!(
+                "{}: {} samples ({} validation), validation L1 {:.4} (normalised), batch-norm folding error {:.1e}",
+                out.display(),
+                set.meta.samples,
+                model.meta.validation_samples,
+                model.meta.validation_l1,
+                model.meta.fold_error
             );
         }
         Command::Snapshot {

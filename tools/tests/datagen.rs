@@ -104,3 +104,70 @@ fn tasks_not_built_yet_are_refused_clearly() {
     assert!(!dir.join("x.safetensors").exists());
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn the_pipeline_connects_data_to_a_trained_model_that_drives_the_qp() {
+    let dir = temp_dir("pipeline");
+    let model = model();
+    let data_path = dir.join("data.safetensors");
+    let mut cfg = config("reach");
+    cfg.samples = 60;
+    cfg.chains = 3;
+    datagen(&model, &cfg, &data_path).unwrap();
+    let set = Dataset::load(&data_path).unwrap();
+    let train_cfg = planner::qpnet::TrainConfig {
+        epochs: 3,
+        batch_size: 16,
+        learning_rate: 1e-3,
+        validation_fraction: 0.2,
+        seed: 1,
+    };
+    let mut epochs = Vec::new();
+    let mut net = planner::qpnet::train(&set, &train_cfg, |e| epochs.push(*e)).unwrap();
+    assert_eq!(epochs.len(), 3);
+    assert!(
+        epochs
+            .iter()
+            .all(|e| e.train_l1.is_finite() && e.validation_l1.is_finite())
+    );
+    assert!(
+        net.meta.fold_error < 1e-4,
+        "folding error {}",
+        net.meta.fold_error
+    );
+    let model_path = dir.join("qpnet.safetensors");
+    net.save(&model_path).unwrap();
+    let spec = QpSpec::default();
+    let mut loaded = planner::qpnet::QpNet::load(&model_path, &spec, "reach").unwrap();
+    // The loaded network predicts what the trained one does, and its output drives the QP.
+    let input = &set.inputs[..17];
+    let (mut a, mut b) = (vec![0.0; 238], vec![0.0; 238]);
+    net.predict(input, &mut a);
+    loaded.predict(input, &mut b);
+    assert_eq!(a, b);
+    let qp = planner::condensed::CondensedQp::new(spec.clone()).unwrap();
+    let solution = qp
+        .solve(&input[..7], &input[7..14], &b[..119], &b[119..])
+        .unwrap();
+    assert!(solution.x.iter().all(|x| x.is_finite()));
+
+    // A model for another QP is refused with the field named.
+    let other = QpSpec {
+        steps: 6,
+        ..QpSpec::default()
+    };
+    let err = planner::qpnet::QpNet::load(&model_path, &other, "reach").unwrap_err();
+    assert!(
+        err.to_string().contains("steps is 5 in the model, 6 here"),
+        "{err}"
+    );
+    let err = planner::qpnet::QpNet::load(&model_path, &spec, "obstacle").unwrap_err();
+    assert!(err.to_string().contains("task"), "{err}");
+    // A truncated model is refused, not a panic.
+    let bytes = std::fs::read(&model_path).unwrap();
+    let cut = dir.join("cut.safetensors");
+    std::fs::write(&cut, &bytes[..bytes.len() - 1000]).unwrap();
+    let err = planner::qpnet::QpNet::load(&cut, &spec, "reach").unwrap_err();
+    assert!(err.to_string().contains("cut.safetensors"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
