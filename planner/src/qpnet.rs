@@ -107,6 +107,24 @@ pub struct QpNet {
     buffers: [Vec<f32>; 2],
 }
 
+/// Dot product in eight independent lanes, so the compiler can vectorise it (a single
+/// running sum forces one addition after another).
+fn dot(w: &[f32], x: &[f32]) -> f32 {
+    let mut lanes = [0.0f32; 8];
+    let (wc, wr) = w.split_at(w.len() / 8 * 8);
+    let (xc, xr) = x[..w.len()].split_at(wc.len());
+    for (wk, xk) in wc.chunks_exact(8).zip(xc.chunks_exact(8)) {
+        for l in 0..8 {
+            lanes[l] += wk[l] * xk[l];
+        }
+    }
+    let mut sum: f32 = lanes.iter().sum();
+    for (a, b) in wr.iter().zip(xr) {
+        sum += a * b;
+    }
+    sum
+}
+
 fn silu(x: f32) -> f32 {
     x / (1.0 + (-x).exp())
 }
@@ -137,10 +155,7 @@ impl QpNet {
             b.clear();
             for r in 0..layer.rows {
                 let row = &layer.weight[r * layer.cols..(r + 1) * layer.cols];
-                let mut sum = layer.bias[r];
-                for (w, x) in row.iter().zip(a.iter()) {
-                    sum += w * x;
-                }
+                let sum = layer.bias[r] + dot(row, a);
                 b.push(if i < last { silu(sum) } else { sum });
             }
             std::mem::swap(a, b);

@@ -3,7 +3,8 @@
 //! the implicit-differentiation backward pass, on the same random instances in one run.
 //! Instances: random measured states, weights in [0.05, 3] (a fifth negative, i.e. at the
 //! regularisation only) and nominal trajectories in +-`reach`, so that a share of the
-//! acceleration bounds is active, as in data generation.
+//! acceleration bounds is active, as in data generation. With `--model`, also the QPNet's
+//! inference and a whole planner step (network, then the QP on its cost).
 
 use std::hint::black_box;
 
@@ -36,7 +37,12 @@ fn histogram() -> hdrhistogram::Histogram<u64> {
     hdrhistogram::Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("constant bounds")
 }
 
-pub fn bench_qp(calls: usize, seed: u64, reach: f64) -> anyhow::Result<QpBenchReport> {
+pub fn bench_qp(
+    calls: usize,
+    seed: u64,
+    reach: f64,
+    mut qpnet: Option<planner::qpnet::QpNet>,
+) -> anyhow::Result<QpBenchReport> {
     let spec = QpSpec::default();
     let n = spec.vars();
     let mut clarabel = ClarabelQp::new(spec.clone())?;
@@ -51,7 +57,9 @@ pub fn bench_qp(calls: usize, seed: u64, reach: f64) -> anyhow::Result<QpBenchRe
         .progress_chars("=> "),
     );
     bar.set_message("qp");
-    let (mut hc, mut hd, mut hb) = (histogram(), histogram(), histogram());
+    let (mut hc, mut hd, mut hb, mut hn) = (histogram(), histogram(), histogram(), histogram());
+    let mut hp = histogram();
+    let mut prediction = vec![0.0; 2 * n];
     let (mut active, mut bounds, mut worst) = (0usize, 0usize, 0.0f64);
     for _ in 0..calls {
         let q0: Vec<f64> = (0..7).map(|_| rng.random_range(-1.0..1.0)).collect();
@@ -71,6 +79,22 @@ pub fn bench_qp(calls: usize, seed: u64, reach: f64) -> anyhow::Result<QpBenchRe
         let g: Vec<f64> = b.x.iter().map(|x| x - 0.1).collect();
         let grad = condensed.backward(&w, &x_nom, &b, &g);
         let t3 = monotonic_ns();
+        if let Some(net) = &mut qpnet {
+            let input: Vec<f64> = q0
+                .iter()
+                .chain(&v0)
+                .copied()
+                .chain([0.6, 0.1, 0.4])
+                .collect();
+            let t4 = monotonic_ns();
+            net.predict(&input, &mut prediction);
+            hn.saturating_record((monotonic_ns() - t4).max(1));
+            // The planner's step: the network, then the QP on its cost.
+            let (w_pred, x_pred) = prediction.split_at(n);
+            let planned = condensed.solve(&q0, &v0, w_pred, x_pred)?;
+            hp.saturating_record((monotonic_ns() - t4).max(1));
+            black_box(&planned);
+        }
         black_box((&a, &grad));
         hc.saturating_record((t1 - t0).max(1));
         hd.saturating_record((t2 - t1).max(1));
@@ -87,7 +111,7 @@ pub fn bench_qp(calls: usize, seed: u64, reach: f64) -> anyhow::Result<QpBenchRe
     }
     bar.finish_and_clear();
     Ok(QpBenchReport {
-        rows: vec![
+        rows: [
             QpBenchRow {
                 what: "clarabel, full space (119 variables, setup reused)",
                 calls,
@@ -103,7 +127,19 @@ pub fn bench_qp(calls: usize, seed: u64, reach: f64) -> anyhow::Result<QpBenchRe
                 calls,
                 time_ns: percentiles(&hb),
             },
-        ],
+        ]
+        .into_iter()
+        .chain((!hn.is_empty()).then(|| QpBenchRow {
+            what: "QPNet inference (folded, f32, one sample)",
+            calls,
+            time_ns: percentiles(&hn),
+        }))
+        .chain((!hp.is_empty()).then(|| QpBenchRow {
+            what: "QPNet + condensed QP on its cost (one planner step)",
+            calls,
+            time_ns: percentiles(&hp),
+        }))
+        .collect(),
         active_bound_share: active as f64 / bounds.max(1) as f64,
         max_solver_difference: worst,
     })

@@ -227,6 +227,9 @@ enum Bench {
         /// Range of the random nominal trajectories (larger: more active bounds).
         #[arg(long, default_value_t = 2.0)]
         reach: f64,
+        /// Also time this QPNet model's inference.
+        #[arg(long)]
+        model: Option<PathBuf>,
         #[arg(long)]
         json: Option<PathBuf>,
     },
@@ -387,10 +390,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     "train L1 {:.4}, validation L1 {:.4}",
                     e.train_l1, e.validation_l1
                 ));
-                bar.println(format!(
-                    "epoch {:3}: train L1 {:.4}, validation L1 {:.4}",
-                    e.epoch, e.train_l1, e.validation_l1
-                ));
+                // Printed also when the bar is hidden (output not a terminal).
+                bar.suspend(|| {
+                    println!(
+                        "epoch {:3}: train L1 {:.4}, validation L1 {:.4}",
+                        e.epoch, e.train_l1, e.validation_l1
+                    )
+                });
                 bar.inc(1);
             })?;
             bar.finish_and_clear();
@@ -511,13 +517,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     calls,
                     seed,
                     reach,
+                    model,
                     json,
                 },
         } => {
             anyhow::ensure!(calls > 0, "--calls must be > 0");
             anyhow::ensure!(reach.is_finite() && reach > 0.0, "--reach must be > 0");
             warn_if_debug();
-            let report = tools::bench_qp::bench_qp(calls, seed, reach)?;
+            let qpnet = model
+                .map(|path| {
+                    planner::qpnet::QpNet::load(&path, &planner::qp::QpSpec::default(), "reach")
+                })
+                .transpose()?;
+            let report = tools::bench_qp::bench_qp(calls, seed, reach, qpnet)?;
             println!("bench qp: {calls} random instances, seed {seed}, reach {reach}\n");
             print!("{}", tools::bench_qp::to_markdown(&report));
             write_json(json, &report)?;
