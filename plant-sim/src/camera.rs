@@ -83,19 +83,6 @@ impl Intrinsics {
             cy: 0.5 * height as f64,
         }
     }
-
-    /// Projects a point given in camera coordinates (MuJoCo convention: x right, y up, the
-    /// camera looks along -z) to pixel coordinates and planar depth.
-    pub fn project(&self, p_camera: [f64; 3]) -> Option<(f64, f64, f64)> {
-        let z = -p_camera[2];
-        (z > 0.0).then(|| {
-            (
-                self.cx + self.fx * p_camera[0] / z,
-                self.cy - self.fy * p_camera[1] / z,
-                z,
-            )
-        })
-    }
 }
 
 pub struct RgbdCamera<'m> {

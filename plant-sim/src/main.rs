@@ -130,15 +130,9 @@ fn print_report(r: &RunReport) {
         r.rejected_commands,
         r.brake_engagements
     );
-    for (name, p) in &r.metrics {
-        if p.count > 0 {
-            println!("  {name:18} {p}");
-        }
+    for line in realtime::metrics::summary_lines(&r.metrics, &r.missed_deadlines) {
+        println!("{line}");
     }
-    println!(
-        "  missed deadlines {} (longest streak {})",
-        r.missed_deadlines.total, r.missed_deadlines.longest_streak
-    );
     if r.foreign_commands > 0 {
         println!(
             "  {} commands ignored as meant for another run",

@@ -322,11 +322,6 @@ impl Scenario {
             _ => (current.position, current.orientation_wxyz),
         }
     }
-
-    /// Index of the target entry in force at `t` (a new index means a new goal).
-    pub fn target_index_at(&self, t: f64) -> usize {
-        self.targets.partition_point(|e| e.t <= t).saturating_sub(1)
-    }
 }
 
 /// A tiny seeded generator (SplitMix64): the plant's noise must be reproducible from a seed

@@ -10,10 +10,9 @@
 //! too. That is outside our control; the test pins it to exactly one allocation per sent
 //! message so that any growth, there or here, fails.
 
-use std::alloc::{GlobalAlloc, Layout, System};
+use realtime::alloc_count::{CountingAllocator, allocations};
 use std::cell::Cell;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use iceoryx2::prelude::*;
 use plant_sim::camera::{RgbdCamera, SceneSnapshot};
@@ -26,25 +25,8 @@ use realtime::{MissedDeadlines, Wake};
 use shm_schema::messages::{CameraFrame, JOINTS, RobotState, TorqueCommand, command_mode};
 use shm_schema::{Channel, StackNames, open_channel};
 
-struct Counting;
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAllocator = CountingAllocator;
 
 fn asset(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -94,9 +76,9 @@ fn the_plant_hot_path_allocates_nothing() {
     let sends = Cell::new(0);
     // Runs one iceoryx2 transfer, booking its allocations apart from vocam's own.
     let mut ipc = |f: &mut dyn FnMut() -> usize| {
-        let before = ALLOCATIONS.load(Ordering::SeqCst);
+        let before = allocations();
         sends.set(sends.get() + f());
-        ipc_allocations.set(ipc_allocations.get() + ALLOCATIONS.load(Ordering::SeqCst) - before);
+        ipc_allocations.set(ipc_allocations.get() + allocations() - before);
     };
     let mut cycle = |k: u64, plant: &mut Plant, ipc: &mut dyn FnMut(&mut dyn FnMut() -> usize)| {
         let g = robot_model::gravity_torques(&robot, &mut gravity, &plant.state().q);
@@ -169,12 +151,12 @@ fn the_plant_hot_path_allocates_nothing() {
     for k in 0..50 {
         cycle(k, &mut plant, &mut ipc);
     }
-    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    let before = allocations();
     let (ipc_before, sends_before) = (ipc_allocations.get(), sends.get());
     for k in 50..1000 {
         cycle(k, &mut plant, &mut ipc);
     }
-    let total = ALLOCATIONS.load(Ordering::SeqCst) - before;
+    let total = allocations() - before;
     let (ipc_allocs, sent) = (
         ipc_allocations.get() - ipc_before,
         sends.get() - sends_before,

@@ -4,6 +4,7 @@
 //! ([`setup`]: memory lock, pinning, SCHED_FIFO), and timing metrics recorded off the
 //! loop and saved as interval logs ([`metrics`]).
 
+pub mod alloc_count;
 pub mod clock;
 mod cycle;
 pub mod metrics;

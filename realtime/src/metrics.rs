@@ -12,7 +12,7 @@
 use std::fs::File;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant, SystemTime};
 
 use hdrhistogram::Histogram;
 use hdrhistogram::serialization::V2DeflateSerializer;
@@ -50,7 +50,6 @@ pub struct MetricsLog<const N: usize> {
     file: Option<(PathBuf, File)>,
     log_start: Instant,
     interval_start: Instant,
-    intervals_written: u64,
     serializer: V2DeflateSerializer,
 }
 
@@ -95,13 +94,8 @@ impl<const N: usize> MetricsLog<N> {
             file,
             log_start: start,
             interval_start: start,
-            intervals_written: 0,
             serializer: V2DeflateSerializer::new(),
         })
-    }
-
-    pub fn names(&self) -> &[&'static str; N] {
-        &self.names
     }
 
     /// Records one cycle's sample (values in ns; [`NO_VALUE`] entries are skipped).
@@ -155,12 +149,7 @@ impl<const N: usize> MetricsLog<N> {
             h.reset();
         }
         self.interval_start = now;
-        self.intervals_written += 1;
         Ok(())
-    }
-
-    pub fn intervals_written(&self) -> u64 {
-        self.intervals_written
     }
 
     /// Percentiles of every metric over the whole run.
@@ -171,19 +160,23 @@ impl<const N: usize> MetricsLog<N> {
             .map(|(name, h)| (*name, percentiles(h)))
             .collect()
     }
-
-    /// The whole run's histogram of one metric.
-    pub fn total(&self, name: &str) -> Option<&Histogram<u64>> {
-        self.names
-            .iter()
-            .position(|n| *n == name)
-            .map(|k| &self.total[k])
-    }
 }
 
-/// Seconds since the Unix epoch (for report headers).
-pub fn unix_time_s() -> f64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0.0, |d| d.as_secs_f64())
+/// The exit report's timing lines: one per metric that has samples, then the missed
+/// deadlines.
+pub fn summary_lines(
+    metrics: &[(&'static str, Percentiles)],
+    missed: &crate::MissedDeadlines,
+) -> Vec<String> {
+    let width = metrics.iter().map(|(n, _)| n.len()).max().unwrap_or(0);
+    let mut lines: Vec<String> = metrics
+        .iter()
+        .filter(|(_, p)| p.count > 0)
+        .map(|(name, p)| format!("  {name:width$} {p}"))
+        .collect();
+    lines.push(format!(
+        "  missed deadlines {} (longest streak {})",
+        missed.total, missed.longest_streak
+    ));
+    lines
 }

@@ -2,33 +2,14 @@
 //! sees zero allocations over many calls of each (this is what lets the 1 kHz controller
 //! and the planner call them in their hot loops).
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
-
+use realtime::alloc_count::{CountingAllocator, allocations};
 use robot_model::{
     Data, Jacobian, Model, crba, forward_kinematics, frame_jacobian, frame_velocity,
     gravity_torques, pose_error, rnea, rnea_with_damping,
 };
 
-struct Counting;
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAllocator = CountingAllocator;
 
 #[test]
 fn kinematics_and_dynamics_allocate_nothing() {
@@ -44,7 +25,7 @@ fn kinematics_and_dynamics_allocate_nothing() {
     let v = [0.2; 7];
     let a = [-0.5; 7];
     let mut checksum = 0.0;
-    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    let before = allocations();
     for k in 0..10_000 {
         q[0] = 1e-4 * k as f64;
         forward_kinematics(&model, &mut data, &q);
@@ -57,7 +38,7 @@ fn kinematics_and_dynamics_allocate_nothing() {
         checksum += gravity_torques(&model, &mut data, &q)[3];
         checksum += crba(&model, &mut data, &q)[(0, 0)];
     }
-    let after = ALLOCATIONS.load(Ordering::SeqCst);
+    let after = allocations();
     assert!(checksum.is_finite());
     assert_eq!(after - before, 0, "the hot-path algorithms allocated");
 }

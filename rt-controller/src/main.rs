@@ -97,15 +97,9 @@ fn run_main() -> anyhow::Result<()> {
         report.rejected_states,
         report.mode_changes
     );
-    for (name, p) in &report.metrics_ns {
-        if p.count > 0 {
-            println!("  {name:14} {p}");
-        }
+    for line in realtime::metrics::summary_lines(&report.metrics_ns, &report.missed_deadlines) {
+        println!("{line}");
     }
-    println!(
-        "  missed deadlines {} (longest streak {})",
-        report.missed_deadlines.total, report.missed_deadlines.longest_streak
-    );
     for line in &report.realtime_refusals {
         println!("  WARNING: {line}");
     }

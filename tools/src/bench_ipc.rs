@@ -117,33 +117,26 @@ fn read_u64(bytes: &[u8], offset: usize) -> u64 {
     u64::from_le_bytes(bytes[offset..offset + 8].try_into().expect("8 bytes"))
 }
 
-impl Probe for RawState {
-    fn stamp(p: &mut std::mem::MaybeUninit<Self>, seq: u64, stamp_ns: u64, _: u32) {
-        let bytes = p.as_mut_ptr() as *mut u8;
-        write_u64(bytes, 0, seq);
-        write_u64(bytes, 8, stamp_ns);
-    }
-    fn seq(&self) -> u64 {
-        read_u64(&self.bytes, 0)
-    }
-    fn stamp_ns(&self) -> u64 {
-        read_u64(&self.bytes, 8)
-    }
+/// The raw byte arrays carry seq in bytes 0..8 and the stamp in bytes 8..16.
+macro_rules! raw_probe {
+    ($($raw:ty),*) => {$(
+        impl Probe for $raw {
+            fn stamp(p: &mut std::mem::MaybeUninit<Self>, seq: u64, stamp_ns: u64, _: u32) {
+                let bytes = p.as_mut_ptr() as *mut u8;
+                write_u64(bytes, 0, seq);
+                write_u64(bytes, 8, stamp_ns);
+            }
+            fn seq(&self) -> u64 {
+                read_u64(&self.bytes, 0)
+            }
+            fn stamp_ns(&self) -> u64 {
+                read_u64(&self.bytes, 8)
+            }
+        }
+    )*};
 }
 
-impl Probe for RawImage {
-    fn stamp(p: &mut std::mem::MaybeUninit<Self>, seq: u64, stamp_ns: u64, _: u32) {
-        let bytes = p.as_mut_ptr() as *mut u8;
-        write_u64(bytes, 0, seq);
-        write_u64(bytes, 8, stamp_ns);
-    }
-    fn seq(&self) -> u64 {
-        read_u64(&self.bytes, 0)
-    }
-    fn stamp_ns(&self) -> u64 {
-        read_u64(&self.bytes, 8)
-    }
-}
+raw_probe!(RawState, RawImage);
 
 impl Probe for RobotState {
     fn stamp(p: &mut std::mem::MaybeUninit<Self>, seq: u64, stamp_ns: u64, _: u32) {
