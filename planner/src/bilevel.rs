@@ -2,8 +2,14 @@
 //! the task loss, by Adam through the differentiable QP, with the reference's stopping rules
 //! (loss below 0.03, or a change below 5e-4 between iterations, or 100 iterations); and a
 //! task run "in MPC fashion": 20 such solves, each from the last knot of the previous
-//! solution, accepted when the flange ends within 5 cm of the goal. Each solve gives one
-//! training sample (state, goal) -> (w*, x_nom*).
+//! solution, accepted when the flange ends within 5 cm of the goal (and, for a pose, within
+//! the rotation tolerance; with an obstacle, without any watched frame ever inside it).
+//! Each solve gives one training sample (state, goal) -> (w*, x_nom*).
+//!
+//! With a via point (the reference's help for obstacle data: a point above the obstacle)
+//! the solves aim at it until the flange comes within [`BilevelConfig::via_reached`] of
+//! it, and at the goal after that; the samples still record the real goal, so the network
+//! learns to go over the obstacle without being told the via point.
 
 use rand::Rng;
 use robot_model::Model;
@@ -24,6 +30,10 @@ pub struct BilevelConfig {
     pub accept_distance: f64,
     /// Initial x_nom entries (w starts uniform in [0, 1)).
     pub x_nom_init: f64,
+    /// A pose task is kept when the flange's rotation error ends below this (rad).
+    pub accept_rotation: f64,
+    /// The via point counts as passed this close to it (m).
+    pub via_reached: f64,
 }
 
 impl Default for BilevelConfig {
@@ -37,6 +47,8 @@ impl Default for BilevelConfig {
             mpc_steps: 20,
             accept_distance: 0.05,
             x_nom_init: 0.05,
+            accept_rotation: 0.2,
+            via_reached: 0.1,
         }
     }
 }
@@ -45,6 +57,8 @@ impl Default for BilevelConfig {
 pub struct TaskLoss {
     pub reach: ReachingLoss,
     pub barrier: Option<ObstacleBarrier>,
+    /// Aim here first (see the module doc).
+    pub via_point: Option<[f64; 3]>,
 }
 
 impl TaskLoss {
@@ -80,6 +94,11 @@ pub struct TaskResult {
     /// Per MPC step: the state it started from (q, v) and its solve.
     pub steps: Vec<(Vec<f64>, Vec<f64>, StepResult)>,
     pub final_distance: f64,
+    /// Rotation error at the end (rad; 0 without a goal orientation).
+    pub final_rotation: f64,
+    /// Smallest obstacle clearance over every knot of every solve (m; infinite without
+    /// an obstacle).
+    pub min_clearance: f64,
     pub accepted: bool,
 }
 
@@ -164,10 +183,29 @@ impl BilevelSolver {
     ) -> Result<TaskResult, QpError> {
         let spec = self.qp.spec().clone();
         let nq = spec.joints;
+        let goal = task.reach.goal;
+        let mut via = task.via_point;
         let (mut q, mut v) = (q0.to_vec(), v0.to_vec());
         let mut steps = Vec::with_capacity(self.config.mpc_steps);
+        let mut min_clearance = f64::INFINITY;
         for _ in 0..self.config.mpc_steps {
-            let result = self.solve_step(model, task, &q, &v, rng)?;
+            if let Some(point) = via {
+                task.reach.goal = point;
+                if task.reach.distance(model, &q) < self.config.via_reached {
+                    via = None;
+                }
+            }
+            task.reach.goal = via.unwrap_or(goal);
+            let result = self.solve_step(model, task, &q, &v, rng);
+            task.reach.goal = goal;
+            let result = result?;
+            if let Some(barrier) = &mut task.barrier {
+                for t in 0..=spec.steps {
+                    let qi = spec.q(t, 0);
+                    min_clearance =
+                        min_clearance.min(barrier.clearance(model, &result.x[qi..qi + nq]));
+                }
+            }
             let qi = spec.q(spec.steps, 0);
             let vi = spec.v(spec.steps, 0);
             let (next_q, next_v) = (
@@ -178,11 +216,15 @@ impl BilevelSolver {
             q = next_q;
             v = next_v;
         }
-        let final_distance = task.reach.distance(model, &q);
+        let (final_distance, final_rotation) = task.reach.errors(model, &q);
         Ok(TaskResult {
             steps,
             final_distance,
-            accepted: final_distance <= self.config.accept_distance,
+            final_rotation,
+            min_clearance,
+            accepted: final_distance <= self.config.accept_distance
+                && final_rotation <= self.config.accept_rotation
+                && min_clearance > 0.0,
         })
     }
 }

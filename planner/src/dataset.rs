@@ -1,6 +1,7 @@
 //! The QPNet data set on disk: a safetensors file with two f64 tensors and a metadata
 //! header.
-//! - `inputs` [N, 2 nq + 3]: the state each sample starts from and its goal, `[q, v, g]`;
+//! - `inputs` [N, 2 nq + goal width]: the state each sample starts from and its goal's
+//!   features, `[q, v, goal]` (see [`crate::goal`]);
 //! - `targets` [N, 2 n_vars]: the bi-level solution for it, `[w, x_nom]`;
 //! - metadata key `vocam` (JSON, [`DatasetMeta`]): the format tag, the task, the QP's
 //!   dimensions and limits, and how the set was generated (seed, settings, counts).
@@ -15,6 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use realtime::report::write_atomically;
 
+use crate::goal::TaskKind;
 use crate::qp::QpSpec;
 
 /// The format tag every data-set file carries.
@@ -23,7 +25,7 @@ pub const DATASET_FORMAT: &str = "vocam.qpnet-dataset/v1";
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DatasetMeta {
     pub format: String,
-    /// "reach" or "obstacle".
+    /// "reach", "obstacle" or "pose" ([`TaskKind`]).
     pub task: String,
     pub samples: usize,
     pub joints: usize,
@@ -51,8 +53,13 @@ impl DatasetMeta {
         }
     }
 
+    pub fn kind(&self) -> Option<TaskKind> {
+        TaskKind::parse(&self.task)
+    }
+
+    /// 0 for an unknown task (refused at load).
     pub fn input_width(&self) -> usize {
-        2 * self.joints + 3
+        self.kind().map_or(0, |k| k.input_width(self.joints))
     }
 
     pub fn target_width(&self) -> usize {
@@ -154,6 +161,12 @@ impl Dataset {
             return Err(invalid(format!(
                 "format '{}', this build reads '{DATASET_FORMAT}'",
                 meta.format
+            )));
+        }
+        if meta.kind().is_none() {
+            return Err(invalid(format!(
+                "task '{}' is none of reach, obstacle, pose",
+                meta.task
             )));
         }
         meta.spec()

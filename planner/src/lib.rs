@@ -9,14 +9,17 @@
 //! - [`bilevel`]: Adam on the QP cost through the differentiable QP, and tasks run in
 //!   MPC fashion (the samples of the data set).
 //! - [`dataset`]: the QPNet data set file (safetensors + metadata), written atomically.
+//! - [`goal`]: the three tasks (reach, obstacle, pose), their goals and how a goal is
+//!   written into the network's input.
 //! - [`qpnet`]: the network (candle for training; folded batch norms and plain f32 for
 //!   inference), saved as safetensors with metadata checked at load.
-//! - [`task`]: task losses of the trajectory with analytic gradients (reaching, and the
-//!   obstacle barrier).
+//! - [`task`]: task losses of the trajectory with analytic gradients (3D and 6D reaching,
+//!   and the obstacle barrier).
 
 pub mod bilevel;
 pub mod condensed;
 pub mod dataset;
+pub mod goal;
 pub mod qp;
 pub mod qpnet;
 pub mod task;

@@ -248,7 +248,11 @@ impl QpNet {
         for (field, found, expected) in [
             ("joints", meta.joints, spec.joints),
             ("steps", meta.steps, spec.steps),
-            ("input_width", meta.input_width, 2 * spec.joints + 3),
+            (
+                "input_width",
+                meta.input_width,
+                crate::goal::TaskKind::parse(task).map_or(0, |k| k.input_width(spec.joints)),
+            ),
             ("output_width", meta.output_width, 2 * spec.vars()),
         ] {
             if found != expected {

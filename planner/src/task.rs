@@ -7,12 +7,15 @@
 //!   + 2e-3 |q_t[3..7]| + 4e-3 |q_t[5]|`, plus `5e-2 |a_t - a_{t+1}|` for t < n - 1;
 //! - the last knot n: `60 |ee(q_n) - g| + 2.5 |J v_n| + 1e-2 |q_n|`.
 //!
-//! Obstacle avoidance adds [`ObstacleBarrier`] to it. The 6D-pose loss of the issue is
-//! not written yet.
+//! 6D pose reaching (a desired orientation given) replaces `|ee(q_t) - g|` by the SE(3)
+//! error `|log6(T_des^-1 T(q_t))|` (metres and radians together, the same weights), whose
+//! gradient goes through `robot_model::se3_log_jacobian`. Obstacle avoidance adds
+//! [`ObstacleBarrier`] to either.
 
-use nalgebra::{Matrix3xX, Vector3};
+use nalgebra::{Matrix3, Matrix3xX, Vector3};
 use robot_model::{
-    Data, FrameId, Jacobian, Model, forward_kinematics, frame_jacobian, frame_linear_velocity_dq,
+    Data, FrameId, Jacobian, Model, Pose, forward_kinematics, frame_jacobian,
+    frame_linear_velocity_dq, se3_log, se3_log_jacobian,
 };
 
 use crate::qp::QpSpec;
@@ -63,10 +66,13 @@ fn norm_term(weight: f64, u: &[f64], add: &mut dyn FnMut(usize, f64)) -> f64 {
     weight * n
 }
 
-/// The reaching loss with its workspace (kinematics buffers sized once).
+/// The reaching loss with its workspace (kinematics buffers sized once): 3D (a goal
+/// position) or 6D (a goal position and orientation).
 pub struct ReachingLoss {
     pub weights: ReachWeights,
     pub goal: [f64; 3],
+    /// The flange's desired orientation in the world (6D pose reaching), if any.
+    pub orientation: Option<Matrix3<f64>>,
     frame: FrameId,
     data: Data,
     jacobian: Jacobian,
@@ -79,6 +85,7 @@ impl ReachingLoss {
         Self {
             weights: ReachWeights::default(),
             goal,
+            orientation: None,
             frame: model.tip_frame(),
             data: Data::new(model),
             jacobian: Jacobian::zeros(model.nv()),
@@ -86,10 +93,28 @@ impl ReachingLoss {
         }
     }
 
+    /// The loss for reaching the pose `goal` (position and orientation) with the flange.
+    pub fn pose(model: &Model, goal: &Pose) -> Self {
+        let mut loss = Self::new(model, goal.translation.into());
+        loss.orientation = Some(goal.rotation);
+        loss
+    }
+
     /// Distance of the flange from the goal at joint positions `q`.
     pub fn distance(&mut self, model: &Model, q: &[f64]) -> f64 {
+        self.errors(model, q).0
+    }
+
+    /// Position error (m) and, for a 6D goal, rotation error (rad, else 0) at `q`.
+    pub fn errors(&mut self, model: &Model, q: &[f64]) -> (f64, f64) {
         forward_kinematics(model, &mut self.data, q);
-        (self.data.frame_in_world[self.frame.0].translation - Vector3::from(self.goal)).norm()
+        let pose = &self.data.frame_in_world[self.frame.0];
+        let position = (pose.translation - Vector3::from(self.goal)).norm();
+        let rotation = self.orientation.map_or(0.0, |r| {
+            let e = se3_log(&Pose::new(r.transpose() * pose.rotation, Vector3::zeros()));
+            e.fixed_rows::<3>(3).norm()
+        });
+        (position, rotation)
     }
 
     /// The loss of trajectory `x` (the QP's layout) and its gradient, written to `grad`.
@@ -124,13 +149,33 @@ impl ReachingLoss {
             } else {
                 (w.position, w.ee_velocity, w.posture)
             };
-            // |ee - g|: d/dq = J' e/|e|.
             let jac = &self.jacobian;
-            loss += norm_term(w_pos, e.as_slice(), &mut |r, gr| {
-                for j in 0..nq {
-                    grad[qi + j] += jac[(r, j)] * gr;
-                }
-            });
+            if let Some(r_des) = self.orientation {
+                // |log6(E)|, E = T_des^-1 T(q). A joint moves T on the right by the body
+                // twist [R' J_lin; R' J_ang], so d log6(E)/dq = Jlog6(E) [R' J_lin; R' J_ang].
+                let rot = self.data.frame_in_world[self.frame.0].rotation;
+                let error = Pose::new(r_des.transpose() * rot, r_des.transpose() * e);
+                let log = se3_log(&error);
+                let body = rot.transpose();
+                let jlog = se3_log_jacobian(&error);
+                loss += norm_term(w_pos, log.as_slice(), &mut |r, gr| {
+                    for j in 0..nq {
+                        let lin = body * Vector3::new(jac[(0, j)], jac[(1, j)], jac[(2, j)]);
+                        let ang = body * Vector3::new(jac[(3, j)], jac[(4, j)], jac[(5, j)]);
+                        let d = (0..3)
+                            .map(|c| jlog[(r, c)] * lin[c] + jlog[(r, c + 3)] * ang[c])
+                            .sum::<f64>();
+                        grad[qi + j] += d * gr;
+                    }
+                });
+            } else {
+                // |ee - g|: d/dq = J' e/|e|.
+                loss += norm_term(w_pos, e.as_slice(), &mut |r, gr| {
+                    for j in 0..nq {
+                        grad[qi + j] += jac[(r, j)] * gr;
+                    }
+                });
+            }
             // |J v|: d/dv = J' u, d/dq = (d(Jv)/dq)' u.
             let mut ee_vel = Vector3::zeros();
             for j in 0..nq {
@@ -219,6 +264,21 @@ impl ObstacleBarrier {
             data: Data::new(model),
             jacobian: Jacobian::zeros(model.nv()),
         })
+    }
+
+    /// Smallest distance outside any obstacle of any watched frame at `q` (negative inside).
+    pub fn clearance(&mut self, model: &Model, q: &[f64]) -> f64 {
+        forward_kinematics(model, &mut self.data, q);
+        let mut min = f64::INFINITY;
+        for &frame in &self.frames {
+            let p = self.data.frame_in_world[frame.0].translation;
+            for (center, axes) in &self.obstacles {
+                let s = Vector3::from(*axes);
+                let u = (p - Vector3::from(*center)).component_div(&s);
+                min = min.min((u.norm() - 1.0) * s.min());
+            }
+        }
+        min
     }
 
     /// Adds the barrier over every knot of `x` to `grad` and returns its value.

@@ -25,6 +25,7 @@ fn adam_through_the_qp_lowers_the_task_loss() {
     let mut task = TaskLoss {
         reach: ReachingLoss::new(&model, [0.55, 0.25, 0.45]),
         barrier: None,
+        via_point: None,
     };
     let mut rng = StdRng::seed_from_u64(1);
     // One iteration only: the loss of the initial guess.
@@ -73,6 +74,7 @@ fn a_task_in_mpc_fashion_reaches_its_goal_and_a_seed_repeats_it() {
         let mut task = TaskLoss {
             reach: ReachingLoss::new(&model, goal),
             barrier: None,
+            via_point: None,
         };
         let mut rng = StdRng::seed_from_u64(7);
         solver
@@ -82,6 +84,7 @@ fn a_task_in_mpc_fashion_reaches_its_goal_and_a_seed_repeats_it() {
     let mut task = TaskLoss {
         reach: ReachingLoss::new(&model, goal),
         barrier: None,
+        via_point: None,
     };
     let start = task.reach.distance(&model, &Q_NOM);
     let result = run(&mut solver);

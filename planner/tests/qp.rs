@@ -260,9 +260,19 @@ fn iiwa() -> robot_model::Model {
 
 #[test]
 fn the_reaching_loss_gradient_matches_finite_differences() {
+    check_reaching_gradient(false);
+}
+
+#[test]
+fn the_6d_pose_loss_gradient_matches_finite_differences() {
+    check_reaching_gradient(true);
+}
+
+/// The 3D (or 6D pose) reaching loss against central differences on random trajectories.
+fn check_reaching_gradient(pose: bool) {
     let model = iiwa();
     let spec = QpSpec::default();
-    let mut rng = StdRng::seed_from_u64(4);
+    let mut rng = StdRng::seed_from_u64(if pose { 14 } else { 4 });
     let n = spec.vars();
     for trial in 0..5 {
         let goal = [
@@ -270,7 +280,20 @@ fn the_reaching_loss_gradient_matches_finite_differences() {
             rng.random_range(-0.4..0.4),
             rng.random_range(0.2..0.7),
         ];
-        let mut task = planner::task::ReachingLoss::new(&model, goal);
+        let mut task = if pose {
+            let twist = robot_model::Twist::from_fn(|k, _| {
+                if k < 3 {
+                    goal[k]
+                } else {
+                    rng.random_range(-2.0..2.0)
+                }
+            });
+            let mut target = robot_model::se3_exp(&twist);
+            target.translation = goal.into();
+            planner::task::ReachingLoss::pose(&model, &target)
+        } else {
+            planner::task::ReachingLoss::new(&model, goal)
+        };
         let x: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
         let mut grad = vec![0.0; n];
         let loss = task.loss_and_gradient(&model, &spec, &x, &mut grad);

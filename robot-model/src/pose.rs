@@ -4,7 +4,7 @@
 //! A rotation matrix rather than a quaternion: composing and applying poses is what the
 //! kinematic recursions do most, and matrices do both with fewer operations.
 
-use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3, Vector6};
+use nalgebra::{Matrix3, Matrix6, Rotation3, UnitQuaternion, Vector3, Vector6};
 
 /// A twist or spatial error vector, ordered `[linear; angular]`.
 pub type Twist = Vector6<f64>;
@@ -153,6 +153,47 @@ pub fn pose_error(current: &Pose, desired: &Pose) -> Twist {
     se3_log(&current.inverse().compose(desired))
 }
 
+/// Derivative of [`se3_log`] at `pose` for a perturbation on the right, `pose * exp(d)`
+/// with `d = [linear; angular]` (Pinocchio's `Jlog6`): `log(pose * exp(d)) ~ log(pose) + J d`.
+///
+/// With `log(pose) = (v, w)`, `w = log(R)`, `v = V^-1(w) p`:
+/// - `dw = Jr^-1(w) d_ang`, the inverse right Jacobian of SO(3);
+/// - `dp = R d_lin`, so `dv = V^-1(w) R d_lin + D dw` with `D = d(V^-1(w) p)/dw`,
+///   and `V^-1(w) R = Jr^-1(w)`.
+pub fn se3_log_jacobian(pose: &Pose) -> Matrix6<f64> {
+    let w = so3_log(&pose.rotation);
+    let p = pose.translation;
+    let theta2 = w.norm_squared();
+    let wx = skew(&w);
+    // c as in se3_log; h = c'(theta) / theta; k = the Jr^-1 coefficient.
+    let (c, h, k) = if theta2 < 1e-6 {
+        (
+            1.0 / 12.0 + theta2 / 720.0,
+            1.0 / 360.0 + theta2 / 7560.0,
+            1.0 / 12.0 + theta2 / 720.0,
+        )
+    } else {
+        let theta = theta2.sqrt();
+        let half_cot = 1.0 / (0.5 * theta).tan();
+        let half_csc2 = 1.0 / (0.5 * theta).sin().powi(2);
+        let c = 1.0 / theta2 - half_cot / (2.0 * theta);
+        let dc = -2.0 / (theta2 * theta) + half_csc2 / (4.0 * theta) + half_cot / (2.0 * theta2);
+        // Jr^-1 = I + [w]/2 + k [w]^2 with the same k as c (both 1/t^2 - cot(t/2)/(2t)).
+        (c, dc / theta, c)
+    };
+    let jr_inv = Matrix3::identity() + 0.5 * wx + k * wx * wx;
+    let wp = w.dot(&p);
+    // d/dw of V^-1(w) p = p - w x p / 2 + c (w (w.p) - |w|^2 p).
+    let d = 0.5 * skew(&p)
+        + c * (Matrix3::identity() * wp + w * p.transpose() - 2.0 * p * w.transpose())
+        + (w * wp - theta2 * p) * (h * w.transpose());
+    let mut j = Matrix6::zeros();
+    j.fixed_view_mut::<3, 3>(0, 0).copy_from(&jr_inv);
+    j.fixed_view_mut::<3, 3>(0, 3).copy_from(&(d * jr_inv));
+    j.fixed_view_mut::<3, 3>(3, 3).copy_from(&jr_inv);
+    j
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -203,5 +244,28 @@ mod tests {
         assert!((r - (ry * rx).matrix()).abs().max() < 1e-15);
         let back = Pose::new(r, Vector3::zeros()).rpy();
         assert!((back[0] - 0.3).abs() < 1e-14 && (back[1] - 0.4).abs() < 1e-14);
+    }
+
+    #[test]
+    fn log_jacobian_matches_finite_differences() {
+        let poses = [
+            se3_exp(&Twist::new(0.3, -0.2, 0.5, 0.4, -0.9, 0.2)),
+            se3_exp(&Twist::new(0.3, -0.2, 0.5, 1e-5, 2e-5, -1e-5)),
+            se3_exp(&Twist::new(-0.1, 0.6, 0.2, 0.0, 0.0, 0.0)),
+            se3_exp(&Twist::new(0.2, 0.1, -0.4, 1.2, 1.0, -1.4)),
+        ];
+        let h = 1e-6;
+        for pose in &poses {
+            let j = se3_log_jacobian(pose);
+            for k in 0..6 {
+                let mut d = Twist::zeros();
+                d[k] = h;
+                let plus = se3_log(&pose.compose(&se3_exp(&d)));
+                let minus = se3_log(&pose.compose(&se3_exp(&-d)));
+                let fd = (plus - minus) / (2.0 * h);
+                let err = (fd - j.column(k)).abs().max();
+                assert!(err < 1e-6, "column {k}: fd {fd:?} vs {:?}", j.column(k));
+            }
+        }
     }
 }

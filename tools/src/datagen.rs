@@ -5,6 +5,16 @@
 //! posture +-0.3 rad, joint 1 +-0.8, joint 3 +-0.6, velocities +-0.7 rad/s) with
 //! probability 1/3, otherwise where the previous task of its chain ended.
 //!
+//! The other tasks ([`sample_goal`]):
+//! - `obstacle`: a sphere of radius U(0.1, 0.15) m placed on the way, at 35-65% of the
+//!   straight line from the flange to the goal (+-3 cm), clear of the start posture and of
+//!   the goal by 5 cm; the solves aim at a via point 5 cm above the sphere until the flange
+//!   passes it (the reference's help), and a task is kept only if no watched frame ever
+//!   enters the sphere;
+//! - `pose`: the pose of the flange at a random posture (nominal +-0.6 rad, joint 1
+//!   +-1.2), so that every goal is reachable, drawn until its position lies in the
+//!   reaching workspace; kept within 5 cm and 0.2 rad.
+//!
 //! The work is split into `chains`, each with its own seeded generator and run in order,
 //! the chains in parallel (rayon): the result depends on the seed and the chain count, not
 //! on the thread count. SIGINT stops the chains after their current task and the samples
@@ -16,20 +26,22 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
-use planner::bilevel::{BilevelConfig, BilevelSolver, TaskLoss};
+use planner::bilevel::{BilevelConfig, BilevelSolver};
 use planner::dataset::{DATASET_FORMAT, Dataset, DatasetMeta};
+use planner::goal::{Goal, Sphere, TaskKind};
 use planner::qp::QpSpec;
-use planner::task::ReachingLoss;
+use planner::task::ObstacleBarrier;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
+use robot_model::{Data, Model, forward_kinematics};
 
 /// The reference's nominal posture.
 pub const Q_NOMINAL: [f64; 7] = [0.0218, 0.3321, -0.0001, -0.8714, 0.6033, -0.0014, 0.0001];
 
 #[derive(Debug, Clone)]
 pub struct DatagenConfig {
-    pub task: String,
+    pub task: TaskKind,
     pub samples: usize,
     pub seed: u64,
     pub chains: usize,
@@ -60,21 +72,77 @@ pub fn random_goal(rng: &mut impl Rng) -> [f64; 3] {
     [r * theta.sin(), r * theta.cos(), z]
 }
 
-/// A start state from the reference's distribution, within the joint limits.
-pub fn random_start(model: &robot_model::Model, rng: &mut impl Rng) -> (Vec<f64>, Vec<f64>) {
-    let q = (0..7)
+/// The nominal posture moved by U(-spread, spread) per joint (`spreads` per joint),
+/// within the joint limits.
+fn random_posture(model: &Model, spreads: [f64; 7], rng: &mut impl Rng) -> Vec<f64> {
+    (0..7)
         .map(|j| {
-            let spread = match j {
-                0 => 0.8,
-                2 => 0.6,
-                _ => 0.3,
-            };
             let l = &model.limits[j];
-            (Q_NOMINAL[j] + rng.random_range(-spread..spread)).clamp(l.lower, l.upper)
+            (Q_NOMINAL[j] + rng.random_range(-spreads[j]..spreads[j])).clamp(l.lower, l.upper)
         })
-        .collect();
+        .collect()
+}
+
+/// A start state from the reference's distribution, within the joint limits.
+pub fn random_start(model: &Model, rng: &mut impl Rng) -> (Vec<f64>, Vec<f64>) {
+    let q = random_posture(model, [0.8, 0.3, 0.6, 0.3, 0.3, 0.3, 0.3], rng);
     let v = (0..7).map(|_| rng.random_range(-0.7..0.7)).collect();
     (q, v)
+}
+
+/// Whether a point lies in the reference's goal workspace (a little wider in r and z).
+fn in_workspace(p: &nalgebra::Vector3<f64>) -> bool {
+    let r = (p.x * p.x + p.y * p.y).sqrt();
+    let theta = p.x.atan2(p.y);
+    (0.45..=0.9).contains(&r)
+        && (0.1..=0.65).contains(&p.z)
+        && (0.15 * std::f64::consts::PI..=0.9 * std::f64::consts::PI).contains(&theta)
+}
+
+/// A goal of `kind` for a task starting at posture `q` (see the module doc), and for an
+/// obstacle task the via point above the obstacle.
+pub fn sample_goal(
+    kind: TaskKind,
+    model: &Model,
+    q: &[f64],
+    rng: &mut impl Rng,
+) -> (Goal, Option<[f64; 3]>) {
+    match kind {
+        TaskKind::Reach => (Goal::reach(random_goal(rng)), None),
+        TaskKind::Pose => {
+            let mut data = Data::new(model);
+            loop {
+                let posture = random_posture(model, [1.2, 0.6, 0.6, 0.6, 0.6, 0.6, 0.6], rng);
+                forward_kinematics(model, &mut data, &posture);
+                let pose = data.frame_in_world[model.tip_frame().0];
+                if in_workspace(&pose.translation) {
+                    return (Goal::pose(pose.translation.into(), pose.rotation), None);
+                }
+            }
+        }
+        TaskKind::Obstacle => {
+            let mut data = Data::new(model);
+            forward_kinematics(model, &mut data, q);
+            let start = data.frame_in_world[model.tip_frame().0].translation;
+            loop {
+                let goal = nalgebra::Vector3::from(random_goal(rng));
+                let radius = rng.random_range(0.1..0.15);
+                let along = rng.random_range(0.35..0.65);
+                let jitter = nalgebra::Vector3::from_fn(|_, _| rng.random_range(-0.03..0.03));
+                let centre = start + (goal - start) * along + jitter;
+                let sphere = Sphere {
+                    centre: centre.into(),
+                    radius,
+                };
+                let mut barrier = ObstacleBarrier::new(model, vec![(sphere.centre, [radius; 3])])
+                    .expect("the iiwa model has the barrier frames");
+                if (goal - centre).norm() > radius + 0.05 && barrier.clearance(model, q) > 0.05 {
+                    let via = [centre.x, centre.y, centre.z + radius + 0.05];
+                    return (Goal::avoiding(goal.into(), sphere), Some(via));
+                }
+            }
+        }
+    }
 }
 
 struct ChainResult {
@@ -86,7 +154,7 @@ struct ChainResult {
 }
 
 fn run_chain(
-    model: &robot_model::Model,
+    model: &Model,
     cfg: &DatagenConfig,
     chain: usize,
     quota: usize,
@@ -111,17 +179,17 @@ fn run_chain(
         if attempt > 0 && rng.random_bool(1.0 / 3.0) {
             (q, v) = random_start(model, &mut rng);
         }
-        let goal = random_goal(&mut rng);
-        let mut task = TaskLoss {
-            reach: ReachingLoss::new(model, goal),
-            barrier: None,
-        };
+        let (goal, via_point) = sample_goal(cfg.task, model, &q, &mut rng);
+        let mut task = goal.task_loss(model)?;
+        task.via_point = via_point;
         let result = solver.run_task(model, &mut task, &q, &v, &mut rng)?;
         if result.accepted {
             out.accepted += 1;
             out.distance_sum += result.final_distance;
+            let mut features = vec![0.0; cfg.task.goal_width()];
+            goal.write_features(&mut features);
             for (sq, sv, step) in &result.steps {
-                out.inputs.extend(sq.iter().chain(sv).chain(&goal));
+                out.inputs.extend(sq.iter().chain(sv).chain(&features));
                 out.targets.extend(step.w.iter().chain(&step.x_nom));
             }
             bar.inc(result.steps.len() as u64);
@@ -138,17 +206,7 @@ fn run_chain(
 }
 
 /// Generates the data set and writes it to `out`.
-pub fn datagen(
-    model: &robot_model::Model,
-    cfg: &DatagenConfig,
-    out: &Path,
-) -> anyhow::Result<DatagenSummary> {
-    if cfg.task != "reach" {
-        bail!(
-            "--task {}: only 'reach' is implemented so far (the obstacle and pose tasks are still open in the learning-pipeline issue)",
-            cfg.task
-        );
-    }
+pub fn datagen(model: &Model, cfg: &DatagenConfig, out: &Path) -> anyhow::Result<DatagenSummary> {
     anyhow::ensure!(cfg.samples > 0, "--samples must be > 0");
     anyhow::ensure!(cfg.chains > 0, "--chains must be > 0");
     anyhow::ensure!(cfg.bilevel.mpc_steps > 0, "the MPC step count must be > 0");
@@ -191,7 +249,7 @@ pub fn datagen(
         inputs.extend(r.inputs);
         targets.extend(r.targets);
     }
-    let input_width = 2 * cfg.spec.joints + 3;
+    let input_width = cfg.task.input_width(cfg.spec.joints);
     let target_width = 2 * cfg.spec.vars();
     let samples = (inputs.len() / input_width).min(cfg.samples);
     inputs.truncate(samples * input_width);
@@ -201,7 +259,7 @@ pub fn datagen(
     let b = &cfg.bilevel;
     let meta = DatasetMeta {
         format: DATASET_FORMAT.to_string(),
-        task: cfg.task.clone(),
+        task: cfg.task.name().to_string(),
         samples,
         joints: cfg.spec.joints,
         steps: cfg.spec.steps,
@@ -222,6 +280,8 @@ pub fn datagen(
             "mpc_steps": b.mpc_steps,
             "accept_distance": b.accept_distance,
             "x_nom_init": b.x_nom_init,
+            "accept_rotation": b.accept_rotation,
+            "via_reached": b.via_reached,
         }),
     };
     Dataset {

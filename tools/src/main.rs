@@ -98,9 +98,9 @@ enum Command {
     },
     /// Generate the QPNet data set by solving the bi-level problem (tasks in MPC fashion).
     Datagen {
-        /// reach (obstacle and pose are not implemented yet).
-        #[arg(long, default_value = "reach")]
-        task: String,
+        /// reach, obstacle or pose.
+        #[arg(long, default_value = "reach", value_parser = parse_task)]
+        task: planner::goal::TaskKind,
         #[arg(long, default_value_t = 10_000)]
         samples: usize,
         #[arg(long, default_value_t = 1)]
@@ -110,8 +110,9 @@ enum Command {
         chains: usize,
         #[arg(long, default_value = "assets/iiwa14.urdf")]
         urdf: PathBuf,
-        #[arg(long, default_value = "runs/dataset-reach.safetensors")]
-        out: PathBuf,
+        /// Default: runs/dataset-<task>.safetensors.
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Train a network.
     Train {
@@ -123,6 +124,11 @@ enum Command {
         #[command(subcommand)]
         what: Bench,
     },
+}
+
+fn parse_task(name: &str) -> Result<planner::goal::TaskKind, String> {
+    planner::goal::TaskKind::parse(name)
+        .ok_or_else(|| format!("'{name}' is none of reach, obstacle, pose"))
 }
 
 #[derive(Subcommand)]
@@ -320,6 +326,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         } => {
             warn_if_debug();
             let model = Model::from_urdf_file(&urdf)?;
+            let out = out.unwrap_or_else(|| {
+                PathBuf::from(format!("runs/dataset-{}.safetensors", task.name()))
+            });
             if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
                 std::fs::create_dir_all(dir)
                     .with_context(|| format!("creating {}", dir.display()))?;

@@ -5,9 +5,15 @@
 use std::path::{Path, PathBuf};
 
 use planner::bilevel::BilevelConfig;
+use planner::bilevel::BilevelSolver;
 use planner::dataset::{Dataset, DatasetError};
+use planner::goal::Goal;
+use planner::goal::TaskKind;
 use planner::qp::QpSpec;
-use tools::datagen::{DatagenConfig, datagen};
+use planner::task::ObstacleBarrier;
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use tools::datagen::{DatagenConfig, datagen, random_start, sample_goal};
 
 fn model() -> robot_model::Model {
     robot_model::Model::from_urdf_file(
@@ -24,7 +30,7 @@ fn temp_dir(tag: &str) -> PathBuf {
 
 fn config(task: &str) -> DatagenConfig {
     DatagenConfig {
-        task: task.into(),
+        task: TaskKind::parse(task).unwrap(),
         samples: 40,
         seed: 3,
         chains: 2,
@@ -94,15 +100,86 @@ fn a_tiny_data_set_is_generated_loaded_and_repeated() {
 }
 
 #[test]
-fn tasks_not_built_yet_are_refused_clearly() {
-    let dir = temp_dir("refused");
-    let err = datagen(&model(), &config("obstacle"), &dir.join("x.safetensors")).unwrap_err();
-    assert!(
-        err.to_string().contains("only 'reach' is implemented"),
-        "{err}"
-    );
-    assert!(!dir.join("x.safetensors").exists());
+fn obstacle_and_pose_data_sets_carry_their_goals() {
+    let dir = temp_dir("tasks");
+    let model = model();
+    for (task, width) in [("obstacle", 21), ("pose", 23)] {
+        let path = dir.join(format!("{task}.safetensors"));
+        let summary = datagen(&model, &config(task), &path).unwrap();
+        assert_eq!(
+            summary.accepted_tasks, 2,
+            "{task}: one accepted task per chain"
+        );
+        let set = Dataset::load(&path).unwrap();
+        assert_eq!(set.meta.task, task);
+        assert_eq!(set.meta.input_width(), width);
+        assert_eq!(set.inputs.len(), 40 * width);
+        for row in set.inputs.chunks_exact(width) {
+            let features = &row[14..];
+            let goal = Goal::from_features(TaskKind::parse(task).unwrap(), features);
+            let mut back = vec![0.0; width - 14];
+            goal.write_features(&mut back);
+            let diff = back.iter().zip(features).map(|(a, b)| (a - b).abs());
+            assert!(
+                diff.fold(0.0, f64::max) < 1e-9,
+                "{task}: features round trip"
+            );
+            if let Some(o) = goal.obstacle {
+                assert!((0.1..0.15).contains(&o.radius), "radius {}", o.radius);
+                let to_goal = (0..3).map(|k| (goal.position[k] - o.centre[k]).powi(2));
+                assert!(to_goal.sum::<f64>().sqrt() > o.radius + 0.05);
+            }
+        }
+    }
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn obstacle_tasks_go_around_a_sphere_that_a_plain_reach_goes_through() {
+    // Obstacles sampled on the way: without the barrier the flange's path enters some of
+    // them; with it (and the via point) none is ever entered and the goal is still reached.
+    let model = model();
+    let mut rng = StdRng::seed_from_u64(11);
+    let mut solver = BilevelSolver::new(QpSpec::default(), BilevelConfig::default()).unwrap();
+    let (mut entered_without, mut reached) = (0, 0);
+    let tasks = 4;
+    for _ in 0..tasks {
+        let (q, v) = random_start(&model, &mut rng);
+        let (goal, via) = sample_goal(TaskKind::Obstacle, &model, &q, &mut rng);
+        let mut avoiding = goal.task_loss(&model).unwrap();
+        avoiding.via_point = via;
+        let with = solver
+            .run_task(&model, &mut avoiding, &q, &v, &mut rng)
+            .unwrap();
+        assert!(
+            with.min_clearance > 0.0,
+            "entered the sphere by {}",
+            -with.min_clearance
+        );
+        reached += usize::from(with.final_distance < 0.05);
+        // The same goal as a plain reach, its path measured against the same sphere.
+        let mut plain = Goal::reach(goal.position).task_loss(&model).unwrap();
+        let without = solver
+            .run_task(&model, &mut plain, &q, &v, &mut rng)
+            .unwrap();
+        let sphere = goal.obstacle.unwrap();
+        let mut barrier =
+            ObstacleBarrier::new(&model, vec![(sphere.centre, [sphere.radius; 3])]).unwrap();
+        let spec = solver.spec().clone();
+        let entered = without.steps.iter().any(|(_, _, step)| {
+            (0..=spec.steps)
+                .any(|t| barrier.clearance(&model, &step.x[spec.q(t, 0)..spec.q(t, 0) + 7]) < 0.0)
+        });
+        entered_without += usize::from(entered);
+    }
+    assert!(
+        entered_without > 0,
+        "no sampled obstacle was in the way of a plain reach"
+    );
+    assert!(
+        reached >= tasks - 1,
+        "{reached} of {tasks} obstacle tasks reached the goal"
+    );
 }
 
 #[test]
