@@ -28,8 +28,10 @@ pub struct BilevelConfig {
     pub mpc_steps: usize,
     /// A task is kept when the flange ends this close to the goal (m).
     pub accept_distance: f64,
-    /// Initial x_nom entries (w starts uniform in [0, 1)).
+    /// Initial x_nom entries.
     pub x_nom_init: f64,
+    /// Initial w entries: this value, or uniform in [0, 1) when `None` (the reference).
+    pub w_init: Option<f64>,
     /// A pose task is kept when the flange's rotation error ends below this (rad).
     pub accept_rotation: f64,
     /// The via point counts as passed this close to it (m).
@@ -47,6 +49,7 @@ impl Default for BilevelConfig {
             mpc_steps: 20,
             accept_distance: 0.05,
             x_nom_init: 0.05,
+            w_init: None,
             accept_rotation: 0.2,
             via_reached: 0.1,
         }
@@ -86,6 +89,8 @@ pub struct StepResult {
     pub x: Vec<f64>,
     pub loss: f64,
     pub iterations: usize,
+    /// Time the solve took (for the offline evaluation's comparison).
+    pub solve_ns: u64,
 }
 
 /// One task's samples and outcome.
@@ -131,10 +136,11 @@ impl BilevelSolver {
         v0: &[f64],
         rng: &mut impl Rng,
     ) -> Result<StepResult, QpError> {
+        let started = std::time::Instant::now();
         let n = self.qp.spec().vars();
         let cfg = self.config.clone();
         let mut params: Vec<f64> = (0..n)
-            .map(|_| rng.random_range(0.0..1.0))
+            .map(|_| cfg.w_init.unwrap_or_else(|| rng.random_range(0.0..1.0)))
             .chain(std::iter::repeat_n(cfg.x_nom_init, n))
             .collect();
         let (mut m, mut v) = (vec![0.0; 2 * n], vec![0.0; 2 * n]);
@@ -152,6 +158,7 @@ impl BilevelSolver {
                     x: sol.x.clone(),
                     loss,
                     iterations: iteration,
+                    solve_ns: 0,
                 });
             }
             if loss < cfg.loss_stop || (previous - loss).abs() < cfg.change_stop {
@@ -168,7 +175,9 @@ impl BilevelSolver {
                 params[k] -= cfg.learning_rate * m_hat / (v_hat.sqrt() + eps);
             }
         }
-        Ok(best.expect("at least one iteration ran"))
+        let mut best = best.expect("at least one iteration ran");
+        best.solve_ns = started.elapsed().as_nanos() as u64;
+        Ok(best)
     }
 
     /// A task in MPC fashion from (q0, v0): each solve starts from the last knot of the

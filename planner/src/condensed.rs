@@ -1,6 +1,7 @@
 //! The same QP condensed onto the accelerations: the dynamics give `x = S a + T z0` with
 //! `z0 = [q0; v0]`, so the QP becomes a box-constrained QP in `a` (nq * steps values),
-//! `min 1/2 a'Ha + f'a, |a| <= a_max`, solved exactly by a primal active-set method. It
+//! `min 1/2 a'Ha + f'a, |a| <= a_max`, which splits into one small QP per joint (H is
+//! block diagonal), each solved exactly by a primal active-set method. It
 //! agrees with [`crate::qp::ClarabelQp`] (tested to 1e-6) and is exact to rounding, which
 //! is what the gradient checks and the data generation need.
 //!
@@ -44,7 +45,27 @@ pub struct CondensedQp {
     /// x = S a + T z0.
     s: DMatrix<f64>,
     t: DMatrix<f64>,
-    a_max: Vec<f64>,
+    /// The entries of x that belong to each joint (its q, v and a at every knot).
+    joint_rows: Vec<Vec<usize>>,
+}
+
+/// Preallocated buffers of one solver user ([`CondensedQp::workspace`]); the solution of
+/// the last [`CondensedQp::solve_in`] is in `solution`.
+#[derive(Debug, Clone)]
+pub struct CondensedWorkspace {
+    pub solution: CondensedSolution,
+    diag: Vec<f64>,
+    linear: Vec<f64>,
+    x0: Vec<f64>,
+    // One joint's box QP: H (m x m), f, a, bounds, the free set, the Cholesky factor of
+    // H_ff (row-major, lower) and the right-hand side that becomes the free minimiser.
+    h: Vec<f64>,
+    f: Vec<f64>,
+    a: Vec<f64>,
+    bounds: Vec<Bound>,
+    free: Vec<usize>,
+    factor: Vec<f64>,
+    rhs: Vec<f64>,
 }
 
 impl CondensedQp {
@@ -89,12 +110,52 @@ impl CondensedQp {
             roll(&z, &zero_a, &mut column);
             t.set_column(k, &DVector::from_column_slice(&column));
         }
-        let a_max = (0..na).map(|k| spec.a_max[k % nq]).collect();
-        Ok(Self { spec, s, t, a_max })
+        let joint_rows = (0..nq)
+            .map(|j| {
+                let mut rows: Vec<usize> = (0..=spec.steps)
+                    .flat_map(|t| [spec.q(t, j), spec.v(t, j)])
+                    .chain((0..spec.steps).map(|t| spec.a(t, j)))
+                    .collect();
+                rows.sort_unstable();
+                rows
+            })
+            .collect();
+        Ok(Self {
+            spec,
+            s,
+            t,
+            joint_rows,
+        })
     }
 
     pub fn spec(&self) -> &QpSpec {
         &self.spec
+    }
+
+    /// Buffers for [`CondensedQp::solve_in`], sized for this QP once.
+    pub fn workspace(&self) -> CondensedWorkspace {
+        let spec = &self.spec;
+        let (n, m) = (spec.vars(), spec.steps);
+        let na = spec.joints * m;
+        CondensedWorkspace {
+            solution: CondensedSolution {
+                x: vec![0.0; n],
+                a: vec![0.0; na],
+                bounds: vec![Bound::Free; na],
+                bound_duals: vec![0.0; na],
+                iterations: 0,
+            },
+            diag: vec![0.0; n],
+            linear: vec![0.0; n],
+            x0: vec![0.0; n],
+            h: vec![0.0; m * m],
+            f: vec![0.0; m],
+            a: vec![0.0; m],
+            bounds: vec![Bound::Free; m],
+            free: Vec::with_capacity(m),
+            factor: vec![0.0; m * m],
+            rhs: vec![0.0; m],
+        }
     }
 
     /// Solves the QP for the measured state and the cost (w, x_nom).
@@ -105,11 +166,28 @@ impl CondensedQp {
         w: &[f64],
         x_nom: &[f64],
     ) -> Result<CondensedSolution, QpError> {
+        let mut ws = self.workspace();
+        self.solve_in(&mut ws, q0, v0, w, x_nom)?;
+        Ok(ws.solution)
+    }
+
+    /// [`CondensedQp::solve`] into `ws.solution`, without allocating (the planner's hot
+    /// path). The joints do not interact (the dynamics are per joint and the cost is
+    /// diagonal), so the box QP splits into one small QP per joint over its `steps`
+    /// accelerations.
+    pub fn solve_in(
+        &self,
+        ws: &mut CondensedWorkspace,
+        q0: &[f64],
+        v0: &[f64],
+        w: &[f64],
+        x_nom: &[f64],
+    ) -> Result<(), QpError> {
         let spec = &self.spec;
-        let n = spec.vars();
+        let (n, nq, m) = (spec.vars(), spec.joints, spec.steps);
         for (what, values, len) in [
-            ("q0", q0, spec.joints),
-            ("v0", v0, spec.joints),
+            ("q0", q0, nq),
+            ("v0", v0, nq),
             ("w", w, n),
             ("x_nom", x_nom, n),
         ] {
@@ -124,25 +202,55 @@ impl CondensedQp {
                 return Err(QpError::NotFinite { what });
             }
         }
-        let mut diag = vec![0.0; n];
-        let mut linear = vec![0.0; n];
-        spec.cost(w, x_nom, &mut diag, &mut linear);
-        let d = DVector::from_vec(diag);
-        let z0 = DVector::from_iterator(2 * spec.joints, q0.iter().chain(v0).copied());
-        let x0 = &self.t * &z0;
-        // H = S' D S, f = S' (D x0 + q)
-        let ds = DMatrix::from_fn(n, self.s.ncols(), |i, k| d[i] * self.s[(i, k)]);
-        let h = self.s.transpose() * ds;
-        let f = self.s.transpose() * (d.component_mul(&x0) + DVector::from_vec(linear));
-        let (a, bounds, duals, iterations) = box_qp(&h, &f, &self.a_max)?;
-        let x = &self.s * &a + x0;
-        Ok(CondensedSolution {
-            x: x.as_slice().to_vec(),
-            a: a.as_slice().to_vec(),
-            bounds,
-            bound_duals: duals,
-            iterations,
-        })
+        spec.cost(w, x_nom, &mut ws.diag, &mut ws.linear);
+        ws.solution.iterations = 0;
+        for j in 0..nq {
+            let rows = &self.joint_rows[j];
+            // x0 = T z0 on this joint's rows; H = S' D S and f = S' (D x0 + q) on its
+            // accelerations (column k * nq + j of S).
+            for &i in rows {
+                ws.x0[i] = self.t[(i, j)] * q0[j] + self.t[(i, nq + j)] * v0[j];
+            }
+            for k in 0..m {
+                let ck = k * nq + j;
+                let mut fk = 0.0;
+                for &i in rows {
+                    fk += self.s[(i, ck)] * (ws.diag[i] * ws.x0[i] + ws.linear[i]);
+                }
+                ws.f[k] = fk;
+                for l in 0..=k {
+                    let cl = l * nq + j;
+                    let mut hkl = 0.0;
+                    for &i in rows {
+                        hkl += self.s[(i, ck)] * ws.diag[i] * self.s[(i, cl)];
+                    }
+                    ws.h[k * m + l] = hkl;
+                    ws.h[l * m + k] = hkl;
+                }
+            }
+            let iterations = box_qp(ws, m, spec.a_max[j])?;
+            ws.solution.iterations += iterations;
+            // Gradient of the joint's QP at its solution, for the bound multipliers.
+            for k in 0..m {
+                let grad = ws.f[k] + (0..m).map(|l| ws.h[k * m + l] * ws.a[l]).sum::<f64>();
+                let c = k * nq + j;
+                ws.solution.a[c] = ws.a[k];
+                ws.solution.bounds[c] = ws.bounds[k];
+                ws.solution.bound_duals[c] = match ws.bounds[k] {
+                    Bound::Upper => -grad,
+                    Bound::Lower => grad,
+                    Bound::Free => 0.0,
+                };
+            }
+            for &i in rows {
+                let mut xi = ws.x0[i];
+                for k in 0..m {
+                    xi += self.s[(i, k * nq + j)] * ws.a[k];
+                }
+                ws.solution.x[i] = xi;
+            }
+        }
+        Ok(())
     }
 
     /// `dL/dw` and `dL/dx_nom` from `dL/dx` at a solution, by implicit differentiation with
@@ -187,71 +295,98 @@ impl CondensedQp {
     }
 }
 
-/// What [`box_qp`] returns: the solution, the active bounds, their multipliers and the
-/// iterations it took.
-type BoxSolution = (DVector<f64>, Vec<Bound>, Vec<f64>, usize);
-
-/// `min 1/2 a'Ha + f'a` s.t. `|a_k| <= u_k`, by a primal active-set method from a = 0
-/// (feasible).
-fn box_qp(h: &DMatrix<f64>, f: &DVector<f64>, u: &[f64]) -> Result<BoxSolution, QpError> {
-    let n = f.len();
-    let mut a = DVector::zeros(n);
-    let mut bounds = vec![Bound::Free; n];
+/// `min 1/2 a'Ha + f'a` s.t. `|a_k| <= u` over `ws.h` (m x m) and `ws.f`, by a primal
+/// active-set method from a = 0 (feasible); the result is left in `ws.a` and `ws.bounds`.
+/// Returns the iterations it took.
+fn box_qp(ws: &mut CondensedWorkspace, m: usize, u: f64) -> Result<usize, QpError> {
     let tol = 1e-12;
-    for iteration in 1..=20 * n + 20 {
-        let free: Vec<usize> = (0..n).filter(|&k| bounds[k] == Bound::Free).collect();
-        // Minimiser on the free set with the others at their bounds.
-        let hff = DMatrix::from_fn(free.len(), free.len(), |r, c| h[(free[r], free[c])]);
-        let mut rhs = DVector::from_fn(free.len(), |r, _| -f[free[r]]);
-        for (r, &i) in free.iter().enumerate() {
-            for k in 0..n {
-                if bounds[k] != Bound::Free {
-                    rhs[r] -= h[(i, k)] * a[k];
+    ws.a[..m].fill(0.0);
+    ws.bounds[..m].fill(Bound::Free);
+    for iteration in 1..=20 * m + 20 {
+        ws.free.clear();
+        ws.free
+            .extend((0..m).filter(|&k| ws.bounds[k] == Bound::Free));
+        let nf = ws.free.len();
+        // Minimiser on the free set with the others at their bounds: Cholesky of H_ff.
+        for r in 0..nf {
+            let i = ws.free[r];
+            let mut rhs = -ws.f[i];
+            for k in 0..m {
+                if ws.bounds[k] != Bound::Free {
+                    rhs -= ws.h[i * m + k] * ws.a[k];
+                }
+            }
+            ws.rhs[r] = rhs;
+            for c in 0..=r {
+                let mut sum = ws.h[i * m + ws.free[c]];
+                for k in 0..c {
+                    sum -= ws.factor[r * m + k] * ws.factor[c * m + k];
+                }
+                if c == r {
+                    if sum <= 0.0 || !sum.is_finite() {
+                        return Err(QpError::NotConverged(
+                            "the reduced Hessian is not positive definite".into(),
+                        ));
+                    }
+                    ws.factor[r * m + r] = sum.sqrt();
+                } else {
+                    ws.factor[r * m + c] = sum / ws.factor[c * m + c];
                 }
             }
         }
-        let target = hff
-            .cholesky()
-            .ok_or_else(|| {
-                QpError::NotConverged("the reduced Hessian is not positive definite".into())
-            })?
-            .solve(&rhs);
+        // Forward then back substitution, in place in rhs.
+        for r in 0..nf {
+            let mut sum = ws.rhs[r];
+            for k in 0..r {
+                sum -= ws.factor[r * m + k] * ws.rhs[k];
+            }
+            ws.rhs[r] = sum / ws.factor[r * m + r];
+        }
+        for r in (0..nf).rev() {
+            let mut sum = ws.rhs[r];
+            for k in r + 1..nf {
+                sum -= ws.factor[k * m + r] * ws.rhs[k];
+            }
+            ws.rhs[r] = sum / ws.factor[r * m + r];
+        }
         // Step from a towards the target; stop at the first bound on the way.
         let mut step = 1.0;
         let mut blocking = None;
-        for (r, &i) in free.iter().enumerate() {
-            let d = target[r] - a[i];
-            if d > tol && a[i] + d > u[i] {
-                let s = (u[i] - a[i]) / d;
+        for r in 0..nf {
+            let i = ws.free[r];
+            let d = ws.rhs[r] - ws.a[i];
+            if d > tol && ws.a[i] + d > u {
+                let s = (u - ws.a[i]) / d;
                 if s < step {
                     step = s;
                     blocking = Some((i, Bound::Upper));
                 }
-            } else if d < -tol && a[i] + d < -u[i] {
-                let s = (-u[i] - a[i]) / d;
+            } else if d < -tol && ws.a[i] + d < -u {
+                let s = (-u - ws.a[i]) / d;
                 if s < step {
                     step = s;
                     blocking = Some((i, Bound::Lower));
                 }
             }
         }
-        for (r, &i) in free.iter().enumerate() {
-            a[i] += step * (target[r] - a[i]);
+        for r in 0..nf {
+            let i = ws.free[r];
+            ws.a[i] += step * (ws.rhs[r] - ws.a[i]);
         }
         if let Some((i, bound)) = blocking {
-            bounds[i] = bound;
-            a[i] = if bound == Bound::Upper { u[i] } else { -u[i] };
+            ws.bounds[i] = bound;
+            ws.a[i] = if bound == Bound::Upper { u } else { -u };
             continue;
         }
         // At the minimiser of this face: release the bound with the most negative
         // multiplier, if any.
-        let grad = h * &a + f;
         let mut worst = None;
         let mut worst_value = -1e-10;
-        for k in 0..n {
-            let multiplier = match bounds[k] {
-                Bound::Upper => -grad[k],
-                Bound::Lower => grad[k],
+        for k in 0..m {
+            let grad = ws.f[k] + (0..m).map(|l| ws.h[k * m + l] * ws.a[l]).sum::<f64>();
+            let multiplier = match ws.bounds[k] {
+                Bound::Upper => -grad,
+                Bound::Lower => grad,
                 Bound::Free => continue,
             };
             if multiplier < worst_value {
@@ -260,17 +395,8 @@ fn box_qp(h: &DMatrix<f64>, f: &DVector<f64>, u: &[f64]) -> Result<BoxSolution, 
             }
         }
         match worst {
-            Some(k) => bounds[k] = Bound::Free,
-            None => {
-                let duals = (0..n)
-                    .map(|k| match bounds[k] {
-                        Bound::Upper => -grad[k],
-                        Bound::Lower => grad[k],
-                        Bound::Free => 0.0,
-                    })
-                    .collect();
-                return Ok((a, bounds, duals, iteration));
-            }
+            Some(k) => ws.bounds[k] = Bound::Free,
+            None => return Ok(iteration),
         }
     }
     Err(QpError::NotConverged(

@@ -1,7 +1,10 @@
-//! planner: QPNet -> QP -> plan. This crate holds the lower-level trajectory QP of the
-//! paper and its differentiation; the network, the data generation and the planner
-//! process come with the rest of the learning-pipeline and planner issues.
+//! planner: QPNet -> QP -> plan. The lower-level trajectory QP of the paper and its
+//! differentiation, the task losses and the bi-level problem behind the data set, the
+//! network, and the planner process that runs them online.
 //!
+//! - [`config`]: the planner process's settings (`assets/planner.toml`).
+//! - [`mpc`]: one online planning step (QPNet, QP, plan checks), allocation-free.
+//! - [`process`]: the planner process: triggers, refusals, publication, metrics.
 //! - [`qp`]: the double-integrator trajectory QP and its cost parameterisation, solved by
 //!   clarabel in the full space ([`qp::ClarabelQp`]).
 //! - [`condensed`]: the same QP on the accelerations only, solved exactly by an active-set
@@ -18,8 +21,11 @@
 
 pub mod bilevel;
 pub mod condensed;
+pub mod config;
 pub mod dataset;
 pub mod goal;
+pub mod mpc;
+pub mod process;
 pub mod qp;
 pub mod qpnet;
 pub mod task;

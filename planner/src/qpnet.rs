@@ -205,6 +205,21 @@ impl QpNet {
 
     /// Loads a model and checks it was made for `spec` and `task`.
     pub fn load(path: &Path, spec: &QpSpec, task: &str) -> Result<Self, QpNetError> {
+        Self::load_checked(path, spec, Some(task))
+    }
+
+    /// Loads a model made for `spec`, for whichever task it was trained on
+    /// ([`QpNet::task`] says which).
+    pub fn load_any_task(path: &Path, spec: &QpSpec) -> Result<Self, QpNetError> {
+        Self::load_checked(path, spec, None)
+    }
+
+    /// The task the model was trained for.
+    pub fn task(&self) -> crate::goal::TaskKind {
+        crate::goal::TaskKind::parse(&self.meta.task).expect("checked at load")
+    }
+
+    fn load_checked(path: &Path, spec: &QpSpec, task: Option<&str>) -> Result<Self, QpNetError> {
         let data = std::fs::read(path).map_err(|source| QpNetError::Read {
             path: path.to_path_buf(),
             source,
@@ -242,16 +257,22 @@ impl QpNet {
                 shm_schema::SCHEMA_VERSION.into(),
             ));
         }
+        let task = task.unwrap_or(&meta.task);
         if meta.task != task {
             return Err(mismatch("task", meta.task.clone(), task.into()));
         }
+        let Some(kind) = crate::goal::TaskKind::parse(task) else {
+            return Err(invalid(format!(
+                "task '{task}' is none of reach, obstacle, pose"
+            )));
+        };
         for (field, found, expected) in [
             ("joints", meta.joints, spec.joints),
             ("steps", meta.steps, spec.steps),
             (
                 "input_width",
                 meta.input_width,
-                crate::goal::TaskKind::parse(task).map_or(0, |k| k.input_width(spec.joints)),
+                kind.input_width(spec.joints),
             ),
             ("output_width", meta.output_width, 2 * spec.vars()),
         ] {
@@ -326,6 +347,11 @@ pub struct TrainConfig {
     pub learning_rate: f64,
     pub validation_fraction: f64,
     pub seed: u64,
+    /// Dropout after the second hidden layer (the reference: 0.5).
+    pub dropout: f32,
+    /// Lower the learning rate along a cosine to `final_lr_fraction` of its start by the
+    /// last epoch (1 keeps it constant, as the reference does).
+    pub final_lr_fraction: f64,
 }
 
 impl Default for TrainConfig {
@@ -336,6 +362,8 @@ impl Default for TrainConfig {
             learning_rate: 1e-3,
             validation_fraction: 0.1,
             seed: 1,
+            dropout: 0.5,
+            final_lr_fraction: 1.0,
         }
     }
 }
@@ -362,14 +390,14 @@ impl TrainNet {
         Ok(Self { linears, norms })
     }
 
-    fn forward(&self, x: &Tensor, train: bool) -> candle_core::Result<Tensor> {
+    fn forward(&self, x: &Tensor, train: bool, dropout: f32) -> candle_core::Result<Tensor> {
         let mut h = x.clone();
         for (k, l) in self.linears.iter().enumerate() {
             h = l.forward(&h)?;
             if k < self.norms.len() {
                 h = candle_nn::ops::silu(&self.norms[k].forward_t(&h, train)?)?;
-                if k == 1 && train {
-                    h = candle_nn::ops::dropout(&h, 0.5)?;
+                if k == 1 && train && dropout > 0.0 {
+                    h = candle_nn::ops::dropout(&h, dropout)?;
                 }
             }
         }
@@ -505,6 +533,11 @@ pub fn train(
     let mut train_order = train_rows.to_vec();
     let mut validation_l1 = f64::INFINITY;
     for epoch in 1..=cfg.epochs {
+        let progress = (epoch - 1) as f64 / (cfg.epochs.max(2) - 1) as f64;
+        let cosine = 0.5 * (1.0 + (std::f64::consts::PI * progress).cos());
+        opt.set_learning_rate(
+            cfg.learning_rate * (cfg.final_lr_fraction + (1.0 - cfg.final_lr_fraction) * cosine),
+        );
         train_order.shuffle(&mut rng);
         let (mut sum, mut batches) = (0.0, 0);
         for chunk in train_order.chunks(cfg.batch_size.max(2)) {
@@ -521,7 +554,7 @@ pub fn train(
                 chunk.len(),
                 ow,
             )?;
-            let pred = net.forward(&x, true).map_err(training)?;
+            let pred = net.forward(&x, true, cfg.dropout).map_err(training)?;
             let loss = (pred - &y)
                 .map_err(training)?
                 .abs()
@@ -532,7 +565,7 @@ pub fn train(
             sum += loss.to_scalar::<f32>().map_err(training)? as f64;
             batches += 1;
         }
-        let val_pred = net.forward(&val_x, false).map_err(training)?;
+        let val_pred = net.forward(&val_x, false, 0.0).map_err(training)?;
         validation_l1 = (val_pred - &val_y)
             .and_then(|d| d.abs())
             .and_then(|d| d.mean_all())
@@ -574,7 +607,7 @@ pub fn train(
     };
     // Check the folding: the inference network must give what the trained one gives.
     let reference = net
-        .forward(&val_x, false)
+        .forward(&val_x, false, 0.0)
         .and_then(|t| t.to_vec2::<f32>())
         .map_err(training)?;
     let mut fold_error = 0.0f64;

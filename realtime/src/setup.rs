@@ -17,6 +17,19 @@ impl RealtimeGrants {
         self.memory_lock.is_none() && self.pinning.is_none() && self.fifo.is_none()
     }
 
+    /// The start-up log: one line if everything was granted, else a warning and one line
+    /// per refusal.
+    pub fn start_up_lines(&self) -> Vec<String> {
+        if self.all_granted() {
+            return vec!["real-time set-up complete: memory locked, pinned, SCHED_FIFO".into()];
+        }
+        let mut lines = vec![
+            "WARNING: running WITHOUT full real-time set-up; timing is not guaranteed:".into(),
+        ];
+        lines.extend(self.refusals().iter().map(|l| format!("WARNING:   {l}")));
+        lines
+    }
+
     /// One line per refusal, for the start-up warning.
     pub fn refusals(&self) -> Vec<String> {
         let mut lines = Vec::new();

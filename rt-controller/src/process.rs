@@ -288,12 +288,17 @@ pub fn run(
                 hb.mode = mode.command_mode();
                 hb.cycles = shared.cycles.load(Ordering::Relaxed);
                 hb.overruns = shared.missed.load(Ordering::Relaxed);
-                hb.flags = grants.as_ref().map_or(0, flags_of)
-                    | if mode == Mode::Track {
-                        0
-                    } else {
-                        heartbeat_flags::DEGRADED
-                    };
+                hb.flags = grants.as_ref().map_or(0, |g| {
+                    heartbeat_flags::realtime_refusals(
+                        g.fifo.is_some(),
+                        g.pinning.is_some(),
+                        g.memory_lock.is_some(),
+                    )
+                }) | if mode == Mode::Track {
+                    0
+                } else {
+                    heartbeat_flags::DEGRADED
+                };
                 heartbeat
                     .send_copy(hb)
                     .map_err(|e| transfer("send", "heartbeat", e))?;
@@ -331,20 +336,6 @@ pub fn run(
     })
 }
 
-fn flags_of(grants: &RealtimeGrants) -> u32 {
-    let mut flags = 0;
-    if grants.fifo.is_some() {
-        flags |= heartbeat_flags::RT_SCHEDULING_REFUSED;
-    }
-    if grants.pinning.is_some() {
-        flags |= heartbeat_flags::PINNING_REFUSED;
-    }
-    if grants.memory_lock.is_some() {
-        flags |= heartbeat_flags::MEMORY_LOCK_REFUSED;
-    }
-    flags
-}
-
 fn drain(
     messages: &Receiver<LoopMessage>,
     grants: &mut Option<RealtimeGrants>,
@@ -353,15 +344,8 @@ fn drain(
     while let Ok(message) = messages.try_recv() {
         match message {
             LoopMessage::Started(g) => {
-                if g.all_granted() {
-                    log("real-time set-up complete: memory locked, pinned, SCHED_FIFO");
-                } else {
-                    log(
-                        "WARNING: running WITHOUT full real-time set-up; timing is not guaranteed:",
-                    );
-                    for line in g.refusals() {
-                        log(&format!("WARNING:   {line}"));
-                    }
+                for line in g.start_up_lines() {
+                    log(&line);
                 }
                 *grants = Some(g);
             }

@@ -254,6 +254,13 @@ pub mod heartbeat_flags {
     pub const MEMORY_LOCK_REFUSED: u32 = 1 << 2;
     /// The process is in a degraded mode (e.g. the controller holds instead of tracking).
     pub const DEGRADED: u32 = 1 << 3;
+
+    /// The flags of a loop thread's real-time set-up: which parts were refused.
+    pub fn realtime_refusals(fifo: bool, pinning: bool, memory_lock: bool) -> u32 {
+        (if fifo { RT_SCHEDULING_REFUSED } else { 0 })
+            | (if pinning { PINNING_REFUSED } else { 0 })
+            | (if memory_lock { MEMORY_LOCK_REFUSED } else { 0 })
+    }
 }
 
 impl Heartbeat {

@@ -280,6 +280,7 @@ pub fn datagen(model: &Model, cfg: &DatagenConfig, out: &Path) -> anyhow::Result
             "mpc_steps": b.mpc_steps,
             "accept_distance": b.accept_distance,
             "x_nom_init": b.x_nom_init,
+            "w_init": b.w_init,
             "accept_rotation": b.accept_rotation,
             "via_reached": b.via_reached,
         }),

@@ -1,5 +1,5 @@
-//! tools: the `vocam` command line (model inspection, benchmarks; later data generation,
-//! training, evaluation and the stack supervisor), as a library so tests can call it.
+//! tools: the `vocam` command line (model inspection, data generation, training, offline
+//! evaluation, benchmarks; later the stack supervisor), as a library so tests can call it.
 
 pub mod bench_ipc;
 pub mod bench_jitter;
@@ -7,6 +7,7 @@ pub mod bench_model;
 pub mod bench_qp;
 pub mod bench_render;
 pub mod datagen;
+pub mod eval_offline;
 pub mod hand_plan;
 pub mod model_report;
 pub mod snapshot;

@@ -113,6 +113,28 @@ enum Command {
         /// Default: runs/dataset-<task>.safetensors.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Start every bi-level solve from w = this value instead of the reference's
+        /// uniform random w, so that each sample's target is a function of its input.
+        #[arg(long)]
+        w_init: Option<f64>,
+    },
+    /// Roll a trained QPNet + QP out in MPC fashion on the QP's dynamics for random goals,
+    /// beside the bi-level optimiser on the same goals (no processes).
+    EvalOffline {
+        #[arg(long, default_value = "models/qpnet-reach.safetensors")]
+        model: PathBuf,
+        #[arg(long, default_value_t = 200)]
+        goals: usize,
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+        #[arg(long, default_value = "assets/iiwa14.urdf")]
+        urdf: PathBuf,
+        /// Also write the figures as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Also plot the final errors' distributions (SVG) here.
+        #[arg(long)]
+        plot: Option<PathBuf>,
     },
     /// Train a network.
     Train {
@@ -147,6 +169,12 @@ enum Train {
         learning_rate: f64,
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Dropout after the second hidden layer.
+        #[arg(long, default_value_t = 0.5)]
+        dropout: f32,
+        /// Cosine learning-rate decay to this fraction of the start (1: constant).
+        #[arg(long, default_value_t = 1.0)]
+        final_lr_fraction: f64,
     },
 }
 
@@ -323,6 +351,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             chains,
             urdf,
             out,
+            w_init,
         } => {
             warn_if_debug();
             let model = Model::from_urdf_file(&urdf)?;
@@ -339,7 +368,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 seed,
                 chains,
                 spec: planner::qp::QpSpec::default(),
-                bilevel: planner::bilevel::BilevelConfig::default(),
+                bilevel: planner::bilevel::BilevelConfig {
+                    w_init,
+                    ..Default::default()
+                },
             };
             let s = tools::datagen::datagen(&model, &cfg, &out)?;
             println!(
@@ -358,6 +390,32 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }
             );
         }
+        Command::EvalOffline {
+            model: model_path,
+            goals,
+            seed,
+            urdf,
+            json,
+            plot,
+        } => {
+            anyhow::ensure!(goals > 0, "--goals must be > 0");
+            warn_if_debug();
+            let model = Model::from_urdf_file(&urdf)?;
+            let mut net =
+                planner::qpnet::QpNet::load_any_task(&model_path, &planner::qp::QpSpec::default())?;
+            let report = tools::eval_offline::eval_offline(&model, &mut net, goals, seed)?;
+            println!(
+                "eval-offline: {} ({} task), {goals} goals, seed {seed}, {} MPC steps each, one thread\n",
+                model_path.display(),
+                report.task,
+                report.mpc_steps
+            );
+            println!("{}", report.to_markdown());
+            write_json(json, &report)?;
+            if let Some(path) = plot {
+                report.plot(&path)?;
+            }
+        }
         Command::Train {
             what:
                 Train::Qpnet {
@@ -367,6 +425,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     batch_size,
                     learning_rate,
                     seed,
+                    dropout,
+                    final_lr_fraction,
                 },
         } => {
             anyhow::ensure!(
@@ -377,6 +437,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 learning_rate.is_finite() && learning_rate > 0.0,
                 "--learning-rate must be > 0"
             );
+            anyhow::ensure!((0.0..1.0).contains(&dropout), "--dropout must be in [0, 1)");
+            anyhow::ensure!(
+                final_lr_fraction > 0.0 && final_lr_fraction <= 1.0,
+                "--final-lr-fraction must be in (0, 1]"
+            );
             warn_if_debug();
             let set = planner::dataset::Dataset::load(&data)?;
             let cfg = planner::qpnet::TrainConfig {
@@ -385,6 +450,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 learning_rate,
                 validation_fraction: 0.1,
                 seed,
+                dropout,
+                final_lr_fraction,
             };
             let bar = indicatif::ProgressBar::new(epochs as u64);
             bar.set_style(

@@ -198,6 +198,8 @@ fn the_pipeline_connects_data_to_a_trained_model_that_drives_the_qp() {
         learning_rate: 1e-3,
         validation_fraction: 0.2,
         seed: 1,
+        dropout: 0.5,
+        final_lr_fraction: 0.1,
     };
     let mut epochs = Vec::new();
     let mut net = planner::qpnet::train(&set, &train_cfg, |e| epochs.push(*e)).unwrap();

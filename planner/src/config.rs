@@ -1,0 +1,219 @@
+//! The planner's settings (`assets/planner.toml`): task and model, goal source, loop rate
+//! and real-time set-up, the time and age limits, the workspace goals must lie in, and the
+//! pose task's orientation offset; every value checked with the field named.
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+use crate::goal::TaskKind;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read planner settings {path}: {source}")]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("planner settings {path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("planner settings {path}: {field} = {value}: {why}")]
+    Invalid {
+        path: PathBuf,
+        field: &'static str,
+        value: String,
+        why: &'static str,
+    },
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum GoalSource {
+    MotionCapture,
+    Vision,
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+struct RawConfig {
+    task: String,
+    model: Option<PathBuf>,
+    goal_source: GoalSource,
+    #[serde(rename = "loop")]
+    timing: LoopSettings,
+    limits: Limits,
+    workspace: Workspace,
+    pose: PoseSettings,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlannerConfig {
+    pub task: TaskKind,
+    pub model: PathBuf,
+    pub goal_source: GoalSource,
+    pub timing: LoopSettings,
+    pub limits: Limits,
+    pub workspace: Workspace,
+    pub pose: PoseSettings,
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LoopSettings {
+    /// Plans per second; 0: one per new measurement.
+    pub rate_hz: f64,
+    pub cpu: Option<usize>,
+    pub priority: i32,
+    pub lock_memory: bool,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Limits {
+    pub budget_ms: f64,
+    pub max_measurement_age_ms: f64,
+    pub max_state_age_ms: f64,
+}
+
+/// The region goals must lie in.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Workspace {
+    pub min_radius_m: f64,
+    pub max_reach_m: f64,
+    pub shoulder_height_m: f64,
+    pub min_z_m: f64,
+}
+
+/// Why a goal is outside the workspace.
+pub const TOO_CLOSE: &str = "too close to the base axis";
+pub const BEYOND_REACH: &str = "beyond the arm's reach";
+pub const TOO_LOW: &str = "too low";
+
+impl Workspace {
+    /// Why `p` is outside, if it is.
+    pub fn check(&self, p: &[f64; 3]) -> Result<(), &'static str> {
+        let radius = (p[0] * p[0] + p[1] * p[1]).sqrt();
+        let from_shoulder = (radius * radius + (p[2] - self.shoulder_height_m).powi(2)).sqrt();
+        if radius < self.min_radius_m {
+            Err(TOO_CLOSE)
+        } else if from_shoulder > self.max_reach_m {
+            Err(BEYOND_REACH)
+        } else if p[2] < self.min_z_m {
+            Err(TOO_LOW)
+        } else {
+            Ok(())
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PoseSettings {
+    pub offset_rpy: [f64; 3],
+}
+
+impl PlannerConfig {
+    pub fn from_file(path: impl AsRef<Path>) -> Result<Self, ConfigError> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_toml(&text, path)
+    }
+
+    pub fn from_toml(text: &str, path: &Path) -> Result<Self, ConfigError> {
+        let raw: RawConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        let invalid = |field, value: String, why| ConfigError::Invalid {
+            path: path.to_path_buf(),
+            field,
+            value,
+            why,
+        };
+        let task = TaskKind::parse(&raw.task)
+            .ok_or_else(|| invalid("task", raw.task.clone(), "must be reach, obstacle or pose"))?;
+        if raw.goal_source == GoalSource::Vision {
+            return Err(invalid(
+                "goal_source",
+                "vision".into(),
+                "the vision QPNet (perception embedding input) is not built yet; use motion_capture",
+            ));
+        }
+        let t = &raw.timing;
+        if !(t.rate_hz.is_finite() && (t.rate_hz == 0.0 || (1.0..=1000.0).contains(&t.rate_hz))) {
+            return Err(invalid(
+                "loop.rate_hz",
+                t.rate_hz.to_string(),
+                "must be 0 (every measurement) or 1..1000",
+            ));
+        }
+        if !(0..=99).contains(&t.priority) {
+            return Err(invalid(
+                "loop.priority",
+                t.priority.to_string(),
+                "must be 0 (do not ask) or a SCHED_FIFO priority 1..99",
+            ));
+        }
+        let l = &raw.limits;
+        for (field, value) in [
+            ("limits.budget_ms", l.budget_ms),
+            ("limits.max_measurement_age_ms", l.max_measurement_age_ms),
+            ("limits.max_state_age_ms", l.max_state_age_ms),
+        ] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(invalid(field, value.to_string(), "must be finite and > 0"));
+            }
+        }
+        let w = &raw.workspace;
+        for (field, value) in [
+            ("workspace.min_radius_m", w.min_radius_m),
+            ("workspace.max_reach_m", w.max_reach_m),
+            ("workspace.shoulder_height_m", w.shoulder_height_m),
+            ("workspace.min_z_m", w.min_z_m),
+        ] {
+            if !value.is_finite() {
+                return Err(invalid(field, value.to_string(), "must be finite"));
+            }
+        }
+        if w.max_reach_m <= w.min_radius_m.max(0.0) {
+            return Err(invalid(
+                "workspace.max_reach_m",
+                w.max_reach_m.to_string(),
+                "must exceed workspace.min_radius_m",
+            ));
+        }
+        if raw.pose.offset_rpy.iter().any(|v| !v.is_finite()) {
+            return Err(invalid(
+                "pose.offset_rpy",
+                format!("{:?}", raw.pose.offset_rpy),
+                "must be finite",
+            ));
+        }
+        let model = raw
+            .model
+            .unwrap_or_else(|| PathBuf::from(format!("models/qpnet-{}.safetensors", task.name())));
+        Ok(Self {
+            task,
+            model,
+            goal_source: raw.goal_source,
+            timing: raw.timing,
+            limits: raw.limits,
+            workspace: raw.workspace,
+            pose: raw.pose,
+        })
+    }
+
+    pub fn budget_ns(&self) -> u64 {
+        (self.limits.budget_ms * 1e6).round() as u64
+    }
+
+    /// Time between plans (ns); None: one per new measurement.
+    pub fn period_ns(&self) -> Option<u64> {
+        (self.timing.rate_hz > 0.0).then(|| (1e9 / self.timing.rate_hz).round() as u64)
+    }
+}

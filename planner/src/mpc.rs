@@ -1,0 +1,171 @@
+//! One planning step of the online loop, allocation-free: the QPNet predicts the QP's cost
+//! from the measured state and the goal, the condensed QP is solved on it, and the plan is
+//! built and checked before anything is published.
+//!
+//! Checks on the way in: finite state, a finite goal inside the workspace. Checks on the
+//! way out: every number finite, every acceleration within its bound (to 1e-9 rad/s^2),
+//! knot 0 equal to the measured state, and the knots equal to the QP's solution (the
+//! plan's discretisation is the QP's, so they must agree to rounding).
+
+use shm_schema::messages::{JOINTS, PLAN_MAX_KNOTS, Plan, RobotState, source};
+
+use crate::condensed::{CondensedQp, CondensedWorkspace};
+use crate::config::Workspace;
+use crate::goal::{Goal, TaskKind};
+use crate::qp::{QpError, QpSpec};
+use crate::qpnet::QpNet;
+
+/// Why a step published nothing. Each has a counter in the planner process.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Refusal {
+    /// The robot state has NaN or infinite values.
+    StateNotFinite,
+    /// The goal (or obstacle) has NaN or infinite values.
+    GoalNotFinite,
+    /// The goal lies outside the workspace.
+    GoalOutsideWorkspace(&'static str),
+    /// The QP failed (not converged).
+    SolveFailed,
+    /// The plan failed a check before publication.
+    PlanCheckFailed(&'static str),
+}
+
+impl Refusal {
+    pub fn describe(&self) -> &'static str {
+        match self {
+            Refusal::StateNotFinite => "robot state not finite",
+            Refusal::GoalNotFinite => "goal not finite",
+            Refusal::GoalOutsideWorkspace(why) => why,
+            Refusal::SolveFailed => "QP not solved",
+            Refusal::PlanCheckFailed(why) => why,
+        }
+    }
+}
+
+/// Time the step's parts took (ns).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StepTiming {
+    pub network_ns: u64,
+    pub qp_ns: u64,
+}
+
+/// Tolerance of the acceleration bound check (rad/s^2): the active-set solution sits on
+/// its bounds exactly, up to rounding.
+pub const BOUND_TOLERANCE: f64 = 1e-9;
+
+pub struct MpcStep {
+    net: QpNet,
+    qp: CondensedQp,
+    ws: CondensedWorkspace,
+    workspace: Workspace,
+    input: Vec<f64>,
+    output: Vec<f64>,
+    accelerations: [[f64; JOINTS]; PLAN_MAX_KNOTS - 1],
+}
+
+impl MpcStep {
+    /// The step for `net` (which must be made for `spec`, checked at its load).
+    pub fn new(net: QpNet, spec: QpSpec, workspace: Workspace) -> Result<Self, QpError> {
+        if spec.joints != JOINTS || spec.steps + 1 > PLAN_MAX_KNOTS {
+            return Err(QpError::BadSpec(format!(
+                "the plan message holds {JOINTS} joints and {PLAN_MAX_KNOTS} knots; the QP has {} joints and {} knots",
+                spec.joints,
+                spec.steps + 1
+            )));
+        }
+        let qp = CondensedQp::new(spec)?;
+        Ok(Self {
+            input: vec![0.0; net.meta.input_width],
+            output: vec![0.0; net.meta.output_width],
+            ws: qp.workspace(),
+            qp,
+            net,
+            workspace,
+            accelerations: [[0.0; JOINTS]; PLAN_MAX_KNOTS - 1],
+        })
+    }
+
+    pub fn task(&self) -> TaskKind {
+        self.net.task()
+    }
+
+    pub fn spec(&self) -> &QpSpec {
+        self.qp.spec()
+    }
+
+    /// Plans from `state` towards `goal` into `plan` (its seq, times and source are the
+    /// caller's to set). Allocation-free.
+    pub fn plan(
+        &mut self,
+        state: &RobotState,
+        goal: &Goal,
+        plan: &mut Plan,
+        clock: &mut dyn FnMut() -> u64,
+    ) -> Result<StepTiming, Refusal> {
+        if state.q.iter().chain(&state.v).any(|x| !x.is_finite()) {
+            return Err(Refusal::StateNotFinite);
+        }
+        let obstacle_finite = goal
+            .obstacle
+            .is_none_or(|o| o.centre.iter().all(|x| x.is_finite()) && o.radius.is_finite());
+        let orientation_finite = goal
+            .orientation
+            .is_none_or(|r| r.iter().all(|x| x.is_finite()));
+        if !(goal.position.iter().all(|x| x.is_finite()) && obstacle_finite && orientation_finite) {
+            return Err(Refusal::GoalNotFinite);
+        }
+        self.workspace
+            .check(&goal.position)
+            .map_err(Refusal::GoalOutsideWorkspace)?;
+        let started = clock();
+        goal.write_input(&state.q, &state.v, &mut self.input);
+        self.net.predict(&self.input, &mut self.output);
+        let predicted = clock();
+        let spec = self.qp.spec();
+        let n = spec.vars();
+        let (w, x_nom) = self.output.split_at(n);
+        self.qp
+            .solve_in(&mut self.ws, &state.q, &state.v, w, x_nom)
+            .map_err(|_| Refusal::SolveFailed)?;
+        let solved = clock();
+        let x = &self.ws.solution.x;
+        let steps = spec.steps;
+        for t in 0..steps {
+            for j in 0..JOINTS {
+                let a = x[spec.a(t, j)];
+                if !a.is_finite() {
+                    return Err(Refusal::PlanCheckFailed("plan not finite"));
+                }
+                if a.abs() > spec.a_max[j] + BOUND_TOLERANCE {
+                    return Err(Refusal::PlanCheckFailed("acceleration bound exceeded"));
+                }
+                self.accelerations[t][j] = a;
+            }
+        }
+        *plan = Plan::from_accelerations(
+            plan.seq,
+            state,
+            spec.dt,
+            &self.accelerations[..steps],
+            source::MOTION_CAPTURE,
+        );
+        for j in 0..JOINTS {
+            if plan.q[0][j] != state.q[j] || plan.v[0][j] != state.v[j] {
+                return Err(Refusal::PlanCheckFailed("plan does not start at the state"));
+            }
+            for t in 0..=steps {
+                let dq = (plan.q[t][j] - x[spec.q(t, j)]).abs();
+                let dv = (plan.v[t][j] - x[spec.v(t, j)]).abs();
+                if !(dq <= 1e-9 && dv <= 1e-9) {
+                    return Err(Refusal::PlanCheckFailed(
+                        "plan knots differ from the QP's solution",
+                    ));
+                }
+            }
+        }
+        Ok(StepTiming {
+            network_ns: predicted - started,
+            qp_ns: solved - predicted,
+        })
+    }
+}

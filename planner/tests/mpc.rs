@@ -1,0 +1,178 @@
+//! The online planning step and the planner's settings: plans start at the measured state
+//! and respect the acceleration bounds; bad states and goals are refused with the reason;
+//! a model for another task and bad settings are refused with the file and field named.
+
+use std::path::{Path, PathBuf};
+
+use planner::config::{BEYOND_REACH, PlannerConfig, TOO_CLOSE, TOO_LOW};
+use planner::goal::{Goal, Sphere};
+use planner::mpc::{BOUND_TOLERANCE, Refusal};
+use planner::process::{PlannerProcessError, load_step};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use shm_schema::messages::{Plan, RobotState};
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn settings() -> PlannerConfig {
+    let mut config = PlannerConfig::from_file(repo().join("assets/planner.toml")).unwrap();
+    config.model = repo().join(&config.model);
+    config
+}
+
+fn state(q: [f64; 7], v: [f64; 7]) -> RobotState {
+    RobotState {
+        seq: 3,
+        sim_time_ns: 1_000_000,
+        publish_time_ns: 0,
+        q,
+        v,
+        tau_measured: [0.0; 7],
+        tau_applied: [0.0; 7],
+        last_command_seq: 0,
+        rejected_commands: 0,
+        status: 0,
+        _reserved: 0,
+    }
+}
+
+#[test]
+fn plans_start_at_the_state_and_respect_the_bounds() {
+    let mut step = load_step(&settings()).unwrap();
+    let spec = step.spec().clone();
+    let mut rng = StdRng::seed_from_u64(2);
+    let mut plan = Plan::from_accelerations(0, &state([0.0; 7], [0.0; 7]), 0.05, &[], 0);
+    let mut at_bound = 0;
+    for _ in 0..200 {
+        let q = std::array::from_fn(|j| {
+            [0.0, 0.5, 0.0, -1.2, 0.0, 0.8, 0.0][j] + rng.random_range(-0.4..0.4)
+        });
+        let v = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+        let s = state(q, v);
+        let goal = Goal::reach([
+            rng.random_range(0.4..0.8),
+            rng.random_range(-0.5..0.5),
+            rng.random_range(0.2..0.7),
+        ]);
+        let timing = step
+            .plan(&s, &goal, &mut plan, &mut realtime::clock::monotonic_ns)
+            .unwrap();
+        assert!(timing.network_ns > 0 && timing.qp_ns > 0);
+        assert_eq!(plan.knots as usize, spec.steps + 1);
+        assert_eq!(plan.state_seq, 3);
+        assert_eq!(plan.q[0], s.q);
+        assert_eq!(plan.v[0], s.v);
+        assert_eq!(plan.dt, spec.dt);
+        for t in 0..spec.steps {
+            for j in 0..7 {
+                let a = plan.a[t][j].abs();
+                assert!(a <= spec.a_max[j] + BOUND_TOLERANCE, "a[{t}][{j}] = {a}");
+                at_bound += usize::from(a > spec.a_max[j] - 1e-6);
+            }
+        }
+    }
+    // Large initial velocities drive some accelerations onto their bounds: the bound
+    // check above is exercised where it matters.
+    assert!(at_bound > 0, "no acceleration reached its bound");
+}
+
+#[test]
+fn bad_states_and_goals_are_refused_with_the_reason() {
+    let mut step = load_step(&settings()).unwrap();
+    let mut plan = Plan::from_accelerations(0, &state([0.0; 7], [0.0; 7]), 0.05, &[], 0);
+    let good = state([0.0, 0.5, 0.0, -1.2, 0.0, 0.8, 0.0], [0.0; 7]);
+    let mut clock = realtime::clock::monotonic_ns;
+    let mut nan = good;
+    nan.v[2] = f64::NAN;
+    let goal = Goal::reach([0.6, 0.0, 0.5]);
+    assert_eq!(
+        step.plan(&nan, &goal, &mut plan, &mut clock),
+        Err(Refusal::StateNotFinite)
+    );
+    for (p, why) in [
+        ([2.0, 0.0, 0.5], BEYOND_REACH),
+        ([0.1, 0.05, 0.5], TOO_CLOSE),
+        ([0.6, 0.0, -0.2], TOO_LOW),
+    ] {
+        assert_eq!(
+            step.plan(&good, &Goal::reach(p), &mut plan, &mut clock),
+            Err(Refusal::GoalOutsideWorkspace(why)),
+            "{p:?}"
+        );
+    }
+    assert_eq!(
+        step.plan(
+            &good,
+            &Goal::reach([0.6, f64::INFINITY, 0.5]),
+            &mut plan,
+            &mut clock
+        ),
+        Err(Refusal::GoalNotFinite)
+    );
+    let bad_obstacle = Goal::avoiding(
+        [0.6, 0.0, 0.5],
+        Sphere {
+            centre: [f64::NAN; 3],
+            radius: 0.1,
+        },
+    );
+    assert_eq!(
+        step.plan(&good, &bad_obstacle, &mut plan, &mut clock),
+        Err(Refusal::GoalNotFinite)
+    );
+    // Nothing was written by the refusals: the buffer still holds no plan.
+    assert_eq!(plan.knots, 1);
+    assert!(step.plan(&good, &goal, &mut plan, &mut clock).is_ok());
+}
+
+#[test]
+fn a_model_for_another_task_is_refused() {
+    let mut config = settings();
+    config.task = planner::goal::TaskKind::Pose;
+    let err = load_step(&config)
+        .err()
+        .expect("a reach model for the pose task");
+    assert!(
+        matches!(err, PlannerProcessError::WrongTask { .. }),
+        "{err}"
+    );
+    assert!(err.to_string().contains("reach task"), "{err}");
+    config.model = repo().join("models/missing.safetensors");
+    let err = load_step(&config).err().expect("a missing model");
+    assert!(err.to_string().contains("missing.safetensors"), "{err}");
+}
+
+#[test]
+fn bad_settings_are_refused_with_the_field_named() {
+    let text = std::fs::read_to_string(repo().join("assets/planner.toml")).unwrap();
+    let path = Path::new("planner.toml");
+    for (from, to, field) in [
+        ("rate_hz = 5.0", "rate_hz = 0.5", "loop.rate_hz"),
+        ("budget_ms = 2.0", "budget_ms = -1.0", "limits.budget_ms"),
+        ("task = \"reach\"", "task = \"fly\"", "task"),
+        (
+            "goal_source = \"motion_capture\"",
+            "goal_source = \"vision\"",
+            "goal_source",
+        ),
+        (
+            "max_reach_m = 0.92",
+            "max_reach_m = 0.1",
+            "workspace.max_reach_m",
+        ),
+        ("priority = 60", "priority = 120", "loop.priority"),
+    ] {
+        assert!(text.contains(from), "{from}");
+        let err = PlannerConfig::from_toml(&text.replace(from, to), path).unwrap_err();
+        assert!(err.to_string().contains(field), "{field}: {err}");
+        assert!(err.to_string().contains("planner.toml"), "{err}");
+    }
+    let err = PlannerConfig::from_toml(&text.replace("[limits]", "[limits]\nextra = 1"), path)
+        .unwrap_err();
+    assert!(err.to_string().contains("extra"), "{err}");
+    let config = PlannerConfig::from_toml(&text, path).unwrap();
+    assert_eq!(config.model, Path::new("models/qpnet-reach.safetensors"));
+    assert_eq!(config.period_ns(), Some(200_000_000));
+}

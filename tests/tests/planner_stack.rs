@@ -1,0 +1,309 @@
+//! The planner with plant-sim and rt-controller, all in lockstep as separate processes: the
+//! arm reaches a motion-capture target within the error the same network reaches offline
+//! (its QPNet + QP rolled out on the QP's own dynamics from the same start), every plan
+//! respects the acceleration limits, a moving target is followed, and a goal outside the
+//! workspace is refused, counted and survived.
+//!
+//! The planner runs at 4 Hz of simulated time, so that each plan starts where the previous
+//! one ends (a horizon of 5 x 0.05 s), as in the offline rollout.
+
+use std::time::{Duration, Instant};
+
+use planner::condensed::CondensedQp;
+use planner::goal::Goal;
+use planner::qp::QpSpec;
+use planner::qpnet::QpNet;
+use robot_model::{Data, Model, forward_kinematics};
+use shm_schema::messages::{Heartbeat, Plan, RobotState};
+use shm_schema::{Channel, StackNames, open_channel};
+use vocam_tests::{StackProcess, TempDir, asset, repo, stack_names};
+
+const MODEL: &str = "models/qpnet-reach.safetensors";
+/// Plans per simulated second: one per plan horizon.
+const RATE_HZ: &str = "4";
+
+fn robot() -> Model {
+    Model::from_urdf_file(asset("iiwa14.urdf")).unwrap()
+}
+
+fn flange(model: &Model, q: &[f64]) -> [f64; 3] {
+    let mut data = Data::new(model);
+    forward_kinematics(model, &mut data, q);
+    data.frame_in_world[model.tip_frame().0].translation.into()
+}
+
+fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
+    (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt()
+}
+
+/// The offline rollout (as `vocam eval-offline` does it): `plans` QPNet + QP plans, each
+/// from the last knot of the one before; returns the final flange error.
+fn offline_error(model: &Model, q0: &[f64], v0: &[f64], goal: [f64; 3], plans: usize) -> f64 {
+    let spec = QpSpec::default();
+    let mut net = QpNet::load(&repo().join(MODEL), &spec, "reach").unwrap();
+    let qp = CondensedQp::new(spec.clone()).unwrap();
+    let (mut q, mut v) = (q0.to_vec(), v0.to_vec());
+    let mut input = vec![0.0; net.meta.input_width];
+    let mut output = vec![0.0; net.meta.output_width];
+    for _ in 0..plans {
+        Goal::reach(goal).write_input(&q, &v, &mut input);
+        net.predict(&input, &mut output);
+        let (w, x_nom) = output.split_at(spec.vars());
+        let x = qp.solve(&q, &v, w, x_nom).unwrap().x;
+        let (qi, vi) = (spec.q(spec.steps, 0), spec.v(spec.steps, 0));
+        q.copy_from_slice(&x[qi..qi + 7]);
+        v.copy_from_slice(&x[vi..vi + 7]);
+    }
+    distance(flange(model, &q), goal)
+}
+
+/// What one lockstep run saw.
+struct Run {
+    states: Vec<RobotState>,
+    plans: Vec<Plan>,
+    summary: serde_json::Value,
+    planner_log: String,
+}
+
+fn wait_for_heartbeats(names: &StackNames, processes: &[&str]) {
+    let node = names.node().unwrap();
+    let beats = open_channel::<Heartbeat>(&node, names, Channel::Heartbeat)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    let mut seen = vec![false; processes.len()];
+    let give_up = Instant::now() + Duration::from_secs(60);
+    while seen.iter().any(|s| !s) {
+        assert!(
+            Instant::now() < give_up,
+            "no heartbeat from {processes:?}: {seen:?}"
+        );
+        while let Some(b) = beats.receive().unwrap() {
+            let name = String::from_utf8_lossy(&b.payload().process);
+            for (k, p) in processes.iter().enumerate() {
+                seen[k] |= name.trim_end_matches('\0') == *p;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// Runs the three processes in lockstep on `scenario` for `steps` plant steps.
+fn run_stack(tag: &str, scenario: &str, steps: u64) -> Run {
+    let names = stack_names(tag);
+    let dir = TempDir::new(&format!("planner-{tag}"));
+    let scenario_path = dir.path("scenario.toml");
+    std::fs::write(&scenario_path, scenario).unwrap();
+    let node = names.node().unwrap();
+    let states = open_channel::<RobotState>(&node, &names, Channel::RobotState)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    let plan_sub = open_channel::<Plan>(&node, &names, Channel::Plan)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    let mut controller = StackProcess::start("rt-controller", &names, &["--lockstep"]);
+    let run_dir = dir.path("planner");
+    let mut planner = StackProcess::start(
+        "planner",
+        &names,
+        &[
+            "--lockstep",
+            "--rate-hz",
+            RATE_HZ,
+            "--model",
+            MODEL,
+            "--run-dir",
+            run_dir.to_str().unwrap(),
+        ],
+    );
+    wait_for_heartbeats(&names, &["rt-controller", "planner"]);
+    let steps_arg = steps.to_string();
+    let mut plant = StackProcess::start(
+        "plant-sim",
+        &names,
+        &[
+            "--lockstep",
+            "--no-camera",
+            "--scenario",
+            scenario_path.to_str().unwrap(),
+            "--max-steps",
+            &steps_arg,
+        ],
+    );
+    let (mut seen_states, mut seen_plans) = (Vec::new(), Vec::new());
+    let give_up = Instant::now() + Duration::from_secs(240);
+    let drain = |seen_states: &mut Vec<RobotState>, seen_plans: &mut Vec<Plan>| {
+        while let Some(s) = states.receive().unwrap() {
+            seen_states.push(*s.payload());
+        }
+        while let Some(p) = plan_sub.receive().unwrap() {
+            seen_plans.push(*p.payload());
+        }
+    };
+    while !plant.exited() {
+        assert!(Instant::now() < give_up, "the lockstep run did not finish");
+        drain(&mut seen_states, &mut seen_plans);
+        std::thread::sleep(Duration::from_micros(50));
+    }
+    drain(&mut seen_states, &mut seen_plans);
+    plant.finish();
+    planner.terminate();
+    let planner_log = planner.finish();
+    controller.terminate();
+    controller.finish();
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run_dir.join("planner-summary.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(run_dir.join("planner.hlog").exists());
+    assert_eq!(
+        seen_states.last().unwrap().seq,
+        steps,
+        "the observer saw the last step"
+    );
+    Run {
+        states: seen_states,
+        plans: seen_plans,
+        summary,
+        planner_log,
+    }
+}
+
+/// Every plan seen keeps the QP's acceleration limits.
+fn assert_within_limits(plans: &[Plan]) {
+    let spec = QpSpec::default();
+    for p in plans {
+        for t in 0..p.knots as usize - 1 {
+            for j in 0..7 {
+                assert!(
+                    p.a[t][j].abs() <= spec.a_max[j] + 1e-9,
+                    "plan {} a[{t}][{j}] = {}",
+                    p.seq,
+                    p.a[t][j]
+                );
+            }
+        }
+    }
+}
+
+fn skipped(summary: &serde_json::Value, reason: &str) -> u64 {
+    summary["skipped"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r[0] == reason)
+        .map_or(0, |r| r[1].as_u64().unwrap())
+}
+
+#[test]
+fn the_arm_reaches_a_motion_capture_target_as_well_as_offline() {
+    let goal = [0.55, 0.25, 0.45];
+    let seconds = 6.0;
+    let scenario = format!(
+        "duration_s = {seconds}\nseed = 1\ninterpolation = \"step\"\n[[target]]\nt = 0.0\nposition = {goal:?}\n"
+    );
+    let model = robot();
+    let q0 = plant_sim::scenario::DEFAULT_INITIAL_Q;
+    let plans = (seconds * 4.0) as usize;
+    let offline = offline_error(&model, &q0, &[0.0; 7], goal, plans);
+    // The bound is only meaningful for a goal the network reaches offline.
+    assert!(
+        offline < 0.1,
+        "offline error {offline} m: pick a goal the model reaches"
+    );
+    let run = run_stack("reach", &scenario, (seconds * 1000.0) as u64);
+    let last = run.states.last().unwrap();
+    let live = distance(flange(&model, &last.q), goal);
+    let start = distance(flange(&model, &q0), goal);
+    eprintln!(
+        "reach: start {start:.3} m, live final error {live:.4} m, offline {offline:.4} m; {} plans seen",
+        run.plans.len()
+    );
+    // Allowance over the offline rollout: the controller's tracking error (mm), the
+    // motion-capture noise, and plans made from the measured instead of the planned state.
+    assert!(
+        live <= offline + 0.02,
+        "live error {live} m, offline {offline} m"
+    );
+    assert!(live < start / 3.0, "the arm did not approach the goal");
+    let published = run.summary["plans"].as_u64().unwrap();
+    assert!(published >= 20, "{published} plans published");
+    assert!(
+        run.plans.len() as u64 >= published / 2,
+        "{} plans seen",
+        run.plans.len()
+    );
+    assert_within_limits(&run.plans);
+    // Plans carry the state they start from.
+    for p in &run.plans {
+        let s = run.states.iter().find(|s| s.seq == p.state_seq);
+        if let Some(s) = s {
+            assert_eq!(p.q[0], s.q);
+        }
+    }
+}
+
+#[test]
+fn a_moving_target_is_followed() {
+    // The cube sweeps 0.4 m sideways in 8 s, then stays 4 s.
+    let scenario = "duration_s = 12.0\nseed = 2\ninterpolation = \"linear\"\n\
+        [[target]]\nt = 0.0\nposition = [0.6, -0.2, 0.45]\n\
+        [[target]]\nt = 8.0\nposition = [0.6, 0.2, 0.45]\n\
+        [[target]]\nt = 12.0\nposition = [0.6, 0.2, 0.45]\n";
+    let run = run_stack("moving", scenario, 12_000);
+    let model = robot();
+    let at = |t_ms: u64| {
+        run.states
+            .iter()
+            .min_by_key(|s| (s.sim_time_ns / 1_000_000).abs_diff(t_ms))
+            .unwrap()
+    };
+    let y = |s: &RobotState| flange(&model, &s.q)[1];
+    let (early, late) = (at(2000), at(8000));
+    let target_travel = 0.4 * (8.0 - 2.0) / 8.0;
+    eprintln!(
+        "moving: flange y {:.3} at 2 s, {:.3} at 8 s (target moved {target_travel:.2} m)",
+        y(early),
+        y(late)
+    );
+    assert!(
+        y(late) - y(early) > 0.7 * target_travel,
+        "the flange moved {} m while the target moved {target_travel} m",
+        y(late) - y(early)
+    );
+    // After the target stops: as close as the offline rollout gets from where the arm
+    // was when it stopped, plus the allowance of the reaching test.
+    let goal = [0.6, 0.2, 0.45];
+    let offline = offline_error(&model, &late.q, &late.v, goal, 16);
+    let live = distance(flange(&model, &run.states.last().unwrap().q), goal);
+    eprintln!("moving: final error {live:.4} m, offline {offline:.4} m");
+    assert!(live <= offline + 0.02, "live {live} m, offline {offline} m");
+    assert_within_limits(&run.plans);
+}
+
+#[test]
+fn a_goal_outside_the_workspace_is_refused_and_survived() {
+    let scenario = "duration_s = 2.0\nseed = 3\ninterpolation = \"step\"\n\
+        [[target]]\nt = 0.0\nposition = [1.6, 0.0, 0.5]\n";
+    let run = run_stack("outside", scenario, 2000);
+    assert_eq!(run.summary["plans"], 0, "{}", run.summary);
+    let refused = skipped(&run.summary, "goal beyond the arm's reach");
+    assert!(refused >= 4, "{refused} refusals: {}", run.summary);
+    assert!(run.plans.is_empty());
+    // Said in the log, rate-limited (one line a second at most, with counts).
+    let lines = run
+        .planner_log
+        .lines()
+        .filter(|l| l.contains("goal beyond the arm's reach"))
+        .count();
+    assert!(lines >= 1, "{}", run.planner_log);
+    // The arm held still.
+    let first = &run.states[0];
+    let last = run.states.last().unwrap();
+    let moved = (0..7)
+        .map(|j| (last.q[j] - first.q[j]).abs())
+        .fold(0.0, f64::max);
+    assert!(moved < 0.01, "the arm moved {moved} rad");
+}
