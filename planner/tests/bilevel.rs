@@ -107,5 +107,16 @@ fn a_task_in_mpc_fashion_reaches_its_goal_and_a_seed_repeats_it() {
         let last_q = &pair[0].2.x[spec.q(spec.steps, 0)..spec.q(spec.steps, 0) + 7];
         assert_eq!(&pair[1].0[..], last_q);
     }
-    assert_eq!(run(&mut solver), result, "same seed, same task");
+    // Same seed, same task (the solve times aside).
+    let untimed = |mut r: planner::bilevel::TaskResult| {
+        for step in &mut r.steps {
+            step.2.solve_ns = 0;
+        }
+        r
+    };
+    assert_eq!(
+        untimed(run(&mut solver)),
+        untimed(result),
+        "same seed, same task"
+    );
 }

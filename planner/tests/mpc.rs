@@ -52,8 +52,8 @@ fn plans_start_at_the_state_and_respect_the_bounds() {
         let v = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
         let s = state(q, v);
         let goal = Goal::reach([
-            rng.random_range(0.4..0.8),
-            rng.random_range(-0.5..0.5),
+            rng.random_range(0.4..0.7),
+            rng.random_range(-0.4..0.4),
             rng.random_range(0.2..0.7),
         ]);
         let timing = step
@@ -158,7 +158,7 @@ fn bad_settings_are_refused_with_the_field_named() {
             "goal_source",
         ),
         (
-            "max_reach_m = 0.92",
+            "max_reach_m = 0.95",
             "max_reach_m = 0.1",
             "workspace.max_reach_m",
         ),

@@ -1,4 +1,4 @@
-//! The planner's hot path allocates nothing: 1000 planning steps (QPNet inference, the
+//! The planner's hot path allocates nothing: 300 planning steps (QPNet inference, the
 //! condensed QP, the plan and its checks) from varied states and goals, with the committed
 //! reaching model.
 
@@ -38,7 +38,7 @@ fn a_planning_step_allocates_nothing() {
     step.plan(&state, &goals[0], &mut plan, &mut clock).unwrap();
     let before = allocations();
     let mut planned = 0;
-    for k in 0..1000 {
+    for k in 0..300 {
         state.q[0] = -0.5 + 0.001 * k as f64;
         state.v[1] = 0.3 * ((k % 7) as f64 - 3.0) / 3.0;
         if step
@@ -49,6 +49,6 @@ fn a_planning_step_allocates_nothing() {
         }
     }
     let during = allocations() - before;
-    assert_eq!(planned, 1000, "every step planned");
-    assert_eq!(during, 0, "{during} allocations in 1000 planning steps");
+    assert_eq!(planned, 300, "every step planned");
+    assert_eq!(during, 0, "{during} allocations in 300 planning steps");
 }

@@ -49,12 +49,12 @@ pub struct JitterRow {
     pub realtime_refusals: Vec<String>,
 }
 
-fn histogram() -> Histogram<u64> {
+pub(crate) fn histogram() -> Histogram<u64> {
     Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("constant bounds")
 }
 
 /// Kills its children on drop (a benchmark interrupted halfway leaves nothing running).
-struct Children(Vec<Child>);
+pub(crate) struct Children(pub(crate) Vec<Child>);
 
 impl Drop for Children {
     fn drop(&mut self) {
@@ -65,7 +65,7 @@ impl Drop for Children {
     }
 }
 
-fn terminate(child: &Child) {
+pub(crate) fn terminate(child: &Child) {
     // SAFETY: kill(2) with our own child's pid and a valid signal.
     unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
 }
@@ -108,7 +108,7 @@ pub fn burn(cpu: usize, seconds: f64) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn tick(bar: &ProgressBar, seconds: f64) {
+pub(crate) fn tick(bar: &ProgressBar, seconds: f64) {
     let end = Instant::now() + Duration::from_secs_f64(seconds);
     while Instant::now() < end {
         std::thread::sleep(Duration::from_millis(100));

@@ -4,6 +4,7 @@
 pub mod bench_ipc;
 pub mod bench_jitter;
 pub mod bench_model;
+pub mod bench_planner;
 pub mod bench_qp;
 pub mod bench_render;
 pub mod datagen;

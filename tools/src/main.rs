@@ -218,6 +218,20 @@ enum Bench {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// The planner at --rate-hz in the live stack, one run per task model, beside a
+    /// hand-plan reference run.
+    Planner {
+        /// Seconds per run.
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 500.0)]
+        rate_hz: f64,
+        /// Task models to run, comma separated.
+        #[arg(long, value_delimiter = ',', default_value = "reach,obstacle,pose", value_parser = parse_task)]
+        tasks: Vec<planner::goal::TaskKind>,
+        #[arg(long, default_value = "runs/bench-planner")]
+        out: PathBuf,
+    },
     /// The peer process of `vocam bench ipc` (started by it).
     #[command(hide = true)]
     IpcPeer {
@@ -649,6 +663,40 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             write_json(Some(out.join("jitter.json")), &result.rows)?;
             tools::bench_jitter::plot(&result.histograms, &out.join("jitter.svg"))?;
             println!("plot: {}", out.join("jitter.svg").display());
+        }
+        Command::Bench {
+            what:
+                Bench::Planner {
+                    seconds,
+                    rate_hz,
+                    tasks,
+                    out,
+                },
+        } => {
+            anyhow::ensure!(
+                seconds.is_finite() && seconds >= 1.0,
+                "--seconds must be >= 1"
+            );
+            warn_if_debug();
+            let exe = std::env::current_exe().context("locating the vocam binary")?;
+            let cfg = tools::bench_planner::PlannerBenchConfig {
+                seconds,
+                rate_hz,
+                tasks,
+                bin_dir: exe.parent().map(PathBuf::from).unwrap_or_default(),
+                out_dir: out.clone(),
+            };
+            let rows = tools::bench_planner::bench_planner(&cfg)?;
+            println!(
+                "bench planner: {seconds} s per run, planner at {rate_hz} Hz, live stack in real time\n"
+            );
+            print!("{}", tools::bench_planner::to_markdown(&rows));
+            for row in &rows {
+                for line in &row.realtime_refusals {
+                    println!("WARNING ({}): {line}", row.what);
+                }
+            }
+            write_json(Some(out.join("planner.json")), &rows)?;
         }
         Command::Bench {
             what:

@@ -1,0 +1,258 @@
+//! `vocam bench planner`: the planner in the live stack (plant-sim, rt-controller and the
+//! planner in real time, the planner at `rate_hz`), one run per task model, beside a
+//! reference run in the same invocation with the stand-in planner (`vocam hand-plan`),
+//! whose controller jitter is the baseline.
+//!
+//! Reported per run: the planner's network, QP and total compute time and its
+//! measurement-to-plan latency (p50/p99/p99.9/max, from its `planner.hlog`), plans made and
+//! triggers without a plan by reason, and the controller's wake-up latency and missed
+//! deadlines while it ran.
+
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+
+use anyhow::{Context, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use realtime::{Percentiles, percentiles};
+use serde::Serialize;
+
+use crate::bench_jitter::{Children, read_total, terminate, tick};
+
+#[derive(Debug, Clone)]
+pub struct PlannerBenchConfig {
+    pub seconds: f64,
+    pub rate_hz: f64,
+    pub tasks: Vec<planner::goal::TaskKind>,
+    /// Folder with the release binaries (plant-sim, rt-controller, planner, vocam).
+    pub bin_dir: PathBuf,
+    pub out_dir: PathBuf,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PlannerBenchRow {
+    /// "hand-plan (reference)" or the task.
+    pub what: String,
+    pub plans: u64,
+    pub triggers: u64,
+    pub skipped: Vec<(String, u64)>,
+    pub network_ns: Option<Percentiles>,
+    pub qp_ns: Option<Percentiles>,
+    pub compute_ns: Option<Percentiles>,
+    pub measurement_to_plan_ns: Option<Percentiles>,
+    pub controller_wake_latency_ns: Percentiles,
+    pub controller_missed_deadlines: u64,
+    pub realtime_refusals: Vec<String>,
+}
+
+/// The scenario each task's model is run on.
+fn scenario(task: Option<planner::goal::TaskKind>) -> &'static str {
+    use planner::goal::TaskKind;
+    match task {
+        Some(TaskKind::Obstacle) => "scenarios/obstacle.toml",
+        Some(TaskKind::Pose) => "scenarios/moving.toml",
+        _ => "scenarios/reach.toml",
+    }
+}
+
+/// One live run: plant-sim, rt-controller and `task`'s planner (or hand-plan for None).
+fn run(
+    cfg: &PlannerBenchConfig,
+    task: Option<planner::goal::TaskKind>,
+    bar: &ProgressBar,
+) -> anyhow::Result<PlannerBenchRow> {
+    let tag = task.map_or("hand-plan", |t| t.name());
+    let run_dir = cfg.out_dir.join(tag);
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    let prefix = format!("vbplan{}_{tag}_", std::process::id());
+    let names = shm_schema::StackNames::new(prefix.clone(), "vocam");
+    let spawn = |bin: &str, args: &[&str]| -> anyhow::Result<Child> {
+        Command::new(cfg.bin_dir.join(bin))
+            .args(args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .with_context(|| format!("starting {}", cfg.bin_dir.join(bin).display()))
+    };
+    let dir = run_dir.to_string_lossy().into_owned();
+    let rate = cfg.rate_hz.to_string();
+    let mut children = Children(Vec::new());
+    children.0.push(spawn(
+        "plant-sim",
+        &[
+            "--prefix",
+            &prefix,
+            "--scenario",
+            scenario(task),
+            "--run-dir",
+            &dir,
+        ],
+    )?);
+    children.0.push(spawn(
+        "rt-controller",
+        &["--prefix", &prefix, "--run-dir", &dir],
+    )?);
+    match task {
+        Some(t) => children.0.push(spawn(
+            "planner",
+            &[
+                "--prefix",
+                &prefix,
+                "--task",
+                t.name(),
+                "--rate-hz",
+                &rate,
+                "--run-dir",
+                &dir,
+            ],
+        )?),
+        None => children
+            .0
+            .push(spawn("vocam", &["hand-plan", "--prefix", &prefix])?),
+    }
+    tick(bar, cfg.seconds);
+    // Stop planner, controller, plant, in that order, and let each write its logs.
+    for child in children.0.iter().rev() {
+        terminate(child);
+    }
+    for child in &mut children.0 {
+        let status = child.wait()?;
+        if !status.success() {
+            bail!("a stack process failed in the {tag} run: {status}");
+        }
+    }
+    children.0.clear();
+    names.remove_shared_memory_files();
+    let controller: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(run_dir.join("rt-controller-summary.json"))
+            .context("reading the controller's summary")?,
+    )?;
+    let strings = |v: &serde_json::Value| -> Vec<String> {
+        v.as_array()
+            .map(|a| {
+                a.iter()
+                    .filter_map(|s| s.as_str().map(String::from))
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let mut row = PlannerBenchRow {
+        what: task.map_or("hand-plan (reference)".into(), |t| t.name().into()),
+        plans: 0,
+        triggers: 0,
+        skipped: Vec::new(),
+        network_ns: None,
+        qp_ns: None,
+        compute_ns: None,
+        measurement_to_plan_ns: None,
+        controller_wake_latency_ns: percentiles(&read_total(
+            &run_dir.join("rt-controller.hlog"),
+            "wake_latency",
+        )?),
+        controller_missed_deadlines: controller["missed_deadlines"]["total"]
+            .as_u64()
+            .unwrap_or(0),
+        realtime_refusals: strings(&controller["realtime_refusals"]),
+    };
+    if task.is_some() {
+        let summary: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(run_dir.join("planner-summary.json"))
+                .context("reading the planner's summary")?,
+        )?;
+        row.plans = summary["plans"].as_u64().unwrap_or(0);
+        row.triggers = summary["triggers"].as_u64().unwrap_or(0);
+        row.skipped = summary["skipped"]
+            .as_array()
+            .map(|a| {
+                a.iter()
+                    .map(|r| {
+                        (
+                            r[0].as_str().unwrap_or("?").to_string(),
+                            r[1].as_u64().unwrap_or(0),
+                        )
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        let hlog = run_dir.join("planner.hlog");
+        let metric = |tag: &str| read_total(&hlog, tag).map(|h| Some(percentiles(&h)));
+        row.network_ns = metric("network")?;
+        row.qp_ns = metric("qp")?;
+        row.compute_ns = metric("compute")?;
+        row.measurement_to_plan_ns = metric("measurement_to_plan")?;
+        for line in strings(&summary["realtime_refusals"]) {
+            row.realtime_refusals.push(format!("planner: {line}"));
+        }
+    }
+    Ok(row)
+}
+
+pub fn bench_planner(cfg: &PlannerBenchConfig) -> anyhow::Result<Vec<PlannerBenchRow>> {
+    std::fs::create_dir_all(&cfg.out_dir)
+        .with_context(|| format!("creating {}", cfg.out_dir.display()))?;
+    let runs: Vec<Option<planner::goal::TaskKind>> = std::iter::once(None)
+        .chain(cfg.tasks.iter().copied().map(Some))
+        .collect();
+    let bar = ProgressBar::new(runs.len() as u64 * (cfg.seconds * 1000.0) as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{msg:24} [{bar:30}] {elapsed}/{duration} ETA {eta}")
+            .expect("constant template")
+            .progress_chars("=> "),
+    );
+    let mut rows = Vec::new();
+    for task in runs {
+        bar.set_message(task.map_or("hand-plan".to_string(), |t| {
+            format!("planner, {}", t.name())
+        }));
+        rows.push(run(cfg, task, &bar)?);
+    }
+    bar.finish_and_clear();
+    Ok(rows)
+}
+
+pub fn to_markdown(rows: &[PlannerBenchRow]) -> String {
+    let us = |ns: u64| format!("{:.1}", ns as f64 / 1000.0);
+    let cells = |p: &Option<Percentiles>| match p {
+        Some(p) => format!(
+            "{} / {} / {} / {}",
+            us(p.p50),
+            us(p.p99),
+            us(p.p99_9),
+            us(p.max)
+        ),
+        None => "-".into(),
+    };
+    let mut out = String::from(
+        "| run | plans | network p50/p99/p99.9/max (us) | QP | total compute | measurement to plan | controller wake p50/p99/p99.9/max (us) | missed deadlines |\n|---|---:|---|---|---|---|---|---:|\n",
+    );
+    for r in rows {
+        let c = &r.controller_wake_latency_ns;
+        out.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} / {} / {} / {} | {} |\n",
+            r.what,
+            r.plans,
+            cells(&r.network_ns),
+            cells(&r.qp_ns),
+            cells(&r.compute_ns),
+            cells(&r.measurement_to_plan_ns),
+            us(c.p50),
+            us(c.p99),
+            us(c.p99_9),
+            us(c.max),
+            r.controller_missed_deadlines
+        ));
+    }
+    for r in rows.iter().filter(|r| !r.skipped.is_empty()) {
+        let list: Vec<String> = r
+            .skipped
+            .iter()
+            .map(|(why, n)| format!("{n} x {why}"))
+            .collect();
+        out.push_str(&format!(
+            "\n{}: triggers without a plan: {}",
+            r.what,
+            list.join(", ")
+        ));
+    }
+    out.push('\n');
+    out
+}
