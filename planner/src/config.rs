@@ -39,6 +39,7 @@ pub enum GoalSource {
 struct RawConfig {
     task: String,
     model: Option<PathBuf>,
+    urdf: Option<PathBuf>,
     goal_source: GoalSource,
     #[serde(rename = "loop")]
     timing: LoopSettings,
@@ -51,6 +52,8 @@ struct RawConfig {
 pub struct PlannerConfig {
     pub task: TaskKind,
     pub model: PathBuf,
+    /// The robot description (for the obstacle check's kinematics).
+    pub urdf: PathBuf,
     pub goal_source: GoalSource,
     pub timing: LoopSettings,
     pub limits: Limits,
@@ -200,6 +203,9 @@ impl PlannerConfig {
         Ok(Self {
             task,
             model,
+            urdf: raw
+                .urdf
+                .unwrap_or_else(|| PathBuf::from("assets/iiwa14.urdf")),
             goal_source: raw.goal_source,
             timing: raw.timing,
             limits: raw.limits,

@@ -5,13 +5,19 @@
 //! Checks on the way in: finite state, a finite goal inside the workspace. Checks on the
 //! way out: every number finite, every acceleration within its bound (to 1e-9 rad/s^2),
 //! knot 0 equal to the measured state, and the knots equal to the QP's solution (the
-//! plan's discretisation is the QP's, so they must agree to rounding).
+//! plan's discretisation is the QP's, so they must agree to rounding). With an obstacle,
+//! no knot may put a watched frame (the links of joints 3..7 and the flange) inside it:
+//! the QP does not know the obstacle (the network only steers its cost), so this check is
+//! what keeps a poor prediction from being tracked into the obstacle.
 
 use shm_schema::messages::{JOINTS, PLAN_MAX_KNOTS, Plan, RobotState, source};
 
+use robot_model::Model;
+
 use crate::condensed::{CondensedQp, CondensedWorkspace};
 use crate::config::Workspace;
-use crate::goal::{Goal, TaskKind};
+use crate::goal::{Goal, MissingFrames, TaskKind};
+use crate::task::ObstacleBarrier;
 use crate::qp::{QpError, QpSpec};
 use crate::qpnet::QpNet;
 
@@ -28,6 +34,8 @@ pub enum Refusal {
     SolveFailed,
     /// The plan failed a check before publication.
     PlanCheckFailed(&'static str),
+    /// A knot of the plan puts a watched frame inside the obstacle.
+    PlanEntersObstacle,
 }
 
 impl Refusal {
@@ -38,8 +46,17 @@ impl Refusal {
             Refusal::GoalOutsideWorkspace(why) => why,
             Refusal::SolveFailed => "QP not solved",
             Refusal::PlanCheckFailed(why) => why,
+            Refusal::PlanEntersObstacle => "plan would enter the obstacle",
         }
     }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum MpcError {
+    #[error(transparent)]
+    Qp(#[from] QpError),
+    #[error(transparent)]
+    MissingFrames(#[from] MissingFrames),
 }
 
 /// Time the step's parts took (ns).
@@ -61,19 +78,29 @@ pub struct MpcStep {
     input: Vec<f64>,
     output: Vec<f64>,
     accelerations: [[f64; JOINTS]; PLAN_MAX_KNOTS - 1],
+    robot: Model,
+    barrier: ObstacleBarrier,
 }
 
 impl MpcStep {
-    /// The step for `net` (which must be made for `spec`, checked at its load).
-    pub fn new(net: QpNet, spec: QpSpec, workspace: Workspace) -> Result<Self, QpError> {
+    /// The step for `net` (which must be made for `spec`, checked at its load) on `robot`.
+    pub fn new(
+        net: QpNet,
+        spec: QpSpec,
+        workspace: Workspace,
+        robot: Model,
+    ) -> Result<Self, MpcError> {
         if spec.joints != JOINTS || spec.steps + 1 > PLAN_MAX_KNOTS {
-            return Err(QpError::BadSpec(format!(
+            return Err(MpcError::Qp(QpError::BadSpec(format!(
                 "the plan message holds {JOINTS} joints and {PLAN_MAX_KNOTS} knots; the QP has {} joints and {} knots",
                 spec.joints,
                 spec.steps + 1
-            )));
+            ))));
         }
         let qp = CondensedQp::new(spec)?;
+        // One obstacle slot, overwritten per plan (no allocation).
+        let barrier = ObstacleBarrier::new(&robot, vec![([0.0; 3], [1.0; 3])])
+            .ok_or(MpcError::MissingFrames(MissingFrames))?;
         Ok(Self {
             input: vec![0.0; net.meta.input_width],
             output: vec![0.0; net.meta.output_width],
@@ -82,6 +109,8 @@ impl MpcStep {
             net,
             workspace,
             accelerations: [[0.0; JOINTS]; PLAN_MAX_KNOTS - 1],
+            robot,
+            barrier,
         })
     }
 
@@ -160,6 +189,14 @@ impl MpcStep {
                     return Err(Refusal::PlanCheckFailed(
                         "plan knots differ from the QP's solution",
                     ));
+                }
+            }
+        }
+        if let Some(o) = goal.obstacle {
+            self.barrier.obstacles[0] = (o.centre, [o.radius; 3]);
+            for t in 0..=steps {
+                if self.barrier.clearance(&self.robot, &plan.q[t]) <= 0.0 {
+                    return Err(Refusal::PlanEntersObstacle);
                 }
             }
         }

@@ -34,7 +34,7 @@ use shm_schema::{Channel, ChannelError, StackNames, open_channel};
 use crate::config::PlannerConfig;
 use crate::goal::{Goal, Sphere, TaskKind};
 use crate::mpc::{MpcStep, Refusal};
-use crate::qp::{QpError, QpSpec};
+use crate::qp::QpSpec;
 use crate::qpnet::{QpNet, QpNetError};
 
 /// The planner's timing metrics (ns), in the order of a sample.
@@ -53,7 +53,7 @@ pub const PLANNER_METRICS: [&str; 5] = [
 type Sample = [u64; PLANNER_METRICS.len()];
 
 /// Why a trigger published no plan; one counter each.
-pub const SKIP_REASONS: [&str; 12] = [
+pub const SKIP_REASONS: [&str; 13] = [
     "no robot state yet",
     "no goal measurement yet",
     "no obstacle description yet",
@@ -66,6 +66,7 @@ pub const SKIP_REASONS: [&str; 12] = [
     "goal too low",
     "QP not solved or plan failed its checks",
     "over the compute budget",
+    "plan would enter the obstacle",
 ];
 const NO_STATE: usize = 0;
 const NO_GOAL: usize = 1;
@@ -76,6 +77,7 @@ const STATE_NOT_FINITE: usize = 5;
 const GOAL_NOT_FINITE: usize = 6;
 const SOLVE_OR_CHECK: usize = 10;
 const OVER_BUDGET: usize = 11;
+const ENTERS_OBSTACLE: usize = 12;
 
 fn reason_index(refusal: &Refusal) -> usize {
     match refusal {
@@ -87,6 +89,7 @@ fn reason_index(refusal: &Refusal) -> usize {
             _ => 9,
         },
         Refusal::SolveFailed | Refusal::PlanCheckFailed(_) => SOLVE_OR_CHECK,
+        Refusal::PlanEntersObstacle => ENTERS_OBSTACLE,
     }
 }
 
@@ -108,7 +111,13 @@ pub enum PlannerProcessError {
     #[error(transparent)]
     Model(#[from] QpNetError),
     #[error(transparent)]
-    Qp(#[from] QpError),
+    Mpc(#[from] crate::mpc::MpcError),
+    #[error("robot description {path}: {source}")]
+    Robot {
+        path: PathBuf,
+        #[source]
+        source: Box<robot_model::ModelError>,
+    },
     #[error("the model {path} was trained for the {found} task; the settings ask for {expected}")]
     WrongTask {
         path: PathBuf,
@@ -202,7 +211,13 @@ pub fn load_step(config: &PlannerConfig) -> Result<MpcStep, PlannerProcessError>
             expected: config.task.name(),
         });
     }
-    Ok(MpcStep::new(net, spec, config.workspace)?)
+    let robot = robot_model::Model::from_urdf_file(&config.urdf).map_err(|source| {
+        PlannerProcessError::Robot {
+            path: config.urdf.clone(),
+            source: Box::new(source),
+        }
+    })?;
+    Ok(MpcStep::new(net, spec, config.workspace, robot)?)
 }
 
 /// Runs the planner until `max_plans`, `stop`, or SIGINT/SIGTERM. `log` gets the

@@ -19,6 +19,7 @@ fn repo() -> PathBuf {
 fn settings() -> PlannerConfig {
     let mut config = PlannerConfig::from_file(repo().join("assets/planner.toml")).unwrap();
     config.model = repo().join(&config.model);
+    config.urdf = repo().join(&config.urdf);
     config
 }
 
@@ -125,6 +126,23 @@ fn bad_states_and_goals_are_refused_with_the_reason() {
     // Nothing was written by the refusals: the buffer still holds no plan.
     assert_eq!(plan.knots, 1);
     assert!(step.plan(&good, &goal, &mut plan, &mut clock).is_ok());
+    // A plan that would put the arm inside an obstacle is not let out. (The reaching
+    // network ignores obstacles; the check does not.)
+    let mut around_flange = goal;
+    around_flange.obstacle = Some(Sphere {
+        centre: [0.67, 0.0, 0.58],
+        radius: 0.1,
+    });
+    assert_eq!(
+        step.plan(&good, &around_flange, &mut plan, &mut clock),
+        Err(Refusal::PlanEntersObstacle)
+    );
+    let mut far = goal;
+    far.obstacle = Some(Sphere {
+        centre: [-0.6, 0.0, 0.3],
+        radius: 0.1,
+    });
+    assert!(step.plan(&good, &far, &mut plan, &mut clock).is_ok());
 }
 
 #[test]

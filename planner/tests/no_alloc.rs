@@ -16,6 +16,7 @@ fn a_planning_step_allocates_nothing() {
     let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let mut config = PlannerConfig::from_file(repo.join("assets/planner.toml")).unwrap();
     config.model = repo.join(&config.model);
+    config.urdf = repo.join(&config.urdf);
     let mut step = load_step(&config).unwrap();
     let mut state = RobotState {
         seq: 1,

@@ -1,7 +1,9 @@
 //! `vocam bench planner`: the planner in the live stack (plant-sim, rt-controller and the
 //! planner in real time, the planner at `rate_hz`), one run per task model, beside a
 //! reference run in the same invocation with the stand-in planner (`vocam hand-plan`),
-//! whose controller jitter is the baseline.
+//! whose controller jitter is the baseline, and one run of the first task planning on every
+//! new measurement (at a fixed rate the measurement-to-plan latency includes the
+//! measurement's age at the trigger: up to one motion-capture period, 5 ms at 200 Hz).
 //!
 //! Reported per run: the planner's network, QP and total compute time and its
 //! measurement-to-plan latency (p50/p99/p99.9/max, from its `planner.hlog`), plans made and
@@ -44,24 +46,41 @@ pub struct PlannerBenchRow {
     pub realtime_refusals: Vec<String>,
 }
 
-/// The scenario each task's model is run on.
-fn scenario(task: Option<planner::goal::TaskKind>) -> &'static str {
-    use planner::goal::TaskKind;
-    match task {
-        Some(TaskKind::Obstacle) => "scenarios/obstacle.toml",
-        Some(TaskKind::Pose) => "scenarios/moving.toml",
-        _ => "scenarios/reach.toml",
-    }
+/// What is run: the stand-in planner, or the planner for a task at the configured rate or
+/// on every new measurement.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Run {
+    HandPlan,
+    Planner(planner::goal::TaskKind),
+    OnMeasurement(planner::goal::TaskKind),
 }
 
-/// One live run: plant-sim, rt-controller and `task`'s planner (or hand-plan for None).
-fn run(
-    cfg: &PlannerBenchConfig,
-    task: Option<planner::goal::TaskKind>,
-    bar: &ProgressBar,
-) -> anyhow::Result<PlannerBenchRow> {
-    let tag = task.map_or("hand-plan", |t| t.name());
-    let run_dir = cfg.out_dir.join(tag);
+/// The scenario each run uses, copied into `dir` with its duration stretched past the run
+/// (the targets then stay at their last position), so the plant runs for the whole time.
+fn scenario(run: Run, seconds: f64, dir: &std::path::Path) -> anyhow::Result<PathBuf> {
+    use planner::goal::TaskKind;
+    let source = match run {
+        Run::Planner(TaskKind::Obstacle) => "scenarios/obstacle.toml",
+        Run::Planner(TaskKind::Pose) => "scenarios/moving.toml",
+        _ => "scenarios/reach.toml",
+    };
+    let text = std::fs::read_to_string(source).with_context(|| format!("reading {source}"))?;
+    let mut table: toml::Table = text.parse().with_context(|| format!("parsing {source}"))?;
+    table.insert("duration_s".into(), (seconds + 30.0).into());
+    let path = dir.join("scenario.toml");
+    crate::write_atomically(&path, toml::to_string(&table)?.as_bytes())
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(path)
+}
+
+/// One live run: plant-sim, rt-controller and the planner (or hand-plan).
+fn run(cfg: &PlannerBenchConfig, what: Run, bar: &ProgressBar) -> anyhow::Result<PlannerBenchRow> {
+    let tag = match what {
+        Run::HandPlan => "hand-plan".to_string(),
+        Run::Planner(t) => t.name().to_string(),
+        Run::OnMeasurement(t) => format!("{}-on-measurement", t.name()),
+    };
+    let run_dir = cfg.out_dir.join(&tag);
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let prefix = format!("vbplan{}_{tag}_", std::process::id());
     let names = shm_schema::StackNames::new(prefix.clone(), "vocam");
@@ -74,7 +93,13 @@ fn run(
             .with_context(|| format!("starting {}", cfg.bin_dir.join(bin).display()))
     };
     let dir = run_dir.to_string_lossy().into_owned();
-    let rate = cfg.rate_hz.to_string();
+    let scenario_path = scenario(what, cfg.seconds, &run_dir)?;
+    let scenario_arg = scenario_path.to_string_lossy().into_owned();
+    let (task, rate) = match what {
+        Run::HandPlan => (None, String::new()),
+        Run::Planner(t) => (Some(t), cfg.rate_hz.to_string()),
+        Run::OnMeasurement(t) => (Some(t), "0".to_string()),
+    };
     let mut children = Children(Vec::new());
     children.0.push(spawn(
         "plant-sim",
@@ -82,7 +107,7 @@ fn run(
             "--prefix",
             &prefix,
             "--scenario",
-            scenario(task),
+            &scenario_arg,
             "--run-dir",
             &dir,
         ],
@@ -136,7 +161,11 @@ fn run(
             .unwrap_or_default()
     };
     let mut row = PlannerBenchRow {
-        what: task.map_or("hand-plan (reference)".into(), |t| t.name().into()),
+        what: match what {
+            Run::HandPlan => "hand-plan (reference)".into(),
+            Run::Planner(t) => format!("{} at {} Hz", t.name(), cfg.rate_hz),
+            Run::OnMeasurement(t) => format!("{}, one plan per measurement", t.name()),
+        },
         plans: 0,
         triggers: 0,
         skipped: Vec::new(),
@@ -189,9 +218,11 @@ fn run(
 pub fn bench_planner(cfg: &PlannerBenchConfig) -> anyhow::Result<Vec<PlannerBenchRow>> {
     std::fs::create_dir_all(&cfg.out_dir)
         .with_context(|| format!("creating {}", cfg.out_dir.display()))?;
-    let runs: Vec<Option<planner::goal::TaskKind>> = std::iter::once(None)
-        .chain(cfg.tasks.iter().copied().map(Some))
-        .collect();
+    // The reference, each task at the rate, and the first task on every measurement (its
+    // measurement-to-plan latency without the wait for the next trigger).
+    let mut runs = vec![Run::HandPlan];
+    runs.extend(cfg.tasks.iter().map(|t| Run::Planner(*t)));
+    runs.extend(cfg.tasks.first().map(|t| Run::OnMeasurement(*t)));
     let bar = ProgressBar::new(runs.len() as u64 * (cfg.seconds * 1000.0) as u64);
     bar.set_style(
         ProgressStyle::with_template("{msg:24} [{bar:30}] {elapsed}/{duration} ETA {eta}")
@@ -199,11 +230,9 @@ pub fn bench_planner(cfg: &PlannerBenchConfig) -> anyhow::Result<Vec<PlannerBenc
             .progress_chars("=> "),
     );
     let mut rows = Vec::new();
-    for task in runs {
-        bar.set_message(task.map_or("hand-plan".to_string(), |t| {
-            format!("planner, {}", t.name())
-        }));
-        rows.push(run(cfg, task, &bar)?);
+    for what in runs {
+        bar.set_message(format!("{what:?}"));
+        rows.push(run(cfg, what, &bar)?);
     }
     bar.finish_and_clear();
     Ok(rows)
