@@ -17,9 +17,9 @@ use robot_model::Model;
 use crate::condensed::{CondensedQp, CondensedWorkspace};
 use crate::config::Workspace;
 use crate::goal::{Goal, MissingFrames, TaskKind};
-use crate::task::ObstacleBarrier;
 use crate::qp::{QpError, QpSpec};
 use crate::qpnet::QpNet;
+use crate::task::ObstacleBarrier;
 
 /// Why a step published nothing. Each has a counter in the planner process.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
