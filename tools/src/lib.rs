@@ -1,5 +1,5 @@
 //! tools: the `vocam` command line (model inspection, data generation, training, offline
-//! evaluation, benchmarks; later the stack supervisor), as a library so tests can call it.
+//! evaluation, benchmarks, the stack supervisor), as a library so tests can call it.
 
 pub mod bench_ipc;
 pub mod bench_jitter;
@@ -12,5 +12,6 @@ pub mod eval_offline;
 pub mod hand_plan;
 pub mod model_report;
 pub mod snapshot;
+pub mod supervisor;
 
 pub use realtime::report::write_atomically;

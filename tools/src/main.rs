@@ -136,6 +136,21 @@ enum Command {
         #[arg(long)]
         plot: Option<PathBuf>,
     },
+    /// Start the stack of a stack description and keep it running (restarts by policy,
+    /// event log, orderly stop); `tools/stack up` runs this.
+    Supervise {
+        #[arg(long, default_value = "assets/stack.toml")]
+        config: PathBuf,
+        /// Replaces plant-sim's scenario.
+        #[arg(long)]
+        scenario: Option<PathBuf>,
+        /// Stop after this many seconds.
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Run directory (default: runs/<UTC date and time>).
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+    },
     /// Train a network.
     Train {
         #[command(subcommand)]
@@ -306,6 +321,27 @@ fn warn_if_debug() {
     }
 }
 
+/// `YYYYmmdd-HHMMSS` in UTC for a Unix time (civil-from-days, so no date crate is needed).
+fn utc_stamp(secs: u64) -> String {
+    let days = (secs / 86_400) as i64;
+    let rem = secs % 86_400;
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}{month:02}{day:02}-{:02}{:02}{:02}",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
+}
+
 fn write_json(path: Option<PathBuf>, value: &impl serde::Serialize) -> anyhow::Result<()> {
     if let Some(path) = path {
         let text = serde_json::to_string_pretty(value)?;
@@ -402,6 +438,41 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 } else {
                     ""
                 }
+            );
+        }
+        Command::Supervise {
+            config,
+            scenario,
+            duration,
+            run_dir,
+        } => {
+            let exe = std::env::current_exe().context("locating the vocam binary")?;
+            let bin_dir = exe.parent().map(PathBuf::from).unwrap_or_default();
+            let spec = tools::supervisor::StackSpec::from_file(&config, &bin_dir)?;
+            if let Some(d) = duration {
+                anyhow::ensure!(d.is_finite() && d > 0.0, "--duration must be > 0 s");
+            }
+            let run_dir = run_dir.unwrap_or_else(|| {
+                let secs = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map_or(0, |d| d.as_secs());
+                PathBuf::from(format!("runs/{}", utc_stamp(secs)))
+            });
+            let options = tools::supervisor::SuperviseOptions {
+                spec,
+                bin_dir,
+                run_dir: run_dir.clone(),
+                scenario,
+                duration: duration.map(std::time::Duration::from_secs_f64),
+            };
+            eprintln!("supervisor: run directory {}", run_dir.display());
+            let summary = tools::supervisor::supervise(&options, true)?;
+            println!(
+                "supervisor: run ended ({}); restarts {:?}, deaths {:?}; events in {}",
+                summary.ended_by,
+                summary.restarts,
+                summary.deaths,
+                run_dir.join("events.log").display()
             );
         }
         Command::EvalOffline {

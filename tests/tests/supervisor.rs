@@ -1,0 +1,366 @@
+//! The supervised stack in real time (`vocam supervise`): killing the planner and then the
+//! controller with SIGKILL, the stack recovers (told by the supervisor's events, the
+//! controller's mode changes and the plant's brakes, not by waiting a guessed time), no
+//! command beyond the limits reaches the plant, and an orderly stop leaves no process and
+//! no shared-memory file behind. Bad stack descriptions fail at once, named.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use shm_schema::messages::RobotState;
+use shm_schema::{Channel, open_channel};
+use tools::supervisor::StackSpec;
+use vocam_tests::{StackProcess, TempDir, binary, repo, stack_names};
+
+/// Polls `path` until it contains `needle` `count` times; returns the text.
+fn wait_for(path: &Path, needle: &str, count: usize, what: &str) -> String {
+    let give_up = Instant::now() + Duration::from_secs(90);
+    loop {
+        let text = std::fs::read_to_string(path).unwrap_or_default();
+        if text.matches(needle).count() >= count {
+            return text;
+        }
+        assert!(
+            Instant::now() < give_up,
+            "{what}: '{needle}' x{count} never appeared in {}:\n{text}",
+            path.display()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// The pid of the last start of `process` in the events log.
+fn last_pid(events: &str, process: &str) -> i32 {
+    events
+        .lines()
+        .rev()
+        .find(|l| {
+            l.contains(&format!("{process}: started, pid"))
+                || l.contains(&format!("{process}: restarted, pid"))
+        })
+        .and_then(|l| l.rsplit(' ').next())
+        .and_then(|p| p.parse().ok())
+        .unwrap_or_else(|| panic!("no start of {process} in:\n{events}"))
+}
+
+fn alive(pid: i32) -> bool {
+    // SAFETY: signal 0 only checks that the process exists.
+    unsafe { libc::kill(pid, 0) == 0 }
+}
+
+fn stack_config(prefix: &str, scenario: &Path, planner_args: &str) -> String {
+    let text = std::fs::read_to_string(repo().join("assets/stack.toml")).unwrap();
+    text.replace("prefix = \"vocam_\"", &format!("prefix = \"{prefix}\""))
+        .replace(
+            "args = [\"--scenario\", \"scenarios/reach.toml\"]",
+            &format!("args = [\"--scenario\", \"{}\"]", scenario.display()),
+        )
+        .replace("args = [\"--task\", \"reach\"]", planner_args)
+}
+
+#[test]
+fn killed_processes_are_restarted_and_the_stack_recovers() {
+    let names = stack_names("sup");
+    let dir = TempDir::new("supervisor");
+    let scenario = dir.path("scenario.toml");
+    std::fs::write(
+        &scenario,
+        "duration_s = 600.0\nseed = 1\ninterpolation = \"step\"\n[[target]]\nt = 0.0\nposition = [0.55, 0.2, 0.45]\n",
+    )
+    .unwrap();
+    let config = dir.path("stack.toml");
+    std::fs::write(
+        &config,
+        stack_config(&names.prefix, &scenario, "args = [\"--task\", \"reach\"]"),
+    )
+    .unwrap();
+    let run = dir.path("run");
+    let mut supervisor = StackProcess::start_raw(
+        "vocam",
+        &names,
+        &[
+            "supervise",
+            "--config",
+            config.to_str().unwrap(),
+            "--run-dir",
+            run.to_str().unwrap(),
+        ],
+    );
+    let events_path = run.join("events.log");
+    let events = wait_for(&events_path, "all processes up", 1, "start");
+    let node = names.node().unwrap();
+    let states = open_channel::<RobotState>(&node, &names, Channel::RobotState)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    let controller_events = run.join("rt-controller/rt-controller-events.log");
+    wait_for(
+        &controller_events,
+        ": hold -> track",
+        1,
+        "first plan tracked",
+    );
+
+    // The planner dies: the controller holds when the plan runs out, the planner comes
+    // back, tracking resumes.
+    let planner = last_pid(&events, "planner");
+    // SAFETY: kill(2) on a process of this test's stack.
+    unsafe { libc::kill(planner, libc::SIGKILL) };
+    let events = wait_for(&events_path, "planner: recovered", 1, "planner restart");
+    assert!(
+        events.contains("planner: died (signal 9 (KILL))"),
+        "{events}"
+    );
+    assert!(!alive(planner));
+    let text = wait_for(
+        &controller_events,
+        ": hold -> track",
+        2,
+        "tracking after the restart",
+    );
+    assert!(
+        text.contains("track -> hold (the plan ran past its horizon)"),
+        "{text}"
+    );
+
+    // The controller dies: the plant brakes, the controller comes back and releases them.
+    let controller = last_pid(&events, "rt-controller");
+    // SAFETY: as above.
+    unsafe { libc::kill(controller, libc::SIGKILL) };
+    let events = wait_for(
+        &events_path,
+        "rt-controller: recovered",
+        1,
+        "controller restart",
+    );
+    assert!(
+        events.contains("rt-controller: died (signal 9 (KILL))"),
+        "{events}"
+    );
+    assert!(!alive(controller));
+    let plant_log = wait_for(
+        &run.join("plant-sim.log"),
+        "brakes released",
+        2,
+        "brakes released",
+    );
+    assert!(plant_log.contains("brakes engaged"), "{plant_log}");
+    // The new controller tracks the planner's plans again.
+    let new_events = run.join("rt-controller/rt-controller-events.log");
+    wait_for(
+        &new_events,
+        ": hold -> track",
+        1,
+        "tracking with the new controller",
+    );
+
+    // No command beyond the limits reached the plant in all this.
+    let mut last = None;
+    let give_up = Instant::now() + Duration::from_secs(10);
+    while last.is_none() && Instant::now() < give_up {
+        while let Some(s) = states.receive().unwrap() {
+            last = Some(*s.payload());
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let last = last.expect("robot states");
+    assert_eq!(last.rejected_commands, 0, "commands the plant refused");
+
+    // An orderly stop: every process ends, nothing is left in /dev/shm.
+    drop(states);
+    drop(node);
+    supervisor.terminate();
+    let out = supervisor.finish();
+    let events = std::fs::read_to_string(&events_path).unwrap();
+    assert!(
+        events.contains("stopping: SIGINT/SIGTERM"),
+        "{events}\n{out}"
+    );
+    for process in ["plant-sim", "rt-controller", "planner"] {
+        assert!(!alive(last_pid(&events, process)), "{process} still runs");
+        assert!(events.contains(&format!("{process}: stopped")), "{events}");
+    }
+    let left: Vec<String> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with(&names.prefix))
+        .collect();
+    assert!(left.is_empty(), "left in /dev/shm: {left:?}");
+}
+
+#[test]
+fn a_process_that_fails_at_start_fails_the_start_with_its_error() {
+    let names = stack_names("supbad");
+    let dir = TempDir::new("supervisor-bad");
+    let config = dir.path("stack.toml");
+    std::fs::write(
+        &config,
+        stack_config(
+            &names.prefix,
+            &repo().join("scenarios/reach.toml"),
+            "args = [\"--model\", \"models/missing.safetensors\"]",
+        ),
+    )
+    .unwrap();
+    let run = dir.path("run");
+    let out = std::process::Command::new(binary("vocam"))
+        .current_dir(repo())
+        .args([
+            "supervise",
+            "--config",
+            config.to_str().unwrap(),
+            "--run-dir",
+            run.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        text.contains("planner ended (exit status 1) before its first heartbeat"),
+        "{text}"
+    );
+    assert!(text.contains("missing.safetensors"), "{text}");
+    // The processes started before it were stopped again.
+    let events = std::fs::read_to_string(run.join("events.log")).unwrap();
+    assert!(events.contains("rt-controller: stopped"), "{events}");
+    assert!(events.contains("plant-sim: stopped"), "{events}");
+    names.remove_shared_memory_files();
+}
+
+#[test]
+fn bad_stack_descriptions_are_refused_with_file_line_and_field() {
+    let text = std::fs::read_to_string(repo().join("assets/stack.toml")).unwrap();
+    let bin_dir: PathBuf = binary("vocam").parent().unwrap().to_path_buf();
+    let path = Path::new("stack.toml");
+    assert!(StackSpec::from_toml(&text, path, &bin_dir).is_ok());
+    for (from, to, expect) in [
+        ("name = \"planner\"", "name = \"plannr\"", "no such program"),
+        (
+            "cpu = 1",
+            "cpu = 64",
+            "process[1] ('rt-controller').cpu: 64",
+        ),
+        ("priority = 60", "priority = 150", "priority: 150"),
+        (
+            "restart = \"always\"",
+            "restart = \"sometimes\"",
+            "sometimes",
+        ),
+        ("backoff_ms = 100", "backoff_ms = 100\nbackof = 1", "backof"),
+        (
+            "stop_timeout_ms = 3000",
+            "stop_timeout_ms = = 3000",
+            "line 10",
+        ),
+    ] {
+        assert!(text.contains(from), "{from}");
+        let err = StackSpec::from_toml(&text.replacen(from, to, 1), path, &bin_dir)
+            .err()
+            .unwrap_or_else(|| panic!("{to} accepted"))
+            .to_string();
+        assert!(err.contains("stack.toml"), "{err}");
+        assert!(err.contains(expect), "{expect}: {err}");
+    }
+}
+
+#[test]
+fn after_a_crashed_run_the_next_starts_cleanly() {
+    let names = stack_names("supcrash");
+    let dir = TempDir::new("supervisor-crash");
+    let config = dir.path("stack.toml");
+    std::fs::write(
+        &config,
+        stack_config(
+            &names.prefix,
+            &repo().join("scenarios/reach.toml"),
+            "args = [\"--task\", \"reach\"]",
+        ),
+    )
+    .unwrap();
+    let start = |run: &Path| {
+        StackProcess::start_raw(
+            "vocam",
+            &names,
+            &[
+                "supervise",
+                "--config",
+                config.to_str().unwrap(),
+                "--run-dir",
+                run.to_str().unwrap(),
+            ],
+        )
+    };
+    let pids_of = |events: &str| -> Vec<i32> {
+        ["plant-sim", "rt-controller", "planner"]
+            .iter()
+            .map(|p| last_pid(events, p))
+            .collect()
+    };
+    let all_gone = |pids: &[i32], what: &str| {
+        let give_up = Instant::now() + Duration::from_secs(30);
+        while pids.iter().any(|p| alive(*p)) {
+            assert!(Instant::now() < give_up, "{what}: processes still run");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    };
+    let shm_files = || {
+        std::fs::read_dir("/dev/shm")
+            .unwrap()
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with(&names.prefix))
+            .count()
+    };
+    // The supervisor alone is killed: its children get SIGTERM from the kernel and stop.
+    let first = dir.path("run1");
+    let mut lone = start(&first);
+    let events = wait_for(
+        &first.join("events.log"),
+        "all processes up",
+        1,
+        "first start",
+    );
+    let pids = pids_of(&events);
+    lone.child.kill().unwrap();
+    lone.child.wait().unwrap();
+    all_gone(&pids, "after the supervisor's death");
+    // Everything is killed at once: nobody cleans up, the iceoryx2 nodes are left dead.
+    let second = dir.path("run2");
+    let mut crashed = start(&second);
+    let events = wait_for(
+        &second.join("events.log"),
+        "all processes up",
+        1,
+        "second start",
+    );
+    let pids = pids_of(&events);
+    for pid in &pids {
+        // SAFETY: kill(2) on processes of this test's stack.
+        unsafe { libc::kill(*pid, libc::SIGKILL) };
+    }
+    crashed.child.kill().unwrap();
+    crashed.child.wait().unwrap();
+    all_gone(&pids, "after SIGKILL");
+    assert!(shm_files() > 1, "the crash left nothing to clean");
+    // The next run on the same stack removes the dead nodes and starts cleanly.
+    let third = dir.path("run3");
+    let mut next = start(&third);
+    let events = wait_for(
+        &third.join("events.log"),
+        "all processes up",
+        1,
+        "third start",
+    );
+    let cleaned: u64 = events
+        .lines()
+        .find(|l| l.contains("dead node(s)"))
+        .and_then(|l| l.split("resources of ").nth(1))
+        .and_then(|r| r.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap();
+    assert!(cleaned >= 3, "{events}");
+    next.terminate();
+    next.finish();
+    assert_eq!(shm_files(), 0, "files left after the orderly stop");
+}

@@ -1,0 +1,569 @@
+//! `vocam supervise`: starts the stack of `assets/stack.toml` and keeps it running.
+//!
+//! - Set-up: the stack description is checked whole before anything starts (unknown keys,
+//!   binaries that do not exist, bad cores or priorities, restart policies), errors naming
+//!   the file, the line and the field. Resources of dead iceoryx2 nodes of this stack
+//!   (left by a crashed run) are removed through iceoryx2's dead-node cleanup.
+//! - Start: the processes in order, each with `--prefix`, `--root` and its own folder of the
+//!   run directory, waiting for each one's first heartbeat (a process that exits first
+//!   fails the start at once, with the end of its log).
+//! - Supervision: a process that exits, or whose heartbeat is older than the timeout (it
+//!   is then killed), is restarted by its policy (never / on-failure / always, at most
+//!   `max_restarts` in `window_s`, exponential backoff). Every start, death, restart and
+//!   recovery (first heartbeat after a restart) goes to `events.log` with its time.
+//! - Stop (SIGINT/SIGTERM, `--duration`, or the clean end of an `ends_run` process): the
+//!   processes in reverse order with SIGTERM, SIGKILL after `stop_timeout_ms`; then the
+//!   stack's leftover shared-memory files are removed.
+//! - If the supervisor itself dies, every child gets SIGTERM from the kernel
+//!   (PR_SET_PDEATHSIG) and stops in its orderly way; a new supervisor on the same stack
+//!   then cleans what is left and starts afresh.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{Read as _, Seek as _, SeekFrom, Write as _};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use serde::Deserialize;
+use shm_schema::messages::Heartbeat;
+use shm_schema::{Channel, StackNames, open_channel};
+
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum RestartPolicy {
+    Never,
+    OnFailure,
+    Always,
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ProcessSpec {
+    pub name: String,
+    /// The binary (next to `vocam`); default: the name.
+    pub binary: Option<String>,
+    #[serde(default)]
+    pub args: Vec<String>,
+    pub cpu: Option<usize>,
+    pub priority: Option<i32>,
+    pub restart: RestartPolicy,
+    pub max_restarts: u32,
+    pub window_s: f64,
+    pub backoff_ms: u64,
+    /// A clean exit of this process ends the run.
+    #[serde(default)]
+    pub ends_run: bool,
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct StackSpec {
+    pub prefix: String,
+    pub root: String,
+    pub start_timeout_ms: u64,
+    pub heartbeat_timeout_ms: u64,
+    pub stop_timeout_ms: u64,
+    #[serde(rename = "process")]
+    pub processes: Vec<ProcessSpec>,
+}
+
+impl StackSpec {
+    /// Reads and checks a stack description; `bin_dir` holds the binaries.
+    pub fn from_file(path: &Path, bin_dir: &Path) -> anyhow::Result<Self> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        Self::from_toml(&text, path, bin_dir)
+    }
+
+    pub fn from_toml(text: &str, path: &Path, bin_dir: &Path) -> anyhow::Result<Self> {
+        // toml's message names the line, the column and the field.
+        let spec: Self =
+            toml::from_str(text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        let bad =
+            |field: String, why: String| anyhow::anyhow!("{}: {field}: {why}", path.display());
+        if spec.processes.is_empty() {
+            return Err(bad("process".into(), "no process to run".into()));
+        }
+        let cores = core_affinity::get_core_ids().map_or(0, |c| c.len());
+        let mut names = Vec::new();
+        for (k, p) in spec.processes.iter().enumerate() {
+            let field = |f: &str| format!("process[{k}] ('{}').{f}", p.name);
+            if names.contains(&p.name) {
+                return Err(bad(field("name"), "named twice".into()));
+            }
+            names.push(p.name.clone());
+            let binary = bin_dir.join(p.binary.as_deref().unwrap_or(&p.name));
+            if !binary.is_file() {
+                return Err(bad(
+                    field("binary"),
+                    format!("no such program {} (built?)", binary.display()),
+                ));
+            }
+            if let Some(cpu) = p.cpu
+                && cpu >= cores
+            {
+                return Err(bad(
+                    field("cpu"),
+                    format!(
+                        "{cpu}: this machine has cores 0..{}",
+                        cores.saturating_sub(1)
+                    ),
+                ));
+            }
+            if let Some(priority) = p.priority
+                && !(0..=99).contains(&priority)
+            {
+                return Err(bad(
+                    field("priority"),
+                    format!("{priority}: must be 0..=99"),
+                ));
+            }
+            if !(p.window_s.is_finite() && p.window_s > 0.0) {
+                return Err(bad(
+                    field("window_s"),
+                    format!("{}: must be > 0", p.window_s),
+                ));
+            }
+        }
+        for (field, value) in [
+            ("start_timeout_ms", spec.start_timeout_ms),
+            ("heartbeat_timeout_ms", spec.heartbeat_timeout_ms),
+            ("stop_timeout_ms", spec.stop_timeout_ms),
+        ] {
+            if value == 0 {
+                return Err(bad(field.into(), "must be > 0".into()));
+            }
+        }
+        Ok(spec)
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct SuperviseOptions {
+    pub spec: StackSpec,
+    pub bin_dir: PathBuf,
+    pub run_dir: PathBuf,
+    /// Replaces plant-sim's `--scenario`.
+    pub scenario: Option<PathBuf>,
+    /// Stop after this long.
+    pub duration: Option<Duration>,
+}
+
+/// One supervised process.
+struct Supervised {
+    spec: ProcessSpec,
+    child: Option<Child>,
+    started: Instant,
+    /// Its current instance has sent a heartbeat.
+    up: bool,
+    last_heartbeat: Instant,
+    /// Restart times within the window.
+    restarts: Vec<Instant>,
+    restarts_total: u32,
+    /// When it died, for the recovery time.
+    died_at: Option<Instant>,
+    restart_due: Option<Instant>,
+    /// Gave up restarting.
+    failed: bool,
+}
+
+/// What a supervised run did.
+#[derive(Debug, Clone, Default)]
+pub struct RunSummary {
+    pub restarts: BTreeMap<String, u32>,
+    pub deaths: BTreeMap<String, u32>,
+    pub ended_by: String,
+}
+
+struct EventLog {
+    file: File,
+    start: Instant,
+    echo: bool,
+}
+
+impl EventLog {
+    fn say(&mut self, line: &str) {
+        let t = self.start.elapsed().as_secs_f64();
+        let _ = writeln!(self.file, "{t:10.3} {line}");
+        let _ = self.file.flush();
+        if self.echo {
+            eprintln!("supervisor: {t:8.3} s {line}");
+        }
+    }
+}
+
+fn describe_exit(status: &ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt as _;
+    match (status.code(), status.signal()) {
+        (Some(code), _) => format!("exit status {code}"),
+        (None, Some(sig)) => format!("signal {sig} ({})", signal_name(sig)),
+        _ => "unknown end".into(),
+    }
+}
+
+fn signal_name(sig: i32) -> &'static str {
+    match sig {
+        libc::SIGKILL => "KILL",
+        libc::SIGTERM => "TERM",
+        libc::SIGINT => "INT",
+        libc::SIGSEGV => "SEGV",
+        libc::SIGABRT => "ABRT",
+        libc::SIGSTOP => "STOP",
+        _ => "other",
+    }
+}
+
+/// The last `n` lines of a log file (for a process that failed at start).
+fn tail(path: &Path, n: usize) -> String {
+    let mut text = String::new();
+    if let Ok(mut f) = File::open(path) {
+        let len = f.metadata().map_or(0, |m| m.len());
+        let _ = f.seek(SeekFrom::Start(len.saturating_sub(4096)));
+        let _ = f.read_to_string(&mut text);
+    }
+    let lines: Vec<&str> = text.lines().collect();
+    lines[lines.len().saturating_sub(n)..].join("\n")
+}
+
+/// Removes what dead iceoryx2 nodes of this stack (processes killed in an earlier run)
+/// left behind, before any node of this run exists; returns how many were cleaned.
+pub fn clean_dead_nodes(names: &StackNames) -> anyhow::Result<u64> {
+    use iceoryx2::node::{Node, NodeState};
+    use iceoryx2::prelude::CallbackProgression;
+    let config = names.config()?;
+    let mut dead = Vec::new();
+    Node::<iceoryx2::service::ipc::Service>::list(&config, |state| {
+        if let NodeState::Dead(view) = state {
+            dead.push(view);
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| anyhow::anyhow!("listing the stack's iceoryx2 nodes: {e:?}"))?;
+    let mut cleaned = 0;
+    for view in dead {
+        if view.try_remove_stale_resources().is_ok() {
+            cleaned += 1;
+        }
+    }
+    Ok(cleaned)
+}
+
+/// Starts instance `instance` (0 first, then one per restart) of `p`; each instance has its
+/// own folder (`<name>`, then `<name>.restart<N>`), so a restart keeps what the dead one
+/// wrote, and all write to `<name>.log`.
+fn start(
+    options: &SuperviseOptions,
+    names: &StackNames,
+    p: &ProcessSpec,
+    instance: u32,
+) -> anyhow::Result<Child> {
+    let dir = match instance {
+        0 => options.run_dir.join(&p.name),
+        n => options.run_dir.join(format!("{}.restart{n}", p.name)),
+    };
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let log_path = options.run_dir.join(format!("{}.log", p.name));
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .with_context(|| format!("opening {}", log_path.display()))?;
+    let mut args = p.args.clone();
+    if let Some(scenario) = &options.scenario
+        && let Some(k) = args.iter().position(|a| a == "--scenario")
+        && k + 1 < args.len()
+    {
+        args[k + 1] = scenario.display().to_string();
+    }
+    if let Some(cpu) = p.cpu {
+        args.extend(["--cpu".into(), cpu.to_string()]);
+    }
+    if let Some(priority) = p.priority {
+        args.extend(["--priority".into(), priority.to_string()]);
+    }
+    args.extend([
+        "--prefix".into(),
+        names.prefix.clone(),
+        "--root".into(),
+        names.root.clone(),
+        "--run-dir".into(),
+        dir.display().to_string(),
+    ]);
+    let binary = options.bin_dir.join(p.binary.as_deref().unwrap_or(&p.name));
+    let mut command = Command::new(&binary);
+    command
+        .args(&args)
+        .stdin(Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log);
+    // If the supervisor dies, its children get SIGTERM and stop in order (the plant's
+    // brakes take over), rather than running on unsupervised.
+    // SAFETY: prctl is async-signal-safe; nothing else runs between fork and exec.
+    unsafe {
+        use std::os::unix::process::CommandExt as _;
+        command.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            Ok(())
+        });
+    }
+    command
+        .spawn()
+        .with_context(|| format!("starting {}", binary.display()))
+}
+
+fn signal(child: &Child, sig: i32) {
+    // SAFETY: kill(2) on our own child's pid with a valid signal.
+    unsafe { libc::kill(child.id() as libc::pid_t, sig) };
+}
+
+/// Runs the stack until a signal, the duration, or the end of an `ends_run` process.
+pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSummary> {
+    let spec = &options.spec;
+    let names = StackNames::new(spec.prefix.clone(), spec.root.clone());
+    std::fs::create_dir_all(&options.run_dir)
+        .with_context(|| format!("creating {}", options.run_dir.display()))?;
+    let events_path = options.run_dir.join("events.log");
+    let mut events = EventLog {
+        file: File::create(&events_path)
+            .with_context(|| format!("creating {}", events_path.display()))?,
+        start: Instant::now(),
+        echo,
+    };
+    let cleaned = clean_dead_nodes(&names)?;
+    events.say(&format!(
+        "stack '{}{}': removed the resources of {cleaned} dead node(s) of earlier runs",
+        names.prefix, names.root
+    ));
+    let node = names.node()?;
+    let beats = open_channel::<Heartbeat>(&node, &names, Channel::Heartbeat)?.subscriber()?;
+    let heartbeat_timeout = Duration::from_millis(spec.heartbeat_timeout_ms);
+    let start_timeout = Duration::from_millis(spec.start_timeout_ms);
+    let mut procs: Vec<Supervised> = Vec::new();
+    let mut summary = RunSummary::default();
+    let deadline = options.duration.map(|d| Instant::now() + d);
+    let mut stop_reason = None;
+
+    // Start in order, each after the previous one's first heartbeat.
+    for p in &spec.processes {
+        let child = start(options, &names, p, 0)?;
+        events.say(&format!("{}: started, pid {}", p.name, child.id()));
+        let now = Instant::now();
+        procs.push(Supervised {
+            spec: p.clone(),
+            child: Some(child),
+            started: now,
+            up: false,
+            last_heartbeat: now,
+            restarts: Vec::new(),
+            restarts_total: 0,
+            died_at: None,
+            restart_due: None,
+            failed: false,
+        });
+        let k = procs.len() - 1;
+        loop {
+            receive_heartbeats(&beats, &mut procs, &mut events)?;
+            if procs[k].up {
+                break;
+            }
+            if let Some(status) = procs[k]
+                .child
+                .as_mut()
+                .and_then(|c| c.try_wait().ok().flatten())
+            {
+                let log = options.run_dir.join(format!("{}.log", p.name));
+                stop_all(&mut procs, spec, &mut events);
+                names.remove_shared_memory_files();
+                bail!(
+                    "{} ended ({}) before its first heartbeat; the end of {}:\n{}",
+                    p.name,
+                    describe_exit(&status),
+                    log.display(),
+                    tail(&log, 12)
+                );
+            }
+            if procs[k].started.elapsed() > start_timeout
+                || node.wait(Duration::from_millis(5)).is_err()
+            {
+                stop_all(&mut procs, spec, &mut events);
+                names.remove_shared_memory_files();
+                bail!(
+                    "{}: no heartbeat within {} ms of its start (or the start was interrupted)",
+                    p.name,
+                    spec.start_timeout_ms
+                );
+            }
+        }
+    }
+    events.say("all processes up");
+
+    while stop_reason.is_none() {
+        receive_heartbeats(&beats, &mut procs, &mut events)?;
+        let now = Instant::now();
+        for s in procs.iter_mut() {
+            // Death, or a heartbeat too old (then killed; its death is seen next round).
+            if let Some(child) = s.child.as_mut() {
+                if let Ok(Some(status)) = child.try_wait() {
+                    let lived = s.started.elapsed().as_secs_f64();
+                    events.say(&format!(
+                        "{}: died ({}) after {lived:.1} s",
+                        s.spec.name,
+                        describe_exit(&status)
+                    ));
+                    *summary.deaths.entry(s.spec.name.clone()).or_default() += 1;
+                    s.child = None;
+                    s.up = false;
+                    s.died_at = Some(now);
+                    if s.spec.ends_run && status.success() {
+                        stop_reason = Some(format!("{} ended cleanly", s.spec.name));
+                        continue;
+                    }
+                    let wanted = match s.spec.restart {
+                        RestartPolicy::Never => false,
+                        RestartPolicy::OnFailure => !status.success(),
+                        RestartPolicy::Always => true,
+                    };
+                    let window = Duration::from_secs_f64(s.spec.window_s);
+                    s.restarts.retain(|t| now.duration_since(*t) < window);
+                    if !wanted {
+                        events.say(&format!("{}: not restarted (policy)", s.spec.name));
+                        s.failed = true;
+                    } else if s.restarts.len() as u32 >= s.spec.max_restarts {
+                        events.say(&format!(
+                            "{}: not restarted: {} restarts within {} s already",
+                            s.spec.name,
+                            s.restarts.len(),
+                            s.spec.window_s
+                        ));
+                        s.failed = true;
+                    } else {
+                        let backoff = s.spec.backoff_ms << s.restarts.len().min(16);
+                        s.restart_due = Some(now + Duration::from_millis(backoff));
+                        events.say(&format!(
+                            "{}: restart {} of {} in this window in {backoff} ms",
+                            s.spec.name,
+                            s.restarts.len() + 1,
+                            s.spec.max_restarts
+                        ));
+                    }
+                } else if s.up && now.duration_since(s.last_heartbeat) > heartbeat_timeout {
+                    events.say(&format!(
+                        "{}: no heartbeat for {} ms: killing it",
+                        s.spec.name,
+                        now.duration_since(s.last_heartbeat).as_millis()
+                    ));
+                    signal(child, libc::SIGKILL);
+                }
+            } else if let Some(due) = s.restart_due
+                && now >= due
+            {
+                let child = start(options, &names, &s.spec, s.restarts_total + 1)?;
+                events.say(&format!("{}: restarted, pid {}", s.spec.name, child.id()));
+                s.child = Some(child);
+                s.started = now;
+                s.last_heartbeat = now;
+                s.restart_due = None;
+                s.restarts.push(now);
+                s.restarts_total += 1;
+                *summary.restarts.entry(s.spec.name.clone()).or_default() += 1;
+            }
+        }
+        if procs.iter().any(|s| s.failed && s.spec.ends_run) {
+            stop_reason = Some("an essential process could not be kept running".into());
+        }
+        if deadline.is_some_and(|d| now >= d) {
+            stop_reason = Some("the duration ran out".into());
+        }
+        if node.wait(Duration::from_millis(10)).is_err() {
+            stop_reason = Some("SIGINT/SIGTERM".into());
+        }
+    }
+    let reason = stop_reason.unwrap_or_default();
+    events.say(&format!("stopping: {reason}"));
+    stop_all(&mut procs, spec, &mut events);
+    drop(beats);
+    drop(node);
+    let removed = names.remove_shared_memory_files();
+    events.say(&format!(
+        "stopped; {removed} shared-memory file(s) of the stack removed"
+    ));
+    summary.ended_by = reason;
+    Ok(summary)
+}
+
+fn receive_heartbeats(
+    beats: &iceoryx2::port::subscriber::Subscriber<iceoryx2::service::ipc::Service, Heartbeat, ()>,
+    procs: &mut [Supervised],
+    events: &mut EventLog,
+) -> anyhow::Result<()> {
+    while let Some(b) = beats
+        .receive()
+        .map_err(|e| anyhow::anyhow!("receiving heartbeats: {e:?}"))?
+    {
+        let hb = b.payload();
+        let name = String::from_utf8_lossy(&hb.process);
+        let name = name.trim_end_matches('\0');
+        for s in procs.iter_mut() {
+            let current = s.child.as_ref().is_some_and(|c| c.id() == hb.pid);
+            if s.spec.name == name && current {
+                s.last_heartbeat = Instant::now();
+                if !s.up {
+                    s.up = true;
+                    match s.died_at.take() {
+                        Some(died) => events.say(&format!(
+                            "{}: recovered: first heartbeat of pid {} {:.3} s after the death",
+                            s.spec.name,
+                            hb.pid,
+                            died.elapsed().as_secs_f64()
+                        )),
+                        None => events.say(&format!(
+                            "{}: up (first heartbeat {:.3} s after its start)",
+                            s.spec.name,
+                            s.started.elapsed().as_secs_f64()
+                        )),
+                    }
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// SIGTERM in reverse start order, each given `stop_timeout_ms`, then SIGKILL.
+fn stop_all(procs: &mut [Supervised], spec: &StackSpec, events: &mut EventLog) {
+    let timeout = Duration::from_millis(spec.stop_timeout_ms);
+    for s in procs.iter_mut().rev() {
+        let Some(mut child) = s.child.take() else {
+            continue;
+        };
+        signal(&child, libc::SIGTERM);
+        let asked = Instant::now();
+        let status = loop {
+            if let Ok(Some(status)) = child.try_wait() {
+                break Some(status);
+            }
+            if asked.elapsed() > timeout {
+                break None;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        };
+        match status {
+            Some(status) => events.say(&format!(
+                "{}: stopped ({}) in {} ms",
+                s.spec.name,
+                describe_exit(&status),
+                asked.elapsed().as_millis()
+            )),
+            None => {
+                let _ = child.kill();
+                let _ = child.wait();
+                events.say(&format!(
+                    "{}: did not stop within {} ms of SIGTERM: killed",
+                    s.spec.name, spec.stop_timeout_ms
+                ));
+            }
+        }
+    }
+}
