@@ -146,7 +146,8 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
     );
     assert!(plant_log.contains("brakes engaged"), "{plant_log}");
     // The new controller tracks the planner's plans again.
-    let new_events = run.join("rt-controller/rt-controller-events.log");
+    // Each instance has its own folder: the restarted controller writes to `.restart1`.
+    let new_events = run.join("rt-controller.restart1/rt-controller-events.log");
     wait_for(
         &new_events,
         ": hold -> track",
@@ -165,6 +166,38 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
     }
     let last = last.expect("robot states");
     assert_eq!(last.rejected_commands, 0, "commands the plant refused");
+
+    // The plant dies: the controller sees no new state and holds where it was; the plant
+    // is restarted from its defined safe start (the start posture, on its brakes).
+    let plant = last_pid(&events, "plant-sim");
+    // SAFETY: as above.
+    unsafe { libc::kill(plant, libc::SIGKILL) };
+    let events = wait_for(&events_path, "plant-sim: recovered", 1, "plant restart");
+    assert!(
+        events.contains("plant-sim: died (signal 9 (KILL))"),
+        "{events}"
+    );
+    wait_for(&new_events, "-> stale-state hold", 1, "stale-state hold");
+    let plant_log = wait_for(
+        &run.join("plant-sim.log"),
+        "brakes released",
+        3,
+        "new plant released",
+    );
+    assert!(plant_log.matches("brakes released").count() >= 3);
+
+    // A stopped (hung) planner sends no heartbeat: it is killed and restarted.
+    let planner = last_pid(&events, "planner");
+    // SAFETY: as above.
+    unsafe { libc::kill(planner, libc::SIGSTOP) };
+    let events = wait_for(
+        &events_path,
+        "planner: recovered",
+        2,
+        "hung planner restarted",
+    );
+    assert!(events.contains("planner: no heartbeat for"), "{events}");
+    assert!(!alive(planner));
 
     // An orderly stop: every process ends, nothing is left in /dev/shm.
     drop(states);
@@ -187,6 +220,32 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
         .filter(|n| n.starts_with(&names.prefix))
         .collect();
     assert!(left.is_empty(), "left in /dev/shm: {left:?}");
+    // The report merges every instance's logs and counts the faults.
+    let report = tools::run_report::run_report(&run).unwrap();
+    let row = |process: &str, metric: &str| {
+        report
+            .rows
+            .iter()
+            .find(|r| r.process == process && r.metric == metric)
+            .unwrap_or_else(|| panic!("no {process} {metric} in the report"))
+            .clone()
+    };
+    assert!(row("rt-controller", "wake_latency").ns.count > 1000);
+    assert!(row("planner", "compute").ns.count > 0);
+    assert_eq!(row("planner", "compute").budget_ns, Some(2_000_000));
+    assert!(
+        report.deaths.contains(&("planner".to_string(), 2)),
+        "{:?}",
+        report.deaths
+    );
+    assert!(
+        report.restarts.contains(&("plant-sim".to_string(), 1)),
+        "{:?}",
+        report.restarts
+    );
+    for file in ["report.md", "report.json", "latency.svg", "report.html"] {
+        assert!(run.join(file).is_file(), "{file}");
+    }
 }
 
 #[test]

@@ -384,7 +384,11 @@ pub fn to_markdown(rows: &[JitterRow]) -> String {
 }
 
 /// Latency against percentile, on HdrHistogram's "number of nines" axis, as SVG.
-pub fn plot(histograms: &[(String, Histogram<u64>)], path: &Path) -> anyhow::Result<()> {
+pub fn plot(
+    title: &str,
+    histograms: &[(String, Histogram<u64>)],
+    path: &Path,
+) -> anyhow::Result<()> {
     use plotters::prelude::*;
     let tmp = path.with_extension("partial.svg");
     {
@@ -395,7 +399,7 @@ pub fn plot(histograms: &[(String, Histogram<u64>)], path: &Path) -> anyhow::Res
             .map(|(_, h)| h.max() as f64 / 1000.0)
             .fold(10.0, f64::max);
         let mut chart = ChartBuilder::on(&root)
-            .caption("1 kHz loop wake-up latency", ("sans-serif", 22))
+            .caption(title, ("sans-serif", 22))
             .margin(12)
             .x_label_area_size(44)
             .y_label_area_size(64)
@@ -405,14 +409,14 @@ pub fn plot(histograms: &[(String, Histogram<u64>)], path: &Path) -> anyhow::Res
             .configure_mesh()
             .x_desc("percentile")
             .x_labels(6)
-            .y_desc("latency after the deadline (us)")
+            .y_desc("latency (us)")
             .x_label_formatter(&|x| {
                 let p = 100.0 * (1.0 - 10f64.powf(-x));
                 format!("{p}%")
             })
             .draw()
             .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        let colors = [BLUE, RED, GREEN, MAGENTA];
+        let colors = [BLUE, RED, GREEN, MAGENTA, CYAN, BLACK];
         for (k, (name, h)) in histograms.iter().enumerate() {
             let color = colors[k % colors.len()];
             let points: Vec<(f64, f64)> = (0..=250)

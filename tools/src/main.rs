@@ -1,6 +1,6 @@
 //! The `vocam` command: thin argument parsing over the `tools` library.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context;
@@ -148,6 +148,45 @@ enum Command {
         #[arg(long)]
         duration: Option<f64>,
         /// Run directory (default: runs/<UTC date and time>).
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+    },
+    /// Kill random processes of the supervised stack at random times and report the
+    /// recoveries, limit violations and targets reached.
+    Soak {
+        #[arg(long, default_value_t = 10)]
+        kills: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Mean time between kills (s).
+        #[arg(long, default_value_t = 10.0)]
+        mean_interval_s: f64,
+        #[arg(long, default_value = "assets/stack.toml")]
+        config: PathBuf,
+        #[arg(long, default_value = "assets/iiwa14.urdf")]
+        urdf: PathBuf,
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+    },
+    /// The latency and event report of a supervised run (default: the newest in runs/).
+    Report { run_dir: Option<PathBuf> },
+    /// The stack's processes as their heartbeats tell (pid, mode, cycles, overruns,
+    /// real-time refusals), from two seconds of listening.
+    Status {
+        #[arg(long, default_value = "assets/stack.toml")]
+        config: PathBuf,
+    },
+    /// Send a signal to a process of the newest (or the given) supervised run, for fault
+    /// injection by hand.
+    Kill {
+        /// plant-sim, rt-controller or planner.
+        process: String,
+        /// KILL, TERM or STOP.
+        #[arg(long, default_value = "KILL")]
+        signal: String,
+        /// Wait this many seconds first.
+        #[arg(long, default_value_t = 0.0)]
+        after: f64,
         #[arg(long)]
         run_dir: Option<PathBuf>,
     },
@@ -321,6 +360,20 @@ fn warn_if_debug() {
     }
 }
 
+/// Writes a run's report files and prints its table.
+fn print_run_report(run_dir: &Path) -> anyhow::Result<()> {
+    let report = tools::run_report::run_report(run_dir)?;
+    print!("{}", report.to_markdown());
+    println!("report: {}", run_dir.join("report.html").display());
+    Ok(())
+}
+
+fn unix_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs())
+}
+
 /// `YYYYmmdd-HHMMSS` in UTC for a Unix time (civil-from-days, so no date crate is needed).
 fn utc_stamp(secs: u64) -> String {
     let days = (secs / 86_400) as i64;
@@ -452,12 +505,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if let Some(d) = duration {
                 anyhow::ensure!(d.is_finite() && d > 0.0, "--duration must be > 0 s");
             }
-            let run_dir = run_dir.unwrap_or_else(|| {
-                let secs = std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .map_or(0, |d| d.as_secs());
-                PathBuf::from(format!("runs/{}", utc_stamp(secs)))
-            });
+            let run_dir =
+                run_dir.unwrap_or_else(|| PathBuf::from(format!("runs/{}", utc_stamp(unix_now()))));
             let options = tools::supervisor::SuperviseOptions {
                 spec,
                 bin_dir,
@@ -468,11 +517,83 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             eprintln!("supervisor: run directory {}", run_dir.display());
             let summary = tools::supervisor::supervise(&options, true)?;
             println!(
-                "supervisor: run ended ({}); restarts {:?}, deaths {:?}; events in {}",
+                "supervisor: run ended ({}); restarts {:?}, deaths {:?}; events in {}\n",
                 summary.ended_by,
                 summary.restarts,
                 summary.deaths,
                 run_dir.join("events.log").display()
+            );
+            print_run_report(&run_dir)?;
+        }
+        Command::Soak {
+            kills,
+            seed,
+            mean_interval_s,
+            config,
+            urdf,
+            run_dir,
+        } => {
+            anyhow::ensure!(
+                mean_interval_s.is_finite() && mean_interval_s >= 1.0,
+                "--mean-interval-s must be >= 1"
+            );
+            let exe = std::env::current_exe().context("locating the vocam binary")?;
+            let bin_dir = exe.parent().map(PathBuf::from).unwrap_or_default();
+            let spec = tools::supervisor::StackSpec::from_file(&config, &bin_dir)?;
+            let run_dir = run_dir
+                .unwrap_or_else(|| PathBuf::from(format!("runs/soak-{}", utc_stamp(unix_now()))));
+            let options = tools::supervisor::SuperviseOptions {
+                spec,
+                bin_dir,
+                run_dir: run_dir.clone(),
+                scenario: None,
+                duration: None,
+            };
+            let report = tools::soak::soak(options, kills, mean_interval_s, seed, &urdf)?;
+            println!("soak: {}\n", run_dir.display());
+            print!("{}", report.to_markdown());
+            println!();
+            print_run_report(&run_dir)?;
+        }
+        Command::Status { config } => {
+            let exe = std::env::current_exe().context("locating the vocam binary")?;
+            let bin_dir = exe.parent().map(PathBuf::from).unwrap_or_default();
+            let spec = tools::supervisor::StackSpec::from_file(&config, &bin_dir)?;
+            print!("{}", tools::supervisor::status(&spec)?);
+        }
+        Command::Report { run_dir } => {
+            let run_dir = match run_dir {
+                Some(d) => d,
+                None => tools::run_report::latest_run(Path::new("runs"))?,
+            };
+            print_run_report(&run_dir)?;
+        }
+        Command::Kill {
+            process,
+            signal,
+            after,
+            run_dir,
+        } => {
+            let sig = match signal.as_str() {
+                "KILL" => libc::SIGKILL,
+                "TERM" => libc::SIGTERM,
+                "STOP" => libc::SIGSTOP,
+                other => anyhow::bail!("--signal {other}: must be KILL, TERM or STOP"),
+            };
+            anyhow::ensure!(after.is_finite() && after >= 0.0, "--after must be >= 0 s");
+            let run_dir = match run_dir {
+                Some(d) => d,
+                None => tools::run_report::latest_run(Path::new("runs"))?,
+            };
+            std::thread::sleep(std::time::Duration::from_secs_f64(after));
+            let pid = tools::supervisor::current_pid(&run_dir, &process)?;
+            // SAFETY: kill(2) with a pid the supervisor's log names and a valid signal.
+            if unsafe { libc::kill(pid, sig) } != 0 {
+                anyhow::bail!("{process} (pid {pid}): {}", std::io::Error::last_os_error());
+            }
+            println!(
+                "sent SIG{signal} to {process} (pid {pid}) of {}",
+                run_dir.display()
             );
         }
         Command::EvalOffline {
@@ -732,7 +853,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }
             }
             write_json(Some(out.join("jitter.json")), &result.rows)?;
-            tools::bench_jitter::plot(&result.histograms, &out.join("jitter.svg"))?;
+            tools::bench_jitter::plot(
+                "1 kHz loop wake-up latency after the deadline",
+                &result.histograms,
+                &out.join("jitter.svg"),
+            )?;
             println!("plot: {}", out.join("jitter.svg").display());
         }
         Command::Bench {

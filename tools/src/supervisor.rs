@@ -227,6 +227,96 @@ fn tail(path: &Path, n: usize) -> String {
     lines[lines.len().saturating_sub(n)..].join("\n")
 }
 
+/// A table of the stack's processes from their heartbeats over two seconds.
+pub fn status(spec: &StackSpec) -> anyhow::Result<String> {
+    use shm_schema::messages::{command_mode, heartbeat_flags};
+    let names = StackNames::new(spec.prefix.clone(), spec.root.clone());
+    let node = names.node()?;
+    let beats = open_channel::<Heartbeat>(&node, &names, Channel::Heartbeat)?.subscriber()?;
+    let mut latest: BTreeMap<(String, u32), (Heartbeat, Instant)> = BTreeMap::new();
+    let mut first: BTreeMap<(String, u32), (u64, Instant)> = BTreeMap::new();
+    let end = Instant::now() + Duration::from_secs(2);
+    while Instant::now() < end {
+        while let Some(b) = beats
+            .receive()
+            .map_err(|e| anyhow::anyhow!("receiving heartbeats: {e:?}"))?
+        {
+            let hb = *b.payload();
+            let name = String::from_utf8_lossy(&hb.process)
+                .trim_end_matches('\0')
+                .to_string();
+            let key = (name, hb.pid);
+            first
+                .entry(key.clone())
+                .or_insert((hb.cycles, Instant::now()));
+            latest.insert(key, (hb, Instant::now()));
+        }
+        if node.wait(Duration::from_millis(20)).is_err() {
+            break;
+        }
+    }
+    let alive = |pid: u32| unsafe { libc::kill(pid as libc::pid_t, 0) == 0 };
+    let mut out = String::from(
+        "| process | pid | state | mode | cycles | rate (/s) | overruns | real-time set-up |\n|---|---:|---|---|---:|---:|---:|---|\n",
+    );
+    for ((name, pid), (hb, at)) in &latest {
+        let (c0, t0) = first[&(name.clone(), *pid)];
+        let dt = at.duration_since(t0).as_secs_f64();
+        let rate = if dt > 0.5 {
+            format!("{:.0}", (hb.cycles - c0) as f64 / dt)
+        } else {
+            "-".into()
+        };
+        let mode = match hb.mode {
+            command_mode::TRACK => "track",
+            command_mode::STALE_STATE_HOLD => "stale-state hold",
+            _ => "hold",
+        };
+        let refused = hb.flags
+            & (heartbeat_flags::RT_SCHEDULING_REFUSED
+                | heartbeat_flags::PINNING_REFUSED
+                | heartbeat_flags::MEMORY_LOCK_REFUSED);
+        out.push_str(&format!(
+            "| {name} | {pid} | {} | {mode}{} | {} | {rate} | {} | {} |\n",
+            if alive(*pid) { "running" } else { "gone" },
+            if hb.flags & heartbeat_flags::DEGRADED != 0 {
+                " (degraded)"
+            } else {
+                ""
+            },
+            hb.cycles,
+            hb.overruns,
+            if refused == 0 {
+                "complete"
+            } else {
+                "REFUSED in part"
+            }
+        ));
+    }
+    if latest.is_empty() {
+        out.push_str("(no heartbeat in 2 s: is the stack running?)\n");
+    }
+    Ok(out)
+}
+
+/// The pid of the running instance of `process` in a supervised run, from its events log.
+pub fn current_pid(run_dir: &Path, process: &str) -> anyhow::Result<i32> {
+    let path = run_dir.join("events.log");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let mut pid = None;
+    for line in text.lines() {
+        if line.contains(&format!(" {process}: started, pid "))
+            || line.contains(&format!(" {process}: restarted, pid "))
+        {
+            pid = line.rsplit(' ').next().and_then(|p| p.parse().ok());
+        } else if line.contains(&format!(" {process}: died")) || line.contains("stopped;") {
+            pid = None;
+        }
+    }
+    pid.with_context(|| format!("no running {process} in {}", path.display()))
+}
+
 /// Removes what dead iceoryx2 nodes of this stack (processes killed in an earlier run)
 /// left behind, before any node of this run exists; returns how many were cleaned.
 pub fn clean_dead_nodes(names: &StackNames) -> anyhow::Result<u64> {

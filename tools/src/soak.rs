@@ -1,0 +1,253 @@
+//! `vocam soak` (`tools/stack soak`): the supervised stack on a long random-reaching
+//! scenario while processes are killed (SIGKILL) at random times, and what came of it:
+//! faults injected, recoveries (from the supervisor's events) and the worst recovery time
+//! per process, limit violations (commands the plant refused for being beyond its limits,
+//! plans beyond the acceleration bounds; both must be 0), and the share of targets
+//! reached.
+//!
+//! The kills follow a seeded schedule: one every `mean_interval_s` on average (uniform in
+//! 0.5-1.5 times it), each on a process drawn at random. An observer in this process
+//! watches the robot state, the plans and the target throughout. The restart limits of
+//! the stack description are raised to the number of kills: these deaths are deliberate,
+//! not a crash loop.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use robot_model::{Data, Model, forward_kinematics};
+use serde::Serialize;
+use shm_schema::messages::{Plan, RobotState, TargetMeasurement};
+use shm_schema::{Channel, StackNames, open_channel};
+
+use crate::supervisor::{SuperviseOptions, current_pid, supervise};
+
+#[derive(Debug, Clone, Serialize, Default)]
+pub struct SoakReport {
+    pub seconds: f64,
+    pub kills: Vec<(f64, String)>,
+    pub deaths: BTreeMap<String, usize>,
+    pub recoveries: BTreeMap<String, usize>,
+    /// Worst time from a death to the first heartbeat of the new instance (s).
+    pub worst_recovery_s: BTreeMap<String, f64>,
+    /// Commands the plant refused (beyond effort limits, NaN), over all plant instances.
+    pub rejected_commands: u64,
+    /// Plans seen with an acceleration beyond its bound.
+    pub plans_beyond_bounds: u64,
+    pub plans_seen: u64,
+    /// Targets the flange came within `reach_m` of while they were shown.
+    pub targets: usize,
+    pub targets_reached: usize,
+    pub reach_m: f64,
+}
+
+/// A scenario of random targets lasting `seconds` (plus a margin), written into `dir`.
+fn soak_scenario(dir: &Path, seconds: f64, seed: u64) -> anyhow::Result<std::path::PathBuf> {
+    let interval = 4.0;
+    let count = (seconds / interval).ceil() as usize + 10;
+    let text = format!(
+        "# Written by vocam soak: random reaching for the whole soak.\nduration_s = {}\nseed = {seed}\n\n[random]\ncount = {count}\ninterval_s = {interval}\nregion_min = [0.45, -0.3, 0.25]\nregion_max = [0.7, 0.3, 0.55]\n",
+        count as f64 * interval
+    );
+    let path = dir.join("soak-scenario.toml");
+    crate::write_atomically(&path, text.as_bytes())
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(path)
+}
+
+pub fn soak(
+    mut options: SuperviseOptions,
+    kills: usize,
+    mean_interval_s: f64,
+    seed: u64,
+    urdf: &Path,
+) -> anyhow::Result<SoakReport> {
+    let seconds = mean_interval_s * (kills as f64 + 1.0);
+    // The kills are deliberate, not a crash loop: the restart limits must not end the run.
+    for p in &mut options.spec.processes {
+        p.max_restarts = p.max_restarts.max(kills as u32 + 1);
+    }
+    std::fs::create_dir_all(&options.run_dir)?;
+    options.scenario = Some(soak_scenario(&options.run_dir, seconds, seed)?);
+    options.duration = Some(Duration::from_secs_f64(seconds));
+    let model = Model::from_urdf_file(urdf)?;
+    let names = StackNames::new(options.spec.prefix.clone(), options.spec.root.clone());
+    let processes: Vec<String> = options
+        .spec
+        .processes
+        .iter()
+        .map(|p| p.name.clone())
+        .collect();
+    let run_dir = options.run_dir.clone();
+    let a_max = planner::qp::REFERENCE_A_MAX;
+    let supervisor = std::thread::spawn(move || supervise(&options, true));
+
+    // Wait for the stack, then observe and kill on schedule.
+    let events_path = run_dir.join("events.log");
+    let give_up = Instant::now() + Duration::from_secs(60);
+    while !std::fs::read_to_string(&events_path)
+        .unwrap_or_default()
+        .contains("all processes up")
+    {
+        anyhow::ensure!(
+            Instant::now() < give_up && !supervisor.is_finished(),
+            "the stack did not come up (see {})",
+            events_path.display()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let node = names.node()?;
+    let states = open_channel::<RobotState>(&node, &names, Channel::RobotState)?.subscriber()?;
+    let plans = open_channel::<Plan>(&node, &names, Channel::Plan)?.subscriber()?;
+    let targets =
+        open_channel::<TargetMeasurement>(&node, &names, Channel::Target)?.subscriber()?;
+    let mut rng = StdRng::seed_from_u64(seed);
+    let start = Instant::now();
+    let mut next_kill = mean_interval_s * rng.random_range(0.5..1.5);
+    let mut report = SoakReport {
+        seconds,
+        reach_m: 0.1,
+        ..Default::default()
+    };
+    let mut data = Data::new(&model);
+    let mut target: Option<[f64; 3]> = None;
+    let mut reached_this = false;
+    let mut rejected_this_plant = 0u64;
+    let mut last_state_seq = 0u64;
+    let bar = indicatif::ProgressBar::new(seconds as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("soak [{bar:30}] {pos}/{len} s {msg} ETA {eta}")
+            .expect("constant template")
+            .progress_chars("=> "),
+    );
+    while !supervisor.is_finished() {
+        let t = start.elapsed().as_secs_f64();
+        bar.set_position(t as u64);
+        if report.kills.len() < kills && t >= next_kill {
+            let victim = &processes[rng.random_range(0..processes.len())];
+            if let Ok(pid) = current_pid(&run_dir, victim) {
+                // SAFETY: kill(2) on a pid the supervisor's log names.
+                unsafe { libc::kill(pid, libc::SIGKILL) };
+                report.kills.push((t, victim.clone()));
+                bar.set_message(format!("{} kills", report.kills.len()));
+            }
+            next_kill = t + mean_interval_s * rng.random_range(0.5..1.5);
+        }
+        while let Some(s) = states
+            .receive()
+            .map_err(|e| anyhow::anyhow!("receiving states: {e:?}"))?
+        {
+            let s = *s.payload();
+            if s.seq < last_state_seq {
+                // A new plant instance: its count starts again.
+                report.rejected_commands += rejected_this_plant;
+                rejected_this_plant = 0;
+            }
+            last_state_seq = s.seq;
+            rejected_this_plant = rejected_this_plant.max(s.rejected_commands);
+            if let Some(g) = target {
+                forward_kinematics(&model, &mut data, &s.q);
+                let p = data.frame_in_world[model.tip_frame().0].translation;
+                let d = ((p.x - g[0]).powi(2) + (p.y - g[1]).powi(2) + (p.z - g[2]).powi(2)).sqrt();
+                reached_this |= d < report.reach_m;
+            }
+        }
+        while let Some(p) = plans
+            .receive()
+            .map_err(|e| anyhow::anyhow!("receiving plans: {e:?}"))?
+        {
+            let p = p.payload();
+            report.plans_seen += 1;
+            let beyond = (0..p.knots.saturating_sub(1) as usize)
+                .any(|k| (0..7).any(|j| p.a[k][j].abs() > a_max[j] + 1e-9));
+            report.plans_beyond_bounds += u64::from(beyond);
+        }
+        while let Some(m) = targets
+            .receive()
+            .map_err(|e| anyhow::anyhow!("receiving targets: {e:?}"))?
+        {
+            let g = m.payload().position;
+            let moved = target.is_none_or(|t| (0..3).any(|k| (t[k] - g[k]).abs() > 0.02));
+            if moved {
+                if target.is_some() {
+                    report.targets += 1;
+                    report.targets_reached += usize::from(reached_this);
+                }
+                target = Some(g);
+                reached_this = false;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    bar.finish_and_clear();
+    report.seconds = start.elapsed().as_secs_f64();
+    report.rejected_commands += rejected_this_plant;
+    drop((states, plans, targets, node));
+    supervisor
+        .join()
+        .map_err(|_| anyhow::anyhow!("the supervisor thread panicked"))??;
+    let events = std::fs::read_to_string(&events_path)?;
+    for line in events.lines() {
+        for p in &processes {
+            if line.contains(&format!(" {p}: died")) {
+                *report.deaths.entry(p.clone()).or_default() += 1;
+            }
+            if let Some(rest) = line.split(&format!(" {p}: recovered: ")).nth(1) {
+                *report.recoveries.entry(p.clone()).or_default() += 1;
+                let secs: f64 = rest
+                    .split(" s after")
+                    .next()
+                    .and_then(|x| x.rsplit(' ').next())
+                    .and_then(|x| x.parse().ok())
+                    .unwrap_or(f64::NAN);
+                let worst = report.worst_recovery_s.entry(p.clone()).or_insert(0.0);
+                *worst = worst.max(secs);
+            }
+        }
+    }
+    let json = serde_json::to_string_pretty(&report)?;
+    crate::write_atomically(&run_dir.join("soak.json"), json.as_bytes())?;
+    Ok(report)
+}
+
+impl SoakReport {
+    pub fn to_markdown(&self) -> String {
+        let mut out = format!(
+            "{:.0} s, {} kills (SIGKILL)\n\n| process | killed | deaths seen | recoveries | worst recovery (s) |\n|---|---:|---:|---:|---:|\n",
+            self.seconds,
+            self.kills.len()
+        );
+        let mut names: Vec<&String> = self.deaths.keys().collect();
+        for (_, p) in &self.kills {
+            if !names.contains(&p) {
+                names.push(p);
+            }
+        }
+        names.sort();
+        names.dedup();
+        for p in names {
+            out.push_str(&format!(
+                "| {p} | {} | {} | {} | {} |\n",
+                self.kills.iter().filter(|(_, k)| k == p).count(),
+                self.deaths.get(p).unwrap_or(&0),
+                self.recoveries.get(p).unwrap_or(&0),
+                self.worst_recovery_s
+                    .get(p)
+                    .map_or("-".into(), |s| format!("{s:.3}"))
+            ));
+        }
+        out.push_str(&format!(
+            "\nLimit violations: {} commands refused by the plant, {} of {} plans seen beyond the acceleration bounds.\nTargets reached (flange within {:.2} m while shown): {} of {}.\n",
+            self.rejected_commands,
+            self.plans_beyond_bounds,
+            self.plans_seen,
+            self.reach_m,
+            self.targets_reached,
+            self.targets
+        ));
+        out
+    }
+}
