@@ -198,6 +198,15 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
     );
     assert!(events.contains("planner: no heartbeat for"), "{events}");
     assert!(!alive(planner));
+    // The controller tracks the new planner's plans (so it has planned before the stop,
+    // and its metrics reach the report: a process killed within its first second has
+    // written no interval yet).
+    wait_for(
+        &new_events,
+        ": hold -> track",
+        2,
+        "tracking the restarted planner",
+    );
 
     // An orderly stop: every process ends, nothing is left in /dev/shm.
     drop(states);
