@@ -372,8 +372,7 @@ pub fn run(
             metrics_ns: metrics.summary(),
         };
         if let Some(path) = file("planner-summary.json") {
-            let json = serde_json::to_string_pretty(&report).unwrap_or_default();
-            realtime::report::write_atomically(&path, json.as_bytes())
+            realtime::report::write_json(&path, &report)
                 .map_err(|source| PlannerProcessError::Write { path, source })?;
         }
         Ok(report)

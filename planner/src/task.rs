@@ -238,6 +238,17 @@ pub struct ObstacleBarrier {
     jacobian: Jacobian,
 }
 
+/// How far `p` lies outside the ellipsoid (`centre`, semi-axes `axes`):
+/// `(|(p - o) / s| - 1) * min(s)` (exact for a sphere: `|p - o| - r`), and its gradient
+/// with respect to `p`.
+fn distance_outside(p: &Vector3<f64>, centre: &[f64; 3], axes: &[f64; 3]) -> (f64, Vector3<f64>) {
+    let s = Vector3::from(*axes);
+    let u = (p - Vector3::from(*centre)).component_div(&s);
+    let norm = u.norm().max(1e-12);
+    let m = s.min();
+    ((norm - 1.0) * m, (u / norm).component_div(&s) * m)
+}
+
 /// Links whose origins the barrier keeps clear: those of joints 3..7, and the flange.
 pub const BARRIER_FRAMES: [&str; 6] = [
     "iiwa_link_3",
@@ -273,9 +284,7 @@ impl ObstacleBarrier {
         for &frame in &self.frames {
             let p = self.data.frame_in_world[frame.0].translation;
             for (center, axes) in &self.obstacles {
-                let s = Vector3::from(*axes);
-                let u = (p - Vector3::from(*center)).component_div(&s);
-                min = min.min((u.norm() - 1.0) * s.min());
+                min = min.min(distance_outside(&p, center, axes).0);
             }
         }
         min
@@ -298,16 +307,10 @@ impl ObstacleBarrier {
                 let p = self.data.frame_in_world[frame.0].translation;
                 let mut jacobian_ready = false;
                 for (center, axes) in &self.obstacles {
-                    let rel = p - Vector3::from(*center);
-                    let s = Vector3::from(*axes);
-                    let u = rel.component_div(&s);
-                    let norm = u.norm().max(1e-12);
-                    let m = s.min();
-                    let d = (norm - 1.0) * m;
+                    let (d, dd_dp) = distance_outside(&p, center, axes);
                     let value = self.weight * (-d / self.scale).exp();
                     loss += value;
-                    // d value / dp = value * (-1/scale) * m * (u / |u|) / s
-                    let dp = (u / norm).component_div(&s) * (-value / self.scale * m);
+                    let dp = dd_dp * (-value / self.scale);
                     if !jacobian_ready {
                         frame_jacobian(model, &self.data, frame, &mut self.jacobian);
                         jacobian_ready = true;

@@ -5,6 +5,12 @@
 use std::io::Write;
 use std::path::Path;
 
+/// Writes `value` to `path` as pretty-printed JSON, atomically.
+pub fn write_json(path: &Path, value: &impl serde::Serialize) -> std::io::Result<()> {
+    let text = serde_json::to_string_pretty(value).map_err(std::io::Error::other)?;
+    write_atomically(path, text.as_bytes())
+}
+
 /// Writes `bytes` to `path` atomically (temporary file, fsync, rename).
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let dir = path

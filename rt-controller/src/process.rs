@@ -328,8 +328,7 @@ pub fn run(
             metrics_ns: metrics.summary(),
         };
         if let Some(path) = file("rt-controller-summary.json") {
-            let json = serde_json::to_string_pretty(&report).unwrap_or_default();
-            realtime::report::write_atomically(&path, json.as_bytes())
+            realtime::report::write_json(&path, &report)
                 .map_err(|source| ControllerProcessError::Write { path, source })?;
         }
         Ok(report)

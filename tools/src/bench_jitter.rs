@@ -65,7 +65,24 @@ impl Drop for Children {
     }
 }
 
-pub(crate) fn terminate(child: &Child) {
+impl Children {
+    /// SIGTERM to all in reverse start order (planner, controller, plant), so each writes
+    /// its logs; an unclean exit fails the `tag` run.
+    pub(crate) fn stop(&mut self, tag: &str) -> anyhow::Result<()> {
+        for child in self.0.iter().rev() {
+            terminate(child);
+        }
+        for mut child in self.0.drain(..) {
+            let status = child.wait()?;
+            if !status.success() {
+                bail!("a stack process failed in the {tag} run: {status}");
+            }
+        }
+        Ok(())
+    }
+}
+
+fn terminate(child: &Child) {
     // SAFETY: kill(2) with our own child's pid and a valid signal.
     unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
 }
@@ -213,17 +230,7 @@ fn stack(
         .0
         .push(spawn("vocam", &["hand-plan", "--prefix", &prefix])?);
     tick(bar, seconds);
-    // Stop planner, controller, plant, in that order, and let each write its logs.
-    for child in children.0.iter().rev() {
-        terminate(child);
-    }
-    for child in &mut children.0 {
-        let status = child.wait()?;
-        if !status.success() {
-            bail!("a stack process failed in the {tag} run: {status}");
-        }
-    }
-    children.0.clear();
+    children.stop(tag)?;
     names.remove_shared_memory_files();
     let summary: serde_json::Value = serde_json::from_slice(
         &std::fs::read(run_dir.join("rt-controller-summary.json"))

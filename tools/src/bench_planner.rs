@@ -13,12 +13,12 @@
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use realtime::{Percentiles, percentiles};
 use serde::Serialize;
 
-use crate::bench_jitter::{Children, read_total, terminate, tick};
+use crate::bench_jitter::{Children, read_total, tick};
 
 #[derive(Debug, Clone)]
 pub struct PlannerBenchConfig {
@@ -135,17 +135,7 @@ fn run(cfg: &PlannerBenchConfig, what: Run, bar: &ProgressBar) -> anyhow::Result
             .push(spawn("vocam", &["hand-plan", "--prefix", &prefix])?),
     }
     tick(bar, cfg.seconds);
-    // Stop planner, controller, plant, in that order, and let each write its logs.
-    for child in children.0.iter().rev() {
-        terminate(child);
-    }
-    for child in &mut children.0 {
-        let status = child.wait()?;
-        if !status.success() {
-            bail!("a stack process failed in the {tag} run: {status}");
-        }
-    }
-    children.0.clear();
+    children.stop(&tag)?;
     names.remove_shared_memory_files();
     let controller: serde_json::Value = serde_json::from_slice(
         &std::fs::read(run_dir.join("rt-controller-summary.json"))

@@ -397,8 +397,7 @@ fn utc_stamp(secs: u64) -> String {
 
 fn write_json(path: Option<PathBuf>, value: &impl serde::Serialize) -> anyhow::Result<()> {
     if let Some(path) = path {
-        let text = serde_json::to_string_pretty(value)?;
-        tools::write_atomically(&path, text.as_bytes())
+        realtime::report::write_json(&path, value)
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())

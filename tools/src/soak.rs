@@ -208,8 +208,9 @@ pub fn soak(
             }
         }
     }
-    let json = serde_json::to_string_pretty(&report)?;
-    crate::write_atomically(&run_dir.join("soak.json"), json.as_bytes())?;
+    let path = run_dir.join("soak.json");
+    realtime::report::write_json(&path, &report)
+        .with_context(|| format!("writing {}", path.display()))?;
     Ok(report)
 }
 
