@@ -21,6 +21,7 @@ use std::time::Duration;
 
 use nalgebra::{Matrix3, Quaternion, UnitQuaternion};
 use realtime::clock::{monotonic_ns, sleep_ns};
+use realtime::events::{EventFile, event_log_name};
 use realtime::metrics::MetricsLog;
 use realtime::setup::{RealtimeGrants, lock_memory, prepare_loop_thread};
 use realtime::{CycleTimer, MissedDeadlines, Percentiles};
@@ -229,6 +230,19 @@ pub fn run(
 ) -> Result<PlannerReport, PlannerProcessError> {
     let step = load_step(&options.config)?;
     let file = |name: &str| options.run_dir.as_ref().map(|dir| dir.join(name));
+    // Every event line goes to the process's log and to its event file.
+    let mut events =
+        EventFile::create(options.run_dir.as_deref(), "planner").map_err(|source| {
+            PlannerProcessError::Write {
+                path: file(&event_log_name("planner")).unwrap_or_default(),
+                source,
+            }
+        })?;
+    let outer_log = log;
+    let log = &mut |line: &str| {
+        outer_log(line);
+        events.say(line);
+    };
     let mut metrics = MetricsLog::create(
         file("planner.hlog").as_deref(),
         PLANNER_METRICS,

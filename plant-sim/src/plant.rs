@@ -62,6 +62,15 @@ pub enum PlantEvent {
         step: u64,
         rejected: u64,
     },
+    /// Scenario push `index` starts (or ends) acting on its body.
+    PushStarted {
+        step: u64,
+        index: usize,
+    },
+    PushEnded {
+        step: u64,
+        index: usize,
+    },
 }
 
 /// Checks a command against the joints' effort limits; `Ok` means it may reach the physics.
@@ -98,6 +107,8 @@ struct ResolvedPush {
     start_s: f64,
     end_s: f64,
     wrench: [f64; 6],
+    /// Applied in the previous step (for the start and end events).
+    active: bool,
 }
 
 pub struct Plant<'m> {
@@ -172,6 +183,7 @@ impl<'m> Plant<'m> {
                 start_s: push.start_s,
                 end_s: push.start_s + push.duration_s,
                 wrench: [f[0], f[1], f[2], t[0], t[1], t[2]],
+                active: false,
             });
         }
         let timestep = model.opt().timestep;
@@ -209,7 +221,11 @@ impl<'m> Plant<'m> {
             .qpos_mut()
             .copy_from_slice(&plant.scenario.initial_q);
         plant.data.qvel_mut().fill(0.0);
-        plant.apply_scenario(0.0);
+        plant.apply_scenario(0.0, 0, &mut |_| {});
+        // The first step reports the pushes active from the start.
+        for push in &mut plant.pushes {
+            push.active = false;
+        }
         plant.data.forward();
         plant.fill_state();
         Ok(plant)
@@ -313,7 +329,7 @@ impl<'m> Plant<'m> {
         }
 
         let t = self.sim_time();
-        self.apply_scenario(t);
+        self.apply_scenario(t, step, on_event);
         // step1 evaluates the current state (mass matrix, bias forces) for the brakes; the
         // applied torque is then set before step2 integrates.
         self.data.step1();
@@ -354,7 +370,7 @@ impl<'m> Plant<'m> {
     }
 
     /// Puts the cube where the scenario says and applies the pushes active at `t`.
-    fn apply_scenario(&mut self, t: f64) {
+    fn apply_scenario(&mut self, t: f64, step: u64, on_event: &mut impl FnMut(PlantEvent)) {
         let (position, orientation) = self.scenario.target_at(t);
         self.data.mocap_pos_mut()[self.target_mocap] = position;
         self.data.mocap_quat_mut()[self.target_mocap] = orientation;
@@ -365,11 +381,20 @@ impl<'m> Plant<'m> {
         for push in &self.pushes {
             xfrc[push.body] = [0.0; 6];
         }
-        for push in &self.pushes {
-            if t >= push.start_s && t < push.end_s {
+        for (index, push) in self.pushes.iter_mut().enumerate() {
+            let active = t >= push.start_s && t < push.end_s;
+            if active {
                 for (f, w) in xfrc[push.body].iter_mut().zip(push.wrench) {
                     *f += w;
                 }
+            }
+            if active != push.active {
+                push.active = active;
+                on_event(if active {
+                    PlantEvent::PushStarted { step, index }
+                } else {
+                    PlantEvent::PushEnded { step, index }
+                });
             }
         }
     }

@@ -22,6 +22,7 @@ use iceoryx2::port::update_connections::UpdateConnections as _;
 use iceoryx2::prelude::*;
 use mujoco_rs::prelude::*;
 use realtime::clock::{monotonic_ns, sleep_ns};
+use realtime::events::EventFile;
 use realtime::metrics::{MetricsLog, NO_VALUE};
 use realtime::{CycleTimer, MissedDeadlines, Percentiles};
 use shm_schema::messages::{
@@ -115,6 +116,8 @@ pub enum PlantProcessError {
     Panicked(&'static str),
     #[error(transparent)]
     Metrics(#[from] realtime::metrics::MetricsLogError),
+    #[error("event log: {0}")]
+    Events(std::io::Error),
 }
 
 /// Why the plant stopped.
@@ -191,6 +194,14 @@ pub fn run(
     log: &mut dyn FnMut(&str),
 ) -> Result<RunReport, PlantProcessError> {
     let run_start_ns = monotonic_ns();
+    // Every event line goes to the process's log and to its event file.
+    let mut events = EventFile::create(options.run_dir.as_deref(), "plant-sim")
+        .map_err(PlantProcessError::Events)?;
+    let outer_log = log;
+    let log = &mut |line: &str| {
+        outer_log(line);
+        events.say(line);
+    };
     let scene = options.scenario.apply_to_scene(&options.scene);
     let model = scene_model(&options.urdf, &scene)?;
     let robot = robot_model::Model::from_urdf_file(&options.urdf).map_err(|source| {
@@ -282,6 +293,7 @@ pub fn run(
             process: Heartbeat::encode_process_name("plant-sim"),
         };
         let mut next_heartbeat = 0;
+        let mut missed_logged = 0;
         let mut render = render;
         let mut render_report = None;
         while !physics.is_finished() {
@@ -291,6 +303,14 @@ pub fn run(
             }
             if metrics.interval_due(Duration::from_secs(1)) {
                 metrics.write_interval()?;
+                let missed = shared.missed.load(Ordering::Relaxed);
+                if missed > missed_logged {
+                    log(&format!(
+                        "{} missed step deadline(s) in the last second ({missed} in all)",
+                        missed - missed_logged
+                    ));
+                    missed_logged = missed;
+                }
             }
             if render.as_ref().is_some_and(|h| h.is_finished()) {
                 // The camera failed; the arm must not stop for it. Say so and go on.
@@ -406,6 +426,10 @@ pub fn describe(event: &LogEvent) -> String {
         PlantEvent::RejectionEnded { step, rejected } => {
             format!("valid torque commands again at step {step}, after {rejected} rejected")
         }
+        PlantEvent::PushStarted { step, index } => {
+            format!("push[{index}] starts at step {step}")
+        }
+        PlantEvent::PushEnded { step, index } => format!("push[{index}] ends at step {step}"),
     }
 }
 

@@ -1,6 +1,7 @@
 //! Scripted scenarios (TOML): where the target cube is over time, an optional obstacle,
-//! push disturbances on the arm's links, the arm's start posture, and a seeded random mode
-//! that generates target positions. Everything is resolved at load time into plain arrays,
+//! push disturbances on the arm's links, the arm's start posture, a seeded random mode
+//! that generates target positions, and faults for the supervisor to inject (signals to
+//! the stack's processes at given times; the plant itself only checks them). Everything is resolved at load time into plain arrays,
 //! so querying a scenario in the 1 kHz loop allocates nothing.
 
 use std::path::{Path, PathBuf};
@@ -59,6 +60,57 @@ struct ScenarioFile {
     #[serde(default)]
     push: Vec<Push>,
     random: Option<RandomTargets>,
+    #[serde(default)]
+    fault: Vec<FaultEntry>,
+}
+
+/// A signal for the supervisor to send to one of the stack's processes, `at_s` seconds
+/// after the whole stack is up (wall clock; in real-time mode the plant's simulated clock
+/// runs at the same pace from its start). A `STOP` is followed by a `CONT` after `for_s`,
+/// if given and the process still lives (a stop longer than the heartbeat timeout gets it
+/// killed and restarted instead).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct FaultEntry {
+    pub at_s: f64,
+    pub process: String,
+    pub signal: FaultSignal,
+    pub for_s: Option<f64>,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "UPPERCASE")]
+pub enum FaultSignal {
+    Kill,
+    Term,
+    Int,
+    Stop,
+}
+
+impl FaultSignal {
+    pub fn number(self) -> i32 {
+        match self {
+            Self::Kill => libc::SIGKILL,
+            Self::Term => libc::SIGTERM,
+            Self::Int => libc::SIGINT,
+            Self::Stop => libc::SIGSTOP,
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        [Self::Kill, Self::Term, Self::Int, Self::Stop]
+            .into_iter()
+            .find(|s| s.name() == name)
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Kill => "KILL",
+            Self::Term => "TERM",
+            Self::Int => "INT",
+            Self::Stop => "STOP",
+        }
+    }
 }
 
 /// The cube's pose from time `t` on.
@@ -116,6 +168,8 @@ pub struct Scenario {
     pub targets: Vec<TargetEntry>,
     pub obstacle: Option<ObstacleEntry>,
     pub pushes: Vec<Push>,
+    /// Sorted by time.
+    pub faults: Vec<FaultEntry>,
 }
 
 impl Scenario {
@@ -133,6 +187,7 @@ impl Scenario {
             }],
             obstacle: None,
             pushes: Vec::new(),
+            faults: Vec::new(),
         }
     }
 
@@ -274,6 +329,7 @@ impl Scenario {
             finite(format!("push[{i}].force"), &push.force)?;
             finite(format!("push[{i}].torque"), &push.torque)?;
         }
+        let faults = check_faults(file.fault, path)?;
         let initial_q = file.initial_q.unwrap_or(DEFAULT_INITIAL_Q);
         finite("initial_q".into(), &initial_q)?;
         Ok(Self {
@@ -284,7 +340,22 @@ impl Scenario {
             targets,
             obstacle: file.obstacle,
             pushes: file.push,
+            faults,
         })
+    }
+
+    /// Only the faults of a scenario file, checked, in time order (for the supervisor,
+    /// which injects them; the plant checks the rest of the file when it starts).
+    pub fn faults_from_file(path: &Path) -> Result<Vec<FaultEntry>, ScenarioError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let file: ScenarioFile = toml::from_str(&text).map_err(|e| ScenarioError::Parse {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        check_faults(file.fault, path)
     }
 
     /// The scene with this scenario's obstacle (if any) put in.
@@ -322,6 +393,45 @@ impl Scenario {
             _ => (current.position, current.orientation_wxyz),
         }
     }
+}
+
+fn check_faults(
+    mut faults: Vec<FaultEntry>,
+    path: &Path,
+) -> Result<Vec<FaultEntry>, ScenarioError> {
+    let invalid = |field: String, value: String, why| ScenarioError::Invalid {
+        path: path.to_path_buf(),
+        field,
+        value,
+        why,
+    };
+    for (i, fault) in faults.iter().enumerate() {
+        if !(fault.at_s.is_finite() && fault.at_s >= 0.0) {
+            return Err(invalid(
+                format!("fault[{i}].at_s"),
+                fault.at_s.to_string(),
+                "must be finite and >= 0",
+            ));
+        }
+        if let Some(for_s) = fault.for_s {
+            if fault.signal != FaultSignal::Stop {
+                return Err(invalid(
+                    format!("fault[{i}].for_s"),
+                    for_s.to_string(),
+                    "only a STOP lasts a while (then CONT)",
+                ));
+            }
+            if !(for_s.is_finite() && for_s > 0.0) {
+                return Err(invalid(
+                    format!("fault[{i}].for_s"),
+                    for_s.to_string(),
+                    "must be finite and > 0",
+                ));
+            }
+        }
+    }
+    faults.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
+    Ok(faults)
 }
 
 /// A tiny seeded generator (SplitMix64): the plant's noise must be reproducible from a seed

@@ -262,9 +262,17 @@ fn a_scripted_push_moves_the_arm_and_stops_at_its_end() {
     let mut b = plant(&w, still);
     let (mut ca, mut cb) = (Controller::new(&w.robot), Controller::new(&w.robot));
     let mut deviation: f64 = 0.0;
+    let mut push_events = Vec::new();
     for step in 0..600 {
         let c = ca.command(&a, &q0);
-        a.step(Some(&c), &mut |_| {});
+        a.step(Some(&c), &mut |e| {
+            if matches!(
+                e,
+                PlantEvent::PushStarted { .. } | PlantEvent::PushEnded { .. }
+            ) {
+                push_events.push(e);
+            }
+        });
         let c = cb.command(&b, &q0);
         b.step(Some(&c), &mut |_| {});
         let link4 = w
@@ -283,6 +291,21 @@ fn a_scripted_push_moves_the_arm_and_stops_at_its_end() {
     assert!(
         deviation > 0.01,
         "the push moved the arm by {deviation} rad only"
+    );
+    // The push's start and end are reported once each, at the steps where they happen
+    // (step k runs from t = k ms).
+    assert_eq!(
+        push_events,
+        [
+            PlantEvent::PushStarted {
+                step: 100,
+                index: 0
+            },
+            PlantEvent::PushEnded {
+                step: 300,
+                index: 0
+            }
+        ]
     );
 }
 
@@ -448,6 +471,18 @@ fn bad_scenarios_are_refused_naming_file_and_field() {
             "random.region_max",
         ),
         ("speed = 3\n", "unknown field"),
+        (
+            "[[fault]]\nat_s = -2.0\nprocess = \"planner\"\nsignal = \"KILL\"\n",
+            "fault[0].at_s",
+        ),
+        (
+            "[[fault]]\nat_s = 2.0\nprocess = \"planner\"\nsignal = \"KILL\"\nfor_s = 1.0\n",
+            "fault[0].for_s",
+        ),
+        (
+            "[[fault]]\nat_s = 2.0\nprocess = \"planner\"\nsignal = \"HUP\"\n",
+            "signal",
+        ),
     ];
     for (text, field) in cases {
         let err = Scenario::from_toml(text, Path::new("bad.toml"), &w.scene).unwrap_err();
@@ -484,4 +519,23 @@ fn every_scenario_in_the_repository_loads_and_runs() {
         count += 1;
     }
     assert!(count >= 5, "{count} scenarios in {}", dir.display());
+}
+
+#[test]
+fn scheduled_faults_are_read_in_time_order() {
+    let w = world();
+    let text = "[[fault]]\nat_s = 9.0\nprocess = \"planner\"\nsignal = \"STOP\"\nfor_s = 0.5\n[[fault]]\nat_s = 3.0\nprocess = \"rt-controller\"\nsignal = \"KILL\"\n";
+    let s = Scenario::from_toml(text, Path::new("faults.toml"), &w.scene).unwrap();
+    let order: Vec<(f64, &str, &str, Option<f64>)> = s
+        .faults
+        .iter()
+        .map(|f| (f.at_s, f.process.as_str(), f.signal.name(), f.for_s))
+        .collect();
+    assert_eq!(
+        order,
+        [
+            (3.0, "rt-controller", "KILL", None),
+            (9.0, "planner", "STOP", Some(0.5))
+        ]
+    );
 }

@@ -2,11 +2,13 @@
 //! else: the monotonic clock and sleeping to an absolute deadline ([`clock`]), a periodic
 //! cycle timer that never drifts ([`CycleTimer`]), the real-time set-up of a loop thread
 //! ([`setup`]: memory lock, pinning, SCHED_FIFO), and timing metrics recorded off the
-//! loop and saved as interval logs ([`metrics`]).
+//! loop and saved as interval logs ([`metrics`]), and the event log every process keeps in
+//! its run folder ([`events`]).
 
 pub mod alloc_count;
 pub mod clock;
 mod cycle;
+pub mod events;
 pub mod metrics;
 pub mod report;
 pub mod setup;

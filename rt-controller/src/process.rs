@@ -13,13 +13,13 @@
 //!   turns SIGINT/SIGTERM into an orderly stop; at the end writes
 //!   `rt-controller-summary.json`.
 
-use std::io::Write as _;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::time::Duration;
 
 use realtime::clock::{monotonic_ns, sleep_ns};
+use realtime::events::{EventFile, event_log_name};
 use realtime::metrics::{MetricsLog, NO_VALUE};
 use realtime::setup::{RealtimeGrants, lock_memory, prepare_loop_thread};
 use realtime::{CycleTimer, MissedDeadlines, Percentiles};
@@ -33,7 +33,7 @@ use crate::config::ControllerConfig;
 use crate::controller::{Controller, ControllerEvent, Counters, Mode};
 
 /// The controller's timing metrics (ns), in the order of a sample.
-pub const CONTROLLER_METRICS: [&str; 4] = [
+pub const CONTROLLER_METRICS: [&str; 5] = [
     // How late after its deadline a cycle started.
     "wake_latency",
     // Time between the starts of consecutive cycles.
@@ -42,6 +42,8 @@ pub const CONTROLLER_METRICS: [&str; 4] = [
     "cycle_compute",
     // Age of the robot state used, from its publication to the cycle's start.
     "state_age",
+    // Age of a new plan when the controller first takes it (publication to cycle start).
+    "plan_age",
 ];
 type Sample = [u64; CONTROLLER_METRICS.len()];
 
@@ -197,17 +199,17 @@ pub fn run(
         CONTROLLER_METRICS,
         &format!("rt-controller pid {}", std::process::id()),
     )?;
-    let events_path = file("rt-controller-events.log");
-    let mut events_file =
-        match &events_path {
-            Some(path) => Some(std::fs::File::create(path).map_err(|source| {
-                ControllerProcessError::Write {
-                    path: path.clone(),
-                    source,
-                }
-            })?),
-            None => None,
-        };
+    let events_file =
+        EventFile::create(options.run_dir.as_deref(), "rt-controller").map_err(|source| {
+            ControllerProcessError::Write {
+                path: options
+                    .run_dir
+                    .clone()
+                    .unwrap_or_default()
+                    .join(event_log_name("rt-controller")),
+                source,
+            }
+        })?;
     let memory_lock = if options.config.timing.lock_memory {
         lock_memory()
     } else {
@@ -259,26 +261,37 @@ pub fn run(
             process: Heartbeat::encode_process_name("rt-controller"),
         };
         let mut next_heartbeat = 0;
-        let mut say = |line: &str, events_file: &mut Option<std::fs::File>| {
+        let mut events_file = events_file;
+        // Every event line goes to the process's log and to its event file.
+        let mut say = |line: &str, events_file: &mut EventFile| {
             log(line);
-            if let Some(f) = events_file {
-                let _ = writeln!(f, "{:.6} {line}", monotonic_ns() as f64 * 1e-9);
-            }
+            events_file.say(line);
         };
-        let mut housekeeping = |grants: &mut Option<RealtimeGrants>,
-                                metrics: &mut MetricsLog<4>,
-                                events_file: &mut Option<std::fs::File>|
-         -> Result<(), ControllerProcessError> {
-            drain(&message_rx, grants, &mut |line| say(line, events_file));
+        let housekeeping = |grants: &mut Option<RealtimeGrants>,
+                            metrics: &mut MetricsLog<5>,
+                            say: &mut dyn FnMut(&str)| {
+            drain(&message_rx, grants, say);
             while let Ok(sample) = sample_rx.try_recv() {
                 metrics.record(&sample);
             }
-            Ok(())
         };
+        // Missed deadlines, once a second when there were any, for the run's timeline.
+        let mut missed_logged = 0;
         while !handle.is_finished() {
-            housekeeping(&mut grants, &mut metrics, &mut events_file)?;
+            housekeeping(&mut grants, &mut metrics, &mut |line| {
+                say(line, &mut events_file)
+            });
             if metrics.interval_due(Duration::from_secs(1)) {
                 metrics.write_interval()?;
+                let missed = shared.missed.load(Ordering::Relaxed);
+                if missed > missed_logged {
+                    let line = format!(
+                        "{} missed deadline(s) in the last second ({missed} in all)",
+                        missed - missed_logged
+                    );
+                    say(&line, &mut events_file);
+                    missed_logged = missed;
+                }
             }
             let now = monotonic_ns();
             if now >= next_heartbeat {
@@ -312,7 +325,9 @@ pub fn run(
         let (counters, missed, final_mode) = handle
             .join()
             .map_err(|_| ControllerProcessError::Panicked)??;
-        housekeeping(&mut grants, &mut metrics, &mut events_file)?;
+        housekeeping(&mut grants, &mut metrics, &mut |line| {
+            say(line, &mut events_file)
+        });
         metrics.write_interval()?;
         let report = ControllerReport {
             cycles: counters.cycles,
@@ -429,6 +444,9 @@ fn loop_thread(
             .map_err(|e| transfer("receive", "plan", e))?
         {
             new_plan = Some(*p.payload());
+        }
+        if let Some(p) = &new_plan {
+            sample[4] = started.saturating_sub(p.publish_time_ns);
         }
         if let Some(s) = &new_state {
             last_state_seq = Some(s.seq);

@@ -432,3 +432,203 @@ fn after_a_crashed_run_the_next_starts_cleanly() {
     next.finish();
     assert_eq!(shm_files(), 0, "files left after the orderly stop");
 }
+
+/// The scheduled-fault scenario of `scheduled_faults_...`: two targets, a push, the
+/// planner killed and later stopped for half a second, the controller killed.
+const FAULT_SCENARIO: &str = r#"
+duration_s = 14.0
+seed = 1
+interpolation = "step"
+
+[[target]]
+t = 0.0
+position = [0.55, 0.0, 0.55]
+
+[[target]]
+t = 7.0
+position = [0.6, 0.2, 0.5]
+
+[[push]]
+start_s = 5.0
+duration_s = 0.2
+body = "iiwa_link_4"
+force = [0.0, 30.0, 0.0]
+
+[[fault]]
+at_s = 2.0
+process = "planner"
+signal = "KILL"
+
+[[fault]]
+at_s = 8.0
+process = "planner"
+signal = "STOP"
+for_s = 0.5
+
+[[fault]]
+at_s = 10.0
+process = "rt-controller"
+signal = "KILL"
+"#;
+
+#[test]
+fn scheduled_faults_are_injected_and_the_run_records_timeline_outcome_and_plots() {
+    let names = stack_names("supfault");
+    let dir = TempDir::new("supervisor-faults");
+    let scenario = dir.path("faults.toml");
+    std::fs::write(&scenario, FAULT_SCENARIO).unwrap();
+    let config = dir.path("stack.toml");
+    std::fs::write(
+        &config,
+        stack_config(&names.prefix, &scenario, "args = [\"--task\", \"reach\"]"),
+    )
+    .unwrap();
+    let run = dir.path("run");
+    // The plant ends the run at the scenario's end (ends_run): the supervisor exits.
+    let mut supervisor = StackProcess::start_raw(
+        "vocam",
+        &names,
+        &[
+            "supervise",
+            "--config",
+            config.to_str().unwrap(),
+            "--run-dir",
+            run.to_str().unwrap(),
+        ],
+    );
+    let out = supervisor.finish();
+    let events = std::fs::read_to_string(run.join("events.log")).unwrap();
+    assert!(
+        events.contains("stopping: plant-sim ended cleanly"),
+        "{events}\n{out}"
+    );
+    // Each fault was sent as scheduled and the stack recovered from it.
+    let position = |text: &str, needle: &str| {
+        text.find(needle)
+            .unwrap_or_else(|| panic!("'{needle}' not in:\n{text}"))
+    };
+    let kill_planner = position(&events, "fault: SIGKILL to planner");
+    assert!(kill_planner < position(&events, "planner: recovered"));
+    let stop_planner = position(&events, "fault: SIGSTOP to planner");
+    assert!(stop_planner < position(&events, "fault: SIGCONT to planner"));
+    assert!(
+        !events.contains("planner: no heartbeat for"),
+        "a 0.5 s stop is within the heartbeat timeout:\n{events}"
+    );
+    let kill_controller = position(&events, "fault: SIGKILL to rt-controller");
+    assert!(kill_controller < position(&events, "rt-controller: recovered"));
+
+    // The timeline merges the processes' own events with the supervisor's, in order.
+    let report = tools::run_report::run_report(&run).unwrap();
+    let timeline: String = report.timeline.iter().map(|e| e.line() + "\n").collect();
+    assert!(report.timeline.windows(2).all(|w| w[0].t_s <= w[1].t_s));
+    let in_order = |needles: &[&str]| {
+        let mut from = 0;
+        for needle in needles {
+            let at = timeline[from..]
+                .find(needle)
+                .unwrap_or_else(|| panic!("'{needle}' not after offset {from} in:\n{timeline}"));
+            from += at + needle.len();
+        }
+    };
+    in_order(&[
+        // The restart may be quicker than the last plan's horizon: the hold and the
+        // recovery come in either order, the fresh plan after both.
+        "supervisor: fault: SIGKILL to planner",
+        "rt-controller: cycle",
+        "track -> hold (the plan ran past its horizon)",
+        "rt-controller: cycle",
+        "hold -> track",
+        "plant-sim: push[0] starts",
+        "plant-sim: push[0] ends",
+        "supervisor: fault: SIGKILL to rt-controller",
+        "plant-sim: brakes engaged",
+        "supervisor: rt-controller: recovered",
+        "plant-sim: brakes released",
+        "rt-controller.restart1: cycle",
+        "hold -> track",
+    ]);
+    assert!(
+        timeline.contains("planner.restart1: task reach"),
+        "{timeline}"
+    );
+
+    // The scenario outcome: both targets, with errors; no limit was broken; the arm was
+    // released without a jump (no acceleration beyond the plans' largest bound).
+    let o = report.observation.as_ref().expect("outcome.json");
+    assert_eq!(o.targets.len(), 2, "{:?}", o.targets);
+    assert!((o.targets[1].position[1] - 0.2).abs() < 0.01);
+    assert!(o.targets.iter().all(|t| t.final_error_m.is_some()));
+    for t in o.targets.iter().filter(|t| t.reached) {
+        let reach = t.time_to_reach_s.unwrap();
+        assert!(reach >= 0.0 && reach <= t.shown_s, "{t:?}");
+        assert!(t.min_error_m.unwrap() < o.reach_tolerance_m);
+    }
+    assert_eq!(o.rejected_commands, 0);
+    assert_eq!(o.commands_beyond_effort, 0);
+    assert!(o.commands_seen > 1000, "{o:?}");
+    assert_eq!(o.plans_beyond_bounds, 0);
+    assert!(o.plans_seen > 20, "{o:?}");
+    assert!(o.brake_releases >= 1, "{o:?}");
+    let a_max = planner::qp::REFERENCE_A_MAX
+        .iter()
+        .fold(0.0f64, |m, a| m.max(*a));
+    assert!(
+        o.max_release_acceleration < a_max,
+        "jump at release: {} rad/s² (plans allow {a_max})",
+        o.max_release_acceleration
+    );
+    let md = std::fs::read_to_string(run.join("report.md")).unwrap();
+    assert!(md.contains("## Scenario outcome"), "{md}");
+    for file in [
+        "timeline.log",
+        "outcome.json",
+        "tracking.csv",
+        "lateness.svg",
+        "distance.svg",
+        "report.html",
+    ] {
+        assert!(run.join(file).is_file(), "{file}");
+    }
+    let html = std::fs::read_to_string(run.join("report.html")).unwrap();
+    assert!(
+        html.contains("SIGKILL planner"),
+        "the plots mark the faults"
+    );
+    assert!(html.contains("plant-sim: push[0] starts"));
+}
+
+#[test]
+fn a_scheduled_fault_for_an_unknown_process_fails_the_start_naming_it() {
+    let names = stack_names("supfaultbad");
+    let dir = TempDir::new("supervisor-fault-bad");
+    let scenario = dir.path("faults.toml");
+    std::fs::write(
+        &scenario,
+        "[[fault]]\nat_s = 1.0\nprocess = \"perception\"\nsignal = \"KILL\"\n",
+    )
+    .unwrap();
+    let config = dir.path("stack.toml");
+    std::fs::write(
+        &config,
+        stack_config(&names.prefix, &scenario, "args = [\"--task\", \"reach\"]"),
+    )
+    .unwrap();
+    let out = std::process::Command::new(binary("vocam"))
+        .current_dir(repo())
+        .args([
+            "supervise",
+            "--config",
+            config.to_str().unwrap(),
+            "--run-dir",
+            dir.path("run").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(text.contains("faults.toml"), "{text}");
+    assert!(text.contains("fault[0].process = 'perception'"), "{text}");
+    // Nothing was started.
+    assert!(!dir.path("run").join("events.log").exists(), "{text}");
+}

@@ -11,9 +11,11 @@ pub mod datagen;
 pub mod eval_offline;
 pub mod hand_plan;
 pub mod model_report;
+pub mod observer;
 pub mod run_report;
 pub mod snapshot;
 pub mod soak;
 pub mod supervisor;
+pub mod timeline;
 
 pub use realtime::report::write_atomically;

@@ -150,6 +150,9 @@ enum Command {
         /// Run directory (default: runs/<UTC date and time>).
         #[arg(long)]
         run_dir: Option<PathBuf>,
+        /// The robot description for the run observer (flange position).
+        #[arg(long, default_value = "assets/iiwa14.urdf")]
+        urdf: PathBuf,
     },
     /// Kill random processes of the supervised stack at random times and report the
     /// recoveries, limit violations and targets reached.
@@ -181,7 +184,7 @@ enum Command {
     Kill {
         /// plant-sim, rt-controller or planner.
         process: String,
-        /// KILL, TERM or STOP.
+        /// KILL, TERM, INT or STOP.
         #[arg(long, default_value = "KILL")]
         signal: String,
         /// Wait this many seconds first.
@@ -497,6 +500,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             scenario,
             duration,
             run_dir,
+            urdf,
         } => {
             let exe = std::env::current_exe().context("locating the vocam binary")?;
             let bin_dir = exe.parent().map(PathBuf::from).unwrap_or_default();
@@ -512,6 +516,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 run_dir: run_dir.clone(),
                 scenario,
                 duration: duration.map(std::time::Duration::from_secs_f64),
+                urdf,
             };
             eprintln!("supervisor: run directory {}", run_dir.display());
             let summary = tools::supervisor::supervise(&options, true)?;
@@ -547,8 +552,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 run_dir: run_dir.clone(),
                 scenario: None,
                 duration: None,
+                urdf,
             };
-            let report = tools::soak::soak(options, kills, mean_interval_s, seed, &urdf)?;
+            let report = tools::soak::soak(options, kills, mean_interval_s, seed)?;
             println!("soak: {}\n", run_dir.display());
             print!("{}", report.to_markdown());
             println!();
@@ -573,12 +579,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             after,
             run_dir,
         } => {
-            let sig = match signal.as_str() {
-                "KILL" => libc::SIGKILL,
-                "TERM" => libc::SIGTERM,
-                "STOP" => libc::SIGSTOP,
-                other => anyhow::bail!("--signal {other}: must be KILL, TERM or STOP"),
-            };
+            let sig = plant_sim::scenario::FaultSignal::from_name(&signal)
+                .with_context(|| format!("--signal {signal}: must be KILL, TERM, INT or STOP"))?
+                .number();
             anyhow::ensure!(after.is_finite() && after >= 0.0, "--after must be >= 0 s");
             let run_dir = match run_dir {
                 Some(d) => d,

@@ -1,13 +1,13 @@
 //! `vocam soak` (`tools/stack soak`): the supervised stack on a long random-reaching
 //! scenario while processes are killed (SIGKILL) at random times, and what came of it:
 //! faults injected, recoveries (from the supervisor's events) and the worst recovery time
-//! per process, limit violations (commands the plant refused for being beyond its limits,
-//! plans beyond the acceleration bounds; both must be 0), and the share of targets
-//! reached.
+//! per process, and the run observer's limit checks (commands the plant refused or seen
+//! beyond the effort limits, plans beyond the acceleration bounds; all must be 0) and share
+//! of targets reached.
 //!
 //! The kills follow a seeded schedule: one every `mean_interval_s` on average (uniform in
-//! 0.5-1.5 times it), each on a process drawn at random. An observer in this process
-//! watches the robot state, the plans and the target throughout. The restart limits of
+//! 0.5-1.5 times it), each on a process drawn at random. The supervisor's observer
+//! watches the robot state, the commands, the plans and the target throughout. The restart limits of
 //! the stack description are raised to the number of kills: these deaths are deliberate,
 //! not a crash loop.
 
@@ -18,10 +18,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
-use robot_model::{Data, Model, forward_kinematics};
 use serde::Serialize;
-use shm_schema::messages::{Plan, RobotState, TargetMeasurement};
-use shm_schema::{Channel, StackNames, open_channel};
 
 use crate::supervisor::{SuperviseOptions, current_pid, supervise};
 
@@ -33,15 +30,8 @@ pub struct SoakReport {
     pub recoveries: BTreeMap<String, usize>,
     /// Worst time from a death to the first heartbeat of the new instance (s).
     pub worst_recovery_s: BTreeMap<String, f64>,
-    /// Commands the plant refused (beyond effort limits, NaN), over all plant instances.
-    pub rejected_commands: u64,
-    /// Plans seen with an acceleration beyond its bound.
-    pub plans_beyond_bounds: u64,
-    pub plans_seen: u64,
-    /// Targets the flange came within `reach_m` of while they were shown.
-    pub targets: usize,
-    pub targets_reached: usize,
-    pub reach_m: f64,
+    /// The run observer's limit checks and targets.
+    pub observation: crate::observer::Observation,
 }
 
 /// A scenario of random targets lasting `seconds` (plus a margin), written into `dir`.
@@ -63,7 +53,6 @@ pub fn soak(
     kills: usize,
     mean_interval_s: f64,
     seed: u64,
-    urdf: &Path,
 ) -> anyhow::Result<SoakReport> {
     let seconds = mean_interval_s * (kills as f64 + 1.0);
     // The kills are deliberate, not a crash loop: the restart limits must not end the run.
@@ -73,8 +62,6 @@ pub fn soak(
     std::fs::create_dir_all(&options.run_dir)?;
     options.scenario = Some(soak_scenario(&options.run_dir, seconds, seed)?);
     options.duration = Some(Duration::from_secs_f64(seconds));
-    let model = Model::from_urdf_file(urdf)?;
-    let names = StackNames::new(options.spec.prefix.clone(), options.spec.root.clone());
     let processes: Vec<String> = options
         .spec
         .processes
@@ -82,10 +69,9 @@ pub fn soak(
         .map(|p| p.name.clone())
         .collect();
     let run_dir = options.run_dir.clone();
-    let a_max = planner::qp::REFERENCE_A_MAX;
     let supervisor = std::thread::spawn(move || supervise(&options, true));
 
-    // Wait for the stack, then observe and kill on schedule.
+    // Wait for the stack, then kill on schedule.
     let events_path = run_dir.join("events.log");
     let give_up = Instant::now() + Duration::from_secs(60);
     while !std::fs::read_to_string(&events_path)
@@ -99,24 +85,13 @@ pub fn soak(
         );
         std::thread::sleep(Duration::from_millis(20));
     }
-    let node = names.node()?;
-    let states = open_channel::<RobotState>(&node, &names, Channel::RobotState)?.subscriber()?;
-    let plans = open_channel::<Plan>(&node, &names, Channel::Plan)?.subscriber()?;
-    let targets =
-        open_channel::<TargetMeasurement>(&node, &names, Channel::Target)?.subscriber()?;
     let mut rng = StdRng::seed_from_u64(seed);
     let start = Instant::now();
     let mut next_kill = mean_interval_s * rng.random_range(0.5..1.5);
     let mut report = SoakReport {
         seconds,
-        reach_m: 0.1,
         ..Default::default()
     };
-    let mut data = Data::new(&model);
-    let mut target: Option<[f64; 3]> = None;
-    let mut reached_this = false;
-    let mut rejected_this_plant = 0u64;
-    let mut last_state_seq = 0u64;
     let bar = indicatif::ProgressBar::new(seconds as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("soak [{bar:30}] {pos}/{len} s {msg} ETA {eta}")
@@ -136,59 +111,14 @@ pub fn soak(
             }
             next_kill = t + mean_interval_s * rng.random_range(0.5..1.5);
         }
-        while let Some(s) = states
-            .receive()
-            .map_err(|e| anyhow::anyhow!("receiving states: {e:?}"))?
-        {
-            let s = *s.payload();
-            if s.seq < last_state_seq {
-                // A new plant instance: its count starts again.
-                report.rejected_commands += rejected_this_plant;
-                rejected_this_plant = 0;
-            }
-            last_state_seq = s.seq;
-            rejected_this_plant = rejected_this_plant.max(s.rejected_commands);
-            if let Some(g) = target {
-                forward_kinematics(&model, &mut data, &s.q);
-                let p = data.frame_in_world[model.tip_frame().0].translation;
-                let d = ((p.x - g[0]).powi(2) + (p.y - g[1]).powi(2) + (p.z - g[2]).powi(2)).sqrt();
-                reached_this |= d < report.reach_m;
-            }
-        }
-        while let Some(p) = plans
-            .receive()
-            .map_err(|e| anyhow::anyhow!("receiving plans: {e:?}"))?
-        {
-            let p = p.payload();
-            report.plans_seen += 1;
-            let beyond = (0..p.knots.saturating_sub(1) as usize)
-                .any(|k| (0..7).any(|j| p.a[k][j].abs() > a_max[j] + 1e-9));
-            report.plans_beyond_bounds += u64::from(beyond);
-        }
-        while let Some(m) = targets
-            .receive()
-            .map_err(|e| anyhow::anyhow!("receiving targets: {e:?}"))?
-        {
-            let g = m.payload().position;
-            let moved = target.is_none_or(|t| (0..3).any(|k| (t[k] - g[k]).abs() > 0.02));
-            if moved {
-                if target.is_some() {
-                    report.targets += 1;
-                    report.targets_reached += usize::from(reached_this);
-                }
-                target = Some(g);
-                reached_this = false;
-            }
-        }
-        std::thread::sleep(Duration::from_millis(2));
+        std::thread::sleep(Duration::from_millis(20));
     }
     bar.finish_and_clear();
     report.seconds = start.elapsed().as_secs_f64();
-    report.rejected_commands += rejected_this_plant;
-    drop((states, plans, targets, node));
-    supervisor
+    let summary = supervisor
         .join()
         .map_err(|_| anyhow::anyhow!("the supervisor thread panicked"))??;
+    report.observation = summary.observation.unwrap_or_default();
     let events = std::fs::read_to_string(&events_path)?;
     for line in events.lines() {
         for p in &processes {
@@ -240,14 +170,13 @@ impl SoakReport {
                     .map_or("-".into(), |s| format!("{s:.3}"))
             ));
         }
+        let o = &self.observation;
         out.push_str(&format!(
-            "\nLimit violations: {} commands refused by the plant, {} of {} plans seen beyond the acceleration bounds.\nTargets reached (flange within {:.2} m while shown): {} of {}.\n",
-            self.rejected_commands,
-            self.plans_beyond_bounds,
-            self.plans_seen,
-            self.reach_m,
-            self.targets_reached,
-            self.targets
+            "\n{}Targets reached (flange within {:.2} m while shown): {} of {}.\n",
+            o.limits_markdown(),
+            o.reach_tolerance_m,
+            o.targets_reached(),
+            o.targets.len()
         ));
         out
     }

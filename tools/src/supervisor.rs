@@ -26,7 +26,11 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
-use serde::Deserialize;
+use plant_sim::scenario::FaultEntry;
+use realtime::clock::monotonic_ns;
+use serde::{Deserialize, Serialize};
+
+use crate::observer::{Observation, Observer};
 use shm_schema::messages::Heartbeat;
 use shm_schema::{Channel, StackNames, open_channel};
 
@@ -65,8 +69,16 @@ pub struct StackSpec {
     pub start_timeout_ms: u64,
     pub heartbeat_timeout_ms: u64,
     pub stop_timeout_ms: u64,
+    /// The run observer's reach tolerance: a target counts as reached when the flange comes
+    /// this close (m).
+    #[serde(default = "default_reach_tolerance_m")]
+    pub reach_tolerance_m: f64,
     #[serde(rename = "process")]
     pub processes: Vec<ProcessSpec>,
+}
+
+fn default_reach_tolerance_m() -> f64 {
+    0.05
 }
 
 impl StackSpec {
@@ -127,6 +139,12 @@ impl StackSpec {
                 ));
             }
         }
+        if !(spec.reach_tolerance_m.is_finite() && spec.reach_tolerance_m > 0.0) {
+            return Err(bad(
+                "reach_tolerance_m".into(),
+                format!("{}: must be > 0", spec.reach_tolerance_m),
+            ));
+        }
         for (field, value) in [
             ("start_timeout_ms", spec.start_timeout_ms),
             ("heartbeat_timeout_ms", spec.heartbeat_timeout_ms),
@@ -149,6 +167,58 @@ pub struct SuperviseOptions {
     pub scenario: Option<PathBuf>,
     /// Stop after this long.
     pub duration: Option<Duration>,
+    /// The robot description for the run observer.
+    pub urdf: PathBuf,
+}
+
+impl SuperviseOptions {
+    /// The scenario the plant runs: `scenario`, or the `--scenario` of a process's
+    /// arguments in the stack description.
+    pub fn scenario_path(&self) -> Option<PathBuf> {
+        self.scenario.clone().or_else(|| {
+            self.spec.processes.iter().find_map(|p| {
+                let k = p.args.iter().position(|a| a == "--scenario")?;
+                p.args.get(k + 1).map(PathBuf::from)
+            })
+        })
+    }
+
+    /// The scenario's scheduled faults, checked against the stack's process names.
+    pub fn scheduled_faults(&self) -> anyhow::Result<Vec<FaultEntry>> {
+        let Some(path) = self.scenario_path() else {
+            return Ok(Vec::new());
+        };
+        let faults = plant_sim::scenario::Scenario::faults_from_file(&path)?;
+        for (i, f) in faults.iter().enumerate() {
+            if !self.spec.processes.iter().any(|p| p.name == f.process) {
+                bail!(
+                    "scenario file {}: fault[{i}].process = '{}': the stack has no such process (it has {})",
+                    path.display(),
+                    f.process,
+                    self.spec
+                        .processes
+                        .iter()
+                        .map(|p| p.name.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
+            }
+        }
+        Ok(faults)
+    }
+}
+
+/// What `run.json` says about a run: when it started on both clocks, so that the
+/// processes' event logs (monotonic clock) and interval logs (Unix time) can be put on the
+/// supervisor's timeline.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct RunInfo {
+    pub unix_start_s: f64,
+    pub monotonic_start_s: f64,
+    pub prefix: String,
+    pub root: String,
+    pub scenario: Option<PathBuf>,
+    pub processes: Vec<String>,
 }
 
 /// One supervised process.
@@ -175,6 +245,8 @@ pub struct RunSummary {
     pub restarts: BTreeMap<String, u32>,
     pub deaths: BTreeMap<String, u32>,
     pub ended_by: String,
+    /// The observer's view (none if the stack never came up whole).
+    pub observation: Option<Observation>,
 }
 
 struct EventLog {
@@ -414,6 +486,7 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
     let names = StackNames::new(spec.prefix.clone(), spec.root.clone());
     std::fs::create_dir_all(&options.run_dir)
         .with_context(|| format!("creating {}", options.run_dir.display()))?;
+    let faults = options.scheduled_faults()?;
     let events_path = options.run_dir.join("events.log");
     let mut events = EventLog {
         file: File::create(&events_path)
@@ -421,6 +494,21 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
         start: Instant::now(),
         echo,
     };
+    let origin_ns = monotonic_ns();
+    let unix_start_s = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64());
+    let info = RunInfo {
+        unix_start_s,
+        monotonic_start_s: origin_ns as f64 * 1e-9,
+        prefix: spec.prefix.clone(),
+        root: spec.root.clone(),
+        scenario: options.scenario_path(),
+        processes: spec.processes.iter().map(|p| p.name.clone()).collect(),
+    };
+    let info_path = options.run_dir.join("run.json");
+    realtime::report::write_json(&info_path, &info)
+        .with_context(|| format!("writing {}", info_path.display()))?;
     let cleaned = clean_dead_nodes(&names)?;
     events.say(&format!(
         "stack '{}{}': removed the resources of {cleaned} dead node(s) of earlier runs",
@@ -434,6 +522,16 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
     let mut summary = RunSummary::default();
     let deadline = options.duration.map(|d| Instant::now() + d);
     let mut stop_reason = None;
+
+    // Created before any start, so that a bad robot description fails the run at once.
+    let mut observer = Some(Observer::new(
+        &node,
+        &names,
+        &options.urdf,
+        &options.run_dir,
+        origin_ns,
+        spec.reach_tolerance_m,
+    )?);
 
     // Start in order, each after the previous one's first heartbeat.
     for p in &spec.processes {
@@ -488,10 +586,47 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
         }
     }
     events.say("all processes up");
+    // Scheduled faults count from now; a STOP with a length is followed by a CONT.
+    let up_at = Instant::now();
+    let mut next_fault = 0;
+    let mut continues: Vec<(Instant, String, u32)> = Vec::new();
 
     while stop_reason.is_none() {
         receive_heartbeats(&beats, &mut procs, &mut events)?;
+        // The observer only reports; its failure must not take the stack down.
+        if let Some(o) = &mut observer
+            && let Err(e) = o.poll()
+        {
+            events.say(&format!("observer stopped: {e:#}"));
+            observer = None;
+        }
         let now = Instant::now();
+        while let Some(f) = faults.get(next_fault)
+            && now.duration_since(up_at).as_secs_f64() >= f.at_s
+        {
+            next_fault += 1;
+            inject(f, &mut procs, &mut events, &mut continues, now);
+        }
+        continues.retain(|(at, name, pid)| {
+            if now < *at {
+                return true;
+            }
+            let current = procs
+                .iter()
+                .any(|s| &s.spec.name == name && s.child.as_ref().is_some_and(|c| c.id() == *pid));
+            if current {
+                // SAFETY: kill(2) on our own, still running child.
+                unsafe { libc::kill(*pid as libc::pid_t, libc::SIGCONT) };
+                events.say(&format!(
+                    "fault: SIGCONT to {name} (pid {pid}), the end of its stop"
+                ));
+            } else {
+                events.say(&format!(
+                    "fault: no SIGCONT for {name}: pid {pid} is gone (killed and restarted)"
+                ));
+            }
+            false
+        });
         for s in procs.iter_mut() {
             // Death, or a heartbeat too old (then killed; its death is seen next round).
             if let Some(child) = s.child.as_mut() {
@@ -571,6 +706,12 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
         }
     }
     let reason = stop_reason.unwrap_or_default();
+    if let Some(o) = observer.take() {
+        match o.finish(monotonic_ns()) {
+            Ok((observation, _)) => summary.observation = Some(observation),
+            Err(e) => events.say(&format!("observer: {e:#}")),
+        }
+    }
     events.say(&format!("stopping: {reason}"));
     stop_all(&mut procs, spec, &mut events);
     drop(beats);
@@ -581,6 +722,44 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
     ));
     summary.ended_by = reason;
     Ok(summary)
+}
+
+/// Sends a scheduled fault's signal to the current instance of its process.
+fn inject(
+    f: &FaultEntry,
+    procs: &mut [Supervised],
+    events: &mut EventLog,
+    continues: &mut Vec<(Instant, String, u32)>,
+    now: Instant,
+) {
+    let Some(child) = procs
+        .iter()
+        .find(|s| s.spec.name == f.process)
+        .and_then(|s| s.child.as_ref())
+    else {
+        events.say(&format!(
+            "fault: SIG{} to {} scheduled at {:.1} s not sent: it is not running",
+            f.signal.name(),
+            f.process,
+            f.at_s
+        ));
+        return;
+    };
+    signal(child, f.signal.number());
+    events.say(&format!(
+        "fault: SIG{} to {} (pid {}), scheduled at {:.1} s",
+        f.signal.name(),
+        f.process,
+        child.id(),
+        f.at_s
+    ));
+    if let Some(for_s) = f.for_s {
+        continues.push((
+            now + Duration::from_secs_f64(for_s),
+            f.process.clone(),
+            child.id(),
+        ));
+    }
 }
 
 fn receive_heartbeats(
