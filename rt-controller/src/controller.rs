@@ -55,6 +55,9 @@ pub enum Reason {
     NotFinite,
     BadKnots,
     BadDt,
+    /// Planned from a state later than the one tracked against: a plan for another run
+    /// of the plant (it restarted from its start), which must not be tracked.
+    PlanAheadOfState,
 }
 
 impl std::fmt::Display for Reason {
@@ -68,6 +71,9 @@ impl std::fmt::Display for Reason {
             Reason::NotFinite => "NaN or infinite values",
             Reason::BadKnots => "knot count outside 2..=16",
             Reason::BadDt => "dt not finite and in (0, 1] s",
+            Reason::PlanAheadOfState => {
+                "planned from a later state than the current one (the plant restarted)"
+            }
         })
     }
 }
@@ -301,6 +307,25 @@ impl Controller {
 
         let state = self.state?;
         let stale = self.cycles_since_state >= self.config.watchdog.state_stale_cycles;
+        // A plan from a later point of the simulated clock belongs to another run of the
+        // plant: reading it "before its first knot" would pull the arm to where the old
+        // plant's arm was. It is dropped; a state at most two cycles older than the plan's
+        // is the normal race between the planner's and the controller's reads.
+        let mut dropped_plan = false;
+        if let Some(plan) = &self.plan
+            && (plan.state_sim_time_ns as i64 - state.sim_time_ns as i64)
+                > 2 * self.period_ns as i64
+        {
+            self.counters.rejected_plans += 1;
+            on_event(ControllerEvent::PlanRejected {
+                cycle,
+                plan_seq: plan.seq,
+                why: Reason::PlanAheadOfState,
+            });
+            self.plan = None;
+            fresh_plan = false;
+            dropped_plan = true;
+        }
         // The plan, read at the time of the state it is tracked against.
         self.desired = if stale {
             None
@@ -328,7 +353,9 @@ impl Controller {
             ),
             (false, false) => (
                 Mode::Hold,
-                if self.plan.is_some() {
+                if dropped_plan {
+                    Reason::PlanAheadOfState
+                } else if self.plan.is_some() {
                     Reason::PlanRanOut
                 } else if self.mode == Mode::StaleStateHold {
                     Reason::StateBack

@@ -30,7 +30,7 @@ use shm_schema::messages::{
 use shm_schema::{Channel, ChannelError, StackNames, open_channel};
 
 use crate::config::ControllerConfig;
-use crate::controller::{Controller, ControllerEvent, Counters, Mode};
+use crate::controller::{Controller, ControllerEvent, Counters, Mode, Reason};
 
 /// The controller's timing metrics (ns), in the order of a sample.
 pub const CONTROLLER_METRICS: [&str; 5] = [
@@ -162,6 +162,14 @@ pub fn describe(event: &ControllerEvent) -> String {
             "cycle {cycle}: {} -> {} ({why})",
             mode_name(*from),
             mode_name(*to)
+        ),
+        ControllerEvent::PlanRejected {
+            cycle,
+            plan_seq,
+            why: Reason::PlanAheadOfState,
+        } => format!(
+            "cycle {cycle}: dropped plan {plan_seq}: {}; holding until a plan from the current states",
+            Reason::PlanAheadOfState
         ),
         ControllerEvent::PlanRejected {
             cycle,

@@ -330,3 +330,55 @@ fn commands_stay_within_the_effort_limits() {
     // Saturated, never rejected by the plant.
     assert_eq!(plant.state().rejected_commands, 0);
 }
+
+#[test]
+fn a_plan_from_before_a_plant_restart_is_dropped_not_tracked() {
+    let w = world();
+    let mut plant = w.plant();
+    let mut controller = w.controller();
+    let mut events = Vec::new();
+    // Track a long plan for 0.5 s of the first plant's run.
+    let mut plan = None;
+    for k in 0..500u64 {
+        if k == 300 {
+            plan = Some(plan_from(plant.state(), 1, 0.1, 16, swing)); // 1.5 s, from t = 0.3 s
+        }
+        cycle(&mut controller, &mut plant, plan.as_ref(), &mut events);
+    }
+    assert_eq!(controller.mode(), Mode::Track);
+    // The plant restarts from its start (simulated time 0): the plan, planned at 0.3 s of
+    // the old run, lies in the new run's future. It is dropped and the arm held where the
+    // new plant has it, rather than pulled to the old plan's first knot.
+    let mut restarted = w.plant();
+    let start_q = restarted.state().q;
+    events.clear();
+    for _ in 0..200 {
+        cycle(&mut controller, &mut restarted, None, &mut events);
+    }
+    assert_eq!(controller.mode(), Mode::Hold);
+    assert!(events.iter().any(|e| matches!(
+        e,
+        ControllerEvent::PlanRejected {
+            plan_seq: 1,
+            why: Reason::PlanAheadOfState,
+            ..
+        }
+    )));
+    assert!(events.iter().any(|e| matches!(
+        e,
+        ControllerEvent::ModeChanged {
+            to: Mode::Hold,
+            why: Reason::PlanAheadOfState,
+            ..
+        }
+    )));
+    assert!(
+        max_abs_diff(&restarted.state().q, &start_q) < 0.01,
+        "the restarted arm moved by {} rad",
+        max_abs_diff(&restarted.state().q, &start_q)
+    );
+    // A plan from the new run's states is tracked again.
+    let fresh = plan_from(restarted.state(), 2, 0.05, 16, swing);
+    cycle(&mut controller, &mut restarted, Some(&fresh), &mut events);
+    assert_eq!(controller.mode(), Mode::Track);
+}

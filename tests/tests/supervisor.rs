@@ -122,6 +122,26 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
         text.contains("track -> hold (the plan ran past its horizon)"),
         "{text}"
     );
+    // `vocam status` shows the restart and each process's last saved latency.
+    let spec = StackSpec::from_file(&config, binary("vocam").parent().unwrap()).unwrap();
+    let table = tools::supervisor::status(&spec, Some(&run)).unwrap();
+    let row = |process: &str| {
+        table
+            .lines()
+            .find(|l| l.starts_with(&format!("| {process} |")))
+            .unwrap_or_else(|| panic!("no {process} in:\n{table}"))
+            .to_string()
+    };
+    assert!(row("planner").contains("| running | 1 |"), "{table}");
+    assert!(row("planner").contains("compute p99"), "{table}");
+    assert!(
+        row("rt-controller").contains("| running | 0 | track"),
+        "{table}"
+    );
+    assert!(
+        row("rt-controller").contains("wake-up lateness p99"),
+        "{table}"
+    );
 
     // The controller dies: the plant brakes, the controller comes back and releases them.
     let controller = last_pid(&events, "rt-controller");
@@ -185,8 +205,28 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
         "new plant released",
     );
     assert!(plant_log.matches("brakes released").count() >= 3);
+    // The last plan was planned on the old plant's clock, ahead of the new one's: the
+    // controller drops it (rather than pull the new arm to the old arm's place) and holds
+    // until the planner plans from the new plant's states.
+    let text = wait_for(
+        &new_events,
+        "planned from a later state than the current one",
+        1,
+        "the old run's plan dropped",
+    );
+    assert!(text.contains(": dropped plan "), "{text}");
+    wait_for(
+        &new_events,
+        ": hold -> track",
+        2,
+        "tracking after the plant restart",
+    );
 
     // A stopped (hung) planner sends no heartbeat: it is killed and restarted.
+    let tracked_before = std::fs::read_to_string(&new_events)
+        .unwrap()
+        .matches(": hold -> track")
+        .count();
     let planner = last_pid(&events, "planner");
     // SAFETY: as above.
     unsafe { libc::kill(planner, libc::SIGSTOP) };
@@ -204,7 +244,7 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
     wait_for(
         &new_events,
         ": hold -> track",
-        2,
+        tracked_before + 1,
         "tracking the restarted planner",
     );
 

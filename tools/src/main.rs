@@ -178,6 +178,9 @@ enum Command {
     Status {
         #[arg(long, default_value = "assets/stack.toml")]
         config: PathBuf,
+        /// The run folder for restarts and latencies (default: the newest in runs/).
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
     },
     /// Send a signal to a process of the newest (or the given) supervised run, for fault
     /// injection by hand.
@@ -560,11 +563,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!();
             print_run_report(&run_dir)?;
         }
-        Command::Status { config } => {
+        Command::Status { config, run_dir } => {
             let exe = std::env::current_exe().context("locating the vocam binary")?;
             let bin_dir = exe.parent().map(PathBuf::from).unwrap_or_default();
             let spec = tools::supervisor::StackSpec::from_file(&config, &bin_dir)?;
-            print!("{}", tools::supervisor::status(&spec)?);
+            let run_dir = run_dir.or_else(|| tools::run_report::latest_run(Path::new("runs")).ok());
+            print!("{}", tools::supervisor::status(&spec, run_dir.as_deref())?);
         }
         Command::Report { run_dir } => {
             let run_dir = match run_dir {

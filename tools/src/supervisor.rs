@@ -299,8 +299,50 @@ fn tail(path: &Path, n: usize) -> String {
     lines[lines.len().saturating_sub(n)..].join("\n")
 }
 
-/// A table of the stack's processes from their heartbeats over two seconds.
-pub fn status(spec: &StackSpec) -> anyhow::Result<String> {
+/// The metric `status` shows a process's last latency by: (interval log, tag, what).
+fn status_metric(process: &str) -> Option<(&'static str, &'static str, &'static str)> {
+    match process {
+        "rt-controller" => Some(("rt-controller.hlog", "wake_latency", "wake-up lateness")),
+        "plant-sim" => Some(("plant-sim.hlog", "wake_latency", "step lateness")),
+        "planner" => Some(("planner.hlog", "compute", "compute")),
+        _ => None,
+    }
+}
+
+/// What a run's folder says of `process`'s current instance `pid`: its restarts so far and
+/// its last saved second's p99 of its key latency.
+fn run_status(run_dir: &Path, process: &str, pid: u32) -> (String, String) {
+    let Ok(events) = std::fs::read_to_string(run_dir.join("events.log")) else {
+        return ("-".into(), "-".into());
+    };
+    let restarts = events
+        .lines()
+        .filter(|l| l.contains(&format!(" {process}: restarted, pid ")))
+        .count();
+    if current_pid(run_dir, process).ok() != Some(pid as i32) {
+        // Not this run's instance (an older run folder, or a stack started by hand).
+        return ("-".into(), "-".into());
+    }
+    let folder = match restarts {
+        0 => run_dir.join(process),
+        n => run_dir.join(format!("{process}.restart{n}")),
+    };
+    let latency = status_metric(process)
+        .and_then(|(file, tag, what)| {
+            let intervals = crate::bench_jitter::read_intervals(&folder.join(file), tag).ok()?;
+            let (_, last) = intervals.iter().rev().find(|(_, h)| !h.is_empty())?;
+            Some(format!(
+                "{what} p99 {:.0} us",
+                last.value_at_quantile(0.99) as f64 / 1000.0
+            ))
+        })
+        .unwrap_or_else(|| "-".into());
+    (restarts.to_string(), latency)
+}
+
+/// A table of the stack's processes from their heartbeats over two seconds; with the
+/// stack's run folder, also each one's restarts and its last second's latency.
+pub fn status(spec: &StackSpec, run_dir: Option<&Path>) -> anyhow::Result<String> {
     use shm_schema::messages::{command_mode, heartbeat_flags};
     let names = StackNames::new(spec.prefix.clone(), spec.root.clone());
     let node = names.node()?;
@@ -329,7 +371,7 @@ pub fn status(spec: &StackSpec) -> anyhow::Result<String> {
     }
     let alive = |pid: u32| unsafe { libc::kill(pid as libc::pid_t, 0) == 0 };
     let mut out = String::from(
-        "| process | pid | state | mode | cycles | rate (/s) | overruns | real-time set-up |\n|---|---:|---|---|---:|---:|---:|---|\n",
+        "| process | pid | state | restarts | mode | cycles | rate (/s) | overruns | last second | real-time set-up |\n|---|---:|---|---:|---|---:|---:|---:|---|---|\n",
     );
     for ((name, pid), (hb, at)) in &latest {
         let (c0, t0) = first[&(name.clone(), *pid)];
@@ -348,8 +390,10 @@ pub fn status(spec: &StackSpec) -> anyhow::Result<String> {
             & (heartbeat_flags::RT_SCHEDULING_REFUSED
                 | heartbeat_flags::PINNING_REFUSED
                 | heartbeat_flags::MEMORY_LOCK_REFUSED);
+        let (restarts, latency) =
+            run_dir.map_or(("-".into(), "-".into()), |dir| run_status(dir, name, *pid));
         out.push_str(&format!(
-            "| {name} | {pid} | {} | {mode}{} | {} | {rate} | {} | {} |\n",
+            "| {name} | {pid} | {} | {restarts} | {mode}{} | {} | {rate} | {} | {latency} | {} |\n",
             if alive(*pid) { "running" } else { "gone" },
             if hb.flags & heartbeat_flags::DEGRADED != 0 {
                 " (degraded)"
