@@ -99,6 +99,13 @@ pub enum ControllerEvent {
         state_seq: u64,
         why: Reason,
     },
+    /// The robot state's count went backwards: a new plant instance (restarted from its
+    /// start). The controller starts afresh, as a new controller would.
+    PlantRestarted {
+        cycle: u64,
+        from_seq: u64,
+        to_seq: u64,
+    },
 }
 
 /// Counters since start.
@@ -259,6 +266,23 @@ impl Controller {
         {
             match validate_state(state) {
                 Ok(()) => {
+                    if let Some(previous) = self.state
+                        && (state.seq < previous.seq || state.sim_time_ns < previous.sim_time_ns)
+                    {
+                        // Another arm in another posture: neither the old plan nor a blend
+                        // from the torque that held the old posture may reach it (both
+                        // would pull it towards the old arm's place). Start as a new
+                        // controller: hold where the arm is, no blend, no plan.
+                        on_event(ControllerEvent::PlantRestarted {
+                            cycle,
+                            from_seq: previous.seq,
+                            to_seq: state.seq,
+                        });
+                        self.plan = None;
+                        self.tau_prev = None;
+                        self.blend_left = 0;
+                        self.mode = Mode::Hold;
+                    }
                     self.state = Some(*state);
                     self.rejecting_states = false;
                     fresh_state = true;

@@ -163,6 +163,13 @@ pub fn describe(event: &ControllerEvent) -> String {
             mode_name(*from),
             mode_name(*to)
         ),
+        ControllerEvent::PlantRestarted {
+            cycle,
+            from_seq,
+            to_seq,
+        } => format!(
+            "cycle {cycle}: the plant restarted (robot state {to_seq} after {from_seq}): starting afresh in the hold, without the old plan and without blending from the old posture's torque"
+        ),
         ControllerEvent::PlanRejected {
             cycle,
             plan_seq,

@@ -332,53 +332,76 @@ fn commands_stay_within_the_effort_limits() {
 }
 
 #[test]
-fn a_plan_from_before_a_plant_restart_is_dropped_not_tracked() {
+fn after_a_plant_restart_the_controller_starts_afresh_and_old_plans_are_dropped() {
     let w = world();
     let mut plant = w.plant();
     let mut controller = w.controller();
     let mut events = Vec::new();
-    // Track a long plan for 0.5 s of the first plant's run.
-    let mut plan = None;
-    for k in 0..500u64 {
-        if k == 300 {
-            plan = Some(plan_from(plant.state(), 1, 0.1, 16, swing)); // 1.5 s, from t = 0.3 s
+    // Track a plan that lifts the shoulder (joint 2) by about 0.3 rad and the elbow (joint
+    // 4) likewise, far from the start posture, then hold there.
+    let lift = |t: f64| {
+        let a = if t < 0.5 {
+            1.2
+        } else if t < 1.0 {
+            -1.2
+        } else {
+            0.0
+        };
+        [0.0, a, 0.0, a, 0.0, 0.0, 0.0]
+    };
+    let plan = plan_from(plant.state(), 1, 0.1, 16, lift); // 1.5 s
+    let mut late_plan = None;
+    for k in 0..1600u64 {
+        if k == 1450 {
+            late_plan = Some(plan_from(plant.state(), 2, 0.1, 16, swing));
         }
-        cycle(&mut controller, &mut plant, plan.as_ref(), &mut events);
+        let offered = (k == 0).then_some(plan);
+        cycle(&mut controller, &mut plant, offered.as_ref(), &mut events);
     }
-    assert_eq!(controller.mode(), Mode::Track);
-    // The plant restarts from its start (simulated time 0): the plan, planned at 0.3 s of
-    // the old run, lies in the new run's future. It is dropped and the arm held where the
-    // new plant has it, rather than pulled to the old plan's first knot.
+    assert!(max_abs_diff(&plant.state().q, &w.plant().state().q) > 0.25);
+    assert_eq!(controller.mode(), Mode::Hold, "the plan ran out");
+    // The plant restarts from its start (simulated time 0, on its brakes): the controller
+    // starts afresh, holding the new arm where it is; neither the old plan nor a blend from
+    // the torque that held the old posture reaches it.
     let mut restarted = w.plant();
     let start_q = restarted.state().q;
     events.clear();
-    for _ in 0..200 {
+    for _ in 0..100 {
         cycle(&mut controller, &mut restarted, None, &mut events);
+    }
+    assert_eq!(controller.mode(), Mode::Hold);
+    assert!(matches!(
+        events.first(),
+        Some(ControllerEvent::PlantRestarted {
+            cycle: 1600,
+            from_seq: 1599,
+            to_seq: 0
+        })
+    ));
+    // A plan the planner made from the old plant's states and sent late lies in the new
+    // run's future: it is dropped, not tracked from its first knot.
+    events.clear();
+    for _ in 0..100 {
+        cycle(
+            &mut controller,
+            &mut restarted,
+            late_plan.as_ref(),
+            &mut events,
+        );
     }
     assert_eq!(controller.mode(), Mode::Hold);
     assert!(events.iter().any(|e| matches!(
         e,
         ControllerEvent::PlanRejected {
-            plan_seq: 1,
+            plan_seq: 2,
             why: Reason::PlanAheadOfState,
             ..
         }
     )));
-    assert!(events.iter().any(|e| matches!(
-        e,
-        ControllerEvent::ModeChanged {
-            to: Mode::Hold,
-            why: Reason::PlanAheadOfState,
-            ..
-        }
-    )));
-    assert!(
-        max_abs_diff(&restarted.state().q, &start_q) < 0.01,
-        "the restarted arm moved by {} rad",
-        max_abs_diff(&restarted.state().q, &start_q)
-    );
+    let moved = max_abs_diff(&restarted.state().q, &start_q);
+    assert!(moved < 0.002, "the restarted arm moved by {moved} rad");
     // A plan from the new run's states is tracked again.
-    let fresh = plan_from(restarted.state(), 2, 0.05, 16, swing);
+    let fresh = plan_from(restarted.state(), 3, 0.05, 16, swing);
     cycle(&mut controller, &mut restarted, Some(&fresh), &mut events);
     assert_eq!(controller.mode(), Mode::Track);
 }

@@ -205,16 +205,15 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
         "new plant released",
     );
     assert!(plant_log.matches("brakes released").count() >= 3);
-    // The last plan was planned on the old plant's clock, ahead of the new one's: the
-    // controller drops it (rather than pull the new arm to the old arm's place) and holds
-    // until the planner plans from the new plant's states.
-    let text = wait_for(
+    // The controller sees the state count start again: it starts afresh in the hold, as a
+    // new controller would (the old plan and the old arm's holding torque would pull the
+    // new arm to the old arm's place), until the planner plans from the new states.
+    wait_for(
         &new_events,
-        "planned from a later state than the current one",
+        "the plant restarted (robot state 0 after",
         1,
-        "the old run's plan dropped",
+        "the controller starting afresh",
     );
-    assert!(text.contains(": dropped plan "), "{text}");
     wait_for(
         &new_events,
         ": hold -> track",
@@ -295,6 +294,23 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
     for file in ["report.md", "report.json", "latency.svg", "report.html"] {
         assert!(run.join(file).is_file(), "{file}");
     }
+    // Neither the controller's restart nor the plant's made the arm jump when the brakes
+    // let go (a blend from the old arm's holding torque did, before the controller started
+    // afresh on a restarted plant), and no limit was broken.
+    let o = report.observation.as_ref().expect("outcome.json");
+    assert!(o.brake_releases >= 2, "{o:?}");
+    let a_max = planner::qp::REFERENCE_A_MAX
+        .iter()
+        .fold(0.0f64, |m, a| m.max(*a));
+    assert!(
+        o.max_release_acceleration < a_max,
+        "jump at a release: {} rad/s² at {} s (plans allow {a_max})",
+        o.max_release_acceleration,
+        o.max_release_acceleration_at_s
+    );
+    assert_eq!(o.rejected_commands, 0);
+    assert_eq!(o.commands_beyond_effort, 0);
+    assert_eq!(o.plans_beyond_bounds, 0);
 }
 
 #[test]

@@ -66,10 +66,13 @@ pub struct Observation {
     pub plans_seen: u64,
     pub plans_beyond_bounds: u64,
     pub brake_releases: u64,
-    /// Largest joint acceleration estimated in the 0.2 s after a brake release (rad/s²).
+    /// Largest joint acceleration estimated in the 0.2 s after a brake release (rad/s²),
+    /// and when.
     pub max_release_acceleration: f64,
-    /// Largest joint acceleration estimated at any time (rad/s²), for comparison.
+    pub max_release_acceleration_at_s: f64,
+    /// Largest joint acceleration estimated at any time (rad/s²), for comparison, and when.
     pub max_acceleration: f64,
+    pub max_acceleration_at_s: f64,
 }
 
 impl Observation {
@@ -105,7 +108,7 @@ impl Observation {
 
     pub fn limits_markdown(&self) -> String {
         format!(
-            "Limits: {} commands refused by the plant ({} plant instance(s)); {} of {} commands seen beyond the effort limits; {} of {} plans seen beyond the acceleration bounds. Brake releases: {}, largest joint acceleration within {RELEASE_WATCH_S} s after one {:.2} rad/s² (largest at any time {:.2}).\n",
+            "Limits: {} commands refused by the plant ({} plant instance(s)); {} of {} commands seen beyond the effort limits; {} of {} plans seen beyond the acceleration bounds. Brake releases: {}, largest joint acceleration within {RELEASE_WATCH_S} s after one {:.2} rad/s² (at {:.1} s; largest at any time {:.2}, at {:.1} s).\n",
             self.rejected_commands,
             self.plant_instances,
             self.commands_beyond_effort,
@@ -114,7 +117,9 @@ impl Observation {
             self.plans_seen,
             self.brake_releases,
             self.max_release_acceleration,
+            self.max_release_acceleration_at_s,
             self.max_acceleration,
+            self.max_acceleration_at_s,
         )
     }
 }
@@ -266,14 +271,19 @@ impl Observer {
         let o = &mut self.observation;
         o.states_seen += 1;
         let previous = self.last_state.filter(|p| p.seq < s.seq);
+        let brakes = s.status & status::BRAKES_ENGAGED != 0;
         if previous.is_none() {
-            // The first state, or a new plant instance (its count starts again).
+            // The first state, or a new plant instance (its count starts again). A plant
+            // starts on its brakes; if they are off already, the release was just now.
             o.plant_instances += 1;
             o.rejected_commands += self.rejected_this_plant;
             self.rejected_this_plant = 0;
+            if !brakes {
+                o.brake_releases += 1;
+                self.release_watch_until_ns = Some(s.sim_time_ns + (RELEASE_WATCH_S * 1e9) as u64);
+            }
         }
         self.rejected_this_plant = self.rejected_this_plant.max(s.rejected_commands);
-        let brakes = s.status & status::BRAKES_ENGAGED != 0;
         if let Some(p) = previous {
             if p.status & status::BRAKES_ENGAGED != 0 && !brakes {
                 o.brake_releases += 1;
@@ -284,12 +294,18 @@ impl Observer {
                 let a = (0..JOINTS)
                     .map(|j| (s.v[j] - p.v[j]).abs() / dt)
                     .fold(0.0, f64::max);
-                o.max_acceleration = o.max_acceleration.max(a);
+                let t = s.publish_time_ns.saturating_sub(self.origin_ns) as f64 * 1e-9;
+                if a > o.max_acceleration {
+                    o.max_acceleration = a;
+                    o.max_acceleration_at_s = t;
+                }
                 if self
                     .release_watch_until_ns
                     .is_some_and(|until| s.sim_time_ns <= until)
+                    && a > o.max_release_acceleration
                 {
-                    o.max_release_acceleration = o.max_release_acceleration.max(a);
+                    o.max_release_acceleration = a;
+                    o.max_release_acceleration_at_s = t;
                 }
             }
         }

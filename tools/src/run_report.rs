@@ -76,14 +76,14 @@ const METRICS: [(&str, &str, &str, &str, Option<u64>); 12] = [
         "rt-controller",
         "rt-controller.hlog",
         "state_age",
-        "IPC: robot_state age at use",
+        "robot_state age at use (IPC + wait for the cycle)",
         None,
     ),
     (
         "rt-controller",
         "rt-controller.hlog",
         "plan_age",
-        "IPC: plan age at first use",
+        "plan age at first use (IPC + wait for the cycle)",
         None,
     ),
     (
@@ -133,7 +133,7 @@ const METRICS: [(&str, &str, &str, &str, Option<u64>); 12] = [
         "planner",
         "planner.hlog",
         "state_age",
-        "IPC: robot_state age at planning",
+        "robot_state age at planning (IPC + wait for the trigger)",
         None,
     ),
 ];
