@@ -331,14 +331,18 @@ impl Controller {
 
         let state = self.state?;
         let stale = self.cycles_since_state >= self.config.watchdog.state_stale_cycles;
-        // A plan from a later point of the simulated clock belongs to another run of the
-        // plant: reading it "before its first knot" would pull the arm to where the old
-        // plant's arm was. It is dropped; a state at most two cycles older than the plan's
-        // is the normal race between the planner's and the controller's reads.
+        // A plan from a later point of the simulated clock than a fresh state belongs to
+        // another run of the plant: reading it "before its first knot" would pull the arm
+        // to where the old plant's arm was. It is dropped. A plan ahead by less than the
+        // stale-state bound (plus two cycles) is the normal race between the planner's and
+        // the controller's reads, or states the controller missed; while the state is
+        // stale nothing is tracked anyway.
+        let ahead_tolerance_ns =
+            ((self.config.watchdog.state_stale_cycles + 2) * self.period_ns) as i64;
         let mut dropped_plan = false;
         if let Some(plan) = &self.plan
-            && (plan.state_sim_time_ns as i64 - state.sim_time_ns as i64)
-                > 2 * self.period_ns as i64
+            && !stale
+            && (plan.state_sim_time_ns as i64 - state.sim_time_ns as i64) > ahead_tolerance_ns
         {
             self.counters.rejected_plans += 1;
             on_event(ControllerEvent::PlanRejected {
