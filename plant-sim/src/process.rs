@@ -197,10 +197,11 @@ pub fn run(
     // Every event line goes to the process's log and to its event file.
     let mut events = EventFile::create(options.run_dir.as_deref(), "plant-sim")
         .map_err(PlantProcessError::Events)?;
+    // Stamped when it happened (physics events) or now.
     let outer_log = log;
-    let log = &mut |line: &str| {
+    let say = &mut |at_ns: Option<u64>, line: &str| {
         outer_log(line);
-        events.say(line);
+        events.say_at(at_ns.unwrap_or_else(monotonic_ns), line);
     };
     let scene = options.scenario.apply_to_scene(&options.scene);
     let model = scene_model(&options.urdf, &scene)?;
@@ -239,7 +240,8 @@ pub fn run(
         dropped_samples: AtomicU64::new(0),
         mailbox: SnapshotMailbox::default(),
     };
-    let (event_tx, event_rx) = sync_channel::<LogEvent>(256);
+    // Events with the time they happened (monotonic ns).
+    let (event_tx, event_rx) = sync_channel::<(LogEvent, u64)>(256);
     let (sample_tx, sample_rx) = sync_channel::<Sample>(8192);
     let render_samples = sample_tx.clone();
     let mut metrics = MetricsLog::create(
@@ -297,7 +299,7 @@ pub fn run(
         let mut render = render;
         let mut render_report = None;
         while !physics.is_finished() {
-            drain_events(&event_rx, log);
+            drain_events(&event_rx, say);
             while let Ok(sample) = sample_rx.try_recv() {
                 metrics.record(&sample);
             }
@@ -305,20 +307,24 @@ pub fn run(
                 metrics.write_interval()?;
                 let missed = shared.missed.load(Ordering::Relaxed);
                 if missed > missed_logged {
-                    log(&format!(
-                        "{} missed step deadline(s) in the last second ({missed} in all)",
-                        missed - missed_logged
-                    ));
+                    say(
+                        None,
+                        &format!(
+                            "{} missed step deadline(s) in the last second ({missed} in all)",
+                            missed - missed_logged
+                        ),
+                    );
                     missed_logged = missed;
                 }
             }
             if render.as_ref().is_some_and(|h| h.is_finished()) {
                 // The camera failed; the arm must not stop for it. Say so and go on.
                 match render.take().map(|h| h.join()) {
-                    Some(Ok(Err(e))) => log(&format!("camera stopped, no more frames: {e}")),
-                    Some(Err(_)) => {
-                        log("camera stopped, no more frames: the render thread panicked")
-                    }
+                    Some(Ok(Err(e))) => say(None, &format!("camera stopped, no more frames: {e}")),
+                    Some(Err(_)) => say(
+                        None,
+                        "camera stopped, no more frames: the render thread panicked",
+                    ),
                     Some(Ok(Ok(report))) => render_report = Some(report),
                     None => {}
                 }
@@ -350,7 +356,7 @@ pub fn run(
                     .map_err(|_| PlantProcessError::Panicked("render"))??,
             );
         }
-        drain_events(&event_rx, log);
+        drain_events(&event_rx, say);
         while let Ok(sample) = sample_rx.try_recv() {
             metrics.record(&sample);
         }
@@ -373,10 +379,10 @@ pub fn run(
     })
 }
 
-fn drain_events(events: &Receiver<LogEvent>, log: &mut dyn FnMut(&str)) {
+fn drain_events(events: &Receiver<(LogEvent, u64)>, say: &mut dyn FnMut(Option<u64>, &str)) {
     loop {
         match events.try_recv() {
-            Ok(event) => log(&describe(&event)),
+            Ok((event, at_ns)) => say(Some(at_ns), &describe(&event)),
             Err(TryRecvError::Empty | TryRecvError::Disconnected) => return,
         }
     }
@@ -524,7 +530,7 @@ fn physics_thread(
     scene: &SceneConfig,
     effort: [f64; JOINTS],
     shared: &Shared,
-    events: SyncSender<LogEvent>,
+    events: SyncSender<(LogEvent, u64)>,
     samples: SyncSender<Sample>,
 ) -> Result<PhysicsReport, PlantProcessError> {
     // Best effort: a larger slack only makes wake-ups later, it breaks nothing.
@@ -683,10 +689,13 @@ fn physics_thread(
             foreign_commands += 1;
             if foreign_commands == 1
                 && events
-                    .try_send(LogEvent::ForeignCommand {
-                        command_seq: c.seq,
-                        state_seq: c.state_seq,
-                    })
+                    .try_send((
+                        LogEvent::ForeignCommand {
+                            command_seq: c.seq,
+                            state_seq: c.state_seq,
+                        },
+                        monotonic_ns(),
+                    ))
                     .is_err()
             {
                 shared.dropped_events.fetch_add(1, Ordering::Relaxed);
@@ -705,7 +714,10 @@ fn physics_thread(
             if matches!(event, PlantEvent::BrakesEngaged { .. }) {
                 brake_engagements += 1;
             }
-            if events.try_send(LogEvent::Plant(event)).is_err() {
+            if events
+                .try_send((LogEvent::Plant(event), monotonic_ns()))
+                .is_err()
+            {
                 shared.dropped_events.fetch_add(1, Ordering::Relaxed);
             }
         });

@@ -2,7 +2,7 @@
 //! `<seconds on the monotonic clock> <text>`, flushed as written. The monotonic clock is
 //! the one all processes of a machine share, so the supervisor's report can merge every
 //! process's events into one timeline. Written by a process's main thread only, never by
-//! a real-time loop.
+//! a real-time loop; a loop's events carry the time they happened (`say_at`).
 
 use std::fs::File;
 use std::io::Write as _;
@@ -43,8 +43,14 @@ impl EventFile {
     /// Appends one event stamped now. A write error is not worth stopping a controller
     /// for: the line still reaches the process's log.
     pub fn say(&mut self, line: &str) {
+        self.say_at(monotonic_ns(), line);
+    }
+
+    /// Appends one event stamped `monotonic_ns`: when it happened on a real-time loop,
+    /// which is earlier than when its main thread gets to write it.
+    pub fn say_at(&mut self, monotonic_ns: u64, line: &str) {
         if let Some((_, f)) = &mut self.file {
-            let _ = writeln!(f, "{:.6} {line}", monotonic_ns() as f64 * 1e-9);
+            let _ = writeln!(f, "{:.6} {line}", monotonic_ns as f64 * 1e-9);
         }
     }
 }

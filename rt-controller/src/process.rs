@@ -117,7 +117,8 @@ struct Shared {
 
 enum LoopMessage {
     Started(RealtimeGrants),
-    Event(ControllerEvent),
+    /// An event and when it happened (monotonic ns).
+    Event(ControllerEvent, u64),
 }
 
 const THREAD_STACK: usize = 8 << 20;
@@ -277,14 +278,15 @@ pub fn run(
         };
         let mut next_heartbeat = 0;
         let mut events_file = events_file;
-        // Every event line goes to the process's log and to its event file.
-        let mut say = |line: &str, events_file: &mut EventFile| {
+        // Every event line goes to the process's log and to its event file, stamped when
+        // it happened (loop events) or now.
+        let mut say = |at_ns: Option<u64>, line: &str, events_file: &mut EventFile| {
             log(line);
-            events_file.say(line);
+            events_file.say_at(at_ns.unwrap_or_else(monotonic_ns), line);
         };
         let housekeeping = |grants: &mut Option<RealtimeGrants>,
                             metrics: &mut MetricsLog<5>,
-                            say: &mut dyn FnMut(&str)| {
+                            say: &mut dyn FnMut(Option<u64>, &str)| {
             drain(&message_rx, grants, say);
             while let Ok(sample) = sample_rx.try_recv() {
                 metrics.record(&sample);
@@ -293,8 +295,8 @@ pub fn run(
         // Missed deadlines, once a second when there were any, for the run's timeline.
         let mut missed_logged = 0;
         while !handle.is_finished() {
-            housekeeping(&mut grants, &mut metrics, &mut |line| {
-                say(line, &mut events_file)
+            housekeeping(&mut grants, &mut metrics, &mut |at, line| {
+                say(at, line, &mut events_file)
             });
             if metrics.interval_due(Duration::from_secs(1)) {
                 metrics.write_interval()?;
@@ -304,7 +306,7 @@ pub fn run(
                         "{} missed deadline(s) in the last second ({missed} in all)",
                         missed - missed_logged
                     );
-                    say(&line, &mut events_file);
+                    say(None, &line, &mut events_file);
                     missed_logged = missed;
                 }
             }
@@ -340,8 +342,8 @@ pub fn run(
         let (counters, missed, final_mode) = handle
             .join()
             .map_err(|_| ControllerProcessError::Panicked)??;
-        housekeeping(&mut grants, &mut metrics, &mut |line| {
-            say(line, &mut events_file)
+        housekeeping(&mut grants, &mut metrics, &mut |at, line| {
+            say(at, line, &mut events_file)
         });
         metrics.write_interval()?;
         let report = ControllerReport {
@@ -365,20 +367,21 @@ pub fn run(
     })
 }
 
+/// Hands the loop's messages to `say` (with the time an event happened, if it has one).
 fn drain(
     messages: &Receiver<LoopMessage>,
     grants: &mut Option<RealtimeGrants>,
-    log: &mut dyn FnMut(&str),
+    say: &mut dyn FnMut(Option<u64>, &str),
 ) {
     while let Ok(message) = messages.try_recv() {
         match message {
             LoopMessage::Started(g) => {
                 for line in g.start_up_lines() {
-                    log(&line);
+                    say(None, &line);
                 }
                 *grants = Some(g);
             }
-            LoopMessage::Event(event) => log(&describe(&event)),
+            LoopMessage::Event(event, at_ns) => say(Some(at_ns), &describe(&event)),
         }
     }
 }
@@ -472,7 +475,10 @@ fn loop_thread(
             new_plan.as_ref(),
             monotonic_ns(),
             &mut |event| {
-                if messages.try_send(LoopMessage::Event(event)).is_err() {
+                if messages
+                    .try_send(LoopMessage::Event(event, monotonic_ns()))
+                    .is_err()
+                {
                     shared.dropped_events.fetch_add(1, Ordering::Relaxed);
                 }
             },
