@@ -85,22 +85,30 @@ fn stack_config(prefix: &str, scenario: &Path, planner_args: &str) -> String {
         .replace("args = [\"--task\", \"reach\"]", planner_args)
 }
 
+/// The default stack on this test's prefix with the reaching planner, running scenario
+/// `text` (written to `file` in `dir`); returns the stack description's path.
+fn reaching_stack(dir: &TempDir, prefix: &str, file: &str, text: &str) -> PathBuf {
+    let scenario = dir.path(file);
+    std::fs::write(&scenario, text).unwrap();
+    let config = dir.path("stack.toml");
+    std::fs::write(
+        &config,
+        stack_config(prefix, &scenario, "args = [\"--task\", \"reach\"]"),
+    )
+    .unwrap();
+    config
+}
+
 #[test]
 fn killed_processes_are_restarted_and_the_stack_recovers() {
     let names = stack_names("sup");
     let dir = TempDir::new("supervisor");
-    let scenario = dir.path("scenario.toml");
-    std::fs::write(
-        &scenario,
+    let config = reaching_stack(
+        &dir,
+        &names.prefix,
+        "scenario.toml",
         "duration_s = 600.0\nseed = 1\ninterpolation = \"step\"\n[[target]]\nt = 0.0\nposition = [0.55, 0.2, 0.45]\n",
-    )
-    .unwrap();
-    let config = dir.path("stack.toml");
-    std::fs::write(
-        &config,
-        stack_config(&names.prefix, &scenario, "args = [\"--task\", \"reach\"]"),
-    )
-    .unwrap();
+    );
     let run = dir.path("run");
     let mut supervisor = StackProcess::start_raw(
         "vocam",
@@ -546,14 +554,7 @@ signal = "KILL"
 fn scheduled_faults_are_injected_and_the_run_records_timeline_outcome_and_plots() {
     let names = stack_names("supfault");
     let dir = TempDir::new("supervisor-faults");
-    let scenario = dir.path("faults.toml");
-    std::fs::write(&scenario, FAULT_SCENARIO).unwrap();
-    let config = dir.path("stack.toml");
-    std::fs::write(
-        &config,
-        stack_config(&names.prefix, &scenario, "args = [\"--task\", \"reach\"]"),
-    )
-    .unwrap();
+    let config = reaching_stack(&dir, &names.prefix, "faults.toml", FAULT_SCENARIO);
     let run = dir.path("run");
     // The plant ends the run at the scenario's end (ends_run): the supervisor exits.
     let mut supervisor = StackProcess::start_raw(
@@ -677,18 +678,12 @@ fn scheduled_faults_are_injected_and_the_run_records_timeline_outcome_and_plots(
 fn a_scheduled_fault_for_an_unknown_process_fails_the_start_naming_it() {
     let names = stack_names("supfaultbad");
     let dir = TempDir::new("supervisor-fault-bad");
-    let scenario = dir.path("faults.toml");
-    std::fs::write(
-        &scenario,
+    let config = reaching_stack(
+        &dir,
+        &names.prefix,
+        "faults.toml",
         "[[fault]]\nat_s = 1.0\nprocess = \"perception\"\nsignal = \"KILL\"\n",
-    )
-    .unwrap();
-    let config = dir.path("stack.toml");
-    std::fs::write(
-        &config,
-        stack_config(&names.prefix, &scenario, "args = [\"--task\", \"reach\"]"),
-    )
-    .unwrap();
+    );
     let out = std::process::Command::new(binary("vocam"))
         .current_dir(repo())
         .args([

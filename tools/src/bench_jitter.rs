@@ -410,21 +410,18 @@ pub fn plot(
     path: &Path,
 ) -> anyhow::Result<()> {
     use plotters::prelude::*;
-    let tmp = path.with_extension("partial.svg");
-    {
-        let root = SVGBackend::new(&tmp, (900, 540)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    crate::svg::write_svg(path, (900, 540), |root| {
         let max_us = histograms
             .iter()
             .map(|(_, h)| h.max() as f64 / 1000.0)
             .fold(10.0, f64::max);
-        let mut chart = ChartBuilder::on(&root)
+        let mut chart = ChartBuilder::on(root)
             .caption(title, ("sans-serif", 22))
             .margin(12)
             .x_label_area_size(44)
             .y_label_area_size(64)
             .build_cartesian_2d(0.0f64..5.0, (1.0f64..max_us * 1.5).log_scale())
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            .map_err(crate::svg::plot_error)?;
         chart
             .configure_mesh()
             .x_desc("percentile")
@@ -435,7 +432,7 @@ pub fn plot(
                 format!("{p}%")
             })
             .draw()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            .map_err(crate::svg::plot_error)?;
         let colors = [BLUE, RED, GREEN, MAGENTA, CYAN, BLACK];
         for (k, (name, h)) in histograms.iter().enumerate() {
             let color = colors[k % colors.len()];
@@ -448,19 +445,11 @@ pub fn plot(
                 .collect();
             chart
                 .draw_series(LineSeries::new(points, color.stroke_width(2)))
-                .map_err(|e| anyhow::anyhow!("{e:?}"))?
+                .map_err(crate::svg::plot_error)?
                 .label(name.clone())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        root.present().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    }
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+        crate::svg::draw_legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
+        Ok(())
+    })
 }

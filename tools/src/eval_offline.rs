@@ -255,11 +255,7 @@ impl EvalReport {
     /// The final errors of both planners as cumulative distributions (SVG).
     pub fn plot(&self, path: &Path) -> anyhow::Result<()> {
         use plotters::prelude::*;
-        let plot_err = |e: DrawingAreaErrorKind<_>| anyhow::anyhow!("plotting: {e:?}");
-        let tmp = path.with_extension("partial.svg");
-        {
-            let root = SVGBackend::new(&tmp, (900, 540)).into_drawing_area();
-            root.fill(&WHITE).map_err(plot_err)?;
+        crate::svg::write_svg(path, (900, 540), |root| {
             let max_cm = 100.0
                 * self
                     .qpnet
@@ -267,7 +263,7 @@ impl EvalReport {
                     .max
                     .max(self.bilevel.final_error.max)
                     .max(0.05);
-            let mut chart = ChartBuilder::on(&root)
+            let mut chart = ChartBuilder::on(root)
                 .caption(
                     format!(
                         "Final flange error, {} task, {} goals",
@@ -279,13 +275,13 @@ impl EvalReport {
                 .x_label_area_size(44)
                 .y_label_area_size(64)
                 .build_cartesian_2d(0.0f64..max_cm * 1.05, 0.0f64..100.0)
-                .map_err(plot_err)?;
+                .map_err(crate::svg::plot_error)?;
             chart
                 .configure_mesh()
                 .x_desc("final error (cm)")
                 .y_desc("goals with at most this error (%)")
                 .draw()
-                .map_err(plot_err)?;
+                .map_err(crate::svg::plot_error)?;
             for (r, color) in [(&self.qpnet, BLUE), (&self.bilevel, RED)] {
                 let mut sorted = r.final_errors.clone();
                 sorted.sort_by(f64::total_cmp);
@@ -296,20 +292,12 @@ impl EvalReport {
                     .map(|(k, e)| (100.0 * e, 100.0 * (k + 1) as f64 / n));
                 chart
                     .draw_series(LineSeries::new(points, color.stroke_width(2)))
-                    .map_err(plot_err)?
+                    .map_err(crate::svg::plot_error)?
                     .label(r.name)
                     .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
             }
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::LowerRight)
-                .background_style(WHITE.mix(0.8))
-                .border_style(BLACK)
-                .draw()
-                .map_err(plot_err)?;
-            root.present().map_err(plot_err)?;
-        }
-        std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
-        Ok(())
+            crate::svg::draw_legend(&mut chart, SeriesLabelPosition::LowerRight)?;
+            Ok(())
+        })
     }
 }

@@ -16,6 +16,7 @@ pub mod run_report;
 pub mod snapshot;
 pub mod soak;
 pub mod supervisor;
+pub mod svg;
 pub mod timeline;
 
 pub use realtime::report::write_atomically;

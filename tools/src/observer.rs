@@ -52,7 +52,9 @@ pub struct TargetOutcome {
     pub min_error_m: Option<f64>,
 }
 
+/// Fields absent from an older run's `outcome.json` read as their defaults.
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
+#[serde(default)]
 pub struct Observation {
     pub reach_tolerance_m: f64,
     pub targets: Vec<TargetOutcome>,
@@ -83,27 +85,24 @@ impl Observation {
     /// The scenario outcome as a markdown table.
     pub fn outcome_markdown(&self) -> String {
         let mut out = format!(
-            "Targets reached (flange within {:.0} cm while shown): {} of {}.\n\n| # | target (m) | shown at (s) | shown for (s) | reached | time to reach (s) | final error (cm) | smallest error (cm) |\n|---:|---|---:|---:|---|---:|---:|---:|\n",
+            "{}\n\n| {} |\n|---:|---|---:|---:|---|---:|---:|---:|\n",
+            self.reached_line(),
+            OUTCOME_COLUMNS.join(" | ")
+        );
+        for t in &self.targets {
+            out.push_str(&format!("| {} |\n", t.cells().join(" | ")));
+        }
+        out
+    }
+
+    /// "Targets reached (...): n of m."
+    pub fn reached_line(&self) -> String {
+        format!(
+            "Targets reached (flange within {:.0} cm while shown): {} of {}.",
             self.reach_tolerance_m * 100.0,
             self.targets_reached(),
             self.targets.len()
-        );
-        for t in &self.targets {
-            out.push_str(&format!(
-                "| {} | [{:.2}, {:.2}, {:.2}] | {:.1} | {:.1} | {} | {} | {} | {} |\n",
-                t.index,
-                t.position[0],
-                t.position[1],
-                t.position[2],
-                t.shown_at_s,
-                t.shown_s,
-                if t.reached { "yes" } else { "no" },
-                t.time_to_reach_s.map_or("-".into(), |s| format!("{s:.2}")),
-                cm(t.final_error_m),
-                cm(t.min_error_m),
-            ));
-        }
-        out
+        )
     }
 
     pub fn limits_markdown(&self) -> String {
@@ -121,6 +120,39 @@ impl Observation {
             self.max_acceleration,
             self.max_acceleration_at_s,
         )
+    }
+}
+
+/// The columns of the scenario-outcome table ([`TargetOutcome::cells`]).
+pub const OUTCOME_COLUMNS: [&str; 8] = [
+    "#",
+    "target (m)",
+    "shown at (s)",
+    "shown for (s)",
+    "reached",
+    "time to reach (s)",
+    "final error (cm)",
+    "smallest error (cm)",
+];
+
+impl TargetOutcome {
+    /// Its row of the scenario-outcome table, in the order of [`OUTCOME_COLUMNS`].
+    pub fn cells(&self) -> [String; 8] {
+        let cm = |m: Option<f64>| m.map_or("-".into(), |m| format!("{:.1}", m * 100.0));
+        [
+            self.index.to_string(),
+            format!(
+                "[{:.2}, {:.2}, {:.2}]",
+                self.position[0], self.position[1], self.position[2]
+            ),
+            format!("{:.1}", self.shown_at_s),
+            format!("{:.1}", self.shown_s),
+            if self.reached { "yes" } else { "no" }.into(),
+            self.time_to_reach_s
+                .map_or("-".into(), |s| format!("{s:.2}")),
+            cm(self.final_error_m),
+            cm(self.min_error_m),
+        ]
     }
 }
 
@@ -213,9 +245,10 @@ impl Observer {
         {
             let m = *m.payload();
             let g = m.position;
-            if g.iter().all(|x| x.is_finite())
-                && self.target.is_none_or(|t| distance(&t, &g) > NEW_TARGET_M)
-            {
+            if !g.iter().all(|x| x.is_finite()) {
+                continue;
+            }
+            if self.target.is_none_or(|t| distance(&t, &g) > NEW_TARGET_M) {
                 let t = self.seconds(m.publish_time_ns);
                 self.close_target(t);
                 self.observation.targets.push(TargetOutcome {
@@ -229,9 +262,7 @@ impl Observer {
                     min_error_m: None,
                 });
             }
-            if g.iter().all(|x| x.is_finite()) {
-                self.target = Some(g);
-            }
+            self.target = Some(g);
         }
         while let Some(s) = self
             .states
@@ -377,10 +408,6 @@ impl Observer {
             .with_context(|| format!("writing {}", self.tracking_path.display()))?;
         Ok((self.observation, self.tracking))
     }
-}
-
-fn cm(m: Option<f64>) -> String {
-    m.map_or("-".into(), |m| format!("{:.1}", m * 100.0))
 }
 
 fn distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {

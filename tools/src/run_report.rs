@@ -26,7 +26,7 @@ use realtime::{Percentiles, percentiles};
 use serde::Serialize;
 
 use crate::bench_jitter::{histogram, read_intervals, read_total};
-use crate::observer::{Observation, TrackingSample, read_tracking};
+use crate::observer::{OUTCOME_COLUMNS, Observation, TrackingSample, read_tracking};
 use crate::timeline::{MarkerKind, TimelineEvent, timeline};
 
 /// One metric of one process.
@@ -340,7 +340,6 @@ where
     Y: plotters::coord::ranged1d::Ranged<ValueType = f64>,
 {
     use plotters::prelude::*;
-    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow::anyhow!("{e:?}");
     for (kind, color, name) in [
         (MarkerKind::Death, RED, "death"),
         (MarkerKind::Fault, RGBColor(230, 120, 0), "injected fault"),
@@ -356,7 +355,7 @@ where
             .draw_series(of_kind.iter().map(|(t, _, _)| {
                 PathElement::new(vec![(*t, y_low), (*t, y_high)], color.stroke_width(1))
             }))
-            .map_err(err)?
+            .map_err(crate::svg::plot_error)?
             .label(name)
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
         if label {
@@ -364,7 +363,7 @@ where
                 .draw_series(of_kind.iter().map(|(t, _, text)| {
                     Text::new(text.clone(), (*t, label_y), ("sans-serif", 12).into_font())
                 }))
-                .map_err(err)?;
+                .map_err(crate::svg::plot_error)?;
         }
     }
     Ok(())
@@ -374,13 +373,10 @@ where
 /// the 1 ms budget, and the markers.
 fn plot_lateness(points: &[(f64, f64, f64)], markers: Markers, path: &Path) -> anyhow::Result<()> {
     use plotters::prelude::*;
-    let tmp = path.with_extension("partial.svg");
-    {
-        let root = SVGBackend::new(&tmp, (900, 420)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    crate::svg::write_svg(path, (900, 420), |root| {
         let t_end = points.last().map_or(1.0, |p| p.0 + 1.0);
         let y_high = points.iter().map(|p| p.2).fold(2000.0, f64::max) * 1.5;
-        let mut chart = ChartBuilder::on(&root)
+        let mut chart = ChartBuilder::on(root)
             .caption(
                 "rt-controller wake-up lateness per second (all instances)",
                 ("sans-serif", 20),
@@ -389,20 +385,20 @@ fn plot_lateness(points: &[(f64, f64, f64)], markers: Markers, path: &Path) -> a
             .x_label_area_size(40)
             .y_label_area_size(64)
             .build_cartesian_2d(0.0f64..t_end, (1.0f64..y_high).log_scale())
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            .map_err(crate::svg::plot_error)?;
         chart
             .configure_mesh()
             .x_desc("run time (s)")
             .y_desc("lateness (us)")
             .draw()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            .map_err(crate::svg::plot_error)?;
         for (series, color, name) in [(1, BLUE, "p99"), (2, BLACK, "max")] {
             chart
                 .draw_series(points.iter().map(|p| {
                     let y = if series == 1 { p.1 } else { p.2 };
                     Circle::new((p.0, y.max(1.0)), 2, color.filled())
                 }))
-                .map_err(|e| anyhow::anyhow!("{e:?}"))?
+                .map_err(crate::svg::plot_error)?
                 .label(name)
                 .legend(move |(x, y)| Circle::new((x + 10, y), 3, color.filled()));
         }
@@ -411,21 +407,13 @@ fn plot_lateness(points: &[(f64, f64, f64)], markers: Markers, path: &Path) -> a
                 [(0.0, 1000.0), (t_end, 1000.0)],
                 MAGENTA.stroke_width(1),
             ))
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?
+            .map_err(crate::svg::plot_error)?
             .label("1 ms cycle")
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], MAGENTA));
         draw_markers(&mut chart, markers, 1.0, y_high / 1.6, y_high / 1.6)?;
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        root.present().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    }
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+        crate::svg::draw_legend(&mut chart, SeriesLabelPosition::LowerRight)?;
+        Ok(())
+    })
 }
 
 /// The flange's distance to the target over the run, the reach tolerance, and the markers.
@@ -436,26 +424,23 @@ fn plot_distance(
     path: &Path,
 ) -> anyhow::Result<()> {
     use plotters::prelude::*;
-    let tmp = path.with_extension("partial.svg");
-    {
-        let root = SVGBackend::new(&tmp, (900, 420)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    crate::svg::write_svg(path, (900, 420), |root| {
         let t_end = samples.last().map_or(1.0, |s| s.t_s + 1.0);
         // Headroom above the curve for the legend and the marker labels.
         let y_high = samples.iter().map(|s| s.distance_m).fold(0.2, f64::max) * 1.6;
-        let mut chart = ChartBuilder::on(&root)
+        let mut chart = ChartBuilder::on(root)
             .caption("Flange distance to the target", ("sans-serif", 20))
             .margin(12)
             .x_label_area_size(40)
             .y_label_area_size(64)
             .build_cartesian_2d(0.0f64..t_end, 0.0f64..y_high)
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            .map_err(crate::svg::plot_error)?;
         chart
             .configure_mesh()
             .x_desc("run time (s)")
             .y_desc("distance (m)")
             .draw()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            .map_err(crate::svg::plot_error)?;
         // Broken where the samples pause (a plant restart), so no line bridges a gap.
         let mut runs: Vec<Vec<(f64, f64)>> = Vec::new();
         let mut last_t = f64::NEG_INFINITY;
@@ -471,7 +456,7 @@ fn plot_distance(
         for (k, run) in runs.into_iter().enumerate() {
             let series = chart
                 .draw_series(LineSeries::new(run, BLUE.stroke_width(2)))
-                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+                .map_err(crate::svg::plot_error)?;
             if k == 0 {
                 series
                     .label("flange to target")
@@ -490,7 +475,7 @@ fn plot_distance(
                         .iter()
                         .map(|p| Circle::new(*p, 2, RGBColor(120, 120, 120).filled())),
                 )
-                .map_err(|e| anyhow::anyhow!("{e:?}"))?
+                .map_err(crate::svg::plot_error)?
                 .label("plant on its brakes")
                 .legend(|(x, y)| Circle::new((x + 10, y), 3, RGBColor(120, 120, 120).filled()));
         }
@@ -499,22 +484,14 @@ fn plot_distance(
                 [(0.0, tolerance_m), (t_end, tolerance_m)],
                 MAGENTA.stroke_width(1),
             ))
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?
+            .map_err(crate::svg::plot_error)?
             .label("reach tolerance")
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], MAGENTA));
         // Labels below the legend's corner.
         draw_markers(&mut chart, markers, 0.0, y_high * 0.95, y_high * 0.62)?;
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        root.present().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    }
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+        crate::svg::draw_legend(&mut chart, SeriesLabelPosition::UpperRight)?;
+        Ok(())
+    })
 }
 
 impl MetricRow {
@@ -600,30 +577,21 @@ impl RunReport {
             .join("\n");
         let outcome = match &self.observation {
             Some(o) => {
-                let mut table = String::from(
-                    "<table><tr><th>#</th><th>target (m)</th><th>shown at (s)</th><th>shown for (s)</th><th>reached</th><th>time to reach (s)</th><th>final error (cm)</th><th>smallest error (cm)</th></tr>\n",
-                );
-                let cm = |m: Option<f64>| m.map_or("-".into(), |m| format!("{:.1}", m * 100.0));
+                let row = |cells: &[String], tag: &str| {
+                    let cells: Vec<String> = cells
+                        .iter()
+                        .map(|c| format!("<{tag}>{}</{tag}>", escape(c)))
+                        .collect();
+                    format!("<tr>{}</tr>\n", cells.concat())
+                };
+                let header: Vec<String> = OUTCOME_COLUMNS.iter().map(|c| c.to_string()).collect();
+                let mut table = format!("<table>{}", row(&header, "th"));
                 for t in &o.targets {
-                    table.push_str(&format!(
-                        "<tr><td>{}</td><td>[{:.2}, {:.2}, {:.2}]</td><td>{:.1}</td><td>{:.1}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>\n",
-                        t.index,
-                        t.position[0],
-                        t.position[1],
-                        t.position[2],
-                        t.shown_at_s,
-                        t.shown_s,
-                        if t.reached { "yes" } else { "no" },
-                        t.time_to_reach_s.map_or("-".into(), |s| format!("{s:.2}")),
-                        cm(t.final_error_m),
-                        cm(t.min_error_m)
-                    ));
+                    table.push_str(&row(&t.cells(), "td"));
                 }
                 format!(
-                    "<p>Targets reached (flange within {:.0} cm while shown): {} of {}.</p>\n{table}</table>\n<p>{}</p>",
-                    o.reach_tolerance_m * 100.0,
-                    o.targets_reached(),
-                    o.targets.len(),
+                    "<p>{}</p>\n{table}</table>\n<p>{}</p>",
+                    escape(&o.reached_line()),
                     escape(&o.limits_markdown())
                 )
             }

@@ -171,13 +171,7 @@ impl SoakReport {
             ));
         }
         let o = &self.observation;
-        out.push_str(&format!(
-            "\n{}Targets reached (flange within {:.2} m while shown): {} of {}.\n",
-            o.limits_markdown(),
-            o.reach_tolerance_m,
-            o.targets_reached(),
-            o.targets.len()
-        ));
+        out.push_str(&format!("\n{}{}\n", o.limits_markdown(), o.reached_line()));
         out
     }
 }
