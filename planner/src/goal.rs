@@ -11,10 +11,6 @@
 //! offline evaluation and the planner process alike.
 
 use nalgebra::{Matrix3, Vector3};
-use robot_model::Model;
-
-use crate::bilevel::TaskLoss;
-use crate::task::{ObstacleBarrier, ReachingLoss};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum TaskKind {
@@ -52,14 +48,6 @@ impl TaskKind {
         2 * joints + self.goal_width()
     }
 }
-
-/// The robot model lacks a frame the obstacle barrier watches.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
-#[error(
-    "the robot model lacks one of the obstacle barrier's frames {:?}",
-    crate::task::BARRIER_FRAMES
-)]
-pub struct MissingFrames;
 
 /// A spherical obstacle.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -156,27 +144,12 @@ impl Goal {
             }
         }
     }
+}
 
-    /// The upper-level loss for this goal (with the barrier of its obstacle, if any).
-    pub fn task_loss(&self, model: &Model) -> Result<TaskLoss, MissingFrames> {
-        let reach = match self.orientation {
-            Some(r) => ReachingLoss::pose(
-                model,
-                &robot_model::Pose::new(r, Vector3::from(self.position)),
-            ),
-            None => ReachingLoss::new(model, self.position),
-        };
-        let barrier = match self.obstacle {
-            Some(o) => Some(
-                ObstacleBarrier::new(model, vec![(o.centre, [o.radius; 3])])
-                    .ok_or(MissingFrames)?,
-            ),
-            None => None,
-        };
-        Ok(TaskLoss {
-            reach,
-            barrier,
-            via_point: None,
-        })
+impl std::str::FromStr for TaskKind {
+    type Err = String;
+
+    fn from_str(name: &str) -> Result<Self, String> {
+        Self::parse(name).ok_or_else(|| format!("'{name}' is none of reach, obstacle, pose"))
     }
 }

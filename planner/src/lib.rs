@@ -1,31 +1,26 @@
-//! planner: QPNet -> QP -> plan. The lower-level trajectory QP of the paper and its
-//! differentiation, the task losses and the bi-level problem behind the data set, the
-//! network, and the planner process that runs them online.
+//! planner: the online planner process. QPNet (read from its model file) predicts the
+//! trajectory QP's cost from the robot state and the goal; the QP (crate `trajectory-qp`)
+//! is solved on it; the plan is checked and published. The offline side (task losses, the
+//! bi-level problem, data sets, training) is the `learning` crate; nothing here links a
+//! training framework.
 //!
 //! - [`config`]: the planner process's settings (`assets/planner.toml`).
-//! - [`mpc`]: one online planning step (QPNet, QP, plan checks), allocation-free.
-//! - [`process`]: the planner process: triggers, refusals, publication, metrics.
-//! - [`qp`]: the double-integrator trajectory QP and its cost parameterisation, solved by
-//!   clarabel in the full space ([`qp::ClarabelQp`]).
-//! - [`condensed`]: the same QP on the accelerations only, solved exactly by an active-set
-//!   method, and its implicit-differentiation backward pass.
-//! - [`bilevel`]: Adam on the QP cost through the differentiable QP, and tasks run in
-//!   MPC fashion (the samples of the data set).
-//! - [`dataset`]: the QPNet data set file (safetensors + metadata), written atomically.
 //! - [`goal`]: the three tasks (reach, obstacle, pose), their goals and how a goal is
 //!   written into the network's input.
-//! - [`qpnet`]: the network (candle for training; folded batch norms and plain f32 for
-//!   inference), saved as safetensors with metadata checked at load.
-//! - [`task`]: task losses of the trajectory with analytic gradients (3D and 6D reaching,
-//!   and the obstacle barrier).
+//! - [`input`]: goals from the newest measurements (motion capture, obstacles).
+//! - [`mpc`]: one online planning step (QPNet, QP, plan checks), allocation-free.
+//! - [`obstacle`]: the arm's clearance from obstacles, which every plan is checked against.
+//! - [`planning_loop`]: the loop thread's body ([`planning_loop::PlanningLoop::step`]:
+//!   trigger, inputs, refusals, plan, publication), run by the process and by the
+//!   allocation test.
+//! - [`process`]: the planner process: threads, metrics, refusal lines, heartbeat, summary.
+//! - [`qpnet`]: QPNet inference (folded batch norms, plain f32) and its model file.
 
-pub mod bilevel;
-pub mod condensed;
 pub mod config;
-pub mod dataset;
 pub mod goal;
+pub mod input;
 pub mod mpc;
+pub mod obstacle;
+pub mod planning_loop;
 pub mod process;
-pub mod qp;
 pub mod qpnet;
-pub mod task;

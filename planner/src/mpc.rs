@@ -14,12 +14,13 @@ use shm_schema::messages::{JOINTS, PLAN_MAX_KNOTS, Plan, RobotState, source};
 
 use robot_model::Model;
 
-use crate::condensed::{CondensedQp, CondensedWorkspace};
+use trajectory_qp::condensed::{CondensedQp, CondensedWorkspace};
+use trajectory_qp::qp::{QpError, QpSpec};
+
 use crate::config::Workspace;
-use crate::goal::{Goal, MissingFrames, TaskKind};
-use crate::qp::{QpError, QpSpec};
+use crate::goal::{Goal, TaskKind};
+use crate::obstacle::{MissingFrames, ObstacleClearance};
 use crate::qpnet::QpNet;
-use crate::task::ObstacleBarrier;
 
 /// Why a step published nothing. Each has a counter in the planner process.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -79,7 +80,7 @@ pub struct MpcStep {
     output: Vec<f64>,
     accelerations: [[f64; JOINTS]; PLAN_MAX_KNOTS - 1],
     robot: Model,
-    barrier: ObstacleBarrier,
+    clearance: ObstacleClearance,
 }
 
 impl MpcStep {
@@ -99,8 +100,7 @@ impl MpcStep {
         }
         let qp = CondensedQp::new(spec)?;
         // One obstacle slot, overwritten per plan (no allocation).
-        let barrier = ObstacleBarrier::new(&robot, vec![([0.0; 3], [1.0; 3])])
-            .ok_or(MpcError::MissingFrames(MissingFrames))?;
+        let clearance = ObstacleClearance::new(&robot, vec![([0.0; 3], [1.0; 3])])?;
         Ok(Self {
             input: vec![0.0; net.meta.input_width],
             output: vec![0.0; net.meta.output_width],
@@ -110,7 +110,7 @@ impl MpcStep {
             workspace,
             accelerations: [[0.0; JOINTS]; PLAN_MAX_KNOTS - 1],
             robot,
-            barrier,
+            clearance,
         })
     }
 
@@ -193,9 +193,9 @@ impl MpcStep {
             }
         }
         if let Some(o) = goal.obstacle {
-            self.barrier.obstacles[0] = (o.centre, [o.radius; 3]);
+            self.clearance.obstacles[0] = (o.centre, [o.radius; 3]);
             for t in 0..=steps {
-                if self.barrier.clearance(&self.robot, &plan.q[t]) <= 0.0 {
+                if self.clearance.clearance(&self.robot, &plan.q[t]) <= 0.0 {
                     return Err(Refusal::PlanEntersObstacle);
                 }
             }

@@ -8,91 +8,33 @@
 //!   and publishes the plan only if it passed its checks within the budget. It counts
 //!   every refusal in atomics and hands one timing sample per plan to the main thread
 //!   through a bounded queue it only `try_send`s to; it allocates, locks and formats
-//!   nothing.
+//!   nothing. Its body is [`crate::planning_loop::PlanningLoop::step`].
 //! - main: records the samples into HdrHistograms and appends them once a second to
 //!   `planner.hlog` in the run folder; logs refusals at most once a second per reason,
 //!   with their counts; publishes the heartbeat; turns SIGINT/SIGTERM into an orderly
 //!   stop; at the end writes `planner-summary.json`.
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{SyncSender, sync_channel};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use nalgebra::{Matrix3, Quaternion, UnitQuaternion};
-use realtime::clock::{monotonic_ns, sleep_ns};
+use realtime::clock::monotonic_ns;
 use realtime::events::{EventFile, event_log_name};
 use realtime::metrics::MetricsLog;
 use realtime::setup::{RealtimeGrants, lock_memory, prepare_loop_thread};
-use realtime::{CycleTimer, MissedDeadlines, Percentiles};
+use realtime::{MissedDeadlines, Percentiles};
 use serde::Serialize;
-use shm_schema::messages::{
-    Heartbeat, ObstacleDescription, Plan, RobotState, TargetMeasurement, command_mode,
-    heartbeat_flags,
-};
-use shm_schema::{Channel, ChannelError, StackNames, open_channel};
+use shm_schema::messages::{Heartbeat, command_mode, heartbeat_flags};
+use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
 
 use crate::config::PlannerConfig;
-use crate::goal::{Goal, Sphere, TaskKind};
-use crate::mpc::{MpcStep, Refusal};
-use crate::qp::QpSpec;
+use crate::mpc::MpcStep;
+use crate::planning_loop::{
+    OVER_BUDGET, PlannerLink, PlannerPorts, PlannerReceivers, PlanningLoop,
+};
+pub use crate::planning_loop::{PLANNER_METRICS, SKIP_REASONS};
 use crate::qpnet::{QpNet, QpNetError};
-
-/// The planner's timing metrics (ns), in the order of a sample.
-pub const PLANNER_METRICS: [&str; 5] = [
-    // QPNet inference.
-    "network",
-    // The QP solve.
-    "qp",
-    // From the trigger to the plan ready (receive, checks, network, QP, plan checks).
-    "compute",
-    // From the goal measurement's publication to the plan's.
-    "measurement_to_plan",
-    // Age of the robot state planned from, at the trigger.
-    "state_age",
-];
-type Sample = [u64; PLANNER_METRICS.len()];
-
-/// Why a trigger published no plan; one counter each.
-pub const SKIP_REASONS: [&str; 13] = [
-    "no robot state yet",
-    "no goal measurement yet",
-    "no obstacle description yet",
-    "robot state too old",
-    "goal measurement too old",
-    "robot state not finite",
-    "goal not finite",
-    "goal too close to the base axis",
-    "goal beyond the arm's reach",
-    "goal too low",
-    "QP not solved or plan failed its checks",
-    "over the compute budget",
-    "plan would enter the obstacle",
-];
-const NO_STATE: usize = 0;
-const NO_GOAL: usize = 1;
-const NO_OBSTACLE: usize = 2;
-const STALE_STATE: usize = 3;
-const STALE_GOAL: usize = 4;
-const STATE_NOT_FINITE: usize = 5;
-const GOAL_NOT_FINITE: usize = 6;
-const SOLVE_OR_CHECK: usize = 10;
-const OVER_BUDGET: usize = 11;
-const ENTERS_OBSTACLE: usize = 12;
-
-fn reason_index(refusal: &Refusal) -> usize {
-    match refusal {
-        Refusal::StateNotFinite => STATE_NOT_FINITE,
-        Refusal::GoalNotFinite => GOAL_NOT_FINITE,
-        Refusal::GoalOutsideWorkspace(why) => match *why {
-            crate::config::TOO_CLOSE => 7,
-            crate::config::BEYOND_REACH => 8,
-            _ => 9,
-        },
-        Refusal::SolveFailed | Refusal::PlanCheckFailed(_) => SOLVE_OR_CHECK,
-        Refusal::PlanEntersObstacle => ENTERS_OBSTACLE,
-    }
-}
+use trajectory_qp::qp::QpSpec;
 
 #[derive(Debug, Clone)]
 pub struct PlannerOptions {
@@ -127,12 +69,8 @@ pub enum PlannerProcessError {
     },
     #[error(transparent)]
     Channel(#[from] ChannelError),
-    #[error("{what} on '{channel}' failed: {detail}")]
-    Transfer {
-        what: &'static str,
-        channel: &'static str,
-        detail: String,
-    },
+    #[error(transparent)]
+    Transfer(#[from] TransferError),
     #[error(transparent)]
     Metrics(#[from] realtime::metrics::MetricsLogError),
     #[error("cannot write {path}: {source}")]
@@ -162,44 +100,7 @@ pub struct PlannerReport {
     pub metrics_ns: Vec<(&'static str, Percentiles)>,
 }
 
-struct Shared {
-    stop: AtomicBool,
-    triggers: AtomicU64,
-    plans: AtomicU64,
-    missed: AtomicU64,
-    last_published: AtomicBool,
-    dropped_samples: AtomicU64,
-    skipped: [AtomicU64; SKIP_REASONS.len()],
-}
-
 const THREAD_STACK: usize = 8 << 20;
-
-/// A placeholder to build the plan buffer from before the first state.
-const EMPTY_STATE: RobotState = RobotState {
-    seq: 0,
-    sim_time_ns: 0,
-    publish_time_ns: 0,
-    q: [0.0; 7],
-    v: [0.0; 7],
-    tau_measured: [0.0; 7],
-    tau_applied: [0.0; 7],
-    last_command_seq: 0,
-    rejected_commands: 0,
-    status: 0,
-    _reserved: 0,
-};
-
-fn transfer(
-    what: &'static str,
-    channel: &'static str,
-    e: impl std::fmt::Debug,
-) -> PlannerProcessError {
-    PlannerProcessError::Transfer {
-        what,
-        channel,
-        detail: format!("{e:?}"),
-    }
-}
 
 /// Loads the configured model and builds the planning step.
 pub fn load_step(config: &PlannerConfig) -> Result<MpcStep, PlannerProcessError> {
@@ -256,18 +157,14 @@ pub fn run(
     let node = options.names.node()?;
     let heartbeat =
         open_channel::<Heartbeat>(&node, &options.names, Channel::Heartbeat)?.publisher()?;
-    let shared = Shared {
-        stop: AtomicBool::new(false),
-        triggers: AtomicU64::new(0),
-        plans: AtomicU64::new(0),
-        missed: AtomicU64::new(0),
-        last_published: AtomicBool::new(false),
-        dropped_samples: AtomicU64::new(0),
-        skipped: std::array::from_fn(|_| AtomicU64::new(0)),
-    };
-    let (grants_tx, grants_rx) = sync_channel::<RealtimeGrants>(1);
-    let (sample_tx, sample_rx) = sync_channel::<Sample>(8192);
-    let shared = &shared;
+    let (
+        link,
+        PlannerReceivers {
+            grants: grants_rx,
+            samples: sample_rx,
+        },
+    ) = PlannerLink::new();
+    let link = &link;
     log(&format!(
         "task {}, model {}, {}",
         options.config.task.name(),
@@ -282,9 +179,7 @@ pub fn run(
         let handle = std::thread::Builder::new()
             .name("planner-loop".into())
             .stack_size(THREAD_STACK)
-            .spawn_scoped(s, move || {
-                loop_thread(options, step, memory_lock, shared, grants_tx, sample_tx)
-            })
+            .spawn_scoped(s, move || loop_thread(options, step, memory_lock, link))
             .map_err(PlannerProcessError::Spawn)?;
         let mut grants: Option<RealtimeGrants> = None;
         let mut hb = Heartbeat {
@@ -316,7 +211,7 @@ pub fn run(
         // Rate-limited: once a second, one line per reason that grew.
         let report_skips = |logged: &mut [u64; SKIP_REASONS.len()], log: &mut dyn FnMut(&str)| {
             for (k, reason) in SKIP_REASONS.iter().enumerate() {
-                let now = shared.skipped[k].load(Ordering::Relaxed);
+                let now = link.skipped[k].load(Ordering::Relaxed);
                 if now > logged[k] {
                     log(&format!(
                         "{} trigger(s) without a plan: {reason} ({now} in all)",
@@ -334,7 +229,7 @@ pub fn run(
                     metrics.write_interval()?;
                     report_skips(&mut logged, log);
                 }
-                let published = shared.last_published.load(Ordering::Relaxed);
+                let published = link.last_published.load(Ordering::Relaxed);
                 hb.seq += 1;
                 hb.publish_time_ns = now;
                 hb.mode = if published {
@@ -342,8 +237,8 @@ pub fn run(
                 } else {
                     command_mode::HOLD
                 };
-                hb.cycles = shared.plans.load(Ordering::Relaxed);
-                hb.overruns = shared.skipped[OVER_BUDGET].load(Ordering::Relaxed);
+                hb.cycles = link.plans.load(Ordering::Relaxed);
+                hb.overruns = link.skipped[OVER_BUDGET].load(Ordering::Relaxed);
                 hb.flags = grants.as_ref().map_or(0, |g| {
                     heartbeat_flags::realtime_refusals(
                         g.fifo.is_some(),
@@ -357,31 +252,31 @@ pub fn run(
                 };
                 heartbeat
                     .send_copy(hb)
-                    .map_err(|e| transfer("send", "heartbeat", e))?;
+                    .map_err(TransferError::send(Channel::Heartbeat))?;
                 next_second = now + 1_000_000_000;
             }
             if stop.load(Ordering::Relaxed) || node.wait(Duration::from_millis(10)).is_err() {
-                shared.stop.store(true, Ordering::Relaxed);
+                link.stop.store(true, Ordering::Relaxed);
             }
         }
-        shared.stop.store(true, Ordering::Relaxed);
+        link.stop.store(true, Ordering::Relaxed);
         let missed = handle.join().map_err(|_| PlannerProcessError::Panicked)??;
         housekeeping(&mut grants, &mut metrics, log);
         report_skips(&mut logged, log);
         metrics.write_interval()?;
         let report = PlannerReport {
             task: options.config.task.name(),
-            triggers: shared.triggers.load(Ordering::Relaxed),
-            plans: shared.plans.load(Ordering::Relaxed),
+            triggers: link.triggers.load(Ordering::Relaxed),
+            plans: link.plans.load(Ordering::Relaxed),
             skipped: SKIP_REASONS
                 .iter()
-                .zip(&shared.skipped)
+                .zip(&link.skipped)
                 .map(|(r, c)| (*r, c.load(Ordering::Relaxed)))
                 .filter(|(_, c)| *c > 0)
                 .collect(),
             budget_ns: options.config.budget_ns(),
             missed_deadlines: missed,
-            dropped_samples: shared.dropped_samples.load(Ordering::Relaxed),
+            dropped_samples: link.dropped_samples.load(Ordering::Relaxed),
             realtime_refusals: grants.map(|g| g.refusals()).unwrap_or_default(),
             metrics_ns: metrics.summary(),
         };
@@ -393,194 +288,25 @@ pub fn run(
     })
 }
 
-/// The goal of `task` from the newest measurements, or the reason there is none.
-/// Allocation-free.
-fn goal_from(
-    task: TaskKind,
-    target: &TargetMeasurement,
-    obstacles: Option<&ObstacleDescription>,
-    pose_offset: &Matrix3<f64>,
-) -> Result<Goal, usize> {
-    match task {
-        TaskKind::Reach => Ok(Goal::reach(target.position)),
-        TaskKind::Pose => {
-            let [w, x, y, z] = target.orientation_wxyz;
-            let q = Quaternion::new(w, x, y, z);
-            if !(q.norm() > 1e-6 && q.norm().is_finite()) {
-                return Err(GOAL_NOT_FINITE);
-            }
-            let rotation = UnitQuaternion::from_quaternion(q).to_rotation_matrix();
-            Ok(Goal::pose(target.position, rotation.matrix() * pose_offset))
-        }
-        TaskKind::Obstacle => {
-            let o = obstacles.filter(|o| o.count > 0).ok_or(NO_OBSTACLE)?;
-            // The network knows one sphere: the first obstacle, its largest semi-axis.
-            let radius = o.semi_axes[0].iter().copied().fold(0.0, f64::max);
-            Ok(Goal::avoiding(
-                target.position,
-                Sphere {
-                    centre: o.centers[0],
-                    radius,
-                },
-            ))
-        }
-    }
-}
-
 fn loop_thread(
     options: &PlannerOptions,
-    mut step: MpcStep,
+    step: MpcStep,
     memory_lock: Result<(), String>,
-    shared: &Shared,
-    grants_out: SyncSender<RealtimeGrants>,
-    samples: SyncSender<Sample>,
+    link: &PlannerLink,
 ) -> Result<MissedDeadlines, PlannerProcessError> {
     let config = &options.config;
-    let grants = prepare_loop_thread(config.timing.cpu, config.timing.priority, memory_lock);
-    let _ = grants_out.try_send(grants);
-    let names = &options.names;
-    let node = names.node()?;
-    let states = open_channel::<RobotState>(&node, names, Channel::RobotState)?.subscriber()?;
-    let targets = open_channel::<TargetMeasurement>(&node, names, Channel::Target)?.subscriber()?;
-    let obstacle_sub =
-        open_channel::<ObstacleDescription>(&node, names, Channel::Obstacles)?.subscriber()?;
-    let plans = open_channel::<Plan>(&node, names, Channel::Plan)?.publisher()?;
-    let pose_offset = robot_model::Pose::from_xyz_rpy([0.0; 3], config.pose.offset_rpy).rotation;
-    let budget_ns = config.budget_ns();
-    let max_state_age = (config.limits.max_state_age_ms * 1e6) as u64;
-    let max_goal_age = (config.limits.max_measurement_age_ms * 1e6) as u64;
-    let period = config.period_ns();
-    let mut timer = period.filter(|_| !options.lockstep).map(CycleTimer::new);
-    let mut missed = MissedDeadlines::default();
-    let (mut state, mut target, mut obstacles) = (None, None, None);
-    let mut last_target_seq = None;
-    let mut next_sim_ns = None;
-    let mut plan = Plan::from_accelerations(0, &EMPTY_STATE, 0.05, &[], 0);
-    let mut published = 0u64;
-    let skip = |k: usize| {
-        shared.skipped[k].fetch_add(1, Ordering::Relaxed);
-        shared.last_published.store(false, Ordering::Relaxed);
-    };
-    let receive = |state: &mut Option<RobotState>,
-                   target: &mut Option<TargetMeasurement>,
-                   obstacles: &mut Option<ObstacleDescription>|
-     -> Result<(), PlannerProcessError> {
-        while let Some(s) = states
-            .receive()
-            .map_err(|e| transfer("receive", "robot_state", e))?
-        {
-            *state = Some(*s.payload());
-        }
-        while let Some(t) = targets
-            .receive()
-            .map_err(|e| transfer("receive", "target", e))?
-        {
-            *target = Some(*t.payload());
-        }
-        while let Some(o) = obstacle_sub
-            .receive()
-            .map_err(|e| transfer("receive", "obstacles", e))?
-        {
-            *obstacles = Some(*o.payload());
-        }
-        Ok(())
-    };
-    loop {
-        if shared.stop.load(Ordering::Relaxed) || options.max_plans.is_some_and(|m| published >= m)
-        {
-            break;
-        }
-        // Wait for the trigger.
-        let triggered = if let Some(timer) = &mut timer {
-            let wake = timer.wait();
-            missed.record(&wake);
-            shared.missed.store(missed.total, Ordering::Relaxed);
-            receive(&mut state, &mut target, &mut obstacles)?;
-            true
-        } else {
-            // A new measurement, or (lockstep with a rate) the simulated clock passing the
-            // next planning instant; polled without spinning (two cores).
-            receive(&mut state, &mut target, &mut obstacles)?;
-            let due = match (period, options.lockstep) {
-                (Some(p), true) => state.is_some_and(|s: RobotState| {
-                    let next = *next_sim_ns.get_or_insert(s.sim_time_ns);
-                    if s.sim_time_ns >= next {
-                        next_sim_ns = Some(next + p);
-                        true
-                    } else {
-                        false
-                    }
-                }),
-                _ => target.is_some_and(|t: TargetMeasurement| Some(t.seq) != last_target_seq),
-            };
-            if !due {
-                sleep_ns(20_000);
-            }
-            due
-        };
-        if !triggered {
-            continue;
-        }
-        let started = monotonic_ns();
-        shared.triggers.fetch_add(1, Ordering::Relaxed);
-        let Some(s) = state else {
-            skip(NO_STATE);
-            continue;
-        };
-        let Some(t) = target else {
-            skip(NO_GOAL);
-            continue;
-        };
-        last_target_seq = Some(t.seq);
-        let state_age = started.saturating_sub(s.publish_time_ns);
-        if state_age > max_state_age {
-            skip(STALE_STATE);
-            continue;
-        }
-        if started.saturating_sub(t.publish_time_ns) > max_goal_age {
-            skip(STALE_GOAL);
-            continue;
-        }
-        let goal = match goal_from(config.task, &t, obstacles.as_ref(), &pose_offset) {
-            Ok(g) => g,
-            Err(k) => {
-                skip(k);
-                continue;
-            }
-        };
-        let timing = match step.plan(&s, &goal, &mut plan, &mut monotonic_ns) {
-            Ok(timing) => timing,
-            Err(refusal) => {
-                skip(reason_index(&refusal));
-                continue;
-            }
-        };
-        let ready = monotonic_ns();
-        if ready - started > budget_ns {
-            skip(OVER_BUDGET);
-            continue;
-        }
-        published += 1;
-        plan.seq = published;
-        plan.measurement_time_ns = t.publish_time_ns;
-        plan.network_ns = timing.network_ns;
-        plan.qp_ns = timing.qp_ns;
-        plan.publish_time_ns = monotonic_ns();
-        plans
-            .send_copy(plan)
-            .map_err(|e| transfer("send", "plan", e))?;
-        shared.plans.store(published, Ordering::Relaxed);
-        shared.last_published.store(true, Ordering::Relaxed);
-        let sample: Sample = [
-            timing.network_ns,
-            timing.qp_ns,
-            ready - started,
-            plan.publish_time_ns.saturating_sub(t.publish_time_ns),
-            state_age.max(1),
-        ];
-        if samples.try_send(sample).is_err() {
-            shared.dropped_samples.fetch_add(1, Ordering::Relaxed);
-        }
+    link.started(prepare_loop_thread(
+        config.timing.cpu,
+        config.timing.priority,
+        memory_lock,
+    ));
+    let node = options.names.node()?;
+    let ports = PlannerPorts::open(&node, &options.names)?;
+    let mut planning = PlanningLoop::new(step, ports, config, options.lockstep);
+    while !link.stop.load(Ordering::Relaxed)
+        && options.max_plans.is_none_or(|m| planning.published() < m)
+    {
+        planning.step(link)?;
     }
-    Ok(missed)
+    Ok(planning.missed_deadlines())
 }

@@ -1,23 +1,55 @@
-//! The planner's hot path allocates nothing: 300 planning steps (QPNet inference, the
-//! condensed QP, the plan and its checks) from varied states and goals, with the committed
-//! reaching model.
+//! The planner's loop body allocates nothing: [`PlanningLoop::step`], the function the
+//! process's loop thread runs, drives 300 triggers (one per new measurement) on real
+//! iceoryx2 channels with the committed reaching model, from varied states and goals:
+//! receiving the inputs, QPNet inference, the condensed QP, the plan and its checks, the
+//! publication and the timing sample.
+//!
+//! iceoryx2 0.10 allocates one small handle per loaned message (measured apart in
+//! plant-sim's allocation test); so the allocations counted here must be exactly the
+//! messages sent: the test's states and targets and the loop's plans. The budget and the
+//! age limits are widened: the test counts allocations, it does not time anything.
 
 use planner::config::PlannerConfig;
-use planner::goal::Goal;
+use planner::planning_loop::{PlannerLink, PlannerPorts, PlannerReceivers, PlanningLoop};
 use planner::process::load_step;
 use realtime::alloc_count::{CountingAllocator, allocations};
-use shm_schema::messages::{Plan, RobotState};
+use realtime::clock::monotonic_ns;
+use shm_schema::messages::{Plan, RobotState, TargetMeasurement};
+use shm_schema::{Channel, StackNames, open_channel};
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
 
 #[test]
-fn a_planning_step_allocates_nothing() {
+fn three_hundred_planning_steps_allocate_nothing() {
     let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let mut config = PlannerConfig::from_file(repo.join("assets/planner.toml")).unwrap();
     config.model = repo.join(&config.model);
     config.urdf = repo.join(&config.urdf);
-    let mut step = load_step(&config).unwrap();
+    config.timing.rate_hz = 0.0; // one plan per new measurement
+    config.limits.budget_ms = 60_000.0;
+    config.limits.max_state_age_ms = 60_000.0;
+    config.limits.max_measurement_age_ms = 60_000.0;
+    let step = load_step(&config).unwrap();
+
+    let names = StackNames::new(format!("vt{}_plan_noalloc_", std::process::id()), "vocam");
+    let node = names.node().unwrap();
+    let state_pub = open_channel::<RobotState>(&node, &names, Channel::RobotState)
+        .unwrap()
+        .publisher()
+        .unwrap();
+    let target_pub = open_channel::<TargetMeasurement>(&node, &names, Channel::Target)
+        .unwrap()
+        .publisher()
+        .unwrap();
+    let plan_sub = open_channel::<Plan>(&node, &names, Channel::Plan)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    let (link, PlannerReceivers { grants: _, samples }) = PlannerLink::new();
+    let ports = PlannerPorts::open(&node, &names).unwrap();
+    let mut planning = PlanningLoop::new(step, ports, &config, false);
+
     let mut state = RobotState {
         seq: 1,
         sim_time_ns: 0,
@@ -31,25 +63,51 @@ fn a_planning_step_allocates_nothing() {
         status: 0,
         _reserved: 0,
     };
-    let mut plan = Plan::from_accelerations(0, &state, 0.05, &[], 0);
-    let mut clock = realtime::clock::monotonic_ns;
-    let goals: Vec<Goal> = (0..10)
-        .map(|k| Goal::reach([0.5 + 0.02 * k as f64, -0.2 + 0.04 * k as f64, 0.4]))
-        .collect();
-    step.plan(&state, &goals[0], &mut plan, &mut clock).unwrap();
-    let before = allocations();
-    let mut planned = 0;
-    for k in 0..300 {
+    let mut target = TargetMeasurement {
+        seq: 0,
+        sim_time_ns: 0,
+        publish_time_ns: 0,
+        position: [0.5, -0.2, 0.4],
+        orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
+        source: shm_schema::messages::source::MOTION_CAPTURE,
+        _reserved: 0,
+    };
+    let mut plans_seen = 0u64;
+    let mut run = |k: usize, planning: &mut PlanningLoop| {
+        state.seq += 1;
         state.q[0] = -0.5 + 0.001 * k as f64;
         state.v[1] = 0.3 * ((k % 7) as f64 - 3.0) / 3.0;
-        if step
-            .plan(&state, &goals[k % 10], &mut plan, &mut clock)
-            .is_ok()
-        {
-            planned += 1;
+        state.publish_time_ns = monotonic_ns();
+        state_pub.send_copy(state).unwrap();
+        target.seq += 1;
+        target.position = [
+            0.5 + 0.02 * (k % 10) as f64,
+            -0.2 + 0.04 * (k % 10) as f64,
+            0.4,
+        ];
+        target.publish_time_ns = monotonic_ns();
+        target_pub.send_copy(target).unwrap();
+        planning.step(&link).unwrap();
+        while plan_sub.receive().unwrap().is_some() {
+            plans_seen += 1;
         }
+        while samples.try_recv().is_ok() {}
+    };
+    run(0, &mut planning);
+    let (before, published_before) = (allocations() as u64, planning.published());
+    for k in 1..=300 {
+        run(k, &mut planning);
     }
-    let during = allocations() - before;
+    let during = allocations() as u64 - before;
+    let planned = planning.published() - published_before;
     assert_eq!(planned, 300, "every step planned");
-    assert_eq!(during, 0, "{during} allocations in 300 planning steps");
+    assert_eq!(plans_seen, 301, "every plan published");
+    // Per step: a state and a target sent by the test, a plan by the loop.
+    assert_eq!(
+        during,
+        3 * 300,
+        "allocations in 300 planning steps beyond iceoryx2's one per message"
+    );
+    drop((planning, state_pub, target_pub, plan_sub, node));
+    names.remove_shared_memory_files();
 }

@@ -8,11 +8,14 @@
 //! - [`mocap`]: the emulated motion-capture system (rate, noise, latency).
 //! - [`camera`]: the ray-cast RGB-D camera.
 //! - [`mailbox`]: hands scene snapshots from the physics thread to the render thread.
-//! - [`process`]: the process: 1 kHz deadlines or lockstep, channels, threads, heartbeat.
+//! - [`physics_loop`]: the bodies of the loop threads ([`physics_loop::PhysicsLoop::step`],
+//!   [`physics_loop::render_pending`]), run by the process and by the allocation test.
+//! - [`process`]: the process: threads, channels, heartbeat, logs, exit report.
 
 pub mod camera;
 pub mod mailbox;
 pub mod mocap;
+pub mod physics_loop;
 pub mod plant;
 pub mod process;
 pub mod scenario;

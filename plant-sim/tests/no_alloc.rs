@@ -1,27 +1,32 @@
-//! The plant's hot path allocates nothing once set up: physics steps with command checks
-//! and brakes, the motion-capture emulator, the camera render, the snapshot mailbox, the
-//! event and timing-sample queues, missed-deadline accounting, and the iceoryx2 transfers of state, commands and frames.
-//! A counting global allocator sees zero Rust allocations over many cycles in vocam's code.
+//! The plant's hot path allocates nothing once set up. The test drives the loop bodies the
+//! process's threads run ([`PhysicsLoop::step`] and [`render_pending`]) on real iceoryx2
+//! channels, in both modes: real time (1 kHz deadlines, frames through the snapshot
+//! mailbox to the render body) and lockstep (frames rendered on the physics thread), with
+//! command checks (a NaN command every 7th step), brakes engaging and releasing (commands
+//! stop for 30 steps), a push, motion capture, missed-deadline accounting and the event
+//! and timing-sample queues. A counting global allocator sees every Rust allocation.
 //! (MuJoCo's own C code works inside the arena of its mjData and does not go through this
 //! allocator.)
 //!
 //! iceoryx2 0.10 itself allocates one small reference-counted handle (48 bytes, from the
 //! allocator's thread cache) per loaned sample, inside `loan_uninit`; `send_copy` loans
-//! too. That is outside our control; the test pins it to exactly one allocation per sent
-//! message so that any growth, there or here, fails.
+//! too. That is outside our control. The test measures it apart, on a publisher of its
+//! own (exactly one allocation per message), and then requires the loop's allocations to
+//! be exactly one per message the loop and the test sent: any growth, in iceoryx2 or in
+//! vocam's code, fails.
 
 use realtime::alloc_count::{CountingAllocator, allocations};
-use std::cell::Cell;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
 
-use iceoryx2::prelude::*;
-use plant_sim::camera::{RgbdCamera, SceneSnapshot};
-use plant_sim::mailbox::SnapshotMailbox;
+use plant_sim::camera::RgbdCamera;
 use plant_sim::mocap::MotionCaptureEmulator;
-use plant_sim::plant::{Plant, PlantEvent};
+use plant_sim::physics_loop::{
+    LoopLink, LoopReceivers, LoopSettings, PhysicsLoop, PhysicsPorts, render_pending,
+};
+use plant_sim::plant::Plant;
 use plant_sim::scenario::Scenario;
 use plant_sim::scene::{SceneConfig, scene_model};
-use realtime::{MissedDeadlines, Wake};
 use shm_schema::messages::{CameraFrame, JOINTS, RobotState, TorqueCommand, command_mode};
 use shm_schema::{Channel, StackNames, open_channel};
 
@@ -34,151 +39,199 @@ fn asset(name: &str) -> PathBuf {
         .join(name)
 }
 
+/// Messages the loops sent so far: states, motion-capture samples, frames.
+fn messages_sent(physics: &PhysicsLoop, rendered: u64) -> u64 {
+    let r = physics.report();
+    (r.steps + 1) + r.mocap_measurements + r.frames + rendered
+}
+
 #[test]
-fn the_plant_hot_path_allocates_nothing() {
+fn the_plant_loop_bodies_allocate_nothing() {
     let scene = SceneConfig::from_file(asset("scene.toml")).unwrap();
     let model = scene_model(&asset("iiwa14.urdf"), &scene).unwrap();
     let robot = robot_model::Model::from_urdf_file(asset("iiwa14.urdf")).unwrap();
     let effort: [f64; JOINTS] = std::array::from_fn(|j| robot.limits[j].effort);
     let text = "[[push]]\nstart_s = 0.05\nduration_s = 0.05\nbody = \"iiwa_link_4\"\nforce = [0.0, 30.0, 0.0]\n";
     let scenario = Scenario::from_toml(text, Path::new("push.toml"), &scene).unwrap();
-    let mut plant = Plant::new(&model, &scene.plant, scenario, effort).unwrap();
-    let mut mocap = MotionCaptureEmulator::new(&scene.motion_capture, 1).unwrap();
-    let mut camera = RgbdCamera::new(&model, &scene.camera, 1).unwrap();
-    let mailbox = SnapshotMailbox::default();
-    let mut missed = MissedDeadlines::default();
-    let (samples, sample_rx) = std::sync::mpsc::sync_channel::<[u64; 6]>(64);
-    let (events, event_rx) = std::sync::mpsc::sync_channel::<PlantEvent>(64);
+    let settings = |lockstep| LoopSettings {
+        lockstep,
+        camera: true,
+        timestep_ns: 1_000_000,
+        // A frame every 10 steps, so the counted window renders many.
+        frame_period_ns: 10_000_000,
+        duration_ns: None,
+        max_steps: None,
+        lockstep_timeout_ns: 100_000_000,
+    };
 
     let names = StackNames::new(format!("vt{}_noalloc_", std::process::id()), "vocam");
     let node = names.node().unwrap();
-    let state_chan = open_channel::<RobotState>(&node, &names, Channel::RobotState).unwrap();
+    let (link, LoopReceivers { events, samples }) = LoopLink::new(0);
+    // Real time: frames go through the mailbox to the render body.
+    let ports = PhysicsPorts::open(&node, &names, false).unwrap();
+    let plant = Plant::new(&model, &scene.plant, scenario.clone(), effort).unwrap();
+    let mocap = MotionCaptureEmulator::new(&scene.motion_capture, 1).unwrap();
+    let mut real_time = PhysicsLoop::new(plant, mocap, None, ports, settings(false));
+    let frame_pub = open_channel::<CameraFrame>(&node, &names, Channel::CameraFrame)
+        .unwrap()
+        .publisher()
+        .unwrap();
+    let mut render_camera = RgbdCamera::new(&model, &scene.camera, 1).unwrap();
     let command_chan =
         open_channel::<TorqueCommand>(&node, &names, Channel::TorqueCommand).unwrap();
-    let frame_chan = open_channel::<CameraFrame>(&node, &names, Channel::CameraFrame).unwrap();
-    let (state_pub, state_sub) = (
-        state_chan.publisher().unwrap(),
-        state_chan.subscriber().unwrap(),
-    );
-    let (command_pub, command_sub) = (
-        command_chan.publisher().unwrap(),
-        command_chan.subscriber().unwrap(),
-    );
-    let (frame_pub, frame_sub) = (
-        frame_chan.publisher().unwrap(),
-        frame_chan.subscriber().unwrap(),
-    );
+    let command_pub = command_chan.publisher().unwrap();
+    let state_sub = open_channel::<RobotState>(&node, &names, Channel::RobotState)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    let frame_sub = open_channel::<CameraFrame>(&node, &names, Channel::CameraFrame)
+        .unwrap()
+        .subscriber()
+        .unwrap();
 
     let mut gravity = robot_model::Data::new(&robot);
-    let mut tau = [[0.0; JOINTS]; 2];
-    tau[1][3] = f64::NAN; // every 7th command is rejected
-    let ipc_allocations = Cell::new(0);
-    let sends = Cell::new(0);
-    // Runs one iceoryx2 transfer, booking its allocations apart from vocam's own.
-    let mut ipc = |f: &mut dyn FnMut() -> usize| {
-        let before = allocations();
-        sends.set(sends.get() + f());
-        ipc_allocations.set(ipc_allocations.get() + allocations() - before);
-    };
-    let mut cycle = |k: u64, plant: &mut Plant, ipc: &mut dyn FnMut(&mut dyn FnMut() -> usize)| {
-        let g = robot_model::gravity_torques(&robot, &mut gravity, &plant.state().q);
-        let mut command = TorqueCommand {
+    let mut nan = [0.0; JOINTS];
+    nan[3] = f64::NAN;
+    let commands_sent = std::cell::Cell::new(0u64);
+    // The controller's side of one step: answer the newest state (gravity compensation),
+    // except when commands stop (brakes) and every 7th command, which is NaN (refused).
+    let mut answer = |k: u64, state: &RobotState| {
+        if (300..330).contains(&k) {
+            return;
+        }
+        let g = robot_model::gravity_torques(&robot, &mut gravity, &state.q);
+        let command = TorqueCommand {
             seq: k + 1,
-            state_seq: plant.state().seq,
-            publish_time_ns: 0,
-            tau: std::array::from_fn(|j| g[j] + tau[0][j]),
+            state_seq: state.seq,
+            publish_time_ns: realtime::clock::monotonic_ns(),
+            tau: if k % 7 == 6 {
+                nan
+            } else {
+                std::array::from_fn(|j| g[j])
+            },
             mode: command_mode::TRACK,
             _reserved: 0,
         };
-        if k % 7 == 6 {
-            command.tau = tau[1];
-        }
-        // Commands stop for a while in the middle, to engage and release the brakes.
-        if !(300..330).contains(&k) {
-            ipc(&mut || {
-                command_pub.send_copy(command).unwrap();
-                1
-            });
-        }
-        let mut received = None;
-        ipc(&mut || {
-            while let Some(sample) = command_sub.receive().unwrap() {
-                received = Some(*sample.payload());
-            }
-            0
-        });
-        plant.step(received.as_ref(), &mut |e| {
-            let _ = events.try_send(e);
-        });
-        ipc(&mut || {
-            state_pub.send_copy(*plant.state()).unwrap();
-            let _ = state_sub.receive().unwrap();
-            1
-        });
-        let (p, q) = plant.target_pose();
-        mocap.on_step(plant.state().sim_time_ns, p, q, |_| {});
-        let snapshot = SceneSnapshot::capture(plant.data(), plant.state().sim_time_ns);
-        mailbox.post(&snapshot);
-        if k.is_multiple_of(33) {
-            let (_, snapshot) = mailbox.take_newer(0).unwrap();
-            let mut loaned = None;
-            ipc(&mut || {
-                loaned = Some(frame_pub.loan_uninit().unwrap());
-                1
-            });
-            let mut sample = loaned.take().unwrap();
-            unsafe { CameraFrame::placement_default(sample.payload_mut().as_mut_ptr()) };
-            let mut sample = unsafe { sample.assume_init() };
-            camera.render(&snapshot, k, sample.payload_mut());
-            let mut sample = Some(sample);
-            ipc(&mut || {
-                sample.take().unwrap().send().unwrap();
-                let _ = frame_sub.receive().unwrap();
-                0
-            });
-        }
-        let wake = Wake {
-            deadline_ns: k * 1_000_000,
-            woke_ns: k * 1_000_000 + 20_000,
-            missed: 0,
-        };
-        missed.record(&wake);
-        let _ = samples.try_send([wake.latency_ns(), 1_000_000, 15_000 + k, 0, 0, 0]);
-        while sample_rx.try_recv().is_ok() {}
-        while event_rx.try_recv().is_ok() {}
+        command_pub.send_copy(command).unwrap();
+        commands_sent.set(commands_sent.get() + 1);
     };
+    let mut drain = || {
+        while state_sub.receive().unwrap().is_some() {}
+        while frame_sub.receive().unwrap().is_some() {}
+        while events.try_recv().is_ok() {}
+        while samples.try_recv().is_ok() {}
+    };
+
+    let mut seen = 0;
+    let mut rendered = 0u64;
+    let mut real_time_steps = |physics: &mut PhysicsLoop,
+                               range: std::ops::Range<u64>,
+                               rendered: &mut u64,
+                               answer: &mut dyn FnMut(u64, &RobotState),
+                               drain: &mut dyn FnMut()| {
+        for k in range {
+            answer(k, physics.plant().state());
+            assert_eq!(physics.step(&link).unwrap(), None);
+            if render_pending(&mut render_camera, &frame_pub, &link, 10_000_000, &mut seen).unwrap()
+            {
+                *rendered += 1;
+            }
+            drain();
+        }
+    };
+    real_time.start(&link).unwrap();
     // Warm up (first-use initialisation inside iceoryx2 and std), then count.
-    for k in 0..50 {
-        cycle(k, &mut plant, &mut ipc);
-    }
+    real_time_steps(
+        &mut real_time,
+        0..50,
+        &mut rendered,
+        &mut answer,
+        &mut drain,
+    );
     let before = allocations();
-    let (ipc_before, sends_before) = (ipc_allocations.get(), sends.get());
-    for k in 50..1000 {
-        cycle(k, &mut plant, &mut ipc);
+    let (sent_before, commands_before) = (messages_sent(&real_time, rendered), commands_sent.get());
+    real_time_steps(
+        &mut real_time,
+        50..1000,
+        &mut rendered,
+        &mut answer,
+        &mut drain,
+    );
+    let real_time_allocations = (allocations() - before) as u64;
+    let real_time_messages =
+        messages_sent(&real_time, rendered) - sent_before + commands_sent.get() - commands_before;
+    let report = real_time.report();
+    assert!(report.rejected_commands > 100, "{report:?}");
+    assert_eq!(
+        report.brake_engagements, 1,
+        "the gap in the commands: {report:?}"
+    );
+    assert!(
+        rendered > 80,
+        "{rendered} frames rendered by the render body"
+    );
+    assert_eq!(
+        link.steps.load(Ordering::Relaxed),
+        1000,
+        "every step counted"
+    );
+    drop(real_time);
+
+    // Lockstep: frames rendered on the physics thread, one step per answering command.
+    let ports = PhysicsPorts::open(&node, &names, true).unwrap();
+    let plant = Plant::new(&model, &scene.plant, scenario, effort).unwrap();
+    let mocap = MotionCaptureEmulator::new(&scene.motion_capture, 1).unwrap();
+    let camera = RgbdCamera::new(&model, &scene.camera, 1).unwrap();
+    let mut lockstep = PhysicsLoop::new(plant, mocap, Some(camera), ports, settings(true));
+    let lockstep_steps = |physics: &mut PhysicsLoop,
+                          range: std::ops::Range<u64>,
+                          answer: &mut dyn FnMut(u64, &RobotState),
+                          drain: &mut dyn FnMut()| {
+        for k in range {
+            answer(k, physics.plant().state());
+            assert_eq!(physics.step(&link).unwrap(), None);
+            drain();
+        }
+    };
+    lockstep.start(&link).unwrap();
+    lockstep_steps(&mut lockstep, 0..50, &mut answer, &mut drain);
+    let before = allocations();
+    let (sent_before, commands_before) = (messages_sent(&lockstep, 0), commands_sent.get());
+    lockstep_steps(&mut lockstep, 50..290, &mut answer, &mut drain);
+    let lockstep_allocations = (allocations() - before) as u64;
+    let lockstep_messages =
+        messages_sent(&lockstep, 0) - sent_before + commands_sent.get() - commands_before;
+    assert!(lockstep.report().frames > 20, "{:?}", lockstep.report());
+
+    // iceoryx2's own share, measured apart: one allocation per loaned message.
+    let state = *lockstep.plant().state();
+    let before = allocations();
+    for _ in 0..100 {
+        command_pub
+            .send_copy(TorqueCommand {
+                seq: 0,
+                state_seq: state.seq,
+                publish_time_ns: 0,
+                tau: [0.0; JOINTS],
+                mode: command_mode::HOLD,
+                _reserved: 0,
+            })
+            .unwrap();
     }
-    let total = allocations() - before;
-    let (ipc_allocs, sent) = (
-        ipc_allocations.get() - ipc_before,
-        sends.get() - sends_before,
-    );
-    assert!(plant.state().rejected_commands > 100);
     assert_eq!(
-        total - ipc_allocs,
-        0,
-        "vocam allocations in 950 plant cycles"
-    );
-    assert_eq!(
-        ipc_allocs, sent,
+        allocations() - before,
+        100,
         "iceoryx2: one handle per loaned sample, no more"
     );
-    drop((
-        state_pub,
-        state_sub,
-        command_pub,
-        command_sub,
-        frame_pub,
-        frame_sub,
-    ));
-    drop((state_chan, command_chan, frame_chan, node));
+    assert_eq!(
+        real_time_allocations, real_time_messages,
+        "real time: allocations beyond iceoryx2's one per message ({real_time_messages} messages)"
+    );
+    assert_eq!(
+        lockstep_allocations, lockstep_messages,
+        "lockstep: allocations beyond iceoryx2's one per message ({lockstep_messages} messages)"
+    );
+    drop((lockstep, frame_pub, command_pub, state_sub, frame_sub));
+    drop((command_chan, node));
     names.remove_shared_memory_files();
 }

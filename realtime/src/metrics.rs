@@ -15,8 +15,10 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant, SystemTime};
 
 use hdrhistogram::Histogram;
-use hdrhistogram::serialization::V2DeflateSerializer;
-use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
+use hdrhistogram::serialization::interval_log::{
+    IntervalLogWriterBuilder, IntervalLogWriterError, Tag,
+};
+use hdrhistogram::serialization::{V2DeflateSerializeError, V2DeflateSerializer};
 
 use crate::{Percentiles, percentiles};
 
@@ -39,8 +41,12 @@ pub enum MetricsLogError {
         #[source]
         source: std::io::Error,
     },
-    #[error("cannot encode a histogram for {path}: {detail}")]
-    Encode { path: PathBuf, detail: String },
+    #[error("cannot encode a histogram for {path}: {source}")]
+    Encode {
+        path: PathBuf,
+        #[source]
+        source: IntervalLogWriterError<V2DeflateSerializeError>,
+    },
 }
 
 pub struct MetricsLog<const N: usize> {
@@ -132,9 +138,9 @@ impl<const N: usize> MetricsLog<N> {
                 for (name, h) in self.names.iter().zip(&self.interval) {
                     writer
                         .write_histogram(h, start, length, Tag::new(name))
-                        .map_err(|e| MetricsLogError::Encode {
+                        .map_err(|source| MetricsLogError::Encode {
                             path: path.clone(),
-                            detail: format!("{e:?}"),
+                            source,
                         })?;
                 }
             }

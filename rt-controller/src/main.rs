@@ -28,6 +28,11 @@ struct Args {
     /// One cycle per new robot state (with `plant-sim --lockstep`) instead of on the clock.
     #[arg(long)]
     lockstep: bool,
+    /// With --lockstep: the planner's lockstep period (s of simulated time); at each state
+    /// on that grid the cycle waits for the plan made from that state, so the lockstep
+    /// stack is deterministic.
+    #[arg(long, requires = "lockstep")]
+    lockstep_plan_period_s: Option<f64>,
     /// Stop after this many cycles.
     #[arg(long)]
     max_cycles: Option<u64>,
@@ -66,11 +71,17 @@ fn run_main() -> anyhow::Result<()> {
     if let Some(dir) = &args.run_dir {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
+    let lockstep_plan_period_ns = match args.lockstep_plan_period_s {
+        Some(p) if p.is_finite() && p >= 1e-3 => Some((p * 1e9).round() as u64),
+        Some(p) => anyhow::bail!("--lockstep-plan-period-s {p}: must be at least 0.001 s"),
+        None => None,
+    };
     let options = ControllerOptions {
         urdf: args.urdf.clone(),
         config,
         names: StackNames::new(args.prefix.clone(), args.root.clone()),
         lockstep: args.lockstep,
+        lockstep_plan_period_ns,
         max_cycles: args.max_cycles,
         run_dir: args.run_dir.clone(),
     };

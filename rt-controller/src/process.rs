@@ -14,38 +14,25 @@
 //!   `rt-controller-summary.json`.
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::Receiver;
 use std::time::Duration;
 
-use realtime::clock::{monotonic_ns, sleep_ns};
+use realtime::clock::monotonic_ns;
 use realtime::events::{EventFile, event_log_name};
-use realtime::metrics::{MetricsLog, NO_VALUE};
+use realtime::metrics::MetricsLog;
 use realtime::setup::{RealtimeGrants, lock_memory, prepare_loop_thread};
-use realtime::{CycleTimer, MissedDeadlines, Percentiles};
+use realtime::{MissedDeadlines, Percentiles};
 use serde::Serialize;
-use shm_schema::messages::{
-    Heartbeat, Plan, RobotState, TorqueCommand, command_mode, heartbeat_flags,
-};
-use shm_schema::{Channel, ChannelError, StackNames, open_channel};
+use shm_schema::messages::{Heartbeat, command_mode, heartbeat_flags};
+use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
 
 use crate::config::ControllerConfig;
+pub use crate::control_loop::CONTROLLER_METRICS;
+use crate::control_loop::{
+    ControlLink, ControlLoop, ControlReceivers, ControllerPorts, LoopMessage, Trigger,
+};
 use crate::controller::{Controller, ControllerEvent, Counters, Mode, Reason};
-
-/// The controller's timing metrics (ns), in the order of a sample.
-pub const CONTROLLER_METRICS: [&str; 5] = [
-    // How late after its deadline a cycle started.
-    "wake_latency",
-    // Time between the starts of consecutive cycles.
-    "cycle_period",
-    // Receive, control law, send.
-    "cycle_compute",
-    // Age of the robot state used, from its publication to the cycle's start.
-    "state_age",
-    // Age of a new plan when the controller first takes it (publication to cycle start).
-    "plan_age",
-];
-type Sample = [u64; CONTROLLER_METRICS.len()];
 
 #[derive(Debug, Clone)]
 pub struct ControllerOptions {
@@ -54,6 +41,9 @@ pub struct ControllerOptions {
     pub names: StackNames,
     /// Run one cycle per new robot state instead of on the clock (with a lockstep plant).
     pub lockstep: bool,
+    /// In lockstep: the planner's period of simulated time; at each state on that grid the
+    /// cycle waits for the plan made from it (see [`Trigger::Lockstep`]).
+    pub lockstep_plan_period_ns: Option<u64>,
     /// Stop after this many cycles.
     pub max_cycles: Option<u64>,
     /// Folder for the interval log, the event log and the summary.
@@ -70,12 +60,8 @@ pub enum ControllerProcessError {
     },
     #[error(transparent)]
     Channel(#[from] ChannelError),
-    #[error("{what} on '{channel}' failed: {detail}")]
-    Transfer {
-        what: &'static str,
-        channel: &'static str,
-        detail: String,
-    },
+    #[error(transparent)]
+    Transfer(#[from] TransferError),
     #[error(transparent)]
     Metrics(#[from] realtime::metrics::MetricsLogError),
     #[error("cannot write {path}: {source}")]
@@ -106,34 +92,7 @@ pub struct ControllerReport {
     pub metrics_ns: Vec<(&'static str, Percentiles)>,
 }
 
-struct Shared {
-    stop: AtomicBool,
-    cycles: AtomicU64,
-    missed: AtomicU64,
-    mode: AtomicU32,
-    dropped_samples: AtomicU64,
-    dropped_events: AtomicU64,
-}
-
-enum LoopMessage {
-    Started(RealtimeGrants),
-    /// An event and when it happened (monotonic ns).
-    Event(ControllerEvent, u64),
-}
-
 const THREAD_STACK: usize = 8 << 20;
-
-fn transfer(
-    what: &'static str,
-    channel: &'static str,
-    e: impl std::fmt::Debug,
-) -> ControllerProcessError {
-    ControllerProcessError::Transfer {
-        what,
-        channel,
-        detail: format!("{e:?}"),
-    }
-}
 
 fn mode_name(mode: Mode) -> &'static str {
     match mode {
@@ -235,17 +194,14 @@ pub fn run(
     let node = options.names.node()?;
     let heartbeat =
         open_channel::<Heartbeat>(&node, &options.names, Channel::Heartbeat)?.publisher()?;
-    let shared = Shared {
-        stop: AtomicBool::new(false),
-        cycles: AtomicU64::new(0),
-        missed: AtomicU64::new(0),
-        mode: AtomicU32::new(command_mode::HOLD),
-        dropped_samples: AtomicU64::new(0),
-        dropped_events: AtomicU64::new(0),
-    };
-    let (message_tx, message_rx) = sync_channel::<LoopMessage>(256);
-    let (sample_tx, sample_rx) = sync_channel::<Sample>(8192);
-    let shared = &shared;
+    let (
+        link,
+        ControlReceivers {
+            messages: message_rx,
+            samples: sample_rx,
+        },
+    ) = ControlLink::new();
+    let link = &link;
     let controller = Controller::new(model, options.config.clone());
 
     std::thread::scope(|s| {
@@ -253,14 +209,7 @@ pub fn run(
             .name("rt-loop".into())
             .stack_size(THREAD_STACK)
             .spawn_scoped(s, move || {
-                loop_thread(
-                    options,
-                    controller,
-                    memory_lock,
-                    shared,
-                    message_tx,
-                    sample_tx,
-                )
+                loop_thread(options, controller, memory_lock, link)
             })
             .map_err(ControllerProcessError::Spawn)?;
 
@@ -300,7 +249,7 @@ pub fn run(
             });
             if metrics.interval_due(Duration::from_secs(1)) {
                 metrics.write_interval()?;
-                let missed = shared.missed.load(Ordering::Relaxed);
+                let missed = link.missed.load(Ordering::Relaxed);
                 if missed > missed_logged {
                     let line = format!(
                         "{} missed deadline(s) in the last second ({missed} in all)",
@@ -312,12 +261,12 @@ pub fn run(
             }
             let now = monotonic_ns();
             if now >= next_heartbeat {
-                let mode = mode_of(shared.mode.load(Ordering::Relaxed));
+                let mode = mode_of(link.mode.load(Ordering::Relaxed));
                 hb.seq += 1;
                 hb.publish_time_ns = now;
                 hb.mode = mode.command_mode();
-                hb.cycles = shared.cycles.load(Ordering::Relaxed);
-                hb.overruns = shared.missed.load(Ordering::Relaxed);
+                hb.cycles = link.cycles.load(Ordering::Relaxed);
+                hb.overruns = link.missed.load(Ordering::Relaxed);
                 hb.flags = grants.as_ref().map_or(0, |g| {
                     heartbeat_flags::realtime_refusals(
                         g.fifo.is_some(),
@@ -331,14 +280,14 @@ pub fn run(
                 };
                 heartbeat
                     .send_copy(hb)
-                    .map_err(|e| transfer("send", "heartbeat", e))?;
+                    .map_err(TransferError::send(Channel::Heartbeat))?;
                 next_heartbeat = now + 1_000_000_000;
             }
             if stop.load(Ordering::Relaxed) || node.wait(Duration::from_millis(10)).is_err() {
-                shared.stop.store(true, Ordering::Relaxed);
+                link.stop.store(true, Ordering::Relaxed);
             }
         }
-        shared.stop.store(true, Ordering::Relaxed);
+        link.stop.store(true, Ordering::Relaxed);
         let (counters, missed, final_mode) = handle
             .join()
             .map_err(|_| ControllerProcessError::Panicked)??;
@@ -354,8 +303,8 @@ pub fn run(
             mode_changes: counters.mode_changes,
             final_mode: mode_name(final_mode),
             missed_deadlines: missed,
-            dropped_samples: shared.dropped_samples.load(Ordering::Relaxed),
-            dropped_events: shared.dropped_events.load(Ordering::Relaxed),
+            dropped_samples: link.dropped_samples.load(Ordering::Relaxed),
+            dropped_events: link.dropped_events.load(Ordering::Relaxed),
             realtime_refusals: grants.map(|g| g.refusals()).unwrap_or_default(),
             metrics_ns: metrics.summary(),
         };
@@ -388,118 +337,39 @@ fn drain(
 
 fn loop_thread(
     options: &ControllerOptions,
-    mut controller: Controller,
+    controller: Controller,
     memory_lock: Result<(), String>,
-    shared: &Shared,
-    messages: SyncSender<LoopMessage>,
-    samples: SyncSender<Sample>,
+    link: &ControlLink,
 ) -> Result<(Counters, MissedDeadlines, Mode), ControllerProcessError> {
     let config = &options.config;
-    let grants = prepare_loop_thread(config.timing.cpu, config.timing.priority, memory_lock);
-    let _ = messages.try_send(LoopMessage::Started(grants));
-    let names = &options.names;
-    let node = names.node()?;
-    let states = open_channel::<RobotState>(&node, names, Channel::RobotState)?.subscriber()?;
-    let plans = open_channel::<Plan>(&node, names, Channel::Plan)?.subscriber()?;
-    let commands =
-        open_channel::<TorqueCommand>(&node, names, Channel::TorqueCommand)?.publisher()?;
-
-    let mut timer = CycleTimer::new(config.period_ns());
-    let mut missed = MissedDeadlines::default();
-    let mut last_wake_ns = None;
-    let mut last_state_seq = None;
-    loop {
-        if shared.stop.load(Ordering::Relaxed)
-            || options
-                .max_cycles
-                .is_some_and(|m| controller.counters().cycles >= m)
-        {
-            break;
+    link.started(prepare_loop_thread(
+        config.timing.cpu,
+        config.timing.priority,
+        memory_lock,
+    ));
+    let node = options.names.node()?;
+    let ports = ControllerPorts::open(&node, &options.names)?;
+    let trigger = if options.lockstep {
+        Trigger::Lockstep {
+            plan_period_ns: options.lockstep_plan_period_ns,
         }
-        let mut sample = [NO_VALUE; CONTROLLER_METRICS.len()];
-        let mut new_state = None;
-        let started = if options.lockstep {
-            // One cycle per new state; poll without spinning (two cores).
-            loop {
-                while let Some(s) = states
-                    .receive()
-                    .map_err(|e| transfer("receive", "robot_state", e))?
-                {
-                    new_state = Some(*s.payload());
-                }
-                if new_state.is_some_and(|s| Some(s.seq) != last_state_seq)
-                    || shared.stop.load(Ordering::Relaxed)
-                {
-                    break;
-                }
-                sleep_ns(20_000);
-            }
-            if new_state.is_none() {
-                break; // stopping
-            }
-            monotonic_ns()
-        } else {
-            let wake = timer.wait();
-            missed.record(&wake);
-            shared.missed.store(missed.total, Ordering::Relaxed);
-            sample[0] = wake.latency_ns();
-            if let Some(last) = last_wake_ns {
-                sample[1] = wake.woke_ns - last;
-            }
-            last_wake_ns = Some(wake.woke_ns);
-            let started = monotonic_ns();
-            while let Some(s) = states
-                .receive()
-                .map_err(|e| transfer("receive", "robot_state", e))?
-            {
-                new_state = Some(*s.payload());
-            }
-            started
-        };
-        let mut new_plan = None;
-        while let Some(p) = plans
-            .receive()
-            .map_err(|e| transfer("receive", "plan", e))?
-        {
-            new_plan = Some(*p.payload());
+    } else {
+        Trigger::Clock
+    };
+    let mut control = ControlLoop::new(controller, ports, config.period_ns(), trigger);
+    while !link.stop.load(Ordering::Relaxed)
+        && options
+            .max_cycles
+            .is_none_or(|m| control.controller().counters().cycles < m)
+    {
+        if !control.cycle(link)? {
+            break; // stopping
         }
-        if let Some(p) = &new_plan {
-            sample[4] = started.saturating_sub(p.publish_time_ns);
-        }
-        if let Some(s) = &new_state {
-            last_state_seq = Some(s.seq);
-            sample[3] = started.saturating_sub(s.publish_time_ns);
-        }
-        let command = controller.cycle(
-            new_state.as_ref(),
-            new_plan.as_ref(),
-            monotonic_ns(),
-            &mut |event| {
-                if messages
-                    .try_send(LoopMessage::Event(event, monotonic_ns()))
-                    .is_err()
-                {
-                    shared.dropped_events.fetch_add(1, Ordering::Relaxed);
-                }
-            },
-        );
-        if let Some(command) = command {
-            let mut command = *command;
-            command.publish_time_ns = monotonic_ns();
-            commands
-                .send_copy(command)
-                .map_err(|e| transfer("send", "torque_command", e))?;
-        }
-        sample[2] = monotonic_ns() - started;
-        if samples.try_send(sample).is_err() {
-            shared.dropped_samples.fetch_add(1, Ordering::Relaxed);
-        }
-        shared
-            .cycles
-            .store(controller.counters().cycles, Ordering::Relaxed);
-        shared
-            .mode
-            .store(controller.mode().command_mode(), Ordering::Relaxed);
     }
-    Ok((controller.counters(), missed, controller.mode()))
+    let controller = control.controller();
+    Ok((
+        controller.counters(),
+        control.missed_deadlines(),
+        controller.mode(),
+    ))
 }

@@ -1,14 +1,26 @@
-//! The controller's cycle allocates nothing: 10,000 cycles against an in-process plant,
-//! through replanning, a plan running out, a NaN plan, a stale state and the blends, with
-//! the timing-sample and event queues of the real loop, under a counting allocator.
-//! (iceoryx2's own per-loan allocation is covered by plant-sim's allocation test; the
-//! controller's IPC calls are the same `receive` and `send_copy`.)
+//! The controller's loop body allocates nothing: [`ControlLoop::cycle`], the function the
+//! process's loop thread runs, drives 10,000 cycles on real iceoryx2 channels against an
+//! in-process plant, through replanning, a plan running out, a NaN plan, a stale state
+//! and the blends, with the timing-sample and event queues of the real loop, under a
+//! counting allocator; then 500 cycles in lockstep mode. The clock runs at 5 kHz here so
+//! the test is quick; the cycle is the same.
+//!
+//! iceoryx2 0.10 allocates one small handle per loaned message (measured apart in
+//! plant-sim's allocation test); so the allocations counted here must be exactly the
+//! messages sent: the controller's commands and the test's states and plans.
 
 mod common;
 
+use std::cell::Cell;
+
 use common::{plan_from, swing, world};
 use realtime::alloc_count::{CountingAllocator, allocations};
+use rt_controller::control_loop::{
+    ControlLink, ControlLoop, ControlReceivers, ControllerPorts, Trigger,
+};
 use rt_controller::controller::Mode;
+use shm_schema::messages::{Plan, RobotState, TorqueCommand};
+use shm_schema::{Channel, StackNames, open_channel};
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
@@ -17,52 +29,98 @@ static GLOBAL: CountingAllocator = CountingAllocator;
 fn ten_thousand_controller_cycles_allocate_nothing() {
     let w = world();
     let mut plant = w.plant();
-    let mut controller = w.controller();
-    let (samples, sample_rx) = std::sync::mpsc::sync_channel::<[u64; 4]>(64);
-    let (events, event_rx) = std::sync::mpsc::sync_channel(64);
-    let mut modes_seen = [false; 3];
+    let names = StackNames::new(format!("vt{}_ctl_noalloc_", std::process::id()), "vocam");
+    let node = names.node().unwrap();
+    let state_pub = open_channel::<RobotState>(&node, &names, Channel::RobotState)
+        .unwrap()
+        .publisher()
+        .unwrap();
+    let plan_pub = open_channel::<Plan>(&node, &names, Channel::Plan)
+        .unwrap()
+        .publisher()
+        .unwrap();
+    let command_sub = open_channel::<TorqueCommand>(&node, &names, Channel::TorqueCommand)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    let (link, ControlReceivers { messages, samples }) = ControlLink::new();
+    let ports = ControllerPorts::open(&node, &names).unwrap();
+    let mut control = ControlLoop::new(w.controller(), ports, 200_000, Trigger::Clock);
+
+    let sent = Cell::new(0u64);
+    let modes_seen = Cell::new([false; 3]);
     let mut plans_made = 0u64;
-    let mut run = |k: u64, plant: &mut plant_sim::plant::Plant| {
+    let mut run = |k: u64, control: &mut ControlLoop, plant: &mut plant_sim::plant::Plant| {
         let state = *plant.state();
         // Replan at 20 Hz, except from 2000 to 3500 (the plan runs out: hold); a NaN plan
         // at 5000; the state freezes from 7000 to 7200 (stale-state hold).
-        let plan = (k.is_multiple_of(50) && !(2000..3500).contains(&k)).then(|| {
+        if k.is_multiple_of(50) && !(2000..3500).contains(&k) {
             plans_made += 1;
             let mut p = plan_from(&state, plans_made, 0.05, 16, |t| swing(k as f64 * 1e-3 + t));
             if k == 5000 {
                 p.v[4][1] = f64::NAN;
             }
-            p
-        });
-        let offered = if (7000..7200).contains(&k) {
-            None
-        } else {
-            Some(&state)
-        };
-        let command = controller
-            .cycle(offered, plan.as_ref(), k, &mut |e| {
-                let _ = events.try_send(e);
-            })
-            .copied();
+            plan_pub.send_copy(p).unwrap();
+            sent.set(sent.get() + 1);
+        }
+        if !(7000..7200).contains(&k) {
+            state_pub.send_copy(state).unwrap();
+            sent.set(sent.get() + 1);
+        }
+        assert!(control.cycle(&link).unwrap());
+        let mut command = None;
+        while let Some(c) = command_sub.receive().unwrap() {
+            command = Some(*c.payload());
+            sent.set(sent.get() + 1);
+        }
         plant.step(command.as_ref(), &mut |_| {});
-        let _ = samples.try_send([k, k, k, k]);
-        while sample_rx.try_recv().is_ok() {}
-        while event_rx.try_recv().is_ok() {}
-        modes_seen[controller.mode().command_mode() as usize] = true;
+        while samples.try_recv().is_ok() {}
+        while messages.try_recv().is_ok() {}
+        let mut seen = modes_seen.get();
+        seen[control.controller().mode().command_mode() as usize] = true;
+        modes_seen.set(seen);
     };
     for k in 0..100 {
-        run(k, &mut plant);
+        run(k, &mut control, &mut plant);
     }
-    let before = allocations();
+    let (before, sent_before) = (allocations() as u64, sent.get());
     for k in 100..10_100 {
-        run(k, &mut plant);
+        run(k, &mut control, &mut plant);
     }
-    let allocations = allocations() - before;
-    assert_eq!(allocations, 0, "allocations in 10,000 controller cycles");
+    let allocations_real_time = allocations() as u64 - before;
+    let messages_real_time = sent.get() - sent_before;
     assert!(
-        modes_seen.iter().all(|m| *m),
-        "every mode was exercised: {modes_seen:?}"
+        modes_seen.get().iter().all(|m| *m),
+        "every mode was exercised: {:?}",
+        modes_seen.get()
     );
-    assert_eq!(controller.counters().rejected_plans, 1);
-    assert_eq!(controller.mode(), Mode::Track);
+    assert_eq!(control.controller().counters().rejected_plans, 1);
+    assert_eq!(control.controller().mode(), Mode::Track);
+    assert_eq!(
+        allocations_real_time, messages_real_time,
+        "allocations in 10,000 controller cycles beyond iceoryx2's one per message"
+    );
+
+    // Lockstep: one cycle per new state (each published before the cycle, so it never
+    // waits), the rest as above.
+    let ports = ControllerPorts::open(&node, &names).unwrap();
+    let trigger = Trigger::Lockstep {
+        plan_period_ns: Some(50_000_000),
+    };
+    let mut control = ControlLoop::new(w.controller(), ports, 200_000, trigger);
+    for k in 10_100..10_200 {
+        run(k, &mut control, &mut plant);
+    }
+    let (before, sent_before) = (allocations() as u64, sent.get());
+    for k in 10_200..10_700 {
+        run(k, &mut control, &mut plant);
+    }
+    assert_eq!(
+        allocations() as u64 - before,
+        sent.get() - sent_before,
+        "allocations in 500 lockstep cycles beyond iceoryx2's one per message"
+    );
+    assert_eq!(control.controller().counters().cycles, 600);
+    drop((control, state_pub, plan_pub, command_sub, node));
+    names.remove_shared_memory_files();
 }

@@ -8,8 +8,10 @@
 
 pub mod messages;
 
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::node::NodeCreationFailure;
+use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
+use iceoryx2::port::subscriber::{Subscriber, SubscriberCreateError};
+use iceoryx2::port::{LoanError, ReceiveError, SendError};
 use iceoryx2::prelude::*;
 use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
 use iceoryx2::service::builder::publish_subscribe::{
@@ -17,6 +19,7 @@ use iceoryx2::service::builder::publish_subscribe::{
 };
 use iceoryx2::service::port_factory::PortFactory as _;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+use iceoryx2::service::service_name::ServiceNameError;
 
 /// Version of the message layouts in [`messages`]; bump it with every layout change.
 pub const SCHEMA_VERSION: &str = "1";
@@ -93,10 +96,18 @@ impl Default for StackNames {
 /// Why a channel could not be opened.
 #[derive(Debug, thiserror::Error)]
 pub enum ChannelError {
-    #[error("invalid iceoryx2 prefix '{prefix}': {why}")]
-    InvalidPrefix { prefix: String, why: String },
-    #[error("invalid service name '{name}': {why}")]
-    InvalidName { name: String, why: String },
+    #[error("invalid iceoryx2 prefix '{prefix}': {source}")]
+    InvalidPrefix {
+        prefix: String,
+        #[source]
+        source: SemanticStringError,
+    },
+    #[error("invalid service name '{name}': {source}")]
+    InvalidName {
+        name: String,
+        #[source]
+        source: ServiceNameError,
+    },
     #[error(
         "service '{service}' uses message schema version {found}, this process was built for version {ours}: rebuild and restart all processes of the stack together"
     )]
@@ -113,16 +124,65 @@ pub enum ChannelError {
         type_name: &'static str,
         ours: &'static str,
     },
-    #[error("cannot open service '{service}': {detail}")]
-    Open { service: String, detail: String },
-    #[error("cannot create a {port} on service '{service}': {detail}")]
-    Port {
+    #[error("cannot open service '{service}': {source}")]
+    Open {
         service: String,
-        port: &'static str,
-        detail: String,
+        #[source]
+        source: PublishSubscribeOpenOrCreateError,
     },
-    #[error("cannot create the iceoryx2 node: {detail}")]
-    Node { detail: String },
+    #[error("cannot create a publisher on service '{service}': {source}")]
+    Publisher {
+        service: String,
+        #[source]
+        source: PublisherCreateError,
+    },
+    #[error("cannot create a subscriber on service '{service}': {source}")]
+    Subscriber {
+        service: String,
+        #[source]
+        source: SubscriberCreateError,
+    },
+    #[error("cannot create the iceoryx2 node: {0}")]
+    Node(#[source] NodeCreationFailure),
+}
+
+/// A message could not be moved over an opened channel (one variant per operation, each
+/// with iceoryx2's own error).
+#[derive(Debug, thiserror::Error)]
+pub enum TransferError {
+    #[error("send on '{}' failed: {source}", .channel.leaf())]
+    Send {
+        channel: Channel,
+        #[source]
+        source: SendError,
+    },
+    #[error("loan on '{}' failed: {source}", .channel.leaf())]
+    Loan {
+        channel: Channel,
+        #[source]
+        source: LoanError,
+    },
+    #[error("receive on '{}' failed: {source}", .channel.leaf())]
+    Receive {
+        channel: Channel,
+        #[source]
+        source: ReceiveError,
+    },
+}
+
+impl TransferError {
+    /// `map_err` adapters naming the channel: `.map_err(TransferError::send(Channel::Plan))`.
+    pub fn send(channel: Channel) -> impl FnOnce(SendError) -> Self {
+        move |source| Self::Send { channel, source }
+    }
+
+    pub fn loan(channel: Channel) -> impl FnOnce(LoanError) -> Self {
+        move |source| Self::Loan { channel, source }
+    }
+
+    pub fn receive(channel: Channel) -> impl FnOnce(ReceiveError) -> Self {
+        move |source| Self::Receive { channel, source }
+    }
 }
 
 impl StackNames {
@@ -141,11 +201,12 @@ impl StackNames {
     /// iceoryx2 configuration of this stack (built-in defaults plus the prefix; no file is read).
     pub fn config(&self) -> Result<Config, ChannelError> {
         let mut config = Config::default();
-        config.global.prefix =
-            FileName::new(self.prefix.as_bytes()).map_err(|e| ChannelError::InvalidPrefix {
+        config.global.prefix = FileName::new(self.prefix.as_bytes()).map_err(|source| {
+            ChannelError::InvalidPrefix {
                 prefix: self.prefix.clone(),
-                why: format!("{e:?}"),
-            })?;
+                source,
+            }
+        })?;
         Ok(config)
     }
 
@@ -169,9 +230,7 @@ impl StackNames {
         NodeBuilder::new()
             .config(&self.config()?)
             .create::<ipc::Service>()
-            .map_err(|e| ChannelError::Node {
-                detail: format!("{e:?}"),
-            })
+            .map_err(ChannelError::Node)
     }
 }
 
@@ -187,10 +246,9 @@ impl<T: std::fmt::Debug + ZeroCopySend + 'static> ChannelPort<T> {
             .publisher_builder()
             .max_loaned_samples(1)
             .create()
-            .map_err(|e| ChannelError::Port {
+            .map_err(|source| ChannelError::Publisher {
                 service: self.name.clone(),
-                port: "publisher",
-                detail: format!("{e:?}"),
+                source,
             })
     }
 
@@ -198,10 +256,9 @@ impl<T: std::fmt::Debug + ZeroCopySend + 'static> ChannelPort<T> {
         self.service
             .subscriber_builder()
             .create()
-            .map_err(|e| ChannelError::Port {
+            .map_err(|source| ChannelError::Subscriber {
                 service: self.name.clone(),
-                port: "subscriber",
-                detail: format!("{e:?}"),
+                source,
             })
     }
 }
@@ -234,9 +291,9 @@ pub fn open_with_version<T: std::fmt::Debug + ZeroCopySend + 'static>(
     let service_name: ServiceName =
         name.as_str()
             .try_into()
-            .map_err(|e| ChannelError::InvalidName {
+            .map_err(|source| ChannelError::InvalidName {
                 name: name.clone(),
-                why: format!("{e:?}"),
+                source,
             })?;
     let key = attribute_key();
     let value: AttributeValue = version.try_into().expect("version string is valid");
@@ -278,9 +335,9 @@ pub fn open_with_version<T: std::fmt::Debug + ZeroCopySend + 'static>(
             type_name: std::any::type_name::<T>(),
             ours: version,
         }),
-        Err(e) => Err(ChannelError::Open {
+        Err(source) => Err(ChannelError::Open {
             service: name,
-            detail: format!("{e:?}"),
+            source,
         }),
     }
 }

@@ -5,22 +5,25 @@
 //! workspace is refused, counted and survived.
 //!
 //! The planner runs at 4 Hz of simulated time, so that each plan starts where the previous
-//! one ends (a horizon of 5 x 0.05 s), as in the offline rollout.
+//! one ends (a horizon of 5 x 0.05 s), as in the offline rollout. The controller waits at
+//! each planning state for its plan, so a run is deterministic: the same states and plans
+//! whatever the machine's load (tested).
 
 use std::time::{Duration, Instant};
 
-use planner::condensed::CondensedQp;
 use planner::goal::Goal;
-use planner::qp::QpSpec;
 use planner::qpnet::QpNet;
 use robot_model::{Data, Model, forward_kinematics};
 use shm_schema::messages::{Heartbeat, Plan, RobotState};
 use shm_schema::{Channel, StackNames, open_channel};
+use trajectory_qp::condensed::CondensedQp;
+use trajectory_qp::qp::QpSpec;
 use vocam_tests::{StackProcess, TempDir, asset, repo, stack_names};
 
 const MODEL: &str = "models/qpnet-reach.safetensors";
 /// Plans per simulated second: one per plan horizon.
 const RATE_HZ: &str = "4";
+const PLAN_PERIOD_S: &str = "0.25";
 
 fn robot() -> Model {
     Model::from_urdf_file(asset("iiwa14.urdf")).unwrap()
@@ -103,7 +106,13 @@ fn run_stack(tag: &str, scenario: &str, steps: u64) -> Run {
         .unwrap()
         .subscriber()
         .unwrap();
-    let mut controller = StackProcess::start("rt-controller", &names, &["--lockstep"]);
+    // The controller waits at each planning state for the plan made from it: the run is
+    // deterministic whatever the processes' speeds.
+    let mut controller = StackProcess::start(
+        "rt-controller",
+        &names,
+        &["--lockstep", "--lockstep-plan-period-s", PLAN_PERIOD_S],
+    );
     let run_dir = dir.path("planner");
     let mut planner = StackProcess::start(
         "planner",

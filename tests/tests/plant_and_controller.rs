@@ -5,6 +5,7 @@
 use std::time::{Duration, Instant};
 
 use base64::prelude::*;
+use bench::hand_plan::swing_acceleration;
 use hdrhistogram::Histogram;
 use hdrhistogram::serialization::Deserializer;
 use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
@@ -12,7 +13,6 @@ use iceoryx2::port::update_connections::UpdateConnections as _;
 use rt_controller::controller::interpolate;
 use shm_schema::messages::{Heartbeat, Plan, RobotState, command_mode, heartbeat_flags, status};
 use shm_schema::{Channel, open_channel};
-use tools::hand_plan::swing_acceleration;
 use vocam_tests::{StackProcess, TempDir, stack_names};
 
 /// Counts per tag in an interval log, and the number of intervals per tag.

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use shm_schema::messages::RobotState;
 use shm_schema::{Channel, open_channel};
-use tools::supervisor::StackSpec;
+use supervisor::supervise::{StackSpec, SuperviseOptions};
 use vocam_tests::{StackProcess, TempDir, binary, repo, stack_names};
 
 /// Polls `path` until it contains `needle` `count` times; returns the text.
@@ -151,7 +151,7 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
     );
     // `vocam status` shows the restart and each process's last saved latency.
     let spec = StackSpec::from_file(&config, binary("vocam").parent().unwrap()).unwrap();
-    let table = tools::supervisor::status(&spec, Some(&run)).unwrap();
+    let table = supervisor::supervise::status(&spec, Some(&run)).unwrap();
     let row = |process: &str| {
         table
             .lines()
@@ -292,7 +292,7 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
         .collect();
     assert!(left.is_empty(), "left in /dev/shm: {left:?}");
     // The report merges every instance's logs and counts the faults.
-    let report = tools::run_report::run_report(&run).unwrap();
+    let report = report::run::run_report(&run).unwrap();
     let row = |process: &str, metric: &str| {
         report
             .rows
@@ -322,7 +322,7 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
     // afresh on a restarted plant), and no limit was broken.
     let o = report.observation.as_ref().expect("outcome.json");
     assert!(o.brake_releases >= 2, "{o:?}");
-    let a_max = planner::qp::REFERENCE_A_MAX
+    let a_max = trajectory_qp::qp::REFERENCE_A_MAX
         .iter()
         .fold(0.0f64, |m, a| m.max(*a));
     assert!(
@@ -410,6 +410,74 @@ fn bad_stack_descriptions_are_refused_with_file_line_and_field() {
         assert!(err.contains("stack.toml"), "{err}");
         assert!(err.contains(expect), "{expect}: {err}");
     }
+}
+
+#[test]
+fn a_scenario_given_is_the_plants_even_when_the_stack_names_none() {
+    let text = std::fs::read_to_string(repo().join("assets/stack.toml")).unwrap();
+    let bin_dir: PathBuf = binary("vocam").parent().unwrap().to_path_buf();
+    let path = Path::new("stack.toml");
+    let options = |text: &str, scenario: Option<&str>| SuperviseOptions {
+        spec: StackSpec::from_toml(text, path, &bin_dir).unwrap(),
+        bin_dir: bin_dir.clone(),
+        run_dir: PathBuf::from("runs/unused"),
+        scenario: scenario.map(PathBuf::from),
+        duration: None,
+        urdf: repo().join("assets/iiwa14.urdf"),
+    };
+    let plant = |o: &SuperviseOptions| {
+        let p = o
+            .spec
+            .processes
+            .iter()
+            .find(|p| p.name == "plant-sim")
+            .unwrap();
+        o.process_args(p)
+    };
+    // The stack's own scenario, replaced by the one given.
+    let o = options(&text, Some("scenarios/push.toml"));
+    assert_eq!(plant(&o), ["--scenario", "scenarios/push.toml"]);
+    assert_eq!(
+        o.scenario_path(),
+        Some(PathBuf::from("scenarios/push.toml"))
+    );
+    // A plant without a scenario in the stack: the one given is added, not ignored, and
+    // it is also where the scheduled faults come from.
+    let bare = text.replace(
+        "args = [\"--scenario\", \"scenarios/reach.toml\"]",
+        "args = []",
+    );
+    assert_ne!(bare, text);
+    let o = options(&bare, Some("scenarios/faults.toml"));
+    assert_eq!(plant(&o), ["--scenario", "scenarios/faults.toml"]);
+    assert_eq!(
+        o.scenario_path(),
+        Some(PathBuf::from("scenarios/faults.toml"))
+    );
+    o.check_scenario().unwrap();
+    let controller = o
+        .spec
+        .processes
+        .iter()
+        .find(|p| p.name == "rt-controller")
+        .unwrap();
+    assert!(
+        o.process_args(controller).is_empty(),
+        "only the plant runs the scenario"
+    );
+    assert!(plant(&options(&bare, None)).is_empty());
+    // A stack without a plant cannot run a scenario: refused, naming it.
+    let start = bare.find("[[process]]\nname = \"plant-sim\"").unwrap();
+    let end = bare[start + 1..].find("[[process]]").unwrap() + start + 1;
+    let no_plant = format!("{}{}", &bare[..start], &bare[end..]);
+    let err = options(&no_plant, Some("scenarios/faults.toml"))
+        .check_scenario()
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("scenarios/faults.toml") && err.contains("no plant-sim"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -591,7 +659,7 @@ fn scheduled_faults_are_injected_and_the_run_records_timeline_outcome_and_plots(
     assert!(kill_controller < position(&events, "rt-controller: recovered"));
 
     // The timeline merges the processes' own events with the supervisor's, in order.
-    let report = tools::run_report::run_report(&run).unwrap();
+    let report = report::run::run_report(&run).unwrap();
     let timeline: String = report.timeline.iter().map(|e| e.line() + "\n").collect();
     assert!(report.timeline.windows(2).all(|w| w[0].t_s <= w[1].t_s));
     let in_order = |needles: &[&str]| {
@@ -646,7 +714,7 @@ fn scheduled_faults_are_injected_and_the_run_records_timeline_outcome_and_plots(
     assert_eq!(o.plans_beyond_bounds, 0);
     assert!(o.plans_seen > 20, "{o:?}");
     assert!(o.brake_releases >= 1, "{o:?}");
-    let a_max = planner::qp::REFERENCE_A_MAX
+    let a_max = trajectory_qp::qp::REFERENCE_A_MAX
         .iter()
         .fold(0.0f64, |m, a| m.max(*a));
     assert!(

@@ -1,0 +1,459 @@
+//! The bodies of the plant's loop threads, one function each, called by the process's
+//! threads and by the allocation test alike: [`PhysicsLoop::step`] (wait for the step's
+//! trigger, take the newest command, step the physics, publish the sensors and the state)
+//! and [`render_pending`] (the render thread's frame from the newest snapshot).
+//!
+//! Nothing here allocates, locks or formats: events and timing samples leave through the
+//! bounded queues of [`LoopLink`], which are only `try_send`-ed to (a full queue drops and
+//! counts).
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
+
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections as _;
+use iceoryx2::prelude::*;
+use realtime::clock::{monotonic_ns, sleep_ns};
+use realtime::metrics::NO_VALUE;
+use realtime::{CycleTimer, MissedDeadlines};
+use shm_schema::messages::{CameraFrame, RobotState, TargetMeasurement, TorqueCommand};
+use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
+
+use crate::camera::{RgbdCamera, SceneSnapshot};
+use crate::mailbox::SnapshotMailbox;
+use crate::mocap::MotionCaptureEmulator;
+use crate::plant::{Plant, PlantEvent};
+
+/// The plant's timing metrics (ns), in the order of a sample.
+pub const PLANT_METRICS: [&str; 6] = [
+    // How late after its deadline a step started (real-time mode).
+    "wake_latency",
+    // Time between the starts of consecutive steps (real-time mode).
+    "step_period",
+    // Receive command, step, sensors, publish state.
+    "step_compute",
+    // From publishing a state to receiving the command that answers it.
+    "command_round_trip",
+    // From publishing a state to the answering command's own publish stamp.
+    "command_response",
+    // One RGB-D frame, on whichever thread renders it.
+    "frame_render",
+];
+const WAKE: usize = 0;
+const PERIOD: usize = 1;
+const COMPUTE: usize = 2;
+const ROUND_TRIP: usize = 3;
+const RESPONSE: usize = 4;
+const RENDER: usize = 5;
+/// One timing sample: a value per [`PLANT_METRICS`] entry, [`NO_VALUE`] where none.
+pub type Sample = [u64; PLANT_METRICS.len()];
+
+/// What the physics thread tells the main thread to log.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum LogEvent {
+    Plant(PlantEvent),
+    /// First command of the run that was meant for another plant run (ignored).
+    ForeignCommand {
+        command_seq: u64,
+        state_seq: u64,
+    },
+}
+
+/// Why the plant stopped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StopReason {
+    MaxSteps,
+    ScenarioEnd,
+    Requested,
+}
+
+/// What the loop threads share with the main thread: the stop flag, counters, the snapshot
+/// mailbox, and the bounded event and sample queues.
+pub struct LoopLink {
+    /// When this run started (monotonic): older commands belong to another run.
+    pub run_start_ns: u64,
+    pub stop: AtomicBool,
+    pub steps: AtomicU64,
+    pub missed: AtomicU64,
+    pub dropped_events: AtomicU64,
+    pub dropped_samples: AtomicU64,
+    pub mailbox: SnapshotMailbox,
+    events: SyncSender<(LogEvent, u64)>,
+    samples: SyncSender<Sample>,
+}
+
+/// The main thread's ends of [`LoopLink`]'s queues: events with the time they happened
+/// (monotonic ns), and timing samples.
+pub struct LoopReceivers {
+    pub events: Receiver<(LogEvent, u64)>,
+    pub samples: Receiver<Sample>,
+}
+
+impl LoopLink {
+    pub fn new(run_start_ns: u64) -> (Self, LoopReceivers) {
+        let (events, event_rx) = sync_channel(256);
+        let (samples, sample_rx) = sync_channel(8192);
+        (
+            Self {
+                run_start_ns,
+                stop: AtomicBool::new(false),
+                steps: AtomicU64::new(0),
+                missed: AtomicU64::new(0),
+                dropped_events: AtomicU64::new(0),
+                dropped_samples: AtomicU64::new(0),
+                mailbox: SnapshotMailbox::default(),
+                events,
+                samples,
+            },
+            LoopReceivers {
+                events: event_rx,
+                samples: sample_rx,
+            },
+        )
+    }
+
+    fn send_sample(&self, sample: Sample) {
+        if self.samples.try_send(sample).is_err() {
+            self.dropped_samples.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    fn send_event(&self, event: LogEvent) {
+        if self.events.try_send((event, monotonic_ns())).is_err() {
+            self.dropped_events.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
+type CameraPublisher = Publisher<ipc::Service, CameraFrame, ()>;
+
+/// The physics thread's channels.
+pub struct PhysicsPorts {
+    state: Publisher<ipc::Service, RobotState, ()>,
+    commands: Subscriber<ipc::Service, TorqueCommand, ()>,
+    target: Publisher<ipc::Service, TargetMeasurement, ()>,
+    /// Camera frames rendered on the physics thread (lockstep).
+    frames: Option<CameraPublisher>,
+}
+
+impl PhysicsPorts {
+    /// Opens the state, command and target channels, and the camera's when frames are
+    /// rendered on the physics thread.
+    pub fn open(
+        node: &Node<ipc::Service>,
+        names: &StackNames,
+        inline_camera: bool,
+    ) -> Result<Self, ChannelError> {
+        Ok(Self {
+            state: open_channel::<RobotState>(node, names, Channel::RobotState)?.publisher()?,
+            commands: open_channel::<TorqueCommand>(node, names, Channel::TorqueCommand)?
+                .subscriber()?,
+            target: open_channel::<TargetMeasurement>(node, names, Channel::Target)?.publisher()?,
+            frames: if inline_camera {
+                Some(open_channel::<CameraFrame>(node, names, Channel::CameraFrame)?.publisher()?)
+            } else {
+                None
+            },
+        })
+    }
+}
+
+/// How the physics loop runs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoopSettings {
+    /// Step when the command answering the latest state has arrived, not on the clock.
+    pub lockstep: bool,
+    /// Render camera frames (on the physics thread in lockstep, else via the mailbox).
+    pub camera: bool,
+    pub timestep_ns: u64,
+    pub frame_period_ns: u64,
+    /// Stop at this simulated time (the scenario's end) or after this many steps.
+    pub duration_ns: Option<u64>,
+    pub max_steps: Option<u64>,
+    /// Lockstep: how long to wait for the answering command once any came.
+    pub lockstep_timeout_ns: u64,
+}
+
+/// What the physics loop did, for the exit report.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PhysicsReport {
+    pub steps: u64,
+    pub sim_time_s: f64,
+    pub mocap_measurements: u64,
+    pub rejected_commands: u64,
+    pub foreign_commands: u64,
+    pub brake_engagements: u64,
+    /// Frames rendered on the physics thread.
+    pub frames: u64,
+    pub missed_deadlines: MissedDeadlines,
+}
+
+/// Publish times of recent states, by sequence number, for the command round trip.
+const PUBLISHED_RING: usize = 1024;
+
+/// The physics thread's state between steps.
+pub struct PhysicsLoop<'m> {
+    plant: Plant<'m>,
+    mocap: MotionCaptureEmulator,
+    /// The camera when frames are rendered on the physics thread (lockstep).
+    inline_camera: Option<RgbdCamera<'m>>,
+    ports: PhysicsPorts,
+    settings: LoopSettings,
+    timer: CycleTimer,
+    missed: MissedDeadlines,
+    last_wake_ns: Option<u64>,
+    state_published_ns: [u64; PUBLISHED_RING],
+    next_frame_ns: u64,
+    frames: u64,
+    mocap_measurements: u64,
+    brake_engagements: u64,
+    foreign_commands: u64,
+    any_command: bool,
+}
+
+impl<'m> PhysicsLoop<'m> {
+    /// The loop on `plant`; `inline_camera` renders on this thread (lockstep), and needs
+    /// ports opened with the camera channel.
+    pub fn new(
+        mut plant: Plant<'m>,
+        mocap: MotionCaptureEmulator,
+        inline_camera: Option<RgbdCamera<'m>>,
+        ports: PhysicsPorts,
+        settings: LoopSettings,
+    ) -> Self {
+        plant.set_lockstep(settings.lockstep);
+        Self {
+            plant,
+            mocap,
+            inline_camera,
+            ports,
+            settings,
+            timer: CycleTimer::new(settings.timestep_ns),
+            missed: MissedDeadlines::default(),
+            last_wake_ns: None,
+            state_published_ns: [0; PUBLISHED_RING],
+            next_frame_ns: 0,
+            frames: 0,
+            mocap_measurements: 0,
+            brake_engagements: 0,
+            foreign_commands: 0,
+            any_command: false,
+        }
+    }
+
+    pub fn plant(&self) -> &Plant<'m> {
+        &self.plant
+    }
+
+    /// Publishes the sensors and the initial state (before the first step).
+    pub fn start(&mut self, link: &LoopLink) -> Result<(), TransferError> {
+        self.sense_and_publish(link)
+    }
+
+    /// One step of the loop: returns why it stops instead if it must (nothing stepped).
+    /// Waits for the step's trigger (the next deadline; in lockstep, the command answering
+    /// the latest state), takes the newest command, steps, publishes sensors and state,
+    /// and sends the step's timing sample.
+    pub fn step(&mut self, link: &LoopLink) -> Result<Option<StopReason>, TransferError> {
+        if link.stop.load(Ordering::Relaxed) {
+            return Ok(Some(StopReason::Requested));
+        }
+        if self
+            .settings
+            .max_steps
+            .is_some_and(|max| self.plant.steps() >= max)
+        {
+            return Ok(Some(StopReason::MaxSteps));
+        }
+        if self
+            .settings
+            .duration_ns
+            .is_some_and(|d| self.plant.state().sim_time_ns >= d)
+        {
+            return Ok(Some(StopReason::ScenarioEnd));
+        }
+        let mut sample = [NO_VALUE; PLANT_METRICS.len()];
+        let mut new_command = None;
+        let started = if self.settings.lockstep {
+            // Wait for the command answering the state just published; before the first
+            // command ever (the stack still starting) wait without a timeout.
+            let waiting_for = self.plant.state().seq;
+            let give_up = monotonic_ns() + self.settings.lockstep_timeout_ns;
+            loop {
+                self.receive_newest(&mut new_command)?;
+                if new_command.is_some_and(|c: TorqueCommand| c.state_seq >= waiting_for)
+                    || link.stop.load(Ordering::Relaxed)
+                    || (self.any_command && monotonic_ns() >= give_up)
+                {
+                    break;
+                }
+                let _ = self.ports.state.update_connections();
+                sleep_ns(20_000);
+            }
+            monotonic_ns()
+        } else {
+            let wake = self.timer.wait();
+            self.missed.record(&wake);
+            link.missed.store(self.missed.total, Ordering::Relaxed);
+            sample[WAKE] = wake.latency_ns();
+            if let Some(last) = self.last_wake_ns {
+                sample[PERIOD] = wake.woke_ns - last;
+            }
+            self.last_wake_ns = Some(wake.woke_ns);
+            let started = monotonic_ns();
+            self.receive_newest(&mut new_command)?;
+            started
+        };
+        // A command published before this run started, or answering a state this run has
+        // not produced, was meant for another plant (e.g. left in the channel's history by
+        // a controller of an earlier run): it must not release the brakes.
+        if let Some(c) = new_command
+            && (c.publish_time_ns < link.run_start_ns || c.state_seq > self.plant.state().seq)
+        {
+            new_command = None;
+            self.foreign_commands += 1;
+            if self.foreign_commands == 1 {
+                link.send_event(LogEvent::ForeignCommand {
+                    command_seq: c.seq,
+                    state_seq: c.state_seq,
+                });
+            }
+        }
+        self.any_command |= new_command.is_some();
+        if let Some(c) = new_command {
+            let published = self.state_published_ns[(c.state_seq % PUBLISHED_RING as u64) as usize];
+            if self.plant.state().seq - c.state_seq < PUBLISHED_RING as u64 && published > 0 {
+                sample[ROUND_TRIP] = started.saturating_sub(published);
+                sample[RESPONSE] = c.publish_time_ns.saturating_sub(published);
+            }
+        }
+        let brake_engagements = &mut self.brake_engagements;
+        self.plant.step(new_command.as_ref(), &mut |event| {
+            if matches!(event, PlantEvent::BrakesEngaged { .. }) {
+                *brake_engagements += 1;
+            }
+            link.send_event(LogEvent::Plant(event));
+        });
+        self.sense_and_publish(link)?;
+        sample[COMPUTE] = monotonic_ns() - started;
+        link.send_sample(sample);
+        link.steps.store(self.plant.steps(), Ordering::Relaxed);
+        Ok(None)
+    }
+
+    pub fn report(&self) -> PhysicsReport {
+        PhysicsReport {
+            steps: self.plant.steps(),
+            sim_time_s: self.plant.sim_time(),
+            mocap_measurements: self.mocap_measurements,
+            rejected_commands: self.plant.state().rejected_commands,
+            foreign_commands: self.foreign_commands,
+            brake_engagements: self.brake_engagements,
+            frames: self.frames,
+            missed_deadlines: self.missed,
+        }
+    }
+
+    fn receive_newest(&self, newest: &mut Option<TorqueCommand>) -> Result<(), TransferError> {
+        while let Some(sample) = self
+            .ports
+            .commands
+            .receive()
+            .map_err(TransferError::receive(Channel::TorqueCommand))?
+        {
+            *newest = Some(*sample.payload());
+        }
+        Ok(())
+    }
+
+    /// Sensors first, then the state: whoever reacts to state k finds the measurements of
+    /// step k already published. The sensors see the world as the latest step left it.
+    fn sense_and_publish(&mut self, link: &LoopLink) -> Result<(), TransferError> {
+        let sim_ns = self.plant.state().sim_time_ns;
+        let (position, orientation) = self.plant.target_pose();
+        let mut send_error = None;
+        let (target, count) = (&self.ports.target, &mut self.mocap_measurements);
+        self.mocap.on_step(sim_ns, position, orientation, |m| {
+            let mut m = *m;
+            m.publish_time_ns = monotonic_ns();
+            if let Err(e) = target.send_copy(m) {
+                send_error = Some(TransferError::send(Channel::Target)(e));
+            }
+            *count += 1;
+        });
+        if let Some(e) = send_error {
+            return Err(e);
+        }
+        if self.settings.camera && sim_ns >= self.next_frame_ns {
+            let seq = sim_ns / self.settings.frame_period_ns;
+            self.next_frame_ns = (seq + 1) * self.settings.frame_period_ns;
+            let snapshot = SceneSnapshot::capture(self.plant.data(), sim_ns);
+            match (&mut self.inline_camera, &self.ports.frames) {
+                (Some(camera), Some(publisher)) => {
+                    let ns = render_and_send(camera, publisher, &snapshot, seq)?;
+                    let mut sample = [NO_VALUE; PLANT_METRICS.len()];
+                    sample[RENDER] = ns;
+                    link.send_sample(sample);
+                    self.frames += 1;
+                }
+                _ => link.mailbox.post(&snapshot),
+            }
+        }
+        let mut state = *self.plant.state();
+        state.publish_time_ns = monotonic_ns();
+        self.state_published_ns[(state.seq % PUBLISHED_RING as u64) as usize] =
+            state.publish_time_ns;
+        self.ports
+            .state
+            .send_copy(state)
+            .map(|_| ())
+            .map_err(TransferError::send(Channel::RobotState))
+    }
+}
+
+/// Renders `snapshot` straight into a loaned camera sample and sends it; returns the render
+/// time in ns.
+fn render_and_send(
+    camera: &mut RgbdCamera,
+    publisher: &CameraPublisher,
+    snapshot: &SceneSnapshot,
+    seq: u64,
+) -> Result<u64, TransferError> {
+    let t0 = monotonic_ns();
+    let mut sample = publisher
+        .loan_uninit()
+        .map_err(TransferError::loan(Channel::CameraFrame))?;
+    // SAFETY: placement_default initialises every field of the frame in place.
+    unsafe { CameraFrame::placement_default(sample.payload_mut().as_mut_ptr()) };
+    // SAFETY: initialised just above.
+    let mut sample = unsafe { sample.assume_init() };
+    camera.render(snapshot, seq, sample.payload_mut());
+    let render_ns = monotonic_ns() - t0;
+    sample.payload_mut().publish_time_ns = monotonic_ns();
+    sample
+        .send()
+        .map_err(TransferError::send(Channel::CameraFrame))?;
+    Ok(render_ns)
+}
+
+/// The render thread's body: renders and sends a frame from the mailbox's snapshot if one
+/// newer than `seen` was posted (then updates `seen`); returns whether it did.
+pub fn render_pending(
+    camera: &mut RgbdCamera,
+    publisher: &CameraPublisher,
+    link: &LoopLink,
+    frame_period_ns: u64,
+    seen: &mut u64,
+) -> Result<bool, TransferError> {
+    let Some((version, snapshot)) = link.mailbox.take_newer(*seen) else {
+        return Ok(false);
+    };
+    *seen = version;
+    let seq = snapshot.sim_time_ns / frame_period_ns;
+    let ns = render_and_send(camera, publisher, &snapshot, seq)?;
+    let mut sample = [NO_VALUE; PLANT_METRICS.len()];
+    sample[RENDER] = ns;
+    link.send_sample(sample);
+    Ok(true)
+}

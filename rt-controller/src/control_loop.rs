@@ -1,0 +1,282 @@
+//! The body of the controller's loop thread, one function that the process's real-time
+//! loop, its lockstep loop and the allocation test all call: [`ControlLoop::cycle`] (wait
+//! for the cycle's trigger, take the newest state and plan, run the control law, send the
+//! command, hand over the timing sample and the events).
+//!
+//! Nothing here allocates, locks, blocks or formats: events and samples leave through the
+//! bounded queues of [`ControlLink`], which are only `try_send`-ed to.
+
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
+
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use realtime::clock::{monotonic_ns, sleep_ns};
+use realtime::metrics::NO_VALUE;
+use realtime::setup::RealtimeGrants;
+use realtime::{CycleTimer, MissedDeadlines};
+use shm_schema::messages::{Plan, RobotState, TorqueCommand, command_mode};
+use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
+
+use crate::controller::{Controller, ControllerEvent};
+
+/// The controller's timing metrics (ns), in the order of a sample.
+pub const CONTROLLER_METRICS: [&str; 5] = [
+    // How late after its deadline a cycle started.
+    "wake_latency",
+    // Time between the starts of consecutive cycles.
+    "cycle_period",
+    // Receive, control law, send.
+    "cycle_compute",
+    // Age of the robot state used, from its publication to the cycle's start.
+    "state_age",
+    // Age of a new plan when the controller first takes it (publication to cycle start).
+    "plan_age",
+];
+const WAKE: usize = 0;
+const PERIOD: usize = 1;
+const COMPUTE: usize = 2;
+const STATE_AGE: usize = 3;
+const PLAN_AGE: usize = 4;
+/// One timing sample: a value per [`CONTROLLER_METRICS`] entry, [`NO_VALUE`] where none.
+pub type Sample = [u64; CONTROLLER_METRICS.len()];
+
+/// What the loop thread tells the main thread.
+pub enum LoopMessage {
+    Started(RealtimeGrants),
+    /// An event and when it happened (monotonic ns).
+    Event(ControllerEvent, u64),
+}
+
+/// What the loop thread shares with the main thread: the stop flag, counters for the
+/// heartbeat, and the bounded message and sample queues.
+pub struct ControlLink {
+    pub stop: AtomicBool,
+    pub cycles: AtomicU64,
+    pub missed: AtomicU64,
+    pub mode: AtomicU32,
+    pub dropped_samples: AtomicU64,
+    pub dropped_events: AtomicU64,
+    messages: SyncSender<LoopMessage>,
+    samples: SyncSender<Sample>,
+}
+
+/// The main thread's ends of [`ControlLink`]'s queues.
+pub struct ControlReceivers {
+    pub messages: Receiver<LoopMessage>,
+    pub samples: Receiver<Sample>,
+}
+
+impl ControlLink {
+    pub fn new() -> (Self, ControlReceivers) {
+        let (messages, message_rx) = sync_channel(256);
+        let (samples, sample_rx) = sync_channel(8192);
+        (
+            Self {
+                stop: AtomicBool::new(false),
+                cycles: AtomicU64::new(0),
+                missed: AtomicU64::new(0),
+                mode: AtomicU32::new(command_mode::HOLD),
+                dropped_samples: AtomicU64::new(0),
+                dropped_events: AtomicU64::new(0),
+                messages,
+                samples,
+            },
+            ControlReceivers {
+                messages: message_rx,
+                samples: sample_rx,
+            },
+        )
+    }
+
+    /// Hands the loop thread's real-time grants to the main thread (once, at start).
+    pub fn started(&self, grants: RealtimeGrants) {
+        let _ = self.messages.try_send(LoopMessage::Started(grants));
+    }
+}
+
+/// The loop thread's channels.
+pub struct ControllerPorts {
+    states: Subscriber<ipc::Service, RobotState, ()>,
+    plans: Subscriber<ipc::Service, Plan, ()>,
+    commands: Publisher<ipc::Service, TorqueCommand, ()>,
+}
+
+impl ControllerPorts {
+    pub fn open(node: &Node<ipc::Service>, names: &StackNames) -> Result<Self, ChannelError> {
+        Ok(Self {
+            states: open_channel::<RobotState>(node, names, Channel::RobotState)?.subscriber()?,
+            plans: open_channel::<Plan>(node, names, Channel::Plan)?.subscriber()?,
+            commands: open_channel::<TorqueCommand>(node, names, Channel::TorqueCommand)?
+                .publisher()?,
+        })
+    }
+}
+
+/// What starts a cycle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Trigger {
+    /// The next deadline of the controller's period.
+    Clock,
+    /// A new robot state (with a lockstep plant). With `plan_period_ns`, the states on that
+    /// grid of simulated time (multiples of it) are the planner's: at each, the cycle first
+    /// waits for the plan made from that very state (up to [`LOCKSTEP_PLAN_TIMEOUT_NS`] of
+    /// wall time, e.g. for a planner that refuses the goal), so a lockstep stack is
+    /// deterministic: every plan is made from, and tracked from, the same state whatever
+    /// the processes' speeds.
+    Lockstep { plan_period_ns: Option<u64> },
+}
+
+/// How long a lockstep cycle waits for the plan of a planning state (wall time).
+pub const LOCKSTEP_PLAN_TIMEOUT_NS: u64 = 1_000_000_000;
+
+/// The controller on its channels, with its trigger.
+pub struct ControlLoop {
+    controller: Controller,
+    ports: ControllerPorts,
+    trigger: Trigger,
+    timer: CycleTimer,
+    missed: MissedDeadlines,
+    last_wake_ns: Option<u64>,
+    last_state_seq: Option<u64>,
+}
+
+impl ControlLoop {
+    pub fn new(
+        controller: Controller,
+        ports: ControllerPorts,
+        period_ns: u64,
+        trigger: Trigger,
+    ) -> Self {
+        Self {
+            controller,
+            ports,
+            trigger,
+            timer: CycleTimer::new(period_ns),
+            missed: MissedDeadlines::default(),
+            last_wake_ns: None,
+            last_state_seq: None,
+        }
+    }
+
+    pub fn controller(&self) -> &Controller {
+        &self.controller
+    }
+
+    pub fn missed_deadlines(&self) -> MissedDeadlines {
+        self.missed
+    }
+
+    /// One cycle: waits for its trigger (the next deadline; in lockstep, a new robot
+    /// state), takes the newest state and plan, runs [`Controller::cycle`], sends the
+    /// command and hands the timing sample and any event to the main thread. Returns
+    /// false, having done nothing, when the link says stop while waiting in lockstep.
+    pub fn cycle(&mut self, link: &ControlLink) -> Result<bool, TransferError> {
+        let mut sample = [NO_VALUE; CONTROLLER_METRICS.len()];
+        let mut new_state = None;
+        let mut new_plan = None;
+        let started = if let Trigger::Lockstep { plan_period_ns } = self.trigger {
+            // One cycle per new state; poll without spinning (two cores).
+            let state = loop {
+                self.receive_newest_state(&mut new_state)?;
+                if let Some(s) = new_state.filter(|s| Some(s.seq) != self.last_state_seq) {
+                    break s;
+                }
+                if link.stop.load(Ordering::Relaxed) {
+                    return Ok(false);
+                }
+                sleep_ns(20_000);
+            };
+            if plan_period_ns.is_some_and(|p| state.sim_time_ns % p == 0) {
+                let give_up = monotonic_ns() + LOCKSTEP_PLAN_TIMEOUT_NS;
+                loop {
+                    self.receive_newest_plan(&mut new_plan)?;
+                    if new_plan.is_some_and(|p: Plan| p.state_seq == state.seq)
+                        || link.stop.load(Ordering::Relaxed)
+                        || monotonic_ns() >= give_up
+                    {
+                        break;
+                    }
+                    sleep_ns(20_000);
+                }
+            }
+            monotonic_ns()
+        } else {
+            let wake = self.timer.wait();
+            self.missed.record(&wake);
+            link.missed.store(self.missed.total, Ordering::Relaxed);
+            sample[WAKE] = wake.latency_ns();
+            if let Some(last) = self.last_wake_ns {
+                sample[PERIOD] = wake.woke_ns - last;
+            }
+            self.last_wake_ns = Some(wake.woke_ns);
+            let started = monotonic_ns();
+            self.receive_newest_state(&mut new_state)?;
+            started
+        };
+        self.receive_newest_plan(&mut new_plan)?;
+        if let Some(p) = &new_plan {
+            sample[PLAN_AGE] = started.saturating_sub(p.publish_time_ns);
+        }
+        if let Some(s) = &new_state {
+            self.last_state_seq = Some(s.seq);
+            sample[STATE_AGE] = started.saturating_sub(s.publish_time_ns);
+        }
+        let command = self.controller.cycle(
+            new_state.as_ref(),
+            new_plan.as_ref(),
+            monotonic_ns(),
+            &mut |event| {
+                if link
+                    .messages
+                    .try_send(LoopMessage::Event(event, monotonic_ns()))
+                    .is_err()
+                {
+                    link.dropped_events.fetch_add(1, Ordering::Relaxed);
+                }
+            },
+        );
+        if let Some(command) = command {
+            let mut command = *command;
+            command.publish_time_ns = monotonic_ns();
+            self.ports
+                .commands
+                .send_copy(command)
+                .map_err(TransferError::send(Channel::TorqueCommand))?;
+        }
+        sample[COMPUTE] = monotonic_ns() - started;
+        if link.samples.try_send(sample).is_err() {
+            link.dropped_samples.fetch_add(1, Ordering::Relaxed);
+        }
+        link.cycles
+            .store(self.controller.counters().cycles, Ordering::Relaxed);
+        link.mode
+            .store(self.controller.mode().command_mode(), Ordering::Relaxed);
+        Ok(true)
+    }
+
+    fn receive_newest_plan(&self, newest: &mut Option<Plan>) -> Result<(), TransferError> {
+        while let Some(p) = self
+            .ports
+            .plans
+            .receive()
+            .map_err(TransferError::receive(Channel::Plan))?
+        {
+            *newest = Some(*p.payload());
+        }
+        Ok(())
+    }
+
+    fn receive_newest_state(&self, newest: &mut Option<RobotState>) -> Result<(), TransferError> {
+        while let Some(s) = self
+            .ports
+            .states
+            .receive()
+            .map_err(TransferError::receive(Channel::RobotState))?
+        {
+            *newest = Some(*s.payload());
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,49 @@
+//! bench: the benchmarks behind BENCHMARKS.md, each beside a reference measured in the same
+//! run, and the stand-ins they need (the IPC peer process, the load, hand-given plans).
+//!
+//! - [`model`]: `vocam bench model`, robot-model against MuJoCo's routines.
+//! - [`ipc`]: `vocam bench ipc` and its peer process: schema messages against raw iceoryx2.
+//! - [`render`]: `vocam bench render`, the camera's ray cast per frame.
+//! - [`jitter`]: `vocam bench jitter`, the controller's lateness against the machine's
+//!   floor, idle and loaded; the stack and load processes it starts.
+//! - [`qp`]: `vocam bench qp`, clarabel against the condensed solver, and the backward pass.
+//! - [`planner`]: `vocam bench planner`, the planner live at 500 Hz per task.
+//! - [`hand_plan`]: `vocam hand-plan`, swing plans in place of the planner.
+
+pub mod hand_plan;
+pub mod ipc;
+pub mod jitter;
+pub mod model;
+pub mod planner;
+pub mod qp;
+pub mod render;
+
+/// `vocam bench ...`: benchmarks (figures for BENCHMARKS.md).
+#[derive(Debug, clap::Subcommand)]
+pub enum BenchCommand {
+    Model(model::ModelBenchArgs),
+    Ipc(ipc::IpcBenchArgs),
+    Planner(planner::PlannerBenchArgs),
+    #[command(hide = true)]
+    IpcPeer(ipc::IpcPeerArgs),
+    Jitter(jitter::JitterBenchArgs),
+    #[command(hide = true)]
+    Burn(jitter::BurnArgs),
+    Qp(qp::QpBenchArgs),
+    Render(render::RenderBenchArgs),
+}
+
+impl BenchCommand {
+    pub fn run(self) -> anyhow::Result<()> {
+        match self {
+            BenchCommand::Model(a) => a.run(),
+            BenchCommand::Ipc(a) => a.run(),
+            BenchCommand::Planner(a) => a.run(),
+            BenchCommand::IpcPeer(a) => a.run(),
+            BenchCommand::Jitter(a) => a.run(),
+            BenchCommand::Burn(a) => a.run(),
+            BenchCommand::Qp(a) => a.run(),
+            BenchCommand::Render(a) => a.run(),
+        }
+    }
+}

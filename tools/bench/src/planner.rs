@@ -1,0 +1,324 @@
+//! `vocam bench planner`: the planner in the live stack (plant-sim, rt-controller and the
+//! planner in real time, the planner at `rate_hz`), one run per task model, beside a
+//! reference run in the same invocation with the stand-in planner (`vocam hand-plan`),
+//! whose controller jitter is the baseline, and one run of the first task planning on every
+//! new measurement (at a fixed rate the measurement-to-plan latency includes the
+//! measurement's age at the trigger: up to one motion-capture period, 5 ms at 200 Hz).
+//!
+//! Reported per run: the planner's network, QP and total compute time and its
+//! measurement-to-plan latency (p50/p99/p99.9/max, from its `planner.hlog`), plans made and
+//! triggers without a plan by reason, and the controller's wake-up latency and missed
+//! deadlines while it ran.
+
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use realtime::{Percentiles, percentiles};
+use serde::Serialize;
+
+use report::intervals::read_total;
+
+use crate::jitter::{Children, tick};
+
+#[derive(Debug, Clone)]
+pub struct PlannerBenchConfig {
+    pub seconds: f64,
+    pub rate_hz: f64,
+    pub tasks: Vec<planner::goal::TaskKind>,
+    /// Folder with the release binaries (plant-sim, rt-controller, planner, vocam).
+    pub bin_dir: PathBuf,
+    pub out_dir: PathBuf,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PlannerBenchRow {
+    /// "hand-plan (reference)" or the task.
+    pub what: String,
+    pub plans: u64,
+    pub triggers: u64,
+    pub skipped: Vec<(String, u64)>,
+    pub network_ns: Option<Percentiles>,
+    pub qp_ns: Option<Percentiles>,
+    pub compute_ns: Option<Percentiles>,
+    pub measurement_to_plan_ns: Option<Percentiles>,
+    pub controller_wake_latency_ns: Percentiles,
+    pub controller_missed_deadlines: u64,
+    pub realtime_refusals: Vec<String>,
+}
+
+/// What is run: the stand-in planner, or the planner for a task at the configured rate or
+/// on every new measurement.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Run {
+    HandPlan,
+    Planner(planner::goal::TaskKind),
+    OnMeasurement(planner::goal::TaskKind),
+}
+
+/// The scenario each run uses, copied into `dir` with its duration stretched past the run
+/// (the targets then stay at their last position), so the plant runs for the whole time.
+fn scenario(run: Run, seconds: f64, dir: &std::path::Path) -> anyhow::Result<PathBuf> {
+    use planner::goal::TaskKind;
+    let source = match run {
+        Run::Planner(TaskKind::Obstacle) => "scenarios/obstacle.toml",
+        Run::Planner(TaskKind::Pose) => "scenarios/moving.toml",
+        _ => "scenarios/reach.toml",
+    };
+    let text = std::fs::read_to_string(source).with_context(|| format!("reading {source}"))?;
+    let mut table: toml::Table = text.parse().with_context(|| format!("parsing {source}"))?;
+    table.insert("duration_s".into(), (seconds + 30.0).into());
+    let path = dir.join("scenario.toml");
+    realtime::report::write_atomically(&path, toml::to_string(&table)?.as_bytes())
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(path)
+}
+
+/// One live run: plant-sim, rt-controller and the planner (or hand-plan).
+fn run(cfg: &PlannerBenchConfig, what: Run, bar: &ProgressBar) -> anyhow::Result<PlannerBenchRow> {
+    let tag = match what {
+        Run::HandPlan => "hand-plan".to_string(),
+        Run::Planner(t) => t.name().to_string(),
+        Run::OnMeasurement(t) => format!("{}-on-measurement", t.name()),
+    };
+    let run_dir = cfg.out_dir.join(&tag);
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    let prefix = format!("vbplan{}_{tag}_", std::process::id());
+    let names = shm_schema::StackNames::new(prefix.clone(), "vocam");
+    let spawn = |bin: &str, args: &[&str]| -> anyhow::Result<Child> {
+        Command::new(cfg.bin_dir.join(bin))
+            .args(args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .with_context(|| format!("starting {}", cfg.bin_dir.join(bin).display()))
+    };
+    let dir = run_dir.to_string_lossy().into_owned();
+    let scenario_path = scenario(what, cfg.seconds, &run_dir)?;
+    let scenario_arg = scenario_path.to_string_lossy().into_owned();
+    let (task, rate) = match what {
+        Run::HandPlan => (None, String::new()),
+        Run::Planner(t) => (Some(t), cfg.rate_hz.to_string()),
+        Run::OnMeasurement(t) => (Some(t), "0".to_string()),
+    };
+    let mut children = Children(Vec::new());
+    children.0.push(spawn(
+        "plant-sim",
+        &[
+            "--prefix",
+            &prefix,
+            "--scenario",
+            &scenario_arg,
+            "--run-dir",
+            &dir,
+        ],
+    )?);
+    children.0.push(spawn(
+        "rt-controller",
+        &["--prefix", &prefix, "--run-dir", &dir],
+    )?);
+    match task {
+        Some(t) => children.0.push(spawn(
+            "planner",
+            &[
+                "--prefix",
+                &prefix,
+                "--task",
+                t.name(),
+                "--rate-hz",
+                &rate,
+                "--run-dir",
+                &dir,
+            ],
+        )?),
+        None => children
+            .0
+            .push(spawn("vocam", &["hand-plan", "--prefix", &prefix])?),
+    }
+    tick(bar, cfg.seconds);
+    children.stop(&tag)?;
+    names.remove_shared_memory_files();
+    let controller: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(run_dir.join("rt-controller-summary.json"))
+            .context("reading the controller's summary")?,
+    )?;
+    let strings = |v: &serde_json::Value| -> Vec<String> {
+        v.as_array()
+            .map(|a| {
+                a.iter()
+                    .filter_map(|s| s.as_str().map(String::from))
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let mut row = PlannerBenchRow {
+        what: match what {
+            Run::HandPlan => "hand-plan (reference)".into(),
+            Run::Planner(t) => format!("{} at {} Hz", t.name(), cfg.rate_hz),
+            Run::OnMeasurement(t) => format!("{}, one plan per measurement", t.name()),
+        },
+        plans: 0,
+        triggers: 0,
+        skipped: Vec::new(),
+        network_ns: None,
+        qp_ns: None,
+        compute_ns: None,
+        measurement_to_plan_ns: None,
+        controller_wake_latency_ns: percentiles(&read_total(
+            &run_dir.join("rt-controller.hlog"),
+            "wake_latency",
+        )?),
+        controller_missed_deadlines: controller["missed_deadlines"]["total"]
+            .as_u64()
+            .unwrap_or(0),
+        realtime_refusals: strings(&controller["realtime_refusals"]),
+    };
+    if task.is_some() {
+        let summary: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(run_dir.join("planner-summary.json"))
+                .context("reading the planner's summary")?,
+        )?;
+        row.plans = summary["plans"].as_u64().unwrap_or(0);
+        row.triggers = summary["triggers"].as_u64().unwrap_or(0);
+        row.skipped = summary["skipped"]
+            .as_array()
+            .map(|a| {
+                a.iter()
+                    .map(|r| {
+                        (
+                            r[0].as_str().unwrap_or("?").to_string(),
+                            r[1].as_u64().unwrap_or(0),
+                        )
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        let hlog = run_dir.join("planner.hlog");
+        let metric = |tag: &str| read_total(&hlog, tag).map(|h| Some(percentiles(&h)));
+        row.network_ns = metric("network")?;
+        row.qp_ns = metric("qp")?;
+        row.compute_ns = metric("compute")?;
+        row.measurement_to_plan_ns = metric("measurement_to_plan")?;
+        for line in strings(&summary["realtime_refusals"]) {
+            row.realtime_refusals.push(format!("planner: {line}"));
+        }
+    }
+    Ok(row)
+}
+
+pub fn bench_planner(cfg: &PlannerBenchConfig) -> anyhow::Result<Vec<PlannerBenchRow>> {
+    std::fs::create_dir_all(&cfg.out_dir)
+        .with_context(|| format!("creating {}", cfg.out_dir.display()))?;
+    // The reference, each task at the rate, and the first task on every measurement (its
+    // measurement-to-plan latency without the wait for the next trigger).
+    let mut runs = vec![Run::HandPlan];
+    runs.extend(cfg.tasks.iter().map(|t| Run::Planner(*t)));
+    runs.extend(cfg.tasks.first().map(|t| Run::OnMeasurement(*t)));
+    let bar = ProgressBar::new(runs.len() as u64 * (cfg.seconds * 1000.0) as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{msg:24} [{bar:30}] {elapsed}/{duration} ETA {eta}")
+            .expect("constant template")
+            .progress_chars("=> "),
+    );
+    let mut rows = Vec::new();
+    for what in runs {
+        bar.set_message(format!("{what:?}"));
+        rows.push(run(cfg, what, &bar)?);
+    }
+    bar.finish_and_clear();
+    Ok(rows)
+}
+
+pub fn to_markdown(rows: &[PlannerBenchRow]) -> String {
+    let us = |ns: u64| format!("{:.1}", ns as f64 / 1000.0);
+    let cells = |p: &Option<Percentiles>| match p {
+        Some(p) => format!(
+            "{} / {} / {} / {}",
+            us(p.p50),
+            us(p.p99),
+            us(p.p99_9),
+            us(p.max)
+        ),
+        None => "-".into(),
+    };
+    let mut out = String::from(
+        "| run | plans | network p50/p99/p99.9/max (us) | QP | total compute | measurement to plan | controller wake p50/p99/p99.9/max (us) | missed deadlines |\n|---|---:|---|---|---|---|---|---:|\n",
+    );
+    for r in rows {
+        let c = &r.controller_wake_latency_ns;
+        out.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} / {} / {} / {} | {} |\n",
+            r.what,
+            r.plans,
+            cells(&r.network_ns),
+            cells(&r.qp_ns),
+            cells(&r.compute_ns),
+            cells(&r.measurement_to_plan_ns),
+            us(c.p50),
+            us(c.p99),
+            us(c.p99_9),
+            us(c.max),
+            r.controller_missed_deadlines
+        ));
+    }
+    for r in rows.iter().filter(|r| !r.skipped.is_empty()) {
+        let list: Vec<String> = r
+            .skipped
+            .iter()
+            .map(|(why, n)| format!("{n} x {why}"))
+            .collect();
+        out.push_str(&format!(
+            "\n{}: triggers without a plan: {}",
+            r.what,
+            list.join(", ")
+        ));
+    }
+    out.push('\n');
+    out
+}
+
+/// The planner at --rate-hz in the live stack, one run per task model, beside a
+/// hand-plan reference run.
+#[derive(Debug, clap::Args)]
+pub struct PlannerBenchArgs {
+    /// Seconds per run.
+    #[arg(long, default_value_t = 60.0)]
+    seconds: f64,
+    #[arg(long, default_value_t = 500.0)]
+    rate_hz: f64,
+    /// Task models to run, comma separated.
+    #[arg(long, value_delimiter = ',', default_value = "reach,obstacle,pose")]
+    tasks: Vec<planner::goal::TaskKind>,
+    #[arg(long, default_value = "runs/bench-planner")]
+    out: PathBuf,
+}
+
+impl PlannerBenchArgs {
+    pub fn run(self) -> anyhow::Result<()> {
+        let (seconds, rate_hz) = (self.seconds, self.rate_hz);
+        anyhow::ensure!(
+            seconds.is_finite() && seconds >= 1.0,
+            "--seconds must be >= 1"
+        );
+        report::cli::warn_if_debug_build();
+        let cfg = PlannerBenchConfig {
+            seconds,
+            rate_hz,
+            tasks: self.tasks,
+            bin_dir: report::cli::bin_dir()?,
+            out_dir: self.out.clone(),
+        };
+        let rows = bench_planner(&cfg)?;
+        println!(
+            "bench planner: {seconds} s per run, planner at {rate_hz} Hz, live stack in real time\n"
+        );
+        print!("{}", to_markdown(&rows));
+        for row in &rows {
+            for line in &row.realtime_refusals {
+                println!("WARNING ({}): {line}", row.what);
+            }
+        }
+        report::cli::write_json_to(Some(&self.out.join("planner.json")), &rows)
+    }
+}

@@ -1,0 +1,378 @@
+//! `vocam datagen`: the QPNet data set from the bi-level problem, as in the reference:
+//! random goals in the workspace (r ~ U(0.5, 0.9) m, theta ~ U(0.15 pi, 0.9 pi),
+//! z ~ U(0.15, 0.6) m), tasks run in MPC fashion (20 solves), kept when they end within
+//! 5 cm, each solve one sample. A task starts from a fresh random state (the nominal
+//! posture +-0.3 rad, joint 1 +-0.8, joint 3 +-0.6, velocities +-0.7 rad/s) with
+//! probability 1/3, otherwise where the previous task of its chain ended.
+//!
+//! The other tasks ([`sample_goal`]):
+//! - `obstacle`: a sphere of radius U(0.1, 0.15) m placed on the way, at 35-65% of the
+//!   straight line from the flange to the goal (+-3 cm), clear of the start posture and of
+//!   the goal by 5 cm; the solves aim at a via point 5 cm above the sphere until the flange
+//!   passes it (the reference's help), and a task is kept only if no watched frame ever
+//!   enters the sphere;
+//! - `pose`: the pose of the flange at a random posture (nominal +-0.6 rad, joint 1
+//!   +-1.2), so that every goal is reachable, drawn until its position lies in the
+//!   reaching workspace; kept within 5 cm and 0.2 rad.
+//!
+//! The work is split into `chains`, each with its own seeded generator and run in order,
+//! the chains in parallel (rayon): the result depends on the seed and the chain count, not
+//! on the thread count. SIGINT stops the chains after their current task and the samples
+//! finished so far are written (marked interrupted); the file is always written whole.
+
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use crate::bilevel::{BilevelConfig, BilevelSolver, TaskLoss};
+use crate::dataset::{DATASET_FORMAT, Dataset, DatasetMeta};
+use crate::task::ObstacleBarrier;
+use anyhow::{Context, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use planner::goal::{Goal, Sphere, TaskKind};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rayon::prelude::*;
+use robot_model::{Data, Model, forward_kinematics};
+use trajectory_qp::qp::QpSpec;
+
+/// The reference's nominal posture.
+pub const Q_NOMINAL: [f64; 7] = [0.0218, 0.3321, -0.0001, -0.8714, 0.6033, -0.0014, 0.0001];
+
+#[derive(Debug, Clone)]
+pub struct DatagenConfig {
+    pub task: TaskKind,
+    pub samples: usize,
+    pub seed: u64,
+    pub chains: usize,
+    pub spec: QpSpec,
+    pub bilevel: BilevelConfig,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct DatagenSummary {
+    pub accepted_tasks: usize,
+    pub rejected_tasks: usize,
+    pub mean_final_distance: f64,
+    pub seconds: f64,
+    pub interrupted: bool,
+}
+
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_sigint(_: libc::c_int) {
+    INTERRUPTED.store(true, Ordering::SeqCst);
+}
+
+/// A goal from the reference's workspace distribution.
+pub fn random_goal(rng: &mut impl Rng) -> [f64; 3] {
+    let r = rng.random_range(0.5..0.9);
+    let theta = rng.random_range(0.15 * std::f64::consts::PI..0.9 * std::f64::consts::PI);
+    let z = rng.random_range(0.15..0.6);
+    [r * theta.sin(), r * theta.cos(), z]
+}
+
+/// The nominal posture moved by U(-spread, spread) per joint (`spreads` per joint),
+/// within the joint limits.
+fn random_posture(model: &Model, spreads: [f64; 7], rng: &mut impl Rng) -> Vec<f64> {
+    (0..7)
+        .map(|j| {
+            let l = &model.limits[j];
+            (Q_NOMINAL[j] + rng.random_range(-spreads[j]..spreads[j])).clamp(l.lower, l.upper)
+        })
+        .collect()
+}
+
+/// A start state from the reference's distribution, within the joint limits.
+pub fn random_start(model: &Model, rng: &mut impl Rng) -> (Vec<f64>, Vec<f64>) {
+    let q = random_posture(model, [0.8, 0.3, 0.6, 0.3, 0.3, 0.3, 0.3], rng);
+    let v = (0..7).map(|_| rng.random_range(-0.7..0.7)).collect();
+    (q, v)
+}
+
+/// Whether a point lies in the reference's goal workspace (a little wider in r and z).
+fn in_workspace(p: &nalgebra::Vector3<f64>) -> bool {
+    let r = (p.x * p.x + p.y * p.y).sqrt();
+    let theta = p.x.atan2(p.y);
+    (0.45..=0.9).contains(&r)
+        && (0.1..=0.65).contains(&p.z)
+        && (0.15 * std::f64::consts::PI..=0.9 * std::f64::consts::PI).contains(&theta)
+}
+
+/// A goal of `kind` for a task starting at posture `q` (see the module doc), and for an
+/// obstacle task the via point above the obstacle.
+pub fn sample_goal(
+    kind: TaskKind,
+    model: &Model,
+    q: &[f64],
+    rng: &mut impl Rng,
+) -> (Goal, Option<[f64; 3]>) {
+    match kind {
+        TaskKind::Reach => (Goal::reach(random_goal(rng)), None),
+        TaskKind::Pose => {
+            let mut data = Data::new(model);
+            loop {
+                let posture = random_posture(model, [1.2, 0.6, 0.6, 0.6, 0.6, 0.6, 0.6], rng);
+                forward_kinematics(model, &mut data, &posture);
+                let pose = data.frame_in_world[model.tip_frame().0];
+                if in_workspace(&pose.translation) {
+                    return (Goal::pose(pose.translation.into(), pose.rotation), None);
+                }
+            }
+        }
+        TaskKind::Obstacle => {
+            let mut data = Data::new(model);
+            forward_kinematics(model, &mut data, q);
+            let start = data.frame_in_world[model.tip_frame().0].translation;
+            loop {
+                let goal = nalgebra::Vector3::from(random_goal(rng));
+                let radius = rng.random_range(0.1..0.15);
+                let along = rng.random_range(0.35..0.65);
+                let jitter = nalgebra::Vector3::from_fn(|_, _| rng.random_range(-0.03..0.03));
+                let centre = start + (goal - start) * along + jitter;
+                let sphere = Sphere {
+                    centre: centre.into(),
+                    radius,
+                };
+                let mut barrier = ObstacleBarrier::new(model, vec![(sphere.centre, [radius; 3])])
+                    .expect("the iiwa model has the barrier frames");
+                if (goal - centre).norm() > radius + 0.05 && barrier.clearance(model, q) > 0.05 {
+                    let via = [centre.x, centre.y, centre.z + radius + 0.05];
+                    return (Goal::avoiding(goal.into(), sphere), Some(via));
+                }
+            }
+        }
+    }
+}
+
+struct ChainResult {
+    inputs: Vec<f64>,
+    targets: Vec<f64>,
+    accepted: usize,
+    rejected: usize,
+    distance_sum: f64,
+}
+
+fn run_chain(
+    model: &Model,
+    cfg: &DatagenConfig,
+    chain: usize,
+    quota: usize,
+    bar: &ProgressBar,
+) -> anyhow::Result<ChainResult> {
+    let mut rng =
+        StdRng::seed_from_u64(cfg.seed ^ (chain as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15));
+    let mut solver = BilevelSolver::new(cfg.spec.clone(), cfg.bilevel.clone())?;
+    let mut out = ChainResult {
+        inputs: Vec::new(),
+        targets: Vec::new(),
+        accepted: 0,
+        rejected: 0,
+        distance_sum: 0.0,
+    };
+    let (mut q, mut v) = random_start(model, &mut rng);
+    let max_attempts = 10 * quota + 10;
+    for attempt in 0..max_attempts {
+        if out.accepted >= quota || INTERRUPTED.load(Ordering::SeqCst) {
+            break;
+        }
+        if attempt > 0 && rng.random_bool(1.0 / 3.0) {
+            (q, v) = random_start(model, &mut rng);
+        }
+        let (goal, via_point) = sample_goal(cfg.task, model, &q, &mut rng);
+        let mut task = TaskLoss::for_goal(&goal, model)?;
+        task.via_point = via_point;
+        let result = solver.run_task(model, &mut task, &q, &v, &mut rng)?;
+        if result.accepted {
+            out.accepted += 1;
+            out.distance_sum += result.final_distance;
+            let mut features = vec![0.0; cfg.task.goal_width()];
+            goal.write_features(&mut features);
+            for (sq, sv, step) in &result.steps {
+                out.inputs.extend(sq.iter().chain(sv).chain(&features));
+                out.targets.extend(step.w.iter().chain(&step.x_nom));
+            }
+            bar.inc(result.steps.len() as u64);
+        } else {
+            out.rejected += 1;
+        }
+        // The next task continues from where this one ended (unless it draws a new start).
+        let spec = solver.spec();
+        let last = &result.steps.last().expect("mpc_steps > 0").2.x;
+        q = last[spec.q(spec.steps, 0)..spec.q(spec.steps, 0) + 7].to_vec();
+        v = last[spec.v(spec.steps, 0)..spec.v(spec.steps, 0) + 7].to_vec();
+    }
+    Ok(out)
+}
+
+/// Generates the data set and writes it to `out`.
+pub fn datagen(model: &Model, cfg: &DatagenConfig, out: &Path) -> anyhow::Result<DatagenSummary> {
+    anyhow::ensure!(cfg.samples > 0, "--samples must be > 0");
+    anyhow::ensure!(cfg.chains > 0, "--chains must be > 0");
+    anyhow::ensure!(cfg.bilevel.mpc_steps > 0, "the MPC step count must be > 0");
+    cfg.spec.validate()?;
+    INTERRUPTED.store(false, Ordering::SeqCst);
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    let previous =
+        unsafe { libc::signal(libc::SIGINT, on_sigint as *const () as libc::sighandler_t) };
+    let started = Instant::now();
+    let per_task = cfg.bilevel.mpc_steps;
+    let quota = cfg.samples.div_ceil(per_task * cfg.chains);
+    let bar = ProgressBar::new(cfg.samples as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{msg} [{bar:30}] {human_pos}/{human_len} samples {per_sec} ETA {eta}",
+        )
+        .expect("constant template")
+        .progress_chars("=> "),
+    );
+    bar.set_message("datagen");
+    let results: Vec<anyhow::Result<ChainResult>> = (0..cfg.chains)
+        .into_par_iter()
+        .map(|chain| run_chain(model, cfg, chain, quota, &bar))
+        .collect();
+    bar.finish_and_clear();
+    // SAFETY: restores the handler found above.
+    unsafe { libc::signal(libc::SIGINT, previous) };
+    let interrupted = INTERRUPTED.load(Ordering::SeqCst);
+    let mut summary = DatagenSummary {
+        interrupted,
+        ..Default::default()
+    };
+    let (mut inputs, mut targets) = (Vec::new(), Vec::new());
+    let mut distance_sum = 0.0;
+    for r in results {
+        let r = r?;
+        summary.accepted_tasks += r.accepted;
+        summary.rejected_tasks += r.rejected;
+        distance_sum += r.distance_sum;
+        inputs.extend(r.inputs);
+        targets.extend(r.targets);
+    }
+    let input_width = cfg.task.input_width(cfg.spec.joints);
+    let target_width = 2 * cfg.spec.vars();
+    let samples = (inputs.len() / input_width).min(cfg.samples);
+    inputs.truncate(samples * input_width);
+    targets.truncate(samples * target_width);
+    summary.mean_final_distance = distance_sum / summary.accepted_tasks.max(1) as f64;
+    summary.seconds = started.elapsed().as_secs_f64();
+    let b = &cfg.bilevel;
+    let meta = DatasetMeta {
+        format: DATASET_FORMAT.to_string(),
+        task: cfg.task.name().to_string(),
+        samples,
+        joints: cfg.spec.joints,
+        steps: cfg.spec.steps,
+        dt: cfg.spec.dt,
+        a_max: cfg.spec.a_max.clone(),
+        seed: cfg.seed,
+        accepted_tasks: summary.accepted_tasks,
+        rejected_tasks: summary.rejected_tasks,
+        mean_final_distance: summary.mean_final_distance,
+        interrupted,
+        generation: serde_json::json!({
+            "samples_asked": cfg.samples,
+            "chains": cfg.chains,
+            "learning_rate": b.learning_rate,
+            "max_iterations": b.max_iterations,
+            "loss_stop": b.loss_stop,
+            "change_stop": b.change_stop,
+            "mpc_steps": b.mpc_steps,
+            "accept_distance": b.accept_distance,
+            "x_nom_init": b.x_nom_init,
+            "w_init": b.w_init,
+            "accept_rotation": b.accept_rotation,
+            "via_reached": b.via_reached,
+        }),
+    };
+    Dataset {
+        meta,
+        inputs,
+        targets,
+    }
+    .save(out)
+    .with_context(|| format!("writing {}", out.display()))?;
+    if samples < cfg.samples && !interrupted {
+        bail!(
+            "only {samples} of {} samples: too many tasks were rejected ({} rejected, {} accepted); what was made is in {}",
+            cfg.samples,
+            summary.rejected_tasks,
+            summary.accepted_tasks,
+            out.display()
+        );
+    }
+    Ok(summary)
+}
+
+/// Generate the QPNet data set by solving the bi-level problem (tasks in MPC fashion).
+#[derive(Debug, clap::Args)]
+pub struct DatagenArgs {
+    /// reach, obstacle or pose.
+    #[arg(long, default_value = "reach")]
+    task: TaskKind,
+    #[arg(long, default_value_t = 10_000)]
+    samples: usize,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Independent chains of tasks (the result depends on it, not on the threads).
+    #[arg(long, default_value_t = 32)]
+    chains: usize,
+    #[arg(long, default_value = "assets/iiwa14.urdf")]
+    urdf: std::path::PathBuf,
+    /// Default: runs/dataset-<task>.safetensors.
+    #[arg(long)]
+    out: Option<std::path::PathBuf>,
+    /// Start every bi-level solve from w = this value instead of the reference's
+    /// uniform random w, so that each sample's target is a function of its input.
+    #[arg(long)]
+    w_init: Option<f64>,
+}
+
+impl DatagenArgs {
+    pub fn run(self) -> anyhow::Result<()> {
+        let DatagenArgs {
+            task,
+            samples,
+            seed,
+            chains,
+            urdf,
+            out,
+            w_init,
+        } = self;
+        report::cli::warn_if_debug_build();
+        let model = Model::from_urdf_file(&urdf)?;
+        let out = out.unwrap_or_else(|| {
+            std::path::PathBuf::from(format!("runs/dataset-{}.safetensors", task.name()))
+        });
+        if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        }
+        let cfg = DatagenConfig {
+            task,
+            samples,
+            seed,
+            chains,
+            spec: QpSpec::default(),
+            bilevel: BilevelConfig {
+                w_init,
+                ..Default::default()
+            },
+        };
+        let s = datagen(&model, &cfg, &out)?;
+        println!(
+            "{}: {} tasks accepted, {} rejected, mean final distance {:.4} m, {:.1} s ({:.1} samples/s){}",
+            out.display(),
+            s.accepted_tasks,
+            s.rejected_tasks,
+            s.mean_final_distance,
+            s.seconds,
+            (s.accepted_tasks * cfg.bilevel.mpc_steps).min(samples) as f64 / s.seconds.max(1e-9),
+            if s.interrupted {
+                "; INTERRUPTED, the samples finished are written"
+            } else {
+                ""
+            }
+        );
+        Ok(())
+    }
+}

@@ -1,0 +1,413 @@
+//! QPNet training (candle, CPU): the reference's L1 loss on normalised inputs and targets,
+//! Adam, a validation split, dropout after the second hidden layer, an optional cosine
+//! learning-rate decay. The trained network's batch norms are folded into its linear layers
+//! and the result, checked against the trained network on the validation set, is the
+//! planner's inference network ([`planner::qpnet::QpNet`]).
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{
+    BatchNorm, BatchNormConfig, Linear, Module, ModuleT, Optimizer, ParamsAdamW, VarBuilder,
+    VarMap, batch_norm, linear,
+};
+use planner::qpnet::{Dense, HIDDEN, MODEL_FORMAT, ModelMeta, Normalisation, QpNet};
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use rand::seq::SliceRandom;
+
+use crate::dataset::Dataset;
+
+/// Why training failed.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error("{0} samples: too few to train")]
+    TooFewSamples(usize),
+    #[error("training: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error("folding the batch norms changed the outputs by {0}")]
+    Folding(f64),
+}
+
+/// How to train.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainConfig {
+    pub epochs: usize,
+    pub batch_size: usize,
+    pub learning_rate: f64,
+    pub validation_fraction: f64,
+    pub seed: u64,
+    /// Dropout after the second hidden layer (the reference: 0.5).
+    pub dropout: f32,
+    /// Lower the learning rate along a cosine to `final_lr_fraction` of its start by the
+    /// last epoch (1 keeps it constant, as the reference does).
+    pub final_lr_fraction: f64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            epochs: 40,
+            batch_size: 256,
+            learning_rate: 1e-3,
+            validation_fraction: 0.1,
+            seed: 1,
+            dropout: 0.5,
+            final_lr_fraction: 1.0,
+        }
+    }
+}
+
+struct TrainNet {
+    linears: Vec<Linear>,
+    norms: Vec<BatchNorm>,
+}
+
+impl TrainNet {
+    fn new(vb: VarBuilder, dims: &[usize]) -> candle_core::Result<Self> {
+        let mut linears = Vec::new();
+        let mut norms = Vec::new();
+        for k in 0..dims.len() - 1 {
+            linears.push(linear(dims[k], dims[k + 1], vb.pp(format!("l{k}")))?);
+            if k < dims.len() - 2 {
+                norms.push(batch_norm(
+                    dims[k + 1],
+                    BatchNormConfig::default(),
+                    vb.pp(format!("bn{k}")),
+                )?);
+            }
+        }
+        Ok(Self { linears, norms })
+    }
+
+    fn forward(&self, x: &Tensor, train: bool, dropout: f32) -> candle_core::Result<Tensor> {
+        let mut h = x.clone();
+        for (k, l) in self.linears.iter().enumerate() {
+            h = l.forward(&h)?;
+            if k < self.norms.len() {
+                h = candle_nn::ops::silu(&self.norms[k].forward_t(&h, train)?)?;
+                if k == 1 && train && dropout > 0.0 {
+                    h = candle_nn::ops::dropout(&h, dropout)?;
+                }
+            }
+        }
+        Ok(h)
+    }
+
+    /// The layers with each batch norm folded into the linear layer before it.
+    fn fold(&self) -> candle_core::Result<Vec<Dense>> {
+        let mut out = Vec::new();
+        for (k, l) in self.linears.iter().enumerate() {
+            let w = l.weight().to_dtype(DType::F32)?.to_vec2::<f32>()?;
+            let b = l
+                .bias()
+                .map(|b| b.to_dtype(DType::F32)?.to_vec1::<f32>())
+                .transpose()?
+                .unwrap_or_else(|| vec![0.0; w.len()]);
+            let (rows, cols) = (w.len(), w[0].len());
+            let (mut weight, mut bias) = (w.concat(), b);
+            if k < self.norms.len() {
+                let bn = &self.norms[k];
+                let mean = bn.running_mean().to_vec1::<f32>()?;
+                let var = bn.running_var().to_vec1::<f32>()?;
+                let (gamma, beta) = match bn.weight_and_bias() {
+                    Some((g, b)) => (g.to_vec1::<f32>()?, b.to_vec1::<f32>()?),
+                    None => (vec![1.0; rows], vec![0.0; rows]),
+                };
+                for r in 0..rows {
+                    let scale = gamma[r] / (var[r] + bn.eps() as f32).sqrt();
+                    for c in 0..cols {
+                        weight[r * cols + c] *= scale;
+                    }
+                    bias[r] = (bias[r] - mean[r]) * scale + beta[r];
+                }
+            }
+            out.push(Dense {
+                weight,
+                bias,
+                rows,
+                cols,
+            });
+        }
+        Ok(out)
+    }
+}
+
+/// Per-column mean and standard deviation of a row-major matrix; the deviation is floored
+/// at 1e-3 so that (nearly) constant columns do not blow up when normalised.
+fn column_stats(data: &[f64], width: usize, rows: &[usize]) -> (Vec<f32>, Vec<f32>) {
+    let n = rows.len().max(1) as f64;
+    let mut mean = vec![0.0f64; width];
+    for &r in rows {
+        for c in 0..width {
+            mean[c] += data[r * width + c] / n;
+        }
+    }
+    let mut var = vec![0.0f64; width];
+    for &r in rows {
+        for c in 0..width {
+            var[c] += (data[r * width + c] - mean[c]).powi(2) / n;
+        }
+    }
+    (
+        mean.iter().map(|m| *m as f32).collect(),
+        var.iter().map(|v| v.sqrt().max(1e-3) as f32).collect(),
+    )
+}
+
+/// One epoch's figures: L1 per entry on the normalised targets.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpochReport {
+    pub epoch: usize,
+    pub train_l1: f64,
+    pub validation_l1: f64,
+}
+
+/// Trains QPNet on `data`; `on_epoch` sees each epoch's losses. Returns the folded model.
+pub fn train(
+    data: &Dataset,
+    cfg: &TrainConfig,
+    mut on_epoch: impl FnMut(&EpochReport),
+) -> Result<QpNet, TrainError> {
+    let meta = &data.meta;
+    let (iw, ow) = (meta.input_width(), meta.target_width());
+    let n = meta.samples;
+    if n < 4 {
+        return Err(TrainError::TooFewSamples(n));
+    }
+    let mut order: Vec<usize> = (0..n).collect();
+    let mut rng = StdRng::seed_from_u64(cfg.seed);
+    order.shuffle(&mut rng);
+    let n_val = ((n as f64 * cfg.validation_fraction).round() as usize).clamp(1, n - 2);
+    let (val_rows, train_rows) = order.split_at(n_val);
+    let (in_mean, in_std) = column_stats(&data.inputs, iw, train_rows);
+    let (out_mean, out_std) = column_stats(&data.targets, ow, train_rows);
+    let normalised = |rows: &[usize], src: &[f64], width: usize, mean: &[f32], std: &[f32]| {
+        let mut v = Vec::with_capacity(rows.len() * width);
+        for &r in rows {
+            for c in 0..width {
+                v.push((src[r * width + c] as f32 - mean[c]) / std[c]);
+            }
+        }
+        v
+    };
+    let device = Device::Cpu;
+    let tensor =
+        |v: Vec<f32>, rows: usize, width: usize| Tensor::from_vec(v, (rows, width), &device);
+    let val_x = tensor(
+        normalised(val_rows, &data.inputs, iw, &in_mean, &in_std),
+        n_val,
+        iw,
+    )?;
+    let val_y = tensor(
+        normalised(val_rows, &data.targets, ow, &out_mean, &out_std),
+        n_val,
+        ow,
+    )?;
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+    let mut dims = vec![iw];
+    dims.extend(HIDDEN);
+    dims.push(ow);
+    let net = TrainNet::new(vb, &dims)?;
+    let mut opt = candle_nn::AdamW::new(
+        varmap.all_vars(),
+        ParamsAdamW {
+            lr: cfg.learning_rate,
+            weight_decay: 0.0, // plain Adam, as in the reference
+            ..ParamsAdamW::default()
+        },
+    )?;
+    let mut train_order = train_rows.to_vec();
+    let mut validation_l1 = f64::INFINITY;
+    for epoch in 1..=cfg.epochs {
+        let progress = (epoch - 1) as f64 / (cfg.epochs.max(2) - 1) as f64;
+        let cosine = 0.5 * (1.0 + (std::f64::consts::PI * progress).cos());
+        opt.set_learning_rate(
+            cfg.learning_rate * (cfg.final_lr_fraction + (1.0 - cfg.final_lr_fraction) * cosine),
+        );
+        train_order.shuffle(&mut rng);
+        let (mut sum, mut batches) = (0.0, 0);
+        for chunk in train_order.chunks(cfg.batch_size.max(2)) {
+            if chunk.len() < 2 {
+                continue; // batch norm needs two samples
+            }
+            let x = tensor(
+                normalised(chunk, &data.inputs, iw, &in_mean, &in_std),
+                chunk.len(),
+                iw,
+            )?;
+            let y = tensor(
+                normalised(chunk, &data.targets, ow, &out_mean, &out_std),
+                chunk.len(),
+                ow,
+            )?;
+            let pred = net.forward(&x, true, cfg.dropout)?;
+            let loss = (pred - &y)?.abs()?.mean_all()?;
+            opt.backward_step(&loss)?;
+            sum += loss.to_scalar::<f32>()? as f64;
+            batches += 1;
+        }
+        let val_pred = net.forward(&val_x, false, 0.0)?;
+        validation_l1 = (val_pred - &val_y)
+            .and_then(|d| d.abs())
+            .and_then(|d| d.mean_all())
+            .and_then(|d| d.to_scalar::<f32>())? as f64;
+        on_epoch(&EpochReport {
+            epoch,
+            train_l1: sum / batches.max(1) as f64,
+            validation_l1,
+        });
+    }
+    let layers = net.fold()?;
+    let model_meta = ModelMeta {
+        format: MODEL_FORMAT.into(),
+        schema_version: shm_schema::SCHEMA_VERSION.into(),
+        task: meta.task.clone(),
+        joints: meta.joints,
+        steps: meta.steps,
+        dt: meta.dt,
+        a_max: meta.a_max.clone(),
+        input_width: iw,
+        output_width: ow,
+        hidden: HIDDEN.to_vec(),
+        epochs: cfg.epochs,
+        train_samples: train_rows.len(),
+        validation_samples: n_val,
+        validation_l1,
+        fold_error: 0.0,
+        seed: cfg.seed,
+    };
+    let norm = Normalisation {
+        input_mean: in_mean,
+        input_std: in_std,
+        target_mean: out_mean,
+        target_std: out_std,
+    };
+    let mut model = QpNet::from_parts(model_meta, layers, norm);
+    // Check the folding: the inference network must give what the trained one gives.
+    let reference = net
+        .forward(&val_x, false, 0.0)
+        .and_then(|t| t.to_vec2::<f32>())?;
+    let mut fold_error = 0.0f64;
+    for (i, &r) in val_rows.iter().enumerate() {
+        let folded = model.predict_normalised(&data.inputs[r * iw..(r + 1) * iw]);
+        for (folded, trained) in folded.iter().zip(&reference[i]) {
+            fold_error = fold_error.max((folded - trained).abs() as f64);
+        }
+    }
+    model.meta.fold_error = fold_error;
+    if fold_error > 1e-3 {
+        return Err(TrainError::Folding(fold_error));
+    }
+    Ok(model)
+}
+
+/// `vocam train ...`: train a network.
+#[derive(Debug, clap::Subcommand)]
+pub enum TrainCommand {
+    Qpnet(TrainQpnetArgs),
+}
+
+impl TrainCommand {
+    pub fn run(self) -> anyhow::Result<()> {
+        match self {
+            TrainCommand::Qpnet(a) => a.run(),
+        }
+    }
+}
+
+/// QPNet on a data set from `vocam datagen` (L1 loss, Adam, validation split).
+#[derive(Debug, clap::Args)]
+pub struct TrainQpnetArgs {
+    #[arg(long, default_value = "runs/dataset-reach.safetensors")]
+    data: std::path::PathBuf,
+    #[arg(long, default_value = "runs/qpnet-reach.safetensors")]
+    out: std::path::PathBuf,
+    #[arg(long, default_value_t = 40)]
+    epochs: usize,
+    #[arg(long, default_value_t = 256)]
+    batch_size: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    learning_rate: f64,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Dropout after the second hidden layer.
+    #[arg(long, default_value_t = 0.5)]
+    dropout: f32,
+    /// Cosine learning-rate decay to this fraction of the start (1: constant).
+    #[arg(long, default_value_t = 1.0)]
+    final_lr_fraction: f64,
+}
+
+impl TrainQpnetArgs {
+    pub fn run(self) -> anyhow::Result<()> {
+        use anyhow::Context as _;
+        let TrainQpnetArgs {
+            data,
+            out,
+            epochs,
+            batch_size,
+            learning_rate,
+            seed,
+            dropout,
+            final_lr_fraction,
+        } = self;
+        anyhow::ensure!(
+            epochs > 0 && batch_size >= 2,
+            "--epochs > 0 and --batch-size >= 2"
+        );
+        anyhow::ensure!(
+            learning_rate.is_finite() && learning_rate > 0.0,
+            "--learning-rate must be > 0"
+        );
+        anyhow::ensure!((0.0..1.0).contains(&dropout), "--dropout must be in [0, 1)");
+        anyhow::ensure!(
+            final_lr_fraction > 0.0 && final_lr_fraction <= 1.0,
+            "--final-lr-fraction must be in (0, 1]"
+        );
+        report::cli::warn_if_debug_build();
+        let set = Dataset::load(&data)?;
+        let cfg = TrainConfig {
+            epochs,
+            batch_size,
+            learning_rate,
+            validation_fraction: 0.1,
+            seed,
+            dropout,
+            final_lr_fraction,
+        };
+        let bar = indicatif::ProgressBar::new(epochs as u64);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("epoch {pos}/{len} [{bar:30}] {msg} ETA {eta}")
+                .expect("constant template")
+                .progress_chars("=> "),
+        );
+        let model = train(&set, &cfg, |e| {
+            bar.set_message(format!(
+                "train L1 {:.4}, validation L1 {:.4}",
+                e.train_l1, e.validation_l1
+            ));
+            // Printed also when the bar is hidden (output not a terminal).
+            bar.suspend(|| {
+                println!(
+                    "epoch {:3}: train L1 {:.4}, validation L1 {:.4}",
+                    e.epoch, e.train_l1, e.validation_l1
+                )
+            });
+            bar.inc(1);
+        })?;
+        bar.finish_and_clear();
+        if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        }
+        model.save(&out)?;
+        println!(
+            "{}: {} samples ({} validation), validation L1 {:.4} (normalised), batch-norm folding error {:.1e}",
+            out.display(),
+            set.meta.samples,
+            model.meta.validation_samples,
+            model.meta.validation_l1,
+            model.meta.fold_error
+        );
+        Ok(())
+    }
+}

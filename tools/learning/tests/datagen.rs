@@ -1,0 +1,252 @@
+//! `vocam datagen` end to end on a tiny set: the file is written whole and loads back with
+//! its metadata, a seed repeats it byte for byte, and truncated or foreign files are
+//! refused with the file named.
+
+use std::path::{Path, PathBuf};
+
+use learning::bilevel::BilevelConfig;
+use learning::bilevel::{BilevelSolver, TaskLoss};
+use learning::datagen::{DatagenConfig, datagen, random_start, sample_goal};
+use learning::dataset::{Dataset, DatasetError};
+use learning::task::ObstacleBarrier;
+use planner::goal::Goal;
+use planner::goal::TaskKind;
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use trajectory_qp::qp::QpSpec;
+
+fn model() -> robot_model::Model {
+    robot_model::Model::from_urdf_file(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/iiwa14.urdf"),
+    )
+    .unwrap()
+}
+
+fn temp_dir(tag: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("vocam-datagen-{tag}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn config(task: &str) -> DatagenConfig {
+    DatagenConfig {
+        task: TaskKind::parse(task).unwrap(),
+        samples: 40,
+        seed: 3,
+        chains: 2,
+        spec: QpSpec::default(),
+        bilevel: BilevelConfig::default(),
+    }
+}
+
+#[test]
+fn a_tiny_data_set_is_generated_loaded_and_repeated() {
+    let dir = temp_dir("tiny");
+    let model = model();
+    let a = dir.join("a.safetensors");
+    let b = dir.join("b.safetensors");
+    let summary = datagen(&model, &config("reach"), &a).unwrap();
+    assert_eq!(summary.accepted_tasks, 2, "one accepted task per chain");
+    assert!(!summary.interrupted);
+    assert!(summary.mean_final_distance < 0.05);
+    datagen(&model, &config("reach"), &b).unwrap();
+    assert_eq!(
+        std::fs::read(&a).unwrap(),
+        std::fs::read(&b).unwrap(),
+        "same seed, same bytes"
+    );
+
+    let set = Dataset::load(&a).unwrap();
+    assert_eq!(set.meta.samples, 40);
+    assert_eq!(set.meta.task, "reach");
+    assert_eq!(set.meta.input_width(), 17);
+    assert_eq!(set.meta.target_width(), 238);
+    assert_eq!(set.inputs.len(), 40 * 17);
+    assert_eq!(set.targets.len(), 40 * 238);
+    assert_eq!(set.meta.generation["chains"], 2);
+    // Samples of one task share its goal and follow each other in time.
+    assert_eq!(set.inputs[14..17], set.inputs[17 + 14..17 + 17]);
+    // No temporary file left behind.
+    let names: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(names.iter().all(|n| !n.contains("partial")), "{names:?}");
+
+    // A truncated copy is refused with its name, not a panic.
+    let bytes = std::fs::read(&a).unwrap();
+    let cut = dir.join("cut.safetensors");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let err = Dataset::load(&cut).unwrap_err();
+    assert!(matches!(err, DatasetError::Corrupt { .. }), "{err}");
+    assert!(err.to_string().contains("cut.safetensors"));
+    std::fs::write(&cut, b"not a data set").unwrap();
+    assert!(matches!(
+        Dataset::load(&cut).unwrap_err(),
+        DatasetError::Corrupt { .. }
+    ));
+    assert!(matches!(
+        Dataset::load(&dir.join("missing.safetensors")).unwrap_err(),
+        DatasetError::Read { .. }
+    ));
+    // Another format tag is refused by name.
+    let mut other = set.clone();
+    other.meta.format = "vocam.qpnet-dataset/v0".into();
+    let foreign = dir.join("foreign.safetensors");
+    other.save(&foreign).unwrap();
+    let err = Dataset::load(&foreign).unwrap_err();
+    assert!(err.to_string().contains("vocam.qpnet-dataset/v0"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn obstacle_and_pose_data_sets_carry_their_goals() {
+    let dir = temp_dir("tasks");
+    let model = model();
+    for (task, width) in [("obstacle", 21), ("pose", 23)] {
+        let path = dir.join(format!("{task}.safetensors"));
+        let summary = datagen(&model, &config(task), &path).unwrap();
+        assert_eq!(
+            summary.accepted_tasks, 2,
+            "{task}: one accepted task per chain"
+        );
+        let set = Dataset::load(&path).unwrap();
+        assert_eq!(set.meta.task, task);
+        assert_eq!(set.meta.input_width(), width);
+        assert_eq!(set.inputs.len(), 40 * width);
+        for row in set.inputs.chunks_exact(width) {
+            let features = &row[14..];
+            let goal = Goal::from_features(TaskKind::parse(task).unwrap(), features);
+            let mut back = vec![0.0; width - 14];
+            goal.write_features(&mut back);
+            let diff = back.iter().zip(features).map(|(a, b)| (a - b).abs());
+            assert!(
+                diff.fold(0.0, f64::max) < 1e-9,
+                "{task}: features round trip"
+            );
+            if let Some(o) = goal.obstacle {
+                assert!((0.1..0.15).contains(&o.radius), "radius {}", o.radius);
+                let to_goal = (0..3).map(|k| (goal.position[k] - o.centre[k]).powi(2));
+                assert!(to_goal.sum::<f64>().sqrt() > o.radius + 0.05);
+            }
+        }
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn obstacle_tasks_go_around_a_sphere_that_a_plain_reach_goes_through() {
+    // Obstacles sampled on the way: without the barrier the flange's path enters some of
+    // them; with it (and the via point) none is ever entered and the goal is still reached.
+    let model = model();
+    let mut rng = StdRng::seed_from_u64(11);
+    let mut solver = BilevelSolver::new(QpSpec::default(), BilevelConfig::default()).unwrap();
+    let (mut entered_without, mut reached) = (0, 0);
+    let tasks = 4;
+    for _ in 0..tasks {
+        let (q, v) = random_start(&model, &mut rng);
+        let (goal, via) = sample_goal(TaskKind::Obstacle, &model, &q, &mut rng);
+        let mut avoiding = TaskLoss::for_goal(&goal, &model).unwrap();
+        avoiding.via_point = via;
+        let with = solver
+            .run_task(&model, &mut avoiding, &q, &v, &mut rng)
+            .unwrap();
+        assert!(
+            with.min_clearance > 0.0,
+            "entered the sphere by {}",
+            -with.min_clearance
+        );
+        reached += usize::from(with.final_distance < 0.05);
+        // The same goal as a plain reach, its path measured against the same sphere.
+        let mut plain = TaskLoss::for_goal(&Goal::reach(goal.position), &model).unwrap();
+        let without = solver
+            .run_task(&model, &mut plain, &q, &v, &mut rng)
+            .unwrap();
+        let sphere = goal.obstacle.unwrap();
+        let mut barrier =
+            ObstacleBarrier::new(&model, vec![(sphere.centre, [sphere.radius; 3])]).unwrap();
+        let spec = solver.spec().clone();
+        let entered = without.steps.iter().any(|(_, _, step)| {
+            (0..=spec.steps)
+                .any(|t| barrier.clearance(&model, &step.x[spec.q(t, 0)..spec.q(t, 0) + 7]) < 0.0)
+        });
+        entered_without += usize::from(entered);
+    }
+    assert!(
+        entered_without > 0,
+        "no sampled obstacle was in the way of a plain reach"
+    );
+    assert!(
+        reached >= tasks - 1,
+        "{reached} of {tasks} obstacle tasks reached the goal"
+    );
+}
+
+#[test]
+fn the_pipeline_connects_data_to_a_trained_model_that_drives_the_qp() {
+    let dir = temp_dir("pipeline");
+    let model = model();
+    let data_path = dir.join("data.safetensors");
+    let mut cfg = config("reach");
+    cfg.samples = 60;
+    cfg.chains = 3;
+    datagen(&model, &cfg, &data_path).unwrap();
+    let set = Dataset::load(&data_path).unwrap();
+    let train_cfg = learning::train::TrainConfig {
+        epochs: 3,
+        batch_size: 16,
+        learning_rate: 1e-3,
+        validation_fraction: 0.2,
+        seed: 1,
+        dropout: 0.5,
+        final_lr_fraction: 0.1,
+    };
+    let mut epochs = Vec::new();
+    let mut net = learning::train::train(&set, &train_cfg, |e| epochs.push(*e)).unwrap();
+    assert_eq!(epochs.len(), 3);
+    assert!(
+        epochs
+            .iter()
+            .all(|e| e.train_l1.is_finite() && e.validation_l1.is_finite())
+    );
+    assert!(
+        net.meta.fold_error < 1e-4,
+        "folding error {}",
+        net.meta.fold_error
+    );
+    let model_path = dir.join("qpnet.safetensors");
+    net.save(&model_path).unwrap();
+    let spec = QpSpec::default();
+    let mut loaded = planner::qpnet::QpNet::load(&model_path, &spec, "reach").unwrap();
+    // The loaded network predicts what the trained one does, and its output drives the QP.
+    let input = &set.inputs[..17];
+    let (mut a, mut b) = (vec![0.0; 238], vec![0.0; 238]);
+    net.predict(input, &mut a);
+    loaded.predict(input, &mut b);
+    assert_eq!(a, b);
+    let qp = trajectory_qp::condensed::CondensedQp::new(spec.clone()).unwrap();
+    let solution = qp
+        .solve(&input[..7], &input[7..14], &b[..119], &b[119..])
+        .unwrap();
+    assert!(solution.x.iter().all(|x| x.is_finite()));
+
+    // A model for another QP is refused with the field named.
+    let other = QpSpec {
+        steps: 6,
+        ..QpSpec::default()
+    };
+    let err = planner::qpnet::QpNet::load(&model_path, &other, "reach").unwrap_err();
+    assert!(
+        err.to_string().contains("steps is 5 in the model, 6 here"),
+        "{err}"
+    );
+    let err = planner::qpnet::QpNet::load(&model_path, &spec, "obstacle").unwrap_err();
+    assert!(err.to_string().contains("task"), "{err}");
+    // A truncated model is refused, not a panic.
+    let bytes = std::fs::read(&model_path).unwrap();
+    let cut = dir.join("cut.safetensors");
+    std::fs::write(&cut, &bytes[..bytes.len() - 1000]).unwrap();
+    let err = planner::qpnet::QpNet::load(&cut, &spec, "reach").unwrap_err();
+    assert!(err.to_string().contains("cut.safetensors"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

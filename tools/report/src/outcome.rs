@@ -1,0 +1,171 @@
+//! What a supervised run achieved, as the run observer (crate `supervisor`) writes it and
+//! the report reads it: the scenario outcome per target and the limit checks
+//! (`outcome.json`), and the flange's distance to the target over time (`tracking.csv`).
+
+use std::path::Path;
+
+use anyhow::Context;
+use serde::{Deserialize, Serialize};
+
+/// How long after a brake release the arm's acceleration is watched (s).
+pub const RELEASE_WATCH_S: f64 = 0.2;
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct TargetOutcome {
+    pub index: usize,
+    pub position: [f64; 3],
+    /// When it was first seen, and for how long it was shown (s).
+    pub shown_at_s: f64,
+    pub shown_s: f64,
+    pub reached: bool,
+    /// From its appearance to the flange's first sample within the tolerance.
+    pub time_to_reach_s: Option<f64>,
+    /// Flange distance at the last state before the next target (or the run's end); none
+    /// if no state came while it was shown.
+    pub final_error_m: Option<f64>,
+    pub min_error_m: Option<f64>,
+}
+
+/// Fields absent from an older run's `outcome.json` read as their defaults.
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+#[serde(default)]
+pub struct Observation {
+    pub reach_tolerance_m: f64,
+    pub targets: Vec<TargetOutcome>,
+    pub states_seen: u64,
+    /// Plant instances seen (a restart starts its sequence numbers again).
+    pub plant_instances: u64,
+    /// Commands the plant refused (beyond the effort limits, NaN), over all instances.
+    pub rejected_commands: u64,
+    pub commands_seen: u64,
+    pub commands_beyond_effort: u64,
+    pub plans_seen: u64,
+    pub plans_beyond_bounds: u64,
+    pub brake_releases: u64,
+    /// Largest joint acceleration estimated in the 0.2 s after a brake release (rad/s²),
+    /// and when.
+    pub max_release_acceleration: f64,
+    pub max_release_acceleration_at_s: f64,
+    /// Largest joint acceleration estimated at any time (rad/s²), for comparison, and when.
+    pub max_acceleration: f64,
+    pub max_acceleration_at_s: f64,
+}
+
+impl Observation {
+    pub fn targets_reached(&self) -> usize {
+        self.targets.iter().filter(|t| t.reached).count()
+    }
+
+    /// The scenario outcome as a markdown table.
+    pub fn outcome_markdown(&self) -> String {
+        let mut out = format!(
+            "{}\n\n| {} |\n|---:|---|---:|---:|---|---:|---:|---:|\n",
+            self.reached_line(),
+            OUTCOME_COLUMNS.join(" | ")
+        );
+        for t in &self.targets {
+            out.push_str(&format!("| {} |\n", t.cells().join(" | ")));
+        }
+        out
+    }
+
+    /// "Targets reached (...): n of m."
+    pub fn reached_line(&self) -> String {
+        format!(
+            "Targets reached (flange within {:.0} cm while shown): {} of {}.",
+            self.reach_tolerance_m * 100.0,
+            self.targets_reached(),
+            self.targets.len()
+        )
+    }
+
+    pub fn limits_markdown(&self) -> String {
+        format!(
+            "Limits: {} commands refused by the plant ({} plant instance(s)); {} of {} commands seen beyond the effort limits; {} of {} plans seen beyond the acceleration bounds. Brake releases: {}, largest joint acceleration within {RELEASE_WATCH_S} s after one {:.2} rad/s² (at {:.1} s; largest at any time {:.2}, at {:.1} s).\n",
+            self.rejected_commands,
+            self.plant_instances,
+            self.commands_beyond_effort,
+            self.commands_seen,
+            self.plans_beyond_bounds,
+            self.plans_seen,
+            self.brake_releases,
+            self.max_release_acceleration,
+            self.max_release_acceleration_at_s,
+            self.max_acceleration,
+            self.max_acceleration_at_s,
+        )
+    }
+}
+
+/// The columns of the scenario-outcome table ([`TargetOutcome::cells`]).
+pub const OUTCOME_COLUMNS: [&str; 8] = [
+    "#",
+    "target (m)",
+    "shown at (s)",
+    "shown for (s)",
+    "reached",
+    "time to reach (s)",
+    "final error (cm)",
+    "smallest error (cm)",
+];
+
+impl TargetOutcome {
+    /// Its row of the scenario-outcome table, in the order of [`OUTCOME_COLUMNS`].
+    pub fn cells(&self) -> [String; 8] {
+        let cm = |m: Option<f64>| m.map_or("-".into(), |m| format!("{:.1}", m * 100.0));
+        [
+            self.index.to_string(),
+            format!(
+                "[{:.2}, {:.2}, {:.2}]",
+                self.position[0], self.position[1], self.position[2]
+            ),
+            format!("{:.1}", self.shown_at_s),
+            format!("{:.1}", self.shown_s),
+            if self.reached { "yes" } else { "no" }.into(),
+            self.time_to_reach_s
+                .map_or("-".into(), |s| format!("{s:.2}")),
+            cm(self.final_error_m),
+            cm(self.min_error_m),
+        ]
+    }
+}
+
+/// One tracking sample: time, target, flange, distance, brakes.
+#[derive(Debug, Clone, Copy)]
+pub struct TrackingSample {
+    pub t_s: f64,
+    pub target: [f64; 3],
+    pub flange: [f64; 3],
+    pub distance_m: f64,
+    pub brakes: bool,
+}
+
+/// Reads `tracking.csv` back (for the report's plot); an absent file gives no samples.
+pub fn read_tracking(path: &Path) -> anyhow::Result<Vec<TrackingSample>> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(Vec::new());
+    };
+    let mut samples = Vec::new();
+    for (n, line) in text.lines().enumerate().skip(1) {
+        let v: Vec<f64> = line
+            .split(',')
+            .map(|x| x.parse::<f64>())
+            .collect::<Result<_, _>>()
+            .with_context(|| format!("{} line {}: not numbers", path.display(), n + 1))?;
+        anyhow::ensure!(
+            v.len() == 9,
+            "{} line {}: {} fields, expected 9",
+            path.display(),
+            n + 1,
+            v.len()
+        );
+        samples.push(TrackingSample {
+            t_s: v[0],
+            target: [v[1], v[2], v[3]],
+            flange: [v[4], v[5], v[6]],
+            distance_m: v[7],
+            brakes: v[8] != 0.0,
+        });
+    }
+    Ok(samples)
+}

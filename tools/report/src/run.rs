@@ -1,0 +1,608 @@
+//! `vocam report [RUN_DIR]` (`tools/stack report`, and printed at the end of every `up`):
+//! what a supervised run measured, against the budgets.
+//!
+//! It reads every process's interval logs in the run directory (all instances: a process's
+//! first folder and its `.restartN` folders, merged), the merged event timeline
+//! ([`crate::timeline`]) and the run observer's scenario outcome and limit checks
+//! (`outcome.json`, `tracking.csv`), and writes into the run directory:
+//! - `report.md` and `report.json`: the latency table with verdicts, the scenario outcome
+//!   per target, the limit checks, deaths and restarts;
+//! - `timeline.log`: every event of every process on the supervisor's clock;
+//! - `latency.svg`: the latency distributions held to a budget, on a log scale;
+//! - `lateness.svg`: the controller's wake-up lateness over time (per-second p99 and max),
+//!   with deaths, injected faults and pushes marked;
+//! - `distance.svg`: the flange's distance to the target over time, marked the same way;
+//! - `report.html`: all of it on one self-contained page.
+//!
+//! Budgets: the controller's 1 ms cycle (wake-up lateness plus compute must fit in it) and
+//! the planner's 2 ms (QPNet + QP, and measurement to plan). The vision path's 10 ms comes
+//! with perception, which this stack does not run yet; the report says so.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use hdrhistogram::Histogram;
+use realtime::{Percentiles, percentiles};
+use serde::Serialize;
+
+use crate::intervals::{histogram, read_intervals, read_total};
+use crate::outcome::{OUTCOME_COLUMNS, Observation, TrackingSample, read_tracking};
+use crate::timeline::{MarkerKind, TimelineEvent, timeline};
+
+/// One metric of one process.
+#[derive(Debug, Clone, Serialize)]
+pub struct MetricRow {
+    pub process: String,
+    pub metric: &'static str,
+    pub what: &'static str,
+    pub ns: Percentiles,
+    pub p90_ns: u64,
+    /// The budget it is held to, if any (ns), the samples over it and the verdict.
+    pub budget_ns: Option<u64>,
+    pub over_budget: u64,
+    pub verdict: String,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RunReport {
+    pub run_dir: PathBuf,
+    pub rows: Vec<MetricRow>,
+    /// From events.log: deaths and restarts per process.
+    pub deaths: Vec<(String, usize)>,
+    pub restarts: Vec<(String, usize)>,
+    /// Every process's events on the supervisor's clock.
+    pub timeline: Vec<TimelineEvent>,
+    /// The run observer's outcome and limit checks (`outcome.json`), if the run has one.
+    pub observation: Option<Observation>,
+}
+
+/// The metrics reported: process, log file, tag, description, budget (ns).
+const METRICS: [(&str, &str, &str, &str, Option<u64>); 12] = [
+    (
+        "rt-controller",
+        "rt-controller.hlog",
+        "wake_latency",
+        "wake-up lateness",
+        Some(1_000_000),
+    ),
+    (
+        "rt-controller",
+        "rt-controller.hlog",
+        "cycle_compute",
+        "cycle compute",
+        Some(1_000_000),
+    ),
+    (
+        "rt-controller",
+        "rt-controller.hlog",
+        "state_age",
+        "robot_state age at use (IPC + wait for the cycle)",
+        None,
+    ),
+    (
+        "rt-controller",
+        "rt-controller.hlog",
+        "plan_age",
+        "plan age at first use (IPC + wait for the cycle)",
+        None,
+    ),
+    (
+        "plant-sim",
+        "plant-sim.hlog",
+        "wake_latency",
+        "step wake-up lateness",
+        Some(1_000_000),
+    ),
+    (
+        "plant-sim",
+        "plant-sim.hlog",
+        "command_round_trip",
+        "state to command round trip",
+        Some(1_000_000),
+    ),
+    (
+        "plant-sim",
+        "plant-sim.hlog",
+        "step_compute",
+        "step compute",
+        None,
+    ),
+    (
+        "planner",
+        "planner.hlog",
+        "network",
+        "QPNet inference",
+        None,
+    ),
+    ("planner", "planner.hlog", "qp", "QP solve", None),
+    (
+        "planner",
+        "planner.hlog",
+        "compute",
+        "total compute (QPNet + QP + checks)",
+        Some(2_000_000),
+    ),
+    (
+        "planner",
+        "planner.hlog",
+        "measurement_to_plan",
+        "measurement to plan",
+        Some(2_000_000),
+    ),
+    (
+        "planner",
+        "planner.hlog",
+        "state_age",
+        "robot_state age at planning (IPC + wait for the trigger)",
+        None,
+    ),
+];
+
+/// The folders of every instance of `process` in `run_dir`.
+fn instance_dirs(run_dir: &Path, process: &str) -> Vec<PathBuf> {
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(run_dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name().is_some_and(|n| {
+                let n = n.to_string_lossy();
+                n == process || n.starts_with(&format!("{process}.restart"))
+            })
+        })
+        .collect();
+    dirs.sort();
+    dirs
+}
+
+/// The newest `runs/<stamp>` folder with an events log.
+pub fn latest_run(runs: &Path) -> anyhow::Result<PathBuf> {
+    let mut candidates: Vec<PathBuf> = std::fs::read_dir(runs)
+        .with_context(|| format!("reading {}", runs.display()))?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.join("events.log").is_file())
+        .collect();
+    candidates.sort();
+    candidates
+        .pop()
+        .with_context(|| format!("no run directory with an events.log in {}", runs.display()))
+}
+
+fn verdict(h: &Histogram<u64>, budget: Option<u64>) -> (u64, String) {
+    let Some(b) = budget else {
+        return (0, String::new());
+    };
+    if h.is_empty() {
+        return (0, "no samples".into());
+    }
+    let over = h.count_between(b + 1, h.max().max(b + 1));
+    let total = h.len();
+    let text = if over == 0 {
+        "within budget".to_string()
+    } else {
+        format!(
+            "{over} of {total} over ({:.4}%)",
+            100.0 * over as f64 / total as f64
+        )
+    };
+    (over, text)
+}
+
+pub fn run_report(run_dir: &Path) -> anyhow::Result<RunReport> {
+    let mut rows = Vec::new();
+    let mut plotted = Vec::new();
+    for (process, file, tag, what, budget) in METRICS {
+        let mut total = histogram();
+        let mut found = false;
+        for dir in instance_dirs(run_dir, process) {
+            let path = dir.join(file);
+            if path.is_file() {
+                total.add(&read_total(&path, tag)?)?;
+                found = true;
+            }
+        }
+        if !found {
+            continue;
+        }
+        let (over_budget, verdict) = verdict(&total, budget);
+        if budget.is_some() && !total.is_empty() {
+            plotted.push((format!("{process}: {what}"), total.clone()));
+        }
+        rows.push(MetricRow {
+            process: process.into(),
+            metric: tag,
+            what,
+            ns: percentiles(&total),
+            p90_ns: if total.is_empty() {
+                0
+            } else {
+                total.value_at_quantile(0.9)
+            },
+            budget_ns: budget,
+            over_budget,
+            verdict,
+        });
+    }
+    let timeline = timeline(run_dir)?;
+    let count = |needle: &str| -> Vec<(String, usize)> {
+        let mut counts: Vec<(String, usize)> = Vec::new();
+        for e in timeline.iter().filter(|e| e.source == "supervisor") {
+            if let Some((process, _)) = e.text.split_once(needle)
+                && !process.contains(' ')
+            {
+                match counts.iter_mut().find(|(p, _)| p == process) {
+                    Some((_, n)) => *n += 1,
+                    None => counts.push((process.to_string(), 1)),
+                }
+            }
+        }
+        counts.sort();
+        counts
+    };
+    let observation = read_observation(run_dir)?;
+    let report = RunReport {
+        run_dir: run_dir.to_path_buf(),
+        rows,
+        deaths: count(": died"),
+        restarts: count(": restarted"),
+        timeline,
+        observation,
+    };
+    let write = |name: &str, bytes: &[u8]| {
+        let path = run_dir.join(name);
+        realtime::report::write_atomically(&path, bytes)
+            .with_context(|| format!("writing {}", path.display()))
+    };
+    let timeline_text: String = report.timeline.iter().map(|e| e.line() + "\n").collect();
+    write("timeline.log", timeline_text.as_bytes())?;
+    write("report.md", report.to_markdown().as_bytes())?;
+    write(
+        "report.json",
+        serde_json::to_string_pretty(&report)?.as_bytes(),
+    )?;
+    let mut plots = Vec::new();
+    if !plotted.is_empty() {
+        crate::svg::plot_latency_distributions(
+            "Latencies held to a budget (all instances)",
+            &plotted,
+            &run_dir.join("latency.svg"),
+        )?;
+        plots.push("latency.svg");
+    }
+    let info = crate::timeline::read_run_info(run_dir)?;
+    let markers = crate::timeline::markers(&report.timeline);
+    if let Some(info) = &info {
+        let mut lateness = Vec::new();
+        for dir in instance_dirs(run_dir, "rt-controller") {
+            let path = dir.join("rt-controller.hlog");
+            if path.is_file() {
+                for (start, h) in read_intervals(&path, "wake_latency")? {
+                    if !h.is_empty() {
+                        lateness.push((
+                            start - info.unix_start_s,
+                            h.value_at_quantile(0.99) as f64 / 1000.0,
+                            h.max() as f64 / 1000.0,
+                        ));
+                    }
+                }
+            }
+        }
+        lateness.sort_by(|a, b| a.0.total_cmp(&b.0));
+        if !lateness.is_empty() {
+            plot_lateness(&lateness, &markers, &run_dir.join("lateness.svg"))?;
+            plots.push("lateness.svg");
+        }
+    }
+    let tracking = read_tracking(&run_dir.join("tracking.csv"))?;
+    if let (false, Some(o)) = (tracking.is_empty(), &report.observation) {
+        plot_distance(
+            &tracking,
+            o.reach_tolerance_m,
+            &markers,
+            &run_dir.join("distance.svg"),
+        )?;
+        plots.push("distance.svg");
+    }
+    write("report.html", report.to_html(&plots).as_bytes())?;
+    Ok(report)
+}
+
+/// The run observer's `outcome.json`, if the run has one.
+fn read_observation(run_dir: &Path) -> anyhow::Result<Option<Observation>> {
+    let path = run_dir.join("outcome.json");
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    Ok(Some(
+        serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?,
+    ))
+}
+
+type Markers<'a> = &'a [(f64, MarkerKind, String)];
+
+/// Draws the markers as vertical lines over `y_range` (labelled when there are few), with
+/// one legend entry per kind present.
+fn draw_markers<DB: plotters::prelude::DrawingBackend, Y>(
+    chart: &mut plotters::prelude::ChartContext<
+        '_,
+        DB,
+        plotters::prelude::Cartesian2d<plotters::coord::types::RangedCoordf64, Y>,
+    >,
+    markers: Markers,
+    y_low: f64,
+    y_high: f64,
+    label_y: f64,
+) -> anyhow::Result<()>
+where
+    Y: plotters::coord::ranged1d::Ranged<ValueType = f64>,
+{
+    use plotters::prelude::*;
+    for (kind, color, name) in [
+        (MarkerKind::Death, RED, "death"),
+        (MarkerKind::Fault, RGBColor(230, 120, 0), "injected fault"),
+        (MarkerKind::Push, GREEN, "push"),
+    ] {
+        let of_kind: Vec<&(f64, MarkerKind, String)> =
+            markers.iter().filter(|m| m.1 == kind).collect();
+        if of_kind.is_empty() {
+            continue;
+        }
+        let label = markers.len() <= 12;
+        chart
+            .draw_series(of_kind.iter().map(|(t, _, _)| {
+                PathElement::new(vec![(*t, y_low), (*t, y_high)], color.stroke_width(1))
+            }))
+            .map_err(crate::svg::plot_error)?
+            .label(name)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+        if label {
+            chart
+                .draw_series(of_kind.iter().map(|(t, _, text)| {
+                    Text::new(text.clone(), (*t, label_y), ("sans-serif", 12).into_font())
+                }))
+                .map_err(crate::svg::plot_error)?;
+        }
+    }
+    Ok(())
+}
+
+/// The controller's per-second p99 and max wake-up lateness over the run (µs, log scale),
+/// the 1 ms budget, and the markers.
+fn plot_lateness(points: &[(f64, f64, f64)], markers: Markers, path: &Path) -> anyhow::Result<()> {
+    use plotters::prelude::*;
+    crate::svg::write_svg(path, (900, 420), |root| {
+        let t_end = points.last().map_or(1.0, |p| p.0 + 1.0);
+        let y_high = points.iter().map(|p| p.2).fold(2000.0, f64::max) * 1.5;
+        let mut chart = ChartBuilder::on(root)
+            .caption(
+                "rt-controller wake-up lateness per second (all instances)",
+                ("sans-serif", 20),
+            )
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(64)
+            .build_cartesian_2d(0.0f64..t_end, (1.0f64..y_high).log_scale())
+            .map_err(crate::svg::plot_error)?;
+        chart
+            .configure_mesh()
+            .x_desc("run time (s)")
+            .y_desc("lateness (us)")
+            .draw()
+            .map_err(crate::svg::plot_error)?;
+        for (series, color, name) in [(1, BLUE, "p99"), (2, BLACK, "max")] {
+            chart
+                .draw_series(points.iter().map(|p| {
+                    let y = if series == 1 { p.1 } else { p.2 };
+                    Circle::new((p.0, y.max(1.0)), 2, color.filled())
+                }))
+                .map_err(crate::svg::plot_error)?
+                .label(name)
+                .legend(move |(x, y)| Circle::new((x + 10, y), 3, color.filled()));
+        }
+        chart
+            .draw_series(LineSeries::new(
+                [(0.0, 1000.0), (t_end, 1000.0)],
+                MAGENTA.stroke_width(1),
+            ))
+            .map_err(crate::svg::plot_error)?
+            .label("1 ms cycle")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], MAGENTA));
+        draw_markers(&mut chart, markers, 1.0, y_high / 1.6, y_high / 1.6)?;
+        crate::svg::draw_legend(&mut chart, SeriesLabelPosition::LowerRight)?;
+        Ok(())
+    })
+}
+
+/// The flange's distance to the target over the run, the reach tolerance, and the markers.
+fn plot_distance(
+    samples: &[TrackingSample],
+    tolerance_m: f64,
+    markers: Markers,
+    path: &Path,
+) -> anyhow::Result<()> {
+    use plotters::prelude::*;
+    crate::svg::write_svg(path, (900, 420), |root| {
+        let t_end = samples.last().map_or(1.0, |s| s.t_s + 1.0);
+        // Headroom above the curve for the legend and the marker labels.
+        let y_high = samples.iter().map(|s| s.distance_m).fold(0.2, f64::max) * 1.6;
+        let mut chart = ChartBuilder::on(root)
+            .caption("Flange distance to the target", ("sans-serif", 20))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(64)
+            .build_cartesian_2d(0.0f64..t_end, 0.0f64..y_high)
+            .map_err(crate::svg::plot_error)?;
+        chart
+            .configure_mesh()
+            .x_desc("run time (s)")
+            .y_desc("distance (m)")
+            .draw()
+            .map_err(crate::svg::plot_error)?;
+        // Broken where the samples pause (a plant restart), so no line bridges a gap.
+        let mut runs: Vec<Vec<(f64, f64)>> = Vec::new();
+        let mut last_t = f64::NEG_INFINITY;
+        for s in samples {
+            if s.t_s - last_t > 0.5 {
+                runs.push(Vec::new());
+            }
+            if let Some(run) = runs.last_mut() {
+                run.push((s.t_s, s.distance_m));
+            }
+            last_t = s.t_s;
+        }
+        for (k, run) in runs.into_iter().enumerate() {
+            let series = chart
+                .draw_series(LineSeries::new(run, BLUE.stroke_width(2)))
+                .map_err(crate::svg::plot_error)?;
+            if k == 0 {
+                series
+                    .label("flange to target")
+                    .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
+            }
+        }
+        let braked: Vec<(f64, f64)> = samples
+            .iter()
+            .filter(|s| s.brakes)
+            .map(|s| (s.t_s, 0.0))
+            .collect();
+        if !braked.is_empty() {
+            chart
+                .draw_series(
+                    braked
+                        .iter()
+                        .map(|p| Circle::new(*p, 2, RGBColor(120, 120, 120).filled())),
+                )
+                .map_err(crate::svg::plot_error)?
+                .label("plant on its brakes")
+                .legend(|(x, y)| Circle::new((x + 10, y), 3, RGBColor(120, 120, 120).filled()));
+        }
+        chart
+            .draw_series(LineSeries::new(
+                [(0.0, tolerance_m), (t_end, tolerance_m)],
+                MAGENTA.stroke_width(1),
+            ))
+            .map_err(crate::svg::plot_error)?
+            .label("reach tolerance")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], MAGENTA));
+        // Labels below the legend's corner.
+        draw_markers(&mut chart, markers, 0.0, y_high * 0.95, y_high * 0.62)?;
+        crate::svg::draw_legend(&mut chart, SeriesLabelPosition::UpperRight)?;
+        Ok(())
+    })
+}
+
+impl MetricRow {
+    /// The table cells: process, metric, count, p50, p90, p99, p99.9, max, budget (µs),
+    /// verdict.
+    fn cells(&self) -> [String; 10] {
+        let us = |ns: u64| format!("{:.1}", ns as f64 / 1000.0);
+        [
+            self.process.clone(),
+            self.what.to_string(),
+            self.ns.count.to_string(),
+            us(self.ns.p50),
+            us(self.p90_ns),
+            us(self.ns.p99),
+            us(self.ns.p99_9),
+            us(self.ns.max),
+            self.budget_ns.map_or("-".into(), us),
+            self.verdict.clone(),
+        ]
+    }
+}
+
+impl RunReport {
+    pub fn to_markdown(&self) -> String {
+        let mut out = format!(
+            "Run {}\n\n| process | metric | count | p50 (us) | p90 | p99 | p99.9 | max | budget (us) | verdict |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---|\n",
+            self.run_dir.display()
+        );
+        for r in &self.rows {
+            out.push_str(&format!("| {} |\n", r.cells().join(" | ")));
+        }
+        let list = |v: &[(String, usize)]| {
+            if v.is_empty() {
+                "none".to_string()
+            } else {
+                v.iter()
+                    .map(|(p, n)| format!("{p} {n}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            }
+        };
+        out.push_str(&format!(
+            "\nPerception: not part of this stack (no perception process runs yet), so there is no encode or frame-to-plan latency and no verdict against the vision path's 10 ms budget.\n\nDeaths: {}. Restarts: {}. Timeline: {} events in timeline.log.\n",
+            list(&self.deaths),
+            list(&self.restarts),
+            self.timeline.len()
+        ));
+        match &self.observation {
+            Some(o) => {
+                out.push_str("\n## Scenario outcome\n\n");
+                out.push_str(&o.outcome_markdown());
+                out.push('\n');
+                out.push_str(&o.limits_markdown());
+            }
+            None => out.push_str("\nNo scenario outcome (the run has no outcome.json).\n"),
+        }
+        out.push('\n');
+        out.push_str(
+            "Measurement to plan includes the measurement's age when the planner's clock triggers (up to one motion-capture period, 5 ms at 200 Hz); with rate_hz = 0 the planner plans on each new measurement instead.\nThe round trip is held to the plant's 1 ms step: a command that takes longer is applied one step late (zero-order hold).\n",
+        );
+        out
+    }
+
+    fn to_html(&self, plots: &[&str]) -> String {
+        let escape = |s: &str| {
+            s.replace('&', "&amp;")
+                .replace('<', "&lt;")
+                .replace('>', "&gt;")
+        };
+        let mut rows = String::new();
+        for r in &self.rows {
+            let cells: Vec<String> = r
+                .cells()
+                .iter()
+                .map(|c| format!("<td>{}</td>", escape(c)))
+                .collect();
+            rows.push_str(&format!("<tr>{}</tr>\n", cells.concat()));
+        }
+        let figures: String = plots
+            .iter()
+            .map(|name| std::fs::read_to_string(self.run_dir.join(name)).unwrap_or_default())
+            .collect::<Vec<_>>()
+            .join("\n");
+        let outcome = match &self.observation {
+            Some(o) => {
+                let row = |cells: &[String], tag: &str| {
+                    let cells: Vec<String> = cells
+                        .iter()
+                        .map(|c| format!("<{tag}>{}</{tag}>", escape(c)))
+                        .collect();
+                    format!("<tr>{}</tr>\n", cells.concat())
+                };
+                let header: Vec<String> = OUTCOME_COLUMNS.iter().map(|c| c.to_string()).collect();
+                let mut table = format!("<table>{}", row(&header, "th"));
+                for t in &o.targets {
+                    table.push_str(&row(&t.cells(), "td"));
+                }
+                format!(
+                    "<p>{}</p>\n{table}</table>\n<p>{}</p>",
+                    escape(&o.reached_line()),
+                    escape(&o.limits_markdown())
+                )
+            }
+            None => "<p>No scenario outcome (the run has no outcome.json).</p>".into(),
+        };
+        let timeline: Vec<String> = self.timeline.iter().map(|e| e.line()).collect();
+        format!(
+            "<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>vocam run {dir}</title>\n<style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse}}td,th{{border:1px solid #bbb;padding:2px 8px;text-align:right}}td:nth-child(-n+2){{text-align:left}}pre{{background:#f4f4f4;padding:1em}}</style></head><body>\n<h1>vocam run {dir}</h1>\n<h2>Latencies (µs)</h2>\n<table><tr><th>process</th><th>metric</th><th>count</th><th>p50</th><th>p90</th><th>p99</th><th>p99.9</th><th>max</th><th>budget</th><th>verdict</th></tr>\n{rows}</table>\n<p>Perception is not part of this stack yet: no encode or frame-to-plan latency, no verdict against the 10 ms vision budget.</p>\n<h2>Scenario outcome</h2>\n{outcome}\n<h2>Plots</h2>\n{figures}\n<h2>Timeline</h2>\n<pre>{timeline}</pre>\n</body></html>\n",
+            dir = escape(&self.run_dir.display().to_string()),
+            timeline = escape(&timeline.join("\n")),
+        )
+    }
+}

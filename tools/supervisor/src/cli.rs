@@ -1,0 +1,200 @@
+//! The supervisor's commands: `vocam supervise` (what `tools/stack up` runs), `soak`,
+//! `status` and `kill`, and the run folder's default name.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use report::cli::{bin_dir, print_run_report};
+use report::run::latest_run;
+
+use crate::supervise::{StackSpec, SuperviseOptions, current_pid, status, supervise};
+
+/// Start the stack of a stack description and keep it running (restarts by policy,
+/// event log, orderly stop); `tools/stack up` runs this.
+#[derive(Debug, clap::Args)]
+pub struct SuperviseArgs {
+    #[arg(long, default_value = "assets/stack.toml")]
+    config: PathBuf,
+    /// Replaces plant-sim's scenario (and is where the scheduled faults are read from).
+    #[arg(long)]
+    scenario: Option<PathBuf>,
+    /// Stop after this many seconds (default: when the plant's scenario ends, or Ctrl-C).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Run directory (default: runs/<UTC date and time>).
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+    /// The robot description for the run observer (flange position).
+    #[arg(long, default_value = "assets/iiwa14.urdf")]
+    urdf: PathBuf,
+}
+
+impl SuperviseArgs {
+    pub fn run(self) -> anyhow::Result<()> {
+        let bin_dir = bin_dir()?;
+        let spec = StackSpec::from_file(&self.config, &bin_dir)?;
+        if let Some(d) = self.duration {
+            anyhow::ensure!(d.is_finite() && d > 0.0, "--duration must be > 0 s");
+        }
+        let run_dir = self
+            .run_dir
+            .unwrap_or_else(|| PathBuf::from(format!("runs/{}", utc_stamp(unix_now()))));
+        let options = SuperviseOptions {
+            spec,
+            bin_dir,
+            run_dir: run_dir.clone(),
+            scenario: self.scenario,
+            duration: self.duration.map(std::time::Duration::from_secs_f64),
+            urdf: self.urdf,
+        };
+        eprintln!("supervisor: run directory {}", run_dir.display());
+        let summary = supervise(&options, true)?;
+        println!(
+            "supervisor: run ended ({}); restarts {:?}, deaths {:?}; events in {}\n",
+            summary.ended_by,
+            summary.restarts,
+            summary.deaths,
+            run_dir.join("events.log").display()
+        );
+        print_run_report(&run_dir)
+    }
+}
+
+/// Kill random processes of the supervised stack at random times and report the
+/// recoveries, limit violations and targets reached.
+#[derive(Debug, clap::Args)]
+pub struct SoakArgs {
+    #[arg(long, default_value_t = 10)]
+    kills: usize,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Mean time between kills (s).
+    #[arg(long, default_value_t = 10.0)]
+    mean_interval_s: f64,
+    #[arg(long, default_value = "assets/stack.toml")]
+    config: PathBuf,
+    #[arg(long, default_value = "assets/iiwa14.urdf")]
+    urdf: PathBuf,
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+}
+
+impl SoakArgs {
+    pub fn run(self) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            self.mean_interval_s.is_finite() && self.mean_interval_s >= 1.0,
+            "--mean-interval-s must be >= 1"
+        );
+        let bin_dir = bin_dir()?;
+        let spec = StackSpec::from_file(&self.config, &bin_dir)?;
+        let run_dir = self
+            .run_dir
+            .unwrap_or_else(|| PathBuf::from(format!("runs/soak-{}", utc_stamp(unix_now()))));
+        let options = SuperviseOptions {
+            spec,
+            bin_dir,
+            run_dir: run_dir.clone(),
+            scenario: None,
+            duration: None,
+            urdf: self.urdf,
+        };
+        let report = crate::soak::soak(options, self.kills, self.mean_interval_s, self.seed)?;
+        println!("soak: {}\n", run_dir.display());
+        print!("{}", report.to_markdown());
+        println!();
+        print_run_report(&run_dir)
+    }
+}
+
+/// The stack's processes as their heartbeats tell (pid, mode, cycles, overruns,
+/// real-time refusals), from two seconds of listening.
+#[derive(Debug, clap::Args)]
+pub struct StatusArgs {
+    #[arg(long, default_value = "assets/stack.toml")]
+    config: PathBuf,
+    /// The run folder for restarts and latencies (default: the newest in runs/).
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+}
+
+impl StatusArgs {
+    pub fn run(self) -> anyhow::Result<()> {
+        let spec = StackSpec::from_file(&self.config, &bin_dir()?)?;
+        let run_dir = self.run_dir.or_else(|| latest_run(Path::new("runs")).ok());
+        print!("{}", status(&spec, run_dir.as_deref())?);
+        Ok(())
+    }
+}
+
+/// Send a signal to a process of the newest (or the given) supervised run, for fault
+/// injection by hand.
+#[derive(Debug, clap::Args)]
+pub struct KillArgs {
+    /// plant-sim, rt-controller or planner.
+    process: String,
+    /// KILL, TERM, INT or STOP.
+    #[arg(long, default_value = "KILL")]
+    signal: String,
+    /// Wait this many seconds first.
+    #[arg(long, default_value_t = 0.0)]
+    after: f64,
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+}
+
+impl KillArgs {
+    pub fn run(self) -> anyhow::Result<()> {
+        let KillArgs {
+            process,
+            signal,
+            after,
+            run_dir,
+        } = self;
+        let sig = plant_sim::scenario::FaultSignal::from_name(&signal)
+            .with_context(|| format!("--signal {signal}: must be KILL, TERM, INT or STOP"))?
+            .number();
+        anyhow::ensure!(after.is_finite() && after >= 0.0, "--after must be >= 0 s");
+        let run_dir = match run_dir {
+            Some(d) => d,
+            None => latest_run(Path::new("runs"))?,
+        };
+        std::thread::sleep(std::time::Duration::from_secs_f64(after));
+        let pid = current_pid(&run_dir, &process)?;
+        // SAFETY: kill(2) with a pid the supervisor's log names and a valid signal.
+        if unsafe { libc::kill(pid, sig) } != 0 {
+            anyhow::bail!("{process} (pid {pid}): {}", std::io::Error::last_os_error());
+        }
+        println!(
+            "sent SIG{signal} to {process} (pid {pid}) of {}",
+            run_dir.display()
+        );
+        Ok(())
+    }
+}
+
+fn unix_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs())
+}
+
+/// `YYYYmmdd-HHMMSS` in UTC for a Unix time (civil-from-days, so no date crate is needed).
+fn utc_stamp(secs: u64) -> String {
+    let days = (secs / 86_400) as i64;
+    let rem = secs % 86_400;
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}{month:02}{day:02}-{:02}{:02}{:02}",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
+}

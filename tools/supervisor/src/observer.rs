@@ -1,0 +1,279 @@
+//! The run observer: what a supervised run achieved and whether it stayed within its
+//! limits, seen from outside the processes (the supervisor polls it between its own
+//! checks; it never touches a real-time path).
+//!
+//! It subscribes to the robot state, the target, the plans and the torque commands, and
+//! keeps:
+//! - the scenario outcome, per target shown (a new target is a jump of the cube by more
+//!   than 2 cm; a restarted plant starts its scenario again, so its targets count anew):
+//!   reached or not (flange within the tolerance while shown), time to reach, the final
+//!   error when the next target appeared, and the smallest error;
+//! - the flange's distance to the target over time (`tracking.csv`, 50 samples a second);
+//! - limit checks: commands the plant refused (summed over plant instances), commands seen
+//!   beyond the joints' effort limits, plans seen beyond the acceleration bounds, and the
+//!   largest joint acceleration in the 0.2 s after each release of the plant's brakes (a
+//!   jump at release would show there).
+//!
+//! Times are seconds since the supervisor started (the clock of `events.log`). The
+//! channels keep only their latest value, so the observer sees a sample of the states and
+//! commands (its poll period), every plan at the planner's usual rates, and the plant's
+//! own count of refused commands exactly.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use report::outcome::{Observation, RELEASE_WATCH_S, TargetOutcome, TrackingSample};
+use robot_model::{Data, Model, forward_kinematics};
+use shm_schema::messages::{JOINTS, Plan, RobotState, TargetMeasurement, TorqueCommand, status};
+use shm_schema::{Channel, StackNames, open_channel};
+
+type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<iceoryx2::service::ipc::Service, T, ()>;
+
+/// A jump of the cube larger than this is a new target.
+const NEW_TARGET_M: f64 = 0.02;
+/// Tracking samples per second in `tracking.csv`.
+const TRACKING_PERIOD_S: f64 = 0.02;
+
+pub struct Observer {
+    model: Model,
+    data: Data,
+    effort: [f64; JOINTS],
+    a_max: [f64; JOINTS],
+    origin_ns: u64,
+    states: Subscriber<RobotState>,
+    targets: Subscriber<TargetMeasurement>,
+    plans: Subscriber<Plan>,
+    commands: Subscriber<TorqueCommand>,
+    tracking_path: PathBuf,
+    outcome_path: PathBuf,
+    observation: Observation,
+    tracking: Vec<TrackingSample>,
+    target: Option<[f64; 3]>,
+    last_state: Option<RobotState>,
+    rejected_this_plant: u64,
+    release_watch_until_ns: Option<u64>,
+    // The tracking samples' clock.
+    next_sample_s: f64,
+}
+
+impl Observer {
+    /// An observer of the stack `names` on `node`; times count from `origin_ns` (monotonic);
+    /// its files go to `run_dir`.
+    pub fn new(
+        node: &iceoryx2::node::Node<iceoryx2::service::ipc::Service>,
+        names: &StackNames,
+        urdf: &Path,
+        run_dir: &Path,
+        origin_ns: u64,
+        reach_tolerance_m: f64,
+    ) -> anyhow::Result<Self> {
+        let model = Model::from_urdf_file(urdf)
+            .with_context(|| format!("the observer's robot model {}", urdf.display()))?;
+        let mut effort = [0.0; JOINTS];
+        for (e, l) in effort.iter_mut().zip(&model.limits) {
+            *e = l.effort;
+        }
+        Ok(Self {
+            data: Data::new(&model),
+            model,
+            effort,
+            a_max: trajectory_qp::qp::REFERENCE_A_MAX,
+            origin_ns,
+            states: open_channel::<RobotState>(node, names, Channel::RobotState)?.subscriber()?,
+            targets: open_channel::<TargetMeasurement>(node, names, Channel::Target)?
+                .subscriber()?,
+            plans: open_channel::<Plan>(node, names, Channel::Plan)?.subscriber()?,
+            commands: open_channel::<TorqueCommand>(node, names, Channel::TorqueCommand)?
+                .subscriber()?,
+            tracking_path: run_dir.join("tracking.csv"),
+            outcome_path: run_dir.join("outcome.json"),
+            observation: Observation {
+                reach_tolerance_m,
+                ..Default::default()
+            },
+            tracking: Vec::new(),
+            target: None,
+            last_state: None,
+            rejected_this_plant: 0,
+            release_watch_until_ns: None,
+            next_sample_s: 0.0,
+        })
+    }
+
+    fn seconds(&self, monotonic_ns: u64) -> f64 {
+        monotonic_ns.saturating_sub(self.origin_ns) as f64 * 1e-9
+    }
+
+    /// Takes what arrived since the last poll.
+    pub fn poll(&mut self) -> anyhow::Result<()> {
+        while let Some(m) = self
+            .targets
+            .receive()
+            .context("observer: receiving targets")?
+        {
+            let m = *m.payload();
+            let g = m.position;
+            if !g.iter().all(|x| x.is_finite()) {
+                continue;
+            }
+            if self.target.is_none_or(|t| distance(&t, &g) > NEW_TARGET_M) {
+                let t = self.seconds(m.publish_time_ns);
+                self.close_target(t);
+                self.observation.targets.push(TargetOutcome {
+                    index: self.observation.targets.len(),
+                    position: g,
+                    shown_at_s: t,
+                    shown_s: 0.0,
+                    reached: false,
+                    time_to_reach_s: None,
+                    final_error_m: None,
+                    min_error_m: None,
+                });
+            }
+            self.target = Some(g);
+        }
+        while let Some(s) = self
+            .states
+            .receive()
+            .context("observer: receiving states")?
+        {
+            let s = *s.payload();
+            self.state(&s);
+        }
+        while let Some(p) = self.plans.receive().context("observer: receiving plans")? {
+            let p = p.payload();
+            self.observation.plans_seen += 1;
+            let knots = (p.knots as usize).min(p.a.len());
+            let beyond = p.a[..knots.saturating_sub(1)]
+                .iter()
+                .any(|a| (0..JOINTS).any(|j| a[j].is_nan() || a[j].abs() > self.a_max[j] + 1e-9));
+            self.observation.plans_beyond_bounds += u64::from(beyond);
+        }
+        while let Some(c) = self
+            .commands
+            .receive()
+            .context("observer: receiving commands")?
+        {
+            let c = c.payload();
+            self.observation.commands_seen += 1;
+            let beyond = (0..JOINTS).any(|j| c.tau[j].is_nan() || c.tau[j].abs() > self.effort[j]);
+            self.observation.commands_beyond_effort += u64::from(beyond);
+        }
+        Ok(())
+    }
+
+    fn state(&mut self, s: &RobotState) {
+        let o = &mut self.observation;
+        o.states_seen += 1;
+        let previous = self.last_state.filter(|p| p.seq < s.seq);
+        let brakes = s.status & status::BRAKES_ENGAGED != 0;
+        if previous.is_none() {
+            // The first state, or a new plant instance (its count starts again). A plant
+            // starts on its brakes; if they are off already, the release was just now.
+            o.plant_instances += 1;
+            o.rejected_commands += self.rejected_this_plant;
+            self.rejected_this_plant = 0;
+            if !brakes {
+                o.brake_releases += 1;
+                self.release_watch_until_ns = Some(s.sim_time_ns + (RELEASE_WATCH_S * 1e9) as u64);
+            }
+        }
+        self.rejected_this_plant = self.rejected_this_plant.max(s.rejected_commands);
+        if let Some(p) = previous {
+            if p.status & status::BRAKES_ENGAGED != 0 && !brakes {
+                o.brake_releases += 1;
+                self.release_watch_until_ns = Some(s.sim_time_ns + (RELEASE_WATCH_S * 1e9) as u64);
+            }
+            let dt = (s.sim_time_ns - p.sim_time_ns.min(s.sim_time_ns)) as f64 * 1e-9;
+            if dt > 0.0 {
+                let a = (0..JOINTS)
+                    .map(|j| (s.v[j] - p.v[j]).abs() / dt)
+                    .fold(0.0, f64::max);
+                let t = s.publish_time_ns.saturating_sub(self.origin_ns) as f64 * 1e-9;
+                if a > o.max_acceleration {
+                    o.max_acceleration = a;
+                    o.max_acceleration_at_s = t;
+                }
+                if self
+                    .release_watch_until_ns
+                    .is_some_and(|until| s.sim_time_ns <= until)
+                    && a > o.max_release_acceleration
+                {
+                    o.max_release_acceleration = a;
+                    o.max_release_acceleration_at_s = t;
+                }
+            }
+        }
+        self.last_state = Some(*s);
+        let Some(g) = self.target else {
+            return;
+        };
+        if !s.q.iter().all(|x| x.is_finite()) {
+            return;
+        }
+        forward_kinematics(&self.model, &mut self.data, &s.q);
+        let p = self.data.frame_in_world[self.model.tip_frame().0].translation;
+        let flange = [p.x, p.y, p.z];
+        let d = distance(&flange, &g);
+        let t = self.seconds(s.publish_time_ns);
+        if let Some(current) = self.observation.targets.last_mut() {
+            current.final_error_m = Some(d);
+            current.min_error_m = Some(current.min_error_m.map_or(d, |m| m.min(d)));
+            if !current.reached && d < self.observation.reach_tolerance_m {
+                current.reached = true;
+                current.time_to_reach_s = Some((t - current.shown_at_s).max(0.0));
+            }
+        }
+        if t >= self.next_sample_s {
+            self.tracking.push(TrackingSample {
+                t_s: t,
+                target: g,
+                flange,
+                distance_m: d,
+                brakes,
+            });
+            self.next_sample_s = t + TRACKING_PERIOD_S;
+        }
+    }
+
+    fn close_target(&mut self, t: f64) {
+        if let Some(last) = self.observation.targets.last_mut() {
+            last.shown_s = (t - last.shown_at_s).max(0.0);
+        }
+    }
+
+    /// Ends the observation at monotonic time `now_ns`, writes `outcome.json` and
+    /// `tracking.csv`, and returns what was seen.
+    pub fn finish(mut self, now_ns: u64) -> anyhow::Result<(Observation, Vec<TrackingSample>)> {
+        let _ = self.poll();
+        let t = self.seconds(now_ns);
+        self.close_target(t);
+        self.observation.rejected_commands += self.rejected_this_plant;
+        realtime::report::write_json(&self.outcome_path, &self.observation)
+            .with_context(|| format!("writing {}", self.outcome_path.display()))?;
+        let mut csv = String::from(
+            "t_s,target_x,target_y,target_z,flange_x,flange_y,flange_z,distance_m,brakes\n",
+        );
+        for s in &self.tracking {
+            csv.push_str(&format!(
+                "{:.3},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{}\n",
+                s.t_s,
+                s.target[0],
+                s.target[1],
+                s.target[2],
+                s.flange[0],
+                s.flange[1],
+                s.flange[2],
+                s.distance_m,
+                u8::from(s.brakes)
+            ));
+        }
+        realtime::report::write_atomically(&self.tracking_path, csv.as_bytes())
+            .with_context(|| format!("writing {}", self.tracking_path.display()))?;
+        Ok((self.observation, self.tracking))
+    }
+}
+
+fn distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}

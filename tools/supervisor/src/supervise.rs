@@ -1,0 +1,904 @@
+//! `vocam supervise`: starts the stack of `assets/stack.toml` and keeps it running.
+//!
+//! - Set-up: the stack description is checked whole before anything starts (unknown keys,
+//!   binaries that do not exist, bad cores or priorities, restart policies), errors naming
+//!   the file, the line and the field. Resources of dead iceoryx2 nodes of this stack
+//!   (left by a crashed run) are removed through iceoryx2's dead-node cleanup.
+//! - Start: the processes in order, each with `--prefix`, `--root` and its own folder of the
+//!   run directory, waiting for each one's first heartbeat (a process that exits first
+//!   fails the start at once, with the end of its log).
+//! - Supervision: a process that exits, or whose heartbeat is older than the timeout (it
+//!   is then killed), is restarted by its policy (never / on-failure / always, at most
+//!   `max_restarts` in `window_s`, exponential backoff). Every start, death, restart and
+//!   recovery (first heartbeat after a restart) goes to `events.log` with its time.
+//! - Stop (SIGINT/SIGTERM, `--duration`, or the clean end of an `ends_run` process): the
+//!   processes in reverse order with SIGTERM, SIGKILL after `stop_timeout_ms`; then the
+//!   stack's leftover shared-memory files are removed.
+//! - If the supervisor itself dies, every child gets SIGTERM from the kernel
+//!   (PR_SET_PDEATHSIG) and stops in its orderly way; a new supervisor on the same stack
+//!   then cleans what is left and starts afresh.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{Read as _, Seek as _, SeekFrom, Write as _};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use plant_sim::scenario::FaultEntry;
+use realtime::clock::monotonic_ns;
+use report::outcome::Observation;
+use report::timeline::RunInfo;
+use serde::Deserialize;
+
+use crate::observer::Observer;
+use shm_schema::messages::Heartbeat;
+use shm_schema::{Channel, StackNames, open_channel};
+
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum RestartPolicy {
+    Never,
+    OnFailure,
+    Always,
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ProcessSpec {
+    pub name: String,
+    /// The binary (next to `vocam`); default: the name.
+    pub binary: Option<String>,
+    #[serde(default)]
+    pub args: Vec<String>,
+    pub cpu: Option<usize>,
+    pub priority: Option<i32>,
+    pub restart: RestartPolicy,
+    pub max_restarts: u32,
+    pub window_s: f64,
+    pub backoff_ms: u64,
+    /// A clean exit of this process ends the run.
+    #[serde(default)]
+    pub ends_run: bool,
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct StackSpec {
+    pub prefix: String,
+    pub root: String,
+    pub start_timeout_ms: u64,
+    pub heartbeat_timeout_ms: u64,
+    pub stop_timeout_ms: u64,
+    /// The run observer's reach tolerance: a target counts as reached when the flange comes
+    /// this close (m).
+    #[serde(default = "default_reach_tolerance_m")]
+    pub reach_tolerance_m: f64,
+    #[serde(rename = "process")]
+    pub processes: Vec<ProcessSpec>,
+}
+
+fn default_reach_tolerance_m() -> f64 {
+    0.05
+}
+
+impl StackSpec {
+    /// Reads and checks a stack description; `bin_dir` holds the binaries.
+    pub fn from_file(path: &Path, bin_dir: &Path) -> anyhow::Result<Self> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        Self::from_toml(&text, path, bin_dir)
+    }
+
+    pub fn from_toml(text: &str, path: &Path, bin_dir: &Path) -> anyhow::Result<Self> {
+        // toml's message names the line, the column and the field.
+        let spec: Self =
+            toml::from_str(text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        let bad =
+            |field: String, why: String| anyhow::anyhow!("{}: {field}: {why}", path.display());
+        if spec.processes.is_empty() {
+            return Err(bad("process".into(), "no process to run".into()));
+        }
+        let cores = core_affinity::get_core_ids().map_or(0, |c| c.len());
+        let mut names = Vec::new();
+        for (k, p) in spec.processes.iter().enumerate() {
+            let field = |f: &str| format!("process[{k}] ('{}').{f}", p.name);
+            if names.contains(&p.name) {
+                return Err(bad(field("name"), "named twice".into()));
+            }
+            names.push(p.name.clone());
+            let binary = bin_dir.join(p.binary.as_deref().unwrap_or(&p.name));
+            if !binary.is_file() {
+                return Err(bad(
+                    field("binary"),
+                    format!("no such program {} (built?)", binary.display()),
+                ));
+            }
+            if let Some(cpu) = p.cpu
+                && cpu >= cores
+            {
+                return Err(bad(
+                    field("cpu"),
+                    format!(
+                        "{cpu}: this machine has cores 0..{}",
+                        cores.saturating_sub(1)
+                    ),
+                ));
+            }
+            if let Some(priority) = p.priority
+                && !(0..=99).contains(&priority)
+            {
+                return Err(bad(
+                    field("priority"),
+                    format!("{priority}: must be 0..=99"),
+                ));
+            }
+            if !(p.window_s.is_finite() && p.window_s > 0.0) {
+                return Err(bad(
+                    field("window_s"),
+                    format!("{}: must be > 0", p.window_s),
+                ));
+            }
+        }
+        if !(spec.reach_tolerance_m.is_finite() && spec.reach_tolerance_m > 0.0) {
+            return Err(bad(
+                "reach_tolerance_m".into(),
+                format!("{}: must be > 0", spec.reach_tolerance_m),
+            ));
+        }
+        for (field, value) in [
+            ("start_timeout_ms", spec.start_timeout_ms),
+            ("heartbeat_timeout_ms", spec.heartbeat_timeout_ms),
+            ("stop_timeout_ms", spec.stop_timeout_ms),
+        ] {
+            if value == 0 {
+                return Err(bad(field.into(), "must be > 0".into()));
+            }
+        }
+        Ok(spec)
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct SuperviseOptions {
+    pub spec: StackSpec,
+    pub bin_dir: PathBuf,
+    pub run_dir: PathBuf,
+    /// Replaces plant-sim's `--scenario`.
+    pub scenario: Option<PathBuf>,
+    /// Stop after this long.
+    pub duration: Option<Duration>,
+    /// The robot description for the run observer.
+    pub urdf: PathBuf,
+}
+
+impl SuperviseOptions {
+    /// The process that runs the scenario: the one whose arguments name a `--scenario`,
+    /// else the one running the `plant-sim` binary.
+    fn scenario_process(&self) -> Option<&ProcessSpec> {
+        let processes = &self.spec.processes;
+        processes
+            .iter()
+            .find(|p| p.args.iter().any(|a| a == "--scenario"))
+            .or_else(|| {
+                processes
+                    .iter()
+                    .find(|p| p.binary.as_deref().unwrap_or(&p.name) == "plant-sim")
+            })
+    }
+
+    /// `p`'s arguments from the stack description, with `scenario` (if given) as its
+    /// `--scenario`: replacing the one there, or added when the plant's arguments have none
+    /// (the scenario given is then run, never silently ignored).
+    pub fn process_args(&self, p: &ProcessSpec) -> Vec<String> {
+        let mut args = p.args.clone();
+        let takes_scenario = self.scenario_process().is_some_and(|s| s.name == p.name);
+        if let Some(scenario) = self.scenario.as_ref().filter(|_| takes_scenario) {
+            let scenario = scenario.display().to_string();
+            match args.iter().position(|a| a == "--scenario") {
+                Some(k) if k + 1 < args.len() => args[k + 1] = scenario,
+                Some(_) => args.push(scenario),
+                None => args.extend(["--scenario".to_string(), scenario]),
+            }
+        }
+        args
+    }
+
+    /// Refuses a `scenario` that no process of the stack would run.
+    pub fn check_scenario(&self) -> anyhow::Result<()> {
+        if let Some(scenario) = &self.scenario
+            && self.scenario_process().is_none()
+        {
+            bail!(
+                "--scenario {}: the stack has no plant-sim process and no process with a --scenario argument to run it",
+                scenario.display()
+            );
+        }
+        Ok(())
+    }
+
+    /// The scenario the plant runs: `scenario`, or the `--scenario` of a process's
+    /// arguments in the stack description.
+    pub fn scenario_path(&self) -> Option<PathBuf> {
+        self.scenario.clone().or_else(|| {
+            self.spec.processes.iter().find_map(|p| {
+                let k = p.args.iter().position(|a| a == "--scenario")?;
+                p.args.get(k + 1).map(PathBuf::from)
+            })
+        })
+    }
+
+    /// The scenario's scheduled faults, checked against the stack's process names.
+    pub fn scheduled_faults(&self) -> anyhow::Result<Vec<FaultEntry>> {
+        let Some(path) = self.scenario_path() else {
+            return Ok(Vec::new());
+        };
+        let faults = plant_sim::scenario::Scenario::faults_from_file(&path)?;
+        for (i, f) in faults.iter().enumerate() {
+            if !self.spec.processes.iter().any(|p| p.name == f.process) {
+                bail!(
+                    "scenario file {}: fault[{i}].process = '{}': the stack has no such process (it has {})",
+                    path.display(),
+                    f.process,
+                    self.spec
+                        .processes
+                        .iter()
+                        .map(|p| p.name.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
+            }
+        }
+        Ok(faults)
+    }
+}
+
+/// One supervised process.
+struct Supervised {
+    spec: ProcessSpec,
+    child: Option<Child>,
+    started: Instant,
+    /// Its current instance has sent a heartbeat.
+    up: bool,
+    last_heartbeat: Instant,
+    /// Restart times within the window.
+    restarts: Vec<Instant>,
+    restarts_total: u32,
+    /// When it died, for the recovery time.
+    died_at: Option<Instant>,
+    restart_due: Option<Instant>,
+    /// Gave up restarting.
+    failed: bool,
+}
+
+/// What a supervised run did.
+#[derive(Debug, Clone, Default)]
+pub struct RunSummary {
+    pub restarts: BTreeMap<String, u32>,
+    pub deaths: BTreeMap<String, u32>,
+    pub ended_by: String,
+    /// The observer's view (none if the stack never came up whole).
+    pub observation: Option<Observation>,
+}
+
+struct EventLog {
+    file: File,
+    start: Instant,
+    echo: bool,
+}
+
+impl EventLog {
+    fn say(&mut self, line: &str) {
+        let t = self.start.elapsed().as_secs_f64();
+        let _ = writeln!(self.file, "{t:10.3} {line}");
+        let _ = self.file.flush();
+        if self.echo {
+            eprintln!("supervisor: {t:8.3} s {line}");
+        }
+    }
+}
+
+fn describe_exit(status: &ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt as _;
+    match (status.code(), status.signal()) {
+        (Some(code), _) => format!("exit status {code}"),
+        (None, Some(sig)) => format!("signal {sig} ({})", signal_name(sig)),
+        _ => "unknown end".into(),
+    }
+}
+
+fn signal_name(sig: i32) -> &'static str {
+    match sig {
+        libc::SIGKILL => "KILL",
+        libc::SIGTERM => "TERM",
+        libc::SIGINT => "INT",
+        libc::SIGSEGV => "SEGV",
+        libc::SIGABRT => "ABRT",
+        libc::SIGSTOP => "STOP",
+        _ => "other",
+    }
+}
+
+/// The last `n` lines of a log file (for a process that failed at start).
+fn tail(path: &Path, n: usize) -> String {
+    let mut text = String::new();
+    if let Ok(mut f) = File::open(path) {
+        let len = f.metadata().map_or(0, |m| m.len());
+        let _ = f.seek(SeekFrom::Start(len.saturating_sub(4096)));
+        let _ = f.read_to_string(&mut text);
+    }
+    let lines: Vec<&str> = text.lines().collect();
+    lines[lines.len().saturating_sub(n)..].join("\n")
+}
+
+/// The metric `status` shows a process's last latency by: (interval log, tag, what).
+fn status_metric(process: &str) -> Option<(&'static str, &'static str, &'static str)> {
+    match process {
+        "rt-controller" => Some(("rt-controller.hlog", "wake_latency", "wake-up lateness")),
+        "plant-sim" => Some(("plant-sim.hlog", "wake_latency", "step lateness")),
+        "planner" => Some(("planner.hlog", "compute", "compute")),
+        _ => None,
+    }
+}
+
+/// What a run's folder says of `process`'s current instance `pid`: its restarts so far and
+/// its last saved second's p99 of its key latency.
+fn run_status(run_dir: &Path, process: &str, pid: u32) -> (String, String) {
+    let Ok(events) = std::fs::read_to_string(run_dir.join("events.log")) else {
+        return ("-".into(), "-".into());
+    };
+    let restarts = events
+        .lines()
+        .filter(|l| l.contains(&format!(" {process}: restarted, pid ")))
+        .count();
+    if current_pid(run_dir, process).ok() != Some(pid as i32) {
+        // Not this run's instance (an older run folder, or a stack started by hand).
+        return ("-".into(), "-".into());
+    }
+    let folder = match restarts {
+        0 => run_dir.join(process),
+        n => run_dir.join(format!("{process}.restart{n}")),
+    };
+    let latency = status_metric(process)
+        .and_then(|(file, tag, what)| {
+            let intervals = report::intervals::read_intervals(&folder.join(file), tag).ok()?;
+            let (_, last) = intervals.iter().rev().find(|(_, h)| !h.is_empty())?;
+            Some(format!(
+                "{what} p99 {:.0} us",
+                last.value_at_quantile(0.99) as f64 / 1000.0
+            ))
+        })
+        .unwrap_or_else(|| "-".into());
+    (restarts.to_string(), latency)
+}
+
+/// A table of the stack's processes from their heartbeats over two seconds; with the
+/// stack's run folder, also each one's restarts and its last second's latency.
+pub fn status(spec: &StackSpec, run_dir: Option<&Path>) -> anyhow::Result<String> {
+    use shm_schema::messages::{command_mode, heartbeat_flags};
+    let names = StackNames::new(spec.prefix.clone(), spec.root.clone());
+    let node = names.node()?;
+    let beats = open_channel::<Heartbeat>(&node, &names, Channel::Heartbeat)?.subscriber()?;
+    let mut latest: BTreeMap<(String, u32), (Heartbeat, Instant)> = BTreeMap::new();
+    let mut first: BTreeMap<(String, u32), (u64, Instant)> = BTreeMap::new();
+    let end = Instant::now() + Duration::from_secs(2);
+    while Instant::now() < end {
+        while let Some(b) = beats.receive().context("receiving heartbeats")? {
+            let hb = *b.payload();
+            let name = String::from_utf8_lossy(&hb.process)
+                .trim_end_matches('\0')
+                .to_string();
+            let key = (name, hb.pid);
+            first
+                .entry(key.clone())
+                .or_insert((hb.cycles, Instant::now()));
+            latest.insert(key, (hb, Instant::now()));
+        }
+        if node.wait(Duration::from_millis(20)).is_err() {
+            break;
+        }
+    }
+    let alive = |pid: u32| unsafe { libc::kill(pid as libc::pid_t, 0) == 0 };
+    let mut out = String::from(
+        "| process | pid | state | restarts | mode | cycles | rate (/s) | overruns | last second | real-time set-up |\n|---|---:|---|---:|---|---:|---:|---:|---|---|\n",
+    );
+    for ((name, pid), (hb, at)) in &latest {
+        let (c0, t0) = first[&(name.clone(), *pid)];
+        let dt = at.duration_since(t0).as_secs_f64();
+        let rate = if dt > 0.5 {
+            format!("{:.0}", (hb.cycles - c0) as f64 / dt)
+        } else {
+            "-".into()
+        };
+        let mode = match hb.mode {
+            command_mode::TRACK => "track",
+            command_mode::STALE_STATE_HOLD => "stale-state hold",
+            _ => "hold",
+        };
+        let refused = hb.flags
+            & (heartbeat_flags::RT_SCHEDULING_REFUSED
+                | heartbeat_flags::PINNING_REFUSED
+                | heartbeat_flags::MEMORY_LOCK_REFUSED);
+        let (restarts, latency) =
+            run_dir.map_or(("-".into(), "-".into()), |dir| run_status(dir, name, *pid));
+        out.push_str(&format!(
+            "| {name} | {pid} | {} | {restarts} | {mode}{} | {} | {rate} | {} | {latency} | {} |\n",
+            if alive(*pid) { "running" } else { "gone" },
+            if hb.flags & heartbeat_flags::DEGRADED != 0 {
+                " (degraded)"
+            } else {
+                ""
+            },
+            hb.cycles,
+            hb.overruns,
+            if refused == 0 {
+                "complete"
+            } else {
+                "REFUSED in part"
+            }
+        ));
+    }
+    if latest.is_empty() {
+        out.push_str("(no heartbeat in 2 s: is the stack running?)\n");
+    }
+    Ok(out)
+}
+
+/// The pid of the running instance of `process` in a supervised run, from its events log.
+pub fn current_pid(run_dir: &Path, process: &str) -> anyhow::Result<i32> {
+    let path = run_dir.join("events.log");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let mut pid = None;
+    for line in text.lines() {
+        if line.contains(&format!(" {process}: started, pid "))
+            || line.contains(&format!(" {process}: restarted, pid "))
+        {
+            pid = line.rsplit(' ').next().and_then(|p| p.parse().ok());
+        } else if line.contains(&format!(" {process}: died")) || line.contains("stopped;") {
+            pid = None;
+        }
+    }
+    pid.with_context(|| format!("no running {process} in {}", path.display()))
+}
+
+/// Removes what dead iceoryx2 nodes of this stack (processes killed in an earlier run)
+/// left behind, before any node of this run exists; returns how many were cleaned.
+pub fn clean_dead_nodes(names: &StackNames) -> anyhow::Result<u64> {
+    use iceoryx2::node::{Node, NodeState};
+    use iceoryx2::prelude::CallbackProgression;
+    let config = names.config()?;
+    let mut dead = Vec::new();
+    Node::<iceoryx2::service::ipc::Service>::list(&config, |state| {
+        if let NodeState::Dead(view) = state {
+            dead.push(view);
+        }
+        CallbackProgression::Continue
+    })
+    .context("listing the stack's iceoryx2 nodes")?;
+    let mut cleaned = 0;
+    for view in dead {
+        if view.try_remove_stale_resources().is_ok() {
+            cleaned += 1;
+        }
+    }
+    Ok(cleaned)
+}
+
+/// Starts instance `instance` (0 first, then one per restart) of `p`; each instance has its
+/// own folder (`<name>`, then `<name>.restart<N>`), so a restart keeps what the dead one
+/// wrote, and all write to `<name>.log`.
+fn start(
+    options: &SuperviseOptions,
+    names: &StackNames,
+    p: &ProcessSpec,
+    instance: u32,
+) -> anyhow::Result<Child> {
+    let dir = match instance {
+        0 => options.run_dir.join(&p.name),
+        n => options.run_dir.join(format!("{}.restart{n}", p.name)),
+    };
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let log_path = options.run_dir.join(format!("{}.log", p.name));
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .with_context(|| format!("opening {}", log_path.display()))?;
+    let mut args = options.process_args(p);
+    if let Some(cpu) = p.cpu {
+        args.extend(["--cpu".into(), cpu.to_string()]);
+    }
+    if let Some(priority) = p.priority {
+        args.extend(["--priority".into(), priority.to_string()]);
+    }
+    args.extend([
+        "--prefix".into(),
+        names.prefix.clone(),
+        "--root".into(),
+        names.root.clone(),
+        "--run-dir".into(),
+        dir.display().to_string(),
+    ]);
+    let binary = options.bin_dir.join(p.binary.as_deref().unwrap_or(&p.name));
+    let mut command = Command::new(&binary);
+    command
+        .args(&args)
+        .stdin(Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log);
+    // If the supervisor dies, its children get SIGTERM and stop in order (the plant's
+    // brakes take over), rather than running on unsupervised.
+    // SAFETY: prctl is async-signal-safe; nothing else runs between fork and exec.
+    unsafe {
+        use std::os::unix::process::CommandExt as _;
+        command.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            Ok(())
+        });
+    }
+    command
+        .spawn()
+        .with_context(|| format!("starting {}", binary.display()))
+}
+
+fn signal(child: &Child, sig: i32) {
+    // SAFETY: kill(2) on our own child's pid with a valid signal.
+    unsafe { libc::kill(child.id() as libc::pid_t, sig) };
+}
+
+/// Runs the stack until a signal, the duration, or the end of an `ends_run` process.
+pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSummary> {
+    let spec = &options.spec;
+    let names = StackNames::new(spec.prefix.clone(), spec.root.clone());
+    std::fs::create_dir_all(&options.run_dir)
+        .with_context(|| format!("creating {}", options.run_dir.display()))?;
+    options.check_scenario()?;
+    let faults = options.scheduled_faults()?;
+    let events_path = options.run_dir.join("events.log");
+    let mut events = EventLog {
+        file: File::create(&events_path)
+            .with_context(|| format!("creating {}", events_path.display()))?,
+        start: Instant::now(),
+        echo,
+    };
+    let origin_ns = monotonic_ns();
+    let unix_start_s = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64());
+    let info = RunInfo {
+        unix_start_s,
+        monotonic_start_s: origin_ns as f64 * 1e-9,
+        prefix: spec.prefix.clone(),
+        root: spec.root.clone(),
+        scenario: options.scenario_path(),
+        processes: spec.processes.iter().map(|p| p.name.clone()).collect(),
+    };
+    let info_path = options.run_dir.join("run.json");
+    realtime::report::write_json(&info_path, &info)
+        .with_context(|| format!("writing {}", info_path.display()))?;
+    let cleaned = clean_dead_nodes(&names)?;
+    events.say(&format!(
+        "stack '{}{}': removed the resources of {cleaned} dead node(s) of earlier runs",
+        names.prefix, names.root
+    ));
+    let node = names.node()?;
+    let beats = open_channel::<Heartbeat>(&node, &names, Channel::Heartbeat)?.subscriber()?;
+    let heartbeat_timeout = Duration::from_millis(spec.heartbeat_timeout_ms);
+    let start_timeout = Duration::from_millis(spec.start_timeout_ms);
+    let mut procs: Vec<Supervised> = Vec::new();
+    let mut summary = RunSummary::default();
+    let deadline = options.duration.map(|d| Instant::now() + d);
+    let mut stop_reason = None;
+
+    // Created before any start, so that a bad robot description fails the run at once.
+    let mut observer = Some(Observer::new(
+        &node,
+        &names,
+        &options.urdf,
+        &options.run_dir,
+        origin_ns,
+        spec.reach_tolerance_m,
+    )?);
+
+    // Start in order, each after the previous one's first heartbeat.
+    for p in &spec.processes {
+        let child = start(options, &names, p, 0)?;
+        events.say(&format!("{}: started, pid {}", p.name, child.id()));
+        let now = Instant::now();
+        procs.push(Supervised {
+            spec: p.clone(),
+            child: Some(child),
+            started: now,
+            up: false,
+            last_heartbeat: now,
+            restarts: Vec::new(),
+            restarts_total: 0,
+            died_at: None,
+            restart_due: None,
+            failed: false,
+        });
+        let k = procs.len() - 1;
+        loop {
+            receive_heartbeats(&beats, &mut procs, &mut events)?;
+            if procs[k].up {
+                break;
+            }
+            if let Some(status) = procs[k]
+                .child
+                .as_mut()
+                .and_then(|c| c.try_wait().ok().flatten())
+            {
+                let log = options.run_dir.join(format!("{}.log", p.name));
+                stop_all(&mut procs, spec, &mut events);
+                names.remove_shared_memory_files();
+                bail!(
+                    "{} ended ({}) before its first heartbeat; the end of {}:\n{}",
+                    p.name,
+                    describe_exit(&status),
+                    log.display(),
+                    tail(&log, 12)
+                );
+            }
+            if procs[k].started.elapsed() > start_timeout
+                || node.wait(Duration::from_millis(5)).is_err()
+            {
+                stop_all(&mut procs, spec, &mut events);
+                names.remove_shared_memory_files();
+                bail!(
+                    "{}: no heartbeat within {} ms of its start (or the start was interrupted)",
+                    p.name,
+                    spec.start_timeout_ms
+                );
+            }
+        }
+    }
+    events.say("all processes up");
+    // Scheduled faults count from now; a STOP with a length is followed by a CONT.
+    let up_at = Instant::now();
+    let mut next_fault = 0;
+    let mut continues: Vec<(Instant, String, u32)> = Vec::new();
+
+    while stop_reason.is_none() {
+        receive_heartbeats(&beats, &mut procs, &mut events)?;
+        // The observer only reports; its failure must not take the stack down.
+        if let Some(o) = &mut observer
+            && let Err(e) = o.poll()
+        {
+            events.say(&format!("observer stopped: {e:#}"));
+            observer = None;
+        }
+        let now = Instant::now();
+        while let Some(f) = faults.get(next_fault)
+            && now.duration_since(up_at).as_secs_f64() >= f.at_s
+        {
+            next_fault += 1;
+            inject(f, &mut procs, &mut events, &mut continues, now);
+        }
+        continues.retain(|(at, name, pid)| {
+            if now < *at {
+                return true;
+            }
+            let current = procs
+                .iter()
+                .any(|s| &s.spec.name == name && s.child.as_ref().is_some_and(|c| c.id() == *pid));
+            if current {
+                // SAFETY: kill(2) on our own, still running child.
+                unsafe { libc::kill(*pid as libc::pid_t, libc::SIGCONT) };
+                events.say(&format!(
+                    "fault: SIGCONT to {name} (pid {pid}), the end of its stop"
+                ));
+            } else {
+                events.say(&format!(
+                    "fault: no SIGCONT for {name}: pid {pid} is gone (killed and restarted)"
+                ));
+            }
+            false
+        });
+        for s in procs.iter_mut() {
+            // Death, or a heartbeat too old (then killed; its death is seen next round).
+            if let Some(child) = s.child.as_mut() {
+                if let Ok(Some(status)) = child.try_wait() {
+                    let lived = s.started.elapsed().as_secs_f64();
+                    events.say(&format!(
+                        "{}: died ({}) after {lived:.1} s",
+                        s.spec.name,
+                        describe_exit(&status)
+                    ));
+                    *summary.deaths.entry(s.spec.name.clone()).or_default() += 1;
+                    s.child = None;
+                    s.up = false;
+                    s.died_at = Some(now);
+                    if s.spec.ends_run && status.success() {
+                        stop_reason = Some(format!("{} ended cleanly", s.spec.name));
+                        continue;
+                    }
+                    let wanted = match s.spec.restart {
+                        RestartPolicy::Never => false,
+                        RestartPolicy::OnFailure => !status.success(),
+                        RestartPolicy::Always => true,
+                    };
+                    let window = Duration::from_secs_f64(s.spec.window_s);
+                    s.restarts.retain(|t| now.duration_since(*t) < window);
+                    if !wanted {
+                        events.say(&format!("{}: not restarted (policy)", s.spec.name));
+                        s.failed = true;
+                    } else if s.restarts.len() as u32 >= s.spec.max_restarts {
+                        events.say(&format!(
+                            "{}: not restarted: {} restarts within {} s already",
+                            s.spec.name,
+                            s.restarts.len(),
+                            s.spec.window_s
+                        ));
+                        s.failed = true;
+                    } else {
+                        let backoff = s.spec.backoff_ms << s.restarts.len().min(16);
+                        s.restart_due = Some(now + Duration::from_millis(backoff));
+                        events.say(&format!(
+                            "{}: restart {} of {} in this window in {backoff} ms",
+                            s.spec.name,
+                            s.restarts.len() + 1,
+                            s.spec.max_restarts
+                        ));
+                    }
+                } else if s.up && now.duration_since(s.last_heartbeat) > heartbeat_timeout {
+                    events.say(&format!(
+                        "{}: no heartbeat for {} ms: killing it",
+                        s.spec.name,
+                        now.duration_since(s.last_heartbeat).as_millis()
+                    ));
+                    signal(child, libc::SIGKILL);
+                }
+            } else if let Some(due) = s.restart_due
+                && now >= due
+            {
+                let child = start(options, &names, &s.spec, s.restarts_total + 1)?;
+                events.say(&format!("{}: restarted, pid {}", s.spec.name, child.id()));
+                s.child = Some(child);
+                s.started = now;
+                s.last_heartbeat = now;
+                s.restart_due = None;
+                s.restarts.push(now);
+                s.restarts_total += 1;
+                *summary.restarts.entry(s.spec.name.clone()).or_default() += 1;
+            }
+        }
+        if procs.iter().any(|s| s.failed && s.spec.ends_run) {
+            stop_reason = Some("an essential process could not be kept running".into());
+        }
+        if deadline.is_some_and(|d| now >= d) {
+            stop_reason = Some("the duration ran out".into());
+        }
+        if node.wait(Duration::from_millis(10)).is_err() {
+            stop_reason = Some("SIGINT/SIGTERM".into());
+        }
+    }
+    let reason = stop_reason.unwrap_or_default();
+    if let Some(o) = observer.take() {
+        match o.finish(monotonic_ns()) {
+            Ok((observation, _)) => summary.observation = Some(observation),
+            Err(e) => events.say(&format!("observer: {e:#}")),
+        }
+    }
+    events.say(&format!("stopping: {reason}"));
+    stop_all(&mut procs, spec, &mut events);
+    drop(beats);
+    drop(node);
+    let removed = names.remove_shared_memory_files();
+    events.say(&format!(
+        "stopped; {removed} shared-memory file(s) of the stack removed"
+    ));
+    summary.ended_by = reason;
+    Ok(summary)
+}
+
+/// Sends a scheduled fault's signal to the current instance of its process.
+fn inject(
+    f: &FaultEntry,
+    procs: &mut [Supervised],
+    events: &mut EventLog,
+    continues: &mut Vec<(Instant, String, u32)>,
+    now: Instant,
+) {
+    let Some(child) = procs
+        .iter()
+        .find(|s| s.spec.name == f.process)
+        .and_then(|s| s.child.as_ref())
+    else {
+        events.say(&format!(
+            "fault: SIG{} to {} scheduled at {:.1} s not sent: it is not running",
+            f.signal.name(),
+            f.process,
+            f.at_s
+        ));
+        return;
+    };
+    signal(child, f.signal.number());
+    events.say(&format!(
+        "fault: SIG{} to {} (pid {}), scheduled at {:.1} s",
+        f.signal.name(),
+        f.process,
+        child.id(),
+        f.at_s
+    ));
+    if let Some(for_s) = f.for_s {
+        continues.push((
+            now + Duration::from_secs_f64(for_s),
+            f.process.clone(),
+            child.id(),
+        ));
+    }
+}
+
+fn receive_heartbeats(
+    beats: &iceoryx2::port::subscriber::Subscriber<iceoryx2::service::ipc::Service, Heartbeat, ()>,
+    procs: &mut [Supervised],
+    events: &mut EventLog,
+) -> anyhow::Result<()> {
+    while let Some(b) = beats.receive().context("receiving heartbeats")? {
+        let hb = b.payload();
+        let name = String::from_utf8_lossy(&hb.process);
+        let name = name.trim_end_matches('\0');
+        for s in procs.iter_mut() {
+            let current = s.child.as_ref().is_some_and(|c| c.id() == hb.pid);
+            if s.spec.name == name && current {
+                s.last_heartbeat = Instant::now();
+                if !s.up {
+                    s.up = true;
+                    match s.died_at.take() {
+                        Some(died) => events.say(&format!(
+                            "{}: recovered: first heartbeat of pid {} {:.3} s after the death",
+                            s.spec.name,
+                            hb.pid,
+                            died.elapsed().as_secs_f64()
+                        )),
+                        None => events.say(&format!(
+                            "{}: up (first heartbeat {:.3} s after its start)",
+                            s.spec.name,
+                            s.started.elapsed().as_secs_f64()
+                        )),
+                    }
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// SIGTERM in reverse start order, each given `stop_timeout_ms`, then SIGKILL.
+fn stop_all(procs: &mut [Supervised], spec: &StackSpec, events: &mut EventLog) {
+    let timeout = Duration::from_millis(spec.stop_timeout_ms);
+    for s in procs.iter_mut().rev() {
+        let Some(mut child) = s.child.take() else {
+            continue;
+        };
+        signal(&child, libc::SIGTERM);
+        let asked = Instant::now();
+        let status = loop {
+            if let Ok(Some(status)) = child.try_wait() {
+                break Some(status);
+            }
+            if asked.elapsed() > timeout {
+                break None;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        };
+        match status {
+            Some(status) => events.say(&format!(
+                "{}: stopped ({}) in {} ms",
+                s.spec.name,
+                describe_exit(&status),
+                asked.elapsed().as_millis()
+            )),
+            None => {
+                let _ = child.kill();
+                let _ = child.wait();
+                events.say(&format!(
+                    "{}: did not stop within {} ms of SIGTERM: killed",
+                    s.spec.name, spec.stop_timeout_ms
+                ));
+            }
+        }
+    }
+}
