@@ -303,6 +303,58 @@ fn a_moving_target_is_followed() {
 }
 
 #[test]
+fn a_lockstep_run_is_repeatable() {
+    // The same scenario twice: every state and every plan the same, bit for bit, whatever
+    // the processes' speeds (the controller waits at each planning state for its plan).
+    let scenario = "duration_s = 3.0\nseed = 4\ninterpolation = \"linear\"\n\
+        [[target]]\nt = 0.0\nposition = [0.55, -0.25, 0.45]\n\
+        [[target]]\nt = 3.0\nposition = [0.6, 0.15, 0.5]\n";
+    let first = run_stack("repeat-a", scenario, 3000);
+    let second = run_stack("repeat-b", scenario, 3000);
+    let trajectory = |run: &Run| {
+        run.states
+            .iter()
+            .map(|s| (s.seq, s.q, s.v, s.tau_applied))
+            .collect::<Vec<_>>()
+    };
+    let plans = |run: &Run| {
+        run.plans
+            .iter()
+            .map(|p| (p.seq, p.state_seq, p.q, p.v, p.a))
+            .collect::<Vec<_>>()
+    };
+    // The observer (this test) may miss a message now and then (latest value wins):
+    // compare what both runs saw, by sequence number.
+    let (pa, pb) = (plans(&first), plans(&second));
+    let mut plans_compared = 0;
+    for x in &pa {
+        if let Some(y) = pb.iter().find(|y| y.0 == x.0) {
+            assert_eq!(x, y, "plan {} differs", x.0);
+            plans_compared += 1;
+        }
+    }
+    assert!(plans_compared >= 10, "{plans_compared} plans compared");
+    // Each plan is made from the planning state of its turn: every 250 ms from 0.
+    for (seq, state_seq, ..) in pa.iter().chain(&pb) {
+        assert_eq!(*state_seq, (seq - 1) * 250, "plan {seq}");
+    }
+    assert_eq!(
+        first.summary["plans"], second.summary["plans"],
+        "plans published"
+    );
+    let (a, b) = (trajectory(&first), trajectory(&second));
+    let mut compared = 0;
+    for s in &a {
+        if let Some(t) = b.iter().find(|t| t.0 == s.0) {
+            assert_eq!(s, t, "state {} differs", s.0);
+            compared += 1;
+        }
+    }
+    assert!(compared > 2000, "{compared} states compared");
+    assert_eq!(a.last(), b.last(), "the last states differ");
+}
+
+#[test]
 fn a_goal_outside_the_workspace_is_refused_and_survived() {
     let scenario = "duration_s = 2.0\nseed = 3\ninterpolation = \"step\"\n\
         [[target]]\nt = 0.0\nposition = [1.6, 0.0, 0.5]\n";
