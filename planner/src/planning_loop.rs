@@ -16,7 +16,7 @@ use iceoryx2::prelude::*;
 use nalgebra::Matrix3;
 use realtime::clock::{monotonic_ns, sleep_ns};
 use realtime::setup::RealtimeGrants;
-use realtime::{CycleTimer, MissedDeadlines};
+use realtime::{LoopClock, MissedDeadlines};
 use shm_schema::messages::{ObstacleDescription, Plan, RobotState, TargetMeasurement};
 use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
 
@@ -186,8 +186,7 @@ pub struct PlanningLoop {
     max_goal_age_ns: u64,
     period_ns: Option<u64>,
     lockstep: bool,
-    timer: Option<CycleTimer>,
-    missed: MissedDeadlines,
+    clock: Option<LoopClock>,
     state: Option<RobotState>,
     target: Option<TargetMeasurement>,
     obstacles: Option<ObstacleDescription>,
@@ -213,8 +212,7 @@ impl PlanningLoop {
             max_goal_age_ns: (config.limits.max_measurement_age_ms * 1e6) as u64,
             period_ns,
             lockstep,
-            timer: period_ns.filter(|_| !lockstep).map(CycleTimer::new),
-            missed: MissedDeadlines::default(),
+            clock: period_ns.filter(|_| !lockstep).map(LoopClock::new),
             state: None,
             target: None,
             obstacles: None,
@@ -231,7 +229,9 @@ impl PlanningLoop {
     }
 
     pub fn missed_deadlines(&self) -> MissedDeadlines {
-        self.missed
+        self.clock
+            .as_ref()
+            .map_or_else(MissedDeadlines::default, LoopClock::missed)
     }
 
     /// One pass of the loop: waits for the trigger (the rate's deadline), or polls once
@@ -240,10 +240,9 @@ impl PlanningLoop {
     /// newest inputs and publishes the plan if it passed its checks within the budget;
     /// every trigger without a plan is counted by its reason.
     pub fn step(&mut self, link: &PlannerLink) -> Result<(), TransferError> {
-        let triggered = if let Some(timer) = &mut self.timer {
-            let wake = timer.wait();
-            self.missed.record(&wake);
-            link.missed.store(self.missed.total, Ordering::Relaxed);
+        let triggered = if let Some(clock) = &mut self.clock {
+            clock.wait();
+            link.missed.store(clock.missed().total, Ordering::Relaxed);
             self.receive()?;
             true
         } else {

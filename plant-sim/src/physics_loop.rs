@@ -16,7 +16,7 @@ use iceoryx2::port::update_connections::UpdateConnections as _;
 use iceoryx2::prelude::*;
 use realtime::clock::{monotonic_ns, sleep_ns};
 use realtime::metrics::NO_VALUE;
-use realtime::{CycleTimer, MissedDeadlines};
+use realtime::{LoopClock, MissedDeadlines};
 use shm_schema::messages::{CameraFrame, RobotState, TargetMeasurement, TorqueCommand};
 use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
 
@@ -200,9 +200,7 @@ pub struct PhysicsLoop<'m> {
     inline_camera: Option<RgbdCamera<'m>>,
     ports: PhysicsPorts,
     settings: LoopSettings,
-    timer: CycleTimer,
-    missed: MissedDeadlines,
-    last_wake_ns: Option<u64>,
+    clock: LoopClock,
     state_published_ns: [u64; PUBLISHED_RING],
     next_frame_ns: u64,
     frames: u64,
@@ -229,9 +227,7 @@ impl<'m> PhysicsLoop<'m> {
             inline_camera,
             ports,
             settings,
-            timer: CycleTimer::new(settings.timestep_ns),
-            missed: MissedDeadlines::default(),
-            last_wake_ns: None,
+            clock: LoopClock::new(settings.timestep_ns),
             state_published_ns: [0; PUBLISHED_RING],
             next_frame_ns: 0,
             frames: 0,
@@ -293,14 +289,11 @@ impl<'m> PhysicsLoop<'m> {
             }
             monotonic_ns()
         } else {
-            let wake = self.timer.wait();
-            self.missed.record(&wake);
-            link.missed.store(self.missed.total, Ordering::Relaxed);
-            sample[WAKE] = wake.latency_ns();
-            if let Some(last) = self.last_wake_ns {
-                sample[PERIOD] = wake.woke_ns - last;
-            }
-            self.last_wake_ns = Some(wake.woke_ns);
+            let tick = self.clock.wait();
+            link.missed
+                .store(self.clock.missed().total, Ordering::Relaxed);
+            sample[WAKE] = tick.latency_ns;
+            sample[PERIOD] = tick.period_ns.unwrap_or(NO_VALUE);
             let started = monotonic_ns();
             self.receive_newest(&mut new_command)?;
             started
@@ -351,7 +344,7 @@ impl<'m> PhysicsLoop<'m> {
             foreign_commands: self.foreign_commands,
             brake_engagements: self.brake_engagements,
             frames: self.frames,
-            missed_deadlines: self.missed,
+            missed_deadlines: self.clock.missed(),
         }
     }
 

@@ -88,3 +88,48 @@ impl MissedDeadlines {
         self.longest_streak = self.longest_streak.max(self.current_streak);
     }
 }
+
+/// A periodic loop's clock: the [`CycleTimer`], the [`MissedDeadlines`] it accumulates,
+/// and the time between consecutive wake-ups. Allocation-free.
+#[derive(Debug, Clone)]
+pub struct LoopClock {
+    timer: CycleTimer,
+    missed: MissedDeadlines,
+    last_wake_ns: Option<u64>,
+}
+
+/// One wake-up of a [`LoopClock`], with its lateness and period.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Tick {
+    /// How late after its deadline the loop woke up.
+    pub latency_ns: u64,
+    /// Time since the previous wake-up (none at the first).
+    pub period_ns: Option<u64>,
+}
+
+impl LoopClock {
+    pub fn new(period_ns: u64) -> Self {
+        Self {
+            timer: CycleTimer::new(period_ns),
+            missed: MissedDeadlines::default(),
+            last_wake_ns: None,
+        }
+    }
+
+    /// Sleeps to the next deadline, counts what was missed, and reports the wake-up.
+    pub fn wait(&mut self) -> Tick {
+        let wake = self.timer.wait();
+        self.missed.record(&wake);
+        let period_ns = self.last_wake_ns.map(|last| wake.woke_ns - last);
+        self.last_wake_ns = Some(wake.woke_ns);
+        Tick {
+            latency_ns: wake.latency_ns(),
+            period_ns,
+        }
+    }
+
+    /// The deadlines missed so far.
+    pub fn missed(&self) -> MissedDeadlines {
+        self.missed
+    }
+}

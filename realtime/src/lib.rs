@@ -14,5 +14,5 @@ pub mod report;
 pub mod setup;
 mod stats;
 
-pub use cycle::{CycleTimer, MissedDeadlines, Wake};
+pub use cycle::{CycleTimer, LoopClock, MissedDeadlines, Tick, Wake};
 pub use stats::{Percentiles, percentiles};

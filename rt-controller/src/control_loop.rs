@@ -15,7 +15,7 @@ use iceoryx2::prelude::*;
 use realtime::clock::{monotonic_ns, sleep_ns};
 use realtime::metrics::NO_VALUE;
 use realtime::setup::RealtimeGrants;
-use realtime::{CycleTimer, MissedDeadlines};
+use realtime::{LoopClock, MissedDeadlines};
 use shm_schema::messages::{Plan, RobotState, TorqueCommand, command_mode};
 use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
 
@@ -136,9 +136,7 @@ pub struct ControlLoop {
     controller: Controller,
     ports: ControllerPorts,
     trigger: Trigger,
-    timer: CycleTimer,
-    missed: MissedDeadlines,
-    last_wake_ns: Option<u64>,
+    clock: LoopClock,
     last_state_seq: Option<u64>,
 }
 
@@ -153,9 +151,7 @@ impl ControlLoop {
             controller,
             ports,
             trigger,
-            timer: CycleTimer::new(period_ns),
-            missed: MissedDeadlines::default(),
-            last_wake_ns: None,
+            clock: LoopClock::new(period_ns),
             last_state_seq: None,
         }
     }
@@ -165,7 +161,7 @@ impl ControlLoop {
     }
 
     pub fn missed_deadlines(&self) -> MissedDeadlines {
-        self.missed
+        self.clock.missed()
     }
 
     /// One cycle: waits for its trigger (the next deadline; in lockstep, a new robot
@@ -203,14 +199,11 @@ impl ControlLoop {
             }
             monotonic_ns()
         } else {
-            let wake = self.timer.wait();
-            self.missed.record(&wake);
-            link.missed.store(self.missed.total, Ordering::Relaxed);
-            sample[WAKE] = wake.latency_ns();
-            if let Some(last) = self.last_wake_ns {
-                sample[PERIOD] = wake.woke_ns - last;
-            }
-            self.last_wake_ns = Some(wake.woke_ns);
+            let tick = self.clock.wait();
+            link.missed
+                .store(self.clock.missed().total, Ordering::Relaxed);
+            sample[WAKE] = tick.latency_ns;
+            sample[PERIOD] = tick.period_ns.unwrap_or(NO_VALUE);
             let started = monotonic_ns();
             self.receive_newest_state(&mut new_state)?;
             started
