@@ -180,14 +180,12 @@ fn send_probe<T: Probe>(
     seq: u64,
     width: u32,
 ) -> anyhow::Result<()> {
-    let mut sample = publisher
-        .loan_uninit()
-        .map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
+    let mut sample = publisher.loan_uninit().context("loan")?;
     T::stamp(sample.payload_mut(), seq, monotonic_ns(), width);
     // SAFETY: iceoryx2 zero-fills its shared memory at creation and chunks only ever hold
     // earlier payloads, so every byte of the payload is initialised.
     let sample = unsafe { sample.assume_init() };
-    sample.send().map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
+    sample.send().context("send")?;
     Ok(())
 }
 
@@ -207,14 +205,16 @@ fn raw_service<T: Probe>(
 ) -> anyhow::Result<
     iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
 > {
-    let name: ServiceName = name.try_into().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let name: ServiceName = name
+        .try_into()
+        .with_context(|| format!("service name '{name}'"))?;
     node.service_builder(&name)
         .publish_subscribe::<T>()
         .subscriber_max_buffer_size(1)
         .history_size(1)
         .enable_safe_overflow(true)
         .open_or_create()
-        .map_err(|e| anyhow::anyhow!("raw service: {e:?}"))
+        .context("raw service")
 }
 
 fn stack(prefix: &str) -> (StackNames, StackNames) {
@@ -367,10 +367,7 @@ fn wait_for<T: Probe, A: Probe>(
     let give_up = monotonic_ns() + 10_000_000_000;
     let mut spins = 0u64;
     loop {
-        if let Some(ack) = ports
-            .pong
-            .receive()
-            .map_err(|e| anyhow::anyhow!("receive: {e:?}"))?
+        if let Some(ack) = ports.pong.receive().context("receive")?
             && ack.seq() == seq
         {
             return Ok(ack.stamp_ns());
@@ -429,21 +426,18 @@ pub fn ipc_peer(kind: Kind, prefix: &str) -> anyhow::Result<()> {
 
 fn peer_loop<T: Probe, A: Probe>(ports: &PeerPorts<T, A>) -> anyhow::Result<()> {
     let ack = |seq: u64, latency: u64| -> anyhow::Result<()> {
-        let mut sample = ports
-            .pong
-            .loan_uninit()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let mut sample = ports.pong.loan_uninit().context("peer: loan")?;
         A::stamp(sample.payload_mut(), seq, latency, 0);
         // SAFETY: as in `send_probe`.
         let sample = unsafe { sample.assume_init() };
-        sample.send().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        sample.send().context("peer: send")?;
         Ok(())
     };
     ack(READY, 0)?;
     let give_up = monotonic_ns() + 600_000_000_000;
     let mut spins = 0u64;
     loop {
-        if let Some(sample) = ports.ping.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+        if let Some(sample) = ports.ping.receive().context("peer: receive")? {
             let now = monotonic_ns();
             if sample.seq() == STOP {
                 return Ok(());
