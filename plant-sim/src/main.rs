@@ -139,6 +139,12 @@ fn print_report(r: &RunReport) {
             r.foreign_commands
         );
     }
+    if r.lockstep_steps_unanswered > 0 {
+        println!(
+            "  {} lockstep steps taken without the answering command (not deterministic)",
+            r.lockstep_steps_unanswered
+        );
+    }
     if r.dropped_samples > 0 {
         println!(
             "  {} timing samples dropped (metrics queue full)",
@@ -163,6 +169,7 @@ fn report_json(r: &RunReport) -> serde_json::Value {
         "rejected_commands": r.rejected_commands,
         "foreign_commands": r.foreign_commands,
         "brake_engagements": r.brake_engagements,
+        "lockstep_steps_unanswered": r.lockstep_steps_unanswered,
         "dropped_events": r.dropped_events,
         "dropped_samples": r.dropped_samples,
         "missed_deadlines": r.missed_deadlines,

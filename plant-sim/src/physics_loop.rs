@@ -58,6 +58,15 @@ pub enum LogEvent {
         command_seq: u64,
         state_seq: u64,
     },
+    /// Lockstep: no command answered `state_seq` within `lockstep_timeout_s`; the plant
+    /// steps on without waiting (about real-time pace) until one answers in time again.
+    LockstepTimeout {
+        state_seq: u64,
+    },
+    /// Lockstep: a command answered the latest state again after a timeout.
+    LockstepResumed {
+        state_seq: u64,
+    },
 }
 
 /// Why the plant stopped.
@@ -184,6 +193,9 @@ pub struct PhysicsReport {
     pub rejected_commands: u64,
     pub foreign_commands: u64,
     pub brake_engagements: u64,
+    /// Lockstep steps taken without the answering command (the wait timed out or the
+    /// controller was already missing): a run with any is not deterministic.
+    pub lockstep_steps_unanswered: u64,
     /// Frames rendered on the physics thread.
     pub frames: u64,
     pub missed_deadlines: MissedDeadlines,
@@ -208,6 +220,10 @@ pub struct PhysicsLoop<'m> {
     brake_engagements: u64,
     foreign_commands: u64,
     any_command: bool,
+    lockstep_steps_unanswered: u64,
+    /// Lockstep: the last wait timed out; wait one timestep per step until a command
+    /// answers in time (so a missing controller costs real time, not a timeout a step).
+    controller_missing: bool,
 }
 
 impl<'m> PhysicsLoop<'m> {
@@ -235,6 +251,8 @@ impl<'m> PhysicsLoop<'m> {
             brake_engagements: 0,
             foreign_commands: 0,
             any_command: false,
+            lockstep_steps_unanswered: 0,
+            controller_missing: false,
         }
     }
 
@@ -275,17 +293,38 @@ impl<'m> PhysicsLoop<'m> {
             // Wait for the command answering the state just published; before the first
             // command ever (the stack still starting) wait without a timeout.
             let waiting_for = self.plant.state().seq;
-            let give_up = monotonic_ns() + self.settings.lockstep_timeout_ns;
-            loop {
+            let patience = if self.controller_missing {
+                self.settings.timestep_ns
+            } else {
+                self.settings.lockstep_timeout_ns
+            };
+            let give_up = monotonic_ns() + patience;
+            let answered = loop {
                 self.receive_newest(&mut new_command)?;
-                if new_command.is_some_and(|c: TorqueCommand| c.state_seq >= waiting_for)
-                    || link.stop.load(Ordering::Relaxed)
+                if new_command.is_some_and(|c: TorqueCommand| c.state_seq >= waiting_for) {
+                    break true;
+                }
+                if link.stop.load(Ordering::Relaxed)
                     || (self.any_command && monotonic_ns() >= give_up)
                 {
-                    break;
+                    break false;
                 }
                 let _ = self.ports.state.update_connections();
                 sleep_ns(20_000);
+            };
+            if !answered && !link.stop.load(Ordering::Relaxed) {
+                self.lockstep_steps_unanswered += 1;
+                if !self.controller_missing {
+                    self.controller_missing = true;
+                    link.send_event(LogEvent::LockstepTimeout {
+                        state_seq: waiting_for,
+                    });
+                }
+            } else if answered && self.controller_missing {
+                self.controller_missing = false;
+                link.send_event(LogEvent::LockstepResumed {
+                    state_seq: waiting_for,
+                });
             }
             monotonic_ns()
         } else {
@@ -343,6 +382,7 @@ impl<'m> PhysicsLoop<'m> {
             rejected_commands: self.plant.state().rejected_commands,
             foreign_commands: self.foreign_commands,
             brake_engagements: self.brake_engagements,
+            lockstep_steps_unanswered: self.lockstep_steps_unanswered,
             frames: self.frames,
             missed_deadlines: self.clock.missed(),
         }

@@ -105,6 +105,8 @@ pub struct RunReport {
     /// Commands ignored as meant for another run.
     pub foreign_commands: u64,
     pub brake_engagements: u64,
+    /// Lockstep steps taken without the answering command (see [`PhysicsReport`]).
+    pub lockstep_steps_unanswered: u64,
     pub dropped_events: u64,
     /// Samples lost because the metrics queue was full.
     pub dropped_samples: u64,
@@ -297,6 +299,7 @@ pub fn run(
             rejected_commands: physics.rejected_commands,
             foreign_commands: physics.foreign_commands,
             brake_engagements: physics.brake_engagements,
+            lockstep_steps_unanswered: physics.lockstep_steps_unanswered,
             dropped_events: link.dropped_events.load(Ordering::Relaxed),
             dropped_samples: link.dropped_samples.load(Ordering::Relaxed),
             missed_deadlines: physics.missed_deadlines,
@@ -318,6 +321,14 @@ fn drain_events(events: &Receiver<(LogEvent, u64)>, say: &mut dyn FnMut(Option<u
 pub fn describe(event: &LogEvent) -> String {
     let event = match event {
         LogEvent::Plant(event) => event,
+        LogEvent::LockstepTimeout { state_seq } => {
+            return format!(
+                "lockstep: no command answered state {state_seq} in time; stepping on without waiting until one does (the run is no longer deterministic)"
+            );
+        }
+        LogEvent::LockstepResumed { state_seq } => {
+            return format!("lockstep: a command answered state {state_seq}; waiting again");
+        }
         LogEvent::ForeignCommand {
             command_seq,
             state_seq,

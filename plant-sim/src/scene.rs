@@ -64,7 +64,8 @@ pub struct PlantSettings {
     /// Natural frequency of the stiff position hold the brakes apply (critically damped).
     pub brake_frequency_hz: f64,
     /// In lockstep mode, wall time to wait for the command answering the latest state
-    /// before stepping without it.
+    /// before stepping without it. Longer than the lockstep controller's wait for a plan
+    /// (1 s), so a healthy but loaded stack never reaches it.
     pub lockstep_timeout_s: f64,
 }
 
@@ -73,7 +74,7 @@ impl Default for PlantSettings {
         Self {
             brake_timeout_s: 0.010,
             brake_frequency_hz: 10.0,
-            lockstep_timeout_s: 0.1,
+            lockstep_timeout_s: 2.0,
         }
     }
 }

@@ -142,7 +142,7 @@ fn bad_scene_files_are_named_with_the_field() {
             "plant.brake_frequency_hz",
         ),
         (
-            "lockstep_timeout_s = 0.1",
+            "lockstep_timeout_s = 2.0",
             "lockstep_timeout_s = -1.0",
             "plant.lockstep_timeout_s",
         ),

@@ -58,6 +58,9 @@ pub struct ControlLink {
     pub mode: AtomicU32,
     pub dropped_samples: AtomicU64,
     pub dropped_events: AtomicU64,
+    /// Lockstep planning states at which no plan came within [`LOCKSTEP_PLAN_TIMEOUT_NS`]
+    /// (the planner refused the goal, or is missing): the cycle went on with the old plan.
+    pub lockstep_plan_timeouts: AtomicU64,
     messages: SyncSender<LoopMessage>,
     samples: SyncSender<Sample>,
 }
@@ -80,6 +83,7 @@ impl ControlLink {
                 mode: AtomicU32::new(command_mode::HOLD),
                 dropped_samples: AtomicU64::new(0),
                 dropped_events: AtomicU64::new(0),
+                lockstep_plan_timeouts: AtomicU64::new(0),
                 messages,
                 samples,
             },
@@ -190,8 +194,11 @@ impl ControlLoop {
                     self.receive_newest_plan(&mut new_plan)?;
                     if new_plan.is_some_and(|p: Plan| p.state_seq == state.seq)
                         || link.stop.load(Ordering::Relaxed)
-                        || monotonic_ns() >= give_up
                     {
+                        break;
+                    }
+                    if monotonic_ns() >= give_up {
+                        link.lockstep_plan_timeouts.fetch_add(1, Ordering::Relaxed);
                         break;
                     }
                     sleep_ns(20_000);

@@ -111,6 +111,13 @@ fn run_main() -> anyhow::Result<()> {
     for line in realtime::metrics::summary_lines(&report.metrics_ns, &report.missed_deadlines) {
         println!("{line}");
     }
+    if report.lockstep_plan_timeouts > 0 {
+        println!(
+            "  {} lockstep planning states left without their plan (waited {} s each)",
+            report.lockstep_plan_timeouts,
+            rt_controller::control_loop::LOCKSTEP_PLAN_TIMEOUT_NS as f64 * 1e-9
+        );
+    }
     for line in &report.realtime_refusals {
         println!("  WARNING: {line}");
     }

@@ -88,6 +88,8 @@ pub struct ControllerReport {
     pub missed_deadlines: MissedDeadlines,
     pub dropped_samples: u64,
     pub dropped_events: u64,
+    /// Lockstep planning states left without their plan (see [`ControlLink`]).
+    pub lockstep_plan_timeouts: u64,
     pub realtime_refusals: Vec<String>,
     pub metrics_ns: Vec<(&'static str, Percentiles)>,
 }
@@ -305,6 +307,7 @@ pub fn run(
             missed_deadlines: missed,
             dropped_samples: link.dropped_samples.load(Ordering::Relaxed),
             dropped_events: link.dropped_events.load(Ordering::Relaxed),
+            lockstep_plan_timeouts: link.lockstep_plan_timeouts.load(Ordering::Relaxed),
             realtime_refusals: grants.map(|g| g.refusals()).unwrap_or_default(),
             metrics_ns: metrics.summary(),
         };

@@ -66,6 +66,9 @@ struct Run {
     plans: Vec<Plan>,
     summary: serde_json::Value,
     planner_log: String,
+    /// The plant's `--stats-out` and the controller's summary.
+    plant_stats: serde_json::Value,
+    controller_summary: serde_json::Value,
 }
 
 fn wait_for_heartbeats(names: &StackNames, processes: &[&str]) {
@@ -108,10 +111,17 @@ fn run_stack(tag: &str, scenario: &str, steps: u64) -> Run {
         .unwrap();
     // The controller waits at each planning state for the plan made from it: the run is
     // deterministic whatever the processes' speeds.
+    let controller_dir = dir.path("controller");
     let mut controller = StackProcess::start(
         "rt-controller",
         &names,
-        &["--lockstep", "--lockstep-plan-period-s", PLAN_PERIOD_S],
+        &[
+            "--lockstep",
+            "--lockstep-plan-period-s",
+            PLAN_PERIOD_S,
+            "--run-dir",
+            controller_dir.to_str().unwrap(),
+        ],
     );
     let run_dir = dir.path("planner");
     let mut planner = StackProcess::start(
@@ -129,12 +139,15 @@ fn run_stack(tag: &str, scenario: &str, steps: u64) -> Run {
     );
     wait_for_heartbeats(&names, &["rt-controller", "planner"]);
     let steps_arg = steps.to_string();
+    let plant_stats = dir.path("plant-stats.json");
     let mut plant = StackProcess::start(
         "plant-sim",
         &names,
         &[
             "--lockstep",
             "--no-camera",
+            "--stats-out",
+            plant_stats.to_str().unwrap(),
             "--scenario",
             scenario_path.to_str().unwrap(),
             "--max-steps",
@@ -162,10 +175,10 @@ fn run_stack(tag: &str, scenario: &str, steps: u64) -> Run {
     let planner_log = planner.finish();
     controller.terminate();
     controller.finish();
-    let summary: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(run_dir.join("planner-summary.json")).unwrap(),
-    )
-    .unwrap();
+    let json = |path: &std::path::Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+    };
+    let summary = json(&run_dir.join("planner-summary.json"));
     assert!(run_dir.join("planner.hlog").exists());
     assert_eq!(
         seen_states.last().unwrap().seq,
@@ -177,6 +190,8 @@ fn run_stack(tag: &str, scenario: &str, steps: u64) -> Run {
         plans: seen_plans,
         summary,
         planner_log,
+        plant_stats: json(&plant_stats),
+        controller_summary: json(&controller_dir.join("rt-controller-summary.json")),
     }
 }
 
@@ -311,6 +326,19 @@ fn a_lockstep_run_is_repeatable() {
         [[target]]\nt = 3.0\nposition = [0.6, 0.15, 0.5]\n";
     let first = run_stack("repeat-a", scenario, 3000);
     let second = run_stack("repeat-b", scenario, 3000);
+    // Nobody's patience ran out (the wall-clock fallbacks that would break the lockstep).
+    for run in [&first, &second] {
+        assert_eq!(
+            run.plant_stats["lockstep_steps_unanswered"], 0,
+            "{}",
+            run.plant_stats
+        );
+        assert_eq!(
+            run.controller_summary["lockstep_plan_timeouts"], 0,
+            "{}",
+            run.controller_summary
+        );
+    }
     let trajectory = |run: &Run| {
         run.states
             .iter()
@@ -368,6 +396,17 @@ fn a_goal_outside_the_workspace_is_refused_and_survived() {
     let refused = skipped(&run.summary, "goal beyond the arm's reach");
     assert!(refused >= 4, "{refused} refusals: {}", run.summary);
     assert!(run.plans.is_empty());
+    // The lockstep controller waited at each of the 8 planning states (0, 0.25 .. 1.75 s)
+    // and went on without a plan; the plant never stepped without its command.
+    let waits = run.controller_summary["lockstep_plan_timeouts"]
+        .as_u64()
+        .unwrap();
+    assert!((8..=9).contains(&waits), "{}", run.controller_summary);
+    assert_eq!(
+        run.plant_stats["lockstep_steps_unanswered"], 0,
+        "{}",
+        run.plant_stats
+    );
     // Said in the log, rate-limited (one line a second at most, with counts).
     let lines = run
         .planner_log

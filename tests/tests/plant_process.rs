@@ -270,7 +270,7 @@ fn lockstep_runs_with_the_same_seed_are_bit_identical() {
             "orientation_noise_rad = 0.0",
             "orientation_noise_rad = 0.01",
         )
-        .replace("lockstep_timeout_s = 0.1", "lockstep_timeout_s = 10.0");
+        .replace("lockstep_timeout_s = 2.0", "lockstep_timeout_s = 10.0");
     let scene_path = dir.path("scene.toml");
     std::fs::write(&scene_path, scene).unwrap();
     let scenario_path = dir.path("scenario.toml");
@@ -299,6 +299,56 @@ region_max = [0.7, 0.3, 0.7]
     assert!(a.1 == b.1, "motion-capture measurements differ");
     assert_eq!(a.2.len(), 13, "30 Hz camera over 0.4 s");
     assert!(a.2 == b.2, "camera frames differ");
+}
+
+#[test]
+fn a_lockstep_plant_whose_controller_goes_quiet_steps_on_braked_and_counts_it() {
+    // The controller answers states 0..100, is silent for 100..400, then answers again.
+    let dir = TempDir::new("lockstep-quiet");
+    let scene = std::fs::read_to_string(repo().join("assets/scene.toml"))
+        .unwrap()
+        .replace("lockstep_timeout_s = 2.0", "lockstep_timeout_s = 0.2");
+    let scene_path = dir.path("scene.toml");
+    std::fs::write(&scene_path, scene).unwrap();
+    let stats = dir.path("stats.json");
+    let names = names("lockstep_quiet");
+    let ports = controller_ports(&names);
+    let mut plant = StackProcess::start(
+        "plant-sim",
+        &names,
+        &[
+            "--lockstep",
+            "--no-camera",
+            "--max-steps",
+            "600",
+            "--scene",
+            scene_path.to_str().unwrap(),
+            "--stats-out",
+            stats.to_str().unwrap(),
+        ],
+    );
+    let mut controller = Controller::new();
+    let mut braked_while_quiet = 0;
+    while let Some(s) = next_state(&ports, &mut plant) {
+        if (100..400).contains(&s.seq) {
+            braked_while_quiet += u64::from(s.status & status::BRAKES_ENGAGED != 0);
+        } else if s.seq < 600 {
+            ports.commands.send_copy(controller.answer(&s)).unwrap();
+        }
+    }
+    let log = plant.finish();
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+    let unanswered = stats["lockstep_steps_unanswered"].as_u64().unwrap();
+    // Every silent state went unanswered; once answers came back the plant waited again.
+    assert!((300..500).contains(&unanswered), "{stats}");
+    assert!(
+        log.contains("lockstep: no command answered state 100 in time"),
+        "{log}"
+    );
+    assert!(log.contains("lockstep: a command answered state"), "{log}");
+    assert!(stats["brake_engagements"].as_u64().unwrap() >= 1, "{stats}");
+    assert!(braked_while_quiet > 0, "no braked state seen while quiet");
 }
 
 #[test]
