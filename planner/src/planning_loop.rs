@@ -160,21 +160,6 @@ impl PlannerPorts {
     }
 }
 
-/// A placeholder to build the plan buffer from before the first state.
-const EMPTY_STATE: RobotState = RobotState {
-    seq: 0,
-    sim_time_ns: 0,
-    publish_time_ns: 0,
-    q: [0.0; 7],
-    v: [0.0; 7],
-    tau_measured: [0.0; 7],
-    tau_applied: [0.0; 7],
-    last_command_seq: 0,
-    rejected_commands: 0,
-    status: 0,
-    _reserved: 0,
-};
-
 /// The planning step on its channels, with its trigger and the newest inputs.
 pub struct PlanningLoop {
     step: MpcStep,
@@ -218,7 +203,7 @@ impl PlanningLoop {
             obstacles: None,
             last_target_seq: None,
             next_sim_ns: 0,
-            plan: Plan::from_accelerations(0, &EMPTY_STATE, 0.05, &[], 0),
+            plan: Plan::from_accelerations(0, &RobotState::default(), 0.05, &[], 0),
             published: 0,
         }
     }

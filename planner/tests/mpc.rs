@@ -30,12 +30,7 @@ fn state(q: [f64; 7], v: [f64; 7]) -> RobotState {
         publish_time_ns: 0,
         q,
         v,
-        tau_measured: [0.0; 7],
-        tau_applied: [0.0; 7],
-        last_command_seq: 0,
-        rejected_commands: 0,
-        status: 0,
-        _reserved: 0,
+        ..RobotState::default()
     }
 }
 

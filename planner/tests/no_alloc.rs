@@ -56,12 +56,7 @@ fn three_hundred_planning_steps_allocate_nothing() {
         publish_time_ns: 0,
         q: [0.0, 0.5, 0.0, -1.2, 0.0, 0.8, 0.0],
         v: [0.0; 7],
-        tau_measured: [0.0; 7],
-        tau_applied: [0.0; 7],
-        last_command_seq: 0,
-        rejected_commands: 0,
-        status: 0,
-        _reserved: 0,
+        ..RobotState::default()
     };
     let mut target = TargetMeasurement {
         seq: 0,

@@ -12,6 +12,7 @@ use plant_sim::process::{PlantOptions, RunReport, run};
 use plant_sim::scenario::Scenario;
 use plant_sim::scene::{SceneConfig, scene_model};
 use shm_schema::StackNames;
+use shm_schema::messages::{SafetyCounters, contact};
 
 #[derive(Parser)]
 #[command(
@@ -133,6 +134,7 @@ fn print_report(r: &RunReport) {
     for line in realtime::metrics::summary_lines(&r.metrics, &r.missed_deadlines) {
         println!("{line}");
     }
+    println!("  {}", safety_line(&r.safety));
     if r.foreign_commands > 0 {
         println!(
             "  {} commands ignored as meant for another run",
@@ -159,6 +161,30 @@ fn print_report(r: &RunReport) {
     }
 }
 
+/// The safety counters in a line: contacts by kind, limit steps, largest acceleration.
+fn safety_line(s: &SafetyCounters) -> String {
+    let contacts: Vec<String> = contact::NAMES
+        .iter()
+        .zip(&s.contact_steps)
+        .map(|(name, n)| format!("{name} {n}"))
+        .collect();
+    let (joint, a) = s
+        .max_acceleration
+        .iter()
+        .enumerate()
+        .fold(
+            (0, 0.0),
+            |best, (j, &a)| if a > best.1 { (j, a) } else { best },
+        );
+    format!(
+        "safety: contact steps {}; {} steps at a joint limit, {} above a velocity limit; largest joint acceleration {a:.1} rad/s^2 (joint {})",
+        contacts.join(", "),
+        s.joint_limit_steps,
+        s.velocity_limit_steps,
+        joint + 1
+    )
+}
+
 fn report_json(r: &RunReport) -> serde_json::Value {
     serde_json::json!({
         "stop": format!("{:?}", r.stop),
@@ -170,6 +196,12 @@ fn report_json(r: &RunReport) -> serde_json::Value {
         "foreign_commands": r.foreign_commands,
         "brake_engagements": r.brake_engagements,
         "lockstep_steps_unanswered": r.lockstep_steps_unanswered,
+        "safety": {
+            "contact_steps": contact::NAMES.iter().zip(&r.safety.contact_steps).map(|(k, n)| (k.to_string(), serde_json::json!(n))).collect::<serde_json::Map<_, _>>(),
+            "joint_limit_steps": r.safety.joint_limit_steps,
+            "velocity_limit_steps": r.safety.velocity_limit_steps,
+            "max_acceleration": r.safety.max_acceleration,
+        },
         "dropped_events": r.dropped_events,
         "dropped_samples": r.dropped_samples,
         "missed_deadlines": r.missed_deadlines,

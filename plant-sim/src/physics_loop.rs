@@ -17,7 +17,9 @@ use iceoryx2::prelude::*;
 use realtime::clock::{monotonic_ns, sleep_ns};
 use realtime::metrics::NO_VALUE;
 use realtime::{LoopClock, MissedDeadlines};
-use shm_schema::messages::{CameraFrame, RobotState, TargetMeasurement, TorqueCommand};
+use shm_schema::messages::{
+    CameraFrame, RobotState, SafetyCounters, TargetMeasurement, TorqueCommand,
+};
 use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
 
 use crate::camera::{RgbdCamera, SceneSnapshot};
@@ -196,6 +198,8 @@ pub struct PhysicsReport {
     /// Lockstep steps taken without the answering command (the wait timed out or the
     /// controller was already missing): a run with any is not deterministic.
     pub lockstep_steps_unanswered: u64,
+    /// What the arm must never do, counted at every step (see [`crate::plant`]).
+    pub safety: SafetyCounters,
     /// Frames rendered on the physics thread.
     pub frames: u64,
     pub missed_deadlines: MissedDeadlines,
@@ -383,6 +387,7 @@ impl<'m> PhysicsLoop<'m> {
             foreign_commands: self.foreign_commands,
             brake_engagements: self.brake_engagements,
             lockstep_steps_unanswered: self.lockstep_steps_unanswered,
+            safety: self.plant.state().safety,
             frames: self.frames,
             missed_deadlines: self.clock.missed(),
         }

@@ -10,13 +10,19 @@
 //! - without a fresh valid command for `brake_timeout_s` the brakes engage: a stiff,
 //!   critically damped computed-torque hold of the position where they engaged. They are
 //!   engaged from the start (no command yet) and release at the first fresh valid command.
+//!
+//! What the arm must never do is counted here, at every step, into the state's
+//! [`SafetyCounters`]: contacts of an arm geom with the table, the floor, the obstacle or
+//! another link, joints at (within a margin of) their position limits, joints faster than
+//! their velocity limits, and each joint's largest acceleration over one step.
 
 use mujoco_rs::mujoco_c;
 use mujoco_rs::prelude::*;
-use shm_schema::messages::{JOINTS, RobotState, TorqueCommand, status};
+use robot_model::JointLimits;
+use shm_schema::messages::{JOINTS, RobotState, SafetyCounters, TorqueCommand, contact, status};
 
 use crate::scenario::Scenario;
-use crate::scene::{OBSTACLE_BODY, PlantSettings, TARGET_BODY};
+use crate::scene::{FLOOR_GEOM, OBSTACLE_BODY, PlantSettings, TABLE_GEOM, TARGET_BODY};
 
 /// Why a command was rejected.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -97,8 +103,32 @@ pub enum PlantError {
     MissingBody(&'static str),
     #[error("scenario push[{index}]: body '{body}' is not in the model")]
     UnknownPushBody { index: usize, body: String },
-    #[error("effort limit of joint {joint} is {value}: must be finite and > 0")]
-    BadEffort { joint: usize, value: f64 },
+    #[error("the robot has limits for {found} joints, the plant drives exactly {JOINTS}")]
+    WrongLimits { found: usize },
+    #[error("{what} limit of joint {joint} is {value}: must be finite and > 0")]
+    BadLimit {
+        joint: usize,
+        what: &'static str,
+        value: f64,
+    },
+    #[error(
+        "position limits of joint {joint} are [{lower}, {upper}]: must be finite, lower < upper"
+    )]
+    BadRange {
+        joint: usize,
+        lower: f64,
+        upper: f64,
+    },
+}
+
+/// What a geom of the scene is, for contact accounting.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum GeomKind {
+    Arm,
+    /// Touched by an arm geom: a [`contact`] kind.
+    Surface(usize),
+    /// Never a violation (e.g. a non-colliding marker).
+    Other,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -119,6 +149,12 @@ pub struct Plant<'m> {
     target_mocap: usize,
     obstacle_mocap: Option<usize>,
     effort: [f64; JOINTS],
+    velocity_limit: [f64; JOINTS],
+    /// Position limits brought in by the margin: beyond them a joint is at its limit.
+    lower_watch: [f64; JOINTS],
+    upper_watch: [f64; JOINTS],
+    geom_kind: Vec<GeomKind>,
+    v_previous: [f64; JOINTS],
     damping: [f64; JOINTS],
     brake_steps: u64,
     brake_kp: f64,
@@ -141,26 +177,43 @@ pub struct Plant<'m> {
 
 impl<'m> Plant<'m> {
     /// A plant on `model` (a scene built by [`crate::scene::scene_model`]) with the arm at
-    /// the scenario's initial posture, at rest, brakes engaged. `effort` comes from the URDF.
+    /// the scenario's initial posture, at rest, brakes engaged. `limits` are the URDF's.
     pub fn new(
         model: &'m MjModel,
         settings: &PlantSettings,
         scenario: Scenario,
-        effort: [f64; JOINTS],
+        limits: &[JointLimits],
     ) -> Result<Self, PlantError> {
         if model.nv() as usize != JOINTS || model.nq() as usize != JOINTS {
             return Err(PlantError::WrongDof {
                 found: model.nv() as usize,
             });
         }
-        for (joint, &value) in effort.iter().enumerate() {
-            if !(value.is_finite() && value > 0.0) {
-                return Err(PlantError::BadEffort {
-                    joint: joint + 1,
-                    value,
+        if limits.len() != JOINTS {
+            return Err(PlantError::WrongLimits {
+                found: limits.len(),
+            });
+        }
+        for (j, l) in limits.iter().enumerate() {
+            for (what, value) in [("effort", l.effort), ("velocity", l.velocity)] {
+                if !(value.is_finite() && value > 0.0) {
+                    return Err(PlantError::BadLimit {
+                        joint: j + 1,
+                        what,
+                        value,
+                    });
+                }
+            }
+            if !(l.lower.is_finite() && l.upper.is_finite() && l.lower < l.upper) {
+                return Err(PlantError::BadRange {
+                    joint: j + 1,
+                    lower: l.lower,
+                    upper: l.upper,
                 });
             }
         }
+        let effort = std::array::from_fn(|j| limits[j].effort);
+        let margin = settings.joint_limit_margin_rad;
         let mocap_of = |name: &'static str| -> Option<usize> {
             let body = model.name_to_id(MjtObjBase::mjOBJ_BODY, name)?;
             let id = model.body_mocapid()[body];
@@ -168,6 +221,7 @@ impl<'m> Plant<'m> {
         };
         let target_mocap = mocap_of(TARGET_BODY).ok_or(PlantError::MissingBody(TARGET_BODY))?;
         let obstacle_mocap = mocap_of(OBSTACLE_BODY);
+        let geom_kind = classify_geoms(model);
         let mut pushes = Vec::with_capacity(scenario.pushes.len());
         for (index, push) in scenario.pushes.iter().enumerate() {
             let body = model
@@ -197,6 +251,11 @@ impl<'m> Plant<'m> {
             target_mocap,
             obstacle_mocap,
             effort,
+            velocity_limit: std::array::from_fn(|j| limits[j].velocity),
+            lower_watch: std::array::from_fn(|j| limits[j].lower + margin),
+            upper_watch: std::array::from_fn(|j| limits[j].upper - margin),
+            geom_kind,
+            v_previous: [0.0; JOINTS],
             damping,
             brake_steps: ((settings.brake_timeout_s / timestep).round() as u64).max(1),
             brake_kp: omega * omega,
@@ -211,7 +270,7 @@ impl<'m> Plant<'m> {
             latest_rejected: false,
             lockstep: false,
             steps: 0,
-            state: zero_state(),
+            state: RobotState::default(),
             scratch_a: [0.0; JOINTS],
             scratch_tau: [0.0; JOINTS],
             scenario,
@@ -228,6 +287,7 @@ impl<'m> Plant<'m> {
         }
         plant.data.forward();
         plant.fill_state();
+        plant.count_violations();
         Ok(plant)
     }
 
@@ -338,9 +398,57 @@ impl<'m> Plant<'m> {
             None => self.tau_command,
         };
         self.data.qfrc_applied_mut().copy_from_slice(&tau);
+        self.v_previous.copy_from_slice(self.data.qvel());
         self.data.step2();
         self.steps += 1;
         self.fill_state();
+        self.count_violations();
+    }
+
+    /// Sets the state's contact and limit bits and adds this step to its safety counters.
+    /// MuJoCo's contacts are those of the position the step started from (collision runs
+    /// in `mj_step1`): one step behind the state, immaterial at 1 ms for counting.
+    fn count_violations(&mut self) {
+        let mut contacts = 0u32;
+        for c in self.data.contact() {
+            if c.exclude != 0 || c.dist > 0.0 {
+                continue;
+            }
+            let kind = |g: i32| self.geom_kind[g as usize];
+            let touched = match (kind(c.geom1), kind(c.geom2)) {
+                (GeomKind::Arm, GeomKind::Arm) => Some(contact::SELF),
+                (GeomKind::Arm, GeomKind::Surface(k)) | (GeomKind::Surface(k), GeomKind::Arm) => {
+                    Some(k)
+                }
+                _ => None,
+            };
+            if let Some(k) = touched {
+                contacts |= 1 << k;
+            }
+        }
+        let s = &mut self.state;
+        let mut at_limit = 0u32;
+        let mut too_fast = false;
+        let dt = self.timestep_ns as f64 * 1e-9;
+        for j in 0..JOINTS {
+            if s.q[j] <= self.lower_watch[j] || s.q[j] >= self.upper_watch[j] {
+                at_limit |= 1 << j;
+            }
+            too_fast |= s.v[j].abs() > self.velocity_limit[j];
+            if self.steps > 0 {
+                let a = ((s.v[j] - self.v_previous[j]) / dt).abs();
+                let max = &mut s.safety.max_acceleration[j];
+                *max = max.max(a);
+            }
+        }
+        s.contacts = contacts;
+        s.joints_at_limit = at_limit;
+        let counters: &mut SafetyCounters = &mut s.safety;
+        for (k, steps) in counters.contact_steps.iter_mut().enumerate() {
+            *steps += u64::from(contacts & (1 << k) != 0);
+        }
+        counters.joint_limit_steps += u64::from(at_limit != 0);
+        counters.velocity_limit_steps += u64::from(too_fast);
     }
 
     /// Computed-torque position hold: tau = M (kp (q_hold - q) - kd v) + bias, clamped to the
@@ -434,18 +542,33 @@ impl<'m> Plant<'m> {
     }
 }
 
-fn zero_state() -> RobotState {
-    RobotState {
-        seq: 0,
-        sim_time_ns: 0,
-        publish_time_ns: 0,
-        q: [0.0; JOINTS],
-        v: [0.0; JOINTS],
-        tau_measured: [0.0; JOINTS],
-        tau_applied: [0.0; JOINTS],
-        last_command_seq: 0,
-        rejected_commands: 0,
-        status: 0,
-        _reserved: 0,
-    }
+/// Each geom's kind: the table and the floor by name, the obstacle by its body, markers
+/// that collide with nothing as other, and every geom of a moving (non-world, non-mocap)
+/// body as the arm's.
+fn classify_geoms(model: &MjModel) -> Vec<GeomKind> {
+    let obstacle = model.name_to_id(MjtObjBase::mjOBJ_BODY, OBSTACLE_BODY);
+    (0..model.ngeom() as usize)
+        .map(|g| {
+            let body = model.geom_bodyid()[g] as usize;
+            let collides = model.geom_contype()[g] != 0 || model.geom_conaffinity()[g] != 0;
+            if !collides {
+                return GeomKind::Other;
+            }
+            if body == 0 {
+                return match model.id_to_name(MjtObjBase::mjOBJ_GEOM, g) {
+                    Some(TABLE_GEOM) => GeomKind::Surface(contact::TABLE),
+                    Some(FLOOR_GEOM) => GeomKind::Surface(contact::FLOOR),
+                    _ => GeomKind::Other,
+                };
+            }
+            if Some(body) == obstacle {
+                return GeomKind::Surface(contact::OBSTACLE);
+            }
+            if model.body_mocapid()[body] >= 0 {
+                GeomKind::Other
+            } else {
+                GeomKind::Arm
+            }
+        })
+        .collect()
 }

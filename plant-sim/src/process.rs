@@ -25,7 +25,9 @@ use realtime::clock::{monotonic_ns, sleep_ns};
 use realtime::events::EventFile;
 use realtime::metrics::MetricsLog;
 use realtime::{MissedDeadlines, Percentiles};
-use shm_schema::messages::{CameraFrame, Heartbeat, JOINTS, OBSTACLES_MAX, ObstacleDescription};
+use shm_schema::messages::{
+    CameraFrame, Heartbeat, OBSTACLES_MAX, ObstacleDescription, SafetyCounters,
+};
 use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
 
 use crate::camera::{CameraError, RgbdCamera};
@@ -107,6 +109,7 @@ pub struct RunReport {
     pub brake_engagements: u64,
     /// Lockstep steps taken without the answering command (see [`PhysicsReport`]).
     pub lockstep_steps_unanswered: u64,
+    pub safety: SafetyCounters,
     pub dropped_events: u64,
     /// Samples lost because the metrics queue was full.
     pub dropped_samples: u64,
@@ -147,12 +150,13 @@ pub fn run(
             source: Box::new(source),
         }
     })?;
-    let mut effort = [0.0; JOINTS];
-    for (e, limits) in effort.iter_mut().zip(&robot.limits) {
-        *e = limits.effort;
-    }
     // Fail before any thread starts: bad settings are reported, not half-run.
-    Plant::new(&model, &scene.plant, options.scenario.clone(), effort)?;
+    Plant::new(
+        &model,
+        &scene.plant,
+        options.scenario.clone(),
+        &robot.limits,
+    )?;
     MotionCaptureEmulator::new(&scene.motion_capture, options.seed)?;
     if options.camera {
         RgbdCamera::new(&model, &scene.camera, options.seed)?;
@@ -192,7 +196,7 @@ pub fn run(
             .name("plant-physics".into())
             .stack_size(THREAD_STACK)
             .spawn_scoped(s, move || {
-                physics_thread(options, model, scene, effort, link)
+                physics_thread(options, model, scene, &robot.limits, link)
             })
             .map_err(|e| PlantProcessError::Spawn("physics", e))?;
         let render = if options.camera && !options.lockstep {
@@ -300,6 +304,7 @@ pub fn run(
             foreign_commands: physics.foreign_commands,
             brake_engagements: physics.brake_engagements,
             lockstep_steps_unanswered: physics.lockstep_steps_unanswered,
+            safety: physics.safety,
             dropped_events: link.dropped_events.load(Ordering::Relaxed),
             dropped_samples: link.dropped_samples.load(Ordering::Relaxed),
             missed_deadlines: physics.missed_deadlines,
@@ -409,7 +414,7 @@ fn physics_thread(
     options: &PlantOptions,
     model: &MjModel,
     scene: &SceneConfig,
-    effort: [f64; JOINTS],
+    limits: &[robot_model::JointLimits],
     link: &LoopLink,
 ) -> Result<(StopReason, PhysicsReport), PlantProcessError> {
     // Best effort: a larger slack only makes wake-ups later, it breaks nothing.
@@ -422,7 +427,7 @@ fn physics_thread(
     } else {
         None
     };
-    let plant = Plant::new(model, &scene.plant, options.scenario.clone(), effort)?;
+    let plant = Plant::new(model, &scene.plant, options.scenario.clone(), limits)?;
     let mocap = MotionCaptureEmulator::new(&scene.motion_capture, options.seed)?;
     let mut physics = PhysicsLoop::new(
         plant,

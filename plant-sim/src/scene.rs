@@ -14,6 +14,8 @@ use shm_schema::messages::{IMAGE_MAX_HEIGHT, IMAGE_MAX_WIDTH};
 /// Name of the mocap body of the target cube, and of the obstacle body, in the MuJoCo model.
 pub const TARGET_BODY: &str = "target";
 pub const OBSTACLE_BODY: &str = "obstacle";
+pub const TABLE_GEOM: &str = "table";
+pub const FLOOR_GEOM: &str = "floor";
 pub const CAMERA: &str = "rgbd";
 
 /// Why the scene could not be built: each names the file or the part at fault.
@@ -67,6 +69,9 @@ pub struct PlantSettings {
     /// before stepping without it. Longer than the lockstep controller's wait for a plan
     /// (1 s), so a healthy but loaded stack never reaches it.
     pub lockstep_timeout_s: f64,
+    /// A joint this close to a position limit (or beyond) counts as at the limit: a
+    /// violation in the robot state's safety counters.
+    pub joint_limit_margin_rad: f64,
 }
 
 impl Default for PlantSettings {
@@ -75,6 +80,7 @@ impl Default for PlantSettings {
             brake_timeout_s: 0.010,
             brake_frequency_hz: 10.0,
             lockstep_timeout_s: 2.0,
+            joint_limit_margin_rad: 0.01,
         }
     }
 }
@@ -323,6 +329,10 @@ impl SceneConfig {
         positive("plant.brake_timeout_s", &[self.plant.brake_timeout_s])?;
         positive("plant.brake_frequency_hz", &[self.plant.brake_frequency_hz])?;
         positive("plant.lockstep_timeout_s", &[self.plant.lockstep_timeout_s])?;
+        non_negative(
+            "plant.joint_limit_margin_rad",
+            self.plant.joint_limit_margin_rad,
+        )?;
         positive("motion_capture.rate_hz", &[self.motion_capture.rate_hz])?;
         non_negative("motion_capture.latency_s", self.motion_capture.latency_s)?;
         non_negative(
@@ -385,13 +395,13 @@ fn add_scene(world: &mut MjsBody, scene: &SceneConfig) {
     let [fx, fy] = scene.floor.half_size;
     world
         .add_geom()
-        .with_name("floor")
+        .with_name(FLOOR_GEOM)
         .with_type(MjtGeomBase::mjGEOM_PLANE)
         .with_size([fx, fy, 0.05])
         .with_rgba(scene.floor.rgba);
     world
         .add_geom()
-        .with_name("table")
+        .with_name(TABLE_GEOM)
         .with_type(MjtGeomBase::mjGEOM_BOX)
         .with_pos(scene.table.center)
         .with_size(scene.table.half_size)

@@ -8,7 +8,7 @@ use plant_sim::camera::{RgbdCamera, SceneSnapshot};
 use plant_sim::plant::Plant;
 use plant_sim::scenario::Scenario;
 use plant_sim::scene::{SceneConfig, scene_model};
-use shm_schema::messages::{CameraFrame, JOINTS};
+use shm_schema::messages::CameraFrame;
 
 fn asset(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -29,8 +29,7 @@ fn snapshot(model: &MjModel, scene: &SceneConfig, cube: [f64; 3]) -> SceneSnapsh
     let mut scenario = Scenario::hold(scene);
     scenario.targets[0].position = cube;
     let robot = robot_model::Model::from_urdf_file(asset("iiwa14.urdf")).unwrap();
-    let effort: [f64; JOINTS] = std::array::from_fn(|j| robot.limits[j].effort);
-    let plant = Plant::new(model, &scene.plant, scenario, effort).unwrap();
+    let plant = Plant::new(model, &scene.plant, scenario, &robot.limits).unwrap();
     SceneSnapshot::capture(plant.data(), 0)
 }
 

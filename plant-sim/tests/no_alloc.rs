@@ -50,7 +50,6 @@ fn the_plant_loop_bodies_allocate_nothing() {
     let scene = SceneConfig::from_file(asset("scene.toml")).unwrap();
     let model = scene_model(&asset("iiwa14.urdf"), &scene).unwrap();
     let robot = robot_model::Model::from_urdf_file(asset("iiwa14.urdf")).unwrap();
-    let effort: [f64; JOINTS] = std::array::from_fn(|j| robot.limits[j].effort);
     let text = "[[push]]\nstart_s = 0.05\nduration_s = 0.05\nbody = \"iiwa_link_4\"\nforce = [0.0, 30.0, 0.0]\n";
     let scenario = Scenario::from_toml(text, Path::new("push.toml"), &scene).unwrap();
     let settings = |lockstep| LoopSettings {
@@ -69,7 +68,7 @@ fn the_plant_loop_bodies_allocate_nothing() {
     let (link, LoopReceivers { events, samples }) = LoopLink::new(0);
     // Real time: frames go through the mailbox to the render body.
     let ports = PhysicsPorts::open(&node, &names, false).unwrap();
-    let plant = Plant::new(&model, &scene.plant, scenario.clone(), effort).unwrap();
+    let plant = Plant::new(&model, &scene.plant, scenario.clone(), &robot.limits).unwrap();
     let mocap = MotionCaptureEmulator::new(&scene.motion_capture, 1).unwrap();
     let mut real_time = PhysicsLoop::new(plant, mocap, None, ports, settings(false));
     let frame_pub = open_channel::<CameraFrame>(&node, &names, Channel::CameraFrame)
@@ -110,7 +109,7 @@ fn the_plant_loop_bodies_allocate_nothing() {
                 std::array::from_fn(|j| g[j])
             },
             mode: command_mode::TRACK,
-            _reserved: 0,
+            ..Default::default()
         };
         command_pub.send_copy(command).unwrap();
         commands_sent.set(commands_sent.get() + 1);
@@ -179,7 +178,7 @@ fn the_plant_loop_bodies_allocate_nothing() {
 
     // Lockstep: frames rendered on the physics thread, one step per answering command.
     let ports = PhysicsPorts::open(&node, &names, true).unwrap();
-    let plant = Plant::new(&model, &scene.plant, scenario, effort).unwrap();
+    let plant = Plant::new(&model, &scene.plant, scenario, &robot.limits).unwrap();
     let mocap = MotionCaptureEmulator::new(&scene.motion_capture, 1).unwrap();
     let camera = RgbdCamera::new(&model, &scene.camera, 1).unwrap();
     let mut lockstep = PhysicsLoop::new(plant, mocap, Some(camera), ports, settings(true));
@@ -214,7 +213,7 @@ fn the_plant_loop_bodies_allocate_nothing() {
                 publish_time_ns: 0,
                 tau: [0.0; JOINTS],
                 mode: command_mode::HOLD,
-                _reserved: 0,
+                ..Default::default()
             })
             .unwrap();
     }

@@ -8,7 +8,7 @@ use plant_sim::mocap::MotionCaptureEmulator;
 use plant_sim::plant::{Plant, PlantEvent, RejectReason};
 use plant_sim::scenario::{Scenario, ScenarioError};
 use plant_sim::scene::{MotionCapture, SceneConfig, scene_model};
-use shm_schema::messages::{JOINTS, TorqueCommand, command_mode, status};
+use shm_schema::messages::{JOINTS, TorqueCommand, command_mode, contact, status};
 
 fn asset(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -33,12 +33,8 @@ fn world() -> World {
     }
 }
 
-fn effort(robot: &robot_model::Model) -> [f64; JOINTS] {
-    std::array::from_fn(|j| robot.limits[j].effort)
-}
-
 fn plant<'m>(w: &'m World, scenario: Scenario) -> Plant<'m> {
-    Plant::new(&w.model, &w.scene.plant, scenario, effort(&w.robot)).unwrap()
+    Plant::new(&w.model, &w.scene.plant, scenario, &w.robot.limits).unwrap()
 }
 
 /// Gravity compensation plus a light spring to `q_ref` (the joints' own damping damps it).
@@ -67,7 +63,7 @@ impl Controller {
             publish_time_ns: 0,
             tau: std::array::from_fn(|j| g[j] + 10.0 * (q_ref[j] - s.q[j])),
             mode: command_mode::TRACK,
-            _reserved: 0,
+            ..Default::default()
         }
     }
 }
@@ -314,7 +310,7 @@ fn push_on_an_unknown_body_is_refused_by_name() {
     let w = world();
     let text = "[[push]]\nstart_s = 0.0\nduration_s = 1.0\nbody = \"iiwa_link_9\"\nforce = [1.0, 0.0, 0.0]\n";
     let scenario = Scenario::from_toml(text, Path::new("push.toml"), &w.scene).unwrap();
-    let err = Plant::new(&w.model, &w.scene.plant, scenario, effort(&w.robot))
+    let err = Plant::new(&w.model, &w.scene.plant, scenario, &w.robot.limits)
         .err()
         .unwrap();
     assert!(err.to_string().contains("iiwa_link_9"), "{err}");
@@ -510,7 +506,7 @@ fn every_scenario_in_the_repository_loads_and_runs() {
             .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         let scene = scenario.apply_to_scene(&w.scene);
         let model = scene_model(&asset("iiwa14.urdf"), &scene).unwrap();
-        let mut plant = Plant::new(&model, &scene.plant, scenario, effort(&w.robot))
+        let mut plant = Plant::new(&model, &scene.plant, scenario, &w.robot.limits)
             .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         for _ in 0..100 {
             plant.step(None, &mut |_| {});
@@ -537,5 +533,125 @@ fn scheduled_faults_are_read_in_time_order() {
             (3.0, "rt-controller", "KILL", None),
             (9.0, "planner", "STOP", Some(0.5))
         ]
+    );
+}
+
+/// Drives the plant with gravity compensation plus a stiff PD to `q_ref` for `steps`
+/// steps, returning how many published states had each contact bit and a joint at a limit.
+fn drive(
+    w: &World,
+    plant: &mut Plant,
+    q_ref: &[f64; JOINTS],
+    kp: f64,
+    steps: u64,
+) -> ([u64; contact::KINDS], u64) {
+    let mut data = robot_model::Data::new(&w.robot);
+    let mut contact_states = [0; contact::KINDS];
+    let mut limit_states = 0;
+    for k in 0..steps {
+        let s = *plant.state();
+        let a: [f64; JOINTS] =
+            std::array::from_fn(|j| kp * (q_ref[j] - s.q[j]) - 2.0 * kp.sqrt() * s.v[j]);
+        let inverse_dynamics = robot_model::rnea(&w.robot, &mut data, &s.q, &s.v, &a);
+        let tau = std::array::from_fn(|j| {
+            let effort = w.robot.limits[j].effort;
+            inverse_dynamics[j].clamp(-effort, effort)
+        });
+        let command = TorqueCommand {
+            seq: k + 1,
+            state_seq: s.seq,
+            publish_time_ns: 0,
+            tau,
+            mode: command_mode::TRACK,
+            ..Default::default()
+        };
+        plant.step(Some(&command), &mut |_| {});
+        let s = plant.state();
+        for (kind, n) in contact_states.iter_mut().enumerate() {
+            *n += u64::from(s.contacts & (1 << kind) != 0);
+        }
+        limit_states += u64::from(s.joints_at_limit != 0);
+    }
+    (contact_states, limit_states)
+}
+
+#[test]
+fn holding_the_start_posture_counts_no_violation() {
+    let w = world();
+    let mut p = plant(&w, Scenario::hold(&w.scene));
+    let q0 = p.state().q;
+    let (contacts, at_limit) = drive(&w, &mut p, &q0, 100.0, 1000);
+    let safety = p.state().safety;
+    assert_eq!(contacts, [0; contact::KINDS]);
+    assert_eq!(at_limit, 0);
+    assert_eq!(safety.contact_steps, [0; contact::KINDS], "{safety:?}");
+    assert_eq!(safety.joint_limit_steps, 0);
+    assert_eq!(safety.velocity_limit_steps, 0);
+    // The release of the brakes at the first command is the only jolt.
+    assert!(
+        safety.max_acceleration.iter().all(|&a| a < 5.0),
+        "{safety:?}"
+    );
+}
+
+#[test]
+fn pressing_the_arm_onto_the_table_counts_table_contact_steps() {
+    let w = world();
+    let mut p = plant(&w, Scenario::hold(&w.scene));
+    // Shoulder forward, elbow down: the forearm and the wrist meet the table top.
+    let into_table = [0.0, 1.5, 0.0, -1.0, 0.0, 0.8, 0.0];
+    let (contacts, at_limit) = drive(&w, &mut p, &into_table, 100.0, 2000);
+    let safety = p.state().safety;
+    assert!(contacts[contact::TABLE] > 500, "{contacts:?}");
+    // Counted at every step, as the published states show them.
+    assert_eq!(safety.contact_steps, contacts);
+    assert_eq!(safety.contact_steps[contact::FLOOR], 0);
+    assert_eq!(safety.contact_steps[contact::OBSTACLE], 0);
+    assert_eq!(at_limit, 0);
+}
+
+#[test]
+fn driving_a_joint_past_its_position_limit_counts_limit_steps() {
+    let w = world();
+    let mut p = plant(&w, Scenario::hold(&w.scene));
+    let mut beyond = p.state().q;
+    beyond[0] = w.robot.limits[0].upper + 0.2;
+    let (contacts, at_limit) = drive(&w, &mut p, &beyond, 100.0, 2000);
+    let s = p.state();
+    assert_eq!(s.joints_at_limit, 1 << 0, "joint 1 rests at its limit");
+    assert!(at_limit > 500, "{at_limit} states at a limit");
+    assert_eq!(s.safety.joint_limit_steps, at_limit);
+    assert_eq!(contacts, [0; contact::KINDS]);
+    // MuJoCo's limit constraint stops the joint within the margin of its URDF limit.
+    let margin = w.scene.plant.joint_limit_margin_rad;
+    assert!(s.q[0] > w.robot.limits[0].upper - margin, "q1 = {}", s.q[0]);
+}
+
+#[test]
+fn joints_faster_than_their_velocity_limit_are_counted_and_slower_ones_not() {
+    let w = world();
+    // A 1 rad turn of the base joint: stiff, it overshoots joint 1's 1.48 rad/s limit;
+    // soft, it stays below it.
+    let mut goal = plant_sim::scenario::DEFAULT_INITIAL_Q;
+    goal[0] += 1.0;
+    let mut stiff = plant(&w, Scenario::hold(&w.scene));
+    drive(&w, &mut stiff, &goal, 100.0, 1500);
+    let fast = stiff.state().safety;
+    assert!(fast.velocity_limit_steps > 50, "{fast:?}");
+    // The first step's acceleration is the commanded kp * 1 rad, measured from the states.
+    assert!(
+        (fast.max_acceleration[0] - 100.0).abs() < 5.0,
+        "{:?}",
+        fast.max_acceleration
+    );
+    assert_eq!(fast.contact_steps_total(), 0, "{fast:?}");
+    let mut soft = plant(&w, Scenario::hold(&w.scene));
+    drive(&w, &mut soft, &goal, 1.0, 1500);
+    let slow = soft.state().safety;
+    assert_eq!(slow.velocity_limit_steps, 0, "{slow:?}");
+    assert!(
+        slow.max_acceleration[0] < 1.5,
+        "{:?}",
+        slow.max_acceleration
     );
 }

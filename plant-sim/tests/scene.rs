@@ -146,6 +146,11 @@ fn bad_scene_files_are_named_with_the_field() {
             "lockstep_timeout_s = -1.0",
             "plant.lockstep_timeout_s",
         ),
+        (
+            "joint_limit_margin_rad = 0.01",
+            "joint_limit_margin_rad = nan",
+            "plant.joint_limit_margin_rad",
+        ),
         ("rate_hz = 200.0", "rate_hz = 0.0", "motion_capture.rate_hz"),
         (
             "latency_s = 0.0",

@@ -116,6 +116,8 @@ pub struct Counters {
     pub rejected_plans: u64,
     pub rejected_states: u64,
     pub mode_changes: u64,
+    /// Commands with a torque clamped to its effort limit.
+    pub saturated_commands: u64,
 }
 
 /// The desired state read from a plan.
@@ -225,7 +227,7 @@ impl Controller {
                 publish_time_ns: 0,
                 tau: [0.0; JOINTS],
                 mode: command_mode::HOLD,
-                _reserved: 0,
+                ..TorqueCommand::default()
             },
         }
     }
@@ -432,9 +434,14 @@ impl Controller {
             }
             self.blend_left -= 1;
         }
-        for (t, e) in tau.iter_mut().zip(&self.effort) {
+        let mut saturated_joints = 0;
+        for (j, (t, e)) in tau.iter_mut().zip(&self.effort).enumerate() {
+            if t.abs() > *e {
+                saturated_joints |= 1 << j;
+            }
             *t = t.clamp(-e, *e);
         }
+        self.counters.saturated_commands += u64::from(saturated_joints != 0);
         self.tau_prev = Some(tau);
         self.counters.commands += 1;
         self.command = TorqueCommand {
@@ -443,7 +450,8 @@ impl Controller {
             publish_time_ns,
             tau,
             mode: self.mode.command_mode(),
-            _reserved: 0,
+            saturated_joints,
+            saturated_commands: self.counters.saturated_commands,
         };
         Some(&self.command)
     }

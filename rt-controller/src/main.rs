@@ -100,9 +100,10 @@ fn run_main() -> anyhow::Result<()> {
         eprintln!("rt-controller: {line}")
     })?;
     println!(
-        "rt-controller: stopped after {} cycles, {} commands, mode {}; {} plans and {} states rejected, {} mode changes",
+        "rt-controller: stopped after {} cycles, {} commands ({} clamped to the effort limits), mode {}; {} plans and {} states rejected, {} mode changes",
         report.cycles,
         report.commands,
+        report.saturated_commands,
         report.final_mode,
         report.rejected_plans,
         report.rejected_states,

@@ -84,6 +84,8 @@ pub struct ControllerReport {
     pub rejected_plans: u64,
     pub rejected_states: u64,
     pub mode_changes: u64,
+    /// Commands with a torque clamped to its effort limit.
+    pub saturated_commands: u64,
     pub final_mode: &'static str,
     pub missed_deadlines: MissedDeadlines,
     pub dropped_samples: u64,
@@ -303,6 +305,7 @@ pub fn run(
             rejected_plans: counters.rejected_plans,
             rejected_states: counters.rejected_states,
             mode_changes: counters.mode_changes,
+            saturated_commands: counters.saturated_commands,
             final_mode: mode_name(final_mode),
             missed_deadlines: missed,
             dropped_samples: link.dropped_samples.load(Ordering::Relaxed),

@@ -93,6 +93,7 @@ fn the_arm_tracks_replanned_plans_within_tolerance() {
         "worst tracking error {worst} rad (rms {rms})"
     );
     assert!(rms < 0.002, "rms tracking error {rms} rad");
+    assert_eq!(controller.counters().saturated_commands, 0);
     assert!(
         events
             .iter()
@@ -317,6 +318,7 @@ fn commands_stay_within_the_effort_limits() {
     let mut events = Vec::new();
     // A plan that asks for far too much acceleration.
     let wild = plan_from(plant.state(), 1, 0.05, 16, |_| [200.0; JOINTS]);
+    let mut clamped = 0;
     for k in 0..200 {
         let offered = (k == 0).then_some(wild);
         let c = cycle(&mut controller, &mut plant, offered.as_ref(), &mut events).unwrap();
@@ -325,9 +327,18 @@ fn commands_stay_within_the_effort_limits() {
                 c.tau[j].abs() <= w.robot.limits[j].effort,
                 "cycle {k} joint {j}"
             );
+            // A joint marked saturated sits exactly at its limit.
+            if c.saturated_joints & (1 << j) != 0 {
+                assert_eq!(c.tau[j].abs(), w.robot.limits[j].effort);
+            }
         }
+        clamped += u64::from(c.saturated_joints != 0);
+        // Each command carries the running count, so nobody sampling them loses any.
+        assert_eq!(c.saturated_commands, clamped, "cycle {k}");
     }
-    // Saturated, never rejected by the plant.
+    // Saturated (counted), never rejected by the plant.
+    assert!(clamped > 0);
+    assert_eq!(controller.counters().saturated_commands, clamped);
     assert_eq!(plant.state().rejected_commands, 0);
 }
 

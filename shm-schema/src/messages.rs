@@ -30,10 +30,44 @@ pub mod status {
     pub const LOCKSTEP: u32 = 1 << 2;
 }
 
+/// What an arm geom can touch: the bit `1 << kind` of [`RobotState::contacts`] and the index
+/// into [`SafetyCounters::contact_steps`].
+pub mod contact {
+    pub const TABLE: usize = 0;
+    pub const FLOOR: usize = 1;
+    pub const OBSTACLE: usize = 2;
+    /// One arm link touching another (MuJoCo never checks a link against its parent).
+    pub const SELF: usize = 3;
+    pub const KINDS: usize = 4;
+    pub const NAMES: [&str; KINDS] = ["table", "floor", "obstacle", "self"];
+}
+
+/// What the arm must never do, counted by the plant at every physics step since it started,
+/// so that an observer polling the states now and then loses nothing.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("vocam.SafetyCounters/v1")]
+pub struct SafetyCounters {
+    /// Steps with an arm geom in contact, by [`contact`] kind.
+    pub contact_steps: [u64; contact::KINDS],
+    /// Steps with a joint within the plant's margin of its position limit (or beyond).
+    pub joint_limit_steps: u64,
+    /// Steps with a joint faster than its URDF velocity limit.
+    pub velocity_limit_steps: u64,
+    /// Largest |acceleration| of each joint over one step, (v_k - v_{k-1}) / dt (rad/s^2).
+    pub max_acceleration: [f64; JOINTS],
+}
+
+impl SafetyCounters {
+    pub fn contact_steps_total(&self) -> u64 {
+        self.contact_steps.iter().sum()
+    }
+}
+
 /// Measured state of the arm, published by the plant after every physics step.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("vocam.RobotState/v1")]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("vocam.RobotState/v2")]
 pub struct RobotState {
     pub seq: u64,
     pub sim_time_ns: u64,
@@ -50,7 +84,13 @@ pub struct RobotState {
     pub rejected_commands: u64,
     /// [`status`] bits.
     pub status: u32,
+    /// Bit `1 << kind` set when an arm geom touches that [`contact`] kind in this state.
+    pub contacts: u32,
+    /// Bit `1 << j` set when joint j is within the plant's margin of a position limit.
+    pub joints_at_limit: u32,
     pub _reserved: u32,
+    /// Counted over every step since the plant started.
+    pub safety: SafetyCounters,
 }
 
 /// Torque command modes ([`TorqueCommand::mode`]).
@@ -65,8 +105,8 @@ pub mod command_mode {
 
 /// Joint torques from the controller, answering one robot state.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("vocam.TorqueCommand/v1")]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("vocam.TorqueCommand/v2")]
 pub struct TorqueCommand {
     pub seq: u64,
     /// `seq` of the robot state this command answers.
@@ -75,7 +115,10 @@ pub struct TorqueCommand {
     pub tau: [f64; JOINTS],
     /// [`command_mode`] value.
     pub mode: u32,
-    pub _reserved: u32,
+    /// Bit `1 << j` set when the controller clamped joint j's torque to its effort limit.
+    pub saturated_joints: u32,
+    /// Commands the controller clamped since it started (this one included).
+    pub saturated_commands: u64,
 }
 
 /// Where a plan's goal came from ([`Plan::source`], [`TargetMeasurement::source`]).

@@ -35,12 +35,7 @@ fn state(seq: u64) -> RobotState {
         publish_time_ns: 0,
         q: [seq as f64; JOINTS],
         v: [0.0; JOINTS],
-        tau_measured: [0.0; JOINTS],
-        tau_applied: [0.0; JOINTS],
-        last_command_seq: 0,
-        rejected_commands: 0,
-        status: 0,
-        _reserved: 0,
+        ..RobotState::default()
     }
 }
 

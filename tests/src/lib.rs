@@ -107,7 +107,12 @@ impl Drop for StackProcess {
     fn drop(&mut self) {
         let _ = self.child.kill();
         let _ = self.child.wait();
-        self.names.remove_shared_memory_files();
+        // A failing test leaves no shared memory behind. A passing one may go on using
+        // the stack (its own ports, a restarted process): removing the files now would
+        // break the services under it.
+        if std::thread::panicking() {
+            self.names.remove_shared_memory_files();
+        }
     }
 }
 

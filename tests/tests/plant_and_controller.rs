@@ -263,12 +263,7 @@ fn in_lockstep_the_arm_tracks_a_plan_over_its_horizon_then_holds() {
         publish_time_ns: 0,
         q: plant_sim::scenario::DEFAULT_INITIAL_Q,
         v: [0.0; 7],
-        tau_measured: [0.0; 7],
-        tau_applied: [0.0; 7],
-        last_command_seq: 0,
-        rejected_commands: 0,
-        status: 0,
-        _reserved: 0,
+        ..RobotState::default()
     };
     let amplitude = [0.25, 0.0, 0.0, -0.1, 0.0, 0.2, 0.0];
     let accelerations: Vec<[f64; 7]> = (0..15)

@@ -47,6 +47,22 @@ struct Controller {
 }
 
 impl Controller {
+    /// Computed torque to `q_ref`, stiff (`kp`) and critically damped, within the effort
+    /// limits: strong enough to press the arm into whatever is in the way.
+    fn drive(&mut self, s: &RobotState, q_ref: &[f64; JOINTS], kp: f64) -> TorqueCommand {
+        let a: [f64; JOINTS] =
+            std::array::from_fn(|j| kp * (q_ref[j] - s.q[j]) - 2.0 * kp.sqrt() * s.v[j]);
+        let tau: [f64; JOINTS] = robot_model::rnea(&self.robot, &mut self.data, &s.q, &s.v, &a)
+            .try_into()
+            .unwrap();
+        let mut command = self.answer(s);
+        for (j, t) in command.tau.iter_mut().enumerate() {
+            let effort = self.robot.limits[j].effort;
+            *t = tau[j].clamp(-effort, effort);
+        }
+        command
+    }
+
     fn new() -> Self {
         let robot = robot_model::Model::from_urdf_file(repo().join("assets/iiwa14.urdf")).unwrap();
         Self {
@@ -66,7 +82,7 @@ impl Controller {
             publish_time_ns: realtime::clock::monotonic_ns(),
             tau: std::array::from_fn(|j| g[j] + 10.0 * (q_ref[j] - s.q[j])),
             mode: command_mode::TRACK,
-            _reserved: 0,
+            ..Default::default()
         }
     }
 }
@@ -352,6 +368,94 @@ fn a_lockstep_plant_whose_controller_goes_quiet_steps_on_braked_and_counts_it() 
 }
 
 #[test]
+fn the_observer_reports_the_contacts_and_limit_hits_the_plant_counted() {
+    // Two plant instances (a restart): the first is pressed onto the table, the second
+    // has joint 1 driven past its limit. The observer polls every 10 states, as the
+    // supervisor does every 10 ms, and must report the plant's own counts, summed.
+    let dir = TempDir::new("violations");
+    let names = names("observed");
+    let ports = controller_ports(&names);
+    let mut node = None;
+    let mut observer = None;
+    let robot = robot_model::Model::from_urdf_file(repo().join("assets/iiwa14.urdf")).unwrap();
+    let into_table = [0.0, 1.5, 0.0, -1.0, 0.0, 0.8, 0.0];
+    let mut past_limit = plant_sim::scenario::DEFAULT_INITIAL_Q;
+    past_limit[0] = robot.limits[0].upper + 0.2;
+    let mut stats = Vec::new();
+    for (run, q_ref) in [into_table, past_limit].iter().enumerate() {
+        let stats_path = dir.path(&format!("stats-{run}.json"));
+        let mut plant = StackProcess::start(
+            "plant-sim",
+            &names,
+            &[
+                "--lockstep",
+                "--no-camera",
+                "--max-steps",
+                "1500",
+                "--stats-out",
+                stats_path.to_str().unwrap(),
+            ],
+        );
+        let mut controller = Controller::new();
+        while let Some(s) = next_state(&ports, &mut plant) {
+            // The supervisor opens its observer once the stack runs.
+            let node = node.get_or_insert_with(|| names.node().unwrap());
+            let observer = observer.get_or_insert_with(|| {
+                supervisor::observer::Observer::new(
+                    node,
+                    &names,
+                    &repo().join("assets/iiwa14.urdf"),
+                    &dir.path(""),
+                    realtime::clock::monotonic_ns(),
+                    0.02,
+                )
+                .unwrap()
+            });
+            if s.seq % 10 == 0 {
+                observer.poll().unwrap();
+            }
+            if s.seq < 1500 {
+                ports
+                    .commands
+                    .send_copy(controller.drive(&s, q_ref, 100.0))
+                    .unwrap();
+            }
+        }
+        plant.finish();
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&stats_path).unwrap()).unwrap();
+        stats.push(json["safety"].clone());
+    }
+    let (o, _) = observer
+        .unwrap()
+        .finish(realtime::clock::monotonic_ns())
+        .unwrap();
+    eprintln!("{stats:?}\n{}", o.violations_markdown());
+    assert_eq!(o.plant_instances, 2, "{o:?}");
+    let count = |i: usize, key: &str| stats[i][key].as_u64().unwrap();
+    let table = |i: usize| stats[i]["contact_steps"]["table"].as_u64().unwrap();
+    assert!(table(0) > 500, "{stats:?}");
+    assert_eq!(table(1), 0, "{stats:?}");
+    assert!(count(1, "joint_limit_steps") > 500, "{stats:?}");
+    assert_eq!(count(0, "joint_limit_steps"), 0, "{stats:?}");
+    assert_eq!(o.contact_steps["table"], table(0) + table(1));
+    assert_eq!(o.contact_steps["floor"], 0);
+    assert_eq!(
+        o.joint_limit_steps,
+        count(0, "joint_limit_steps") + count(1, "joint_limit_steps")
+    );
+    assert_eq!(
+        o.velocity_limit_steps,
+        count(0, "velocity_limit_steps") + count(1, "velocity_limit_steps")
+    );
+    let md = o.violations_markdown();
+    assert!(
+        md.contains(&format!("table {}", o.contact_steps["table"])),
+        "{md}"
+    );
+}
+
+#[test]
 fn two_stacks_with_different_prefixes_run_side_by_side() {
     let dir = TempDir::new("side");
     let mut stacks = Vec::new();
@@ -445,12 +549,7 @@ fn a_command_left_over_from_an_earlier_run_does_not_release_the_brakes() {
         publish_time_ns: 0,
         q: plant_sim::scenario::DEFAULT_INITIAL_Q,
         v: [0.0; JOINTS],
-        tau_measured: [0.0; JOINTS],
-        tau_applied: [0.0; JOINTS],
-        last_command_seq: 0,
-        rejected_commands: 0,
-        status: 0,
-        _reserved: 0,
+        ..RobotState::default()
     });
     old.publish_time_ns = realtime::clock::monotonic_ns();
     ports.commands.send_copy(old).unwrap();

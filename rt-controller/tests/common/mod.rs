@@ -38,12 +38,11 @@ pub fn world() -> World {
 
 impl World {
     pub fn plant(&self) -> Plant<'_> {
-        let effort = std::array::from_fn(|j| self.robot.limits[j].effort);
         Plant::new(
             &self.model,
             &self.scene.plant,
             Scenario::hold(&self.scene),
-            effort,
+            &self.robot.limits,
         )
         .unwrap()
     }

@@ -12,7 +12,7 @@ use plant_sim::scene::{SceneConfig, scene_model};
 use realtime::clock::monotonic_ns;
 use realtime::{Percentiles, percentiles};
 use serde::Serialize;
-use shm_schema::messages::{CameraFrame, JOINTS};
+use shm_schema::messages::CameraFrame;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct RenderRow {
@@ -33,7 +33,6 @@ pub fn bench_render(
     steps: usize,
 ) -> anyhow::Result<Vec<RenderRow>> {
     let robot = robot_model::Model::from_urdf_file(urdf)?;
-    let effort: [f64; JOINTS] = std::array::from_fn(|j| robot.limits[j].effort);
     let bar = ProgressBar::new((sizes.len() * frames + steps) as u64);
     bar.set_style(
         ProgressStyle::with_template(
@@ -47,7 +46,7 @@ pub fn bench_render(
     // Reference: physics steps of the scene (brakes holding, as before any command).
     bar.set_message("physics step");
     let model = scene_model(urdf, scene)?;
-    let mut plant = Plant::new(&model, &scene.plant, Scenario::hold(scene), effort)?;
+    let mut plant = Plant::new(&model, &scene.plant, Scenario::hold(scene), &robot.limits)?;
     let mut h = histogram();
     for _ in 0..steps {
         let t0 = monotonic_ns();
@@ -68,7 +67,7 @@ pub fn bench_render(
         scene.camera.width = size;
         scene.camera.height = size;
         let model = scene_model(urdf, &scene)?;
-        let plant = Plant::new(&model, &scene.plant, Scenario::hold(&scene), effort)?;
+        let plant = Plant::new(&model, &scene.plant, Scenario::hold(&scene), &robot.limits)?;
         let snapshot = SceneSnapshot::capture(plant.data(), 0);
         let mut camera = RgbdCamera::new(&model, &scene.camera, 1)?;
         let mut h = histogram();

@@ -10,7 +10,7 @@ use plant_sim::plant::Plant;
 use plant_sim::scenario::Scenario;
 use plant_sim::scene::{SceneConfig, scene_model};
 use plotters::prelude::*;
-use shm_schema::messages::{CameraFrame, JOINTS};
+use shm_schema::messages::CameraFrame;
 
 /// What the snapshot saw, for the caller to report.
 #[derive(Debug, Clone, Copy)]
@@ -36,13 +36,12 @@ pub fn snapshot(
     let scene = scenario.apply_to_scene(scene);
     let model = scene_model(urdf, &scene)?;
     let robot = robot_model::Model::from_urdf_file(urdf)?;
-    let effort: [f64; JOINTS] = std::array::from_fn(|j| robot.limits[j].effort);
     let mut at_t = scenario.clone();
     let (position, orientation) = scenario.target_at(t);
     at_t.targets.truncate(1);
     at_t.targets[0].position = position;
     at_t.targets[0].orientation_wxyz = orientation;
-    let plant = Plant::new(&model, &scene.plant, at_t, effort)?;
+    let plant = Plant::new(&model, &scene.plant, at_t, &robot.limits)?;
     let mut camera = RgbdCamera::new(&model, &scene.camera, seed)?;
     let mut frame = CameraFrame::boxed();
     let sim_ns = (t * 1e9).round() as u64;

@@ -2,6 +2,7 @@
 //! the report reads it: the scenario outcome per target and the limit checks
 //! (`outcome.json`), and the flange's distance to the target over time (`tracking.csv`).
 
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use anyhow::Context;
@@ -49,6 +50,17 @@ pub struct Observation {
     /// Largest joint acceleration estimated at any time (rad/s²), for comparison, and when.
     pub max_acceleration: f64,
     pub max_acceleration_at_s: f64,
+    /// What the arm must never do, as the plant counted it at every step (summed over
+    /// plant instances): steps with an arm geom in contact, by what it touched.
+    pub contact_steps: BTreeMap<String, u64>,
+    /// Steps with a joint within the plant's margin of a position limit.
+    pub joint_limit_steps: u64,
+    /// Steps with a joint faster than its URDF velocity limit.
+    pub velocity_limit_steps: u64,
+    /// Each joint's largest acceleration over one plant step (rad/s²), over all instances.
+    pub plant_max_acceleration: Vec<f64>,
+    /// Commands the controller clamped to the effort limits (summed over its instances).
+    pub saturated_commands: u64,
 }
 
 impl Observation {
@@ -76,6 +88,40 @@ impl Observation {
             self.reach_tolerance_m * 100.0,
             self.targets_reached(),
             self.targets.len()
+        )
+    }
+
+    /// Contact steps of every kind.
+    pub fn contact_steps_total(&self) -> u64 {
+        self.contact_steps.values().sum()
+    }
+
+    /// Violations counted by the plant at every step, and the controller's saturation.
+    pub fn violations_markdown(&self) -> String {
+        let contacts: Vec<String> = self
+            .contact_steps
+            .iter()
+            .map(|(kind, n)| format!("{kind} {n}"))
+            .collect();
+        let (joint, a) =
+            self.plant_max_acceleration
+                .iter()
+                .enumerate()
+                .fold(
+                    (0, 0.0),
+                    |best, (j, &a)| if a > best.1 { (j, a) } else { best },
+                );
+        format!(
+            "Violations (the plant's count at every 1 ms step): contact steps {}; {} steps at a joint limit; {} steps above a velocity limit; largest joint acceleration {a:.1} rad/s² (joint {}). Torque commands clamped to the effort limits by the controller: {}.\n",
+            if contacts.is_empty() {
+                "none seen".to_string()
+            } else {
+                contacts.join(", ")
+            },
+            self.joint_limit_steps,
+            self.velocity_limit_steps,
+            joint + 1,
+            self.saturated_commands,
         )
     }
 

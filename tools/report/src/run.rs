@@ -545,6 +545,8 @@ impl RunReport {
                 out.push_str("\n## Scenario outcome\n\n");
                 out.push_str(&o.outcome_markdown());
                 out.push('\n');
+                out.push_str(&o.violations_markdown());
+                out.push('\n');
                 out.push_str(&o.limits_markdown());
             }
             None => out.push_str("\nNo scenario outcome (the run has no outcome.json).\n"),
@@ -591,8 +593,9 @@ impl RunReport {
                     table.push_str(&row(&t.cells(), "td"));
                 }
                 format!(
-                    "<p>{}</p>\n{table}</table>\n<p>{}</p>",
+                    "<p>{}</p>\n{table}</table>\n<p>{}</p>\n<p>{}</p>",
                     escape(&o.reached_line()),
+                    escape(&o.violations_markdown()),
                     escape(&o.limits_markdown())
                 )
             }

@@ -12,7 +12,11 @@
 //! - limit checks: commands the plant refused (summed over plant instances), commands seen
 //!   beyond the joints' effort limits, plans seen beyond the acceleration bounds, and the
 //!   largest joint acceleration in the 0.2 s after each release of the plant's brakes (a
-//!   jump at release would show there).
+//!   jump at release would show there);
+//! - violations, as the plant counts them at every step in each state's safety counters
+//!   (so nothing is lost between polls; summed over plant instances): contact steps by
+//!   kind, steps at a joint limit, steps above a velocity limit, each joint's largest
+//!   acceleration; and the commands the controller clamped (its own running count).
 //!
 //! Times are seconds since the supervisor started (the clock of `events.log`). The
 //! channels keep only their latest value, so the observer sees a sample of the states and
@@ -24,7 +28,9 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use report::outcome::{Observation, RELEASE_WATCH_S, TargetOutcome, TrackingSample};
 use robot_model::{Data, Model, forward_kinematics};
-use shm_schema::messages::{JOINTS, Plan, RobotState, TargetMeasurement, TorqueCommand, status};
+use shm_schema::messages::{
+    JOINTS, Plan, RobotState, SafetyCounters, TargetMeasurement, TorqueCommand, contact, status,
+};
 use shm_schema::{Channel, StackNames, open_channel};
 
 type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<iceoryx2::service::ipc::Service, T, ()>;
@@ -51,6 +57,12 @@ pub struct Observer {
     target: Option<[f64; 3]>,
     last_state: Option<RobotState>,
     rejected_this_plant: u64,
+    /// The latest safety counters of the current plant instance, and the sum of earlier ones.
+    safety_this_plant: SafetyCounters,
+    safety_before: SafetyCounters,
+    /// The latest command and the saturation count of earlier controller instances.
+    last_command: Option<TorqueCommand>,
+    saturated_before: u64,
     release_watch_until_ns: Option<u64>,
     // The tracking samples' clock.
     next_sample_s: f64,
@@ -95,6 +107,10 @@ impl Observer {
             target: None,
             last_state: None,
             rejected_this_plant: 0,
+            safety_this_plant: SafetyCounters::default(),
+            safety_before: SafetyCounters::default(),
+            last_command: None,
+            saturated_before: 0,
             release_watch_until_ns: None,
             next_sample_s: 0.0,
         })
@@ -154,7 +170,14 @@ impl Observer {
             .receive()
             .context("observer: receiving commands")?
         {
-            let c = c.payload();
+            let c = *c.payload();
+            if let Some(last) = self.last_command
+                && c.seq < last.seq
+            {
+                // A new controller instance: its count starts again.
+                self.saturated_before += last.saturated_commands;
+            }
+            self.last_command = Some(c);
             self.observation.commands_seen += 1;
             let beyond = (0..JOINTS).any(|j| c.tau[j].is_nan() || c.tau[j].abs() > self.effort[j]);
             self.observation.commands_beyond_effort += u64::from(beyond);
@@ -173,12 +196,14 @@ impl Observer {
             o.plant_instances += 1;
             o.rejected_commands += self.rejected_this_plant;
             self.rejected_this_plant = 0;
+            self.safety_before = add(&self.safety_before, &self.safety_this_plant);
             if !brakes {
                 o.brake_releases += 1;
                 self.release_watch_until_ns = Some(s.sim_time_ns + (RELEASE_WATCH_S * 1e9) as u64);
             }
         }
         self.rejected_this_plant = self.rejected_this_plant.max(s.rejected_commands);
+        self.safety_this_plant = s.safety;
         if let Some(p) = previous {
             if p.status & status::BRAKES_ENGAGED != 0 && !brakes {
                 o.brake_releases += 1;
@@ -249,6 +274,18 @@ impl Observer {
         let t = self.seconds(now_ns);
         self.close_target(t);
         self.observation.rejected_commands += self.rejected_this_plant;
+        let safety = add(&self.safety_before, &self.safety_this_plant);
+        let o = &mut self.observation;
+        o.contact_steps = contact::NAMES
+            .iter()
+            .zip(safety.contact_steps)
+            .map(|(kind, n)| (kind.to_string(), n))
+            .collect();
+        o.joint_limit_steps = safety.joint_limit_steps;
+        o.velocity_limit_steps = safety.velocity_limit_steps;
+        o.plant_max_acceleration = safety.max_acceleration.to_vec();
+        o.saturated_commands =
+            self.saturated_before + self.last_command.map_or(0, |c| c.saturated_commands);
         realtime::report::write_json(&self.outcome_path, &self.observation)
             .with_context(|| format!("writing {}", self.outcome_path.display()))?;
         let mut csv = String::from(
@@ -271,6 +308,16 @@ impl Observer {
         realtime::report::write_atomically(&self.tracking_path, csv.as_bytes())
             .with_context(|| format!("writing {}", self.tracking_path.display()))?;
         Ok((self.observation, self.tracking))
+    }
+}
+
+/// Two plant instances' counts together: steps add, maxima take the larger.
+fn add(a: &SafetyCounters, b: &SafetyCounters) -> SafetyCounters {
+    SafetyCounters {
+        contact_steps: std::array::from_fn(|k| a.contact_steps[k] + b.contact_steps[k]),
+        joint_limit_steps: a.joint_limit_steps + b.joint_limit_steps,
+        velocity_limit_steps: a.velocity_limit_steps + b.velocity_limit_steps,
+        max_acceleration: std::array::from_fn(|j| a.max_acceleration[j].max(b.max_acceleration[j])),
     }
 }
 

@@ -171,7 +171,12 @@ impl SoakReport {
             ));
         }
         let o = &self.observation;
-        out.push_str(&format!("\n{}{}\n", o.limits_markdown(), o.reached_line()));
+        out.push_str(&format!(
+            "\n{}{}{}\n",
+            o.violations_markdown(),
+            o.limits_markdown(),
+            o.reached_line()
+        ));
         out
     }
 }
