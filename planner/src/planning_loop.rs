@@ -14,10 +14,10 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use nalgebra::Matrix3;
-use realtime::clock::{monotonic_ns, sleep_ns};
+use realtime::clock::{PollBackoff, monotonic_ns, sleep_ns};
 use realtime::setup::RealtimeGrants;
 use realtime::{LoopClock, MissedDeadlines};
-use shm_schema::messages::{ObstacleDescription, Plan, RobotState, TargetMeasurement};
+use shm_schema::messages::{ObstacleDescription, Plan, PlanRefusal, RobotState, TargetMeasurement};
 use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
 
 use crate::config::PlannerConfig;
@@ -145,6 +145,7 @@ pub struct PlannerPorts {
     targets: Subscriber<ipc::Service, TargetMeasurement, ()>,
     obstacles: Subscriber<ipc::Service, ObstacleDescription, ()>,
     plans: Publisher<ipc::Service, Plan, ()>,
+    refusals: Publisher<ipc::Service, PlanRefusal, ()>,
 }
 
 impl PlannerPorts {
@@ -156,6 +157,8 @@ impl PlannerPorts {
             obstacles: open_channel::<ObstacleDescription>(node, names, Channel::Obstacles)?
                 .subscriber()?,
             plans: open_channel::<Plan>(node, names, Channel::Plan)?.publisher()?,
+            refusals: open_channel::<PlanRefusal>(node, names, Channel::PlanRefusal)?
+                .publisher()?,
         })
     }
 }
@@ -180,6 +183,8 @@ pub struct PlanningLoop {
     next_sim_ns: u64,
     plan: Plan,
     published: u64,
+    refusals: u64,
+    backoff: PollBackoff,
 }
 
 impl PlanningLoop {
@@ -205,6 +210,8 @@ impl PlanningLoop {
             next_sim_ns: 0,
             plan: Plan::from_accelerations(0, &RobotState::default(), 0.05, &[], 0),
             published: 0,
+            refusals: 0,
+            backoff: PollBackoff::new(),
         }
     }
 
@@ -247,7 +254,12 @@ impl PlanningLoop {
                     .target
                     .is_some_and(|t| Some(t.seq) != self.last_target_seq),
             };
-            if !due {
+            if due {
+                self.backoff.reset();
+            } else if self.lockstep {
+                // Planning states are rare (one per period): no need to wake every 20 us.
+                self.backoff.pause();
+            } else {
                 sleep_ns(20_000);
             }
             due
@@ -258,16 +270,41 @@ impl PlanningLoop {
         Ok(())
     }
 
+    /// Plans on a trigger; a trigger without a plan is counted by its reason and, if there
+    /// was a state to plan from, answered with a refusal naming that state.
     fn plan_and_publish(&mut self, link: &PlannerLink) -> Result<(), TransferError> {
-        let started = monotonic_ns();
         link.triggers.fetch_add(1, Ordering::Relaxed);
-        let Some(s) = self.state else {
-            link.skip(NO_STATE);
+        let Some(reason) = self.try_plan(link)? else {
             return Ok(());
         };
+        link.skip(reason);
+        if let Some(s) = self.state {
+            self.refusals += 1;
+            let refusal = PlanRefusal {
+                seq: self.refusals,
+                state_seq: s.seq,
+                state_sim_time_ns: s.sim_time_ns,
+                publish_time_ns: monotonic_ns(),
+                reason: reason as u32,
+                _reserved: 0,
+            };
+            self.ports
+                .refusals
+                .send_copy(refusal)
+                .map_err(TransferError::send(Channel::PlanRefusal))?;
+        }
+        Ok(())
+    }
+
+    /// Plans from the newest inputs and publishes the plan: `Some(reason)` (a
+    /// [`SKIP_REASONS`] index) if it did not.
+    fn try_plan(&mut self, link: &PlannerLink) -> Result<Option<usize>, TransferError> {
+        let started = monotonic_ns();
+        let Some(s) = self.state else {
+            return Ok(Some(NO_STATE));
+        };
         let Some(t) = self.target else {
-            link.skip(NO_GOAL);
-            return Ok(());
+            return Ok(Some(NO_GOAL));
         };
         self.last_target_seq = Some(t.seq);
         // Ages on the clock the stack runs on: the wall clock, or in lockstep the simulated
@@ -280,37 +317,31 @@ impl PlanningLoop {
             (state_age, started.saturating_sub(t.publish_time_ns))
         };
         if state_age_used > self.max_state_age_ns {
-            link.skip(STALE_STATE);
-            return Ok(());
+            return Ok(Some(STALE_STATE));
         }
         if goal_age > self.max_goal_age_ns {
-            link.skip(STALE_GOAL);
-            return Ok(());
+            return Ok(Some(STALE_GOAL));
         }
         let goal = match goal_from(self.task, &t, self.obstacles.as_ref(), &self.pose_offset) {
             Ok(g) => g,
             Err(NoGoal::NoObstacle) => {
-                link.skip(NO_OBSTACLE);
-                return Ok(());
+                return Ok(Some(NO_OBSTACLE));
             }
             Err(NoGoal::OrientationNotFinite) => {
-                link.skip(GOAL_NOT_FINITE);
-                return Ok(());
+                return Ok(Some(GOAL_NOT_FINITE));
             }
         };
         let timing = match self.step.plan(&s, &goal, &mut self.plan, &mut monotonic_ns) {
             Ok(timing) => timing,
             Err(refusal) => {
-                link.skip(reason_index(&refusal));
-                return Ok(());
+                return Ok(Some(reason_index(&refusal)));
             }
         };
         let ready = monotonic_ns();
         // In lockstep no simulated time passes while the planner computes: a plan is never
         // late there (its compute time is still measured).
         if !self.lockstep && ready - started > self.budget_ns {
-            link.skip(OVER_BUDGET);
-            return Ok(());
+            return Ok(Some(OVER_BUDGET));
         }
         self.published += 1;
         let plan = &mut self.plan;
@@ -335,7 +366,7 @@ impl PlanningLoop {
         if link.samples.try_send(sample).is_err() {
             link.dropped_samples.fetch_add(1, Ordering::Relaxed);
         }
-        Ok(())
+        Ok(None)
     }
 
     /// Takes the newest of each input channel.

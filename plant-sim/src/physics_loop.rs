@@ -14,7 +14,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections as _;
 use iceoryx2::prelude::*;
-use realtime::clock::{monotonic_ns, sleep_ns};
+use realtime::clock::{PollBackoff, monotonic_ns};
 use realtime::metrics::NO_VALUE;
 use realtime::{LoopClock, MissedDeadlines};
 use shm_schema::messages::{
@@ -303,6 +303,7 @@ impl<'m> PhysicsLoop<'m> {
                 self.settings.lockstep_timeout_ns
             };
             let give_up = monotonic_ns() + patience;
+            let mut backoff = PollBackoff::new();
             let answered = loop {
                 self.receive_newest(&mut new_command)?;
                 if new_command.is_some_and(|c: TorqueCommand| c.state_seq >= waiting_for) {
@@ -314,7 +315,7 @@ impl<'m> PhysicsLoop<'m> {
                     break false;
                 }
                 let _ = self.ports.state.update_connections();
-                sleep_ns(20_000);
+                backoff.pause();
             };
             if !answered && !link.stop.load(Ordering::Relaxed) {
                 self.lockstep_steps_unanswered += 1;

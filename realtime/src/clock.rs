@@ -41,3 +41,43 @@ pub fn sleep_until_ns(deadline_ns: u64) {
 pub fn sleep_ns(ns: u64) {
     sleep_until_ns(monotonic_ns() + ns);
 }
+
+/// The pause between polls of a wait for a peer (lockstep): short while the answer is due
+/// (a healthy peer answers within a few polls), longer once the wait has gone on, so that
+/// processes waiting on each other on a loaded machine leave the CPU to the one working
+/// (several lockstep stacks on two cores spent most of it waking up to find nothing).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PollBackoff {
+    polls: u32,
+}
+
+impl PollBackoff {
+    /// Polls at [`Self::SHORT_NS`] before switching to [`Self::LONG_NS`] (about 1 ms).
+    pub const SHORT_POLLS: u32 = 50;
+    pub const SHORT_NS: u64 = 20_000;
+    pub const LONG_NS: u64 = 200_000;
+
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Sleeps before the next poll.
+    pub fn pause(&mut self) {
+        sleep_ns(self.next_pause_ns());
+    }
+
+    /// The pause [`Self::pause`] takes now (and counts this poll).
+    pub fn next_pause_ns(&mut self) -> u64 {
+        self.polls = self.polls.saturating_add(1);
+        if self.polls <= Self::SHORT_POLLS {
+            Self::SHORT_NS
+        } else {
+            Self::LONG_NS
+        }
+    }
+
+    /// The awaited thing came: the next wait starts short again.
+    pub fn reset(&mut self) {
+        self.polls = 0;
+    }
+}

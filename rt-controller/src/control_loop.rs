@@ -12,11 +12,11 @@ use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
-use realtime::clock::{monotonic_ns, sleep_ns};
+use realtime::clock::{PollBackoff, monotonic_ns};
 use realtime::metrics::NO_VALUE;
 use realtime::setup::RealtimeGrants;
 use realtime::{LoopClock, MissedDeadlines};
-use shm_schema::messages::{Plan, RobotState, TorqueCommand, command_mode};
+use shm_schema::messages::{Plan, PlanRefusal, RobotState, TorqueCommand, command_mode};
 use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
 
 use crate::controller::{Controller, ControllerEvent};
@@ -58,8 +58,8 @@ pub struct ControlLink {
     pub mode: AtomicU32,
     pub dropped_samples: AtomicU64,
     pub dropped_events: AtomicU64,
-    /// Lockstep planning states at which no plan came within [`LOCKSTEP_PLAN_TIMEOUT_NS`]
-    /// (the planner refused the goal, or is missing): the cycle went on with the old plan.
+    /// Lockstep planning states at which neither a plan nor a refusal came within
+    /// [`LOCKSTEP_PLAN_TIMEOUT_NS`] (the planner is missing): the cycle went on without.
     pub lockstep_plan_timeouts: AtomicU64,
     messages: SyncSender<LoopMessage>,
     samples: SyncSender<Sample>,
@@ -104,6 +104,7 @@ impl ControlLink {
 pub struct ControllerPorts {
     states: Subscriber<ipc::Service, RobotState, ()>,
     plans: Subscriber<ipc::Service, Plan, ()>,
+    refusals: Subscriber<ipc::Service, PlanRefusal, ()>,
     commands: Publisher<ipc::Service, TorqueCommand, ()>,
 }
 
@@ -112,6 +113,8 @@ impl ControllerPorts {
         Ok(Self {
             states: open_channel::<RobotState>(node, names, Channel::RobotState)?.subscriber()?,
             plans: open_channel::<Plan>(node, names, Channel::Plan)?.subscriber()?,
+            refusals: open_channel::<PlanRefusal>(node, names, Channel::PlanRefusal)?
+                .subscriber()?,
             commands: open_channel::<TorqueCommand>(node, names, Channel::TorqueCommand)?
                 .publisher()?,
         })
@@ -125,8 +128,9 @@ pub enum Trigger {
     Clock,
     /// A new robot state (with a lockstep plant). With `plan_period_ns`, the states on that
     /// grid of simulated time (multiples of it) are the planner's: at each, the cycle first
-    /// waits for the plan made from that very state (up to [`LOCKSTEP_PLAN_TIMEOUT_NS`] of
-    /// wall time, e.g. for a planner that refuses the goal), so a lockstep stack is
+    /// waits for the plan made from that very state or the planner's refusal of it (up to
+    /// [`LOCKSTEP_PLAN_TIMEOUT_NS`] of wall time, for a planner that is missing), so a
+    /// lockstep stack is
     /// deterministic: every plan is made from, and tracked from, the same state whatever
     /// the processes' speeds.
     Lockstep { plan_period_ns: Option<u64> },
@@ -178,6 +182,7 @@ impl ControlLoop {
         let mut new_plan = None;
         let started = if let Trigger::Lockstep { plan_period_ns } = self.trigger {
             // One cycle per new state; poll without spinning (two cores).
+            let mut backoff = PollBackoff::new();
             let state = loop {
                 self.receive_newest_state(&mut new_state)?;
                 if let Some(s) = new_state.filter(|s| Some(s.seq) != self.last_state_seq) {
@@ -186,13 +191,15 @@ impl ControlLoop {
                 if link.stop.load(Ordering::Relaxed) {
                     return Ok(false);
                 }
-                sleep_ns(20_000);
+                backoff.pause();
             };
             if plan_period_ns.is_some_and(|p| state.sim_time_ns % p == 0) {
                 let give_up = monotonic_ns() + LOCKSTEP_PLAN_TIMEOUT_NS;
+                let mut backoff = PollBackoff::new();
                 loop {
                     self.receive_newest_plan(&mut new_plan)?;
                     if new_plan.is_some_and(|p: Plan| p.state_seq == state.seq)
+                        || self.refused(state.seq)?
                         || link.stop.load(Ordering::Relaxed)
                     {
                         break;
@@ -201,7 +208,7 @@ impl ControlLoop {
                         link.lockstep_plan_timeouts.fetch_add(1, Ordering::Relaxed);
                         break;
                     }
-                    sleep_ns(20_000);
+                    backoff.pause();
                 }
             }
             monotonic_ns()
@@ -266,6 +273,20 @@ impl ControlLoop {
             *newest = Some(*p.payload());
         }
         Ok(())
+    }
+
+    /// Whether the planner refused to plan from state `state_seq` (newest refusal only).
+    fn refused(&self, state_seq: u64) -> Result<bool, TransferError> {
+        let mut refused = false;
+        while let Some(r) = self
+            .ports
+            .refusals
+            .receive()
+            .map_err(TransferError::receive(Channel::PlanRefusal))?
+        {
+            refused = r.payload().state_seq == state_seq;
+        }
+        Ok(refused)
     }
 
     fn receive_newest_state(&self, newest: &mut Option<RobotState>) -> Result<(), TransferError> {

@@ -32,6 +32,7 @@ pub enum Channel {
     RobotState,
     TorqueCommand,
     Plan,
+    PlanRefusal,
     Target,
     Obstacles,
     CameraFrame,
@@ -40,10 +41,11 @@ pub enum Channel {
 }
 
 impl Channel {
-    pub const ALL: [Channel; 8] = [
+    pub const ALL: [Channel; 9] = [
         Channel::RobotState,
         Channel::TorqueCommand,
         Channel::Plan,
+        Channel::PlanRefusal,
         Channel::Target,
         Channel::Obstacles,
         Channel::CameraFrame,
@@ -57,6 +59,7 @@ impl Channel {
             Channel::RobotState => "robot_state",
             Channel::TorqueCommand => "torque_command",
             Channel::Plan => "plan",
+            Channel::PlanRefusal => "plan_refusal",
             Channel::Target => "target",
             Channel::Obstacles => "obstacles",
             Channel::CameraFrame => "camera_frame",

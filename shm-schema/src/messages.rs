@@ -320,6 +320,22 @@ impl Heartbeat {
     }
 }
 
+/// The planner's answer to a planning trigger when it publishes no plan: the state it
+/// would have planned from and why not. A lockstep controller waiting at that state for
+/// its plan goes on at once (without it, it would wait out its timeout).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("vocam.PlanRefusal/v1")]
+pub struct PlanRefusal {
+    pub seq: u64,
+    pub state_seq: u64,
+    pub state_sim_time_ns: u64,
+    pub publish_time_ns: u64,
+    /// Index into the planner's `SKIP_REASONS`.
+    pub reason: u32,
+    pub _reserved: u32,
+}
+
 /// Liveness and health of one process, published about once per second and on change.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]

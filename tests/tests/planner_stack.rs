@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use planner::goal::Goal;
 use planner::qpnet::QpNet;
 use robot_model::{Data, Model, forward_kinematics};
-use shm_schema::messages::{Heartbeat, Plan, RobotState};
+use shm_schema::messages::{Heartbeat, Plan, PlanRefusal, RobotState, TorqueCommand};
 use shm_schema::{Channel, StackNames, open_channel};
 use trajectory_qp::condensed::CondensedQp;
 use trajectory_qp::qp::QpSpec;
@@ -64,6 +64,9 @@ fn offline_error(model: &Model, q0: &[f64], v0: &[f64], goal: [f64; 3], plans: u
 struct Run {
     states: Vec<RobotState>,
     plans: Vec<Plan>,
+    refusals: Vec<PlanRefusal>,
+    /// The controller's commands the observer caught (latest value wins).
+    commands: Vec<TorqueCommand>,
     summary: serde_json::Value,
     planner_log: String,
     /// The plant's `--stats-out` and the controller's summary.
@@ -102,6 +105,14 @@ fn run_stack(tag: &str, scenario: &str, steps: u64) -> Run {
     std::fs::write(&scenario_path, scenario).unwrap();
     let node = names.node().unwrap();
     let states = open_channel::<RobotState>(&node, &names, Channel::RobotState)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    let refusal_sub = open_channel::<PlanRefusal>(&node, &names, Channel::PlanRefusal)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    let command_sub = open_channel::<TorqueCommand>(&node, &names, Channel::TorqueCommand)
         .unwrap()
         .subscriber()
         .unwrap();
@@ -155,21 +166,28 @@ fn run_stack(tag: &str, scenario: &str, steps: u64) -> Run {
         ],
     );
     let (mut seen_states, mut seen_plans) = (Vec::new(), Vec::new());
+    let (mut refusals, mut commands) = (Vec::new(), Vec::new());
     let give_up = Instant::now() + Duration::from_secs(240);
-    let drain = |seen_states: &mut Vec<RobotState>, seen_plans: &mut Vec<Plan>| {
+    let mut drain = || {
         while let Some(s) = states.receive().unwrap() {
             seen_states.push(*s.payload());
         }
         while let Some(p) = plan_sub.receive().unwrap() {
             seen_plans.push(*p.payload());
         }
+        while let Some(r) = refusal_sub.receive().unwrap() {
+            refusals.push(*r.payload());
+        }
+        while let Some(c) = command_sub.receive().unwrap() {
+            commands.push(*c.payload());
+        }
     };
     while !plant.exited() {
         assert!(Instant::now() < give_up, "the lockstep run did not finish");
-        drain(&mut seen_states, &mut seen_plans);
+        drain();
         std::thread::sleep(Duration::from_micros(50));
     }
-    drain(&mut seen_states, &mut seen_plans);
+    drain();
     plant.finish();
     planner.terminate();
     let planner_log = planner.finish();
@@ -188,6 +206,8 @@ fn run_stack(tag: &str, scenario: &str, steps: u64) -> Run {
     Run {
         states: seen_states,
         plans: seen_plans,
+        refusals,
+        commands,
         summary,
         planner_log,
         plant_stats: json(&plant_stats),
@@ -385,6 +405,22 @@ fn a_lockstep_run_is_repeatable() {
     }
     assert_eq!(a.last().map(|s| s.0), Some(3000));
     assert_eq!(a.last(), b.last(), "the last states differ");
+    // And the controller's commands: each answers the state it was computed from (in
+    // lockstep, command k answers state k - 1), the same torques in both runs.
+    let mut commands_compared = 0;
+    for c in &first.commands {
+        assert_eq!(c.state_seq + 1, c.seq, "{c:?}");
+        if let Some(d) = second.commands.iter().find(|d| d.seq == c.seq) {
+            assert_eq!(
+                (c.state_seq, c.tau),
+                (d.state_seq, d.tau),
+                "command {}",
+                c.seq
+            );
+            commands_compared += 1;
+        }
+    }
+    assert!(commands_compared > 0, "no command seen in both runs");
 }
 
 #[test]
@@ -396,12 +432,26 @@ fn a_goal_outside_the_workspace_is_refused_and_survived() {
     let refused = skipped(&run.summary, "goal beyond the arm's reach");
     assert!(refused >= 4, "{refused} refusals: {}", run.summary);
     assert!(run.plans.is_empty());
-    // The lockstep controller waited at each of the 8 planning states (0, 0.25 .. 1.75 s)
-    // and went on without a plan; the plant never stepped without its command.
-    let waits = run.controller_summary["lockstep_plan_timeouts"]
-        .as_u64()
-        .unwrap();
-    assert!((8..=9).contains(&waits), "{}", run.controller_summary);
+    // At each planning state the planner's refusal released the lockstep controller at
+    // once: it never waited out its timeout, and the plant never stepped without its
+    // command.
+    assert_eq!(
+        run.controller_summary["lockstep_plan_timeouts"], 0,
+        "{}",
+        run.controller_summary
+    );
+    assert!(
+        run.refusals.len() >= 4,
+        "{} refusals seen",
+        run.refusals.len()
+    );
+    for r in &run.refusals {
+        assert_eq!(r.state_sim_time_ns % 250_000_000, 0, "{r:?}");
+        assert_eq!(
+            planner::planning_loop::SKIP_REASONS[r.reason as usize],
+            "goal beyond the arm's reach"
+        );
+    }
     assert_eq!(
         run.plant_stats["lockstep_steps_unanswered"], 0,
         "{}",
