@@ -21,6 +21,9 @@ pub struct RunInfo {
     pub root: String,
     pub scenario: Option<PathBuf>,
     pub processes: Vec<String>,
+    /// The supervisor's pid: its children are the run's processes (absent in older runs).
+    #[serde(default)]
+    pub supervisor_pid: Option<u32>,
 }
 
 #[derive(Debug, Clone, Serialize, PartialEq)]

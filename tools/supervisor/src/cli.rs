@@ -7,7 +7,7 @@ use anyhow::Context;
 use report::cli::{bin_dir, print_run_report};
 use report::run::latest_run;
 
-use crate::supervise::{StackSpec, SuperviseOptions, current_pid, status, supervise};
+use crate::supervise::{StackSpec, SuperviseOptions, status, supervise, verified_pid};
 
 /// Start the stack of a stack description and keep it running (restarts by policy,
 /// event log, orderly stop); `tools/stack up` runs this.
@@ -159,8 +159,9 @@ impl KillArgs {
             None => latest_run(Path::new("runs"))?,
         };
         std::thread::sleep(std::time::Duration::from_secs_f64(after));
-        let pid = current_pid(&run_dir, &process)?;
-        // SAFETY: kill(2) with a pid the supervisor's log names and a valid signal.
+        let pid = verified_pid(&run_dir, &process)?;
+        // SAFETY: kill(2) with a pid the supervisor's log names, checked to be its child
+        // right now, and a valid signal.
         if unsafe { libc::kill(pid, sig) } != 0 {
             anyhow::bail!("{process} (pid {pid}): {}", std::io::Error::last_os_error());
         }

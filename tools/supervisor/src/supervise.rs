@@ -463,6 +463,75 @@ pub fn current_pid(run_dir: &Path, process: &str) -> anyhow::Result<i32> {
     pid.with_context(|| format!("no running {process} in {}", path.display()))
 }
 
+/// Why a pid may not be signalled as a run's process.
+#[derive(Debug, thiserror::Error)]
+pub enum PidCheckError {
+    #[error(
+        "{run_dir}: run.json names no supervisor (a run of an older supervisor): refusing to signal pid {pid} on the events log's word alone"
+    )]
+    NoSupervisor { run_dir: String, pid: i32 },
+    #[error("{process} (pid {pid}) of {run_dir} is not running")]
+    NotRunning {
+        process: String,
+        pid: i32,
+        run_dir: String,
+    },
+    #[error(
+        "pid {pid} is not {process} of {run_dir}: its parent is pid {parent}, not the run's supervisor (pid {supervisor}); {process} has exited and its pid now belongs to another process, or the supervisor is gone"
+    )]
+    NotOurs {
+        process: String,
+        pid: i32,
+        parent: i32,
+        supervisor: u32,
+        run_dir: String,
+    },
+}
+
+/// The pid of `process` in the run, checked to be the supervisor's child right now, so that
+/// a signal never reaches a process that merely inherited a recycled pid.
+pub fn verified_pid(run_dir: &Path, process: &str) -> anyhow::Result<i32> {
+    let pid = current_pid(run_dir, process)?;
+    let info = report::timeline::read_run_info(run_dir)?;
+    let Some(supervisor) = info.and_then(|i| i.supervisor_pid) else {
+        return Err(PidCheckError::NoSupervisor {
+            run_dir: run_dir.display().to_string(),
+            pid,
+        }
+        .into());
+    };
+    match parent_pid(pid) {
+        Some(parent) if parent == supervisor as i32 => Ok(pid),
+        Some(parent) => Err(PidCheckError::NotOurs {
+            process: process.to_string(),
+            pid,
+            parent,
+            supervisor,
+            run_dir: run_dir.display().to_string(),
+        }
+        .into()),
+        None => Err(PidCheckError::NotRunning {
+            process: process.to_string(),
+            pid,
+            run_dir: run_dir.display().to_string(),
+        }
+        .into()),
+    }
+}
+
+/// The parent of a live process, from `/proc/<pid>/stat` (the field after the state; the
+/// name before it is parenthesised and may hold spaces). None if it does not exist or is
+/// a zombie.
+fn parent_pid(pid: i32) -> Option<i32> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let mut fields = stat.get(stat.rfind(')')? + 1..)?.split_whitespace();
+    let state = fields.next()?;
+    if state == "Z" || state == "X" {
+        return None;
+    }
+    fields.next()?.parse().ok()
+}
+
 /// Removes what dead iceoryx2 nodes of this stack (processes killed in an earlier run)
 /// left behind, before any node of this run exists; returns how many were cleaned.
 pub fn clean_dead_nodes(names: &StackNames) -> anyhow::Result<u64> {
@@ -574,6 +643,7 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
         root: spec.root.clone(),
         scenario: options.scenario_path(),
         processes: spec.processes.iter().map(|p| p.name.clone()).collect(),
+        supervisor_pid: Some(std::process::id()),
     };
     let info_path = options.run_dir.join("run.json");
     realtime::report::write_json(&info_path, &info)
