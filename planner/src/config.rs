@@ -40,6 +40,7 @@ struct RawConfig {
     task: String,
     model: Option<PathBuf>,
     urdf: Option<PathBuf>,
+    scene: Option<PathBuf>,
     goal_source: GoalSource,
     #[serde(rename = "loop")]
     timing: LoopSettings,
@@ -54,6 +55,8 @@ pub struct PlannerConfig {
     pub model: PathBuf,
     /// The robot description (for the obstacle check's kinematics).
     pub urdf: PathBuf,
+    /// The plant's scene file, for the support surfaces (the table top, the floor).
+    pub scene: PathBuf,
     pub goal_source: GoalSource,
     pub timing: LoopSettings,
     pub limits: Limits,
@@ -87,6 +90,9 @@ pub struct Workspace {
     pub max_reach_m: f64,
     pub shoulder_height_m: f64,
     pub min_z_m: f64,
+    /// Goals, and the watched link frames at every knot of a plan, keep this far above the
+    /// table top or the floor under them.
+    pub surface_margin_m: f64,
 }
 
 /// Why a goal is outside the workspace.
@@ -178,10 +184,18 @@ impl PlannerConfig {
             ("workspace.max_reach_m", w.max_reach_m),
             ("workspace.shoulder_height_m", w.shoulder_height_m),
             ("workspace.min_z_m", w.min_z_m),
+            ("workspace.surface_margin_m", w.surface_margin_m),
         ] {
             if !value.is_finite() {
                 return Err(invalid(field, value.to_string(), "must be finite"));
             }
+        }
+        if w.surface_margin_m < 0.0 {
+            return Err(invalid(
+                "workspace.surface_margin_m",
+                w.surface_margin_m.to_string(),
+                "must be >= 0",
+            ));
         }
         if w.max_reach_m <= w.min_radius_m.max(0.0) {
             return Err(invalid(
@@ -206,6 +220,9 @@ impl PlannerConfig {
             urdf: raw
                 .urdf
                 .unwrap_or_else(|| PathBuf::from("assets/iiwa14.urdf")),
+            scene: raw
+                .scene
+                .unwrap_or_else(|| PathBuf::from("assets/scene.toml")),
             goal_source: raw.goal_source,
             timing: raw.timing,
             limits: raw.limits,

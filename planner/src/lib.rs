@@ -24,3 +24,4 @@ pub mod obstacle;
 pub mod planning_loop;
 pub mod process;
 pub mod qpnet;
+pub mod surfaces;

@@ -8,7 +8,10 @@
 //! plan's discretisation is the QP's, so they must agree to rounding). With an obstacle,
 //! no knot may put a watched frame (the links of joints 3..7 and the flange) inside it:
 //! the QP does not know the obstacle (the network only steers its cost), so this check is
-//! what keeps a poor prediction from being tracked into the obstacle.
+//! what keeps a poor prediction from being tracked into the obstacle. The same holds for
+//! the support surfaces (the table top, the floor, from the scene file): goals below the
+//! margin above them are refused, and so is a plan with a knot that brings a watched frame
+//! below it.
 
 use shm_schema::messages::{JOINTS, PLAN_MAX_KNOTS, Plan, RobotState, source};
 
@@ -21,6 +24,7 @@ use crate::config::Workspace;
 use crate::goal::{Goal, TaskKind};
 use crate::obstacle::{MissingFrames, ObstacleClearance};
 use crate::qpnet::QpNet;
+use crate::surfaces::SupportSurfaces;
 
 /// Why a step published nothing. Each has a counter in the planner process.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -37,6 +41,8 @@ pub enum Refusal {
     PlanCheckFailed(&'static str),
     /// A knot of the plan puts a watched frame inside the obstacle.
     PlanEntersObstacle,
+    /// A knot of the plan brings a watched frame below the margin over the table or floor.
+    PlanBelowSurface,
 }
 
 impl Refusal {
@@ -48,6 +54,7 @@ impl Refusal {
             Refusal::SolveFailed => "QP not solved",
             Refusal::PlanCheckFailed(why) => why,
             Refusal::PlanEntersObstacle => "plan would enter the obstacle",
+            Refusal::PlanBelowSurface => "plan would go below the table or floor margin",
         }
     }
 }
@@ -81,6 +88,7 @@ pub struct MpcStep {
     accelerations: [[f64; JOINTS]; PLAN_MAX_KNOTS - 1],
     robot: Model,
     clearance: ObstacleClearance,
+    surfaces: SupportSurfaces,
 }
 
 impl MpcStep {
@@ -89,6 +97,7 @@ impl MpcStep {
         net: QpNet,
         spec: QpSpec,
         workspace: Workspace,
+        surfaces: SupportSurfaces,
         robot: Model,
     ) -> Result<Self, MpcError> {
         if spec.joints != JOINTS || spec.steps + 1 > PLAN_MAX_KNOTS {
@@ -111,6 +120,7 @@ impl MpcStep {
             accelerations: [[0.0; JOINTS]; PLAN_MAX_KNOTS - 1],
             robot,
             clearance,
+            surfaces,
         })
     }
 
@@ -146,6 +156,9 @@ impl MpcStep {
         self.workspace
             .check(&goal.position)
             .map_err(Refusal::GoalOutsideWorkspace)?;
+        if !self.surfaces.is_clear(&goal.position.into()) {
+            return Err(Refusal::GoalOutsideWorkspace(crate::config::TOO_LOW));
+        }
         let started = clock();
         goal.write_input(&state.q, &state.v, &mut self.input);
         self.net.predict(&self.input, &mut self.output);
@@ -190,6 +203,21 @@ impl MpcStep {
                         "plan knots differ from the QP's solution",
                     ));
                 }
+            }
+        }
+        // No knot may take a watched frame below the margin over the table or floor, nor
+        // (for an arm already below it, e.g. pushed there) lower than it is now: a plan
+        // back up is then still allowed.
+        let start = self
+            .clearance
+            .surface_clearance(&self.robot, &plan.q[0], &self.surfaces);
+        let lowest_allowed = self.surfaces.margin_m().min(start) - 1e-9;
+        for t in 1..=steps {
+            let c = self
+                .clearance
+                .surface_clearance(&self.robot, &plan.q[t], &self.surfaces);
+            if c < lowest_allowed {
+                return Err(Refusal::PlanBelowSurface);
             }
         }
         if let Some(o) = goal.obstacle {

@@ -74,6 +74,20 @@ impl ObstacleClearance {
         min
     }
 
+    /// The lowest height of a watched frame at `q` above the support surface under it.
+    pub fn surface_clearance(
+        &mut self,
+        model: &Model,
+        q: &[f64],
+        surfaces: &crate::surfaces::SupportSurfaces,
+    ) -> f64 {
+        forward_kinematics(model, &mut self.data, q);
+        self.frames
+            .iter()
+            .map(|f| surfaces.clearance(&self.data.frame_in_world[f.0].translation))
+            .fold(f64::INFINITY, f64::min)
+    }
+
     /// The obstacles, the watched frames, and the kinematics workspace (for a caller that
     /// also needs the frames' Jacobians at the same posture).
     pub fn parts(&mut self) -> (&[Ellipsoid], &[FrameId], &mut Data) {

@@ -42,7 +42,7 @@ pub const PLANNER_METRICS: [&str; 5] = [
 pub type Sample = [u64; PLANNER_METRICS.len()];
 
 /// Why a trigger published no plan; one counter each.
-pub const SKIP_REASONS: [&str; 13] = [
+pub const SKIP_REASONS: [&str; 14] = [
     "no robot state yet",
     "no goal measurement yet",
     "no obstacle description yet",
@@ -56,6 +56,7 @@ pub const SKIP_REASONS: [&str; 13] = [
     "QP not solved or plan failed its checks",
     "over the compute budget",
     "plan would enter the obstacle",
+    "plan would go below the table or floor margin",
 ];
 const NO_STATE: usize = 0;
 const NO_GOAL: usize = 1;
@@ -68,6 +69,7 @@ const SOLVE_OR_CHECK: usize = 10;
 /// Index of "over the compute budget" in [`SKIP_REASONS`] (the heartbeat's overruns).
 pub const OVER_BUDGET: usize = 11;
 const ENTERS_OBSTACLE: usize = 12;
+const BELOW_SURFACE: usize = 13;
 
 fn reason_index(refusal: &Refusal) -> usize {
     match refusal {
@@ -80,6 +82,7 @@ fn reason_index(refusal: &Refusal) -> usize {
         },
         Refusal::SolveFailed | Refusal::PlanCheckFailed(_) => SOLVE_OR_CHECK,
         Refusal::PlanEntersObstacle => ENTERS_OBSTACLE,
+        Refusal::PlanBelowSurface => BELOW_SURFACE,
     }
 }
 

@@ -34,6 +34,7 @@ use crate::planning_loop::{
 };
 pub use crate::planning_loop::{PLANNER_METRICS, SKIP_REASONS};
 use crate::qpnet::{QpNet, QpNetError};
+use crate::surfaces::SupportSurfaces;
 use trajectory_qp::qp::QpSpec;
 
 #[derive(Debug, Clone)]
@@ -55,6 +56,8 @@ pub enum PlannerProcessError {
     Model(#[from] QpNetError),
     #[error(transparent)]
     Mpc(#[from] crate::mpc::MpcError),
+    #[error(transparent)]
+    Surfaces(#[from] crate::surfaces::SurfacesError),
     #[error("robot description {path}: {source}")]
     Robot {
         path: PathBuf,
@@ -119,7 +122,9 @@ pub fn load_step(config: &PlannerConfig) -> Result<MpcStep, PlannerProcessError>
             source: Box::new(source),
         }
     })?;
-    Ok(MpcStep::new(net, spec, config.workspace, robot)?)
+    let surfaces =
+        SupportSurfaces::from_scene_file(&config.scene, config.workspace.surface_margin_m)?;
+    Ok(MpcStep::new(net, spec, config.workspace, surfaces, robot)?)
 }
 
 /// Runs the planner until `max_plans`, `stop`, or SIGINT/SIGTERM. `log` gets the

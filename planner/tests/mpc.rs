@@ -8,6 +8,7 @@ use planner::config::{BEYOND_REACH, PlannerConfig, TOO_CLOSE, TOO_LOW};
 use planner::goal::{Goal, Sphere};
 use planner::mpc::{BOUND_TOLERANCE, Refusal};
 use planner::process::{PlannerProcessError, load_step};
+use planner::surfaces::SupportSurfaces;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use shm_schema::messages::{Plan, RobotState};
@@ -20,6 +21,7 @@ fn settings() -> PlannerConfig {
     let mut config = PlannerConfig::from_file(repo().join("assets/planner.toml")).unwrap();
     config.model = repo().join(&config.model);
     config.urdf = repo().join(&config.urdf);
+    config.scene = repo().join(&config.scene);
     config
 }
 
@@ -40,21 +42,29 @@ fn plans_start_at_the_state_and_respect_the_bounds() {
     let spec = step.spec().clone();
     let mut rng = StdRng::seed_from_u64(2);
     let mut plan = Plan::from_accelerations(0, &state([0.0; 7], [0.0; 7]), 0.05, &[], 0);
-    let mut at_bound = 0;
+    let (mut at_bound, mut below_surface) = (0, 0);
     for _ in 0..200 {
         let q = std::array::from_fn(|j| {
             [0.0, 0.5, 0.0, -1.2, 0.0, 0.8, 0.0][j] + rng.random_range(-0.4..0.4)
         });
         let v = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
         let s = state(q, v);
+        // Over the table: at least the surface margin above its top.
         let goal = Goal::reach([
             rng.random_range(0.4..0.7),
             rng.random_range(-0.4..0.4),
-            rng.random_range(0.2..0.7),
+            rng.random_range(0.35..0.7),
         ]);
-        let timing = step
-            .plan(&s, &goal, &mut plan, &mut realtime::clock::monotonic_ns)
-            .unwrap();
+        let timing = match step.plan(&s, &goal, &mut plan, &mut realtime::clock::monotonic_ns) {
+            Ok(timing) => timing,
+            // A random velocity may carry the arm down towards the table faster than
+            // the bounds can stop it: such plans are refused, never published.
+            Err(Refusal::PlanBelowSurface) => {
+                below_surface += 1;
+                continue;
+            }
+            Err(other) => panic!("{other:?}"),
+        };
         assert!(timing.network_ns > 0 && timing.qp_ns > 0);
         assert_eq!(plan.knots as usize, spec.steps + 1);
         assert_eq!(plan.state_seq, 3);
@@ -72,6 +82,8 @@ fn plans_start_at_the_state_and_respect_the_bounds() {
     // Large initial velocities drive some accelerations onto their bounds: the bound
     // check above is exercised where it matters.
     assert!(at_bound > 0, "no acceleration reached its bound");
+    eprintln!("{below_surface} of 200 plans refused as going below the table margin");
+    assert!(below_surface < 100, "{below_surface} of 200 refused");
 }
 
 #[test]
@@ -138,6 +150,67 @@ fn bad_states_and_goals_are_refused_with_the_reason() {
         radius: 0.1,
     });
     assert!(step.plan(&good, &far, &mut plan, &mut clock).is_ok());
+}
+
+#[test]
+fn goals_and_plans_keep_the_margin_above_the_table_read_from_the_scene() {
+    let config = settings();
+    let surfaces = SupportSurfaces::from_scene_file(&config.scene, 0.08).unwrap();
+    // scene.toml: the table's centre is at z 0.125 with half-height 0.125.
+    assert_eq!(surfaces.table_top_z(), 0.25);
+    assert!((surfaces.clearance(&[0.6, 0.0, 0.4].into()) - 0.15).abs() < 1e-12);
+    assert!((surfaces.clearance(&[-0.6, 0.0, 0.4].into()) - 0.4).abs() < 1e-12);
+    let mut step = load_step(&config).unwrap();
+    let mut plan = Plan::from_accelerations(0, &state([0.0; 7], [0.0; 7]), 0.05, &[], 0);
+    let mut clock = realtime::clock::monotonic_ns;
+    let good = state([0.0, 0.5, 0.0, -1.2, 0.0, 0.8, 0.0], [0.0; 7]);
+    // Over the table 5 cm above its top: too low; beside it at the same height: fine.
+    assert_eq!(
+        step.plan(&good, &Goal::reach([0.6, 0.0, 0.3]), &mut plan, &mut clock),
+        Err(Refusal::GoalOutsideWorkspace(TOO_LOW))
+    );
+    assert!(
+        step.plan(&good, &Goal::reach([0.3, 0.5, 0.3]), &mut plan, &mut clock)
+            .is_ok()
+    );
+    // The arm leaning over the table, its shoulder swinging down at 1.2 rad/s: the
+    // acceleration bounds cannot stop the wrist above the margin, so no plan is let out
+    // whatever the goal; at rest there, a plan is.
+    let low = [0.0, 1.25, 0.0, -1.1, 0.0, 0.6, 0.0];
+    let mut falling_v = [0.0; 7];
+    falling_v[1] = 1.2;
+    let goal = Goal::reach([0.6, 0.0, 0.6]);
+    assert_eq!(
+        step.plan(&state(low, falling_v), &goal, &mut plan, &mut clock),
+        Err(Refusal::PlanBelowSurface)
+    );
+    assert!(
+        step.plan(&state(low, [0.0; 7]), &goal, &mut plan, &mut clock)
+            .is_ok()
+    );
+}
+
+#[test]
+fn a_scene_without_a_usable_table_is_refused_naming_the_field() {
+    let dir = std::env::temp_dir().join(format!("vocam-surfaces-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("scene.toml");
+    let scene = std::fs::read_to_string(repo().join("assets/scene.toml")).unwrap();
+    std::fs::write(
+        &path,
+        scene.replace(
+            "half_size = [0.25, 0.45, 0.125]",
+            "half_size = [0.25, 0.0, 0.125]",
+        ),
+    )
+    .unwrap();
+    let err = SupportSurfaces::from_scene_file(&path, 0.08).unwrap_err();
+    assert!(err.to_string().contains("table.half_size"), "{err}");
+    assert!(err.to_string().contains(path.to_str().unwrap()), "{err}");
+    std::fs::write(&path, "[floor]\nhalf_size = [2.0, 2.0]\n").unwrap();
+    let err = SupportSurfaces::from_scene_file(&path, 0.08).unwrap_err();
+    assert!(err.to_string().contains("table"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]

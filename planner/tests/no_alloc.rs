@@ -26,6 +26,7 @@ fn three_hundred_planning_steps_allocate_nothing() {
     let mut config = PlannerConfig::from_file(repo.join("assets/planner.toml")).unwrap();
     config.model = repo.join(&config.model);
     config.urdf = repo.join(&config.urdf);
+    config.scene = repo.join(&config.scene);
     config.timing.rate_hz = 0.0; // one plan per new measurement
     config.limits.budget_ms = 60_000.0;
     config.limits.max_state_age_ms = 60_000.0;

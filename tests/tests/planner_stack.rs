@@ -248,11 +248,13 @@ fn the_arm_reaches_a_motion_capture_target_as_well_as_offline() {
     let q0 = plant_sim::scenario::DEFAULT_INITIAL_Q;
     let plans = (seconds * 4.0) as usize;
     // Of a few goals in the training region, the one the network reaches best offline:
-    // the comparison is only meaningful for a goal it reaches.
+    // the comparison is only meaningful for a goal it reaches. All lie well above the
+    // planner's margin (0.08 m) over the table top (0.25 m): near it, the planner refuses
+    // plans the offline rollout (which knows no table) would follow.
     let (goal, offline) = [
         [0.55, 0.25, 0.45],
-        [0.5, -0.3, 0.35],
-        [0.65, 0.1, 0.3],
+        [0.5, -0.3, 0.42],
+        [0.65, 0.1, 0.42],
         [0.45, 0.4, 0.5],
         [0.6, -0.1, 0.55],
     ]
@@ -272,7 +274,7 @@ fn the_arm_reaches_a_motion_capture_target_as_well_as_offline() {
     let live = distance(flange(&model, &last.q), goal);
     let start = distance(flange(&model, &q0), goal);
     eprintln!(
-        "reach: start {start:.3} m, live final error {live:.4} m, offline {offline:.4} m; {} plans seen",
+        "reach {goal:?}: start {start:.3} m, live final error {live:.4} m, offline {offline:.4} m; {} plans seen",
         run.plans.len()
     );
     // Allowance over the offline rollout: the controller's tracking error (mm), the
