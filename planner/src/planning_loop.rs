@@ -90,6 +90,8 @@ fn reason_index(refusal: &Refusal) -> usize {
 /// refusals by reason) and the bounded grants and sample queues.
 pub struct PlannerLink {
     pub stop: AtomicBool,
+    /// Passes of the loop (each [`PlanningLoop::step`]), for the heartbeat's liveness.
+    pub passes: AtomicU64,
     pub triggers: AtomicU64,
     pub plans: AtomicU64,
     pub missed: AtomicU64,
@@ -115,6 +117,7 @@ impl PlannerLink {
         (
             Self {
                 stop: AtomicBool::new(false),
+                passes: AtomicU64::new(0),
                 triggers: AtomicU64::new(0),
                 plans: AtomicU64::new(0),
                 missed: AtomicU64::new(0),
@@ -235,6 +238,7 @@ impl PlanningLoop {
     /// newest inputs and publishes the plan if it passed its checks within the budget;
     /// every trigger without a plan is counted by its reason.
     pub fn step(&mut self, link: &PlannerLink) -> Result<(), TransferError> {
+        link.passes.fetch_add(1, Ordering::Relaxed);
         let triggered = if let Some(clock) = &mut self.clock {
             clock.wait();
             link.missed.store(clock.missed().total, Ordering::Relaxed);

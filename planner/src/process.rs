@@ -194,6 +194,7 @@ pub fn run(
             mode: command_mode::HOLD,
             cycles: 0,
             overruns: 0,
+            loop_passes: 0,
             flags: 0,
             _reserved: 0,
             process: Heartbeat::encode_process_name("planner"),
@@ -243,6 +244,7 @@ pub fn run(
                     command_mode::HOLD
                 };
                 hb.cycles = link.plans.load(Ordering::Relaxed);
+                hb.loop_passes = link.passes.load(Ordering::Relaxed);
                 hb.overruns = link.skipped[OVER_BUDGET].load(Ordering::Relaxed);
                 hb.flags = grants.as_ref().map_or(0, |g| {
                     heartbeat_flags::realtime_refusals(
@@ -254,6 +256,10 @@ pub fn run(
                     0
                 } else {
                     heartbeat_flags::DEGRADED
+                } | if options.lockstep {
+                    heartbeat_flags::LOCKSTEP
+                } else {
+                    0
                 };
                 heartbeat
                     .send_copy(hb)

@@ -26,7 +26,7 @@ use realtime::events::EventFile;
 use realtime::metrics::MetricsLog;
 use realtime::{MissedDeadlines, Percentiles};
 use shm_schema::messages::{
-    CameraFrame, Heartbeat, OBSTACLES_MAX, ObstacleDescription, SafetyCounters,
+    CameraFrame, Heartbeat, OBSTACLES_MAX, ObstacleDescription, SafetyCounters, heartbeat_flags,
 };
 use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
 
@@ -222,7 +222,12 @@ pub fn run(
             },
             cycles: 0,
             overruns: 0,
-            flags: 0,
+            loop_passes: 0,
+            flags: if options.lockstep {
+                heartbeat_flags::LOCKSTEP
+            } else {
+                0
+            },
             _reserved: 0,
             process: Heartbeat::encode_process_name("plant-sim"),
         };
@@ -266,6 +271,7 @@ pub fn run(
                 hb.seq += 1;
                 hb.publish_time_ns = now;
                 hb.cycles = link.steps.load(Ordering::Relaxed);
+                hb.loop_passes = hb.cycles;
                 hb.overruns = link.missed.load(Ordering::Relaxed);
                 heartbeat
                     .send_copy(hb)

@@ -134,3 +134,24 @@ pub fn prepare_loop_thread(
         fifo,
     }
 }
+
+/// The environment variable of the test hook that stalls a loop thread: `<process>:<s>`
+/// makes the loop of `<process>` stop advancing `<s>` seconds after it starts, while its
+/// main thread goes on beating (what a deadlocked or livelocked loop looks like to the
+/// supervisor).
+pub const STALL_LOOP_VAR: &str = "VOCAM_TEST_STALL_LOOP";
+
+/// When (monotonic ns) the loop of `process` is to stall by [`STALL_LOOP_VAR`], if ever;
+/// an error names the variable and its value when it is malformed.
+pub fn stall_loop_at(process: &str) -> Result<Option<u64>, String> {
+    let Ok(value) = std::env::var(STALL_LOOP_VAR) else {
+        return Ok(None);
+    };
+    let malformed = || format!("{STALL_LOOP_VAR}={value}: expected <process>:<seconds>");
+    let (name, seconds) = value.split_once(':').ok_or_else(malformed)?;
+    let seconds: f64 = seconds.parse().map_err(|_| malformed())?;
+    if !(seconds.is_finite() && seconds >= 0.0) {
+        return Err(malformed());
+    }
+    Ok((name == process).then(|| crate::clock::monotonic_ns() + (seconds * 1e9) as u64))
+}

@@ -52,6 +52,8 @@ pub struct ControllerOptions {
 
 #[derive(Debug, thiserror::Error)]
 pub enum ControllerProcessError {
+    #[error("{0}")]
+    TestHook(String),
     #[error("robot description {path}: {source}")]
     Robot {
         path: PathBuf,
@@ -225,6 +227,7 @@ pub fn run(
             mode: command_mode::HOLD,
             cycles: 0,
             overruns: 0,
+            loop_passes: 0,
             flags: 0,
             _reserved: 0,
             process: Heartbeat::encode_process_name("rt-controller"),
@@ -270,6 +273,7 @@ pub fn run(
                 hb.publish_time_ns = now;
                 hb.mode = mode.command_mode();
                 hb.cycles = link.cycles.load(Ordering::Relaxed);
+                hb.loop_passes = hb.cycles;
                 hb.overruns = link.missed.load(Ordering::Relaxed);
                 hb.flags = grants.as_ref().map_or(0, |g| {
                     heartbeat_flags::realtime_refusals(
@@ -281,6 +285,10 @@ pub fn run(
                     0
                 } else {
                     heartbeat_flags::DEGRADED
+                } | if options.lockstep {
+                    heartbeat_flags::LOCKSTEP
+                } else {
+                    0
                 };
                 heartbeat
                     .send_copy(hb)
@@ -363,11 +371,18 @@ fn loop_thread(
         Trigger::Clock
     };
     let mut control = ControlLoop::new(controller, ports, config.period_ns(), trigger);
+    let stall_at = realtime::setup::stall_loop_at("rt-controller")
+        .map_err(ControllerProcessError::TestHook)?;
     while !link.stop.load(Ordering::Relaxed)
         && options
             .max_cycles
             .is_none_or(|m| control.controller().counters().cycles < m)
     {
+        if stall_at.is_some_and(|t| realtime::clock::monotonic_ns() >= t) {
+            // The test hook: the loop stops advancing, the main thread beats on.
+            realtime::clock::sleep_ns(10_000_000);
+            continue;
+        }
         if !control.cycle(link)? {
             break; // stopping
         }

@@ -297,6 +297,9 @@ pub mod heartbeat_flags {
     pub const MEMORY_LOCK_REFUSED: u32 = 1 << 2;
     /// The process is in a degraded mode (e.g. the controller holds instead of tracking).
     pub const DEGRADED: u32 = 1 << 3;
+    /// The loop waits on its peers (lockstep): a loop that does not advance may be waiting,
+    /// not hung.
+    pub const LOCKSTEP: u32 = 1 << 4;
 
     /// The flags of a loop thread's real-time set-up: which parts were refused.
     pub fn realtime_refusals(fifo: bool, pinning: bool, memory_lock: bool) -> u32 {
@@ -339,7 +342,7 @@ pub struct PlanRefusal {
 /// Liveness and health of one process, published about once per second and on change.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("vocam.Heartbeat/v1")]
+#[type_name("vocam.Heartbeat/v2")]
 pub struct Heartbeat {
     pub seq: u64,
     pub publish_time_ns: u64,
@@ -349,6 +352,9 @@ pub struct Heartbeat {
     /// Cycles completed and deadline overruns since start.
     pub cycles: u64,
     pub overruns: u64,
+    /// Passes of the loop thread since start, whether or not they produced anything: the
+    /// supervisor takes a loop whose count stops while the heartbeats go on as hung.
+    pub loop_passes: u64,
     /// [`heartbeat_flags`] bits.
     pub flags: u32,
     pub _reserved: u32,

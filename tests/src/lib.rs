@@ -64,9 +64,20 @@ impl StackProcess {
     /// Starts binary `name` with exactly `args` (for commands whose stack flags come after
     /// a subcommand); `names` is the stack it works on, cleaned up at the end.
     pub fn start_raw(name: &str, names: &StackNames, args: &[&str]) -> Self {
+        Self::start_raw_with_env(name, names, args, &[])
+    }
+
+    /// [`Self::start_raw`] with extra environment variables (inherited by its children).
+    pub fn start_raw_with_env(
+        name: &str,
+        names: &StackNames,
+        args: &[&str],
+        env: &[(&str, &str)],
+    ) -> Self {
         let child = Command::new(binary(name))
             .current_dir(repo())
             .args(args)
+            .envs(env.iter().copied())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()

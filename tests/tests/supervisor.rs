@@ -337,6 +337,57 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
 }
 
 #[test]
+fn a_loop_that_stalls_while_its_process_beats_on_is_killed_and_restarted() {
+    // The test hook stalls the controller's loop 2 s after it starts; its main thread
+    // keeps sending heartbeats, so only the loop's pass count shows the hang.
+    let names = stack_names("stall");
+    let dir = TempDir::new("stall");
+    let config = reaching_stack(
+        &dir,
+        &names.prefix,
+        "scenario.toml",
+        "duration_s = 600.0\nseed = 1\ninterpolation = \"step\"\n[[target]]\nt = 0.0\nposition = [0.55, 0.2, 0.45]\n",
+    );
+    let run = dir.path("run");
+    let mut supervisor = StackProcess::start_raw_with_env(
+        "vocam",
+        &names,
+        &[
+            "supervise",
+            "--config",
+            config.to_str().unwrap(),
+            "--run-dir",
+            run.to_str().unwrap(),
+        ],
+        &[(realtime::setup::STALL_LOOP_VAR, "rt-controller:2.0")],
+    );
+    let events_path = run.join("events.log");
+    let events = wait_for(&events_path, "all processes up", 1, "start");
+    let stalled = last_pid(&events, "rt-controller");
+    let events = wait_for_sequence(
+        &events_path,
+        0,
+        &[
+            "rt-controller: loop stalled: its heartbeats go on but its loop has not advanced",
+            "rt-controller: died (signal 9 (KILL))",
+            "rt-controller: restarted, pid",
+            "rt-controller: recovered",
+        ],
+        "the stalled loop found, killed and restarted",
+    );
+    assert!(!alive(stalled));
+    // Nobody else was taken for hung: their loops advance.
+    for other in ["plant-sim", "planner"] {
+        assert!(
+            !events.contains(&format!("{other}: loop stalled")),
+            "{events}"
+        );
+    }
+    supervisor.terminate();
+    supervisor.finish();
+}
+
+#[test]
 fn a_process_that_fails_at_start_fails_the_start_with_its_error() {
     let names = stack_names("supbad");
     let dir = TempDir::new("supervisor-bad");

@@ -7,8 +7,9 @@
 //! - Start: the processes in order, each with `--prefix`, `--root` and its own folder of the
 //!   run directory, waiting for each one's first heartbeat (a process that exits first
 //!   fails the start at once, with the end of its log).
-//! - Supervision: a process that exits, or whose heartbeat is older than the timeout (it
-//!   is then killed), is restarted by its policy (never / on-failure / always, at most
+//! - Supervision: a process that exits, whose heartbeat is older than the timeout, or
+//!   whose loop has stalled (heartbeats come, but the loop passes they carry have not
+//!   moved for the timeout; lockstep loops excepted) is killed and restarted by its policy (never / on-failure / always, at most
 //!   `max_restarts` in `window_s`, exponential backoff). Every start, death, restart and
 //!   recovery (first heartbeat after a restart) goes to `events.log` with its time.
 //! - Stop (SIGINT/SIGTERM, `--duration`, or the clean end of an `ends_run` process): the
@@ -33,7 +34,7 @@ use report::timeline::RunInfo;
 use serde::Deserialize;
 
 use crate::observer::Observer;
-use shm_schema::messages::Heartbeat;
+use shm_schema::messages::{Heartbeat, heartbeat_flags};
 use shm_schema::{Channel, StackNames, open_channel};
 
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
@@ -262,6 +263,11 @@ struct Supervised {
     /// Its current instance has sent a heartbeat.
     up: bool,
     last_heartbeat: Instant,
+    /// The loop passes its heartbeats last reported, when they last changed, and whether
+    /// its loop waits on peers (lockstep: not advancing is no sign of a hang there).
+    loop_passes: u64,
+    loop_advanced: Instant,
+    lockstep: bool,
     /// Restart times within the window.
     restarts: Vec<Instant>,
     restarts_total: u32,
@@ -683,6 +689,9 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
             started: now,
             up: false,
             last_heartbeat: now,
+            loop_passes: 0,
+            loop_advanced: now,
+            lockstep: false,
             restarts: Vec::new(),
             restarts_total: 0,
             died_at: None,
@@ -819,6 +828,19 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
                         now.duration_since(s.last_heartbeat).as_millis()
                     ));
                     signal(child, libc::SIGKILL);
+                } else if s.up
+                    && !s.lockstep
+                    && now.duration_since(s.loop_advanced) > heartbeat_timeout
+                {
+                    events.say(&format!(
+                        "{}: loop stalled: its heartbeats go on but its loop has not advanced for {} ms (at pass {}): killing it",
+                        s.spec.name,
+                        now.duration_since(s.loop_advanced).as_millis(),
+                        s.loop_passes
+                    ));
+                    // Once: the kill ends it; the restart starts the watch afresh.
+                    s.loop_advanced = now;
+                    signal(child, libc::SIGKILL);
                 }
             } else if let Some(due) = s.restart_due
                 && now >= due
@@ -828,6 +850,7 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
                 s.child = Some(child);
                 s.started = now;
                 s.last_heartbeat = now;
+                s.loop_advanced = now;
                 s.restart_due = None;
                 s.restarts.push(now);
                 s.restarts_total += 1;
@@ -914,6 +937,11 @@ fn receive_heartbeats(
             let current = s.child.as_ref().is_some_and(|c| c.id() == hb.pid);
             if s.spec.name == name && current {
                 s.last_heartbeat = Instant::now();
+                s.lockstep = hb.flags & heartbeat_flags::LOCKSTEP != 0;
+                if hb.loop_passes != s.loop_passes || !s.up {
+                    s.loop_passes = hb.loop_passes;
+                    s.loop_advanced = s.last_heartbeat;
+                }
                 if !s.up {
                     s.up = true;
                     match s.died_at.take() {
