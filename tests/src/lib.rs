@@ -35,13 +35,34 @@ pub fn binary(name: &str) -> PathBuf {
     path
 }
 
-/// Stack names private to this test process and tag.
-pub fn stack_names(tag: &str) -> StackNames {
-    StackNames::new(format!("vt{}_{tag}_", std::process::id()), "vocam")
+/// Stack names private to this test process and tag; the stack's shared-memory files are
+/// removed when the test drops them (at its end: declared first, dropped last).
+pub fn stack_names(tag: &str) -> TestStack {
+    TestStack(StackNames::new(
+        format!("vt{}_{tag}_", std::process::id()),
+        "vocam",
+    ))
 }
 
-/// A running process of a stack; killed if the test fails, its stack's shared-memory files
-/// removed when it is dropped.
+/// A test's stack names (dereferences to [`StackNames`]); not `Clone`, so only the end of
+/// the test removes the files.
+pub struct TestStack(StackNames);
+
+impl std::ops::Deref for TestStack {
+    type Target = StackNames;
+    fn deref(&self) -> &StackNames {
+        &self.0
+    }
+}
+
+impl Drop for TestStack {
+    fn drop(&mut self) {
+        self.0.remove_shared_memory_files();
+    }
+}
+
+/// A running process of a stack; killed when dropped (e.g. when the test fails), and its
+/// stack's shared-memory files removed then if the test failed.
 pub struct StackProcess {
     pub child: Child,
     names: StackNames,

@@ -491,12 +491,13 @@ fn two_stacks_with_different_prefixes_run_side_by_side() {
                 scenario.to_str().unwrap(),
             ],
         );
-        stacks.push((y, plant, ports, targets, frames, beats, node));
+        // The names go with the stack: dropping them removes its shared memory.
+        stacks.push((y, plant, ports, targets, frames, beats, node, names));
     }
     let mut seen = [(0u64, 0u64, 0u64, 0u32); 2]; // states, targets, frames, heartbeat pid
     loop {
         let mut running = false;
-        for (k, (y, plant, ports, targets, frames, beats, _)) in stacks.iter_mut().enumerate() {
+        for (k, (y, plant, ports, targets, frames, beats, _, _)) in stacks.iter_mut().enumerate() {
             running |= !plant.exited();
             while let Some(s) = ports.states.receive().unwrap() {
                 assert!(s.seq >= seen[k].0, "state sequence went back");
