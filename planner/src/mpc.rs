@@ -207,26 +207,29 @@ impl MpcStep {
         }
         // No knot may take a watched frame below the margin over the table or floor, nor
         // (for an arm already below it, e.g. pushed there) lower than it is now: a plan
-        // back up is then still allowed.
-        let start = self
-            .clearance
-            .surface_clearance(&self.robot, &plan.q[0], &self.surfaces);
-        let lowest_allowed = self.surfaces.margin_m().min(start) - 1e-9;
-        for t in 1..=steps {
-            let c = self
-                .clearance
-                .surface_clearance(&self.robot, &plan.q[t], &self.surfaces);
-            if c < lowest_allowed {
-                return Err(Refusal::PlanBelowSurface);
-            }
-        }
+        // back up is then still allowed. One kinematics pass per knot serves this check
+        // and the obstacle's.
         if let Some(o) = goal.obstacle {
             self.clearance.obstacles[0] = (o.centre, [o.radius; 3]);
-            for t in 0..=steps {
-                if self.clearance.clearance(&self.robot, &plan.q[t]) <= 0.0 {
-                    return Err(Refusal::PlanEntersObstacle);
-                }
+        }
+        let (mut below_surface, mut enters_obstacle) = (false, false);
+        let mut lowest_allowed = f64::NEG_INFINITY;
+        for t in 0..=steps {
+            self.clearance.place(&self.robot, &plan.q[t]);
+            let above = self.clearance.surface_clearance(&self.surfaces);
+            if t == 0 {
+                lowest_allowed = self.surfaces.margin_m().min(above) - 1e-9;
+            } else {
+                below_surface |= above < lowest_allowed;
             }
+            enters_obstacle |=
+                goal.obstacle.is_some() && self.clearance.obstacle_clearance() <= 0.0;
+        }
+        if below_surface {
+            return Err(Refusal::PlanBelowSurface);
+        }
+        if enters_obstacle {
+            return Err(Refusal::PlanEntersObstacle);
         }
         Ok(StepTiming {
             network_ns: predicted - started,

@@ -63,7 +63,18 @@ impl ObstacleClearance {
 
     /// Smallest distance outside any obstacle of any watched frame at `q` (negative inside).
     pub fn clearance(&mut self, model: &Model, q: &[f64]) -> f64 {
+        self.place(model, q);
+        self.obstacle_clearance()
+    }
+
+    /// Puts the watched frames at posture `q` for the clearances below (one kinematics
+    /// pass serves both).
+    pub fn place(&mut self, model: &Model, q: &[f64]) {
         forward_kinematics(model, &mut self.data, q);
+    }
+
+    /// Smallest distance outside any obstacle of any watched frame, as placed.
+    pub fn obstacle_clearance(&self) -> f64 {
         let mut min = f64::INFINITY;
         for &frame in &self.frames {
             let p = self.data.frame_in_world[frame.0].translation;
@@ -74,14 +85,8 @@ impl ObstacleClearance {
         min
     }
 
-    /// The lowest height of a watched frame at `q` above the support surface under it.
-    pub fn surface_clearance(
-        &mut self,
-        model: &Model,
-        q: &[f64],
-        surfaces: &crate::surfaces::SupportSurfaces,
-    ) -> f64 {
-        forward_kinematics(model, &mut self.data, q);
+    /// The lowest height of a watched frame, as placed, above the support surface under it.
+    pub fn surface_clearance(&self, surfaces: &crate::surfaces::SupportSurfaces) -> f64 {
         self.frames
             .iter()
             .map(|f| surfaces.clearance(&self.data.frame_in_world[f.0].translation))

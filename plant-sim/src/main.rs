@@ -168,14 +168,7 @@ fn safety_line(s: &SafetyCounters) -> String {
         .zip(&s.contact_steps)
         .map(|(name, n)| format!("{name} {n}"))
         .collect();
-    let (joint, a) = s
-        .max_acceleration
-        .iter()
-        .enumerate()
-        .fold(
-            (0, 0.0),
-            |best, (j, &a)| if a > best.1 { (j, a) } else { best },
-        );
+    let (joint, a) = realtime::largest(&s.max_acceleration);
     format!(
         "safety: contact steps {}; {} steps at a joint limit, {} above a velocity limit; largest joint acceleration {a:.1} rad/s^2 (joint {})",
         contacts.join(", "),

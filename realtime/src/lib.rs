@@ -15,4 +15,4 @@ pub mod setup;
 mod stats;
 
 pub use cycle::{CycleTimer, LoopClock, MissedDeadlines, Tick, Wake};
-pub use stats::{Percentiles, percentiles};
+pub use stats::{Percentiles, largest, percentiles};

@@ -54,3 +54,12 @@ impl std::fmt::Display for Percentiles {
         )
     }
 }
+
+/// The largest of `values` and its index (the first, on ties); (0, 0.0) when empty or all
+/// are <= 0, e.g. each joint's largest acceleration.
+pub fn largest(values: &[f64]) -> (usize, f64) {
+    values.iter().enumerate().fold(
+        (0, 0.0),
+        |best, (i, &v)| if v > best.1 { (i, v) } else { best },
+    )
+}

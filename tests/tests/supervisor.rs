@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use shm_schema::messages::RobotState;
-use shm_schema::{Channel, open_channel};
+use shm_schema::{Channel, StackNames, open_channel};
 use supervisor::supervise::{StackSpec, SuperviseOptions};
 use vocam_tests::{StackProcess, TempDir, binary, repo, stack_names};
 
@@ -99,20 +99,23 @@ fn reaching_stack(dir: &TempDir, prefix: &str, file: &str, text: &str) -> PathBu
     config
 }
 
-#[test]
-fn killed_processes_are_restarted_and_the_stack_recovers() {
-    let names = stack_names("sup");
-    let dir = TempDir::new("supervisor");
+/// `vocam supervise` on the reaching stack holding one target for 600 s, in `dir`, with
+/// `env` set for it and its children: (stack description, run folder, the supervisor).
+fn supervise_reaching(
+    dir: &TempDir,
+    names: &StackNames,
+    env: &[(&str, &str)],
+) -> (PathBuf, PathBuf, StackProcess) {
     let config = reaching_stack(
-        &dir,
+        dir,
         &names.prefix,
         "scenario.toml",
         "duration_s = 600.0\nseed = 1\ninterpolation = \"step\"\n[[target]]\nt = 0.0\nposition = [0.55, 0.2, 0.45]\n",
     );
     let run = dir.path("run");
-    let mut supervisor = StackProcess::start_raw(
+    let supervisor = StackProcess::start_raw_with_env(
         "vocam",
-        &names,
+        names,
         &[
             "supervise",
             "--config",
@@ -120,7 +123,16 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
             "--run-dir",
             run.to_str().unwrap(),
         ],
+        env,
     );
+    (config, run, supervisor)
+}
+
+#[test]
+fn killed_processes_are_restarted_and_the_stack_recovers() {
+    let names = stack_names("sup");
+    let dir = TempDir::new("supervisor");
+    let (config, run, mut supervisor) = supervise_reaching(&dir, &names, &[]);
     let events_path = run.join("events.log");
     let events = wait_for(&events_path, "all processes up", 1, "start");
     let node = names.node().unwrap();
@@ -342,23 +354,9 @@ fn a_loop_that_stalls_while_its_process_beats_on_is_killed_and_restarted() {
     // keeps sending heartbeats, so only the loop's pass count shows the hang.
     let names = stack_names("stall");
     let dir = TempDir::new("stall");
-    let config = reaching_stack(
+    let (_, run, mut supervisor) = supervise_reaching(
         &dir,
-        &names.prefix,
-        "scenario.toml",
-        "duration_s = 600.0\nseed = 1\ninterpolation = \"step\"\n[[target]]\nt = 0.0\nposition = [0.55, 0.2, 0.45]\n",
-    );
-    let run = dir.path("run");
-    let mut supervisor = StackProcess::start_raw_with_env(
-        "vocam",
         &names,
-        &[
-            "supervise",
-            "--config",
-            config.to_str().unwrap(),
-            "--run-dir",
-            run.to_str().unwrap(),
-        ],
         &[(realtime::setup::STALL_LOOP_VAR, "rt-controller:2.0")],
     );
     let events_path = run.join("events.log");

@@ -103,14 +103,7 @@ impl Observation {
             .iter()
             .map(|(kind, n)| format!("{kind} {n}"))
             .collect();
-        let (joint, a) =
-            self.plant_max_acceleration
-                .iter()
-                .enumerate()
-                .fold(
-                    (0, 0.0),
-                    |best, (j, &a)| if a > best.1 { (j, a) } else { best },
-                );
+        let (joint, a) = realtime::largest(&self.plant_max_acceleration);
         format!(
             "Violations (the plant's count at every 1 ms step): contact steps {}; {} steps at a joint limit; {} steps above a velocity limit; largest joint acceleration {a:.1} rad/s² (joint {}). Torque commands clamped to the effort limits by the controller: {}.\n",
             if contacts.is_empty() {
