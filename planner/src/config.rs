@@ -1,10 +1,13 @@
 //! The planner's settings (`assets/planner.toml`): task and model, goal source, loop rate
-//! and real-time set-up, the time and age limits, the workspace goals must lie in, and the
-//! pose task's orientation offset; every value checked with the field named.
+//! and real-time set-up, the time and age limits, the workspace goals must lie in, the
+//! margins the QP keeps inside the joint limits, and the pose task's orientation offset;
+//! every value checked with the field named.
 
 use std::path::{Path, PathBuf};
 
+use robot_model::Model;
 use serde::Deserialize;
+use trajectory_qp::qp::{KnotLimits, QpSpec};
 
 use crate::goal::TaskKind;
 
@@ -46,6 +49,7 @@ struct RawConfig {
     timing: LoopSettings,
     limits: Limits,
     workspace: Workspace,
+    joint_limits: JointLimitMargins,
     pose: PoseSettings,
 }
 
@@ -61,7 +65,44 @@ pub struct PlannerConfig {
     pub timing: LoopSettings,
     pub limits: Limits,
     pub workspace: Workspace,
+    pub joint_limits: JointLimitMargins,
     pub pose: PoseSettings,
+}
+
+/// How far inside the URDF's joint limits every knot of a plan stays (the trajectory QP's
+/// knot limits). The data generation uses the planner's, and a model records the limits it
+/// was trained for, so a change here asks for new models.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct JointLimitMargins {
+    /// Knots keep this far (rad) inside each position limit.
+    pub position_margin_rad: f64,
+    /// Knots keep |v| <= (1 - this) times each velocity limit.
+    pub velocity_margin_fraction: f64,
+}
+
+impl JointLimitMargins {
+    /// The reference QP ([`QpSpec::default`]) with `robot`'s joint limits less these margins.
+    pub fn qp_spec(&self, robot: &Model) -> QpSpec {
+        let limits = &robot.limits;
+        QpSpec {
+            knot_limits: Some(KnotLimits {
+                q_min: limits
+                    .iter()
+                    .map(|l| l.lower + self.position_margin_rad)
+                    .collect(),
+                q_max: limits
+                    .iter()
+                    .map(|l| l.upper - self.position_margin_rad)
+                    .collect(),
+                v_max: limits
+                    .iter()
+                    .map(|l| l.velocity * (1.0 - self.velocity_margin_fraction))
+                    .collect(),
+            }),
+            ..QpSpec::default()
+        }
+    }
 }
 
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -204,6 +245,23 @@ impl PlannerConfig {
                 "must exceed workspace.min_radius_m",
             ));
         }
+        let j = &raw.joint_limits;
+        if !(j.position_margin_rad.is_finite() && (0.0..0.5).contains(&j.position_margin_rad)) {
+            return Err(invalid(
+                "joint_limits.position_margin_rad",
+                j.position_margin_rad.to_string(),
+                "must be in [0, 0.5) rad",
+            ));
+        }
+        if !(j.velocity_margin_fraction.is_finite()
+            && (0.0..1.0).contains(&j.velocity_margin_fraction))
+        {
+            return Err(invalid(
+                "joint_limits.velocity_margin_fraction",
+                j.velocity_margin_fraction.to_string(),
+                "must be in [0, 1)",
+            ));
+        }
         if raw.pose.offset_rpy.iter().any(|v| !v.is_finite()) {
             return Err(invalid(
                 "pose.offset_rpy",
@@ -227,8 +285,14 @@ impl PlannerConfig {
             timing: raw.timing,
             limits: raw.limits,
             workspace: raw.workspace,
+            joint_limits: raw.joint_limits,
             pose: raw.pose,
         })
+    }
+
+    /// The trajectory QP for `robot` (its joint limits less [`PlannerConfig::joint_limits`]).
+    pub fn qp_spec(&self, robot: &Model) -> QpSpec {
+        self.joint_limits.qp_spec(robot)
     }
 
     pub fn budget_ns(&self) -> u64 {

@@ -205,22 +205,21 @@ impl MpcStep {
                 }
             }
         }
-        // No knot may take a watched frame below the margin over the table or floor, nor
-        // (for an arm already below it, e.g. pushed there) lower than it is now: a plan
-        // back up is then still allowed. One kinematics pass per knot serves this check
-        // and the obstacle's.
+        // No knot may take a watched frame below the margin over the table or floor
+        // (`SupportSurfaces::knot_goes_below`). One kinematics pass per knot serves this
+        // check and the obstacle's.
         if let Some(o) = goal.obstacle {
             self.clearance.obstacles[0] = (o.centre, [o.radius; 3]);
         }
         let (mut below_surface, mut enters_obstacle) = (false, false);
-        let mut lowest_allowed = f64::NEG_INFINITY;
+        let mut start = f64::INFINITY;
         for t in 0..=steps {
             self.clearance.place(&self.robot, &plan.q[t]);
             let above = self.clearance.surface_clearance(&self.surfaces);
             if t == 0 {
-                lowest_allowed = self.surfaces.margin_m().min(above) - 1e-9;
+                start = above;
             } else {
-                below_surface |= above < lowest_allowed;
+                below_surface |= self.surfaces.knot_goes_below(start, above);
             }
             enters_obstacle |=
                 goal.obstacle.is_some() && self.clearance.obstacle_clearance() <= 0.0;

@@ -35,7 +35,6 @@ use crate::planning_loop::{
 pub use crate::planning_loop::{PLANNER_METRICS, SKIP_REASONS};
 use crate::qpnet::{QpNet, QpNetError};
 use crate::surfaces::SupportSurfaces;
-use trajectory_qp::qp::QpSpec;
 
 #[derive(Debug, Clone)]
 pub struct PlannerOptions {
@@ -107,7 +106,13 @@ const THREAD_STACK: usize = 8 << 20;
 
 /// Loads the configured model and builds the planning step.
 pub fn load_step(config: &PlannerConfig) -> Result<MpcStep, PlannerProcessError> {
-    let spec = QpSpec::default();
+    let robot = robot_model::Model::from_urdf_file(&config.urdf).map_err(|source| {
+        PlannerProcessError::Robot {
+            path: config.urdf.clone(),
+            source: Box::new(source),
+        }
+    })?;
+    let spec = config.qp_spec(&robot);
     let net = QpNet::load_any_task(&config.model, &spec)?;
     if net.task() != config.task {
         return Err(PlannerProcessError::WrongTask {
@@ -116,12 +121,6 @@ pub fn load_step(config: &PlannerConfig) -> Result<MpcStep, PlannerProcessError>
             expected: config.task.name(),
         });
     }
-    let robot = robot_model::Model::from_urdf_file(&config.urdf).map_err(|source| {
-        PlannerProcessError::Robot {
-            path: config.urdf.clone(),
-            source: Box::new(source),
-        }
-    })?;
     let surfaces =
         SupportSurfaces::from_scene_file(&config.scene, config.workspace.surface_margin_m)?;
     Ok(MpcStep::new(net, spec, config.workspace, surfaces, robot)?)

@@ -7,18 +7,46 @@
 //! as plain f32 matrix-vector products into preallocated buffers ([`QpNet::predict`], no
 //! allocation, no threads). Models are safetensors files with their normalisation
 //! constants and a metadata header (task, QP dimensions and limits, schema version), and a
-//! model made for another QP is refused at load with the field named.
+//! model made for another QP is refused at load with the field named. Format v2: the QP
+//! with exact integration and knot limits (v1 models were trained on the semi-implicit
+//! QP without joint limits and are refused).
 
 use std::path::{Path, PathBuf};
 
 use safetensors::SafeTensorError;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
-use trajectory_qp::qp::QpSpec;
+use trajectory_qp::qp::{KnotLimits, QpSpec};
 
 use crate::goal::TaskKind;
 
-pub const MODEL_FORMAT: &str = "vocam.qpnet/v1";
+pub const MODEL_FORMAT: &str = "vocam.qpnet/v2";
+
+/// [`KnotLimits`] as model and data-set files record them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KnotLimitsMeta {
+    pub q_min: Vec<f64>,
+    pub q_max: Vec<f64>,
+    pub v_max: Vec<f64>,
+}
+
+impl KnotLimitsMeta {
+    pub fn of(spec: &QpSpec) -> Option<Self> {
+        spec.knot_limits.as_ref().map(|l| Self {
+            q_min: l.q_min.clone(),
+            q_max: l.q_max.clone(),
+            v_max: l.v_max.clone(),
+        })
+    }
+
+    pub fn limits(&self) -> KnotLimits {
+        KnotLimits {
+            q_min: self.q_min.clone(),
+            q_max: self.q_max.clone(),
+            v_max: self.v_max.clone(),
+        }
+    }
+}
 pub const HIDDEN: [usize; 3] = [512, 1024, 512];
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -30,6 +58,8 @@ pub struct ModelMeta {
     pub steps: usize,
     pub dt: f64,
     pub a_max: Vec<f64>,
+    /// The QP's joint limits at the knots (none: unlimited).
+    pub knot_limits: Option<KnotLimitsMeta>,
     pub input_width: usize,
     pub output_width: usize,
     pub hidden: Vec<usize>,
@@ -335,6 +365,14 @@ impl QpNet {
                 "a_max",
                 format!("{:?}", meta.a_max),
                 format!("{:?}", spec.a_max),
+            ));
+        }
+        let expected_limits = KnotLimitsMeta::of(spec);
+        if meta.knot_limits != expected_limits {
+            return Err(mismatch(
+                "knot_limits",
+                format!("{:?}", meta.knot_limits),
+                format!("{expected_limits:?}"),
             ));
         }
         let read = |name: &str, shape: &[usize]| -> Result<Vec<f32>, QpNetError> {

@@ -103,6 +103,14 @@ impl SupportSurfaces {
         self.margin_m
     }
 
+    /// Whether a knot whose lowest watched frame is `knot_clearance` above the surfaces
+    /// breaks the margin, for a plan that starts `start_clearance` above them: it may not
+    /// go below the margin, nor (for an arm already below it, e.g. pushed there) lower
+    /// than it starts, so a plan back up is still allowed.
+    pub fn knot_goes_below(&self, start_clearance: f64, knot_clearance: f64) -> bool {
+        knot_clearance < self.margin_m.min(start_clearance) - 1e-9
+    }
+
     /// Whether `p` keeps the margin above the surface under it.
     pub fn is_clear(&self, p: &Vector3<f64>) -> bool {
         self.clearance(p) >= self.margin_m

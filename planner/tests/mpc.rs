@@ -1,5 +1,6 @@
 //! The online planning step and the planner's settings: plans start at the measured state
-//! and respect the acceleration bounds; bad states and goals are refused with the reason;
+//! and respect the acceleration bounds; joints beyond their limits still get a braking
+//! plan; bad states and goals are refused with the reason;
 //! a model for another task and bad settings are refused with the file and field named.
 
 use std::path::{Path, PathBuf};
@@ -12,6 +13,7 @@ use planner::surfaces::SupportSurfaces;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use shm_schema::messages::{Plan, RobotState};
+use trajectory_qp::qp::{RELAXATION_SLACK_Q, RELAXATION_SLACK_V};
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
@@ -249,6 +251,16 @@ fn bad_settings_are_refused_with_the_field_named() {
             "workspace.max_reach_m",
         ),
         ("priority = 60", "priority = 120", "loop.priority"),
+        (
+            "position_margin_rad = 0.05",
+            "position_margin_rad = -0.1",
+            "joint_limits.position_margin_rad",
+        ),
+        (
+            "velocity_margin_fraction = 0.1",
+            "velocity_margin_fraction = 1.5",
+            "joint_limits.velocity_margin_fraction",
+        ),
     ] {
         assert!(text.contains(from), "{from}");
         let err = PlannerConfig::from_toml(&text.replace(from, to), path).unwrap_err();
@@ -261,4 +273,63 @@ fn bad_settings_are_refused_with_the_field_named() {
     let config = PlannerConfig::from_toml(&text, path).unwrap();
     assert_eq!(config.model, Path::new("models/qpnet-reach.safetensors"));
     assert_eq!(config.period_ns(), Some(200_000_000));
+    // The QP's knot limits are the URDF's less the margins.
+    let robot = robot_model::Model::from_urdf_file(repo().join("assets/iiwa14.urdf")).unwrap();
+    let limits = config.qp_spec(&robot).knot_limits.unwrap();
+    for (j, l) in robot.limits.iter().enumerate() {
+        assert!((limits.q_max[j] - (l.upper - 0.05)).abs() < 1e-12);
+        assert!((limits.q_min[j] - (l.lower + 0.05)).abs() < 1e-12);
+        assert!((limits.v_max[j] - 0.9 * l.velocity).abs() < 1e-12);
+    }
+}
+
+/// From states the joint limits cannot hold (beyond a limit, or too fast to stop inside
+/// it) the planner still plans: the QP's limits give way only as far as the fastest
+/// braking needs, so the plan brakes the joint at least that hard.
+#[test]
+fn a_joint_beyond_its_limit_or_too_fast_to_stop_still_gets_a_braking_plan() {
+    let mut step = load_step(&settings()).unwrap();
+    let spec = step.spec().clone();
+    let limits = spec.knot_limits.clone().unwrap();
+    let mut plan = Plan::from_accelerations(0, &state([0.0; 7], [0.0; 7]), 0.05, &[], 0);
+    let goal = Goal::reach([0.55, 0.1, 0.55]);
+    // Joint 7 (the flange's roll: the watched frames stay where they are, so no surface
+    // check refuses the plan): beyond its upper limit and moving out, and inside it but
+    // too fast to stop before it (2 rad/s, stopping takes 2 rad at 1 rad/s^2).
+    let base = [0.0, 0.5, 0.0, -1.2, 0.0, 0.8, 0.0];
+    for (q6, v6) in [(limits.q_max[6] + 0.03, 0.5), (limits.q_max[6] - 0.2, 2.0)] {
+        let mut q = base;
+        q[6] = q6;
+        let mut v = [0.0; 7];
+        v[6] = v6;
+        let s = state(q, v);
+        step.plan(&s, &goal, &mut plan, &mut realtime::clock::monotonic_ns)
+            .unwrap_or_else(|r| panic!("q6 {q6}, v6 {v6}: refused: {r:?}"));
+        let mut braking = vec![0.0; spec.steps];
+        spec.braking(6, v6, &mut braking);
+        // The slack of the relaxed limits lets the last knot's velocity exceed braking's by
+        // at most 2 slack_q / dt (an acceleration slack_q / (dt^2 / 2) less than braking
+        // in the last interval) plus slack_v.
+        let tolerance = 2.0 * RELAXATION_SLACK_Q / spec.dt + RELAXATION_SLACK_V + 1e-9;
+        let mut v_braking = v6;
+        for (k, a) in braking.iter().enumerate() {
+            v_braking += a * spec.dt;
+            assert!(
+                plan.v[k + 1][6] <= v_braking + tolerance,
+                "q6 {q6}: knot {}: v {} where braking gives {v_braking}",
+                k + 1,
+                plan.v[k + 1][6]
+            );
+        }
+        // And no position beyond what braking reaches (plus its slack).
+        let mut bounds = vec![trajectory_qp::KnotBounds::default(); spec.steps];
+        spec.knot_bounds(6, q6, v6, &mut bounds);
+        for (k, b) in bounds.iter().enumerate() {
+            assert!(plan.q[k + 1][6] <= b.q_hi + 1e-9);
+        }
+        assert!(
+            bounds[spec.steps - 1].q_hi > limits.q_max[6],
+            "the limit gave way"
+        );
+    }
 }

@@ -2,8 +2,8 @@
 //! them, run the watchdogs, and compute the torque command.
 //!
 //! - Tracking: the plan is read at `tau = t_state - t_planned_from` (its own clock, so the
-//!   planner's latency does not shift it) by [`interpolate`], consistently with the QP's
-//!   semi-implicit Euler discretisation, and tracked with
+//!   planner's latency does not shift it) by [`interpolate`], as the exact motion of the
+//!   QP's piecewise-constant acceleration, and tracked with
 //!   `tau = RNEA(q, v, a_des) + kp (q_des - q) + kd (v_des - v)` (RNEA with the joints'
 //!   viscous damping, which the plant has), saturated to the effort limits.
 //! - Hold (no plan, or the plan has run out): gravity compensation plus a damped spring to
@@ -133,10 +133,10 @@ pub fn horizon_s(plan: &Plan) -> f64 {
     plan.dt * (plan.knots.saturating_sub(1)) as f64
 }
 
-/// Reads a plan at `t` seconds after the state it was planned from, consistently with the
-/// QP's discretisation (`v_{k+1} = v_k + a_k dt`, `q_{k+1} = q_k + v_{k+1} dt`): within
-/// interval k, `a = a_k`, `v = v_k + a_k s` and `q = q_k + v_{k+1} s` (s = t - k dt), which
-/// meets every knot exactly. Before the first knot it reads the first; past the last it
+/// Reads a plan at `t` seconds after the state it was planned from, as the motion the QP's
+/// dynamics describe (a piecewise-constant acceleration): within interval k, `a = a_k`,
+/// `v = v_k + a_k s` and `q = q_k + v_k s + a_k s^2 / 2` (s = t - k dt), consistent (v is
+/// q's derivative, a is v's) and exact at every knot. Before the first knot it reads the first; past the last it
 /// holds the last knot with zero acceleration. `None` if `t` is past the horizon.
 pub fn interpolate(plan: &Plan, t: f64) -> Option<Desired> {
     let knots = plan.knots as usize;
@@ -148,7 +148,7 @@ pub fn interpolate(plan: &Plan, t: f64) -> Option<Desired> {
     let k = ((t / plan.dt).floor() as usize).min(knots - 2);
     let s = t - k as f64 * plan.dt;
     Some(Desired {
-        q: std::array::from_fn(|j| plan.q[k][j] + plan.v[k + 1][j] * s),
+        q: std::array::from_fn(|j| plan.q[k][j] + plan.v[k][j] * s + 0.5 * plan.a[k][j] * s * s),
         v: std::array::from_fn(|j| plan.v[k][j] + plan.a[k][j] * s),
         a: plan.a[k],
     })

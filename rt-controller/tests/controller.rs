@@ -37,7 +37,7 @@ fn gravity_compensation_holds_a_static_posture() {
 }
 
 #[test]
-fn interpolation_meets_every_knot_and_follows_the_discretisation() {
+fn interpolation_meets_every_knot_and_is_the_motion_of_the_plans_accelerations() {
     let w = world();
     let plant = w.plant();
     let plan = plan_from(plant.state(), 1, 0.05, 6, swing);
@@ -48,11 +48,66 @@ fn interpolation_meets_every_knot_and_follows_the_discretisation() {
     }
     let mid = interpolate(&plan, 0.075).unwrap();
     for j in 0..JOINTS {
-        assert!((mid.q[j] - (plan.q[1][j] + plan.v[2][j] * 0.025)).abs() < 1e-12);
-        assert!((mid.v[j] - (plan.v[1][j] + plan.a[1][j] * 0.025)).abs() < 1e-12);
-        assert_eq!(mid.a[j], plan.a[1][j]);
+        let (q, v, a) = (plan.q[1][j], plan.v[1][j], plan.a[1][j]);
+        assert!((mid.q[j] - (q + v * 0.025 + 0.5 * a * 0.025 * 0.025)).abs() < 1e-12);
+        assert!((mid.v[j] - (v + a * 0.025)).abs() < 1e-12);
+        assert_eq!(mid.a[j], a);
     }
     assert!(interpolate(&plan, 0.2501).is_none(), "past the horizon");
+}
+
+/// An arm that moves exactly as the plan's accelerations say (integrated here on its own,
+/// 100 trapezoidal sub-steps per millisecond, not through `interpolate`) is where the plan
+/// wants it at every cycle: the controller then commands the inverse-dynamics torque alone,
+/// with no position or velocity feedback. (Read with the former semi-implicit Euler's
+/// `q = q_k + v_{k+1} s`, the same plan gave a feedback torque of 2.8 N m here.)
+#[test]
+fn an_arm_that_follows_the_plan_exactly_gets_only_the_inverse_dynamics_torque() {
+    let w = world();
+    let plant = w.plant();
+    let mut controller = w.controller();
+    let mut robot_data = robot_model::Data::new(&w.robot);
+    let start = *plant.state();
+    let plan = plan_from(&start, 1, 0.05, 6, swing);
+    let (mut q, mut v) = (start.q, start.v);
+    let mut state = start;
+    let mut worst = 0.0f64;
+    let mut compared = 0;
+    let mut events = Vec::new();
+    let h = 1e-5;
+    for k in 0..=250u64 {
+        state.seq = start.seq + k;
+        state.sim_time_ns = start.sim_time_ns + k * 1_000_000;
+        state.q = q;
+        state.v = v;
+        let command = *controller
+            .cycle(Some(&state), Some(&plan), 0, &mut |e| events.push(e))
+            .unwrap();
+        if controller.mode() == Mode::Track && !controller.blending() {
+            let a_des = controller.desired().unwrap().a;
+            let id = robot_model::rnea_with_damping(&w.robot, &mut robot_data, &q, &v, &a_des);
+            worst = worst.max(max_abs_diff(&command.tau, id));
+            compared += 1;
+        }
+        // The arm's motion over the next millisecond under the plan's acceleration.
+        let t0 = k as f64 * 1e-3;
+        for sub in 0..100 {
+            let t = t0 + sub as f64 * h;
+            let interval = ((t + 0.5 * h) / 0.05).floor().min(4.0) as usize;
+            for j in 0..JOINTS {
+                let a = plan.a[interval][j];
+                let v_next = v[j] + a * h;
+                q[j] += 0.5 * (v[j] + v_next) * h;
+                v[j] = v_next;
+            }
+        }
+    }
+    eprintln!("{compared} tracked cycles: largest feedback torque {worst:.2e} N m");
+    assert!(compared > 200, "{compared} cycles compared ({events:?})");
+    assert!(
+        worst < 1e-6,
+        "feedback torque {worst} N m on an arm exactly on the plan"
+    );
 }
 
 #[test]

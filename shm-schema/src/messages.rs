@@ -131,7 +131,7 @@ pub mod source {
 /// it was planned from (knot 0 is that state).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("vocam.Plan/v1")]
+#[type_name("vocam.Plan/v2")]
 pub struct Plan {
     pub seq: u64,
     /// The robot state the plan starts from, and that state's simulated time.
@@ -154,9 +154,10 @@ pub struct Plan {
 }
 
 impl Plan {
-    /// A plan from `state` whose knots follow the QP's discretisation, the contract every
-    /// plan keeps: `v_{k+1} = v_k + a_k dt`, `q_{k+1} = q_k + v_{k+1} dt`, knot 0 = the
-    /// state. `accelerations` gives a_0..a_{n-1}, so the plan has n + 1 knots (at most
+    /// A plan from `state` whose knots follow the QP's dynamics, the contract every plan
+    /// keeps: the exact motion under a piecewise-constant acceleration,
+    /// `v_{k+1} = v_k + a_k dt`, `q_{k+1} = q_k + v_k dt + a_k dt^2 / 2`, knot 0 = the
+    /// state, so `q = q_k + v_k s + a_k s^2 / 2`, `v = v_k + a_k s` between the knots. `accelerations` gives a_0..a_{n-1}, so the plan has n + 1 knots (at most
     /// [`PLAN_MAX_KNOTS`]; extra accelerations are ignored).
     pub fn from_accelerations(
         seq: u64,
@@ -186,8 +187,9 @@ impl Plan {
         for (k, a) in accelerations.iter().take(n).enumerate() {
             plan.a[k] = *a;
             for j in 0..JOINTS {
-                plan.v[k + 1][j] = plan.v[k][j] + plan.a[k][j] * dt;
-                plan.q[k + 1][j] = plan.q[k][j] + plan.v[k + 1][j] * dt;
+                let (q, v, a) = (plan.q[k][j], plan.v[k][j], plan.a[k][j]);
+                plan.v[k + 1][j] = v + a * dt;
+                plan.q[k + 1][j] = q + v * dt + 0.5 * a * dt * dt;
             }
         }
         plan

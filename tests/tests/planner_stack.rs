@@ -11,6 +11,7 @@
 
 use std::time::{Duration, Instant};
 
+use planner::config::PlannerConfig;
 use planner::goal::Goal;
 use planner::qpnet::QpNet;
 use robot_model::{Data, Model, forward_kinematics};
@@ -42,7 +43,9 @@ fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
 /// The offline rollout (as `vocam eval-offline` does it): `plans` QPNet + QP plans, each
 /// from the last knot of the one before; returns the final flange error.
 fn offline_error(model: &Model, q0: &[f64], v0: &[f64], goal: [f64; 3], plans: usize) -> f64 {
-    let spec = QpSpec::default();
+    let spec = PlannerConfig::from_file(repo().join("assets/planner.toml"))
+        .unwrap()
+        .qp_spec(model);
     let mut net = QpNet::load(&repo().join(MODEL), &spec, "reach").unwrap();
     let qp = CondensedQp::new(spec.clone()).unwrap();
     let (mut q, mut v) = (q0.to_vec(), v0.to_vec());

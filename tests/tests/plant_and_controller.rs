@@ -201,8 +201,12 @@ fn the_stack_holds_tracks_hand_given_plans_and_holds_again_in_real_time() {
     for s in &tail {
         assert!(
             max_abs_diff(&s.q, &tail[0].q) < 2e-3,
-            "drift at state {}",
-            s.seq
+            "drift at state {}: {:.5} rad from state {} (tail from {:.3} s, last plan at {:.3} s)",
+            s.seq,
+            max_abs_diff(&s.q, &tail[0].q),
+            tail[0].seq,
+            end - 0.8,
+            last_plan_ns as f64 * 1e-9
         );
         assert_eq!(s.status & status::BRAKES_ENGAGED, 0);
     }
@@ -317,9 +321,11 @@ fn in_lockstep_the_arm_tracks_a_plan_over_its_horizon_then_holds() {
         worst = worst.max(max_abs_diff(&s.q, &d.q));
     }
     eprintln!("lockstep tracking: worst error {worst:.5} rad");
-    // One plan, no replanning; the plan's own discretisation (q moves with v_{k+1} inside
-    // an interval while v ramps from v_k) accounts for a few mrad. Measured: 5.6 mrad.
-    assert!(worst < 0.008, "worst tracking error {worst} rad");
+    // One plan, no replanning. The plan is the exact motion of its accelerations, so what
+    // is left is the controller's tracking of MuJoCo's arm. Measured: 0.11 mrad (5.6 mrad
+    // with the former semi-implicit plans, read with q = q_k + v_{k+1} s, which no motion
+    // with the plan's own accelerations follows).
+    assert!(worst < 0.001, "worst tracking error {worst} rad");
     assert!(
         out.contains("track -> hold (the plan ran past its horizon)"),
         "{out}"

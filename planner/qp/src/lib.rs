@@ -11,5 +11,5 @@
 pub mod condensed;
 pub mod qp;
 
-pub use condensed::{CondensedQp, CondensedWorkspace};
-pub use qp::{ClarabelQp, QpError, QpSpec};
+pub use condensed::{ActiveConstraint, CondensedQp, CondensedWorkspace, Constraint};
+pub use qp::{ClarabelQp, KnotBounds, KnotLimits, QpError, QpSpec};

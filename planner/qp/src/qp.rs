@@ -6,8 +6,16 @@
 //! `x = [q0, v0, a0, q1, v1, a1, ..., q_{n-1}, v_{n-1}, a_{n-1}, q_n, v_n]`
 //! (3 nq n + 2 nq values; 119 for the iiwa with n = 5).
 //! - Equalities: `q0, v0` = the measured state; `v_{t+1} = v_t + a_t dt`,
-//!   `q_{t+1} = q_t + v_{t+1} dt` (semi-implicit Euler).
-//! - Inequalities: `|a_t| <= a_max` per joint.
+//!   `q_{t+1} = q_t + v_t dt + a_t dt^2 / 2`: the exact motion under the piecewise-constant
+//!   acceleration, so `q = q_t + v_t s + a_t s^2 / 2`, `v = v_t + a_t s` inside interval t
+//!   meets every knot, and the acceleration bound holds at every instant, not only at knots.
+//! - Inequalities: `|a_t| <= a_max` per joint and, with [`KnotLimits`], the joint position
+//!   and velocity limits at every knot after the first. Each joint's `q_t`, `v_t` are linear
+//!   in that joint's accelerations only, so the QP still splits per joint.
+//! - Always feasible: the limits are relaxed, knot by knot, by what the fastest braking the
+//!   acceleration bounds allow ([`QpSpec::braking`]) would violate them. From a state inside
+//!   the limits that can stop inside them nothing is relaxed; from one beyond a limit or too
+//!   fast to stop in time the plan may do no worse than braking ([`QpSpec::knot_bounds`]).
 //! - Cost: `1/2 x'Qx + q'x` with `Q = 0.5 diag(relu(w)) + eps I` and `q = -Q x_nom`.
 //!
 //! [`ClarabelQp`] solves it with clarabel in the full space, keeping one solver set up and
@@ -22,6 +30,10 @@ use clarabel::solver::{
 pub const REFERENCE_A_MAX: [f64; 7] = [2.5, 2.5, 2.5, 1.5, 1.5, 1.5, 1.0];
 /// Regularisation of the cost's diagonal.
 pub const COST_EPS: f64 = 1.0;
+/// How far beyond the fastest braking a relaxed knot limit lies ([`QpSpec::knot_bounds`]):
+/// position (rad) and velocity (rad/s).
+pub const RELAXATION_SLACK_Q: f64 = 1e-4;
+pub const RELAXATION_SLACK_V: f64 = 1e-3;
 
 /// Dimensions and limits of the trajectory QP.
 #[derive(Debug, Clone, PartialEq)]
@@ -31,16 +43,39 @@ pub struct QpSpec {
     pub steps: usize,
     pub dt: f64,
     pub a_max: Vec<f64>,
+    /// Joint position and velocity limits at the knots, if any.
+    pub knot_limits: Option<KnotLimits>,
+}
+
+/// The joint limits every knot after the first keeps (the planner's: the URDF's, less its
+/// margins), per joint.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KnotLimits {
+    pub q_min: Vec<f64>,
+    pub q_max: Vec<f64>,
+    /// |v| <= v_max.
+    pub v_max: Vec<f64>,
+}
+
+/// One knot's limits for one joint after the braking relaxation ([`QpSpec::knot_bounds`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct KnotBounds {
+    pub q_lo: f64,
+    pub q_hi: f64,
+    /// |v| <= v_hi.
+    pub v_hi: f64,
 }
 
 impl Default for QpSpec {
-    /// The reference problem: 7 joints, 5 steps of 0.05 s, the reference limits.
+    /// The reference problem: 7 joints, 5 steps of 0.05 s, the reference acceleration
+    /// limits, no position or velocity limits (the planner adds the robot's).
     fn default() -> Self {
         Self {
             joints: 7,
             steps: 5,
             dt: 0.05,
             a_max: REFERENCE_A_MAX.to_vec(),
+            knot_limits: None,
         }
     }
 }
@@ -62,6 +97,10 @@ pub enum QpError {
     Infeasible,
     #[error("the QP solver stopped without converging: {0}")]
     NotConverged(String),
+    /// The per-joint solver's failures (a constant message: its hot path allocates nothing,
+    /// not even on failure).
+    #[error("the QP solver failed: {0}")]
+    NotSolved(&'static str),
     #[error("the QP solver refused the problem: {0}")]
     Setup(#[source] clarabel::solver::SolverError),
     #[error("the QP solver refused the new data: {0}")]
@@ -89,7 +128,85 @@ impl QpSpec {
                 self.a_max
             )));
         }
+        if let Some(l) = &self.knot_limits {
+            for (name, values) in [
+                ("q_min", &l.q_min),
+                ("q_max", &l.q_max),
+                ("v_max", &l.v_max),
+            ] {
+                if values.len() != self.joints || values.iter().any(|x| !x.is_finite()) {
+                    return Err(QpError::BadSpec(format!(
+                        "knot limits {name} = {values:?}: need {} finite values",
+                        self.joints
+                    )));
+                }
+            }
+            for j in 0..self.joints {
+                if l.q_min[j] >= l.q_max[j] || l.v_max[j] <= 0.0 {
+                    return Err(QpError::BadSpec(format!(
+                        "joint {j}: position limits [{}, {}] and velocity limit {} must be \
+                         an interval and > 0",
+                        l.q_min[j], l.q_max[j], l.v_max[j]
+                    )));
+                }
+            }
+        }
         Ok(())
+    }
+
+    /// The fastest braking of joint `j` from velocity `v0` the acceleration bound allows:
+    /// each interval takes the acceleration that stops the joint, clamped to the bound, so
+    /// the velocity falls to zero as fast as it can and stays there (`steps` values).
+    pub fn braking(&self, j: usize, v0: f64, accelerations: &mut [f64]) {
+        let mut v = v0;
+        for a in accelerations.iter_mut().take(self.steps) {
+            *a = self.braking_acceleration(j, v);
+            v += *a * self.dt;
+        }
+    }
+
+    fn braking_acceleration(&self, j: usize, v: f64) -> f64 {
+        (-v / self.dt).clamp(-self.a_max[j], self.a_max[j])
+    }
+
+    /// Joint `j`'s limits at knots 1..=steps (`out[t - 1]`) from the measured (q0, v0):
+    /// the [`KnotLimits`] widened, where needed, to a little beyond the fastest braking
+    /// ([`QpSpec::braking`]; [`RELAXATION_SLACK_Q`], [`RELAXATION_SLACK_V`]), which
+    /// therefore always satisfies them: the QP is feasible from any state. Nothing is
+    /// widened when braking stays inside the limits. Without
+    /// knot limits every bound is infinite.
+    pub fn knot_bounds(&self, j: usize, q0: f64, v0: f64, out: &mut [KnotBounds]) {
+        let Some(l) = &self.knot_limits else {
+            out.fill(KnotBounds {
+                q_lo: f64::NEG_INFINITY,
+                q_hi: f64::INFINITY,
+                v_hi: f64::INFINITY,
+            });
+            return;
+        };
+        let dt = self.dt;
+        let (mut q, mut v) = (q0, v0);
+        for bounds in out.iter_mut().take(self.steps) {
+            let a = self.braking_acceleration(j, v);
+            q += v * dt + 0.5 * a * dt * dt;
+            v += a * dt;
+            // Where braking itself breaks a limit, the bound lies a little beyond it, so
+            // that braking is strictly inside and the QP keeps an interior (a bound met
+            // exactly would leave the accelerations before it a single value).
+            let widen = |limit: f64, reached: f64, beyond: bool, slack: f64| {
+                if beyond { reached + slack } else { limit }
+            };
+            *bounds = KnotBounds {
+                q_lo: -widen(-l.q_min[j], -q, q < l.q_min[j], RELAXATION_SLACK_Q),
+                q_hi: widen(l.q_max[j], q, q > l.q_max[j], RELAXATION_SLACK_Q),
+                v_hi: widen(
+                    l.v_max[j],
+                    v.abs(),
+                    v.abs() > l.v_max[j],
+                    RELAXATION_SLACK_V,
+                ),
+            };
+        }
     }
 
     /// Length of the decision vector.
@@ -102,9 +219,16 @@ impl QpSpec {
         2 * self.joints + 2 * self.joints * self.steps
     }
 
-    /// Inequality rows: upper then lower acceleration bound, per step and joint.
+    /// Inequality rows: upper then lower acceleration bound, per step and joint; with knot
+    /// limits then upper and lower position bound and upper and lower velocity bound, per
+    /// knot 1..=steps and joint.
     pub fn inequalities(&self) -> usize {
-        2 * self.joints * self.steps
+        let per_block = self.joints * self.steps;
+        if self.knot_limits.is_some() {
+            6 * per_block
+        } else {
+            2 * per_block
+        }
     }
 
     /// Index of q_t[j] (t in 0..=steps).
@@ -152,17 +276,19 @@ impl QpSpec {
                 row += 1;
             }
             for j in 0..nq {
-                // q_{t+1} - q_t - dt v_{t+1} = 0
+                // q_{t+1} - q_t - dt v_t - dt^2 / 2 a_t = 0
                 triplets.push((row, self.q(t + 1, j), 1.0));
                 triplets.push((row, self.q(t, j), -1.0));
-                triplets.push((row, self.v(t + 1, j), -dt));
+                triplets.push((row, self.v(t, j), -dt));
+                triplets.push((row, self.a(t, j), -0.5 * dt * dt));
                 row += 1;
             }
         }
     }
 
     /// All constraint rows in clarabel's form `A x + s = b`: equalities, then `a <= a_max`
-    /// and `-a <= a_max`.
+    /// and `-a <= a_max`, then with knot limits `q <= q_hi`, `-q <= -q_lo`, `v <= v_hi`,
+    /// `-v <= v_hi` (knots 1..=steps).
     pub fn constraint_triplets(&self) -> Vec<(usize, usize, f64)> {
         let mut triplets = Vec::new();
         self.equality_rows(&mut triplets);
@@ -175,18 +301,50 @@ impl QpSpec {
                 }
             }
         }
+        if self.knot_limits.is_some() {
+            let position = |t, j| self.q(t, j);
+            let velocity = |t, j| self.v(t, j);
+            for (index, sign) in [
+                (&position as &dyn Fn(usize, usize) -> usize, 1.0),
+                (&position, -1.0),
+                (&velocity, 1.0),
+                (&velocity, -1.0),
+            ] {
+                for t in 1..=self.steps {
+                    for j in 0..self.joints {
+                        triplets.push((row, index(t, j), sign));
+                        row += 1;
+                    }
+                }
+            }
+        }
         triplets
     }
 
     /// The right-hand side `b` for the measured state.
     pub fn constraint_rhs(&self, q0: &[f64], v0: &[f64], b: &mut [f64]) {
-        let nq = self.joints;
+        let (nq, m) = (self.joints, self.steps);
         b.fill(0.0);
         b[..nq].copy_from_slice(q0);
         b[nq..2 * nq].copy_from_slice(v0);
         let e = self.equalities();
-        for k in 0..self.inequalities() {
+        for k in 0..2 * nq * m {
             b[e + k] = self.a_max[k % nq];
+        }
+        if self.knot_limits.is_some() {
+            let block = nq * m;
+            let base = e + 2 * block;
+            let mut knots = vec![KnotBounds::default(); m];
+            for j in 0..nq {
+                self.knot_bounds(j, q0[j], v0[j], &mut knots);
+                for (t, k) in knots.iter().enumerate() {
+                    let i = t * nq + j;
+                    b[base + i] = k.q_hi;
+                    b[base + block + i] = -k.q_lo;
+                    b[base + 2 * block + i] = k.v_hi;
+                    b[base + 3 * block + i] = k.v_hi;
+                }
+            }
         }
     }
 }

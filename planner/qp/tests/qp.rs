@@ -1,12 +1,32 @@
 //! The trajectory QP: clarabel's solution against a dense KKT solve, the condensed
 //! active-set solver against clarabel, the implicit-differentiation gradients against
-//! central finite differences (with active acceleration bounds), and bad input refused.
+//! central finite differences (with active acceleration bounds and joint limits), plans
+//! from states beyond the limits, and bad input refused. Each test runs on the reference
+//! problem without joint limits and on one with narrow ones ([`limited`]), from states
+//! partly beyond them, so that the limits bind often.
 
 use nalgebra::{DMatrix, DVector};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
-use trajectory_qp::condensed::{Bound, CondensedQp};
-use trajectory_qp::qp::{ClarabelQp, QpError, QpSpec};
+use trajectory_qp::condensed::{CondensedQp, Constraint};
+use trajectory_qp::qp::{ClarabelQp, KnotBounds, KnotLimits, QpError, QpSpec};
+
+/// The reference problem with narrow joint limits (|q| <= 0.6 rad, |v| <= 0.4 rad/s), which
+/// [`instance`]'s states (|q0| < 0.8, |v0| < 0.8) partly start beyond.
+fn limited() -> QpSpec {
+    QpSpec {
+        knot_limits: Some(KnotLimits {
+            q_min: vec![-0.6; 7],
+            q_max: vec![0.6; 7],
+            v_max: vec![0.4; 7],
+        }),
+        ..QpSpec::default()
+    }
+}
+
+fn specs() -> [(&'static str, QpSpec); 2] {
+    [("reference", QpSpec::default()), ("limited", limited())]
+}
 
 struct Instance {
     q0: Vec<f64>,
@@ -21,8 +41,8 @@ fn instance(spec: &QpSpec, rng: &mut StdRng, reach: f64) -> Instance {
     let n = spec.vars();
     let nq = spec.joints;
     Instance {
-        q0: (0..nq).map(|_| rng.random_range(-1.0..1.0)).collect(),
-        v0: (0..nq).map(|_| rng.random_range(-0.5..0.5)).collect(),
+        q0: (0..nq).map(|_| rng.random_range(-0.8..0.8)).collect(),
+        v0: (0..nq).map(|_| rng.random_range(-0.8..0.8)).collect(),
         w: (0..n)
             .map(|_| {
                 let w: f64 = rng.random_range(0.05..3.0);
@@ -38,6 +58,40 @@ fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
         .zip(b)
         .map(|(x, y)| (x - y).abs())
         .fold(0.0, f64::max)
+}
+
+/// The rows of `active` that are independent of the QP's equalities and of the rows kept
+/// before them (a knot-1 limit met with the acceleration bound it implies, at a degenerate
+/// vertex, is one constraint written twice).
+fn independent_rows(spec: &QpSpec, active: &[(usize, f64)]) -> Vec<(usize, f64)> {
+    let n = spec.vars();
+    let e = spec.equalities();
+    let mut rows: Vec<Vec<f64>> = vec![vec![0.0; n]; e];
+    for (r, c, v) in spec.constraint_triplets() {
+        if r < e {
+            rows[r][c] += v;
+        }
+    }
+    let rank = |rows: &[Vec<f64>]| {
+        let m = DMatrix::from_fn(rows.len(), n, |r, c| rows[r][c]);
+        m.svd(false, false)
+            .singular_values
+            .iter()
+            .filter(|s| **s > 1e-9)
+            .count()
+    };
+    let mut kept = Vec::new();
+    for &(var, value) in active {
+        let mut row = vec![0.0; n];
+        row[var] = 1.0;
+        rows.push(row);
+        if rank(&rows) == rows.len() {
+            kept.push((var, value));
+        } else {
+            rows.pop();
+        }
+    }
+    kept
 }
 
 /// The QP's KKT system with the given bounds held as equalities, solved densely.
@@ -74,74 +128,207 @@ fn dense_kkt(spec: &QpSpec, inst: &Instance, active: &[(usize, f64)]) -> Vec<f64
     solution.as_slice()[..n].to_vec()
 }
 
+/// The variable each inequality row of the full-space QP bounds, and the value it holds
+/// the variable at when active (every row bounds one variable).
+fn inequality_row(spec: &QpSpec, b: &[f64], row: usize) -> (usize, f64) {
+    let (nq, m) = (spec.joints, spec.steps);
+    let block = nq * m;
+    let value = b[spec.equalities() + row];
+    let (kind, i) = (row / block, row % block);
+    let (t, j) = (i / nq, i % nq);
+    match kind {
+        0 => (spec.a(t, j), value),
+        1 => (spec.a(t, j), -value),
+        2 => (spec.q(t + 1, j), value),
+        3 => (spec.q(t + 1, j), -value),
+        4 => (spec.v(t + 1, j), value),
+        _ => (spec.v(t + 1, j), -value),
+    }
+}
+
+/// Joint j's knot bounds at knots 1..=steps for the instance's state.
+fn knot_bounds(spec: &QpSpec, inst: &Instance, j: usize) -> Vec<KnotBounds> {
+    let mut out = vec![KnotBounds::default(); spec.steps];
+    spec.knot_bounds(j, inst.q0[j], inst.v0[j], &mut out);
+    out
+}
+
+/// Every bound and the exact dynamics hold in `x`.
+fn assert_feasible(spec: &QpSpec, inst: &Instance, x: &[f64], what: &str) {
+    let dt = spec.dt;
+    for j in 0..spec.joints {
+        let bounds = knot_bounds(spec, inst, j);
+        assert!((x[spec.q(0, j)] - inst.q0[j]).abs() < 1e-9, "{what}");
+        assert!((x[spec.v(0, j)] - inst.v0[j]).abs() < 1e-9, "{what}");
+        for t in 0..spec.steps {
+            let a = x[spec.a(t, j)];
+            assert!(a.abs() <= spec.a_max[j] + 1e-7, "{what}: a[{t}][{j}] = {a}");
+            let v_next = x[spec.v(t, j)] + a * dt;
+            assert!((x[spec.v(t + 1, j)] - v_next).abs() < 1e-9, "{what}");
+            let q_next = x[spec.q(t, j)] + x[spec.v(t, j)] * dt + 0.5 * a * dt * dt;
+            assert!((x[spec.q(t + 1, j)] - q_next).abs() < 1e-9, "{what}");
+            let k = bounds[t];
+            let (q, v) = (x[spec.q(t + 1, j)], x[spec.v(t + 1, j)]);
+            assert!(
+                q >= k.q_lo - 1e-7 && q <= k.q_hi + 1e-7,
+                "{what}: q {q} {k:?}"
+            );
+            assert!(v.abs() <= k.v_hi + 1e-7, "{what}: v {v} {k:?}");
+        }
+    }
+}
+
 #[test]
 fn clarabel_agrees_with_a_dense_kkt_solve() {
-    let spec = QpSpec::default();
-    assert_eq!(spec.vars(), 119);
-    let mut qp = ClarabelQp::new(spec.clone()).unwrap();
-    let mut rng = StdRng::seed_from_u64(1);
-    let mut active_seen = 0;
-    for trial in 0..20 {
-        let inst = instance(&spec, &mut rng, if trial % 2 == 0 { 0.3 } else { 5.0 });
-        let sol = qp.solve(&inst.q0, &inst.v0, &inst.w, &inst.x_nom).unwrap();
-        // Bounds whose multiplier is clearly positive are active.
-        let na = spec.joints * spec.steps;
-        let mut active = Vec::new();
-        for k in 0..na {
-            let (t, j) = (k / spec.joints, k % spec.joints);
-            if sol.inequality_duals[k] > 1e-6 {
-                active.push((spec.a(t, j), spec.a_max[j]));
-            }
-            if sol.inequality_duals[na + k] > 1e-6 {
-                active.push((spec.a(t, j), -spec.a_max[j]));
-            }
+    assert_eq!(QpSpec::default().vars(), 119);
+    for (name, spec) in specs() {
+        let mut qp = ClarabelQp::new(spec.clone()).unwrap();
+        let mut rng = StdRng::seed_from_u64(1);
+        let mut active_seen = 0;
+        let mut b = vec![0.0; spec.equalities() + spec.inequalities()];
+        for trial in 0..20 {
+            let inst = instance(&spec, &mut rng, if trial % 2 == 0 { 0.3 } else { 5.0 });
+            let sol = qp.solve(&inst.q0, &inst.v0, &inst.w, &inst.x_nom).unwrap();
+            spec.constraint_rhs(&inst.q0, &inst.v0, &mut b);
+            // Rows whose multiplier is clearly positive, or that the solution meets, are
+            // active (a row met with a multiplier near 0 changes nothing when held).
+            let active: Vec<(usize, f64)> = (0..spec.inequalities())
+                .map(|r| (r, inequality_row(&spec, &b, r)))
+                .filter(|&(r, (var, value))| {
+                    sol.inequality_duals[r] > 1e-6 || (sol.x[var] - value).abs() < 1e-8
+                })
+                .map(|(_, row)| row)
+                .collect();
+            active_seen += active.len();
+            let reference = dense_kkt(&spec, &inst, &independent_rows(&spec, &active));
+            let err = max_abs_diff(&sol.x, &reference);
+            assert!(
+                err < 1e-7,
+                "{name} trial {trial}: clarabel vs KKT differ by {err}"
+            );
+            assert_feasible(&spec, &inst, &sol.x, name);
         }
-        active_seen += active.len();
-        let reference = dense_kkt(&spec, &inst, &active);
-        let err = max_abs_diff(&sol.x, &reference);
-        assert!(err < 1e-7, "trial {trial}: clarabel vs KKT differ by {err}");
-        // Every bound holds and the dynamics hold.
-        for t in 0..spec.steps {
-            for j in 0..spec.joints {
-                assert!(sol.x[spec.a(t, j)].abs() <= spec.a_max[j] + 1e-8);
-                let v_next = sol.x[spec.v(t, j)] + sol.x[spec.a(t, j)] * spec.dt;
-                assert!((sol.x[spec.v(t + 1, j)] - v_next).abs() < 1e-9);
-                let q_next = sol.x[spec.q(t, j)] + sol.x[spec.v(t + 1, j)] * spec.dt;
-                assert!((sol.x[spec.q(t + 1, j)] - q_next).abs() < 1e-9);
-            }
-        }
-        assert!(max_abs_diff(&sol.x[..7], &inst.q0) < 1e-9);
+        assert!(
+            active_seen > 20,
+            "{name}: the instances exercised active bounds ({active_seen})"
+        );
     }
-    assert!(
-        active_seen > 20,
-        "the instances exercised active bounds ({active_seen})"
-    );
 }
 
 #[test]
 fn the_condensed_solver_agrees_with_clarabel() {
-    let spec = QpSpec::default();
-    let mut qp = ClarabelQp::new(spec.clone()).unwrap();
-    let condensed = CondensedQp::new(spec.clone()).unwrap();
-    let mut rng = StdRng::seed_from_u64(2);
-    let mut active_seen = 0;
-    for trial in 0..50 {
-        let inst = instance(&spec, &mut rng, if trial % 2 == 0 { 0.3 } else { 8.0 });
-        let a = qp.solve(&inst.q0, &inst.v0, &inst.w, &inst.x_nom).unwrap();
-        let b = condensed
-            .solve(&inst.q0, &inst.v0, &inst.w, &inst.x_nom)
-            .unwrap();
-        active_seen += b.bounds.iter().filter(|b| **b != Bound::Free).count();
-        let err = max_abs_diff(&a.x, &b.x);
+    for (name, spec) in specs() {
+        let mut qp = ClarabelQp::new(spec.clone()).unwrap();
+        let condensed = CondensedQp::new(spec.clone()).unwrap();
+        let mut rng = StdRng::seed_from_u64(2);
+        let (mut accelerations, mut limits) = (0, 0);
+        for trial in 0..200 {
+            let inst = instance(&spec, &mut rng, if trial % 2 == 0 { 0.3 } else { 8.0 });
+            let a = qp.solve(&inst.q0, &inst.v0, &inst.w, &inst.x_nom).unwrap();
+            let b = condensed
+                .solve(&inst.q0, &inst.v0, &inst.w, &inst.x_nom)
+                .unwrap();
+            for active in &b.active {
+                match active.constraint {
+                    Constraint::Acceleration { .. } => accelerations += 1,
+                    _ => limits += 1,
+                }
+                assert!(active.multiplier >= 0.0, "{name}: {active:?}");
+            }
+            let err = max_abs_diff(&a.x, &b.x);
+            assert!(
+                err < 1e-6,
+                "{name} trial {trial}: condensed vs clarabel differ by {err}"
+            );
+            assert_feasible(&spec, &inst, &b.x, name);
+        }
         assert!(
-            err < 1e-6,
-            "trial {trial}: condensed vs clarabel differ by {err}"
+            accelerations > 100,
+            "{name}: {accelerations} active acceleration bounds"
         );
+        if spec.knot_limits.is_some() {
+            assert!(limits > 100, "{name}: {limits} active joint limits");
+        }
+    }
+}
+
+#[test]
+fn a_plan_is_found_from_any_state_and_keeps_the_limits_where_braking_can() {
+    let spec = limited();
+    let limits = spec.knot_limits.clone().unwrap();
+    let condensed = CondensedQp::new(spec.clone()).unwrap();
+    let mut ws = condensed.workspace();
+    let mut rng = StdRng::seed_from_u64(4);
+    let (mut beyond, mut kept) = (0, 0);
+    for trial in 0..2000 {
+        let mut inst = instance(&spec, &mut rng, if trial % 2 == 0 { 0.5 } else { 10.0 });
+        // States far beyond the limits too: 3x the position range, 5x the speed.
+        if trial % 4 == 3 {
+            for j in 0..spec.joints {
+                inst.q0[j] = rng.random_range(-1.8..1.8);
+                inst.v0[j] = rng.random_range(-2.0..2.0);
+            }
+        }
+        condensed
+            .solve_in(&mut ws, &inst.q0, &inst.v0, &inst.w, &inst.x_nom)
+            .unwrap_or_else(|e| panic!("trial {trial}: no plan: {e}"));
+        let x = &ws.solution.x;
+        assert_feasible(&spec, &inst, x, "beyond");
+        for j in 0..spec.joints {
+            // Braking from this state stays inside the limits: so must the plan.
+            let bounds = knot_bounds(&spec, &inst, j);
+            let braking_inside = bounds.iter().all(|k| {
+                k.q_lo == limits.q_min[j] && k.q_hi == limits.q_max[j] && k.v_hi == limits.v_max[j]
+            });
+            let inside = (1..=spec.steps).all(|t| {
+                let (q, v) = (x[spec.q(t, j)], x[spec.v(t, j)]);
+                q >= limits.q_min[j] - 1e-7
+                    && q <= limits.q_max[j] + 1e-7
+                    && v.abs() <= limits.v_max[j] + 1e-7
+            });
+            if braking_inside {
+                assert!(
+                    inside,
+                    "trial {trial} joint {j}: left the limits though braking would not"
+                );
+                kept += 1;
+            } else {
+                beyond += 1;
+            }
+        }
     }
     assert!(
-        active_seen > 50,
-        "{active_seen} active bounds over the trials"
+        beyond > 2000 && kept > 2000,
+        "{beyond} joints beyond, {kept} kept"
     );
+}
+
+/// The constraints `x` meets with equality (to 1e-9), by joint, kind, knot and side: the
+/// finite differences are valid while this set stays the same. (Not the solver's working
+/// set: at a degenerate vertex two equivalent working sets describe the same solution.)
+fn tight(spec: &QpSpec, inst: &Instance, x: &[f64]) -> Vec<(usize, char, usize, bool)> {
+    let mut out = Vec::new();
+    for j in 0..spec.joints {
+        let bounds = knot_bounds(spec, inst, j);
+        for t in 0..spec.steps {
+            let (a, u) = (x[spec.a(t, j)], spec.a_max[j]);
+            let k = bounds[t];
+            let (q, v) = (x[spec.q(t + 1, j)], x[spec.v(t + 1, j)]);
+            for (kind, value, lo, hi) in [
+                ('a', a, -u, u),
+                ('q', q, k.q_lo, k.q_hi),
+                ('v', v, -k.v_hi, k.v_hi),
+            ] {
+                if (value - hi).abs() < 1e-9 {
+                    out.push((j, kind, t, true));
+                }
+                if (value - lo).abs() < 1e-9 {
+                    out.push((j, kind, t, false));
+                }
+            }
+        }
+    }
+    out
 }
 
 /// A smooth loss of the solution for the gradient checks.
@@ -157,25 +344,42 @@ fn loss(x: &[f64], target: &[f64]) -> (f64, Vec<f64>) {
 }
 
 #[test]
-fn gradients_match_central_finite_differences_with_active_bounds() {
-    let spec = QpSpec::default();
+fn gradients_match_central_finite_differences_with_active_constraints() {
+    for (name, spec) in specs() {
+        gradients_match_finite_differences(name, spec);
+    }
+}
+
+fn gradients_match_finite_differences(name: &str, spec: QpSpec) {
     let qp = CondensedQp::new(spec.clone()).unwrap();
     let mut rng = StdRng::seed_from_u64(3);
     let n = spec.vars();
-    let mut with_active = 0;
+    let (mut with_active, mut with_limits) = (0, 0);
     for trial in 0..12 {
         let inst = instance(&spec, &mut rng, if trial % 3 == 0 { 0.3 } else { 6.0 });
         let target: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
         let sol = qp.solve(&inst.q0, &inst.v0, &inst.w, &inst.x_nom).unwrap();
-        if sol.bounds.iter().any(|b| *b != Bound::Free) {
+        if !sol.active.is_empty() {
             with_active += 1;
         }
+        if sol
+            .active
+            .iter()
+            .any(|a| !matches!(a.constraint, Constraint::Acceleration { .. }))
+        {
+            with_limits += 1;
+        }
+        let binding = tight(&spec, &inst, &sol.x);
         let (_, g) = loss(&sol.x, &target);
         let grad = qp.backward(&inst.w, &inst.x_nom, &sol, &g);
         let h = 1e-6;
         let at = |w: &[f64], x_nom: &[f64]| {
             let s = qp.solve(&inst.q0, &inst.v0, w, x_nom).unwrap();
-            assert_eq!(s.bounds, sol.bounds, "the step changed the active set");
+            assert_eq!(
+                tight(&spec, &inst, &s.x),
+                binding,
+                "the step changed the active set"
+            );
             loss(&s.x, &target).0
         };
         let scale = grad
@@ -194,7 +398,7 @@ fn gradients_match_central_finite_differences_with_active_bounds() {
             let err = (fd - grad.w[i]).abs() / scale;
             assert!(
                 err < 1e-4,
-                "trial {trial} dL/dw[{i}]: fd {fd} vs {}",
+                "{name} trial {trial} dL/dw[{i}]: fd {fd} vs {}",
                 grad.w[i]
             );
             let mut xp = inst.x_nom.clone();
@@ -205,12 +409,21 @@ fn gradients_match_central_finite_differences_with_active_bounds() {
             let err = (fd - grad.x_nom[i]).abs() / scale;
             assert!(
                 err < 1e-4,
-                "trial {trial} dL/dx_nom[{i}]: fd {fd} vs {}",
+                "{name} trial {trial} dL/dx_nom[{i}]: fd {fd} vs {}",
                 grad.x_nom[i]
             );
         }
     }
-    assert!(with_active >= 6, "{with_active} trials with active bounds");
+    assert!(
+        with_active >= 6,
+        "{name}: {with_active} trials with active bounds"
+    );
+    if spec.knot_limits.is_some() {
+        assert!(
+            with_limits >= 6,
+            "{name}: {with_limits} trials with active limits"
+        );
+    }
 }
 
 #[test]
@@ -246,6 +459,13 @@ fn bad_input_is_refused_with_a_typed_error() {
         ..QpSpec::default()
     };
     assert!(matches!(CondensedQp::new(bad), Err(QpError::BadSpec(_))));
+    let mut bad = limited();
+    bad.knot_limits.as_mut().unwrap().q_max[2] = -1.0;
+    let err = CondensedQp::new(bad).err().unwrap();
+    assert!(err.to_string().contains("joint 2"), "{err}");
+    let mut bad = limited();
+    bad.knot_limits.as_mut().unwrap().v_max.pop();
+    assert!(matches!(ClarabelQp::new(bad), Err(QpError::BadSpec(_))));
     // The solver keeps working after refused input.
     assert!(qp.solve(&zeros, &zeros, &w, &x).is_ok());
 }

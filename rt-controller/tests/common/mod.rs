@@ -53,7 +53,7 @@ impl World {
 }
 
 /// A plan from `state`: `knots` knots `dt` apart, accelerations `accel(t)` (t from the
-/// state's time), integrated with the QP's semi-implicit Euler so the plan is consistent.
+/// state's time), integrated as the QP does (the exact motion under each constant acceleration).
 pub fn plan_from(
     state: &RobotState,
     seq: u64,

@@ -1,9 +1,10 @@
-//! `vocam bench qp`: time per solve of the trajectory QP (the reference 119-variable
-//! problem) by clarabel in the full space and by the condensed active-set solver, and of
+//! `vocam bench qp`: time per solve of the trajectory QP (the planner's 119-variable
+//! problem, with the robot's joint limits at the knots) by clarabel in the full space and by the condensed active-set solver, and of
 //! the implicit-differentiation backward pass, on the same random instances in one run.
-//! Instances: random measured states, weights in [0.05, 3] (a fifth negative, i.e. at the
+//! Instances: random measured states (half of them with some joints near or beyond a
+//! limit and moving towards it), weights in [0.05, 3] (a fifth negative, i.e. at the
 //! regularisation only) and nominal trajectories in +-`reach`, so that a share of the
-//! acceleration bounds is active, as in data generation. With `--model`, also the QPNet's
+//! acceleration bounds and of the knot limits is active. With `--model`, also the QPNet's
 //! inference and a whole planner step (network, then the QP on its cost).
 
 use std::hint::black_box;
@@ -14,7 +15,7 @@ use rand::{Rng, SeedableRng};
 use realtime::clock::monotonic_ns;
 use realtime::{Percentiles, percentiles};
 use serde::Serialize;
-use trajectory_qp::condensed::{Bound, CondensedQp};
+use trajectory_qp::condensed::{CondensedQp, Constraint};
 use trajectory_qp::qp::{ClarabelQp, QpSpec};
 
 #[derive(Debug, Clone, Serialize)]
@@ -29,8 +30,12 @@ pub struct QpBenchReport {
     pub rows: Vec<QpBenchRow>,
     /// Share of acceleration bounds active at the solutions.
     pub active_bound_share: f64,
-    /// Largest difference between the two solvers' solutions.
+    /// Share of knot limits (a joint's position or velocity at a knot) active.
+    pub active_limit_share: f64,
+    /// Largest difference between the two solvers' solutions (where clarabel converged).
     pub max_solver_difference: f64,
+    /// Instances clarabel did not solve to its tolerances.
+    pub clarabel_unsolved: usize,
 }
 
 fn histogram() -> hdrhistogram::Histogram<u64> {
@@ -38,12 +43,12 @@ fn histogram() -> hdrhistogram::Histogram<u64> {
 }
 
 pub fn bench_qp(
+    spec: &QpSpec,
     calls: usize,
     seed: u64,
     reach: f64,
     mut qpnet: Option<planner::qpnet::QpNet>,
 ) -> anyhow::Result<QpBenchReport> {
-    let spec = QpSpec::default();
     let n = spec.vars();
     let mut clarabel = ClarabelQp::new(spec.clone())?;
     let condensed = CondensedQp::new(spec.clone())?;
@@ -60,10 +65,27 @@ pub fn bench_qp(
     let (mut hc, mut hd, mut hb, mut hn) = (histogram(), histogram(), histogram(), histogram());
     let mut hp = histogram();
     let mut prediction = vec![0.0; 2 * n];
-    let (mut active, mut bounds, mut worst) = (0usize, 0usize, 0.0f64);
+    let (mut active, mut limits, mut worst) = (0usize, 0usize, 0.0f64);
+    let mut clarabel_unsolved = 0;
     for _ in 0..calls {
-        let q0: Vec<f64> = (0..7).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let v0: Vec<f64> = (0..7).map(|_| rng.random_range(-0.5..0.5)).collect();
+        let (mut q0, mut v0): (Vec<f64>, Vec<f64>) = (0..7)
+            .map(|_| (rng.random_range(-1.0..1.0), rng.random_range(-0.5..0.5)))
+            .unzip();
+        // Half the instances put some joints near a limit (up to 0.05 rad beyond, up to
+        // 0.15 inside) and moving towards it, so that the knot limits bind.
+        if let (Some(limits), true) = (&spec.knot_limits, rng.random_bool(0.5)) {
+            for j in 0..7 {
+                if rng.random_bool(0.5) {
+                    let inside = rng.random_range(-0.05..0.15);
+                    let speed = rng.random_range(0.0..1.5);
+                    (q0[j], v0[j]) = if rng.random_bool(0.5) {
+                        (limits.q_max[j] - inside, speed)
+                    } else {
+                        (limits.q_min[j] + inside, -speed)
+                    };
+                }
+            }
+        }
         let w: Vec<f64> = (0..n)
             .map(|_| {
                 let w: f64 = rng.random_range(0.05..3.0);
@@ -72,7 +94,9 @@ pub fn bench_qp(
             .collect();
         let x_nom: Vec<f64> = (0..n).map(|_| rng.random_range(-reach..reach)).collect();
         let t0 = monotonic_ns();
-        let a = clarabel.solve(&q0, &v0, &w, &x_nom)?;
+        // Clarabel stops short of its tight tolerances on a few degenerate instances near
+        // the limits ("AlmostSolved"): counted, and left out of the solvers' comparison.
+        let a = clarabel.solve(&q0, &v0, &w, &x_nom);
         let t1 = monotonic_ns();
         let b = condensed.solve(&q0, &v0, &w, &x_nom)?;
         let t2 = monotonic_ns();
@@ -95,18 +119,28 @@ pub fn bench_qp(
             hp.saturating_record((monotonic_ns() - t4).max(1));
             black_box(&planned);
         }
-        black_box((&a, &grad));
+        black_box((a.is_ok(), &grad));
         hc.saturating_record((t1 - t0).max(1));
         hd.saturating_record((t2 - t1).max(1));
         hb.saturating_record((t3 - t2).max(1));
-        active += b.bounds.iter().filter(|k| **k != Bound::Free).count();
-        bounds += b.bounds.len();
-        worst = worst.max(
-            a.x.iter()
-                .zip(&b.x)
-                .map(|(p, q)| (p - q).abs())
-                .fold(0.0, f64::max),
-        );
+        let accelerations = b
+            .active
+            .iter()
+            .filter(|a| matches!(a.constraint, Constraint::Acceleration { .. }))
+            .count();
+        active += accelerations;
+        limits += b.active.len() - accelerations;
+        match &a {
+            Ok(a) => {
+                worst = worst.max(
+                    a.x.iter()
+                        .zip(&b.x)
+                        .map(|(p, q)| (p - q).abs())
+                        .fold(0.0, f64::max),
+                )
+            }
+            Err(_) => clarabel_unsolved += 1,
+        }
         bar.inc(1);
     }
     bar.finish_and_clear();
@@ -140,8 +174,12 @@ pub fn bench_qp(
             time_ns: percentiles(&hp),
         }))
         .collect(),
-        active_bound_share: active as f64 / bounds.max(1) as f64,
+        active_bound_share: active as f64 / (calls * spec.joints * spec.steps).max(1) as f64,
+        // Each joint has one position and one velocity limit per knot (each two-sided,
+        // at most one side active).
+        active_limit_share: limits as f64 / (calls * spec.joints * spec.steps * 2).max(1) as f64,
         max_solver_difference: worst,
+        clarabel_unsolved,
     })
 }
 
@@ -160,9 +198,11 @@ pub fn to_markdown(report: &QpBenchReport) -> String {
         );
     }
     out += &format!(
-        "\nactive acceleration bounds: {:.1}% of all; largest difference between the solvers: {:.2e}\n",
+        "\nactive acceleration bounds: {:.1}% of all; active knot limits: {:.1}%; largest difference between the solvers: {:.2e}; clarabel short of its tolerances: {} instances\n",
         100.0 * report.active_bound_share,
-        report.max_solver_difference
+        100.0 * report.active_limit_share,
+        report.max_solver_difference,
+        report.clarabel_unsolved
     );
     out
 }
@@ -180,6 +220,11 @@ pub struct QpBenchArgs {
     /// Also time this QPNet model's inference.
     #[arg(long)]
     model: Option<std::path::PathBuf>,
+    #[arg(long, default_value = "assets/iiwa14.urdf")]
+    urdf: std::path::PathBuf,
+    /// The planner's settings, for the QP's joint limits.
+    #[arg(long, default_value = "assets/planner.toml")]
+    planner_config: std::path::PathBuf,
     #[arg(long)]
     json: Option<std::path::PathBuf>,
 }
@@ -190,11 +235,13 @@ impl QpBenchArgs {
         anyhow::ensure!(calls > 0, "--calls must be > 0");
         anyhow::ensure!(reach.is_finite() && reach > 0.0, "--reach must be > 0");
         report::cli::warn_if_debug_build();
+        let robot = robot_model::Model::from_urdf_file(&self.urdf)?;
+        let spec = planner::config::PlannerConfig::from_file(&self.planner_config)?.qp_spec(&robot);
         let qpnet = self
             .model
-            .map(|path| planner::qpnet::QpNet::load(&path, &QpSpec::default(), "reach"))
+            .map(|path| planner::qpnet::QpNet::load(&path, &spec, "reach"))
             .transpose()?;
-        let report = bench_qp(calls, seed, reach, qpnet)?;
+        let report = bench_qp(&spec, calls, seed, reach, qpnet)?;
         println!("bench qp: {calls} random instances, seed {seed}, reach {reach}\n");
         print!("{}", to_markdown(&report));
         report::cli::write_json_to(self.json.as_deref(), &report)

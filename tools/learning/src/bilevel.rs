@@ -3,7 +3,9 @@
 //! (loss below 0.03, or a change below 5e-4 between iterations, or 100 iterations); and a
 //! task run "in MPC fashion": 20 such solves, each from the last knot of the previous
 //! solution, accepted when the flange ends within 5 cm of the goal (and, for a pose, within
-//! the rotation tolerance; with an obstacle, without any watched frame ever inside it).
+//! the rotation tolerance; with an obstacle, without any watched frame ever inside it) and
+//! no knot took a watched frame below the table's or the floor's margin (the planner would
+//! refuse such a plan).
 //! Each solve gives one training sample (state, goal) -> (w*, x_nom*).
 //!
 //! With a via point (the reference's help for obstacle data: a point above the obstacle)
@@ -16,10 +18,11 @@ use robot_model::Model;
 
 use planner::goal::Goal;
 use planner::obstacle::MissingFrames;
+use planner::surfaces::SupportSurfaces;
 use trajectory_qp::condensed::CondensedQp;
 use trajectory_qp::qp::{QpError, QpSpec};
 
-use crate::task::{ObstacleBarrier, ReachingLoss};
+use crate::task::{ObstacleBarrier, ReachingLoss, SurfaceBarrier};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct BilevelConfig {
@@ -59,17 +62,24 @@ impl Default for BilevelConfig {
     }
 }
 
-/// The loss the upper level minimises: reaching, with an obstacle barrier if given.
+/// The loss the upper level minimises: reaching, with an obstacle barrier if given, and
+/// the support surfaces' barrier.
 pub struct TaskLoss {
     pub reach: ReachingLoss,
     pub barrier: Option<ObstacleBarrier>,
+    pub surfaces: SurfaceBarrier,
     /// Aim here first (see the module doc).
     pub via_point: Option<[f64; 3]>,
 }
 
 impl TaskLoss {
-    /// The upper-level loss for `goal` (with the barrier of its obstacle, if any).
-    pub fn for_goal(goal: &Goal, model: &Model) -> Result<Self, MissingFrames> {
+    /// The upper-level loss for `goal` (with the barrier of its obstacle, if any) over the
+    /// scene's support `surfaces`.
+    pub fn for_goal(
+        goal: &Goal,
+        model: &Model,
+        surfaces: SupportSurfaces,
+    ) -> Result<Self, MissingFrames> {
         let reach = match goal.orientation {
             Some(r) => ReachingLoss::pose(
                 model,
@@ -87,6 +97,7 @@ impl TaskLoss {
         Ok(Self {
             reach,
             barrier,
+            surfaces: SurfaceBarrier::new(model, surfaces)?,
             via_point: None,
         })
     }
@@ -102,7 +113,7 @@ impl TaskLoss {
         if let Some(barrier) = &mut self.barrier {
             loss += barrier.add_loss_and_gradient(model, spec, x, grad);
         }
-        loss
+        loss + self.surfaces.add_loss_and_gradient(model, spec, x, grad)
     }
 }
 
@@ -130,6 +141,8 @@ pub struct TaskResult {
     /// Smallest obstacle clearance over every knot of every solve (m; infinite without
     /// an obstacle).
     pub min_clearance: f64,
+    /// A knot took a watched frame below the surface margin (as the planner checks it).
+    pub below_surface: bool,
     pub accepted: bool,
 }
 
@@ -223,6 +236,7 @@ impl BilevelSolver {
         let (mut q, mut v) = (q0.to_vec(), v0.to_vec());
         let mut steps = Vec::with_capacity(self.config.mpc_steps);
         let mut min_clearance = f64::INFINITY;
+        let mut below_surface = false;
         for _ in 0..self.config.mpc_steps {
             if let Some(point) = via {
                 task.reach.goal = point;
@@ -241,6 +255,7 @@ impl BilevelSolver {
                         min_clearance.min(barrier.clearance(model, &result.x[qi..qi + nq]));
                 }
             }
+            below_surface |= task.surfaces.plan_goes_below(model, &spec, &result.x);
             let qi = spec.q(spec.steps, 0);
             let vi = spec.v(spec.steps, 0);
             let (next_q, next_v) = (
@@ -257,9 +272,11 @@ impl BilevelSolver {
             final_distance,
             final_rotation,
             min_clearance,
+            below_surface,
             accepted: final_distance <= self.config.accept_distance
                 && final_rotation <= self.config.accept_rotation
-                && min_clearance > 0.0,
+                && min_clearance > 0.0
+                && !below_surface,
         })
     }
 }

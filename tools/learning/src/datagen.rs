@@ -1,7 +1,9 @@
 //! `vocam datagen`: the QPNet data set from the bi-level problem, as in the reference:
 //! random goals in the workspace (r ~ U(0.5, 0.9) m, theta ~ U(0.15 pi, 0.9 pi),
-//! z ~ U(0.15, 0.6) m), tasks run in MPC fashion (20 solves), kept when they end within
-//! 5 cm, each solve one sample. A task starts from a fresh random state (the nominal
+//! z ~ U(0.15, 0.6) m) that lie the planner's margin above the table top or the floor
+//! under them, tasks run in MPC fashion (20 solves) on the planner's QP (its joint limits)
+//! with the surfaces' barrier in the loss, kept when they end within 5 cm, each solve one
+//! sample. A task starts from a fresh random state (the nominal
 //! posture +-0.3 rad, joint 1 +-0.8, joint 3 +-0.6, velocities +-0.7 rad/s) with
 //! probability 1/3, otherwise where the previous task of its chain ended.
 //!
@@ -30,6 +32,8 @@ use crate::task::ObstacleBarrier;
 use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use planner::goal::{Goal, Sphere, TaskKind};
+use planner::qpnet::KnotLimitsMeta;
+use planner::surfaces::SupportSurfaces;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
@@ -45,7 +49,11 @@ pub struct DatagenConfig {
     pub samples: usize,
     pub seed: u64,
     pub chains: usize,
+    /// The planner's QP (its joint limits: [`planner::config::PlannerConfig::qp_spec`]).
     pub spec: QpSpec,
+    /// The scene's table top and floor with the planner's margin: goals lie above them, and
+    /// the task losses keep every knot above them.
+    pub surfaces: SupportSurfaces,
     pub bilevel: BilevelConfig,
 }
 
@@ -64,12 +72,19 @@ extern "C" fn on_sigint(_: libc::c_int) {
     INTERRUPTED.store(true, Ordering::SeqCst);
 }
 
-/// A goal from the reference's workspace distribution.
-pub fn random_goal(rng: &mut impl Rng) -> [f64; 3] {
-    let r = rng.random_range(0.5..0.9);
-    let theta = rng.random_range(0.15 * std::f64::consts::PI..0.9 * std::f64::consts::PI);
-    let z = rng.random_range(0.15..0.6);
-    [r * theta.sin(), r * theta.cos(), z]
+/// A goal from the reference's workspace distribution (r ~ U(0.5, 0.9) m, theta ~
+/// U(0.15 pi, 0.9 pi), z ~ U(0.15, 0.6) m), drawn again until it lies the surfaces' margin
+/// above the table top or the floor under it, as the planner requires of goals.
+pub fn random_goal(surfaces: &SupportSurfaces, rng: &mut impl Rng) -> [f64; 3] {
+    loop {
+        let r = rng.random_range(0.5..0.9);
+        let theta = rng.random_range(0.15 * std::f64::consts::PI..0.9 * std::f64::consts::PI);
+        let z = rng.random_range(0.15..0.6);
+        let goal = [r * theta.sin(), r * theta.cos(), z];
+        if surfaces.is_clear(&goal.into()) {
+            return goal;
+        }
+    }
 }
 
 /// The nominal posture moved by U(-spread, spread) per joint (`spreads` per joint),
@@ -104,18 +119,19 @@ fn in_workspace(p: &nalgebra::Vector3<f64>) -> bool {
 pub fn sample_goal(
     kind: TaskKind,
     model: &Model,
+    surfaces: &SupportSurfaces,
     q: &[f64],
     rng: &mut impl Rng,
 ) -> (Goal, Option<[f64; 3]>) {
     match kind {
-        TaskKind::Reach => (Goal::reach(random_goal(rng)), None),
+        TaskKind::Reach => (Goal::reach(random_goal(surfaces, rng)), None),
         TaskKind::Pose => {
             let mut data = Data::new(model);
             loop {
                 let posture = random_posture(model, [1.2, 0.6, 0.6, 0.6, 0.6, 0.6, 0.6], rng);
                 forward_kinematics(model, &mut data, &posture);
                 let pose = data.frame_in_world[model.tip_frame().0];
-                if in_workspace(&pose.translation) {
+                if in_workspace(&pose.translation) && surfaces.is_clear(&pose.translation) {
                     return (Goal::pose(pose.translation.into(), pose.rotation), None);
                 }
             }
@@ -125,7 +141,7 @@ pub fn sample_goal(
             forward_kinematics(model, &mut data, q);
             let start = data.frame_in_world[model.tip_frame().0].translation;
             loop {
-                let goal = nalgebra::Vector3::from(random_goal(rng));
+                let goal = nalgebra::Vector3::from(random_goal(surfaces, rng));
                 let radius = rng.random_range(0.1..0.15);
                 let along = rng.random_range(0.35..0.65);
                 let jitter = nalgebra::Vector3::from_fn(|_, _| rng.random_range(-0.03..0.03));
@@ -136,8 +152,11 @@ pub fn sample_goal(
                 };
                 let mut barrier = ObstacleBarrier::new(model, vec![(sphere.centre, [radius; 3])])
                     .expect("the iiwa model has the barrier frames");
-                if (goal - centre).norm() > radius + 0.05 && barrier.clearance(model, q) > 0.05 {
-                    let via = [centre.x, centre.y, centre.z + radius + 0.05];
+                let via = [centre.x, centre.y, centre.z + radius + 0.05];
+                if (goal - centre).norm() > radius + 0.05
+                    && barrier.clearance(model, q) > 0.05
+                    && surfaces.is_clear(&via.into())
+                {
                     return (Goal::avoiding(goal.into(), sphere), Some(via));
                 }
             }
@@ -179,8 +198,8 @@ fn run_chain(
         if attempt > 0 && rng.random_bool(1.0 / 3.0) {
             (q, v) = random_start(model, &mut rng);
         }
-        let (goal, via_point) = sample_goal(cfg.task, model, &q, &mut rng);
-        let mut task = TaskLoss::for_goal(&goal, model)?;
+        let (goal, via_point) = sample_goal(cfg.task, model, &cfg.surfaces, &q, &mut rng);
+        let mut task = TaskLoss::for_goal(&goal, model, cfg.surfaces)?;
         task.via_point = via_point;
         let result = solver.run_task(model, &mut task, &q, &v, &mut rng)?;
         if result.accepted {
@@ -265,6 +284,7 @@ pub fn datagen(model: &Model, cfg: &DatagenConfig, out: &Path) -> anyhow::Result
         steps: cfg.spec.steps,
         dt: cfg.spec.dt,
         a_max: cfg.spec.a_max.clone(),
+        knot_limits: KnotLimitsMeta::of(&cfg.spec),
         seed: cfg.seed,
         accepted_tasks: summary.accepted_tasks,
         rejected_tasks: summary.rejected_tasks,
@@ -319,6 +339,10 @@ pub struct DatagenArgs {
     chains: usize,
     #[arg(long, default_value = "assets/iiwa14.urdf")]
     urdf: std::path::PathBuf,
+    /// The planner's settings: the QP's joint-limit margins, the scene file and the margin
+    /// over its table and floor come from here, so the data fits the planner.
+    #[arg(long, default_value = "assets/planner.toml")]
+    planner_config: std::path::PathBuf,
     /// Default: runs/dataset-<task>.safetensors.
     #[arg(long)]
     out: Option<std::path::PathBuf>,
@@ -336,11 +360,15 @@ impl DatagenArgs {
             seed,
             chains,
             urdf,
+            planner_config,
             out,
             w_init,
         } = self;
         report::cli::warn_if_debug_build();
         let model = Model::from_urdf_file(&urdf)?;
+        let planner = planner::config::PlannerConfig::from_file(&planner_config)?;
+        let surfaces =
+            SupportSurfaces::from_scene_file(&planner.scene, planner.workspace.surface_margin_m)?;
         let out = out.unwrap_or_else(|| {
             std::path::PathBuf::from(format!("runs/dataset-{}.safetensors", task.name()))
         });
@@ -352,7 +380,8 @@ impl DatagenArgs {
             samples,
             seed,
             chains,
-            spec: QpSpec::default(),
+            spec: planner.qp_spec(&model),
+            surfaces,
             bilevel: BilevelConfig {
                 w_init,
                 ..Default::default()

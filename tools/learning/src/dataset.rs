@@ -18,10 +18,12 @@ use serde::{Deserialize, Serialize};
 use realtime::report::write_atomically;
 
 use planner::goal::TaskKind;
+use planner::qpnet::KnotLimitsMeta;
 use trajectory_qp::qp::QpSpec;
 
-/// The format tag every data-set file carries.
-pub const DATASET_FORMAT: &str = "vocam.qpnet-dataset/v1";
+/// The format tag every data-set file carries. v2: targets from the QP with exact
+/// integration and knot limits (v1 sets were made on the semi-implicit QP).
+pub const DATASET_FORMAT: &str = "vocam.qpnet-dataset/v2";
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DatasetMeta {
@@ -33,6 +35,8 @@ pub struct DatasetMeta {
     pub steps: usize,
     pub dt: f64,
     pub a_max: Vec<f64>,
+    /// The QP's joint limits at the knots (none: unlimited).
+    pub knot_limits: Option<KnotLimitsMeta>,
     pub seed: u64,
     pub accepted_tasks: usize,
     pub rejected_tasks: usize,
@@ -51,6 +55,7 @@ impl DatasetMeta {
             steps: self.steps,
             dt: self.dt,
             a_max: self.a_max.clone(),
+            knot_limits: self.knot_limits.as_ref().map(KnotLimitsMeta::limits),
         }
     }
 

@@ -4,8 +4,10 @@
 //! plan's last knot is the next state, 20 plans), and the bi-level optimiser solves the
 //! same tasks from the same states (with the via point for obstacles, as in data
 //! generation). Reported for both: the final flange error (mean, std, max), the share
-//! within 5 cm, the rotation error (pose), the obstacle clearance (obstacle), and the time
-//! per MPC step (one thread).
+//! within 5 cm, the rotation error (pose), the obstacle clearance (obstacle), the goals
+//! with a plan the planner would refuse for going below the table's or floor's margin, and
+//! the time per MPC step (one thread). The QP is the planner's (its joint limits) and the
+//! goals lie above the surfaces, as in data generation.
 
 use std::path::Path;
 
@@ -15,6 +17,7 @@ use hdrhistogram::Histogram;
 use indicatif::{ProgressBar, ProgressStyle};
 use planner::goal::TaskKind;
 use planner::qpnet::QpNet;
+use planner::surfaces::SupportSurfaces;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use realtime::{Percentiles, percentiles};
@@ -61,6 +64,8 @@ pub struct PlannerResult {
     pub min_clearance: Option<Spread>,
     /// Goals whose plans put a watched frame inside the obstacle.
     pub collisions: usize,
+    /// Goals with a plan that took a watched frame below the surfaces' margin.
+    pub below_surface: usize,
     /// Time per MPC step (ns).
     pub step_time_ns: Percentiles,
 }
@@ -84,6 +89,7 @@ struct Outcome {
     error: f64,
     rotation: f64,
     clearance: f64,
+    below_surface: bool,
 }
 
 /// Collects outcomes and step times into a [`PlannerResult`].
@@ -124,6 +130,7 @@ impl Tally {
                 s
             }),
             collisions: clearances.iter().filter(|c| **c <= 0.0).count(),
+            below_surface: self.outcomes.iter().filter(|o| o.below_surface).count(),
             step_time_ns: percentiles(&self.times),
         }
     }
@@ -131,12 +138,13 @@ impl Tally {
 
 pub fn eval_offline(
     model: &Model,
+    spec: &QpSpec,
+    surfaces: SupportSurfaces,
     net: &mut QpNet,
     goals: usize,
     seed: u64,
 ) -> anyhow::Result<EvalReport> {
     let kind = net.task();
-    let spec = QpSpec::default();
     let config = BilevelConfig::default();
     let qp = CondensedQp::new(spec.clone())?;
     let mut solver = BilevelSolver::new(spec.clone(), config.clone())?;
@@ -156,12 +164,13 @@ pub fn eval_offline(
     let mut rng = StdRng::seed_from_u64(seed);
     for _ in 0..goals {
         let (q0, v0) = random_start(model, &mut rng);
-        let (goal, via) = sample_goal(kind, model, &q0, &mut rng);
-        let mut task = TaskLoss::for_goal(&goal, model)?;
+        let (goal, via) = sample_goal(kind, model, &surfaces, &q0, &mut rng);
+        let mut task = TaskLoss::for_goal(&goal, model, surfaces)?;
 
         // QPNet + QP in MPC fashion.
         let (mut q, mut v) = (q0.clone(), v0.clone());
         let mut clearance = f64::INFINITY;
+        let mut below_surface = false;
         for _ in 0..config.mpc_steps {
             let started = std::time::Instant::now();
             goal.write_input(&q, &v, &mut input);
@@ -177,6 +186,7 @@ pub fn eval_offline(
                     clearance = clearance.min(barrier.clearance(model, &solution.x[k..k + nq]));
                 }
             }
+            below_surface |= task.surfaces.plan_goes_below(model, spec, &solution.x);
             q.copy_from_slice(&solution.x[qi..qi + nq]);
             v.copy_from_slice(&solution.x[vi..vi + nq]);
         }
@@ -185,6 +195,7 @@ pub fn eval_offline(
             error,
             rotation,
             clearance,
+            below_surface,
         });
 
         // The bi-level optimiser on the same task.
@@ -197,6 +208,7 @@ pub fn eval_offline(
             error: result.final_distance,
             rotation: result.final_rotation,
             clearance: result.min_clearance,
+            below_surface: result.below_surface,
         });
         bar.inc(1);
     }
@@ -237,6 +249,10 @@ impl EvalReport {
                     r.name, s.mean, s.std, s.max
                 ));
             }
+            out.push_str(&format!(
+                "\n{}: {} of {} goals had a plan below the table's or floor's margin (the planner refuses those)",
+                r.name, r.below_surface, self.goals
+            ));
             if let Some(s) = r.min_clearance {
                 out.push_str(&format!(
                     "\n{}: smallest obstacle clearance {:.3} m mean, {:.3} worst; {} of {} goals entered the obstacle",
@@ -314,6 +330,9 @@ pub struct EvalOfflineArgs {
     seed: u64,
     #[arg(long, default_value = "assets/iiwa14.urdf")]
     urdf: std::path::PathBuf,
+    /// The planner's settings (the QP's joint limits, the scene and its surface margin).
+    #[arg(long, default_value = "assets/planner.toml")]
+    planner_config: std::path::PathBuf,
     /// Also write the figures as JSON here.
     #[arg(long)]
     json: Option<std::path::PathBuf>,
@@ -328,8 +347,12 @@ impl EvalOfflineArgs {
         anyhow::ensure!(goals > 0, "--goals must be > 0");
         report::cli::warn_if_debug_build();
         let model = Model::from_urdf_file(&self.urdf)?;
-        let mut net = QpNet::load_any_task(&self.model, &QpSpec::default())?;
-        let report = eval_offline(&model, &mut net, goals, seed)?;
+        let planner = planner::config::PlannerConfig::from_file(&self.planner_config)?;
+        let spec = planner.qp_spec(&model);
+        let surfaces =
+            SupportSurfaces::from_scene_file(&planner.scene, planner.workspace.surface_margin_m)?;
+        let mut net = QpNet::load_any_task(&self.model, &spec)?;
+        let report = eval_offline(&model, &spec, surfaces, &mut net, goals, seed)?;
         println!(
             "eval-offline: {} ({} task), {goals} goals, seed {seed}, {} MPC steps each, one thread\n",
             self.model.display(),

@@ -10,7 +10,8 @@
 //! 6D pose reaching (a desired orientation given) replaces `|ee(q_t) - g|` by the SE(3)
 //! error `|log6(T_des^-1 T(q_t))|` (metres and radians together, the same weights), whose
 //! gradient goes through `robot_model::se3_log_jacobian`. Obstacle avoidance adds
-//! [`ObstacleBarrier`] to either.
+//! [`ObstacleBarrier`] to either; every task adds [`SurfaceBarrier`], which keeps the
+//! watched frames above the table top and the floor by the planner's margin.
 
 use nalgebra::{Matrix3, Matrix3xX, Vector3};
 use robot_model::{
@@ -19,6 +20,7 @@ use robot_model::{
 };
 
 use planner::obstacle::{MissingFrames, ObstacleClearance, distance_outside};
+use planner::surfaces::SupportSurfaces;
 use trajectory_qp::qp::QpSpec;
 
 /// Weights of the reaching loss (the reference values by default).
@@ -286,6 +288,110 @@ impl ObstacleBarrier {
                     }
                     for j in 0..nq {
                         grad[qi + j] += (0..3).map(|r| self.jacobian[(r, j)] * dp[r]).sum::<f64>();
+                    }
+                }
+            }
+        }
+        loss
+    }
+}
+
+/// The table top and the floor ([`SupportSurfaces`], from the scene file) in the task loss:
+/// `weight * exp(-d / scale)` per watched frame ([`planner::obstacle::WATCHED_FRAMES`]) and
+/// knot after the first, with `d = h - margin - s` where `h` is the frame's height above
+/// the surface under it, `margin` the planner's (below which it refuses a plan) and
+/// `s = relu(-z_dot)^2 / (2 stop_deceleration)` the distance the frame needs to stop its
+/// descent. The stopping term is what keeps a short-horizon MPC off the table: the QP sees
+/// 0.25 s ahead, and a flange coming down at 1.3 m/s needs most of a metre to stop at the
+/// 1-2.5 rad/s^2 the joints have (a test showed the expert diving 10 cm into the table
+/// with the height term alone). The weight is small beside the obstacle barrier's because
+/// goals may lie at the margin itself: there the barrier costs 1, as much as 1.7 cm of
+/// terminal error, and its push balances the terminal term about 5 mm above the margin.
+pub struct SurfaceBarrier {
+    pub weight: f64,
+    pub scale: f64,
+    /// The frames' vertical deceleration assumed for the stopping distance (m/s^2).
+    pub stop_deceleration: f64,
+    pub surfaces: SupportSurfaces,
+    geometry: ObstacleClearance,
+    jacobian: Jacobian,
+    velocity_dq: Matrix3xX<f64>,
+}
+
+impl SurfaceBarrier {
+    /// The barrier with weight 1, scale 0.01 m and a stopping deceleration of 1 m/s^2
+    /// (about the least the joints' acceleration bounds give a frame a metre out).
+    pub fn new(model: &Model, surfaces: SupportSurfaces) -> Result<Self, MissingFrames> {
+        Ok(Self {
+            weight: 1.0,
+            scale: 0.01,
+            stop_deceleration: 1.0,
+            surfaces,
+            geometry: ObstacleClearance::new(model, Vec::new())?,
+            jacobian: Jacobian::zeros(model.nv()),
+            velocity_dq: Matrix3xX::zeros(model.nv()),
+        })
+    }
+
+    /// Lowest height of a watched frame above the surface under it at `q`.
+    pub fn clearance(&mut self, model: &Model, q: &[f64]) -> f64 {
+        self.geometry.place(model, q);
+        self.geometry.surface_clearance(&self.surfaces)
+    }
+
+    /// Whether a knot of trajectory `x` breaks the surfaces' margin as the planner checks it
+    /// ([`SupportSurfaces::knot_goes_below`]): the planner would refuse the plan.
+    pub fn plan_goes_below(&mut self, model: &Model, spec: &QpSpec, x: &[f64]) -> bool {
+        let nq = spec.joints;
+        let start = self.clearance(model, &x[spec.q(0, 0)..spec.q(0, 0) + nq]);
+        (1..=spec.steps).any(|t| {
+            let qi = spec.q(t, 0);
+            let above = self.clearance(model, &x[qi..qi + nq]);
+            self.surfaces.knot_goes_below(start, above)
+        })
+    }
+
+    /// Adds the barrier over knots 1..=steps of `x` to `grad` and returns its value (knot 0
+    /// is the measured state, which no cost changes).
+    pub fn add_loss_and_gradient(
+        &mut self,
+        model: &Model,
+        spec: &QpSpec,
+        x: &[f64],
+        grad: &mut [f64],
+    ) -> f64 {
+        let nq = spec.joints;
+        let margin = self.surfaces.margin_m();
+        let mut loss = 0.0;
+        for t in 1..=spec.steps {
+            let (qi, vi) = (spec.q(t, 0), spec.v(t, 0));
+            let v = &x[vi..vi + nq];
+            let (_, frames, data) = self.geometry.parts();
+            forward_kinematics(model, data, &x[qi..qi + nq]);
+            for &frame in frames {
+                let p = data.frame_in_world[frame.0].translation;
+                let h = self.surfaces.clearance(&p);
+                frame_jacobian(model, data, frame, &mut self.jacobian);
+                let z_dot = (0..nq).map(|j| self.jacobian[(2, j)] * v[j]).sum::<f64>();
+                let descent = (-z_dot).max(0.0);
+                let stopping = descent * descent / (2.0 * self.stop_deceleration);
+                let value = self.weight * (-(h - margin - stopping) / self.scale).exp();
+                loss += value;
+                if value < 1e-12 {
+                    continue;
+                }
+                // d value / d h = -value / scale; d h / dp = e_z over the table and the
+                // floor alike; d stopping / d z_dot = -descent / stop_deceleration.
+                let dh = -value / self.scale;
+                for j in 0..nq {
+                    grad[qi + j] += self.jacobian[(2, j)] * dh;
+                }
+                if descent > 0.0 {
+                    let dz_dot = value / self.scale * (-descent / self.stop_deceleration);
+                    frame_linear_velocity_dq(model, data, frame, v, &mut self.velocity_dq);
+                    for j in 0..nq {
+                        grad[vi + j] += self.jacobian[(2, j)] * dz_dot;
+                        grad[qi + j] += self.velocity_dq[(2, j)] * dz_dot;
                     }
                 }
             }

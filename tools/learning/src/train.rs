@@ -266,6 +266,7 @@ pub fn train(
         steps: meta.steps,
         dt: meta.dt,
         a_max: meta.a_max.clone(),
+        knot_limits: meta.knot_limits.clone(),
         input_width: iw,
         output_width: ow,
         hidden: HIDDEN.to_vec(),

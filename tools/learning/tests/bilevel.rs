@@ -1,11 +1,13 @@
 //! The bi-level solver: Adam through the differentiable QP lowers the task loss, and tasks
 //! run in MPC fashion reach goals in the workspace; a seed repeats a run exactly.
 
+mod common;
+
+use common::{planner_spec, surfaces};
 use learning::bilevel::{BilevelConfig, BilevelSolver, TaskLoss};
-use learning::task::ReachingLoss;
+use planner::goal::Goal;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
-use trajectory_qp::qp::QpSpec;
 
 fn iiwa() -> robot_model::Model {
     robot_model::Model::from_urdf_file(concat!(
@@ -21,12 +23,9 @@ const Q_NOM: [f64; 7] = [0.0218, 0.3321, -0.0001, -0.8714, 0.6033, -0.0014, 0.00
 #[test]
 fn adam_through_the_qp_lowers_the_task_loss() {
     let model = iiwa();
-    let mut solver = BilevelSolver::new(QpSpec::default(), BilevelConfig::default()).unwrap();
-    let mut task = TaskLoss {
-        reach: ReachingLoss::new(&model, [0.55, 0.25, 0.45]),
-        barrier: None,
-        via_point: None,
-    };
+    let mut solver = BilevelSolver::new(planner_spec(&model), BilevelConfig::default()).unwrap();
+    let mut task =
+        TaskLoss::for_goal(&Goal::reach([0.55, 0.25, 0.45]), &model, surfaces()).unwrap();
     let mut rng = StdRng::seed_from_u64(1);
     // One iteration only: the loss of the initial guess.
     solver.config.max_iterations = 1;
@@ -68,24 +67,16 @@ fn adam_through_the_qp_lowers_the_task_loss() {
 #[test]
 fn a_task_in_mpc_fashion_reaches_its_goal_and_a_seed_repeats_it() {
     let model = iiwa();
-    let mut solver = BilevelSolver::new(QpSpec::default(), BilevelConfig::default()).unwrap();
+    let mut solver = BilevelSolver::new(planner_spec(&model), BilevelConfig::default()).unwrap();
     let goal = [0.5, 0.3, 0.5];
     let run = |solver: &mut BilevelSolver| {
-        let mut task = TaskLoss {
-            reach: ReachingLoss::new(&model, goal),
-            barrier: None,
-            via_point: None,
-        };
+        let mut task = TaskLoss::for_goal(&Goal::reach(goal), &model, surfaces()).unwrap();
         let mut rng = StdRng::seed_from_u64(7);
         solver
             .run_task(&model, &mut task, &Q_NOM, &[0.0; 7], &mut rng)
             .unwrap()
     };
-    let mut task = TaskLoss {
-        reach: ReachingLoss::new(&model, goal),
-        barrier: None,
-        via_point: None,
-    };
+    let mut task = TaskLoss::for_goal(&Goal::reach(goal), &model, surfaces()).unwrap();
     let start = task.reach.distance(&model, &Q_NOM);
     let result = run(&mut solver);
     eprintln!(

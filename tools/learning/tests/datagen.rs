@@ -2,11 +2,16 @@
 //! its metadata, a seed repeats it byte for byte, and truncated or foreign files are
 //! refused with the file named.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
+use common::{planner_spec, surfaces};
 use learning::bilevel::BilevelConfig;
 use learning::bilevel::{BilevelSolver, TaskLoss};
-use learning::datagen::{DatagenConfig, datagen, random_start, sample_goal};
+use learning::datagen::{
+    DatagenConfig, Q_NOMINAL, datagen, random_goal, random_start, sample_goal,
+};
 use learning::dataset::{Dataset, DatasetError};
 use learning::task::ObstacleBarrier;
 use planner::goal::Goal;
@@ -34,7 +39,8 @@ fn config(task: &str) -> DatagenConfig {
         samples: 40,
         seed: 3,
         chains: 2,
-        spec: QpSpec::default(),
+        spec: planner_spec(&model()),
+        surfaces: surfaces(),
         bilevel: BilevelConfig::default(),
     }
 }
@@ -140,13 +146,13 @@ fn obstacle_tasks_go_around_a_sphere_that_a_plain_reach_goes_through() {
     // them; with it (and the via point) none is ever entered and the goal is still reached.
     let model = model();
     let mut rng = StdRng::seed_from_u64(11);
-    let mut solver = BilevelSolver::new(QpSpec::default(), BilevelConfig::default()).unwrap();
+    let mut solver = BilevelSolver::new(planner_spec(&model), BilevelConfig::default()).unwrap();
     let (mut entered_without, mut reached) = (0, 0);
     let tasks = 4;
     for _ in 0..tasks {
         let (q, v) = random_start(&model, &mut rng);
-        let (goal, via) = sample_goal(TaskKind::Obstacle, &model, &q, &mut rng);
-        let mut avoiding = TaskLoss::for_goal(&goal, &model).unwrap();
+        let (goal, via) = sample_goal(TaskKind::Obstacle, &model, &surfaces(), &q, &mut rng);
+        let mut avoiding = TaskLoss::for_goal(&goal, &model, surfaces()).unwrap();
         avoiding.via_point = via;
         let with = solver
             .run_task(&model, &mut avoiding, &q, &v, &mut rng)
@@ -158,7 +164,8 @@ fn obstacle_tasks_go_around_a_sphere_that_a_plain_reach_goes_through() {
         );
         reached += usize::from(with.final_distance < 0.05);
         // The same goal as a plain reach, its path measured against the same sphere.
-        let mut plain = TaskLoss::for_goal(&Goal::reach(goal.position), &model).unwrap();
+        let mut plain =
+            TaskLoss::for_goal(&Goal::reach(goal.position), &model, surfaces()).unwrap();
         let without = solver
             .run_task(&model, &mut plain, &q, &v, &mut rng)
             .unwrap();
@@ -216,7 +223,7 @@ fn the_pipeline_connects_data_to_a_trained_model_that_drives_the_qp() {
     );
     let model_path = dir.join("qpnet.safetensors");
     net.save(&model_path).unwrap();
-    let spec = QpSpec::default();
+    let spec = planner_spec(&model);
     let mut loaded = planner::qpnet::QpNet::load(&model_path, &spec, "reach").unwrap();
     // The loaded network predicts what the trained one does, and its output drives the QP.
     let input = &set.inputs[..17];
@@ -233,13 +240,16 @@ fn the_pipeline_connects_data_to_a_trained_model_that_drives_the_qp() {
     // A model for another QP is refused with the field named.
     let other = QpSpec {
         steps: 6,
-        ..QpSpec::default()
+        ..spec.clone()
     };
     let err = planner::qpnet::QpNet::load(&model_path, &other, "reach").unwrap_err();
     assert!(
         err.to_string().contains("steps is 5 in the model, 6 here"),
         "{err}"
     );
+    // So is one trained for other joint limits (here: none).
+    let err = planner::qpnet::QpNet::load(&model_path, &QpSpec::default(), "reach").unwrap_err();
+    assert!(err.to_string().contains("knot_limits"), "{err}");
     let err = planner::qpnet::QpNet::load(&model_path, &spec, "obstacle").unwrap_err();
     assert!(err.to_string().contains("task"), "{err}");
     // A truncated model is refused, not a panic.
@@ -249,4 +259,42 @@ fn the_pipeline_connects_data_to_a_trained_model_that_drives_the_qp() {
     let err = planner::qpnet::QpNet::load(&cut, &spec, "reach").unwrap_err();
     assert!(err.to_string().contains("cut.safetensors"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn goals_lie_above_the_table_and_the_surface_barrier_keeps_the_experts_plans_above_it() {
+    let model = model();
+    let s = surfaces();
+    let mut rng = StdRng::seed_from_u64(21);
+    for _ in 0..5000 {
+        let goal = random_goal(&s, &mut rng);
+        assert!(s.is_clear(&goal.into()), "{goal:?} is below the margin");
+    }
+    // A goal 2 cm above the table top, inside the margin (the planner refuses such goals;
+    // here it shows what the loss does). With the barrier the expert's plans keep every
+    // watched frame above the margin; without it they go down to the goal.
+    let goal = Goal::reach([0.6, 0.1, s.table_top_z() + 0.02]);
+    let mut solver = BilevelSolver::new(planner_spec(&model), BilevelConfig::default()).unwrap();
+    let mut with = TaskLoss::for_goal(&goal, &model, s).unwrap();
+    let kept = solver
+        .run_task(&model, &mut with, &Q_NOMINAL, &[0.0; 7], &mut rng)
+        .unwrap();
+    let mut without = TaskLoss::for_goal(&goal, &model, s).unwrap();
+    without.surfaces.weight = 0.0;
+    let dived = solver
+        .run_task(&model, &mut without, &Q_NOMINAL, &[0.0; 7], &mut rng)
+        .unwrap();
+    eprintln!(
+        "final distance with the barrier {:.3} m, without {:.3} m",
+        kept.final_distance, dived.final_distance
+    );
+    assert!(
+        !kept.below_surface,
+        "the barrier let a knot below the margin"
+    );
+    assert!(
+        dived.below_surface,
+        "without the barrier the plans stayed above anyway"
+    );
+    assert!(dived.final_distance < kept.final_distance);
 }

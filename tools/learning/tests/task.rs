@@ -1,7 +1,13 @@
-//! The task losses: the reaching (3D and 6D) and obstacle-barrier gradients against central
-//! finite differences, alone and through the trajectory QP.
+//! The task losses: the reaching (3D and 6D), obstacle-barrier and surface-barrier
+//! gradients against central finite differences, alone and through the trajectory QP (the
+//! planner's, with its joint limits).
 
-use learning::task::{ObstacleBarrier, ReachingLoss};
+mod common;
+
+use common::{planner_spec, surfaces};
+use learning::bilevel::TaskLoss;
+use learning::task::{ObstacleBarrier, ReachingLoss, SurfaceBarrier};
+use planner::goal::Goal;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use trajectory_qp::{CondensedQp, QpSpec};
@@ -72,9 +78,10 @@ fn check_reaching_gradient(pose: bool) {
 
 #[test]
 fn the_task_gradient_through_the_qp_matches_finite_differences() {
-    // The whole upper-level gradient: loss(x*(w, x_nom)) with x* from the QP.
+    // The whole upper-level gradient: loss(x*(w, x_nom)) with x* from the planner's QP (its
+    // joint limits), the loss with the surfaces' barrier, for a goal near the table.
     let model = iiwa();
-    let spec = QpSpec::default();
+    let spec = planner_spec(&model);
     let qp = CondensedQp::new(spec.clone()).unwrap();
     let mut rng = StdRng::seed_from_u64(5);
     let n = spec.vars();
@@ -86,7 +93,7 @@ fn the_task_gradient_through_the_qp_matches_finite_differences() {
         .map(|_| rng.random_range(0.05..3.0) * if rng.random_bool(0.2) { -1.0 } else { 1.0 })
         .collect();
     let x_nom: Vec<f64> = (0..n).map(|_| rng.random_range(-1.5..1.5)).collect();
-    let mut task = ReachingLoss::new(&model, [0.6, 0.2, 0.45]);
+    let mut task = TaskLoss::for_goal(&Goal::reach([0.6, 0.2, 0.36]), &model, surfaces()).unwrap();
     let sol = qp.solve(&q0, &v0, &w, &x_nom).unwrap();
     let mut g = vec![0.0; n];
     task.loss_and_gradient(&model, &spec, &sol.x, &mut g);
@@ -94,7 +101,11 @@ fn the_task_gradient_through_the_qp_matches_finite_differences() {
     let mut scratch = vec![0.0; n];
     let mut at = |w: &[f64], x_nom: &[f64]| {
         let s = qp.solve(&q0, &v0, w, x_nom).unwrap();
-        assert_eq!(s.bounds, sol.bounds, "the step changed the active set");
+        assert_eq!(
+            s.active_set(),
+            sol.active_set(),
+            "the step changed the active set"
+        );
         task.loss_and_gradient(&model, &spec, &s.x, &mut scratch)
     };
     let h = 1e-6;
@@ -114,6 +125,71 @@ fn the_task_gradient_through_the_qp_matches_finite_differences() {
         let err = (fd - grad.w[i]).abs() / grad.w[i].abs().max(1e-2);
         assert!(err < 1e-4, "dL/dw[{i}]: fd {fd} vs {}", grad.w[i]);
     }
+}
+
+/// A barrier's gradient `grad` at `x` (value `value`) against central differences of
+/// `barrier(x, scratch)`, on every entry with a gradient.
+fn assert_matches_finite_differences(
+    x: &[f64],
+    grad: &[f64],
+    value: f64,
+    trial: usize,
+    mut barrier: impl FnMut(&[f64], &mut [f64]) -> f64,
+) {
+    let mut scratch = vec![0.0; x.len()];
+    let h = 1e-7;
+    for i in 0..x.len() {
+        if grad[i] == 0.0 {
+            continue;
+        }
+        let mut xp = x.to_vec();
+        let mut xm = x.to_vec();
+        xp[i] += h;
+        xm[i] -= h;
+        let fd = (barrier(&xp, &mut scratch) - barrier(&xm, &mut scratch)) / (2.0 * h);
+        let err = (fd - grad[i]).abs() / grad[i].abs().max(1e-3 * value);
+        assert!(err < 1e-4, "trial {trial} x[{i}]: fd {fd} vs {}", grad[i]);
+    }
+}
+
+#[test]
+fn the_surface_barrier_gradient_matches_finite_differences() {
+    let model = iiwa();
+    let spec = QpSpec::default();
+    let mut rng = StdRng::seed_from_u64(7);
+    let n = spec.vars();
+    let mut barrier = SurfaceBarrier::new(&model, surfaces()).unwrap();
+    let mut tested = 0;
+    for trial in 0..6 {
+        // Postures bent forward and down (joints 2 and 4), so that frames come near the
+        // table top.
+        let x: Vec<f64> = (0..n)
+            .map(|i| {
+                let joint = i % 7;
+                let bend = if joint == 1 {
+                    1.2
+                } else if joint == 3 {
+                    -1.0
+                } else {
+                    0.0
+                };
+                bend + rng.random_range(-0.5..0.5)
+            })
+            .collect();
+        let mut grad = vec![0.0; n];
+        let value = barrier.add_loss_and_gradient(&model, &spec, &x, &mut grad);
+        assert!(value.is_finite());
+        if value < 1e-6 {
+            continue;
+        }
+        tested += 1;
+        assert_matches_finite_differences(&x, &grad, value, trial, |x, scratch| {
+            barrier.add_loss_and_gradient(&model, &spec, x, scratch)
+        });
+        // Knot 0 (the measured state) carries none: no cost can move it.
+        assert!((0..7).all(|j| grad[spec.q(0, j)] == 0.0));
+    }
+    assert!(tested >= 3, "{tested} trajectories came near the surfaces");
 }
 
 #[test]
@@ -136,22 +212,9 @@ fn the_obstacle_barrier_gradient_matches_finite_differences() {
         let mut grad = vec![0.0; n];
         let value = barrier.add_loss_and_gradient(&model, &spec, &x, &mut grad);
         assert!(value.is_finite() && value > 0.0);
-        let mut scratch = vec![0.0; n];
-        let h = 1e-7;
-        for i in 0..n {
-            if grad[i] == 0.0 {
-                continue; // velocities and accelerations do not enter the barrier
-            }
-            let mut xp = x.clone();
-            let mut xm = x.clone();
-            xp[i] += h;
-            xm[i] -= h;
-            let fd = (barrier.add_loss_and_gradient(&model, &spec, &xp, &mut scratch)
-                - barrier.add_loss_and_gradient(&model, &spec, &xm, &mut scratch))
-                / (2.0 * h);
-            let err = (fd - grad[i]).abs() / grad[i].abs().max(1e-3 * value);
-            assert!(err < 1e-4, "trial {trial} x[{i}]: fd {fd} vs {}", grad[i]);
-        }
+        assert_matches_finite_differences(&x, &grad, value, trial, |x, scratch| {
+            barrier.add_loss_and_gradient(&model, &spec, x, scratch)
+        });
         // Only positions carry a gradient.
         for t in 0..spec.steps {
             for j in 0..7 {

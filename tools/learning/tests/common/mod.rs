@@ -1,0 +1,35 @@
+//! What the learning tests share: the planner's QP (the robot's joint limits less the
+//! planner's margins, from `assets/planner.toml`) and the scene's support surfaces with the
+//! planner's margin, as `vocam datagen` builds them.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+
+use planner::config::PlannerConfig;
+use planner::surfaces::SupportSurfaces;
+use trajectory_qp::qp::QpSpec;
+
+pub fn asset(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../assets")
+        .join(name)
+}
+
+pub fn planner_config() -> PlannerConfig {
+    PlannerConfig::from_file(asset("planner.toml")).unwrap()
+}
+
+/// The planner's trajectory QP for `model`.
+pub fn planner_spec(model: &robot_model::Model) -> QpSpec {
+    planner_config().qp_spec(model)
+}
+
+/// The table top and the floor of `assets/scene.toml`, with the planner's margin.
+pub fn surfaces() -> SupportSurfaces {
+    SupportSurfaces::from_scene_file(
+        &asset("scene.toml"),
+        planner_config().workspace.surface_margin_m,
+    )
+    .unwrap()
+}
