@@ -10,6 +10,7 @@ use serde::Deserialize;
 use trajectory_qp::qp::{KnotLimits, QpSpec};
 
 use crate::goal::TaskKind;
+use crate::surfaces::{SupportSurfaces, SurfacesError};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -288,6 +289,12 @@ impl PlannerConfig {
             joint_limits: raw.joint_limits,
             pose: raw.pose,
         })
+    }
+
+    /// The table top and the floor of [`PlannerConfig::scene`] with the workspace's
+    /// surface margin.
+    pub fn support_surfaces(&self) -> Result<SupportSurfaces, SurfacesError> {
+        SupportSurfaces::from_scene_file(&self.scene, self.workspace.surface_margin_m)
     }
 
     /// The trajectory QP for `robot` (its joint limits less [`PlannerConfig::joint_limits`]).

@@ -34,7 +34,6 @@ use crate::planning_loop::{
 };
 pub use crate::planning_loop::{PLANNER_METRICS, SKIP_REASONS};
 use crate::qpnet::{QpNet, QpNetError};
-use crate::surfaces::SupportSurfaces;
 
 #[derive(Debug, Clone)]
 pub struct PlannerOptions {
@@ -121,8 +120,7 @@ pub fn load_step(config: &PlannerConfig) -> Result<MpcStep, PlannerProcessError>
             expected: config.task.name(),
         });
     }
-    let surfaces =
-        SupportSurfaces::from_scene_file(&config.scene, config.workspace.surface_margin_m)?;
+    let surfaces = config.support_surfaces()?;
     Ok(MpcStep::new(net, spec, config.workspace, surfaces, robot)?)
 }
 

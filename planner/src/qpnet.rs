@@ -21,32 +21,6 @@ use trajectory_qp::qp::{KnotLimits, QpSpec};
 use crate::goal::TaskKind;
 
 pub const MODEL_FORMAT: &str = "vocam.qpnet/v2";
-
-/// [`KnotLimits`] as model and data-set files record them.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct KnotLimitsMeta {
-    pub q_min: Vec<f64>,
-    pub q_max: Vec<f64>,
-    pub v_max: Vec<f64>,
-}
-
-impl KnotLimitsMeta {
-    pub fn of(spec: &QpSpec) -> Option<Self> {
-        spec.knot_limits.as_ref().map(|l| Self {
-            q_min: l.q_min.clone(),
-            q_max: l.q_max.clone(),
-            v_max: l.v_max.clone(),
-        })
-    }
-
-    pub fn limits(&self) -> KnotLimits {
-        KnotLimits {
-            q_min: self.q_min.clone(),
-            q_max: self.q_max.clone(),
-            v_max: self.v_max.clone(),
-        }
-    }
-}
 pub const HIDDEN: [usize; 3] = [512, 1024, 512];
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -59,7 +33,7 @@ pub struct ModelMeta {
     pub dt: f64,
     pub a_max: Vec<f64>,
     /// The QP's joint limits at the knots (none: unlimited).
-    pub knot_limits: Option<KnotLimitsMeta>,
+    pub knot_limits: Option<KnotLimits>,
     pub input_width: usize,
     pub output_width: usize,
     pub hidden: Vec<usize>,
@@ -367,12 +341,11 @@ impl QpNet {
                 format!("{:?}", spec.a_max),
             ));
         }
-        let expected_limits = KnotLimitsMeta::of(spec);
-        if meta.knot_limits != expected_limits {
+        if meta.knot_limits != spec.knot_limits {
             return Err(mismatch(
                 "knot_limits",
                 format!("{:?}", meta.knot_limits),
-                format!("{expected_limits:?}"),
+                format!("{:?}", spec.knot_limits),
             ));
         }
         let read = |name: &str, shape: &[usize]| -> Result<Vec<f32>, QpNetError> {

@@ -48,8 +48,8 @@ pub struct QpSpec {
 }
 
 /// The joint limits every knot after the first keeps (the planner's: the URDF's, less its
-/// margins), per joint.
-#[derive(Debug, Clone, PartialEq)]
+/// margins), per joint. Model and data-set files record them as they are (serde).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct KnotLimits {
     pub q_min: Vec<f64>,
     pub q_max: Vec<f64>,
@@ -190,21 +190,26 @@ impl QpSpec {
             let a = self.braking_acceleration(j, v);
             q += v * dt + 0.5 * a * dt * dt;
             v += a * dt;
-            // Where braking itself breaks a limit, the bound lies a little beyond it, so
+            // Where braking itself breaks a limit, the bound lies a little beyond braking, so
             // that braking is strictly inside and the QP keeps an interior (a bound met
             // exactly would leave the accelerations before it a single value).
-            let widen = |limit: f64, reached: f64, beyond: bool, slack: f64| {
-                if beyond { reached + slack } else { limit }
-            };
+            let (q_min, q_max, v_max) = (l.q_min[j], l.q_max[j], l.v_max[j]);
             *bounds = KnotBounds {
-                q_lo: -widen(-l.q_min[j], -q, q < l.q_min[j], RELAXATION_SLACK_Q),
-                q_hi: widen(l.q_max[j], q, q > l.q_max[j], RELAXATION_SLACK_Q),
-                v_hi: widen(
-                    l.v_max[j],
-                    v.abs(),
-                    v.abs() > l.v_max[j],
-                    RELAXATION_SLACK_V,
-                ),
+                q_lo: if q < q_min {
+                    q - RELAXATION_SLACK_Q
+                } else {
+                    q_min
+                },
+                q_hi: if q > q_max {
+                    q + RELAXATION_SLACK_Q
+                } else {
+                    q_max
+                },
+                v_hi: if v.abs() > v_max {
+                    v.abs() + RELAXATION_SLACK_V
+                } else {
+                    v_max
+                },
             };
         }
     }

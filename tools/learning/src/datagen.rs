@@ -32,7 +32,6 @@ use crate::task::ObstacleBarrier;
 use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use planner::goal::{Goal, Sphere, TaskKind};
-use planner::qpnet::KnotLimitsMeta;
 use planner::surfaces::SupportSurfaces;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -284,7 +283,7 @@ pub fn datagen(model: &Model, cfg: &DatagenConfig, out: &Path) -> anyhow::Result
         steps: cfg.spec.steps,
         dt: cfg.spec.dt,
         a_max: cfg.spec.a_max.clone(),
-        knot_limits: KnotLimitsMeta::of(&cfg.spec),
+        knot_limits: cfg.spec.knot_limits.clone(),
         seed: cfg.seed,
         accepted_tasks: summary.accepted_tasks,
         rejected_tasks: summary.rejected_tasks,
@@ -367,8 +366,7 @@ impl DatagenArgs {
         report::cli::warn_if_debug_build();
         let model = Model::from_urdf_file(&urdf)?;
         let planner = planner::config::PlannerConfig::from_file(&planner_config)?;
-        let surfaces =
-            SupportSurfaces::from_scene_file(&planner.scene, planner.workspace.surface_margin_m)?;
+        let surfaces = planner.support_surfaces()?;
         let out = out.unwrap_or_else(|| {
             std::path::PathBuf::from(format!("runs/dataset-{}.safetensors", task.name()))
         });

@@ -18,8 +18,7 @@ use serde::{Deserialize, Serialize};
 use realtime::report::write_atomically;
 
 use planner::goal::TaskKind;
-use planner::qpnet::KnotLimitsMeta;
-use trajectory_qp::qp::QpSpec;
+use trajectory_qp::qp::{KnotLimits, QpSpec};
 
 /// The format tag every data-set file carries. v2: targets from the QP with exact
 /// integration and knot limits (v1 sets were made on the semi-implicit QP).
@@ -36,7 +35,7 @@ pub struct DatasetMeta {
     pub dt: f64,
     pub a_max: Vec<f64>,
     /// The QP's joint limits at the knots (none: unlimited).
-    pub knot_limits: Option<KnotLimitsMeta>,
+    pub knot_limits: Option<KnotLimits>,
     pub seed: u64,
     pub accepted_tasks: usize,
     pub rejected_tasks: usize,
@@ -55,7 +54,7 @@ impl DatasetMeta {
             steps: self.steps,
             dt: self.dt,
             a_max: self.a_max.clone(),
-            knot_limits: self.knot_limits.as_ref().map(KnotLimitsMeta::limits),
+            knot_limits: self.knot_limits.clone(),
         }
     }
 

@@ -349,8 +349,7 @@ impl EvalOfflineArgs {
         let model = Model::from_urdf_file(&self.urdf)?;
         let planner = planner::config::PlannerConfig::from_file(&self.planner_config)?;
         let spec = planner.qp_spec(&model);
-        let surfaces =
-            SupportSurfaces::from_scene_file(&planner.scene, planner.workspace.surface_margin_m)?;
+        let surfaces = planner.support_surfaces()?;
         let mut net = QpNet::load_any_task(&self.model, &spec)?;
         let report = eval_offline(&model, &spec, surfaces, &mut net, goals, seed)?;
         println!(

@@ -27,9 +27,7 @@ pub fn planner_spec(model: &robot_model::Model) -> QpSpec {
 
 /// The table top and the floor of `assets/scene.toml`, with the planner's margin.
 pub fn surfaces() -> SupportSurfaces {
-    SupportSurfaces::from_scene_file(
-        &asset("scene.toml"),
-        planner_config().workspace.surface_margin_m,
-    )
-    .unwrap()
+    let mut config = planner_config();
+    config.scene = asset("scene.toml");
+    config.support_surfaces().unwrap()
 }
