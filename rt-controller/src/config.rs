@@ -31,7 +31,7 @@ pub struct ControllerConfig {
     #[serde(rename = "loop")]
     pub timing: LoopSettings,
     pub gains: Gains,
-    pub hold: Gains,
+    pub hold: HoldSettings,
     pub watchdog: Watchdog,
 }
 
@@ -49,6 +49,16 @@ pub struct LoopSettings {
 pub struct Gains {
     pub kp: [f64; JOINTS],
     pub kd: [f64; JOINTS],
+}
+
+/// The hold: a controlled stop from the motion the hold began with (each joint slows at
+/// its `deceleration`, rad/s^2), then a damped spring where it stopped.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct HoldSettings {
+    pub kp: [f64; JOINTS],
+    pub kd: [f64; JOINTS],
+    pub deceleration: [f64; JOINTS],
 }
 
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
@@ -111,6 +121,18 @@ impl ControllerConfig {
         non_negative("gains.kd", &config.gains.kd)?;
         non_negative("hold.kp", &config.hold.kp)?;
         non_negative("hold.kd", &config.hold.kd)?;
+        if config
+            .hold
+            .deceleration
+            .iter()
+            .any(|v| !(v.is_finite() && *v > 0.0))
+        {
+            return Err(invalid(
+                "hold.deceleration",
+                format!("{:?}", config.hold.deceleration),
+                "must be finite and > 0",
+            ));
+        }
         let w = &config.watchdog;
         if w.max_torque_step
             .iter()

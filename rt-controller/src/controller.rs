@@ -6,8 +6,15 @@
 //!   QP's piecewise-constant acceleration, and tracked with
 //!   `tau = RNEA(q, v, a_des) + kp (q_des - q) + kd (v_des - v)` (RNEA with the joints'
 //!   viscous damping, which the plant has), saturated to the effort limits.
-//! - Hold (no plan, or the plan has run out): gravity compensation plus a damped spring to
-//!   the position where the hold began.
+//! - Hold (no plan, or the plan has run out): a controlled stop. From the position and
+//!   velocity the hold began with, each joint slows at its `hold.deceleration` to rest
+//!   ([`StopProfile`]), tracked with inverse dynamics and the hold gains; then a damped
+//!   spring where it stopped. A moving arm is never yanked back to where the hold began.
+//! - The plant's brakes (the state says they hold the arm, though the controller was
+//!   commanding: its commands did not reach the plant in time): the brakes moved the arm,
+//!   so the plan is dropped and the hold starts afresh from each braked state; a plan
+//!   planned from a state before the brakes let go no longer starts where the arm is and is
+//!   refused. When the brakes release the arm continues from the hold's controlled stop.
 //! - Stale state (no new state for `state_stale_cycles`): nothing is integrated from the
 //!   old state; the command is the hold at the last known position with zero velocity.
 //! - Rejected input: a state or plan with NaN/inf or impossible sizes is counted and
@@ -17,8 +24,10 @@
 //!
 //! A cycle allocates nothing.
 
-use robot_model::{Data, Model, gravity_torques, rnea_with_damping};
-use shm_schema::messages::{JOINTS, PLAN_MAX_KNOTS, Plan, RobotState, TorqueCommand, command_mode};
+use robot_model::{Data, Model, rnea_with_damping};
+use shm_schema::messages::{
+    JOINTS, PLAN_MAX_KNOTS, Plan, RobotState, TorqueCommand, command_mode, status,
+};
 
 use crate::config::ControllerConfig;
 
@@ -58,6 +67,10 @@ pub enum Reason {
     /// Planned from a state later than the one tracked against: a plan for another run
     /// of the plant (it restarted from its start), which must not be tracked.
     PlanAheadOfState,
+    /// The plant's brakes engaged while the controller was commanding.
+    BrakesEngaged,
+    /// Planned from a state before the plant's brakes last held the arm.
+    PlannedBeforeBrakes,
 }
 
 impl std::fmt::Display for Reason {
@@ -73,6 +86,10 @@ impl std::fmt::Display for Reason {
             Reason::BadDt => "dt not finite and in (0, 1] s",
             Reason::PlanAheadOfState => {
                 "planned from a later state than the current one (the plant restarted)"
+            }
+            Reason::BrakesEngaged => "the plant's brakes engaged (no command reached it in time)",
+            Reason::PlannedBeforeBrakes => {
+                "planned from a state before the plant's brakes stopped the arm"
             }
         })
     }
@@ -126,6 +143,59 @@ pub struct Desired {
     pub q: [f64; JOINTS],
     pub v: [f64; JOINTS],
     pub a: [f64; JOINTS],
+}
+
+/// The hold's controlled stop: from `q0`, `v0` at simulated time `start_ns`, each joint
+/// slows at its deceleration until at rest, then stays where it stopped.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StopProfile {
+    pub q0: [f64; JOINTS],
+    pub v0: [f64; JOINTS],
+    pub start_ns: u64,
+}
+
+impl StopProfile {
+    /// The stop of the motion `state` shows.
+    pub fn from_state(state: &RobotState) -> Self {
+        Self {
+            q0: state.q,
+            v0: state.v,
+            start_ns: state.sim_time_ns,
+        }
+    }
+
+    /// At rest at `q` (no motion to stop).
+    pub fn at_rest(q: [f64; JOINTS], start_ns: u64) -> Self {
+        Self {
+            q0: q,
+            v0: [0.0; JOINTS],
+            start_ns,
+        }
+    }
+
+    /// The desired motion at simulated time `now_ns`, joint j slowing at
+    /// `deceleration[j]`: `v = v0 - a t`, `q = q0 + v0 t - a t^2 / 2` until `v` reaches 0
+    /// at `t_j = |v0| / a`, then `q` stays at `q0 + v0 t_j / 2` (t from the start).
+    pub fn desired(&self, now_ns: u64, deceleration: &[f64; JOINTS]) -> Desired {
+        let t = now_ns.saturating_sub(self.start_ns) as f64 * 1e-9;
+        let mut d = Desired {
+            q: self.q0,
+            v: [0.0; JOINTS],
+            a: [0.0; JOINTS],
+        };
+        for (j, deceleration) in deceleration.iter().enumerate() {
+            let v0 = self.v0[j];
+            let a = -deceleration.copysign(v0);
+            let t_stop = v0.abs() / deceleration;
+            let s = t.min(t_stop);
+            d.q[j] = self.q0[j] + v0 * s + 0.5 * a * s * s;
+            if t < t_stop {
+                d.v[j] = v0 + a * t;
+                d.a[j] = a;
+            }
+        }
+        d
+    }
 }
 
 /// Duration a plan covers: from its first to its last knot.
@@ -188,7 +258,11 @@ pub struct Controller {
     cycles_since_state: u64,
     plan: Option<Plan>,
     mode: Mode,
-    hold_q: [f64; JOINTS],
+    hold: StopProfile,
+    /// Simulated time of the latest state on which the plant's brakes held the arm: plans
+    /// from before it are refused (at a plant's start the arm is at rest on them, and the
+    /// first plans come from the states after).
+    braked_at_ns: Option<u64>,
     blend_from: [f64; JOINTS],
     blend_left: u64,
     tau_prev: Option<[f64; JOINTS]>,
@@ -213,7 +287,8 @@ impl Controller {
             cycles_since_state: 0,
             plan: None,
             mode: Mode::Hold,
-            hold_q: [0.0; JOINTS],
+            hold: StopProfile::at_rest([0.0; JOINTS], 0),
+            braked_at_ns: None,
             blend_from: [0.0; JOINTS],
             blend_left: 0,
             tau_prev: None,
@@ -284,6 +359,7 @@ impl Controller {
                         self.tau_prev = None;
                         self.blend_left = 0;
                         self.mode = Mode::Hold;
+                        self.braked_at_ns = None;
                     }
                     self.state = Some(*state);
                     self.rejecting_states = false;
@@ -302,6 +378,14 @@ impl Controller {
                 }
             }
         }
+        // The brakes hold the arm on this state: they, not the commands, moved it.
+        let braked = fresh_state
+            && self
+                .state
+                .is_some_and(|s| s.status & status::BRAKES_ENGAGED != 0);
+        if braked && let Some(s) = &self.state {
+            self.braked_at_ns = Some(s.sim_time_ns);
+        }
         self.cycles_since_state = if fresh_state {
             0
         } else {
@@ -311,7 +395,15 @@ impl Controller {
         if let Some(plan) = new_plan
             && self.plan.is_none_or(|p| p.seq != plan.seq)
         {
-            match validate_plan(plan) {
+            let before_brakes = self
+                .braked_at_ns
+                .is_some_and(|b| plan.state_sim_time_ns < b);
+            let checked = validate_plan(plan).and(if before_brakes {
+                Err(Reason::PlannedBeforeBrakes)
+            } else {
+                Ok(())
+            });
+            match checked {
                 Ok(()) => {
                     self.plan = Some(*plan);
                     self.rejecting_plans = false;
@@ -342,6 +434,17 @@ impl Controller {
         let ahead_tolerance_ns =
             ((self.config.watchdog.state_stale_cycles + 2) * self.period_ns) as i64;
         let mut dropped_plan = false;
+        // A plan made before the brakes moved the arm no longer starts where it is.
+        let mut stopped_by_brakes = false;
+        if braked
+            && self
+                .plan
+                .is_some_and(|p| p.state_sim_time_ns < state.sim_time_ns)
+        {
+            self.plan = None;
+            fresh_plan = false;
+            stopped_by_brakes = true;
+        }
         if let Some(plan) = &self.plan
             && !stale
             && (plan.state_sim_time_ns as i64 - state.sim_time_ns as i64) > ahead_tolerance_ns
@@ -383,7 +486,9 @@ impl Controller {
             ),
             (false, false) => (
                 Mode::Hold,
-                if dropped_plan {
+                if stopped_by_brakes {
+                    Reason::BrakesEngaged
+                } else if dropped_plan {
                     Reason::PlanAheadOfState
                 } else if self.plan.is_some() {
                     Reason::PlanRanOut
@@ -394,13 +499,25 @@ impl Controller {
                 },
             ),
         };
+        if mode != self.mode || self.tau_prev.is_none() || (braked && mode == Mode::Hold) {
+            // The hold starts at this state: a controlled stop from its motion (from rest
+            // at its position when the state is stale: its velocity is old news).
+            self.hold = match mode {
+                Mode::Track => self.hold,
+                Mode::Hold => StopProfile::from_state(&state),
+                Mode::StaleStateHold => StopProfile::at_rest(state.q, state.sim_time_ns),
+            };
+        }
         if mode != self.mode || self.tau_prev.is_none() {
-            if mode != Mode::Track {
-                self.hold_q = state.q;
-            }
             if let Some(prev) = self.tau_prev {
+                // No blend from a command the brakes overrode: the plant did not apply it,
+                // and blending from it would push the arm as it was pushed before the brakes.
                 self.blend_from = prev;
-                self.blend_left = self.config.watchdog.blend_cycles;
+                self.blend_left = if braked {
+                    0
+                } else {
+                    self.config.watchdog.blend_cycles
+                };
                 self.counters.mode_changes += 1;
                 on_event(ControllerEvent::ModeChanged {
                     cycle,
@@ -420,8 +537,8 @@ impl Controller {
                     id[j] + g.kp[j] * (d.q[j] - state.q[j]) + g.kd[j] * (d.v[j] - state.v[j])
                 })
             }
-            (Mode::StaleStateHold, _) => self.hold_torque(&state.q, &[0.0; JOINTS]),
-            _ => self.hold_torque(&state.q, &state.v),
+            (Mode::StaleStateHold, _) => self.hold_torque(&state.q, &[0.0; JOINTS], None),
+            _ => self.hold_torque(&state.q, &state.v, Some(state.sim_time_ns)),
         };
         if self.blend_left > 0 {
             let n = self.config.watchdog.blend_cycles as f64;
@@ -456,10 +573,21 @@ impl Controller {
         Some(&self.command)
     }
 
-    /// Gravity compensation plus a damped spring to the hold position.
-    fn hold_torque(&mut self, q: &[f64; JOINTS], v: &[f64; JOINTS]) -> [f64; JOINTS] {
-        let g = gravity_torques(&self.model, &mut self.data, q);
-        let h = &self.config.hold;
-        std::array::from_fn(|j| g[j] + h.kp[j] * (self.hold_q[j] - q[j]) - h.kd[j] * v[j])
+    /// The hold's torque at simulated time `now_ns` of its stop (`None`: where it began):
+    /// inverse dynamics of the stop's motion plus the hold gains on the error (gravity
+    /// compensation and a damped spring once at rest).
+    fn hold_torque(
+        &mut self,
+        q: &[f64; JOINTS],
+        v: &[f64; JOINTS],
+        now_ns: Option<u64>,
+    ) -> [f64; JOINTS] {
+        let h = self.config.hold;
+        let d = match now_ns {
+            Some(now) => self.hold.desired(now, &h.deceleration),
+            None => self.hold.desired(self.hold.start_ns, &h.deceleration),
+        };
+        let id = rnea_with_damping(&self.model, &mut self.data, q, v, &d.a);
+        std::array::from_fn(|j| id[j] + h.kp[j] * (d.q[j] - q[j]) + h.kd[j] * (d.v[j] - v[j]))
     }
 }

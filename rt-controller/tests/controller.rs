@@ -80,6 +80,10 @@ fn an_arm_that_follows_the_plan_exactly_gets_only_the_inverse_dynamics_torque() 
         state.sim_time_ns = start.sim_time_ns + k * 1_000_000;
         state.q = q;
         state.v = v;
+        if k > 0 {
+            // The plant's brakes let go at the first command.
+            state.status &= !status::BRAKES_ENGAGED;
+        }
         let command = *controller
             .cycle(Some(&state), Some(&plan), 0, &mut |e| events.push(e))
             .unwrap();
@@ -470,4 +474,139 @@ fn after_a_plant_restart_the_controller_starts_afresh_and_old_plans_are_dropped(
     let fresh = plan_from(restarted.state(), 3, 0.05, 16, swing);
     cycle(&mut controller, &mut restarted, Some(&fresh), &mut events);
     assert_eq!(controller.mode(), Mode::Track);
+}
+
+/// Largest joint acceleration, per joint, between consecutive plant states `dt` apart.
+fn accelerations(v0: &[f64; JOINTS], v1: &[f64; JOINTS], dt: f64) -> [f64; JOINTS] {
+    std::array::from_fn(|j| (v1[j] - v0[j]).abs() / dt)
+}
+
+/// Tracks the swing to its fastest point, then the commands stop reaching the plant until
+/// its brakes engage; then the controller answers every state again, its commands reaching
+/// the plant `latency` steps later (0 in lockstep, 1 or 2 in real time), with a plan made
+/// before the brakes arriving late. Returns the largest acceleration of each joint over
+/// the 0.6 s after the release, the controller's events then, and the final speed.
+fn brake_and_release(latency: usize) -> ([f64; JOINTS], Vec<ControllerEvent>, f64) {
+    let w = world();
+    let mut plant = w.plant();
+    let mut controller = w.controller();
+    let mut events = Vec::new();
+    let dt = w.scene.physics.timestep;
+    let start_ns = plant.state().sim_time_ns;
+    let swing_plan = |state: &shm_schema::messages::RobotState, seq: u64| {
+        let t0 = (state.sim_time_ns - start_ns) as f64 * 1e-9;
+        plan_from(state, seq, 0.05, 16, |t| swing(t0 + t))
+    };
+    // Track the swing, replanned at 20 Hz, to its fastest point (joint 1 at 0.79 rad/s).
+    let mut plan = None;
+    for k in 0..500u64 {
+        if k.is_multiple_of(50) {
+            plan = Some(swing_plan(plant.state(), k / 50 + 1));
+        }
+        cycle(&mut controller, &mut plant, plan.as_ref(), &mut events);
+    }
+    assert_eq!(controller.mode(), Mode::Track);
+    let speed = plant.state().v[0];
+    assert!(speed > 0.7, "joint 1 at {speed} rad/s");
+    // A plan made now reaches the controller late, after what follows.
+    let late_plan = swing_plan(plant.state(), 100);
+    // The controller's commands stop reaching the plant (a starved core): the plant steps
+    // on without them and its brakes engage, stopping the arm their own way.
+    for _ in 0..plant.brake_steps() + 2 {
+        plant.step(None, &mut |_| {});
+    }
+    assert_ne!(plant.state().status & status::BRAKES_ENGAGED, 0);
+    let braked_speed = plant.state().v[0];
+    assert!(
+        braked_speed > 0.2,
+        "joint 1 at {braked_speed} rad/s on the brakes"
+    );
+    events.clear();
+    let mut worst = [0.0f64; JOINTS];
+    let mut previous = plant.state().v;
+    let mut in_flight = std::collections::VecDeque::new();
+    for _ in 0..600 {
+        let state = *plant.state();
+        let command = controller
+            .cycle(Some(&state), Some(&late_plan), 0, &mut |e| events.push(e))
+            .copied();
+        in_flight.push_back(command);
+        let arriving = if in_flight.len() > latency {
+            in_flight.pop_front().flatten()
+        } else {
+            None
+        };
+        plant.step(arriving.as_ref(), &mut |_| {});
+        // Each step the plant's command drove (the state after it has the brakes off).
+        if plant.state().status & status::BRAKES_ENGAGED == 0 {
+            let a = accelerations(&previous, &plant.state().v, dt);
+            for j in 0..JOINTS {
+                worst[j] = worst[j].max(a[j]);
+            }
+        }
+        previous = plant.state().v;
+        assert_eq!(controller.mode(), Mode::Hold);
+    }
+    assert_eq!(plant.state().status & status::BRAKES_ENGAGED, 0);
+    let still = plant.state().v.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    // A plan from a state after the brakes is tracked again.
+    let fresh = swing_plan(plant.state(), 101);
+    cycle(&mut controller, &mut plant, Some(&fresh), &mut events);
+    assert_eq!(controller.mode(), Mode::Track);
+    (worst, events, still)
+}
+
+#[test]
+fn when_the_brakes_stop_a_moving_arm_the_hold_goes_on_from_there_and_the_release_does_not_jump() {
+    let deceleration = world().config.hold.deceleration;
+    // The plans' largest acceleration bound (what the supervisor's run check allows too).
+    let plan_bound = trajectory_qp::qp::REFERENCE_A_MAX
+        .iter()
+        .fold(0.0f64, |m, a| m.max(*a));
+    for latency in 0..=1 {
+        let (worst, events, still) = brake_and_release(latency);
+        eprintln!(
+            "commands {latency} step(s) late: largest accelerations after the release {worst:.3?} rad/s²"
+        );
+        // The brakes let go; the controller holds from where they left the arm, refuses
+        // the plan from before them, and stops the arm at its hold deceleration, not with
+        // a jump back onto the plan.
+        assert!(
+            events.iter().any(|e| matches!(
+                e,
+                ControllerEvent::ModeChanged {
+                    from: Mode::Track,
+                    to: Mode::Hold,
+                    why: Reason::BrakesEngaged,
+                    ..
+                }
+            )),
+            "{events:?}"
+        );
+        assert!(events.iter().any(|e| matches!(
+            e,
+            ControllerEvent::PlanRejected {
+                plan_seq: 100,
+                why: Reason::PlannedBeforeBrakes,
+                ..
+            }
+        )));
+        for j in 0..JOINTS {
+            // In lockstep the stop is the hold's (the dynamics' coupling adds a little);
+            // a step late, the loop's delay adds a ring, still within what plans may do.
+            let bound = if latency == 0 {
+                1.25 * deceleration[j]
+            } else {
+                plan_bound
+            };
+            assert!(
+                worst[j] < bound,
+                "commands {latency} step(s) late, joint {}: {} rad/s² after the release \
+                 (bound {bound})",
+                j + 1,
+                worst[j],
+            );
+        }
+        assert!(still < 1e-3, "still moving at {still} rad/s");
+    }
 }

@@ -97,7 +97,8 @@ pub struct RobotState {
 pub mod command_mode {
     /// Tracking a plan.
     pub const TRACK: u32 = 0;
-    /// Damped hold with gravity compensation (plan missing or stale).
+    /// Hold: a controlled stop, then a damped spring with gravity compensation (plan
+    /// missing or run out, or the plant's brakes stopped the arm).
     pub const HOLD: u32 = 1;
     /// State stale: hold/zero-velocity command.
     pub const STALE_STATE_HOLD: u32 = 2;

@@ -35,29 +35,54 @@ pub fn binary(name: &str) -> PathBuf {
     path
 }
 
-/// Stack names private to this test process and tag; the stack's shared-memory files are
-/// removed when the test drops them (at its end: declared first, dropped last).
+/// Held by the test whose stack runs: one stack at a time in a test binary. The machine is
+/// the stack's, as on a real-time bench: two stacks on two cores starve each other's loops
+/// (their controllers share a core and a priority, a lockstep stack runs flat out), and
+/// the plant's brakes engage mid-motion, which is not what a test of one stack checks.
+static MACHINE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Stack names private to this test process and tag, and the machine to this test's stack
+/// alone until the test ends (the test that holds the machine waits for the test before
+/// it). The stack's shared-memory files are removed when the test drops them (at its end:
+/// declared first, dropped last).
 pub fn stack_names(tag: &str) -> TestStack {
-    TestStack(StackNames::new(
-        format!("vt{}_{tag}_", std::process::id()),
-        "vocam",
-    ))
+    // A test that failed holding the machine still ended: its stack is gone.
+    let machine = MACHINE.lock().unwrap_or_else(|e| e.into_inner());
+    TestStack {
+        names: StackNames::new(format!("vt{}_{tag}_", std::process::id()), "vocam"),
+        _machine: Some(machine),
+    }
 }
 
 /// A test's stack names (dereferences to [`StackNames`]); not `Clone`, so only the end of
-/// the test removes the files.
-pub struct TestStack(StackNames);
+/// the test removes the files and lets the next test's stack run.
+pub struct TestStack {
+    names: StackNames,
+    /// None for a stack beside another of the same test ([`TestStack::beside`]).
+    _machine: Option<std::sync::MutexGuard<'static, ()>>,
+}
+
+impl TestStack {
+    /// Names for a second stack of this test, running beside this one on the machine this
+    /// one holds.
+    pub fn beside(&self, tag: &str) -> TestStack {
+        TestStack {
+            names: StackNames::new(format!("vt{}_{tag}_", std::process::id()), "vocam"),
+            _machine: None,
+        }
+    }
+}
 
 impl std::ops::Deref for TestStack {
     type Target = StackNames;
     fn deref(&self) -> &StackNames {
-        &self.0
+        &self.names
     }
 }
 
 impl Drop for TestStack {
     fn drop(&mut self) {
-        self.0.remove_shared_memory_files();
+        self.names.remove_shared_memory_files();
     }
 }
 

@@ -1,6 +1,6 @@
 //! plant-sim and rt-controller together in real time, as separate processes: the arm holds
-//! still without a plan, tracks hand-given plans (`vocam hand-plan`), and goes back to a
-//! damped hold when they stop; both processes leave readable interval logs.
+//! still without a plan, tracks hand-given plans (`vocam hand-plan`), and stops and holds
+//! when they stop; both processes leave readable interval logs.
 
 use std::time::{Duration, Instant};
 
@@ -10,10 +10,11 @@ use hdrhistogram::Histogram;
 use hdrhistogram::serialization::Deserializer;
 use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
 use iceoryx2::port::update_connections::UpdateConnections as _;
+use rt_controller::config::ControllerConfig;
 use rt_controller::controller::interpolate;
 use shm_schema::messages::{Heartbeat, Plan, RobotState, command_mode, heartbeat_flags, status};
 use shm_schema::{Channel, open_channel};
-use vocam_tests::{StackProcess, TempDir, stack_names};
+use vocam_tests::{StackProcess, TempDir, asset, stack_names};
 
 /// Counts per tag in an interval log, and the number of intervals per tag.
 fn interval_counts(path: &std::path::Path) -> Vec<(String, u64, u64)> {
@@ -190,23 +191,45 @@ fn the_stack_holds_tracks_hand_given_plans_and_holds_again_in_real_time() {
         .fold(0.0, f64::max);
     assert!(swing > 0.2, "joint 1 swung by {swing} rad only");
 
-    // 3. Hold again: the controller says so, and the arm stays where it stopped.
+    // 3. Hold again: the controller says so; the hold stops the arm from the motion the
+    // last plan ended with, each joint at its hold deceleration, and the arm then stays
+    // where it stopped.
     assert_eq!(beat.mode, command_mode::HOLD, "{controller_out}");
     assert_ne!(beat.flags & heartbeat_flags::DEGRADED, 0);
-    let end = sim_s(&seen_states);
+    let last_plan = seen_plans.last().unwrap();
+    let hold_from_ns =
+        last_plan_ns + (rt_controller::controller::horizon_s(last_plan) * 1e9) as u64;
+    let at_hold = seen_states
+        .iter()
+        .find(|s| s.sim_time_ns >= hold_from_ns)
+        .expect("states after the last plan ran out");
+    let deceleration = ControllerConfig::from_file(asset("controller.toml"))
+        .unwrap()
+        .hold
+        .deceleration;
+    let stop_s = (0..at_hold.v.len())
+        .map(|j| at_hold.v[j].abs() / deceleration[j])
+        .fold(0.0, f64::max);
+    // Stopped, with 0.1 s for the tracking error to settle.
+    let still_from_ns = at_hold.sim_time_ns + ((stop_s + 0.1) * 1e9) as u64;
     let tail: Vec<&RobotState> = seen_states
         .iter()
-        .filter(|s| s.sim_time_ns as f64 * 1e-9 > end - 0.8)
+        .filter(|s| s.sim_time_ns >= still_from_ns)
         .collect();
+    assert!(
+        tail.len() > 300,
+        "{} states after the stop ({stop_s:.3} s from {:.3} s)",
+        tail.len(),
+        at_hold.sim_time_ns as f64 * 1e-9
+    );
     for s in &tail {
         assert!(
             max_abs_diff(&s.q, &tail[0].q) < 2e-3,
-            "drift at state {}: {:.5} rad from state {} (tail from {:.3} s, last plan at {:.3} s)",
+            "drift at state {}: {:.5} rad from state {} (stop of {stop_s:.3} s from {:.3} s)",
             s.seq,
             max_abs_diff(&s.q, &tail[0].q),
             tail[0].seq,
-            end - 0.8,
-            last_plan_ns as f64 * 1e-9
+            at_hold.sim_time_ns as f64 * 1e-9
         );
         assert_eq!(s.status & status::BRAKES_ENGAGED, 0);
     }

@@ -459,14 +459,16 @@ fn the_observer_reports_the_contacts_and_limit_hits_the_plant_counted() {
 fn two_stacks_with_different_prefixes_run_side_by_side() {
     let dir = TempDir::new("side");
     let mut stacks = Vec::new();
-    for (tag, y) in [("side_a", 0.2), ("side_b", -0.2)] {
+    // The first stack holds the machine for both.
+    let first = names("side_a");
+    let second = first.beside("side_b");
+    for (tag, y, names) in [("side_a", 0.2, first), ("side_b", -0.2, second)] {
         let scenario = dir.path(&format!("{tag}.toml"));
         std::fs::write(
             &scenario,
             format!("[[target]]\nt = 0.0\nposition = [0.6, {y}, 0.5]\n"),
         )
         .unwrap();
-        let names = names(tag);
         let node = names.node().unwrap();
         let targets = open_channel::<TargetMeasurement>(&node, &names, Channel::Target)
             .unwrap()

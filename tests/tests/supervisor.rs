@@ -333,6 +333,10 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
     // let go (a blend from the old arm's holding torque did, before the controller started
     // afresh on a restarted plant), and no limit was broken.
     let o = report.observation.as_ref().expect("outcome.json");
+    eprintln!(
+        "{} brake releases, largest acceleration after one {:.3} rad/s²",
+        o.brake_releases, o.max_release_acceleration
+    );
     assert!(o.brake_releases >= 2, "{o:?}");
     let a_max = trajectory_qp::qp::REFERENCE_A_MAX
         .iter()
