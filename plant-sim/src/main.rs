@@ -53,6 +53,13 @@ struct Args {
     /// Folder for the timing interval log (`plant-sim.hlog`, one interval a second).
     #[arg(long)]
     run_dir: Option<PathBuf>,
+    /// Pin the physics thread to this core (real-time mode; with --priority, and memory
+    /// locked).
+    #[arg(long)]
+    cpu: Option<usize>,
+    /// SCHED_FIFO priority of the physics thread, 1..99 (0: none).
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(i32).range(0..=99))]
+    priority: i32,
     /// Describe the MuJoCo scene and exit.
     #[arg(long)]
     describe: bool,
@@ -91,6 +98,8 @@ fn run_main() -> anyhow::Result<()> {
         max_steps: args.max_steps,
         camera: !args.no_camera,
         run_dir: args.run_dir.clone(),
+        cpu: args.cpu,
+        priority: args.priority,
     };
     if let Some(dir) = &args.run_dir {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;

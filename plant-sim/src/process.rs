@@ -63,6 +63,10 @@ pub struct PlantOptions {
     /// Where to write the timing metrics as an interval log (`plant-sim.hlog`, one interval
     /// a second); none: only the exit report.
     pub run_dir: Option<PathBuf>,
+    /// Pin the physics thread to this core.
+    pub cpu: Option<usize>,
+    /// SCHED_FIFO priority of the physics thread (0: none).
+    pub priority: i32,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -423,8 +427,20 @@ fn physics_thread(
     limits: &[robot_model::JointLimits],
     link: &LoopLink,
 ) -> Result<(StopReason, PhysicsReport), PlantProcessError> {
-    // Best effort: a larger slack only makes wake-ups later, it breaks nothing.
-    let _ = realtime::setup::set_timer_slack_ns(1_000);
+    if options.cpu.is_some() || options.priority > 0 {
+        // Set-up, before the loop: the grants (or refusals) go to the log once.
+        let grants = realtime::setup::prepare_loop_thread(
+            options.cpu,
+            options.priority,
+            realtime::setup::lock_memory(),
+        );
+        for line in grants.start_up_lines() {
+            eprintln!("plant-sim: {line}");
+        }
+    } else {
+        // Best effort: a larger slack only makes wake-ups later, it breaks nothing.
+        let _ = realtime::setup::set_timer_slack_ns(1_000);
+    }
     let node = options.names.node()?;
     let inline_camera = options.camera && options.lockstep;
     let ports = PhysicsPorts::open(&node, &options.names, inline_camera)?;

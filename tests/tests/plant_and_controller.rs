@@ -64,10 +64,19 @@ fn the_stack_holds_tracks_hand_given_plans_and_holds_again_in_real_time() {
         .unwrap();
     let plant_dir = dir.path("plant");
     let controller_dir = dir.path("controller");
+    // On the controller's core below it, as `assets/stack.toml` places them.
     let mut plant = StackProcess::start(
         "plant-sim",
         &names,
-        &["--no-camera", "--run-dir", plant_dir.to_str().unwrap()],
+        &[
+            "--no-camera",
+            "--run-dir",
+            plant_dir.to_str().unwrap(),
+            "--cpu",
+            "1",
+            "--priority",
+            "70",
+        ],
     );
     let mut controller = StackProcess::start(
         "rt-controller",

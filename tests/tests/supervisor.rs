@@ -437,11 +437,7 @@ fn bad_stack_descriptions_are_refused_with_file_line_and_field() {
     assert!(StackSpec::from_toml(&text, path, &bin_dir).is_ok());
     for (from, to, expect) in [
         ("name = \"planner\"", "name = \"plannr\"", "no such program"),
-        (
-            "cpu = 1",
-            "cpu = 64",
-            "process[1] ('rt-controller').cpu: 64",
-        ),
+        ("cpu = 1", "cpu = 64", "process[0] ('plant-sim').cpu: 64"),
         ("priority = 60", "priority = 150", "priority: 150"),
         (
             "restart = \"always\"",
