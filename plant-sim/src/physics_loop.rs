@@ -1,6 +1,7 @@
 //! The bodies of the plant's loop threads, one function each, called by the process's
 //! threads and by the allocation test alike: [`PhysicsLoop::step`] (wait for the step's
-//! trigger, take the newest command, step the physics, publish the sensors and the state)
+//! trigger, take the newest command, step the physics, publish the sensors and the state,
+//! and notify the controller that a state is ready)
 //! and [`render_pending`] (the render thread's frame from the newest snapshot).
 //!
 //! Nothing here allocates, locks or formats: events and timing samples leave through the
@@ -10,6 +11,7 @@
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 
+use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections as _;
@@ -20,7 +22,9 @@ use realtime::{LoopClock, MissedDeadlines};
 use shm_schema::messages::{
     CameraFrame, RobotState, SafetyCounters, TargetMeasurement, TorqueCommand,
 };
-use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
+use shm_schema::{
+    Channel, ChannelError, Signal, StackNames, TransferError, open_channel, open_signal,
+};
 
 use crate::camera::{RgbdCamera, SceneSnapshot};
 use crate::mailbox::SnapshotMailbox;
@@ -28,7 +32,7 @@ use crate::mocap::MotionCaptureEmulator;
 use crate::plant::{Plant, PlantEvent};
 
 /// The plant's timing metrics (ns), in the order of a sample.
-pub const PLANT_METRICS: [&str; 6] = [
+pub const PLANT_METRICS: [&str; 7] = [
     // How late after its deadline a step started (real-time mode).
     "wake_latency",
     // Time between the starts of consecutive steps (real-time mode).
@@ -41,6 +45,10 @@ pub const PLANT_METRICS: [&str; 6] = [
     "command_response",
     // One RGB-D frame, on whichever thread renders it.
     "frame_render",
+    // Each step: how many steps older than the latest state the state is that the newest
+    // command answers, times the timestep (1 ns, the histograms' floor, for 0: the command
+    // answered the state just published, within one step).
+    "command_lag",
 ];
 const WAKE: usize = 0;
 const PERIOD: usize = 1;
@@ -48,6 +56,7 @@ const COMPUTE: usize = 2;
 const ROUND_TRIP: usize = 3;
 const RESPONSE: usize = 4;
 const RENDER: usize = 5;
+const LAG: usize = 6;
 /// One timing sample: a value per [`PLANT_METRICS`] entry, [`NO_VALUE`] where none.
 pub type Sample = [u64; PLANT_METRICS.len()];
 
@@ -146,6 +155,8 @@ pub struct PhysicsPorts {
     target: Publisher<ipc::Service, TargetMeasurement, ()>,
     /// Camera frames rendered on the physics thread (lockstep).
     frames: Option<CameraPublisher>,
+    /// Tells the controller a state was published (its cycle starts from it).
+    state_ready: Notifier<ipc::Service>,
 }
 
 impl PhysicsPorts {
@@ -166,6 +177,7 @@ impl PhysicsPorts {
             } else {
                 None
             },
+            state_ready: open_signal(node, names, Signal::StateReady)?.notifier()?,
         })
     }
 }
@@ -224,6 +236,8 @@ pub struct PhysicsLoop<'m> {
     brake_engagements: u64,
     foreign_commands: u64,
     any_command: bool,
+    /// The state the newest command answers.
+    answered_state_seq: Option<u64>,
     lockstep_steps_unanswered: u64,
     /// Lockstep: the last wait timed out; wait one timestep per step until a command
     /// answers in time (so a missing controller costs real time, not a timeout a step).
@@ -255,6 +269,7 @@ impl<'m> PhysicsLoop<'m> {
             brake_engagements: 0,
             foreign_commands: 0,
             any_command: false,
+            answered_state_seq: None,
             lockstep_steps_unanswered: 0,
             controller_missing: false,
         }
@@ -359,6 +374,13 @@ impl<'m> PhysicsLoop<'m> {
         }
         self.any_command |= new_command.is_some();
         if let Some(c) = new_command {
+            self.answered_state_seq = Some(c.state_seq);
+        }
+        if let Some(answered) = self.answered_state_seq {
+            let behind = self.plant.state().seq.saturating_sub(answered);
+            sample[LAG] = behind * self.settings.timestep_ns;
+        }
+        if let Some(c) = new_command {
             let published = self.state_published_ns[(c.state_seq % PUBLISHED_RING as u64) as usize];
             if self.plant.state().seq - c.state_seq < PUBLISHED_RING as u64 && published > 0 {
                 sample[ROUND_TRIP] = started.saturating_sub(published);
@@ -446,8 +468,12 @@ impl<'m> PhysicsLoop<'m> {
         self.ports
             .state
             .send_copy(state)
+            .map_err(TransferError::send(Channel::RobotState))?;
+        self.ports
+            .state_ready
+            .notify()
             .map(|_| ())
-            .map_err(TransferError::send(Channel::RobotState))
+            .map_err(TransferError::notify(Signal::StateReady))
     }
 }
 

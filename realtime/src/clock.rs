@@ -37,6 +37,30 @@ pub fn sleep_until_ns(deadline_ns: u64) {
     }
 }
 
+/// Waits until the file descriptor `fd` is readable (true) or the monotonic clock reads
+/// `deadline_ns` (false; at once if it has passed). The timeout has the high-resolution
+/// timers' precision (`ppoll`), unlike socket receive timeouts, which round to the kernel's
+/// tick (4-8 ms measured here). A signal ends the wait early with false.
+pub fn wait_readable_until(fd: i32, deadline_ns: u64) -> bool {
+    let now = monotonic_ns();
+    if now >= deadline_ns {
+        return false;
+    }
+    let left = deadline_ns - now;
+    let timeout = libc::timespec {
+        tv_sec: (left / 1_000_000_000) as libc::time_t,
+        tv_nsec: (left % 1_000_000_000) as libc::c_long,
+    };
+    let mut poll = libc::pollfd {
+        fd,
+        events: libc::POLLIN,
+        revents: 0,
+    };
+    // SAFETY: one valid pollfd, a valid timeout, no signal mask.
+    let ready = unsafe { libc::ppoll(&mut poll, 1, &timeout, std::ptr::null()) };
+    ready > 0 && poll.revents & libc::POLLIN != 0
+}
+
 /// Sleeps for `ns` nanoseconds (relative), e.g. between polls.
 pub fn sleep_ns(ns: u64) {
     sleep_until_ns(monotonic_ns() + ns);

@@ -79,12 +79,17 @@ impl MissedDeadlines {
     }
 
     pub fn record(&mut self, wake: &Wake) {
-        if wake.missed == 0 {
+        self.record_count(wake.missed);
+    }
+
+    /// Counts `missed` deadlines (0: an on-time cycle, which ends a streak).
+    pub fn record_count(&mut self, missed: u64) {
+        if missed == 0 {
             self.current_streak = 0;
             return;
         }
-        self.total += wake.missed;
-        self.current_streak += wake.missed;
+        self.total += missed;
+        self.current_streak += missed;
         self.longest_streak = self.longest_streak.max(self.current_streak);
     }
 }

@@ -39,9 +39,22 @@ pub struct ControllerConfig {
 #[serde(deny_unknown_fields)]
 pub struct LoopSettings {
     pub period_s: f64,
+    /// What starts a cycle in real time.
+    pub trigger: CycleTrigger,
     pub cpu: Option<usize>,
     pub priority: i32,
     pub lock_memory: bool,
+}
+
+/// What starts a real-time cycle (`loop.trigger`).
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum CycleTrigger {
+    /// Each robot state the plant publishes (its notification): the command answers it
+    /// within the plant's step.
+    State,
+    /// The controller's own clock, every `period_s`, unsynchronised with the plant's.
+    Clock,
 }
 
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq)]

@@ -1,29 +1,36 @@
 //! The body of the controller's loop thread, one function that the process's real-time
 //! loop, its lockstep loop and the allocation test all call: [`ControlLoop::cycle`] (wait
-//! for the cycle's trigger, take the newest state and plan, run the control law, send the
+//! for the cycle's trigger: a new state, the clock or the lockstep plant; take the newest
+//! state and plan, run the control law, send the
 //! command, hand over the timing sample and the events).
 //!
-//! Nothing here allocates, locks, blocks or formats: events and samples leave through the
+//! Nothing here allocates, locks or formats, and the only wait is for the cycle's trigger
+//! (a sleep to the deadline, or a wait on the listener of the plant's notification, whose
+//! non-blocking take has an uncontended lock inside iceoryx2): events and samples leave through the
 //! bounded queues of [`ControlLink`], which are only `try_send`-ed to.
 
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
-use realtime::clock::{PollBackoff, monotonic_ns};
+use realtime::clock::{PollBackoff, monotonic_ns, wait_readable_until};
 use realtime::metrics::NO_VALUE;
 use realtime::setup::RealtimeGrants;
 use realtime::{LoopClock, MissedDeadlines};
 use shm_schema::messages::{Plan, PlanRefusal, RobotState, TorqueCommand, command_mode};
-use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
+use shm_schema::{
+    Channel, ChannelError, Signal, StackNames, TransferError, open_channel, open_signal,
+};
 
 use crate::controller::{Controller, ControllerEvent};
 
 /// The controller's timing metrics (ns), in the order of a sample.
 pub const CONTROLLER_METRICS: [&str; 5] = [
-    // How late after its deadline a cycle started.
+    // How late after its deadline a cycle started (a state-triggered cycle: after the
+    // state's publication).
     "wake_latency",
     // Time between the starts of consecutive cycles.
     "cycle_period",
@@ -106,6 +113,8 @@ pub struct ControllerPorts {
     plans: Subscriber<ipc::Service, Plan, ()>,
     refusals: Subscriber<ipc::Service, PlanRefusal, ()>,
     commands: Publisher<ipc::Service, TorqueCommand, ()>,
+    /// The plant's notification that a state was published ([`Trigger::State`]).
+    state_ready: Listener<ipc::Service>,
 }
 
 impl ControllerPorts {
@@ -117,6 +126,7 @@ impl ControllerPorts {
                 .subscriber()?,
             commands: open_channel::<TorqueCommand>(node, names, Channel::TorqueCommand)?
                 .publisher()?,
+            state_ready: open_signal(node, names, Signal::StateReady)?.listener()?,
         })
     }
 }
@@ -126,6 +136,11 @@ impl ControllerPorts {
 pub enum Trigger {
     /// The next deadline of the controller's period.
     Clock,
+    /// Each new robot state, woken by the plant's notification that it published one
+    /// (real time): the cycle answers the state within the plant's step. Without a state
+    /// for [`STATE_FALLBACK_PERIODS`] periods the cycle runs anyway, counted as a missed
+    /// deadline, so the stale-state watchdog still counts cycles when states stop.
+    State,
     /// A new robot state (with a lockstep plant). With `plan_period_ns`, the states on that
     /// grid of simulated time (multiples of it) are the planner's: at each, the cycle first
     /// waits for the plan made from that very state or the planner's refusal of it (up to
@@ -139,6 +154,10 @@ pub enum Trigger {
 /// How long a lockstep cycle waits for the plan of a planning state (wall time).
 pub const LOCKSTEP_PLAN_TIMEOUT_NS: u64 = 1_000_000_000;
 
+/// [`Trigger::State`]: a cycle runs without a new state this many periods after the
+/// previous cycle began.
+pub const STATE_FALLBACK_PERIODS: f64 = 1.5;
+
 /// The controller on its channels, with its trigger.
 pub struct ControlLoop {
     controller: Controller,
@@ -146,6 +165,11 @@ pub struct ControlLoop {
     trigger: Trigger,
     clock: LoopClock,
     last_state_seq: Option<u64>,
+    /// [`Trigger::State`]: when the previous cycle began, the fallback's wait, and the
+    /// cycles that ran on the fallback.
+    last_started_ns: Option<u64>,
+    fallback_ns: u64,
+    state_misses: MissedDeadlines,
 }
 
 impl ControlLoop {
@@ -161,6 +185,9 @@ impl ControlLoop {
             trigger,
             clock: LoopClock::new(period_ns),
             last_state_seq: None,
+            last_started_ns: None,
+            fallback_ns: (period_ns as f64 * STATE_FALLBACK_PERIODS) as u64,
+            state_misses: MissedDeadlines::default(),
         }
     }
 
@@ -168,8 +195,13 @@ impl ControlLoop {
         &self.controller
     }
 
+    /// Deadlines missed: the clock's ([`Trigger::Clock`]), or the cycles that ran without a
+    /// new state ([`Trigger::State`]).
     pub fn missed_deadlines(&self) -> MissedDeadlines {
-        self.clock.missed()
+        match self.trigger {
+            Trigger::State => self.state_misses,
+            _ => self.clock.missed(),
+        }
     }
 
     /// One cycle: waits for its trigger (the next deadline; in lockstep, a new robot
@@ -212,6 +244,45 @@ impl ControlLoop {
                 }
             }
             monotonic_ns()
+        } else if self.trigger == Trigger::State {
+            let give_up = self.last_started_ns.unwrap_or_else(monotonic_ns) + self.fallback_ns;
+            let state_came = loop {
+                self.receive_newest_state(&mut new_state)?;
+                if new_state.is_some_and(|s| Some(s.seq) != self.last_state_seq) {
+                    break true;
+                }
+                if link.stop.load(Ordering::Relaxed) {
+                    return Ok(false);
+                }
+                let now = monotonic_ns();
+                if now >= give_up {
+                    break false;
+                }
+                // Any notification wakes it (the states are then read). The listener's own
+                // timed wait rounds its timeout to the kernel's tick (8 ms measured here), so
+                // the wait is a ppoll on its descriptor, then a non-blocking take of the
+                // notifications. A signal to the process (SIGTERM) interrupts either, which
+                // is not an error.
+                // SAFETY: the descriptor is the listener's, which outlives this wait.
+                let fd = unsafe { self.ports.state_ready.file_descriptor().native_handle() };
+                if wait_readable_until(fd, give_up) {
+                    match self.ports.state_ready.try_wait(|_| {}) {
+                        Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+                        Err(e) => return Err(TransferError::wait(Signal::StateReady)(e)),
+                    }
+                }
+            };
+            let started = monotonic_ns();
+            self.state_misses.record_count(u64::from(!state_came));
+            link.missed
+                .store(self.state_misses.total, Ordering::Relaxed);
+            if let Some(s) = new_state.filter(|_| state_came) {
+                // From the state's publication to the cycle's start: how late it woke.
+                sample[WAKE] = started.saturating_sub(s.publish_time_ns);
+            }
+            sample[PERIOD] = self.last_started_ns.map_or(NO_VALUE, |last| started - last);
+            self.last_started_ns = Some(started);
+            started
         } else {
             let tick = self.clock.wait();
             link.missed

@@ -6,7 +6,7 @@ use std::sync::atomic::AtomicBool;
 
 use anyhow::Context;
 use clap::Parser;
-use rt_controller::config::ControllerConfig;
+use rt_controller::config::{ControllerConfig, CycleTrigger};
 use rt_controller::process::{ControllerOptions, run};
 use shm_schema::StackNames;
 
@@ -42,6 +42,10 @@ struct Args {
     /// SCHED_FIFO priority, 0 for none (overrides loop.priority).
     #[arg(long)]
     priority: Option<i32>,
+    /// What starts a real-time cycle: each robot state, or the clock (overrides
+    /// loop.trigger).
+    #[arg(long, value_parser = ["state", "clock"])]
+    trigger: Option<String>,
     /// Folder for rt-controller.hlog (timing, one interval a second), the event log and
     /// the summary.
     #[arg(long)]
@@ -68,6 +72,11 @@ fn run_main() -> anyhow::Result<()> {
         anyhow::ensure!((0..=99).contains(&priority), "--priority must be 0..=99");
         config.timing.priority = priority;
     }
+    match args.trigger.as_deref() {
+        Some("state") => config.timing.trigger = CycleTrigger::State,
+        Some("clock") => config.timing.trigger = CycleTrigger::Clock,
+        _ => {}
+    }
     if let Some(dir) = &args.run_dir {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
@@ -89,8 +98,10 @@ fn run_main() -> anyhow::Result<()> {
         "rt-controller: {} mode, prefix '{}', root '{}'",
         if args.lockstep {
             "lockstep"
+        } else if options.config.timing.trigger == CycleTrigger::State {
+            "real-time, a cycle per robot state"
         } else {
-            "real-time"
+            "real-time, on its own clock"
         },
         args.prefix,
         args.root

@@ -27,7 +27,7 @@ use serde::Serialize;
 use shm_schema::messages::{Heartbeat, command_mode, heartbeat_flags};
 use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
 
-use crate::config::ControllerConfig;
+use crate::config::{ControllerConfig, CycleTrigger};
 pub use crate::control_loop::CONTROLLER_METRICS;
 use crate::control_loop::{
     ControlLink, ControlLoop, ControlReceivers, ControllerPorts, LoopMessage, Trigger,
@@ -368,7 +368,10 @@ fn loop_thread(
             plan_period_ns: options.lockstep_plan_period_ns,
         }
     } else {
-        Trigger::Clock
+        match config.timing.trigger {
+            CycleTrigger::State => Trigger::State,
+            CycleTrigger::Clock => Trigger::Clock,
+        }
     };
     let mut control = ControlLoop::new(controller, ports, config.period_ns(), trigger);
     let stall_at = realtime::setup::stall_loop_at("rt-controller")

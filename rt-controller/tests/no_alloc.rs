@@ -2,7 +2,7 @@
 //! process's loop thread runs, drives 10,000 cycles on real iceoryx2 channels against an
 //! in-process plant, through replanning, a plan running out, a NaN plan, a stale state
 //! and the blends, with the timing-sample and event queues of the real loop, under a
-//! counting allocator; then 500 cycles in lockstep mode. The clock runs at 5 kHz here so
+//! counting allocator; then 500 cycles in lockstep mode and 500 triggered by each state. The clock runs at 5 kHz here so
 //! the test is quick; the cycle is the same.
 //!
 //! iceoryx2 0.10 allocates one small handle per loaned message (measured apart in
@@ -20,7 +20,7 @@ use rt_controller::control_loop::{
 };
 use rt_controller::controller::Mode;
 use shm_schema::messages::{Plan, RobotState, TorqueCommand};
-use shm_schema::{Channel, StackNames, open_channel};
+use shm_schema::{Channel, Signal, StackNames, open_channel, open_signal};
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
@@ -42,6 +42,11 @@ fn ten_thousand_controller_cycles_allocate_nothing() {
     let command_sub = open_channel::<TorqueCommand>(&node, &names, Channel::TorqueCommand)
         .unwrap()
         .subscriber()
+        .unwrap();
+    // As the plant does: a notification after each state.
+    let state_ready = open_signal(&node, &names, Signal::StateReady)
+        .unwrap()
+        .notifier()
         .unwrap();
     let (link, ControlReceivers { messages, samples }) = ControlLink::new();
     let ports = ControllerPorts::open(&node, &names).unwrap();
@@ -65,6 +70,7 @@ fn ten_thousand_controller_cycles_allocate_nothing() {
         }
         if !(7000..7200).contains(&k) {
             state_pub.send_copy(state).unwrap();
+            state_ready.notify().unwrap();
             sent.set(sent.get() + 1);
         }
         assert!(control.cycle(&link).unwrap());
@@ -121,6 +127,31 @@ fn ten_thousand_controller_cycles_allocate_nothing() {
         "allocations in 500 lockstep cycles beyond iceoryx2's one per message"
     );
     assert_eq!(control.controller().counters().cycles, 600);
-    drop((control, state_pub, plan_pub, command_sub, node));
+
+    // Triggered by each state, as in real time: a cycle finds the state already published
+    // (the notifications pile up unread), and while states stop (7000..7200 of the run's
+    // count again) it waits on the listener, taking the pending notifications, then runs
+    // on the fallback.
+    drop(control);
+    let ports = ControllerPorts::open(&node, &names).unwrap();
+    let mut control = ControlLoop::new(w.controller(), ports, 200_000, Trigger::State);
+    for k in 6900..7000 {
+        run(k, &mut control, &mut plant);
+    }
+    let (before, sent_before) = (allocations() as u64, sent.get());
+    for k in 7000..7500 {
+        run(k, &mut control, &mut plant);
+    }
+    assert_eq!(
+        allocations() as u64 - before,
+        sent.get() - sent_before,
+        "allocations in 500 state-triggered cycles beyond iceoryx2's one per message"
+    );
+    assert_eq!(
+        control.missed_deadlines().total,
+        200,
+        "cycles without a state"
+    );
+    drop((control, state_pub, plan_pub, command_sub, state_ready, node));
     names.remove_shared_memory_files();
 }

@@ -3,17 +3,20 @@
 //! and a schema-version attribute checked on open, so a process built against another
 //! layout is refused with a message naming both versions.
 //!
-//! Every process opens its channels through [`open_channel`]; nothing else in vocam names an
-//! iceoryx2 service.
+//! Every process opens its channels through [`open_channel`] and its event services through
+//! [`open_signal`]; nothing else in vocam names an iceoryx2 service.
 
 pub mod messages;
 
 use iceoryx2::node::NodeCreationFailure;
+use iceoryx2::port::listener::{Listener, ListenerCreateError, ListenerWaitError};
+use iceoryx2::port::notifier::{Notifier, NotifierCreateError, NotifierNotifyError};
 use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
 use iceoryx2::port::subscriber::{Subscriber, SubscriberCreateError};
 use iceoryx2::port::{LoanError, ReceiveError, SendError};
 use iceoryx2::prelude::*;
 use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
+use iceoryx2::service::builder::event::EventOpenOrCreateError;
 use iceoryx2::service::builder::publish_subscribe::{
     PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
 };
@@ -75,6 +78,22 @@ impl Channel {
         match self {
             Channel::Heartbeat => 8,
             _ => 2, // 2: a restarted process can publish while its dead predecessor is cleaned up
+        }
+    }
+}
+
+/// The stack's event services: a notification without payload that a loop wakes on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Signal {
+    /// The plant published a robot state (the controller's cycle starts from it).
+    StateReady,
+}
+
+impl Signal {
+    /// Name below the stack's root, e.g. `robot_state_ready`.
+    pub fn leaf(self) -> &'static str {
+        match self {
+            Signal::StateReady => "robot_state_ready",
         }
     }
 }
@@ -147,6 +166,24 @@ pub enum ChannelError {
     },
     #[error("cannot create the iceoryx2 node: {0}")]
     Node(#[source] NodeCreationFailure),
+    #[error("cannot open event service '{service}': {source}")]
+    OpenEvent {
+        service: String,
+        #[source]
+        source: EventOpenOrCreateError,
+    },
+    #[error("cannot create a notifier on event service '{service}': {source}")]
+    Notifier {
+        service: String,
+        #[source]
+        source: NotifierCreateError,
+    },
+    #[error("cannot create a listener on event service '{service}': {source}")]
+    Listener {
+        service: String,
+        #[source]
+        source: ListenerCreateError,
+    },
 }
 
 /// A message could not be moved over an opened channel (one variant per operation, each
@@ -171,6 +208,18 @@ pub enum TransferError {
         #[source]
         source: ReceiveError,
     },
+    #[error("notify on '{}' failed: {source}", .signal.leaf())]
+    Notify {
+        signal: Signal,
+        #[source]
+        source: NotifierNotifyError,
+    },
+    #[error("wait on '{}' failed: {source}", .signal.leaf())]
+    Wait {
+        signal: Signal,
+        #[source]
+        source: ListenerWaitError,
+    },
 }
 
 impl TransferError {
@@ -186,6 +235,14 @@ impl TransferError {
     pub fn receive(channel: Channel) -> impl FnOnce(ReceiveError) -> Self {
         move |source| Self::Receive { channel, source }
     }
+
+    pub fn notify(signal: Signal) -> impl FnOnce(NotifierNotifyError) -> Self {
+        move |source| Self::Notify { signal, source }
+    }
+
+    pub fn wait(signal: Signal) -> impl FnOnce(ListenerWaitError) -> Self {
+        move |source| Self::Wait { signal, source }
+    }
 }
 
 impl StackNames {
@@ -199,6 +256,11 @@ impl StackNames {
     /// Full service name of a channel, e.g. `vocam/robot_state`.
     pub fn service_name(&self, channel: Channel) -> String {
         format!("{}/{}", self.root, channel.leaf())
+    }
+
+    /// Full service name of an event service, e.g. `vocam/robot_state_ready`.
+    pub fn signal_name(&self, signal: Signal) -> String {
+        format!("{}/{}", self.root, signal.leaf())
     }
 
     /// iceoryx2 configuration of this stack (built-in defaults plus the prefix; no file is read).
@@ -266,6 +328,66 @@ impl<T: std::fmt::Debug + ZeroCopySend + 'static> ChannelPort<T> {
     }
 }
 
+/// An opened event service.
+pub struct SignalPort {
+    pub service: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
+    pub name: String,
+}
+
+impl SignalPort {
+    pub fn notifier(&self) -> Result<Notifier<ipc::Service>, ChannelError> {
+        self.service
+            .notifier_builder()
+            .create()
+            .map_err(|source| ChannelError::Notifier {
+                service: self.name.clone(),
+                source,
+            })
+    }
+
+    pub fn listener(&self) -> Result<Listener<ipc::Service>, ChannelError> {
+        self.service
+            .listener_builder()
+            .create()
+            .map_err(|source| ChannelError::Listener {
+                service: self.name.clone(),
+                source,
+            })
+    }
+}
+
+/// Opens (or creates) the stack's event service `signal`: room for a restarted notifier
+/// beside its dead predecessor, and for a few listeners.
+pub fn open_signal(
+    node: &Node<ipc::Service>,
+    names: &StackNames,
+    signal: Signal,
+) -> Result<SignalPort, ChannelError> {
+    let name = names.signal_name(signal);
+    let service_name = service_name(&name)?;
+    node.service_builder(&service_name)
+        .event()
+        .max_notifiers(2)
+        .max_listeners(4)
+        .open_or_create()
+        .map(|service| SignalPort {
+            service,
+            name: name.clone(),
+        })
+        .map_err(|source| ChannelError::OpenEvent {
+            service: name,
+            source,
+        })
+}
+
+/// `name` as an iceoryx2 service name, or the error naming it.
+fn service_name(name: &str) -> Result<ServiceName, ChannelError> {
+    name.try_into().map_err(|source| ChannelError::InvalidName {
+        name: name.to_string(),
+        source,
+    })
+}
+
 fn attribute_key() -> AttributeKey {
     SCHEMA_VERSION_KEY
         .try_into()
@@ -291,13 +413,7 @@ pub fn open_with_version<T: std::fmt::Debug + ZeroCopySend + 'static>(
     version: &'static str,
 ) -> Result<ChannelPort<T>, ChannelError> {
     let name = names.service_name(channel);
-    let service_name: ServiceName =
-        name.as_str()
-            .try_into()
-            .map_err(|source| ChannelError::InvalidName {
-                name: name.clone(),
-                source,
-            })?;
+    let service_name = service_name(&name)?;
     let key = attribute_key();
     let value: AttributeValue = version.try_into().expect("version string is valid");
     let verifier = AttributeVerifier::new()

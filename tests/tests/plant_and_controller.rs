@@ -12,7 +12,9 @@ use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
 use iceoryx2::port::update_connections::UpdateConnections as _;
 use rt_controller::config::ControllerConfig;
 use rt_controller::controller::interpolate;
-use shm_schema::messages::{Heartbeat, Plan, RobotState, command_mode, heartbeat_flags, status};
+use shm_schema::messages::{
+    Heartbeat, Plan, RobotState, TorqueCommand, command_mode, heartbeat_flags, status,
+};
 use shm_schema::{Channel, open_channel};
 use vocam_tests::{StackProcess, TempDir, asset, stack_names};
 
@@ -62,6 +64,10 @@ fn the_stack_holds_tracks_hand_given_plans_and_holds_again_in_real_time() {
         .unwrap()
         .subscriber()
         .unwrap();
+    let commands = open_channel::<TorqueCommand>(&node, &names, Channel::TorqueCommand)
+        .unwrap()
+        .subscriber()
+        .unwrap();
     let plant_dir = dir.path("plant");
     let controller_dir = dir.path("controller");
     // On the controller's core below it, as `assets/stack.toml` places them.
@@ -87,7 +93,11 @@ fn the_stack_holds_tracks_hand_given_plans_and_holds_again_in_real_time() {
     let mut seen_states: Vec<RobotState> = Vec::new();
     let mut seen_plans: Vec<Plan> = Vec::new();
     let mut controller_beat = None;
+    let mut seen_commands: Vec<TorqueCommand> = Vec::new();
     let mut poll = |seen_states: &mut Vec<RobotState>, seen_plans: &mut Vec<Plan>| {
+        while let Some(c) = commands.receive().unwrap() {
+            seen_commands.push(*c.payload());
+        }
         while let Some(s) = states.receive().unwrap() {
             seen_states.push(*s.payload());
         }
@@ -251,7 +261,47 @@ fn the_stack_holds_tracks_hand_given_plans_and_holds_again_in_real_time() {
         "{controller_out}"
     );
 
-    // 4. The interval logs read back, one interval a second.
+    // 4. A cycle per state: each command answers a state published before it, and a
+    // later state than the command before it, except for the cycles the controller ran
+    // without a new state (its missed deadlines).
+    let published: std::collections::HashMap<u64, u64> = seen_states
+        .iter()
+        .map(|s| (s.seq, s.publish_time_ns))
+        .collect();
+    let (mut checked, mut repeats) = (0, 0);
+    for pair in seen_commands.windows(2) {
+        let (before, c) = (&pair[0], &pair[1]);
+        assert!(
+            c.state_seq >= before.state_seq,
+            "command {} went back",
+            c.seq
+        );
+        if c.seq == before.seq + 1 && c.state_seq == before.state_seq {
+            repeats += 1;
+        }
+        if let Some(t) = published.get(&c.state_seq) {
+            assert!(
+                c.publish_time_ns >= *t,
+                "command {} answers state {}, published after it",
+                c.seq,
+                c.state_seq
+            );
+            checked += 1;
+        }
+    }
+    assert!(checked > 1000, "{checked} commands checked");
+    let summary: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(controller_dir.join("rt-controller-summary.json")).unwrap(),
+    )
+    .unwrap();
+    let missed = summary["missed_deadlines"]["total"].as_u64().unwrap();
+    assert!(
+        repeats <= missed,
+        "{repeats} consecutive commands answered the same state; the controller ran {missed} \
+         cycles without a new one"
+    );
+
+    // 5. The interval logs read back, one interval a second.
     let c = interval_counts(&controller_dir.join("rt-controller.hlog"));
     let wake = c.iter().find(|(t, ..)| t == "wake_latency").unwrap();
     assert!(
@@ -264,10 +314,6 @@ fn the_stack_holds_tracks_hand_given_plans_and_holds_again_in_real_time() {
         round_trip.1 > 4000,
         "plant command_round_trip {round_trip:?}; {plant_out}"
     );
-    let summary: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(controller_dir.join("rt-controller-summary.json")).unwrap(),
-    )
-    .unwrap();
     assert!(summary["cycles"].as_u64().unwrap() > 4000);
     assert_eq!(summary["final_mode"], "hold");
     let events = std::fs::read_to_string(controller_dir.join("rt-controller-events.log")).unwrap();
@@ -384,7 +430,7 @@ fn a_refused_real_time_set_up_is_said_loudly_and_flagged_in_the_heartbeat() {
     let mut controller = StackProcess::start(
         "rt-controller",
         &names,
-        &["--cpu", "99", "--priority", "0", "--max-cycles", "3000"],
+        &["--cpu", "99", "--priority", "0", "--max-cycles", "2000"],
     );
     let mut flags = None;
     let give_up = Instant::now() + Duration::from_secs(60);
@@ -409,5 +455,5 @@ fn a_refused_real_time_set_up_is_said_loudly_and_flagged_in_the_heartbeat() {
     );
     assert!(out.contains("pinning refused: no CPU 99"), "{out}");
     assert!(out.contains("SCHED_FIFO refused"), "{out}");
-    assert!(out.contains("stopped after 3000 cycles"), "{out}");
+    assert!(out.contains("stopped after 2000 cycles"), "{out}");
 }

@@ -212,6 +212,10 @@ fn stack(
         &[
             "--prefix",
             &prefix,
+            // The loop's lateness after its own deadlines, what the floor measures too
+            // (`vocam bench sync` compares it with the state-triggered cycle).
+            "--trigger",
+            "clock",
             "--cpu",
             &cpu,
             "--priority",

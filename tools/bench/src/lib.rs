@@ -6,6 +6,8 @@
 //! - [`render`]: `vocam bench render`, the camera's ray cast per frame.
 //! - [`jitter`]: `vocam bench jitter`, the controller's lateness against the machine's
 //!   floor, idle and loaded; the stack and load processes it starts.
+//! - [`sync`]: `vocam bench sync`, the controller's cycle against the plant's step, per
+//!   cycle trigger (each state, or its own clock).
 //! - [`qp`]: `vocam bench qp`, clarabel against the condensed solver, and the backward pass.
 //! - [`planner`]: `vocam bench planner`, the planner live at 500 Hz per task.
 //! - [`hand_plan`]: `vocam hand-plan`, swing plans in place of the planner.
@@ -17,6 +19,7 @@ pub mod model;
 pub mod planner;
 pub mod qp;
 pub mod render;
+pub mod sync;
 
 /// `vocam bench ...`: benchmarks (figures for BENCHMARKS.md).
 #[derive(Debug, clap::Subcommand)]
@@ -31,6 +34,7 @@ pub enum BenchCommand {
     Burn(jitter::BurnArgs),
     Qp(qp::QpBenchArgs),
     Render(render::RenderBenchArgs),
+    Sync(sync::SyncBenchArgs),
 }
 
 impl BenchCommand {
@@ -44,6 +48,7 @@ impl BenchCommand {
             BenchCommand::Burn(a) => a.run(),
             BenchCommand::Qp(a) => a.run(),
             BenchCommand::Render(a) => a.run(),
+            BenchCommand::Sync(a) => a.run(),
         }
     }
 }
