@@ -18,6 +18,9 @@ use realtime::clock::{PollBackoff, monotonic_ns, sleep_ns};
 use realtime::setup::RealtimeGrants;
 use realtime::{LoopClock, MissedDeadlines};
 use shm_schema::messages::{ObstacleDescription, Plan, PlanRefusal, RobotState, TargetMeasurement};
+use shm_schema::transfer::{
+    SurvivedTransfers, TRANSFER_GIVE_UP_NS, TransferFaults, receive_newest,
+};
 use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
 
 use crate::config::PlannerConfig;
@@ -100,6 +103,8 @@ pub struct PlannerLink {
     pub dropped_samples: AtomicU64,
     /// Triggers without a plan, by [`SKIP_REASONS`] index.
     pub skipped: [AtomicU64; SKIP_REASONS.len()],
+    /// Transfers that failed and were survived (the step went on with the data it had).
+    pub transfers: SurvivedTransfers,
     grants: SyncSender<RealtimeGrants>,
     samples: SyncSender<Sample>,
 }
@@ -108,12 +113,15 @@ pub struct PlannerLink {
 pub struct PlannerReceivers {
     pub grants: Receiver<RealtimeGrants>,
     pub samples: Receiver<Sample>,
+    /// Each run of failed transfers' first failure (see [`SurvivedTransfers`]).
+    pub transfer_failures: Receiver<(TransferError, u64)>,
 }
 
 impl PlannerLink {
     pub fn new() -> (Self, PlannerReceivers) {
         let (grants, grants_rx) = sync_channel(1);
         let (samples, sample_rx) = sync_channel(8192);
+        let (transfers, transfer_failures) = SurvivedTransfers::new();
         (
             Self {
                 stop: AtomicBool::new(false),
@@ -124,12 +132,14 @@ impl PlannerLink {
                 last_published: AtomicBool::new(false),
                 dropped_samples: AtomicU64::new(0),
                 skipped: std::array::from_fn(|_| AtomicU64::new(0)),
+                transfers,
                 grants,
                 samples,
             },
             PlannerReceivers {
                 grants: grants_rx,
                 samples: sample_rx,
+                transfer_failures,
             },
         )
     }
@@ -191,6 +201,7 @@ pub struct PlanningLoop {
     published: u64,
     refusals: u64,
     backoff: PollBackoff,
+    faults: TransferFaults,
 }
 
 impl PlanningLoop {
@@ -218,6 +229,7 @@ impl PlanningLoop {
             published: 0,
             refusals: 0,
             backoff: PollBackoff::new(),
+            faults: TransferFaults::new(TRANSFER_GIVE_UP_NS),
         }
     }
 
@@ -236,16 +248,18 @@ impl PlanningLoop {
     /// for it (a new measurement, or in lockstep the simulated clock passing the next
     /// planning instant; 20 us of sleep if it is not due). On a trigger: plans from the
     /// newest inputs and publishes the plan if it passed its checks within the budget;
-    /// every trigger without a plan is counted by its reason.
+    /// every trigger without a plan is counted by its reason. A failed transfer is counted
+    /// and the pass goes on with the data it had; an error only when transfers have failed
+    /// in every pass for [`TRANSFER_GIVE_UP_NS`].
     pub fn step(&mut self, link: &PlannerLink) -> Result<(), TransferError> {
         link.passes.fetch_add(1, Ordering::Relaxed);
         let triggered = if let Some(clock) = &mut self.clock {
             clock.wait();
             link.missed.store(clock.missed().total, Ordering::Relaxed);
-            self.receive()?;
+            self.receive();
             true
         } else {
-            self.receive()?;
+            self.receive();
             let due = match (self.period_ns, self.lockstep) {
                 // The grid of multiples of the period, from simulated time 0: the states a
                 // lockstep controller waits at for their plans.
@@ -272,17 +286,17 @@ impl PlanningLoop {
             due
         };
         if triggered {
-            self.plan_and_publish(link)?;
+            self.plan_and_publish(link);
         }
-        Ok(())
+        self.faults.close_cycle(monotonic_ns(), &link.transfers)
     }
 
     /// Plans on a trigger; a trigger without a plan is counted by its reason and, if there
     /// was a state to plan from, answered with a refusal naming that state.
-    fn plan_and_publish(&mut self, link: &PlannerLink) -> Result<(), TransferError> {
+    fn plan_and_publish(&mut self, link: &PlannerLink) {
         link.triggers.fetch_add(1, Ordering::Relaxed);
-        let Some(reason) = self.try_plan(link)? else {
-            return Ok(());
+        let Some(reason) = self.try_plan(link) else {
+            return;
         };
         link.skip(reason);
         if let Some(s) = self.state {
@@ -295,23 +309,25 @@ impl PlanningLoop {
                 reason: reason as u32,
                 _reserved: 0,
             };
-            self.ports
+            let sent = self
+                .ports
                 .refusals
                 .send_copy(refusal)
-                .map_err(TransferError::send(Channel::PlanRefusal))?;
+                .map_err(TransferError::send(Channel::PlanRefusal));
+            self.faults.absorb(sent);
         }
-        Ok(())
     }
 
     /// Plans from the newest inputs and publishes the plan: `Some(reason)` (a
-    /// [`SKIP_REASONS`] index) if it did not.
-    fn try_plan(&mut self, link: &PlannerLink) -> Result<Option<usize>, TransferError> {
+    /// [`SKIP_REASONS`] index) if it did not. A plan whose send failed counts as
+    /// published (it was made; the controller keeps the previous one until the next).
+    fn try_plan(&mut self, link: &PlannerLink) -> Option<usize> {
         let started = monotonic_ns();
         let Some(s) = self.state else {
-            return Ok(Some(NO_STATE));
+            return Some(NO_STATE);
         };
         let Some(t) = self.target else {
-            return Ok(Some(NO_GOAL));
+            return Some(NO_GOAL);
         };
         self.last_target_seq = Some(t.seq);
         // Ages on the clock the stack runs on: the wall clock, or in lockstep the simulated
@@ -324,31 +340,31 @@ impl PlanningLoop {
             (state_age, started.saturating_sub(t.publish_time_ns))
         };
         if state_age_used > self.max_state_age_ns {
-            return Ok(Some(STALE_STATE));
+            return Some(STALE_STATE);
         }
         if goal_age > self.max_goal_age_ns {
-            return Ok(Some(STALE_GOAL));
+            return Some(STALE_GOAL);
         }
         let goal = match goal_from(self.task, &t, self.obstacles.as_ref(), &self.pose_offset) {
             Ok(g) => g,
             Err(NoGoal::NoObstacle) => {
-                return Ok(Some(NO_OBSTACLE));
+                return Some(NO_OBSTACLE);
             }
             Err(NoGoal::OrientationNotFinite) => {
-                return Ok(Some(GOAL_NOT_FINITE));
+                return Some(GOAL_NOT_FINITE);
             }
         };
         let timing = match self.step.plan(&s, &goal, &mut self.plan, &mut monotonic_ns) {
             Ok(timing) => timing,
             Err(refusal) => {
-                return Ok(Some(reason_index(&refusal)));
+                return Some(reason_index(&refusal));
             }
         };
         let ready = monotonic_ns();
         // In lockstep no simulated time passes while the planner computes: a plan is never
         // late there (its compute time is still measured).
         if !self.lockstep && ready - started > self.budget_ns {
-            return Ok(Some(OVER_BUDGET));
+            return Some(OVER_BUDGET);
         }
         self.published += 1;
         let plan = &mut self.plan;
@@ -357,10 +373,12 @@ impl PlanningLoop {
         plan.network_ns = timing.network_ns;
         plan.qp_ns = timing.qp_ns;
         plan.publish_time_ns = monotonic_ns();
-        self.ports
+        let sent = self
+            .ports
             .plans
             .send_copy(*plan)
-            .map_err(TransferError::send(Channel::Plan))?;
+            .map_err(TransferError::send(Channel::Plan));
+        self.faults.absorb(sent);
         link.plans.store(self.published, Ordering::Relaxed);
         link.last_published.store(true, Ordering::Relaxed);
         let sample: Sample = [
@@ -373,35 +391,17 @@ impl PlanningLoop {
         if link.samples.try_send(sample).is_err() {
             link.dropped_samples.fetch_add(1, Ordering::Relaxed);
         }
-        Ok(None)
+        None
     }
 
     /// Takes the newest of each input channel.
-    fn receive(&mut self) -> Result<(), TransferError> {
-        while let Some(s) = self
-            .ports
-            .states
-            .receive()
-            .map_err(TransferError::receive(Channel::RobotState))?
-        {
-            self.state = Some(*s.payload());
-        }
-        while let Some(t) = self
-            .ports
-            .targets
-            .receive()
-            .map_err(TransferError::receive(Channel::Target))?
-        {
-            self.target = Some(*t.payload());
-        }
-        while let Some(o) = self
-            .ports
-            .obstacles
-            .receive()
-            .map_err(TransferError::receive(Channel::Obstacles))?
-        {
-            self.obstacles = Some(*o.payload());
-        }
-        Ok(())
+    fn receive(&mut self) {
+        let ports = &self.ports;
+        let states = receive_newest(&ports.states, Channel::RobotState, &mut self.state);
+        let targets = receive_newest(&ports.targets, Channel::Target, &mut self.target);
+        let obstacles = receive_newest(&ports.obstacles, Channel::Obstacles, &mut self.obstacles);
+        self.faults.absorb(states);
+        self.faults.absorb(targets);
+        self.faults.absorb(obstacles);
     }
 }

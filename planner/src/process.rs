@@ -25,6 +25,7 @@ use realtime::setup::{RealtimeGrants, lock_memory, prepare_loop_thread};
 use realtime::{MissedDeadlines, Percentiles};
 use serde::Serialize;
 use shm_schema::messages::{Heartbeat, command_mode, heartbeat_flags};
+use shm_schema::transfer::survived_line;
 use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
 
 use crate::config::PlannerConfig;
@@ -97,6 +98,8 @@ pub struct PlannerReport {
     pub budget_ns: u64,
     pub missed_deadlines: MissedDeadlines,
     pub dropped_samples: u64,
+    /// Failed iceoryx2 transfers the process survived (the loop's and the heartbeat's).
+    pub transfer_errors: u64,
     pub realtime_refusals: Vec<String>,
     pub metrics_ns: Vec<(&'static str, Percentiles)>,
 }
@@ -164,6 +167,7 @@ pub fn run(
         PlannerReceivers {
             grants: grants_rx,
             samples: sample_rx,
+            transfer_failures,
         },
     ) = PlannerLink::new();
     let link = &link;
@@ -198,6 +202,7 @@ pub fn run(
         };
         let mut logged = [0u64; SKIP_REASONS.len()];
         let mut next_second = 0;
+        let mut heartbeat_errors = 0;
         let housekeeping = |grants: &mut Option<RealtimeGrants>,
                             metrics: &mut MetricsLog<5>,
                             log: &mut dyn FnMut(&str)| {
@@ -209,6 +214,9 @@ pub fn run(
             }
             while let Ok(sample) = sample_rx.try_recv() {
                 metrics.record(&sample);
+            }
+            while let Ok((e, _)) = transfer_failures.try_recv() {
+                log(&survived_line(&e));
             }
         };
         // Rate-limited: once a second, one line per reason that grew.
@@ -258,9 +266,11 @@ pub fn run(
                 } else {
                     0
                 };
-                heartbeat
-                    .send_copy(hb)
-                    .map_err(TransferError::send(Channel::Heartbeat))?;
+                if let Err(e) = heartbeat.send_copy(hb) {
+                    // The supervisor misses one beat; the next may go through.
+                    heartbeat_errors += 1;
+                    log(&survived_line(&TransferError::send(Channel::Heartbeat)(e)));
+                }
                 next_second = now + 1_000_000_000;
             }
             if stop.load(Ordering::Relaxed) || node.wait(Duration::from_millis(10)).is_err() {
@@ -285,6 +295,7 @@ pub fn run(
             budget_ns: options.config.budget_ns(),
             missed_deadlines: missed,
             dropped_samples: link.dropped_samples.load(Ordering::Relaxed),
+            transfer_errors: link.transfers.total() + heartbeat_errors,
             realtime_refusals: grants.map(|g| g.refusals()).unwrap_or_default(),
             metrics_ns: metrics.summary(),
         };

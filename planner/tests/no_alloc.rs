@@ -47,7 +47,7 @@ fn three_hundred_planning_steps_allocate_nothing() {
         .unwrap()
         .subscriber()
         .unwrap();
-    let (link, PlannerReceivers { grants: _, samples }) = PlannerLink::new();
+    let (link, PlannerReceivers { samples, .. }) = PlannerLink::new();
     let ports = PlannerPorts::open(&node, &names).unwrap();
     let mut planning = PlanningLoop::new(step, ports, &config, false);
 

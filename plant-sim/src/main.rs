@@ -156,6 +156,12 @@ fn print_report(r: &RunReport) {
             r.lockstep_steps_unanswered
         );
     }
+    if r.transfer_errors > 0 {
+        println!(
+            "  {} failed transfers survived (the loop went on with the data it had)",
+            r.transfer_errors
+        );
+    }
     if r.dropped_samples > 0 {
         println!(
             "  {} timing samples dropped (metrics queue full)",
@@ -206,6 +212,7 @@ fn report_json(r: &RunReport) -> serde_json::Value {
         },
         "dropped_events": r.dropped_events,
         "dropped_samples": r.dropped_samples,
+        "transfer_errors": r.transfer_errors,
         "missed_deadlines": r.missed_deadlines,
         "metrics_ns": r.metrics.iter().map(|(name, p)| (name.to_string(), serde_json::to_value(p).unwrap_or_default())).collect::<serde_json::Map<_, _>>(),
     })

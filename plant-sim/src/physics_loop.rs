@@ -26,6 +26,10 @@ use shm_schema::{
     Channel, ChannelError, Signal, StackNames, TransferError, open_channel, open_signal,
 };
 
+use shm_schema::transfer::{
+    SurvivedTransfers, TRANSFER_GIVE_UP_NS, TransferFaults, receive_newest,
+};
+
 use crate::camera::{RgbdCamera, SceneSnapshot};
 use crate::mailbox::SnapshotMailbox;
 use crate::mocap::MotionCaptureEmulator;
@@ -99,6 +103,8 @@ pub struct LoopLink {
     pub dropped_events: AtomicU64,
     pub dropped_samples: AtomicU64,
     pub mailbox: SnapshotMailbox,
+    /// Transfers that failed and were survived (physics and render threads).
+    pub transfers: SurvivedTransfers,
     events: SyncSender<(LogEvent, u64)>,
     samples: SyncSender<Sample>,
 }
@@ -108,12 +114,15 @@ pub struct LoopLink {
 pub struct LoopReceivers {
     pub events: Receiver<(LogEvent, u64)>,
     pub samples: Receiver<Sample>,
+    /// Each run of failed transfers' first failure (see [`SurvivedTransfers`]).
+    pub transfer_failures: Receiver<(TransferError, u64)>,
 }
 
 impl LoopLink {
     pub fn new(run_start_ns: u64) -> (Self, LoopReceivers) {
         let (events, event_rx) = sync_channel(256);
         let (samples, sample_rx) = sync_channel(8192);
+        let (transfers, transfer_failures) = SurvivedTransfers::new();
         (
             Self {
                 run_start_ns,
@@ -123,12 +132,14 @@ impl LoopLink {
                 dropped_events: AtomicU64::new(0),
                 dropped_samples: AtomicU64::new(0),
                 mailbox: SnapshotMailbox::default(),
+                transfers,
                 events,
                 samples,
             },
             LoopReceivers {
                 events: event_rx,
                 samples: sample_rx,
+                transfer_failures,
             },
         )
     }
@@ -242,6 +253,7 @@ pub struct PhysicsLoop<'m> {
     /// Lockstep: the last wait timed out; wait one timestep per step until a command
     /// answers in time (so a missing controller costs real time, not a timeout a step).
     controller_missing: bool,
+    faults: TransferFaults,
 }
 
 impl<'m> PhysicsLoop<'m> {
@@ -272,6 +284,7 @@ impl<'m> PhysicsLoop<'m> {
             answered_state_seq: None,
             lockstep_steps_unanswered: 0,
             controller_missing: false,
+            faults: TransferFaults::new(TRANSFER_GIVE_UP_NS),
         }
     }
 
@@ -281,13 +294,16 @@ impl<'m> PhysicsLoop<'m> {
 
     /// Publishes the sensors and the initial state (before the first step).
     pub fn start(&mut self, link: &LoopLink) -> Result<(), TransferError> {
-        self.sense_and_publish(link)
+        self.sense_and_publish(link);
+        self.faults.close_cycle(monotonic_ns(), &link.transfers)
     }
 
     /// One step of the loop: returns why it stops instead if it must (nothing stepped).
     /// Waits for the step's trigger (the next deadline; in lockstep, the command answering
     /// the latest state), takes the newest command, steps, publishes sensors and state,
-    /// and sends the step's timing sample.
+    /// and sends the step's timing sample. A failed transfer is counted and the step goes
+    /// on with the data it had (a failed send is lost; the next step publishes afresh); an
+    /// error only when transfers have failed in every step for [`TRANSFER_GIVE_UP_NS`].
     pub fn step(&mut self, link: &LoopLink) -> Result<Option<StopReason>, TransferError> {
         if link.stop.load(Ordering::Relaxed) {
             return Ok(Some(StopReason::Requested));
@@ -320,7 +336,7 @@ impl<'m> PhysicsLoop<'m> {
             let give_up = monotonic_ns() + patience;
             let mut backoff = PollBackoff::new();
             let answered = loop {
-                self.receive_newest(&mut new_command)?;
+                self.receive_newest(&mut new_command);
                 if new_command.is_some_and(|c: TorqueCommand| c.state_seq >= waiting_for) {
                     break true;
                 }
@@ -354,7 +370,7 @@ impl<'m> PhysicsLoop<'m> {
             sample[WAKE] = tick.latency_ns;
             sample[PERIOD] = tick.period_ns.unwrap_or(NO_VALUE);
             let started = monotonic_ns();
-            self.receive_newest(&mut new_command)?;
+            self.receive_newest(&mut new_command);
             started
         };
         // A command published before this run started, or answering a state this run has
@@ -394,11 +410,19 @@ impl<'m> PhysicsLoop<'m> {
             }
             link.send_event(LogEvent::Plant(event));
         });
-        self.sense_and_publish(link)?;
+        self.sense_and_publish(link);
         sample[COMPUTE] = monotonic_ns() - started;
         link.send_sample(sample);
         link.steps.store(self.plant.steps(), Ordering::Relaxed);
+        self.faults.close_cycle(monotonic_ns(), &link.transfers)?;
         Ok(None)
+    }
+
+    /// The test hook of [`realtime::setup::DIE_IN_TRANSFER_VAR`]: loans a robot-state
+    /// sample and, holding it unsent, ends the process with SIGKILL.
+    pub fn die_in_transfer(&self) -> ! {
+        let _held = self.ports.state.loan_uninit();
+        realtime::setup::die_by_sigkill()
     }
 
     pub fn report(&self) -> PhysicsReport {
@@ -416,47 +440,44 @@ impl<'m> PhysicsLoop<'m> {
         }
     }
 
-    fn receive_newest(&self, newest: &mut Option<TorqueCommand>) -> Result<(), TransferError> {
-        while let Some(sample) = self
-            .ports
-            .commands
-            .receive()
-            .map_err(TransferError::receive(Channel::TorqueCommand))?
-        {
-            *newest = Some(*sample.payload());
-        }
-        Ok(())
+    fn receive_newest(&mut self, newest: &mut Option<TorqueCommand>) {
+        let received = receive_newest(&self.ports.commands, Channel::TorqueCommand, newest);
+        self.faults.absorb(received);
     }
 
     /// Sensors first, then the state: whoever reacts to state k finds the measurements of
     /// step k already published. The sensors see the world as the latest step left it.
-    fn sense_and_publish(&mut self, link: &LoopLink) -> Result<(), TransferError> {
+    fn sense_and_publish(&mut self, link: &LoopLink) {
         let sim_ns = self.plant.state().sim_time_ns;
         let (position, orientation) = self.plant.target_pose();
-        let mut send_error = None;
-        let (target, count) = (&self.ports.target, &mut self.mocap_measurements);
+        let (target, count, faults) = (
+            &self.ports.target,
+            &mut self.mocap_measurements,
+            &mut self.faults,
+        );
         self.mocap.on_step(sim_ns, position, orientation, |m| {
             let mut m = *m;
             m.publish_time_ns = monotonic_ns();
-            if let Err(e) = target.send_copy(m) {
-                send_error = Some(TransferError::send(Channel::Target)(e));
-            }
+            faults.absorb(
+                target
+                    .send_copy(m)
+                    .map_err(TransferError::send(Channel::Target)),
+            );
             *count += 1;
         });
-        if let Some(e) = send_error {
-            return Err(e);
-        }
         if self.settings.camera && sim_ns >= self.next_frame_ns {
             let seq = sim_ns / self.settings.frame_period_ns;
             self.next_frame_ns = (seq + 1) * self.settings.frame_period_ns;
             let snapshot = SceneSnapshot::capture(self.plant.data(), sim_ns);
             match (&mut self.inline_camera, &self.ports.frames) {
                 (Some(camera), Some(publisher)) => {
-                    let ns = render_and_send(camera, publisher, &snapshot, seq)?;
-                    let mut sample = [NO_VALUE; PLANT_METRICS.len()];
-                    sample[RENDER] = ns;
-                    link.send_sample(sample);
-                    self.frames += 1;
+                    let rendered = render_and_send(camera, publisher, &snapshot, seq);
+                    if let Some(ns) = self.faults.absorb(rendered) {
+                        let mut sample = [NO_VALUE; PLANT_METRICS.len()];
+                        sample[RENDER] = ns;
+                        link.send_sample(sample);
+                        self.frames += 1;
+                    }
                 }
                 _ => link.mailbox.post(&snapshot),
             }
@@ -465,15 +486,19 @@ impl<'m> PhysicsLoop<'m> {
         state.publish_time_ns = monotonic_ns();
         self.state_published_ns[(state.seq % PUBLISHED_RING as u64) as usize] =
             state.publish_time_ns;
-        self.ports
+        let sent = self
+            .ports
             .state
             .send_copy(state)
-            .map_err(TransferError::send(Channel::RobotState))?;
-        self.ports
-            .state_ready
-            .notify()
-            .map(|_| ())
-            .map_err(TransferError::notify(Signal::StateReady))
+            .map_err(TransferError::send(Channel::RobotState));
+        if self.faults.absorb(sent).is_some() {
+            let notified = self
+                .ports
+                .state_ready
+                .notify()
+                .map_err(TransferError::notify(Signal::StateReady));
+            self.faults.absorb(notified);
+        }
     }
 }
 
@@ -503,22 +528,28 @@ fn render_and_send(
 }
 
 /// The render thread's body: renders and sends a frame from the mailbox's snapshot if one
-/// newer than `seen` was posted (then updates `seen`); returns whether it did.
+/// newer than `seen` was posted (then updates `seen`); returns whether it sent one. A failed
+/// loan or send is counted in `faults` (the frame is lost); an error only when every frame
+/// has failed for [`TRANSFER_GIVE_UP_NS`].
 pub fn render_pending(
     camera: &mut RgbdCamera,
     publisher: &CameraPublisher,
     link: &LoopLink,
     frame_period_ns: u64,
     seen: &mut u64,
+    faults: &mut TransferFaults,
 ) -> Result<bool, TransferError> {
     let Some((version, snapshot)) = link.mailbox.take_newer(*seen) else {
         return Ok(false);
     };
     *seen = version;
     let seq = snapshot.sim_time_ns / frame_period_ns;
-    let ns = render_and_send(camera, publisher, &snapshot, seq)?;
-    let mut sample = [NO_VALUE; PLANT_METRICS.len()];
-    sample[RENDER] = ns;
-    link.send_sample(sample);
-    Ok(true)
+    let rendered = render_and_send(camera, publisher, &snapshot, seq);
+    let sent = faults.absorb(rendered).map(|ns| {
+        let mut sample = [NO_VALUE; PLANT_METRICS.len()];
+        sample[RENDER] = ns;
+        link.send_sample(sample);
+    });
+    faults.close_cycle(monotonic_ns(), &link.transfers)?;
+    Ok(sent.is_some())
 }

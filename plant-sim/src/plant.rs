@@ -77,6 +77,20 @@ pub enum PlantEvent {
         step: u64,
         index: usize,
     },
+    /// A contact of `kind` ([`contact`]) begins: the arm touches something it must not.
+    /// `body1`, `body2`: the MuJoCo bodies of the first such contact.
+    ContactStarted {
+        step: u64,
+        kind: usize,
+        body1: usize,
+        body2: usize,
+    },
+    /// The contact of `kind` is over, after `steps` steps.
+    ContactEnded {
+        step: u64,
+        kind: usize,
+        steps: u64,
+    },
 }
 
 /// Checks a command against the joints' effort limits; `Ok` means it may reach the physics.
@@ -154,7 +168,12 @@ pub struct Plant<'m> {
     lower_watch: [f64; JOINTS],
     upper_watch: [f64; JOINTS],
     geom_kind: Vec<GeomKind>,
+    /// Each geom's body (for the contact events).
+    geom_body: Vec<usize>,
     v_previous: [f64; JOINTS],
+    /// The contact bits of the previous step, and when each kind's contact began.
+    contacts_previous: u32,
+    contact_began: [u64; contact::KINDS],
     damping: [f64; JOINTS],
     brake_steps: u64,
     brake_kp: f64,
@@ -222,6 +241,7 @@ impl<'m> Plant<'m> {
         let target_mocap = mocap_of(TARGET_BODY).ok_or(PlantError::MissingBody(TARGET_BODY))?;
         let obstacle_mocap = mocap_of(OBSTACLE_BODY);
         let geom_kind = classify_geoms(model);
+        let geom_body = model.geom_bodyid().iter().map(|b| *b as usize).collect();
         let mut pushes = Vec::with_capacity(scenario.pushes.len());
         for (index, push) in scenario.pushes.iter().enumerate() {
             let body = model
@@ -255,7 +275,10 @@ impl<'m> Plant<'m> {
             lower_watch: std::array::from_fn(|j| limits[j].lower + margin),
             upper_watch: std::array::from_fn(|j| limits[j].upper - margin),
             geom_kind,
+            geom_body,
             v_previous: [0.0; JOINTS],
+            contacts_previous: 0,
+            contact_began: [0; contact::KINDS],
             damping,
             brake_steps: ((settings.brake_timeout_s / timestep).round() as u64).max(1),
             brake_kp: omega * omega,
@@ -287,7 +310,9 @@ impl<'m> Plant<'m> {
         }
         plant.data.forward();
         plant.fill_state();
-        plant.count_violations();
+        plant.count_violations(0, &mut |_| {});
+        // A contact from the start is reported by the first step.
+        plant.contacts_previous = 0;
         Ok(plant)
     }
 
@@ -402,14 +427,16 @@ impl<'m> Plant<'m> {
         self.data.step2();
         self.steps += 1;
         self.fill_state();
-        self.count_violations();
+        self.count_violations(step, on_event);
     }
 
     /// Sets the state's contact and limit bits and adds this step to its safety counters.
     /// MuJoCo's contacts are those of the position the step started from (collision runs
     /// in `mj_step1`): one step behind the state, immaterial at 1 ms for counting.
-    fn count_violations(&mut self) {
+    /// A contact's beginning and end are events.
+    fn count_violations(&mut self, step: u64, on_event: &mut impl FnMut(PlantEvent)) {
         let mut contacts = 0u32;
+        let mut first_bodies = [(0usize, 0usize); contact::KINDS];
         for c in self.data.contact() {
             if c.exclude != 0 || c.dist > 0.0 {
                 continue;
@@ -423,9 +450,35 @@ impl<'m> Plant<'m> {
                 _ => None,
             };
             if let Some(k) = touched {
+                if contacts & (1 << k) == 0 {
+                    let body = |g: i32| self.geom_body[g as usize];
+                    first_bodies[k] = (body(c.geom1), body(c.geom2));
+                }
                 contacts |= 1 << k;
             }
         }
+        for (k, (body1, body2)) in first_bodies.into_iter().enumerate() {
+            let (now, before) = (
+                contacts & (1 << k) != 0,
+                self.contacts_previous & (1 << k) != 0,
+            );
+            if now && !before {
+                self.contact_began[k] = step;
+                on_event(PlantEvent::ContactStarted {
+                    step,
+                    kind: k,
+                    body1,
+                    body2,
+                });
+            } else if before && !now {
+                on_event(PlantEvent::ContactEnded {
+                    step,
+                    kind: k,
+                    steps: step - self.contact_began[k],
+                });
+            }
+        }
+        self.contacts_previous = contacts;
         let s = &mut self.state;
         let mut at_limit = 0u32;
         let mut too_fast = false;

@@ -26,8 +26,10 @@ use realtime::events::EventFile;
 use realtime::metrics::MetricsLog;
 use realtime::{MissedDeadlines, Percentiles};
 use shm_schema::messages::{
-    CameraFrame, Heartbeat, OBSTACLES_MAX, ObstacleDescription, SafetyCounters, heartbeat_flags,
+    CameraFrame, Heartbeat, OBSTACLES_MAX, ObstacleDescription, SafetyCounters, contact,
+    heartbeat_flags,
 };
+use shm_schema::transfer::{TRANSFER_GIVE_UP_NS, TransferFaults, survived_line};
 use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
 
 use crate::camera::{CameraError, RgbdCamera};
@@ -97,6 +99,8 @@ pub enum PlantProcessError {
     Metrics(#[from] realtime::metrics::MetricsLogError),
     #[error("event log: {0}")]
     Events(std::io::Error),
+    #[error("{0}")]
+    TestHook(String),
 }
 
 /// What a run did, for the exit report.
@@ -117,6 +121,8 @@ pub struct RunReport {
     pub dropped_events: u64,
     /// Samples lost because the metrics queue was full.
     pub dropped_samples: u64,
+    /// Failed iceoryx2 transfers the process survived (its loops' and the heartbeat's).
+    pub transfer_errors: u64,
     pub missed_deadlines: MissedDeadlines,
     /// Percentiles over the run of each of [`PLANT_METRICS`].
     pub metrics: Vec<(&'static str, Percentiles)>,
@@ -180,6 +186,7 @@ pub fn run(
         LoopReceivers {
             events: event_rx,
             samples: sample_rx,
+            transfer_failures,
         },
     ) = LoopLink::new(run_start_ns);
     let mut metrics = MetricsLog::create(
@@ -236,11 +243,12 @@ pub fn run(
             process: Heartbeat::encode_process_name("plant-sim"),
         };
         let mut next_heartbeat = 0;
+        let mut heartbeat_errors = 0;
         let mut missed_logged = 0;
         let mut render = render;
         let mut render_report = None;
         while !physics.is_finished() {
-            drain_events(&event_rx, say);
+            drain_events(&event_rx, &transfer_failures, model, say);
             while let Ok(sample) = sample_rx.try_recv() {
                 metrics.record(&sample);
             }
@@ -277,9 +285,14 @@ pub fn run(
                 hb.cycles = link.steps.load(Ordering::Relaxed);
                 hb.loop_passes = hb.cycles;
                 hb.overruns = link.missed.load(Ordering::Relaxed);
-                heartbeat
-                    .send_copy(hb)
-                    .map_err(TransferError::send(Channel::Heartbeat))?;
+                if let Err(e) = heartbeat.send_copy(hb) {
+                    // The supervisor misses one beat; the next may go through.
+                    heartbeat_errors += 1;
+                    say(
+                        None,
+                        &survived_line(&TransferError::send(Channel::Heartbeat)(e)),
+                    );
+                }
                 next_heartbeat = now + 1_000_000_000;
             }
             let _ = obstacles.update_connections();
@@ -298,7 +311,7 @@ pub fn run(
                     .map_err(|_| PlantProcessError::Panicked("render"))??,
             );
         }
-        drain_events(&event_rx, say);
+        drain_events(&event_rx, &transfer_failures, model, say);
         while let Ok(sample) = sample_rx.try_recv() {
             metrics.record(&sample);
         }
@@ -317,23 +330,32 @@ pub fn run(
             safety: physics.safety,
             dropped_events: link.dropped_events.load(Ordering::Relaxed),
             dropped_samples: link.dropped_samples.load(Ordering::Relaxed),
+            transfer_errors: link.transfers.total() + heartbeat_errors,
             missed_deadlines: physics.missed_deadlines,
             metrics: metrics.summary(),
         })
     })
 }
 
-fn drain_events(events: &Receiver<(LogEvent, u64)>, say: &mut dyn FnMut(Option<u64>, &str)) {
+fn drain_events(
+    events: &Receiver<(LogEvent, u64)>,
+    transfer_failures: &Receiver<(TransferError, u64)>,
+    model: &MjModel,
+    say: &mut dyn FnMut(Option<u64>, &str),
+) {
+    while let Ok((e, at_ns)) = transfer_failures.try_recv() {
+        say(Some(at_ns), &survived_line(&e));
+    }
     loop {
         match events.try_recv() {
-            Ok((event, at_ns)) => say(Some(at_ns), &describe(&event)),
+            Ok((event, at_ns)) => say(Some(at_ns), &describe(&event, model)),
             Err(TryRecvError::Empty | TryRecvError::Disconnected) => return,
         }
     }
 }
 
-/// The log line of an event.
-pub fn describe(event: &LogEvent) -> String {
+/// The log line of an event (`model` names the bodies of a contact).
+pub fn describe(event: &LogEvent, model: &MjModel) -> String {
     let event = match event {
         LogEvent::Plant(event) => event,
         LogEvent::LockstepTimeout { state_seq } => {
@@ -377,6 +399,28 @@ pub fn describe(event: &LogEvent) -> String {
             format!("push[{index}] starts at step {step}")
         }
         PlantEvent::PushEnded { step, index } => format!("push[{index}] ends at step {step}"),
+        PlantEvent::ContactStarted {
+            step,
+            kind,
+            body1,
+            body2,
+        } => {
+            let name = |b: usize| {
+                model
+                    .id_to_name(MjtObjBase::mjOBJ_BODY, b)
+                    .map_or_else(|| format!("body {b}"), str::to_string)
+            };
+            format!(
+                "CONTACT ({}) begins at step {step}: {} touches {}",
+                contact::NAMES[*kind],
+                name(*body1),
+                name(*body2)
+            )
+        }
+        PlantEvent::ContactEnded { step, kind, steps } => format!(
+            "contact ({}) ends at step {step}, after {steps} steps",
+            contact::NAMES[*kind]
+        ),
     }
 }
 
@@ -410,8 +454,16 @@ fn render_thread(
     let frame_period_ns = (1e9 / scene.camera.rate_hz).round() as u64;
     let mut seen = 0;
     let mut frames = 0;
+    let mut faults = TransferFaults::new(TRANSFER_GIVE_UP_NS);
     while !link.stop.load(Ordering::Relaxed) {
-        if render_pending(&mut camera, &publisher, link, frame_period_ns, &mut seen)? {
+        if render_pending(
+            &mut camera,
+            &publisher,
+            link,
+            frame_period_ns,
+            &mut seen,
+            &mut faults,
+        )? {
             frames += 1;
         } else {
             sleep_ns(500_000);
@@ -458,8 +510,13 @@ fn physics_thread(
         ports,
         loop_settings(options, model, scene),
     );
+    let die_at =
+        realtime::setup::die_in_transfer_at("plant-sim").map_err(PlantProcessError::TestHook)?;
     physics.start(link)?;
     let stop = loop {
+        if die_at.is_some_and(|t| monotonic_ns() >= t) {
+            physics.die_in_transfer();
+        }
         if let Some(stop) = physics.step(link)? {
             break stop;
         }

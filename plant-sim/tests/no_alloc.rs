@@ -28,6 +28,7 @@ use plant_sim::plant::Plant;
 use plant_sim::scenario::Scenario;
 use plant_sim::scene::{SceneConfig, scene_model};
 use shm_schema::messages::{CameraFrame, JOINTS, RobotState, TorqueCommand, command_mode};
+use shm_schema::transfer::{TRANSFER_GIVE_UP_NS, TransferFaults};
 use shm_schema::{Channel, StackNames, open_channel};
 
 #[global_allocator]
@@ -65,7 +66,12 @@ fn the_plant_loop_bodies_allocate_nothing() {
 
     let names = StackNames::new(format!("vt{}_noalloc_", std::process::id()), "vocam");
     let node = names.node().unwrap();
-    let (link, LoopReceivers { events, samples }) = LoopLink::new(0);
+    let (
+        link,
+        LoopReceivers {
+            events, samples, ..
+        },
+    ) = LoopLink::new(0);
     // Real time: frames go through the mailbox to the render body.
     let ports = PhysicsPorts::open(&node, &names, false).unwrap();
     let plant = Plant::new(&model, &scene.plant, scenario.clone(), &robot.limits).unwrap();
@@ -123,6 +129,7 @@ fn the_plant_loop_bodies_allocate_nothing() {
 
     let mut seen = 0;
     let mut rendered = 0u64;
+    let mut render_faults = TransferFaults::new(TRANSFER_GIVE_UP_NS);
     let mut real_time_steps = |physics: &mut PhysicsLoop,
                                range: std::ops::Range<u64>,
                                rendered: &mut u64,
@@ -131,7 +138,15 @@ fn the_plant_loop_bodies_allocate_nothing() {
         for k in range {
             answer(k, physics.plant().state());
             assert_eq!(physics.step(&link).unwrap(), None);
-            if render_pending(&mut render_camera, &frame_pub, &link, 10_000_000, &mut seen).unwrap()
+            if render_pending(
+                &mut render_camera,
+                &frame_pub,
+                &link,
+                10_000_000,
+                &mut seen,
+                &mut render_faults,
+            )
+            .unwrap()
             {
                 *rendered += 1;
             }

@@ -545,6 +545,18 @@ fn drive(
     kp: f64,
     steps: u64,
 ) -> ([u64; contact::KINDS], u64) {
+    drive_with_events(w, plant, q_ref, kp, steps, &mut |_| {})
+}
+
+/// [`drive`], handing the plant's events to `on_event`.
+fn drive_with_events(
+    w: &World,
+    plant: &mut Plant,
+    q_ref: &[f64; JOINTS],
+    kp: f64,
+    steps: u64,
+    on_event: &mut dyn FnMut(PlantEvent),
+) -> ([u64; contact::KINDS], u64) {
     let mut data = robot_model::Data::new(&w.robot);
     let mut contact_states = [0; contact::KINDS];
     let mut limit_states = 0;
@@ -565,7 +577,7 @@ fn drive(
             mode: command_mode::TRACK,
             ..Default::default()
         };
-        plant.step(Some(&command), &mut |_| {});
+        plant.step(Some(&command), &mut |e| on_event(e));
         let s = plant.state();
         for (kind, n) in contact_states.iter_mut().enumerate() {
             *n += u64::from(s.contacts & (1 << kind) != 0);
@@ -595,14 +607,59 @@ fn holding_the_start_posture_counts_no_violation() {
 }
 
 #[test]
+fn folding_the_wrist_inside_its_joint_limit_counts_link_5_touching_link_7() {
+    // The link 5 and link 7 collision cylinders of the URDF meet at |q6| = 2.029 rad, inside
+    // joint 6's limit of 2.0944 rad (and inside the planner's 2.0444 with its 0.05 margin):
+    // found by the lockstep replay of the soak's scenario (BENCHMARKS.md, issue 14 item 4).
+    let w = world();
+    let mut p = plant(&w, Scenario::hold(&w.scene));
+    let folded = [0.0, 0.5, 0.0, -1.2, 0.0, 2.07, 0.0];
+    let mut events = Vec::new();
+    let (contacts, at_limit) = drive_with_events(&w, &mut p, &folded, 100.0, 2000, &mut |e| {
+        if let PlantEvent::ContactStarted {
+            kind, body1, body2, ..
+        } = e
+        {
+            events.push((kind, body1, body2));
+        }
+    });
+    assert!(contacts[contact::SELF] > 100, "{contacts:?}");
+    assert_eq!(contacts[contact::TABLE], 0, "{contacts:?}");
+    assert_eq!(at_limit, 0, "2.07 rad is not within the limit watch");
+    let name = |b: usize| w.model.id_to_name(MjtObjBase::mjOBJ_BODY, b).unwrap_or("?");
+    let mut pair = events
+        .iter()
+        .find(|(k, _, _)| *k == contact::SELF)
+        .map(|&(_, a, b)| [name(a), name(b)])
+        .expect("a self-contact event");
+    pair.sort();
+    assert_eq!(pair, ["iiwa_link_5", "iiwa_link_7"]);
+}
+
+#[test]
 fn pressing_the_arm_onto_the_table_counts_table_contact_steps() {
     let w = world();
     let mut p = plant(&w, Scenario::hold(&w.scene));
     // Shoulder forward, elbow down: the forearm and the wrist meet the table top.
     let into_table = [0.0, 1.5, 0.0, -1.0, 0.0, 0.8, 0.0];
-    let (contacts, at_limit) = drive(&w, &mut p, &into_table, 100.0, 2000);
+    let mut began = Vec::new();
+    let (contacts, at_limit) = drive_with_events(&w, &mut p, &into_table, 100.0, 2000, &mut |e| {
+        if let PlantEvent::ContactStarted {
+            kind, body1, body2, ..
+        } = e
+        {
+            began.push((kind, body1, body2));
+        }
+    });
     let safety = p.state().safety;
     assert!(contacts[contact::TABLE] > 500, "{contacts:?}");
+    // The contact's beginning is an event naming the bodies (the table is the world's).
+    assert!(
+        began
+            .iter()
+            .any(|&(k, b1, b2)| k == contact::TABLE && (b1 == 0) != (b2 == 0)),
+        "{began:?}"
+    );
     // Counted at every step, as the published states show them.
     assert_eq!(safety.contact_steps, contacts);
     assert_eq!(safety.contact_steps[contact::FLOOR], 0);

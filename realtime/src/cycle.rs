@@ -60,7 +60,7 @@ impl CycleTimer {
 
 /// Deadlines a loop missed: in all, and the longest run of them without an on-time cycle
 /// in between.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct MissedDeadlines {
     pub total: u64,
     pub longest_streak: u64,

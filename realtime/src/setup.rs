@@ -57,6 +57,29 @@ pub fn lock_memory() -> Result<(), String> {
     }
 }
 
+/// While alive, holds the kernel's CPU wake-up latency request (`/dev/cpu_dma_latency`,
+/// PM QoS) at 0 us, as cyclictest does: the cores then stay out of the deep idle states
+/// whose exit (tens to hundreds of microseconds) would be added to a sleeping loop's
+/// wake-up. The request ends when this is dropped (the file closes).
+#[derive(Debug)]
+pub struct CpuWakeLatencyHold {
+    _file: std::fs::File,
+}
+
+/// Asks for 0 us CPU wake-up latency for as long as the returned hold lives; an error says
+/// why not (e.g. no permission to write `/dev/cpu_dma_latency`).
+pub fn hold_cpu_wake_latency_zero() -> Result<CpuWakeLatencyHold, String> {
+    use std::io::Write;
+    const PATH: &str = "/dev/cpu_dma_latency";
+    let mut file = std::fs::OpenOptions::new()
+        .write(true)
+        .open(PATH)
+        .map_err(|e| format!("{PATH}: {e}"))?;
+    file.write_all(&0i32.to_ne_bytes())
+        .map_err(|e| format!("{PATH}: {e}"))?;
+    Ok(CpuWakeLatencyHold { _file: file })
+}
+
 /// Pins the calling thread to `cpu`.
 pub fn pin_to_cpu(cpu: usize) -> Result<(), String> {
     let cores = core_affinity::get_core_ids().unwrap_or_default();
@@ -138,20 +161,54 @@ pub fn prepare_loop_thread(
 /// The environment variable of the test hook that stalls a loop thread: `<process>:<s>`
 /// makes the loop of `<process>` stop advancing `<s>` seconds after it starts, while its
 /// main thread goes on beating (what a deadlocked or livelocked loop looks like to the
-/// supervisor).
+/// supervisor). Several as `<process>:<s>,<process>:<s>`, as for every test hook here.
 pub const STALL_LOOP_VAR: &str = "VOCAM_TEST_STALL_LOOP";
+
+/// The environment variable of the test hook that kills a process in the middle of a
+/// transfer: `<process>:<s>` makes the loop of `<process>`, `<s>` seconds after it starts,
+/// take a sample (the controller: receive a robot state; the plant: loan one) and end the
+/// process with SIGKILL while holding it, leaving to its peers what a process killed
+/// mid-transfer leaves (a sample never given back, ports never closed).
+pub const DIE_IN_TRANSFER_VAR: &str = "VOCAM_TEST_DIE_IN_TRANSFER";
+
+/// Ends this process with SIGKILL at once (the [`DIE_IN_TRANSFER_VAR`] hook): no unwinding,
+/// no destructor, no port closed, as a `kill -9` from outside would.
+pub fn die_by_sigkill() -> ! {
+    // SAFETY: raise(2) on this process; SIGKILL cannot be caught, so it does not return.
+    unsafe { libc::raise(libc::SIGKILL) };
+    std::process::abort()
+}
 
 /// When (monotonic ns) the loop of `process` is to stall by [`STALL_LOOP_VAR`], if ever;
 /// an error names the variable and its value when it is malformed.
 pub fn stall_loop_at(process: &str) -> Result<Option<u64>, String> {
-    let Ok(value) = std::env::var(STALL_LOOP_VAR) else {
+    test_hook_at(STALL_LOOP_VAR, process)
+}
+
+/// When (monotonic ns) the loop of `process` is to die by [`DIE_IN_TRANSFER_VAR`], if
+/// ever; an error names the variable and its value when it is malformed.
+pub fn die_in_transfer_at(process: &str) -> Result<Option<u64>, String> {
+    test_hook_at(DIE_IN_TRANSFER_VAR, process)
+}
+
+/// The time of `process`'s entry in test-hook variable `var` (`<process>:<seconds>`,
+/// comma-separated), counted from now.
+fn test_hook_at(var: &str, process: &str) -> Result<Option<u64>, String> {
+    let Ok(value) = std::env::var(var) else {
         return Ok(None);
     };
-    let malformed = || format!("{STALL_LOOP_VAR}={value}: expected <process>:<seconds>");
-    let (name, seconds) = value.split_once(':').ok_or_else(malformed)?;
-    let seconds: f64 = seconds.parse().map_err(|_| malformed())?;
-    if !(seconds.is_finite() && seconds >= 0.0) {
-        return Err(malformed());
+    let malformed =
+        || format!("{var}={value}: expected <process>:<seconds>[,<process>:<seconds>...]");
+    let mut at = None;
+    for entry in value.split(',') {
+        let (name, seconds) = entry.split_once(':').ok_or_else(malformed)?;
+        let seconds: f64 = seconds.trim().parse().map_err(|_| malformed())?;
+        if !(seconds.is_finite() && seconds >= 0.0) {
+            return Err(malformed());
+        }
+        if name.trim() == process {
+            at = Some(crate::clock::monotonic_ns() + (seconds * 1e9) as u64);
+        }
     }
-    Ok((name == process).then(|| crate::clock::monotonic_ns() + (seconds * 1e9) as u64))
+    Ok(at)
 }

@@ -21,6 +21,9 @@ use realtime::metrics::NO_VALUE;
 use realtime::setup::RealtimeGrants;
 use realtime::{LoopClock, MissedDeadlines};
 use shm_schema::messages::{Plan, PlanRefusal, RobotState, TorqueCommand, command_mode};
+use shm_schema::transfer::{
+    SurvivedTransfers, TRANSFER_GIVE_UP_NS, TransferFaults, receive_newest,
+};
 use shm_schema::{
     Channel, ChannelError, Signal, StackNames, TransferError, open_channel, open_signal,
 };
@@ -68,6 +71,8 @@ pub struct ControlLink {
     /// Lockstep planning states at which neither a plan nor a refusal came within
     /// [`LOCKSTEP_PLAN_TIMEOUT_NS`] (the planner is missing): the cycle went on without.
     pub lockstep_plan_timeouts: AtomicU64,
+    /// Transfers that failed and were survived (the cycle went on with the data it had).
+    pub transfers: SurvivedTransfers,
     messages: SyncSender<LoopMessage>,
     samples: SyncSender<Sample>,
 }
@@ -76,12 +81,15 @@ pub struct ControlLink {
 pub struct ControlReceivers {
     pub messages: Receiver<LoopMessage>,
     pub samples: Receiver<Sample>,
+    /// Each run of failed transfers' first failure (see [`SurvivedTransfers`]).
+    pub transfer_failures: Receiver<(TransferError, u64)>,
 }
 
 impl ControlLink {
     pub fn new() -> (Self, ControlReceivers) {
         let (messages, message_rx) = sync_channel(256);
         let (samples, sample_rx) = sync_channel(8192);
+        let (transfers, transfer_failures) = SurvivedTransfers::new();
         (
             Self {
                 stop: AtomicBool::new(false),
@@ -91,12 +99,14 @@ impl ControlLink {
                 dropped_samples: AtomicU64::new(0),
                 dropped_events: AtomicU64::new(0),
                 lockstep_plan_timeouts: AtomicU64::new(0),
+                transfers,
                 messages,
                 samples,
             },
             ControlReceivers {
                 messages: message_rx,
                 samples: sample_rx,
+                transfer_failures,
             },
         )
     }
@@ -170,6 +180,7 @@ pub struct ControlLoop {
     last_started_ns: Option<u64>,
     fallback_ns: u64,
     state_misses: MissedDeadlines,
+    faults: TransferFaults,
 }
 
 impl ControlLoop {
@@ -188,6 +199,7 @@ impl ControlLoop {
             last_started_ns: None,
             fallback_ns: (period_ns as f64 * STATE_FALLBACK_PERIODS) as u64,
             state_misses: MissedDeadlines::default(),
+            faults: TransferFaults::new(TRANSFER_GIVE_UP_NS),
         }
     }
 
@@ -208,6 +220,9 @@ impl ControlLoop {
     /// state), takes the newest state and plan, runs [`Controller::cycle`], sends the
     /// command and hands the timing sample and any event to the main thread. Returns
     /// false, having done nothing, when the link says stop while waiting in lockstep.
+    /// A failed transfer is counted and the cycle goes on with the data it had (a failed
+    /// send is lost; the next cycle sends afresh); an error only when transfers have
+    /// failed in every cycle for [`TRANSFER_GIVE_UP_NS`].
     pub fn cycle(&mut self, link: &ControlLink) -> Result<bool, TransferError> {
         let mut sample = [NO_VALUE; CONTROLLER_METRICS.len()];
         let mut new_state = None;
@@ -216,7 +231,7 @@ impl ControlLoop {
             // One cycle per new state; poll without spinning (two cores).
             let mut backoff = PollBackoff::new();
             let state = loop {
-                self.receive_newest_state(&mut new_state)?;
+                self.receive_newest_state(&mut new_state);
                 if let Some(s) = new_state.filter(|s| Some(s.seq) != self.last_state_seq) {
                     break s;
                 }
@@ -229,9 +244,9 @@ impl ControlLoop {
                 let give_up = monotonic_ns() + LOCKSTEP_PLAN_TIMEOUT_NS;
                 let mut backoff = PollBackoff::new();
                 loop {
-                    self.receive_newest_plan(&mut new_plan)?;
+                    self.receive_newest_plan(&mut new_plan);
                     if new_plan.is_some_and(|p: Plan| p.state_seq == state.seq)
-                        || self.refused(state.seq)?
+                        || self.refused(state.seq)
                         || link.stop.load(Ordering::Relaxed)
                     {
                         break;
@@ -247,7 +262,7 @@ impl ControlLoop {
         } else if self.trigger == Trigger::State {
             let give_up = self.last_started_ns.unwrap_or_else(monotonic_ns) + self.fallback_ns;
             let state_came = loop {
-                self.receive_newest_state(&mut new_state)?;
+                self.receive_newest_state(&mut new_state);
                 if new_state.is_some_and(|s| Some(s.seq) != self.last_state_seq) {
                     break true;
                 }
@@ -268,7 +283,10 @@ impl ControlLoop {
                 if wait_readable_until(fd, give_up) {
                     match self.ports.state_ready.try_wait(|_| {}) {
                         Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
-                        Err(e) => return Err(TransferError::wait(Signal::StateReady)(e)),
+                        Err(e) => {
+                            self.faults
+                                .absorb::<()>(Err(TransferError::wait(Signal::StateReady)(e)));
+                        }
                     }
                 }
             };
@@ -290,10 +308,10 @@ impl ControlLoop {
             sample[WAKE] = tick.latency_ns;
             sample[PERIOD] = tick.period_ns.unwrap_or(NO_VALUE);
             let started = monotonic_ns();
-            self.receive_newest_state(&mut new_state)?;
+            self.receive_newest_state(&mut new_state);
             started
         };
-        self.receive_newest_plan(&mut new_plan)?;
+        self.receive_newest_plan(&mut new_plan);
         if let Some(p) = &new_plan {
             sample[PLAN_AGE] = started.saturating_sub(p.publish_time_ns);
         }
@@ -318,10 +336,12 @@ impl ControlLoop {
         if let Some(command) = command {
             let mut command = *command;
             command.publish_time_ns = monotonic_ns();
-            self.ports
+            let sent = self
+                .ports
                 .commands
                 .send_copy(command)
-                .map_err(TransferError::send(Channel::TorqueCommand))?;
+                .map_err(TransferError::send(Channel::TorqueCommand));
+            self.faults.absorb(sent);
         }
         sample[COMPUTE] = monotonic_ns() - started;
         if link.samples.try_send(sample).is_err() {
@@ -331,44 +351,42 @@ impl ControlLoop {
             .store(self.controller.counters().cycles, Ordering::Relaxed);
         link.mode
             .store(self.controller.mode().command_mode(), Ordering::Relaxed);
+        self.faults.close_cycle(monotonic_ns(), &link.transfers)?;
         Ok(true)
     }
 
-    fn receive_newest_plan(&self, newest: &mut Option<Plan>) -> Result<(), TransferError> {
-        while let Some(p) = self
-            .ports
-            .plans
-            .receive()
-            .map_err(TransferError::receive(Channel::Plan))?
-        {
-            *newest = Some(*p.payload());
+    /// Transfers that failed and were survived so far.
+    pub fn transfer_errors(&self) -> u64 {
+        self.faults.total()
+    }
+
+    /// The test hook of [`realtime::setup::DIE_IN_TRANSFER_VAR`]: receives the next robot
+    /// state and, holding the sample, ends the process with SIGKILL (or stops waiting when
+    /// the link says stop).
+    pub fn die_in_transfer(&self, link: &ControlLink) {
+        while !link.stop.load(Ordering::Relaxed) {
+            if let Ok(Some(_held)) = self.ports.states.receive() {
+                realtime::setup::die_by_sigkill();
+            }
+            realtime::clock::sleep_ns(100_000);
         }
-        Ok(())
+    }
+
+    fn receive_newest_plan(&mut self, newest: &mut Option<Plan>) {
+        let received = receive_newest(&self.ports.plans, Channel::Plan, newest);
+        self.faults.absorb(received);
     }
 
     /// Whether the planner refused to plan from state `state_seq` (newest refusal only).
-    fn refused(&self, state_seq: u64) -> Result<bool, TransferError> {
-        let mut refused = false;
-        while let Some(r) = self
-            .ports
-            .refusals
-            .receive()
-            .map_err(TransferError::receive(Channel::PlanRefusal))?
-        {
-            refused = r.payload().state_seq == state_seq;
-        }
-        Ok(refused)
+    fn refused(&mut self, state_seq: u64) -> bool {
+        let mut refusal = None;
+        let received = receive_newest(&self.ports.refusals, Channel::PlanRefusal, &mut refusal);
+        self.faults.absorb(received);
+        refusal.is_some_and(|r: PlanRefusal| r.state_seq == state_seq)
     }
 
-    fn receive_newest_state(&self, newest: &mut Option<RobotState>) -> Result<(), TransferError> {
-        while let Some(s) = self
-            .ports
-            .states
-            .receive()
-            .map_err(TransferError::receive(Channel::RobotState))?
-        {
-            *newest = Some(*s.payload());
-        }
-        Ok(())
+    fn receive_newest_state(&mut self, newest: &mut Option<RobotState>) {
+        let received = receive_newest(&self.ports.states, Channel::RobotState, newest);
+        self.faults.absorb(received);
     }
 }

@@ -25,6 +25,7 @@ use realtime::setup::{RealtimeGrants, lock_memory, prepare_loop_thread};
 use realtime::{MissedDeadlines, Percentiles};
 use serde::Serialize;
 use shm_schema::messages::{Heartbeat, command_mode, heartbeat_flags};
+use shm_schema::transfer::survived_line;
 use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
 
 use crate::config::{ControllerConfig, CycleTrigger};
@@ -94,6 +95,8 @@ pub struct ControllerReport {
     pub dropped_events: u64,
     /// Lockstep planning states left without their plan (see [`ControlLink`]).
     pub lockstep_plan_timeouts: u64,
+    /// Failed iceoryx2 transfers the process survived (the loop's and the heartbeat's).
+    pub transfer_errors: u64,
     pub realtime_refusals: Vec<String>,
     pub metrics_ns: Vec<(&'static str, Percentiles)>,
 }
@@ -205,6 +208,7 @@ pub fn run(
         ControlReceivers {
             messages: message_rx,
             samples: sample_rx,
+            transfer_failures,
         },
     ) = ControlLink::new();
     let link = &link;
@@ -233,6 +237,7 @@ pub fn run(
             process: Heartbeat::encode_process_name("rt-controller"),
         };
         let mut next_heartbeat = 0;
+        let mut heartbeat_errors = 0;
         let mut events_file = events_file;
         // Every event line goes to the process's log and to its event file, stamped when
         // it happened (loop events) or now.
@@ -244,6 +249,9 @@ pub fn run(
                             metrics: &mut MetricsLog<5>,
                             say: &mut dyn FnMut(Option<u64>, &str)| {
             drain(&message_rx, grants, say);
+            while let Ok((e, at_ns)) = transfer_failures.try_recv() {
+                say(Some(at_ns), &survived_line(&e));
+            }
             while let Ok(sample) = sample_rx.try_recv() {
                 metrics.record(&sample);
             }
@@ -290,9 +298,12 @@ pub fn run(
                 } else {
                     0
                 };
-                heartbeat
-                    .send_copy(hb)
-                    .map_err(TransferError::send(Channel::Heartbeat))?;
+                if let Err(e) = heartbeat.send_copy(hb) {
+                    // The supervisor misses one beat; the next may go through.
+                    heartbeat_errors += 1;
+                    let e = TransferError::send(Channel::Heartbeat)(e);
+                    say(None, &survived_line(&e), &mut events_file);
+                }
                 next_heartbeat = now + 1_000_000_000;
             }
             if stop.load(Ordering::Relaxed) || node.wait(Duration::from_millis(10)).is_err() {
@@ -319,6 +330,7 @@ pub fn run(
             dropped_samples: link.dropped_samples.load(Ordering::Relaxed),
             dropped_events: link.dropped_events.load(Ordering::Relaxed),
             lockstep_plan_timeouts: link.lockstep_plan_timeouts.load(Ordering::Relaxed),
+            transfer_errors: link.transfers.total() + heartbeat_errors,
             realtime_refusals: grants.map(|g| g.refusals()).unwrap_or_default(),
             metrics_ns: metrics.summary(),
         };
@@ -376,6 +388,8 @@ fn loop_thread(
     let mut control = ControlLoop::new(controller, ports, config.period_ns(), trigger);
     let stall_at = realtime::setup::stall_loop_at("rt-controller")
         .map_err(ControllerProcessError::TestHook)?;
+    let die_at = realtime::setup::die_in_transfer_at("rt-controller")
+        .map_err(ControllerProcessError::TestHook)?;
     while !link.stop.load(Ordering::Relaxed)
         && options
             .max_cycles
@@ -385,6 +399,9 @@ fn loop_thread(
             // The test hook: the loop stops advancing, the main thread beats on.
             realtime::clock::sleep_ns(10_000_000);
             continue;
+        }
+        if die_at.is_some_and(|t| realtime::clock::monotonic_ns() >= t) {
+            control.die_in_transfer(link);
         }
         if !control.cycle(link)? {
             break; // stopping

@@ -48,7 +48,12 @@ fn ten_thousand_controller_cycles_allocate_nothing() {
         .unwrap()
         .notifier()
         .unwrap();
-    let (link, ControlReceivers { messages, samples }) = ControlLink::new();
+    let (
+        link,
+        ControlReceivers {
+            messages, samples, ..
+        },
+    ) = ControlLink::new();
     let ports = ControllerPorts::open(&node, &names).unwrap();
     let mut control = ControlLoop::new(w.controller(), ports, 200_000, Trigger::Clock);
 

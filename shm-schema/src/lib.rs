@@ -7,6 +7,7 @@
 //! [`open_signal`]; nothing else in vocam names an iceoryx2 service.
 
 pub mod messages;
+pub mod transfer;
 
 use iceoryx2::node::NodeCreationFailure;
 use iceoryx2::port::listener::{Listener, ListenerCreateError, ListenerWaitError};
@@ -187,8 +188,8 @@ pub enum ChannelError {
 }
 
 /// A message could not be moved over an opened channel (one variant per operation, each
-/// with iceoryx2's own error).
-#[derive(Debug, thiserror::Error)]
+/// with iceoryx2's own error). The loops survive these: see [`transfer`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum TransferError {
     #[error("send on '{}' failed: {source}", .channel.leaf())]
     Send {

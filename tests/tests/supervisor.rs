@@ -390,6 +390,62 @@ fn a_loop_that_stalls_while_its_process_beats_on_is_killed_and_restarted() {
 }
 
 #[test]
+fn peers_killed_in_the_middle_of_a_transfer_take_none_of_their_neighbours_with_them() {
+    // The test hook kills the controller holding a robot state it received (2 s after each
+    // start) and the plant holding a robot state it loaned (5 s after its start). Both are
+    // restarted; nobody else dies, of a failed transfer or anything else.
+    let names = stack_names("midxfer");
+    let dir = TempDir::new("midxfer");
+    let (_, run, mut supervisor) = supervise_reaching(
+        &dir,
+        &names,
+        &[(
+            realtime::setup::DIE_IN_TRANSFER_VAR,
+            "rt-controller:2.0,plant-sim:5.0",
+        )],
+    );
+    let events_path = run.join("events.log");
+    let events = wait_for(&events_path, "all processes up", 1, "start");
+    let planner = last_pid(&events, "planner");
+    let first_plant = last_pid(&events, "plant-sim");
+    wait_for_sequence(
+        &events_path,
+        0,
+        &[
+            "rt-controller: died (signal 9 (KILL))",
+            "rt-controller: recovered",
+        ],
+        "the controller killed mid-transfer and restarted",
+    );
+    let events = wait_for_sequence(
+        &events_path,
+        0,
+        &["plant-sim: died (signal 9 (KILL))", "plant-sim: recovered"],
+        "the plant killed mid-transfer and restarted",
+    );
+    assert!(!alive(first_plant));
+    assert!(alive(planner), "the planner lives on:\n{events}");
+    let deaths: Vec<&str> = events.lines().filter(|l| l.contains(": died")).collect();
+    assert!(
+        deaths
+            .iter()
+            .all(|l| l.contains("died (signal 9 (KILL))") && !l.contains("planner")),
+        "only the hook's kills: {deaths:?}"
+    );
+    supervisor.terminate();
+    supervisor.finish();
+    // The planner, the only process never killed, ran on the same instance throughout and
+    // says how many transfers it survived.
+    let summary = std::fs::read_to_string(run.join("planner/planner-summary.json")).unwrap();
+    let summary: serde_json::Value = serde_json::from_str(&summary).unwrap();
+    eprintln!(
+        "planner survived {} failed transfer(s); deaths: {deaths:?}",
+        summary["transfer_errors"]
+    );
+    assert!(summary["transfer_errors"].is_u64(), "{summary}");
+}
+
+#[test]
 fn a_process_that_fails_at_start_fails_the_start_with_its_error() {
     let names = stack_names("supbad");
     let dir = TempDir::new("supervisor-bad");

@@ -1,18 +1,21 @@
 //! `vocam bench jitter`: wake-up lateness of the controller's 1 kHz loop, running with the
 //! plant (and hand-given plans) in real time, beside this machine's floor measured in the
-//! same run: a minimal loop that only sleeps to absolute 1 kHz deadlines with the same
-//! pinning and SCHED_FIFO priority (what cyclictest measures). Each is measured idle and
-//! with load: a busy process pinned to every other core.
+//! same run: cyclictest (Debian's rt-tests, when installed) with the same core, priority
+//! and interval, and the project's own minimal loop that only sleeps to absolute 1 kHz
+//! deadlines with the same set-up. Each is measured idle and with load: a busy process
+//! pinned to every other core. For the whole run `/dev/cpu_dma_latency` is held at 0, as
+//! cyclictest does by itself, so every loop measured sees the same idle states.
 //!
-//! This machine's stalls come in bursts, so the two loops take turns in `rounds` rounds
-//! (floor, stack, floor, stack, ...) and each one's figures are the sum of its rounds:
-//! a burst then falls on both alike, not on whichever ran at the time.
+//! This machine's stalls come in bursts, so the loops take turns in `rounds` rounds
+//! (floor, cyclictest, stack, floor, ...) and each one's figures are the sum of its rounds:
+//! a burst then falls on all alike, not on whichever ran at the time. The timed threads do
+//! nothing but wait and record; the progress bar is ticked from the main thread.
 //!
-//! Output: a table (p50/p99/p99.9/max, missed deadlines and longest streak), the ratio of
-//! the controller's p99.9 to the floor's, JSON, and an SVG plot of the latency
-//! distributions (HdrHistogram-style percentile axis).
+//! Output: a table (p50/p99/p99.9/max, missed deadlines and longest streak), the ratios of
+//! the controller's p99.9 to cyclictest's (the target: 1.5 at most) and to the floor's,
+//! JSON, and an SVG plot of the latency distributions (HdrHistogram-style percentile axis).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -20,9 +23,10 @@ use anyhow::{Context, bail};
 use hdrhistogram::Histogram;
 use indicatif::{ProgressBar, ProgressStyle};
 use realtime::clock::monotonic_ns;
-use realtime::setup::{lock_memory, prepare_loop_thread};
+use realtime::setup::{hold_cpu_wake_latency_zero, lock_memory, prepare_loop_thread};
 use realtime::{CycleTimer, MissedDeadlines, Percentiles, percentiles};
 use report::intervals::{histogram, read_total};
+use report::summaries::{ControllerSummary, read_summary};
 use serde::Serialize;
 
 #[derive(Debug, Clone)]
@@ -74,6 +78,31 @@ impl Children {
         }
         Ok(())
     }
+}
+
+/// Starts `bin` from `bin_dir` with `args`, its stderr (where the processes log) going to
+/// `<bin>.log` in `run_dir` (`<subcommand>.log` for `vocam`), so a failed run can be read
+/// afterwards.
+pub(crate) fn spawn_logged(
+    bin_dir: &Path,
+    run_dir: &Path,
+    bin: &str,
+    args: &[&str],
+) -> anyhow::Result<Child> {
+    let name = if bin == "vocam" {
+        args.first().copied().unwrap_or(bin)
+    } else {
+        bin
+    };
+    let log_path = run_dir.join(format!("{name}.log"));
+    let log = std::fs::File::create(&log_path)
+        .with_context(|| format!("creating {}", log_path.display()))?;
+    Command::new(bin_dir.join(bin))
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(log)
+        .spawn()
+        .with_context(|| format!("starting {}", bin_dir.join(bin).display()))
 }
 
 fn terminate(child: &Child) {
@@ -135,7 +164,6 @@ fn floor(
 ) -> anyhow::Result<(JitterRow, Histogram<u64>)> {
     let (cpu, priority) = (cfg.cpu, cfg.priority);
     let lock = lock_memory();
-    let ticker = bar.clone();
     let handle = std::thread::Builder::new()
         .name("floor".into())
         .spawn(move || {
@@ -150,13 +178,11 @@ fn floor(
                 h.saturating_record(wake.latency_ns().max(1));
                 missed.record(&wake);
                 cycles += 1;
-                if cycles.is_multiple_of(100) {
-                    ticker.inc(100);
-                }
             }
             (h, missed, cycles, grants.refusals())
         })
         .context("starting the floor thread")?;
+    tick(bar, seconds);
     let (h, missed, cycles, refusals) = handle
         .join()
         .map_err(|_| anyhow::anyhow!("the floor thread panicked"))?;
@@ -184,14 +210,7 @@ fn stack(
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let prefix = format!("vjitter{}_{tag}_", std::process::id());
     let names = shm_schema::StackNames::new(prefix.clone(), "vocam");
-    let spawn = |bin: &str, args: &[&str]| -> anyhow::Result<Child> {
-        Command::new(cfg.bin_dir.join(bin))
-            .args(args)
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .with_context(|| format!("starting {}", cfg.bin_dir.join(bin).display()))
-    };
+    let spawn = |bin: &str, args: &[&str]| spawn_logged(&cfg.bin_dir, &run_dir, bin, args);
     let run_dir_s = run_dir.to_string_lossy().into_owned();
     let cpu = cfg.cpu.to_string();
     let priority = cfg.priority.to_string();
@@ -230,36 +249,146 @@ fn stack(
     tick(bar, seconds);
     children.stop(tag)?;
     names.remove_shared_memory_files();
-    let summary: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(run_dir.join("rt-controller-summary.json"))
-            .context("reading the controller's summary")?,
-    )?;
+    let summary: ControllerSummary = read_summary(&run_dir, "rt-controller-summary.json")?;
     let h = read_total(&run_dir.join("rt-controller.hlog"), "wake_latency")?;
-    let missed = MissedDeadlines::from_counts(
-        summary["missed_deadlines"]["total"].as_u64().unwrap_or(0),
-        summary["missed_deadlines"]["longest_streak"]
-            .as_u64()
-            .unwrap_or(0),
-    );
-    let refusals = summary["realtime_refusals"]
-        .as_array()
-        .map(|a| {
-            a.iter()
-                .filter_map(|v| v.as_str().map(String::from))
-                .collect()
-        })
-        .unwrap_or_default();
     Ok((
         JitterRow {
             what: "rt-controller with plant-sim and hand-plan",
             load: false,
-            cycles: summary["cycles"].as_u64().unwrap_or(0),
+            cycles: summary.cycles,
             wake_latency_ns: percentiles(&h),
-            missed_deadlines: missed,
-            realtime_refusals: refusals,
+            missed_deadlines: summary.missed_deadlines,
+            realtime_refusals: summary.realtime_refusals,
         },
         h,
     ))
+}
+
+/// The target: the controller's p99.9 lateness at most this many times cyclictest's.
+pub const CYCLICTEST_TARGET_RATIO: f64 = 1.5;
+
+/// The histogram's range in cyclictest (us): later wake-ups are only counted as overflows.
+const CYCLICTEST_RANGE_US: u64 = 20_000;
+const CYCLICTEST_ROW: &str = "cyclictest (rt-tests)";
+
+/// Whether `cyclictest` can be run (Debian's rt-tests is installed).
+fn cyclictest_installed() -> bool {
+    Command::new("cyclictest")
+        .arg("--help")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok()
+}
+
+/// cyclictest on the same core, at the same priority and interval, for `seconds` (whole
+/// seconds, at least one), memory locked: its latency histogram read back.
+fn cyclictest(
+    cfg: &JitterConfig,
+    seconds: f64,
+    tag: &str,
+    bar: &ProgressBar,
+) -> anyhow::Result<(JitterRow, Histogram<u64>)> {
+    let hist_path = cfg.out_dir.join(format!("{tag}.hist"));
+    let log_path = cfg.out_dir.join(format!("{tag}.log"));
+    let log = std::fs::File::create(&log_path)
+        .with_context(|| format!("creating {}", log_path.display()))?;
+    let seconds = seconds.round().max(1.0) as u64;
+    let mut child = Children(vec![
+        Command::new("cyclictest")
+            .args([
+                "-m",
+                "-q",
+                "-a",
+                &cfg.cpu.to_string(),
+                "-p",
+                &cfg.priority.to_string(),
+                "-i",
+                "1000",
+                "-D",
+                &seconds.to_string(),
+                "-h",
+                &CYCLICTEST_RANGE_US.to_string(),
+                &format!("--histfile={}", hist_path.display()),
+            ])
+            .stdout(Stdio::null())
+            .stderr(log)
+            .spawn()
+            .context("starting cyclictest")?,
+    ]);
+    tick(bar, seconds as f64);
+    let status = child.0[0].wait()?;
+    child.0.clear();
+    if !status.success() {
+        bail!(
+            "cyclictest failed ({status}); its output: {}",
+            log_path.display()
+        );
+    }
+    let text = std::fs::read_to_string(&hist_path)
+        .with_context(|| format!("reading {}", hist_path.display()))?;
+    let h =
+        parse_cyclictest_histogram(&text).with_context(|| format!("{}", hist_path.display()))?;
+    // A wake-up a whole interval late or more is a missed deadline to the other loops; the
+    // histogram does not say how they ran together, so no streak.
+    let missed = h.count_between(1_000_000, u64::MAX);
+    Ok((
+        JitterRow {
+            what: CYCLICTEST_ROW,
+            load: false,
+            cycles: h.len(),
+            wake_latency_ns: percentiles(&h),
+            missed_deadlines: MissedDeadlines::from_counts(missed, 0),
+            realtime_refusals: Vec::new(),
+        },
+        h,
+    ))
+}
+
+/// cyclictest's `--histfile` (one `<us> <count>` line per microsecond, then `#` lines) as
+/// a histogram in ns. Overflows (beyond the histogram's range) are recorded at the maximum
+/// it reports, so the tail is never lighter than measured.
+fn parse_cyclictest_histogram(text: &str) -> anyhow::Result<Histogram<u64>> {
+    let mut h = histogram();
+    let mut max_us = None;
+    let mut overflows = 0;
+    let field = |line: &str, key: &str| -> Option<anyhow::Result<u64>> {
+        let rest = line.strip_prefix(key)?;
+        Some(
+            rest.split_whitespace()
+                .next()
+                .unwrap_or("")
+                .parse::<u64>()
+                .with_context(|| format!("'{line}': no number after '{key}'")),
+        )
+    };
+    for (n, line) in text.lines().enumerate() {
+        if let Some(v) = field(line, "# Max Latencies:") {
+            max_us = Some(v?);
+        } else if let Some(v) = field(line, "# Histogram Overflows:") {
+            overflows = v?;
+        } else if !line.starts_with('#') && !line.trim().is_empty() {
+            let mut parts = line.split_whitespace();
+            let (Some(us), Some(count), None) = (parts.next(), parts.next(), parts.next()) else {
+                bail!("line {}: '{line}' is not '<us> <count>'", n + 1);
+            };
+            let us: u64 = us
+                .parse()
+                .with_context(|| format!("line {}: latency '{us}'", n + 1))?;
+            let count: u64 = count
+                .parse()
+                .with_context(|| format!("line {}: count '{count}'", n + 1))?;
+            if count > 0 {
+                h.saturating_record_n((us * 1000).max(1), count);
+            }
+        }
+    }
+    if overflows > 0 {
+        let max_us = max_us.context("overflows but no '# Max Latencies:' line")?;
+        h.saturating_record_n((max_us * 1000).max(1), overflows);
+    }
+    anyhow::ensure!(!h.is_empty(), "no latency recorded");
+    Ok(h)
 }
 
 /// Adds one round's figures to the sum of the rounds so far.
@@ -291,14 +420,19 @@ fn merge(
 pub struct JitterResult {
     pub rows: Vec<JitterRow>,
     pub histograms: Vec<(String, Histogram<u64>)>,
+    /// Why `/dev/cpu_dma_latency` could not be held at 0, if it could not.
+    pub wake_latency_refusal: Option<String>,
 }
 
 pub fn bench_jitter(cfg: &JitterConfig) -> anyhow::Result<JitterResult> {
     std::fs::create_dir_all(&cfg.out_dir)
         .with_context(|| format!("creating {}", cfg.out_dir.display()))?;
+    let hold = hold_cpu_wake_latency_zero();
     let phase_ms = (cfg.seconds * 1000.0) as u64;
     anyhow::ensure!(cfg.rounds >= 1, "at least one round");
-    let bar = ProgressBar::new(4 * phase_ms);
+    let with_cyclictest = cyclictest_installed();
+    let loops = if with_cyclictest { 3 } else { 2 };
+    let bar = ProgressBar::new(2 * loops * phase_ms);
     bar.set_style(
         ProgressStyle::with_template("{msg:24} [{bar:30}] {elapsed}/{duration} ETA {eta}")
             .expect("constant template")
@@ -311,16 +445,29 @@ pub fn bench_jitter(cfg: &JitterConfig) -> anyhow::Result<JitterResult> {
         let _load = if load { Some(start_load(cfg)?) } else { None };
         let suffix = if load { "with load" } else { "idle" };
         let mut floor_sum: Option<(JitterRow, Histogram<u64>)> = None;
+        let mut cyclictest_sum: Option<(JitterRow, Histogram<u64>)> = None;
         let mut stack_sum: Option<(JitterRow, Histogram<u64>)> = None;
+        let condition = if load { "load" } else { "idle" };
         for round in 0..cfg.rounds.max(1) {
             bar.set_message(format!("floor, {suffix}, round {}", round + 1));
             merge(&mut floor_sum, floor(cfg, round_s, &bar)?)?;
+            if with_cyclictest {
+                bar.set_message(format!("cyclictest, {suffix}, round {}", round + 1));
+                let tag = format!("cyclictest-{condition}-{}", round + 1);
+                merge(&mut cyclictest_sum, cyclictest(cfg, round_s, &tag, &bar)?)?;
+            }
             bar.set_message(format!("controller, {suffix}, round {}", round + 1));
-            let tag = format!("stack-{}-{}", if load { "load" } else { "idle" }, round + 1);
+            let tag = format!("stack-{condition}-{}", round + 1);
             merge(&mut stack_sum, stack(cfg, round_s, &tag, &bar)?)?;
         }
-        for (name, sum) in [("floor", floor_sum), ("rt-controller", stack_sum)] {
-            let (mut row, h) = sum.expect("at least one round");
+        for (name, sum) in [
+            ("floor", floor_sum),
+            ("cyclictest", cyclictest_sum),
+            ("rt-controller", stack_sum),
+        ] {
+            let Some((mut row, h)) = sum else {
+                continue; // cyclictest not installed
+            };
             row.load = load;
             row.wake_latency_ns = percentiles(&h);
             histograms.push((format!("{name}, {suffix}"), h));
@@ -328,7 +475,11 @@ pub fn bench_jitter(cfg: &JitterConfig) -> anyhow::Result<JitterResult> {
         }
     }
     bar.finish_and_clear();
-    Ok(JitterResult { rows, histograms })
+    Ok(JitterResult {
+        rows,
+        histograms,
+        wake_latency_refusal: hold.err(),
+    })
 }
 
 pub fn to_markdown(rows: &[JitterRow]) -> String {
@@ -348,7 +499,11 @@ pub fn to_markdown(rows: &[JitterRow]) -> String {
             us(p.p99_9),
             us(p.max),
             r.missed_deadlines.total,
-            r.missed_deadlines.longest_streak
+            if r.what == CYCLICTEST_ROW {
+                "n/a".to_string()
+            } else {
+                r.missed_deadlines.longest_streak.to_string()
+            }
         );
     }
     for load in [false, true] {
@@ -356,11 +511,25 @@ pub fn to_markdown(rows: &[JitterRow]) -> String {
             rows.iter()
                 .find(|r| r.load == load && r.what.starts_with(prefix))
         };
+        let ratio = |c: &JitterRow, f: &JitterRow| {
+            c.wake_latency_ns.p99_9 as f64 / f.wake_latency_ns.p99_9.max(1) as f64
+        };
+        let condition = if load { "with load" } else { "idle" };
+        if let (Some(t), Some(c)) = (pick("cyclictest"), pick("rt-controller")) {
+            let r = ratio(c, t);
+            out += &format!(
+                "\n{condition}: controller p99.9 / cyclictest p99.9 = {r:.2} (target <= {CYCLICTEST_TARGET_RATIO}: {})",
+                if r <= CYCLICTEST_TARGET_RATIO {
+                    "reached"
+                } else {
+                    "NOT reached"
+                }
+            );
+        }
         if let (Some(f), Some(c)) = (pick("floor"), pick("rt-controller")) {
             out += &format!(
-                "\n{}: controller p99.9 / floor p99.9 = {:.2}",
-                if load { "with load" } else { "idle" },
-                c.wake_latency_ns.p99_9 as f64 / f.wake_latency_ns.p99_9.max(1) as f64
+                "\n{condition}: controller p99.9 / floor p99.9 = {:.2}",
+                ratio(c, f)
             );
         }
     }
@@ -416,6 +585,15 @@ impl JitterBenchArgs {
         println!(
             "bench jitter: {seconds} s per loop and load condition in {rounds} alternating rounds, loops on CPU {cpu} at SCHED_FIFO {priority}\n"
         );
+        match &result.wake_latency_refusal {
+            None => println!("/dev/cpu_dma_latency held at 0 us for the whole run"),
+            Some(why) => println!("WARNING: CPU wake-up latency not held at 0: {why}"),
+        }
+        if !result.rows.iter().any(|r| r.what == CYCLICTEST_ROW) {
+            println!(
+                "cyclictest not installed (Debian's rt-tests; tools/setup installs it): no cyclictest row"
+            );
+        }
         print!("{}", to_markdown(&result.rows));
         for row in &result.rows {
             for line in &row.realtime_refusals {
@@ -445,5 +623,32 @@ pub struct BurnArgs {
 impl BurnArgs {
     pub fn run(self) -> anyhow::Result<()> {
         burn(self.cpu, self.seconds)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cyclictests_histogram_is_read_with_its_overflows_at_the_maximum() {
+        let text = "000000 000000\n000012 000090\n000013 000009\n001500 000001\n\
+                    # Total: 000000101\n# Min Latencies: 00012\n# Avg Latencies: 00020\n\
+                    # Max Latencies: 02643\n# Histogram Overflows: 00001\n\
+                    # Histogram Overflow at cycle number:\n# Thread 0: 00042\n";
+        let h = parse_cyclictest_histogram(text).unwrap();
+        assert_eq!(h.len(), 101);
+        assert_eq!(h.count_between(12_000, 12_999), 90);
+        assert_eq!(
+            h.count_between(1_000_000, u64::MAX),
+            2,
+            "1.5 ms and the overflow"
+        );
+        assert!(h.max() >= 2_643_000 && h.max() < 2_660_000, "{}", h.max());
+        let err = parse_cyclictest_histogram("000012 x\n").unwrap_err();
+        assert!(format!("{err:#}").contains("line 1: count 'x'"), "{err:#}");
+        let err = parse_cyclictest_histogram("# Histogram Overflows: 00003\n000001 000001\n")
+            .unwrap_err();
+        assert!(format!("{err:#}").contains("Max Latencies"), "{err:#}");
     }
 }

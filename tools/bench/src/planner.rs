@@ -11,7 +11,6 @@
 //! deadlines while it ran.
 
 use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -19,8 +18,9 @@ use realtime::{Percentiles, percentiles};
 use serde::Serialize;
 
 use report::intervals::read_total;
+use report::summaries::{ControllerSummary, PlannerSummary, read_summary};
 
-use crate::jitter::{Children, tick};
+use crate::jitter::{Children, spawn_logged, tick};
 
 #[derive(Debug, Clone)]
 pub struct PlannerBenchConfig {
@@ -86,14 +86,7 @@ fn run(cfg: &PlannerBenchConfig, what: Run, bar: &ProgressBar) -> anyhow::Result
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let prefix = format!("vbplan{}_{tag}_", std::process::id());
     let names = shm_schema::StackNames::new(prefix.clone(), "vocam");
-    let spawn = |bin: &str, args: &[&str]| -> anyhow::Result<Child> {
-        Command::new(cfg.bin_dir.join(bin))
-            .args(args)
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .with_context(|| format!("starting {}", cfg.bin_dir.join(bin).display()))
-    };
+    let spawn = |bin: &str, args: &[&str]| spawn_logged(&cfg.bin_dir, &run_dir, bin, args);
     let dir = run_dir.to_string_lossy().into_owned();
     let scenario_path = scenario(what, cfg.seconds, &run_dir)?;
     let scenario_arg = scenario_path.to_string_lossy().into_owned();
@@ -139,19 +132,7 @@ fn run(cfg: &PlannerBenchConfig, what: Run, bar: &ProgressBar) -> anyhow::Result
     tick(bar, cfg.seconds);
     children.stop(&tag)?;
     names.remove_shared_memory_files();
-    let controller: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(run_dir.join("rt-controller-summary.json"))
-            .context("reading the controller's summary")?,
-    )?;
-    let strings = |v: &serde_json::Value| -> Vec<String> {
-        v.as_array()
-            .map(|a| {
-                a.iter()
-                    .filter_map(|s| s.as_str().map(String::from))
-                    .collect()
-            })
-            .unwrap_or_default()
-    };
+    let controller: ControllerSummary = read_summary(&run_dir, "rt-controller-summary.json")?;
     let mut row = PlannerBenchRow {
         what: match what {
             Run::HandPlan => "hand-plan (reference)".into(),
@@ -169,38 +150,21 @@ fn run(cfg: &PlannerBenchConfig, what: Run, bar: &ProgressBar) -> anyhow::Result
             &run_dir.join("rt-controller.hlog"),
             "wake_latency",
         )?),
-        controller_missed_deadlines: controller["missed_deadlines"]["total"]
-            .as_u64()
-            .unwrap_or(0),
-        realtime_refusals: strings(&controller["realtime_refusals"]),
+        controller_missed_deadlines: controller.missed_deadlines.total,
+        realtime_refusals: controller.realtime_refusals,
     };
     if task.is_some() {
-        let summary: serde_json::Value = serde_json::from_slice(
-            &std::fs::read(run_dir.join("planner-summary.json"))
-                .context("reading the planner's summary")?,
-        )?;
-        row.plans = summary["plans"].as_u64().unwrap_or(0);
-        row.triggers = summary["triggers"].as_u64().unwrap_or(0);
-        row.skipped = summary["skipped"]
-            .as_array()
-            .map(|a| {
-                a.iter()
-                    .map(|r| {
-                        (
-                            r[0].as_str().unwrap_or("?").to_string(),
-                            r[1].as_u64().unwrap_or(0),
-                        )
-                    })
-                    .collect()
-            })
-            .unwrap_or_default();
+        let summary: PlannerSummary = read_summary(&run_dir, "planner-summary.json")?;
+        row.plans = summary.plans;
+        row.triggers = summary.triggers;
+        row.skipped = summary.skipped;
         let hlog = run_dir.join("planner.hlog");
         let metric = |tag: &str| read_total(&hlog, tag).map(|h| Some(percentiles(&h)));
         row.network_ns = metric("network")?;
         row.qp_ns = metric("qp")?;
         row.compute_ns = metric("compute")?;
         row.measurement_to_plan_ns = metric("measurement_to_plan")?;
-        for line in strings(&summary["realtime_refusals"]) {
+        for line in summary.realtime_refusals {
             row.realtime_refusals.push(format!("planner: {line}"));
         }
     }

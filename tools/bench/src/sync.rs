@@ -13,7 +13,6 @@
 //! and an SVG of the round-trip distributions.
 
 use std::path::PathBuf;
-use std::process::{Command, Stdio};
 
 use anyhow::Context;
 use hdrhistogram::Histogram;
@@ -22,7 +21,7 @@ use realtime::{Percentiles, percentiles};
 use report::intervals::read_total;
 use serde::Serialize;
 
-use crate::jitter::{Children, tick};
+use crate::jitter::{Children, spawn_logged, tick};
 
 /// The stack's layout (`assets/stack.toml`): the plant below the controller on one core
 /// (`--plant-cpu` moves the plant).
@@ -69,16 +68,7 @@ fn round(
     let names = shm_schema::StackNames::new(prefix.clone(), "vocam");
     let run_dir_s = run_dir.to_string_lossy().into_owned();
     let plant_cpu = plant_cpu.to_string();
-    let spawn = |bin: &str, args: &[&str], log: &str| -> anyhow::Result<std::process::Child> {
-        let log = std::fs::File::create(run_dir.join(log))
-            .with_context(|| format!("creating the log of {bin}"))?;
-        Command::new(bin_dir.join(bin))
-            .args(args)
-            .stdout(Stdio::null())
-            .stderr(log)
-            .spawn()
-            .with_context(|| format!("starting {}", bin_dir.join(bin).display()))
-    };
+    let spawn = |bin: &str, args: &[&str]| spawn_logged(bin_dir, &run_dir, bin, args);
     let mut children = Children(Vec::new());
     children.0.push(spawn(
         "plant-sim",
@@ -93,7 +83,6 @@ fn round(
             "--priority",
             PLANT_PRIORITY,
         ],
-        "plant-sim.log",
     )?);
     children.0.push(spawn(
         "rt-controller",
@@ -109,13 +98,10 @@ fn round(
             "--run-dir",
             &run_dir_s,
         ],
-        "rt-controller.log",
     )?);
-    children.0.push(spawn(
-        "vocam",
-        &["hand-plan", "--prefix", &prefix],
-        "hand-plan.log",
-    )?);
+    children
+        .0
+        .push(spawn("vocam", &["hand-plan", "--prefix", &prefix])?);
     tick(bar, seconds);
     children.stop(tag)?;
     names.remove_shared_memory_files();

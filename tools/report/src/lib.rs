@@ -7,11 +7,13 @@
 //! - [`timeline`]: `run.json` and every event log merged on one clock; the plot markers.
 //! - [`run`]: the run report (`vocam report`): tables, verdicts against the budgets, plots.
 //! - [`svg`]: the frame every plot shares, and the latency-distribution plot.
+//! - [`summaries`]: the processes' exit summaries, typed.
 //! - [`cli`]: `vocam report`, and helpers every command-line crate shares.
 
 pub mod cli;
 pub mod intervals;
 pub mod outcome;
 pub mod run;
+pub mod summaries;
 pub mod svg;
 pub mod timeline;

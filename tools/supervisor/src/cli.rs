@@ -77,6 +77,9 @@ pub struct SoakArgs {
     urdf: PathBuf,
     #[arg(long)]
     run_dir: Option<PathBuf>,
+    /// Print the kill schedule (time after the stack is up, process) and run nothing.
+    #[arg(long)]
+    print_schedule: bool,
 }
 
 impl SoakArgs {
@@ -87,6 +90,20 @@ impl SoakArgs {
         );
         let bin_dir = bin_dir()?;
         let spec = StackSpec::from_file(&self.config, &bin_dir)?;
+        if self.print_schedule {
+            let names: Vec<&str> = spec.processes.iter().map(|p| p.name.as_str()).collect();
+            println!("| kill | at (s after all processes up) | process |\n|---:|---:|---|");
+            let planned = crate::soak::KillSchedule::planned(
+                self.seed,
+                self.mean_interval_s,
+                self.kills,
+                names.len(),
+            );
+            for (k, (t, victim)) in planned.into_iter().enumerate() {
+                println!("| {} | {t:.2} | {} |", k + 1, names[victim]);
+            }
+            return Ok(());
+        }
         let run_dir = self
             .run_dir
             .unwrap_or_else(|| PathBuf::from(format!("runs/soak-{}", utc_stamp(unix_now()))));

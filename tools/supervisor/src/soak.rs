@@ -32,6 +32,103 @@ pub struct SoakReport {
     pub worst_recovery_s: BTreeMap<String, f64>,
     /// The run observer's limit checks and targets.
     pub observation: report::outcome::Observation,
+    /// Runs of failed iceoryx2 transfers the processes survived, by process, from every
+    /// instance's logs (each logs the first failure of a run of failing cycles).
+    pub survived_transfer_failures: BTreeMap<String, usize>,
+}
+
+/// Lines of [`shm_schema::transfer::SURVIVED_MARKER`] in the event logs
+/// (`<process>-events.log`) of `run_dir`'s instance folders, by process (the process's own
+/// log repeats each line, so only the event logs are read).
+fn survived_transfer_failures(run_dir: &Path, processes: &[String]) -> BTreeMap<String, usize> {
+    let mut counts: BTreeMap<String, usize> = processes.iter().map(|p| (p.clone(), 0)).collect();
+    let mut files = Vec::new();
+    for entry in std::fs::read_dir(run_dir).into_iter().flatten().flatten() {
+        let path = entry.path();
+        if path.is_dir() {
+            files.extend(
+                std::fs::read_dir(&path)
+                    .into_iter()
+                    .flatten()
+                    .flatten()
+                    .map(|e| e.path()),
+            );
+        } else {
+            files.push(path);
+        }
+    }
+    for file in files
+        .iter()
+        .filter(|f| f.extension().is_some_and(|e| e == "log"))
+    {
+        let owner = |p: &Path| {
+            let name = p.file_name()?.to_string_lossy().into_owned();
+            processes
+                .iter()
+                .find(|proc| name.starts_with(proc.as_str()))
+                .cloned()
+        };
+        let Some(process) = owner(file).or_else(|| file.parent().and_then(owner)) else {
+            continue;
+        };
+        let text = std::fs::read_to_string(file).unwrap_or_default();
+        *counts.entry(process).or_default() += text
+            .lines()
+            .filter(|l| l.contains(shm_schema::transfer::SURVIVED_MARKER))
+            .count();
+    }
+    counts
+}
+
+/// The seeded kill schedule: one kill every `mean_interval_s` on average (uniform in
+/// 0.5-1.5 times it), each on a process drawn at random.
+pub struct KillSchedule {
+    rng: StdRng,
+    mean_interval_s: f64,
+    next_s: f64,
+}
+
+impl KillSchedule {
+    pub fn new(seed: u64, mean_interval_s: f64) -> Self {
+        let mut rng = StdRng::seed_from_u64(seed);
+        let next_s = mean_interval_s * rng.random_range(0.5..1.5);
+        Self {
+            rng,
+            mean_interval_s,
+            next_s,
+        }
+    }
+
+    /// When the next kill is due (s after the stack came up).
+    pub fn next_s(&self) -> f64 {
+        self.next_s
+    }
+
+    /// The kill due at `t_s`: draws its victim (an index below `processes`) and the time
+    /// of the next.
+    pub fn fire(&mut self, t_s: f64, processes: usize) -> usize {
+        let victim = self.rng.random_range(0..processes);
+        self.next_s = t_s + self.mean_interval_s * self.rng.random_range(0.5..1.5);
+        victim
+    }
+
+    /// The first `kills` kills as planned (time, victim index), for a run to be replayed.
+    /// A soak fires each when its 20 ms poll finds it due, so its times are up to 20 ms
+    /// later and the later kills drift by as much each.
+    pub fn planned(
+        seed: u64,
+        mean_interval_s: f64,
+        kills: usize,
+        processes: usize,
+    ) -> Vec<(f64, usize)> {
+        let mut schedule = Self::new(seed, mean_interval_s);
+        (0..kills)
+            .map(|_| {
+                let t = schedule.next_s;
+                (t, schedule.fire(t, processes))
+            })
+            .collect()
+    }
 }
 
 /// A scenario of random targets lasting `seconds` (plus a margin), written into `dir`.
@@ -85,9 +182,8 @@ pub fn soak(
         );
         std::thread::sleep(Duration::from_millis(20));
     }
-    let mut rng = StdRng::seed_from_u64(seed);
+    let mut schedule = KillSchedule::new(seed, mean_interval_s);
     let start = Instant::now();
-    let mut next_kill = mean_interval_s * rng.random_range(0.5..1.5);
     let mut report = SoakReport {
         seconds,
         ..Default::default()
@@ -101,15 +197,14 @@ pub fn soak(
     while !supervisor.is_finished() {
         let t = start.elapsed().as_secs_f64();
         bar.set_position(t as u64);
-        if report.kills.len() < kills && t >= next_kill {
-            let victim = &processes[rng.random_range(0..processes.len())];
+        if report.kills.len() < kills && t >= schedule.next_s() {
+            let victim = &processes[schedule.fire(t, processes.len())];
             if let Ok(pid) = current_pid(&run_dir, victim) {
                 // SAFETY: kill(2) on a pid the supervisor's log names.
                 unsafe { libc::kill(pid, libc::SIGKILL) };
                 report.kills.push((t, victim.clone()));
                 bar.set_message(format!("{} kills", report.kills.len()));
             }
-            next_kill = t + mean_interval_s * rng.random_range(0.5..1.5);
         }
         std::thread::sleep(Duration::from_millis(20));
     }
@@ -138,6 +233,7 @@ pub fn soak(
             }
         }
     }
+    report.survived_transfer_failures = survived_transfer_failures(&run_dir, &processes);
     let path = run_dir.join("soak.json");
     realtime::report::write_json(&path, &report)
         .with_context(|| format!("writing {}", path.display()))?;
@@ -170,6 +266,15 @@ impl SoakReport {
                     .map_or("-".into(), |s| format!("{s:.3}"))
             ));
         }
+        let survived: Vec<String> = self
+            .survived_transfer_failures
+            .iter()
+            .map(|(p, n)| format!("{p} {n}"))
+            .collect();
+        out.push_str(&format!(
+            "\nRuns of failed transfers survived (from the logs): {}\n",
+            survived.join(", ")
+        ));
         let o = &self.observation;
         out.push_str(&format!(
             "\n{}{}{}\n",
