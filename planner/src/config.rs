@@ -3,6 +3,7 @@
 //! margins the QP keeps inside the joint limits, and the pose task's orientation offset;
 //! every value checked with the field named.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use robot_model::Model;
@@ -28,6 +29,16 @@ pub enum ConfigError {
         field: &'static str,
         value: String,
         why: &'static str,
+    },
+    #[error(
+        "planner settings: joint_limits.position_overrides.{joint} = [{lower}, {upper}]: {why} (robot description {urdf})"
+    )]
+    PositionOverride {
+        joint: String,
+        lower: f64,
+        upper: f64,
+        why: &'static str,
+        urdf: PathBuf,
     },
 }
 
@@ -70,39 +81,74 @@ pub struct PlannerConfig {
     pub pose: PoseSettings,
 }
 
-/// How far inside the URDF's joint limits every knot of a plan stays (the trajectory QP's
-/// knot limits). The data generation uses the planner's, and a model records the limits it
-/// was trained for, so a change here asks for new models.
-#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+/// How far inside the joint limits every knot of a plan stays (the trajectory QP's knot
+/// limits), and position ranges tighter than the URDF's for joints whose whole range is
+/// not free. The data generation uses the planner's, and a model records the limits it was
+/// trained for: a model is used only with limits inside its own.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct JointLimitMargins {
     /// Knots keep this far (rad) inside each position limit.
     pub position_margin_rad: f64,
     /// Knots keep |v| <= (1 - this) times each velocity limit.
     pub velocity_margin_fraction: f64,
+    /// Position ranges `[lower, upper]` (rad) that replace the URDF's for these joints (by
+    /// URDF joint name), inside them; the margin applies inside these as inside the URDF's.
+    #[serde(default)]
+    pub position_overrides: BTreeMap<String, [f64; 2]>,
 }
 
 impl JointLimitMargins {
-    /// The reference QP ([`QpSpec::default`]) with `robot`'s joint limits less these margins.
-    pub fn qp_spec(&self, robot: &Model) -> QpSpec {
-        let limits = &robot.limits;
-        QpSpec {
+    /// The reference QP ([`QpSpec::default`]) with `robot`'s joint limits, narrowed by the
+    /// overrides, less the margins. An override naming no joint of `robot`, or not inside
+    /// its URDF range, is refused (`urdf` names the file in the error).
+    pub fn qp_spec(&self, robot: &Model, urdf: &Path) -> Result<QpSpec, ConfigError> {
+        let names: Vec<&str> = robot.joint_names().collect();
+        for (joint, &[lower, upper]) in &self.position_overrides {
+            let refuse = |why| ConfigError::PositionOverride {
+                joint: joint.clone(),
+                lower,
+                upper,
+                why,
+                urdf: urdf.to_path_buf(),
+            };
+            let Some(j) = names.iter().position(|n| *n == joint.as_str()) else {
+                return Err(refuse("no such joint"));
+            };
+            if !(lower.is_finite() && upper.is_finite() && lower < upper) {
+                return Err(refuse("must be finite with lower < upper"));
+            }
+            let l = &robot.limits[j];
+            if lower < l.lower || upper > l.upper {
+                return Err(refuse("must lie inside the URDF's limits"));
+            }
+            if upper - lower <= 2.0 * self.position_margin_rad {
+                return Err(refuse("leaves no range inside the position margin"));
+            }
+        }
+        let range = |j: usize| {
+            let l = &robot.limits[j];
+            self.position_overrides
+                .get(names[j])
+                .map_or((l.lower, l.upper), |r| (r[0], r[1]))
+        };
+        let n = robot.limits.len();
+        Ok(QpSpec {
             knot_limits: Some(KnotLimits {
-                q_min: limits
-                    .iter()
-                    .map(|l| l.lower + self.position_margin_rad)
+                q_min: (0..n)
+                    .map(|j| range(j).0 + self.position_margin_rad)
                     .collect(),
-                q_max: limits
-                    .iter()
-                    .map(|l| l.upper - self.position_margin_rad)
+                q_max: (0..n)
+                    .map(|j| range(j).1 - self.position_margin_rad)
                     .collect(),
-                v_max: limits
+                v_max: robot
+                    .limits
                     .iter()
                     .map(|l| l.velocity * (1.0 - self.velocity_margin_fraction))
                     .collect(),
             }),
             ..QpSpec::default()
-        }
+        })
     }
 }
 
@@ -297,9 +343,10 @@ impl PlannerConfig {
         SupportSurfaces::from_scene_file(&self.scene, self.workspace.surface_margin_m)
     }
 
-    /// The trajectory QP for `robot` (its joint limits less [`PlannerConfig::joint_limits`]).
-    pub fn qp_spec(&self, robot: &Model) -> QpSpec {
-        self.joint_limits.qp_spec(robot)
+    /// The trajectory QP for `robot`, read from [`PlannerConfig::urdf`] (its joint limits
+    /// narrowed and less the margins of [`PlannerConfig::joint_limits`]).
+    pub fn qp_spec(&self, robot: &Model) -> Result<QpSpec, ConfigError> {
+        self.joint_limits.qp_spec(robot, &self.urdf)
     }
 
     pub fn budget_ns(&self) -> u64 {

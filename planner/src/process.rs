@@ -56,6 +56,8 @@ pub enum PlannerProcessError {
     #[error(transparent)]
     Mpc(#[from] crate::mpc::MpcError),
     #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+    #[error(transparent)]
     Surfaces(#[from] crate::surfaces::SurfacesError),
     #[error("robot description {path}: {source}")]
     Robot {
@@ -114,7 +116,7 @@ pub fn load_step(config: &PlannerConfig) -> Result<MpcStep, PlannerProcessError>
             source: Box::new(source),
         }
     })?;
-    let spec = config.qp_spec(&robot);
+    let spec = config.qp_spec(&robot)?;
     let net = QpNet::load_any_task(&config.model, &spec)?;
     if net.task() != config.task {
         return Err(PlannerProcessError::WrongTask {

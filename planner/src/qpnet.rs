@@ -341,9 +341,11 @@ impl QpNet {
                 format!("{:?}", spec.a_max),
             ));
         }
-        if meta.knot_limits != spec.knot_limits {
+        // Limits inside the trained ones are safe to plan with (the QP enforces them
+        // exactly); wider ones would send the network where it was never trained.
+        if !knot_limits_within(spec.knot_limits.as_ref(), meta.knot_limits.as_ref()) {
             return Err(mismatch(
-                "knot_limits",
+                "knot_limits (the settings' must lie inside the model's)",
                 format!("{:?}", meta.knot_limits),
                 format!("{:?}", spec.knot_limits),
             ));
@@ -396,5 +398,20 @@ impl QpNet {
             buffers: [Vec::with_capacity(width), Vec::with_capacity(width)],
             meta,
         })
+    }
+}
+
+/// Whether knot limits `inner` lie inside `outer` on every joint (no limits: only inside
+/// no limits).
+fn knot_limits_within(inner: Option<&KnotLimits>, outer: Option<&KnotLimits>) -> bool {
+    match (inner, outer) {
+        (_, None) => true,
+        (None, Some(_)) => false,
+        (Some(i), Some(o)) => {
+            i.q_min.len() == o.q_min.len()
+                && i.q_min.iter().zip(&o.q_min).all(|(a, b)| a >= b)
+                && i.q_max.iter().zip(&o.q_max).all(|(a, b)| a <= b)
+                && i.v_max.iter().zip(&o.v_max).all(|(a, b)| a <= b)
+        }
     }
 }

@@ -216,6 +216,23 @@ fn a_scene_without_a_usable_table_is_refused_naming_the_field() {
 }
 
 #[test]
+fn a_model_is_used_inside_its_trained_joint_limits_and_refused_outside_them() {
+    // The shipped settings narrow joint 6 inside what the model was trained for: loaded.
+    let mut config = settings();
+    load_step(&config).expect("limits inside the model's");
+    // Wider position limits than the model's (no margin at all): refused, naming the field.
+    config.joint_limits.position_margin_rad = 0.0;
+    config.joint_limits.position_overrides.clear();
+    let err = load_step(&config)
+        .err()
+        .expect("limits wider than the model's");
+    assert!(
+        matches!(err, PlannerProcessError::Model(_)) && err.to_string().contains("knot_limits"),
+        "{err}"
+    );
+}
+
+#[test]
 fn a_model_for_another_task_is_refused() {
     let mut config = settings();
     config.task = planner::goal::TaskKind::Pose;
@@ -273,14 +290,45 @@ fn bad_settings_are_refused_with_the_field_named() {
     let config = PlannerConfig::from_toml(&text, path).unwrap();
     assert_eq!(config.model, Path::new("models/qpnet-reach.safetensors"));
     assert_eq!(config.period_ns(), Some(200_000_000));
-    // The QP's knot limits are the URDF's less the margins.
+    // The QP's knot limits are the URDF's (joint 6's narrowed by its override) less the
+    // margins.
     let robot = robot_model::Model::from_urdf_file(repo().join("assets/iiwa14.urdf")).unwrap();
-    let limits = config.qp_spec(&robot).knot_limits.unwrap();
+    let limits = config.qp_spec(&robot).unwrap().knot_limits.unwrap();
     for (j, l) in robot.limits.iter().enumerate() {
-        assert!((limits.q_max[j] - (l.upper - 0.05)).abs() < 1e-12);
-        assert!((limits.q_min[j] - (l.lower + 0.05)).abs() < 1e-12);
+        let (lower, upper) = if j == 5 {
+            (-2.0, 2.0)
+        } else {
+            (l.lower, l.upper)
+        };
+        assert!(
+            (limits.q_max[j] - (upper - 0.05)).abs() < 1e-12,
+            "joint {}",
+            j + 1
+        );
+        assert!(
+            (limits.q_min[j] - (lower + 0.05)).abs() < 1e-12,
+            "joint {}",
+            j + 1
+        );
         assert!((limits.v_max[j] - 0.9 * l.velocity).abs() < 1e-12);
     }
+    // Overrides are refused with the joint named unless they narrow a joint of the URDF.
+    let with = |entry: &str| {
+        let text = text.replace("iiwa_joint_6 = [-2.0, 2.0]", entry);
+        let config = PlannerConfig::from_toml(&text, path).unwrap();
+        config.qp_spec(&robot).unwrap_err().to_string()
+    };
+    let err = with("iiwa_joint_9 = [-1.0, 1.0]");
+    assert!(
+        err.contains("position_overrides.iiwa_joint_9") && err.contains("no such joint"),
+        "{err}"
+    );
+    let err = with("iiwa_joint_6 = [-2.5, 2.0]");
+    assert!(err.contains("inside the URDF's limits"), "{err}");
+    let err = with("iiwa_joint_6 = [1.0, 1.05]");
+    assert!(err.contains("no range inside the position margin"), "{err}");
+    let err = with("iiwa_joint_6 = [1.0, -1.0]");
+    assert!(err.contains("lower < upper"), "{err}");
 }
 
 /// From states the joint limits cannot hold (beyond a limit, or too fast to stop inside

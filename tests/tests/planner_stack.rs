@@ -45,7 +45,8 @@ fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
 fn offline_error(model: &Model, q0: &[f64], v0: &[f64], goal: [f64; 3], plans: usize) -> f64 {
     let spec = PlannerConfig::from_file(repo().join("assets/planner.toml"))
         .unwrap()
-        .qp_spec(model);
+        .qp_spec(model)
+        .unwrap();
     let mut net = QpNet::load(&repo().join(MODEL), &spec, "reach").unwrap();
     let qp = CondensedQp::new(spec.clone()).unwrap();
     let (mut q, mut v) = (q0.to_vec(), v0.to_vec());

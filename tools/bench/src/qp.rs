@@ -236,7 +236,8 @@ impl QpBenchArgs {
         anyhow::ensure!(reach.is_finite() && reach > 0.0, "--reach must be > 0");
         report::cli::warn_if_debug_build();
         let robot = robot_model::Model::from_urdf_file(&self.urdf)?;
-        let spec = planner::config::PlannerConfig::from_file(&self.planner_config)?.qp_spec(&robot);
+        let spec =
+            planner::config::PlannerConfig::from_file(&self.planner_config)?.qp_spec(&robot)?;
         let qpnet = self
             .model
             .map(|path| planner::qpnet::QpNet::load(&path, &spec, "reach"))

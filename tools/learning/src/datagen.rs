@@ -378,7 +378,7 @@ impl DatagenArgs {
             samples,
             seed,
             chains,
-            spec: planner.qp_spec(&model),
+            spec: planner.qp_spec(&model)?,
             surfaces,
             bilevel: BilevelConfig {
                 w_init,

@@ -348,7 +348,7 @@ impl EvalOfflineArgs {
         report::cli::warn_if_debug_build();
         let model = Model::from_urdf_file(&self.urdf)?;
         let planner = planner::config::PlannerConfig::from_file(&self.planner_config)?;
-        let spec = planner.qp_spec(&model);
+        let spec = planner.qp_spec(&model)?;
         let surfaces = planner.support_surfaces()?;
         let mut net = QpNet::load_any_task(&self.model, &spec)?;
         let report = eval_offline(&model, &spec, surfaces, &mut net, goals, seed)?;

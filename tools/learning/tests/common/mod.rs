@@ -22,7 +22,7 @@ pub fn planner_config() -> PlannerConfig {
 
 /// The planner's trajectory QP for `model`.
 pub fn planner_spec(model: &robot_model::Model) -> QpSpec {
-    planner_config().qp_spec(model)
+    planner_config().qp_spec(model).unwrap()
 }
 
 /// The table top and the floor of `assets/scene.toml`, with the planner's margin.
