@@ -64,6 +64,21 @@ impl Drop for Children {
 }
 
 impl Children {
+    /// Lets the children run for `seconds` (ticking `bar`), then [`Self::stop`]s them and
+    /// removes the shared-memory files of their stack `names`.
+    pub(crate) fn run_then_stop(
+        &mut self,
+        bar: &ProgressBar,
+        seconds: f64,
+        tag: &str,
+        names: &shm_schema::StackNames,
+    ) -> anyhow::Result<()> {
+        tick(bar, seconds);
+        self.stop(tag)?;
+        names.remove_shared_memory_files();
+        Ok(())
+    }
+
     /// SIGTERM to all in reverse start order (planner, controller, plant), so each writes
     /// its logs; an unclean exit fails the `tag` run.
     pub(crate) fn stop(&mut self, tag: &str) -> anyhow::Result<()> {
@@ -246,9 +261,7 @@ fn stack(
     children
         .0
         .push(spawn("vocam", &["hand-plan", "--prefix", &prefix])?);
-    tick(bar, seconds);
-    children.stop(tag)?;
-    names.remove_shared_memory_files();
+    children.run_then_stop(bar, seconds, tag, &names)?;
     let summary: ControllerSummary = read_summary(&run_dir, "rt-controller-summary.json")?;
     let h = read_total(&run_dir.join("rt-controller.hlog"), "wake_latency")?;
     Ok((

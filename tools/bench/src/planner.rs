@@ -20,7 +20,7 @@ use serde::Serialize;
 use report::intervals::read_total;
 use report::summaries::{ControllerSummary, PlannerSummary, read_summary};
 
-use crate::jitter::{Children, spawn_logged, tick};
+use crate::jitter::{Children, spawn_logged};
 
 #[derive(Debug, Clone)]
 pub struct PlannerBenchConfig {
@@ -129,9 +129,7 @@ fn run(cfg: &PlannerBenchConfig, what: Run, bar: &ProgressBar) -> anyhow::Result
             .0
             .push(spawn("vocam", &["hand-plan", "--prefix", &prefix])?),
     }
-    tick(bar, cfg.seconds);
-    children.stop(&tag)?;
-    names.remove_shared_memory_files();
+    children.run_then_stop(bar, cfg.seconds, &tag, &names)?;
     let controller: ControllerSummary = read_summary(&run_dir, "rt-controller-summary.json")?;
     let mut row = PlannerBenchRow {
         what: match what {

@@ -21,7 +21,7 @@ use realtime::{Percentiles, percentiles};
 use report::intervals::read_total;
 use serde::Serialize;
 
-use crate::jitter::{Children, spawn_logged, tick};
+use crate::jitter::{Children, spawn_logged};
 
 /// The stack's layout (`assets/stack.toml`): the plant below the controller on one core
 /// (`--plant-cpu` moves the plant).
@@ -102,9 +102,7 @@ fn round(
     children
         .0
         .push(spawn("vocam", &["hand-plan", "--prefix", &prefix])?);
-    tick(bar, seconds);
-    children.stop(tag)?;
-    names.remove_shared_memory_files();
+    children.run_then_stop(bar, seconds, tag, &names)?;
     Ok(Sums {
         lag: read_total(&run_dir.join("plant-sim.hlog"), "command_lag")?,
         round_trip: read_total(&run_dir.join("plant-sim.hlog"), "command_round_trip")?,
