@@ -133,7 +133,7 @@ impl MpcStep {
     }
 
     /// Plans from `state` towards `goal` into `plan` (its seq, times and source are the
-    /// caller's to set). Allocation-free.
+    /// caller's to set): the network predicts the QP's cost. Allocation-free.
     pub fn plan(
         &mut self,
         state: &RobotState,
@@ -141,6 +141,45 @@ impl MpcStep {
         plan: &mut Plan,
         clock: &mut dyn FnMut() -> u64,
     ) -> Result<StepTiming, Refusal> {
+        self.check_inputs(state, goal)?;
+        let started = clock();
+        goal.write_input(&state.q, &state.v, &mut self.input);
+        self.net.predict(&self.input, &mut self.output);
+        let predicted = clock();
+        self.solve_and_check(state, goal, plan)?;
+        let solved = clock();
+        Ok(StepTiming {
+            network_ns: predicted - started,
+            qp_ns: solved - predicted,
+        })
+    }
+
+    /// As [`MpcStep::plan`], with the QP's cost `(w, x_nom)` given instead of predicted (the
+    /// evaluation's baselines: the bi-level optimiser online, a fixed cost), so their plans
+    /// pass the same QP and the same checks. Returns the QP's time (ns).
+    pub fn plan_from_cost(
+        &mut self,
+        state: &RobotState,
+        goal: &Goal,
+        w: &[f64],
+        x_nom: &[f64],
+        plan: &mut Plan,
+        clock: &mut dyn FnMut() -> u64,
+    ) -> Result<u64, Refusal> {
+        self.check_inputs(state, goal)?;
+        let n = self.qp.spec().vars();
+        if w.len() != n || x_nom.len() != n {
+            return Err(Refusal::PlanCheckFailed("cost of the wrong size"));
+        }
+        let started = clock();
+        self.output[..n].copy_from_slice(w);
+        self.output[n..2 * n].copy_from_slice(x_nom);
+        self.solve_and_check(state, goal, plan)?;
+        Ok(clock() - started)
+    }
+
+    /// The checks on the way in: a finite state, a finite goal inside the workspace.
+    fn check_inputs(&self, state: &RobotState, goal: &Goal) -> Result<(), Refusal> {
         if state.q.iter().chain(&state.v).any(|x| !x.is_finite()) {
             return Err(Refusal::StateNotFinite);
         }
@@ -159,17 +198,23 @@ impl MpcStep {
         if !self.surfaces.is_clear(&goal.position.into()) {
             return Err(Refusal::GoalOutsideWorkspace(crate::config::TOO_LOW));
         }
-        let started = clock();
-        goal.write_input(&state.q, &state.v, &mut self.input);
-        self.net.predict(&self.input, &mut self.output);
-        let predicted = clock();
+        Ok(())
+    }
+
+    /// Solves the QP on the cost in `self.output`, builds `plan` from its solution, and
+    /// checks it (the checks on the way out, in the module doc).
+    fn solve_and_check(
+        &mut self,
+        state: &RobotState,
+        goal: &Goal,
+        plan: &mut Plan,
+    ) -> Result<(), Refusal> {
         let spec = self.qp.spec();
         let n = spec.vars();
         let (w, x_nom) = self.output.split_at(n);
         self.qp
             .solve_in(&mut self.ws, &state.q, &state.v, w, x_nom)
             .map_err(|_| Refusal::SolveFailed)?;
-        let solved = clock();
         let x = &self.ws.solution.x;
         let steps = spec.steps;
         for t in 0..steps {
@@ -230,9 +275,6 @@ impl MpcStep {
         if enters_obstacle {
             return Err(Refusal::PlanEntersObstacle);
         }
-        Ok(StepTiming {
-            network_ns: predicted - started,
-            qp_ns: solved - predicted,
-        })
+        Ok(())
     }
 }

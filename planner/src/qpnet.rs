@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 use safetensors::SafeTensorError;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
-use trajectory_qp::qp::{KnotLimits, QpSpec};
+use trajectory_qp::qp::{KnotLimits, QpSpec, knot_limits_within};
 
 use crate::goal::TaskKind;
 
@@ -46,6 +46,9 @@ pub struct ModelMeta {
     /// folded inference network and the trained one in evaluation mode.
     pub fold_error: f64,
     pub seed: u64,
+    /// What was done to the network after its training, in order (e.g. fine-tuning).
+    #[serde(default)]
+    pub refinements: Vec<String>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -165,6 +168,32 @@ impl QpNet {
             target_mean: norm.target_mean,
             target_std: norm.target_std,
             buffers: [Vec::with_capacity(width), Vec::with_capacity(width)],
+        }
+    }
+
+    /// The layers (batch norms folded).
+    pub fn layers(&self) -> &[Dense] {
+        &self.layers
+    }
+
+    /// The inputs' and targets' normalisation.
+    pub fn normalisation(&self) -> Normalisation {
+        Normalisation {
+            input_mean: self.input_mean.clone(),
+            input_std: self.input_std.clone(),
+            target_mean: self.target_mean.clone(),
+            target_std: self.target_std.clone(),
+        }
+    }
+
+    /// The QP the model was trained for (from its metadata).
+    pub fn spec(&self) -> QpSpec {
+        QpSpec {
+            joints: self.meta.joints,
+            steps: self.meta.steps,
+            dt: self.meta.dt,
+            a_max: self.meta.a_max.clone(),
+            knot_limits: self.meta.knot_limits.clone(),
         }
     }
 
@@ -398,20 +427,5 @@ impl QpNet {
             buffers: [Vec::with_capacity(width), Vec::with_capacity(width)],
             meta,
         })
-    }
-}
-
-/// Whether knot limits `inner` lie inside `outer` on every joint (no limits: only inside
-/// no limits).
-fn knot_limits_within(inner: Option<&KnotLimits>, outer: Option<&KnotLimits>) -> bool {
-    match (inner, outer) {
-        (_, None) => true,
-        (None, Some(_)) => false,
-        (Some(i), Some(o)) => {
-            i.q_min.len() == o.q_min.len()
-                && i.q_min.iter().zip(&o.q_min).all(|(a, b)| a >= b)
-                && i.q_max.iter().zip(&o.q_max).all(|(a, b)| a <= b)
-                && i.v_max.iter().zip(&o.v_max).all(|(a, b)| a <= b)
-        }
     }
 }

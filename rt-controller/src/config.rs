@@ -57,11 +57,28 @@ pub enum CycleTrigger {
     Clock,
 }
 
+/// A PD loop on each joint's acceleration, `kp (q_des - q) + kd (v_des - v)` with
+/// `kp = (2 pi f)^2` and `kd = 2 zeta (2 pi f)`: through the mass matrix (the PD's
+/// acceleration goes into the inverse dynamics), every joint in every posture gets this
+/// closed loop.
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct Gains {
-    pub kp: [f64; JOINTS],
-    pub kd: [f64; JOINTS],
+    /// Natural frequency f of each joint's loop (Hz).
+    pub frequency_hz: [f64; JOINTS],
+    /// Damping ratio zeta of each joint's loop (1: critically damped).
+    pub damping_ratio: [f64; JOINTS],
+}
+
+impl Gains {
+    /// `kp` (1/s^2) and `kd` (1/s) of each joint.
+    pub fn kp_kd(&self) -> ([f64; JOINTS], [f64; JOINTS]) {
+        let omega = self.frequency_hz.map(|f| std::f64::consts::TAU * f);
+        (
+            omega.map(|w| w * w),
+            std::array::from_fn(|j| 2.0 * self.damping_ratio[j] * omega[j]),
+        )
+    }
 }
 
 /// The hold: a controlled stop from the motion the hold began with (each joint slows at
@@ -69,9 +86,23 @@ pub struct Gains {
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct HoldSettings {
-    pub kp: [f64; JOINTS],
-    pub kd: [f64; JOINTS],
+    pub frequency_hz: [f64; JOINTS],
+    pub damping_ratio: [f64; JOINTS],
     pub deceleration: [f64; JOINTS],
+    /// A stop ends this far inside each joint's URDF position limits (rad)...
+    pub limit_margin_rad: [f64; JOINTS],
+    /// ...braking up to this hard where `deceleration` would not (rad/s^2).
+    pub max_deceleration: [f64; JOINTS],
+}
+
+impl HoldSettings {
+    /// The hold's loop, as [`Gains`].
+    pub fn gains(&self) -> Gains {
+        Gains {
+            frequency_hz: self.frequency_hz,
+            damping_ratio: self.damping_ratio,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
@@ -130,10 +161,26 @@ impl ControllerConfig {
                 ))
             }
         };
-        non_negative("gains.kp", &config.gains.kp)?;
-        non_negative("gains.kd", &config.gains.kd)?;
-        non_negative("hold.kp", &config.hold.kp)?;
-        non_negative("hold.kd", &config.hold.kd)?;
+        non_negative("gains.frequency_hz", &config.gains.frequency_hz)?;
+        non_negative("gains.damping_ratio", &config.gains.damping_ratio)?;
+        non_negative("hold.frequency_hz", &config.hold.frequency_hz)?;
+        non_negative("hold.damping_ratio", &config.hold.damping_ratio)?;
+        // The loop is explicit (the PD sees the state of the previous step): its damping
+        // must stay well inside the sampling's stability bound kd * period < 2.
+        let period = config.timing.period_s;
+        for (field, gains) in [
+            ("gains.frequency_hz", config.gains),
+            ("hold.frequency_hz", config.hold.gains()),
+        ] {
+            let (kp, kd) = gains.kp_kd();
+            if (0..JOINTS).any(|j| kd[j] * period > 0.5 || kp[j] * period * period > 0.1) {
+                return Err(invalid(
+                    field,
+                    format!("{:?}", gains.frequency_hz),
+                    "too fast for the loop period: needs kd * period <= 0.5 and kp * period^2 <= 0.1",
+                ));
+            }
+        }
         if config
             .hold
             .deceleration
@@ -144,6 +191,28 @@ impl ControllerConfig {
                 "hold.deceleration",
                 format!("{:?}", config.hold.deceleration),
                 "must be finite and > 0",
+            ));
+        }
+        if !config
+            .hold
+            .limit_margin_rad
+            .iter()
+            .all(|m| m.is_finite() && (0.0..0.5).contains(m))
+        {
+            return Err(invalid(
+                "hold.limit_margin_rad",
+                format!("{:?}", config.hold.limit_margin_rad),
+                "must be in [0, 0.5) rad",
+            ));
+        }
+        if (0..JOINTS).any(|j| {
+            let m = config.hold.max_deceleration[j];
+            !(m.is_finite() && m >= config.hold.deceleration[j])
+        }) {
+            return Err(invalid(
+                "hold.max_deceleration",
+                format!("{:?}", config.hold.max_deceleration),
+                "must be finite and at least hold.deceleration",
             ));
         }
         let w = &config.watchdog;

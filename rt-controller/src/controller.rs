@@ -4,8 +4,16 @@
 //! - Tracking: the plan is read at `tau = t_state - t_planned_from` (its own clock, so the
 //!   planner's latency does not shift it) by [`interpolate`], as the exact motion of the
 //!   QP's piecewise-constant acceleration, and tracked with
-//!   `tau = RNEA(q, v, a_des) + kp (q_des - q) + kd (v_des - v)` (RNEA with the joints'
-//!   viscous damping, which the plant has), saturated to the effort limits.
+//!   `tau = RNEA(q, v, a_des + kp (q_des - q) + kd (v_des - v))` (RNEA with the joints'
+//!   viscous damping, which the plant has), saturated to the effort limits: the inverse
+//!   dynamics of the planned acceleration plus a PD on the acceleration, which RNEA turns
+//!   into torque through the mass matrix (`RNEA(q, v, a_des) + M(q) (kp e + kd e_dot)`).
+//!   Joint-space torque gains instead (`+ Kp e + Kd e_dot` outside the RNEA) cannot be
+//!   stable in every posture at 1 kHz: near joint 2 = 0 the axes of joints 1 and 3 line up
+//!   and their counter-rotation moves almost no inertia, so any damping torque large
+//!   enough for joint 1 over-corrects that mode each step (measured: an oscillation growing
+//!   to 5000 rad/s^2 within 0.2 s). Through the mass matrix every mode gets the same
+//!   closed loop, `kd * period` far below the sampling's bound.
 //! - Hold (no plan, or the plan has run out): a controlled stop. From the position and
 //!   velocity the hold began with, each joint slows at its `hold.deceleration` to rest
 //!   ([`StopProfile`]), tracked with inverse dynamics and the hold gains; then a damped
@@ -152,15 +160,49 @@ pub struct StopProfile {
     pub q0: [f64; JOINTS],
     pub v0: [f64; JOINTS],
     pub start_ns: u64,
+    /// Each joint's deceleration (rad/s^2).
+    pub deceleration: [f64; JOINTS],
+}
+
+/// Where a stop must end: each joint's position range (the URDF's, less the hold's
+/// margin), and how hard a stop may brake to stay inside it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StopLimits {
+    pub lower: [f64; JOINTS],
+    pub upper: [f64; JOINTS],
+    pub max_deceleration: [f64; JOINTS],
 }
 
 impl StopProfile {
-    /// The stop of the motion `state` shows.
-    pub fn from_state(state: &RobotState) -> Self {
+    /// The stop of the motion `state` shows: each joint at its `deceleration`, or harder
+    /// (up to `limits.max_deceleration`) where that would carry it past its position
+    /// limit. A gentle stop is what the hold is for, but not at the price of running a
+    /// joint into its end stop (with the plans' joint speeds, a stop at 1 rad/s^2 takes
+    /// up to 2 rad).
+    pub fn from_state(
+        state: &RobotState,
+        deceleration: &[f64; JOINTS],
+        limits: &StopLimits,
+    ) -> Self {
+        let deceleration = std::array::from_fn(|j| {
+            let v0 = state.v[j];
+            let room = if v0 > 0.0 {
+                limits.upper[j] - state.q[j]
+            } else {
+                state.q[j] - limits.lower[j]
+            };
+            let needed = if room > 1e-6 {
+                v0 * v0 / (2.0 * room)
+            } else {
+                f64::INFINITY
+            };
+            deceleration[j].max(needed.min(limits.max_deceleration[j]))
+        });
         Self {
             q0: state.q,
             v0: state.v,
             start_ns: state.sim_time_ns,
+            deceleration,
         }
     }
 
@@ -170,20 +212,21 @@ impl StopProfile {
             q0: q,
             v0: [0.0; JOINTS],
             start_ns,
+            deceleration: [1.0; JOINTS],
         }
     }
 
-    /// The desired motion at simulated time `now_ns`, joint j slowing at
-    /// `deceleration[j]`: `v = v0 - a t`, `q = q0 + v0 t - a t^2 / 2` until `v` reaches 0
+    /// The desired motion at simulated time `now_ns`, joint j slowing at its
+    /// deceleration `a`: `v = v0 - a t`, `q = q0 + v0 t - a t^2 / 2` until `v` reaches 0
     /// at `t_j = |v0| / a`, then `q` stays at `q0 + v0 t_j / 2` (t from the start).
-    pub fn desired(&self, now_ns: u64, deceleration: &[f64; JOINTS]) -> Desired {
+    pub fn desired(&self, now_ns: u64) -> Desired {
         let t = now_ns.saturating_sub(self.start_ns) as f64 * 1e-9;
         let mut d = Desired {
             q: self.q0,
             v: [0.0; JOINTS],
             a: [0.0; JOINTS],
         };
-        for (j, deceleration) in deceleration.iter().enumerate() {
+        for (j, deceleration) in self.deceleration.iter().enumerate() {
             let v0 = self.v0[j];
             let a = -deceleration.copysign(v0);
             let t_stop = v0.abs() / deceleration;
@@ -252,6 +295,10 @@ pub struct Controller {
     model: Model,
     data: Data,
     config: ControllerConfig,
+    /// `kp`, `kd` (1/s^2, 1/s) of tracking and of the hold.
+    track_gains: ([f64; JOINTS], [f64; JOINTS]),
+    hold_gains: ([f64; JOINTS], [f64; JOINTS]),
+    stop_limits: StopLimits,
     effort: [f64; JOINTS],
     period_ns: u64,
     state: Option<RobotState>,
@@ -277,10 +324,19 @@ impl Controller {
     /// A controller for `model` (its URDF's effort limits bound every command).
     pub fn new(model: Model, config: ControllerConfig) -> Self {
         let effort = std::array::from_fn(|j| model.limits[j].effort);
+        let margin = config.hold.limit_margin_rad;
+        let stop_limits = StopLimits {
+            lower: std::array::from_fn(|j| model.limits[j].lower + margin[j]),
+            upper: std::array::from_fn(|j| model.limits[j].upper - margin[j]),
+            max_deceleration: config.hold.max_deceleration,
+        };
         Self {
             data: Data::new(&model),
             model,
             period_ns: config.period_ns(),
+            track_gains: config.gains.kp_kd(),
+            hold_gains: config.hold.gains().kp_kd(),
+            stop_limits,
             config,
             effort,
             state: None,
@@ -504,7 +560,11 @@ impl Controller {
             // at its position when the state is stale: its velocity is old news).
             self.hold = match mode {
                 Mode::Track => self.hold,
-                Mode::Hold => StopProfile::from_state(&state),
+                Mode::Hold => StopProfile::from_state(
+                    &state,
+                    &self.config.hold.deceleration,
+                    &self.stop_limits,
+                ),
                 Mode::StaleStateHold => StopProfile::at_rest(state.q, state.sim_time_ns),
             };
         }
@@ -531,11 +591,12 @@ impl Controller {
 
         let mut tau = match (self.mode, self.desired) {
             (Mode::Track, Some(d)) => {
-                let id = rnea_with_damping(&self.model, &mut self.data, &state.q, &state.v, &d.a);
-                let g = &self.config.gains;
-                std::array::from_fn(|j| {
-                    id[j] + g.kp[j] * (d.q[j] - state.q[j]) + g.kd[j] * (d.v[j] - state.v[j])
-                })
+                let (kp, kd) = self.track_gains;
+                let a: [f64; JOINTS] = std::array::from_fn(|j| {
+                    d.a[j] + kp[j] * (d.q[j] - state.q[j]) + kd[j] * (d.v[j] - state.v[j])
+                });
+                let id = rnea_with_damping(&self.model, &mut self.data, &state.q, &state.v, &a);
+                std::array::from_fn(|j| id[j])
             }
             (Mode::StaleStateHold, _) => self.hold_torque(&state.q, &[0.0; JOINTS], None),
             _ => self.hold_torque(&state.q, &state.v, Some(state.sim_time_ns)),
@@ -582,12 +643,14 @@ impl Controller {
         v: &[f64; JOINTS],
         now_ns: Option<u64>,
     ) -> [f64; JOINTS] {
-        let h = self.config.hold;
         let d = match now_ns {
-            Some(now) => self.hold.desired(now, &h.deceleration),
-            None => self.hold.desired(self.hold.start_ns, &h.deceleration),
+            Some(now) => self.hold.desired(now),
+            None => self.hold.desired(self.hold.start_ns),
         };
-        let id = rnea_with_damping(&self.model, &mut self.data, q, v, &d.a);
-        std::array::from_fn(|j| id[j] + h.kp[j] * (d.q[j] - q[j]) + h.kd[j] * (d.v[j] - v[j]))
+        let (kp, kd) = self.hold_gains;
+        let a: [f64; JOINTS] =
+            std::array::from_fn(|j| d.a[j] + kp[j] * (d.q[j] - q[j]) + kd[j] * (d.v[j] - v[j]));
+        let id = rnea_with_damping(&self.model, &mut self.data, q, v, &a);
+        std::array::from_fn(|j| id[j])
     }
 }

@@ -15,7 +15,7 @@ fn the_shipped_settings_load() {
     let c = ControllerConfig::from_toml(&shipped(), Path::new("controller.toml")).unwrap();
     assert_eq!(c.period_ns(), 1_000_000);
     assert_eq!(c.timing.cpu, Some(1));
-    assert!(c.gains.kp.iter().all(|k| *k > 0.0));
+    assert!(c.gains.kp_kd().0.iter().all(|k| *k > 0.0));
 }
 
 #[test]
@@ -23,7 +23,16 @@ fn bad_settings_are_refused_by_field() {
     let cases = [
         ("period_s = 0.001", "period_s = 0.0", "loop.period_s"),
         ("priority = 80", "priority = 120", "loop.priority"),
-        ("kp = [900.0,", "kp = [-900.0,", "gains.kp"),
+        (
+            "frequency_hz = [3.2,",
+            "frequency_hz = [-3.2,",
+            "gains.frequency_hz",
+        ),
+        (
+            "frequency_hz = [3.2,",
+            "frequency_hz = [90.0,",
+            "gains.frequency_hz",
+        ),
         (
             "max_torque_step = [4.0,",
             "max_torque_step = [0.0,",
@@ -57,8 +66,8 @@ fn bad_settings_are_refused_by_field() {
     );
     let err = ControllerConfig::from_toml(
         &shipped().replace(
-            "kd = [90.0, 140.0, 30.0, 30.0, 2.0, 2.0, 0.4]",
-            "kd = [90.0]",
+            "damping_ratio = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]",
+            "damping_ratio = [1.0]",
         ),
         Path::new("bad.toml"),
     )

@@ -610,3 +610,53 @@ fn when_the_brakes_stop_a_moving_arm_the_hold_goes_on_from_there_and_the_release
         assert!(still < 1e-3, "still moving at {still} rad/s");
     }
 }
+
+/// Joint 1 swung towards its upper limit at 1.3 rad/s, then no more plans: the hold's
+/// gentle stop (1.5 rad/s^2) would take 0.56 rad, past the limit; the stop brakes harder
+/// where it must, and the plant counts no step at the limit. With the stop held to its
+/// gentle deceleration the plant counts the joint at its limit (the check can fail).
+fn run_into_joint_1_limit(max_deceleration: Option<[f64; JOINTS]>) -> (u64, f64) {
+    let mut w = world();
+    if let Some(m) = max_deceleration {
+        w.config.hold.max_deceleration = m;
+    }
+    let mut plant = w.plant();
+    let mut controller = w.controller();
+    let mut events = Vec::new();
+    let speed_up = |_: f64| [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    let coast = |_: f64| [0.0; JOINTS];
+    let mut highest = f64::NEG_INFINITY;
+    for k in 0..4500u64 {
+        // Plans of 0.1 s, one after the other: 1.3 s at 1 rad/s^2, then 1.3 s coasting.
+        let plan = (k % 100 == 0 && k < 2600).then(|| {
+            let seq = k / 100 + 1;
+            if k < 1300 {
+                plan_from(plant.state(), seq, 0.05, 3, speed_up)
+            } else {
+                plan_from(plant.state(), seq, 0.05, 3, coast)
+            }
+        });
+        cycle(&mut controller, &mut plant, plan.as_ref(), &mut events);
+        highest = highest.max(plant.state().q[0]);
+    }
+    assert_eq!(controller.mode(), Mode::Hold);
+    assert_eq!(plant.state().safety.contact_steps_total(), 0);
+    (plant.state().safety.joint_limit_steps, highest)
+}
+
+#[test]
+fn the_holds_stop_brakes_harder_rather_than_run_a_joint_into_its_limit() {
+    let upper = world().robot.limits[0].upper;
+    let (limit_steps, highest) = run_into_joint_1_limit(None);
+    assert_eq!(limit_steps, 0, "joint 1 reached {highest:.3} of {upper:.3}");
+    assert!(
+        highest > upper - 0.2,
+        "the test must come near the limit: {highest:.3}"
+    );
+    let gentle = world().config.hold.deceleration;
+    let (limit_steps, highest) = run_into_joint_1_limit(Some(gentle));
+    assert!(
+        limit_steps > 0,
+        "the gentle stop ran joint 1 to {highest:.3} of {upper:.3} without a limit step counted"
+    );
+}

@@ -502,3 +502,18 @@ impl ClarabelQp {
         })
     }
 }
+
+/// Whether knot limits `inner` lie inside `outer` on every joint (no limits: only inside
+/// no limits).
+pub fn knot_limits_within(inner: Option<&KnotLimits>, outer: Option<&KnotLimits>) -> bool {
+    match (inner, outer) {
+        (_, None) => true,
+        (None, Some(_)) => false,
+        (Some(i), Some(o)) => {
+            i.q_min.len() == o.q_min.len()
+                && i.q_min.iter().zip(&o.q_min).all(|(a, b)| a >= b)
+                && i.q_max.iter().zip(&o.q_max).all(|(a, b)| a <= b)
+                && i.v_max.iter().zip(&o.v_max).all(|(a, b)| a <= b)
+        }
+    }
+}

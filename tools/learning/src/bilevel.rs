@@ -175,13 +175,30 @@ impl BilevelSolver {
         v0: &[f64],
         rng: &mut impl Rng,
     ) -> Result<StepResult, QpError> {
-        let started = std::time::Instant::now();
         let n = self.qp.spec().vars();
-        let cfg = self.config.clone();
-        let mut params: Vec<f64> = (0..n)
+        let cfg = &self.config;
+        let params: Vec<f64> = (0..n)
             .map(|_| cfg.w_init.unwrap_or_else(|| rng.random_range(0.0..1.0)))
             .chain(std::iter::repeat_n(cfg.x_nom_init, n))
             .collect();
+        self.solve_step_from(model, task, q0, v0, params)
+    }
+
+    /// As [`BilevelSolver::solve_step`], with Adam starting from the cost `params`
+    /// (`[w, x_nom]`), e.g. a network's prediction: the result is then the optimum nearest
+    /// to it that the stopping rules reach.
+    pub fn solve_step_from(
+        &mut self,
+        model: &Model,
+        task: &mut TaskLoss,
+        q0: &[f64],
+        v0: &[f64],
+        mut params: Vec<f64>,
+    ) -> Result<StepResult, QpError> {
+        let started = std::time::Instant::now();
+        let n = self.qp.spec().vars();
+        assert_eq!(params.len(), 2 * n, "a cost [w, x_nom]");
+        let cfg = self.config.clone();
         let (mut m, mut v) = (vec![0.0; 2 * n], vec![0.0; 2 * n]);
         let (beta1, beta2, eps) = (0.9f64, 0.999f64, 1e-8);
         let mut previous = f64::INFINITY;

@@ -86,6 +86,75 @@ pub fn random_goal(surfaces: &SupportSurfaces, rng: &mut impl Rng) -> [f64; 3] {
     }
 }
 
+/// Where goals are drawn: the training distribution, or beyond it (the paper's "including
+/// outside the training region"; [`wide_goal`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GoalRegion {
+    /// As in data generation ([`random_goal`]; pose goals from postures near the nominal).
+    Training,
+    /// Only outside the training region, and still inside the reach of the arm.
+    Wide,
+}
+
+impl GoalRegion {
+    pub fn name(self) -> &'static str {
+        match self {
+            GoalRegion::Training => "training",
+            GoalRegion::Wide => "wide",
+        }
+    }
+}
+
+/// Height of the iiwa's shoulder (joint 2) above the base (m).
+const SHOULDER_Z: f64 = 0.36;
+/// Wide goals lie at most this far from the shoulder: the flange reaches 0.946 m with the
+/// arm straight, and a bent arm needs some room.
+const WIDE_MAX_FROM_SHOULDER: f64 = 0.85;
+
+/// A goal outside the training region (r in [0.5, 0.9] m, theta in [0.15 pi, 0.9 pi],
+/// z in [0.15, 0.6] m; [`in_training_region`]) from r ~ U(0.3, 0.95) m, theta ~ U(0, pi),
+/// z ~ U(0.1, 1.1) m, within [`WIDE_MAX_FROM_SHOULDER`] of the shoulder and the surfaces'
+/// margin above the table or floor.
+pub fn wide_goal(surfaces: &SupportSurfaces, rng: &mut impl Rng) -> [f64; 3] {
+    loop {
+        let r = rng.random_range(0.3..0.95);
+        let theta = rng.random_range(0.0..std::f64::consts::PI);
+        let z = rng.random_range(0.1..1.1);
+        let goal = [r * theta.sin(), r * theta.cos(), z];
+        let p = nalgebra::Vector3::from(goal);
+        if wide_reachable(&p) && !in_training_region(&p) && surfaces.is_clear(&p) {
+            return goal;
+        }
+    }
+}
+
+fn wide_reachable(p: &nalgebra::Vector3<f64>) -> bool {
+    let r = (p.x * p.x + p.y * p.y).sqrt();
+    (r * r + (p.z - SHOULDER_Z).powi(2)).sqrt() <= WIDE_MAX_FROM_SHOULDER && r >= 0.3
+}
+
+/// Whether `p` lies in the training goals' region (that of [`random_goal`]).
+pub fn in_training_region(p: &nalgebra::Vector3<f64>) -> bool {
+    let r = (p.x * p.x + p.y * p.y).sqrt();
+    let theta = p.x.atan2(p.y);
+    (0.5..=0.9).contains(&r)
+        && (0.15..=0.6).contains(&p.z)
+        && (0.15 * std::f64::consts::PI..=0.9 * std::f64::consts::PI).contains(&theta)
+}
+
+/// A goal position of `region`.
+pub fn goal_position(
+    region: GoalRegion,
+    surfaces: &SupportSurfaces,
+    rng: &mut impl Rng,
+) -> [f64; 3] {
+    match region {
+        GoalRegion::Training => random_goal(surfaces, rng),
+        GoalRegion::Wide => wide_goal(surfaces, rng),
+    }
+}
+
 /// The nominal posture moved by U(-spread, spread) per joint (`spreads` per joint),
 /// within the joint limits.
 fn random_posture(model: &Model, spreads: [f64; 7], rng: &mut impl Rng) -> Vec<f64> {
@@ -122,15 +191,38 @@ pub fn sample_goal(
     q: &[f64],
     rng: &mut impl Rng,
 ) -> (Goal, Option<[f64; 3]>) {
+    sample_goal_in(GoalRegion::Training, kind, model, surfaces, q, rng)
+}
+
+/// As [`sample_goal`], with the goal positions drawn from `region` (wide pose goals from
+/// postures up to twice as far from the nominal, kept outside the training region).
+pub fn sample_goal_in(
+    region: GoalRegion,
+    kind: TaskKind,
+    model: &Model,
+    surfaces: &SupportSurfaces,
+    q: &[f64],
+    rng: &mut impl Rng,
+) -> (Goal, Option<[f64; 3]>) {
     match kind {
-        TaskKind::Reach => (Goal::reach(random_goal(surfaces, rng)), None),
+        TaskKind::Reach => (Goal::reach(goal_position(region, surfaces, rng)), None),
         TaskKind::Pose => {
             let mut data = Data::new(model);
+            let scale = match region {
+                GoalRegion::Training => 1.0,
+                GoalRegion::Wide => 2.0,
+            };
             loop {
-                let posture = random_posture(model, [1.2, 0.6, 0.6, 0.6, 0.6, 0.6, 0.6], rng);
+                let spreads = [1.2, 0.6, 0.6, 0.6, 0.6, 0.6, 0.6].map(|s| s * scale);
+                let posture = random_posture(model, spreads, rng);
                 forward_kinematics(model, &mut data, &posture);
                 let pose = data.frame_in_world[model.tip_frame().0];
-                if in_workspace(&pose.translation) && surfaces.is_clear(&pose.translation) {
+                let p = &pose.translation;
+                let inside = match region {
+                    GoalRegion::Training => in_workspace(p),
+                    GoalRegion::Wide => wide_reachable(p) && !in_workspace(p),
+                };
+                if inside && surfaces.is_clear(p) {
                     return (Goal::pose(pose.translation.into(), pose.rotation), None);
                 }
             }
@@ -140,7 +232,7 @@ pub fn sample_goal(
             forward_kinematics(model, &mut data, q);
             let start = data.frame_in_world[model.tip_frame().0].translation;
             loop {
-                let goal = nalgebra::Vector3::from(random_goal(surfaces, rng));
+                let goal = nalgebra::Vector3::from(goal_position(region, surfaces, rng));
                 let radius = rng.random_range(0.1..0.15);
                 let along = rng.random_range(0.35..0.65);
                 let jitter = nalgebra::Vector3::from_fn(|_, _| rng.random_range(-0.03..0.03));

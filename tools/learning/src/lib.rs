@@ -11,6 +11,7 @@
 //!   interrupt-safe; `sample_goal` for the three tasks.
 //! - [`train`]: `vocam train qpnet`, candle training, batch norms folded into the planner's
 //!   inference network.
+//! - [`finetune`]: fine-tuning a trained QPNet through the QP on the task loss.
 //! - [`eval_offline`]: `vocam eval-offline`, QPNet + QP against the bi-level optimiser on
 //!   the same random goals.
 
@@ -18,5 +19,6 @@ pub mod bilevel;
 pub mod datagen;
 pub mod dataset;
 pub mod eval_offline;
+pub mod finetune;
 pub mod task;
 pub mod train;

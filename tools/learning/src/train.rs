@@ -25,6 +25,8 @@ pub enum TrainError {
     Candle(#[from] candle_core::Error),
     #[error("folding the batch norms changed the outputs by {0}")]
     Folding(f64),
+    #[error("the model's QP: {0}")]
+    Qp(String),
 }
 
 /// How to train.
@@ -276,6 +278,7 @@ pub fn train(
         validation_l1,
         fold_error: 0.0,
         seed: cfg.seed,
+        refinements: Vec::new(),
     };
     let norm = Normalisation {
         input_mean: in_mean,
@@ -337,6 +340,32 @@ pub struct TrainQpnetArgs {
     /// Cosine learning-rate decay to this fraction of the start (1: constant).
     #[arg(long, default_value_t = 1.0)]
     final_lr_fraction: f64,
+    /// What to minimise: `regression` (L1 on the expert's normalised costs, from fresh
+    /// weights) or `task` (the task loss through the QP, fine-tuning `--init`;
+    /// `learning::finetune`).
+    #[arg(long, value_enum, default_value = "regression")]
+    objective: Objective,
+    /// The trained model to fine-tune (`--objective task`).
+    #[arg(long)]
+    init: Option<std::path::PathBuf>,
+    /// `--objective task`: weight of the L1 regression on the labels beside the task loss.
+    #[arg(long, default_value_t = 0.0)]
+    regression_weight: f64,
+    /// `--objective task`: weight of the task loss (0 with a regression weight: fine-tune
+    /// `--init` by regression alone).
+    #[arg(long, default_value_t = 1.0)]
+    task_weight: f64,
+    /// `--objective task`: the robot and the planner's settings (the scene's surfaces).
+    #[arg(long, default_value = "assets/iiwa14.urdf")]
+    urdf: std::path::PathBuf,
+    #[arg(long, default_value = "assets/planner.toml")]
+    planner_config: std::path::PathBuf,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Objective {
+    Regression,
+    Task,
 }
 
 impl TrainQpnetArgs {
@@ -351,6 +380,12 @@ impl TrainQpnetArgs {
             seed,
             dropout,
             final_lr_fraction,
+            objective,
+            init,
+            regression_weight,
+            task_weight,
+            urdf,
+            planner_config,
         } = self;
         anyhow::ensure!(
             epochs > 0 && batch_size >= 2,
@@ -367,6 +402,71 @@ impl TrainQpnetArgs {
         );
         report::cli::warn_if_debug_build();
         let set = Dataset::load(&data)?;
+        if objective == Objective::Task {
+            let init = init.context("--objective task fine-tunes a trained model: give --init")?;
+            anyhow::ensure!(
+                regression_weight.is_finite()
+                    && regression_weight >= 0.0
+                    && task_weight.is_finite()
+                    && task_weight >= 0.0
+                    && regression_weight + task_weight > 0.0,
+                "--regression-weight and --task-weight must be >= 0, not both 0"
+            );
+            let robot = robot_model::Model::from_urdf_file(&urdf)?;
+            let planner = planner::config::PlannerConfig::from_file(&planner_config)?;
+            let surfaces = planner.support_surfaces()?;
+            let start =
+                QpNet::load(&init, &set.meta.spec(), &set.meta.task).with_context(|| {
+                    format!("the model to fine-tune, for data set {}", data.display())
+                })?;
+            let cfg = crate::finetune::FineTuneConfig {
+                epochs,
+                batch_size,
+                learning_rate,
+                task_weight,
+                regression_weight,
+                validation_fraction: 0.1,
+                seed,
+            };
+            let bar = indicatif::ProgressBar::new(epochs as u64);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "epoch {pos}/{len} [{bar:30}] {msg} ETA {eta}",
+                )
+                .expect("constant template")
+                .progress_chars("=> "),
+            );
+            let model = crate::finetune::fine_tune(&start, &set, &robot, surfaces, &cfg, |e| {
+                bar.set_message(format!(
+                    "validation task loss {:.3}, last-knot distance {:.4} m",
+                    e.validation_task_loss, e.validation_final_distance
+                ));
+                bar.suspend(|| {
+                    if e.epoch == 0 {
+                        println!(
+                            "start: validation task loss {:.4}, last-knot distance {:.4} m, L1 {:.4} (the expert's labels: task loss {:.4})",
+                            e.validation_task_loss, e.validation_final_distance, e.validation_l1, e.train_task_loss
+                        )
+                    } else {
+                        println!(
+                            "epoch {:3}: train task loss {:.4}, validation task loss {:.4}, last-knot distance {:.4} m, L1 {:.4}",
+                            e.epoch, e.train_task_loss, e.validation_task_loss, e.validation_final_distance, e.validation_l1
+                        )
+                    }
+                });
+                if e.epoch > 0 {
+                    bar.inc(1);
+                }
+            })?;
+            bar.finish_and_clear();
+            save_model(&model, &out)?;
+            println!("{}: fine-tuned from {}", out.display(), init.display());
+            return Ok(());
+        }
+        anyhow::ensure!(
+            init.is_none(),
+            "--init is for --objective task (regression trains from fresh weights)"
+        );
         let cfg = TrainConfig {
             epochs,
             batch_size,
@@ -397,10 +497,7 @@ impl TrainQpnetArgs {
             bar.inc(1);
         })?;
         bar.finish_and_clear();
-        if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        }
-        model.save(&out)?;
+        save_model(&model, &out)?;
         println!(
             "{}: {} samples ({} validation), validation L1 {:.4} (normalised), batch-norm folding error {:.1e}",
             out.display(),
@@ -411,4 +508,14 @@ impl TrainQpnetArgs {
         );
         Ok(())
     }
+}
+
+/// Writes `model` to `out`, making its folder.
+fn save_model(model: &QpNet, out: &std::path::Path) -> anyhow::Result<()> {
+    use anyhow::Context as _;
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    model.save(out)?;
+    Ok(())
 }

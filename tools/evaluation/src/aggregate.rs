@@ -1,0 +1,324 @@
+//! `vocam dagger`: closed-loop data aggregation (DAgger, Ross et al. 2011). The network
+//! drives the arm in the MuJoCo closed loop (the episodes of `vocam eval`); every state it
+//! planned from (on the way, near the goal, at rest where it stopped) is labelled by the
+//! bi-level expert for the same goal from that state, and the labelled states are added
+//! to a data set. Training on it teaches the network what to do in the states it drives
+//! itself into, which the expert's own rollouts never visit.
+//!
+//! A label is kept only if the expert's plan from the state would pass the planner's
+//! checks: no knot below the surfaces' margin and, with an obstacle, none inside it. The
+//! obstacle task's labels aim at the via point until the flange has passed it, as in data
+//! generation. `--label-from network` starts each expert solve from the network's own
+//! prediction rather than from random weights, so labels of neighbouring states agree.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use learning::bilevel::{BilevelConfig, BilevelSolver, TaskLoss};
+use learning::datagen::GoalRegion;
+use learning::dataset::{DATASET_FORMAT, Dataset, DatasetMeta};
+use planner::qpnet::QpNet;
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use rayon::prelude::*;
+use trajectory_qp::qp::knot_limits_within;
+
+use crate::closed_loop::{Episode, EpisodeOutcome, EpisodeSettings};
+use crate::episodes::draw_episodes;
+use crate::eval::{EvalSetup, TaskArg, plan_period_steps, run_planner};
+use crate::figures::Stats;
+use crate::planners::{FixedWeights, PlannerKind};
+
+/// Where each expert solve starts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LabelStart {
+    /// Random weights, as in data generation (the reference).
+    Random,
+    /// The network's prediction for the state.
+    Network,
+}
+
+/// One episode's labelled samples.
+struct Labelled {
+    inputs: Vec<f64>,
+    targets: Vec<f64>,
+    skipped: usize,
+}
+
+fn label_episode(
+    setup: &EvalSetup,
+    spec: &trajectory_qp::qp::QpSpec,
+    net: &mut QpNet,
+    solver: &mut BilevelSolver,
+    episode: &Episode,
+    outcome: &EpisodeOutcome,
+    start: LabelStart,
+) -> anyhow::Result<Labelled> {
+    let robot = &setup.robot;
+    let nq = spec.joints;
+    let goal = episode.goal;
+    let mut task = TaskLoss::for_goal(&goal, robot, setup.surfaces)?;
+    let mut rng = StdRng::seed_from_u64(episode.seed ^ 0x5bd1_e995);
+    let mut via = episode.via;
+    let iw = net.meta.input_width;
+    let mut input = vec![0.0; iw];
+    let mut prediction = vec![0.0; net.meta.output_width];
+    let mut out = Labelled {
+        inputs: Vec::new(),
+        targets: Vec::new(),
+        skipped: 0,
+    };
+    let goal_position = goal.position;
+    for (q, v) in &outcome.visited {
+        if let Some(point) = via {
+            task.reach.goal = point;
+            if task.reach.distance(robot, q) < solver.config.via_reached {
+                via = None;
+            }
+        }
+        task.reach.goal = via.unwrap_or(goal_position);
+        goal.write_input(q, v, &mut input);
+        let result = match start {
+            LabelStart::Random => solver.solve_step(robot, &mut task, q, v, &mut rng),
+            LabelStart::Network => {
+                net.predict(&input, &mut prediction);
+                solver.solve_step_from(robot, &mut task, q, v, prediction.clone())
+            }
+        };
+        task.reach.goal = goal_position;
+        let result = result.context("the expert's solve")?;
+        let enters = task.barrier.as_mut().is_some_and(|b| {
+            (0..=spec.steps).any(|t| {
+                let k = spec.q(t, 0);
+                b.clearance(robot, &result.x[k..k + nq]) <= 0.0
+            })
+        });
+        if enters || task.surfaces.plan_goes_below(robot, spec, &result.x) {
+            out.skipped += 1;
+            continue;
+        }
+        out.inputs.extend_from_slice(&input);
+        out.targets.extend_from_slice(&result.w);
+        out.targets.extend_from_slice(&result.x_nom);
+    }
+    Ok(out)
+}
+
+/// Roll a network out in the MuJoCo closed loop, label the states it visits with the
+/// bi-level expert, and write them (added to `--merge`'s samples) as a data set.
+#[derive(Debug, clap::Args)]
+pub struct DaggerArgs {
+    #[arg(long, value_enum, default_value = "reach")]
+    task: TaskArg,
+    /// The network to roll out (default: models/qpnet-<task>.safetensors).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    #[arg(long, default_value_t = 500)]
+    episodes: usize,
+    #[arg(long, default_value_t = 101)]
+    seed: u64,
+    #[arg(long, value_enum, default_value = "training")]
+    region: GoalRegion,
+    /// Plans per second in the rollouts (must divide 1000).
+    #[arg(long, default_value_t = 5.0)]
+    rate_hz: f64,
+    #[arg(long, default_value_t = 6.0)]
+    seconds: f64,
+    #[arg(long, value_enum, default_value = "random")]
+    label_from: LabelStart,
+    /// A data set to add the new samples to (same task and QP).
+    #[arg(long)]
+    merge: Option<PathBuf>,
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value = "assets/iiwa14.urdf")]
+    urdf: PathBuf,
+    #[arg(long, default_value = "assets/planner.toml")]
+    planner_config: PathBuf,
+    #[arg(long, default_value = "assets/controller.toml")]
+    controller_config: PathBuf,
+    #[arg(long, default_value = "assets/scene.toml")]
+    scene: PathBuf,
+}
+
+impl DaggerArgs {
+    pub fn run(self) -> anyhow::Result<()> {
+        anyhow::ensure!(self.episodes > 0, "--episodes must be > 0");
+        report::cli::warn_if_debug_build();
+        let task = self.task.kind();
+        let setup = EvalSetup::load(
+            &self.urdf,
+            &self.planner_config,
+            &self.controller_config,
+            &self.scene,
+        )?;
+        let model = self
+            .model
+            .clone()
+            .unwrap_or_else(|| PathBuf::from(format!("models/qpnet-{}.safetensors", task.name())));
+        let base = match &self.merge {
+            Some(path) => {
+                let set = Dataset::load(path)?;
+                let base = set.meta.spec();
+                let same_qp = base.joints == setup.spec.joints
+                    && base.steps == setup.spec.steps
+                    && base.dt == setup.spec.dt
+                    && base.a_max == setup.spec.a_max
+                    && knot_limits_within(
+                        setup.spec.knot_limits.as_ref(),
+                        base.knot_limits.as_ref(),
+                    );
+                anyhow::ensure!(
+                    set.meta.task == task.name() && same_qp,
+                    "--merge {}: a {} data set on another QP (dimensions, acceleration bounds, or knot limits not containing the planner's); the rollouts are {} on the planner's QP",
+                    path.display(),
+                    set.meta.task,
+                    task.name()
+                );
+                Some(set)
+            }
+            None => None,
+        };
+        let settings = EpisodeSettings {
+            seconds: self.seconds,
+            plan_period_steps: plan_period_steps(self.rate_hz)?,
+            record_states: true,
+            ..EpisodeSettings::default()
+        };
+        let episodes = draw_episodes(
+            task,
+            self.region,
+            self.episodes,
+            self.seed,
+            false,
+            &setup.robot,
+            &setup.surfaces,
+        );
+        // Labels are made on the QP of the set they join (the planner's may be narrower: a
+        // model trained on the wider one plans inside the planner's), so a set has one QP.
+        let label_spec = base
+            .as_ref()
+            .map_or_else(|| setup.spec.clone(), |b| b.meta.spec());
+        let bar = ProgressBar::new(2 * episodes.len() as u64);
+        bar.set_style(
+            ProgressStyle::with_template(
+                "dagger {msg} [{bar:30}] {human_pos}/{human_len} {per_sec} ETA {eta}",
+            )
+            .expect("constant template")
+            .progress_chars("=> "),
+        );
+        bar.set_message("rollouts");
+        let outcomes = run_planner(
+            &setup,
+            PlannerKind::Network,
+            &model,
+            task,
+            FixedWeights::default(),
+            &episodes,
+            &settings,
+            &bar,
+        )?;
+        let finals: Vec<f64> = outcomes.iter().map(|o| o.final_distance).collect();
+        let rollout = Stats::of(&finals);
+        bar.set_message("labels");
+        let start = self.label_from;
+        let labelled: anyhow::Result<Vec<Labelled>> = episodes
+            .par_iter()
+            .zip(&outcomes)
+            .map_init(
+                || -> anyhow::Result<(QpNet, BilevelSolver)> {
+                    Ok((
+                        QpNet::load(&model, &setup.spec, task.name())?,
+                        BilevelSolver::new(label_spec.clone(), BilevelConfig::default())?,
+                    ))
+                },
+                |state, (episode, outcome)| {
+                    let (net, solver) = state.as_mut().map_err(|e| anyhow::anyhow!("{e:#}"))?;
+                    let l =
+                        label_episode(&setup, &label_spec, net, solver, episode, outcome, start)
+                            .with_context(|| format!("labelling episode {}", episode.index))?;
+                    bar.inc(1);
+                    Ok(l)
+                },
+            )
+            .collect();
+        bar.finish_and_clear();
+        let labelled = labelled?;
+        let skipped: usize = labelled.iter().map(|l| l.skipped).sum();
+        let (mut inputs, mut targets) = (Vec::new(), Vec::new());
+        for l in labelled {
+            inputs.extend(l.inputs);
+            targets.extend(l.targets);
+        }
+        let iw = task.input_width(setup.spec.joints);
+        let added = inputs.len() / iw;
+        let generation = serde_json::json!({
+            "dagger": {
+                "model": model,
+                "episodes": self.episodes,
+                "seed": self.seed,
+                "region": self.region,
+                "rate_hz": self.rate_hz,
+                "seconds": self.seconds,
+                "label_from": self.label_from,
+                "states_visited": added + skipped,
+                "labels_added": added,
+                "labels_skipped": skipped,
+                "rollout_final_error_mean_m": rollout.mean,
+            },
+            "merged_into": base.as_ref().map(|b| serde_json::json!({
+                "file": self.merge,
+                "samples": b.meta.samples,
+                "generation": b.meta.generation,
+            })),
+        });
+        let spec = &label_spec;
+        let mut set = base.unwrap_or_else(|| Dataset {
+            meta: DatasetMeta {
+                format: DATASET_FORMAT.to_string(),
+                task: task.name().to_string(),
+                samples: 0,
+                joints: spec.joints,
+                steps: spec.steps,
+                dt: spec.dt,
+                a_max: spec.a_max.clone(),
+                knot_limits: spec.knot_limits.clone(),
+                seed: self.seed,
+                accepted_tasks: 0,
+                rejected_tasks: 0,
+                mean_final_distance: f64::NAN,
+                interrupted: false,
+                generation: serde_json::Value::Null,
+            },
+            inputs: Vec::new(),
+            targets: Vec::new(),
+        });
+        set.inputs.extend(inputs);
+        set.targets.extend(targets);
+        set.meta.samples += added;
+        set.meta.generation = generation;
+        set.save(&self.out)
+            .with_context(|| format!("writing {}", self.out.display()))?;
+        println!(
+            "dagger: {} rollouts of {} ({} task, {} region, {} Hz): final error mean {:.2} cm, p50 {:.2}, p95 {:.2}, {:.1}% within 5 cm",
+            outcomes.len(),
+            model.display(),
+            task.name(),
+            self.region.name(),
+            self.rate_hz,
+            100.0 * rollout.mean,
+            100.0 * rollout.p50,
+            100.0 * rollout.p95,
+            100.0 * finals.iter().filter(|d| **d <= 0.05).count() as f64
+                / finals.len().max(1) as f64
+        );
+        println!(
+            "dagger: {added} states labelled by the expert ({skipped} skipped: the expert's plan failed the planner's checks); {} has {} samples",
+            self.out.display(),
+            set.meta.samples
+        );
+        Ok(())
+    }
+}

@@ -1,0 +1,342 @@
+//! One episode of the closed loop, in one thread and in lockstep: the plant (`plant_sim`'s
+//! `Plant::step`, MuJoCo at 1 kHz), the controller (`rt_controller`'s `Controller::cycle`,
+//! every step) and a planner (every `plan_period_steps` steps, on the state of that step),
+//! the same library code the three processes run, without the shared memory between them:
+//! step k's state goes to the planner (on a planning step) and the controller, whose
+//! command the plant applies in step k -> k + 1, as in a lockstep stack whose controller
+//! waits for the plan made from the state on its grid.
+//!
+//! What an episode records is measured on the plant's states: the flange's distance from
+//! the goal (robot-model's kinematics at the measured joint positions) at every step, the
+//! rotation error of a pose goal, the smallest clearance of the watched frames from the
+//! obstacle, and the plant's own safety counters (contacts by kind, joint-limit and
+//! velocity-limit steps, largest acceleration).
+
+use learning::task::ReachingLoss;
+use mujoco_rs::prelude::MjModel;
+use planner::goal::Goal;
+use planner::obstacle::ObstacleClearance;
+use plant_sim::plant::Plant;
+use plant_sim::scenario::{ObstacleEntry, Push, Scenario, TargetEntry};
+use plant_sim::scene::SceneConfig;
+use robot_model::Model;
+use rt_controller::config::ControllerConfig;
+use rt_controller::controller::{Controller, Mode};
+use serde::Serialize;
+use shm_schema::messages::{JOINTS, Plan, RobotState, SafetyCounters, contact};
+
+use crate::planners::EvalPlanner;
+
+/// Thresholds and durations of every episode.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct EpisodeSettings {
+    /// Simulated time per episode (s).
+    pub seconds: f64,
+    /// Plant steps between plans (1 kHz: 200 = 5 Hz).
+    pub plan_period_steps: u64,
+    /// "Reached": within this distance (m).
+    pub reached_m: f64,
+    /// "Reached precisely": within this distance (m).
+    pub precise_m: f64,
+    /// The hold error is the largest distance over `hold_window_s`, from `hold_settle_s`
+    /// after the flange first came within `precise_m`: the arm has arrived, and must stay.
+    pub hold_settle_s: f64,
+    pub hold_window_s: f64,
+    /// A pushed arm has recovered when it is back within `reached_m` this long after the
+    /// push ended (s).
+    pub recover_s: f64,
+    /// The error-against-time trace keeps one sample per this many steps.
+    pub trace_every: u64,
+    /// Keep the state of every planner step (for closed-loop data aggregation).
+    pub record_states: bool,
+}
+
+impl Default for EpisodeSettings {
+    fn default() -> Self {
+        Self {
+            seconds: 6.0,
+            plan_period_steps: 200,
+            reached_m: 0.05,
+            precise_m: 0.02,
+            hold_settle_s: 0.5,
+            hold_window_s: 2.0,
+            recover_s: 2.0,
+            trace_every: 10,
+            record_states: false,
+        }
+    }
+}
+
+/// One episode: where the arm starts (at rest), what it must reach, and the push, if any.
+#[derive(Debug, Clone, Serialize)]
+pub struct Episode {
+    pub index: usize,
+    /// Seeds what is random inside the episode (the expert's initial weights).
+    pub seed: u64,
+    pub start_q: [f64; JOINTS],
+    #[serde(skip)]
+    pub goal: Goal,
+    pub goal_position: [f64; 3],
+    /// The obstacle task's via point (the expert's help, as in data generation).
+    pub via: Option<[f64; 3]>,
+    #[serde(skip)]
+    pub push: Option<Push>,
+}
+
+/// What happened to a push.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct PushOutcome {
+    /// Within `reached_m` of the goal when the push began.
+    pub reached_before: bool,
+    /// Largest distance from the goal from the push's start to the episode's end (m).
+    pub peak_deviation: f64,
+    /// Time from the push's end until the flange was back within `reached_m` for good
+    /// (s; None: not within `recover_s`).
+    pub recovered_after_s: Option<f64>,
+}
+
+/// What one episode measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeOutcome {
+    pub index: usize,
+    pub final_distance: f64,
+    /// Rotation error at the end (rad; pose goals, else 0).
+    pub final_rotation: f64,
+    /// First time within `reached_m` / `precise_m` (s).
+    pub reached_at_s: Option<f64>,
+    pub precise_at_s: Option<f64>,
+    /// Largest distance over the hold window (from `hold_settle_s` after `precise_at_s`,
+    /// `hold_window_s` long, or to the episode's end) (m); None when the flange never came
+    /// within `precise_m` or the window starts after the episode's end.
+    pub hold_error: Option<f64>,
+    /// Smallest clearance of the watched frames from the obstacle over every step (m;
+    /// infinite without one).
+    pub min_clearance: f64,
+    /// The plant's counters at the end of the episode.
+    #[serde(skip)]
+    pub safety: SafetyCounters,
+    /// The same, for the JSON: contact steps by kind, joint-limit and velocity-limit
+    /// steps, the largest acceleration (rad/s^2).
+    pub contact_steps: [u64; contact::KINDS],
+    pub joint_limit_steps: u64,
+    pub velocity_limit_steps: u64,
+    pub max_acceleration: f64,
+    /// The largest joint acceleration between two states (rad/s^2), when (s) and at which
+    /// joint (1-based).
+    pub peak_acceleration: (f64, f64, usize),
+    /// When the plant first counted a violation (s), and which.
+    pub first_violation: Option<(f64, &'static str)>,
+    pub plans: u64,
+    /// Planner steps without a plan, by reason.
+    pub refusals: Vec<(&'static str, u64)>,
+    /// Steps the controller spent in a hold (no plan to track).
+    pub hold_steps: u64,
+    /// Compute time of each planner step (ns).
+    #[serde(skip)]
+    pub compute_ns: Vec<u64>,
+    /// The distance every `trace_every` steps (m).
+    #[serde(skip)]
+    pub trace: Vec<f32>,
+    pub push: Option<PushOutcome>,
+    /// With `record_states`: the measured (q, v) of every planner step.
+    #[serde(skip)]
+    pub visited: Vec<([f64; JOINTS], [f64; JOINTS])>,
+}
+
+/// The scenario of an episode: the arm at `start_q`, the cube at the goal, the obstacle
+/// and the push, if any.
+pub fn scenario_of(episode: &Episode, scene: &SceneConfig) -> Scenario {
+    let mut scenario = Scenario::hold(scene);
+    scenario.initial_q = episode.start_q;
+    scenario.targets = vec![TargetEntry {
+        t: 0.0,
+        position: episode.goal.position,
+        orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
+    }];
+    scenario.obstacle = episode.goal.obstacle.map(|o| ObstacleEntry {
+        position: o.centre,
+        radius: o.radius,
+    });
+    scenario.pushes = episode.push.iter().cloned().collect();
+    scenario
+}
+
+/// Runs `episode` on `model` (the scene built with the episode's obstacle, if any).
+pub fn run_episode(
+    model: &MjModel,
+    scene: &SceneConfig,
+    robot: &Model,
+    controller_config: &ControllerConfig,
+    settings: &EpisodeSettings,
+    planner: &mut EvalPlanner,
+    episode: &Episode,
+) -> anyhow::Result<EpisodeOutcome> {
+    let mut plant = Plant::new(
+        model,
+        &scene.plant,
+        scenario_of(episode, scene),
+        &robot.limits,
+    )?;
+    plant.set_lockstep(true);
+    let mut controller = Controller::new(robot.clone(), controller_config.clone());
+    planner.begin_episode(&episode.goal, episode.via, episode.seed)?;
+    let goal = episode.goal;
+    let mut reach = match goal.orientation {
+        Some(r) => ReachingLoss::pose(robot, &robot_model::Pose::new(r, goal.position.into())),
+        None => ReachingLoss::new(robot, goal.position),
+    };
+    let mut clearance = match goal.obstacle {
+        Some(o) => Some(ObstacleClearance::new(
+            robot,
+            vec![(o.centre, [o.radius; 3])],
+        )?),
+        None => None,
+    };
+    let steps = (settings.seconds * 1000.0).round() as u64;
+    let dt = 1e-3;
+    let hold_settle_steps = (settings.hold_settle_s / dt).round() as u64;
+    let hold_steps_window = (settings.hold_window_s / dt).round() as u64;
+    let push_window = episode.push.as_ref().map(|p| {
+        (
+            (p.start_s / dt).round() as u64,
+            ((p.start_s + p.duration_s) / dt).round() as u64,
+        )
+    });
+    let mut plan = Plan::from_accelerations(0, &RobotState::default(), 0.05, &[], 0);
+    let mut out = EpisodeOutcome {
+        index: episode.index,
+        final_distance: f64::NAN,
+        final_rotation: 0.0,
+        reached_at_s: None,
+        precise_at_s: None,
+        hold_error: None,
+        min_clearance: f64::INFINITY,
+        safety: SafetyCounters::default(),
+        contact_steps: [0; contact::KINDS],
+        joint_limit_steps: 0,
+        velocity_limit_steps: 0,
+        max_acceleration: 0.0,
+        first_violation: None,
+        peak_acceleration: (0.0, 0.0, 0),
+        plans: 0,
+        refusals: Vec::new(),
+        hold_steps: 0,
+        compute_ns: Vec::with_capacity((steps / settings.plan_period_steps + 1) as usize),
+        trace: Vec::with_capacity((steps / settings.trace_every + 1) as usize),
+        push: None,
+        visited: Vec::new(),
+    };
+    let mut precise_step = None;
+    let mut hold_max: Option<f64> = None;
+    let mut push = episode.push.as_ref().map(|_| PushOutcome {
+        reached_before: false,
+        peak_deviation: 0.0,
+        recovered_after_s: None,
+    });
+    // The last step the flange was outside `reached_m` after the push began.
+    let mut last_outside_after_push: Option<u64> = None;
+    let mut v_previous = plant.state().v;
+    for k in 0..=steps {
+        let state = *plant.state();
+        for (j, (v, v_before)) in state.v.iter().zip(&v_previous).enumerate() {
+            let a = (v - v_before).abs() / dt;
+            if a > out.peak_acceleration.0 {
+                out.peak_acceleration = (a, k as f64 * dt, j + 1);
+            }
+        }
+        v_previous = state.v;
+        let (distance, rotation) = reach.errors(robot, &state.q);
+        if let Some(c) = &mut clearance {
+            out.min_clearance = out.min_clearance.min(c.clearance(robot, &state.q));
+        }
+        if k % settings.trace_every == 0 {
+            out.trace.push(distance as f32);
+        }
+        let t = k as f64 * dt;
+        if distance <= settings.reached_m && out.reached_at_s.is_none() {
+            out.reached_at_s = Some(t);
+        }
+        if distance <= settings.precise_m && precise_step.is_none() {
+            precise_step = Some(k);
+            out.precise_at_s = Some(t);
+        }
+        if let Some(p) = precise_step
+            && (p + hold_settle_steps..=p + hold_settle_steps + hold_steps_window).contains(&k)
+        {
+            hold_max = Some(hold_max.map_or(distance, |m| m.max(distance)));
+        }
+        if let (Some(p), Some((start, _))) = (&mut push, push_window) {
+            if k == start {
+                p.reached_before = distance <= settings.reached_m;
+            }
+            if k >= start {
+                p.peak_deviation = p.peak_deviation.max(distance);
+                if distance > settings.reached_m {
+                    last_outside_after_push = Some(k);
+                }
+            }
+        }
+        if out.first_violation.is_none() {
+            let c = &state.safety;
+            out.first_violation =
+                if let Some(kind) = (0..contact::KINDS).find(|&i| c.contact_steps[i] > 0) {
+                    Some((t, contact::NAMES[kind]))
+                } else if c.joint_limit_steps > 0 {
+                    Some((t, "joint limit"))
+                } else if c.velocity_limit_steps > 0 {
+                    Some((t, "velocity limit"))
+                } else {
+                    None
+                };
+        }
+        if k == steps {
+            out.final_distance = distance;
+            out.final_rotation = rotation;
+            let c = state.safety;
+            out.safety = c;
+            out.contact_steps = c.contact_steps;
+            out.joint_limit_steps = c.joint_limit_steps;
+            out.velocity_limit_steps = c.velocity_limit_steps;
+            out.max_acceleration = c.max_acceleration.iter().copied().fold(0.0, f64::max);
+            break;
+        }
+        let mut new_plan = None;
+        if k % settings.plan_period_steps == 0 {
+            if settings.record_states {
+                out.visited.push((state.q, state.v));
+            }
+            match planner.plan(&state, &goal, &mut plan) {
+                Ok(ns) => {
+                    out.plans += 1;
+                    plan.seq = out.plans;
+                    out.compute_ns.push(ns);
+                    new_plan = Some(&plan);
+                }
+                Err(refusal) => {
+                    let why = refusal.describe();
+                    match out.refusals.iter_mut().find(|(r, _)| *r == why) {
+                        Some((_, n)) => *n += 1,
+                        None => out.refusals.push((why, 1)),
+                    }
+                }
+            }
+        }
+        let command = controller
+            .cycle(Some(&state), new_plan, state.sim_time_ns, &mut |_| {})
+            .copied();
+        if controller.mode() != Mode::Track {
+            out.hold_steps += 1;
+        }
+        plant.step(command.as_ref(), &mut |_| {});
+    }
+    out.hold_error = hold_max;
+    if let (Some(p), Some((_, end))) = (&mut push, push_window) {
+        let back_at = last_outside_after_push.map_or(end, |k| (k + 1).max(end));
+        let after = (back_at - end) as f64 * dt;
+        // Back for good before the episode's end, and soon enough.
+        let for_good = last_outside_after_push.is_none_or(|k| k < steps);
+        p.recovered_after_s = (for_good && after <= settings.recover_s).then_some(after);
+    }
+    out.push = push;
+    Ok(out)
+}

@@ -1,0 +1,78 @@
+//! The episodes of an evaluation, drawn from the seed alone (so every planner gets the same
+//! ones): a start posture at rest (data generation's start distribution, the velocity set
+//! to zero: an arm starts still), a goal of the task from the region (data generation's
+//! sampler; `wide`: only beyond the training region), and with `--pushes` one push per
+//! episode while the arm should be holding at the goal.
+
+use learning::datagen::{GoalRegion, random_start, sample_goal_in};
+use planner::goal::TaskKind;
+use planner::surfaces::SupportSurfaces;
+use plant_sim::scenario::Push;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use robot_model::Model;
+
+use crate::closed_loop::Episode;
+
+/// How pushes are drawn (one per episode): start U(3.0, 3.5) s, so the arm has reached
+/// and is holding; duration U(0.05, 0.2) s; a force of U(20, 60) N in a direction uniform
+/// on the sphere, at the centre of mass of one of links 3..7.
+pub const PUSH_START_S: (f64, f64) = (3.0, 3.5);
+pub const PUSH_DURATION_S: (f64, f64) = (0.05, 0.2);
+pub const PUSH_FORCE_N: (f64, f64) = (20.0, 60.0);
+pub const PUSH_LINKS: [&str; 5] = [
+    "iiwa_link_3",
+    "iiwa_link_4",
+    "iiwa_link_5",
+    "iiwa_link_6",
+    "iiwa_link_7",
+];
+
+/// A random push (see the constants).
+pub fn random_push(rng: &mut impl Rng) -> Push {
+    let direction = loop {
+        let d = nalgebra::Vector3::<f64>::from_fn(|_, _| rng.random_range(-1.0..1.0));
+        let n = d.norm();
+        if n > 0.1 && n <= 1.0 {
+            break d / n;
+        }
+    };
+    let force: nalgebra::Vector3<f64> =
+        direction * rng.random_range(PUSH_FORCE_N.0..PUSH_FORCE_N.1);
+    Push {
+        start_s: rng.random_range(PUSH_START_S.0..PUSH_START_S.1),
+        duration_s: rng.random_range(PUSH_DURATION_S.0..PUSH_DURATION_S.1),
+        body: PUSH_LINKS[rng.random_range(0..PUSH_LINKS.len())].to_string(),
+        force: force.into(),
+        torque: [0.0; 3],
+    }
+}
+
+/// `count` episodes of `task` from `seed`.
+pub fn draw_episodes(
+    task: TaskKind,
+    region: GoalRegion,
+    count: usize,
+    seed: u64,
+    pushes: bool,
+    robot: &Model,
+    surfaces: &SupportSurfaces,
+) -> Vec<Episode> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    (0..count)
+        .map(|index| {
+            let (q, _) = random_start(robot, &mut rng);
+            let (goal, via) = sample_goal_in(region, task, robot, surfaces, &q, &mut rng);
+            let push = pushes.then(|| random_push(&mut rng));
+            Episode {
+                index,
+                seed: rng.random(),
+                start_q: std::array::from_fn(|j| q[j]),
+                goal,
+                goal_position: goal.position,
+                via,
+                push,
+            }
+        })
+        .collect()
+}

@@ -1,0 +1,640 @@
+//! `vocam eval`: the planners in the MuJoCo closed loop over the same random episodes, in
+//! parallel (rayon; each episode depends on the seed alone, not on the thread that ran it),
+//! with a progress bar; the figures as a markdown table, JSON and plots (the final errors'
+//! distributions, the error against time).
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use learning::datagen::GoalRegion;
+use mujoco_rs::prelude::MjModel;
+use planner::config::PlannerConfig;
+use planner::goal::TaskKind;
+use planner::mpc::MpcStep;
+use planner::qpnet::QpNet;
+use planner::surfaces::SupportSurfaces;
+use plant_sim::scene::{SceneConfig, scene_model};
+use rayon::prelude::*;
+use robot_model::Model;
+use rt_controller::config::ControllerConfig;
+use serde::Serialize;
+use trajectory_qp::qp::QpSpec;
+
+use crate::closed_loop::{Episode, EpisodeOutcome, EpisodeSettings, run_episode, scenario_of};
+use crate::episodes::draw_episodes;
+use crate::figures::{PlannerFigures, detail_table, main_table};
+use crate::planners::{EvalPlanner, FixedWeights, PlannerKind};
+
+/// Everything an evaluation reads once: the robot, the planner's and controller's
+/// settings, the scene.
+pub struct EvalSetup {
+    pub urdf: PathBuf,
+    pub robot: Model,
+    pub planner: PlannerConfig,
+    pub controller: ControllerConfig,
+    pub scene: SceneConfig,
+    pub spec: QpSpec,
+    pub surfaces: SupportSurfaces,
+}
+
+impl EvalSetup {
+    pub fn load(
+        urdf: &Path,
+        planner_config: &Path,
+        controller_config: &Path,
+        scene: &Path,
+    ) -> anyhow::Result<Self> {
+        let robot = Model::from_urdf_file(urdf)?;
+        let mut planner = PlannerConfig::from_file(planner_config)?;
+        // The plant's scene and robot are the planner's too (its surfaces, its joint names).
+        planner.scene = scene.to_path_buf();
+        planner.urdf = urdf.to_path_buf();
+        let spec = planner.qp_spec(&robot)?;
+        let surfaces = planner.support_surfaces()?;
+        Ok(Self {
+            urdf: urdf.to_path_buf(),
+            controller: ControllerConfig::from_file(controller_config)?,
+            scene: SceneConfig::from_file(scene)?,
+            robot,
+            planner,
+            spec,
+            surfaces,
+        })
+    }
+
+    /// The planner's step with the network at `model` (checked against the QP and task).
+    pub fn mpc_step(&self, model: &Path, task: TaskKind) -> anyhow::Result<MpcStep> {
+        let net = QpNet::load(model, &self.spec, task.name())
+            .with_context(|| format!("loading the network {}", model.display()))?;
+        Ok(MpcStep::new(
+            net,
+            self.spec.clone(),
+            self.planner.workspace,
+            self.surfaces,
+            self.robot.clone(),
+        )?)
+    }
+}
+
+/// One worker's plant scene and planner.
+struct Worker {
+    /// The scene without an obstacle (obstacle episodes build their own).
+    model: MjModel,
+    planner: EvalPlanner,
+}
+
+/// Set by SIGINT: the episodes not yet started are skipped.
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_sigint(_: libc::c_int) {
+    INTERRUPTED.store(true, Ordering::SeqCst);
+}
+
+/// Runs `episodes` with one planner; `bar` ticks per episode.
+#[allow(clippy::too_many_arguments)]
+pub fn run_planner(
+    setup: &EvalSetup,
+    kind: PlannerKind,
+    model: &Path,
+    task: TaskKind,
+    fixed: FixedWeights,
+    episodes: &[Episode],
+    settings: &EpisodeSettings,
+    bar: &ProgressBar,
+) -> anyhow::Result<Vec<EpisodeOutcome>> {
+    let make_worker = || -> anyhow::Result<Worker> {
+        Ok(Worker {
+            model: scene_model(&setup.urdf, &setup.scene)?,
+            planner: EvalPlanner::new(
+                kind,
+                setup.mpc_step(model, task)?,
+                setup.robot.clone(),
+                setup.surfaces,
+                fixed,
+            )?,
+        })
+    };
+    let outcomes: anyhow::Result<Vec<Option<EpisodeOutcome>>> = episodes
+        .par_iter()
+        .map_init(make_worker, |worker, episode| {
+            if INTERRUPTED.load(Ordering::SeqCst) {
+                return Ok(None);
+            }
+            let worker = worker.as_mut().map_err(|e| anyhow::anyhow!("{e:#}"))?;
+            let outcome = if episode.goal.obstacle.is_some() {
+                let scene = scenario_of(episode, &setup.scene).apply_to_scene(&setup.scene);
+                let model = scene_model(&setup.urdf, &scene)?;
+                run_episode(
+                    &model,
+                    &scene,
+                    &setup.robot,
+                    &setup.controller,
+                    settings,
+                    &mut worker.planner,
+                    episode,
+                )
+            } else {
+                run_episode(
+                    &worker.model,
+                    &setup.scene,
+                    &setup.robot,
+                    &setup.controller,
+                    settings,
+                    &mut worker.planner,
+                    episode,
+                )
+            }
+            .with_context(|| format!("episode {}", episode.index))?;
+            bar.inc(1);
+            Ok(Some(outcome))
+        })
+        .collect();
+    Ok(outcomes?.into_iter().flatten().collect())
+}
+
+/// An evaluation's results.
+#[derive(Debug, Serialize)]
+pub struct EvalReport {
+    pub task: &'static str,
+    pub region: GoalRegion,
+    pub episodes: usize,
+    pub seed: u64,
+    pub pushes: bool,
+    pub planner_rate_hz: f64,
+    pub model: PathBuf,
+    pub settings: EpisodeSettings,
+    pub interrupted: bool,
+    pub planners: Vec<PlannerFigures>,
+    /// Per planner, the distance every `settings.trace_every` steps, per episode (m).
+    #[serde(skip)]
+    pub traces: Vec<Vec<Vec<f32>>>,
+    /// Per planner, each episode's outcome.
+    pub outcomes: Vec<Vec<EpisodeOutcome>>,
+}
+
+impl EvalReport {
+    pub fn to_markdown(&self) -> String {
+        let task = TaskKind::parse(self.task).expect("a task's own name");
+        format!(
+            "`vocam eval --task {} --targets {} --seed {} --region {}{}`: planner at {} Hz, {} s per episode, model {}{}\n\n{}\n{}",
+            self.task,
+            self.episodes,
+            self.seed,
+            self.region.name(),
+            if self.pushes { " --pushes" } else { "" },
+            self.planner_rate_hz,
+            self.settings.seconds,
+            self.model.display(),
+            if self.interrupted {
+                " (interrupted: only the episodes finished)"
+            } else {
+                ""
+            },
+            main_table(task, &self.planners),
+            detail_table(task, &self.planners),
+        )
+    }
+
+    /// The final errors' cumulative distributions, one line per planner.
+    pub fn plot_errors(&self, path: &Path) -> anyhow::Result<()> {
+        use plotters::prelude::*;
+        report::svg::write_svg(path, (900, 540), |root| {
+            let worst = self
+                .planners
+                .iter()
+                .map(|p| p.final_error.max)
+                .fold(0.05, f64::max);
+            let max_cm = (100.0 * worst).min(60.0);
+            let mut chart = ChartBuilder::on(root)
+                .caption(
+                    format!(
+                        "Final flange error, {} task, {} episodes, MuJoCo closed loop",
+                        self.task, self.episodes
+                    ),
+                    ("sans-serif", 22),
+                )
+                .margin(12)
+                .x_label_area_size(44)
+                .y_label_area_size(64)
+                .build_cartesian_2d(0.0f64..max_cm * 1.02, 0.0f64..100.0)
+                .map_err(report::svg::plot_error)?;
+            chart
+                .configure_mesh()
+                .x_desc("final error (cm)")
+                .y_desc("episodes with at most this error (%)")
+                .draw()
+                .map_err(report::svg::plot_error)?;
+            for (r, color) in self.planners.iter().zip(PALETTE) {
+                let mut sorted = r.final_errors.clone();
+                sorted.sort_by(f64::total_cmp);
+                let n = sorted.len().max(1) as f64;
+                let points = sorted
+                    .iter()
+                    .enumerate()
+                    .map(|(k, e)| ((100.0 * e).min(max_cm), 100.0 * (k + 1) as f64 / n));
+                chart
+                    .draw_series(LineSeries::new(points, color.stroke_width(2)))
+                    .map_err(report::svg::plot_error)?
+                    .label(r.label)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+            }
+            report::svg::draw_legend(&mut chart, SeriesLabelPosition::LowerRight)?;
+            Ok(())
+        })
+    }
+
+    /// The distance against time: median (solid) and 90th percentile (thin) over the
+    /// episodes, one colour per planner.
+    pub fn plot_error_against_time(&self, path: &Path) -> anyhow::Result<()> {
+        use plotters::prelude::*;
+        let dt = self.settings.trace_every as f64 * 1e-3;
+        type Line = Vec<(f64, f64)>;
+        let quantile_lines: Vec<(Line, Line)> = self
+            .traces
+            .iter()
+            .map(|episodes| {
+                let len = episodes.iter().map(Vec::len).min().unwrap_or(0);
+                let mut median = Vec::with_capacity(len);
+                let mut p90 = Vec::with_capacity(len);
+                let mut column = Vec::with_capacity(episodes.len());
+                for k in 0..len {
+                    column.clear();
+                    column.extend(episodes.iter().map(|e| e[k] as f64));
+                    column.sort_by(f64::total_cmp);
+                    let at = |p: f64| {
+                        column
+                            [((p * column.len() as f64).ceil() as usize).clamp(1, column.len()) - 1]
+                    };
+                    median.push((k as f64 * dt, 100.0 * at(0.5)));
+                    p90.push((k as f64 * dt, 100.0 * at(0.9)));
+                }
+                (median, p90)
+            })
+            .collect();
+        let top = quantile_lines
+            .iter()
+            .flat_map(|(_, p90)| p90.iter().map(|p| p.1))
+            .fold(5.0, f64::max)
+            .min(80.0);
+        report::svg::write_svg(path, (900, 540), |root| {
+            let mut chart = ChartBuilder::on(root)
+                .caption(
+                    format!(
+                        "Distance to the goal, {} task, {} episodes (median, 90th percentile)",
+                        self.task, self.episodes
+                    ),
+                    ("sans-serif", 22),
+                )
+                .margin(12)
+                .x_label_area_size(44)
+                .y_label_area_size(64)
+                .build_cartesian_2d(0.0f64..self.settings.seconds, 0.0f64..top * 1.02)
+                .map_err(report::svg::plot_error)?;
+            chart
+                .configure_mesh()
+                .x_desc("time (s)")
+                .y_desc("flange distance to the goal (cm)")
+                .draw()
+                .map_err(report::svg::plot_error)?;
+            for ((median, p90), (r, color)) in
+                quantile_lines.iter().zip(self.planners.iter().zip(PALETTE))
+            {
+                let clip = |p: &(f64, f64)| (p.0, p.1.min(top));
+                chart
+                    .draw_series(LineSeries::new(
+                        median.iter().map(clip),
+                        color.stroke_width(2),
+                    ))
+                    .map_err(report::svg::plot_error)?
+                    .label(r.label)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+                chart
+                    .draw_series(LineSeries::new(p90.iter().map(clip), color.stroke_width(1)))
+                    .map_err(report::svg::plot_error)?;
+            }
+            report::svg::draw_legend(&mut chart, SeriesLabelPosition::UpperRight)?;
+            Ok(())
+        })
+    }
+}
+
+const PALETTE: [plotters::style::RGBColor; 3] = [
+    plotters::style::BLUE,
+    plotters::style::RED,
+    plotters::style::RGBColor(0, 150, 0),
+];
+
+/// Runs the closed-loop evaluation of a task's planners in MuJoCo.
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    #[arg(long, value_enum, default_value = "reach")]
+    task: TaskArg,
+    /// Episodes (one random target each).
+    #[arg(long, default_value_t = 200)]
+    targets: usize,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Where the goals are drawn: the training region, or only beyond it.
+    #[arg(long, value_enum, default_value = "training")]
+    region: GoalRegion,
+    /// The planners to compare, in this order.
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "network,expert,fixed"
+    )]
+    planners: Vec<PlannerKind>,
+    /// One random push per episode while the arm should be holding at the goal.
+    #[arg(long)]
+    pushes: bool,
+    /// The network (default: the planner config's model for the task).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Plans per second (default: the planner config's `loop.rate_hz`); must divide 1000.
+    #[arg(long)]
+    rate_hz: Option<f64>,
+    /// Simulated time per episode (s).
+    #[arg(long, default_value_t = 6.0)]
+    seconds: f64,
+    #[arg(long, default_value = "assets/iiwa14.urdf")]
+    urdf: PathBuf,
+    #[arg(long, default_value = "assets/planner.toml")]
+    planner_config: PathBuf,
+    #[arg(long, default_value = "assets/controller.toml")]
+    controller_config: PathBuf,
+    #[arg(long, default_value = "assets/scene.toml")]
+    scene: PathBuf,
+    /// Write `eval.md`, `eval.json`, `errors.svg` and `error-time.svg` into this folder
+    /// (with `--all`: the results file, e.g. RESULTS.md, its figures in `<name>-figures/`).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Every task (reach on the training region and beyond it, with and without pushes;
+    /// pose with and without pushes; obstacle), each with the planners, into one results
+    /// file.
+    #[arg(long)]
+    all: bool,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub(crate) enum TaskArg {
+    Reach,
+    Obstacle,
+    Pose,
+}
+
+impl TaskArg {
+    pub(crate) fn kind(self) -> TaskKind {
+        match self {
+            TaskArg::Reach => TaskKind::Reach,
+            TaskArg::Obstacle => TaskKind::Obstacle,
+            TaskArg::Pose => TaskKind::Pose,
+        }
+    }
+}
+
+/// The plant steps between plans at `rate_hz` (1 kHz plant), if it divides evenly.
+pub fn plan_period_steps(rate_hz: f64) -> anyhow::Result<u64> {
+    let steps = 1000.0 / rate_hz;
+    anyhow::ensure!(
+        rate_hz > 0.0
+            && rate_hz.is_finite()
+            && (steps - steps.round()).abs() < 1e-9
+            && steps >= 1.0,
+        "--rate-hz {rate_hz}: the plant steps at 1 kHz, so the rate must divide 1000 (e.g. 5, 10, 50, 100, 500)"
+    );
+    Ok(steps.round() as u64)
+}
+
+/// One evaluation's choices (what `vocam eval` runs once, and `--all` runs per row).
+#[derive(Debug, Clone)]
+pub struct EvalPlan {
+    pub task: TaskKind,
+    pub region: GoalRegion,
+    pub targets: usize,
+    pub seed: u64,
+    pub pushes: bool,
+    pub model: PathBuf,
+    pub rate_hz: f64,
+    pub seconds: f64,
+    pub planners: Vec<PlannerKind>,
+}
+
+/// Runs `plan` with a progress bar.
+pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport> {
+    let settings = EpisodeSettings {
+        seconds: plan.seconds,
+        plan_period_steps: plan_period_steps(plan.rate_hz)?,
+        ..EpisodeSettings::default()
+    };
+    let episodes = draw_episodes(
+        plan.task,
+        plan.region,
+        plan.targets,
+        plan.seed,
+        plan.pushes,
+        &setup.robot,
+        &setup.surfaces,
+    );
+    let bar = ProgressBar::new((episodes.len() * plan.planners.len()) as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "eval {msg} [{bar:30}] {human_pos}/{human_len} episodes {per_sec} ETA {eta}",
+        )
+        .expect("constant template")
+        .progress_chars("=> "),
+    );
+    let mut report = EvalReport {
+        task: plan.task.name(),
+        region: plan.region,
+        episodes: episodes.len(),
+        seed: plan.seed,
+        pushes: plan.pushes,
+        planner_rate_hz: plan.rate_hz,
+        model: plan.model.clone(),
+        settings,
+        interrupted: false,
+        planners: Vec::new(),
+        traces: Vec::new(),
+        outcomes: Vec::new(),
+    };
+    for &kind in &plan.planners {
+        bar.set_message(format!("{} {}", plan.task.name(), kind.name()));
+        let outcomes = run_planner(
+            setup,
+            kind,
+            &plan.model,
+            plan.task,
+            FixedWeights::default(),
+            &episodes,
+            &settings,
+            &bar,
+        )?;
+        report.interrupted |= outcomes.len() < episodes.len();
+        report
+            .planners
+            .push(PlannerFigures::of(kind, plan.task, &outcomes, &settings));
+        report
+            .traces
+            .push(outcomes.iter().map(|o| o.trace.clone()).collect());
+        report.outcomes.push(outcomes);
+    }
+    bar.finish_and_clear();
+    Ok(report)
+}
+
+impl EvalReport {
+    /// Writes `eval.md`, `eval.json`, `errors.svg` and `error-time.svg` into `dir`.
+    pub fn write_to(&self, dir: &Path) -> anyhow::Result<()> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        realtime::report::write_atomically(&dir.join("eval.md"), self.to_markdown().as_bytes())
+            .with_context(|| format!("writing {}", dir.join("eval.md").display()))?;
+        report::cli::write_json_to(Some(&dir.join("eval.json")), self)?;
+        self.plot_errors(&dir.join("errors.svg"))?;
+        self.plot_error_against_time(&dir.join("error-time.svg"))
+    }
+}
+
+/// The rows of `--all`: each task on the training region, reaching beyond it, and
+/// reaching with pushes.
+fn all_plans(args: &EvalArgs, rate_hz: f64) -> Vec<(&'static str, EvalPlan)> {
+    let plan = |task: TaskKind, region, pushes| EvalPlan {
+        task,
+        region,
+        targets: args.targets,
+        seed: args.seed,
+        pushes,
+        model: PathBuf::from(format!("models/qpnet-{}.safetensors", task.name())),
+        rate_hz,
+        seconds: args.seconds,
+        planners: args.planners.clone(),
+    };
+    vec![
+        ("reach", plan(TaskKind::Reach, GoalRegion::Training, false)),
+        ("reach-wide", plan(TaskKind::Reach, GoalRegion::Wide, false)),
+        (
+            "reach-pushes",
+            plan(TaskKind::Reach, GoalRegion::Training, true),
+        ),
+        ("pose", plan(TaskKind::Pose, GoalRegion::Training, false)),
+        (
+            "pose-pushes",
+            plan(TaskKind::Pose, GoalRegion::Training, true),
+        ),
+        (
+            "obstacle",
+            plan(TaskKind::Obstacle, GoalRegion::Training, false),
+        ),
+    ]
+}
+
+impl EvalArgs {
+    pub fn run(self) -> anyhow::Result<()> {
+        anyhow::ensure!(self.targets > 0, "--targets must be > 0");
+        anyhow::ensure!(
+            self.seconds.is_finite() && self.seconds > 0.0,
+            "--seconds {} must be > 0",
+            self.seconds
+        );
+        anyhow::ensure!(!self.planners.is_empty(), "--planners names none");
+        report::cli::warn_if_debug_build();
+        let setup = EvalSetup::load(
+            &self.urdf,
+            &self.planner_config,
+            &self.controller_config,
+            &self.scene,
+        )?;
+        let rate_hz = self.rate_hz.unwrap_or(setup.planner.timing.rate_hz);
+        // SAFETY: the handler only stores to an atomic.
+        unsafe {
+            libc::signal(libc::SIGINT, on_sigint as *const () as libc::sighandler_t);
+        }
+        if self.all {
+            let out = self
+                .out
+                .clone()
+                .context("--all writes a results file: give --out (e.g. RESULTS.md)")?;
+            anyhow::ensure!(
+                self.model.is_none(),
+                "--all evaluates models/qpnet-<task>.safetensors: no --model"
+            );
+            let figures_dir = out.with_extension("").with_file_name(format!(
+                "{}-figures",
+                out.file_stem()
+                    .and_then(|s| s.to_str())
+                    .unwrap_or("results")
+                    .to_lowercase()
+            ));
+            let mut reports = Vec::new();
+            for (name, plan) in all_plans(&self, rate_hz) {
+                let report = evaluate(&setup, &plan)?;
+                report.write_to(&figures_dir.join(name))?;
+                eprintln!("eval --all: {name} done");
+                reports.push((name, report));
+            }
+            let text = crate::results::results_markdown(
+                &self.command_line(),
+                &figures_dir,
+                &out,
+                &reports,
+            );
+            realtime::report::write_atomically(&out, text.as_bytes())
+                .with_context(|| format!("writing {}", out.display()))?;
+            println!("{text}");
+            return Ok(());
+        }
+        let task = self.task.kind();
+        let model = self.model.clone().unwrap_or_else(|| {
+            if setup.planner.task == task {
+                setup.planner.model.clone()
+            } else {
+                PathBuf::from(format!("models/qpnet-{}.safetensors", task.name()))
+            }
+        });
+        let plan = EvalPlan {
+            task,
+            region: self.region,
+            targets: self.targets,
+            seed: self.seed,
+            pushes: self.pushes,
+            model,
+            rate_hz,
+            seconds: self.seconds,
+            planners: self.planners.clone(),
+        };
+        let report = evaluate(&setup, &plan)?;
+        println!("{}", report.to_markdown());
+        if let Some(dir) = &self.out {
+            report.write_to(dir)?;
+            eprintln!(
+                "eval: wrote {}/eval.md, eval.json, errors.svg, error-time.svg",
+                dir.display()
+            );
+        }
+        Ok(())
+    }
+
+    /// The command as typed, for the results file.
+    fn command_line(&self) -> String {
+        format!(
+            "vocam eval --all --targets {} --seed {} --planners {} --seconds {}{} --out {}",
+            self.targets,
+            self.seed,
+            self.planners
+                .iter()
+                .map(|p| p.name())
+                .collect::<Vec<_>>()
+                .join(","),
+            self.seconds,
+            self.rate_hz
+                .map(|r| format!(" --rate-hz {r}"))
+                .unwrap_or_default(),
+            self.out
+                .as_ref()
+                .map(|p| p.display().to_string())
+                .unwrap_or_default()
+        )
+    }
+}

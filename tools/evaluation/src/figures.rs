@@ -1,0 +1,377 @@
+//! The figures of one planner over an evaluation's episodes, and the tables they make.
+
+use hdrhistogram::Histogram;
+use planner::goal::TaskKind;
+use realtime::{Percentiles, percentiles};
+use serde::Serialize;
+use shm_schema::messages::contact;
+
+use crate::closed_loop::{EpisodeOutcome, EpisodeSettings};
+use crate::planners::PlannerKind;
+
+/// Distribution of a sample.
+#[derive(Debug, Clone, Copy, Serialize, PartialEq, Default)]
+pub struct Stats {
+    pub count: usize,
+    pub mean: f64,
+    pub std: f64,
+    pub p50: f64,
+    pub p95: f64,
+    pub min: f64,
+    pub max: f64,
+}
+
+impl Stats {
+    pub fn of(values: &[f64]) -> Self {
+        if values.is_empty() {
+            return Self::default();
+        }
+        let mut sorted = values.to_vec();
+        sorted.sort_by(f64::total_cmp);
+        let n = sorted.len() as f64;
+        let mean = sorted.iter().sum::<f64>() / n;
+        let var = sorted.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
+        // Nearest rank.
+        let rank = |p: f64| sorted[((p * n).ceil() as usize).clamp(1, sorted.len()) - 1];
+        Self {
+            count: sorted.len(),
+            mean,
+            std: var.sqrt(),
+            p50: rank(0.5),
+            p95: rank(0.95),
+            min: sorted[0],
+            max: sorted[sorted.len() - 1],
+        }
+    }
+}
+
+/// Push recovery over the pushed episodes.
+#[derive(Debug, Clone, Serialize)]
+pub struct PushFigures {
+    pub episodes: usize,
+    /// Episodes within the reach threshold when the push began.
+    pub reached_before: usize,
+    /// Share of pushed episodes back within the reach threshold within the recovery time.
+    pub recovered: f64,
+    pub peak_deviation: Stats,
+    pub time_to_recover_s: Stats,
+}
+
+/// What the plant counted over all episodes.
+#[derive(Debug, Clone, Serialize)]
+pub struct SafetyFigures {
+    /// Steps with a contact, by kind ([`contact::NAMES`]).
+    pub contact_steps: [u64; contact::KINDS],
+    /// Episodes with any contact.
+    pub episodes_with_contact: usize,
+    pub joint_limit_steps: u64,
+    pub velocity_limit_steps: u64,
+    /// Largest joint acceleration over one step in any episode (rad/s^2).
+    pub max_acceleration: f64,
+}
+
+/// One planner's figures.
+#[derive(Debug, Clone, Serialize)]
+pub struct PlannerFigures {
+    pub planner: PlannerKind,
+    pub label: &'static str,
+    pub episodes: usize,
+    /// Share of episodes ending within 5 cm / 2 cm (and for a pose, the share ending within
+    /// 2 cm and 0.05 rad).
+    pub within_reached: f64,
+    pub within_precise: f64,
+    pub pose_within: Option<f64>,
+    pub final_error: Stats,
+    pub final_rotation: Option<Stats>,
+    /// Over the episodes that came within 5 cm / 2 cm (s).
+    pub time_to_reach_s: Stats,
+    pub time_to_precise_s: Stats,
+    /// Largest distance over the hold window (from 0.5 s after the first precise reach,
+    /// 2 s) (m).
+    pub hold_error: Stats,
+    /// Obstacle task: the smallest clearance per episode (m), the episodes in which a
+    /// watched frame entered the sphere, and MuJoCo's contact steps with it.
+    pub min_clearance: Option<Stats>,
+    pub entered_obstacle: usize,
+    pub safety: SafetyFigures,
+    pub plans: u64,
+    pub refusals: Vec<(&'static str, u64)>,
+    /// Share of controller steps in a hold (no plan to track).
+    pub hold_share: f64,
+    /// Planner compute per step (ns; episodes ran two at a time on two cores).
+    pub compute_ns: Percentiles,
+    pub push: Option<PushFigures>,
+    /// Final error per episode (m), for the plots.
+    pub final_errors: Vec<f64>,
+}
+
+impl PlannerFigures {
+    pub fn of(
+        planner: PlannerKind,
+        task: TaskKind,
+        outcomes: &[EpisodeOutcome],
+        settings: &EpisodeSettings,
+    ) -> Self {
+        let n = outcomes.len().max(1) as f64;
+        let share = |f: &dyn Fn(&EpisodeOutcome) -> bool| {
+            outcomes.iter().filter(|o| f(o)).count() as f64 / n
+        };
+        let collect = |f: &dyn Fn(&EpisodeOutcome) -> Option<f64>| -> Vec<f64> {
+            outcomes.iter().filter_map(f).collect()
+        };
+        let final_errors = collect(&|o| Some(o.final_distance));
+        let mut times =
+            Histogram::<u64>::new_with_bounds(1, 100_000_000_000, 3).expect("constant bounds");
+        let mut refusals: Vec<(&'static str, u64)> = Vec::new();
+        let mut contact_steps = [0; contact::KINDS];
+        let mut safety = SafetyFigures {
+            contact_steps,
+            episodes_with_contact: 0,
+            joint_limit_steps: 0,
+            velocity_limit_steps: 0,
+            max_acceleration: 0.0,
+        };
+        let mut hold_steps = 0;
+        let mut plans = 0;
+        for o in outcomes {
+            for ns in &o.compute_ns {
+                times.record((*ns).max(1)).ok();
+            }
+            for (why, count) in &o.refusals {
+                match refusals.iter_mut().find(|(r, _)| r == why) {
+                    Some((_, c)) => *c += count,
+                    None => refusals.push((why, *count)),
+                }
+            }
+            for (k, c) in o.safety.contact_steps.iter().enumerate() {
+                contact_steps[k] += c;
+            }
+            safety.episodes_with_contact += usize::from(o.safety.contact_steps_total() > 0);
+            safety.joint_limit_steps += o.safety.joint_limit_steps;
+            safety.velocity_limit_steps += o.safety.velocity_limit_steps;
+            safety.max_acceleration = o
+                .safety
+                .max_acceleration
+                .iter()
+                .copied()
+                .fold(safety.max_acceleration, f64::max);
+            hold_steps += o.hold_steps;
+            plans += o.plans;
+        }
+        safety.contact_steps = contact_steps;
+        let steps = (settings.seconds * 1000.0).round() * n;
+        let pushed: Vec<_> = outcomes.iter().filter_map(|o| o.push).collect();
+        let push = (!pushed.is_empty()).then(|| PushFigures {
+            episodes: pushed.len(),
+            reached_before: pushed.iter().filter(|p| p.reached_before).count(),
+            recovered: pushed
+                .iter()
+                .filter(|p| p.recovered_after_s.is_some())
+                .count() as f64
+                / pushed.len() as f64,
+            peak_deviation: Stats::of(&pushed.iter().map(|p| p.peak_deviation).collect::<Vec<_>>()),
+            time_to_recover_s: Stats::of(
+                &pushed
+                    .iter()
+                    .filter_map(|p| p.recovered_after_s)
+                    .collect::<Vec<_>>(),
+            ),
+        });
+        let clearances = collect(&|o| Some(o.min_clearance));
+        Self {
+            planner,
+            label: planner.label(),
+            episodes: outcomes.len(),
+            within_reached: share(&|o| o.final_distance <= settings.reached_m),
+            within_precise: share(&|o| o.final_distance <= settings.precise_m),
+            pose_within: (task == TaskKind::Pose).then(|| {
+                share(&|o| o.final_distance <= POSE_TARGET_M && o.final_rotation <= POSE_TARGET_RAD)
+            }),
+            final_error: Stats::of(&final_errors),
+            final_rotation: (task == TaskKind::Pose)
+                .then(|| Stats::of(&collect(&|o| Some(o.final_rotation)))),
+            time_to_reach_s: Stats::of(&collect(&|o| o.reached_at_s)),
+            time_to_precise_s: Stats::of(&collect(&|o| o.precise_at_s)),
+            hold_error: Stats::of(&collect(&|o| o.hold_error)),
+            min_clearance: (task == TaskKind::Obstacle).then(|| Stats::of(&clearances)),
+            entered_obstacle: clearances.iter().filter(|c| **c <= 0.0).count(),
+            safety,
+            plans,
+            refusals,
+            hold_share: hold_steps as f64 / steps.max(1.0),
+            compute_ns: percentiles(&times),
+            push,
+            final_errors,
+        }
+    }
+}
+
+/// The issue's pose target: within 2 cm and 0.05 rad.
+pub const POSE_TARGET_M: f64 = 0.02;
+pub const POSE_TARGET_RAD: f64 = 0.05;
+
+/// The paper's published figures (reaching in simulation, 1000 targets over the whole
+/// workspace including outside the training region): all reached, 8 cm mean, 3 cm std.
+pub const PAPER_REACH_MEAN_M: f64 = 0.08;
+pub const PAPER_REACH_STD_M: f64 = 0.03;
+
+fn cm(m: f64) -> String {
+    format!("{:.2}", 100.0 * m)
+}
+
+fn pct(share: f64) -> String {
+    format!("{:.1}%", 100.0 * share)
+}
+
+fn us(ns: u64) -> String {
+    format!("{:.0}", ns as f64 / 1000.0)
+}
+
+/// The main table: one row per planner (and the paper's row for reaching).
+pub fn main_table(task: TaskKind, rows: &[PlannerFigures]) -> String {
+    let mut out = String::from(
+        "| planner | episodes | within 5 cm | within 2 cm | final error mean (cm) | std | p50 | p95 | max | time to 5 cm p50 (s) | hold error p50 / p95 / max (cm) | compute p50 / p99 (us) |\n\
+         |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+    );
+    for r in rows {
+        let e = &r.final_error;
+        out.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.2} | {} / {} / {} ({} episodes) | {} / {} |\n",
+            r.label,
+            r.episodes,
+            pct(r.within_reached),
+            pct(r.within_precise),
+            cm(e.mean),
+            cm(e.std),
+            cm(e.p50),
+            cm(e.p95),
+            cm(e.max),
+            r.time_to_reach_s.p50,
+            cm(r.hold_error.p50),
+            cm(r.hold_error.p95),
+            cm(r.hold_error.max),
+            r.hold_error.count,
+            us(r.compute_ns.p50),
+            us(r.compute_ns.p99),
+        ));
+    }
+    if task == TaskKind::Reach {
+        out.push_str(&format!(
+            "| paper (published; simulation, 1000 targets) | 1000 | 100% | - | {} | {} | - | - | - | - | - | under 2 ms |\n",
+            cm(PAPER_REACH_MEAN_M),
+            cm(PAPER_REACH_STD_M)
+        ));
+    }
+    out
+}
+
+/// The task's own figures, the safety counters and the pushes.
+pub fn detail_table(task: TaskKind, rows: &[PlannerFigures]) -> String {
+    let mut out = String::new();
+    if task == TaskKind::Pose {
+        out.push_str(
+            "| planner | within 2 cm and 0.05 rad | final rotation mean (rad) | p50 | p95 | max |\n|---|---:|---:|---:|---:|---:|\n",
+        );
+        for r in rows {
+            let s = r.final_rotation.unwrap_or_default();
+            out.push_str(&format!(
+                "| {} | {} | {:.3} | {:.3} | {:.3} | {:.3} |\n",
+                r.label,
+                pct(r.pose_within.unwrap_or(0.0)),
+                s.mean,
+                s.p50,
+                s.p95,
+                s.max
+            ));
+        }
+        out.push('\n');
+    }
+    if task == TaskKind::Obstacle {
+        out.push_str(
+            "| planner | smallest clearance: worst (cm) | p50 (cm) | episodes entering the sphere | obstacle contact steps (MuJoCo) |\n|---|---:|---:|---:|---:|\n",
+        );
+        for r in rows {
+            let s = r.min_clearance.unwrap_or_default();
+            out.push_str(&format!(
+                "| {} | {} | {} | {} | {} |\n",
+                r.label,
+                cm(s.min),
+                cm(s.p50),
+                r.entered_obstacle,
+                r.safety.contact_steps[contact::OBSTACLE]
+            ));
+        }
+        out.push('\n');
+    }
+    out.push_str(
+        "| planner | contact steps table / floor / obstacle / self | episodes with contact | joint-limit steps | velocity-limit steps | largest acceleration (rad/s^2) | plans | refused | steps in hold |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+    );
+    for r in rows {
+        let c = r.safety.contact_steps;
+        let refused: u64 = r.refusals.iter().map(|(_, n)| n).sum();
+        out.push_str(&format!(
+            "| {} | {} / {} / {} / {} | {} | {} | {} | {:.1} | {} | {} | {} |\n",
+            r.label,
+            c[0],
+            c[1],
+            c[2],
+            c[3],
+            r.safety.episodes_with_contact,
+            r.safety.joint_limit_steps,
+            r.safety.velocity_limit_steps,
+            r.safety.max_acceleration,
+            r.plans,
+            refused,
+            pct(r.hold_share),
+        ));
+    }
+    for r in rows {
+        if !r.refusals.is_empty() {
+            let reasons: Vec<String> = r
+                .refusals
+                .iter()
+                .map(|(why, n)| format!("{why}: {n}"))
+                .collect();
+            out.push_str(&format!("\n{} refused: {}", r.label, reasons.join(", ")));
+        }
+    }
+    if rows.iter().any(|r| r.push.is_some()) {
+        out.push_str(
+            "\n\n| planner | pushed episodes | at the goal when pushed | recovered (within 5 cm within 2 s of the push's end, for good) | peak deviation p50 / max (cm) | time to recover p50 / max (s) |\n|---|---:|---:|---:|---:|---:|\n",
+        );
+        for r in rows {
+            if let Some(p) = &r.push {
+                out.push_str(&format!(
+                    "| {} | {} | {} | {} | {} / {} | {:.2} / {:.2} |\n",
+                    r.label,
+                    p.episodes,
+                    p.reached_before,
+                    pct(p.recovered),
+                    cm(p.peak_deviation.p50),
+                    cm(p.peak_deviation.max),
+                    p.time_to_recover_s.p50,
+                    p.time_to_recover_s.max,
+                ));
+            }
+        }
+    }
+    out.push('\n');
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stats_take_nearest_rank_percentiles() {
+        let values: Vec<f64> = (1..=100).map(f64::from).collect();
+        let s = Stats::of(&values);
+        assert_eq!(
+            (s.p50, s.p95, s.min, s.max, s.count),
+            (50.0, 95.0, 1.0, 100.0, 100)
+        );
+        assert!((s.mean - 50.5).abs() < 1e-12);
+        assert_eq!(Stats::of(&[]), Stats::default());
+    }
+}

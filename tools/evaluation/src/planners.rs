@@ -1,0 +1,299 @@
+//! The planners `vocam eval` compares, all behind one `plan` call and all through the
+//! planner's own QP and plan checks (`planner::mpc::MpcStep`), so they differ only in where
+//! the QP's cost comes from:
+//! - `network`: the task's QPNet predicts it (what the planner process runs);
+//! - `expert`: the bi-level optimiser finds it online from the measured state at every
+//!   planner step (the teacher the network imitates; with the obstacle task's via point, as
+//!   in data generation);
+//! - `fixed`: one hand-tuned cost (weights per kind of variable) pulling every knot to the
+//!   joint posture that inverse kinematics finds for the goal, at rest: what a QP-based MPC
+//!   does without a learned, state-dependent cost.
+
+use planner::goal::Goal;
+use planner::mpc::{MpcStep, Refusal};
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use robot_model::{Data, Jacobian, Model, Pose, forward_kinematics, frame_jacobian, pose_error};
+use shm_schema::messages::{JOINTS, Plan, RobotState};
+use trajectory_qp::qp::QpSpec;
+
+use learning::bilevel::{BilevelConfig, BilevelSolver, TaskLoss};
+use planner::surfaces::SupportSurfaces;
+
+/// Which planner an evaluation runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PlannerKind {
+    /// The QPNet + QP (the planner process's step).
+    Network,
+    /// The bi-level optimiser online at every planner step.
+    Expert,
+    /// A fixed hand-tuned QP cost towards the inverse-kinematics posture.
+    Fixed,
+}
+
+impl PlannerKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            PlannerKind::Network => "network",
+            PlannerKind::Expert => "expert",
+            PlannerKind::Fixed => "fixed",
+        }
+    }
+
+    /// The label in tables and plots.
+    pub fn label(self) -> &'static str {
+        match self {
+            PlannerKind::Network => "QPNet + QP",
+            PlannerKind::Expert => "bi-level expert (online)",
+            PlannerKind::Fixed => "fixed QP cost",
+        }
+    }
+}
+
+/// The fixed cost's weights: `w` of every position, velocity and acceleration entry (the
+/// QP's weight is `0.5 relu(w) + 1`), and of the last knot's position (the terminal one).
+/// Tuned by hand on the reaching task (`vocam eval --planner fixed`, 50 targets, seed 1;
+/// see RESULTS.md): stiffer pulls overshoot into the acceleration bounds and oscillate
+/// around the goal, softer ones stop short within the 6 s.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FixedWeights {
+    pub position: f64,
+    pub terminal_position: f64,
+    pub velocity: f64,
+    pub acceleration: f64,
+}
+
+impl Default for FixedWeights {
+    fn default() -> Self {
+        Self {
+            position: 40.0,
+            terminal_position: 200.0,
+            velocity: 8.0,
+            acceleration: 0.0,
+        }
+    }
+}
+
+/// Damped least-squares inverse kinematics of the flange, warm-started from the previous
+/// solution; joint positions kept inside the QP's knot limits.
+struct InverseKinematics {
+    data: Data,
+    jacobian: Jacobian,
+    q: Vec<f64>,
+    q_min: Vec<f64>,
+    q_max: Vec<f64>,
+}
+
+impl InverseKinematics {
+    const ITERATIONS: usize = 40;
+    const DAMPING: f64 = 1e-2;
+
+    fn new(model: &Model, spec: &QpSpec) -> Self {
+        let (q_min, q_max) = match &spec.knot_limits {
+            Some(l) => (l.q_min.clone(), l.q_max.clone()),
+            None => (
+                model.limits.iter().map(|l| l.lower).collect(),
+                model.limits.iter().map(|l| l.upper).collect(),
+            ),
+        };
+        Self {
+            data: Data::new(model),
+            jacobian: Jacobian::zeros(model.nv()),
+            q: Vec::new(),
+            q_min,
+            q_max,
+        }
+    }
+
+    /// The posture that puts the flange at `goal` (and its orientation, for a pose goal),
+    /// starting from the previous solution, or from `start` on the first call.
+    fn solve(&mut self, model: &Model, goal: &Goal, start: &[f64]) -> &[f64] {
+        if self.q.is_empty() {
+            self.q = start.to_vec();
+        }
+        let frame = model.tip_frame();
+        let desired = goal.orientation.map(|r| Pose::new(r, goal.position.into()));
+        for _ in 0..Self::ITERATIONS {
+            forward_kinematics(model, &mut self.data, &self.q);
+            frame_jacobian(model, &self.data, frame, &mut self.jacobian);
+            let current = self.data.frame_in_world[frame.0];
+            // The error and Jacobian rows: position only, or position and orientation (the
+            // pose error's angular part is in the flange's axes: turned into the world's).
+            let (error, rows): (Vec<f64>, usize) = match &desired {
+                None => {
+                    let e = nalgebra::Vector3::from(goal.position) - current.translation;
+                    (e.iter().copied().collect(), 3)
+                }
+                Some(d) => {
+                    let twist = pose_error(&current, d);
+                    let angular = current.rotation * twist.fixed_rows::<3>(3);
+                    let linear = d.translation - current.translation;
+                    (linear.iter().chain(angular.iter()).copied().collect(), 6)
+                }
+            };
+            let j = self.jacobian.rows(0, rows);
+            let e = nalgebra::DVector::from_vec(error);
+            if e.norm() < 1e-5 {
+                break;
+            }
+            let jjt =
+                j * j.transpose() + nalgebra::DMatrix::identity(rows, rows) * Self::DAMPING.powi(2);
+            let Some(y) = jjt.lu().solve(&e) else {
+                break;
+            };
+            let dq = j.transpose() * y;
+            let scale = (0.3 / dq.amax().max(1e-12)).min(1.0);
+            for (k, q) in self.q.iter_mut().enumerate() {
+                *q = (*q + scale * dq[k]).clamp(self.q_min[k], self.q_max[k]);
+            }
+        }
+        &self.q
+    }
+}
+
+/// One planner for an evaluation's episodes (one per worker thread).
+pub struct EvalPlanner {
+    kind: PlannerKind,
+    step: MpcStep,
+    robot: Model,
+    spec: QpSpec,
+    surfaces: SupportSurfaces,
+    expert: Option<BilevelSolver>,
+    task: Option<TaskLoss>,
+    via: Option<[f64; 3]>,
+    rng: StdRng,
+    fixed: FixedWeights,
+    ik: InverseKinematics,
+    w: Vec<f64>,
+    x_nom: Vec<f64>,
+}
+
+impl EvalPlanner {
+    /// `step` is the planner's step (its network, QP and checks; the network is used by
+    /// `network` only).
+    pub fn new(
+        kind: PlannerKind,
+        step: MpcStep,
+        robot: Model,
+        surfaces: SupportSurfaces,
+        fixed: FixedWeights,
+    ) -> anyhow::Result<Self> {
+        let spec = step.spec().clone();
+        let expert = match kind {
+            PlannerKind::Expert => {
+                Some(BilevelSolver::new(spec.clone(), BilevelConfig::default())?)
+            }
+            _ => None,
+        };
+        let n = spec.vars();
+        Ok(Self {
+            kind,
+            ik: InverseKinematics::new(&robot, &spec),
+            step,
+            robot,
+            spec,
+            surfaces,
+            expert,
+            task: None,
+            via: None,
+            rng: StdRng::seed_from_u64(0),
+            fixed,
+            w: vec![0.0; n],
+            x_nom: vec![0.0; n],
+        })
+    }
+
+    pub fn kind(&self) -> PlannerKind {
+        self.kind
+    }
+
+    /// Starts an episode towards `goal` (`via`: the obstacle task's via point, used by the
+    /// expert); `seed` seeds the expert's random initial weights.
+    pub fn begin_episode(
+        &mut self,
+        goal: &Goal,
+        via: Option<[f64; 3]>,
+        seed: u64,
+    ) -> anyhow::Result<()> {
+        self.rng = StdRng::seed_from_u64(seed);
+        self.via = via;
+        self.ik.q.clear();
+        if self.kind == PlannerKind::Expert {
+            self.task = Some(TaskLoss::for_goal(goal, &self.robot, self.surfaces)?);
+        }
+        Ok(())
+    }
+
+    /// Plans from `state` towards `goal` into `plan`; returns the compute time (ns).
+    pub fn plan(
+        &mut self,
+        state: &RobotState,
+        goal: &Goal,
+        plan: &mut Plan,
+    ) -> Result<u64, Refusal> {
+        let started = realtime::clock::monotonic_ns();
+        let mut clock = realtime::clock::monotonic_ns;
+        match self.kind {
+            PlannerKind::Network => {
+                self.step.plan(state, goal, plan, &mut clock)?;
+            }
+            PlannerKind::Expert => {
+                let (solver, task) = (
+                    self.expert.as_mut().expect("the expert has its solver"),
+                    self.task.as_mut().expect("begin_episode made the task"),
+                );
+                // As in data generation: aim at the via point until the flange passes it.
+                let goal_position = task.reach.goal;
+                if let Some(point) = self.via {
+                    task.reach.goal = point;
+                    if task.reach.distance(&self.robot, &state.q) < solver.config.via_reached {
+                        self.via = None;
+                    }
+                }
+                task.reach.goal = self.via.unwrap_or(goal_position);
+                let result =
+                    solver.solve_step(&self.robot, task, &state.q, &state.v, &mut self.rng);
+                task.reach.goal = goal_position;
+                let result = result.map_err(|_| Refusal::SolveFailed)?;
+                self.step.plan_from_cost(
+                    state,
+                    goal,
+                    &result.w,
+                    &result.x_nom,
+                    plan,
+                    &mut clock,
+                )?;
+            }
+            PlannerKind::Fixed => {
+                let q_goal: [f64; JOINTS] = {
+                    let q = self.ik.solve(&self.robot, goal, &state.q);
+                    std::array::from_fn(|j| q[j])
+                };
+                let spec = &self.spec;
+                let f = self.fixed;
+                for t in 0..=spec.steps {
+                    for (j, q_goal) in q_goal.iter().enumerate() {
+                        let (qi, vi) = (spec.q(t, j), spec.v(t, j));
+                        self.x_nom[qi] = *q_goal;
+                        self.w[qi] = if t == spec.steps {
+                            f.terminal_position
+                        } else {
+                            f.position
+                        };
+                        self.x_nom[vi] = 0.0;
+                        self.w[vi] = f.velocity;
+                        if t < spec.steps {
+                            let ai = spec.a(t, j);
+                            self.x_nom[ai] = 0.0;
+                            self.w[ai] = f.acceleration;
+                        }
+                    }
+                }
+                self.step
+                    .plan_from_cost(state, goal, &self.w, &self.x_nom, plan, &mut clock)?;
+            }
+        }
+        Ok(realtime::clock::monotonic_ns() - started)
+    }
+}

@@ -1,0 +1,233 @@
+//! The closed loop of `vocam eval` on MuJoCo: episodes are repeatable and independent of
+//! the threads that run them, the planners reach their goals, a push that drives the arm
+//! into the table is counted where it happens (the plant's states), and the closed-loop
+//! aggregation labels the states the network visited.
+
+use std::path::{Path, PathBuf};
+
+use evaluation::closed_loop::{EpisodeSettings, run_episode};
+use evaluation::episodes::draw_episodes;
+use evaluation::eval::{EvalSetup, run_planner};
+use evaluation::planners::{EvalPlanner, FixedWeights, PlannerKind};
+use indicatif::ProgressBar;
+use learning::datagen::{GoalRegion, in_training_region};
+use planner::goal::TaskKind;
+use plant_sim::scenario::Push;
+use plant_sim::scene::scene_model;
+use shm_schema::messages::contact;
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn setup() -> EvalSetup {
+    let r = repo();
+    EvalSetup::load(
+        &r.join("assets/iiwa14.urdf"),
+        &r.join("assets/planner.toml"),
+        &r.join("assets/controller.toml"),
+        &r.join("assets/scene.toml"),
+    )
+    .unwrap()
+}
+
+fn network(task: TaskKind) -> PathBuf {
+    repo().join(format!("models/qpnet-{}.safetensors", task.name()))
+}
+
+fn settings(seconds: f64) -> EpisodeSettings {
+    EpisodeSettings {
+        seconds,
+        ..EpisodeSettings::default()
+    }
+}
+
+fn planner(setup: &EvalSetup, kind: PlannerKind, task: TaskKind) -> EvalPlanner {
+    EvalPlanner::new(
+        kind,
+        setup.mpc_step(&network(task), task).unwrap(),
+        setup.robot.clone(),
+        setup.surfaces,
+        FixedWeights::default(),
+    )
+    .unwrap()
+}
+
+#[test]
+fn episodes_do_not_depend_on_the_threads_that_run_them() {
+    let setup = setup();
+    let episodes = draw_episodes(
+        TaskKind::Reach,
+        GoalRegion::Training,
+        4,
+        3,
+        false,
+        &setup.robot,
+        &setup.surfaces,
+    );
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            run_planner(
+                &setup,
+                PlannerKind::Network,
+                &network(TaskKind::Reach),
+                TaskKind::Reach,
+                FixedWeights::default(),
+                &episodes,
+                &settings(1.0),
+                &ProgressBar::hidden(),
+            )
+            .unwrap()
+        })
+    };
+    let (one, two) = (run(1), run(2));
+    assert_eq!(one.len(), 4);
+    for (a, b) in one.iter().zip(&two) {
+        assert_eq!(a.index, b.index);
+        assert_eq!(a.trace, b.trace, "episode {}", a.index);
+        assert_eq!(a.final_distance.to_bits(), b.final_distance.to_bits());
+        assert_eq!(a.plans, b.plans);
+    }
+    // Something happened: 5 planner steps in the simulated second (at 0, 0.2, ... 0.8 s),
+    // and the arm moved.
+    for o in &one {
+        assert_eq!(o.plans + o.refusals.iter().map(|(_, n)| n).sum::<u64>(), 5);
+        assert!(
+            o.trace.first() != o.trace.last(),
+            "episode {}: the arm never moved",
+            o.index
+        );
+    }
+}
+
+#[test]
+fn the_expert_reaches_its_goal_in_the_closed_loop_and_holds_there() {
+    let setup = setup();
+    let episodes = draw_episodes(
+        TaskKind::Reach,
+        GoalRegion::Training,
+        2,
+        5,
+        false,
+        &setup.robot,
+        &setup.surfaces,
+    );
+    let model = scene_model(&setup.urdf, &setup.scene).unwrap();
+    let mut expert = planner(&setup, PlannerKind::Expert, TaskKind::Reach);
+    for episode in &episodes {
+        let o = run_episode(
+            &model,
+            &setup.scene,
+            &setup.robot,
+            &setup.controller,
+            &settings(4.0),
+            &mut expert,
+            episode,
+        )
+        .unwrap();
+        assert!(
+            o.final_distance < 0.02,
+            "episode {}: ended {:.3} m away",
+            episode.index,
+            o.final_distance
+        );
+        let reached = o.precise_at_s.expect("came within 2 cm");
+        assert!(reached < 4.0);
+        assert!(o.hold_error.unwrap() < 0.05);
+        assert_eq!(o.safety.contact_steps_total(), 0);
+        assert_eq!(o.safety.joint_limit_steps, 0);
+    }
+}
+
+#[test]
+fn a_push_into_the_table_is_counted_from_the_plants_states() {
+    let setup = setup();
+    let mut episodes = draw_episodes(
+        TaskKind::Reach,
+        GoalRegion::Training,
+        1,
+        9,
+        false,
+        &setup.robot,
+        &setup.surfaces,
+    );
+    let model = scene_model(&setup.urdf, &setup.scene).unwrap();
+    let mut fixed = planner(&setup, PlannerKind::Fixed, TaskKind::Reach);
+    // A goal just above the table's margin, and a hard shove down on the wrist once the arm is there.
+    let episode = &mut episodes[0];
+    episode.goal.position = [0.6, 0.0, 0.36];
+    episode.goal_position = episode.goal.position;
+    let calm = run_episode(
+        &model,
+        &setup.scene,
+        &setup.robot,
+        &setup.controller,
+        &settings(3.0),
+        &mut fixed,
+        episode,
+    )
+    .unwrap();
+    assert_eq!(
+        calm.safety.contact_steps[contact::TABLE],
+        0,
+        "without the push the arm stays off the table"
+    );
+    episode.push = Some(Push {
+        start_s: 2.0,
+        duration_s: 0.5,
+        body: "iiwa_link_7".into(),
+        force: [0.0, 0.0, -400.0],
+        torque: [0.0; 3],
+    });
+    let pushed = run_episode(
+        &model,
+        &setup.scene,
+        &setup.robot,
+        &setup.controller,
+        &settings(3.0),
+        &mut fixed,
+        episode,
+    )
+    .unwrap();
+    assert!(
+        pushed.safety.contact_steps[contact::TABLE] > 0,
+        "the shove put the arm on the table: {:?}",
+        pushed.safety
+    );
+    let (when, _) = pushed.first_violation.expect("a violation was counted");
+    assert!(
+        when >= 2.0,
+        "nothing before the push: first violation at {when} s"
+    );
+    let p = pushed.push.expect("a pushed episode has a push outcome");
+    assert!(p.peak_deviation > 0.05);
+}
+
+#[test]
+fn wide_goals_lie_beyond_the_training_region_and_inside_the_planners_workspace() {
+    let setup = setup();
+    for task in [TaskKind::Reach, TaskKind::Pose] {
+        for e in draw_episodes(
+            task,
+            GoalRegion::Wide,
+            50,
+            11,
+            false,
+            &setup.robot,
+            &setup.surfaces,
+        ) {
+            let p = e.goal.position;
+            assert!(!in_training_region(&p.into()), "{task:?} goal {p:?}");
+            assert_eq!(
+                setup.planner.workspace.check(&p),
+                Ok(()),
+                "{task:?} goal {p:?}"
+            );
+            assert!(setup.surfaces.is_clear(&p.into()));
+        }
+    }
+}
