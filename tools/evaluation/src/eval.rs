@@ -506,7 +506,13 @@ fn all_plans(args: &EvalArgs, rate_hz: f64) -> Vec<(&'static str, EvalPlan)> {
         targets: args.targets,
         seed: args.seed,
         pushes,
-        model: PathBuf::from(format!("models/qpnet-{}.safetensors", task.name())),
+        model: PathBuf::from(match task {
+            // The DAgger reaching network: better in every figure of RESULTS.md, not yet the
+            // planner's default (its first plan after a brake release makes the arm
+            // accelerate past the plans' bound: MODELS.md).
+            TaskKind::Reach => "models/qpnet-reach-dagger.safetensors".to_string(),
+            _ => format!("models/qpnet-{}.safetensors", task.name()),
+        }),
         rate_hz,
         seconds: args.seconds,
         planners: args.planners.clone(),

@@ -57,14 +57,16 @@ impl Default for FineTuneConfig {
 }
 
 /// One epoch's figures. Epoch 0 is the start: its `train_task_loss` is the expert's, the
-/// mean task loss of the labels' costs on the validation samples.
+/// median task loss of the labels' costs on the validation samples. Validation losses are
+/// medians: the surfaces' exponential barrier makes a few states' losses astronomical
+/// (states the closed loop visited near the table), which would swamp a mean.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FineTuneEpoch {
     pub epoch: usize,
     /// Mean task loss of the network's plans over the training samples (before each step).
     pub train_task_loss: f64,
-    /// On the validation samples: the mean task loss, and the mean distance of the flange
-    /// at the plan's last knot from the goal (m).
+    /// On the validation samples: the median task loss, and the mean distance of the
+    /// flange at the plan's last knot from the goal (m).
     pub validation_task_loss: f64,
     pub validation_final_distance: f64,
     /// L1 of the normalised outputs against the labels (as `vocam train qpnet` reports).
@@ -250,7 +252,7 @@ pub fn fine_tune(
     };
     let mut current = init.clone();
     let evaluate = |net: &TunedNet, current: &QpNet| -> Result<(f64, f64, f64), TrainError> {
-        let mut sums = (0.0, 0.0, 0usize);
+        let (mut losses, mut distance_sum) = (Vec::new(), 0.0);
         let mut l1 = (0.0, 0usize);
         for chunk in val_rows.chunks(cfg.batch_size.max(2)) {
             let pred = net.forward(&inputs_of(chunk)?)?;
@@ -273,13 +275,12 @@ pub fn fine_tune(
                     .into_iter()
                     .flatten()
             {
-                sums.0 += loss;
-                sums.1 += distance;
-                sums.2 += 1;
+                losses.push(loss);
+                distance_sum += distance;
             }
         }
-        let k = sums.2.max(1) as f64;
-        Ok((sums.0 / k, sums.1 / k, l1.0 / l1.1.max(1) as f64))
+        let k = losses.len().max(1) as f64;
+        Ok((median(losses), distance_sum / k, l1.0 / l1.1.max(1) as f64))
     };
     // Before any step: the network as it starts, and the expert's own costs (the labels).
     let (start_loss, start_distance, start_l1) = evaluate(&net, &current)?;
@@ -298,10 +299,9 @@ pub fn fine_tune(
             )
         })
         .collect::<Vec<_>>();
-    let k = labels.len().max(1) as f64;
     on_epoch(&FineTuneEpoch {
         epoch: 0,
-        train_task_loss: labels.iter().map(|l| l.0).sum::<f64>() / k,
+        train_task_loss: median(labels.iter().map(|l| l.0).collect()),
         validation_task_loss: start_loss,
         validation_final_distance: start_distance,
         validation_l1: start_l1,
@@ -374,4 +374,13 @@ pub fn fine_tune(
         cfg.seed
     ));
     Ok(tuned)
+}
+
+/// The median of `values` (0 when empty).
+fn median(mut values: Vec<f64>) -> f64 {
+    if values.is_empty() {
+        return 0.0;
+    }
+    values.sort_by(f64::total_cmp);
+    values[values.len() / 2]
 }
