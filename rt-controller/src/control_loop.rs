@@ -355,11 +355,6 @@ impl ControlLoop {
         Ok(true)
     }
 
-    /// Transfers that failed and were survived so far.
-    pub fn transfer_errors(&self) -> u64 {
-        self.faults.total()
-    }
-
     /// The test hook of [`realtime::setup::DIE_IN_TRANSFER_VAR`]: receives the next robot
     /// state and, holding the sample, ends the process with SIGKILL (or stops waiting when
     /// the link says stop).

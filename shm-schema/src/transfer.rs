@@ -131,11 +131,6 @@ impl TransferFaults {
     pub fn total(&self) -> u64 {
         self.total
     }
-
-    /// How long failures must persist to be fatal.
-    pub fn give_up_ns(&self) -> u64 {
-        self.give_up_ns
-    }
 }
 
 /// A process's survived failures as its main thread sees them (one per process: loops on
