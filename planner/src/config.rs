@@ -316,9 +316,7 @@ impl PlannerConfig {
                 "must be finite",
             ));
         }
-        let model = raw
-            .model
-            .unwrap_or_else(|| PathBuf::from(format!("models/qpnet-{}.safetensors", task.name())));
+        let model = raw.model.unwrap_or_else(|| task.default_model());
         Ok(Self {
             task,
             model,

@@ -34,6 +34,12 @@ impl TaskKind {
         Self::ALL.into_iter().find(|k| k.name() == name)
     }
 
+    /// The committed network for the task, relative to the repository (the working
+    /// directory of every command and process).
+    pub fn default_model(self) -> std::path::PathBuf {
+        format!("models/qpnet-{}.safetensors", self.name()).into()
+    }
+
     /// Numbers the goal adds to the network input.
     pub fn goal_width(self) -> usize {
         match self {

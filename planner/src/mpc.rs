@@ -22,7 +22,7 @@ use trajectory_qp::qp::{QpError, QpSpec};
 
 use crate::config::Workspace;
 use crate::goal::{Goal, TaskKind};
-use crate::obstacle::{MissingFrames, ObstacleClearance};
+use crate::obstacle::{MissingFrames, ObstacleClearance, knot_enters};
 use crate::qpnet::QpNet;
 use crate::surfaces::SupportSurfaces;
 
@@ -257,17 +257,20 @@ impl MpcStep {
             self.clearance.obstacles[0] = (o.centre, [o.radius; 3]);
         }
         let (mut below_surface, mut enters_obstacle) = (false, false);
-        let mut start = f64::INFINITY;
+        let (mut start, mut start_outside) = (f64::INFINITY, f64::INFINITY);
         for t in 0..=steps {
             self.clearance.place(&self.robot, &plan.q[t]);
             let above = self.clearance.surface_clearance(&self.surfaces);
+            let outside = match goal.obstacle {
+                Some(_) => self.clearance.obstacle_clearance(),
+                None => f64::INFINITY,
+            };
             if t == 0 {
-                start = above;
+                (start, start_outside) = (above, outside);
             } else {
                 below_surface |= self.surfaces.knot_goes_below(start, above);
+                enters_obstacle |= knot_enters(start_outside, outside);
             }
-            enters_obstacle |=
-                goal.obstacle.is_some() && self.clearance.obstacle_clearance() <= 0.0;
         }
         if below_surface {
             return Err(Refusal::PlanBelowSurface);

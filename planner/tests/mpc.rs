@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use planner::config::{BEYOND_REACH, PlannerConfig, TOO_CLOSE, TOO_LOW};
 use planner::goal::{Goal, Sphere};
 use planner::mpc::{BOUND_TOLERANCE, Refusal};
+use planner::obstacle::{ObstacleClearance, knot_enters};
 use planner::process::{PlannerProcessError, load_step};
 use planner::surfaces::SupportSurfaces;
 use rand::rngs::StdRng;
@@ -136,16 +137,42 @@ fn bad_states_and_goals_are_refused_with_the_reason() {
     assert_eq!(plan.knots, 1);
     assert!(step.plan(&good, &goal, &mut plan, &mut clock).is_ok());
     // A plan that would put the arm inside an obstacle is not let out. (The reaching
-    // network ignores obstacles; the check does not.)
-    let mut around_flange = goal;
-    around_flange.obstacle = Some(Sphere {
-        centre: [0.67, 0.0, 0.58],
-        radius: 0.1,
+    // network ignores obstacles; the check does not.) The sphere lies just ahead of where
+    // the plan from a swinging arm takes the flange, clear of the arm where it starts.
+    let swinging = state(good.q, [0.8, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    assert!(step.plan(&swinging, &goal, &mut plan, &mut clock).is_ok());
+    let robot = robot_model::Model::from_urdf_file(repo().join("assets/iiwa14.urdf")).unwrap();
+    let mut data = robot_model::Data::new(&robot);
+    let mut flange_at = |q: &[f64; 7]| {
+        robot_model::forward_kinematics(&robot, &mut data, q);
+        data.frame_in_world[robot.tip_frame().0].translation
+    };
+    let (from, to) = (
+        flange_at(&plan.q[0]),
+        flange_at(&plan.q[plan.knots as usize - 1]),
+    );
+    let radius = 0.03;
+    let centre = to + (to - from).normalize() * radius;
+    let mut ahead = goal;
+    ahead.obstacle = Some(Sphere {
+        centre: centre.into(),
+        radius,
     });
+    let mut check = ObstacleClearance::new(&robot, vec![(centre.into(), [radius; 3])]).unwrap();
+    assert!(
+        check.clearance(&robot, &swinging.q) > 0.0,
+        "the arm starts clear"
+    );
     assert_eq!(
-        step.plan(&good, &around_flange, &mut plan, &mut clock),
+        step.plan(&swinging, &ahead, &mut plan, &mut clock),
         Err(Refusal::PlanEntersObstacle)
     );
+    // An arm already inside an obstacle (pushed there) is not held there: a plan that goes
+    // no deeper is let out, one that goes deeper is not.
+    assert!(!knot_enters(-0.02, -0.01));
+    assert!(!knot_enters(0.05, 0.01));
+    assert!(knot_enters(-0.01, -0.02));
+    assert!(knot_enters(0.05, 0.0));
     let mut far = goal;
     far.obstacle = Some(Sphere {
         centre: [-0.6, 0.0, 0.3],
@@ -254,7 +281,7 @@ fn bad_settings_are_refused_with_the_field_named() {
     let text = std::fs::read_to_string(repo().join("assets/planner.toml")).unwrap();
     let path = Path::new("planner.toml");
     for (from, to, field) in [
-        ("rate_hz = 5.0", "rate_hz = 0.5", "loop.rate_hz"),
+        ("rate_hz = 50.0", "rate_hz = 0.5", "loop.rate_hz"),
         ("budget_ms = 2.0", "budget_ms = -1.0", "limits.budget_ms"),
         ("task = \"reach\"", "task = \"fly\"", "task"),
         (
@@ -289,7 +316,7 @@ fn bad_settings_are_refused_with_the_field_named() {
     assert!(err.to_string().contains("extra"), "{err}");
     let config = PlannerConfig::from_toml(&text, path).unwrap();
     assert_eq!(config.model, Path::new("models/qpnet-reach.safetensors"));
-    assert_eq!(config.period_ns(), Some(200_000_000));
+    assert_eq!(config.period_ns(), Some(20_000_000));
     // The QP's knot limits are the URDF's (joint 6's narrowed by its override) less the
     // margins.
     let robot = robot_model::Model::from_urdf_file(repo().join("assets/iiwa14.urdf")).unwrap();

@@ -27,7 +27,7 @@ pub use error::ModelError;
 pub use kinematics::{
     forward_kinematics, frame_jacobian, frame_linear_velocity_dq, frame_velocity,
 };
-pub use model::{Body, Data, Frame, FrameId, JointLimits, Model};
+pub use model::{Body, Collision, Data, Frame, FrameId, JointLimits, Model, Shape};
 pub use pose::{Pose, Twist, pose_error, se3_exp, se3_log, se3_log_jacobian};
 
 /// A 6 x nv Jacobian, rows `[linear; angular]`.

@@ -1,5 +1,6 @@
-//! The immutable robot [`Model`] (tree of moving bodies, named frames, joint limits) and the
-//! preallocated [`Data`] workspace that the algorithms write into.
+//! The immutable robot [`Model`] (tree of moving bodies, named frames, joint limits, the
+//! links' primitive collision shapes) and the preallocated [`Data`] workspace that the
+//! algorithms write into.
 
 use nalgebra::{DMatrix, Matrix3, Vector3};
 
@@ -49,6 +50,26 @@ pub struct Frame {
     pub placement: Pose,
 }
 
+/// A primitive collision shape of the URDF (`<collision>`), fixed to the frame of its link.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Collision {
+    /// The frame of the link the shape belongs to.
+    pub frame: FrameId,
+    /// Placement of the shape in that frame (a cylinder's or capsule's axis is its z).
+    pub placement: Pose,
+    pub shape: Shape,
+}
+
+/// The URDF's primitive shapes (m). Meshes are not kept: checks built on these shapes see
+/// only the primitives.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Shape {
+    Sphere { radius: f64 },
+    Cylinder { radius: f64, length: f64 },
+    Capsule { radius: f64, length: f64 },
+    Box { size: [f64; 3] },
+}
+
 /// Immutable description of a fixed-base robot: build it once with
 /// [`Model::from_urdf_file`] or [`Model::from_urdf_str`].
 #[derive(Debug, Clone)]
@@ -63,6 +84,8 @@ pub struct Model {
     pub damping: Vec<f64>,
     /// Gravity in world coordinates (m/s^2).
     pub gravity: Vector3<f64>,
+    /// The links' primitive collision shapes, in file order.
+    pub collisions: Vec<Collision>,
 }
 
 impl Model {

@@ -8,7 +8,7 @@ use nalgebra::{Matrix3, Vector3};
 use urdf_rs::{JointType, Robot};
 
 use crate::error::ModelError;
-use crate::model::{Body, Frame, JointLimits, Model};
+use crate::model::{Body, Collision, Frame, FrameId, JointLimits, Model, Shape};
 use crate::pose::Pose;
 
 impl Model {
@@ -83,6 +83,7 @@ impl<'a> Builder<'a> {
                 limits: Vec::new(),
                 damping: Vec::new(),
                 gravity: Vector3::new(0.0, 0.0, -9.81),
+                collisions: Vec::new(),
             },
             mass: Vec::new(),
             children: HashMap::new(),
@@ -208,6 +209,7 @@ impl<'a> Builder<'a> {
             parent: body,
             placement,
         });
+        self.link_collisions(link, FrameId(self.model.frames.len() - 1))?;
         // Checked even for the root, whose mass the fixed base carries and is then dropped.
         if let Some((mass, com, inertia)) = self.link_inertia(link)?
             && let Some(b) = body
@@ -274,6 +276,52 @@ impl<'a> Builder<'a> {
                     });
                 }
             }
+        }
+        Ok(())
+    }
+
+    /// Adds the primitive collision shapes of `link` (on its `frame`), each checked finite
+    /// and positive.
+    fn link_collisions(&mut self, link: &urdf_rs::Link, frame: FrameId) -> Result<(), ModelError> {
+        for (i, collision) in link.collision.iter().enumerate() {
+            let element = format!("link '{}' collision {}", link.name, i + 1);
+            self.check_finite(&element, "origin xyz", &collision.origin.xyz.0)?;
+            self.check_finite(&element, "origin rpy", &collision.origin.rpy.0)?;
+            let (shape, sizes): (Shape, Vec<f64>) = match &collision.geometry {
+                urdf_rs::Geometry::Sphere { radius } => {
+                    (Shape::Sphere { radius: *radius }, vec![*radius])
+                }
+                urdf_rs::Geometry::Cylinder { radius, length } => (
+                    Shape::Cylinder {
+                        radius: *radius,
+                        length: *length,
+                    },
+                    vec![*radius, *length],
+                ),
+                urdf_rs::Geometry::Capsule { radius, length } => (
+                    Shape::Capsule {
+                        radius: *radius,
+                        length: *length,
+                    },
+                    vec![*radius, *length],
+                ),
+                urdf_rs::Geometry::Box { size } => (Shape::Box { size: size.0 }, size.0.to_vec()),
+                urdf_rs::Geometry::Mesh { .. } => continue,
+            };
+            self.check_finite(&element, "geometry", &sizes)?;
+            if sizes.iter().any(|s| *s < 0.0) {
+                return Err(self.invalid(
+                    &element,
+                    "geometry",
+                    format!("{sizes:?}"),
+                    "must be >= 0",
+                ));
+            }
+            self.model.collisions.push(Collision {
+                frame,
+                placement: Pose::from_xyz_rpy(collision.origin.xyz.0, collision.origin.rpy.0),
+                shape,
+            });
         }
         Ok(())
     }

@@ -47,6 +47,15 @@ fn structure_matches_the_description() {
     assert_eq!(m.damping, vec![0.5; 7]);
     // Link 7 (1.2 kg) carries the massless flange frame: its mass is unchanged.
     assert_eq!(m.bodies[6].mass, 1.2);
+    // Every link from the base to link 7 has its collision cylinder.
+    let with_shapes: Vec<_> = m
+        .collisions
+        .iter()
+        .map(|c| m.frame(c.frame).name.as_str())
+        .collect();
+    for link in ["iiwa_link_0", "iiwa_link_3", "iiwa_link_7"] {
+        assert!(with_shapes.contains(&link), "{link}: {with_shapes:?}");
+    }
 }
 
 #[test]

@@ -1,7 +1,7 @@
 //! Every kind of malformed or unsupported URDF is refused with its own error, naming the
 //! description and the element at fault.
 
-use robot_model::{Model, ModelError};
+use robot_model::{Model, ModelError, Shape};
 
 const INERTIAL: &str = r#"<inertial><mass value="1"/><inertia ixx="0.1" ixy="0" ixz="0" iyy="0.1" iyz="0" izz="0.1"/></inertial>"#;
 
@@ -171,6 +171,44 @@ fn non_finite_values_and_inverted_limits() {
         ),
         "{err}"
     );
+}
+
+#[test]
+fn collision_shapes_are_kept_on_their_links_frames_and_bad_sizes_refused() {
+    let collision = |geometry: &str| {
+        format!(
+            r#"<link name="b">{INERTIAL}<collision><origin xyz="0 0 0.1" rpy="0 0 0"/><geometry>{geometry}</geometry></collision><collision><geometry><mesh filename="b.stl"/></geometry></collision></link>"#
+        )
+    };
+    let m = parse(&two_link(&collision(
+        r#"<cylinder radius="0.05" length="0.2"/>"#,
+    )))
+    .unwrap();
+    // The mesh is not kept; the cylinder is, on link b's frame, 0.1 m along its z.
+    assert_eq!(m.collisions.len(), 1, "{:?}", m.collisions);
+    let c = m.collisions[0];
+    assert_eq!(m.frame(c.frame).name, "b");
+    assert_eq!(
+        c.placement.translation,
+        nalgebra::Vector3::new(0.0, 0.0, 0.1)
+    );
+    assert_eq!(
+        c.shape,
+        Shape::Cylinder {
+            radius: 0.05,
+            length: 0.2
+        }
+    );
+    for bad in [
+        r#"<cylinder radius="-0.05" length="0.2"/>"#,
+        r#"<sphere radius="NaN"/>"#,
+    ] {
+        let err = parse(&two_link(&collision(bad))).unwrap_err();
+        assert!(
+            matches!(err, ModelError::InvalidValue { field: "geometry", ref element, .. } if element == "link 'b' collision 1"),
+            "{bad}: {err}"
+        );
+    }
 }
 
 #[test]

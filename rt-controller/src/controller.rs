@@ -14,6 +14,14 @@
 //!   enough for joint 1 over-corrects that mode each step (measured: an oscillation growing
 //!   to 5000 rad/s^2 within 0.2 s). Through the mass matrix every mode gets the same
 //!   closed loop, `kd * period` far below the sampling's bound.
+//! - Into tracking from the hold, the plan's clock may start at the state the controller
+//!   first tracks it from instead: while the planner computed, the hold kept the arm where
+//!   it was (at rest, mostly), not moving as the plan does. Read on its own clock the plan
+//!   would be a planner's latency ahead of the arm from its first cycle, and the PD's
+//!   catch-up would accelerate the arm beyond the plan (measured: 6% beyond a plan at its
+//!   bound, for 1.5 ms of latency). Of the two readings, the one closer to the arm (the
+//!   smaller PD correction) is kept for that plan; plans that arrive while tracking follow
+//!   their own clock, as the arm did.
 //! - Hold (no plan, or the plan has run out): a controlled stop. From the position and
 //!   velocity the hold began with, each joint slows at its `hold.deceleration` to rest
 //!   ([`StopProfile`]), tracked with inverse dynamics and the hold gains; then a damped
@@ -27,8 +35,12 @@
 //!   old state; the command is the hold at the last known position with zero velocity.
 //! - Rejected input: a state or plan with NaN/inf or impossible sizes is counted and
 //!   ignored; the last good behaviour goes on.
-//! - Every mode change blends the torque over `blend_cycles`, and while blending the
-//!   command changes by at most `max_torque_step` per cycle.
+//! - A mode change blends the torque over `blend_cycles`, and while blending the command
+//!   changes by at most `max_torque_step` per cycle; except from the hold into tracking.
+//!   That plan starts at a state of the hold's own motion, so its torque differs only by
+//!   its acceleration, a step no larger than the one at each of its knots; a blend would
+//!   make the arm lag the plan, and the PD then catches up harder than the plan accelerates
+//!   (measured: 4.1 rad/s^2 against a plan at its 2.5 bound, right after a brake release).
 //!
 //! A cycle allocates nothing.
 
@@ -267,6 +279,33 @@ pub fn interpolate(plan: &Plan, t: f64) -> Option<Desired> {
     })
 }
 
+/// The clock shift (ns) that reads a plan entered from the hold closest to the arm's
+/// `state`: 0 (its own clock) or the time since its state (its first knot now), whichever
+/// needs the smaller PD correction `kp e + kd e_dot` (largest over the joints). A plan
+/// already past its horizon on its own clock has run out and stays so (0).
+fn clock_shift_closer_to(
+    plan: &Plan,
+    state: &RobotState,
+    (kp, kd): ([f64; JOINTS], [f64; JOINTS]),
+) -> i64 {
+    let elapsed_ns = state.sim_time_ns as i64 - plan.state_sim_time_ns as i64;
+    if elapsed_ns <= 0 {
+        return 0;
+    }
+    let correction = |d: Desired| {
+        (0..JOINTS)
+            .map(|j| (kp[j] * (d.q[j] - state.q[j]) + kd[j] * (d.v[j] - state.v[j])).abs())
+            .fold(0.0, f64::max)
+    };
+    match (
+        interpolate(plan, 0.0),
+        interpolate(plan, elapsed_ns as f64 * 1e-9),
+    ) {
+        (Some(first), Some(own)) if correction(first) < correction(own) => elapsed_ns,
+        _ => 0,
+    }
+}
+
 /// Checks a plan's numbers; `Ok` means it may be tracked.
 pub fn validate_plan(plan: &Plan) -> Result<(), Reason> {
     let knots = plan.knots as usize;
@@ -304,6 +343,8 @@ pub struct Controller {
     state: Option<RobotState>,
     cycles_since_state: u64,
     plan: Option<Plan>,
+    /// How much later than its own clock the plan is read (ns): see the module's doc.
+    plan_clock_shift_ns: i64,
     mode: Mode,
     hold: StopProfile,
     /// Simulated time of the latest state on which the plant's brakes held the arm: plans
@@ -342,6 +383,7 @@ impl Controller {
             state: None,
             cycles_since_state: 0,
             plan: None,
+            plan_clock_shift_ns: 0,
             mode: Mode::Hold,
             hold: StopProfile::at_rest([0.0; JOINTS], 0),
             braked_at_ns: None,
@@ -462,6 +504,7 @@ impl Controller {
             match checked {
                 Ok(()) => {
                     self.plan = Some(*plan);
+                    self.plan_clock_shift_ns = 0;
                     self.rejecting_plans = false;
                     fresh_plan = true;
                 }
@@ -515,13 +558,22 @@ impl Controller {
             fresh_plan = false;
             dropped_plan = true;
         }
+        if fresh_plan
+            && !stale
+            && self.mode == Mode::Hold
+            && let Some(plan) = &self.plan
+        {
+            self.plan_clock_shift_ns = clock_shift_closer_to(plan, &state, self.track_gains);
+        }
         // The plan, read at the time of the state it is tracked against.
         self.desired = if stale {
             None
         } else {
             self.plan.as_ref().and_then(|plan| {
                 // In integer ns, so the watchdog fires on an exact cycle.
-                let elapsed_ns = state.sim_time_ns as i64 - plan.state_sim_time_ns as i64;
+                let elapsed_ns = state.sim_time_ns as i64
+                    - plan.state_sim_time_ns as i64
+                    - self.plan_clock_shift_ns;
                 let horizon_ns = (horizon_s(plan) * 1e9).round() as i64;
                 let grace_ns = (self.config.watchdog.plan_grace_cycles * self.period_ns) as i64;
                 // Within the grace period past the horizon, the last knot is held.
@@ -572,8 +624,9 @@ impl Controller {
             if let Some(prev) = self.tau_prev {
                 // No blend from a command the brakes overrode: the plant did not apply it,
                 // and blending from it would push the arm as it was pushed before the brakes.
+                // None into tracking from the hold either (see the module's doc).
                 self.blend_from = prev;
-                self.blend_left = if braked {
+                self.blend_left = if braked || (self.mode == Mode::Hold && mode == Mode::Track) {
                     0
                 } else {
                     self.config.watchdog.blend_cycles

@@ -162,7 +162,7 @@ fn the_arm_tracks_replanned_plans_within_tolerance() {
 }
 
 #[test]
-fn a_plan_that_runs_out_ends_in_a_hold_and_a_fresh_plan_blends_back() {
+fn a_plan_that_runs_out_ends_in_a_blended_hold_and_a_fresh_plan_is_tracked_at_once() {
     let w = world();
     let mut plant = w.plant();
     let mut controller = w.controller();
@@ -171,6 +171,7 @@ fn a_plan_that_runs_out_ends_in_a_hold_and_a_fresh_plan_blends_back() {
     let mut events = Vec::new();
     let plan = plan_from(plant.state(), 1, 0.05, 16, swing); // 0.75 s = 750 cycles
     let mut modes = Vec::new();
+    let mut blending = Vec::new();
     let mut taus: Vec<[f64; JOINTS]> = Vec::new();
     for k in 0..1500u64 {
         // The plan arrives once; a second one at cycle 1200.
@@ -182,6 +183,7 @@ fn a_plan_that_runs_out_ends_in_a_hold_and_a_fresh_plan_blends_back() {
         let offered = if k == 0 { Some(plan) } else { fresh };
         let command = cycle(&mut controller, &mut plant, offered.as_ref(), &mut events).unwrap();
         modes.push(controller.mode());
+        blending.push(controller.blending());
         taus.push(command.tau);
     }
     // Track while the plan lasts (states 0..=750 are within its 0.75 s), then hold.
@@ -202,20 +204,85 @@ fn a_plan_that_runs_out_ends_in_a_hold_and_a_fresh_plan_blends_back() {
             (1200, Mode::Track, Reason::FreshPlan)
         ]
     );
-    // No torque step beyond the bound around either change, and the blends end.
-    for start in [751usize, 1200] {
-        for k in start..start + blend as usize + 5 {
-            for j in 0..JOINTS {
-                let d = (taus[k][j] - taus[k - 1][j]).abs();
-                assert!(
-                    d <= step[j] + 1e-9,
-                    "cycle {k} joint {j}: step {d} > {}",
-                    step[j]
-                );
-            }
+    // Into the hold: no torque step beyond the bound while it blends, and the blend ends.
+    // (`blending` after a cycle: whether cycles are left to blend.)
+    let end = 751 + blend as usize;
+    assert!(blending[751..end - 1].iter().all(|b| *b));
+    assert!(!blending[end - 1]);
+    for k in 751..end + 5 {
+        for j in 0..JOINTS {
+            let d = (taus[k][j] - taus[k - 1][j]).abs();
+            assert!(
+                d <= step[j] + 1e-9,
+                "cycle {k} joint {j}: step {d} > {}",
+                step[j]
+            );
         }
     }
-    assert!(!controller.blending());
+    // Into tracking: the fresh plan's own law from its first cycle on.
+    assert!(blending[1200..].iter().all(|b| !*b));
+}
+
+/// Right after a hold (a brake release, a restarted planner) the first plan often asks for
+/// the whole acceleration bound from rest. The arm follows it: a blend from the hold's torque
+/// made it lag the plan, and the PD's catch-up then accelerated it well beyond the plan
+/// (4.1 rad/s^2 against 2.5 in the supervisor's test); so did reading the plan on its own
+/// clock, a planner's latency ahead of the arm the hold kept at rest (2.65 rad/s^2 there).
+#[test]
+fn an_arm_at_rest_follows_a_plan_at_its_acceleration_bound_without_overshooting_it() {
+    let w = world();
+    let mut plant = w.plant();
+    let mut controller = w.controller();
+    let mut events = Vec::new();
+    // The planner plans from the state of cycle 197; its plan arrives 3 cycles later.
+    let mut planned_from = *plant.state();
+    for k in 0..200 {
+        if k == 197 {
+            planned_from = *plant.state();
+        }
+        cycle(&mut controller, &mut plant, None, &mut events);
+    }
+    assert_eq!(controller.mode(), Mode::Hold);
+    // The bounds of the planner's reference QP on joints 1, 2 and 4, away from the table.
+    let a_plan = [2.5, -2.5, 0.0, 1.5, 0.0, 0.0, 0.0];
+    let plan = plan_from(&planned_from, 1, 0.05, 6, |_| a_plan); // 0.25 s
+    let mut worst = [0.0f64; JOINTS];
+    let mut previous = *plant.state();
+    for _ in 0..240 {
+        cycle(&mut controller, &mut plant, Some(&plan), &mut events);
+        let state = *plant.state();
+        for (w, (v, v_before)) in worst.iter_mut().zip(state.v.iter().zip(&previous.v)) {
+            *w = w.max((v - v_before).abs() / 1e-3);
+        }
+        previous = state;
+    }
+    assert_eq!(controller.mode(), Mode::Track, "{events:?}");
+    eprintln!("largest acceleration per joint: {worst:.3?} rad/s^2 (plan {a_plan:?})");
+    for j in 0..JOINTS {
+        assert!(
+            worst[j] <= a_plan[j].abs() * 1.01 + 0.01,
+            "joint {}: {} rad/s^2 against the plan's {}",
+            j + 1,
+            worst[j],
+            a_plan[j]
+        );
+    }
+}
+
+/// A plan that first arrives after its horizon (a planner that stalled mid-publish) has run
+/// out: the hold reads plans from their first knot only while they still last.
+#[test]
+fn a_plan_that_arrives_after_its_horizon_is_not_tracked_from_its_first_knot() {
+    let w = world();
+    let mut plant = w.plant();
+    let mut controller = w.controller();
+    let mut events = Vec::new();
+    let plan = plan_from(plant.state(), 1, 0.05, 6, swing); // 0.25 s from cycle 0
+    for k in 0..400u64 {
+        let offered = (k == 300).then_some(plan);
+        cycle(&mut controller, &mut plant, offered.as_ref(), &mut events);
+        assert_eq!(controller.mode(), Mode::Hold, "cycle {k}: {events:?}");
+    }
 }
 
 #[test]

@@ -128,6 +128,24 @@ fn supervise_reaching(
     (config, run, supervisor)
 }
 
+/// The arm did not jump when the brakes let go: its acceleration over the 0.2 s after each
+/// release stayed within the plans' largest bound. The plans may command that bound from
+/// their first knot, and an arm on such a plan follows it to within 0.2% (MuJoCo's
+/// integration; `rt-controller/tests/controller.rs` holds tracking at the bound to 1%):
+/// hence 1% over it. The defects this guards against made 4.1 and 4.26 rad/s^2 (a blend
+/// into tracking, a blend from the old arm's holding torque), 1.6x the bound.
+fn assert_no_jump_at_a_release(o: &report::outcome::Observation) {
+    let a_max = trajectory_qp::qp::REFERENCE_A_MAX
+        .iter()
+        .fold(0.0f64, |m, a| m.max(*a));
+    assert!(
+        o.max_release_acceleration < 1.01 * a_max,
+        "jump at a release: {} rad/s² at {} s (plans allow {a_max})",
+        o.max_release_acceleration,
+        o.max_release_acceleration_at_s
+    );
+}
+
 #[test]
 fn killed_processes_are_restarted_and_the_stack_recovers() {
     let names = stack_names("sup");
@@ -338,15 +356,7 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
         o.brake_releases, o.max_release_acceleration
     );
     assert!(o.brake_releases >= 2, "{o:?}");
-    let a_max = trajectory_qp::qp::REFERENCE_A_MAX
-        .iter()
-        .fold(0.0f64, |m, a| m.max(*a));
-    assert!(
-        o.max_release_acceleration < a_max,
-        "jump at a release: {} rad/s² at {} s (plans allow {a_max})",
-        o.max_release_acceleration,
-        o.max_release_acceleration_at_s
-    );
+    assert_no_jump_at_a_release(o);
     assert_eq!(o.rejected_commands, 0);
     assert_eq!(o.commands_beyond_effort, 0);
     assert_eq!(o.plans_beyond_bounds, 0);
@@ -747,6 +757,12 @@ fn scheduled_faults_are_injected_and_the_run_records_timeline_outcome_and_plots(
         events.contains("stopping: plant-sim ended cleanly"),
         "{events}\n{out}"
     );
+    // The plant's end of its scenario is no death (the run report counts the deaths).
+    assert!(
+        events.contains("plant-sim: ended (exit status 0)"),
+        "{events}"
+    );
+    assert!(!events.contains("plant-sim: died"), "{events}");
     // Each fault was sent as scheduled and the stack recovered from it.
     let position = |text: &str, needle: &str| {
         text.find(needle)
@@ -765,6 +781,11 @@ fn scheduled_faults_are_injected_and_the_run_records_timeline_outcome_and_plots(
 
     // The timeline merges the processes' own events with the supervisor's, in order.
     let report = report::run::run_report(&run).unwrap();
+    assert!(
+        !report.deaths.iter().any(|(p, _)| p == "plant-sim"),
+        "{:?}",
+        report.deaths
+    );
     let timeline: String = report.timeline.iter().map(|e| e.line() + "\n").collect();
     assert!(report.timeline.windows(2).all(|w| w[0].t_s <= w[1].t_s));
     let in_order = |needles: &[&str]| {
@@ -777,15 +798,17 @@ fn scheduled_faults_are_injected_and_the_run_records_timeline_outcome_and_plots(
         }
     };
     in_order(&[
-        // The restart may be quicker than the last plan's horizon: the hold and the
-        // recovery come in either order, the fresh plan after both.
+        // A killed planner's restart can be quicker than its last plan's horizon (the new
+        // planner's plans continue it, without a hold); a 0.5 s stop is not.
         "supervisor: fault: SIGKILL to planner",
+        "supervisor: planner: recovered",
+        "plant-sim: push[0] starts",
+        "plant-sim: push[0] ends",
+        "supervisor: fault: SIGSTOP to planner",
         "rt-controller: cycle",
         "track -> hold (the plan ran past its horizon)",
         "rt-controller: cycle",
         "hold -> track",
-        "plant-sim: push[0] starts",
-        "plant-sim: push[0] ends",
         "supervisor: fault: SIGKILL to rt-controller",
         "plant-sim: brakes engaged",
         "plant-sim: brakes released",
@@ -819,14 +842,7 @@ fn scheduled_faults_are_injected_and_the_run_records_timeline_outcome_and_plots(
     assert_eq!(o.plans_beyond_bounds, 0);
     assert!(o.plans_seen > 20, "{o:?}");
     assert!(o.brake_releases >= 1, "{o:?}");
-    let a_max = trajectory_qp::qp::REFERENCE_A_MAX
-        .iter()
-        .fold(0.0f64, |m, a| m.max(*a));
-    assert!(
-        o.max_release_acceleration < a_max,
-        "jump at release: {} rad/s² (plans allow {a_max})",
-        o.max_release_acceleration
-    );
+    assert_no_jump_at_a_release(o);
     let md = std::fs::read_to_string(run.join("report.md")).unwrap();
     assert!(md.contains("## Scenario outcome"), "{md}");
     for file in [

@@ -18,6 +18,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use learning::bilevel::{BilevelConfig, BilevelSolver, TaskLoss};
 use learning::datagen::GoalRegion;
 use learning::dataset::{DATASET_FORMAT, Dataset, DatasetMeta};
+use planner::obstacle::knot_enters;
 use planner::qpnet::QpNet;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
@@ -26,7 +27,7 @@ use trajectory_qp::qp::knot_limits_within;
 
 use crate::closed_loop::{Episode, EpisodeOutcome, EpisodeSettings};
 use crate::episodes::draw_episodes;
-use crate::eval::{EvalSetup, TaskArg, plan_period_steps, run_planner};
+use crate::eval::{EvalSetup, SetupArgs, TaskArg, plan_period_steps, run_planner};
 use crate::figures::Stats;
 use crate::planners::{FixedWeights, PlannerKind};
 
@@ -89,10 +90,13 @@ fn label_episode(
         };
         task.reach.goal = goal_position;
         let result = result.context("the expert's solve")?;
+        // As the planner checks plans (`planner::obstacle::knot_enters`): a label from
+        // inside the sphere that leads out of it is kept.
         let enters = task.barrier.as_mut().is_some_and(|b| {
-            (0..=spec.steps).any(|t| {
+            let start = b.clearance(robot, q);
+            (1..=spec.steps).any(|t| {
                 let k = spec.q(t, 0);
-                b.clearance(robot, &result.x[k..k + nq]) <= 0.0
+                knot_enters(start, b.clearance(robot, &result.x[k..k + nq]))
             })
         });
         if enters || task.surfaces.plan_goes_below(robot, spec, &result.x) {
@@ -133,14 +137,8 @@ pub struct DaggerArgs {
     merge: Option<PathBuf>,
     #[arg(long)]
     out: PathBuf,
-    #[arg(long, default_value = "assets/iiwa14.urdf")]
-    urdf: PathBuf,
-    #[arg(long, default_value = "assets/planner.toml")]
-    planner_config: PathBuf,
-    #[arg(long, default_value = "assets/controller.toml")]
-    controller_config: PathBuf,
-    #[arg(long, default_value = "assets/scene.toml")]
-    scene: PathBuf,
+    #[command(flatten)]
+    files: SetupArgs,
 }
 
 impl DaggerArgs {
@@ -148,16 +146,8 @@ impl DaggerArgs {
         anyhow::ensure!(self.episodes > 0, "--episodes must be > 0");
         report::cli::warn_if_debug_build();
         let task = self.task.kind();
-        let setup = EvalSetup::load(
-            &self.urdf,
-            &self.planner_config,
-            &self.controller_config,
-            &self.scene,
-        )?;
-        let model = self
-            .model
-            .clone()
-            .unwrap_or_else(|| PathBuf::from(format!("models/qpnet-{}.safetensors", task.name())));
+        let setup = self.files.load()?;
+        let model = self.model.clone().unwrap_or_else(|| task.default_model());
         let base = match &self.merge {
             Some(path) => {
                 let set = Dataset::load(path)?;

@@ -24,7 +24,7 @@ use trajectory_qp::qp::QpSpec;
 
 use crate::closed_loop::{Episode, EpisodeOutcome, EpisodeSettings, run_episode, scenario_of};
 use crate::episodes::draw_episodes;
-use crate::figures::{PlannerFigures, detail_table, main_table};
+use crate::figures::{PlannerFigures, detail_table, main_table, nearest_rank};
 use crate::planners::{EvalPlanner, FixedWeights, PlannerKind};
 
 /// Everything an evaluation reads once: the robot, the planner's and controller's
@@ -199,50 +199,27 @@ impl EvalReport {
 
     /// The final errors' cumulative distributions, one line per planner.
     pub fn plot_errors(&self, path: &Path) -> anyhow::Result<()> {
-        use plotters::prelude::*;
-        report::svg::write_svg(path, (900, 540), |root| {
-            let worst = self
-                .planners
-                .iter()
-                .map(|p| p.final_error.max)
-                .fold(0.05, f64::max);
-            let max_cm = (100.0 * worst).min(60.0);
-            let mut chart = ChartBuilder::on(root)
-                .caption(
-                    format!(
-                        "Final flange error, {} task, {} episodes, MuJoCo closed loop",
-                        self.task, self.episodes
-                    ),
-                    ("sans-serif", 22),
-                )
-                .margin(12)
-                .x_label_area_size(44)
-                .y_label_area_size(64)
-                .build_cartesian_2d(0.0f64..max_cm * 1.02, 0.0f64..100.0)
-                .map_err(report::svg::plot_error)?;
-            chart
-                .configure_mesh()
-                .x_desc("final error (cm)")
-                .y_desc("episodes with at most this error (%)")
-                .draw()
-                .map_err(report::svg::plot_error)?;
-            for (r, color) in self.planners.iter().zip(PALETTE) {
-                let mut sorted = r.final_errors.clone();
-                sorted.sort_by(f64::total_cmp);
-                let n = sorted.len().max(1) as f64;
-                let points = sorted
-                    .iter()
-                    .enumerate()
-                    .map(|(k, e)| ((100.0 * e).min(max_cm), 100.0 * (k + 1) as f64 / n));
-                chart
-                    .draw_series(LineSeries::new(points, color.stroke_width(2)))
-                    .map_err(report::svg::plot_error)?
-                    .label(r.label)
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
-            }
-            report::svg::draw_legend(&mut chart, SeriesLabelPosition::LowerRight)?;
-            Ok(())
-        })
+        let worst = self
+            .planners
+            .iter()
+            .map(|p| p.final_error.max)
+            .fold(0.05, f64::max);
+        let series: Vec<_> = self
+            .planners
+            .iter()
+            .zip(PALETTE)
+            .map(|(r, color)| (r.label, r.final_errors.as_slice(), color))
+            .collect();
+        report::svg::plot_error_distributions(
+            path,
+            &format!(
+                "Final flange error, {} task, {} episodes, MuJoCo closed loop",
+                self.task, self.episodes
+            ),
+            "episodes",
+            &series,
+            (100.0 * worst).min(60.0),
+        )
     }
 
     /// The distance against time: median (solid) and 90th percentile (thin) over the
@@ -263,12 +240,8 @@ impl EvalReport {
                     column.clear();
                     column.extend(episodes.iter().map(|e| e[k] as f64));
                     column.sort_by(f64::total_cmp);
-                    let at = |p: f64| {
-                        column
-                            [((p * column.len() as f64).ceil() as usize).clamp(1, column.len()) - 1]
-                    };
-                    median.push((k as f64 * dt, 100.0 * at(0.5)));
-                    p90.push((k as f64 * dt, 100.0 * at(0.9)));
+                    median.push((k as f64 * dt, 100.0 * nearest_rank(&column, 0.5)));
+                    p90.push((k as f64 * dt, 100.0 * nearest_rank(&column, 0.9)));
                 }
                 (median, p90)
             })
@@ -359,14 +332,8 @@ pub struct EvalArgs {
     /// Simulated time per episode (s).
     #[arg(long, default_value_t = 6.0)]
     seconds: f64,
-    #[arg(long, default_value = "assets/iiwa14.urdf")]
-    urdf: PathBuf,
-    #[arg(long, default_value = "assets/planner.toml")]
-    planner_config: PathBuf,
-    #[arg(long, default_value = "assets/controller.toml")]
-    controller_config: PathBuf,
-    #[arg(long, default_value = "assets/scene.toml")]
-    scene: PathBuf,
+    #[command(flatten)]
+    files: SetupArgs,
     /// Write `eval.md`, `eval.json`, `errors.svg` and `error-time.svg` into this folder
     /// (with `--all`: the results file, e.g. RESULTS.md, its figures in `<name>-figures/`).
     #[arg(long)]
@@ -376,6 +343,30 @@ pub struct EvalArgs {
     /// file.
     #[arg(long)]
     all: bool,
+}
+
+/// The files of the closed loop, shared by `vocam eval` and `vocam dagger`.
+#[derive(Debug, clap::Args)]
+pub(crate) struct SetupArgs {
+    #[arg(long, default_value = "assets/iiwa14.urdf")]
+    urdf: PathBuf,
+    #[arg(long, default_value = "assets/planner.toml")]
+    planner_config: PathBuf,
+    #[arg(long, default_value = "assets/controller.toml")]
+    controller_config: PathBuf,
+    #[arg(long, default_value = "assets/scene.toml")]
+    scene: PathBuf,
+}
+
+impl SetupArgs {
+    pub(crate) fn load(&self) -> anyhow::Result<EvalSetup> {
+        EvalSetup::load(
+            &self.urdf,
+            &self.planner_config,
+            &self.controller_config,
+            &self.scene,
+        )
+    }
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -506,13 +497,7 @@ fn all_plans(args: &EvalArgs, rate_hz: f64) -> Vec<(&'static str, EvalPlan)> {
         targets: args.targets,
         seed: args.seed,
         pushes,
-        model: PathBuf::from(match task {
-            // The DAgger reaching network: better in every figure of RESULTS.md, not yet the
-            // planner's default (its first plan after a brake release makes the arm
-            // accelerate past the plans' bound: MODELS.md).
-            TaskKind::Reach => "models/qpnet-reach-dagger.safetensors".to_string(),
-            _ => format!("models/qpnet-{}.safetensors", task.name()),
-        }),
+        model: task.default_model(),
         rate_hz,
         seconds: args.seconds,
         planners: args.planners.clone(),
@@ -546,12 +531,7 @@ impl EvalArgs {
         );
         anyhow::ensure!(!self.planners.is_empty(), "--planners names none");
         report::cli::warn_if_debug_build();
-        let setup = EvalSetup::load(
-            &self.urdf,
-            &self.planner_config,
-            &self.controller_config,
-            &self.scene,
-        )?;
+        let setup = self.files.load()?;
         let rate_hz = self.rate_hz.unwrap_or(setup.planner.timing.rate_hz);
         // SAFETY: the handler only stores to an atomic.
         unsafe {
@@ -596,7 +576,7 @@ impl EvalArgs {
             if setup.planner.task == task {
                 setup.planner.model.clone()
             } else {
-                PathBuf::from(format!("models/qpnet-{}.safetensors", task.name()))
+                task.default_model()
             }
         });
         let plan = EvalPlan {

@@ -31,18 +31,21 @@ impl Stats {
         let n = sorted.len() as f64;
         let mean = sorted.iter().sum::<f64>() / n;
         let var = sorted.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
-        // Nearest rank.
-        let rank = |p: f64| sorted[((p * n).ceil() as usize).clamp(1, sorted.len()) - 1];
         Self {
             count: sorted.len(),
             mean,
             std: var.sqrt(),
-            p50: rank(0.5),
-            p95: rank(0.95),
+            p50: nearest_rank(&sorted, 0.5),
+            p95: nearest_rank(&sorted, 0.95),
             min: sorted[0],
             max: sorted[sorted.len() - 1],
         }
     }
+}
+
+/// The `p` quantile (0..=1) of `sorted` (ascending, not empty) by nearest rank.
+pub fn nearest_rank(sorted: &[f64], p: f64) -> f64 {
+    sorted[((p * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1]
 }
 
 /// Push recovery over the pushed episodes.

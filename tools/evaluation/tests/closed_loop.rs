@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use evaluation::closed_loop::{EpisodeSettings, run_episode};
+use evaluation::closed_loop::{Episode, EpisodeSettings, run_episode};
 use evaluation::episodes::draw_episodes;
 use evaluation::eval::{EvalSetup, run_planner};
 use evaluation::planners::{EvalPlanner, FixedWeights, PlannerKind};
@@ -32,7 +32,26 @@ fn setup() -> EvalSetup {
 }
 
 fn network(task: TaskKind) -> PathBuf {
-    repo().join(format!("models/qpnet-{}.safetensors", task.name()))
+    repo().join(task.default_model())
+}
+
+/// `count` episodes of `task` from `seed`, without pushes.
+fn episodes(
+    setup: &EvalSetup,
+    task: TaskKind,
+    region: GoalRegion,
+    count: usize,
+    seed: u64,
+) -> Vec<Episode> {
+    draw_episodes(
+        task,
+        region,
+        count,
+        seed,
+        false,
+        &setup.robot,
+        &setup.surfaces,
+    )
 }
 
 fn settings(seconds: f64) -> EpisodeSettings {
@@ -56,15 +75,7 @@ fn planner(setup: &EvalSetup, kind: PlannerKind, task: TaskKind) -> EvalPlanner 
 #[test]
 fn episodes_do_not_depend_on_the_threads_that_run_them() {
     let setup = setup();
-    let episodes = draw_episodes(
-        TaskKind::Reach,
-        GoalRegion::Training,
-        4,
-        3,
-        false,
-        &setup.robot,
-        &setup.surfaces,
-    );
+    let episodes = episodes(&setup, TaskKind::Reach, GoalRegion::Training, 4, 3);
     let run = |threads: usize| {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
@@ -107,15 +118,7 @@ fn episodes_do_not_depend_on_the_threads_that_run_them() {
 #[test]
 fn the_expert_reaches_its_goal_in_the_closed_loop_and_holds_there() {
     let setup = setup();
-    let episodes = draw_episodes(
-        TaskKind::Reach,
-        GoalRegion::Training,
-        2,
-        5,
-        false,
-        &setup.robot,
-        &setup.surfaces,
-    );
+    let episodes = episodes(&setup, TaskKind::Reach, GoalRegion::Training, 2, 5);
     let model = scene_model(&setup.urdf, &setup.scene).unwrap();
     let mut expert = planner(&setup, PlannerKind::Expert, TaskKind::Reach);
     for episode in &episodes {
@@ -146,15 +149,7 @@ fn the_expert_reaches_its_goal_in_the_closed_loop_and_holds_there() {
 #[test]
 fn a_push_into_the_table_is_counted_from_the_plants_states() {
     let setup = setup();
-    let mut episodes = draw_episodes(
-        TaskKind::Reach,
-        GoalRegion::Training,
-        1,
-        9,
-        false,
-        &setup.robot,
-        &setup.surfaces,
-    );
+    let mut episodes = episodes(&setup, TaskKind::Reach, GoalRegion::Training, 1, 9);
     let model = scene_model(&setup.urdf, &setup.scene).unwrap();
     let mut fixed = planner(&setup, PlannerKind::Fixed, TaskKind::Reach);
     // A goal just above the table's margin, and a hard shove down on the wrist once the arm is there.
@@ -211,15 +206,7 @@ fn a_push_into_the_table_is_counted_from_the_plants_states() {
 fn wide_goals_lie_beyond_the_training_region_and_inside_the_planners_workspace() {
     let setup = setup();
     for task in [TaskKind::Reach, TaskKind::Pose] {
-        for e in draw_episodes(
-            task,
-            GoalRegion::Wide,
-            50,
-            11,
-            false,
-            &setup.robot,
-            &setup.surfaces,
-        ) {
+        for e in episodes(&setup, task, GoalRegion::Wide, 50, 11) {
             let p = e.goal.position;
             assert!(!in_training_region(&p.into()), "{task:?} goal {p:?}");
             assert_eq!(

@@ -9,10 +9,10 @@
 //!
 //! The other tasks ([`sample_goal`]):
 //! - `obstacle`: a sphere of radius U(0.1, 0.15) m placed on the way, at 35-65% of the
-//!   straight line from the flange to the goal (+-3 cm), clear of the start posture and of
-//!   the goal by 5 cm; the solves aim at a via point 5 cm above the sphere until the flange
-//!   passes it (the reference's help), and a task is kept only if no watched frame ever
-//!   enters the sphere;
+//!   straight line from the flange to the goal (+-3 cm), clear of the start posture's links
+//!   by 5 cm and of the goal by [`FLANGE_CLEARANCE_M`]; the solves aim at a via point that
+//!   far above the sphere until the flange passes it (the reference's help), and a task is
+//!   kept only if no watched link ever enters the sphere;
 //! - `pose`: the pose of the flange at a random posture (nominal +-0.6 rad, joint 1
 //!   +-1.2), so that every goal is reachable, drawn until its position lies in the
 //!   reaching workspace; kept within 5 cm and 0.2 rad.
@@ -243,8 +243,8 @@ pub fn sample_goal_in(
                 };
                 let mut barrier = ObstacleBarrier::new(model, vec![(sphere.centre, [radius; 3])])
                     .expect("the iiwa model has the barrier frames");
-                let via = [centre.x, centre.y, centre.z + radius + 0.05];
-                if (goal - centre).norm() > radius + 0.05
+                let via = [centre.x, centre.y, centre.z + radius + FLANGE_CLEARANCE_M];
+                if (goal - centre).norm() > radius + FLANGE_CLEARANCE_M
                     && barrier.clearance(model, q) > 0.05
                     && surfaces.is_clear(&via.into())
                 {
@@ -254,6 +254,11 @@ pub fn sample_goal_in(
         }
     }
 }
+
+/// How far outside an obstacle sphere the flange's goal and the via point above it lie
+/// (m): the spheres covering link 7 and the flange reach about 6 cm from the flange (their
+/// collision cylinders), and 6 cm more keep them off the sphere.
+pub const FLANGE_CLEARANCE_M: f64 = 0.12;
 
 struct ChainResult {
     inputs: Vec<f64>,

@@ -270,51 +270,26 @@ impl EvalReport {
 
     /// The final errors of both planners as cumulative distributions (SVG).
     pub fn plot(&self, path: &Path) -> anyhow::Result<()> {
-        use plotters::prelude::*;
-        report::svg::write_svg(path, (900, 540), |root| {
-            let max_cm = 100.0
-                * self
-                    .qpnet
-                    .final_error
-                    .max
-                    .max(self.bilevel.final_error.max)
-                    .max(0.05);
-            let mut chart = ChartBuilder::on(root)
-                .caption(
-                    format!(
-                        "Final flange error, {} task, {} goals",
-                        self.task, self.goals
-                    ),
-                    ("sans-serif", 22),
-                )
-                .margin(12)
-                .x_label_area_size(44)
-                .y_label_area_size(64)
-                .build_cartesian_2d(0.0f64..max_cm * 1.05, 0.0f64..100.0)
-                .map_err(report::svg::plot_error)?;
-            chart
-                .configure_mesh()
-                .x_desc("final error (cm)")
-                .y_desc("goals with at most this error (%)")
-                .draw()
-                .map_err(report::svg::plot_error)?;
-            for (r, color) in [(&self.qpnet, BLUE), (&self.bilevel, RED)] {
-                let mut sorted = r.final_errors.clone();
-                sorted.sort_by(f64::total_cmp);
-                let n = sorted.len().max(1) as f64;
-                let points = sorted
-                    .iter()
-                    .enumerate()
-                    .map(|(k, e)| (100.0 * e, 100.0 * (k + 1) as f64 / n));
-                chart
-                    .draw_series(LineSeries::new(points, color.stroke_width(2)))
-                    .map_err(report::svg::plot_error)?
-                    .label(r.name)
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
-            }
-            report::svg::draw_legend(&mut chart, SeriesLabelPosition::LowerRight)?;
-            Ok(())
-        })
+        use plotters::style::{BLUE, RED};
+        let worst = self
+            .qpnet
+            .final_error
+            .max
+            .max(self.bilevel.final_error.max)
+            .max(0.05);
+        report::svg::plot_error_distributions(
+            path,
+            &format!(
+                "Final flange error, {} task, {} goals",
+                self.task, self.goals
+            ),
+            "goals",
+            &[
+                (self.qpnet.name, self.qpnet.final_errors.as_slice(), BLUE),
+                (self.bilevel.name, self.bilevel.final_errors.as_slice(), RED),
+            ],
+            100.0 * worst,
+        )
     }
 }
 

@@ -250,23 +250,20 @@ pub fn fine_tune(
             &device,
         )
     };
+    let labels_of = |rows: &[usize]| {
+        Tensor::from_vec(
+            normalised(rows, &data.targets, ow, &norm.target_mean, &norm.target_std),
+            (rows.len(), ow),
+            &device,
+        )
+    };
     let mut current = init.clone();
     let evaluate = |net: &TunedNet, current: &QpNet| -> Result<(f64, f64, f64), TrainError> {
         let (mut losses, mut distance_sum) = (Vec::new(), 0.0);
         let mut l1 = (0.0, 0usize);
         for chunk in val_rows.chunks(cfg.batch_size.max(2)) {
             let pred = net.forward(&inputs_of(chunk)?)?;
-            let y = Tensor::from_vec(
-                normalised(
-                    chunk,
-                    &data.targets,
-                    ow,
-                    &norm.target_mean,
-                    &norm.target_std,
-                ),
-                (chunk.len(), ow),
-                &device,
-            )?;
+            let y = labels_of(chunk)?;
             l1.0 += (&pred - &y)?.abs()?.sum_all()?.to_scalar::<f32>()? as f64;
             l1.1 += chunk.len() * ow;
             let predicted = pred.to_vec2::<f32>()?;
@@ -334,17 +331,7 @@ pub fn fine_tune(
                 objective = (&pred * &g)?.sum_all()?;
             }
             if cfg.regression_weight > 0.0 {
-                let y = Tensor::from_vec(
-                    normalised(
-                        chunk,
-                        &data.targets,
-                        ow,
-                        &norm.target_mean,
-                        &norm.target_std,
-                    ),
-                    (chunk.len(), ow),
-                    &device,
-                )?;
+                let y = labels_of(chunk)?;
                 let l1 = (&pred - &y)?.abs()?.mean_all()?;
                 objective = (objective + (l1 * cfg.regression_weight)?)?;
             }

@@ -229,9 +229,10 @@ impl ReachingLoss {
 
 /// Obstacles for the avoidance task: ellipsoids given by centre and semi-axes (a sphere has
 /// three equal ones), kept away from the flange and the links of joints 3..7
-/// ([`planner::obstacle::WATCHED_FRAMES`]) by the reference's exponential barrier
-/// `weight * exp(-d / scale)` per obstacle, frame and knot, where `d` is the frame's
-/// distance outside the ellipsoid ([`planner::obstacle::distance_outside`]).
+/// ([`planner::obstacle::WATCHED_FRAMES`], each link as the spheres covering its collision
+/// shapes, [`planner::obstacle::covering_spheres`]) by the reference's exponential barrier
+/// `weight * exp(-d / scale)` per obstacle, sphere and knot, where `d` is the sphere's
+/// distance outside the ellipsoid ([`planner::obstacle::distance_outside`] less its radius).
 pub struct ObstacleBarrier {
     pub weight: f64,
     pub scale: f64,
@@ -255,7 +256,7 @@ impl ObstacleBarrier {
         &self.geometry.obstacles
     }
 
-    /// Smallest distance outside any obstacle of any watched frame at `q` (negative inside).
+    /// Smallest distance outside any obstacle of any watched link at `q` (negative inside).
     pub fn clearance(&mut self, model: &Model, q: &[f64]) -> f64 {
         self.geometry.clearance(model, q)
     }
@@ -272,22 +273,29 @@ impl ObstacleBarrier {
         let mut loss = 0.0;
         for t in 0..=spec.steps {
             let qi = spec.q(t, 0);
-            let (obstacles, frames, data) = self.geometry.parts();
-            forward_kinematics(model, data, &x[qi..qi + nq]);
-            for &frame in frames {
-                let p = data.frame_in_world[frame.0].translation;
-                let mut jacobian_ready = false;
-                for (center, axes) in obstacles {
+            let parts = self.geometry.parts();
+            forward_kinematics(model, parts.data, &x[qi..qi + nq]);
+            // The spheres come frame by frame: one Jacobian per frame.
+            let mut jacobian_of = None;
+            for sphere in parts.spheres {
+                let placed = parts.data.frame_in_world[sphere.frame.0];
+                let offset = placed.rotation * sphere.centre;
+                let p = placed.translation + offset;
+                for (center, axes) in parts.obstacles {
                     let (d, dd_dp) = distance_outside(&p, center, axes);
-                    let value = self.weight * (-d / self.scale).exp();
+                    let value = self.weight * (-(d - sphere.radius) / self.scale).exp();
                     loss += value;
                     let dp = dd_dp * (-value / self.scale);
-                    if !jacobian_ready {
-                        frame_jacobian(model, data, frame, &mut self.jacobian);
-                        jacobian_ready = true;
+                    if jacobian_of != Some(sphere.frame) {
+                        frame_jacobian(model, parts.data, sphere.frame, &mut self.jacobian);
+                        jacobian_of = Some(sphere.frame);
                     }
+                    // The sphere's centre moves with the frame: v = v_frame + w x offset.
                     for j in 0..nq {
-                        grad[qi + j] += (0..3).map(|r| self.jacobian[(r, j)] * dp[r]).sum::<f64>();
+                        let column = self.jacobian.column(j);
+                        let linear = Vector3::new(column[0], column[1], column[2]);
+                        let angular = Vector3::new(column[3], column[4], column[5]);
+                        grad[qi + j] += (linear + angular.cross(&offset)).dot(&dp);
                     }
                 }
             }
@@ -366,7 +374,8 @@ impl SurfaceBarrier {
         for t in 1..=spec.steps {
             let (qi, vi) = (spec.q(t, 0), spec.v(t, 0));
             let v = &x[vi..vi + nq];
-            let (_, frames, data) = self.geometry.parts();
+            let parts = self.geometry.parts();
+            let (frames, data) = (parts.frames, parts.data);
             forward_kinematics(model, data, &x[qi..qi + nq]);
             for &frame in frames {
                 let p = data.frame_in_world[frame.0].translation;

@@ -72,9 +72,10 @@ fn fine_tuning_on_the_task_loss_lowers_it_on_the_states_it_is_trained_on() {
         first.is_finite() && last < first,
         "task loss {first} -> {last}"
     );
-    assert_eq!(tuned.meta.refinements.len(), 1);
+    // The network's history gains this fine-tuning.
+    assert_eq!(tuned.meta.refinements.len(), net.meta.refinements.len() + 1);
     assert!(
-        tuned.meta.refinements[0].contains("4 epochs"),
+        tuned.meta.refinements.last().unwrap().contains("4 epochs"),
         "{:?}",
         tuned.meta.refinements
     );

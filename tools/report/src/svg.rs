@@ -1,6 +1,7 @@
 //! The frame every vocam plot shares: an SVG page on white, the legend box, and the file
-//! written under a temporary name and renamed, so no reader ever sees half a plot; and the
-//! latency-distribution plot (percentile axis) of the run report and the benchmarks.
+//! written under a temporary name and renamed, so no reader ever sees half a plot; the
+//! latency-distribution plot (percentile axis) of the run report and the benchmarks; and
+//! the final-error distributions of the evaluations.
 
 use std::path::Path;
 
@@ -45,6 +46,47 @@ pub fn draw_legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
         .border_style(BLACK)
         .draw()
         .map_err(plot_error)
+}
+
+/// Final errors (m, drawn in cm up to `max_cm`) as cumulative distributions, one line per
+/// `(label, errors, colour)`; `items` names what was counted ("goals", "episodes").
+pub fn plot_error_distributions(
+    path: &Path,
+    caption: &str,
+    items: &str,
+    series: &[(&str, &[f64], RGBColor)],
+    max_cm: f64,
+) -> anyhow::Result<()> {
+    write_svg(path, (900, 540), |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption(caption, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(44)
+            .y_label_area_size(64)
+            .build_cartesian_2d(0.0f64..max_cm * 1.02, 0.0f64..100.0)
+            .map_err(plot_error)?;
+        chart
+            .configure_mesh()
+            .x_desc("final error (cm)")
+            .y_desc(format!("{items} with at most this error (%)"))
+            .draw()
+            .map_err(plot_error)?;
+        for &(label, errors, color) in series {
+            let mut sorted = errors.to_vec();
+            sorted.sort_by(f64::total_cmp);
+            let n = sorted.len().max(1) as f64;
+            let points = sorted
+                .iter()
+                .enumerate()
+                .map(|(k, e)| ((100.0 * e).min(max_cm), 100.0 * (k + 1) as f64 / n));
+            chart
+                .draw_series(LineSeries::new(points, color.stroke_width(2)))
+                .map_err(plot_error)?
+                .label(label)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+        }
+        draw_legend(&mut chart, SeriesLabelPosition::LowerRight)
+    })
 }
 
 /// Latency against percentile, on HdrHistogram's "number of nines" axis, as SVG.

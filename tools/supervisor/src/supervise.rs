@@ -780,19 +780,26 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
             if let Some(child) = s.child.as_mut() {
                 if let Ok(Some(status)) = child.try_wait() {
                     let lived = s.started.elapsed().as_secs_f64();
+                    s.child = None;
+                    s.up = false;
+                    // A process that ends the run (the plant at its scenario's end) and
+                    // exits cleanly has done its job: not a death.
+                    if s.spec.ends_run && status.success() {
+                        events.say(&format!(
+                            "{}: ended ({}) after {lived:.1} s",
+                            s.spec.name,
+                            describe_exit(&status)
+                        ));
+                        stop_reason = Some(format!("{} ended cleanly", s.spec.name));
+                        continue;
+                    }
                     events.say(&format!(
                         "{}: died ({}) after {lived:.1} s",
                         s.spec.name,
                         describe_exit(&status)
                     ));
                     *summary.deaths.entry(s.spec.name.clone()).or_default() += 1;
-                    s.child = None;
-                    s.up = false;
                     s.died_at = Some(now);
-                    if s.spec.ends_run && status.success() {
-                        stop_reason = Some(format!("{} ended cleanly", s.spec.name));
-                        continue;
-                    }
                     let wanted = match s.spec.restart {
                         RestartPolicy::Never => false,
                         RestartPolicy::OnFailure => !status.success(),
