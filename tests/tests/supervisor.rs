@@ -112,6 +112,24 @@ fn supervise_reaching(
         "scenario.toml",
         "duration_s = 600.0\nseed = 1\ninterpolation = \"step\"\n[[target]]\nt = 0.0\nposition = [0.55, 0.2, 0.45]\n",
     );
+    // A killed planner comes back after 400 ms, longer than a plan's 0.25 s horizon, so its
+    // last plan always runs out first and the controller must hold: with the default
+    // 100 ms a fast restart could beat the horizon, and whether the hold happens would
+    // depend on the machine's load.
+    let text = std::fs::read_to_string(&config).unwrap();
+    let at = text
+        .find("name = \"planner\"")
+        .expect("a planner in the stack");
+    let (head, planner) = text.split_at(at);
+    assert!(planner.contains("backoff_ms = 100"), "{planner}");
+    std::fs::write(
+        &config,
+        format!(
+            "{head}{}",
+            planner.replacen("backoff_ms = 100", "backoff_ms = 400", 1)
+        ),
+    )
+    .unwrap();
     let run = dir.path("run");
     let supervisor = StackProcess::start_raw_with_env(
         "vocam",
