@@ -1,3 +1,15 @@
 //! perception: RGB-D frame -> CNN encoder -> image embedding for the vision planner.
 //!
-//! Not written yet: this crate reserves its place in the workspace; its issue builds it.
+//! - [`encoder`]: the encoder's model file, its workspace and the allocation-free
+//!   [`encoder::encode`];
+//! - [`conv`]: the single-threaded layer kernels it runs on;
+//! - [`config`], the settings of `assets/perception.toml`;
+//! - [`perception_loop`]: the loop body, [`perception_loop::PerceptionLoop::step`] (frame
+//!   in, checks, encode, embedding out);
+//! - [`process`]: the process around it (real-time thread, heartbeat, metrics, summary).
+
+pub mod config;
+pub mod conv;
+pub mod encoder;
+pub mod perception_loop;
+pub mod process;

@@ -42,6 +42,9 @@ pub enum ConfigError {
     },
 }
 
+/// The vision reaching network's default file.
+pub const VISION_MODEL: &str = "models/qpnet-vision.safetensors";
+
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "snake_case")]
 pub enum GoalSource {
@@ -234,11 +237,11 @@ impl PlannerConfig {
         };
         let task = TaskKind::parse(&raw.task)
             .ok_or_else(|| invalid("task", raw.task.clone(), "must be reach, obstacle or pose"))?;
-        if raw.goal_source == GoalSource::Vision {
+        if raw.goal_source == GoalSource::Vision && task != TaskKind::Reach {
             return Err(invalid(
                 "goal_source",
                 "vision".into(),
-                "the vision QPNet (perception embedding input) is not built yet; use motion_capture",
+                "the vision network is a reaching network: vision needs task = \"reach\"",
             ));
         }
         let t = &raw.timing;
@@ -316,7 +319,10 @@ impl PlannerConfig {
                 "must be finite",
             ));
         }
-        let model = raw.model.unwrap_or_else(|| task.default_model());
+        let model = raw.model.unwrap_or_else(|| match raw.goal_source {
+            GoalSource::MotionCapture => task.default_model(),
+            GoalSource::Vision => PathBuf::from(VISION_MODEL),
+        });
         Ok(Self {
             task,
             model,
@@ -345,6 +351,36 @@ impl PlannerConfig {
     /// narrowed and less the margins of [`PlannerConfig::joint_limits`]).
     pub fn qp_spec(&self, robot: &Model) -> Result<QpSpec, ConfigError> {
         self.joint_limits.qp_spec(robot, &self.urdf)
+    }
+
+    /// The plant camera's frame period (ns), from [`PlannerConfig::scene`]'s
+    /// `[camera] rate_hz` (lockstep vision waits for each planning state's frame).
+    pub fn camera_period_ns(&self) -> Result<u64, ConfigError> {
+        #[derive(Deserialize)]
+        struct SceneCamera {
+            camera: CameraRate,
+        }
+        #[derive(Deserialize)]
+        struct CameraRate {
+            rate_hz: Option<f64>,
+        }
+        let text = std::fs::read_to_string(&self.scene).map_err(|source| ConfigError::Read {
+            path: self.scene.clone(),
+            source,
+        })?;
+        let scene: SceneCamera = toml::from_str(&text).map_err(|e| ConfigError::Parse {
+            path: self.scene.clone(),
+            message: e.to_string(),
+        })?;
+        match scene.camera.rate_hz {
+            Some(r) if r.is_finite() && r > 0.0 => Ok((1e9 / r).round() as u64),
+            r => Err(ConfigError::Invalid {
+                path: self.scene.clone(),
+                field: "camera.rate_hz",
+                value: format!("{r:?}"),
+                why: "lockstep vision needs the camera's rate, finite and > 0, in the scene file",
+            }),
+        }
     }
 
     pub fn budget_ns(&self) -> u64 {

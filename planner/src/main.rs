@@ -22,6 +22,10 @@ struct Args {
     /// The network (overrides `model`).
     #[arg(long)]
     model: Option<PathBuf>,
+    /// Where the goal comes from: motion_capture or vision (overrides `goal_source`; the
+    /// model follows unless --model is given).
+    #[arg(long)]
+    goal_source: Option<String>,
     /// Plans per second, 0 for one per new measurement (overrides loop.rate_hz).
     #[arg(long)]
     rate_hz: Option<f64>,
@@ -67,6 +71,12 @@ fn settings(args: &Args) -> anyhow::Result<PlannerConfig> {
         .with_context(|| format!("planner settings {}", args.config.display()))?;
     if let Some(task) = &args.task {
         table.insert("task".into(), task.clone().into());
+        if args.model.is_none() {
+            table.remove("model");
+        }
+    }
+    if let Some(source) = &args.goal_source {
+        table.insert("goal_source".into(), source.clone().into());
         if args.model.is_none() {
             table.remove("model");
         }

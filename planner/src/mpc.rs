@@ -142,6 +142,11 @@ impl MpcStep {
         clock: &mut dyn FnMut() -> u64,
     ) -> Result<StepTiming, Refusal> {
         self.check_inputs(state, goal)?;
+        if self.net.meta.embedding.is_some() {
+            return Err(Refusal::PlanCheckFailed(
+                "a vision network plans from an embedding",
+            ));
+        }
         let started = clock();
         goal.write_input(&state.q, &state.v, &mut self.input);
         self.net.predict(&self.input, &mut self.output);
@@ -152,6 +157,51 @@ impl MpcStep {
             network_ns: predicted - started,
             qp_ns: solved - predicted,
         })
+    }
+
+    /// As [`MpcStep::plan`] for a vision network: it reads the perception encoder's image
+    /// `embedding` in place of the goal's features; `goal` is the encoder's estimate of the
+    /// cube (for the checks on the way in and out, not for the network). Allocation-free.
+    pub fn plan_from_embedding(
+        &mut self,
+        state: &RobotState,
+        goal: &Goal,
+        embedding: &[f32],
+        plan: &mut Plan,
+        clock: &mut dyn FnMut() -> u64,
+    ) -> Result<StepTiming, Refusal> {
+        self.check_inputs(state, goal)?;
+        let nq = state.q.len();
+        if self.net.meta.embedding.map(|e| e.width) != Some(embedding.len())
+            || self.input.len() != 2 * nq + embedding.len()
+        {
+            return Err(Refusal::PlanCheckFailed(
+                "embedding of the wrong size for the network",
+            ));
+        }
+        if embedding.iter().any(|x| !x.is_finite()) {
+            return Err(Refusal::GoalNotFinite);
+        }
+        let started = clock();
+        self.input[..nq].copy_from_slice(&state.q);
+        self.input[nq..2 * nq].copy_from_slice(&state.v);
+        for (i, e) in self.input[2 * nq..].iter_mut().zip(embedding) {
+            *i = *e as f64;
+        }
+        self.net.predict(&self.input, &mut self.output);
+        let predicted = clock();
+        self.solve_and_check(state, goal, plan)?;
+        plan.source = source::VISION;
+        let solved = clock();
+        Ok(StepTiming {
+            network_ns: predicted - started,
+            qp_ns: solved - predicted,
+        })
+    }
+
+    /// The image embedding the network reads, if it is a vision network.
+    pub fn embedding_input(&self) -> Option<crate::qpnet::EmbeddingInput> {
+        self.net.meta.embedding
     }
 
     /// As [`MpcStep::plan`], with the QP's cost `(w, x_nom)` given instead of predicted (the

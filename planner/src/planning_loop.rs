@@ -4,6 +4,13 @@
 //! plan (receive the newest state, target and obstacles; refuse what is stale, not finite
 //! or outside the workspace; plan; check the budget; publish; count).
 //!
+//! With `goal_source = "vision"` the goal is the newest image embedding from perception
+//! instead of the motion-capture target: the network reads the embedding, the checks use
+//! the encoder's cube estimate, an embedding that is stale (by its camera frame's time),
+//! not valid (target not visible), of the wrong size or from another encoder than the
+//! network's is refused and counted, and the plan's measurement time is the camera frame's
+//! publication, so measurement-to-plan is camera-to-plan.
+//!
 //! Nothing here allocates, locks or formats: refusals are counted in atomics and the
 //! timing samples leave through a bounded queue that is only `try_send`-ed to.
 
@@ -15,37 +22,50 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use nalgebra::Matrix3;
 use realtime::clock::{PollBackoff, monotonic_ns, sleep_ns};
+use realtime::metrics::NO_VALUE;
 use realtime::setup::RealtimeGrants;
 use realtime::{LoopClock, MissedDeadlines};
-use shm_schema::messages::{ObstacleDescription, Plan, PlanRefusal, RobotState, TargetMeasurement};
+use shm_schema::messages::{
+    ImageEmbedding, ObstacleDescription, Plan, PlanRefusal, RobotState, TargetMeasurement,
+    embedding_flags,
+};
 use shm_schema::transfer::{
     SurvivedTransfers, TRANSFER_GIVE_UP_NS, TransferFaults, receive_newest,
 };
 use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
 
-use crate::config::PlannerConfig;
-use crate::goal::TaskKind;
+use crate::config::{GoalSource, PlannerConfig};
+use crate::goal::{Goal, TaskKind};
 use crate::input::{NoGoal, goal_from};
 use crate::mpc::{MpcStep, Refusal};
 
 /// The planner's timing metrics (ns), in the order of a sample.
-pub const PLANNER_METRICS: [&str; 5] = [
+pub const PLANNER_METRICS: [&str; 6] = [
     // QPNet inference.
     "network",
     // The QP solve.
     "qp",
     // From the trigger to the plan ready (receive, checks, network, QP, plan checks).
     "compute",
-    // From the goal measurement's publication to the plan's.
+    // Motion capture: from the target measurement's publication to the plan's (the 2 ms
+    // budget).
     "measurement_to_plan",
     // Age of the robot state planned from, at the trigger.
     "state_age",
+    // Vision: from the camera frame's publication to the plan's, through perception (the
+    // 10 ms budget).
+    "camera_to_plan",
 ];
+/// Lockstep vision: longest wall-clock wait of a due plan for its frame's embedding (half
+/// the controller's patience for the plan, so a missing perception never times the
+/// controller out).
+pub const LOCKSTEP_EMBEDDING_PATIENCE_NS: u64 = 500_000_000;
+
 /// One timing sample: a value per [`PLANNER_METRICS`] entry.
 pub type Sample = [u64; PLANNER_METRICS.len()];
 
 /// Why a trigger published no plan; one counter each.
-pub const SKIP_REASONS: [&str; 14] = [
+pub const SKIP_REASONS: [&str; 17] = [
     "no robot state yet",
     "no goal measurement yet",
     "no obstacle description yet",
@@ -60,6 +80,9 @@ pub const SKIP_REASONS: [&str; 14] = [
     "over the compute budget",
     "plan would enter the obstacle",
     "plan would go below the table or floor margin",
+    "embedding not valid (target not visible)",
+    "embedding from another encoder than the network's",
+    "embedding of the wrong size",
 ];
 const NO_STATE: usize = 0;
 const NO_GOAL: usize = 1;
@@ -73,6 +96,9 @@ const SOLVE_OR_CHECK: usize = 10;
 pub const OVER_BUDGET: usize = 11;
 const ENTERS_OBSTACLE: usize = 12;
 const BELOW_SURFACE: usize = 13;
+const EMBEDDING_NOT_VALID: usize = 14;
+const OTHER_ENCODER: usize = 15;
+const EMBEDDING_SIZE: usize = 16;
 
 fn reason_index(refusal: &Refusal) -> usize {
     match refusal {
@@ -101,6 +127,9 @@ pub struct PlannerLink {
     /// Whether the latest trigger published a plan.
     pub last_published: AtomicBool,
     pub dropped_samples: AtomicU64,
+    /// Lockstep vision: plans made without their frame's embedding (it did not come within
+    /// [`LOCKSTEP_EMBEDDING_PATIENCE_NS`]).
+    pub embedding_waits_timed_out: AtomicU64,
     /// Triggers without a plan, by [`SKIP_REASONS`] index.
     pub skipped: [AtomicU64; SKIP_REASONS.len()],
     /// Transfers that failed and were survived (the step went on with the data it had).
@@ -131,6 +160,7 @@ impl PlannerLink {
                 missed: AtomicU64::new(0),
                 last_published: AtomicBool::new(false),
                 dropped_samples: AtomicU64::new(0),
+                embedding_waits_timed_out: AtomicU64::new(0),
                 skipped: std::array::from_fn(|_| AtomicU64::new(0)),
                 transfers,
                 grants,
@@ -160,13 +190,32 @@ pub struct PlannerPorts {
     states: Subscriber<ipc::Service, RobotState, ()>,
     targets: Subscriber<ipc::Service, TargetMeasurement, ()>,
     obstacles: Subscriber<ipc::Service, ObstacleDescription, ()>,
+    /// Vision mode only.
+    embeddings: Option<Subscriber<ipc::Service, ImageEmbedding, ()>>,
     plans: Publisher<ipc::Service, Plan, ()>,
     refusals: Publisher<ipc::Service, PlanRefusal, ()>,
 }
 
 impl PlannerPorts {
+    /// The ports of a motion-capture planner.
     pub fn open(node: &Node<ipc::Service>, names: &StackNames) -> Result<Self, ChannelError> {
+        Self::open_for(node, names, GoalSource::MotionCapture)
+    }
+
+    /// The ports for `source`: vision adds the image embeddings.
+    pub fn open_for(
+        node: &Node<ipc::Service>,
+        names: &StackNames,
+        source: GoalSource,
+    ) -> Result<Self, ChannelError> {
         Ok(Self {
+            embeddings: match source {
+                GoalSource::Vision => Some(
+                    open_channel::<ImageEmbedding>(node, names, Channel::ImageEmbedding)?
+                        .subscriber()?,
+                ),
+                GoalSource::MotionCapture => None,
+            },
             states: open_channel::<RobotState>(node, names, Channel::RobotState)?.subscriber()?,
             targets: open_channel::<TargetMeasurement>(node, names, Channel::Target)?
                 .subscriber()?,
@@ -194,9 +243,17 @@ pub struct PlanningLoop {
     state: Option<RobotState>,
     target: Option<TargetMeasurement>,
     obstacles: Option<ObstacleDescription>,
+    embedding: Option<ImageEmbedding>,
     last_target_seq: Option<u64>,
     /// Lockstep with a rate: the simulated time of the next planning state.
     next_sim_ns: u64,
+    /// Lockstep vision: the plant's camera period, and since when (wall clock) a due plan
+    /// waits for the embedding of the newest frame (see [`PlanningLoop::with_camera_period`]).
+    camera_period_ns: Option<u64>,
+    awaiting_embedding_since: Option<u64>,
+    /// The newest embedding's seq when a wait last timed out: until a newer one comes,
+    /// perception counts as missing and plans do not wait.
+    timed_out_at_seq: Option<Option<u64>>,
     plan: Plan,
     published: u64,
     refusals: u64,
@@ -223,14 +280,67 @@ impl PlanningLoop {
             state: None,
             target: None,
             obstacles: None,
+            embedding: None,
             last_target_seq: None,
             next_sim_ns: 0,
+            camera_period_ns: None,
+            awaiting_embedding_since: None,
+            timed_out_at_seq: None,
             plan: Plan::from_accelerations(0, &RobotState::default(), 0.05, &[], 0),
             published: 0,
             refusals: 0,
             backoff: PollBackoff::new(),
             faults: TransferFaults::new(TRANSFER_GIVE_UP_NS),
         }
+    }
+
+    /// Lockstep vision: the plant renders a frame every `period_ns` of simulated time
+    /// (frame `k` at the first step at or after `k * period_ns`, before that step's state),
+    /// so a planning state at time `t` has frame `t / period_ns` behind it. A due plan waits
+    /// for that frame's embedding (perception encodes beside the lockstep, at its own pace),
+    /// so what the network sees does not depend on the processes' speeds; after
+    /// [`LOCKSTEP_EMBEDDING_PATIENCE_NS`] of wall time (perception missing) it plans from
+    /// what it has (stale embeddings are then refused) and counts the wait in
+    /// [`PlannerLink::embedding_waits_timed_out`], and later plans do not wait until a new
+    /// embedding comes.
+    pub fn with_camera_period(mut self, period_ns: u64) -> Self {
+        self.camera_period_ns = Some(period_ns.max(1));
+        self
+    }
+
+    /// Whether to plan now: `due` as it is, except in lockstep vision, where a due plan
+    /// waits for its frame's embedding (or the patience).
+    fn plan_now(&mut self, due: bool, link: &PlannerLink) -> bool {
+        let (Some(period), true, Some(_)) = (self.camera_period_ns, self.lockstep, self.period_ns)
+        else {
+            return due;
+        };
+        let newest_seq = self.embedding.map(|e| e.seq);
+        if self.timed_out_at_seq.is_some_and(|seq| seq != newest_seq) {
+            self.timed_out_at_seq = None; // perception is back
+        }
+        if due {
+            if self.timed_out_at_seq.is_some() {
+                return true; // perception missing: plan (or refuse) without waiting
+            }
+            self.awaiting_embedding_since = Some(monotonic_ns());
+        }
+        let Some(since) = self.awaiting_embedding_since else {
+            return false;
+        };
+        let frame = self.state.map_or(0, |s| s.sim_time_ns / period);
+        if self.embedding.is_some_and(|e| e.frame_seq >= frame) {
+            self.awaiting_embedding_since = None;
+            return true;
+        }
+        if monotonic_ns().saturating_sub(since) > LOCKSTEP_EMBEDDING_PATIENCE_NS {
+            link.embedding_waits_timed_out
+                .fetch_add(1, Ordering::Relaxed);
+            self.awaiting_embedding_since = None;
+            self.timed_out_at_seq = Some(newest_seq);
+            return true;
+        }
+        false
     }
 
     /// Plans published so far.
@@ -272,9 +382,10 @@ impl PlanningLoop {
                     }
                 }),
                 _ => self
-                    .target
-                    .is_some_and(|t| Some(t.seq) != self.last_target_seq),
+                    .newest_goal_seq()
+                    .is_some_and(|seq| Some(seq) != self.last_target_seq),
             };
+            let due = self.plan_now(due, link);
             if due {
                 self.backoff.reset();
             } else if self.lockstep {
@@ -326,35 +437,36 @@ impl PlanningLoop {
         let Some(s) = self.state else {
             return Some(NO_STATE);
         };
-        let Some(t) = self.target else {
+        let Some(goal_seq) = self.newest_goal_seq() else {
             return Some(NO_GOAL);
         };
-        self.last_target_seq = Some(t.seq);
-        // Ages on the clock the stack runs on: the wall clock, or in lockstep the simulated
-        // one (which stands still while the planner computes), so a lockstep run's
-        // refusals do not depend on the processes' speeds.
+        self.last_target_seq = Some(goal_seq);
+        // The state's age counts on the wall clock only: in lockstep the controller waits
+        // for the plan of this very state.
         let state_age = started.saturating_sub(s.publish_time_ns);
-        let (state_age_used, goal_age) = if self.lockstep {
-            (0, s.sim_time_ns.saturating_sub(t.sim_time_ns))
-        } else {
-            (state_age, started.saturating_sub(t.publish_time_ns))
-        };
-        if state_age_used > self.max_state_age_ns {
+        if !self.lockstep && state_age > self.max_state_age_ns {
             return Some(STALE_STATE);
         }
-        if goal_age > self.max_goal_age_ns {
-            return Some(STALE_GOAL);
-        }
-        let goal = match goal_from(self.task, &t, self.obstacles.as_ref(), &self.pose_offset) {
-            Ok(g) => g,
-            Err(NoGoal::NoObstacle) => {
-                return Some(NO_OBSTACLE);
-            }
-            Err(NoGoal::OrientationNotFinite) => {
-                return Some(GOAL_NOT_FINITE);
-            }
+        let measured = if self.ports.embeddings.is_some() {
+            self.vision_goal(&s, started)
+        } else {
+            self.motion_capture_goal(&s, started)
         };
-        let timing = match self.step.plan(&s, &goal, &mut self.plan, &mut monotonic_ns) {
+        let (goal, measurement_time_ns) = match measured {
+            Ok(m) => m,
+            Err(reason) => return Some(reason),
+        };
+        let planned = match &self.embedding {
+            Some(e) if self.ports.embeddings.is_some() => self.step.plan_from_embedding(
+                &s,
+                &goal,
+                &e.values[..e.len as usize],
+                &mut self.plan,
+                &mut monotonic_ns,
+            ),
+            _ => self.step.plan(&s, &goal, &mut self.plan, &mut monotonic_ns),
+        };
+        let timing = match planned {
             Ok(timing) => timing,
             Err(refusal) => {
                 return Some(reason_index(&refusal));
@@ -369,7 +481,7 @@ impl PlanningLoop {
         self.published += 1;
         let plan = &mut self.plan;
         plan.seq = self.published;
-        plan.measurement_time_ns = t.publish_time_ns;
+        plan.measurement_time_ns = measurement_time_ns;
         plan.network_ns = timing.network_ns;
         plan.qp_ns = timing.qp_ns;
         plan.publish_time_ns = monotonic_ns();
@@ -381,17 +493,89 @@ impl PlanningLoop {
         self.faults.absorb(sent);
         link.plans.store(self.published, Ordering::Relaxed);
         link.last_published.store(true, Ordering::Relaxed);
+        let (vision, measurement_to_plan) = (
+            self.ports.embeddings.is_some(),
+            plan.publish_time_ns.saturating_sub(measurement_time_ns),
+        );
         let sample: Sample = [
             timing.network_ns,
             timing.qp_ns,
             ready - started,
-            plan.publish_time_ns.saturating_sub(t.publish_time_ns),
+            if vision {
+                NO_VALUE
+            } else {
+                measurement_to_plan
+            },
             state_age.max(1),
+            if vision {
+                measurement_to_plan
+            } else {
+                NO_VALUE
+            },
         ];
         if link.samples.try_send(sample).is_err() {
             link.dropped_samples.fetch_add(1, Ordering::Relaxed);
         }
         None
+    }
+
+    /// The sequence number of the newest goal measurement (the target, or in vision mode
+    /// the embedding): a new one triggers a plan when the planner has no rate.
+    fn newest_goal_seq(&self) -> Option<u64> {
+        match &self.ports.embeddings {
+            Some(_) => self.embedding.map(|e| e.seq),
+            None => self.target.map(|t| t.seq),
+        }
+    }
+
+    /// The age of a measurement at `started`: on the wall clock from its publication, or in
+    /// lockstep on the simulated clock (which stands still while the planner computes), so
+    /// a lockstep run's refusals do not depend on the processes' speeds.
+    fn age(&self, s: &RobotState, started: u64, publish_ns: u64, sim_ns: u64) -> u64 {
+        if self.lockstep {
+            s.sim_time_ns.saturating_sub(sim_ns)
+        } else {
+            started.saturating_sub(publish_ns)
+        }
+    }
+
+    /// The goal from the motion-capture target (and the obstacles), with the target's
+    /// publication time, or the [`SKIP_REASONS`] index of why there is none.
+    fn motion_capture_goal(&mut self, s: &RobotState, started: u64) -> Result<(Goal, u64), usize> {
+        let t = self.target.ok_or(NO_GOAL)?;
+        if self.age(s, started, t.publish_time_ns, t.sim_time_ns) > self.max_goal_age_ns {
+            return Err(STALE_GOAL);
+        }
+        let goal =
+            goal_from(self.task, &t, self.obstacles.as_ref(), &self.pose_offset).map_err(|e| {
+                match e {
+                    NoGoal::NoObstacle => NO_OBSTACLE,
+                    NoGoal::OrientationNotFinite => GOAL_NOT_FINITE,
+                }
+            })?;
+        Ok((goal, t.publish_time_ns))
+    }
+
+    /// The goal from the newest image embedding (the encoder's cube estimate, for the
+    /// checks; the network reads the embedding), with its camera frame's publication
+    /// time, or the [`SKIP_REASONS`] index of why it is refused.
+    fn vision_goal(&mut self, s: &RobotState, started: u64) -> Result<(Goal, u64), usize> {
+        let e = self.embedding.as_ref().ok_or(NO_GOAL)?;
+        let age = self.age(s, started, e.frame_publish_time_ns, e.frame_sim_time_ns);
+        if age > self.max_goal_age_ns {
+            return Err(STALE_GOAL);
+        }
+        let expected = self.step.embedding_input().ok_or(EMBEDDING_SIZE)?;
+        if e.encoder_hash != expected.encoder_hash {
+            return Err(OTHER_ENCODER);
+        }
+        if e.len as usize != expected.width || e.len as usize > e.values.len() {
+            return Err(EMBEDDING_SIZE);
+        }
+        if e.flags & embedding_flags::VALID == 0 {
+            return Err(EMBEDDING_NOT_VALID);
+        }
+        Ok((Goal::reach(e.cube_position), e.frame_publish_time_ns))
     }
 
     /// Takes the newest of each input channel.
@@ -403,5 +587,9 @@ impl PlanningLoop {
         self.faults.absorb(states);
         self.faults.absorb(targets);
         self.faults.absorb(obstacles);
+        if let Some(embeddings) = &ports.embeddings {
+            let received = receive_newest(embeddings, Channel::ImageEmbedding, &mut self.embedding);
+            self.faults.absorb(received);
+        }
     }
 }

@@ -3,8 +3,8 @@
 //! Threads:
 //! - loop: pinned, SCHED_FIFO below the controller, memory locked (as far as the OS grants
 //!   it). Each trigger (the rate's clock, a new measurement, or in lockstep the simulated
-//!   clock) it takes the newest robot state, target measurement and obstacle description
-//!   (non-blocking), refuses what is stale, not finite or outside the workspace, plans,
+//!   clock) it takes the newest robot state, target measurement and obstacle description,
+//!   or in vision mode the newest image embedding (non-blocking), refuses what is stale, not finite or outside the workspace, plans,
 //!   and publishes the plan only if it passed its checks within the budget. It counts
 //!   every refusal in atomics and hands one timing sample per plan to the main thread
 //!   through a bounded queue it only `try_send`s to; it allocates, locks and formats
@@ -28,7 +28,7 @@ use shm_schema::messages::{Heartbeat, command_mode, heartbeat_flags};
 use shm_schema::transfer::survived_line;
 use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
 
-use crate::config::PlannerConfig;
+use crate::config::{GoalSource, PlannerConfig};
 use crate::mpc::MpcStep;
 use crate::planning_loop::{
     OVER_BUDGET, PlannerLink, PlannerPorts, PlannerReceivers, PlanningLoop,
@@ -71,6 +71,14 @@ pub enum PlannerProcessError {
         found: &'static str,
         expected: &'static str,
     },
+    #[error(
+        "the model {path} is a {found} network; the settings' goal_source is {expected}: give `model` a {expected} network"
+    )]
+    WrongGoalSource {
+        path: PathBuf,
+        found: &'static str,
+        expected: &'static str,
+    },
     #[error(transparent)]
     Channel(#[from] ChannelError),
     #[error(transparent)]
@@ -100,6 +108,8 @@ pub struct PlannerReport {
     pub budget_ns: u64,
     pub missed_deadlines: MissedDeadlines,
     pub dropped_samples: u64,
+    /// Lockstep vision: plans made without waiting out their frame's embedding.
+    pub embedding_waits_timed_out: u64,
     /// Failed iceoryx2 transfers the process survived (the loop's and the heartbeat's).
     pub transfer_errors: u64,
     pub realtime_refusals: Vec<String>,
@@ -123,6 +133,16 @@ pub fn load_step(config: &PlannerConfig) -> Result<MpcStep, PlannerProcessError>
             path: config.model.clone(),
             found: net.task().name(),
             expected: config.task.name(),
+        });
+    }
+    let kind = |vision: bool| if vision { "vision" } else { "motion_capture" };
+    let model_vision = net.meta.embedding.is_some();
+    let config_vision = config.goal_source == GoalSource::Vision;
+    if model_vision != config_vision {
+        return Err(PlannerProcessError::WrongGoalSource {
+            path: config.model.clone(),
+            found: kind(model_vision),
+            expected: kind(config_vision),
         });
     }
     let surfaces = config.support_surfaces()?;
@@ -206,7 +226,7 @@ pub fn run(
         let mut next_second = 0;
         let mut heartbeat_errors = 0;
         let housekeeping = |grants: &mut Option<RealtimeGrants>,
-                            metrics: &mut MetricsLog<5>,
+                            metrics: &mut MetricsLog<{ PLANNER_METRICS.len() }>,
                             log: &mut dyn FnMut(&str)| {
             if let Ok(g) = grants_rx.try_recv() {
                 for line in g.start_up_lines() {
@@ -297,6 +317,7 @@ pub fn run(
             budget_ns: options.config.budget_ns(),
             missed_deadlines: missed,
             dropped_samples: link.dropped_samples.load(Ordering::Relaxed),
+            embedding_waits_timed_out: link.embedding_waits_timed_out.load(Ordering::Relaxed),
             transfer_errors: link.transfers.total() + heartbeat_errors,
             realtime_refusals: grants.map(|g| g.refusals()).unwrap_or_default(),
             metrics_ns: metrics.summary(),
@@ -322,8 +343,11 @@ fn loop_thread(
         memory_lock,
     ));
     let node = options.names.node()?;
-    let ports = PlannerPorts::open(&node, &options.names)?;
+    let ports = PlannerPorts::open_for(&node, &options.names, config.goal_source)?;
     let mut planning = PlanningLoop::new(step, ports, config, options.lockstep);
+    if options.lockstep && config.goal_source == GoalSource::Vision {
+        planning = planning.with_camera_period(config.camera_period_ns()?);
+    }
     while !link.stop.load(Ordering::Relaxed)
         && options.max_plans.is_none_or(|m| planning.published() < m)
     {

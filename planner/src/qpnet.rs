@@ -21,6 +21,11 @@ use trajectory_qp::qp::{KnotLimits, QpSpec, knot_limits_within};
 use crate::goal::TaskKind;
 
 pub const MODEL_FORMAT: &str = "vocam.qpnet/v2";
+/// Version of the network's input and output layout (`[q, v, goal features]` in,
+/// `[w, x_nom]` out), kept in the metadata's `schema_version` field. It was the message
+/// schema's version until the two were told apart (message schema 2 changed camera frames
+/// and embeddings, not what a QPNet reads).
+pub const QPNET_IO_VERSION: &str = "1";
 pub const HIDDEN: [usize; 3] = [512, 1024, 512];
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -49,6 +54,31 @@ pub struct ModelMeta {
     /// What was done to the network after its training, in order (e.g. fine-tuning).
     #[serde(default)]
     pub refinements: Vec<String>,
+    /// A vision network: the goal enters as the perception encoder's image embedding
+    /// (`[q, v, embedding]`), not as goal features. None: a motion-capture network.
+    #[serde(default)]
+    pub embedding: Option<EmbeddingInput>,
+}
+
+/// The image embedding a vision network reads in place of the goal's features.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EmbeddingInput {
+    /// Values of the embedding.
+    pub width: usize,
+    /// [`shm_schema::messages::content_hash`] of the encoder file that made the training
+    /// embeddings: embeddings from another encoder mean nothing to this network.
+    pub encoder_hash: u64,
+}
+
+impl ModelMeta {
+    /// The network's input width for `joints` joints: the state and the goal's features, or
+    /// the state and the embedding.
+    pub fn expected_input_width(&self, kind: TaskKind, joints: usize) -> usize {
+        match self.embedding {
+            Some(e) => 2 * joints + e.width,
+            None => kind.input_width(joints),
+        }
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -330,11 +360,11 @@ impl QpNet {
         if meta.format != MODEL_FORMAT {
             return Err(mismatch("format", meta.format.clone(), MODEL_FORMAT.into()));
         }
-        if meta.schema_version != shm_schema::SCHEMA_VERSION {
+        if meta.schema_version != QPNET_IO_VERSION {
             return Err(mismatch(
                 "schema_version",
                 meta.schema_version.clone(),
-                shm_schema::SCHEMA_VERSION.into(),
+                QPNET_IO_VERSION.into(),
             ));
         }
         let task = task.unwrap_or(&meta.task);
@@ -352,7 +382,7 @@ impl QpNet {
             (
                 "input_width",
                 meta.input_width,
-                kind.input_width(spec.joints),
+                meta.expected_input_width(kind, spec.joints),
             ),
             ("output_width", meta.output_width, 2 * spec.vars()),
         ] {

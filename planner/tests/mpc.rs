@@ -286,7 +286,7 @@ fn bad_settings_are_refused_with_the_field_named() {
         ("task = \"reach\"", "task = \"fly\"", "task"),
         (
             "goal_source = \"motion_capture\"",
-            "goal_source = \"vision\"",
+            "goal_source = \"sonar\"",
             "goal_source",
         ),
         (
@@ -314,6 +314,17 @@ fn bad_settings_are_refused_with_the_field_named() {
     let err = PlannerConfig::from_toml(&text.replace("[limits]", "[limits]\nextra = 1"), path)
         .unwrap_err();
     assert!(err.to_string().contains("extra"), "{err}");
+    // Vision is a reaching network: another task with it is refused.
+    let vision = text.replace(
+        "goal_source = \"motion_capture\"",
+        "goal_source = \"vision\"",
+    );
+    let err =
+        PlannerConfig::from_toml(&vision.replace("task = \"reach\"", "task = \"pose\""), path)
+            .unwrap_err();
+    assert!(err.to_string().contains("goal_source"), "{err}");
+    let config = PlannerConfig::from_toml(&vision, path).unwrap();
+    assert_eq!(config.model, Path::new("models/qpnet-vision.safetensors"));
     let config = PlannerConfig::from_toml(&text, path).unwrap();
     assert_eq!(config.model, Path::new("models/qpnet-reach.safetensors"));
     assert_eq!(config.period_ns(), Some(20_000_000));

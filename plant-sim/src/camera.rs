@@ -6,16 +6,23 @@
 //!
 //! Renders read a [`SceneSnapshot`] into the renderer's own `MjData`, so a frame can be
 //! rendered on another thread than the physics without touching the plant's data.
+//!
+//! The live camera renders with [`Appearance::NOMINAL`]; the encoder's training images go
+//! through the same code with a varied [`Appearance`] (light, colour, a jittered camera
+//! pose), and [`RgbdCamera::target_pixels`] tells how much of the target cube a frame shows.
 
 use mujoco_rs::mujoco_c;
 use mujoco_rs::prelude::*;
-use shm_schema::messages::{CameraFrame, IMAGE_MAX_HEIGHT, IMAGE_MAX_WIDTH, JOINTS};
+use shm_schema::messages::{
+    CAMERA_NAME_MAX, CameraFrame, IMAGE_MAX_HEIGHT, IMAGE_MAX_WIDTH, JOINTS, pixel_format,
+};
 
 use crate::scenario::SplitMix64;
-use crate::scene::{CAMERA, Camera};
+use crate::scene::{CAMERA, Camera, TARGET_GEOM, TARGET_GEOM_GROUP};
 
-/// Most mocap bodies a snapshot carries (the scene has the target and maybe an obstacle).
-pub const SNAPSHOT_MOCAP_MAX: usize = 4;
+/// Most mocap bodies a snapshot carries (the scene has the target and maybe an obstacle;
+/// the encoder's training scenes add distractor objects).
+pub const SNAPSHOT_MOCAP_MAX: usize = 8;
 
 /// What a render needs of the simulated world at one instant.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -57,6 +64,55 @@ pub enum CameraError {
     TooManyMocapBodies(usize),
     #[error("camera image {0}x{1}: must be between 1x1 and {IMAGE_MAX_WIDTH}x{IMAGE_MAX_HEIGHT}")]
     BadSize(u32, u32),
+    #[error("the MuJoCo model has no target geom '{TARGET_GEOM}'")]
+    MissingTarget,
+}
+
+/// How a frame looks beyond the geometry: the light and the camera's exact pose. Real
+/// cameras are never mounted exactly where the calibration says, nor is the light the same
+/// from one day to the next; the encoder's training images vary both.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Appearance {
+    /// Offset of the camera's position from the scene's (world, m).
+    pub camera_offset_m: [f64; 3],
+    /// Small rotation of the camera about its own x, y, z axes (rad).
+    pub camera_rotation_rad: [f64; 3],
+    /// Share of the light that reaches every surface whatever its orientation.
+    pub ambient: f32,
+    /// Colour of the light (gain per channel).
+    pub light_rgb: [f32; 3],
+    /// Colour of pixels with no surface (the background).
+    pub background_rgb: [f32; 3],
+}
+
+impl Appearance {
+    /// The live camera: where the scene puts it, white headlight.
+    pub const NOMINAL: Appearance = Appearance {
+        camera_offset_m: [0.0; 3],
+        camera_rotation_rad: [0.0; 3],
+        ambient: 0.3,
+        light_rgb: [1.0; 3],
+        background_rgb: [0.12, 0.12, 0.16],
+    };
+}
+
+/// How much of the target cube the last frame shows: pixels that see it, and pixels that
+/// would see it if nothing stood in between (0: outside the image).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TargetPixels {
+    pub visible: usize,
+    pub unoccluded: usize,
+}
+
+impl TargetPixels {
+    /// Visible share of the cube's unoccluded image (0 when it is outside the image).
+    pub fn visible_fraction(&self) -> f64 {
+        if self.unoccluded == 0 {
+            0.0
+        } else {
+            self.visible as f64 / self.unoccluded as f64
+        }
+    }
 }
 
 /// Pinhole intrinsics of the rendered image (pixels; pixel (u, v) covers [u, u+1) x [v, v+1)).
@@ -89,6 +145,8 @@ pub struct RgbdCamera<'m> {
     model: &'m MjModel,
     data: MjData<&'m MjModel>,
     camera_id: usize,
+    target_geom: i32,
+    camera_name: [u8; CAMERA_NAME_MAX],
     intrinsics: Intrinsics,
     settings: Camera,
     seed: u64,
@@ -96,6 +154,9 @@ pub struct RgbdCamera<'m> {
     /// Unit ray directions in camera coordinates, and their planar-depth factor |z|.
     rays_camera: Vec<[f64; 3]>,
     rays_world: Vec<f64>,
+    /// Origin and range of the last render's rays (for [`Self::target_pixels`]).
+    last_origin: [f64; 3],
+    last_cutoff: f64,
     geom_ids: Vec<i32>,
     distances: Vec<f64>,
     normals: Vec<f64>,
@@ -106,6 +167,11 @@ impl<'m> RgbdCamera<'m> {
         let camera_id = model
             .name_to_id(MjtObjBase::mjOBJ_CAMERA, CAMERA)
             .ok_or(CameraError::MissingCamera)?;
+        let target_geom = model
+            .name_to_id(MjtObjBase::mjOBJ_GEOM, TARGET_GEOM)
+            .ok_or(CameraError::MissingTarget)? as i32;
+        let mut camera_name = [0u8; CAMERA_NAME_MAX];
+        camera_name[..CAMERA.len()].copy_from_slice(CAMERA.as_bytes());
         if model.nmocap() as usize > SNAPSHOT_MOCAP_MAX {
             return Err(CameraError::TooManyMocapBodies(model.nmocap() as usize));
         }
@@ -128,12 +194,16 @@ impl<'m> RgbdCamera<'m> {
             model,
             data: model.make_data(),
             camera_id,
+            target_geom,
+            camera_name,
             intrinsics,
             settings: settings.clone(),
             seed,
             cos_grazing: settings.grazing_angle_deg.to_radians().cos(),
             rays_camera,
             rays_world: vec![0.0; 3 * n],
+            last_origin: [0.0; 3],
+            last_cutoff: settings.max_range_m,
             geom_ids: vec![-1; n],
             distances: vec![0.0; n],
             normals: vec![0.0; 3 * n],
@@ -153,8 +223,20 @@ impl<'m> RgbdCamera<'m> {
     }
 
     /// Renders the world as `snapshot` describes it into `frame` (header, RGB, depth) with
-    /// frame number `seq`. Allocation-free.
+    /// frame number `seq`, as the live camera sees it. Allocation-free.
     pub fn render(&mut self, snapshot: &SceneSnapshot, seq: u64, frame: &mut CameraFrame) {
+        self.render_with(snapshot, seq, &Appearance::NOMINAL, frame);
+    }
+
+    /// [`Self::render`] under `appearance`. The frame carries the pose the camera really
+    /// had (the jittered one). Allocation-free.
+    pub fn render_with(
+        &mut self,
+        snapshot: &SceneSnapshot,
+        seq: u64,
+        appearance: &Appearance,
+        frame: &mut CameraFrame,
+    ) {
         self.data.qpos_mut().copy_from_slice(&snapshot.qpos);
         let nmocap = self.model.nmocap() as usize;
         self.data.mocap_pos_mut()[..nmocap].copy_from_slice(&snapshot.mocap_pos[..nmocap]);
@@ -162,7 +244,10 @@ impl<'m> RgbdCamera<'m> {
         self.data.kinematics();
         self.data.camlight(); // camera poses are not part of mj_kinematics
 
-        let (origin, rotation) = self.pose();
+        let (scene_origin, scene_rotation) = self.pose();
+        let origin: [f64; 3] =
+            std::array::from_fn(|i| scene_origin[i] + appearance.camera_offset_m[i]);
+        let rotation = rotate_camera(&scene_rotation, appearance.camera_rotation_rad);
         for (i, ray) in self.rays_camera.iter().enumerate() {
             for row in 0..3 {
                 self.rays_world[3 * i + row] = rotation[3 * row] * ray[0]
@@ -172,6 +257,8 @@ impl<'m> RgbdCamera<'m> {
         }
         let n = self.rays_camera.len();
         let min_cos_z = self.rays_camera.iter().map(|r| -r[2]).fold(1.0, f64::min);
+        self.last_origin = origin;
+        self.last_cutoff = self.settings.max_range_m / min_cos_z;
         // SAFETY: every buffer holds n rays (3 values each for vectors); the model and data
         // belong together; null geomgroup means all groups.
         unsafe {
@@ -187,23 +274,24 @@ impl<'m> RgbdCamera<'m> {
                 self.distances.as_mut_ptr(),
                 self.normals.as_mut_ptr(),
                 n as i32,
-                self.settings.max_range_m / min_cos_z,
+                self.last_cutoff,
             );
         }
 
         let mut rng = SplitMix64::new(self.seed ^ seq.wrapping_mul(0x9e37_79b9_7f4a_7c15));
         let rgba = self.model.geom_rgba();
         let s = &self.settings;
+        let a = appearance;
         for i in 0..n {
             let geom = self.geom_ids[i];
             let (color, depth) = if geom < 0 {
-                ([0.12f32, 0.12, 0.16], 0.0f32)
+                (a.background_rgb, 0.0f32)
             } else {
                 let normal = &self.normals[3 * i..3 * i + 3];
                 let ray = &self.rays_world[3 * i..3 * i + 3];
                 let facing = -(normal[0] * ray[0] + normal[1] * ray[1] + normal[2] * ray[2]);
                 let c = rgba[geom as usize];
-                let light = (0.3 + 0.7 * facing.clamp(0.0, 1.0)) as f32;
+                let light = a.ambient + (1.0 - a.ambient) * facing.clamp(0.0, 1.0) as f32;
                 let z = self.distances[i] * -self.rays_camera[i][2];
                 let dropout = rng.next_f64() < s.invalid_fraction;
                 let noise = rng.next_gaussian();
@@ -217,7 +305,8 @@ impl<'m> RgbdCamera<'m> {
                     let sigma = s.depth_noise_m + s.depth_noise_quadratic * z * z;
                     (z + sigma * noise).max(0.0) as f32
                 };
-                ([c[0] * light, c[1] * light, c[2] * light], depth)
+                let lit: [f32; 3] = std::array::from_fn(|k| c[k] * light * a.light_rgb[k]);
+                (lit, depth)
             };
             frame.depth_m[i] = depth;
             for (byte, c) in frame.rgb[3 * i..3 * i + 3].iter_mut().zip(color) {
@@ -229,6 +318,8 @@ impl<'m> RgbdCamera<'m> {
         frame.sim_time_ns = snapshot.sim_time_ns;
         frame.width = k.width as u32;
         frame.height = k.height as u32;
+        frame.pixel_format = pixel_format::RGB8_DEPTH_F32;
+        frame.camera = self.camera_name;
         frame.fx = k.fx;
         frame.fy = k.fy;
         frame.cx = k.cx;
@@ -236,4 +327,72 @@ impl<'m> RgbdCamera<'m> {
         frame.camera_position = origin;
         frame.camera_rotation = rotation;
     }
+}
+
+impl RgbdCamera<'_> {
+    /// How much of the target cube the last rendered frame shows: its pixels, against a
+    /// second ray cast along the same rays that sees only the cube's geom group.
+    /// Allocation-free; it reuses the render's buffers, so call it after [`Self::render`].
+    pub fn target_pixels(&mut self) -> TargetPixels {
+        let visible = self
+            .geom_ids
+            .iter()
+            .filter(|&&g| g == self.target_geom)
+            .count();
+        let mut groups = [0u8; 6];
+        groups[TARGET_GEOM_GROUP] = 1;
+        let origin = self.last_origin;
+        let n = self.rays_camera.len();
+        // SAFETY: as in render_with; `groups` has MuJoCo's mjNGROUP (6) entries.
+        unsafe {
+            mujoco_c::mj_multiRay(
+                self.model.ffi(),
+                self.data.ffi_mut(),
+                &origin,
+                self.rays_world.as_ptr(),
+                groups.as_ptr(),
+                true,
+                -1,
+                self.geom_ids.as_mut_ptr(),
+                self.distances.as_mut_ptr(),
+                self.normals.as_mut_ptr(),
+                n as i32,
+                self.last_cutoff,
+            );
+        }
+        let unoccluded = self
+            .geom_ids
+            .iter()
+            .filter(|&&g| g == self.target_geom)
+            .count();
+        TargetPixels {
+            visible,
+            unoccluded,
+        }
+    }
+}
+
+/// `rotation` (row-major, columns the camera axes) turned by the small angles `angles`
+/// (rad) about the camera's own x, y and z axes, in that order.
+fn rotate_camera(rotation: &[f64; 9], angles: [f64; 3]) -> [f64; 9] {
+    let axis_rotation = |axis: usize, angle: f64| {
+        let (s, c) = angle.sin_cos();
+        let (i, j) = ((axis + 1) % 3, (axis + 2) % 3);
+        let mut m = [[0.0; 3]; 3];
+        m[axis][axis] = 1.0;
+        m[i][i] = c;
+        m[j][j] = c;
+        m[i][j] = -s;
+        m[j][i] = s;
+        m
+    };
+    let mut r: [[f64; 3]; 3] =
+        std::array::from_fn(|i| std::array::from_fn(|j| rotation[3 * i + j]));
+    for (axis, &angle) in angles.iter().enumerate() {
+        let m = axis_rotation(axis, angle);
+        r = std::array::from_fn(|i| {
+            std::array::from_fn(|j| (0..3).map(|k| r[i][k] * m[k][j]).sum())
+        });
+    }
+    std::array::from_fn(|k| r[k / 3][k % 3])
 }

@@ -13,6 +13,10 @@ use shm_schema::messages::{IMAGE_MAX_HEIGHT, IMAGE_MAX_WIDTH};
 
 /// Name of the mocap body of the target cube, and of the obstacle body, in the MuJoCo model.
 pub const TARGET_BODY: &str = "target";
+/// The target cube's geom, and the geom group it alone belongs to (MuJoCo has groups 0-5;
+/// ray casts restricted to this group see the cube through anything in front of it).
+pub const TARGET_GEOM: &str = "target_cube";
+pub const TARGET_GEOM_GROUP: usize = 3;
 pub const OBSTACLE_BODY: &str = "obstacle";
 pub const TABLE_GEOM: &str = "table";
 pub const FLOOR_GEOM: &str = "floor";
@@ -379,8 +383,60 @@ pub fn robot_model(urdf: &Path, physics: &Physics) -> Result<MjModel, SceneError
 
 /// The robot in its scene.
 pub fn scene_model(urdf: &Path, scene: &SceneConfig) -> Result<MjModel, SceneError> {
+    scene_model_with_distractors(urdf, scene, &[])
+}
+
+/// Shapes of [`Distractor`]s.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DistractorShape {
+    Box,
+    Sphere,
+    Cylinder,
+}
+
+/// An object that is not the target, for the encoder's training scenes: a mocap body
+/// (`distractor_<i>`, placed by the snapshot like the target) with one geom that touches
+/// nothing. `size` is MuJoCo's for the shape (half sizes; radius; radius and half length).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Distractor {
+    pub shape: DistractorShape,
+    pub size: [f64; 3],
+    pub rgba: [f32; 4],
+}
+
+/// Name of distractor `i`'s body.
+pub fn distractor_body(i: usize) -> String {
+    format!("distractor_{i}")
+}
+
+/// The robot in its scene with `distractors` added (parked where the scene's own
+/// position for the target is, until a snapshot moves them).
+pub fn scene_model_with_distractors(
+    urdf: &Path,
+    scene: &SceneConfig,
+    distractors: &[Distractor],
+) -> Result<MjModel, SceneError> {
     let mut spec = robot_spec(urdf, &scene.physics)?;
-    add_scene(spec.world_body_mut(), scene);
+    let world = spec.world_body_mut();
+    add_scene(world, scene);
+    for (i, d) in distractors.iter().enumerate() {
+        let shape = match d.shape {
+            DistractorShape::Box => MjtGeomBase::mjGEOM_BOX,
+            DistractorShape::Sphere => MjtGeomBase::mjGEOM_SPHERE,
+            DistractorShape::Cylinder => MjtGeomBase::mjGEOM_CYLINDER,
+        };
+        world
+            .add_body()
+            .with_name(&distractor_body(i))
+            .with_mocap(true)
+            .with_pos(scene.target.position)
+            .add_geom()
+            .with_type(shape)
+            .with_size(d.size)
+            .with_rgba(d.rgba)
+            .with_contype(0)
+            .with_conaffinity(0);
+    }
     compile(&mut spec, urdf)
 }
 
@@ -415,10 +471,11 @@ fn add_scene(world: &mut MjsBody, scene: &SceneConfig) {
     let h = scene.target.half_size;
     target
         .add_geom()
-        .with_name("target_cube")
+        .with_name(TARGET_GEOM)
         .with_type(MjtGeomBase::mjGEOM_BOX)
         .with_size([h, h, h])
         .with_rgba(scene.target.rgba)
+        .with_group(TARGET_GEOM_GROUP as i32)
         .with_contype(0)
         .with_conaffinity(0);
 

@@ -4,11 +4,11 @@
 use std::path::{Path, PathBuf};
 
 use mujoco_rs::prelude::*;
-use plant_sim::camera::{RgbdCamera, SceneSnapshot};
+use plant_sim::camera::{Appearance, RgbdCamera, SceneSnapshot};
 use plant_sim::plant::Plant;
 use plant_sim::scenario::Scenario;
-use plant_sim::scene::{SceneConfig, scene_model};
-use shm_schema::messages::CameraFrame;
+use plant_sim::scene::{CAMERA, SceneConfig, scene_model};
+use shm_schema::messages::{CameraFrame, pixel_format};
 
 fn asset(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -155,4 +155,92 @@ fn out_of_range_returns_are_invalid() {
     let valid = frame.depth_m[..4096].iter().filter(|d| **d > 0.0).count();
     assert!(frame.depth_m[..4096].iter().all(|d| *d <= 1.0));
     assert!(valid < 4096 / 4, "{valid} pixels nearer than 1 m");
+}
+
+#[test]
+fn the_frame_tells_how_much_of_the_cube_the_arm_hides() {
+    let scene = clean_scene();
+    let model = scene_model(&asset("iiwa14.urdf"), &scene).unwrap();
+    let mut camera = RgbdCamera::new(&model, &scene.camera, 1).unwrap();
+    let mut frame = CameraFrame::boxed();
+
+    camera.render(&snapshot(&model, &scene, [0.75, 0.0, 0.4]), 0, &mut frame);
+    let clear = camera.target_pixels();
+    assert!(clear.unoccluded > 0, "{clear:?}");
+    assert_eq!(
+        clear.visible, clear.unoccluded,
+        "nothing in front of the cube"
+    );
+    assert_eq!(frame.pixel_format, pixel_format::RGB8_DEPTH_F32);
+    assert_eq!(&frame.camera[..CAMERA.len()], CAMERA.as_bytes());
+
+    // Behind the arm's elbow as the camera sees it: on the ray from the camera through
+    // the link-4 frame, 40 cm farther.
+    let snap = snapshot(&model, &scene, [0.75, 0.0, 0.4]);
+    let robot = robot_model::Model::from_urdf_file(asset("iiwa14.urdf")).unwrap();
+    let mut data = robot_model::Data::new(&robot);
+    robot_model::forward_kinematics(&robot, &mut data, &snap.qpos);
+    let elbow = data
+        .frame_pose(robot.frame_id("iiwa_link_4").unwrap())
+        .translation;
+    let eye = nalgebra::Vector3::from(frame.camera_position);
+    let behind = elbow + (elbow - eye).normalize() * 0.4;
+    camera.render(&snapshot(&model, &scene, behind.into()), 0, &mut frame);
+    let hidden = camera.target_pixels();
+    assert!(hidden.unoccluded > 0, "{hidden:?}");
+    assert!(
+        hidden.visible_fraction() < 0.5,
+        "the arm hides the cube behind it: {hidden:?}"
+    );
+}
+
+#[test]
+fn a_varied_appearance_moves_the_camera_and_changes_the_light() {
+    let scene = clean_scene();
+    let model = scene_model(&asset("iiwa14.urdf"), &scene).unwrap();
+    let mut camera = RgbdCamera::new(&model, &scene.camera, 1).unwrap();
+    let snap = snapshot(&model, &scene, [0.75, 0.0, 0.4]);
+    let (mut nominal, mut varied) = (CameraFrame::boxed(), CameraFrame::boxed());
+    camera.render(&snap, 0, &mut nominal);
+    let appearance = Appearance {
+        camera_offset_m: [0.004, -0.003, 0.002],
+        camera_rotation_rad: [0.003, 0.0, -0.002],
+        ambient: 0.6,
+        light_rgb: [1.2, 0.8, 1.0],
+        background_rgb: [0.2, 0.1, 0.1],
+    };
+    camera.render_with(&snap, 0, &appearance, &mut varied);
+    for k in 0..3 {
+        let moved = varied.camera_position[k] - nominal.camera_position[k];
+        assert!(
+            (moved - appearance.camera_offset_m[k]).abs() < 1e-12,
+            "axis {k}: {moved}"
+        );
+    }
+    // Still a rotation, turned by about the angles asked for.
+    let r = &varied.camera_rotation;
+    let column = |c: usize| nalgebra::Vector3::new(r[c], r[3 + c], r[6 + c]);
+    assert!((column(0).norm() - 1.0).abs() < 1e-12 && column(0).dot(&column(1)).abs() < 1e-12);
+    let turned = (0..9)
+        .map(|k| (r[k] - nominal.camera_rotation[k]).abs())
+        .fold(0.0, f64::max);
+    assert!(
+        (0.001..0.01).contains(&turned),
+        "rotation moved by {turned}"
+    );
+    // Background pixels take the background colour; lit surfaces the light's colour.
+    // (The top rows look past the floor's edge at nothing.)
+    let background = (0..4096)
+        .find(|&i| nominal.depth_m[i] == 0.0 && nominal.rgb[3 * i] == 31)
+        .expect("background pixels in the nominal frame");
+    assert_eq!(varied.rgb[3 * background], 51);
+    let (mut red, mut green) = (0i64, 0i64);
+    for i in 0..4096 {
+        red += varied.rgb[3 * i] as i64 - nominal.rgb[3 * i] as i64;
+        green += varied.rgb[3 * i + 1] as i64 - nominal.rgb[3 * i + 1] as i64;
+    }
+    assert!(
+        red > 0 && green < red,
+        "red gain 1.2, green 0.8: sums {red}, {green}"
+    );
 }

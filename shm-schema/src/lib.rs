@@ -26,7 +26,7 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use iceoryx2::service::service_name::ServiceNameError;
 
 /// Version of the message layouts in [`messages`]; bump it with every layout change.
-pub const SCHEMA_VERSION: &str = "1";
+pub const SCHEMA_VERSION: &str = "2";
 /// Service attribute holding [`SCHEMA_VERSION`].
 pub const SCHEMA_VERSION_KEY: &str = "vocam.schema_version";
 

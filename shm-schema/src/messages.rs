@@ -139,7 +139,9 @@ pub struct Plan {
     pub state_seq: u64,
     pub state_sim_time_ns: u64,
     pub publish_time_ns: u64,
-    /// Publish time of the measurement (target or embedding) the goal came from.
+    /// Capture time of the measurement the goal came from, on the monotonic clock: the
+    /// target's publish time, or for vision the camera frame's (so measurement-to-plan is
+    /// camera-to-plan).
     pub measurement_time_ns: u64,
     /// Compute time split: network inference and QP solve.
     pub network_ns: u64,
@@ -226,19 +228,36 @@ pub struct ObstacleDescription {
     pub semi_axes: [[f64; 3]; OBSTACLES_MAX],
 }
 
+/// Bytes of a camera name in a frame (UTF-8, zero padded).
+pub const CAMERA_NAME_MAX: usize = 32;
+
+/// Pixel layouts of [`CameraFrame::pixel_format`].
+pub mod pixel_format {
+    /// `rgb`: 8-bit colour triples (R, G, B); `depth_m`: planar z-depth in metres as f32,
+    /// 0 where the sensor had no return. Both row-major from the top-left pixel.
+    pub const RGB8_DEPTH_F32: u32 = 1;
+}
+
 /// One RGB-D frame of the fixed camera. Pixels are row-major from the top-left, only the
 /// first `width * height` entries are valid. Depth is planar z-depth in metres; 0 marks an
 /// invalid pixel (no return), as on a real depth camera.
 /// Too large for the stack: publish it through `loan_uninit` and write it in place.
 #[repr(C)]
 #[derive(Debug, ZeroCopySend, PlacementDefault)]
-#[type_name("vocam.CameraFrame/v1")]
+#[type_name("vocam.CameraFrame/v2")]
 pub struct CameraFrame {
     pub seq: u64,
+    /// Simulated time the image shows (the capture instant).
     pub sim_time_ns: u64,
+    /// Monotonic time the frame was published: its capture time for latency figures.
     pub publish_time_ns: u64,
     pub width: u32,
     pub height: u32,
+    /// [`pixel_format`] value.
+    pub pixel_format: u32,
+    pub _reserved: u32,
+    /// Name of the camera that took it, UTF-8, zero padded (the scene camera's name).
+    pub camera: [u8; CAMERA_NAME_MAX],
     /// Pinhole intrinsics (pixels).
     pub fx: f64,
     pub fy: f64,
@@ -274,20 +293,48 @@ impl CameraFrame {
     }
 }
 
+/// Bits of [`ImageEmbedding::flags`].
+pub mod embedding_flags {
+    /// The embedding may be planned from: the frame was well formed and the encoder saw
+    /// the target.
+    pub const VALID: u32 = 1 << 0;
+    /// The encoder judged the target not (or too little) visible; `VALID` is then clear.
+    pub const TARGET_NOT_VISIBLE: u32 = 1 << 1;
+}
+
 /// Image embedding from the perception encoder, with the frame it came from.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("vocam.ImageEmbedding/v1")]
+#[type_name("vocam.ImageEmbedding/v2")]
 pub struct ImageEmbedding {
     pub seq: u64,
     pub frame_seq: u64,
+    /// The frame's capture instant: simulated, and its publish time on the monotonic clock
+    /// (a plan made from this embedding carries the latter as its measurement time).
+    pub frame_sim_time_ns: u64,
     pub frame_publish_time_ns: u64,
     pub publish_time_ns: u64,
+    /// Time the encoder took for this frame.
     pub encode_ns: u64,
+    /// Identity of the encoder: [`content_hash`] of its model file. A vision network
+    /// trained on another encoder's embeddings refuses these.
+    pub encoder_hash: u64,
+    /// [`embedding_flags`] bits.
+    pub flags: u32,
     /// Valid entries of `values`.
     pub len: u32,
-    pub _reserved: u32,
+    /// The encoder's own estimate of the target cube's position in world (m), for
+    /// monitoring; the planner reads `values`.
+    pub cube_position: [f64; 3],
     pub values: [f32; EMBEDDING_MAX],
+}
+
+/// 64-bit FNV-1a hash of a file's bytes: the identity of a model file across processes
+/// (not a cryptographic hash; it tells files apart, it does not authenticate them).
+pub fn content_hash(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
+    })
 }
 
 /// Bits of [`Heartbeat::flags`].

@@ -1,6 +1,7 @@
 //! Integration tests of vocam that run several crates and processes together; this library
-//! holds what those tests share: paths, the stack's binaries, and a guard for a running
-//! process that cleans up after it.
+//! holds what those tests share: paths, the stack's binaries, a guard for a running
+//! process that cleans up after it, the wait for processes' heartbeats, and the flange's
+//! distance from a point.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -197,4 +198,41 @@ impl Drop for TempDir {
             let _ = std::fs::remove_dir_all(&self.0);
         }
     }
+}
+
+/// Waits (at most 60 s) until each of `processes` has sent a heartbeat on `names`' stack.
+pub fn wait_for_heartbeats(names: &StackNames, processes: &[&str]) {
+    use shm_schema::messages::Heartbeat;
+    use shm_schema::{Channel, open_channel};
+    let node = names.node().unwrap();
+    let beats = open_channel::<Heartbeat>(&node, names, Channel::Heartbeat)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    let mut seen = vec![false; processes.len()];
+    let give_up = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    while seen.iter().any(|s| !s) {
+        assert!(
+            std::time::Instant::now() < give_up,
+            "no heartbeat from {processes:?}: {seen:?}"
+        );
+        while let Some(b) = beats.receive().unwrap() {
+            let name = String::from_utf8_lossy(&b.payload().process);
+            for (k, p) in processes.iter().enumerate() {
+                seen[k] |= name.trim_end_matches('\0') == *p;
+            }
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+}
+
+/// The flange's position at joint positions `q`.
+pub fn flange(model: &robot_model::Model, q: &[f64]) -> [f64; 3] {
+    let mut data = robot_model::Data::new(model);
+    robot_model::forward_kinematics(model, &mut data, q);
+    data.frame_in_world[model.tip_frame().0].translation.into()
+}
+
+pub fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
+    (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt()
 }

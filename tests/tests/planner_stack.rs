@@ -14,12 +14,14 @@ use std::time::{Duration, Instant};
 use planner::config::PlannerConfig;
 use planner::goal::Goal;
 use planner::qpnet::QpNet;
-use robot_model::{Data, Model, forward_kinematics};
-use shm_schema::messages::{Heartbeat, Plan, PlanRefusal, RobotState, TorqueCommand};
-use shm_schema::{Channel, StackNames, open_channel};
+use robot_model::Model;
+use shm_schema::messages::{Plan, PlanRefusal, RobotState, TorqueCommand};
+use shm_schema::{Channel, open_channel};
 use trajectory_qp::condensed::CondensedQp;
 use trajectory_qp::qp::QpSpec;
-use vocam_tests::{StackProcess, TempDir, asset, repo, stack_names};
+use vocam_tests::{
+    StackProcess, TempDir, asset, distance, flange, repo, stack_names, wait_for_heartbeats,
+};
 
 const MODEL: &str = "models/qpnet-reach.safetensors";
 /// Plans per simulated second: one per plan horizon.
@@ -28,16 +30,6 @@ const PLAN_PERIOD_S: &str = "0.25";
 
 fn robot() -> Model {
     Model::from_urdf_file(asset("iiwa14.urdf")).unwrap()
-}
-
-fn flange(model: &Model, q: &[f64]) -> [f64; 3] {
-    let mut data = Data::new(model);
-    forward_kinematics(model, &mut data, q);
-    data.frame_in_world[model.tip_frame().0].translation.into()
-}
-
-fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
-    (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt()
 }
 
 /// The offline rollout (as `vocam eval-offline` does it): `plans` QPNet + QP plans, each
@@ -76,29 +68,6 @@ struct Run {
     /// The plant's `--stats-out` and the controller's summary.
     plant_stats: serde_json::Value,
     controller_summary: serde_json::Value,
-}
-
-fn wait_for_heartbeats(names: &StackNames, processes: &[&str]) {
-    let node = names.node().unwrap();
-    let beats = open_channel::<Heartbeat>(&node, names, Channel::Heartbeat)
-        .unwrap()
-        .subscriber()
-        .unwrap();
-    let mut seen = vec![false; processes.len()];
-    let give_up = Instant::now() + Duration::from_secs(60);
-    while seen.iter().any(|s| !s) {
-        assert!(
-            Instant::now() < give_up,
-            "no heartbeat from {processes:?}: {seen:?}"
-        );
-        while let Some(b) = beats.receive().unwrap() {
-            let name = String::from_utf8_lossy(&b.payload().process);
-            for (k, p) in processes.iter().enumerate() {
-                seen[k] |= name.trim_end_matches('\0') == *p;
-            }
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
 }
 
 /// Runs the three processes in lockstep on `scenario` for `steps` plant steps.

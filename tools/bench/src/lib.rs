@@ -10,8 +10,11 @@
 //!   cycle trigger (each state, or its own clock).
 //! - [`qp`]: `vocam bench qp`, clarabel against the condensed solver, and the backward pass.
 //! - [`planner`]: `vocam bench planner`, the planner live at 500 Hz per task.
+//! - [`encoder`]: `vocam bench encoder`, the perception encoder per frame against candle,
+//!   and its accuracy on images it was not trained on.
 //! - [`hand_plan`]: `vocam hand-plan`, swing plans in place of the planner.
 
+pub mod encoder;
 pub mod hand_plan;
 pub mod ipc;
 pub mod jitter;
@@ -35,6 +38,7 @@ pub enum BenchCommand {
     Qp(qp::QpBenchArgs),
     Render(render::RenderBenchArgs),
     Sync(sync::SyncBenchArgs),
+    Encoder(encoder::EncoderBenchArgs),
 }
 
 impl BenchCommand {
@@ -49,6 +53,7 @@ impl BenchCommand {
             BenchCommand::Qp(a) => a.run(),
             BenchCommand::Render(a) => a.run(),
             BenchCommand::Sync(a) => a.run(),
+            BenchCommand::Encoder(a) => a.run(),
         }
     }
 }

@@ -21,7 +21,7 @@ enum Command {
     Model(inspect::model_report::ModelArgs),
     Snapshot(inspect::snapshot::SnapshotArgs),
     HandPlan(bench::hand_plan::HandPlanArgs),
-    Datagen(learning::datagen::DatagenArgs),
+    Datagen(Datagen),
     EvalOffline(learning::eval_offline::EvalOfflineArgs),
     Eval(evaluation::eval::EvalArgs),
     Dagger(evaluation::aggregate::DaggerArgs),
@@ -38,12 +38,40 @@ enum Command {
     Bench(bench::BenchCommand),
 }
 
+/// Generate training data: the QPNet data set (bi-level solutions; the default), with
+/// `images` the encoder's labelled RGB-D images, with `vision` the vision QPNet's set.
+#[derive(clap::Args)]
+#[command(args_conflicts_with_subcommands = true)]
+struct Datagen {
+    #[command(subcommand)]
+    images: Option<DatagenKind>,
+    #[command(flatten)]
+    qp: learning::datagen::DatagenArgs,
+}
+
+#[derive(Subcommand)]
+enum DatagenKind {
+    /// Labelled RGB-D images for the perception encoder, rendered by the plant's camera.
+    Images(imaging::ImageDatagenArgs),
+    /// The vision QPNet's data set: a reaching set's goals replaced by the image embedding
+    /// of each sample's scene (rendered by the live camera, encoded by the encoder).
+    Vision(imaging::vision_set::VisionDatagenArgs),
+}
+
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Model(a) => a.run(),
         Command::Snapshot(a) => a.run(),
         Command::HandPlan(a) => a.run(),
-        Command::Datagen(a) => a.run(),
+        Command::Datagen(Datagen {
+            images: Some(DatagenKind::Images(a)),
+            ..
+        }) => a.run(),
+        Command::Datagen(Datagen {
+            images: Some(DatagenKind::Vision(a)),
+            ..
+        }) => a.run(),
+        Command::Datagen(Datagen { qp, .. }) => qp.run(),
         Command::EvalOffline(a) => a.run(),
         Command::Eval(a) => a.run(),
         Command::Dagger(a) => a.run(),

@@ -161,6 +161,11 @@ impl DaggerArgs {
                         base.knot_limits.as_ref(),
                     );
                 anyhow::ensure!(
+                    set.meta.embedding.is_none(),
+                    "--merge {}: a vision data set (embeddings for goals); aggregate into the motion-capture set, then make its vision set (`vocam datagen vision`)",
+                    path.display()
+                );
+                anyhow::ensure!(
                     set.meta.task == task.name() && same_qp,
                     "--merge {}: a {} data set on another QP (dimensions, acceleration bounds, or knot limits not containing the planner's); the rollouts are {} on the planner's QP",
                     path.display(),
@@ -208,6 +213,7 @@ impl DaggerArgs {
             FixedWeights::default(),
             &episodes,
             &settings,
+            None,
             &bar,
         )?;
         let finals: Vec<f64> = outcomes.iter().map(|o| o.final_distance).collect();
@@ -281,6 +287,7 @@ impl DaggerArgs {
                 mean_final_distance: f64::NAN,
                 interrupted: false,
                 generation: serde_json::Value::Null,
+                embedding: None,
             },
             inputs: Vec::new(),
             targets: Vec::new(),

@@ -11,11 +11,19 @@
 //! rotation error of a pose goal, the smallest clearance of the watched frames from the
 //! obstacle, and the plant's own safety counters (contacts by kind, joint-limit and
 //! velocity-limit steps, largest acceleration).
+//!
+//! With a [`VisionInput`] the plant's camera renders a frame at its rate (the code plant-sim
+//! publishes from, on the plant's own MuJoCo data), the perception encoder encodes it, and
+//! the planner plans from the newest frame's embedding: the goal reaches it only through
+//! the camera. Frames are encoded at once (in the live stack an embedding comes a few ms
+//! after its frame).
 
 use learning::task::ReachingLoss;
 use mujoco_rs::prelude::MjModel;
+use perception::encoder::{Decoded, Encoder, EncoderData, encode};
 use planner::goal::Goal;
 use planner::obstacle::ObstacleClearance;
+use plant_sim::camera::{RgbdCamera, SceneSnapshot};
 use plant_sim::plant::Plant;
 use plant_sim::scenario::{ObstacleEntry, Push, Scenario, TargetEntry};
 use plant_sim::scene::SceneConfig;
@@ -23,7 +31,7 @@ use robot_model::Model;
 use rt_controller::config::ControllerConfig;
 use rt_controller::controller::{Controller, Mode};
 use serde::Serialize;
-use shm_schema::messages::{JOINTS, Plan, RobotState, SafetyCounters, contact};
+use shm_schema::messages::{CameraFrame, JOINTS, Plan, RobotState, SafetyCounters, contact};
 
 use crate::planners::EvalPlanner;
 
@@ -161,7 +169,68 @@ pub fn scenario_of(episode: &Episode, scene: &SceneConfig) -> Scenario {
     scenario
 }
 
-/// Runs `episode` on `model` (the scene built with the episode's obstacle, if any).
+/// The vision planner's sensor: the encoder and the visibility below which an embedding is
+/// refused (as the perception process marks it not valid).
+#[derive(Clone, Copy)]
+pub struct VisionInput<'e> {
+    pub encoder: &'e Encoder,
+    pub min_visibility: f32,
+}
+
+/// The camera and encoder of one episode, and the newest frame's result.
+struct VisionSensor<'m, 'e> {
+    input: VisionInput<'e>,
+    camera: RgbdCamera<'m>,
+    frame: Box<CameraFrame>,
+    buffers: EncoderData,
+    period_ns: u64,
+    next_frame_ns: u64,
+    latest: Option<Decoded>,
+    frames: u64,
+}
+
+impl<'m, 'e> VisionSensor<'m, 'e> {
+    fn new(
+        model: &'m MjModel,
+        scene: &SceneConfig,
+        input: VisionInput<'e>,
+        seed: u64,
+    ) -> anyhow::Result<Self> {
+        Ok(Self {
+            camera: RgbdCamera::new(model, &scene.camera, seed)?,
+            frame: CameraFrame::boxed(),
+            buffers: EncoderData::new(input.encoder),
+            period_ns: (1e9 / scene.camera.rate_hz).round() as u64,
+            next_frame_ns: 0,
+            latest: None,
+            frames: 0,
+            input,
+        })
+    }
+
+    /// Renders and encodes a frame if the camera's next instant has come.
+    fn observe(&mut self, plant: &Plant) {
+        let now = plant.state().sim_time_ns;
+        if now < self.next_frame_ns {
+            return;
+        }
+        self.next_frame_ns += self.period_ns;
+        self.frames += 1;
+        let snapshot = SceneSnapshot::capture(plant.data(), now);
+        self.camera.render(&snapshot, self.frames, &mut self.frame);
+        let n = self.frame.width as usize * self.frame.height as usize;
+        self.latest = Some(encode(
+            self.input.encoder,
+            &mut self.buffers,
+            &self.frame.rgb[..3 * n],
+            &self.frame.depth_m[..n],
+        ));
+    }
+}
+
+/// Runs `episode` on `model` (the scene built with the episode's obstacle, if any); with
+/// `vision`, the planner plans from the camera's embeddings.
+#[allow(clippy::too_many_arguments)]
 pub fn run_episode(
     model: &MjModel,
     scene: &SceneConfig,
@@ -170,6 +239,7 @@ pub fn run_episode(
     settings: &EpisodeSettings,
     planner: &mut EvalPlanner,
     episode: &Episode,
+    vision: Option<VisionInput>,
 ) -> anyhow::Result<EpisodeOutcome> {
     let mut plant = Plant::new(
         model,
@@ -178,6 +248,10 @@ pub fn run_episode(
         &robot.limits,
     )?;
     plant.set_lockstep(true);
+    let mut sensor = match vision {
+        Some(input) => Some(VisionSensor::new(model, scene, input, episode.seed)?),
+        None => None,
+    };
     let mut controller = Controller::new(robot.clone(), controller_config.clone());
     planner.begin_episode(&episode.goal, episode.via, episode.seed)?;
     let goal = episode.goal;
@@ -237,6 +311,9 @@ pub fn run_episode(
     let mut last_outside_after_push: Option<u64> = None;
     let mut v_previous = plant.state().v;
     for k in 0..=steps {
+        if let Some(sensor) = &mut sensor {
+            sensor.observe(&plant);
+        }
         let state = *plant.state();
         for (j, (v, v_before)) in state.v.iter().zip(&v_previous).enumerate() {
             let a = (v - v_before).abs() / dt;
@@ -305,7 +382,21 @@ pub fn run_episode(
             if settings.record_states {
                 out.visited.push((state.q, state.v));
             }
-            match planner.plan(&state, &goal, &mut plan) {
+            let planned = match &sensor {
+                None => planner.plan(&state, &goal, &mut plan),
+                Some(s) => match s.latest {
+                    Some(d) if d.visible >= s.input.min_visibility => planner.plan_from_embedding(
+                        &state,
+                        &s.buffers.embedding,
+                        d.position,
+                        &mut plan,
+                    ),
+                    _ => Err(planner::mpc::Refusal::PlanCheckFailed(
+                        "embedding not valid (target not visible)",
+                    )),
+                },
+            };
+            match planned {
                 Ok(ns) => {
                     out.plans += 1;
                     plan.seq = out.plans;

@@ -22,7 +22,9 @@ use rt_controller::config::ControllerConfig;
 use serde::Serialize;
 use trajectory_qp::qp::QpSpec;
 
-use crate::closed_loop::{Episode, EpisodeOutcome, EpisodeSettings, run_episode, scenario_of};
+use crate::closed_loop::{
+    Episode, EpisodeOutcome, EpisodeSettings, VisionInput, run_episode, scenario_of,
+};
 use crate::episodes::draw_episodes;
 use crate::figures::{PlannerFigures, detail_table, main_table, nearest_rank};
 use crate::planners::{EvalPlanner, FixedWeights, PlannerKind};
@@ -92,7 +94,8 @@ extern "C" fn on_sigint(_: libc::c_int) {
     INTERRUPTED.store(true, Ordering::SeqCst);
 }
 
-/// Runs `episodes` with one planner; `bar` ticks per episode.
+/// Runs `episodes` with one planner (`vision`: the vision planner's camera input); `bar`
+/// ticks per episode.
 #[allow(clippy::too_many_arguments)]
 pub fn run_planner(
     setup: &EvalSetup,
@@ -102,8 +105,13 @@ pub fn run_planner(
     fixed: FixedWeights,
     episodes: &[Episode],
     settings: &EpisodeSettings,
+    vision: Option<VisionInput>,
     bar: &ProgressBar,
 ) -> anyhow::Result<Vec<EpisodeOutcome>> {
+    anyhow::ensure!(
+        (kind == PlannerKind::Vision) == vision.is_some(),
+        "the vision planner, and only it, needs the camera's encoder"
+    );
     let make_worker = || -> anyhow::Result<Worker> {
         Ok(Worker {
             model: scene_model(&setup.urdf, &setup.scene)?,
@@ -134,6 +142,7 @@ pub fn run_planner(
                     settings,
                     &mut worker.planner,
                     episode,
+                    vision,
                 )
             } else {
                 run_episode(
@@ -144,6 +153,7 @@ pub fn run_planner(
                     settings,
                     &mut worker.planner,
                     episode,
+                    vision,
                 )
             }
             .with_context(|| format!("episode {}", episode.index))?;
@@ -293,10 +303,11 @@ impl EvalReport {
     }
 }
 
-const PALETTE: [plotters::style::RGBColor; 3] = [
+const PALETTE: [plotters::style::RGBColor; 4] = [
     plotters::style::BLUE,
     plotters::style::RED,
     plotters::style::RGBColor(0, 150, 0),
+    plotters::style::RGBColor(200, 120, 0),
 ];
 
 /// Runs the closed-loop evaluation of a task's planners in MuJoCo.
@@ -326,6 +337,15 @@ pub struct EvalArgs {
     /// The network (default: the planner config's model for the task).
     #[arg(long)]
     model: Option<PathBuf>,
+    /// The vision planner's network (`--planners ...,vision`).
+    #[arg(long, default_value = planner::config::VISION_MODEL)]
+    vision_model: PathBuf,
+    /// The encoder of the vision planner's camera frames.
+    #[arg(long, default_value = perception::config::DEFAULT_ENCODER)]
+    encoder: PathBuf,
+    /// The perception settings (the visibility threshold of a valid embedding).
+    #[arg(long, default_value = "assets/perception.toml")]
+    perception_config: PathBuf,
     /// Plans per second (default: the planner config's `loop.rate_hz`); must divide 1000.
     #[arg(long)]
     rate_hz: Option<f64>,
@@ -411,6 +431,18 @@ pub struct EvalPlan {
     pub rate_hz: f64,
     pub seconds: f64,
     pub planners: Vec<PlannerKind>,
+    /// The vision planner's network and encoder (`PlannerKind::Vision`).
+    pub vision: Option<VisionFiles>,
+}
+
+/// The files of the vision planner.
+#[derive(Debug, Clone)]
+pub struct VisionFiles {
+    pub model: PathBuf,
+    pub encoder: PathBuf,
+    /// The perception process's settings: the visibility below which an embedding is not
+    /// valid.
+    pub perception_config: PathBuf,
 }
 
 /// Runs `plan` with a progress bar.
@@ -451,16 +483,43 @@ pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport
         traces: Vec::new(),
         outcomes: Vec::new(),
     };
+    let encoder = match (&plan.vision, plan.planners.contains(&PlannerKind::Vision)) {
+        (Some(files), true) => {
+            anyhow::ensure!(
+                plan.task == TaskKind::Reach,
+                "the vision planner is a reaching network: --task reach"
+            );
+            let frames =
+                perception::config::PerceptionConfig::load(&files.perception_config)?.frames;
+            Some((
+                perception::encoder::Encoder::load(&files.encoder)?,
+                frames.min_visibility as f32,
+            ))
+        }
+        (None, true) => anyhow::bail!("the vision planner needs its model and encoder"),
+        _ => None,
+    };
     for &kind in &plan.planners {
         bar.set_message(format!("{} {}", plan.task.name(), kind.name()));
+        let (model, vision) = match (kind, &plan.vision, &encoder) {
+            (PlannerKind::Vision, Some(files), Some((encoder, min_visibility))) => (
+                &files.model,
+                Some(VisionInput {
+                    encoder,
+                    min_visibility: *min_visibility,
+                }),
+            ),
+            _ => (&plan.model, None),
+        };
         let outcomes = run_planner(
             setup,
             kind,
-            &plan.model,
+            model,
             plan.task,
             FixedWeights::default(),
             &episodes,
             &settings,
+            vision,
             &bar,
         )?;
         report.interrupted |= outcomes.len() < episodes.len();
@@ -500,7 +559,17 @@ fn all_plans(args: &EvalArgs, rate_hz: f64) -> Vec<(&'static str, EvalPlan)> {
         model: task.default_model(),
         rate_hz,
         seconds: args.seconds,
-        planners: args.planners.clone(),
+        planners: args
+            .planners
+            .iter()
+            .copied()
+            .filter(|&p| p != PlannerKind::Vision || task == TaskKind::Reach)
+            .collect(),
+        vision: Some(VisionFiles {
+            model: args.vision_model.clone(),
+            encoder: args.encoder.clone(),
+            perception_config: args.perception_config.clone(),
+        }),
     };
     vec![
         ("reach", plan(TaskKind::Reach, GoalRegion::Training, false)),
@@ -589,6 +658,11 @@ impl EvalArgs {
             rate_hz,
             seconds: self.seconds,
             planners: self.planners.clone(),
+            vision: Some(VisionFiles {
+                model: self.vision_model.clone(),
+                encoder: self.encoder.clone(),
+                perception_config: self.perception_config.clone(),
+            }),
         };
         let report = evaluate(&setup, &plan)?;
         println!("{}", report.to_markdown());

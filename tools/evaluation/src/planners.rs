@@ -7,7 +7,9 @@
 //!   in data generation);
 //! - `fixed`: one hand-tuned cost (weights per kind of variable) pulling every knot to the
 //!   joint posture that inverse kinematics finds for the goal, at rest: what a QP-based MPC
-//!   does without a learned, state-dependent cost.
+//!   does without a learned, state-dependent cost;
+//! - `vision`: the vision QPNet reads the image embedding of the newest camera frame (the
+//!   plant's camera, the perception encoder) instead of the goal: the goal never reaches it.
 
 use planner::goal::Goal;
 use planner::mpc::{MpcStep, Refusal};
@@ -30,6 +32,8 @@ pub enum PlannerKind {
     Expert,
     /// A fixed hand-tuned QP cost towards the inverse-kinematics posture.
     Fixed,
+    /// The vision QPNet + QP on the camera's image embeddings (reaching only).
+    Vision,
 }
 
 impl PlannerKind {
@@ -38,6 +42,7 @@ impl PlannerKind {
             PlannerKind::Network => "network",
             PlannerKind::Expert => "expert",
             PlannerKind::Fixed => "fixed",
+            PlannerKind::Vision => "vision",
         }
     }
 
@@ -47,6 +52,7 @@ impl PlannerKind {
             PlannerKind::Network => "QPNet + QP",
             PlannerKind::Expert => "bi-level expert (online)",
             PlannerKind::Fixed => "fixed QP cost",
+            PlannerKind::Vision => "vision QPNet + QP (camera)",
         }
     }
 }
@@ -225,6 +231,27 @@ impl EvalPlanner {
         Ok(())
     }
 
+    /// The vision planner's step: plans from `state` with the newest camera frame's
+    /// `embedding` and the encoder's cube estimate (for the planner's checks); returns the
+    /// compute time (ns).
+    pub fn plan_from_embedding(
+        &mut self,
+        state: &RobotState,
+        embedding: &[f32],
+        estimate: [f64; 3],
+        plan: &mut Plan,
+    ) -> Result<u64, Refusal> {
+        let started = realtime::clock::monotonic_ns();
+        self.step.plan_from_embedding(
+            state,
+            &Goal::reach(estimate),
+            embedding,
+            plan,
+            &mut realtime::clock::monotonic_ns,
+        )?;
+        Ok(realtime::clock::monotonic_ns() - started)
+    }
+
     /// Plans from `state` towards `goal` into `plan`; returns the compute time (ns).
     pub fn plan(
         &mut self,
@@ -237,6 +264,11 @@ impl EvalPlanner {
         match self.kind {
             PlannerKind::Network => {
                 self.step.plan(state, goal, plan, &mut clock)?;
+            }
+            PlannerKind::Vision => {
+                return Err(Refusal::PlanCheckFailed(
+                    "the vision planner plans from embeddings",
+                ));
             }
             PlannerKind::Expert => {
                 let (solver, task) = (

@@ -90,6 +90,7 @@ fn episodes_do_not_depend_on_the_threads_that_run_them() {
                 FixedWeights::default(),
                 &episodes,
                 &settings(1.0),
+                None,
                 &ProgressBar::hidden(),
             )
             .unwrap()
@@ -130,6 +131,7 @@ fn the_expert_reaches_its_goal_in_the_closed_loop_and_holds_there() {
             &settings(4.0),
             &mut expert,
             episode,
+            None,
         )
         .unwrap();
         assert!(
@@ -164,6 +166,7 @@ fn a_push_into_the_table_is_counted_from_the_plants_states() {
         &settings(3.0),
         &mut fixed,
         episode,
+        None,
     )
     .unwrap();
     assert_eq!(
@@ -186,6 +189,7 @@ fn a_push_into_the_table_is_counted_from_the_plants_states() {
         &settings(3.0),
         &mut fixed,
         episode,
+        None,
     )
     .unwrap();
     assert!(

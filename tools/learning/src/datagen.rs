@@ -400,6 +400,7 @@ pub fn datagen(model: &Model, cfg: &DatagenConfig, out: &Path) -> anyhow::Result
             "accept_rotation": b.accept_rotation,
             "via_reached": b.via_reached,
         }),
+        embedding: None,
     };
     Dataset {
         meta,

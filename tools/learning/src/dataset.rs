@@ -45,6 +45,10 @@ pub struct DatasetMeta {
     pub interrupted: bool,
     /// The generator's settings, for regeneration.
     pub generation: serde_json::Value,
+    /// A vision set: the inputs' goal part is the image embedding of the scene (the
+    /// perception encoder's), `[q, v, embedding]`. None: goal features.
+    #[serde(default)]
+    pub embedding: Option<planner::qpnet::EmbeddingInput>,
 }
 
 impl DatasetMeta {
@@ -64,7 +68,11 @@ impl DatasetMeta {
 
     /// 0 for an unknown task (refused at load).
     pub fn input_width(&self) -> usize {
-        self.kind().map_or(0, |k| k.input_width(self.joints))
+        match (self.kind(), self.embedding) {
+            (None, _) => 0,
+            (Some(_), Some(e)) => 2 * self.joints + e.width,
+            (Some(k), None) => k.input_width(self.joints),
+        }
     }
 
     pub fn target_width(&self) -> usize {

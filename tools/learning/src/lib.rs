@@ -18,7 +18,9 @@
 pub mod bilevel;
 pub mod datagen;
 pub mod dataset;
+pub mod encoder_train;
 pub mod eval_offline;
 pub mod finetune;
+pub mod image_set;
 pub mod task;
 pub mod train;

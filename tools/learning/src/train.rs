@@ -262,7 +262,7 @@ pub fn train(
     let layers = net.fold()?;
     let model_meta = ModelMeta {
         format: MODEL_FORMAT.into(),
-        schema_version: shm_schema::SCHEMA_VERSION.into(),
+        schema_version: planner::qpnet::QPNET_IO_VERSION.into(),
         task: meta.task.clone(),
         joints: meta.joints,
         steps: meta.steps,
@@ -279,6 +279,7 @@ pub fn train(
         fold_error: 0.0,
         seed: cfg.seed,
         refinements: Vec::new(),
+        embedding: meta.embedding,
     };
     let norm = Normalisation {
         input_mean: in_mean,
@@ -309,12 +310,14 @@ pub fn train(
 #[derive(Debug, clap::Subcommand)]
 pub enum TrainCommand {
     Qpnet(TrainQpnetArgs),
+    Encoder(crate::encoder_train::TrainEncoderArgs),
 }
 
 impl TrainCommand {
     pub fn run(self) -> anyhow::Result<()> {
         match self {
             TrainCommand::Qpnet(a) => a.run(),
+            TrainCommand::Encoder(a) => a.run(),
         }
     }
 }
@@ -360,6 +363,10 @@ pub struct TrainQpnetArgs {
     urdf: std::path::PathBuf,
     #[arg(long, default_value = "assets/planner.toml")]
     planner_config: std::path::PathBuf,
+    /// Train the vision network: the data set must be a vision set (`vocam datagen
+    /// vision`: image embeddings for goals); without it, it must not be.
+    #[arg(long)]
+    vision: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -386,6 +393,7 @@ impl TrainQpnetArgs {
             task_weight,
             urdf,
             planner_config,
+            vision,
         } = self;
         anyhow::ensure!(
             epochs > 0 && batch_size >= 2,
@@ -402,6 +410,21 @@ impl TrainQpnetArgs {
         );
         report::cli::warn_if_debug_build();
         let set = Dataset::load(&data)?;
+        match (vision, set.meta.embedding.is_some()) {
+            (true, false) => anyhow::bail!(
+                "--vision: {} has goal features, not image embeddings (make a vision set with `vocam datagen vision`)",
+                data.display()
+            ),
+            (false, true) => anyhow::bail!(
+                "{} is a vision set (image embeddings for goals): give --vision",
+                data.display()
+            ),
+            _ => {}
+        }
+        anyhow::ensure!(
+            !(vision && objective == Objective::Task),
+            "--vision trains by regression: the task loss needs the goal, which a vision set does not hold"
+        );
         if objective == Objective::Task {
             let init = init.context("--objective task fine-tunes a trained model: give --init")?;
             anyhow::ensure!(

@@ -14,9 +14,11 @@
 //! - `distance.svg`: the flange's distance to the target over time, marked the same way;
 //! - `report.html`: all of it on one self-contained page.
 //!
-//! Budgets: the controller's 1 ms cycle (wake-up lateness plus compute must fit in it) and
-//! the planner's 2 ms (QPNet + QP, and measurement to plan). The vision path's 10 ms comes
-//! with perception, which this stack does not run yet; the report says so.
+//! Budgets: the controller's 1 ms cycle (wake-up lateness plus compute must fit in it), the
+//! planner's 2 ms (QPNet + QP, and motion-capture measurement to plan) and, in a vision
+//! stack, the camera-to-plan 10 ms (frame publication to plan publication, through
+//! perception's encoder), with perception's encode time and frame-to-embedding latency
+//! beside it.
 
 use std::path::{Path, PathBuf};
 
@@ -57,7 +59,7 @@ pub struct RunReport {
 }
 
 /// The metrics reported: process, log file, tag, description, budget (ns).
-const METRICS: [(&str, &str, &str, &str, Option<u64>); 12] = [
+const METRICS: [(&str, &str, &str, &str, Option<u64>); 16] = [
     (
         "rt-controller",
         "rt-controller.hlog",
@@ -136,7 +138,42 @@ const METRICS: [(&str, &str, &str, &str, Option<u64>); 12] = [
         "robot_state age at planning (IPC + wait for the trigger)",
         None,
     ),
+    (
+        "perception",
+        "perception.hlog",
+        "encode",
+        "encoder (one frame)",
+        None,
+    ),
+    (
+        "perception",
+        "perception.hlog",
+        "frame_to_embedding",
+        "camera frame to embedding",
+        None,
+    ),
+    (
+        "perception",
+        "perception.hlog",
+        "frame_age",
+        "frame age when taken",
+        None,
+    ),
+    (
+        "planner",
+        "planner.hlog",
+        "camera_to_plan",
+        "camera frame to plan (vision path)",
+        Some(VISION_BUDGET_NS),
+    ),
 ];
+
+/// The vision path's budget: camera frame to plan.
+pub const VISION_BUDGET_NS: u64 = 10_000_000;
+
+/// Metrics of one goal source only: a run of the other leaves them empty, and they are
+/// not reported.
+const ONE_MODE_ONLY: [&str; 2] = ["measurement_to_plan", "camera_to_plan"];
 
 /// The folders of every instance of `process` in `run_dir`.
 fn instance_dirs(run_dir: &Path, process: &str) -> Vec<PathBuf> {
@@ -203,7 +240,7 @@ pub fn run_report(run_dir: &Path) -> anyhow::Result<RunReport> {
                 found = true;
             }
         }
-        if !found {
+        if !found || (total.is_empty() && ONE_MODE_ONLY.contains(&tag)) {
             continue;
         }
         let (over_budget, verdict) = verdict(&total, budget);
@@ -535,7 +572,8 @@ impl RunReport {
             }
         };
         out.push_str(&format!(
-            "\nPerception: not part of this stack (no perception process runs yet), so there is no encode or frame-to-plan latency and no verdict against the vision path's 10 ms budget.\n\nDeaths: {}. Restarts: {}. Timeline: {} events in timeline.log.\n",
+            "\n{}\n\nDeaths: {}. Restarts: {}. Timeline: {} events in timeline.log.\n",
+            self.vision_verdict(),
             list(&self.deaths),
             list(&self.restarts),
             self.timeline.len()
@@ -603,9 +641,43 @@ impl RunReport {
         };
         let timeline: Vec<String> = self.timeline.iter().map(|e| e.line()).collect();
         format!(
-            "<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>vocam run {dir}</title>\n<style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse}}td,th{{border:1px solid #bbb;padding:2px 8px;text-align:right}}td:nth-child(-n+2){{text-align:left}}pre{{background:#f4f4f4;padding:1em}}</style></head><body>\n<h1>vocam run {dir}</h1>\n<h2>Latencies (µs)</h2>\n<table><tr><th>process</th><th>metric</th><th>count</th><th>p50</th><th>p90</th><th>p99</th><th>p99.9</th><th>max</th><th>budget</th><th>verdict</th></tr>\n{rows}</table>\n<p>Perception is not part of this stack yet: no encode or frame-to-plan latency, no verdict against the 10 ms vision budget.</p>\n<h2>Scenario outcome</h2>\n{outcome}\n<h2>Plots</h2>\n{figures}\n<h2>Timeline</h2>\n<pre>{timeline}</pre>\n</body></html>\n",
+            "<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>vocam run {dir}</title>\n<style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse}}td,th{{border:1px solid #bbb;padding:2px 8px;text-align:right}}td:nth-child(-n+2){{text-align:left}}pre{{background:#f4f4f4;padding:1em}}</style></head><body>\n<h1>vocam run {dir}</h1>\n<h2>Latencies (µs)</h2>\n<table><tr><th>process</th><th>metric</th><th>count</th><th>p50</th><th>p90</th><th>p99</th><th>p99.9</th><th>max</th><th>budget</th><th>verdict</th></tr>\n{rows}</table>\n<p>{vision}</p>\n<h2>Scenario outcome</h2>\n{outcome}\n<h2>Plots</h2>\n{figures}\n<h2>Timeline</h2>\n<pre>{timeline}</pre>\n</body></html>\n",
             dir = escape(&self.run_dir.display().to_string()),
             timeline = escape(&timeline.join("\n")),
+            vision = escape(&self.vision_verdict()),
         )
+    }
+
+    /// The vision path's line: camera-to-plan against its 10 ms with perception's encode
+    /// time, or why there is none.
+    pub fn vision_verdict(&self) -> String {
+        let row = |process: &str, metric: &str| {
+            self.rows
+                .iter()
+                .find(|r| r.process == process && r.metric == metric)
+        };
+        let ms = |ns: u64| ns as f64 * 1e-6;
+        match (
+            row("planner", "camera_to_plan"),
+            row("perception", "encode"),
+        ) {
+            (Some(c), encode) if c.ns.count > 0 => format!(
+                "Vision path (10 ms budget, camera frame to plan): p99 {:.2} ms, p99.9 {:.2} ms, max {:.2} ms: {}{}",
+                ms(c.ns.p99),
+                ms(c.ns.p99_9),
+                ms(c.ns.max),
+                c.verdict,
+                encode
+                    .filter(|e| e.ns.count > 0)
+                    .map(|e| format!(
+                        "; perception's encoder p99 {:.2} ms, max {:.2} ms",
+                        ms(e.ns.p99),
+                        ms(e.ns.max)
+                    ))
+                    .unwrap_or_default()
+            ),
+            (_, Some(_)) => "Vision path: perception ran, but no plan was made from its embeddings (no camera-to-plan samples), so no verdict against the 10 ms budget.".into(),
+            _ => "Vision path: not in this run (a motion-capture stack: no perception process), so no verdict against the 10 ms budget.".into(),
+        }
     }
 }

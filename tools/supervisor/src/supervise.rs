@@ -344,6 +344,7 @@ fn status_metric(process: &str) -> Option<(&'static str, &'static str, &'static 
         "rt-controller" => Some(("rt-controller.hlog", "wake_latency", "wake-up lateness")),
         "plant-sim" => Some(("plant-sim.hlog", "wake_latency", "step lateness")),
         "planner" => Some(("planner.hlog", "compute", "compute")),
+        "perception" => Some(("perception.hlog", "encode", "encode")),
         _ => None,
     }
 }

@@ -1,0 +1,448 @@
+//! The image encoder: a CNN shaped like the paper's (3x3 convolutions with ReLU, 2x2 max
+//! pooling after some of them, then two fully connected layers), scaled down to encode a
+//! 64x64 RGB-D frame in about a millisecond on one core. Its convolution layers' output,
+//! flattened, is the image embedding the vision QPNet reads; the fully connected head
+//! decodes the target cube's position (and whether it is visible) from the embedding, for
+//! training the convolutions and for monitoring.
+//!
+//! As in the planner's QPNet: an immutable [`Encoder`] (weights, shapes, normalisation)
+//! and a preallocated [`EncoderData`] workspace; [`encode`] allocates nothing. The file is
+//! safetensors with a `vocam` metadata header ([`EncoderMeta`]), checked at load.
+
+use std::path::{Path, PathBuf};
+
+use safetensors::SafeTensorError;
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use serde::{Deserialize, Serialize};
+
+use crate::conv::{ConvShape, Kernel, conv3x3_relu, dense, max_pool2};
+
+pub const ENCODER_FORMAT: &str = "vocam.encoder/v1";
+/// Input channels: R, G, B (0-1) and depth (m, 0 where the sensor had no return).
+pub const INPUT_CHANNELS: usize = 4;
+/// Head outputs: the cube's position (normalised) and a visibility logit.
+pub const HEAD_OUTPUTS: usize = 4;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EncoderMeta {
+    pub format: String,
+    pub width: usize,
+    pub height: usize,
+    /// Output channels of each convolution.
+    pub channels: Vec<usize>,
+    /// Convolutions (0-based) followed by a 2x2 max pool.
+    pub pool_after: Vec<usize>,
+    /// Width of the hidden fully connected layer.
+    pub hidden: usize,
+    /// Per input channel: (x - mean) / std.
+    pub input_mean: [f32; INPUT_CHANNELS],
+    pub input_std: [f32; INPUT_CHANNELS],
+    /// The cube position is `head[0..3] * position_std + position_mean` (world, m).
+    pub position_mean: [f32; 3],
+    pub position_std: [f32; 3],
+    /// How it was trained (data set, epochs, seed, validation figures).
+    pub training: serde_json::Value,
+}
+
+impl EncoderMeta {
+    /// The convolutions' shapes, and the spatial size after the last one.
+    pub fn conv_shapes(&self) -> (Vec<ConvShape>, usize, usize) {
+        let (mut h, mut w, mut c) = (self.height, self.width, INPUT_CHANNELS);
+        let mut shapes = Vec::with_capacity(self.channels.len());
+        for (i, &out) in self.channels.iter().enumerate() {
+            shapes.push(ConvShape {
+                in_channels: c,
+                out_channels: out,
+                height: h,
+                width: w,
+            });
+            c = out;
+            if self.pool_after.contains(&i) {
+                h /= 2;
+                w /= 2;
+            }
+        }
+        (shapes, h, w)
+    }
+
+    /// Length of the embedding: the last convolution's output, flattened.
+    pub fn embedding_len(&self) -> usize {
+        let (_, h, w) = self.conv_shapes();
+        self.channels.last().copied().unwrap_or(0) * h * w
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EncoderError {
+    #[error("cannot read encoder {path}: {source}")]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("cannot write encoder {path}: {source}")]
+    Write {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("encoder {path} is not a readable safetensors file (truncated or corrupt?): {source}")]
+    Corrupt {
+        path: PathBuf,
+        #[source]
+        source: SafeTensorError,
+    },
+    #[error("encoder {path}: its metadata header is not readable: {source}")]
+    Metadata {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("encoder {path}: {why}")]
+    Invalid { path: PathBuf, why: String },
+}
+
+/// One layer's weights, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Layer {
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+}
+
+/// The immutable encoder.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Encoder {
+    pub meta: EncoderMeta,
+    /// Convolutions: weight [out, in, 3, 3].
+    pub convs: Vec<Layer>,
+    /// Head: [hidden, embedding] then [HEAD_OUTPUTS, hidden].
+    pub fc1: Layer,
+    pub fc2: Layer,
+    /// [`shm_schema::messages::content_hash`] of the file it was loaded from (0 if built
+    /// in memory).
+    pub file_hash: u64,
+    shapes: Vec<ConvShape>,
+    kernel: Kernel,
+}
+
+/// What [`encode`] makes of one frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Decoded {
+    /// The cube's position in world (m).
+    pub position: [f64; 3],
+    /// Probability that the cube is visible.
+    pub visible: f32,
+}
+
+/// Preallocated buffers for [`encode`].
+#[derive(Debug, Clone)]
+pub struct EncoderData {
+    input: Vec<f32>,
+    activations: [Vec<f32>; 2],
+    col: Vec<f32>,
+    /// The last frame's embedding.
+    pub embedding: Vec<f32>,
+    hidden: Vec<f32>,
+    head: [f32; HEAD_OUTPUTS],
+}
+
+impl EncoderData {
+    pub fn new(encoder: &Encoder) -> Self {
+        let m = &encoder.meta;
+        let largest = encoder
+            .shapes
+            .iter()
+            .map(|s| s.pixels() * s.in_channels.max(s.out_channels))
+            .max()
+            .unwrap_or(0);
+        let col = encoder
+            .shapes
+            .iter()
+            .map(|s| s.patch() * s.pixels())
+            .max()
+            .unwrap_or(0);
+        Self {
+            input: vec![0.0; INPUT_CHANNELS * m.width * m.height],
+            activations: [vec![0.0; largest], vec![0.0; largest]],
+            col: vec![0.0; col],
+            embedding: vec![0.0; m.embedding_len()],
+            hidden: vec![0.0; m.hidden],
+            head: [0.0; HEAD_OUTPUTS],
+        }
+    }
+
+    /// The network's input of the last frame, channel-major [4, H, W], normalised.
+    pub fn input(&self) -> &[f32] {
+        &self.input
+    }
+}
+
+/// The normalised network input of one frame: channel-major [4, H, W] from the camera's
+/// interleaved RGB bytes and depths (`pixel_format::RGB8_DEPTH_F32`). Training and the
+/// perception process both go through this.
+pub fn frame_input(meta: &EncoderMeta, rgb: &[u8], depth_m: &[f32], out: &mut [f32]) {
+    let n = meta.width * meta.height;
+    for p in 0..n {
+        for c in 0..3 {
+            out[c * n + p] =
+                (rgb[3 * p + c] as f32 / 255.0 - meta.input_mean[c]) / meta.input_std[c];
+        }
+        out[3 * n + p] = (depth_m[p] - meta.input_mean[3]) / meta.input_std[3];
+    }
+}
+
+/// Encodes one frame (`rgb` and `depth_m` of `width * height` pixels): the embedding is
+/// left in `data.embedding`, the decoded cube returned. Allocation-free.
+pub fn encode(encoder: &Encoder, data: &mut EncoderData, rgb: &[u8], depth_m: &[f32]) -> Decoded {
+    frame_input(&encoder.meta, rgb, depth_m, &mut data.input);
+    let [a, b] = &mut data.activations;
+    let mut current: &mut Vec<f32> = a;
+    let mut next: &mut Vec<f32> = b;
+    let last = encoder.shapes.len() - 1;
+    for (i, (shape, layer)) in encoder.shapes.iter().zip(&encoder.convs).enumerate() {
+        let input: &[f32] = if i == 0 { &data.input } else { current };
+        conv3x3_relu(
+            encoder.kernel,
+            shape,
+            &layer.weight,
+            &layer.bias,
+            input,
+            &mut data.col,
+            next,
+        );
+        std::mem::swap(&mut current, &mut next);
+        if encoder.meta.pool_after.contains(&i) {
+            max_pool2(shape.out_channels, shape.height, shape.width, current, next);
+            std::mem::swap(&mut current, &mut next);
+        }
+        if i == last {
+            let len = data.embedding.len();
+            data.embedding.copy_from_slice(&current[..len]);
+        }
+    }
+    dense(
+        &encoder.fc1.weight,
+        &encoder.fc1.bias,
+        &data.embedding,
+        true,
+        &mut data.hidden,
+    );
+    dense(
+        &encoder.fc2.weight,
+        &encoder.fc2.bias,
+        &data.hidden,
+        false,
+        &mut data.head,
+    );
+    let m = &encoder.meta;
+    Decoded {
+        position: std::array::from_fn(|k| {
+            (data.head[k] * m.position_std[k] + m.position_mean[k]) as f64
+        }),
+        visible: 1.0 / (1.0 + (-data.head[3]).exp()),
+    }
+}
+
+impl Encoder {
+    /// Checks the layers against `meta` and prepares the kernels.
+    pub fn from_parts(
+        meta: EncoderMeta,
+        convs: Vec<Layer>,
+        fc1: Layer,
+        fc2: Layer,
+    ) -> Result<Self, String> {
+        if meta.width < 2 || meta.height < 2 || meta.channels.is_empty() {
+            return Err(format!(
+                "image {}x{} with {} convolutions: needs at least 2x2 and one",
+                meta.width,
+                meta.height,
+                meta.channels.len()
+            ));
+        }
+        if let Some(c) = meta.channels.iter().find(|c| **c == 0 || **c % 4 != 0) {
+            return Err(format!(
+                "channels {:?}: {c} is not a positive multiple of 4",
+                meta.channels
+            ));
+        }
+        let (shapes, h, w) = meta.conv_shapes();
+        if h == 0 || w == 0 {
+            return Err(format!(
+                "pool_after {:?} pools a {}x{} image to nothing",
+                meta.pool_after, meta.width, meta.height
+            ));
+        }
+        let finite = |v: &[f32]| v.iter().all(|x| x.is_finite());
+        if !(finite(&meta.input_mean)
+            && finite(&meta.position_mean)
+            && meta
+                .input_std
+                .iter()
+                .chain(&meta.position_std)
+                .all(|s| s.is_finite() && *s > 0.0))
+        {
+            return Err("normalisation constants must be finite, standard deviations > 0".into());
+        }
+        if convs.len() != shapes.len() {
+            return Err(format!(
+                "{} convolution layers, metadata says {}",
+                convs.len(),
+                shapes.len()
+            ));
+        }
+        let check = |name: String, layer: &Layer, rows: usize, cols: usize| {
+            if layer.weight.len() != rows * cols || layer.bias.len() != rows {
+                Err(format!(
+                    "{name}: weight {} and bias {} values, expected {rows}x{cols} and {rows}",
+                    layer.weight.len(),
+                    layer.bias.len()
+                ))
+            } else if !finite(&layer.weight) || !finite(&layer.bias) {
+                Err(format!("{name}: not finite"))
+            } else {
+                Ok(())
+            }
+        };
+        for (i, (s, l)) in shapes.iter().zip(&convs).enumerate() {
+            check(format!("conv{i}"), l, s.out_channels, s.patch())?;
+        }
+        check("fc1".into(), &fc1, meta.hidden, meta.embedding_len())?;
+        check("fc2".into(), &fc2, HEAD_OUTPUTS, meta.hidden)?;
+        Ok(Self {
+            meta,
+            convs,
+            fc1,
+            fc2,
+            file_hash: 0,
+            shapes,
+            kernel: Kernel::detect(),
+        })
+    }
+
+    /// The same encoder running the baseline kernel (to compare kernels).
+    pub fn with_kernel(mut self, kernel: Kernel) -> Self {
+        self.kernel = kernel;
+        self
+    }
+
+    pub fn kernel(&self) -> Kernel {
+        self.kernel
+    }
+
+    fn tensors(&self) -> Vec<(String, Vec<usize>, &Layer)> {
+        let mut named = Vec::new();
+        for (i, (s, l)) in self.shapes.iter().zip(&self.convs).enumerate() {
+            named.push((
+                format!("conv{i}"),
+                vec![s.out_channels, s.in_channels, 3, 3],
+                l,
+            ));
+        }
+        named.push((
+            "fc1".into(),
+            vec![self.meta.hidden, self.meta.embedding_len()],
+            &self.fc1,
+        ));
+        named.push((
+            "fc2".into(),
+            vec![HEAD_OUTPUTS, self.meta.hidden],
+            &self.fc2,
+        ));
+        named
+    }
+
+    /// Writes the encoder to `path` (temporary file, then rename).
+    pub fn save(&self, path: &Path) -> Result<(), EncoderError> {
+        let invalid = |why: String| EncoderError::Invalid {
+            path: path.to_path_buf(),
+            why,
+        };
+        let bytes = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+        let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+        for (name, shape, layer) in self.tensors() {
+            let rows = shape[0];
+            owned.push((format!("{name}.weight"), shape, bytes(&layer.weight)));
+            owned.push((format!("{name}.bias"), vec![rows], bytes(&layer.bias)));
+        }
+        let views = owned
+            .iter()
+            .map(|(name, shape, b)| {
+                TensorView::new(Dtype::F32, shape.clone(), b)
+                    .map(|v| (name.clone(), v))
+                    .map_err(|e| invalid(e.to_string()))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let meta = serde_json::to_string(&self.meta).map_err(|source| EncoderError::Metadata {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let header = std::collections::HashMap::from([("vocam".to_string(), meta)]);
+        let out =
+            safetensors::serialize(views, Some(header)).map_err(|e| invalid(e.to_string()))?;
+        realtime::report::write_atomically(path, &out).map_err(|source| EncoderError::Write {
+            path: path.to_path_buf(),
+            source,
+        })
+    }
+
+    pub fn load(path: &Path) -> Result<Self, EncoderError> {
+        let bytes = std::fs::read(path).map_err(|source| EncoderError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let invalid = |why: String| EncoderError::Invalid {
+            path: path.to_path_buf(),
+            why,
+        };
+        let corrupt = |source| EncoderError::Corrupt {
+            path: path.to_path_buf(),
+            source,
+        };
+        let tensors = SafeTensors::deserialize(&bytes).map_err(corrupt)?;
+        let (_, header) = SafeTensors::read_metadata(&bytes).map_err(corrupt)?;
+        let meta_json = header
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get("vocam"))
+            .ok_or_else(|| invalid("no 'vocam' metadata: not a vocam encoder".into()))?;
+        let meta: EncoderMeta =
+            serde_json::from_str(meta_json).map_err(|source| EncoderError::Metadata {
+                path: path.to_path_buf(),
+                source,
+            })?;
+        if meta.format != ENCODER_FORMAT {
+            return Err(invalid(format!(
+                "format '{}', this build reads '{ENCODER_FORMAT}'",
+                meta.format
+            )));
+        }
+        let read = |name: String| -> Result<Vec<f32>, EncoderError> {
+            let t = tensors
+                .tensor(&name)
+                .map_err(|e| invalid(format!("tensor '{name}': {e}")))?;
+            if t.dtype() != Dtype::F32 {
+                return Err(invalid(format!(
+                    "tensor '{name}' is {:?}, expected F32",
+                    t.dtype()
+                )));
+            }
+            Ok(t.data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect())
+        };
+        let layer = |name: &str| -> Result<Layer, EncoderError> {
+            Ok(Layer {
+                weight: read(format!("{name}.weight"))?,
+                bias: read(format!("{name}.bias"))?,
+            })
+        };
+        let convs = (0..meta.channels.len())
+            .map(|i| layer(&format!("conv{i}")))
+            .collect::<Result<Vec<_>, _>>()?;
+        let (fc1, fc2) = (layer("fc1")?, layer("fc2")?);
+        let mut encoder = Self::from_parts(meta, convs, fc1, fc2).map_err(invalid)?;
+        encoder.file_hash = shm_schema::messages::content_hash(&bytes);
+        Ok(encoder)
+    }
+}

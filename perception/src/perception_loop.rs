@@ -1,0 +1,324 @@
+//! The body of the perception process's loop thread, one function that the process and
+//! the allocation test both call: [`PerceptionLoop::step`], from a poll of the camera
+//! channel to the published embedding (take the newest frame in place in shared memory,
+//! skip what is malformed or too old, encode, publish, count).
+//!
+//! Nothing here allocates, locks or formats: skips are counted in atomics, timing samples
+//! leave through a bounded queue that is only `try_send`-ed to.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
+
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use realtime::clock::{PollBackoff, monotonic_ns};
+use realtime::setup::RealtimeGrants;
+use shm_schema::messages::{
+    CameraFrame, EMBEDDING_MAX, ImageEmbedding, embedding_flags, pixel_format,
+};
+use shm_schema::transfer::{SurvivedTransfers, TRANSFER_GIVE_UP_NS, TransferFaults};
+use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
+
+use crate::config::PerceptionConfig;
+use crate::encoder::{Encoder, EncoderData, encode};
+
+/// The perception loop's timing metrics (ns), in the order of a sample.
+pub const PERCEPTION_METRICS: [&str; 3] = [
+    // The encoder's forward pass on one frame.
+    "encode",
+    // From the frame's publication (its capture on the stack's clock) to the embedding's.
+    "frame_to_embedding",
+    // Age of the frame when the loop took it.
+    "frame_age",
+];
+/// One timing sample: a value per [`PERCEPTION_METRICS`] entry.
+pub type Sample = [u64; PERCEPTION_METRICS.len()];
+
+/// Why a frame gave no embedding; one counter each.
+pub const SKIP_REASONS: [&str; 5] = [
+    "frame too old",
+    "unknown pixel format",
+    "image size is not the encoder's",
+    "depth not finite or negative",
+    "too few valid depth pixels",
+];
+const TOO_OLD: usize = 0;
+const PIXEL_FORMAT: usize = 1;
+const SIZE: usize = 2;
+const DEPTH_NOT_FINITE: usize = 3;
+const FEW_DEPTH: usize = 4;
+
+/// What the loop thread shares with the main thread: the stop flag, the counters and the
+/// bounded grants and sample queues.
+pub struct PerceptionLink {
+    pub stop: AtomicBool,
+    /// Passes of the loop (each [`PerceptionLoop::step`]), for the heartbeat's liveness.
+    pub passes: AtomicU64,
+    /// Frames taken from the channel.
+    pub frames: AtomicU64,
+    /// Frames that never reached the loop (gaps in the camera's sequence numbers).
+    pub missed_frames: AtomicU64,
+    /// Embeddings published, and of them those flagged "target not visible".
+    pub embeddings: AtomicU64,
+    pub not_visible: AtomicU64,
+    /// Whether an embedding went out within the silence time (the heartbeat's health).
+    pub publishing: AtomicBool,
+    pub dropped_samples: AtomicU64,
+    /// Frames without an embedding, by [`SKIP_REASONS`] index.
+    pub skipped: [AtomicU64; SKIP_REASONS.len()],
+    pub transfers: SurvivedTransfers,
+    grants: SyncSender<RealtimeGrants>,
+    samples: SyncSender<Sample>,
+}
+
+/// The main thread's ends of [`PerceptionLink`]'s queues.
+pub struct PerceptionReceivers {
+    pub grants: Receiver<RealtimeGrants>,
+    pub samples: Receiver<Sample>,
+    pub transfer_failures: Receiver<(TransferError, u64)>,
+}
+
+impl PerceptionLink {
+    pub fn new() -> (Self, PerceptionReceivers) {
+        let (grants, grants_rx) = sync_channel(1);
+        let (samples, samples_rx) = sync_channel(4096);
+        let (transfers, transfer_failures) = SurvivedTransfers::new();
+        (
+            Self {
+                stop: AtomicBool::new(false),
+                passes: AtomicU64::new(0),
+                frames: AtomicU64::new(0),
+                missed_frames: AtomicU64::new(0),
+                embeddings: AtomicU64::new(0),
+                not_visible: AtomicU64::new(0),
+                publishing: AtomicBool::new(false),
+                dropped_samples: AtomicU64::new(0),
+                skipped: std::array::from_fn(|_| AtomicU64::new(0)),
+                transfers,
+                grants,
+                samples,
+            },
+            PerceptionReceivers {
+                grants: grants_rx,
+                samples: samples_rx,
+                transfer_failures,
+            },
+        )
+    }
+
+    /// Hands the loop thread's real-time grants to the main thread (once, at start).
+    pub fn started(&self, grants: RealtimeGrants) {
+        let _ = self.grants.try_send(grants);
+    }
+
+    /// Frames skipped so far, all reasons.
+    pub fn skipped_total(&self) -> u64 {
+        self.skipped.iter().map(|c| c.load(Ordering::Relaxed)).sum()
+    }
+}
+
+/// The loop thread's channels.
+pub struct PerceptionPorts {
+    frames: Subscriber<ipc::Service, CameraFrame, ()>,
+    embeddings: Publisher<ipc::Service, ImageEmbedding, ()>,
+}
+
+impl PerceptionPorts {
+    pub fn open(node: &Node<ipc::Service>, names: &StackNames) -> Result<Self, ChannelError> {
+        Ok(Self {
+            frames: open_channel::<CameraFrame>(node, names, Channel::CameraFrame)?.subscriber()?,
+            embeddings: open_channel::<ImageEmbedding>(node, names, Channel::ImageEmbedding)?
+                .publisher()?,
+        })
+    }
+}
+
+/// The encoder on its channels, with the state of the frame stream.
+pub struct PerceptionLoop {
+    encoder: Encoder,
+    data: EncoderData,
+    ports: PerceptionPorts,
+    max_frame_age_ns: u64,
+    silence_after_ns: u64,
+    min_valid_depth_fraction: f64,
+    min_visibility: f32,
+    /// Frame ages on the wall clock are not checked (a lockstep plant's frames come when
+    /// its simulation gets there, not at their rate).
+    lockstep: bool,
+    last_frame_seq: Option<u64>,
+    /// When the newest frame that passed its checks was taken (0: none yet).
+    last_valid_ns: u64,
+    embedding: ImageEmbedding,
+    backoff: PollBackoff,
+    faults: TransferFaults,
+}
+
+impl PerceptionLoop {
+    pub fn new(
+        encoder: Encoder,
+        ports: PerceptionPorts,
+        config: &PerceptionConfig,
+        lockstep: bool,
+    ) -> Self {
+        let data = EncoderData::new(&encoder);
+        Self {
+            data,
+            ports,
+            max_frame_age_ns: config.max_frame_age_ns(),
+            silence_after_ns: config.silence_after_ns(),
+            min_valid_depth_fraction: config.frames.min_valid_depth_fraction,
+            min_visibility: config.frames.min_visibility as f32,
+            lockstep,
+            last_frame_seq: None,
+            last_valid_ns: 0,
+            embedding: ImageEmbedding {
+                seq: 0,
+                frame_seq: 0,
+                frame_sim_time_ns: 0,
+                frame_publish_time_ns: 0,
+                publish_time_ns: 0,
+                encode_ns: 0,
+                encoder_hash: encoder.file_hash,
+                flags: 0,
+                len: 0,
+                cube_position: [0.0; 3],
+                values: [0.0; EMBEDDING_MAX],
+            },
+            encoder,
+            backoff: PollBackoff::new(),
+            faults: TransferFaults::new(TRANSFER_GIVE_UP_NS),
+        }
+    }
+
+    /// Embeddings published so far.
+    pub fn published(&self) -> u64 {
+        self.embedding.seq
+    }
+
+    /// The encoder's identity, as every embedding carries it.
+    pub fn encoder_hash(&self) -> u64 {
+        self.encoder.file_hash
+    }
+
+    /// One pass: takes the newest frame, in place in shared memory; if there is none,
+    /// sleeps (20 us while a frame may be due, 200 us once the wait has gone on). A frame
+    /// that is malformed or too old is counted by its reason and gives no embedding; a
+    /// good one is encoded and its embedding published, `VALID` unless the encoder judges
+    /// the target not visible. With no good frame for the silence time nothing is
+    /// published: the planner's staleness check and the controller's watchdog act.
+    pub fn step(&mut self, link: &PerceptionLink) -> Result<(), TransferError> {
+        link.passes.fetch_add(1, Ordering::Relaxed);
+        let received = self
+            .ports
+            .frames
+            .receive()
+            .map_err(TransferError::receive(Channel::CameraFrame));
+        let sample = self.faults.absorb(received).flatten();
+        let taken = monotonic_ns();
+        match sample {
+            Some(sample) => {
+                self.backoff.reset();
+                self.take_frame(sample.payload(), taken, link);
+            }
+            None => {
+                if self.last_valid_ns != 0
+                    && taken.saturating_sub(self.last_valid_ns) > self.silence_after_ns
+                {
+                    link.publishing.store(false, Ordering::Relaxed);
+                }
+                self.backoff.pause();
+            }
+        }
+        self.faults.close_cycle(monotonic_ns(), &link.transfers)
+    }
+
+    fn take_frame(&mut self, frame: &CameraFrame, taken: u64, link: &PerceptionLink) {
+        link.frames.fetch_add(1, Ordering::Relaxed);
+        if let Some(last) = self.last_frame_seq
+            && frame.seq > last + 1
+        {
+            link.missed_frames
+                .fetch_add(frame.seq - last - 1, Ordering::Relaxed);
+        }
+        // A smaller sequence number is a restarted camera: counting starts again.
+        self.last_frame_seq = Some(frame.seq);
+        let age = taken.saturating_sub(frame.publish_time_ns);
+        if let Err(reason) = self.check(frame, age) {
+            link.skipped[reason].fetch_add(1, Ordering::Relaxed);
+            return;
+        }
+        self.last_valid_ns = taken;
+        let pixels = frame.pixels();
+        let started = monotonic_ns();
+        let decoded = encode(
+            &self.encoder,
+            &mut self.data,
+            &frame.rgb[..3 * pixels],
+            &frame.depth_m[..pixels],
+        );
+        let encoded = monotonic_ns();
+        let e = &mut self.embedding;
+        let len = self.data.embedding.len().min(EMBEDDING_MAX);
+        e.values[..len].copy_from_slice(&self.data.embedding[..len]);
+        e.len = len as u32;
+        e.seq += 1;
+        e.frame_seq = frame.seq;
+        e.frame_sim_time_ns = frame.sim_time_ns;
+        e.frame_publish_time_ns = frame.publish_time_ns;
+        e.encode_ns = encoded - started;
+        e.cube_position = decoded.position;
+        let seen = decoded.visible >= self.min_visibility
+            && decoded.position.iter().all(|p| p.is_finite())
+            && e.values[..len].iter().all(|v| v.is_finite());
+        e.flags = if seen {
+            embedding_flags::VALID
+        } else {
+            link.not_visible.fetch_add(1, Ordering::Relaxed);
+            embedding_flags::TARGET_NOT_VISIBLE
+        };
+        e.publish_time_ns = monotonic_ns();
+        let sent = self
+            .ports
+            .embeddings
+            .send_copy(*e)
+            .map_err(TransferError::send(Channel::ImageEmbedding));
+        self.faults.absorb(sent);
+        link.embeddings.store(e.seq, Ordering::Relaxed);
+        link.publishing.store(true, Ordering::Relaxed);
+        let sample: Sample = [
+            e.encode_ns,
+            e.publish_time_ns.saturating_sub(frame.publish_time_ns),
+            age.max(1),
+        ];
+        if link.samples.try_send(sample).is_err() {
+            link.dropped_samples.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// `Err(reason)` ([`SKIP_REASONS`] index) for a frame the encoder must not see.
+    fn check(&self, frame: &CameraFrame, age_ns: u64) -> Result<(), usize> {
+        if !self.lockstep && age_ns > self.max_frame_age_ns {
+            return Err(TOO_OLD);
+        }
+        if frame.pixel_format != pixel_format::RGB8_DEPTH_F32 {
+            return Err(PIXEL_FORMAT);
+        }
+        let meta = &self.encoder.meta;
+        if frame.width as usize != meta.width || frame.height as usize != meta.height {
+            return Err(SIZE);
+        }
+        let depth = &frame.depth_m[..frame.pixels()];
+        let mut valid = 0usize;
+        for &d in depth {
+            if !d.is_finite() || d < 0.0 {
+                return Err(DEPTH_NOT_FINITE);
+            }
+            valid += usize::from(d > 0.0);
+        }
+        if (valid as f64) < self.min_valid_depth_fraction * depth.len() as f64 {
+            return Err(FEW_DEPTH);
+        }
+        Ok(())
+    }
+}

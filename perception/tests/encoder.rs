@@ -1,0 +1,159 @@
+//! The encoder's kernels compute the convolution they claim (against a direct sum), the
+//! vectorised and baseline kernels agree, files round-trip with their identity, and bad
+//! files are refused naming the file and what is wrong.
+
+mod common;
+
+use perception::conv::{ConvShape, Kernel, conv3x3_relu};
+use perception::encoder::{Encoder, EncoderData, encode};
+use shm_schema::messages::content_hash;
+
+#[test]
+fn a_convolution_layer_is_the_direct_sum_with_zero_padding() {
+    let shape = ConvShape {
+        in_channels: 3,
+        out_channels: 8,
+        height: 7,
+        width: 5,
+    };
+    let input = common::values(1, 3 * 7 * 5, 1.0);
+    let weight = common::values(2, 8 * 27, 0.5);
+    let bias = common::values(3, 8, 0.2);
+    let mut col = vec![0.0; shape.patch() * shape.pixels()];
+    let mut out = vec![0.0; 8 * 35];
+    for kernel in [Kernel::Baseline, Kernel::detect()] {
+        conv3x3_relu(kernel, &shape, &weight, &bias, &input, &mut col, &mut out);
+        for o in 0..8 {
+            for y in 0..7i32 {
+                for x in 0..5i32 {
+                    let mut sum = bias[o];
+                    for c in 0..3 {
+                        for dy in 0..3i32 {
+                            for dx in 0..3i32 {
+                                let (sy, sx) = (y + dy - 1, x + dx - 1);
+                                if (0..7).contains(&sy) && (0..5).contains(&sx) {
+                                    sum += weight[o * 27 + c * 9 + (dy * 3 + dx) as usize]
+                                        * input[c * 35 + (sy * 5 + sx) as usize];
+                                }
+                            }
+                        }
+                    }
+                    let got = out[o * 35 + (y * 5 + x) as usize];
+                    assert!(
+                        (got - sum.max(0.0)).abs() < 1e-5,
+                        "{kernel:?} channel {o} at ({x}, {y}): {got} against {}",
+                        sum.max(0.0)
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn the_vectorised_and_baseline_kernels_encode_alike() {
+    let encoder = common::random_encoder(5);
+    let baseline = encoder.clone().with_kernel(Kernel::Baseline);
+    let (mut a, mut b) = (EncoderData::new(&encoder), EncoderData::new(&baseline));
+    for seed in 0..4 {
+        let (rgb, depth) = common::random_frame(seed);
+        let x = encode(&encoder, &mut a, &rgb, &depth);
+        let y = encode(&baseline, &mut b, &rgb, &depth);
+        assert_eq!(a.embedding.len(), 256);
+        let scale = a.embedding.iter().fold(1e-6f32, |m, v| m.max(v.abs()));
+        for (p, q) in a.embedding.iter().zip(&b.embedding) {
+            assert!(
+                (p - q).abs() <= 1e-4 * scale,
+                "{p} against {q} (scale {scale})"
+            );
+        }
+        assert!(
+            a.embedding.iter().any(|v| *v > 0.0),
+            "an embedding of zeros"
+        );
+        for k in 0..3 {
+            assert!((x.position[k] - y.position[k]).abs() < 1e-4);
+        }
+    }
+}
+
+#[test]
+fn an_encoder_file_round_trips_and_carries_its_content_hash() {
+    let dir = std::env::temp_dir().join(format!("vocam-encoder-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("encoder.safetensors");
+    let encoder = common::random_encoder(9);
+    encoder.save(&path).unwrap();
+    let loaded = Encoder::load(&path).unwrap();
+    assert_eq!(loaded.convs, encoder.convs);
+    assert_eq!((&loaded.fc1, &loaded.fc2), (&encoder.fc1, &encoder.fc2));
+    assert_eq!(loaded.meta, encoder.meta);
+    assert_eq!(
+        loaded.file_hash,
+        content_hash(&std::fs::read(&path).unwrap())
+    );
+    assert_ne!(loaded.file_hash, 0);
+    let other = dir.join("other.safetensors");
+    common::random_encoder(10).save(&other).unwrap();
+    assert_ne!(Encoder::load(&other).unwrap().file_hash, loaded.file_hash);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn bad_encoder_files_are_refused_naming_the_file_and_the_fault() {
+    let dir = std::env::temp_dir().join(format!("vocam-encoder-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let good = dir.join("good.safetensors");
+    common::random_encoder(3).save(&good).unwrap();
+    let bytes = std::fs::read(&good).unwrap();
+
+    let truncated = dir.join("truncated.safetensors");
+    std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
+    let e = Encoder::load(&truncated).unwrap_err().to_string();
+    assert!(
+        e.contains("truncated.safetensors") && e.contains("truncated or corrupt"),
+        "{e}"
+    );
+
+    let missing = dir.join("missing.safetensors");
+    let e = Encoder::load(&missing).unwrap_err().to_string();
+    assert!(e.contains("missing.safetensors"), "{e}");
+
+    // Metadata edits keep the tensors: a wrong format, and channels the kernels refuse.
+    let rewrite = |name: &str, edit: &dyn Fn(&mut perception::encoder::EncoderMeta)| {
+        let mut e = common::random_encoder(3);
+        edit(&mut e.meta);
+        let path = dir.join(name);
+        e.save(&path).unwrap();
+        Encoder::load(&path).unwrap_err().to_string()
+    };
+    let e = rewrite("format.safetensors", &|m| {
+        m.format = "vocam.encoder/v0".into()
+    });
+    assert!(
+        e.contains("format.safetensors") && e.contains("vocam.encoder/v0"),
+        "{e}"
+    );
+    let e = rewrite("std.safetensors", &|m| m.input_std[3] = 0.0);
+    assert!(
+        e.contains("std.safetensors") && e.contains("standard deviations"),
+        "{e}"
+    );
+
+    let mut nan = common::random_encoder(3);
+    nan.convs[4].weight[17] = f32::NAN;
+    let path = dir.join("nan.safetensors");
+    nan.save(&path).unwrap();
+    let e = Encoder::load(&path).unwrap_err().to_string();
+    assert!(
+        e.contains("nan.safetensors") && e.contains("conv4: not finite"),
+        "{e}"
+    );
+
+    let parts = common::random_encoder(3);
+    let mut meta = parts.meta.clone();
+    meta.channels[2] = 10;
+    let e = Encoder::from_parts(meta, parts.convs, parts.fc1, parts.fc2).unwrap_err();
+    assert!(e.contains("10 is not a positive multiple of 4"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}

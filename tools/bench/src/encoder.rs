@@ -1,0 +1,242 @@
+//! `vocam bench encoder`: time per frame of the perception encoder on one core, with the
+//! kernels the process picks (AVX2+FMA where the CPU has them), with the baseline x86-64
+//! kernels, and through candle (the framework it was trained with), on the same images in
+//! one run; and the encoder's cube-position error on those images (an image set the
+//! encoder was not trained on), for an unoccluded and a partly hidden cube.
+
+use std::hint::black_box;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use learning::encoder_train::{CandleEncoder, POSITION_MIN_VISIBLE};
+use learning::image_set::ImageSet;
+use perception::conv::Kernel;
+use perception::encoder::{Encoder, EncoderData, encode};
+use realtime::clock::monotonic_ns;
+use realtime::{Percentiles, percentiles};
+use serde::Serialize;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EncoderBenchRow {
+    pub what: String,
+    pub frames: usize,
+    pub time_ns: Percentiles,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PositionErrors {
+    pub images: usize,
+    pub mean_cm: f64,
+    pub p50_cm: f64,
+    pub p95_cm: f64,
+    pub max_cm: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EncoderBenchReport {
+    pub encoder: PathBuf,
+    pub images: PathBuf,
+    pub rows: Vec<EncoderBenchRow>,
+    /// The cube at least 90% in view, and 10-90% in view (the arm or the frame's edge
+    /// hiding the rest).
+    pub unoccluded: PositionErrors,
+    pub partly_hidden: PositionErrors,
+    /// Largest difference between the perception kernels' and candle's head outputs.
+    pub max_difference_to_candle: f64,
+}
+
+fn histogram() -> hdrhistogram::Histogram<u64> {
+    hdrhistogram::Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("constant bounds")
+}
+
+fn errors(mut cm: Vec<f64>) -> PositionErrors {
+    cm.sort_by(f64::total_cmp);
+    let at = |q: f64| {
+        cm.get(((cm.len() as f64 - 1.0) * q).round() as usize)
+            .copied()
+            .unwrap_or(f64::NAN)
+    };
+    PositionErrors {
+        images: cm.len(),
+        mean_cm: cm.iter().sum::<f64>() / cm.len().max(1) as f64,
+        p50_cm: at(0.5),
+        p95_cm: at(0.95),
+        max_cm: cm.last().copied().unwrap_or(f64::NAN),
+    }
+}
+
+/// Encodes each of the first `frames` images of `set` (cycling) with each kernel and with
+/// candle, one after the other per image, so that all three see the same cache state.
+pub fn bench_encoder(
+    encoder: &Encoder,
+    set: &ImageSet,
+    frames: usize,
+) -> anyhow::Result<(Vec<EncoderBenchRow>, [PositionErrors; 2], f64)> {
+    let detected = encoder.clone().with_kernel(Kernel::detect());
+    let baseline = encoder.clone().with_kernel(Kernel::Baseline);
+    let mut candle = CandleEncoder::from_encoder(encoder)?;
+    let (mut data_a, mut data_b) = (EncoderData::new(&detected), EncoderData::new(&baseline));
+    let (mut ha, mut hb, mut hc) = (histogram(), histogram(), histogram());
+    let (mut unoccluded, mut partly) = (Vec::new(), Vec::new());
+    let mut worst = 0.0f64;
+    let meta = &encoder.meta;
+    let bar = ProgressBar::new(frames as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "encode [{bar:30}] {human_pos}/{human_len} {per_sec} ETA {eta}",
+        )
+        .expect("constant template")
+        .progress_chars("=> "),
+    );
+    for k in 0..frames {
+        let i = k % set.meta.count;
+        let (rgb, depth) = set.image(i);
+        let t0 = monotonic_ns();
+        let decoded = encode(&detected, &mut data_a, rgb, depth);
+        let t1 = monotonic_ns();
+        black_box(encode(&baseline, &mut data_b, rgb, depth));
+        let t2 = monotonic_ns();
+        let head = candle.forward(rgb, depth)?;
+        let t3 = monotonic_ns();
+        ha.saturating_record((t1 - t0).max(1));
+        hb.saturating_record((t2 - t1).max(1));
+        hc.saturating_record((t3 - t2).max(1));
+        if k < set.meta.count {
+            for (axis, trained) in head.iter().enumerate().take(3) {
+                let ours = (decoded.position[axis] as f32 - meta.position_mean[axis])
+                    / meta.position_std[axis];
+                worst = worst.max((ours - trained).abs() as f64);
+            }
+            let truth = set.cube_position[i];
+            let cm = 100.0
+                * (0..3)
+                    .map(|a| (decoded.position[a] - truth[a] as f64).powi(2))
+                    .sum::<f64>()
+                    .sqrt();
+            let f = set.visible_fraction[i];
+            if f >= 0.9 {
+                unoccluded.push(cm);
+            } else if f >= POSITION_MIN_VISIBLE {
+                partly.push(cm);
+            }
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let rows = vec![
+        EncoderBenchRow {
+            what: format!(
+                "perception kernels, {} (the process's)",
+                Kernel::detect().name()
+            ),
+            frames,
+            time_ns: percentiles(&ha),
+        },
+        EncoderBenchRow {
+            what: format!("perception kernels, {}", Kernel::Baseline.name()),
+            frames,
+            time_ns: percentiles(&hb),
+        },
+        EncoderBenchRow {
+            what: "candle 0.11 forward pass (reference, batch of one)".into(),
+            frames,
+            time_ns: percentiles(&hc),
+        },
+    ];
+    Ok((rows, [errors(unoccluded), errors(partly)], worst))
+}
+
+pub fn to_markdown(report: &EncoderBenchReport) -> String {
+    let us = |ns: u64| format!("{:.1}", ns as f64 / 1000.0);
+    let mut out = String::from(
+        "| encoder run by | frames | p50 us | p99 us | p99.9 us | max us |\n|---|---:|---:|---:|---:|---:|\n",
+    );
+    for r in &report.rows {
+        out += &format!(
+            "| {} | {} | {} | {} | {} | {} |\n",
+            r.what,
+            r.frames,
+            us(r.time_ns.p50),
+            us(r.time_ns.p99),
+            us(r.time_ns.p99_9),
+            us(r.time_ns.max)
+        );
+    }
+    out +=
+        "\n| cube | images | error mean (cm) | p50 | p95 | max |\n|---|---:|---:|---:|---:|---:|\n";
+    for (name, e) in [
+        ("at least 90% in view", &report.unoccluded),
+        ("10-90% in view (partly hidden)", &report.partly_hidden),
+    ] {
+        out += &format!(
+            "| {name} | {} | {:.2} | {:.2} | {:.2} | {:.2} |\n",
+            e.images, e.mean_cm, e.p50_cm, e.p95_cm, e.max_cm
+        );
+    }
+    out += &format!(
+        "\nLargest difference between the perception kernels' and candle's outputs: {:.1e}\n",
+        report.max_difference_to_candle
+    );
+    out
+}
+
+/// Time the perception encoder per frame (one core) against candle, and its accuracy on
+/// an image set it was not trained on.
+#[derive(Debug, clap::Args)]
+pub struct EncoderBenchArgs {
+    #[arg(long, default_value = "models/encoder.safetensors")]
+    encoder: PathBuf,
+    /// Images from `vocam datagen images` with another seed than the training set's.
+    #[arg(long, default_value = "runs/bench-images.safetensors")]
+    images: PathBuf,
+    /// Frames to time (the image set is cycled).
+    #[arg(long, default_value_t = 5000)]
+    frames: usize,
+    /// Also write the report as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+impl EncoderBenchArgs {
+    pub fn run(self) -> anyhow::Result<()> {
+        report::cli::warn_if_debug_build();
+        anyhow::ensure!(self.frames > 0, "--frames must be at least 1");
+        let encoder = Encoder::load(&self.encoder)?;
+        let set = ImageSet::load(&self.images).with_context(|| {
+            format!(
+                "(make it with: vocam datagen images --count 2000 --seed 2 --out {})",
+                self.images.display()
+            )
+        })?;
+        anyhow::ensure!(
+            set.meta.width == encoder.meta.width && set.meta.height == encoder.meta.height,
+            "images {} are {}x{}, the encoder {} takes {}x{}",
+            self.images.display(),
+            set.meta.width,
+            set.meta.height,
+            self.encoder.display(),
+            encoder.meta.width,
+            encoder.meta.height
+        );
+        if let Some(cpu) = core_affinity::get_core_ids().and_then(|ids| ids.into_iter().last()) {
+            core_affinity::set_for_current(cpu);
+        }
+        let (rows, [unoccluded, partly_hidden], worst) =
+            bench_encoder(&encoder, &set, self.frames)?;
+        let report = EncoderBenchReport {
+            encoder: self.encoder.clone(),
+            images: self.images.clone(),
+            rows,
+            unoccluded,
+            partly_hidden,
+            max_difference_to_candle: worst,
+        };
+        println!("{}", to_markdown(&report));
+        if let Some(path) = &self.json {
+            realtime::report::write_json(path, &report)
+                .with_context(|| format!("writing {}", path.display()))?;
+        }
+        Ok(())
+    }
+}

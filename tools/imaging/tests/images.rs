@@ -1,0 +1,121 @@
+//! The encoder's image sets: they repeat with the seed whatever their size, the labels say
+//! where the cube is in the picture and how much of it shows, and an encoder trained on
+//! them exports to the perception kernels unchanged.
+
+use std::path::{Path, PathBuf};
+
+use imaging::{ImageConfig, Variation, render_images};
+use learning::encoder_train::{EncoderTrainConfig, train_encoder};
+use learning::image_set::ImageSet;
+use plant_sim::scene::SceneConfig;
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn config(count: usize, seed: u64) -> ImageConfig {
+    let scene_path = repo().join("assets/scene.toml");
+    let planner =
+        planner::config::PlannerConfig::from_file(repo().join("assets/planner.toml")).unwrap();
+    let mut surfaces_config = planner.clone();
+    surfaces_config.scene = repo().join(&planner.scene);
+    ImageConfig {
+        count,
+        seed,
+        scene: SceneConfig::from_file(&scene_path).unwrap(),
+        scene_path,
+        urdf: repo().join("assets/iiwa14.urdf"),
+        surfaces: surfaces_config.support_surfaces().unwrap(),
+        variation: Variation::default(),
+    }
+}
+
+#[test]
+fn image_sets_repeat_with_the_seed_whatever_their_size() {
+    let small = render_images(&config(5, 3), || ()).unwrap();
+    let large = render_images(&config(70, 3), || ()).unwrap();
+    let other = render_images(&config(5, 4), || ()).unwrap();
+    for i in 0..5 {
+        assert_eq!(small.image(i), large.image(i), "image {i}");
+        assert_eq!(small.cube_position[i], large.cube_position[i]);
+        assert_ne!(
+            small.image(i).0,
+            other.image(i).0,
+            "image {i} of another seed"
+        );
+    }
+    assert_eq!(large.cube_position.len(), 70);
+    assert_eq!(large.depth_m.len(), 70 * 64 * 64);
+}
+
+#[test]
+fn the_labels_say_where_the_cube_shows_and_how_much_of_it() {
+    let cfg = config(200, 1);
+    let set = render_images(&cfg, || ()).unwrap();
+    let cam = &cfg.scene.camera;
+    let k = plant_sim::camera::Intrinsics::from_fovy(64, 64, cam.fovy_deg);
+    let axes = plant_sim::scene::camera_xy_axes(cam.position, cam.look_at);
+    let x = nalgebra::Vector3::new(axes[0], axes[1], axes[2]);
+    let y = nalgebra::Vector3::new(axes[3], axes[4], axes[5]);
+    let z = x.cross(&y);
+    let (mut checked, mut partly) = (0, 0);
+    for i in 0..set.meta.count {
+        let f = set.visible_fraction[i];
+        if (0.05..0.9).contains(&f) {
+            partly += 1;
+        }
+        if f < 0.99 {
+            continue;
+        }
+        // Where the cube's centre projects (the camera's nominal pose; the jitter moves it
+        // by a fraction of a pixel): a red pixel within one pixel of it.
+        let d = nalgebra::Vector3::from(set.cube_position[i].map(|v| v as f64))
+            - nalgebra::Vector3::from(cam.position);
+        let depth = -d.dot(&z);
+        let (u, v) = (
+            k.cx + k.fx * d.dot(&x) / depth,
+            k.cy - k.fy * d.dot(&y) / depth,
+        );
+        if !(1.0..63.0).contains(&u) || !(1.0..63.0).contains(&v) {
+            // The fraction is of the cube inside the frame: one at its edge is not checked.
+            continue;
+        }
+        let (rgb, depths) = set.image(i);
+        let red_near = (-1..=1).any(|dv: i64| {
+            (-1..=1).any(|du: i64| {
+                let (pu, pv) = (u.floor() as i64 + du, v.floor() as i64 + dv);
+                if !(0..64).contains(&pu) || !(0..64).contains(&pv) {
+                    return false;
+                }
+                let p = (pv * 64 + pu) as usize;
+                let [r, g, b] = [rgb[3 * p], rgb[3 * p + 1], rgb[3 * p + 2]];
+                r as u32 > 2 * g.max(b) as u32 && (depths[p] as f64 - depth).abs() < 0.1
+            })
+        });
+        assert!(
+            red_near,
+            "image {i}: no red pixel at the cube's projection ({u:.1}, {v:.1})"
+        );
+        checked += 1;
+    }
+    assert!(checked > 100, "{checked} images show the whole cube");
+    assert!(partly > 0, "no image shows the cube partly hidden");
+}
+
+#[test]
+fn a_trained_encoder_exports_to_the_perception_kernels_unchanged() {
+    let set: ImageSet = render_images(&config(48, 2), || ()).unwrap();
+    let cfg = EncoderTrainConfig {
+        epochs: 1,
+        batch_size: 16,
+        ..Default::default()
+    };
+    let (encoder, figures) = train_encoder(&set, &cfg, Path::new("test"), |_| ()).unwrap();
+    assert_eq!(encoder.meta.embedding_len(), 256);
+    assert!(
+        figures.export_error < 1e-4,
+        "exported head differs from candle's by {}",
+        figures.export_error
+    );
+    assert!(figures.unoccluded.images + figures.partly_hidden.images > 0);
+}

@@ -1,0 +1,545 @@
+//! `vocam train encoder`: the perception encoder (`perception::encoder`) trained with candle
+//! on an image set from `vocam datagen images` to regress the target cube's position (and
+//! whether it is visible) from the 4-channel RGB-D image; then exported to the encoder file
+//! the perception process runs, and checked against candle's forward pass on the
+//! validation images.
+//!
+//! Loss: mean squared error of the normalised position over the images where the cube is at
+//! least [`POSITION_MIN_VISIBLE`] visible, plus the binary cross-entropy of the visibility
+//! logit against "at least [`VISIBLE_LABEL`] visible".
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::{Conv2d, Conv2dConfig, Linear, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use perception::encoder::{
+    ENCODER_FORMAT, Encoder, EncoderData, EncoderMeta, HEAD_OUTPUTS, INPUT_CHANNELS, Layer, encode,
+    frame_input,
+};
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use rand::seq::SliceRandom;
+use serde::Serialize;
+
+use crate::image_set::ImageSet;
+
+/// The cube counts as visible (label 1) when at least this share of it is in view.
+pub const VISIBLE_LABEL: f32 = 0.3;
+/// The position loss and the figures cover images with at least this much cube in view.
+pub const POSITION_MIN_VISIBLE: f32 = 0.1;
+
+/// The default architecture: the paper's 9 convolutions (64, 64, 128, 128, 256, 256, 256,
+/// 512, 512 channels, pooling after the 2nd, 4th, 5th, 6th and 7th) at an eighth of the
+/// widths, on 64x64 images: a 64 x 2 x 2 = 256-value embedding.
+pub const CHANNELS: [usize; 9] = [8, 8, 16, 16, 32, 32, 32, 64, 64];
+pub const POOL_AFTER: [usize; 5] = [1, 3, 4, 5, 6];
+pub const HIDDEN: usize = 256;
+
+#[derive(Debug, Clone)]
+pub struct EncoderTrainConfig {
+    pub epochs: usize,
+    pub batch_size: usize,
+    pub learning_rate: f64,
+    pub validation_fraction: f64,
+    pub seed: u64,
+    pub channels: Vec<usize>,
+    pub pool_after: Vec<usize>,
+    pub hidden: usize,
+}
+
+impl Default for EncoderTrainConfig {
+    fn default() -> Self {
+        Self {
+            epochs: 30,
+            batch_size: 64,
+            learning_rate: 1e-3,
+            validation_fraction: 0.1,
+            seed: 1,
+            channels: CHANNELS.to_vec(),
+            pool_after: POOL_AFTER.to_vec(),
+            hidden: HIDDEN,
+        }
+    }
+}
+
+/// The network as candle trains it.
+struct EncoderNet {
+    convs: Vec<Conv2d>,
+    pool_after: Vec<usize>,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl EncoderNet {
+    fn new(vb: VarBuilder, meta: &EncoderMeta) -> candle_core::Result<Self> {
+        let config = Conv2dConfig {
+            padding: 1,
+            ..Default::default()
+        };
+        let mut convs = Vec::new();
+        let mut inputs = INPUT_CHANNELS;
+        for (i, &out) in meta.channels.iter().enumerate() {
+            convs.push(candle_nn::conv2d(
+                inputs,
+                out,
+                3,
+                config,
+                vb.pp(format!("conv{i}")),
+            )?);
+            inputs = out;
+        }
+        Ok(Self {
+            convs,
+            pool_after: meta.pool_after.clone(),
+            fc1: candle_nn::linear(meta.embedding_len(), meta.hidden, vb.pp("fc1"))?,
+            fc2: candle_nn::linear(meta.hidden, HEAD_OUTPUTS, vb.pp("fc2"))?,
+        })
+    }
+
+    /// (embedding [B, E], head [B, 4]) of `x` [B, 4, H, W].
+    fn forward(&self, x: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
+        let mut h = x.clone();
+        for (i, conv) in self.convs.iter().enumerate() {
+            h = conv.forward(&h)?.relu()?;
+            if self.pool_after.contains(&i) {
+                h = h.max_pool2d(2)?;
+            }
+        }
+        let embedding = h.flatten_from(1)?;
+        let head = self.fc2.forward(&self.fc1.forward(&embedding)?.relu()?)?;
+        Ok((embedding, head))
+    }
+
+    fn export(&self, meta: EncoderMeta) -> anyhow::Result<Encoder> {
+        let layer = |w: &Tensor, b: Option<&Tensor>| -> anyhow::Result<Layer> {
+            Ok(Layer {
+                weight: w.flatten_all()?.to_vec1::<f32>()?,
+                bias: b.context("layer without bias")?.to_vec1::<f32>()?,
+            })
+        };
+        let convs = self
+            .convs
+            .iter()
+            .map(|c| layer(c.weight(), c.bias()))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let fc1 = layer(self.fc1.weight(), self.fc1.bias())?;
+        let fc2 = layer(self.fc2.weight(), self.fc2.bias())?;
+        Encoder::from_parts(meta, convs, fc1, fc2).map_err(|e| anyhow::anyhow!(e))
+    }
+}
+
+/// An exported [`Encoder`] run by candle again: the reference `vocam bench encoder`
+/// measures the perception kernels against (one image per call, as perception runs).
+pub struct CandleEncoder {
+    net: EncoderNet,
+    meta: EncoderMeta,
+    input: Vec<f32>,
+}
+
+impl CandleEncoder {
+    pub fn from_encoder(encoder: &Encoder) -> anyhow::Result<Self> {
+        let meta = &encoder.meta;
+        let device = Device::Cpu;
+        let (shapes, _, _) = meta.conv_shapes();
+        let mut tensors = std::collections::HashMap::new();
+        for (i, (layer, shape)) in encoder.convs.iter().zip(&shapes).enumerate() {
+            let dims = (shape.out_channels, shape.in_channels, 3, 3);
+            tensors.insert(
+                format!("conv{i}.weight"),
+                Tensor::from_slice(&layer.weight, dims, &device)?,
+            );
+            tensors.insert(
+                format!("conv{i}.bias"),
+                Tensor::from_slice(&layer.bias, shape.out_channels, &device)?,
+            );
+        }
+        for (name, layer, inputs) in [
+            ("fc1", &encoder.fc1, meta.embedding_len()),
+            ("fc2", &encoder.fc2, meta.hidden),
+        ] {
+            let outputs = layer.bias.len();
+            tensors.insert(
+                format!("{name}.weight"),
+                Tensor::from_slice(&layer.weight, (outputs, inputs), &device)?,
+            );
+            tensors.insert(
+                format!("{name}.bias"),
+                Tensor::from_slice(&layer.bias, outputs, &device)?,
+            );
+        }
+        let vb = VarBuilder::from_tensors(tensors, DType::F32, &device);
+        Ok(Self {
+            net: EncoderNet::new(vb, meta)?,
+            meta: meta.clone(),
+            input: vec![0.0; INPUT_CHANNELS * meta.width * meta.height],
+        })
+    }
+
+    /// The head's outputs (normalised position, visibility logit) for one frame.
+    pub fn forward(&mut self, rgb: &[u8], depth_m: &[f32]) -> anyhow::Result<Vec<f32>> {
+        frame_input(&self.meta, rgb, depth_m, &mut self.input);
+        let x = Tensor::from_slice(
+            &self.input,
+            (1, INPUT_CHANNELS, self.meta.height, self.meta.width),
+            &Device::Cpu,
+        )?;
+        let (_, head) = self.net.forward(&x)?;
+        Ok(head.flatten_all()?.to_vec1::<f32>()?)
+    }
+}
+
+/// Position errors (cm) of a group of validation images.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct ErrorFigures {
+    pub images: usize,
+    pub mean_cm: f64,
+    pub p50_cm: f64,
+    pub p95_cm: f64,
+    pub max_cm: f64,
+}
+
+impl ErrorFigures {
+    fn of(mut errors: Vec<f64>) -> Self {
+        errors.sort_by(f64::total_cmp);
+        let at = |p: f64| {
+            if errors.is_empty() {
+                f64::NAN
+            } else {
+                errors[((p * errors.len() as f64).ceil() as usize).clamp(1, errors.len()) - 1]
+            }
+        };
+        Self {
+            images: errors.len(),
+            mean_cm: errors.iter().sum::<f64>() / errors.len().max(1) as f64,
+            p50_cm: at(0.5),
+            p95_cm: at(0.95),
+            max_cm: errors.last().copied().unwrap_or(f64::NAN),
+        }
+    }
+}
+
+/// What training measured on the validation images, with the exported encoder.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct EncoderFigures {
+    /// The cube fully in view (at least 90% visible).
+    pub unoccluded: ErrorFigures,
+    /// The arm or a distractor hides part of it (10-90% visible).
+    pub partly_hidden: ErrorFigures,
+    /// Share of validation images whose visibility (>= VISIBLE_LABEL) is judged right.
+    pub visibility_accuracy: f64,
+    /// Largest difference between the exported encoder's head and candle's (normalised).
+    pub export_error: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EpochReport {
+    pub epoch: usize,
+    pub train_loss: f64,
+    pub validation_loss: f64,
+    pub seconds: f64,
+}
+
+/// Builds the normalised inputs [n, 4, H, W] of `rows` through the encoder's own
+/// preprocessing.
+fn inputs_of(set: &ImageSet, meta: &EncoderMeta, rows: &[usize]) -> Vec<f32> {
+    let per = INPUT_CHANNELS * set.pixels();
+    let mut v = vec![0.0; rows.len() * per];
+    for (k, &r) in rows.iter().enumerate() {
+        let (rgb, depth) = set.image(r);
+        frame_input(meta, rgb, depth, &mut v[k * per..(k + 1) * per]);
+    }
+    v
+}
+
+/// Per-channel mean and standard deviation of the raw inputs (0-1 colour, depth in m)
+/// over `rows`.
+fn input_statistics(set: &ImageSet, rows: &[usize]) -> ([f32; 4], [f32; 4]) {
+    let (mut sum, mut sq, mut n) = ([0f64; 4], [0f64; 4], 0f64);
+    for &r in rows {
+        let (rgb, depth) = set.image(r);
+        for p in 0..set.pixels() {
+            let x = [
+                rgb[3 * p] as f64 / 255.0,
+                rgb[3 * p + 1] as f64 / 255.0,
+                rgb[3 * p + 2] as f64 / 255.0,
+                depth[p] as f64,
+            ];
+            for c in 0..4 {
+                sum[c] += x[c];
+                sq[c] += x[c] * x[c];
+            }
+            n += 1.0;
+        }
+    }
+    let mean = std::array::from_fn(|c| (sum[c] / n) as f32);
+    let std = std::array::from_fn(|c| ((sq[c] / n - (sum[c] / n).powi(2)).max(1e-8)).sqrt() as f32);
+    (mean, std)
+}
+
+/// Trains an encoder on `set`; `on_epoch` is called after every epoch.
+pub fn train_encoder(
+    set: &ImageSet,
+    cfg: &EncoderTrainConfig,
+    source: &Path,
+    mut on_epoch: impl FnMut(&EpochReport),
+) -> anyhow::Result<(Encoder, EncoderFigures)> {
+    let n = set.meta.count;
+    anyhow::ensure!(
+        n >= 10,
+        "image set {}: {n} images, need at least 10",
+        source.display()
+    );
+    let mut rng = StdRng::seed_from_u64(cfg.seed);
+    let mut rows: Vec<usize> = (0..n).collect();
+    rows.shuffle(&mut rng);
+    let n_val = ((n as f64 * cfg.validation_fraction).round() as usize).clamp(1, n - 1);
+    let (val_rows, train_rows) = rows.split_at(n_val);
+    let (input_mean, input_std) = input_statistics(set, train_rows);
+    let seen: Vec<[f32; 3]> = train_rows
+        .iter()
+        .filter(|&&r| set.visible_fraction[r] >= POSITION_MIN_VISIBLE)
+        .map(|&r| set.cube_position[r])
+        .collect();
+    anyhow::ensure!(
+        !seen.is_empty(),
+        "image set {}: the cube is visible in no training image",
+        source.display()
+    );
+    let position_mean: [f32; 3] =
+        std::array::from_fn(|k| seen.iter().map(|p| p[k]).sum::<f32>() / seen.len() as f32);
+    let position_std: [f32; 3] = std::array::from_fn(|k| {
+        (seen
+            .iter()
+            .map(|p| (p[k] - position_mean[k]).powi(2))
+            .sum::<f32>()
+            / seen.len() as f32)
+            .sqrt()
+            .max(1e-3)
+    });
+    let mut meta = EncoderMeta {
+        format: ENCODER_FORMAT.into(),
+        width: set.meta.width,
+        height: set.meta.height,
+        channels: cfg.channels.clone(),
+        pool_after: cfg.pool_after.clone(),
+        hidden: cfg.hidden,
+        input_mean,
+        input_std,
+        position_mean,
+        position_std,
+        training: serde_json::Value::Null,
+    };
+    let (h, w) = (set.meta.height, set.meta.width);
+    let device = Device::Cpu;
+    let batch = |rows: &[usize]| -> candle_core::Result<(Tensor, Tensor, Tensor, Tensor)> {
+        let x = Tensor::from_vec(
+            inputs_of(set, &meta, rows),
+            (rows.len(), INPUT_CHANNELS, h, w),
+            &device,
+        )?;
+        let mut y = Vec::with_capacity(3 * rows.len());
+        let (mut mask, mut visible) = (Vec::new(), Vec::new());
+        for &r in rows {
+            let f = set.visible_fraction[r];
+            for k in 0..3 {
+                y.push((set.cube_position[r][k] - position_mean[k]) / position_std[k]);
+            }
+            mask.push(if f >= POSITION_MIN_VISIBLE {
+                1.0f32
+            } else {
+                0.0
+            });
+            visible.push(if f >= VISIBLE_LABEL { 1.0f32 } else { 0.0 });
+        }
+        Ok((
+            x,
+            Tensor::from_vec(y, (rows.len(), 3), &device)?,
+            Tensor::from_vec(mask, (rows.len(), 1), &device)?,
+            Tensor::from_vec(visible, rows.len(), &device)?,
+        ))
+    };
+    let loss_of = |head: &Tensor,
+                   y: &Tensor,
+                   mask: &Tensor,
+                   visible: &Tensor|
+     -> candle_core::Result<Tensor> {
+        let position = head.narrow(1, 0, 3)?;
+        let squared = (position - y)?.sqr()?.broadcast_mul(mask)?;
+        let position_loss =
+            (squared.sum_all()? / (mask.sum_all()?.to_scalar::<f32>()? as f64 * 3.0).max(1.0))?;
+        let logit = head.narrow(1, 3, 1)?.squeeze(1)?;
+        // Binary cross-entropy with logits, written stably: max(l, 0) - l y + log(1 + e^-|l|).
+        let bce = ((logit.relu()? - (&logit * visible)?)?
+            + (logit.abs()?.neg()?.exp()? + 1.0)?.log()?)?
+        .mean_all()?;
+        position_loss + bce
+    };
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+    let net = EncoderNet::new(vb, &meta)?;
+    let mut opt = candle_nn::AdamW::new(
+        varmap.all_vars(),
+        ParamsAdamW {
+            lr: cfg.learning_rate,
+            weight_decay: 0.0,
+            ..ParamsAdamW::default()
+        },
+    )?;
+    let mut order = train_rows.to_vec();
+    let started = std::time::Instant::now();
+    let evaluate = |rows: &[usize]| -> candle_core::Result<(f64, Vec<Vec<f32>>)> {
+        let (mut sum, mut heads) = (0.0, Vec::with_capacity(rows.len()));
+        for chunk in rows.chunks(256) {
+            let (x, y, mask, visible) = batch(chunk)?;
+            let (_, head) = net.forward(&x)?;
+            sum += loss_of(&head, &y, &mask, &visible)?.to_scalar::<f32>()? as f64
+                * chunk.len() as f64;
+            heads.extend(head.to_vec2::<f32>()?);
+        }
+        Ok((sum / rows.len() as f64, heads))
+    };
+    for epoch in 1..=cfg.epochs {
+        // Cosine decay to 5% of the start.
+        let progress = (epoch - 1) as f64 / (cfg.epochs.max(2) - 1) as f64;
+        let cosine = 0.5 * (1.0 + (std::f64::consts::PI * progress).cos());
+        opt.set_learning_rate(cfg.learning_rate * (0.05 + 0.95 * cosine));
+        order.shuffle(&mut rng);
+        let (mut sum, mut batches) = (0.0, 0);
+        for chunk in order.chunks(cfg.batch_size.max(1)) {
+            let (x, y, mask, visible) = batch(chunk)?;
+            let (_, head) = net.forward(&x)?;
+            let loss = loss_of(&head, &y, &mask, &visible)?;
+            opt.backward_step(&loss)?;
+            sum += loss.to_scalar::<f32>()? as f64;
+            batches += 1;
+        }
+        let (validation_loss, _) = evaluate(val_rows)?;
+        on_epoch(&EpochReport {
+            epoch,
+            train_loss: sum / batches.max(1) as f64,
+            validation_loss,
+            seconds: started.elapsed().as_secs_f64(),
+        });
+    }
+    let (_, heads) = evaluate(val_rows)?;
+    // Figures and the export check, through the exported encoder.
+    meta.training = serde_json::json!({ "pending": true });
+    let mut encoder = net.export(meta.clone())?;
+    let mut data = EncoderData::new(&encoder);
+    let (mut unoccluded, mut partly, mut right) = (Vec::new(), Vec::new(), 0usize);
+    let mut export_error = 0.0f64;
+    for (k, &r) in val_rows.iter().enumerate() {
+        let (rgb, depth) = set.image(r);
+        let decoded = encode(&encoder, &mut data, rgb, depth);
+        for (i, trained) in heads[k].iter().enumerate().take(3) {
+            let exported = (decoded.position[i] as f32 - position_mean[i]) / position_std[i];
+            export_error = export_error.max((exported - trained).abs() as f64);
+        }
+        let f = set.visible_fraction[r];
+        if (decoded.visible >= 0.5) == (f >= VISIBLE_LABEL) {
+            right += 1;
+        }
+        let truth = set.cube_position[r];
+        let error_cm = 100.0
+            * (0..3)
+                .map(|i| (decoded.position[i] - truth[i] as f64).powi(2))
+                .sum::<f64>()
+                .sqrt();
+        if f >= 0.9 {
+            unoccluded.push(error_cm);
+        } else if f >= POSITION_MIN_VISIBLE {
+            partly.push(error_cm);
+        }
+    }
+    let figures = EncoderFigures {
+        unoccluded: ErrorFigures::of(unoccluded),
+        partly_hidden: ErrorFigures::of(partly),
+        visibility_accuracy: right as f64 / val_rows.len() as f64,
+        export_error,
+    };
+    encoder.meta.training = serde_json::json!({
+        "images": source,
+        "image_set_seed": set.meta.seed,
+        "train_images": train_rows.len(),
+        "validation_images": n_val,
+        "epochs": cfg.epochs,
+        "batch_size": cfg.batch_size,
+        "learning_rate": cfg.learning_rate,
+        "seed": cfg.seed,
+        "figures": figures,
+    });
+    Ok((encoder, figures))
+}
+
+/// Train the perception encoder on an image set from `vocam datagen images`.
+#[derive(Debug, clap::Args)]
+pub struct TrainEncoderArgs {
+    #[arg(long, default_value = "runs/images.safetensors")]
+    data: PathBuf,
+    #[arg(long, default_value = "runs/encoder.safetensors")]
+    out: PathBuf,
+    #[arg(long, default_value_t = 30)]
+    epochs: usize,
+    #[arg(long, default_value_t = 64)]
+    batch_size: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    learning_rate: f64,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+}
+
+impl TrainEncoderArgs {
+    pub fn run(self) -> anyhow::Result<()> {
+        report::cli::warn_if_debug_build();
+        let set = ImageSet::load(&self.data)?;
+        let cfg = EncoderTrainConfig {
+            epochs: self.epochs,
+            batch_size: self.batch_size,
+            learning_rate: self.learning_rate,
+            seed: self.seed,
+            ..Default::default()
+        };
+        let bar = indicatif::ProgressBar::new(self.epochs as u64);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("epoch {pos}/{len} [{bar:30}] {msg} ETA {eta}")
+                .expect("constant template")
+                .progress_chars("=> "),
+        );
+        let (encoder, figures) = train_encoder(&set, &cfg, &self.data, |e| {
+            bar.set_message(format!(
+                "train {:.4} validation {:.4}",
+                e.train_loss, e.validation_loss
+            ));
+            bar.inc(1);
+            // suspend + eprintln: the line reaches a log file too (a hidden bar's println
+            // would drop it).
+            bar.suspend(|| {
+                eprintln!(
+                    "epoch {}: train loss {:.4}, validation loss {:.4} ({:.0} s)",
+                    e.epoch, e.train_loss, e.validation_loss, e.seconds
+                )
+            });
+        })?;
+        bar.finish_and_clear();
+        if let Some(dir) = self.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        }
+        encoder.save(&self.out)?;
+        eprintln!(
+            "vocam train encoder: {} -> {}\n  cube position error on validation images: unoccluded {:.2} cm mean, p50 {:.2}, p95 {:.2} ({} images); partly hidden {:.2} cm mean, p95 {:.2} ({} images)\n  visibility judged right in {:.1}%; exported encoder within {:.1e} of candle",
+            self.data.display(),
+            self.out.display(),
+            figures.unoccluded.mean_cm,
+            figures.unoccluded.p50_cm,
+            figures.unoccluded.p95_cm,
+            figures.unoccluded.images,
+            figures.partly_hidden.mean_cm,
+            figures.partly_hidden.p95_cm,
+            figures.partly_hidden.images,
+            100.0 * figures.visibility_accuracy,
+            figures.export_error,
+        );
+        Ok(())
+    }
+}
