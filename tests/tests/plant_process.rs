@@ -164,25 +164,33 @@ fn brakes_engage_when_commands_stop_and_release_when_they_resume_counted_in_step
         (first..first + 50).contains(&releasing),
         "released by command {releasing}, phase two began with {first}: {report}"
     );
-    // Step k produces state k + 1. The step that applied the last command of phase one
-    // produced the first state carrying its sequence number; ten steps later the brakes.
-    let by_seq = |seq: u64| states.iter().find(|s| s.seq == seq);
-    let applied = states.iter().find(|s| s.last_command_seq == last).unwrap();
-    if by_seq(applied.seq - 1).is_some() {
-        // Seen without a gap, so this is exactly the state of the applying step.
-        assert_eq!(engaged, applied.seq + 9);
-    }
-    assert!(engaged >= applied.seq + 9);
+    // Step k produces state k + 1, and the brakes engage nine steps after the step that
+    // applied the last command of phase one. This test sees only the latest state when it
+    // polls (the channel keeps one), so it may have missed the state of the applying step:
+    // that step produced a state after the last one seen still carrying an older command,
+    // and no later than the first one seen carrying this one. Seen without a gap, the two
+    // bounds meet and the step is exact.
+    let applied_at = states
+        .iter()
+        .position(|s| s.last_command_seq == last)
+        .unwrap();
+    let applied = states[applied_at];
+    let seen_before = states[..applied_at].last().map_or(0, |s| s.seq);
+    assert!(
+        (seen_before + 1 + 9..=applied.seq + 9).contains(&engaged),
+        "brakes engaged at step {engaged}; the last phase-one command was applied by the step \
+         producing one of states {}..={}: {report}",
+        seen_before + 1,
+        applied.seq
+    );
     for s in states.iter().filter(|s| s.seq >= applied.seq) {
         let braked = s.status & status::BRAKES_ENGAGED != 0;
-        {
-            assert_eq!(
-                braked,
-                s.seq > engaged && s.seq <= released,
-                "state {}",
-                s.seq
-            );
-        }
+        assert_eq!(
+            braked,
+            s.seq > engaged && s.seq <= released,
+            "state {}",
+            s.seq
+        );
         if s.seq > engaged && s.seq <= released {
             assert_eq!(
                 s.last_command_seq, last,
@@ -195,7 +203,10 @@ fn brakes_engage_when_commands_stop_and_release_when_they_resume_counted_in_step
         .iter()
         .filter(|s| s.seq > engaged && s.seq <= released)
         .collect();
-    assert!(held.len() > 50, "{} braked states seen", held.len());
+    // The episode lasts about 90 steps; the braked states this test happened to see (it
+    // polls, and may miss some) span most of it.
+    let span = held.last().map_or(0, |s| s.seq) - held.first().map_or(0, |s| s.seq);
+    assert!(span > 50, "braked states seen span {span} steps");
     for s in &held {
         for j in 0..JOINTS {
             assert!(
