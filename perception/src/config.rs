@@ -55,8 +55,11 @@ pub struct FrameLimits {
     /// Frames with fewer valid depth pixels than this fraction are skipped.
     pub min_valid_depth_fraction: f64,
     /// Below this visibility (the encoder's, 0-1) the embedding is published without its
-    /// `VALID` flag (target not visible).
+    /// `VALID` flag (target not visible), unless the target was seen within
+    /// `remember_hidden_ms`: then the last sighting's embedding goes out, flagged
+    /// remembered (0: never remember).
     pub min_visibility: f64,
+    pub remember_hidden_ms: f64,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -99,6 +102,13 @@ impl PerceptionConfig {
                 return Err(invalid(field, value, "must be a positive number"));
             }
         }
+        if !(f.remember_hidden_ms.is_finite() && f.remember_hidden_ms >= 0.0) {
+            return Err(invalid(
+                "frames.remember_hidden_ms",
+                f.remember_hidden_ms,
+                "must be a number >= 0 (0: never remember)",
+            ));
+        }
         for (field, value) in [
             (
                 "frames.min_valid_depth_fraction",
@@ -131,6 +141,10 @@ impl PerceptionConfig {
     pub fn silence_after_ns(&self) -> u64 {
         (self.frames.silence_after_ms * 1e6) as u64
     }
+
+    pub fn remember_hidden_ns(&self) -> u64 {
+        (self.frames.remember_hidden_ms * 1e6) as u64
+    }
 }
 
 #[cfg(test)]
@@ -147,6 +161,7 @@ max_frame_age_ms = 50.0
 silence_after_ms = 200.0
 min_valid_depth_fraction = 0.5
 min_visibility = 0.5
+remember_hidden_ms = 3000.0
 "#;
 
     #[test]
@@ -182,6 +197,11 @@ min_visibility = 0.5
                 "min_visibility = 0.5",
                 "min_visibility = 1.5",
                 "frames.min_visibility",
+            ),
+            (
+                "remember_hidden_ms = 3000.0",
+                "remember_hidden_ms = -5.0",
+                "frames.remember_hidden_ms",
             ),
             ("priority = 50", "priority = 120", "loop.priority"),
         ] {

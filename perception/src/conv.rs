@@ -1,6 +1,6 @@
 //! The encoder's layer kernels on one core, allocation-free on caller-owned buffers:
 //! a 3x3 convolution (padding 1, stride 1, cross-correlation as in candle and PyTorch) as
-//! im2col plus a matrix product, bias and ReLU fused; 2x2 max pooling; a dense layer.
+//! im2col plus a matrix product, bias and ReLU (if asked) fused; 2x2 max pooling; a dense layer.
 //!
 //! The matrix product is plain Rust written so the compiler vectorises it: four output
 //! channels at a time, each an axpy along the image row (contiguous). It is compiled twice,
@@ -98,6 +98,7 @@ fn conv_product_body(
     weight: &[f32],
     bias: &[f32],
     col: &[f32],
+    relu: bool,
     out: &mut [f32],
 ) {
     let (k_len, n) = (shape.patch(), shape.pixels());
@@ -130,8 +131,10 @@ fn conv_product_body(
                 *d += w[3] * xi;
             }
         }
-        for v in rows.iter_mut() {
-            *v = v.max(0.0);
+        if relu {
+            for v in rows.iter_mut() {
+                *v = v.max(0.0);
+            }
         }
     }
 }
@@ -143,31 +146,34 @@ fn conv_product_avx2(
     weight: &[f32],
     bias: &[f32],
     col: &[f32],
+    relu: bool,
     out: &mut [f32],
 ) {
-    conv_product_body(shape, weight, bias, col, out)
+    conv_product_body(shape, weight, bias, col, relu, out)
 }
 
-/// A 3x3 convolution with bias and ReLU: `input` [in_channels, H, W] to `out`
+/// A 3x3 convolution with bias, and ReLU if `relu`: `input` [in_channels, H, W] to `out`
 /// [out_channels, H, W]; `weight` is [out_channels, in_channels, 3, 3]; `col` is scratch
 /// of `shape.patch() * shape.pixels()` values.
-pub fn conv3x3_relu(
+#[allow(clippy::too_many_arguments)] // the layer's parts and caller-owned buffers
+pub fn conv3x3(
     kernel: Kernel,
     shape: &ConvShape,
     weight: &[f32],
     bias: &[f32],
     input: &[f32],
     col: &mut [f32],
+    relu: bool,
     out: &mut [f32],
 ) {
     let col = &mut col[..shape.patch() * shape.pixels()];
     im2col(shape, input, col);
     let out = &mut out[..shape.out_channels * shape.pixels()];
     match kernel {
-        Kernel::Baseline => conv_product_body(shape, weight, bias, col, out),
+        Kernel::Baseline => conv_product_body(shape, weight, bias, col, relu, out),
         // SAFETY: `Kernel::Avx2Fma` is only made by `detect` on a CPU with AVX2 and FMA.
         #[cfg(target_arch = "x86_64")]
-        Kernel::Avx2Fma => unsafe { conv_product_avx2(shape, weight, bias, col, out) },
+        Kernel::Avx2Fma => unsafe { conv_product_avx2(shape, weight, bias, col, relu, out) },
     }
 }
 

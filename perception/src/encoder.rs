@@ -1,9 +1,11 @@
 //! The image encoder: a CNN shaped like the paper's (3x3 convolutions with ReLU, 2x2 max
 //! pooling after some of them, then two fully connected layers), scaled down to encode a
-//! 64x64 RGB-D frame in about a millisecond on one core. Its convolution layers' output,
-//! flattened, is the image embedding the vision QPNet reads; the fully connected head
-//! decodes the target cube's position (and whether it is visible) from the embedding, for
-//! training the convolutions and for monitoring.
+//! 64x64 RGB-D frame in about a millisecond on one core. Its convolution layers' output is
+//! the image embedding the vision QPNet reads, read out one of two ways ([`Readout`]):
+//! flattened, or as learned keypoints (a spatial softmax per channel: where the channel
+//! fires, the depth there and how strongly it fires). The fully connected head decodes the
+//! target cube's position (and whether it is visible) from the embedding, for training the
+//! convolutions and for monitoring.
 //!
 //! As in the planner's QPNet: an immutable [`Encoder`] (weights, shapes, normalisation)
 //! and a preallocated [`EncoderData`] workspace; [`encode`] allocates nothing. The file is
@@ -15,13 +17,37 @@ use safetensors::SafeTensorError;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
-use crate::conv::{ConvShape, Kernel, conv3x3_relu, dense, max_pool2};
+use crate::conv::{ConvShape, Kernel, conv3x3, dense, max_pool2};
 
 pub const ENCODER_FORMAT: &str = "vocam.encoder/v1";
 /// Input channels: R, G, B (0-1) and depth (m, 0 where the sensor had no return).
 pub const INPUT_CHANNELS: usize = 4;
 /// Head outputs: the cube's position (normalised) and a visibility logit.
 pub const HEAD_OUTPUTS: usize = 4;
+
+/// How the last convolution's output [C, h, w] becomes the embedding.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Readout {
+    /// All C x h x w values (the files written before keypoints have this).
+    #[default]
+    Flatten,
+    /// [`KEYPOINT_FEATURES`] values per channel, grouped by feature
+    /// (`embedding[f * C + c]`): with p the softmax of the channel over its h x w cells
+    /// and (u, v) the cell centres in [-1, 1] (x right, y down), E[u], E[v]; the depth
+    /// there, d = E[nearest depth] / E[has depth] over the cells ([`depth_cells`]); d E[u], d E[v]; and the channel's largest value. The
+    /// last convolution has no ReLU: its outputs are the logits, free to push the
+    /// background down as well as the keypoint up. A
+    /// position in the camera frame is then linear in (d u, d v, d), which keeps the head
+    /// and the planner's network from having to learn the product. Parameter-free, as
+    /// max pooling is: the convolutions learn where to fire.
+    Keypoints,
+}
+
+/// Values per channel of [`Readout::Keypoints`].
+pub const KEYPOINT_FEATURES: usize = 6;
+/// Keeps the keypoint depth finite where a channel's cells have no depth return.
+pub const KEYPOINT_DEPTH_EPS: f32 = 1e-6;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EncoderMeta {
@@ -34,6 +60,9 @@ pub struct EncoderMeta {
     pub pool_after: Vec<usize>,
     /// Width of the hidden fully connected layer.
     pub hidden: usize,
+    /// How the convolutions' output becomes the embedding.
+    #[serde(default)]
+    pub readout: Readout,
     /// Per input channel: (x - mean) / std.
     pub input_mean: [f32; INPUT_CHANNELS],
     pub input_std: [f32; INPUT_CHANNELS],
@@ -65,10 +94,99 @@ impl EncoderMeta {
         (shapes, h, w)
     }
 
-    /// Length of the embedding: the last convolution's output, flattened.
+    /// Length of the embedding.
     pub fn embedding_len(&self) -> usize {
-        let (_, h, w) = self.conv_shapes();
-        self.channels.last().copied().unwrap_or(0) * h * w
+        let (h, w) = self.feature_map();
+        let channels = self.channels.last().copied().unwrap_or(0);
+        match self.readout {
+            Readout::Flatten => channels * h * w,
+            Readout::Keypoints => KEYPOINT_FEATURES * channels,
+        }
+    }
+
+    /// Whether convolution `i` is followed by a ReLU: all are but the last of a keypoint
+    /// readout, whose outputs are the softmax's logits.
+    pub fn relu_after(&self, i: usize) -> bool {
+        !(self.readout == Readout::Keypoints && i + 1 == self.channels.len())
+    }
+
+    /// Height and width of the last convolution's output after its pooling (allocates
+    /// nothing, unlike [`EncoderMeta::conv_shapes`]).
+    pub fn feature_map(&self) -> (usize, usize) {
+        let pools = (0..self.channels.len())
+            .filter(|i| self.pool_after.contains(i))
+            .count() as u32;
+        let shrink = |x: usize| x.checked_shr(pools).unwrap_or(0);
+        (shrink(self.height), shrink(self.width))
+    }
+
+    /// The keypoint cells' side in input pixels (the image over the last feature map).
+    pub fn cell_size(&self) -> usize {
+        self.height / self.feature_map().0.max(1)
+    }
+}
+
+/// The keypoint cells' centres in [-1, 1]: (u, v) of cell `y * w + x` of an h x w map.
+pub fn cell_centre(h: usize, w: usize, cell: usize) -> (f32, f32) {
+    let (y, x) = (cell / w, cell % w);
+    (
+        (2 * x + 1) as f32 / w as f32 - 1.0,
+        (2 * y + 1) as f32 / h as f32 - 1.0,
+    )
+}
+
+/// Per keypoint cell of `meta`'s last feature map: the nearest valid depth (m) in its
+/// block of input pixels, and 1 if it has one (else 0 and 0). Depth without a return (0,
+/// or not finite) does not count. The nearest, not the mean: a small object's cells also
+/// hold what lies behind it, metres farther. Training and the perception process both go
+/// through this.
+pub fn depth_cells(meta: &EncoderMeta, depth_m: &[f32], nearest: &mut [f32], has: &mut [f32]) {
+    let size = meta.cell_size();
+    let cells_w = meta.width / size;
+    nearest.fill(f32::INFINITY);
+    for y in 0..meta.height {
+        for x in 0..meta.width {
+            let d = depth_m[y * meta.width + x];
+            if d > 0.0 && d.is_finite() {
+                let cell = (y / size) * cells_w + x / size;
+                nearest[cell] = nearest[cell].min(d);
+            }
+        }
+    }
+    for (n, h) in nearest.iter_mut().zip(has.iter_mut()) {
+        (*n, *h) = if n.is_finite() { (*n, 1.0) } else { (0.0, 0.0) };
+    }
+}
+
+/// The [`Readout::Keypoints`] embedding of `features` [C, h, w] (see there).
+fn keypoints(
+    channels: usize,
+    h: usize,
+    w: usize,
+    features: &[f32],
+    depth_nearest: &[f32],
+    depth_has: &[f32],
+    out: &mut [f32],
+) {
+    let cells = h * w;
+    for c in 0..channels {
+        let map = &features[c * cells..(c + 1) * cells];
+        let largest = map.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let (mut z, mut u, mut v, mut s, mut n) = (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32);
+        for (cell, &x) in map.iter().enumerate() {
+            let e = (x - largest).exp();
+            let (cu, cv) = cell_centre(h, w, cell);
+            z += e;
+            u += e * cu;
+            v += e * cv;
+            s += e * depth_nearest[cell];
+            n += e * depth_has[cell];
+        }
+        let (u, v) = (u / z, v / z);
+        let d = (s / z) / (n / z + KEYPOINT_DEPTH_EPS);
+        for (f, value) in [u, v, d, d * u, d * v, largest].into_iter().enumerate() {
+            out[f * channels + c] = value;
+        }
     }
 }
 
@@ -142,6 +260,9 @@ pub struct EncoderData {
     col: Vec<f32>,
     /// The last frame's embedding.
     pub embedding: Vec<f32>,
+    /// Per keypoint cell: nearest valid depth and whether there is one ([`depth_cells`]).
+    depth_nearest: Vec<f32>,
+    depth_has: Vec<f32>,
     hidden: Vec<f32>,
     head: [f32; HEAD_OUTPUTS],
 }
@@ -161,11 +282,15 @@ impl EncoderData {
             .map(|s| s.patch() * s.pixels())
             .max()
             .unwrap_or(0);
+        let (h, w) = m.feature_map();
+        let cells = h * w;
         Self {
             input: vec![0.0; INPUT_CHANNELS * m.width * m.height],
             activations: [vec![0.0; largest], vec![0.0; largest]],
             col: vec![0.0; col],
             embedding: vec![0.0; m.embedding_len()],
+            depth_nearest: vec![0.0; cells],
+            depth_has: vec![0.0; cells],
             hidden: vec![0.0; m.hidden],
             head: [0.0; HEAD_OUTPUTS],
         }
@@ -201,13 +326,14 @@ pub fn encode(encoder: &Encoder, data: &mut EncoderData, rgb: &[u8], depth_m: &[
     let last = encoder.shapes.len() - 1;
     for (i, (shape, layer)) in encoder.shapes.iter().zip(&encoder.convs).enumerate() {
         let input: &[f32] = if i == 0 { &data.input } else { current };
-        conv3x3_relu(
+        conv3x3(
             encoder.kernel,
             shape,
             &layer.weight,
             &layer.bias,
             input,
             &mut data.col,
+            encoder.meta.relu_after(i),
             next,
         );
         std::mem::swap(&mut current, &mut next);
@@ -216,8 +342,26 @@ pub fn encode(encoder: &Encoder, data: &mut EncoderData, rgb: &[u8], depth_m: &[
             std::mem::swap(&mut current, &mut next);
         }
         if i == last {
-            let len = data.embedding.len();
-            data.embedding.copy_from_slice(&current[..len]);
+            let m = &encoder.meta;
+            match m.readout {
+                Readout::Flatten => {
+                    let len = data.embedding.len();
+                    data.embedding.copy_from_slice(&current[..len]);
+                }
+                Readout::Keypoints => {
+                    let (h, w) = (m.height / m.cell_size(), m.width / m.cell_size());
+                    depth_cells(m, depth_m, &mut data.depth_nearest, &mut data.depth_has);
+                    keypoints(
+                        shape.out_channels,
+                        h,
+                        w,
+                        current,
+                        &data.depth_nearest,
+                        &data.depth_has,
+                        &mut data.embedding,
+                    );
+                }
+            }
         }
     }
     dense(
@@ -270,6 +414,14 @@ impl Encoder {
             return Err(format!(
                 "pool_after {:?} pools a {}x{} image to nothing",
                 meta.pool_after, meta.width, meta.height
+            ));
+        }
+        if meta.readout == Readout::Keypoints
+            && (h * meta.cell_size() != meta.height || w * meta.cell_size() != meta.width)
+        {
+            return Err(format!(
+                "keypoint readout: the {}x{} image is not whole cells of the {h}x{w} feature map",
+                meta.width, meta.height
             ));
         }
         let finite = |v: &[f32]| v.iter().all(|x| x.is_finite());
@@ -329,7 +481,8 @@ impl Encoder {
         self.kernel
     }
 
-    fn tensors(&self) -> Vec<(String, Vec<usize>, &Layer)> {
+    /// Its layers with their names and shapes as the file stores them.
+    pub fn tensors(&self) -> Vec<(String, Vec<usize>, &Layer)> {
         let mut named = Vec::new();
         for (i, (s, l)) in self.shapes.iter().zip(&self.convs).enumerate() {
             named.push((

@@ -13,3 +13,4 @@ pub mod conv;
 pub mod encoder;
 pub mod perception_loop;
 pub mod process;
+pub mod target_memory;

@@ -80,8 +80,12 @@ fn run_main() -> anyhow::Result<()> {
     let stop = AtomicBool::new(false);
     let report = run(&options, &stop, &mut |line| eprintln!("perception: {line}"))?;
     println!(
-        "perception: stopped after {} frames, {} embeddings ({} target not visible, {} frames missed)",
-        report.frames, report.embeddings, report.not_visible, report.missed_frames
+        "perception: stopped after {} frames, {} embeddings ({} target not visible, {} with the target remembered, {} frames missed)",
+        report.frames,
+        report.embeddings,
+        report.not_visible,
+        report.remembered,
+        report.missed_frames
     );
     for (reason, count) in &report.skipped {
         println!("  skipped: {count} x {reason}");

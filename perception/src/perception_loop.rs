@@ -22,6 +22,7 @@ use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel}
 
 use crate::config::PerceptionConfig;
 use crate::encoder::{Encoder, EncoderData, encode};
+use crate::target_memory::{Sighting, TargetMemory};
 
 /// The perception loop's timing metrics (ns), in the order of a sample.
 pub const PERCEPTION_METRICS: [&str; 3] = [
@@ -59,9 +60,11 @@ pub struct PerceptionLink {
     pub frames: AtomicU64,
     /// Frames that never reached the loop (gaps in the camera's sequence numbers).
     pub missed_frames: AtomicU64,
-    /// Embeddings published, and of them those flagged "target not visible".
+    /// Embeddings published, and of them those flagged "target not visible" and those
+    /// carrying the remembered target.
     pub embeddings: AtomicU64,
     pub not_visible: AtomicU64,
+    pub remembered: AtomicU64,
     /// Whether an embedding went out within the silence time (the heartbeat's health).
     pub publishing: AtomicBool,
     pub dropped_samples: AtomicU64,
@@ -92,6 +95,7 @@ impl PerceptionLink {
                 missed_frames: AtomicU64::new(0),
                 embeddings: AtomicU64::new(0),
                 not_visible: AtomicU64::new(0),
+                remembered: AtomicU64::new(0),
                 publishing: AtomicBool::new(false),
                 dropped_samples: AtomicU64::new(0),
                 skipped: std::array::from_fn(|_| AtomicU64::new(0)),
@@ -142,7 +146,7 @@ pub struct PerceptionLoop {
     max_frame_age_ns: u64,
     silence_after_ns: u64,
     min_valid_depth_fraction: f64,
-    min_visibility: f32,
+    memory: TargetMemory,
     /// Frame ages on the wall clock are not checked (a lockstep plant's frames come when
     /// its simulation gets there, not at their rate).
     lockstep: bool,
@@ -168,7 +172,10 @@ impl PerceptionLoop {
             max_frame_age_ns: config.max_frame_age_ns(),
             silence_after_ns: config.silence_after_ns(),
             min_valid_depth_fraction: config.frames.min_valid_depth_fraction,
-            min_visibility: config.frames.min_visibility as f32,
+            memory: TargetMemory::new(
+                config.frames.min_visibility as f32,
+                config.remember_hidden_ns(),
+            ),
             lockstep,
             last_frame_seq: None,
             last_valid_ns: 0,
@@ -204,8 +211,8 @@ impl PerceptionLoop {
     /// One pass: takes the newest frame, in place in shared memory; if there is none,
     /// sleeps (20 us while a frame may be due, 200 us once the wait has gone on). A frame
     /// that is malformed or too old is counted by its reason and gives no embedding; a
-    /// good one is encoded and its embedding published, `VALID` unless the encoder judges
-    /// the target not visible. With no good frame for the silence time nothing is
+    /// good one is encoded and its embedding published, `VALID` when the encoder sees the
+    /// target or remembers it ([`TargetMemory`]), else "target not visible". With no good frame for the silence time nothing is
     /// published: the planner's staleness check and the controller's watchdog act.
     pub fn step(&mut self, link: &PerceptionLink) -> Result<(), TransferError> {
         link.passes.fetch_add(1, Ordering::Relaxed);
@@ -251,13 +258,16 @@ impl PerceptionLoop {
         self.last_valid_ns = taken;
         let pixels = frame.pixels();
         let started = monotonic_ns();
-        let decoded = encode(
+        let mut decoded = encode(
             &self.encoder,
             &mut self.data,
             &frame.rgb[..3 * pixels],
             &frame.depth_m[..pixels],
         );
         let encoded = monotonic_ns();
+        let sighting = self
+            .memory
+            .judge(frame.sim_time_ns, &mut decoded, &mut self.data.embedding);
         let e = &mut self.embedding;
         let len = self.data.embedding.len().min(EMBEDDING_MAX);
         e.values[..len].copy_from_slice(&self.data.embedding[..len]);
@@ -268,14 +278,16 @@ impl PerceptionLoop {
         e.frame_publish_time_ns = frame.publish_time_ns;
         e.encode_ns = encoded - started;
         e.cube_position = decoded.position;
-        let seen = decoded.visible >= self.min_visibility
-            && decoded.position.iter().all(|p| p.is_finite())
-            && e.values[..len].iter().all(|v| v.is_finite());
-        e.flags = if seen {
-            embedding_flags::VALID
-        } else {
-            link.not_visible.fetch_add(1, Ordering::Relaxed);
-            embedding_flags::TARGET_NOT_VISIBLE
+        e.flags = match sighting {
+            Sighting::Seen => embedding_flags::VALID,
+            Sighting::Remembered => {
+                link.remembered.fetch_add(1, Ordering::Relaxed);
+                embedding_flags::VALID | embedding_flags::REMEMBERED
+            }
+            Sighting::NotVisible => {
+                link.not_visible.fetch_add(1, Ordering::Relaxed);
+                embedding_flags::TARGET_NOT_VISIBLE
+            }
         };
         e.publish_time_ns = monotonic_ns();
         let sent = self

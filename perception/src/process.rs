@@ -79,6 +79,8 @@ pub struct PerceptionReport {
     pub missed_frames: u64,
     pub embeddings: u64,
     pub not_visible: u64,
+    /// Embeddings carrying the remembered target (the encoder did not see it).
+    pub remembered: u64,
     /// Frames without an embedding, by reason (only reasons that occurred).
     pub skipped: Vec<(&'static str, u64)>,
     pub dropped_samples: u64,
@@ -263,6 +265,7 @@ pub fn run(
             missed_frames: link.missed_frames.load(Ordering::Relaxed),
             embeddings: link.embeddings.load(Ordering::Relaxed),
             not_visible: link.not_visible.load(Ordering::Relaxed),
+            remembered: link.remembered.load(Ordering::Relaxed),
             skipped: SKIP_REASONS
                 .iter()
                 .zip(&link.skipped)

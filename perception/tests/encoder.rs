@@ -1,15 +1,19 @@
 //! The encoder's kernels compute the convolution they claim (against a direct sum), the
-//! vectorised and baseline kernels agree, files round-trip with their identity, and bad
-//! files are refused naming the file and what is wrong.
+//! keypoint readout finds where a channel fires and the depth there, the vectorised and
+//! baseline kernels agree, files round-trip with their identity, and bad files are refused
+//! naming the file and what is wrong.
 
 mod common;
 
-use perception::conv::{ConvShape, Kernel, conv3x3_relu};
-use perception::encoder::{Encoder, EncoderData, encode};
+use perception::conv::{ConvShape, Kernel, conv3x3};
+use perception::encoder::{
+    ENCODER_FORMAT, Encoder, EncoderData, EncoderMeta, HEAD_OUTPUTS, KEYPOINT_FEATURES, Layer,
+    Readout, encode,
+};
 use shm_schema::messages::content_hash;
 
 #[test]
-fn a_convolution_layer_is_the_direct_sum_with_zero_padding() {
+fn a_convolution_layer_is_the_direct_sum_with_zero_padding_with_or_without_relu() {
     let shape = ConvShape {
         in_channels: 3,
         out_channels: 8,
@@ -21,8 +25,15 @@ fn a_convolution_layer_is_the_direct_sum_with_zero_padding() {
     let bias = common::values(3, 8, 0.2);
     let mut col = vec![0.0; shape.patch() * shape.pixels()];
     let mut out = vec![0.0; 8 * 35];
-    for kernel in [Kernel::Baseline, Kernel::detect()] {
-        conv3x3_relu(kernel, &shape, &weight, &bias, &input, &mut col, &mut out);
+    for (kernel, relu) in [
+        (Kernel::Baseline, true),
+        (Kernel::detect(), true),
+        (Kernel::Baseline, false),
+        (Kernel::detect(), false),
+    ] {
+        conv3x3(
+            kernel, &shape, &weight, &bias, &input, &mut col, relu, &mut out,
+        );
         for o in 0..8 {
             for y in 0..7i32 {
                 for x in 0..5i32 {
@@ -39,10 +50,10 @@ fn a_convolution_layer_is_the_direct_sum_with_zero_padding() {
                         }
                     }
                     let got = out[o * 35 + (y * 5 + x) as usize];
+                    let want = if relu { sum.max(0.0) } else { sum };
                     assert!(
-                        (got - sum.max(0.0)).abs() < 1e-5,
-                        "{kernel:?} channel {o} at ({x}, {y}): {got} against {}",
-                        sum.max(0.0)
+                        (got - want).abs() < 1e-5,
+                        "{kernel:?} relu {relu} channel {o} at ({x}, {y}): {got} against {want}"
                     );
                 }
             }
@@ -51,28 +62,100 @@ fn a_convolution_layer_is_the_direct_sum_with_zero_padding() {
 }
 
 #[test]
-fn the_vectorised_and_baseline_kernels_encode_alike() {
-    let encoder = common::random_encoder(5);
-    let baseline = encoder.clone().with_kernel(Kernel::Baseline);
-    let (mut a, mut b) = (EncoderData::new(&encoder), EncoderData::new(&baseline));
-    for seed in 0..4 {
-        let (rgb, depth) = common::random_frame(seed);
-        let x = encode(&encoder, &mut a, &rgb, &depth);
-        let y = encode(&baseline, &mut b, &rgb, &depth);
-        assert_eq!(a.embedding.len(), 256);
-        let scale = a.embedding.iter().fold(1e-6f32, |m, v| m.max(v.abs()));
-        for (p, q) in a.embedding.iter().zip(&b.embedding) {
-            assert!(
-                (p - q).abs() <= 1e-4 * scale,
-                "{p} against {q} (scale {scale})"
-            );
-        }
+fn the_keypoint_readout_finds_where_a_channel_fires_and_the_depth_there() {
+    // An 8x8 image, one convolution of 4 channels pooled to a 4x4 map (2x2-pixel cells).
+    // Channel 0 fires on near depth: relu(70 - 20 d) at the centre tap of the depth input,
+    // so the cell (2, 1) whose pixels are 1 m away (one without a return) beats the rest at
+    // 3 m by 40 before the softmax; the other channels are zero everywhere. The depth
+    // there is the cell's nearest, 1 m, though the pixel without a return fired most.
+    let meta = EncoderMeta {
+        format: ENCODER_FORMAT.into(),
+        width: 8,
+        height: 8,
+        channels: vec![4],
+        pool_after: vec![0],
+        hidden: 4,
+        readout: Readout::Keypoints,
+        input_mean: [0.0; 4],
+        input_std: [1.0; 4],
+        position_mean: [0.0; 3],
+        position_std: [1.0; 3],
+        training: serde_json::Value::Null,
+    };
+    let mut weight = vec![0.0; 4 * 4 * 9];
+    weight[3 * 9 + 4] = -20.0;
+    let mut bias = vec![0.0; 4];
+    bias[0] = 70.0;
+    let zeros = |rows: usize, cols: usize| Layer {
+        weight: vec![0.0; rows * cols],
+        bias: vec![0.0; rows],
+    };
+    let encoder = Encoder::from_parts(
+        meta.clone(),
+        vec![Layer { weight, bias }],
+        zeros(4, KEYPOINT_FEATURES * 4),
+        zeros(HEAD_OUTPUTS, 4),
+    )
+    .unwrap();
+    assert_eq!(meta.embedding_len(), KEYPOINT_FEATURES * 4);
+    let rgb = vec![0u8; 3 * 64];
+    let mut depth = vec![3.0f32; 64];
+    for (y, x) in [(2, 4), (2, 5), (3, 4), (3, 5)] {
+        depth[y * 8 + x] = 1.0;
+    }
+    depth[3 * 8 + 5] = 0.0;
+    let mut data = EncoderData::new(&encoder);
+    encode(&encoder, &mut data, &rgb, &depth);
+    let feature = |f: usize, c: usize| data.embedding[f * 4 + c];
+    // Cell (x 2, y 1) of 4: centre u = 5/4 - 1, v = 3/4 - 1.
+    let expected = [0.25, -0.25, 1.0, 0.25, -0.25, 70.0];
+    for (f, want) in expected.iter().enumerate() {
         assert!(
-            a.embedding.iter().any(|v| *v > 0.0),
-            "an embedding of zeros"
+            (feature(f, 0) - want).abs() < 1e-5,
+            "feature {f}: {} against {want}",
+            feature(f, 0)
         );
-        for k in 0..3 {
-            assert!((x.position[k] - y.position[k]).abs() < 1e-4);
+    }
+    // A channel firing nowhere: a uniform softmax, the centre of the image, the mean of
+    // the cells' nearest depths (15 at 3 m, one at 1 m), largest value 0.
+    let mean_depth = (15.0 * 3.0 + 1.0) / 16.0;
+    for (f, want) in [0.0, 0.0, mean_depth, 0.0, 0.0, 0.0].iter().enumerate() {
+        assert!(
+            (feature(f, 1) - want).abs() < 1e-5,
+            "feature {f}: {} against {want}",
+            feature(f, 1)
+        );
+    }
+}
+
+#[test]
+fn the_vectorised_and_baseline_kernels_encode_alike() {
+    for (meta, embedding) in [
+        (common::meta(), KEYPOINT_FEATURES * 32),
+        (common::flatten_meta(), 256),
+    ] {
+        let encoder = common::random_encoder_of(meta, 5);
+        let baseline = encoder.clone().with_kernel(Kernel::Baseline);
+        let (mut a, mut b) = (EncoderData::new(&encoder), EncoderData::new(&baseline));
+        for seed in 0..4 {
+            let (rgb, depth) = common::random_frame(seed);
+            let x = encode(&encoder, &mut a, &rgb, &depth);
+            let y = encode(&baseline, &mut b, &rgb, &depth);
+            assert_eq!(a.embedding.len(), embedding);
+            let scale = a.embedding.iter().fold(1e-6f32, |m, v| m.max(v.abs()));
+            for (p, q) in a.embedding.iter().zip(&b.embedding) {
+                assert!(
+                    (p - q).abs() <= 1e-4 * scale,
+                    "{p} against {q} (scale {scale})"
+                );
+            }
+            assert!(
+                a.embedding.iter().any(|v| *v > 0.0),
+                "an embedding of zeros"
+            );
+            for k in 0..3 {
+                assert!((x.position[k] - y.position[k]).abs() < 1e-4);
+            }
         }
     }
 }
@@ -82,12 +165,17 @@ fn an_encoder_file_round_trips_and_carries_its_content_hash() {
     let dir = std::env::temp_dir().join(format!("vocam-encoder-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("encoder.safetensors");
+    for meta in [common::meta(), common::flatten_meta()] {
+        let encoder = common::random_encoder_of(meta, 9);
+        encoder.save(&path).unwrap();
+        let loaded = Encoder::load(&path).unwrap();
+        assert_eq!(loaded.convs, encoder.convs);
+        assert_eq!((&loaded.fc1, &loaded.fc2), (&encoder.fc1, &encoder.fc2));
+        assert_eq!(loaded.meta, encoder.meta);
+    }
     let encoder = common::random_encoder(9);
     encoder.save(&path).unwrap();
     let loaded = Encoder::load(&path).unwrap();
-    assert_eq!(loaded.convs, encoder.convs);
-    assert_eq!((&loaded.fc1, &loaded.fc2), (&encoder.fc1, &encoder.fc2));
-    assert_eq!(loaded.meta, encoder.meta);
     assert_eq!(
         loaded.file_hash,
         content_hash(&std::fs::read(&path).unwrap())
@@ -141,7 +229,7 @@ fn bad_encoder_files_are_refused_naming_the_file_and_the_fault() {
     );
 
     let mut nan = common::random_encoder(3);
-    nan.convs[4].weight[17] = f32::NAN;
+    nan.convs[4].weight[17] = f32::NAN; // conv4 of six
     let path = dir.join("nan.safetensors");
     nan.save(&path).unwrap();
     let e = Encoder::load(&path).unwrap_err().to_string();

@@ -104,11 +104,11 @@ fn bad_frames_are_counted_and_skipped_and_good_ones_encoded() {
         assert_eq!(e.frame_sim_time_ns, seq * 33_333_333);
         assert!(e.frame_publish_time_ns > 0 && e.publish_time_ns >= e.frame_publish_time_ns);
         assert_eq!(e.encoder_hash, hash);
-        assert_eq!(e.len, 256);
         // The embedding is the encoder's on the frame's pixels.
         let (rgb, depth) = common::random_frame(seq);
         let decoded = encode(&reference_encoder, &mut reference, &rgb, &depth);
-        assert_eq!(&e.values[..256], &reference.embedding[..]);
+        assert_eq!(e.len as usize, reference.embedding.len());
+        assert_eq!(&e.values[..e.len as usize], &reference.embedding[..]);
         assert_eq!(e.cube_position, decoded.position);
         let visible = decoded.visible >= 0.5;
         assert_eq!(e.flags & embedding_flags::VALID != 0, visible);

@@ -300,6 +300,11 @@ pub mod embedding_flags {
     pub const VALID: u32 = 1 << 0;
     /// The encoder judged the target not (or too little) visible; `VALID` is then clear.
     pub const TARGET_NOT_VISIBLE: u32 = 1 << 1;
+    /// With `VALID`: the encoder did not see the target in this frame; the values and the
+    /// cube estimate are those of the last frame it did, seen recently enough
+    /// (perception's `frames.remember_hidden_ms`). Readers that do not know the bit plan
+    /// from it as from any valid embedding, which is what it is meant for.
+    pub const REMEMBERED: u32 = 1 << 2;
 }
 
 /// Image embedding from the perception encoder, with the frame it came from.

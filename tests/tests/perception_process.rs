@@ -189,12 +189,12 @@ fn bad_frames_are_counted_and_skipped_and_the_plants_frames_find_the_cube() {
                 "frames in order"
             );
             last_frame = Some(e.frame_seq);
-            assert_eq!(e.len, 256);
+            assert_eq!(e.len as usize, encoder.meta.embedding_len());
             assert!(e.frame_publish_time_ns <= e.publish_time_ns);
-            assert_ne!(
-                e.flags & embedding_flags::VALID,
-                0,
-                "the cube is in view: {e:?}"
+            assert_eq!(
+                e.flags & (embedding_flags::VALID | embedding_flags::REMEMBERED),
+                embedding_flags::VALID,
+                "the cube is in view, seen in this frame: {e:?}"
             );
             let error = (0..3)
                 .map(|i| (e.cube_position[i] - truth[i]).powi(2))

@@ -2,7 +2,7 @@
 //! (no training). Each test binary uses part of it.
 #![allow(dead_code)]
 
-use perception::encoder::{ENCODER_FORMAT, Encoder, EncoderMeta, HEAD_OUTPUTS, Layer};
+use perception::encoder::{ENCODER_FORMAT, Encoder, EncoderMeta, HEAD_OUTPUTS, Layer, Readout};
 
 /// Uniform values in [-scale, scale) from a fixed sequence.
 pub fn values(seed: u64, n: usize, scale: f32) -> Vec<f32> {
@@ -19,14 +19,16 @@ pub fn values(seed: u64, n: usize, scale: f32) -> Vec<f32> {
         .collect()
 }
 
+/// The shipped architecture: six convolutions read out as keypoints on the 16x16 map.
 pub fn meta() -> EncoderMeta {
     EncoderMeta {
         format: ENCODER_FORMAT.into(),
         width: 64,
         height: 64,
-        channels: vec![8, 8, 16, 16, 32, 32, 32, 64, 64],
-        pool_after: vec![1, 3, 4, 5, 6],
+        channels: vec![8, 8, 16, 16, 32, 32],
+        pool_after: vec![1, 3],
         hidden: 32,
+        readout: Readout::Keypoints,
         input_mean: [0.4, 0.4, 0.4, 1.5],
         input_std: [0.2, 0.2, 0.2, 0.6],
         position_mean: [0.6, 0.0, 0.4],
@@ -35,8 +37,22 @@ pub fn meta() -> EncoderMeta {
     }
 }
 
+/// The paper's nine convolutions pooled to 2x2, flattened.
+pub fn flatten_meta() -> EncoderMeta {
+    EncoderMeta {
+        channels: vec![8, 8, 16, 16, 32, 32, 32, 64, 64],
+        pool_after: vec![1, 3, 4, 5, 6],
+        readout: Readout::Flatten,
+        ..meta()
+    }
+}
+
+/// An encoder of the shipped architecture with pseudo-random weights.
 pub fn random_encoder(seed: u64) -> Encoder {
-    let meta = meta();
+    random_encoder_of(meta(), seed)
+}
+
+pub fn random_encoder_of(meta: EncoderMeta, seed: u64) -> Encoder {
     let (shapes, _, _) = meta.conv_shapes();
     let layer = |k: u64, rows: usize, cols: usize| Layer {
         // He-like scale keeps the activations of nine ReLU layers in range.
@@ -109,6 +125,7 @@ max_frame_age_ms = 500.0
 silence_after_ms = 200.0
 min_valid_depth_fraction = 0.5
 min_visibility = 0.5
+remember_hidden_ms = 0.0
 "#;
     perception::config::PerceptionConfig::from_toml(text, std::path::Path::new("test.toml"))
         .unwrap()

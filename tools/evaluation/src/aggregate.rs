@@ -18,6 +18,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use learning::bilevel::{BilevelConfig, BilevelSolver, TaskLoss};
 use learning::datagen::GoalRegion;
 use learning::dataset::{DATASET_FORMAT, Dataset, DatasetMeta};
+use planner::goal::TaskKind;
 use planner::obstacle::knot_enters;
 use planner::qpnet::QpNet;
 use rand::SeedableRng;
@@ -27,7 +28,7 @@ use trajectory_qp::qp::knot_limits_within;
 
 use crate::closed_loop::{Episode, EpisodeOutcome, EpisodeSettings};
 use crate::episodes::draw_episodes;
-use crate::eval::{EvalSetup, SetupArgs, TaskArg, plan_period_steps, run_planner};
+use crate::eval::{EvalSetup, SetupArgs, TaskArg, VisionFiles, plan_period_steps, run_planner};
 use crate::figures::Stats;
 use crate::planners::{FixedWeights, PlannerKind};
 
@@ -135,6 +136,17 @@ pub struct DaggerArgs {
     /// A data set to add the new samples to (same task and QP).
     #[arg(long)]
     merge: Option<PathBuf>,
+    /// Roll out this vision network instead (reaching, on the plant's camera through
+    /// `--encoder`): the visited states are labelled for the true goal into a
+    /// motion-capture set, whose vision set `vocam datagen vision` then makes.
+    #[arg(long)]
+    vision_model: Option<PathBuf>,
+    /// The vision rollouts' encoder.
+    #[arg(long, default_value = perception::config::DEFAULT_ENCODER)]
+    encoder: PathBuf,
+    /// The vision rollouts' perception settings (visibility threshold, memory).
+    #[arg(long, default_value = "assets/perception.toml")]
+    perception_config: PathBuf,
     #[arg(long)]
     out: PathBuf,
     #[command(flatten)]
@@ -205,15 +217,34 @@ impl DaggerArgs {
             .progress_chars("=> "),
         );
         bar.set_message("rollouts");
+        let vision = match &self.vision_model {
+            Some(vision_model) => {
+                anyhow::ensure!(
+                    task == TaskKind::Reach,
+                    "--vision-model: the vision planner is a reaching network: --task reach"
+                );
+                let files = VisionFiles {
+                    model: vision_model.clone(),
+                    encoder: self.encoder.clone(),
+                    perception_config: self.perception_config.clone(),
+                };
+                Some((vision_model, files.load_sensor()?))
+            }
+            None => None,
+        };
+        let (kind, rolled_out) = match &vision {
+            Some((vision_model, _)) => (PlannerKind::Vision, *vision_model),
+            None => (PlannerKind::Network, &model),
+        };
         let outcomes = run_planner(
             &setup,
-            PlannerKind::Network,
-            &model,
+            kind,
+            rolled_out,
             task,
             FixedWeights::default(),
             &episodes,
             &settings,
-            None,
+            vision.as_ref().map(|(_, sensor)| sensor.input()),
             &bar,
         )?;
         let finals: Vec<f64> = outcomes.iter().map(|o| o.final_distance).collect();
@@ -252,7 +283,8 @@ impl DaggerArgs {
         let added = inputs.len() / iw;
         let generation = serde_json::json!({
             "dagger": {
-                "model": model,
+                "model": rolled_out,
+                "vision_encoder": vision.as_ref().map(|_| &self.encoder),
                 "episodes": self.episodes,
                 "seed": self.seed,
                 "region": self.region,
@@ -301,7 +333,7 @@ impl DaggerArgs {
         println!(
             "dagger: {} rollouts of {} ({} task, {} region, {} Hz): final error mean {:.2} cm, p50 {:.2}, p95 {:.2}, {:.1}% within 5 cm",
             outcomes.len(),
-            model.display(),
+            rolled_out.display(),
             task.name(),
             self.region.name(),
             self.rate_hz,

@@ -21,6 +21,7 @@
 use learning::task::ReachingLoss;
 use mujoco_rs::prelude::MjModel;
 use perception::encoder::{Decoded, Encoder, EncoderData, encode};
+use perception::target_memory::{Sighting, TargetMemory};
 use planner::goal::Goal;
 use planner::obstacle::ObstacleClearance;
 use plant_sim::camera::{RgbdCamera, SceneSnapshot};
@@ -169,23 +170,27 @@ pub fn scenario_of(episode: &Episode, scene: &SceneConfig) -> Scenario {
     scenario
 }
 
-/// The vision planner's sensor: the encoder and the visibility below which an embedding is
-/// refused (as the perception process marks it not valid).
+/// The vision planner's sensor: the encoder, the visibility below which an embedding is
+/// refused (as the perception process marks it not valid) and how long a hidden target is
+/// remembered (perception's settings).
 #[derive(Clone, Copy)]
 pub struct VisionInput<'e> {
     pub encoder: &'e Encoder,
     pub min_visibility: f32,
+    pub remember_hidden_ns: u64,
 }
 
-/// The camera and encoder of one episode, and the newest frame's result.
+/// The camera and encoder of one episode, and the newest frame's result, judged as the
+/// perception process judges it ([`TargetMemory`]).
 struct VisionSensor<'m, 'e> {
     input: VisionInput<'e>,
     camera: RgbdCamera<'m>,
     frame: Box<CameraFrame>,
     buffers: EncoderData,
+    memory: TargetMemory,
     period_ns: u64,
     next_frame_ns: u64,
-    latest: Option<Decoded>,
+    latest: Option<(Decoded, Sighting)>,
     frames: u64,
 }
 
@@ -200,6 +205,7 @@ impl<'m, 'e> VisionSensor<'m, 'e> {
             camera: RgbdCamera::new(model, &scene.camera, seed)?,
             frame: CameraFrame::boxed(),
             buffers: EncoderData::new(input.encoder),
+            memory: TargetMemory::new(input.min_visibility, input.remember_hidden_ns),
             period_ns: (1e9 / scene.camera.rate_hz).round() as u64,
             next_frame_ns: 0,
             latest: None,
@@ -219,12 +225,16 @@ impl<'m, 'e> VisionSensor<'m, 'e> {
         let snapshot = SceneSnapshot::capture(plant.data(), now);
         self.camera.render(&snapshot, self.frames, &mut self.frame);
         let n = self.frame.width as usize * self.frame.height as usize;
-        self.latest = Some(encode(
+        let mut decoded = encode(
             self.input.encoder,
             &mut self.buffers,
             &self.frame.rgb[..3 * n],
             &self.frame.depth_m[..n],
-        ));
+        );
+        let sighting = self
+            .memory
+            .judge(now, &mut decoded, &mut self.buffers.embedding);
+        self.latest = Some((decoded, sighting));
     }
 }
 
@@ -385,7 +395,7 @@ pub fn run_episode(
             let planned = match &sensor {
                 None => planner.plan(&state, &goal, &mut plan),
                 Some(s) => match s.latest {
-                    Some(d) if d.visible >= s.input.min_visibility => planner.plan_from_embedding(
+                    Some((d, sighting)) if sighting.valid() => planner.plan_from_embedding(
                         &state,
                         &s.buffers.embedding,
                         d.position,

@@ -441,8 +441,37 @@ pub struct VisionFiles {
     pub model: PathBuf,
     pub encoder: PathBuf,
     /// The perception process's settings: the visibility below which an embedding is not
-    /// valid.
+    /// valid, and how long a hidden target is remembered.
     pub perception_config: PathBuf,
+}
+
+/// The vision planner's camera side, loaded: the encoder and perception's judgement.
+pub struct VisionSensorFiles {
+    pub encoder: perception::encoder::Encoder,
+    pub min_visibility: f32,
+    pub remember_hidden_ns: u64,
+}
+
+impl VisionSensorFiles {
+    pub fn input(&self) -> VisionInput<'_> {
+        VisionInput {
+            encoder: &self.encoder,
+            min_visibility: self.min_visibility,
+            remember_hidden_ns: self.remember_hidden_ns,
+        }
+    }
+}
+
+impl VisionFiles {
+    /// The encoder and the perception settings' visibility threshold and memory time.
+    pub fn load_sensor(&self) -> anyhow::Result<VisionSensorFiles> {
+        let config = perception::config::PerceptionConfig::load(&self.perception_config)?;
+        Ok(VisionSensorFiles {
+            encoder: perception::encoder::Encoder::load(&self.encoder)?,
+            min_visibility: config.frames.min_visibility as f32,
+            remember_hidden_ns: config.remember_hidden_ns(),
+        })
+    }
 }
 
 /// Runs `plan` with a progress bar.
@@ -483,32 +512,23 @@ pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport
         traces: Vec::new(),
         outcomes: Vec::new(),
     };
-    let encoder = match (&plan.vision, plan.planners.contains(&PlannerKind::Vision)) {
+    let sensor = match (&plan.vision, plan.planners.contains(&PlannerKind::Vision)) {
         (Some(files), true) => {
             anyhow::ensure!(
                 plan.task == TaskKind::Reach,
                 "the vision planner is a reaching network: --task reach"
             );
-            let frames =
-                perception::config::PerceptionConfig::load(&files.perception_config)?.frames;
-            Some((
-                perception::encoder::Encoder::load(&files.encoder)?,
-                frames.min_visibility as f32,
-            ))
+            Some(files.load_sensor()?)
         }
         (None, true) => anyhow::bail!("the vision planner needs its model and encoder"),
         _ => None,
     };
     for &kind in &plan.planners {
         bar.set_message(format!("{} {}", plan.task.name(), kind.name()));
-        let (model, vision) = match (kind, &plan.vision, &encoder) {
-            (PlannerKind::Vision, Some(files), Some((encoder, min_visibility))) => (
-                &files.model,
-                Some(VisionInput {
-                    encoder,
-                    min_visibility: *min_visibility,
-                }),
-            ),
+        let (model, vision) = match (kind, &plan.vision, &sensor) {
+            (PlannerKind::Vision, Some(files), Some(sensor)) => {
+                (&files.model, Some(sensor.input()))
+            }
             _ => (&plan.model, None),
         };
         let outcomes = run_planner(

@@ -276,6 +276,7 @@ pub fn render_images(cfg: &ImageConfig, progress: impl Fn() + Sync) -> anyhow::R
                 "variation": cfg.variation,
                 "distractors": DISTRACTORS.len(),
                 "renderer": "plant_sim::camera::RgbdCamera::render_with",
+                "camera": nominal_camera(&cfg.scene),
             }),
         },
         rgb: Vec::with_capacity(cfg.count * 3 * n),
@@ -294,6 +295,24 @@ pub fn render_images(cfg: &ImageConfig, progress: impl Fn() + Sync) -> anyhow::R
         }
     }
     Ok(set)
+}
+
+/// The nominal camera of `scene` as training projects the cube with it
+/// (`learning::encoder_train::PinholeCamera`).
+pub fn nominal_camera(scene: &SceneConfig) -> learning::encoder_train::PinholeCamera {
+    let c = &scene.camera;
+    let axes = plant_sim::scene::camera_xy_axes(c.position, c.look_at);
+    let k =
+        plant_sim::camera::Intrinsics::from_fovy(c.width as usize, c.height as usize, c.fovy_deg);
+    learning::encoder_train::PinholeCamera {
+        position: c.position,
+        x_axis: [axes[0], axes[1], axes[2]],
+        y_axis: [axes[3], axes[4], axes[5]],
+        fx: k.fx,
+        fy: k.fy,
+        cx: k.cx,
+        cy: k.cy,
+    }
 }
 
 /// `vocam datagen images`: labelled RGB-D images for the encoder.

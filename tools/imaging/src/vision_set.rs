@@ -3,10 +3,14 @@
 //! rendered by the plant's live camera (`RgbdCamera::render`: nominal pose and light, the
 //! live depth noise and dropouts) and encoded by the perception encoder; the goal's
 //! features in the inputs are replaced by the embedding, `[q, v, embedding]`, and the
-//! targets (the bi-level expert's costs for the true goal) are kept. Samples whose image
-//! the encoder judges the cube not visible in (below the perception settings'
-//! `min_visibility`) are left out: perception marks such embeddings not valid and the
-//! planner refuses them, so the network never plans from them.
+//! targets (the bi-level expert's costs for the true goal) are kept.
+//!
+//! Where the encoder does not see the cube (below the perception settings'
+//! `min_visibility`; near the goal the hand hides it), perception sends the last sighting's
+//! embedding (`perception::target_memory`): the cube where it is, the arm where it was
+//! then. That is emulated here by the same cube seen with the arm at other postures of the
+//! set (up to `--remember-attempts`, seeded); a sample whose cube no such render shows is
+//! left out.
 //!
 //! Parallel (rayon); sample `i`'s depth noise depends on the seed and `i` only.
 
@@ -41,9 +45,13 @@ pub struct VisionDatagenArgs {
     scene: PathBuf,
     #[arg(long, default_value = "assets/iiwa14.urdf")]
     urdf: PathBuf,
-    /// Seeds the depth noise of the renders.
+    /// Seeds the depth noise of the renders and the remembered postures.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Postures tried for a hidden cube's remembered embedding (0: leave such samples out,
+    /// as a perception that never remembers would have the planner refuse them).
+    #[arg(long, default_value_t = 8)]
+    remember_attempts: usize,
     #[arg(long, default_value = "runs/dataset-vision.safetensors")]
     out: PathBuf,
 }
@@ -52,10 +60,24 @@ pub struct VisionDatagenArgs {
 #[derive(Debug, Clone, Copy, serde::Serialize)]
 pub struct VisionSetCounts {
     pub kept: usize,
+    /// Of the kept, those whose embedding is a remembered sighting (the cube hidden in the
+    /// sample's own image).
+    pub remembered: usize,
     pub not_visible: usize,
     /// Mean distance of the encoder's cube estimate from the true goal over the kept
     /// samples (m).
     pub mean_estimate_error_m: f64,
+}
+
+/// How [`vision_set`] renders and judges.
+#[derive(Debug, Clone, Copy)]
+pub struct VisionSetSettings {
+    /// Seeds the depth noise and the remembered postures.
+    pub seed: u64,
+    /// Perception's visibility threshold.
+    pub min_visibility: f32,
+    /// Postures tried for a hidden cube's remembered sighting (0: none).
+    pub remember_attempts: usize,
 }
 
 /// The vision data set of the reaching set `data`, rendered in `scene` and encoded by
@@ -65,10 +87,14 @@ pub fn vision_set(
     encoder: &Encoder,
     urdf: &std::path::Path,
     scene: &SceneConfig,
-    seed: u64,
-    min_visibility: f32,
+    settings: VisionSetSettings,
     progress: impl Fn() + Sync,
 ) -> anyhow::Result<(Dataset, VisionSetCounts)> {
+    let VisionSetSettings {
+        seed,
+        min_visibility,
+        remember_attempts,
+    } = settings;
     anyhow::ensure!(
         data.meta.kind() == Some(TaskKind::Reach) && data.meta.embedding.is_none(),
         "the vision set is made from a motion-capture reaching set; this one is {} ({})",
@@ -98,25 +124,42 @@ pub fn vision_set(
             let mut snapshot = SceneSnapshot::capture(&model.make_data(), 0);
             let range = c * CHUNK..((c + 1) * CHUNK).min(data.meta.samples);
             let (mut inputs, mut targets) = (Vec::new(), Vec::new());
-            let (mut not_visible, mut error_sum) = (0usize, 0.0f64);
+            let (mut not_visible, mut remembered, mut error_sum) = (0usize, 0usize, 0.0f64);
             for r in range {
                 let row = &data.inputs[r * iw..(r + 1) * iw];
-                snapshot.qpos.copy_from_slice(&row[..JOINTS]);
                 let goal = [row[2 * JOINTS], row[2 * JOINTS + 1], row[2 * JOINTS + 2]];
                 snapshot.mocap_pos[target_mocap] = goal;
-                camera.render(&snapshot, r as u64, &mut frame);
-                let n = frame.width as usize * frame.height as usize;
-                let decoded = encode(
-                    encoder,
-                    &mut buffers,
-                    &frame.rgb[..3 * n],
-                    &frame.depth_m[..n],
-                );
+                // The sample's own posture first, then the remembered ones.
+                let mut decoded = None;
+                for attempt in 0..=remember_attempts {
+                    let posture = if attempt == 0 {
+                        r
+                    } else {
+                        remembered_posture(seed, r, attempt, data.meta.samples)
+                    };
+                    snapshot
+                        .qpos
+                        .copy_from_slice(&data.inputs[posture * iw..posture * iw + JOINTS]);
+                    let render = (r * (remember_attempts + 1) + attempt) as u64;
+                    camera.render(&snapshot, render, &mut frame);
+                    let n = frame.width as usize * frame.height as usize;
+                    let d = encode(
+                        encoder,
+                        &mut buffers,
+                        &frame.rgb[..3 * n],
+                        &frame.depth_m[..n],
+                    );
+                    if d.visible >= min_visibility {
+                        remembered += usize::from(attempt > 0);
+                        decoded = Some(d);
+                        break;
+                    }
+                }
                 progress();
-                if decoded.visible < min_visibility {
+                let Some(decoded) = decoded else {
                     not_visible += 1;
                     continue;
-                }
+                };
                 error_sum += (0..3)
                     .map(|k| (decoded.position[k] - goal[k]).powi(2))
                     .sum::<f64>()
@@ -125,7 +168,7 @@ pub fn vision_set(
                 inputs.extend(buffers.embedding.iter().map(|&e| e as f64));
                 targets.extend_from_slice(&data.targets[r * tw..(r + 1) * tw]);
             }
-            Ok((inputs, targets, not_visible, error_sum))
+            Ok((inputs, targets, not_visible, remembered, error_sum))
         })
         .collect::<anyhow::Result<_>>()?;
     let mut meta = data.meta.clone();
@@ -134,17 +177,19 @@ pub fn vision_set(
         encoder_hash: encoder.file_hash,
     });
     let (mut inputs, mut targets) = (Vec::new(), Vec::new());
-    let (mut not_visible, mut error_sum) = (0, 0.0);
-    for (i, t, nv, e) in chunks {
+    let (mut not_visible, mut remembered, mut error_sum) = (0, 0, 0.0);
+    for (i, t, nv, rm, e) in chunks {
         inputs.extend(i);
         targets.extend(t);
         not_visible += nv;
+        remembered += rm;
         error_sum += e;
     }
     let kept = targets.len() / tw;
     meta.samples = kept;
     let counts = VisionSetCounts {
         kept,
+        remembered,
         not_visible,
         mean_estimate_error_m: error_sum / kept.max(1) as f64,
     };
@@ -156,6 +201,7 @@ pub fn vision_set(
             "encoder_hash": encoder.file_hash,
             "seed": seed,
             "min_visibility": min_visibility,
+            "remember_attempts": remember_attempts,
             "counts": counts,
         },
     });
@@ -167,6 +213,18 @@ pub fn vision_set(
         },
         counts,
     ))
+}
+
+/// The sample whose posture stands for the arm when the cube of sample `r` was last seen,
+/// at `attempt` (1-based): a seeded pseudo-random pick (splitmix64).
+fn remembered_posture(seed: u64, r: usize, attempt: usize, samples: usize) -> usize {
+    let mut z = seed
+        .wrapping_add((r as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15))
+        .wrapping_add(attempt as u64);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^= z >> 31;
+    (z % samples as u64) as usize
 }
 
 impl VisionDatagenArgs {
@@ -192,8 +250,11 @@ impl VisionDatagenArgs {
             &encoder,
             &self.urdf,
             &scene,
-            self.seed,
-            min_visibility,
+            VisionSetSettings {
+                seed: self.seed,
+                min_visibility,
+                remember_attempts: self.remember_attempts,
+            },
             || bar.inc(1),
         )?;
         bar.finish_and_clear();
@@ -210,10 +271,11 @@ impl VisionDatagenArgs {
         }
         set.save(&self.out)?;
         eprintln!(
-            "vocam datagen vision: {} -> {}: {} samples kept, {} left out (cube not visible to the encoder); encoder's cube estimate {:.2} cm from the goal on average; {:.1} s",
+            "vocam datagen vision: {} -> {}: {} samples kept ({} of them with a remembered sighting), {} left out (cube not visible to the encoder); encoder's cube estimate {:.2} cm from the goal on average; {:.1} s",
             self.data.display(),
             self.out.display(),
             counts.kept,
+            counts.remembered,
             counts.not_visible,
             100.0 * counts.mean_estimate_error_m,
             started.elapsed().as_secs_f64()

@@ -5,8 +5,11 @@
 use std::path::{Path, PathBuf};
 
 use imaging::{ImageConfig, Variation, render_images};
-use learning::encoder_train::{EncoderTrainConfig, train_encoder};
+use learning::encoder_train::{
+    EncoderTrainConfig, PAPER_CHANNELS, PAPER_POOL_AFTER, train_encoder,
+};
 use learning::image_set::ImageSet;
+use perception::encoder::{KEYPOINT_FEATURES, Readout};
 use plant_sim::scene::SceneConfig;
 
 fn repo() -> PathBuf {
@@ -105,17 +108,47 @@ fn the_labels_say_where_the_cube_shows_and_how_much_of_it() {
 #[test]
 fn a_trained_encoder_exports_to_the_perception_kernels_unchanged() {
     let set: ImageSet = render_images(&config(48, 2), || ()).unwrap();
-    let cfg = EncoderTrainConfig {
+    // Both readouts: keypoints (the default) and the paper's layers flattened.
+    let keypoints = EncoderTrainConfig {
         epochs: 1,
         batch_size: 16,
         ..Default::default()
     };
-    let (encoder, figures) = train_encoder(&set, &cfg, Path::new("test"), |_| ()).unwrap();
-    assert_eq!(encoder.meta.embedding_len(), 256);
+    let flatten = EncoderTrainConfig {
+        readout: Readout::Flatten,
+        channels: PAPER_CHANNELS.to_vec(),
+        pool_after: PAPER_POOL_AFTER.to_vec(),
+        ..keypoints.clone()
+    };
+    for (cfg, embedding) in [(keypoints, KEYPOINT_FEATURES * 32), (flatten, 256)] {
+        let (encoder, figures) = train_encoder(&set, &cfg, Path::new("test"), |_| ()).unwrap();
+        assert_eq!(encoder.meta.embedding_len(), embedding);
+        assert!(
+            figures.export_error < 1e-4,
+            "{:?}: exported head differs from candle's by {}",
+            cfg.readout,
+            figures.export_error
+        );
+        assert!(figures.unoccluded.images + figures.partly_hidden.images > 0);
+    }
+    // The keypoint channel learns from where the cube projects: a set without its camera
+    // is refused by name.
+    let mut no_camera = set.clone();
+    no_camera.meta.generation["camera"] = serde_json::Value::Null;
+    let cfg = EncoderTrainConfig {
+        epochs: 1,
+        ..Default::default()
+    };
+    let e = train_encoder(
+        &no_camera,
+        &cfg,
+        Path::new("old-images.safetensors"),
+        |_| (),
+    )
+    .unwrap_err()
+    .to_string();
     assert!(
-        figures.export_error < 1e-4,
-        "exported head differs from candle's by {}",
-        figures.export_error
+        e.contains("old-images.safetensors") && e.contains("no camera"),
+        "{e}"
     );
-    assert!(figures.unoccluded.images + figures.partly_hidden.images > 0);
 }

@@ -1,16 +1,26 @@
 //! The vision QPNet's data set: each kept sample is the reaching sample's state and expert
 //! costs with the goal replaced by the committed encoder's embedding of the scene (the
 //! cube at the goal), the encoder's cube estimate is near the goal, samples with the cube
-//! out of view are left out, the set records the encoder's hash and saves and loads as a
+//! out of view are left out, a cube the hand hides gets a remembered sighting (the cube
+//! seen with the arm at another posture), the set records the encoder's hash and saves and loads as a
 //! vision set; a vision set is refused as the input of another.
 
 use std::path::{Path, PathBuf};
 
-use imaging::vision_set::vision_set;
+use imaging::vision_set::{VisionSetSettings, vision_set};
 use learning::dataset::{DATASET_FORMAT, Dataset, DatasetMeta};
 use perception::encoder::Encoder;
 use plant_sim::scene::SceneConfig;
 use trajectory_qp::qp::QpSpec;
+
+/// Seed 1, perception's threshold 0.5, `remember_attempts` postures for a hidden cube.
+fn settings(remember_attempts: usize) -> VisionSetSettings {
+    VisionSetSettings {
+        seed: 1,
+        min_visibility: 0.5,
+        remember_attempts,
+    }
+}
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
@@ -18,13 +28,19 @@ fn repo() -> PathBuf {
 
 /// A reaching set of `goals` from the plant's default posture, with recognisable targets.
 fn reaching_set(goals: &[[f64; 3]]) -> Dataset {
+    let q0 = plant_sim::scenario::DEFAULT_INITIAL_Q;
+    let samples: Vec<_> = goals.iter().map(|g| (q0, *g)).collect();
+    reaching_set_at(&samples)
+}
+
+/// A reaching set of (posture, goal) samples, with recognisable targets.
+fn reaching_set_at(samples: &[([f64; 7], [f64; 3])]) -> Dataset {
     let spec = QpSpec::default();
     let tw = 2 * spec.vars();
-    let q0 = plant_sim::scenario::DEFAULT_INITIAL_Q;
     let mut inputs = Vec::new();
     let mut targets = Vec::new();
-    for (i, g) in goals.iter().enumerate() {
-        inputs.extend_from_slice(&q0);
+    for (i, (q, g)) in samples.iter().enumerate() {
+        inputs.extend_from_slice(q);
         inputs.extend((0..7).map(|j| 0.01 * (i + j) as f64));
         inputs.extend_from_slice(g);
         targets.extend((0..tw).map(|k| (1000 * i + k) as f64));
@@ -33,7 +49,7 @@ fn reaching_set(goals: &[[f64; 3]]) -> Dataset {
         meta: DatasetMeta {
             format: DATASET_FORMAT.into(),
             task: "reach".into(),
-            samples: goals.len(),
+            samples: samples.len(),
             joints: spec.joints,
             steps: spec.steps,
             dt: spec.dt,
@@ -65,7 +81,7 @@ fn embeddings_replace_the_goals_and_the_unseen_samples_are_left_out() {
         [-3.0, 3.0, 0.5],
     ];
     let set = reaching_set(&goals);
-    let (vision, counts) = vision_set(&set, &encoder, &urdf, &scene, 1, 0.5, || ()).unwrap();
+    let (vision, counts) = vision_set(&set, &encoder, &urdf, &scene, settings(8), || ()).unwrap();
     assert_eq!(counts.not_visible, 1, "{counts:?}");
     assert_eq!(counts.kept, 3);
     assert!(
@@ -91,11 +107,8 @@ fn embeddings_replace_the_goals_and_the_unseen_samples_are_left_out() {
             set.targets[k * tw..(k + 1) * tw]
         );
         let e = &vision.inputs[k * iw + 14..(k + 1) * iw];
-        assert!(
-            e.iter().all(|x| x.is_finite() && *x >= 0.0),
-            "ReLU features"
-        );
-        assert!(e.iter().any(|x| *x > 0.0), "an embedding, not zeros");
+        assert!(e.iter().all(|x| x.is_finite()), "finite features");
+        assert!(e.iter().any(|x| *x != 0.0), "an embedding, not zeros");
     }
     // Different scenes, different embeddings.
     assert_ne!(vision.inputs[14..iw], vision.inputs[iw + 14..2 * iw]);
@@ -106,8 +119,53 @@ fn embeddings_replace_the_goals_and_the_unseen_samples_are_left_out() {
     vision.save(&path).unwrap();
     let loaded = Dataset::load(&path).unwrap();
     assert_eq!(loaded, vision);
-    let err = vision_set(&loaded, &encoder, &urdf, &scene, 1, 0.5, || ())
+    let err = vision_set(&loaded, &encoder, &urdf, &scene, settings(0), || ())
         .expect_err("a vision set is not a reaching set");
     assert!(err.to_string().contains("already a vision set"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_cube_the_hand_hides_is_seen_with_the_arm_at_another_posture() {
+    let encoder = Encoder::load(&repo().join("models/encoder.safetensors")).unwrap();
+    let scene = SceneConfig::from_file(repo().join("assets/scene.toml")).unwrap();
+    let urdf = repo().join("assets/iiwa14.urdf");
+    let robot = robot_model::Model::from_urdf_file(&urdf).unwrap();
+    // The arm turned to the left, the cube 3 cm inside its hand: the camera sees none of
+    // it (0% of its pixels). With the arm at the default posture, all of it.
+    let q0 = plant_sim::scenario::DEFAULT_INITIAL_Q;
+    let mut turned = q0;
+    turned[0] += 1.0;
+    let mut data = robot_model::Data::new(&robot);
+    robot_model::forward_kinematics(&robot, &mut data, &turned);
+    let hand = data.frame_in_world[robot.tip_frame().0];
+    let in_hand: [f64; 3] =
+        (hand.translation - hand.rotation * nalgebra::Vector3::z() * 0.03).into();
+    let set = reaching_set_at(&[(turned, in_hand), (q0, [0.55, -0.3, 0.45])]);
+
+    let (_, never) = vision_set(&set, &encoder, &urdf, &scene, settings(0), || ()).unwrap();
+    assert_eq!(
+        (never.kept, never.remembered, never.not_visible),
+        (1, 0, 1),
+        "{never:?}"
+    );
+    let (vision, remembered) =
+        vision_set(&set, &encoder, &urdf, &scene, settings(8), || ()).unwrap();
+    assert_eq!(
+        (
+            remembered.kept,
+            remembered.remembered,
+            remembered.not_visible
+        ),
+        (2, 1, 0),
+        "{remembered:?}"
+    );
+    // The hidden sample keeps its own state (the turned arm) and targets.
+    let iw = vision.meta.input_width();
+    assert_eq!(vision.inputs[..14], set.inputs[..14]);
+    assert_eq!(
+        vision.targets[..vision.meta.target_width()],
+        set.targets[..vision.meta.target_width()]
+    );
+    assert!(vision.inputs[14..iw].iter().all(|x| x.is_finite()));
 }

@@ -14,8 +14,8 @@ use anyhow::Context;
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Linear, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use perception::encoder::{
-    ENCODER_FORMAT, Encoder, EncoderData, EncoderMeta, HEAD_OUTPUTS, INPUT_CHANNELS, Layer, encode,
-    frame_input,
+    ENCODER_FORMAT, Encoder, EncoderData, EncoderMeta, HEAD_OUTPUTS, INPUT_CHANNELS,
+    KEYPOINT_DEPTH_EPS, Layer, Readout, cell_centre, depth_cells, encode, frame_input,
 };
 use rand::SeedableRng;
 use rand::rngs::StdRng;
@@ -29,12 +29,23 @@ pub const VISIBLE_LABEL: f32 = 0.3;
 /// The position loss and the figures cover images with at least this much cube in view.
 pub const POSITION_MIN_VISIBLE: f32 = 0.1;
 
-/// The default architecture: the paper's 9 convolutions (64, 64, 128, 128, 256, 256, 256,
-/// 512, 512 channels, pooling after the 2nd, 4th, 5th, 6th and 7th) at an eighth of the
-/// widths, on 64x64 images: a 64 x 2 x 2 = 256-value embedding.
-pub const CHANNELS: [usize; 9] = [8, 8, 16, 16, 32, 32, 32, 64, 64];
-pub const POOL_AFTER: [usize; 5] = [1, 3, 4, 5, 6];
+/// The default architecture: the paper's first six 3x3 convolutions (64, 64, 128, 128,
+/// 256, 256 channels, pooling after the 2nd and 4th) at an eighth of the widths, on 64x64
+/// images, read out as keypoints on the 16x16 map: 6 x 32 = 192 values. Pooling on to the
+/// paper's 2x2 map, flattened (`--readout flatten` with the paper's nine layers,
+/// [`PAPER_CHANNELS`]), loses where the cube is: 13.7 cm mean error after 10 epochs
+/// (MODELS.md).
+pub const CHANNELS: [usize; 6] = [8, 8, 16, 16, 32, 32];
+pub const POOL_AFTER: [usize; 2] = [1, 3];
 pub const HIDDEN: usize = 256;
+/// Weight of the keypoint channel's cross-entropy against the cube's cell, beside the
+/// position and visibility losses.
+pub const KEYPOINT_LOSS_WEIGHT: f64 = 0.2;
+/// The keypoint softmax's starting inverse temperature (learnt from there).
+pub const KEYPOINT_INITIAL_SCALE: f64 = 1.0;
+/// All nine of the paper's convolutions at an eighth of the widths, pooled to 2x2.
+pub const PAPER_CHANNELS: [usize; 9] = [8, 8, 16, 16, 32, 32, 32, 64, 64];
+pub const PAPER_POOL_AFTER: [usize; 5] = [1, 3, 4, 5, 6];
 
 #[derive(Debug, Clone)]
 pub struct EncoderTrainConfig {
@@ -46,6 +57,11 @@ pub struct EncoderTrainConfig {
     pub channels: Vec<usize>,
     pub pool_after: Vec<usize>,
     pub hidden: usize,
+    pub readout: Readout,
+    /// The keypoint softmax's starting inverse temperature.
+    pub keypoint_initial_scale: f64,
+    /// An encoder to go on training (its architecture and normalisation replace these).
+    pub init: Option<Encoder>,
 }
 
 impl Default for EncoderTrainConfig {
@@ -59,6 +75,9 @@ impl Default for EncoderTrainConfig {
             channels: CHANNELS.to_vec(),
             pool_after: POOL_AFTER.to_vec(),
             hidden: HIDDEN,
+            readout: Readout::Keypoints,
+            keypoint_initial_scale: KEYPOINT_INITIAL_SCALE,
+            init: None,
         }
     }
 }
@@ -66,13 +85,91 @@ impl Default for EncoderTrainConfig {
 /// The network as candle trains it.
 struct EncoderNet {
     convs: Vec<Conv2d>,
+    /// Per convolution: followed by a ReLU ([`EncoderMeta::relu_after`]).
+    relu_after: Vec<bool>,
     pool_after: Vec<usize>,
+    readout: Readout,
+    /// Keypoint readout: a learnt scale per channel (its log, [C]) on the last
+    /// convolution's output: the softmax's inverse temperature. ReLU and max pooling
+    /// commute with a positive scale, so the export folds it into that convolution.
+    keypoint_log_scale: Tensor,
+    /// Keypoint readout: the cells' centres u and v, [1, 1, cells] each.
+    cell_u: Tensor,
+    cell_v: Tensor,
     fc1: Linear,
     fc2: Linear,
 }
 
+/// One batch: inputs, depth cells and labels.
+struct Batch {
+    x: Tensor,
+    cells: DepthCells,
+    /// Normalised cube position [B, 3], where it counts [B, 1], visibility label [B].
+    y: Tensor,
+    mask: Tensor,
+    visible: Tensor,
+    /// Keypoint readout: the cube's cell [B, 1] (u32) and whether it has one [B, 1].
+    cube_cell: Tensor,
+    cube_seen: Tensor,
+}
+
+/// A pinhole camera as `plant_sim::camera::RgbdCamera` renders (x right, y up, looking
+/// along -z; pixel (u, v) covers [u, u+1) x [v, v+1), v down), stored in an image set's
+/// metadata by `vocam datagen images`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
+pub struct PinholeCamera {
+    pub position: [f64; 3],
+    pub x_axis: [f64; 3],
+    pub y_axis: [f64; 3],
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+}
+
+impl PinholeCamera {
+    /// Where world point `p` falls in the image (continuous pixel coordinates), if in
+    /// front of the camera.
+    pub fn pixel(&self, p: [f64; 3]) -> Option<[f64; 2]> {
+        let r: [f64; 3] = std::array::from_fn(|k| p[k] - self.position[k]);
+        let dot = |a: &[f64; 3]| a[0] * r[0] + a[1] * r[1] + a[2] * r[2];
+        let (x, y) = (dot(&self.x_axis), dot(&self.y_axis));
+        let z_axis = [
+            self.x_axis[1] * self.y_axis[2] - self.x_axis[2] * self.y_axis[1],
+            self.x_axis[2] * self.y_axis[0] - self.x_axis[0] * self.y_axis[2],
+            self.x_axis[0] * self.y_axis[1] - self.x_axis[1] * self.y_axis[0],
+        ];
+        let depth = -dot(&z_axis);
+        (depth > 1e-6).then(|| [self.cx + self.fx * x / depth, self.cy - self.fy * y / depth])
+    }
+}
+
+/// The depth cells ([`depth_cells`]) of a batch: nearest valid depth and whether there
+/// is one, [B, cells].
+struct DepthCells {
+    nearest: Tensor,
+    has: Tensor,
+}
+
+impl DepthCells {
+    /// Of the depth images `depths`, in order.
+    fn of(meta: &EncoderMeta, depths: &[&[f32]]) -> candle_core::Result<Self> {
+        let (_, h, w) = meta.conv_shapes();
+        let (cells, n) = (h * w, depths.len());
+        let (mut nearest, mut has) = (vec![0.0; n * cells], vec![0.0; n * cells]);
+        for (k, depth) in depths.iter().enumerate() {
+            let span = k * cells..(k + 1) * cells;
+            depth_cells(meta, depth, &mut nearest[span.clone()], &mut has[span]);
+        }
+        Ok(Self {
+            nearest: Tensor::from_vec(nearest, (n, cells), &Device::Cpu)?,
+            has: Tensor::from_vec(has, (n, cells), &Device::Cpu)?,
+        })
+    }
+}
+
 impl EncoderNet {
-    fn new(vb: VarBuilder, meta: &EncoderMeta) -> candle_core::Result<Self> {
+    fn new(vb: VarBuilder, meta: &EncoderMeta, initial_scale: f64) -> candle_core::Result<Self> {
         let config = Conv2dConfig {
             padding: 1,
             ..Default::default()
@@ -89,26 +186,63 @@ impl EncoderNet {
             )?);
             inputs = out;
         }
+        let (_, h, w) = meta.conv_shapes();
+        let (u, v): (Vec<f32>, Vec<f32>) = (0..h * w).map(|c| cell_centre(h, w, c)).unzip();
+        let device = vb.device().clone();
+        let keypoint_log_scale = vb.get_with_hints(
+            inputs,
+            "keypoint_log_scale",
+            candle_nn::Init::Const(initial_scale.ln()),
+        )?;
         Ok(Self {
+            relu_after: (0..convs.len()).map(|i| meta.relu_after(i)).collect(),
             convs,
             pool_after: meta.pool_after.clone(),
+            readout: meta.readout,
+            keypoint_log_scale,
+            cell_u: Tensor::from_vec(u, (1, 1, h * w), &device)?,
+            cell_v: Tensor::from_vec(v, (1, 1, h * w), &device)?,
             fc1: candle_nn::linear(meta.embedding_len(), meta.hidden, vb.pp("fc1"))?,
             fc2: candle_nn::linear(meta.hidden, HEAD_OUTPUTS, vb.pp("fc2"))?,
         })
     }
 
-    /// (embedding [B, E], head [B, 4]) of `x` [B, 4, H, W].
-    fn forward(&self, x: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
+    /// (embedding [B, E], head [B, 4], keypoint logits [B, C, cells] if keypoints) of `x`
+    /// [B, 4, H, W] with its depth cells.
+    fn forward(
+        &self,
+        x: &Tensor,
+        cells: &DepthCells,
+    ) -> candle_core::Result<(Tensor, Tensor, Option<Tensor>)> {
         let mut h = x.clone();
         for (i, conv) in self.convs.iter().enumerate() {
-            h = conv.forward(&h)?.relu()?;
+            h = conv.forward(&h)?;
+            if self.relu_after[i] {
+                h = h.relu()?;
+            }
             if self.pool_after.contains(&i) {
                 h = h.max_pool2d(2)?;
             }
         }
-        let embedding = h.flatten_from(1)?;
+        let (embedding, logits) = match self.readout {
+            Readout::Flatten => (h.flatten_from(1)?, None),
+            Readout::Keypoints => {
+                // perception::encoder's keypoints(), as tensors.
+                let scale = self.keypoint_log_scale.exp()?.reshape((1, (), 1, 1))?;
+                let map = h.broadcast_mul(&scale)?.flatten_from(2)?;
+                let p = candle_nn::ops::softmax(&map, candle_core::D::Minus1)?;
+                let expect = |t: &Tensor| p.broadcast_mul(t)?.sum(2);
+                let (u, v) = (expect(&self.cell_u)?, expect(&self.cell_v)?);
+                let s = expect(&cells.nearest.unsqueeze(1)?)?;
+                let n = expect(&cells.has.unsqueeze(1)?)?;
+                let d = (s / (n + KEYPOINT_DEPTH_EPS as f64)?)?;
+                let (du, dv) = ((&d * &u)?, (&d * &v)?);
+                let largest = map.max(2)?;
+                (Tensor::cat(&[u, v, d, du, dv, largest], 1)?, Some(map))
+            }
+        };
         let head = self.fc2.forward(&self.fc1.forward(&embedding)?.relu()?)?;
-        Ok((embedding, head))
+        Ok((embedding, head, logits))
     }
 
     fn export(&self, meta: EncoderMeta) -> anyhow::Result<Encoder> {
@@ -118,11 +252,23 @@ impl EncoderNet {
                 bias: b.context("layer without bias")?.to_vec1::<f32>()?,
             })
         };
-        let convs = self
+        let mut convs = self
             .convs
             .iter()
             .map(|c| layer(c.weight(), c.bias()))
             .collect::<anyhow::Result<Vec<_>>>()?;
+        if self.readout == Readout::Keypoints
+            && let Some(last) = convs.last_mut()
+        {
+            let scale = self.keypoint_log_scale.exp()?.to_vec1::<f32>()?;
+            let per_row = last.weight.len() / scale.len();
+            for (c, s) in scale.iter().enumerate() {
+                last.weight[c * per_row..(c + 1) * per_row]
+                    .iter_mut()
+                    .for_each(|w| *w *= s);
+                last.bias[c] *= s;
+            }
+        }
         let fc1 = layer(self.fc1.weight(), self.fc1.bias())?;
         let fc2 = layer(self.fc2.weight(), self.fc2.bias())?;
         Encoder::from_parts(meta, convs, fc1, fc2).map_err(|e| anyhow::anyhow!(e))
@@ -168,9 +314,15 @@ impl CandleEncoder {
                 Tensor::from_slice(&layer.bias, outputs, &device)?,
             );
         }
+        // The export folded the keypoint scale into the last convolution.
+        let last = meta.channels.last().copied().unwrap_or(0);
+        tensors.insert(
+            "keypoint_log_scale".into(),
+            Tensor::zeros(last, DType::F32, &device)?,
+        );
         let vb = VarBuilder::from_tensors(tensors, DType::F32, &device);
         Ok(Self {
-            net: EncoderNet::new(vb, meta)?,
+            net: EncoderNet::new(vb, meta, 1.0)?,
             meta: meta.clone(),
             input: vec![0.0; INPUT_CHANNELS * meta.width * meta.height],
         })
@@ -184,7 +336,8 @@ impl CandleEncoder {
             (1, INPUT_CHANNELS, self.meta.height, self.meta.width),
             &Device::Cpu,
         )?;
-        let (_, head) = self.net.forward(&x)?;
+        let cells = DepthCells::of(&self.meta, &[depth_m])?;
+        let (_, head, _) = self.net.forward(&x, &cells)?;
         Ok(head.flatten_all()?.to_vec1::<f32>()?)
     }
 }
@@ -317,27 +470,81 @@ pub fn train_encoder(
             .sqrt()
             .max(1e-3)
     });
-    let mut meta = EncoderMeta {
-        format: ENCODER_FORMAT.into(),
-        width: set.meta.width,
-        height: set.meta.height,
-        channels: cfg.channels.clone(),
-        pool_after: cfg.pool_after.clone(),
-        hidden: cfg.hidden,
-        input_mean,
-        input_std,
-        position_mean,
-        position_std,
-        training: serde_json::Value::Null,
+    let mut meta = match &cfg.init {
+        Some(init) => {
+            anyhow::ensure!(
+                init.meta.width == set.meta.width && init.meta.height == set.meta.height,
+                "--init: an encoder of {}x{} images, the set's are {}x{}",
+                init.meta.width,
+                init.meta.height,
+                set.meta.width,
+                set.meta.height
+            );
+            EncoderMeta {
+                training: serde_json::Value::Null,
+                ..init.meta.clone()
+            }
+        }
+        None => EncoderMeta {
+            format: ENCODER_FORMAT.into(),
+            width: set.meta.width,
+            height: set.meta.height,
+            channels: cfg.channels.clone(),
+            pool_after: cfg.pool_after.clone(),
+            hidden: cfg.hidden,
+            readout: cfg.readout,
+            input_mean,
+            input_std,
+            position_mean,
+            position_std,
+            training: serde_json::Value::Null,
+        },
     };
+    let (position_mean, position_std) = (meta.position_mean, meta.position_std);
     let (h, w) = (set.meta.height, set.meta.width);
     let device = Device::Cpu;
-    let batch = |rows: &[usize]| -> candle_core::Result<(Tensor, Tensor, Tensor, Tensor)> {
+    // Keypoint readout: channel 0 is taught to fire at the cube (the cell its centre
+    // projects to through the image set's nominal camera).
+    let cube_cells: Option<Vec<Option<u32>>> = match meta.readout {
+        Readout::Flatten => None,
+        Readout::Keypoints => {
+            let camera: PinholeCamera = set
+                .meta
+                .generation
+                .get("camera")
+                .cloned()
+                .and_then(|c| serde_json::from_value(c).ok())
+                .with_context(|| {
+                    format!(
+                        "image set {}: no camera in its metadata (made before keypoints; make it again with vocam datagen images)",
+                        source.display()
+                    )
+                })?;
+            let size = meta.cell_size();
+            let (cells_h, cells_w) = meta.feature_map();
+            Some(
+                (0..n)
+                    .map(|r| {
+                        let p = set.cube_position[r].map(f64::from);
+                        let [px, py] = camera.pixel(p)?;
+                        let (x, y) = ((px / size as f64).floor(), (py / size as f64).floor());
+                        let inside = (0.0..cells_w as f64).contains(&x)
+                            && (0.0..cells_h as f64).contains(&y)
+                            && set.visible_fraction[r] >= POSITION_MIN_VISIBLE;
+                        inside.then(|| y as u32 * cells_w as u32 + x as u32)
+                    })
+                    .collect(),
+            )
+        }
+    };
+    let batch = |rows: &[usize]| -> candle_core::Result<Batch> {
         let x = Tensor::from_vec(
             inputs_of(set, &meta, rows),
             (rows.len(), INPUT_CHANNELS, h, w),
             &device,
         )?;
+        let depths: Vec<&[f32]> = rows.iter().map(|&r| set.image(r).1).collect();
+        let cells = DepthCells::of(&meta, &depths)?;
         let mut y = Vec::with_capacity(3 * rows.len());
         let (mut mask, mut visible) = (Vec::new(), Vec::new());
         for &r in rows {
@@ -352,32 +559,70 @@ pub fn train_encoder(
             });
             visible.push(if f >= VISIBLE_LABEL { 1.0f32 } else { 0.0 });
         }
-        Ok((
+        let (mut cube_cell, mut cube_seen) = (Vec::new(), Vec::new());
+        for &r in rows {
+            let cell = cube_cells.as_ref().and_then(|c| c[r]);
+            cube_cell.push(cell.unwrap_or(0));
+            cube_seen.push(if cell.is_some() { 1.0f32 } else { 0.0 });
+        }
+        Ok(Batch {
             x,
-            Tensor::from_vec(y, (rows.len(), 3), &device)?,
-            Tensor::from_vec(mask, (rows.len(), 1), &device)?,
-            Tensor::from_vec(visible, rows.len(), &device)?,
-        ))
+            cells,
+            y: Tensor::from_vec(y, (rows.len(), 3), &device)?,
+            mask: Tensor::from_vec(mask, (rows.len(), 1), &device)?,
+            visible: Tensor::from_vec(visible, rows.len(), &device)?,
+            cube_cell: Tensor::from_vec(cube_cell, (rows.len(), 1), &device)?,
+            cube_seen: Tensor::from_vec(cube_seen, (rows.len(), 1), &device)?,
+        })
     };
-    let loss_of = |head: &Tensor,
-                   y: &Tensor,
-                   mask: &Tensor,
-                   visible: &Tensor|
-     -> candle_core::Result<Tensor> {
-        let position = head.narrow(1, 0, 3)?;
-        let squared = (position - y)?.sqr()?.broadcast_mul(mask)?;
-        let position_loss =
-            (squared.sum_all()? / (mask.sum_all()?.to_scalar::<f32>()? as f64 * 3.0).max(1.0))?;
-        let logit = head.narrow(1, 3, 1)?.squeeze(1)?;
-        // Binary cross-entropy with logits, written stably: max(l, 0) - l y + log(1 + e^-|l|).
-        let bce = ((logit.relu()? - (&logit * visible)?)?
-            + (logit.abs()?.neg()?.exp()? + 1.0)?.log()?)?
-        .mean_all()?;
-        position_loss + bce
-    };
-    let varmap = VarMap::new();
+    let loss_of =
+        |head: &Tensor, logits: Option<&Tensor>, b: &Batch| -> candle_core::Result<Tensor> {
+            let (y, mask, visible) = (&b.y, &b.mask, &b.visible);
+            let position = head.narrow(1, 0, 3)?;
+            let squared = (position - y)?.sqr()?.broadcast_mul(mask)?;
+            let position_loss =
+                (squared.sum_all()? / (mask.sum_all()?.to_scalar::<f32>()? as f64 * 3.0).max(1.0))?;
+            let logit = head.narrow(1, 3, 1)?.squeeze(1)?;
+            // Binary cross-entropy with logits, written stably: max(l, 0) - l y + log(1 + e^-|l|).
+            let bce = ((logit.relu()? - (&logit * visible)?)?
+                + (logit.abs()?.neg()?.exp()? + 1.0)?.log()?)?
+            .mean_all()?;
+            let loss = (position_loss + bce)?;
+            match logits {
+                // Cross-entropy of channel 0's softmax against the cube's cell.
+                Some(logits) => {
+                    let log_p =
+                        candle_nn::ops::log_softmax(&logits.narrow(1, 0, 1)?.squeeze(1)?, 1)?;
+                    let at_cube = log_p.gather(&b.cube_cell, 1)?.broadcast_mul(&b.cube_seen)?;
+                    let seen = b.cube_seen.sum_all()?.to_scalar::<f32>()? as f64;
+                    let ce = (at_cube.sum_all()?.neg()? / seen.max(1.0))?;
+                    loss + (ce * KEYPOINT_LOSS_WEIGHT)?
+                }
+                None => Ok(loss),
+            }
+        };
+    let mut varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
-    let net = EncoderNet::new(vb, &meta)?;
+    let net = EncoderNet::new(vb, &meta, cfg.keypoint_initial_scale)?;
+    if let Some(init) = &cfg.init {
+        // Its keypoint scale is folded into its last convolution: the scale starts at 1.
+        let last = meta.channels.last().copied().unwrap_or(0);
+        varmap.set_one(
+            "keypoint_log_scale",
+            Tensor::zeros(last, DType::F32, &device)?,
+        )?;
+        for (name, shape, layer) in init.tensors() {
+            let rows = shape[0];
+            varmap.set_one(
+                format!("{name}.weight"),
+                Tensor::from_slice(&layer.weight, shape, &device)?,
+            )?;
+            varmap.set_one(
+                format!("{name}.bias"),
+                Tensor::from_slice(&layer.bias, rows, &device)?,
+            )?;
+        }
+    }
     let mut opt = candle_nn::AdamW::new(
         varmap.all_vars(),
         ParamsAdamW {
@@ -391,9 +636,9 @@ pub fn train_encoder(
     let evaluate = |rows: &[usize]| -> candle_core::Result<(f64, Vec<Vec<f32>>)> {
         let (mut sum, mut heads) = (0.0, Vec::with_capacity(rows.len()));
         for chunk in rows.chunks(256) {
-            let (x, y, mask, visible) = batch(chunk)?;
-            let (_, head) = net.forward(&x)?;
-            sum += loss_of(&head, &y, &mask, &visible)?.to_scalar::<f32>()? as f64
+            let b = batch(chunk)?;
+            let (_, head, logits) = net.forward(&b.x, &b.cells)?;
+            sum += loss_of(&head, logits.as_ref(), &b)?.to_scalar::<f32>()? as f64
                 * chunk.len() as f64;
             heads.extend(head.to_vec2::<f32>()?);
         }
@@ -407,9 +652,9 @@ pub fn train_encoder(
         order.shuffle(&mut rng);
         let (mut sum, mut batches) = (0.0, 0);
         for chunk in order.chunks(cfg.batch_size.max(1)) {
-            let (x, y, mask, visible) = batch(chunk)?;
-            let (_, head) = net.forward(&x)?;
-            let loss = loss_of(&head, &y, &mask, &visible)?;
+            let b = batch(chunk)?;
+            let (_, head, logits) = net.forward(&b.x, &b.cells)?;
+            let loss = loss_of(&head, logits.as_ref(), &b)?;
             opt.backward_step(&loss)?;
             sum += loss.to_scalar::<f32>()? as f64;
             batches += 1;
@@ -467,6 +712,7 @@ pub fn train_encoder(
         "batch_size": cfg.batch_size,
         "learning_rate": cfg.learning_rate,
         "seed": cfg.seed,
+        "init": cfg.init.as_ref().map(|e| e.meta.training.clone()),
         "figures": figures,
     });
     Ok((encoder, figures))
@@ -487,17 +733,42 @@ pub struct TrainEncoderArgs {
     learning_rate: f64,
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// keypoints (default: six convolutions, a spatial softmax per channel on the 16x16
+    /// map) or flatten (the paper's nine convolutions pooled to 2x2, flattened).
+    #[arg(long, default_value = "keypoints")]
+    readout: String,
+    /// The keypoint softmax's starting inverse temperature.
+    #[arg(long, default_value_t = KEYPOINT_INITIAL_SCALE)]
+    keypoint_scale: f64,
+    /// Go on training this encoder (its architecture and normalisation; `--readout` is
+    /// then ignored).
+    #[arg(long)]
+    init: Option<PathBuf>,
 }
 
 impl TrainEncoderArgs {
     pub fn run(self) -> anyhow::Result<()> {
         report::cli::warn_if_debug_build();
+        let (readout, channels, pool_after) = match self.readout.as_str() {
+            "keypoints" => (Readout::Keypoints, CHANNELS.to_vec(), POOL_AFTER.to_vec()),
+            "flatten" => (
+                Readout::Flatten,
+                PAPER_CHANNELS.to_vec(),
+                PAPER_POOL_AFTER.to_vec(),
+            ),
+            other => anyhow::bail!("--readout {other}: expected keypoints or flatten"),
+        };
         let set = ImageSet::load(&self.data)?;
         let cfg = EncoderTrainConfig {
             epochs: self.epochs,
             batch_size: self.batch_size,
             learning_rate: self.learning_rate,
             seed: self.seed,
+            readout,
+            channels,
+            pool_after,
+            keypoint_initial_scale: self.keypoint_scale,
+            init: self.init.as_deref().map(Encoder::load).transpose()?,
             ..Default::default()
         };
         let bar = indicatif::ProgressBar::new(self.epochs as u64);
