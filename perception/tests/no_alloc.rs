@@ -18,7 +18,7 @@ use shm_schema::{Channel, StackNames, open_channel};
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
 
-/// One test: the counting allocator is global, a second test thread would be counted too.
+/// One test, the encoder then the loop on this thread (the allocator counts per thread).
 #[test]
 fn the_encoder_and_the_loop_allocate_nothing() {
     encoding_frames_allocates_nothing();
