@@ -349,7 +349,7 @@ pub fn encode(encoder: &Encoder, data: &mut EncoderData, rgb: &[u8], depth_m: &[
                     data.embedding.copy_from_slice(&current[..len]);
                 }
                 Readout::Keypoints => {
-                    let (h, w) = (m.height / m.cell_size(), m.width / m.cell_size());
+                    let (h, w) = m.feature_map();
                     depth_cells(m, depth_m, &mut data.depth_nearest, &mut data.depth_has);
                     keypoints(
                         shape.out_channels,

@@ -92,11 +92,6 @@ impl TargetMemory {
             _ => Sighting::NotVisible,
         }
     }
-
-    /// Forgets the last sighting.
-    pub fn forget(&mut self) {
-        self.seen_at_ns = None;
-    }
 }
 
 #[cfg(test)]
