@@ -26,7 +26,7 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use iceoryx2::service::service_name::ServiceNameError;
 
 /// Version of the message layouts in [`messages`]; bump it with every layout change.
-pub const SCHEMA_VERSION: &str = "2";
+pub const SCHEMA_VERSION: &str = "3";
 /// Service attribute holding [`SCHEMA_VERSION`].
 pub const SCHEMA_VERSION_KEY: &str = "vocam.schema_version";
 
@@ -79,6 +79,24 @@ impl Channel {
         match self {
             Channel::Heartbeat => 8,
             _ => 2, // 2: a restarted process can publish while its dead predecessor is cleaned up
+        }
+    }
+
+    /// Messages a recording subscriber ([`ChannelPort::recording_subscriber`]) can hold
+    /// between two of its polls: about a second of the channel at its highest rate (1 kHz
+    /// states and commands, plans up to 500 Hz, frames and embeddings at 30 Hz), so a
+    /// recorder at normal priority that is kept off the CPU for a while loses nothing.
+    /// The publisher's shared memory grows with it (it holds every subscriber's buffer);
+    /// the loop processes' own subscribers keep buffers of one.
+    pub fn record_buffer(self) -> usize {
+        match self {
+            Channel::RobotState | Channel::TorqueCommand | Channel::Target => 1024,
+            Channel::Plan | Channel::PlanRefusal => 512,
+            Channel::Obstacles => 64,
+            // A frame is 112 KiB: 8 of them (a quarter second) per subscriber.
+            Channel::CameraFrame => 8,
+            Channel::ImageEmbedding => 32,
+            Channel::Heartbeat => 64,
         }
     }
 }
@@ -304,6 +322,7 @@ impl StackNames {
 pub struct ChannelPort<T: std::fmt::Debug + ZeroCopySend + 'static> {
     pub service: PortFactory<ipc::Service, T, ()>,
     pub name: String,
+    pub channel: Channel,
 }
 
 impl<T: std::fmt::Debug + ZeroCopySend + 'static> ChannelPort<T> {
@@ -318,9 +337,25 @@ impl<T: std::fmt::Debug + ZeroCopySend + 'static> ChannelPort<T> {
             })
     }
 
+    /// A 'latest value wins' subscriber: a buffer of one message.
     pub fn subscriber(&self) -> Result<Subscriber<ipc::Service, T, ()>, ChannelError> {
+        self.subscriber_with_buffer(1)
+    }
+
+    /// A subscriber that keeps every message up to the channel's
+    /// [`Channel::record_buffer`] between two receives (the recorder's; when its buffer is
+    /// full the oldest message is overwritten: the publisher never waits for it).
+    pub fn recording_subscriber(&self) -> Result<Subscriber<ipc::Service, T, ()>, ChannelError> {
+        self.subscriber_with_buffer(self.channel.record_buffer())
+    }
+
+    fn subscriber_with_buffer(
+        &self,
+        buffer: usize,
+    ) -> Result<Subscriber<ipc::Service, T, ()>, ChannelError> {
         self.service
             .subscriber_builder()
+            .buffer_size(buffer)
             .create()
             .map_err(|source| ChannelError::Subscriber {
                 service: self.name.clone(),
@@ -395,8 +430,9 @@ fn attribute_key() -> AttributeKey {
         .expect("constant key is valid")
 }
 
-/// Opens (or creates) `channel` of the stack with 'latest value wins' settings (buffer 1,
-/// history 1, safe overflow) and checks its schema version.
+/// Opens (or creates) `channel` of the stack with 'latest value wins' settings (history 1,
+/// safe overflow; subscribers keep one message, a recorder's keep more) and checks its
+/// schema version.
 pub fn open_channel<T: std::fmt::Debug + ZeroCopySend + 'static>(
     node: &Node<ipc::Service>,
     names: &StackNames,
@@ -423,14 +459,18 @@ pub fn open_with_version<T: std::fmt::Debug + ZeroCopySend + 'static>(
     let builder = || {
         node.service_builder(&service_name)
             .publish_subscribe::<T>()
-            .subscriber_max_buffer_size(1)
+            .subscriber_max_buffer_size(channel.record_buffer())
             .history_size(1)
             .enable_safe_overflow(true)
             .max_publishers(channel.max_publishers())
             .max_subscribers(8)
     };
     match builder().open_or_create_with_attributes(&verifier) {
-        Ok(service) => Ok(ChannelPort { service, name }),
+        Ok(service) => Ok(ChannelPort {
+            service,
+            name,
+            channel,
+        }),
         Err(PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
             PublishSubscribeOpenError::IncompatibleAttributes,
         )) => {

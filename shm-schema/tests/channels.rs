@@ -1,5 +1,6 @@
 //! The contract holds: old layouts are refused by version, other types by layout, stacks
-//! with other prefixes do not see each other, only the latest value is delivered, and large
+//! with other prefixes do not see each other, only the latest value is delivered (a
+//! recording subscriber gets every message up to its buffer), and large
 //! camera frames written in place arrive intact.
 
 use iceoryx2::port::update_connections::UpdateConnections;
@@ -100,6 +101,32 @@ fn latest_value_wins() {
     assert_eq!(late.receive().unwrap().expect("history").payload().seq, 9);
 }
 
+#[test]
+fn a_recording_subscriber_keeps_every_message_up_to_its_buffer_beside_a_latest_value_one() {
+    let names = stack("record");
+    let _cleanup = cleanup(&names);
+    let node = names.node().unwrap();
+    let channel = open_channel::<RobotState>(&node, &names, Channel::RobotState).unwrap();
+    let publisher = channel.publisher().unwrap();
+    let latest = channel.subscriber().unwrap();
+    let recording = channel.recording_subscriber().unwrap();
+    let buffer = Channel::RobotState.record_buffer() as u64;
+    // More than the buffer holds: the oldest are overwritten, the publisher never waits.
+    let sent = buffer + 10;
+    for seq in 0..sent {
+        publisher.send_copy(state(seq)).unwrap();
+    }
+    let mut seqs = Vec::new();
+    while let Some(sample) = recording.receive().unwrap() {
+        seqs.push(sample.payload().seq);
+    }
+    assert_eq!(seqs, (sent - buffer..sent).collect::<Vec<_>>());
+    assert_eq!(
+        latest.receive().unwrap().expect("a sample").payload().seq,
+        sent - 1
+    );
+    assert!(latest.receive().unwrap().is_none());
+}
 #[test]
 fn stacks_with_different_prefixes_do_not_see_each_other() {
     let a = stack("side_a");

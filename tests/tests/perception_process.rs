@@ -24,7 +24,7 @@ const PATIENCE: Duration = Duration::from_secs(60);
 
 /// The encoder's cube-position error bound for an unoccluded cube (m): the committed
 /// encoder's p95 on held-out unoccluded images (MODELS.md).
-const CUBE_ERROR_BOUND_M: f64 = 0.37;
+const CUBE_ERROR_BOUND_M: f64 = 0.22;
 /// Embeddings checked against the test's own encoding of their frame.
 const CHECKED: usize = 20;
 

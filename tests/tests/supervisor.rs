@@ -521,7 +521,7 @@ fn bad_stack_descriptions_are_refused_with_file_line_and_field() {
     assert!(StackSpec::from_toml(&text, path, &bin_dir).is_ok());
     for (from, to, expect) in [
         ("name = \"planner\"", "name = \"plannr\"", "no such program"),
-        ("cpu = 1", "cpu = 64", "process[0] ('plant-sim').cpu: 64"),
+        ("cpu = 1", "cpu = 64", "process[1] ('plant-sim').cpu: 64"),
         ("priority = 60", "priority = 150", "priority: 150"),
         (
             "restart = \"always\"",
@@ -641,7 +641,7 @@ fn after_a_crashed_run_the_next_starts_cleanly() {
         )
     };
     let pids_of = |events: &str| -> Vec<i32> {
-        ["plant-sim", "rt-controller", "planner"]
+        ["recorder", "plant-sim", "rt-controller", "planner"]
             .iter()
             .map(|p| last_pid(events, p))
             .collect()

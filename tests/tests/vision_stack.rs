@@ -28,7 +28,7 @@ use vocam_tests::{
 /// reaches 95% of its targets within.
 const REACH_BOUND_M: f64 = 0.02 + ENCODER_P95_M;
 /// The committed encoder's p95 cube-position error, unoccluded (MODELS.md).
-const ENCODER_P95_M: f64 = 0.37;
+const ENCODER_P95_M: f64 = 0.22;
 const GOAL: [f64; 3] = [0.6, -0.25, 0.45];
 /// Perception is killed at this simulated time (mid-reach) ...
 const KILL_AT_S: f64 = 0.25;

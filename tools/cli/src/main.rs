@@ -30,6 +30,7 @@ enum Command {
     Report(report::cli::ReportArgs),
     Status(supervisor::cli::StatusArgs),
     Kill(supervisor::cli::KillArgs),
+    Replay(recorder::replay::ReplayArgs),
     /// Train a network.
     #[command(subcommand)]
     Train(learning::train::TrainCommand),
@@ -80,6 +81,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Report(a) => a.run(),
         Command::Status(a) => a.run(),
         Command::Kill(a) => a.run(),
+        Command::Replay(a) => a.run(),
         Command::Train(c) => c.run(),
         Command::Bench(c) => c.run(),
     }

@@ -27,12 +27,21 @@ pub struct SuperviseArgs {
     /// The robot description for the run observer (flange position).
     #[arg(long, default_value = "assets/iiwa14.urdf")]
     urdf: PathBuf,
+    /// Leave the stack description's `recorder` process out (no run.mcap).
+    #[arg(long)]
+    no_record: bool,
 }
+
+/// The name of the recorder process in a stack description.
+pub const RECORDER: &str = "recorder";
 
 impl SuperviseArgs {
     pub fn run(self) -> anyhow::Result<()> {
         let bin_dir = bin_dir()?;
-        let spec = StackSpec::from_file(&self.config, &bin_dir)?;
+        let mut spec = StackSpec::from_file(&self.config, &bin_dir)?;
+        if self.no_record {
+            spec.processes.retain(|p| p.name != RECORDER);
+        }
         if let Some(d) = self.duration {
             anyhow::ensure!(d.is_finite() && d > 0.0, "--duration must be > 0 s");
         }

@@ -1,0 +1,458 @@
+//! The recorder process against a stack this test plays: every channel in the file with
+//! its schema, the stack's messages back bit for bit, missed messages counted, Foxglove's
+//! views decodable and right, and a recorder killed mid-run leaving a file readable up to
+//! its last flush (a restarted one starting a new file beside it); and a recorded lockstep
+//! run replayed (`vocam replay --pace lockstep`) into a fresh planner makes the same plans.
+
+use std::collections::BTreeMap;
+use std::ops::ControlFlow;
+use std::time::{Duration, Instant};
+
+use foxglove::Decode;
+use iceoryx2::prelude::*;
+use recorder::raw::{RawMessage, check_channel};
+use recorder::read::for_each_message;
+use recorder::recorder::raw_topic;
+use recorder::views::topic;
+use robot_model::Model;
+use shm_schema::messages::{CameraFrame, Heartbeat, JOINTS, Plan, RobotState, TargetMeasurement};
+use shm_schema::{Channel, StackNames, open_channel};
+use vocam_tests::{StackProcess, TempDir, asset, stack_names};
+
+fn state(seq: u64) -> RobotState {
+    RobotState {
+        seq,
+        sim_time_ns: seq * 1_000_000,
+        publish_time_ns: 1_000_000_000 + seq * 1_000_000,
+        q: std::array::from_fn(|j| 0.01 * seq as f64 + 0.1 * j as f64),
+        v: [0.25; JOINTS],
+        ..RobotState::default()
+    }
+}
+
+/// Waits for the recorder's heartbeat saying it has recorded `at_least` of the stack's
+/// messages, then for the heartbeat after it: the recorder flushes more often than it
+/// beats, so everything recorded by the first has been flushed by the second.
+fn wait_until_recorded_and_flushed(names: &StackNames, at_least: u64) {
+    let node = names.node().unwrap();
+    let beats = open_channel::<Heartbeat>(&node, names, Channel::Heartbeat)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    let give_up = Instant::now() + Duration::from_secs(60);
+    let mut recorded_at: Option<u64> = None;
+    loop {
+        assert!(
+            Instant::now() < give_up,
+            "the recorder did not record {at_least} messages"
+        );
+        while let Some(b) = beats.receive().unwrap() {
+            let b = b.payload();
+            match recorded_at {
+                None if b.cycles >= at_least => recorded_at = Some(b.seq),
+                Some(seq) if b.seq > seq => return,
+                _ => {}
+            }
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// The robot states of a recording, decoded, in file order.
+fn recorded_states(path: &std::path::Path) -> (Vec<RobotState>, recorder::read::ReadEnd) {
+    let mut states = Vec::new();
+    let end = for_each_message(path, |m| {
+        if m.topic == raw_topic(Channel::RobotState) {
+            check_channel::<RobotState>(m.topic, m.schema, m.metadata).unwrap();
+            let mut s = RobotState::default();
+            RobotState::decode_into(m.data, &mut s, m.topic).unwrap();
+            states.push(s);
+        }
+        ControlFlow::Continue(())
+    })
+    .unwrap();
+    (states, end)
+}
+
+#[test]
+fn every_channel_is_recorded_with_its_schema_and_a_killed_recorder_leaves_a_readable_file() {
+    let names = stack_names("recorder");
+    let dir = TempDir::new("recorder");
+    let run_dir = dir.path("rec");
+    let node = names.node().unwrap();
+    let states = open_channel::<RobotState>(&node, &names, Channel::RobotState)
+        .unwrap()
+        .publisher()
+        .unwrap();
+    let targets = open_channel::<TargetMeasurement>(&node, &names, Channel::Target)
+        .unwrap()
+        .publisher()
+        .unwrap();
+    let plans = open_channel::<Plan>(&node, &names, Channel::Plan)
+        .unwrap()
+        .publisher()
+        .unwrap();
+    let frames = open_channel::<CameraFrame>(&node, &names, Channel::CameraFrame)
+        .unwrap()
+        .publisher()
+        .unwrap();
+    let start = |names: &StackNames| {
+        StackProcess::start(
+            "recorder",
+            names,
+            &[
+                "--run-dir",
+                run_dir.to_str().unwrap(),
+                "--flush-ms",
+                "100",
+                "--poll-ms",
+                "2",
+            ],
+        )
+    };
+
+    // First recorder: a batch recorded and flushed, a second batch, then SIGKILL.
+    let mut first = start(&names);
+    vocam_tests::wait_for_heartbeats(&names, &["recorder"]);
+    for seq in 1..=300 {
+        states.send_copy(state(seq)).unwrap();
+    }
+    for seq in 1..=10 {
+        targets
+            .send_copy(TargetMeasurement {
+                seq,
+                publish_time_ns: 1_000_000_000 + seq * 30_000_000,
+                position: [0.5, 0.1 * seq as f64, 0.4],
+                orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
+                sim_time_ns: seq * 30_000_000,
+                source: 0,
+                _reserved: 0,
+            })
+            .unwrap();
+    }
+    let mut plan = Plan::from_accelerations(1, &state(0), 0.05, &[[0.0; JOINTS]; 3], 0);
+    plan.publish_time_ns = 1_200_000_000;
+    plan.knots = 3;
+    for k in 0..3 {
+        plan.q[k] = state(100 * k as u64).q;
+    }
+    plans.send_copy(plan).unwrap();
+    let mut sample = frames.loan_uninit().unwrap();
+    // SAFETY: placement_default initialises the whole frame in place.
+    unsafe { CameraFrame::placement_default(sample.payload_mut().as_mut_ptr()) };
+    let mut sample = unsafe { sample.assume_init() };
+    let frame = sample.payload_mut();
+    frame.seq = 1;
+    frame.publish_time_ns = 1_100_000_000;
+    (frame.width, frame.height) = (64, 64);
+    frame.camera_rotation = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+    for i in 0..64 * 64 {
+        frame.rgb[3 * i] = (i % 251) as u8;
+        frame.depth_m[i] = 1.0 + i as f32 * 1e-4;
+    }
+    sample.send().unwrap();
+    wait_until_recorded_and_flushed(&names, 300 + 10 + 1 + 1);
+    for seq in 301..=400 {
+        states.send_copy(state(seq)).unwrap();
+    }
+    first.child.kill().unwrap();
+    first.child.wait().unwrap();
+
+    let partial = run_dir.join("run.mcap.partial");
+    assert!(
+        !run_dir.join("run.mcap").exists(),
+        "a killed recorder's file has its final name"
+    );
+    let (seen, end) = recorded_states(&partial);
+    assert!(
+        end.cut_off.is_some(),
+        "a killed recorder's file reads as whole: {end:?}"
+    );
+    let seqs: Vec<u64> = seen.iter().map(|s| s.seq).collect();
+    assert!(
+        seqs.len() >= 300 && seqs[..300] == (1..=300).collect::<Vec<_>>()[..],
+        "the flushed batch is in the file in order: {} states, first {:?}",
+        seqs.len(),
+        &seqs[..seqs.len().min(5)]
+    );
+    assert!(
+        seen.iter()
+            .all(|s| s.q == state(s.seq).q && s.v == state(s.seq).v),
+        "states come back bit for bit"
+    );
+
+    // Second recorder, same run folder: a file of its own; seq 425 never published.
+    let mut second = start(&names);
+    vocam_tests::wait_for_heartbeats(&names, &["recorder"]);
+    for seq in (401..=450).filter(|&s| s != 425) {
+        states.send_copy(state(seq)).unwrap();
+    }
+    wait_until_recorded_and_flushed(&names, 49);
+    second.terminate();
+    let out = second.finish();
+    let path = run_dir.join("run-2.mcap");
+    assert!(path.exists(), "the restarted recorder's file: {out}");
+    assert!(!recorder::recording::partial_path(&path).exists());
+
+    // The summary (written by a clean stop) lists every channel with its schema.
+    let bytes = std::fs::read(&path).unwrap();
+    let summary = mcap::Summary::read(&bytes)
+        .unwrap()
+        .expect("a cleanly stopped recording has a summary");
+    let listed: BTreeMap<String, String> = summary
+        .channels
+        .values()
+        .map(|c| {
+            let schema = c.schema.as_ref().map_or("", |s| s.name.as_str());
+            (c.topic.clone(), schema.to_string())
+        })
+        .collect();
+    for channel in Channel::ALL {
+        assert!(
+            listed
+                .get(&raw_topic(channel))
+                .is_some_and(|s| s.starts_with("vocam.")),
+            "{} missing or without its schema: {listed:?}",
+            raw_topic(channel)
+        );
+    }
+    for (t, schema) in [
+        (topic::TRANSFORMS, "foxglove.FrameTransforms"),
+        (topic::JOINT_STATES, "foxglove.JointStates"),
+        (topic::TARGET, "foxglove.PoseInFrame"),
+        (topic::OBSTACLES, "foxglove.SceneUpdate"),
+        (topic::FLANGE_PATH, "foxglove.SceneUpdate"),
+        (topic::RGB, "foxglove.RawImage"),
+        (topic::DEPTH, "foxglove.RawImage"),
+    ] {
+        assert_eq!(listed.get(t).map(String::as_str), Some(schema), "{t}");
+    }
+    let summary_json: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run_dir.join("recorder-summary.json")).unwrap(),
+    )
+    .unwrap();
+    let state_tap = summary_json["counts"]["taps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["channel"] == "robot_state")
+        .unwrap()
+        .clone();
+    assert_eq!(
+        state_tap["missed"], 1,
+        "the unpublished seq 425: {state_tap}"
+    );
+    let (seen, end) = recorded_states(&path);
+    assert_eq!(end.cut_off, None);
+    assert_eq!(seen.last().map(|s| s.seq), Some(450));
+
+    // The first file's views: the link frames and joint states of a recorded state.
+    let model = Model::from_urdf_file(asset("iiwa14.urdf")).unwrap();
+    let (mut transforms, mut joints, mut images, mut paths) = (None, None, 0, None);
+    for_each_message(&partial, |m| {
+        match m.topic {
+            t if t == topic::TRANSFORMS && transforms.is_none() => {
+                let tf = foxglove::messages::FrameTransforms::decode(m.data).unwrap();
+                if tf.transforms.len() > 1 {
+                    transforms = Some(tf);
+                }
+            }
+            t if t == topic::JOINT_STATES && joints.is_none() => {
+                joints = Some(foxglove::messages::JointStates::decode(m.data).unwrap());
+            }
+            t if t == topic::RGB || t == topic::DEPTH => {
+                let image = foxglove::messages::RawImage::decode(m.data).unwrap();
+                assert_eq!((image.width, image.height), (64, 64));
+                let bytes_per_pixel = if t == topic::RGB { 3 } else { 4 };
+                assert_eq!(image.data.len(), 64 * 64 * bytes_per_pixel);
+                if t == topic::DEPTH {
+                    let d = f32::from_le_bytes(image.data[4..8].try_into().unwrap());
+                    assert_eq!(d, 1.0 + 1e-4);
+                }
+                images += 1;
+            }
+            t if t == topic::FLANGE_PATH => {
+                paths = Some(foxglove::messages::SceneUpdate::decode(m.data).unwrap());
+            }
+            _ => {}
+        }
+        ControlFlow::Continue(())
+    })
+    .unwrap();
+    let transforms = transforms.expect("link frames recorded");
+    let children: Vec<&str> = transforms
+        .transforms
+        .iter()
+        .map(|t| t.child_frame_id.as_str())
+        .collect();
+    for frame in &model.frames {
+        assert!(
+            children.contains(&frame.name.as_str()),
+            "{} not in {children:?}",
+            frame.name
+        );
+    }
+    let joints = joints.expect("joint states recorded");
+    let first_state = state(1);
+    let positions: Vec<f64> = joints.joints.iter().map(|j| j.position.unwrap()).collect();
+    assert_eq!(positions, first_state.q.to_vec());
+    assert_eq!(images, 2, "one RGB and one depth image");
+    // The plan's flange path: one point per knot, where the model puts the flange.
+    let update = paths.expect("the plan's flange path");
+    let points = &update.entities[0].lines[0].points;
+    assert_eq!(points.len(), 3);
+    for (k, p) in points.iter().enumerate() {
+        let flange = vocam_tests::flange(&model, &state(100 * k as u64).q);
+        assert_eq!([p.x, p.y, p.z], flange, "knot {k}");
+    }
+}
+
+/// A summary file of a process, as JSON.
+fn json(path: &std::path::Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn a_recorded_lockstep_run_replayed_into_a_fresh_planner_gives_the_same_plans_bit_for_bit() {
+    // Record a lockstep run of plant, controller and planner (two targets, so the plans
+    // change), then publish its states and targets into a fresh planner on another stack.
+    let names = stack_names("record-run");
+    let dir = TempDir::new("record-run");
+    let scenario = dir.path("scenario.toml");
+    std::fs::write(
+        &scenario,
+        "duration_s = 2.0\nseed = 4\ninterpolation = \"linear\"\n\
+         [[target]]\nt = 0.0\nposition = [0.55, -0.25, 0.45]\n\
+         [[target]]\nt = 2.0\nposition = [0.6, 0.15, 0.5]\n",
+    )
+    .unwrap();
+    let rec_dir = dir.path("rec");
+    let mut recorder = StackProcess::start(
+        "recorder",
+        &names,
+        &["--run-dir", rec_dir.to_str().unwrap(), "--poll-ms", "2"],
+    );
+    vocam_tests::wait_for_heartbeats(&names, &["recorder"]);
+    let planner_args = |run_dir: &std::path::Path| {
+        vec![
+            "--lockstep".to_string(),
+            "--rate-hz".into(),
+            "4".into(),
+            "--model".into(),
+            "models/qpnet-reach.safetensors".into(),
+            "--run-dir".into(),
+            run_dir.to_str().unwrap().into(),
+        ]
+    };
+    let args = planner_args(&dir.path("planner"));
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let mut planner = StackProcess::start("planner", &names, &args);
+    let mut controller = StackProcess::start(
+        "rt-controller",
+        &names,
+        &["--lockstep", "--lockstep-plan-period-s", "0.25"],
+    );
+    vocam_tests::wait_for_heartbeats(&names, &["recorder", "planner", "rt-controller"]);
+    let mut plant = StackProcess::start(
+        "plant-sim",
+        &names,
+        &[
+            "--lockstep",
+            "--no-camera",
+            "--scenario",
+            scenario.to_str().unwrap(),
+            "--max-steps",
+            "2000",
+        ],
+    );
+    plant.finish();
+    planner.terminate();
+    planner.finish();
+    controller.terminate();
+    controller.finish();
+    recorder.terminate();
+    recorder.finish();
+    let recorded_plans = json(&dir.path("planner").join("planner-summary.json"))["plans"]
+        .as_u64()
+        .unwrap();
+    assert!(
+        recorded_plans >= 8,
+        "{recorded_plans} plans in the recorded run"
+    );
+    let summary = json(&rec_dir.join("recorder-summary.json"));
+    for tap in summary["counts"]["taps"].as_array().unwrap() {
+        assert_eq!(tap["missed"], 0, "the recorder missed messages: {tap}");
+    }
+
+    // The replay: a fresh lockstep planner, the recorded states and targets.
+    let fresh = names.beside("replayed");
+    let args = planner_args(&dir.path("fresh-planner"));
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let mut fresh_planner = StackProcess::start("planner", &fresh, &args);
+    vocam_tests::wait_for_heartbeats(&fresh, &["planner"]);
+    let recording = rec_dir.join("run.mcap");
+    let mut replay = StackProcess::start_raw(
+        "vocam",
+        &fresh,
+        &[
+            "replay",
+            recording.to_str().unwrap(),
+            "--prefix",
+            &fresh.prefix,
+            "--root",
+            &fresh.root,
+            "--channels",
+            "robot_state,target,obstacles",
+            "--pace",
+            "lockstep",
+            "--expect-same-plans",
+        ],
+    );
+    let out = replay.finish();
+    let line = out
+        .lines()
+        .find(|l| l.contains("plans the same bit for bit"))
+        .unwrap_or_else(|| panic!("no comparison in:\n{out}"));
+    // `--expect-same-plans` made the replay fail otherwise; the line says how many.
+    let numbers: Vec<u64> = line
+        .split(|c: char| !c.is_ascii_digit())
+        .filter_map(|w| w.parse().ok())
+        .collect();
+    let (states, answered, same) = (numbers[0], numbers[1], numbers[2]);
+    assert!(
+        states >= recorded_plans && answered == states && same == states,
+        "{line} ({recorded_plans} plans published in the recorded run)"
+    );
+    fresh_planner.terminate();
+    fresh_planner.finish();
+
+    // The comparison can fail: without the targets, a fresh planner answers otherwise.
+    let blind = names.beside("blind");
+    let args = planner_args(&dir.path("blind-planner"));
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let mut blind_planner = StackProcess::start("planner", &blind, &args);
+    vocam_tests::wait_for_heartbeats(&blind, &["planner"]);
+    let replay = std::process::Command::new(vocam_tests::binary("vocam"))
+        .current_dir(vocam_tests::repo())
+        .args([
+            "replay",
+            recording.to_str().unwrap(),
+            "--prefix",
+            &blind.prefix,
+            "--channels",
+            "robot_state",
+            "--pace",
+            "lockstep",
+            "--expect-same-plans",
+        ])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&replay.stderr).to_string()
+        + &String::from_utf8_lossy(&replay.stdout);
+    assert!(
+        !replay.status.success() && text.contains("did not make the recorded plans"),
+        "a replay without targets passed:\n{text}"
+    );
+    blind_planner.terminate();
+    blind_planner.finish();
+}

@@ -1,0 +1,18 @@
+//! recorder: a run of the stack into an MCAP file, and reading it back.
+//!
+//! - [`raw`]: the stack's own messages as a recording holds them (bytes + schema version);
+//! - [`views`]: the same messages as Foxglove's well-known types (link frames, joint
+//!   states, target, obstacles, plan path, images);
+//! - [`recording`]: the MCAP file being written (chunked, flushed, renamed when done);
+//! - [`recorder`]: every channel of a stack into a recording, poll by poll;
+//! - [`process`]: the `recorder` process of the supervised stack;
+//! - [`read`]: a recording read front to back, whole or cut off;
+//! - [`replay`]: `vocam replay`, a recording published again into a stack.
+
+pub mod process;
+pub mod raw;
+pub mod read;
+pub mod recorder;
+pub mod recording;
+pub mod replay;
+pub mod views;
