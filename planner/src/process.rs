@@ -210,18 +210,7 @@ pub fn run(
             .spawn_scoped(s, move || loop_thread(options, step, memory_lock, link))
             .map_err(PlannerProcessError::Spawn)?;
         let mut grants: Option<RealtimeGrants> = None;
-        let mut hb = Heartbeat {
-            seq: 0,
-            publish_time_ns: 0,
-            pid: std::process::id(),
-            mode: command_mode::HOLD,
-            cycles: 0,
-            overruns: 0,
-            loop_passes: 0,
-            flags: 0,
-            _reserved: 0,
-            process: Heartbeat::encode_process_name("planner"),
-        };
+        let mut hb = Heartbeat::of_this_process("planner", command_mode::HOLD);
         let mut logged = [0u64; SKIP_REASONS.len()];
         let mut next_second = 0;
         let mut heartbeat_errors = 0;

@@ -222,26 +222,17 @@ pub fn run(
             None
         };
 
-        let mut hb = Heartbeat {
-            seq: 0,
-            publish_time_ns: 0,
-            pid: std::process::id(),
-            mode: if options.lockstep {
+        let mut hb = Heartbeat::of_this_process(
+            "plant-sim",
+            if options.lockstep {
                 heartbeat_mode::LOCKSTEP
             } else {
                 heartbeat_mode::REAL_TIME
             },
-            cycles: 0,
-            overruns: 0,
-            loop_passes: 0,
-            flags: if options.lockstep {
-                heartbeat_flags::LOCKSTEP
-            } else {
-                0
-            },
-            _reserved: 0,
-            process: Heartbeat::encode_process_name("plant-sim"),
-        };
+        );
+        if options.lockstep {
+            hb.flags = heartbeat_flags::LOCKSTEP;
+        }
         let mut next_heartbeat = 0;
         let mut heartbeat_errors = 0;
         let mut missed_logged = 0;

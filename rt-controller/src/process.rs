@@ -224,18 +224,7 @@ pub fn run(
             .map_err(ControllerProcessError::Spawn)?;
 
         let mut grants = None;
-        let mut hb = Heartbeat {
-            seq: 0,
-            publish_time_ns: 0,
-            pid: std::process::id(),
-            mode: command_mode::HOLD,
-            cycles: 0,
-            overruns: 0,
-            loop_passes: 0,
-            flags: 0,
-            _reserved: 0,
-            process: Heartbeat::encode_process_name("rt-controller"),
-        };
+        let mut hb = Heartbeat::of_this_process("rt-controller", command_mode::HOLD);
         let mut next_heartbeat = 0;
         let mut heartbeat_errors = 0;
         let mut events_file = events_file;

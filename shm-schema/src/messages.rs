@@ -365,6 +365,22 @@ pub mod heartbeat_flags {
 }
 
 impl Heartbeat {
+    /// The first heartbeat of this process, `name`, in `mode`: nothing counted yet.
+    pub fn of_this_process(name: &str, mode: u32) -> Self {
+        Self {
+            seq: 0,
+            publish_time_ns: 0,
+            pid: std::process::id(),
+            mode,
+            cycles: 0,
+            overruns: 0,
+            loop_passes: 0,
+            flags: 0,
+            _reserved: 0,
+            process: Self::encode_process_name(name),
+        }
+    }
+
     /// A process name as the heartbeat carries it (UTF-8, cut at [`PROCESS_NAME_MAX`] bytes
     /// on a character boundary, zero padded).
     pub fn encode_process_name(name: &str) -> [u8; PROCESS_NAME_MAX] {

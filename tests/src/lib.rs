@@ -1,7 +1,7 @@
 //! Integration tests of vocam that run several crates and processes together; this library
 //! holds what those tests share: paths, the stack's binaries, a guard for a running
-//! process that cleans up after it, the wait for processes' heartbeats, and the flange's
-//! distance from a point.
+//! process that cleans up after it, the wait for processes' heartbeats, the lockstep
+//! planner and controller, and the flange's distance from a point.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -235,4 +235,32 @@ pub fn flange(model: &robot_model::Model, q: &[f64]) -> [f64; 3] {
 
 pub fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
     (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt()
+}
+
+/// The lockstep planner: the committed reaching network, 4 plans per simulated second (one
+/// per plan horizon), its files in `run_dir` if given.
+pub fn start_lockstep_planner(names: &StackNames, run_dir: Option<&Path>) -> StackProcess {
+    let mut args = vec![
+        "--lockstep".to_string(),
+        "--rate-hz".into(),
+        "4".into(),
+        "--model".into(),
+        "models/qpnet-reach.safetensors".into(),
+    ];
+    if let Some(dir) = run_dir {
+        args.extend(["--run-dir".into(), dir.display().to_string()]);
+    }
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    StackProcess::start("planner", names, &args)
+}
+
+/// The lockstep controller that waits at each planning state of
+/// [`start_lockstep_planner`] for its plan: with a lockstep plant, a run is the same
+/// whatever the machine's speed.
+pub fn start_lockstep_controller(names: &StackNames) -> StackProcess {
+    StackProcess::start(
+        "rt-controller",
+        names,
+        &["--lockstep", "--lockstep-plan-period-s", "0.25"],
+    )
 }

@@ -333,25 +333,8 @@ fn a_recorded_lockstep_run_replayed_into_a_fresh_planner_gives_the_same_plans_bi
         &["--run-dir", rec_dir.to_str().unwrap(), "--poll-ms", "2"],
     );
     vocam_tests::wait_for_heartbeats(&names, &["recorder"]);
-    let planner_args = |run_dir: &std::path::Path| {
-        vec![
-            "--lockstep".to_string(),
-            "--rate-hz".into(),
-            "4".into(),
-            "--model".into(),
-            "models/qpnet-reach.safetensors".into(),
-            "--run-dir".into(),
-            run_dir.to_str().unwrap().into(),
-        ]
-    };
-    let args = planner_args(&dir.path("planner"));
-    let args: Vec<&str> = args.iter().map(String::as_str).collect();
-    let mut planner = StackProcess::start("planner", &names, &args);
-    let mut controller = StackProcess::start(
-        "rt-controller",
-        &names,
-        &["--lockstep", "--lockstep-plan-period-s", "0.25"],
-    );
+    let mut planner = vocam_tests::start_lockstep_planner(&names, Some(&dir.path("planner")));
+    let mut controller = vocam_tests::start_lockstep_controller(&names);
     vocam_tests::wait_for_heartbeats(&names, &["recorder", "planner", "rt-controller"]);
     let mut plant = StackProcess::start(
         "plant-sim",
@@ -386,9 +369,8 @@ fn a_recorded_lockstep_run_replayed_into_a_fresh_planner_gives_the_same_plans_bi
 
     // The replay: a fresh lockstep planner, the recorded states and targets.
     let fresh = names.beside("replayed");
-    let args = planner_args(&dir.path("fresh-planner"));
-    let args: Vec<&str> = args.iter().map(String::as_str).collect();
-    let mut fresh_planner = StackProcess::start("planner", &fresh, &args);
+    let mut fresh_planner =
+        vocam_tests::start_lockstep_planner(&fresh, Some(&dir.path("fresh-planner")));
     vocam_tests::wait_for_heartbeats(&fresh, &["planner"]);
     let recording = rec_dir.join("run.mcap");
     let mut replay = StackProcess::start_raw(
@@ -428,9 +410,7 @@ fn a_recorded_lockstep_run_replayed_into_a_fresh_planner_gives_the_same_plans_bi
 
     // The comparison can fail: without the targets, a fresh planner answers otherwise.
     let blind = names.beside("blind");
-    let args = planner_args(&dir.path("blind-planner"));
-    let args: Vec<&str> = args.iter().map(String::as_str).collect();
-    let mut blind_planner = StackProcess::start("planner", &blind, &args);
+    let mut blind_planner = vocam_tests::start_lockstep_planner(&blind, None);
     vocam_tests::wait_for_heartbeats(&blind, &["planner"]);
     let replay = std::process::Command::new(vocam_tests::binary("vocam"))
         .current_dir(vocam_tests::repo())

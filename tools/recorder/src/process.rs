@@ -104,18 +104,7 @@ pub fn run(
         recorder.recording_path().display(),
         options.flush_period.as_millis()
     ));
-    let mut hb = Heartbeat {
-        seq: 0,
-        publish_time_ns: 0,
-        pid: std::process::id(),
-        mode: command_mode::TRACK,
-        cycles: 0,
-        overruns: 0,
-        loop_passes: 0,
-        flags: 0,
-        _reserved: 0,
-        process: Heartbeat::encode_process_name("recorder"),
-    };
+    let mut hb = Heartbeat::of_this_process("recorder", command_mode::TRACK);
     let start = monotonic_ns();
     let end = options
         .max_seconds

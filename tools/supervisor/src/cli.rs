@@ -30,6 +30,10 @@ pub struct SuperviseArgs {
     /// Leave the stack description's `recorder` process out (no run.mcap).
     #[arg(long)]
     no_record: bool,
+    /// Start the processes marked `only_with = "view"`: the live view (its address is in
+    /// the stack description and in <run>/view/view.json).
+    #[arg(long)]
+    view: bool,
 }
 
 /// The name of the recorder process in a stack description.
@@ -42,6 +46,7 @@ impl SuperviseArgs {
         if self.no_record {
             spec.processes.retain(|p| p.name != RECORDER);
         }
+        spec.select(if self.view { &["view"] } else { &[] });
         if let Some(d) = self.duration {
             anyhow::ensure!(d.is_finite() && d > 0.0, "--duration must be > 0 s");
         }
@@ -98,7 +103,8 @@ impl SoakArgs {
             "--mean-interval-s must be >= 1"
         );
         let bin_dir = bin_dir()?;
-        let spec = StackSpec::from_file(&self.config, &bin_dir)?;
+        let mut spec = StackSpec::from_file(&self.config, &bin_dir)?;
+        spec.select(&[]);
         if self.print_schedule {
             let names: Vec<&str> = spec.processes.iter().map(|p| p.name.as_str()).collect();
             println!("| kill | at (s after all processes up) | process |\n|---:|---:|---|");

@@ -62,7 +62,14 @@ pub struct ProcessSpec {
     /// A clean exit of this process ends the run.
     #[serde(default)]
     pub ends_run: bool,
+    /// Started only when `vocam supervise` is given this flag ([`OPTIONAL_FLAGS`]; e.g.
+    /// the live view with `--view`).
+    #[serde(default)]
+    pub only_with: Option<String>,
 }
+
+/// The flags of `vocam supervise` a process can be started with only (`only_with`).
+pub const OPTIONAL_FLAGS: [&str; 1] = ["view"];
 
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -135,6 +142,14 @@ impl StackSpec {
                     format!("{priority}: must be 0..=99"),
                 ));
             }
+            if let Some(flag) = &p.only_with
+                && !OPTIONAL_FLAGS.contains(&flag.as_str())
+            {
+                return Err(bad(
+                    field("only_with"),
+                    format!("'{flag}': not a flag of vocam supervise ({OPTIONAL_FLAGS:?})"),
+                ));
+            }
             if !(p.window_s.is_finite() && p.window_s > 0.0) {
                 return Err(bad(
                     field("window_s"),
@@ -158,6 +173,13 @@ impl StackSpec {
             }
         }
         Ok(spec)
+    }
+
+    /// Keeps the processes to start with `flags` given: those without `only_with`, and
+    /// those whose `only_with` is among `flags`.
+    pub fn select(&mut self, flags: &[&str]) {
+        self.processes
+            .retain(|p| p.only_with.as_deref().is_none_or(|f| flags.contains(&f)));
     }
 }
 
