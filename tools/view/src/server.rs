@@ -202,7 +202,7 @@ mod tests {
             "/../etc/passwd",
             "/vendor/three/../../x",
             "//etc/passwd",
-            "/a/./b",
+            "/a/../../b",
         ] {
             assert_eq!(files.resolve(bad), None, "{bad}");
         }
