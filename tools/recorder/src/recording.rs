@@ -72,6 +72,14 @@ pub struct Recording {
     buffer: Vec<u8>,
 }
 
+/// The error of a failed write to the file at `path`.
+fn write_error(path: &Path) -> impl FnOnce(mcap::McapError) -> RecordingError + '_ {
+    move |source| RecordingError::Write {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
 /// The path a recording in progress is written to.
 pub fn partial_path(path: &Path) -> PathBuf {
     let mut name = path.as_os_str().to_owned();
@@ -93,10 +101,7 @@ impl Recording {
             .library(concat!("vocam recorder ", env!("CARGO_PKG_VERSION")))
             .chunk_size(Some(1 << 20))
             .create(BufWriter::with_capacity(1 << 20, file))
-            .map_err(|source| RecordingError::Write {
-                path: partial.clone(),
-                source,
-            })?;
+            .map_err(write_error(&partial))?;
         Ok(Self {
             writer,
             partial,
@@ -121,17 +126,11 @@ impl Recording {
         let schema_id = self
             .writer
             .add_schema(schema.0, schema.1, schema.2)
-            .map_err(|source| RecordingError::Write {
-                path: self.partial.clone(),
-                source,
-            })?;
+            .map_err(write_error(&self.partial))?;
         let id = self
             .writer
             .add_channel(schema_id, topic, message_encoding, metadata)
-            .map_err(|source| RecordingError::Write {
-                path: self.partial.clone(),
-                source,
-            })?;
+            .map_err(write_error(&self.partial))?;
         self.channels.push(ChannelCount {
             topic: topic.into(),
             schema: schema.0.into(),
@@ -188,10 +187,7 @@ impl Recording {
         };
         self.writer
             .write_to_known_channel(&header, bytes)
-            .map_err(|source| RecordingError::Write {
-                path: self.partial.clone(),
-                source,
-            })
+            .map_err(write_error(&self.partial))
     }
 
     /// Writes a stack message `T` on its raw channel.
@@ -201,12 +197,10 @@ impl Recording {
         log_time_ns: u64,
         message: &T,
     ) -> Result<(), RecordingError> {
-        let mut buffer = std::mem::take(&mut self.buffer);
-        buffer.clear();
-        message.encode(&mut buffer);
-        let written = self.write_bytes(channel, log_time_ns, message.publish_time_ns(), &buffer);
-        self.buffer = buffer;
-        written
+        self.encode_and_write(channel, log_time_ns, message.publish_time_ns(), |buffer| {
+            message.encode(buffer);
+            Ok(())
+        })
     }
 
     /// Writes a Foxglove message.
@@ -216,17 +210,29 @@ impl Recording {
         log_time_ns: u64,
         message: &M,
     ) -> Result<(), RecordingError> {
+        self.encode_and_write(channel, log_time_ns, log_time_ns, |buffer| {
+            message.encode(buffer).map_err(|e| e.to_string())
+        })
+    }
+
+    /// Encodes a message into the reused buffer with `encode` (its error: why not), then
+    /// writes it.
+    fn encode_and_write(
+        &mut self,
+        channel: ChannelId,
+        log_time_ns: u64,
+        publish_time_ns: u64,
+        encode: impl FnOnce(&mut Vec<u8>) -> Result<(), String>,
+    ) -> Result<(), RecordingError> {
         let mut buffer = std::mem::take(&mut self.buffer);
         buffer.clear();
-        let encoded = message
-            .encode(&mut buffer)
-            .map_err(|e| RecordingError::Encode {
+        let written = encode(&mut buffer)
+            .map_err(|message| RecordingError::Encode {
                 path: self.partial.clone(),
                 schema: self.channels[channel.index].schema.clone(),
-                message: e.to_string(),
-            });
-        let written =
-            encoded.and_then(|()| self.write_bytes(channel, log_time_ns, log_time_ns, &buffer));
+                message,
+            })
+            .and_then(|()| self.write_bytes(channel, log_time_ns, publish_time_ns, &buffer));
         self.buffer = buffer;
         written
     }
@@ -234,10 +240,7 @@ impl Recording {
     /// Ends the chunk in progress and hands everything to the OS: a recorder killed after
     /// this leaves a file readable up to here.
     pub fn flush(&mut self) -> Result<(), RecordingError> {
-        self.writer.flush().map_err(|source| RecordingError::Write {
-            path: self.partial.clone(),
-            source,
-        })
+        self.writer.flush().map_err(write_error(&self.partial))
     }
 
     pub fn counts(&self) -> &[ChannelCount] {
@@ -246,12 +249,7 @@ impl Recording {
 
     /// Writes the summary and index and renames the file to its final name.
     pub fn finish(mut self) -> Result<(PathBuf, Vec<ChannelCount>), RecordingError> {
-        self.writer
-            .finish()
-            .map_err(|source| RecordingError::Write {
-                path: self.partial.clone(),
-                source,
-            })?;
+        self.writer.finish().map_err(write_error(&self.partial))?;
         let mut file = self.writer.into_inner();
         std::io::Write::flush(&mut file).map_err(|source| RecordingError::Create {
             path: self.partial.clone(),
