@@ -28,6 +28,11 @@ struct Args {
     /// The plant runs in lockstep (frame ages on the wall clock are not checked).
     #[arg(long)]
     lockstep: bool,
+    /// The frames come over a link from another host, whose clock is not this one's: their
+    /// age is not checked here (the planner, on the camera's host, checks the embedding's
+    /// frame time on that host's clock).
+    #[arg(long)]
+    foreign_clock: bool,
     /// Stop after this many embeddings.
     #[arg(long)]
     max_embeddings: Option<u64>,
@@ -74,6 +79,7 @@ fn run_main() -> anyhow::Result<()> {
         config,
         names: StackNames::new(args.prefix.clone(), args.root.clone()),
         lockstep: args.lockstep,
+        foreign_clock: args.foreign_clock,
         max_embeddings: args.max_embeddings,
         run_dir: args.run_dir.clone(),
     };

@@ -150,6 +150,9 @@ pub struct PerceptionLoop {
     /// Frame ages on the wall clock are not checked (a lockstep plant's frames come when
     /// its simulation gets there, not at their rate).
     lockstep: bool,
+    /// The frames' publication times are another host's monotonic clock (see
+    /// [`PerceptionLoop::with_foreign_clock`]).
+    foreign_clock: bool,
     last_frame_seq: Option<u64>,
     /// When the newest frame that passed its checks was taken (0: none yet).
     last_valid_ns: u64,
@@ -177,6 +180,7 @@ impl PerceptionLoop {
                 config.remember_hidden_ns(),
             ),
             lockstep,
+            foreign_clock: false,
             last_frame_seq: None,
             last_valid_ns: 0,
             embedding: ImageEmbedding {
@@ -196,6 +200,14 @@ impl PerceptionLoop {
             backoff: PollBackoff::new(),
             faults: TransferFaults::new(TRANSFER_GIVE_UP_NS),
         }
+    }
+
+    /// The frames come from another host (over the Zenoh link), whose monotonic clock is
+    /// not comparable with this one's: a frame's age is not judged here. The planner, on
+    /// the camera's host, refuses embeddings whose frame is too old on that host's clock.
+    pub fn with_foreign_clock(mut self) -> Self {
+        self.foreign_clock = true;
+        self
     }
 
     /// Embeddings published so far.
@@ -310,7 +322,7 @@ impl PerceptionLoop {
 
     /// `Err(reason)` ([`SKIP_REASONS`] index) for a frame the encoder must not see.
     fn check(&self, frame: &CameraFrame, age_ns: u64) -> Result<(), usize> {
-        if !self.lockstep && age_ns > self.max_frame_age_ns {
+        if !self.lockstep && !self.foreign_clock && age_ns > self.max_frame_age_ns {
             return Err(TOO_OLD);
         }
         if frame.pixel_format != pixel_format::RGB8_DEPTH_F32 {

@@ -40,6 +40,8 @@ pub struct PerceptionOptions {
     pub names: StackNames,
     /// The plant runs in lockstep: frame ages on the wall clock are not checked.
     pub lockstep: bool,
+    /// The frames' publication times are another host's clock: not checked here.
+    pub foreign_clock: bool,
     /// Stop after this many embeddings.
     pub max_embeddings: Option<u64>,
     /// Folder for the interval log, the event log and the summary.
@@ -289,6 +291,9 @@ fn loop_thread(
     let node = options.names.node()?;
     let ports = PerceptionPorts::open(&node, &options.names)?;
     let mut perception = PerceptionLoop::new(encoder, ports, &options.config, options.lockstep);
+    if options.foreign_clock {
+        perception = perception.with_foreign_clock();
+    }
     while !link.stop.load(Ordering::Relaxed)
         && options
             .max_embeddings

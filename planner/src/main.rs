@@ -38,6 +38,11 @@ struct Args {
     /// Plan on the simulated clock of a lockstep plant.
     #[arg(long)]
     lockstep: bool,
+    /// The measurements come over a link from another host, whose clock is not this
+    /// one's: a goal's age is judged on the plant's simulated clock (against the newest
+    /// state), and a state's delay on the way is left to the controller's plan-age limit.
+    #[arg(long)]
+    foreign_clock: bool,
     /// Stop after this many plans.
     #[arg(long)]
     max_plans: Option<u64>,
@@ -109,6 +114,7 @@ fn run_main() -> anyhow::Result<()> {
         config,
         names: StackNames::new(args.prefix.clone(), args.root.clone()),
         lockstep: args.lockstep,
+        foreign_clock: args.foreign_clock,
         max_plans: args.max_plans,
         run_dir: args.run_dir.clone(),
     };

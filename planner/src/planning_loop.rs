@@ -239,6 +239,11 @@ pub struct PlanningLoop {
     max_goal_age_ns: u64,
     period_ns: Option<u64>,
     lockstep: bool,
+    /// The measurements' publication times are another host's monotonic clock.
+    foreign_clock: bool,
+    /// When (this host's clock) the newest state arrived: with a foreign clock, its age
+    /// here is judged from that.
+    state_arrived_ns: u64,
     clock: Option<LoopClock>,
     state: Option<RobotState>,
     target: Option<TargetMeasurement>,
@@ -276,6 +281,8 @@ impl PlanningLoop {
             max_goal_age_ns: (config.limits.max_measurement_age_ms * 1e6) as u64,
             period_ns,
             lockstep,
+            foreign_clock: false,
+            state_arrived_ns: 0,
             clock: period_ns.filter(|_| !lockstep).map(LoopClock::new),
             state: None,
             target: None,
@@ -292,6 +299,17 @@ impl PlanningLoop {
             backoff: PollBackoff::new(),
             faults: TransferFaults::new(TRANSFER_GIVE_UP_NS),
         }
+    }
+
+    /// The measurements come from another host (over the Zenoh link), whose monotonic clock
+    /// is not comparable with this one's: a goal's age is judged on the plant's simulated
+    /// clock against the newest state (as in lockstep), and the state's age from its
+    /// arrival here (a dead plant or link stops the plans; the way over is not counted).
+    /// The controller refuses plans whose state is too old when they reach it
+    /// (`watchdog.max_plan_age_ms`, on the plant's clock), which covers both ways.
+    pub fn with_foreign_clock(mut self) -> Self {
+        self.foreign_clock = true;
+        self
     }
 
     /// Lockstep vision: the plant renders a frame every `period_ns` of simulated time
@@ -442,8 +460,13 @@ impl PlanningLoop {
         };
         self.last_target_seq = Some(goal_seq);
         // The state's age counts on the wall clock only: in lockstep the controller waits
-        // for the plan of this very state.
-        let state_age = started.saturating_sub(s.publish_time_ns);
+        // for the plan of this very state. Another host's publication time means nothing
+        // here: then the age since it arrived.
+        let state_age = if self.foreign_clock {
+            started.saturating_sub(self.state_arrived_ns)
+        } else {
+            started.saturating_sub(s.publish_time_ns)
+        };
         if !self.lockstep && state_age > self.max_state_age_ns {
             return Some(STALE_STATE);
         }
@@ -530,9 +553,10 @@ impl PlanningLoop {
 
     /// The age of a measurement at `started`: on the wall clock from its publication, or in
     /// lockstep on the simulated clock (which stands still while the planner computes), so
-    /// a lockstep run's refusals do not depend on the processes' speeds.
+    /// a lockstep run's refusals do not depend on the processes' speeds; with a foreign
+    /// clock also on the simulated clock (the publication time is another host's).
     fn age(&self, s: &RobotState, started: u64, publish_ns: u64, sim_ns: u64) -> u64 {
-        if self.lockstep {
+        if self.lockstep || self.foreign_clock {
             s.sim_time_ns.saturating_sub(sim_ns)
         } else {
             started.saturating_sub(publish_ns)
@@ -581,7 +605,11 @@ impl PlanningLoop {
     /// Takes the newest of each input channel.
     fn receive(&mut self) {
         let ports = &self.ports;
+        let before = self.state.map(|s| (s.seq, s.sim_time_ns));
         let states = receive_newest(&ports.states, Channel::RobotState, &mut self.state);
+        if self.state.map(|s| (s.seq, s.sim_time_ns)) != before {
+            self.state_arrived_ns = monotonic_ns();
+        }
         let targets = receive_newest(&ports.targets, Channel::Target, &mut self.target);
         let obstacles = receive_newest(&ports.obstacles, Channel::Obstacles, &mut self.obstacles);
         self.faults.absorb(states);

@@ -43,6 +43,9 @@ pub struct PlannerOptions {
     /// Plan on the simulated clock of a lockstep plant (every 1/rate of simulated time,
     /// or every new measurement) instead of the wall clock.
     pub lockstep: bool,
+    /// The measurements' publication times are another host's clock (see
+    /// [`PlanningLoop::with_foreign_clock`]).
+    pub foreign_clock: bool,
     /// Stop after this many published plans.
     pub max_plans: Option<u64>,
     /// Folder for the interval log and the summary.
@@ -334,6 +337,9 @@ fn loop_thread(
     let node = options.names.node()?;
     let ports = PlannerPorts::open_for(&node, &options.names, config.goal_source)?;
     let mut planning = PlanningLoop::new(step, ports, config, options.lockstep);
+    if options.foreign_clock {
+        planning = planning.with_foreign_clock();
+    }
     if options.lockstep && config.goal_source == GoalSource::Vision {
         planning = planning.with_camera_period(config.camera_period_ns()?);
     }

@@ -109,6 +109,10 @@ impl HoldSettings {
 #[serde(deny_unknown_fields)]
 pub struct Watchdog {
     pub plan_grace_cycles: u64,
+    /// A new plan made from a state older than this (on the plant's clock, when the plan
+    /// arrives) is refused: a slow planner or link must end in the hold, not in tracking
+    /// a plan for where the arm was.
+    pub max_plan_age_ms: f64,
     pub state_stale_cycles: u64,
     pub blend_cycles: u64,
     pub max_torque_step: [f64; JOINTS],
@@ -223,6 +227,13 @@ impl ControllerConfig {
             return Err(invalid(
                 "watchdog.max_torque_step",
                 format!("{:?}", w.max_torque_step),
+                "must be finite and > 0",
+            ));
+        }
+        if !(w.max_plan_age_ms.is_finite() && w.max_plan_age_ms > 0.0) {
+            return Err(invalid(
+                "watchdog.max_plan_age_ms",
+                w.max_plan_age_ms.to_string(),
                 "must be finite and > 0",
             ));
         }

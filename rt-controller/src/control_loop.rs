@@ -31,7 +31,7 @@ use shm_schema::{
 use crate::controller::{Controller, ControllerEvent};
 
 /// The controller's timing metrics (ns), in the order of a sample.
-pub const CONTROLLER_METRICS: [&str; 5] = [
+pub const CONTROLLER_METRICS: [&str; 6] = [
     // How late after its deadline a cycle started (a state-triggered cycle: after the
     // state's publication).
     "wake_latency",
@@ -43,12 +43,17 @@ pub const CONTROLLER_METRICS: [&str; 5] = [
     "state_age",
     // Age of a new plan when the controller first takes it (publication to cycle start).
     "plan_age",
+    // From the measurement a new plan's goal came from (the target's or the camera
+    // frame's publication, on this host's clock) to the cycle that first takes it:
+    // measurement-to-plan as the arm sees it, a link to another domain included.
+    "measurement_to_controller",
 ];
 const WAKE: usize = 0;
 const PERIOD: usize = 1;
 const COMPUTE: usize = 2;
 const STATE_AGE: usize = 3;
 const PLAN_AGE: usize = 4;
+const MEASUREMENT_TO_CONTROLLER: usize = 5;
 /// One timing sample: a value per [`CONTROLLER_METRICS`] entry, [`NO_VALUE`] where none.
 pub type Sample = [u64; CONTROLLER_METRICS.len()];
 
@@ -314,6 +319,7 @@ impl ControlLoop {
         self.receive_newest_plan(&mut new_plan);
         if let Some(p) = &new_plan {
             sample[PLAN_AGE] = started.saturating_sub(p.publish_time_ns);
+            sample[MEASUREMENT_TO_CONTROLLER] = started.saturating_sub(p.measurement_time_ns);
         }
         if let Some(s) = &new_state {
             self.last_state_seq = Some(s.seq);

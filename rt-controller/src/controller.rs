@@ -91,6 +91,8 @@ pub enum Reason {
     BrakesEngaged,
     /// Planned from a state before the plant's brakes last held the arm.
     PlannedBeforeBrakes,
+    /// Planned from a state older than `watchdog.max_plan_age_ms` when it arrived.
+    PlanTooOld,
 }
 
 impl std::fmt::Display for Reason {
@@ -111,6 +113,7 @@ impl std::fmt::Display for Reason {
             Reason::PlannedBeforeBrakes => {
                 "planned from a state before the plant's brakes stopped the arm"
             }
+            Reason::PlanTooOld => "planned from a state older than the plan age limit",
         })
     }
 }
@@ -151,6 +154,8 @@ pub struct Counters {
     pub cycles: u64,
     pub commands: u64,
     pub rejected_plans: u64,
+    /// Of those, refused as too old when they arrived (`watchdog.max_plan_age_ms`).
+    pub old_plans: u64,
     pub rejected_states: u64,
     pub mode_changes: u64,
     /// Commands with a torque clamped to its effort limit.
@@ -340,6 +345,7 @@ pub struct Controller {
     stop_limits: StopLimits,
     effort: [f64; JOINTS],
     period_ns: u64,
+    max_plan_age_ns: u64,
     state: Option<RobotState>,
     cycles_since_state: u64,
     plan: Option<Plan>,
@@ -375,6 +381,7 @@ impl Controller {
             data: Data::new(&model),
             model,
             period_ns: config.period_ns(),
+            max_plan_age_ns: (config.watchdog.max_plan_age_ms * 1e6).round() as u64,
             track_gains: config.gains.kp_kd(),
             hold_gains: config.hold.gains().kp_kd(),
             stop_limits,
@@ -496,8 +503,14 @@ impl Controller {
             let before_brakes = self
                 .braked_at_ns
                 .is_some_and(|b| plan.state_sim_time_ns < b);
+            // Its age on the plant's clock: valid whichever host planned it.
+            let too_old = self.state.as_ref().is_some_and(|s| {
+                s.sim_time_ns.saturating_sub(plan.state_sim_time_ns) > self.max_plan_age_ns
+            });
             let checked = validate_plan(plan).and(if before_brakes {
                 Err(Reason::PlannedBeforeBrakes)
+            } else if too_old {
+                Err(Reason::PlanTooOld)
             } else {
                 Ok(())
             });
@@ -510,6 +523,7 @@ impl Controller {
                 }
                 Err(why) => {
                     self.counters.rejected_plans += 1;
+                    self.counters.old_plans += u64::from(why == Reason::PlanTooOld);
                     if !self.rejecting_plans {
                         self.rejecting_plans = true;
                         on_event(ControllerEvent::PlanRejected {

@@ -85,6 +85,8 @@ pub struct ControllerReport {
     pub cycles: u64,
     pub commands: u64,
     pub rejected_plans: u64,
+    /// Of those, refused as older than `watchdog.max_plan_age_ms` when they arrived.
+    pub old_plans: u64,
     pub rejected_states: u64,
     pub mode_changes: u64,
     /// Commands with a torque clamped to its effort limit.
@@ -235,7 +237,7 @@ pub fn run(
             events_file.say_at(at_ns.unwrap_or_else(monotonic_ns), line);
         };
         let housekeeping = |grants: &mut Option<RealtimeGrants>,
-                            metrics: &mut MetricsLog<5>,
+                            metrics: &mut MetricsLog<{ CONTROLLER_METRICS.len() }>,
                             say: &mut dyn FnMut(Option<u64>, &str)| {
             drain(&message_rx, grants, say);
             while let Ok((e, at_ns)) = transfer_failures.try_recv() {
@@ -311,6 +313,7 @@ pub fn run(
             cycles: counters.cycles,
             commands: counters.commands,
             rejected_plans: counters.rejected_plans,
+            old_plans: counters.old_plans,
             rejected_states: counters.rejected_states,
             mode_changes: counters.mode_changes,
             saturated_commands: counters.saturated_commands,

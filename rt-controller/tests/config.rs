@@ -43,6 +43,16 @@ fn bad_settings_are_refused_by_field() {
             "state_stale_cycles = 0",
             "watchdog.state_stale_cycles",
         ),
+        (
+            "max_plan_age_ms = 20.0",
+            "max_plan_age_ms = -1.0",
+            "watchdog.max_plan_age_ms",
+        ),
+        (
+            "max_plan_age_ms = 20.0",
+            "max_plan_age_ms = nan",
+            "watchdog.max_plan_age_ms",
+        ),
     ];
     for (from, to, field) in cases {
         let text = shipped();

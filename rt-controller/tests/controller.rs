@@ -286,6 +286,50 @@ fn a_plan_that_arrives_after_its_horizon_is_not_tracked_from_its_first_knot() {
 }
 
 #[test]
+fn a_plan_older_than_the_age_limit_is_refused_and_counted_and_the_good_one_goes_on() {
+    let w = world();
+    assert_eq!(w.config.watchdog.max_plan_age_ms, 20.0);
+    let mut plant = w.plant();
+    let mut controller = w.controller();
+    let mut events = Vec::new();
+    let first = plan_from(plant.state(), 1, 0.05, 6, swing);
+    let (mut at_70, mut at_105) = (None, None);
+    for k in 0..500u64 {
+        // Made from the state of cycle 70, arriving at cycle 100 (30 ms old); made from
+        // cycle 105's, arriving at 120 (15 ms).
+        let offered = match k {
+            0 => Some(first),
+            100 => Some(plan_from(&at_70.unwrap(), 2, 0.05, 6, swing)),
+            120 => Some(plan_from(&at_105.unwrap(), 3, 0.05, 6, swing)),
+            _ => None,
+        };
+        match k {
+            70 => at_70 = Some(*plant.state()),
+            105 => at_105 = Some(*plant.state()),
+            _ => {}
+        }
+        cycle(&mut controller, &mut plant, offered.as_ref(), &mut events);
+        let counted = controller.counters().old_plans;
+        assert_eq!(counted, u64::from(k >= 100), "cycle {k}");
+        // The first plan goes on past the refusal; the third, from cycle 105, runs to 355.
+        let expected = if k <= 355 { Mode::Track } else { Mode::Hold };
+        assert_eq!(controller.mode(), expected, "cycle {k}: {events:?}");
+    }
+    assert_eq!(controller.counters().rejected_plans, 1);
+    assert!(
+        events.iter().any(|e| matches!(
+            e,
+            ControllerEvent::PlanRejected {
+                plan_seq: 2,
+                why: Reason::PlanTooOld,
+                ..
+            }
+        )),
+        "{events:?}"
+    );
+}
+
+#[test]
 fn the_grace_period_delays_the_hold_by_its_cycles() {
     let mut w = world();
     w.config.watchdog.plan_grace_cycles = 40;

@@ -78,7 +78,10 @@ impl Channel {
     fn max_publishers(self) -> usize {
         match self {
             Channel::Heartbeat => 8,
-            _ => 2, // 2: a restarted process can publish while its dead predecessor is cleaned up
+            // A restarted process can publish while its dead predecessor is cleaned up; and
+            // in a stack joined to another domain, the Zenoh link's tunnel holds a publisher
+            // on every channel it forwards (also on those it only carries away).
+            _ => 3,
         }
     }
 

@@ -1,10 +1,12 @@
 //! Integration tests of vocam that run several crates and processes together; this library
 //! holds what those tests share: paths, the stack's binaries, a guard for a running
 //! process that cleans up after it, the wait for processes' heartbeats, the lockstep
-//! planner and controller, and the flange's distance from a point.
+//! planner and controller, the flange's distance from a point, and the waits on a
+//! supervised run's event logs.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
 
 use shm_schema::StackNames;
 
@@ -174,6 +176,26 @@ impl Drop for StackProcess {
     }
 }
 
+/// `vocam supervise --config CONFIG --run-dir RUN` and `extra`, from the repository's root,
+/// with `env` set for it and its children (`names`: the stack it runs, cleaned up at the end).
+pub fn start_supervisor(
+    names: &StackNames,
+    config: &Path,
+    run: &Path,
+    extra: &[&str],
+    env: &[(&str, &str)],
+) -> StackProcess {
+    let mut args = vec![
+        "supervise",
+        "--config",
+        config.to_str().expect("a UTF-8 path"),
+        "--run-dir",
+        run.to_str().expect("a UTF-8 path"),
+    ];
+    args.extend_from_slice(extra);
+    StackProcess::start_raw_with_env("vocam", names, &args, env)
+}
+
 /// A temporary folder removed when dropped.
 pub struct TempDir(pub PathBuf);
 
@@ -263,4 +285,76 @@ pub fn start_lockstep_controller(names: &StackNames) -> StackProcess {
         names,
         &["--lockstep", "--lockstep-plan-period-s", "0.25"],
     )
+}
+
+/// Polls `path` until it contains `needle` `count` times; returns the text.
+pub fn wait_for(path: &Path, needle: &str, count: usize, what: &str) -> String {
+    let give_up = Instant::now() + Duration::from_secs(90);
+    loop {
+        let text = std::fs::read_to_string(path).unwrap_or_default();
+        if text.matches(needle).count() >= count {
+            return text;
+        }
+        assert!(
+            Instant::now() < give_up,
+            "{what}: '{needle}' x{count} never appeared in {}:\n{text}",
+            path.display()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Polls `path` until `needles` appear in that order after byte `from` of it; returns the
+/// text. Mode changes may pass through other modes (a stale state for a cycle or two), so
+/// the tests look for the transitions that matter in order, not for exact neighbours.
+pub fn wait_for_sequence(path: &Path, from: usize, needles: &[&str], what: &str) -> String {
+    let give_up = Instant::now() + Duration::from_secs(90);
+    loop {
+        let text = std::fs::read_to_string(path).unwrap_or_default();
+        let mut at = from.min(text.len());
+        let found = needles.iter().all(|needle| match text[at..].find(needle) {
+            Some(k) => {
+                at += k + needle.len();
+                true
+            }
+            None => false,
+        });
+        if found {
+            return text;
+        }
+        assert!(
+            Instant::now() < give_up,
+            "{what}: {needles:?} never appeared in order after byte {from} of {}:\n{text}",
+            path.display()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// The pid of the last start of `process` in the events log.
+pub fn last_pid(events: &str, process: &str) -> i32 {
+    events
+        .lines()
+        .rev()
+        .find(|l| {
+            l.contains(&format!("{process}: started, pid"))
+                || l.contains(&format!("{process}: restarted, pid"))
+        })
+        .and_then(|l| l.rsplit(' ').next())
+        .and_then(|p| p.parse().ok())
+        .unwrap_or_else(|| panic!("no start of {process} in:\n{events}"))
+}
+
+/// Whether process `pid` runs: it exists and is not a zombie (a killed process whose
+/// parent died is reaped by the container's init whenever that gets to it).
+pub fn alive(pid: i32) -> bool {
+    // SAFETY: signal 0 only checks that the process exists.
+    let exists = unsafe { libc::kill(pid, 0) == 0 };
+    let zombie = std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|stat| {
+        // The state follows the parenthesised name, which may hold spaces.
+        stat.rfind(')')
+            .and_then(|k| stat[k + 1..].split_whitespace().next())
+            .is_some_and(|state| state == "Z" || state == "X")
+    });
+    exists && !zombie
 }

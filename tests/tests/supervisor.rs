@@ -10,70 +10,10 @@ use std::time::{Duration, Instant};
 use shm_schema::messages::RobotState;
 use shm_schema::{Channel, StackNames, open_channel};
 use supervisor::supervise::{StackSpec, SuperviseOptions};
-use vocam_tests::{StackProcess, TempDir, binary, repo, stack_names};
-
-/// Polls `path` until it contains `needle` `count` times; returns the text.
-fn wait_for(path: &Path, needle: &str, count: usize, what: &str) -> String {
-    let give_up = Instant::now() + Duration::from_secs(90);
-    loop {
-        let text = std::fs::read_to_string(path).unwrap_or_default();
-        if text.matches(needle).count() >= count {
-            return text;
-        }
-        assert!(
-            Instant::now() < give_up,
-            "{what}: '{needle}' x{count} never appeared in {}:\n{text}",
-            path.display()
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
-/// Polls `path` until `needles` appear in that order after byte `from` of it; returns the
-/// text. Mode changes may pass through other modes (a stale state for a cycle or two), so
-/// the tests look for the transitions that matter in order, not for exact neighbours.
-fn wait_for_sequence(path: &Path, from: usize, needles: &[&str], what: &str) -> String {
-    let give_up = Instant::now() + Duration::from_secs(90);
-    loop {
-        let text = std::fs::read_to_string(path).unwrap_or_default();
-        let mut at = from.min(text.len());
-        let found = needles.iter().all(|needle| match text[at..].find(needle) {
-            Some(k) => {
-                at += k + needle.len();
-                true
-            }
-            None => false,
-        });
-        if found {
-            return text;
-        }
-        assert!(
-            Instant::now() < give_up,
-            "{what}: {needles:?} never appeared in order after byte {from} of {}:\n{text}",
-            path.display()
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
-/// The pid of the last start of `process` in the events log.
-fn last_pid(events: &str, process: &str) -> i32 {
-    events
-        .lines()
-        .rev()
-        .find(|l| {
-            l.contains(&format!("{process}: started, pid"))
-                || l.contains(&format!("{process}: restarted, pid"))
-        })
-        .and_then(|l| l.rsplit(' ').next())
-        .and_then(|p| p.parse().ok())
-        .unwrap_or_else(|| panic!("no start of {process} in:\n{events}"))
-}
-
-fn alive(pid: i32) -> bool {
-    // SAFETY: signal 0 only checks that the process exists.
-    unsafe { libc::kill(pid, 0) == 0 }
-}
+use vocam_tests::{
+    StackProcess, TempDir, alive, binary, last_pid, repo, stack_names, start_supervisor, wait_for,
+    wait_for_sequence,
+};
 
 fn stack_config(prefix: &str, scenario: &Path, planner_args: &str) -> String {
     let text = std::fs::read_to_string(repo().join("assets/stack.toml")).unwrap();
@@ -131,18 +71,7 @@ fn supervise_reaching(
     )
     .unwrap();
     let run = dir.path("run");
-    let supervisor = StackProcess::start_raw_with_env(
-        "vocam",
-        names,
-        &[
-            "supervise",
-            "--config",
-            config.to_str().unwrap(),
-            "--run-dir",
-            run.to_str().unwrap(),
-        ],
-        env,
-    );
+    let supervisor = start_supervisor(names, &config, &run, &[], env);
     (config, run, supervisor)
 }
 
@@ -546,6 +475,65 @@ fn bad_stack_descriptions_are_refused_with_file_line_and_field() {
 }
 
 #[test]
+fn stacks_on_two_domains_are_checked_and_split_by_domain() {
+    let text = std::fs::read_to_string(repo().join("assets/stack-link.toml")).unwrap();
+    let bin_dir: PathBuf = binary("vocam").parent().unwrap().to_path_buf();
+    let path = Path::new("stack-link.toml");
+    let spec = StackSpec::from_toml(&text, path, &bin_dir).unwrap();
+    let planner = spec.processes.iter().find(|p| p.name == "planner").unwrap();
+    assert_eq!(spec.names_of(planner).prefix, "vocamremote_");
+    let domains: Vec<String> = spec.domain_names().into_iter().map(|n| n.prefix).collect();
+    assert_eq!(domains, ["vocam_", "vocamremote_"]);
+    // One host's share: only the remote domain's processes, and only its files cleaned.
+    let mut remote = spec.clone();
+    remote.select_domain("remote").unwrap();
+    let names: Vec<&str> = remote.processes.iter().map(|p| p.name.as_str()).collect();
+    assert_eq!(names, ["planner", "link-remote"]);
+    let domains: Vec<String> = remote
+        .domain_names()
+        .into_iter()
+        .map(|n| n.prefix)
+        .collect();
+    assert_eq!(domains, ["vocamremote_"]);
+    let err = spec
+        .clone()
+        .select_domain("elsewhere")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("--domain elsewhere: no such domain") && err.contains("main, remote"),
+        "{err}"
+    );
+    for (from, to, expect) in [
+        (
+            "domain = \"remote\"\nargs = [\"--task\"",
+            "domain = \"remot\"\nargs = [\"--task\"",
+            "process[3] ('planner').domain: 'remot': no such domain (the stack has main, remote)",
+        ),
+        (
+            "prefix = \"vocamremote_\"",
+            "prefix = \"vocam_remote_\"",
+            "domain[0] ('remote').prefix: 'vocam_remote_' and domain 'main''s 'vocam_': one begins the other",
+        ),
+        (
+            "name = \"remote\"",
+            "name = \"main\"",
+            "domain[0] ('main').name: named twice",
+        ),
+    ] {
+        assert!(text.contains(from), "{from}");
+        let err = StackSpec::from_toml(&text.replacen(from, to, 1), path, &bin_dir)
+            .err()
+            .unwrap_or_else(|| panic!("{to} accepted"))
+            .to_string();
+        assert!(
+            err.contains("stack-link.toml") && err.contains(expect),
+            "{expect}: {err}"
+        );
+    }
+}
+
+#[test]
 fn a_scenario_given_is_the_plants_even_when_the_stack_names_none() {
     let text = std::fs::read_to_string(repo().join("assets/stack.toml")).unwrap();
     let bin_dir: PathBuf = binary("vocam").parent().unwrap().to_path_buf();
@@ -758,17 +746,7 @@ fn scheduled_faults_are_injected_and_the_run_records_timeline_outcome_and_plots(
     let config = reaching_stack(&dir, &names.prefix, "faults.toml", FAULT_SCENARIO);
     let run = dir.path("run");
     // The plant ends the run at the scenario's end (ends_run): the supervisor exits.
-    let mut supervisor = StackProcess::start_raw(
-        "vocam",
-        &names,
-        &[
-            "supervise",
-            "--config",
-            config.to_str().unwrap(),
-            "--run-dir",
-            run.to_str().unwrap(),
-        ],
-    );
+    let mut supervisor = start_supervisor(&names, &config, &run, &[], &[]);
     let out = supervisor.finish();
     let events = std::fs::read_to_string(run.join("events.log")).unwrap();
     assert!(

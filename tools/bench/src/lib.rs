@@ -10,6 +10,7 @@
 //!   cycle trigger (each state, or its own clock).
 //! - [`qp`]: `vocam bench qp`, clarabel against the condensed solver, and the backward pass.
 //! - [`planner`]: `vocam bench planner`, the planner live at 500 Hz per task.
+//! - [`link`]: `vocam bench link`, the planner across the Zenoh link against the local one.
 //! - [`encoder`]: `vocam bench encoder`, the perception encoder per frame against candle,
 //!   and its accuracy on images it was not trained on.
 //! - [`hand_plan`]: `vocam hand-plan`, swing plans in place of the planner.
@@ -18,6 +19,7 @@ pub mod encoder;
 pub mod hand_plan;
 pub mod ipc;
 pub mod jitter;
+pub mod link;
 pub mod model;
 pub mod planner;
 pub mod qp;
@@ -39,6 +41,7 @@ pub enum BenchCommand {
     Render(render::RenderBenchArgs),
     Sync(sync::SyncBenchArgs),
     Encoder(encoder::EncoderBenchArgs),
+    Link(link::LinkBenchArgs),
 }
 
 impl BenchCommand {
@@ -54,6 +57,7 @@ impl BenchCommand {
             BenchCommand::Render(a) => a.run(),
             BenchCommand::Sync(a) => a.run(),
             BenchCommand::Encoder(a) => a.run(),
+            BenchCommand::Link(a) => a.run(),
         }
     }
 }

@@ -59,7 +59,7 @@ pub struct RunReport {
 }
 
 /// The metrics reported: process, log file, tag, description, budget (ns).
-const METRICS: [(&str, &str, &str, &str, Option<u64>); 16] = [
+const METRICS: [(&str, &str, &str, &str, Option<u64>); 17] = [
     (
         "rt-controller",
         "rt-controller.hlog",
@@ -86,6 +86,13 @@ const METRICS: [(&str, &str, &str, &str, Option<u64>); 16] = [
         "rt-controller.hlog",
         "plan_age",
         "plan age at first use (IPC + wait for the cycle)",
+        None,
+    ),
+    (
+        "rt-controller",
+        "rt-controller.hlog",
+        "measurement_to_controller",
+        "measurement to the plan's first use (a link to another domain included)",
         None,
     ),
     (

@@ -13,6 +13,9 @@ use serde::de::DeserializeOwned;
 #[derive(Debug, Clone, Deserialize)]
 pub struct ControllerSummary {
     pub cycles: u64,
+    pub rejected_plans: u64,
+    /// Plans refused as older than the controller's plan-age limit when they arrived.
+    pub old_plans: u64,
     pub missed_deadlines: MissedDeadlines,
     pub transfer_errors: u64,
     pub realtime_refusals: Vec<String>,

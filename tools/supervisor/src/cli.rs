@@ -34,6 +34,10 @@ pub struct SuperviseArgs {
     /// the stack description and in <run>/view/view.json).
     #[arg(long)]
     view: bool,
+    /// Start only the processes of this domain of the stack description (`main`, the
+    /// stack's own, or a `[[domain]]`'s name): one host's share of a stack that spans two.
+    #[arg(long)]
+    domain: Option<String>,
 }
 
 /// The name of the recorder process in a stack description.
@@ -47,6 +51,9 @@ impl SuperviseArgs {
             spec.processes.retain(|p| p.name != RECORDER);
         }
         spec.select(if self.view { &["view"] } else { &[] });
+        if let Some(domain) = &self.domain {
+            spec.select_domain(domain)?;
+        }
         if let Some(d) = self.duration {
             anyhow::ensure!(d.is_finite() && d > 0.0, "--duration must be > 0 s");
         }

@@ -66,7 +66,23 @@ pub struct ProcessSpec {
     /// the live view with `--view`).
     #[serde(default)]
     pub only_with: Option<String>,
+    /// The iceoryx2 domain it runs in (a `[[domain]]` of the description); default: the
+    /// stack's own `prefix`.
+    #[serde(default)]
+    pub domain: Option<String>,
 }
+
+/// A second iceoryx2 domain of the stack (another host's, or another prefix on this
+/// machine), joined to the stack's own by link processes.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DomainSpec {
+    pub name: String,
+    pub prefix: String,
+}
+
+/// The name of the stack's own domain (its top-level `prefix`) in `--domain`.
+pub const MAIN_DOMAIN: &str = "main";
 
 /// The flags of `vocam supervise` a process can be started with only (`only_with`).
 pub const OPTIONAL_FLAGS: [&str; 1] = ["view"];
@@ -83,6 +99,9 @@ pub struct StackSpec {
     /// this close (m).
     #[serde(default = "default_reach_tolerance_m")]
     pub reach_tolerance_m: f64,
+    /// Further domains (`[[domain]]`), each a prefix of its own.
+    #[serde(default, rename = "domain")]
+    pub domains: Vec<DomainSpec>,
     #[serde(rename = "process")]
     pub processes: Vec<ProcessSpec>,
 }
@@ -107,6 +126,30 @@ impl StackSpec {
             |field: String, why: String| anyhow::anyhow!("{}: {field}: {why}", path.display());
         if spec.processes.is_empty() {
             return Err(bad("process".into(), "no process to run".into()));
+        }
+        // Each domain's files are removed by prefix at the end: no prefix may begin another.
+        let mut prefixes = vec![(MAIN_DOMAIN.to_string(), spec.prefix.clone())];
+        for (k, d) in spec.domains.iter().enumerate() {
+            let field = |f: &str| format!("domain[{k}] ('{}').{f}", d.name);
+            if prefixes.iter().any(|(name, _)| *name == d.name) {
+                return Err(bad(
+                    field("name"),
+                    format!("named twice (or '{MAIN_DOMAIN}', the stack's own)"),
+                ));
+            }
+            if let Some((other, p)) = prefixes
+                .iter()
+                .find(|(_, p)| p.starts_with(&d.prefix) || d.prefix.starts_with(p.as_str()))
+            {
+                return Err(bad(
+                    field("prefix"),
+                    format!(
+                        "'{}' and domain '{other}''s '{p}': one begins the other, so their shared-memory files could not be told apart",
+                        d.prefix
+                    ),
+                ));
+            }
+            prefixes.push((d.name.clone(), d.prefix.clone()));
         }
         let cores = core_affinity::get_core_ids().map_or(0, |c| c.len());
         let mut names = Vec::new();
@@ -150,6 +193,21 @@ impl StackSpec {
                     format!("'{flag}': not a flag of vocam supervise ({OPTIONAL_FLAGS:?})"),
                 ));
             }
+            if let Some(domain) = &p.domain
+                && !prefixes.iter().any(|(name, _)| name == domain)
+            {
+                return Err(bad(
+                    field("domain"),
+                    format!(
+                        "'{domain}': no such domain (the stack has {})",
+                        prefixes
+                            .iter()
+                            .map(|(n, _)| n.as_str())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ),
+                ));
+            }
             if !(p.window_s.is_finite() && p.window_s > 0.0) {
                 return Err(bad(
                     field("window_s"),
@@ -180,6 +238,59 @@ impl StackSpec {
     pub fn select(&mut self, flags: &[&str]) {
         self.processes
             .retain(|p| p.only_with.as_deref().is_none_or(|f| flags.contains(&f)));
+    }
+
+    /// Keeps only the processes of `domain` (one host's share of a stack that spans two).
+    pub fn select_domain(&mut self, domain: &str) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            domain == MAIN_DOMAIN || self.domains.iter().any(|d| d.name == domain),
+            "--domain {domain}: no such domain in the stack description (it has {MAIN_DOMAIN}{})",
+            self.domains
+                .iter()
+                .map(|d| format!(", {}", d.name))
+                .collect::<String>()
+        );
+        self.processes
+            .retain(|p| p.domain.as_deref().unwrap_or(MAIN_DOMAIN) == domain);
+        anyhow::ensure!(
+            !self.processes.is_empty(),
+            "--domain {domain}: no process of the stack runs there"
+        );
+        Ok(())
+    }
+
+    /// The names of every domain that runs one of the processes (the stack's own first):
+    /// the domains whose dead nodes and files this supervisor cleans. With `--domain`,
+    /// the others are another supervisor's (maybe on this machine).
+    pub fn domain_names(&self) -> Vec<StackNames> {
+        let mut all = Vec::new();
+        if self
+            .processes
+            .iter()
+            .any(|p| p.domain.as_deref().is_none_or(|d| d == MAIN_DOMAIN))
+        {
+            all.push(StackNames::new(self.prefix.clone(), self.root.clone()));
+        }
+        for d in &self.domains {
+            if self
+                .processes
+                .iter()
+                .any(|p| p.domain.as_deref() == Some(d.name.as_str()))
+            {
+                all.push(StackNames::new(d.prefix.clone(), self.root.clone()));
+            }
+        }
+        all
+    }
+
+    /// The names of the domain `p` runs in.
+    pub fn names_of(&self, p: &ProcessSpec) -> StackNames {
+        let prefix = p
+            .domain
+            .as_deref()
+            .and_then(|name| self.domains.iter().find(|d| d.name == name))
+            .map_or(&self.prefix, |d| &d.prefix);
+        StackNames::new(prefix.clone(), self.root.clone())
     }
 }
 
@@ -406,14 +517,20 @@ fn run_status(run_dir: &Path, process: &str, pid: u32) -> (String, String) {
 /// stack's run folder, also each one's restarts and its last second's latency.
 pub fn status(spec: &StackSpec, run_dir: Option<&Path>) -> anyhow::Result<String> {
     use shm_schema::messages::{command_mode, heartbeat_flags};
-    let names = StackNames::new(spec.prefix.clone(), spec.root.clone());
-    let node = names.node()?;
-    let beats = open_channel::<Heartbeat>(&node, &names, Channel::Heartbeat)?.subscriber()?;
+    let mut domains = Vec::new();
+    for names in spec.domain_names() {
+        let node = names.node()?;
+        let beats = open_channel::<Heartbeat>(&node, &names, Channel::Heartbeat)?.subscriber()?;
+        domains.push((node, beats));
+    }
     let mut latest: BTreeMap<(String, u32), (Heartbeat, Instant)> = BTreeMap::new();
     let mut first: BTreeMap<(String, u32), (u64, Instant)> = BTreeMap::new();
     let end = Instant::now() + Duration::from_secs(2);
     while Instant::now() < end {
-        while let Some(b) = beats.receive().context("receiving heartbeats")? {
+        for b in domains
+            .iter()
+            .flat_map(|(_, beats)| std::iter::from_fn(|| beats.receive().ok().flatten()))
+        {
             let hb = *b.payload();
             let name = String::from_utf8_lossy(&hb.process)
                 .trim_end_matches('\0')
@@ -424,7 +541,7 @@ pub fn status(spec: &StackSpec, run_dir: Option<&Path>) -> anyhow::Result<String
                 .or_insert((hb.cycles, Instant::now()));
             latest.insert(key, (hb, Instant::now()));
         }
-        if node.wait(Duration::from_millis(20)).is_err() {
+        if domains[0].0.wait(Duration::from_millis(20)).is_err() {
             break;
         }
     }
@@ -587,12 +704,8 @@ pub fn clean_dead_nodes(names: &StackNames) -> anyhow::Result<u64> {
 /// Starts instance `instance` (0 first, then one per restart) of `p`; each instance has its
 /// own folder (`<name>`, then `<name>.restart<N>`), so a restart keeps what the dead one
 /// wrote, and all write to `<name>.log`.
-fn start(
-    options: &SuperviseOptions,
-    names: &StackNames,
-    p: &ProcessSpec,
-    instance: u32,
-) -> anyhow::Result<Child> {
+fn start(options: &SuperviseOptions, p: &ProcessSpec, instance: u32) -> anyhow::Result<Child> {
+    let names = options.spec.names_of(p);
     let dir = match instance {
         0 => options.run_dir.join(&p.name),
         n => options.run_dir.join(format!("{}.restart{n}", p.name)),
@@ -677,13 +790,24 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
     let info_path = options.run_dir.join("run.json");
     realtime::report::write_json(&info_path, &info)
         .with_context(|| format!("writing {}", info_path.display()))?;
-    let cleaned = clean_dead_nodes(&names)?;
-    events.say(&format!(
-        "stack '{}{}': removed the resources of {cleaned} dead node(s) of earlier runs",
-        names.prefix, names.root
-    ));
+    let domains = spec.domain_names();
+    for d in &domains {
+        let cleaned = clean_dead_nodes(d)?;
+        events.say(&format!(
+            "stack '{}{}': removed the resources of {cleaned} dead node(s) of earlier runs",
+            d.prefix, d.root
+        ));
+    }
+    // The stack's own domain: the observer's, and where the stop signals are waited for.
     let node = names.node()?;
-    let beats = open_channel::<Heartbeat>(&node, &names, Channel::Heartbeat)?.subscriber()?;
+    // Every domain's processes beat in their own domain: one subscriber (and node) each.
+    let mut domain_nodes = Vec::new();
+    let mut beats = Vec::new();
+    for d in &domains {
+        let n = d.node()?;
+        beats.push(open_channel::<Heartbeat>(&n, d, Channel::Heartbeat)?.subscriber()?);
+        domain_nodes.push(n);
+    }
     let heartbeat_timeout = Duration::from_millis(spec.heartbeat_timeout_ms);
     let start_timeout = Duration::from_millis(spec.start_timeout_ms);
     let mut procs: Vec<Supervised> = Vec::new();
@@ -703,7 +827,7 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
 
     // Start in order, each after the previous one's first heartbeat.
     for p in &spec.processes {
-        let child = start(options, &names, p, 0)?;
+        let child = start(options, p, 0)?;
         events.say(&format!("{}: started, pid {}", p.name, child.id()));
         let now = Instant::now();
         procs.push(Supervised {
@@ -734,7 +858,7 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
             {
                 let log = options.run_dir.join(format!("{}.log", p.name));
                 stop_all(&mut procs, spec, &mut events);
-                names.remove_shared_memory_files();
+                remove_shared_memory_files(&domains);
                 bail!(
                     "{} ended ({}) before its first heartbeat; the end of {}:\n{}",
                     p.name,
@@ -747,7 +871,7 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
                 || node.wait(Duration::from_millis(5)).is_err()
             {
                 stop_all(&mut procs, spec, &mut events);
-                names.remove_shared_memory_files();
+                remove_shared_memory_files(&domains);
                 bail!(
                     "{}: no heartbeat within {} ms of its start (or the start was interrupted)",
                     p.name,
@@ -875,7 +999,7 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
             } else if let Some(due) = s.restart_due
                 && now >= due
             {
-                let child = start(options, &names, &s.spec, s.restarts_total + 1)?;
+                let child = start(options, &s.spec, s.restarts_total + 1)?;
                 events.say(&format!("{}: restarted, pid {}", s.spec.name, child.id()));
                 s.child = Some(child);
                 s.started = now;
@@ -907,8 +1031,9 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
     events.say(&format!("stopping: {reason}"));
     stop_all(&mut procs, spec, &mut events);
     drop(beats);
+    drop(domain_nodes);
     drop(node);
-    let removed = names.remove_shared_memory_files();
+    let removed = remove_shared_memory_files(&domains);
     events.say(&format!(
         "stopped; {removed} shared-memory file(s) of the stack removed"
     ));
@@ -954,8 +1079,27 @@ fn inject(
     }
 }
 
+/// Removes the shared-memory files of every domain of the stack; how many went.
+fn remove_shared_memory_files(domains: &[StackNames]) -> usize {
+    domains.iter().map(|d| d.remove_shared_memory_files()).sum()
+}
+
+type HeartbeatSubscriber =
+    iceoryx2::port::subscriber::Subscriber<iceoryx2::service::ipc::Service, Heartbeat, ()>;
+
 fn receive_heartbeats(
-    beats: &iceoryx2::port::subscriber::Subscriber<iceoryx2::service::ipc::Service, Heartbeat, ()>,
+    beats: &[HeartbeatSubscriber],
+    procs: &mut [Supervised],
+    events: &mut EventLog,
+) -> anyhow::Result<()> {
+    for beats in beats {
+        receive_domain_heartbeats(beats, procs, events)?;
+    }
+    Ok(())
+}
+
+fn receive_domain_heartbeats(
+    beats: &HeartbeatSubscriber,
     procs: &mut [Supervised],
     events: &mut EventLog,
 ) -> anyhow::Result<()> {
