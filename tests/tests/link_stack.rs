@@ -3,8 +3,10 @@
 //! either end of the link makes the controller hold when the last plan runs out, and the
 //! link's restart resumes tracking; a link that turns slow (a delaying relay between the
 //! two tunnels) makes the plans arrive late, and the controller refuses and counts them
-//! and holds until the link is fast again. No limit is broken throughout (the plant's own
-//! counters). Told by the processes' events, counters and the plant's states, not by
+//! and holds until the link is fast again; with perception in the second domain instead
+//! (`assets/stack-link-vision.toml`), the camera frames go out and the embeddings come
+//! back, and the local planner's vision plans are tracked. No limit is broken throughout
+//! (the plant's own counters). Told by the processes' events, counters and the plant's states, not by
 //! waiting a guessed time.
 
 use std::net::{SocketAddr, TcpListener};
@@ -12,7 +14,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use link::delay::DelayProxy;
-use shm_schema::messages::RobotState;
+use shm_schema::messages::{Plan, RobotState, source};
 use shm_schema::{Channel, StackNames, open_channel};
 use vocam_tests::{
     StackProcess, TempDir, alive, distance, flange, last_pid, repo, stack_names, start_supervisor,
@@ -27,12 +29,13 @@ fn free_port() -> u16 {
         .expect("a free port")
 }
 
-/// `assets/stack-link.toml` on the test's two prefixes, running `scenario`, the real-time
+/// `assets/<file>` (a stack on two domains) on the test's two prefixes, running `scenario`, the real-time
 /// side listening on `listen`, the remote side connecting to `connect`; the recorder left
 /// out. The links come back 400 ms after a death, longer than a plan's 0.25 s horizon, so
 /// a killed link always makes the controller hold (a faster restart could beat the
 /// horizon, and whether the hold happens would depend on the machine's load).
 fn link_stack(
+    file: &str,
     dir: &TempDir,
     main: &StackNames,
     remote: &StackNames,
@@ -42,9 +45,9 @@ fn link_stack(
 ) -> PathBuf {
     let scenario_path = dir.path("scenario.toml");
     std::fs::write(&scenario_path, scenario).unwrap();
-    let text = std::fs::read_to_string(repo().join("assets/stack-link.toml")).unwrap();
+    let text = std::fs::read_to_string(repo().join("assets").join(file)).unwrap();
     let replace = |text: String, from: &str, to: &str| {
-        assert!(text.contains(from), "stack-link.toml has no '{from}'");
+        assert!(text.contains(from), "{file} has no '{from}'");
         text.replace(from, to)
     };
     let mut text = replace(
@@ -137,23 +140,60 @@ fn stop_and_check_limits(run: &Path, mut supervisor: StackProcess) -> report::ru
     report
 }
 
+/// A running stack on two domains; dropped in field order (the test's stack names last).
+struct LinkRun {
+    supervisor: StackProcess,
+    run: PathBuf,
+    _dir: TempDir,
+    remote: vocam_tests::TestStack,
+    main: vocam_tests::TestStack,
+}
+
+/// Starts `assets/<file>` on prefixes of `tag` with `targets` (simulated time, position),
+/// the real-time end listening on `listen`, the remote one connecting to `connect`; returns
+/// once every process is up.
+fn start_link_stack(
+    file: &str,
+    tag: &str,
+    targets: &[(f64, [f64; 3])],
+    listen: u16,
+    connect: u16,
+) -> LinkRun {
+    let main = stack_names(tag);
+    let remote = main.beside(&format!("{tag}r"));
+    let dir = TempDir::new(&format!("{tag}-stack"));
+    let mut scenario = String::from("duration_s = 600.0\nseed = 1\ninterpolation = \"step\"\n");
+    for (t, position) in targets {
+        scenario.push_str(&format!("[[target]]\nt = {t:?}\nposition = {position:?}\n"));
+    }
+    let config = link_stack(file, &dir, &main, &remote, &scenario, listen, connect);
+    let (run, supervisor) = supervise(&dir, &main, &config);
+    wait_for(&run.join("events.log"), "all processes up", 1, "start");
+    LinkRun {
+        supervisor,
+        run,
+        _dir: dir,
+        remote,
+        main,
+    }
+}
+
 const FIRST: [f64; 3] = [0.55, 0.2, 0.45];
 const SECOND: [f64; 3] = [0.6, -0.15, 0.5];
 
 #[test]
 fn a_planner_in_another_domain_drives_the_arm_and_a_killed_link_ends_in_the_hold() {
-    let main = stack_names("link");
-    let remote = main.beside("linkr");
-    let dir = TempDir::new("link-stack");
     let port = free_port();
     // The second target appears at 30 s of simulated time: after the kills below.
-    let scenario = format!(
-        "duration_s = 600.0\nseed = 1\ninterpolation = \"step\"\n[[target]]\nt = 0.0\nposition = {FIRST:?}\n[[target]]\nt = 30.0\nposition = {SECOND:?}\n"
+    let stack = start_link_stack(
+        "stack-link.toml",
+        "link",
+        &[(0.0, FIRST), (30.0, SECOND)],
+        port,
+        port,
     );
-    let config = link_stack(&dir, &main, &remote, &scenario, port, port);
-    let (run, supervisor) = supervise(&dir, &main, &config);
+    let (run, main, remote) = (&stack.run, &stack.main, &stack.remote);
     let events_path = run.join("events.log");
-    wait_for(&events_path, "all processes up", 1, "start");
     let controller_events = run.join("rt-controller/rt-controller-events.log");
     wait_for_sequence(
         &controller_events,
@@ -168,7 +208,7 @@ fn a_planner_in_another_domain_drives_the_arm_and_a_killed_link_ends_in_the_hold
         "{events}"
     );
     wait_until_near(
-        &main,
+        main,
         FIRST,
         0.05,
         "the first target, planned in the other domain",
@@ -207,12 +247,12 @@ fn a_planner_in_another_domain_drives_the_arm_and_a_killed_link_ends_in_the_hold
         eprintln!("{end} killed and back ({k})");
     }
     wait_until_near(
-        &main,
+        main,
         SECOND,
         0.05,
         "the second target, after both links' restarts",
     );
-    let report = stop_and_check_limits(&run, supervisor);
+    let report = stop_and_check_limits(run, stack.supervisor);
     let o = report.observation.unwrap();
     assert_eq!(o.targets_reached(), 2, "{}", o.outcome_markdown());
     // Each link counted what crossed: plans came in on the real-time side.
@@ -232,26 +272,18 @@ fn a_planner_in_another_domain_drives_the_arm_and_a_killed_link_ends_in_the_hold
 
 #[test]
 fn a_slow_link_makes_plans_late_and_the_controller_refuses_them_until_it_is_fast_again() {
-    let main = stack_names("slow");
-    let remote = main.beside("slowr");
-    let dir = TempDir::new("slow-link");
     let listen = free_port();
     let upstream: SocketAddr = format!("127.0.0.1:{listen}").parse().unwrap();
     let proxy =
         DelayProxy::start("127.0.0.1:0".parse().unwrap(), upstream, Duration::ZERO).unwrap();
-    let scenario = format!(
-        "duration_s = 600.0\nseed = 1\ninterpolation = \"step\"\n[[target]]\nt = 0.0\nposition = {FIRST:?}\n"
-    );
-    let config = link_stack(
-        &dir,
-        &main,
-        &remote,
-        &scenario,
+    let stack = start_link_stack(
+        "stack-link.toml",
+        "slow",
+        &[(0.0, FIRST)],
         listen,
         proxy.address().port(),
     );
-    let (run, supervisor) = supervise(&dir, &main, &config);
-    wait_for(&run.join("events.log"), "all processes up", 1, "start");
+    let (run, main) = (&stack.run, &stack.main);
     let controller_events = run.join("rt-controller/rt-controller-events.log");
     wait_for_sequence(
         &controller_events,
@@ -282,9 +314,9 @@ fn a_slow_link_makes_plans_late_and_the_controller_refuses_them_until_it_is_fast
         &["hold -> track"],
         "tracking once the link is fast",
     );
-    wait_until_near(&main, FIRST, 0.05, "the target, after the slow spell");
+    wait_until_near(main, FIRST, 0.05, "the target, after the slow spell");
 
-    let report = stop_and_check_limits(&run, supervisor);
+    let report = stop_and_check_limits(run, stack.supervisor);
     let controller: report::summaries::ControllerSummary =
         report::summaries::read_summary(&run.join("rt-controller"), "rt-controller-summary.json")
             .unwrap();
@@ -306,4 +338,74 @@ fn a_slow_link_makes_plans_late_and_the_controller_refuses_them_until_it_is_fast
         .find(|r| r.process == "rt-controller" && r.metric == "measurement_to_controller")
         .expect("the report's row of the link's latency");
     assert!(row.ns.count > 0);
+}
+
+#[test]
+fn perception_in_another_domain_gets_the_frames_and_its_embeddings_drive_the_planner() {
+    let port = free_port();
+    let stack = start_link_stack(
+        "stack-link-vision.toml",
+        "linkv",
+        &[(0.0, SECOND)],
+        port,
+        port,
+    );
+    let (run, main) = (&stack.run, &stack.main);
+    let node = main.node().unwrap();
+    let plans = open_channel::<Plan>(&node, main, Channel::Plan)
+        .unwrap()
+        .subscriber()
+        .unwrap();
+    let controller_events = run.join("rt-controller/rt-controller-events.log");
+    wait_for_sequence(
+        &controller_events,
+        0,
+        &["-> track"],
+        "a plan from the remote embeddings",
+    );
+    // The plans the controller tracks are the vision planner's, here on the main domain.
+    let give_up = Instant::now() + Duration::from_secs(60);
+    let vision_plans = loop {
+        let mut seen = 0;
+        while let Ok(Some(p)) = plans.receive() {
+            assert_eq!(p.source, source::VISION, "a plan not from the embeddings");
+            seen += 1;
+        }
+        if seen > 0 {
+            break seen;
+        }
+        assert!(Instant::now() < give_up, "no plan on the main domain");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(vision_plans > 0);
+    drop((plans, node));
+    stop_and_check_limits(run, stack.supervisor);
+    // What crossed, counted at the real-time end: frames out, embeddings in.
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("link-rt/link-summary.json")).unwrap())
+            .unwrap();
+    let channel = |name: &str| {
+        summary["channels"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|c| c["channel"] == name)
+            .unwrap_or_else(|| panic!("no {name} in {summary}"))
+            .clone()
+    };
+    assert_eq!(channel("camera_frame")["direction"], "out");
+    assert_eq!(channel("image_embedding")["direction"], "in");
+    assert!(
+        channel("camera_frame")["received"].as_u64().unwrap() > 0,
+        "{summary}"
+    );
+    assert!(
+        channel("image_embedding")["received"].as_u64().unwrap() > 0,
+        "{summary}"
+    );
+    // The planner reads no motion capture (its goal source is vision): it planned from
+    // what came back.
+    let planner: report::summaries::PlannerSummary =
+        report::summaries::read_summary(&run.join("planner"), "planner-summary.json").unwrap();
+    assert!(planner.plans > 0, "{planner:?}");
 }
