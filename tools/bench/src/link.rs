@@ -20,8 +20,8 @@ use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use realtime::{Percentiles, percentiles};
 use report::intervals::read_total;
-use report::summaries::{ControllerSummary, PlannerSummary, read_summary};
-use serde::{Deserialize, Serialize};
+use report::summaries::{ControllerSummary, LinkSummary, PlannerSummary, read_summary};
+use serde::Serialize;
 use supervisor::supervise::{StackSpec, SuperviseOptions, supervise};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -64,14 +64,6 @@ pub struct LinkBenchRow {
     pub link_messages: Option<u64>,
     /// Each link kill: its process and the time to the controller's hold (s).
     pub kill_to_hold_s: Vec<(String, f64)>,
-}
-
-/// What the bench reads of `link-summary.json`.
-#[derive(Debug, Deserialize)]
-struct LinkSummary {
-    lived_s: f64,
-    messages: u64,
-    tunnel_cpu_s: f64,
 }
 
 #[derive(Debug, Clone)]

@@ -89,13 +89,10 @@ pub struct ChannelFlow {
     pub received: u64,
     /// Messages the sequence numbers say were published but never seen here.
     pub missed: u64,
-    /// The newest message's arrival (monotonic ns; 0: none yet).
-    #[serde(skip)]
-    pub last_arrival_ns: u64,
 }
 
 trait Watch {
-    fn drain(&mut self, now_ns: u64);
+    fn drain(&mut self);
     fn flow(&self) -> &ChannelFlow;
 }
 
@@ -106,12 +103,11 @@ struct Watched<T: RawMessage> {
 }
 
 impl<T: RawMessage> Watch for Watched<T> {
-    fn drain(&mut self, now_ns: u64) {
+    fn drain(&mut self) {
         // A receive error is a peer's restart tearing its segments down: over by the next poll.
         while let Ok(Some(sample)) = self.subscriber.receive() {
             let seq = sample.payload().seq();
             self.flow.received += 1;
-            self.flow.last_arrival_ns = now_ns;
             if let Some(last) = self.last_seq
                 && seq > last + 1
             {
@@ -140,7 +136,6 @@ fn watch<T: RawMessage>(
             direction,
             received: 0,
             missed: 0,
-            last_arrival_ns: 0,
         },
         last_seq: None,
     }))
@@ -176,9 +171,9 @@ impl Flow {
     }
 
     /// Counts what arrived since the last poll.
-    pub fn poll(&mut self, now_ns: u64) {
+    pub fn poll(&mut self) {
         for w in &mut self.watched {
-            w.drain(now_ns);
+            w.drain();
         }
     }
 
@@ -188,22 +183,12 @@ impl Flow {
 
     /// Messages that came in through the tunnel so far.
     pub fn inbound(&self) -> u64 {
-        self.inbound_flows().map(|f| f.received).sum()
-    }
-
-    /// The newest inbound arrival (monotonic ns; 0: none yet).
-    pub fn last_inbound_ns(&self) -> u64 {
-        self.inbound_flows()
-            .map(|f| f.last_arrival_ns)
-            .max()
-            .unwrap_or(0)
-    }
-
-    fn inbound_flows(&self) -> impl Iterator<Item = &ChannelFlow> {
         self.watched
             .iter()
             .map(|w| w.flow())
             .filter(|f| f.direction == Direction::In)
+            .map(|f| f.received)
+            .sum()
     }
 }
 

@@ -185,23 +185,15 @@ fn run(args: Args) -> anyhow::Result<()> {
     let started = Instant::now();
     let pid = tunnel.pid();
     events.say(&format!(
-        "tunnel started, pid {pid} ({} {}; {})",
-        match peer {
-            Peer::Listen(_) => "listening on",
-            Peer::Connect(_) => "connecting to",
-        },
-        peer.endpoint(),
+        "tunnel started, pid {pid} ({}; {})",
+        peer.describe(),
         spec.services.join(", ")
     ));
     eprintln!(
-        "{}: tunnel pid {pid} in domain '{}', {} {}",
+        "{}: tunnel pid {pid} in domain '{}', {}",
         args.name,
         names.prefix,
-        match peer {
-            Peer::Listen(_) => "listening on",
-            Peer::Connect(_) => "connecting to",
-        },
-        peer.endpoint()
+        peer.describe()
     );
 
     // Up when its node is alive in this domain: it read the prefix we gave it.
@@ -243,7 +235,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             break Some(status);
         }
         let now = monotonic_ns();
-        flow.poll(now);
+        flow.poll();
         if !inbound_seen && flow.inbound() > 0 {
             inbound_seen = true;
             events.say("first message from the other domain");
@@ -278,10 +270,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     let summary = Summary {
         name: args.name.clone(),
         prefix: names.prefix.clone(),
-        peer: match peer {
-            Peer::Listen(_) => "listen",
-            Peer::Connect(_) => "connect",
-        },
+        peer: peer.kind(),
         endpoint: peer.endpoint().to_string(),
         tunnel_pid: pid,
         lived_s: started.elapsed().as_secs_f64(),

@@ -74,6 +74,22 @@ impl Peer {
         }
     }
 
+    /// `listen` or `connect`.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Peer::Listen(_) => "listen",
+            Peer::Connect(_) => "connect",
+        }
+    }
+
+    /// What this end does, e.g. `listening on tcp/127.0.0.1:7447`.
+    pub fn describe(&self) -> String {
+        match self {
+            Peer::Listen(e) => format!("listening on {e}"),
+            Peer::Connect(e) => format!("connecting to {e}"),
+        }
+    }
+
     /// Checks the endpoint's shape (Zenoh checks the rest, and the tunnel fails on it).
     pub fn check(&self) -> Result<(), TunnelError> {
         let e = self.endpoint();

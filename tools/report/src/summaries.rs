@@ -1,6 +1,6 @@
 //! The exit summaries the processes write into their run folders
-//! (`rt-controller-summary.json`, `planner-summary.json`), read back typed: a missing or
-//! mistyped field is an error naming the file, never a silent zero.
+//! (`rt-controller-summary.json`, `planner-summary.json`, `link-summary.json`), read back
+//! typed: a missing or mistyped field is an error naming the file, never a silent zero.
 
 use std::path::Path;
 
@@ -30,6 +30,16 @@ pub struct PlannerSummary {
     pub skipped: Vec<(String, u64)>,
     pub transfer_errors: u64,
     pub realtime_refusals: Vec<String>,
+}
+
+/// What the benchmarks read from `link-summary.json` (a link process's orderly end).
+#[derive(Debug, Clone, Deserialize)]
+pub struct LinkSummary {
+    pub lived_s: f64,
+    /// Messages counted on the forwarded channels in its domain, both ways.
+    pub messages: u64,
+    /// The tunnel's CPU time (user + system).
+    pub tunnel_cpu_s: f64,
 }
 
 /// Reads summary `file` from `dir`.
