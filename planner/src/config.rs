@@ -11,6 +11,7 @@ use serde::Deserialize;
 use trajectory_qp::qp::{KnotLimits, QpSpec};
 
 use crate::goal::TaskKind;
+use crate::safety::SafetySettings;
 use crate::surfaces::{SupportSurfaces, SurfacesError};
 
 #[derive(Debug, thiserror::Error)]
@@ -66,6 +67,8 @@ struct RawConfig {
     workspace: Workspace,
     joint_limits: JointLimitMargins,
     pose: PoseSettings,
+    #[serde(default)]
+    safety: SafetySettings,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -82,6 +85,8 @@ pub struct PlannerConfig {
     pub workspace: Workspace,
     pub joint_limits: JointLimitMargins,
     pub pose: PoseSettings,
+    /// The Cartesian rows' margins (`[safety]`; defaults when absent).
+    pub safety: SafetySettings,
 }
 
 /// How far inside the joint limits every knot of a plan stays (the trajectory QP's knot
@@ -319,6 +324,16 @@ impl PlannerConfig {
                 "must be finite",
             ));
         }
+        if let Err((field, value, why)) = raw.safety.check() {
+            let field = match field {
+                "surface_margin_m" => "safety.surface_margin_m",
+                "obstacle_margin_m" => "safety.obstacle_margin_m",
+                "self_margin_m" => "safety.self_margin_m",
+                "linearisation_allowance_m" => "safety.linearisation_allowance_m",
+                _ => "safety.trust_region_rad",
+            };
+            return Err(invalid(field, value.to_string(), why));
+        }
         let model = raw.model.unwrap_or_else(|| match raw.goal_source {
             GoalSource::MotionCapture => task.default_model(),
             GoalSource::Vision => PathBuf::from(VISION_MODEL),
@@ -338,6 +353,7 @@ impl PlannerConfig {
             workspace: raw.workspace,
             joint_limits: raw.joint_limits,
             pose: raw.pose,
+            safety: raw.safety,
         })
     }
 

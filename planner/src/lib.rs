@@ -15,6 +15,8 @@
 //!   allocation test.
 //! - [`process`]: the planner process: threads, metrics, refusal lines, heartbeat, summary.
 //! - [`qpnet`]: QPNet inference (folded batch norms, plain f32) and its model file.
+//! - [`safety`]: the hard Cartesian rows of every plan (table, floor, obstacles, the
+//!   links' own pairs) and the QP with them ([`safety::SafeQp`]).
 
 pub mod config;
 pub mod goal;
@@ -24,4 +26,5 @@ pub mod obstacle;
 pub mod planning_loop;
 pub mod process;
 pub mod qpnet;
+pub mod safety;
 pub mod surfaces;

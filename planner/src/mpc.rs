@@ -1,29 +1,30 @@
 //! One planning step of the online loop, allocation-free: the QPNet predicts the QP's cost
-//! from the measured state and the goal, the condensed QP is solved on it, and the plan is
-//! built and checked before anything is published.
+//! from the measured state and the goal, the QP with its hard Cartesian rows
+//! ([`crate::safety::SafeQp`]: the table, the floor, the obstacle, the base, whatever the
+//! cost) is solved on it, and the plan is built and checked before anything is published.
 //!
 //! Checks on the way in: finite state, a finite goal inside the workspace. Checks on the
 //! way out: every number finite, every acceleration within its bound (to 1e-9 rad/s^2),
 //! knot 0 equal to the measured state, and the knots equal to the QP's solution (the
-//! plan's discretisation is the QP's, so they must agree to rounding). With an obstacle,
-//! no knot may put a watched frame (the links of joints 3..7 and the flange) inside it:
-//! the QP does not know the obstacle (the network only steers its cost), so this check is
-//! what keeps a poor prediction from being tracked into the obstacle. The same holds for
-//! the support surfaces (the table top, the floor, from the scene file): goals below the
-//! margin above them are refused, and so is a plan with a knot that brings a watched frame
-//! below it.
+//! plan's discretisation is the QP's, so they must agree to rounding). The checks after
+//! the fact stay as they were before the QP knew the scene, and are counted: with an
+//! obstacle, no knot may put a watched frame (the links of joints 3..7 and the flange)
+//! inside it; goals below the margin above the support surfaces (the table top, the
+//! floor, from the scene file) are refused, and so is a plan with a knot that brings a
+//! watched frame below it. The QP's rows keep the frames' origins at that margin by the
+//! check's own measure, so a plan it refuses is one whose rows had to be relaxed.
 
 use shm_schema::messages::{JOINTS, PLAN_MAX_KNOTS, Plan, RobotState, source};
 
 use robot_model::Model;
 
-use trajectory_qp::condensed::{CondensedQp, CondensedWorkspace};
 use trajectory_qp::qp::{QpError, QpSpec};
 
 use crate::config::Workspace;
 use crate::goal::{Goal, TaskKind};
 use crate::obstacle::{MissingFrames, ObstacleClearance, knot_enters};
 use crate::qpnet::QpNet;
+use crate::safety::{SafeQp, SafeQpError, SafetySettings, SolveReport};
 use crate::surfaces::SupportSurfaces;
 
 /// Why a step published nothing. Each has a counter in the planner process.
@@ -65,6 +66,8 @@ pub enum MpcError {
     Qp(#[from] QpError),
     #[error(transparent)]
     MissingFrames(#[from] MissingFrames),
+    #[error(transparent)]
+    Safety(#[from] SafeQpError),
 }
 
 /// Time the step's parts took (ns).
@@ -80,8 +83,9 @@ pub const BOUND_TOLERANCE: f64 = 1e-9;
 
 pub struct MpcStep {
     net: QpNet,
-    qp: CondensedQp,
-    ws: CondensedWorkspace,
+    qp: SafeQp,
+    /// The goal's obstacle, as the Cartesian rows take it (one slot, overwritten per plan).
+    obstacles: [crate::obstacle::Ellipsoid; 1],
     workspace: Workspace,
     input: Vec<f64>,
     output: Vec<f64>,
@@ -92,13 +96,33 @@ pub struct MpcStep {
 }
 
 impl MpcStep {
-    /// The step for `net` (which must be made for `spec`, checked at its load) on `robot`.
+    /// The step for `net` (which must be made for `spec`, checked at its load) on `robot`,
+    /// with the default Cartesian margins ([`SafetySettings::default`]).
     pub fn new(
         net: QpNet,
         spec: QpSpec,
         workspace: Workspace,
         surfaces: SupportSurfaces,
         robot: Model,
+    ) -> Result<Self, MpcError> {
+        Self::with_safety(
+            net,
+            spec,
+            workspace,
+            surfaces,
+            robot,
+            SafetySettings::default(),
+        )
+    }
+
+    /// As [`MpcStep::new`], with the Cartesian rows' settings `safety`.
+    pub fn with_safety(
+        net: QpNet,
+        spec: QpSpec,
+        workspace: Workspace,
+        surfaces: SupportSurfaces,
+        robot: Model,
+        safety: SafetySettings,
     ) -> Result<Self, MpcError> {
         if spec.joints != JOINTS || spec.steps + 1 > PLAN_MAX_KNOTS {
             return Err(MpcError::Qp(QpError::BadSpec(format!(
@@ -107,13 +131,13 @@ impl MpcStep {
                 spec.steps + 1
             ))));
         }
-        let qp = CondensedQp::new(spec)?;
+        let qp = SafeQp::new(&robot, spec, surfaces, safety)?;
         // One obstacle slot, overwritten per plan (no allocation).
         let clearance = ObstacleClearance::new(&robot, vec![([0.0; 3], [1.0; 3])])?;
         Ok(Self {
             input: vec![0.0; net.meta.input_width],
             output: vec![0.0; net.meta.output_width],
-            ws: qp.workspace(),
+            obstacles: [([0.0; 3], [1.0; 3])],
             qp,
             net,
             workspace,
@@ -130,6 +154,16 @@ impl MpcStep {
 
     pub fn spec(&self) -> &QpSpec {
         self.qp.spec()
+    }
+
+    /// What the last plan's QP did (its Cartesian rows, the coupled solve, fallbacks).
+    pub fn last_solve(&self) -> SolveReport {
+        self.qp.last
+    }
+
+    /// The QP with its Cartesian rows (for the evaluation's figures).
+    pub fn safe_qp(&self) -> &SafeQp {
+        &self.qp
     }
 
     /// Plans from `state` towards `goal` into `plan` (its seq, times and source are the
@@ -228,8 +262,10 @@ impl MpcStep {
         Ok(clock() - started)
     }
 
-    /// The checks on the way in: a finite state, a finite goal inside the workspace.
-    fn check_inputs(&self, state: &RobotState, goal: &Goal) -> Result<(), Refusal> {
+    /// The checks on the way in: a finite state, a finite goal inside the workspace. (Also
+    /// forgets the last solve's report: a step refused here solves nothing.)
+    fn check_inputs(&mut self, state: &RobotState, goal: &Goal) -> Result<(), Refusal> {
+        self.qp.last = SolveReport::default();
         if state.q.iter().chain(&state.v).any(|x| !x.is_finite()) {
             return Err(Refusal::StateNotFinite);
         }
@@ -259,13 +295,20 @@ impl MpcStep {
         goal: &Goal,
         plan: &mut Plan,
     ) -> Result<(), Refusal> {
-        let spec = self.qp.spec();
-        let n = spec.vars();
+        let n = self.qp.spec().vars();
         let (w, x_nom) = self.output.split_at(n);
+        let obstacles: &[crate::obstacle::Ellipsoid] = match goal.obstacle {
+            Some(o) => {
+                self.obstacles[0] = (o.centre, [o.radius; 3]);
+                &self.obstacles
+            }
+            None => &[],
+        };
         self.qp
-            .solve_in(&mut self.ws, &state.q, &state.v, w, x_nom)
+            .solve(&self.robot, &state.q, &state.v, w, x_nom, obstacles)
             .map_err(|_| Refusal::SolveFailed)?;
-        let x = &self.ws.solution.x;
+        let spec = self.qp.spec();
+        let x = &self.qp.ws.solution.x;
         let steps = spec.steps;
         for t in 0..steps {
             for j in 0..JOINTS {

@@ -38,6 +38,7 @@ use crate::config::{GoalSource, PlannerConfig};
 use crate::goal::{Goal, TaskKind};
 use crate::input::{NoGoal, goal_from};
 use crate::mpc::{MpcStep, Refusal};
+use crate::safety::SOLVE_COUNTS;
 
 /// The planner's timing metrics (ns), in the order of a sample.
 pub const PLANNER_METRICS: [&str; 6] = [
@@ -115,6 +116,15 @@ fn reason_index(refusal: &Refusal) -> usize {
     }
 }
 
+/// Adds one solve's report to the counters.
+fn count_solve(counts: &[AtomicU64; SOLVE_COUNTS.len()], r: &crate::safety::SolveReport) {
+    for (c, v) in counts.iter().zip(r.counts()) {
+        if v > 0 {
+            c.fetch_add(v, Ordering::Relaxed);
+        }
+    }
+}
+
 /// What the loop thread shares with the main thread: the stop flag, the counters (plans,
 /// refusals by reason) and the bounded grants and sample queues.
 pub struct PlannerLink {
@@ -132,6 +142,8 @@ pub struct PlannerLink {
     pub embedding_waits_timed_out: AtomicU64,
     /// Triggers without a plan, by [`SKIP_REASONS`] index.
     pub skipped: [AtomicU64; SKIP_REASONS.len()],
+    /// Solves by what their Cartesian rows did, by [`SOLVE_COUNTS`] index.
+    pub cartesian: [AtomicU64; SOLVE_COUNTS.len()],
     /// Transfers that failed and were survived (the step went on with the data it had).
     pub transfers: SurvivedTransfers,
     grants: SyncSender<RealtimeGrants>,
@@ -162,6 +174,7 @@ impl PlannerLink {
                 dropped_samples: AtomicU64::new(0),
                 embedding_waits_timed_out: AtomicU64::new(0),
                 skipped: std::array::from_fn(|_| AtomicU64::new(0)),
+                cartesian: std::array::from_fn(|_| AtomicU64::new(0)),
                 transfers,
                 grants,
                 samples,
@@ -489,6 +502,7 @@ impl PlanningLoop {
             ),
             _ => self.step.plan(&s, &goal, &mut self.plan, &mut monotonic_ns),
         };
+        count_solve(&link.cartesian, &self.step.last_solve());
         let timing = match planned {
             Ok(timing) => timing,
             Err(refusal) => {

@@ -35,6 +35,7 @@ use crate::planning_loop::{
 };
 pub use crate::planning_loop::{PLANNER_METRICS, SKIP_REASONS};
 use crate::qpnet::{QpNet, QpNetError};
+use crate::safety::SOLVE_COUNTS;
 
 #[derive(Debug, Clone)]
 pub struct PlannerOptions {
@@ -108,6 +109,8 @@ pub struct PlannerReport {
     pub plans: u64,
     /// Triggers without a plan, by reason (only reasons that occurred).
     pub skipped: Vec<(&'static str, u64)>,
+    /// What the plans' QPs did with their Cartesian rows (every counter, 0 too).
+    pub cartesian: Vec<(&'static str, u64)>,
     pub budget_ns: u64,
     pub missed_deadlines: MissedDeadlines,
     pub dropped_samples: u64,
@@ -149,7 +152,14 @@ pub fn load_step(config: &PlannerConfig) -> Result<MpcStep, PlannerProcessError>
         });
     }
     let surfaces = config.support_surfaces()?;
-    Ok(MpcStep::new(net, spec, config.workspace, surfaces, robot)?)
+    Ok(MpcStep::with_safety(
+        net,
+        spec,
+        config.workspace,
+        surfaces,
+        robot,
+        config.safety,
+    )?)
 }
 
 /// Runs the planner until `max_plans`, `stop`, or SIGINT/SIGTERM. `log` gets the
@@ -305,6 +315,11 @@ pub fn run(
                 .zip(&link.skipped)
                 .map(|(r, c)| (*r, c.load(Ordering::Relaxed)))
                 .filter(|(_, c)| *c > 0)
+                .collect(),
+            cartesian: SOLVE_COUNTS
+                .iter()
+                .zip(&link.cartesian)
+                .map(|(r, c)| (*r, c.load(Ordering::Relaxed)))
                 .collect(),
             budget_ns: options.config.budget_ns(),
             missed_deadlines: missed,

@@ -15,6 +15,7 @@ pub struct SupportSurfaces {
     table_min_xy: [f64; 2],
     table_max_xy: [f64; 2],
     table_top_z: f64,
+    table_bottom_z: f64,
     margin_m: f64,
 }
 
@@ -77,8 +78,21 @@ impl SupportSurfaces {
             table_min_xy: [center[0] - half_size[0], center[1] - half_size[1]],
             table_max_xy: [center[0] + half_size[0], center[1] + half_size[1]],
             table_top_z: center[2] + half_size[2],
+            table_bottom_z: center[2] - half_size[2],
             margin_m,
         })
+    }
+
+    /// The table as a box: its lowest and highest corners (m).
+    pub fn table_box(&self) -> ([f64; 3], [f64; 3]) {
+        (
+            [
+                self.table_min_xy[0],
+                self.table_min_xy[1],
+                self.table_bottom_z,
+            ],
+            [self.table_max_xy[0], self.table_max_xy[1], self.table_top_z],
+        )
     }
 
     /// The table top's height (m).

@@ -391,8 +391,10 @@ fn a_joint_beyond_its_limit_or_too_fast_to_stop_still_gets_a_braking_plan() {
         let s = state(q, v);
         step.plan(&s, &goal, &mut plan, &mut realtime::clock::monotonic_ns)
             .unwrap_or_else(|r| panic!("q6 {q6}, v6 {v6}: refused: {r:?}"));
-        let mut braking = vec![0.0; spec.steps];
-        spec.braking(6, v6, &mut braking);
+        // (Only joint 7 moves: the braking reference brakes it at its own bound.)
+        let mut reference = trajectory_qp::BrakingReference::new(&spec);
+        spec.braking_reference(&s.q, &s.v, &mut reference);
+        let braking: Vec<f64> = (0..spec.steps).map(|t| reference.a[t * 7 + 6]).collect();
         // The slack of the relaxed limits lets the last knot's velocity exceed braking's by
         // at most 2 slack_q / dt (an acceleration slack_q / (dt^2 / 2) less than braking
         // in the last interval) plus slack_v.
@@ -409,7 +411,7 @@ fn a_joint_beyond_its_limit_or_too_fast_to_stop_still_gets_a_braking_plan() {
         }
         // And no position beyond what braking reaches (plus its slack).
         let mut bounds = vec![trajectory_qp::KnotBounds::default(); spec.steps];
-        spec.knot_bounds(6, q6, v6, &mut bounds);
+        spec.knot_bounds(6, &reference, &mut bounds);
         for (k, b) in bounds.iter().enumerate() {
             assert!(plan.q[k + 1][6] <= b.q_hi + 1e-9);
         }

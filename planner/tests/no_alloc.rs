@@ -1,7 +1,8 @@
 //! The planner's loop body allocates nothing: [`PlanningLoop::step`], the function the
 //! process's loop thread runs, drives 300 triggers (one per new measurement) on real
 //! iceoryx2 channels with the committed reaching model, from varied states and goals:
-//! receiving the inputs, QPNet inference, the condensed QP, the plan and its checks, the
+//! receiving the inputs, QPNet inference, the QP with its Cartesian rows (half the states
+//! lean over the table, so the coupled QP is solved), the plan and its checks, the
 //! publication and the timing sample.
 //!
 //! iceoryx2 0.10 allocates one small handle per loaned message (measured apart in
@@ -73,6 +74,13 @@ fn three_hundred_planning_steps_allocate_nothing() {
         state.seq += 1;
         state.q[0] = -0.5 + 0.001 * k as f64;
         state.v[1] = 0.3 * ((k % 7) as f64 - 3.0) / 3.0;
+        // Every other step leaning over the table, moving down: the QP's Cartesian rows
+        // bind there and the coupled QP is solved.
+        (state.q[1], state.q[3], state.v[3]) = if k.is_multiple_of(2) {
+            (0.9, -1.0, -0.3)
+        } else {
+            (0.5, -1.2, 0.0)
+        };
         state.publish_time_ns = monotonic_ns();
         state_pub.send_copy(state).unwrap();
         target.seq += 1;
@@ -96,6 +104,7 @@ fn three_hundred_planning_steps_allocate_nothing() {
     }
     let during = allocations() as u64 - before;
     let planned = planning.published() - published_before;
+
     assert_eq!(planned, 300, "every step planned");
     assert_eq!(plans_seen, 301, "every plan published");
     // Per step: a state and a target sent by the test, a plan by the loop.
@@ -103,6 +112,12 @@ fn three_hundred_planning_steps_allocate_nothing() {
         during,
         3 * 300,
         "allocations in 300 planning steps beyond iceoryx2's one per message"
+    );
+    let counted = |i: usize| link.cartesian[i].load(std::sync::atomic::Ordering::Relaxed);
+    let (with_rows, coupled) = (counted(0), counted(2));
+    assert!(
+        with_rows > 100 && coupled > 20,
+        "the steps exercised the Cartesian rows ({with_rows} plans with rows, {coupled} coupled solves)"
     );
     drop((planning, state_pub, target_pub, plan_sub, node));
     names.remove_shared_memory_files();

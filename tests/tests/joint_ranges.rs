@@ -52,3 +52,91 @@ fn the_planners_joint_6_range_keeps_link_7_off_link_5() {
         }
     }
 }
+
+/// Which of the arm's links touch one another at postures inside the planner's joint
+/// ranges (plus the tracking tolerance), found with MuJoCo on the plant's geometry: every
+/// such pair must be one the planner's Cartesian rows keep apart (a watched link of
+/// `planner::safety::BASE_LINKS` against the base), or a plan could fold the arm onto
+/// itself. The
+/// postures are random, half of them with joint 6 near its limits (where link 7 folds onto
+/// link 5), half with joints 2 and 4 folded hard (where the wrist comes back to the upper
+/// arm).
+#[test]
+fn every_link_pair_that_can_touch_is_kept_apart_by_the_planner() {
+    use mujoco_rs::prelude::MjtObjBase;
+    use planner::obstacle::WATCHED_FRAMES;
+    use planner::safety::{BASE_FRAME, BASE_LINKS};
+    use rand::{Rng, SeedableRng};
+
+    let scene = SceneConfig::from_file(repo().join("assets/scene.toml")).unwrap();
+    let model = scene_model(&repo().join("assets/iiwa14.urdf"), &scene).unwrap();
+    let robot = robot_model::Model::from_urdf_file(repo().join("assets/iiwa14.urdf")).unwrap();
+    let config = PlannerConfig::from_file(repo().join("assets/planner.toml")).unwrap();
+    let limits = config.qp_spec(&robot).unwrap().knot_limits.unwrap();
+    let mut data = model.make_data();
+    let arm_body = |name: &str| name.starts_with("iiwa_link_");
+    let body_name = |b: i32| {
+        model
+            .id_to_name(MjtObjBase::mjOBJ_BODY, b as usize)
+            .unwrap_or("?")
+            .to_string()
+    };
+    let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+    let mut touching: Vec<(String, String)> = Vec::new();
+    for sample in 0..30_000 {
+        let mut q: [f64; 7] = std::array::from_fn(|j| {
+            rng.random_range(
+                limits.q_min[j] - TRACKING_TOLERANCE..limits.q_max[j] + TRACKING_TOLERANCE,
+            )
+        });
+        match sample % 4 {
+            0 => {
+                q[5] = if rng.random_bool(0.5) { 1.0 } else { -1.0 }
+                    * rng.random_range(1.7..limits.q_max[5] + TRACKING_TOLERANCE)
+            }
+            1 => {
+                q[1] = rng.random_range(1.6..limits.q_max[1] + TRACKING_TOLERANCE)
+                    * if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+                q[3] = rng.random_range(1.6..limits.q_max[3] + TRACKING_TOLERANCE)
+                    * if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+            }
+            _ => {}
+        }
+        data.qpos_mut()[..7].copy_from_slice(&q);
+        data.forward();
+        for c in data.contact() {
+            if c.exclude != 0 || c.dist > 0.0 {
+                continue;
+            }
+            let (a, b) = (
+                body_name(model.geom_bodyid()[c.geom1 as usize]),
+                body_name(model.geom_bodyid()[c.geom2 as usize]),
+            );
+            if arm_body(&a) && arm_body(&b) {
+                let pair = if a < b { (a, b) } else { (b, a) };
+                if !touching.contains(&pair) {
+                    touching.push(pair);
+                }
+            }
+        }
+    }
+    touching.sort();
+    let kept: Vec<(String, String)> = BASE_LINKS
+        .iter()
+        .map(|&l| {
+            let (a, b) = (WATCHED_FRAMES[l].to_string(), BASE_FRAME.to_string());
+            if a < b { (a, b) } else { (b, a) }
+        })
+        .collect();
+    eprintln!("link pairs that touched: {touching:?}");
+    assert!(
+        !touching.is_empty(),
+        "no posture folded the arm onto itself"
+    );
+    for pair in &touching {
+        assert!(
+            kept.contains(pair),
+            "links {pair:?} touch inside the planner's ranges; the planner keeps {kept:?} apart"
+        );
+    }
+}

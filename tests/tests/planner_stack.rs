@@ -14,10 +14,10 @@ use std::time::{Duration, Instant};
 use planner::config::PlannerConfig;
 use planner::goal::Goal;
 use planner::qpnet::QpNet;
+use planner::safety::{SafeQp, SafetySettings};
 use robot_model::Model;
 use shm_schema::messages::{Plan, PlanRefusal, RobotState, TorqueCommand};
 use shm_schema::{Channel, open_channel};
-use trajectory_qp::condensed::CondensedQp;
 use trajectory_qp::qp::QpSpec;
 use vocam_tests::{
     StackProcess, TempDir, asset, distance, flange, repo, stack_names, wait_for_heartbeats,
@@ -40,7 +40,12 @@ fn offline_error(model: &Model, q0: &[f64], v0: &[f64], goal: [f64; 3], plans: u
         .qp_spec(model)
         .unwrap();
     let mut net = QpNet::load(&repo().join(MODEL), &spec, "reach").unwrap();
-    let qp = CondensedQp::new(spec.clone()).unwrap();
+    let surfaces = planner::surfaces::SupportSurfaces::from_scene_file(
+        &repo().join("assets/scene.toml"),
+        0.08,
+    )
+    .unwrap();
+    let mut qp = SafeQp::new(model, spec.clone(), surfaces, SafetySettings::default()).unwrap();
     let (mut q, mut v) = (q0.to_vec(), v0.to_vec());
     let mut input = vec![0.0; net.meta.input_width];
     let mut output = vec![0.0; net.meta.output_width];
@@ -48,7 +53,7 @@ fn offline_error(model: &Model, q0: &[f64], v0: &[f64], goal: [f64; 3], plans: u
         Goal::reach(goal).write_input(&q, &v, &mut input);
         net.predict(&input, &mut output);
         let (w, x_nom) = output.split_at(spec.vars());
-        let x = qp.solve(&q, &v, w, x_nom).unwrap().x;
+        let x = qp.solve(model, &q, &v, w, x_nom, &[]).unwrap().x.clone();
         let (qi, vi) = (spec.q(spec.steps, 0), spec.v(spec.steps, 0));
         q.copy_from_slice(&x[qi..qi + 7]);
         v.copy_from_slice(&x[vi..vi + 7]);

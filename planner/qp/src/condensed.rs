@@ -1,22 +1,33 @@
 //! The same QP condensed onto the accelerations: the dynamics give `x = S a + T z0` with
 //! `z0 = [q0; v0]`, so the QP becomes a QP in `a` alone (nq * steps values),
 //! `min 1/2 a'Ha + f'a` subject to the acceleration bounds and, with knot limits, bounds on
-//! each knot's `q_t` and `v_t`, which are linear in the same joint's accelerations. H is
-//! block diagonal, so the QP splits into one small QP per joint (`steps` variables, `steps`
-//! acceleration rows and `2 (steps - 1)` knot rows: knot 1 depends on `a_0` alone, so its
-//! limits fold into `a_0`'s bounds), each solved exactly by a primal active-set method from
-//! a feasible start (rest if it is feasible, else the fastest braking, which always is),
-//! with Bland's rule at degenerate vertices so that it cannot cycle.
+//! each knot's `q_t` and `v_t` and each knot's viability row `q_t + tau v_t`, which are
+//! linear in the same joint's accelerations. H is block diagonal, so without coupled rows
+//! the QP splits into one small QP per joint (`steps` variables, `steps` acceleration rows,
+//! `2 (steps - 1)` knot rows: knot 1 depends on `a_0` alone, so its limits fold into
+//! `a_0`'s bounds; and `steps` stop rows), each solved exactly by the primal active-set method
+//! of [`crate::active_set`] from a feasible start (rest if it is feasible, else the braking
+//! reference, which always is).
+//!
+//! Coupled rows ([`CoupledRows`]: the planner's Cartesian clearances) join the joints. The
+//! per-joint solution is computed first; where it meets every coupled row it is the
+//! coupled optimum too (rows a minimiser meets do not move it). Otherwise the coupled QP
+//! over all accelerations (35 for the iiwa) is solved by the same method, from the point
+//! nearest the per-joint solution on the segment from the braking reference that meets
+//! every row, with a bounded number of iterations; if it does not settle, the plan is the
+//! braking reference itself (`CondensedSolution::fallback`, counted by the planner).
 //! It agrees with [`crate::qp::ClarabelQp`] (tested to 1e-6) and is exact to rounding,
 //! which is what the gradient checks and the data generation need.
 //!
 //! [`CondensedQp::backward`] differentiates the solution through its KKT conditions
 //! (implicit differentiation, OptNet-style, with the active constraints held): from
-//! `dL/dx*` to `dL/dw` and `dL/dx_nom`.
+//! `dL/dx*` to `dL/dw` and `dL/dx_nom`; per joint, or over all accelerations where a
+//! coupled row is active.
 
 use nalgebra::{DMatrix, DVector};
 
-use crate::qp::{KnotBounds, QpError, QpSpec};
+use crate::active_set::ActiveSetQp;
+use crate::qp::{BrakingReference, CoupledRows, KnotBounds, QpError, QpSpec};
 
 /// Which side of a constraint is held (or neither).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -26,7 +37,7 @@ pub enum Bound {
     Lower,
 }
 
-/// A constraint of one joint's QP.
+/// A constraint of one joint's QP, or a coupled row.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Constraint {
     /// `|a_step| <= a_max`.
@@ -35,6 +46,10 @@ pub enum Constraint {
     Position { knot: usize },
     /// The velocity limit at knot `knot` (1..=steps).
     Velocity { knot: usize },
+    /// The viability row `q_k + tau v_k` at knot `knot` ([`QpSpec::stop_bounds`]).
+    Stop { knot: usize },
+    /// Coupled row `row` of the [`CoupledRows`] (its `joint` means nothing).
+    Coupled { row: usize },
 }
 
 /// A constraint held at a solution.
@@ -42,10 +57,10 @@ pub enum Constraint {
 pub struct ActiveConstraint {
     pub joint: usize,
     pub constraint: Constraint,
-    /// `Upper` or `Lower`.
+    /// `Upper` or `Lower` (a coupled row: `Lower`).
     pub side: Bound,
     /// Its multiplier (>= 0), for the constraint row as the solver scales it (unit norm in
-    /// the joint's accelerations).
+    /// the accelerations).
     pub multiplier: f64,
 }
 
@@ -54,10 +69,18 @@ pub struct ActiveConstraint {
 pub struct CondensedSolution {
     /// The full decision vector (same layout as the full-space QP).
     pub x: Vec<f64>,
+    /// The accelerations, `a[t * joints + j]`.
     pub a: Vec<f64>,
-    /// The constraints held, joint by joint.
+    /// The constraints held, joint by joint (then the coupled rows).
     pub active: Vec<ActiveConstraint>,
+    /// Each joint's terminal viability `tau` (s; 0 without knot limits).
+    pub stop_tau: Vec<f64>,
     pub iterations: usize,
+    /// The coupled QP was solved (a coupled row was broken by the per-joint solution).
+    pub coupled: bool,
+    /// The coupled QP did not settle within its iterations: the solution is the braking
+    /// reference.
+    pub fallback: bool,
 }
 
 impl CondensedSolution {
@@ -77,6 +100,14 @@ pub struct CostGradient {
     pub x_nom: Vec<f64>,
 }
 
+/// Iterations the coupled QP may take before the braking fallback (each adds or releases
+/// one row; a solve from the per-joint solution needs a few dozen at most).
+pub const COUPLED_ITERATIONS: usize = 200;
+
+/// How far below its bound a coupled row may be met by the per-joint solution and still
+/// count as met (in the row's units: metres of clearance for the planner's rows).
+pub const COUPLED_TOLERANCE: f64 = 1e-9;
+
 pub struct CondensedQp {
     spec: QpSpec,
     /// x = S a + T z0.
@@ -84,6 +115,20 @@ pub struct CondensedQp {
     t: DMatrix<f64>,
     /// The entries of x that belong to each joint (its q, v and a at every knot).
     joint_rows: Vec<Vec<usize>>,
+    coupled_iterations: usize,
+}
+
+/// What a row of the coupled QP came from.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum RowSource {
+    Joint {
+        joint: usize,
+        lo: Constraint,
+        hi: Constraint,
+    },
+    Coupled {
+        row: usize,
+    },
 }
 
 /// Preallocated buffers of one solver user ([`CondensedQp::workspace`]); the solution of
@@ -95,38 +140,60 @@ pub struct CondensedWorkspace {
     linear: Vec<f64>,
     x0: Vec<f64>,
     knots: Vec<KnotBounds>,
+    reference: BrakingReference,
     joint: JointQp,
+    /// Each joint's H (m x m) and f, kept for the coupled QP.
+    h_joint: Vec<f64>,
+    f_joint: Vec<f64>,
+    coupled: ActiveSetQp,
+    sources: Vec<RowSource>,
+    /// The per-joint solution, the coupled solve's start.
+    per_joint: Vec<f64>,
 }
 
-/// One joint's QP over its m accelerations: `min 1/2 a'Ha + f'a`, `lo_r <= c_r'a <= hi_r`
-/// for rows r (unit-norm `c_r`: rows 0..m the accelerations, then q_t and v_t of knots
-/// 2..=m), with the buffers of its active-set solution.
+/// One joint's QP over its m accelerations (rows 0..m the accelerations, then q_t and v_t
+/// of knots 2..=m, then the stop row), with what each row's bounds came from (row 0 merges
+/// a_0's bound and knot 1's limits).
 #[derive(Debug, Clone)]
 struct JointQp {
-    m: usize,
-    h: Vec<f64>,
-    f: Vec<f64>,
-    rows: Vec<f64>,
-    lo: Vec<f64>,
-    hi: Vec<f64>,
-    /// What each row's bounds came from (row 0 merges a_0's bound and knot 1's limits).
+    qp: ActiveSetQp,
     lo_source: Vec<Constraint>,
     hi_source: Vec<Constraint>,
-    a: Vec<f64>,
-    side: Vec<Bound>,
-    /// The working set (row indices, at most m, linearly independent).
-    work: Vec<usize>,
-    /// Cholesky factor of H (row-major, lower), L^-1 c for the working rows (column i at
-    /// `y[i * m..(i + 1) * m]`), the factor of their Gram matrix, multipliers, targets.
-    chol: Vec<f64>,
-    y: Vec<f64>,
-    gram: Vec<f64>,
-    g: Vec<f64>,
-    lambda: Vec<f64>,
-    target: Vec<f64>,
-    step: Vec<f64>,
-    probe: Vec<f64>,
-    coef: Vec<f64>,
+}
+
+impl JointQp {
+    fn new(m: usize) -> Self {
+        let rows = 4 * m - 2;
+        Self {
+            qp: ActiveSetQp::new(m, rows),
+            lo_source: vec![Constraint::Acceleration { step: 0 }; rows],
+            hi_source: vec![Constraint::Acceleration { step: 0 }; rows],
+        }
+    }
+}
+
+fn check_input(what: &'static str, values: &[f64], len: usize) -> Result<(), QpError> {
+    if values.len() != len {
+        return Err(QpError::WrongLength {
+            what,
+            expected: len,
+            found: values.len(),
+        });
+    }
+    if values.iter().any(|v| !v.is_finite()) {
+        return Err(QpError::NotFinite { what });
+    }
+    Ok(())
+}
+
+impl CondensedWorkspace {
+    /// After a solve that ran the coupled QP (`solution.coupled`, no fallback): the largest
+    /// entry of its KKT stationarity residual `H a + f - sum lambda_i c_i` over all
+    /// accelerations (the multipliers are those in `solution.active`).
+    pub fn coupled_stationarity(&self) -> Option<f64> {
+        (self.solution.coupled && !self.solution.fallback)
+            .then(|| self.coupled.stationarity_residual())
+    }
 }
 
 impl CondensedQp {
@@ -188,30 +255,54 @@ impl CondensedQp {
             s,
             t,
             joint_rows,
+            coupled_iterations: COUPLED_ITERATIONS,
         })
+    }
+
+    /// The same solver with at most `iterations` for the coupled QP (default
+    /// [`COUPLED_ITERATIONS`]) before it falls back to braking.
+    pub fn with_coupled_iterations(mut self, iterations: usize) -> Self {
+        self.coupled_iterations = iterations;
+        self
     }
 
     pub fn spec(&self) -> &QpSpec {
         &self.spec
     }
 
-    /// Buffers for [`CondensedQp::solve_in`], sized for this QP once.
+    /// Buffers for [`CondensedQp::solve_in`], sized for this QP once, without room for
+    /// coupled rows.
     pub fn workspace(&self) -> CondensedWorkspace {
+        self.workspace_with_rows(0)
+    }
+
+    /// Buffers for [`CondensedQp::solve_coupled_in`] with up to `capacity` coupled rows.
+    pub fn workspace_with_rows(&self, capacity: usize) -> CondensedWorkspace {
         let spec = &self.spec;
-        let (n, m) = (spec.vars(), spec.steps);
-        let na = spec.joints * m;
+        let (n, m, nq) = (spec.vars(), spec.steps, spec.joints);
+        let na = nq * m;
+        let rows = nq * (4 * m - 2) + capacity;
         CondensedWorkspace {
             solution: CondensedSolution {
                 x: vec![0.0; n],
                 a: vec![0.0; na],
                 active: Vec::with_capacity(na),
+                stop_tau: vec![0.0; nq],
                 iterations: 0,
+                coupled: false,
+                fallback: false,
             },
             diag: vec![0.0; n],
             linear: vec![0.0; n],
             x0: vec![0.0; n],
             knots: vec![KnotBounds::default(); m],
+            reference: BrakingReference::new(spec),
             joint: JointQp::new(m),
+            h_joint: vec![0.0; nq * m * m],
+            f_joint: vec![0.0; na],
+            coupled: ActiveSetQp::new(na, rows),
+            sources: vec![RowSource::Coupled { row: 0 }; rows],
+            per_joint: vec![0.0; na],
         }
     }
 
@@ -225,6 +316,20 @@ impl CondensedQp {
     ) -> Result<CondensedSolution, QpError> {
         let mut ws = self.workspace();
         self.solve_in(&mut ws, q0, v0, w, x_nom)?;
+        Ok(ws.solution)
+    }
+
+    /// As [`CondensedQp::solve`], with coupled rows.
+    pub fn solve_coupled(
+        &self,
+        q0: &[f64],
+        v0: &[f64],
+        w: &[f64],
+        x_nom: &[f64],
+        coupled: &CoupledRows,
+    ) -> Result<CondensedSolution, QpError> {
+        let mut ws = self.workspace_with_rows(coupled.len());
+        self.solve_coupled_in(&mut ws, q0, v0, w, x_nom, Some(coupled))?;
         Ok(ws.solution)
     }
 
@@ -245,28 +350,52 @@ impl CondensedQp {
         w: &[f64],
         x_nom: &[f64],
     ) -> Result<(), QpError> {
+        self.solve_coupled_in(ws, q0, v0, w, x_nom, None)
+    }
+
+    /// [`CondensedQp::solve_in`] with the coupled rows `coupled` (none, or empty: the
+    /// per-joint split alone), without allocating. The rows must be met by the braking
+    /// reference (else `NotSolved`); where the coupled QP is solved, with a trust region,
+    /// every joint's knots keep within it of the reference.
+    pub fn solve_coupled_in(
+        &self,
+        ws: &mut CondensedWorkspace,
+        q0: &[f64],
+        v0: &[f64],
+        w: &[f64],
+        x_nom: &[f64],
+        coupled: Option<&CoupledRows>,
+    ) -> Result<(), QpError> {
         let spec = &self.spec;
         let (n, nq, m) = (spec.vars(), spec.joints, spec.steps);
-        for (what, values, len) in [
-            ("q0", q0, nq),
-            ("v0", v0, nq),
-            ("w", w, n),
-            ("x_nom", x_nom, n),
-        ] {
-            if values.len() != len {
+        check_input("q0", q0, nq)?;
+        check_input("v0", v0, nq)?;
+        check_input("w", w, n)?;
+        check_input("x_nom", x_nom, n)?;
+        let coupled = coupled.filter(|c| !c.is_empty());
+        if let Some(c) = coupled {
+            if c.width() != nq * m {
                 return Err(QpError::WrongLength {
-                    what,
-                    expected: len,
-                    found: values.len(),
+                    what: "coupled rows",
+                    expected: nq * m,
+                    found: c.width(),
                 });
             }
-            if values.iter().any(|v| !v.is_finite()) {
-                return Err(QpError::NotFinite { what });
+            if c.len() + nq * (4 * m - 2) > ws.coupled.capacity() {
+                return Err(QpError::BadSpec(format!(
+                    "{} coupled rows: the workspace has room for {}",
+                    c.len(),
+                    ws.coupled.capacity() - nq * (4 * m - 2)
+                )));
             }
         }
         spec.cost(w, x_nom, &mut ws.diag, &mut ws.linear);
+        spec.braking_reference(q0, v0, &mut ws.reference);
+        ws.solution.stop_tau.fill(spec.stop_horizon());
         ws.solution.iterations = 0;
         ws.solution.active.clear();
+        ws.solution.coupled = false;
+        ws.solution.fallback = false;
         for j in 0..nq {
             let rows = &self.joint_rows[j];
             // x0 = T z0 on this joint's rows; H = S' D S and f = S' (D x0 + q) on its
@@ -274,7 +403,7 @@ impl CondensedQp {
             for &i in rows {
                 ws.x0[i] = self.t[(i, j)] * q0[j] + self.t[(i, nq + j)] * v0[j];
             }
-            let jq = &mut ws.joint;
+            let jq = &mut ws.joint.qp;
             for k in 0..m {
                 let mut fk = 0.0;
                 for &i in rows {
@@ -290,28 +419,33 @@ impl CondensedQp {
                     jq.h[l * m + k] = hkl;
                 }
             }
-            let row_count = self.write_rows(ws, j, q0[j], v0[j]);
-            let jq = &mut ws.joint;
-            // A feasible start: rest if it is, else the fastest braking (always feasible:
+            ws.h_joint[j * m * m..(j + 1) * m * m].copy_from_slice(&jq.h);
+            ws.f_joint[j * m..(j + 1) * m].copy_from_slice(&jq.f);
+            // (The per-joint QPs have no trust region: it serves the coupled QP's rows.)
+            let row_count = self.write_rows(ws, j, None);
+            let jq = &mut ws.joint.qp;
+            // A feasible start: rest if it is, else the braking reference (always feasible:
             // the knot bounds were widened to contain it).
             let rest_feasible = (0..row_count).all(|r| jq.lo[r] <= 0.0 && 0.0 <= jq.hi[r]);
             if rest_feasible {
-                jq.a.fill(0.0);
+                jq.x.fill(0.0);
             } else {
-                spec.braking(j, v0[j], &mut jq.a);
+                for k in 0..m {
+                    jq.x[k] = ws.reference.a[k * nq + j];
+                }
                 // (max/min, not clamp: no panic whatever the bounds.)
-                jq.a[0] = jq.a[0].max(jq.lo[0]).min(jq.hi[0]);
+                jq.x[0] = jq.x[0].max(jq.lo[0]).min(jq.hi[0]);
             }
-            ws.solution.iterations += jq.solve(row_count)?;
+            ws.solution.iterations += jq.solve(row_count, 10 * (row_count + m) + 20)?;
             for k in 0..m {
-                ws.solution.a[k * nq + j] = jq.a[k];
+                ws.solution.a[k * nq + j] = jq.x[k];
             }
             for (i, &r) in jq.work.iter().enumerate() {
                 let side = jq.side[r];
                 // (Rows are released below a small negative tolerance: report 0 there.)
                 let (constraint, multiplier) = match side {
-                    Bound::Upper => (jq.hi_source[r], (-jq.lambda[i]).max(0.0)),
-                    _ => (jq.lo_source[r], jq.lambda[i].max(0.0)),
+                    Bound::Upper => (ws.joint.hi_source[r], (-jq.lambda[i]).max(0.0)),
+                    _ => (ws.joint.lo_source[r], jq.lambda[i].max(0.0)),
                 };
                 ws.solution.active.push(ActiveConstraint {
                     joint: j,
@@ -320,37 +454,217 @@ impl CondensedQp {
                     multiplier,
                 });
             }
-            for &i in rows {
+        }
+        if let Some(c) = coupled {
+            let met = (0..c.len()).all(|r| {
+                let (row, lower) = c.row(r);
+                dot(row, &ws.solution.a) >= lower - COUPLED_TOLERANCE
+            });
+            if !met {
+                self.solve_coupled_qp(ws, c)?;
+            }
+        }
+        self.write_trajectory(ws);
+        Ok(())
+    }
+
+    /// After a [`CondensedQp::solve_coupled_in`] with `coupled` whose solution met every
+    /// coupled row without the coupled QP (`solution.coupled` false): solves the coupled QP
+    /// anyway, within its trust region, from the same state and cost (the caller found the
+    /// solution, far from the reference where the rows are linearised, unsafe). Without
+    /// allocating.
+    pub fn solve_coupled_anyway(
+        &self,
+        ws: &mut CondensedWorkspace,
+        coupled: &CoupledRows,
+    ) -> Result<(), QpError> {
+        if ws.solution.coupled || ws.solution.fallback {
+            return Err(QpError::NotSolved("the coupled QP was solved already"));
+        }
+        self.solve_coupled_qp(ws, coupled)?;
+        self.write_trajectory(ws);
+        Ok(())
+    }
+
+    /// `ws.solution.x` from `ws.solution.a` and the state's rollout `ws.x0`.
+    fn write_trajectory(&self, ws: &mut CondensedWorkspace) {
+        let (nq, m) = (self.spec.joints, self.spec.steps);
+        for j in 0..nq {
+            for &i in &self.joint_rows[j] {
                 let mut xi = ws.x0[i];
                 for k in 0..m {
-                    xi += self.s_of(i, j, k) * ws.joint.a[k];
+                    xi += self.s_of(i, j, k) * ws.solution.a[k * nq + j];
                 }
                 ws.solution.x[i] = xi;
+            }
+        }
+    }
+
+    /// Replaces the last solution in `ws` (from its state) by the braking reference: no
+    /// active constraints, `fallback` set (the caller found the solution unsafe).
+    pub fn take_braking(&self, ws: &mut CondensedWorkspace) {
+        ws.solution.a.copy_from_slice(&ws.reference.a);
+        ws.solution.active.clear();
+        ws.solution.fallback = true;
+        self.write_trajectory(ws);
+    }
+
+    /// The coupled QP over all accelerations (the per-joint solution, in
+    /// `ws.solution.a`, broke a coupled row): its rows are every joint's rows and the
+    /// coupled ones; the start is the braking reference moved towards the per-joint
+    /// solution as far as every row allows. Into `ws.solution.a` and `.active`.
+    fn solve_coupled_qp(
+        &self,
+        ws: &mut CondensedWorkspace,
+        coupled: &CoupledRows,
+    ) -> Result<(), QpError> {
+        let spec = &self.spec;
+        let (nq, m) = (spec.joints, spec.steps);
+        let na = nq * m;
+        let trust_region = coupled.trust_region;
+        ws.solution.coupled = true;
+        ws.per_joint.copy_from_slice(&ws.solution.a);
+        // H and f: block diagonal in the joints, a[t * nq + j].
+        {
+            let qp = &mut ws.coupled;
+            qp.h.fill(0.0);
+            for j in 0..nq {
+                for k in 0..m {
+                    qp.f[k * nq + j] = ws.f_joint[j * m + k];
+                    for l in 0..m {
+                        qp.h[(k * nq + j) * na + l * nq + j] = ws.h_joint[j * m * m + k * m + l];
+                    }
+                }
+            }
+        }
+        let mut count = 0;
+        for j in 0..nq {
+            let rows = self.write_rows(ws, j, trust_region);
+            let (jq, qp) = (&ws.joint, &mut ws.coupled);
+            for r in 0..rows {
+                let dense = &mut qp.rows[count * na..(count + 1) * na];
+                dense.fill(0.0);
+                for k in 0..m {
+                    dense[k * nq + j] = jq.qp.rows[r * m + k];
+                }
+                qp.lo[count] = jq.qp.lo[r];
+                qp.hi[count] = jq.qp.hi[r];
+                ws.sources[count] = RowSource::Joint {
+                    joint: j,
+                    lo: jq.lo_source[r],
+                    hi: jq.hi_source[r],
+                };
+                count += 1;
+            }
+        }
+        for r in 0..coupled.len() {
+            let (row, lower) = coupled.row(r);
+            let norm = dot(row, row).sqrt();
+            if norm.is_nan() || norm <= 0.0 {
+                if lower > COUPLED_TOLERANCE {
+                    return Err(QpError::NotSolved("a coupled row of zeros cannot be met"));
+                }
+                continue;
+            }
+            let qp = &mut ws.coupled;
+            for (d, c) in qp.rows[count * na..(count + 1) * na].iter_mut().zip(row) {
+                *d = c / norm;
+            }
+            qp.lo[count] = lower / norm;
+            qp.hi[count] = f64::INFINITY;
+            ws.sources[count] = RowSource::Coupled { row: r };
+            count += 1;
+        }
+        let qp = &mut ws.coupled;
+        qp.x.copy_from_slice(&ws.reference.a);
+        if qp.violation(count, &qp.x) > 1e-7 {
+            return Err(QpError::NotSolved(
+                "the braking reference breaks a row of the coupled QP",
+            ));
+        }
+        // As far towards the per-joint solution as every row allows.
+        let mut alpha = 1.0f64;
+        for r in 0..count {
+            let (start, end) = (qp.dot_row(r, &qp.x), qp.dot_row(r, &ws.per_joint));
+            let change = end - start;
+            if change > 0.0 && end > qp.hi[r] {
+                alpha = alpha.min(((qp.hi[r] - start) / change).max(0.0));
+            } else if change < 0.0 && end < qp.lo[r] {
+                alpha = alpha.min(((qp.lo[r] - start) / change).max(0.0));
+            }
+        }
+        for (x, p) in qp.x.iter_mut().zip(&ws.per_joint) {
+            *x += alpha * (p - *x);
+        }
+        let solved = qp.solve(count, self.coupled_iterations);
+        ws.solution.active.clear();
+        match solved {
+            Ok(iterations) => {
+                ws.solution.iterations += iterations;
+                ws.solution.a.copy_from_slice(&qp.x);
+                for (i, &r) in qp.work.iter().enumerate() {
+                    let side = qp.side[r];
+                    let multiplier = match side {
+                        Bound::Upper => (-qp.lambda[i]).max(0.0),
+                        _ => qp.lambda[i].max(0.0),
+                    };
+                    let (joint, constraint) = match ws.sources[r] {
+                        RowSource::Joint { joint, lo, hi } => {
+                            (joint, if side == Bound::Upper { hi } else { lo })
+                        }
+                        RowSource::Coupled { row } => (0, Constraint::Coupled { row }),
+                    };
+                    ws.solution.active.push(ActiveConstraint {
+                        joint,
+                        constraint,
+                        side,
+                        multiplier,
+                    });
+                }
+            }
+            Err(_) => {
+                ws.solution.iterations += self.coupled_iterations;
+                ws.solution.fallback = true;
+                ws.solution.a.copy_from_slice(&ws.reference.a);
             }
         }
         Ok(())
     }
 
-    /// Writes joint j's constraint rows into `ws.joint` (x0 already set for the joint) and
-    /// returns how many there are: the acceleration bounds (a_0's narrowed by knot 1's
-    /// limits), then, with knot limits, q_t and v_t of knots 2..=steps.
-    fn write_rows(&self, ws: &mut CondensedWorkspace, j: usize, q0: f64, v0: f64) -> usize {
+    /// Writes joint j's constraint rows into `ws.joint` (x0 already set for the joint, the
+    /// reference computed) and returns how many there are: the acceleration bounds (a_0's
+    /// narrowed by knot 1's limits), then, with knot limits, q_t and v_t of knots
+    /// 2..=steps and the stop row. A trust region narrows the knots' positions and the
+    /// stop row to within it of the reference's.
+    fn write_rows(
+        &self,
+        ws: &mut CondensedWorkspace,
+        j: usize,
+        trust_region: Option<f64>,
+    ) -> usize {
         let spec = &self.spec;
-        let m = spec.steps;
+        let (m, nq) = (spec.steps, spec.joints);
         let u = spec.a_max[j];
         let jq = &mut ws.joint;
-        jq.rows.fill(0.0);
+        jq.qp.rows.fill(0.0);
         for k in 0..m {
-            jq.rows[k * m + k] = 1.0;
-            jq.lo[k] = -u;
-            jq.hi[k] = u;
+            jq.qp.rows[k * m + k] = 1.0;
+            jq.qp.lo[k] = -u;
+            jq.qp.hi[k] = u;
             jq.lo_source[k] = Constraint::Acceleration { step: k };
             jq.hi_source[k] = Constraint::Acceleration { step: k };
         }
-        if spec.knot_limits.is_none() {
+        if spec.knot_limits.is_none() && trust_region.is_none() {
             return m;
         }
-        spec.knot_bounds(j, q0, v0, &mut ws.knots);
+        spec.knot_bounds(j, &ws.reference, &mut ws.knots);
+        if let Some(delta) = trust_region {
+            for (t, k) in ws.knots.iter_mut().enumerate() {
+                let q_ref = ws.reference.q[(t + 1) * nq + j];
+                k.q_lo = k.q_lo.max(q_ref - delta);
+                k.q_hi = k.q_hi.min(q_ref + delta);
+            }
+        }
         let jq = &mut ws.joint;
         // Knot 1 depends on a_0 alone: its limits narrow a_0's bounds.
         let k1 = ws.knots[0];
@@ -370,72 +684,104 @@ impl CondensedQp {
         ] {
             let c = self.s_of(i, j, 0);
             let (lo_a, hi_a) = ((lo - ws.x0[i]) / c, (hi - ws.x0[i]) / c);
-            if lo_a > jq.lo[0] {
-                jq.lo[0] = lo_a;
+            if lo_a > jq.qp.lo[0] {
+                jq.qp.lo[0] = lo_a;
                 jq.lo_source[0] = source;
             }
-            if hi_a < jq.hi[0] {
-                jq.hi[0] = hi_a;
+            if hi_a < jq.qp.hi[0] {
+                jq.qp.hi[0] = hi_a;
                 jq.hi_source[0] = source;
             }
         }
-        if jq.lo[0] > jq.hi[0] {
+        if jq.qp.lo[0] > jq.qp.hi[0] {
             // Only by rounding: the braking acceleration lies within every bound.
-            let mid = 0.5 * (jq.lo[0] + jq.hi[0]);
-            jq.lo[0] = mid;
-            jq.hi[0] = mid;
+            let mid = 0.5 * (jq.qp.lo[0] + jq.qp.hi[0]);
+            jq.qp.lo[0] = mid;
+            jq.qp.hi[0] = mid;
         }
         let mut r = m;
+        let mut add_row = |jq: &mut JointQp,
+                           coefficient: &dyn Fn(usize) -> f64,
+                           offset: f64,
+                           lo: f64,
+                           hi: f64,
+                           source: Constraint| {
+            let norm = (0..m).map(|l| coefficient(l).powi(2)).sum::<f64>().sqrt();
+            for l in 0..m {
+                jq.qp.rows[r * m + l] = coefficient(l) / norm;
+            }
+            jq.qp.lo[r] = (lo - offset) / norm;
+            jq.qp.hi[r] = (hi - offset) / norm;
+            jq.lo_source[r] = source;
+            jq.hi_source[r] = source;
+            r += 1;
+        };
         for knot in 2..=m {
             let k = ws.knots[knot - 1];
-            for (i, lo, hi, source) in [
-                (
-                    spec.q(knot, j),
-                    k.q_lo,
-                    k.q_hi,
-                    Constraint::Position { knot },
-                ),
-                (
-                    spec.v(knot, j),
-                    -k.v_hi,
-                    k.v_hi,
-                    Constraint::Velocity { knot },
-                ),
-            ] {
-                let norm = (0..m)
-                    .map(|l| self.s_of(i, j, l).powi(2))
-                    .sum::<f64>()
-                    .sqrt();
-                for l in 0..m {
-                    jq.rows[r * m + l] = self.s_of(i, j, l) / norm;
-                }
-                jq.lo[r] = (lo - ws.x0[i]) / norm;
-                jq.hi[r] = (hi - ws.x0[i]) / norm;
-                jq.lo_source[r] = source;
-                jq.hi_source[r] = source;
-                r += 1;
+            let (qi, vi) = (spec.q(knot, j), spec.v(knot, j));
+            add_row(
+                jq,
+                &|l| self.s_of(qi, j, l),
+                ws.x0[qi],
+                k.q_lo,
+                k.q_hi,
+                Constraint::Position { knot },
+            );
+            add_row(
+                jq,
+                &|l| self.s_of(vi, j, l),
+                ws.x0[vi],
+                -k.v_hi,
+                k.v_hi,
+                Constraint::Velocity { knot },
+            );
+        }
+        let tau = ws.solution.stop_tau[j];
+        for knot in 1..=m {
+            let Some(mut stop) = spec.stop_bounds(j, knot, tau, &ws.reference) else {
+                break;
+            };
+            if let (Some(delta), true) = (trust_region, knot == m) {
+                let at_reference = ws.reference.q[m * nq + j] + tau * ws.reference.v[m * nq + j];
+                stop.lo = stop.lo.max(at_reference - delta);
+                stop.hi = stop.hi.min(at_reference + delta);
             }
+            let (qi, vi) = (spec.q(knot, j), spec.v(knot, j));
+            add_row(
+                jq,
+                &|l| self.s_of(qi, j, l) + stop.tau * self.s_of(vi, j, l),
+                ws.x0[qi] + stop.tau * ws.x0[vi],
+                stop.lo,
+                stop.hi,
+                Constraint::Stop { knot },
+            );
         }
         r
     }
 
-    /// Joint j's coefficients of `constraint` in its accelerations.
-    fn constraint_row(&self, j: usize, constraint: Constraint) -> Vec<f64> {
-        let m = self.spec.steps;
+    /// Joint j's coefficients of `constraint` in its accelerations (`tau`: the joint's
+    /// stop row's).
+    fn constraint_row(&self, j: usize, constraint: Constraint, tau: f64) -> Vec<f64> {
+        let spec = &self.spec;
+        let m = spec.steps;
         match constraint {
             Constraint::Acceleration { step } => (0..m).map(|k| f64::from(k == step)).collect(),
-            Constraint::Position { knot } => (0..m)
-                .map(|k| self.s_of(self.spec.q(knot, j), j, k))
+            Constraint::Position { knot } => {
+                (0..m).map(|k| self.s_of(spec.q(knot, j), j, k)).collect()
+            }
+            Constraint::Velocity { knot } => {
+                (0..m).map(|k| self.s_of(spec.v(knot, j), j, k)).collect()
+            }
+            Constraint::Stop { knot } => (0..m)
+                .map(|k| self.s_of(spec.q(knot, j), j, k) + tau * self.s_of(spec.v(knot, j), j, k))
                 .collect(),
-            Constraint::Velocity { knot } => (0..m)
-                .map(|k| self.s_of(self.spec.v(knot, j), j, k))
-                .collect(),
+            Constraint::Coupled { .. } => vec![0.0; m],
         }
     }
 
-    /// `dL/dw` and `dL/dx_nom` from `dL/dx` at a solution, by implicit differentiation with
-    /// its active constraints held (valid where the solution is differentiable: strictly
-    /// complementary, no w exactly at the relu's kink).
+    /// `dL/dw` and `dL/dx_nom` from `dL/dx` at a solution without active coupled rows, by
+    /// implicit differentiation with its active constraints held (valid where the solution
+    /// is differentiable: strictly complementary, no w exactly at the relu's kink).
     pub fn backward(
         &self,
         w: &[f64],
@@ -443,40 +789,93 @@ impl CondensedQp {
         solution: &CondensedSolution,
         dl_dx: &[f64],
     ) -> CostGradient {
+        self.backward_coupled(w, x_nom, solution, None, dl_dx)
+    }
+
+    /// As [`CondensedQp::backward`], for a solution of [`CondensedQp::solve_coupled_in`]
+    /// with the rows `coupled` it was solved with: where a coupled row is active the KKT
+    /// system is solved over all accelerations at once. A fallback solution (the braking
+    /// reference) does not depend on the cost: zero gradients.
+    pub fn backward_coupled(
+        &self,
+        w: &[f64],
+        x_nom: &[f64],
+        solution: &CondensedSolution,
+        coupled: Option<&CoupledRows>,
+        dl_dx: &[f64],
+    ) -> CostGradient {
         let spec = &self.spec;
-        let (n, m) = (spec.vars(), spec.steps);
+        let (n, m, nq) = (spec.vars(), spec.steps, spec.joints);
         let mut diag = vec![0.0; n];
         let mut linear = vec![0.0; n];
         spec.cost(w, x_nom, &mut diag, &mut linear);
-        // Per joint: d solves [H C'; C 0] [d; nu] = [-S' dL/dx; 0] with C the active
-        // constraints' rows; then dL/dx's adjoint in x is S d.
         let mut dx = vec![0.0; n];
-        for (j, rows) in self.joint_rows.iter().enumerate() {
-            let active: Vec<Vec<f64>> = solution
-                .active
-                .iter()
-                .filter(|a| a.joint == j)
-                .map(|a| self.constraint_row(j, a.constraint))
-                .collect();
-            let size = m + active.len();
-            let mut kkt = DMatrix::zeros(size, size);
-            let mut rhs = DVector::zeros(size);
-            for k in 0..m {
-                rhs[k] = -rows
-                    .iter()
-                    .map(|&i| self.s_of(i, j, k) * dl_dx[i])
-                    .sum::<f64>();
-                for l in 0..m {
-                    kkt[(k, l)] = rows
-                        .iter()
-                        .map(|&i| self.s_of(i, j, k) * diag[i] * self.s_of(i, j, l))
-                        .sum::<f64>();
+        if solution.fallback {
+            return CostGradient {
+                w: vec![0.0; n],
+                x_nom: vec![0.0; n],
+            };
+        }
+        let any_coupled = solution
+            .active
+            .iter()
+            .any(|a| matches!(a.constraint, Constraint::Coupled { .. }));
+        // The KKT system [H C'; C 0] [d; nu] = [-S' dL/dx; 0] over the accelerations of
+        // `joints` (index t * nq + j), C the active constraints' rows; then dL/dx's
+        // adjoint in x is S d.
+        let solve_block = |joints: &[usize], dx: &mut [f64]| {
+            let index = |j: usize, k: usize| {
+                k * joints.len() + joints.iter().position(|&x| x == j).expect("a block joint")
+            };
+            let size_a = joints.len() * m;
+            let mut rows: Vec<Vec<f64>> = Vec::new();
+            for a in &solution.active {
+                match a.constraint {
+                    Constraint::Coupled { row } => {
+                        let Some(c) = coupled else { continue };
+                        let (coefficients, _) = c.row(row);
+                        let mut dense = vec![0.0; size_a];
+                        for &j in joints {
+                            for k in 0..m {
+                                dense[index(j, k)] = coefficients[k * nq + j];
+                            }
+                        }
+                        rows.push(dense);
+                    }
+                    constraint if joints.contains(&a.joint) => {
+                        let row =
+                            self.constraint_row(a.joint, constraint, solution.stop_tau[a.joint]);
+                        let mut dense = vec![0.0; size_a];
+                        for (k, value) in row.iter().enumerate() {
+                            dense[index(a.joint, k)] = *value;
+                        }
+                        rows.push(dense);
+                    }
+                    _ => {}
                 }
             }
-            for (c, row) in active.iter().enumerate() {
+            let size = size_a + rows.len();
+            let mut kkt = DMatrix::zeros(size, size);
+            let mut rhs = DVector::zeros(size);
+            for &j in joints {
+                let x_rows = &self.joint_rows[j];
                 for k in 0..m {
-                    kkt[(m + c, k)] = row[k];
-                    kkt[(k, m + c)] = row[k];
+                    rhs[index(j, k)] = -x_rows
+                        .iter()
+                        .map(|&i| self.s_of(i, j, k) * dl_dx[i])
+                        .sum::<f64>();
+                    for l in 0..m {
+                        kkt[(index(j, k), index(j, l))] = x_rows
+                            .iter()
+                            .map(|&i| self.s_of(i, j, k) * diag[i] * self.s_of(i, j, l))
+                            .sum::<f64>();
+                    }
+                }
+            }
+            for (c, row) in rows.iter().enumerate() {
+                for k in 0..size_a {
+                    kkt[(size_a + c, k)] = row[k];
+                    kkt[(k, size_a + c)] = row[k];
                 }
             }
             // (A singular KKT matrix, from dependent active rows, still has the one d: the
@@ -487,8 +886,20 @@ impl CondensedQp {
                 .solve(&rhs)
                 .or_else(|| kkt.svd(true, true).solve(&rhs, 1e-12).ok())
                 .unwrap_or_else(|| DVector::zeros(size));
-            for &i in rows {
-                dx[i] = (0..m).map(|k| self.s_of(i, j, k) * d[k]).sum::<f64>();
+            for &j in joints {
+                for &i in &self.joint_rows[j] {
+                    dx[i] = (0..m)
+                        .map(|k| self.s_of(i, j, k) * d[index(j, k)])
+                        .sum::<f64>();
+                }
+            }
+        };
+        if any_coupled && coupled.is_some() {
+            let all: Vec<usize> = (0..nq).collect();
+            solve_block(&all, &mut dx);
+        } else {
+            for j in 0..nq {
+                solve_block(&[j], &mut dx);
             }
         }
         // Adjoint of the primal: dL/dq = d_x, dL/dQ_ii = d_x_i x_i.
@@ -504,246 +915,6 @@ impl CondensedQp {
     }
 }
 
-/// Cholesky factor of the n x n matrix `get(r, c)` (symmetric) into `l` (row-major, lower,
-/// row stride `stride`); `false` if it is not positive definite.
-fn cholesky(n: usize, get: impl Fn(usize, usize) -> f64, l: &mut [f64], stride: usize) -> bool {
-    for r in 0..n {
-        for c in 0..=r {
-            let mut sum = get(r, c);
-            for k in 0..c {
-                sum -= l[r * stride + k] * l[c * stride + k];
-            }
-            if c == r {
-                if sum <= 0.0 || !sum.is_finite() {
-                    return false;
-                }
-                l[r * stride + r] = sum.sqrt();
-            } else {
-                l[r * stride + c] = sum / l[c * stride + c];
-            }
-        }
-    }
-    true
-}
-
-/// `x <- L^-1 x` for the lower factor `l` (row stride `stride`).
-fn forward_substitute(n: usize, l: &[f64], stride: usize, x: &mut [f64]) {
-    for r in 0..n {
-        let mut sum = x[r];
-        for k in 0..r {
-            sum -= l[r * stride + k] * x[k];
-        }
-        x[r] = sum / l[r * stride + r];
-    }
-}
-
-/// `x <- L^-T x` for the lower factor `l` (row stride `stride`).
-fn back_substitute(n: usize, l: &[f64], stride: usize, x: &mut [f64]) {
-    for r in (0..n).rev() {
-        let mut sum = x[r];
-        for k in r + 1..n {
-            sum -= l[k * stride + r] * x[k];
-        }
-        x[r] = sum / l[r * stride + r];
-    }
-}
-
-impl JointQp {
-    fn new(m: usize) -> Self {
-        let rows = 3 * m - 2;
-        Self {
-            m,
-            h: vec![0.0; m * m],
-            f: vec![0.0; m],
-            rows: vec![0.0; rows * m],
-            lo: vec![0.0; rows],
-            hi: vec![0.0; rows],
-            lo_source: vec![Constraint::Acceleration { step: 0 }; rows],
-            hi_source: vec![Constraint::Acceleration { step: 0 }; rows],
-            a: vec![0.0; m],
-            side: vec![Bound::Free; rows],
-            work: Vec::with_capacity(m),
-            chol: vec![0.0; m * m],
-            y: vec![0.0; m * m],
-            gram: vec![0.0; m * m],
-            g: vec![0.0; m],
-            lambda: vec![0.0; m],
-            target: vec![0.0; m],
-            step: vec![0.0; m],
-            probe: vec![0.0; m],
-            coef: vec![0.0; m],
-        }
-    }
-
-    fn dot_row(&self, r: usize, x: &[f64]) -> f64 {
-        let m = self.m;
-        (0..m).map(|k| self.rows[r * m + k] * x[k]).sum()
-    }
-
-    /// The minimiser with the working rows held at their sides into `target`, and their
-    /// multipliers (`H a + f = sum lambda_i c_i`) into `lambda`, by the range-space method
-    /// on the Cholesky factor of H.
-    fn solve_on_working_set(&mut self) -> Result<(), QpError> {
-        let m = self.m;
-        let w = self.work.len();
-        self.g.copy_from_slice(&self.f);
-        forward_substitute(m, &self.chol, m, &mut self.g);
-        for i in 0..w {
-            let r = self.work[i];
-            let (y, rows) = (
-                &mut self.y[i * m..(i + 1) * m],
-                &self.rows[r * m..(r + 1) * m],
-            );
-            y.copy_from_slice(rows);
-            forward_substitute(m, &self.chol, m, y);
-        }
-        for i in 0..w {
-            let r = self.work[i];
-            let b = if self.side[r] == Bound::Upper {
-                self.hi[r]
-            } else {
-                self.lo[r]
-            };
-            let yi = &self.y[i * m..(i + 1) * m];
-            self.lambda[i] = b + (0..m).map(|k| yi[k] * self.g[k]).sum::<f64>();
-        }
-        let y = &self.y;
-        let gram = |r: usize, c: usize| (0..m).map(|k| y[r * m + k] * y[c * m + k]).sum::<f64>();
-        if !cholesky(w, gram, &mut self.gram, m) {
-            return Err(QpError::NotSolved(
-                "the active constraints became linearly dependent",
-            ));
-        }
-        forward_substitute(w, &self.gram, m, &mut self.lambda);
-        back_substitute(w, &self.gram, m, &mut self.lambda);
-        for k in 0..m {
-            self.target[k] = (0..w)
-                .map(|i| self.y[i * m + k] * self.lambda[i])
-                .sum::<f64>()
-                - self.g[k];
-        }
-        back_substitute(m, &self.chol, m, &mut self.target);
-        Ok(())
-    }
-
-    /// Whether row r is linearly independent of the working rows (in H^-1's metric, on the
-    /// factors [`JointQp::solve_on_working_set`] left: y_r = L^-1 c_r keeps more than 1e-8
-    /// of its length, squared 1e-12, outside the span of the working rows' y: what is
-    /// truly dependent here leaves ~1e-16, what is not ~1e-2 or more).
-    fn independent_of_working_set(&mut self, r: usize) -> bool {
-        let (m, w) = (self.m, self.work.len());
-        self.probe.copy_from_slice(&self.rows[r * m..(r + 1) * m]);
-        forward_substitute(m, &self.chol, m, &mut self.probe);
-        let length = self.probe.iter().map(|x| x * x).sum::<f64>();
-        for i in 0..w {
-            self.coef[i] = (0..m).map(|k| self.y[i * m + k] * self.probe[k]).sum();
-        }
-        forward_substitute(w, &self.gram, m, &mut self.coef);
-        back_substitute(w, &self.gram, m, &mut self.coef);
-        let outside = (0..m)
-            .map(|k| {
-                let inside = (0..w)
-                    .map(|i| self.y[i * m + k] * self.coef[i])
-                    .sum::<f64>();
-                (self.probe[k] - inside).powi(2)
-            })
-            .sum::<f64>();
-        outside > 1e-12 * length
-    }
-
-    /// The primal active-set method over the first `rows` rows, from the feasible point in
-    /// `a` with an empty working set; the result stays in `a`, `side` and `work`. Returns
-    /// the iterations it took.
-    fn solve(&mut self, rows: usize) -> Result<usize, QpError> {
-        let m = self.m;
-        let h = &self.h;
-        if !cholesky(m, |r, c| h[r * m + c], &mut self.chol, m) {
-            return Err(QpError::NotSolved(
-                "the QP's Hessian is not positive definite",
-            ));
-        }
-        self.side[..rows].fill(Bound::Free);
-        self.work.clear();
-        let multiplier_tol = -1e-10 * (1.0 + self.f.iter().fold(0.0f64, |s, f| s.max(f.abs())));
-        let mut stalled = false;
-        for iteration in 1..=10 * (rows + m) + 20 {
-            self.solve_on_working_set()?;
-            let mut length = 0.0;
-            for k in 0..m {
-                self.step[k] = self.target[k] - self.a[k];
-                length += self.step[k] * self.step[k];
-            }
-            let length = length.sqrt();
-            if self.work.len() == m {
-                // A vertex: the working rows fix a; what is left of the step is rounding.
-                self.a.copy_from_slice(&self.target);
-            } else if length > 1e-10 * (1.0 + self.a.iter().fold(0.0f64, |s, a| s.max(a.abs()))) {
-                // (A shorter step is rounding: its direction means nothing, and a row it
-                // seemed to block on could be dependent on the working rows.)
-                // Step towards the target; stop at the first row on the way.
-                let direction_tol = 1e-12 * (1.0 + length);
-                let mut alpha = 1.0;
-                let mut blocking = None;
-                for r in 0..rows {
-                    if self.side[r] != Bound::Free {
-                        continue;
-                    }
-                    let cp = self.dot_row(r, &self.step);
-                    let ca = self.dot_row(r, &self.a);
-                    let (room, side) = if cp > direction_tol {
-                        ((self.hi[r] - ca).max(0.0) / cp, Bound::Upper)
-                    } else if cp < -direction_tol {
-                        ((self.lo[r] - ca).min(0.0) / cp, Bound::Lower)
-                    } else {
-                        continue;
-                    };
-                    // A row the working rows already fix cannot block: what it seems to
-                    // see of the step is rounding (and adding it would make them dependent).
-                    // (Ties go to the lowest row, part of Bland's rule against cycling.)
-                    if room < alpha - 1e-15 && self.independent_of_working_set(r) {
-                        alpha = room;
-                        blocking = Some((r, side));
-                    }
-                }
-                stalled = alpha == 0.0;
-                for k in 0..m {
-                    self.a[k] += alpha * self.step[k];
-                }
-                if let Some((r, side)) = blocking {
-                    self.side[r] = side;
-                    self.work.push(r);
-                    continue;
-                }
-            }
-            // At the minimiser on the working set: release the row with the most negative
-            // multiplier, if any; after a step of length 0 (a degenerate vertex) the lowest
-            // row with a negative one instead (Bland's rule), so the method cannot cycle.
-            let mut worst = None;
-            let mut worst_value = multiplier_tol;
-            for (i, &r) in self.work.iter().enumerate() {
-                let mu = if self.side[r] == Bound::Upper {
-                    -self.lambda[i]
-                } else {
-                    self.lambda[i]
-                };
-                let better = if stalled {
-                    mu < multiplier_tol && worst.is_none_or(|w: usize| r < self.work[w])
-                } else {
-                    mu < worst_value
-                };
-                if better {
-                    worst_value = mu;
-                    worst = Some(i);
-                }
-            }
-            match worst {
-                Some(i) => {
-                    let r = self.work.swap_remove(i);
-                    self.side[r] = Bound::Free;
-                }
-                None => return Ok(iteration),
-            }
-        }
-        Err(QpError::NotSolved("the active-set method did not settle"))
-    }
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
 }

@@ -66,6 +66,43 @@ pub struct KnotBounds {
     pub v_hi: f64,
 }
 
+/// The braking reference of one solve ([`QpSpec::braking_reference`]): accelerations per
+/// interval (`a[t * joints + j]`), positions and velocities at knots 0..=steps
+/// (`q[t * joints + j]`, `v[...]`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct BrakingReference {
+    pub a: Vec<f64>,
+    pub q: Vec<f64>,
+    pub v: Vec<f64>,
+}
+
+impl BrakingReference {
+    /// Buffers for `spec`'s reference.
+    pub fn new(spec: &QpSpec) -> Self {
+        let nq = spec.joints;
+        Self {
+            a: vec![0.0; nq * spec.steps],
+            q: vec![0.0; nq * (spec.steps + 1)],
+            v: vec![0.0; nq * (spec.steps + 1)],
+        }
+    }
+
+    /// Joint positions at knot t.
+    pub fn knot_q(&self, t: usize) -> &[f64] {
+        // (v holds one knot more than a has intervals: the difference is the joints.)
+        let joints = self.v.len() - self.a.len();
+        &self.q[t * joints..(t + 1) * joints]
+    }
+}
+
+/// A joint's terminal viability row ([`QpSpec::stop_bounds`]): `lo <= q_n + tau v_n <= hi`.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StopBounds {
+    pub tau: f64,
+    pub lo: f64,
+    pub hi: f64,
+}
+
 impl Default for QpSpec {
     /// The reference problem: 7 joints, 5 steps of 0.05 s, the reference acceleration
     /// limits, no position or velocity limits (the planner adds the robot's).
@@ -103,8 +140,6 @@ pub enum QpError {
     NotSolved(&'static str),
     #[error("the QP solver refused the problem: {0}")]
     Setup(#[source] clarabel::solver::SolverError),
-    #[error("the QP solver refused the new data: {0}")]
-    Update(#[source] clarabel::solver::DataUpdateError),
 }
 
 impl QpSpec {
@@ -154,28 +189,44 @@ impl QpSpec {
         Ok(())
     }
 
-    /// The fastest braking of joint `j` from velocity `v0` the acceleration bound allows:
-    /// each interval takes the acceleration that stops the joint, clamped to the bound, so
-    /// the velocity falls to zero as fast as it can and stays there (`steps` values).
-    pub fn braking(&self, j: usize, v0: f64, accelerations: &mut [f64]) {
-        let mut v = v0;
-        for a in accelerations.iter_mut().take(self.steps) {
-            *a = self.braking_acceleration(j, v);
-            v += *a * self.dt;
+    /// The braking all joints do together along one path from (q0, v0): in every interval
+    /// each joint's velocity shrinks by the same factor, as fast as the tightest
+    /// acceleration bound allows (to rest within an interval where the bounds allow it),
+    /// so the arm stops along the straight joint-space line it was moving on. It is the
+    /// feasible start of every solve, the plan the QP falls back to, the reference the
+    /// joint limits are relaxed against ([`QpSpec::knot_bounds`]) and the one the
+    /// planner's Cartesian rows are linearised about and relaxed against: one motion that
+    /// meets every row at once. (Each joint braking at its own bound, as before, bent the
+    /// path, so no one Cartesian reference held for all joints.)
+    pub fn braking_reference(&self, q0: &[f64], v0: &[f64], out: &mut BrakingReference) {
+        let (nq, dt) = (self.joints, self.dt);
+        out.q[..nq].copy_from_slice(&q0[..nq]);
+        out.v[..nq].copy_from_slice(&v0[..nq]);
+        for t in 0..self.steps {
+            let mut rate = 1.0 / dt;
+            for j in 0..nq {
+                let speed = out.v[t * nq + j].abs();
+                if speed > 0.0 {
+                    rate = rate.min(self.a_max[j] / speed);
+                }
+            }
+            for j in 0..nq {
+                let (q, v) = (out.q[t * nq + j], out.v[t * nq + j]);
+                let a = -rate * v;
+                out.a[t * nq + j] = a;
+                out.q[(t + 1) * nq + j] = q + v * dt + 0.5 * a * dt * dt;
+                out.v[(t + 1) * nq + j] = v + a * dt;
+            }
         }
     }
 
-    fn braking_acceleration(&self, j: usize, v: f64) -> f64 {
-        (-v / self.dt).clamp(-self.a_max[j], self.a_max[j])
-    }
-
-    /// Joint `j`'s limits at knots 1..=steps (`out[t - 1]`) from the measured (q0, v0):
-    /// the [`KnotLimits`] widened, where needed, to a little beyond the fastest braking
-    /// ([`QpSpec::braking`]; [`RELAXATION_SLACK_Q`], [`RELAXATION_SLACK_V`]), which
-    /// therefore always satisfies them: the QP is feasible from any state. Nothing is
-    /// widened when braking stays inside the limits. Without
+    /// Joint `j`'s limits at knots 1..=steps (`out[t - 1]`) for a solve whose braking
+    /// reference ([`QpSpec::braking_reference`]) is `reference`: the [`KnotLimits`]
+    /// widened, where needed, to a little beyond the reference ([`RELAXATION_SLACK_Q`],
+    /// [`RELAXATION_SLACK_V`]), which therefore always satisfies them: the QP is feasible
+    /// from any state. Nothing is widened when braking stays inside the limits. Without
     /// knot limits every bound is infinite.
-    pub fn knot_bounds(&self, j: usize, q0: f64, v0: f64, out: &mut [KnotBounds]) {
+    pub fn knot_bounds(&self, j: usize, reference: &BrakingReference, out: &mut [KnotBounds]) {
         let Some(l) = &self.knot_limits else {
             out.fill(KnotBounds {
                 q_lo: f64::NEG_INFINITY,
@@ -184,12 +235,9 @@ impl QpSpec {
             });
             return;
         };
-        let dt = self.dt;
-        let (mut q, mut v) = (q0, v0);
-        for bounds in out.iter_mut().take(self.steps) {
-            let a = self.braking_acceleration(j, v);
-            q += v * dt + 0.5 * a * dt * dt;
-            v += a * dt;
+        let nq = self.joints;
+        for (t, bounds) in out.iter_mut().take(self.steps).enumerate() {
+            let (q, v) = (reference.q[(t + 1) * nq + j], reference.v[(t + 1) * nq + j]);
             // Where braking itself breaks a limit, the bound lies a little beyond braking, so
             // that braking is strictly inside and the QP keeps an interior (a bound met
             // exactly would leave the accelerations before it a single value).
@@ -214,6 +262,88 @@ impl QpSpec {
         }
     }
 
+    /// The terminal viability horizon `tau` (s) of the joint rows:
+    /// `max_j v_max_j / (2 a_max_j) + dt / 2` (about 1.09 s for the iiwa's limits).
+    /// Braking all joints together along one path ([`QpSpec::braking_reference`]) from a
+    /// last knot (q_n, v_n), at the tightest joint's bound for
+    /// `T_b = max_j |v_n,j| / a_max_j` and then to rest within one more interval, travels
+    /// at most `v_n (T_b + dt) / 2` (the last interval's slower stop adds less than
+    /// `v_n dt / 2`), and `T_b + dt <= 2 tau` whatever the knot's velocities within their
+    /// bounds: it ends on the segment from q_n to `q_n + tau v_n`. So a last knot whose
+    /// `q_n + tau v_n` is inside the limits (as q_n is) can brake to rest inside them after
+    /// the horizon, and so can the next plan's reference. (A horizon from the state's own
+    /// speeds would be shorter, but grows while a fast joint speeds up: a joint that another
+    /// joint's braking slows was then let past its limit, plan after plan.) 0 without knot
+    /// limits.
+    pub fn stop_horizon(&self) -> f64 {
+        let Some(l) = &self.knot_limits else {
+            return 0.0;
+        };
+        (0..self.joints)
+            .map(|j| l.v_max[j] / (2.0 * self.a_max[j]))
+            .fold(0.0, f64::max)
+            + 0.5 * self.dt
+    }
+
+    /// The braking horizon from the state's own speeds, for a solve from velocity `v0`
+    /// with braking reference `reference`: with `V_j` the most joint j's last-knot speed can
+    /// be (the smaller of `|v0_j| + a_max_j T` and its velocity bound there),
+    /// `max_j V_j / (2 a_max_j) + dt / 2` (the argument of [`QpSpec::stop_horizon`] for
+    /// this plan's knots alone). The planner's Cartesian stopping points use it: the
+    /// state-independent horizon would put them a metre ahead of a fast link.
+    pub fn braking_horizon(&self, v0: &[f64], reference: &BrakingReference) -> f64 {
+        let Some(l) = &self.knot_limits else {
+            return 0.0;
+        };
+        let (nq, n) = (self.joints, self.steps);
+        let horizon = self.dt * n as f64;
+        (0..nq)
+            .map(|j| {
+                let v_ref = reference.v[n * nq + j].abs();
+                let bound = if v_ref > l.v_max[j] {
+                    v_ref + RELAXATION_SLACK_V
+                } else {
+                    l.v_max[j]
+                };
+                let speed = bound.min(v0[j].abs() + self.a_max[j] * horizon);
+                speed / (2.0 * self.a_max[j])
+            })
+            .fold(0.0, f64::max)
+            + 0.5 * self.dt
+    }
+
+    /// Joint `j`'s viability row at knot `knot` (1..=steps), `lo <= q_k + tau v_k <= hi`,
+    /// for the horizon `tau` ([`QpSpec::stop_horizon`]): the position limits, relaxed
+    /// against the reference as the knots' are. Every knot has one, not only the last: a
+    /// plan that runs at a limit and brakes only in its last interval meets the last
+    /// knot's, and since only its first 20 ms are tracked before the next plan, the arm
+    /// kept running at the limit until braking along one path could no longer stop it
+    /// inside. Without knot limits, `None`.
+    pub fn stop_bounds(
+        &self,
+        j: usize,
+        knot: usize,
+        tau: f64,
+        reference: &BrakingReference,
+    ) -> Option<StopBounds> {
+        let l = self.knot_limits.as_ref()?;
+        let nq = self.joints;
+        let at_reference = reference.q[knot * nq + j] + tau * reference.v[knot * nq + j];
+        Some(StopBounds {
+            tau,
+            lo: if at_reference < l.q_min[j] {
+                at_reference - RELAXATION_SLACK_Q
+            } else {
+                l.q_min[j]
+            },
+            hi: if at_reference > l.q_max[j] {
+                at_reference + RELAXATION_SLACK_Q
+            } else {
+                l.q_max[j]
+            },
+        })
+    }
+
     /// Length of the decision vector.
     pub fn vars(&self) -> usize {
         3 * self.joints * self.steps + 2 * self.joints
@@ -224,13 +354,14 @@ impl QpSpec {
         2 * self.joints + 2 * self.joints * self.steps
     }
 
-    /// Inequality rows: upper then lower acceleration bound, per step and joint; with knot
-    /// limits then upper and lower position bound and upper and lower velocity bound, per
-    /// knot 1..=steps and joint.
+    /// Inequality rows without coupled rows: upper then lower acceleration bound, per
+    /// step and joint; with knot limits then upper and lower position bound and upper and
+    /// lower velocity bound, per knot 1..=steps and joint, then the upper and lower
+    /// viability row per knot 1..=steps and joint ([`QpSpec::stop_bounds`]).
     pub fn inequalities(&self) -> usize {
         let per_block = self.joints * self.steps;
         if self.knot_limits.is_some() {
-            6 * per_block
+            8 * per_block
         } else {
             2 * per_block
         }
@@ -291,66 +422,161 @@ impl QpSpec {
         }
     }
 
-    /// All constraint rows in clarabel's form `A x + s = b`: equalities, then `a <= a_max`
-    /// and `-a <= a_max`, then with knot limits `q <= q_hi`, `-q <= -q_lo`, `v <= v_hi`,
-    /// `-v <= v_hi` (knots 1..=steps).
-    pub fn constraint_triplets(&self) -> Vec<(usize, usize, f64)> {
+    /// All constraint rows in clarabel's form `A x + s = b` for the measured state
+    /// (q0, v0): equalities, then `a <= a_max` and `-a <= a_max`, then with knot limits
+    /// `q <= q_hi`, `-q <= -q_lo`, `v <= v_hi`, `-v <= v_hi` (knots 1..=steps), then
+    /// `q_k + tau v_k <= hi` and `-(q_k + tau v_k) <= -lo` per knot and joint, then each coupled row
+    /// `c'a >= lower` as `-c'a <= -lower`; with the right-hand side `b`.
+    pub fn constraints(
+        &self,
+        q0: &[f64],
+        v0: &[f64],
+        coupled: Option<&CoupledRows>,
+    ) -> (Vec<(usize, usize, f64)>, Vec<f64>) {
+        let (nq, m) = (self.joints, self.steps);
         let mut triplets = Vec::new();
         self.equality_rows(&mut triplets);
+        let rows = self.equalities() + self.inequalities() + coupled.map_or(0, |c| c.len());
+        let mut b = vec![0.0; rows];
+        b[..nq].copy_from_slice(q0);
+        b[nq..2 * nq].copy_from_slice(v0);
         let mut row = self.equalities();
         for sign in [1.0, -1.0] {
-            for t in 0..self.steps {
-                for j in 0..self.joints {
+            for t in 0..m {
+                for j in 0..nq {
                     triplets.push((row, self.a(t, j), sign));
+                    b[row] = self.a_max[j];
                     row += 1;
                 }
             }
         }
         if self.knot_limits.is_some() {
-            let position = |t, j| self.q(t, j);
-            let velocity = |t, j| self.v(t, j);
-            for (index, sign) in [
-                (&position as &dyn Fn(usize, usize) -> usize, 1.0),
-                (&position, -1.0),
-                (&velocity, 1.0),
-                (&velocity, -1.0),
-            ] {
-                for t in 1..=self.steps {
-                    for j in 0..self.joints {
-                        triplets.push((row, index(t, j), sign));
+            let mut reference = BrakingReference::new(self);
+            self.braking_reference(q0, v0, &mut reference);
+            let mut knots = vec![vec![KnotBounds::default(); m]; nq];
+            for (j, k) in knots.iter_mut().enumerate() {
+                self.knot_bounds(j, &reference, k);
+            }
+            type Side = fn(&KnotBounds) -> f64;
+            let blocks: [(bool, f64, Side); 4] = [
+                (true, 1.0, |k| k.q_hi),
+                (true, -1.0, |k| -k.q_lo),
+                (false, 1.0, |k| k.v_hi),
+                (false, -1.0, |k| k.v_hi),
+            ];
+            for (position, sign, rhs) in blocks {
+                for t in 1..=m {
+                    for (j, joint_knots) in knots.iter().enumerate() {
+                        let i = if position { self.q(t, j) } else { self.v(t, j) };
+                        triplets.push((row, i, sign));
+                        b[row] = rhs(&joint_knots[t - 1]);
+                        row += 1;
+                    }
+                }
+            }
+            let tau = self.stop_horizon();
+            for sign in [1.0, -1.0] {
+                for t in 1..=m {
+                    for j in 0..nq {
+                        let stop = self
+                            .stop_bounds(j, t, tau, &reference)
+                            .expect("knot limits give stop bounds");
+                        triplets.push((row, self.q(t, j), sign));
+                        triplets.push((row, self.v(t, j), sign * stop.tau));
+                        b[row] = if sign > 0.0 { stop.hi } else { -stop.lo };
                         row += 1;
                     }
                 }
             }
         }
-        triplets
-    }
-
-    /// The right-hand side `b` for the measured state.
-    pub fn constraint_rhs(&self, q0: &[f64], v0: &[f64], b: &mut [f64]) {
-        let (nq, m) = (self.joints, self.steps);
-        b.fill(0.0);
-        b[..nq].copy_from_slice(q0);
-        b[nq..2 * nq].copy_from_slice(v0);
-        let e = self.equalities();
-        for k in 0..2 * nq * m {
-            b[e + k] = self.a_max[k % nq];
-        }
-        if self.knot_limits.is_some() {
-            let block = nq * m;
-            let base = e + 2 * block;
-            let mut knots = vec![KnotBounds::default(); m];
-            for j in 0..nq {
-                self.knot_bounds(j, q0[j], v0[j], &mut knots);
-                for (t, k) in knots.iter().enumerate() {
-                    let i = t * nq + j;
-                    b[base + i] = k.q_hi;
-                    b[base + block + i] = -k.q_lo;
-                    b[base + 2 * block + i] = k.v_hi;
-                    b[base + 3 * block + i] = k.v_hi;
+        if let Some(coupled) = coupled {
+            for r in 0..coupled.len() {
+                let (c, lower) = coupled.row(r);
+                for t in 0..m {
+                    for j in 0..nq {
+                        let value = c[t * nq + j];
+                        if value != 0.0 {
+                            triplets.push((row, self.a(t, j), -value));
+                        }
+                    }
                 }
+                b[row] = -lower;
+                row += 1;
             }
         }
+        (triplets, b)
+    }
+}
+
+/// Rows that couple the joints, on the accelerations (`a[t * joints + j]`, as
+/// [`crate::condensed::CondensedSolution::a`]): `c_r' a >= lower_r`. The planner writes
+/// them (its Cartesian clearances, linearised about the braking reference) and must relax
+/// each so that the braking reference ([`QpSpec::braking_reference`]) meets it; the
+/// solver checks that. Preallocated for `capacity` rows: filling them allocates nothing.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CoupledRows {
+    width: usize,
+    count: usize,
+    coefficients: Vec<f64>,
+    lower: Vec<f64>,
+    /// Where the coupled QP is solved (a row binds), each joint's knots and its stop
+    /// row's `q_n + tau v_n` keep within this distance (rad) of the braking reference's (a
+    /// trust region for the rows' linearisation; None: no limit).
+    pub trust_region: Option<f64>,
+}
+
+impl CoupledRows {
+    /// Room for `capacity` rows over `spec`'s accelerations.
+    pub fn new(spec: &QpSpec, capacity: usize) -> Self {
+        let width = spec.joints * spec.steps;
+        Self {
+            width,
+            count: 0,
+            coefficients: vec![0.0; capacity * width],
+            lower: vec![0.0; capacity],
+            trust_region: None,
+        }
+    }
+
+    pub fn clear(&mut self) {
+        self.count = 0;
+    }
+
+    pub fn len(&self) -> usize {
+        self.count
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.count == 0
+    }
+
+    pub fn capacity(&self) -> usize {
+        self.lower.len()
+    }
+
+    /// The accelerations' count (the rows' width).
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    /// A new row to fill (coefficients zeroed, lower bound 0), or `None` when full.
+    pub fn push(&mut self) -> Option<(&mut [f64], &mut f64)> {
+        if self.count == self.capacity() {
+            return None;
+        }
+        let r = self.count;
+        self.count += 1;
+        let (w, lower) = (self.width, &mut self.lower[r]);
+        *lower = 0.0;
+        let c = &mut self.coefficients[r * w..(r + 1) * w];
+        c.fill(0.0);
+        Some((c, lower))
+    }
+
+    /// Row r: its coefficients and lower bound.
+    pub fn row(&self, r: usize) -> (&[f64], f64) {
+        let w = self.width;
+        (&self.coefficients[r * w..(r + 1) * w], self.lower[r])
     }
 }
 
@@ -407,13 +633,12 @@ fn check(what: &'static str, values: &[f64], expected: usize) -> Result<(), QpEr
     Ok(())
 }
 
-/// The QP solved by clarabel in the full space, set up once.
+/// The QP solved by clarabel in the full space: the reference the condensed solver is
+/// tested and benchmarked against. Its rows depend on the state (the terminal viability
+/// rows' `tau`, the coupled rows), so each solve sets the solver up anew.
 pub struct ClarabelQp {
     spec: QpSpec,
-    solver: DefaultSolver<f64>,
-    diag: Vec<f64>,
-    linear: Vec<f64>,
-    b: Vec<f64>,
+    settings: DefaultSettings<f64>,
 }
 
 impl ClarabelQp {
@@ -421,12 +646,10 @@ impl ClarabelQp {
         Self::with_settings(spec, Self::settings())
     }
 
-    /// Tight tolerances (the solution feeds gradients) and no presolve (so the data can be
-    /// updated in place between solves).
+    /// Tight tolerances (the solution feeds gradients).
     pub fn settings() -> DefaultSettings<f64> {
         DefaultSettingsBuilder::default()
             .verbose(false)
-            .presolve_enable(false)
             .tol_gap_abs(1e-12)
             .tol_gap_rel(1e-12)
             .tol_feas(1e-12)
@@ -438,27 +661,7 @@ impl ClarabelQp {
 
     pub fn with_settings(spec: QpSpec, settings: DefaultSettings<f64>) -> Result<Self, QpError> {
         spec.validate()?;
-        let n = spec.vars();
-        let m = spec.equalities() + spec.inequalities();
-        let diag = vec![COST_EPS; n];
-        let p = csc_from_triplets(n, n, &(0..n).map(|i| (i, i, diag[i])).collect::<Vec<_>>());
-        let a = csc_from_triplets(m, n, &spec.constraint_triplets());
-        let linear = vec![0.0; n];
-        let mut b = vec![0.0; m];
-        spec.constraint_rhs(&vec![0.0; spec.joints], &vec![0.0; spec.joints], &mut b);
-        let cones = [
-            SupportedConeT::ZeroConeT(spec.equalities()),
-            SupportedConeT::NonnegativeConeT(spec.inequalities()),
-        ];
-        let solver =
-            DefaultSolver::new(&p, &linear, &a, &b, &cones, settings).map_err(QpError::Setup)?;
-        Ok(Self {
-            spec,
-            solver,
-            diag,
-            linear,
-            b,
-        })
+        Ok(Self { spec, settings })
     }
 
     pub fn spec(&self) -> &QpSpec {
@@ -473,19 +676,37 @@ impl ClarabelQp {
         w: &[f64],
         x_nom: &[f64],
     ) -> Result<QpSolution, QpError> {
+        self.solve_with_rows(q0, v0, w, x_nom, None)
+    }
+
+    /// As [`ClarabelQp::solve`], with coupled rows besides the QP's own.
+    pub fn solve_with_rows(
+        &mut self,
+        q0: &[f64],
+        v0: &[f64],
+        w: &[f64],
+        x_nom: &[f64],
+        coupled: Option<&CoupledRows>,
+    ) -> Result<QpSolution, QpError> {
         let s = &self.spec;
         check("q0", q0, s.joints)?;
         check("v0", v0, s.joints)?;
         check("w", w, s.vars())?;
         check("x_nom", x_nom, s.vars())?;
-        s.cost(w, x_nom, &mut self.diag, &mut self.linear);
-        s.constraint_rhs(q0, v0, &mut self.b);
-        let update = QpError::Update;
-        self.solver.update_P(&self.diag).map_err(update)?;
-        self.solver.update_q(&self.linear).map_err(update)?;
-        self.solver.update_b(&self.b).map_err(update)?;
-        self.solver.solve();
-        let sol = &self.solver.solution;
+        let n = s.vars();
+        let (mut diag, mut linear) = (vec![0.0; n], vec![0.0; n]);
+        s.cost(w, x_nom, &mut diag, &mut linear);
+        let p = csc_from_triplets(n, n, &(0..n).map(|i| (i, i, diag[i])).collect::<Vec<_>>());
+        let (triplets, b) = s.constraints(q0, v0, coupled);
+        let a = csc_from_triplets(b.len(), n, &triplets);
+        let cones = [
+            SupportedConeT::ZeroConeT(s.equalities()),
+            SupportedConeT::NonnegativeConeT(b.len() - s.equalities()),
+        ];
+        let mut solver = DefaultSolver::new(&p, &linear, &a, &b, &cones, self.settings.clone())
+            .map_err(QpError::Setup)?;
+        solver.solve();
+        let sol = &solver.solution;
         match sol.status {
             SolverStatus::Solved => {}
             SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {

@@ -9,7 +9,9 @@ use nalgebra::{DMatrix, DVector};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use trajectory_qp::condensed::{CondensedQp, Constraint};
-use trajectory_qp::qp::{ClarabelQp, KnotBounds, KnotLimits, QpError, QpSpec};
+use trajectory_qp::qp::{
+    BrakingReference, ClarabelQp, CoupledRows, KnotBounds, KnotLimits, QpError, QpSpec,
+};
 
 /// The reference problem with narrow joint limits (|q| <= 0.6 rad, |v| <= 0.4 rad/s), which
 /// [`instance`]'s states (|q0| < 0.8, |v0| < 0.8) partly start beyond.
@@ -60,121 +62,117 @@ fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
         .fold(0.0, f64::max)
 }
 
-/// The rows of `active` that are independent of the QP's equalities and of the rows kept
-/// before them (a knot-1 limit met with the acceleration bound it implies, at a degenerate
-/// vertex, is one constraint written twice).
-fn independent_rows(spec: &QpSpec, active: &[(usize, f64)]) -> Vec<(usize, f64)> {
-    let n = spec.vars();
-    let e = spec.equalities();
-    let mut rows: Vec<Vec<f64>> = vec![vec![0.0; n]; e];
-    for (r, c, v) in spec.constraint_triplets() {
-        if r < e {
-            rows[r][c] += v;
-        }
-    }
-    let rank = |rows: &[Vec<f64>]| {
-        let m = DMatrix::from_fn(rows.len(), n, |r, c| rows[r][c]);
-        m.svd(false, false)
-            .singular_values
-            .iter()
-            .filter(|s| **s > 1e-9)
-            .count()
-    };
-    let mut kept = Vec::new();
-    for &(var, value) in active {
-        let mut row = vec![0.0; n];
-        row[var] = 1.0;
-        rows.push(row);
-        if rank(&rows) == rows.len() {
-            kept.push((var, value));
-        } else {
-            rows.pop();
-        }
-    }
-    kept
+/// The full-space problem's rows for a state: equalities `E x = e` (the first
+/// `spec.equalities()` rows) and inequalities `A x <= b` (the rest), dense.
+struct Rows {
+    matrix: DMatrix<f64>,
+    b: Vec<f64>,
+    equalities: usize,
 }
 
-/// The QP's KKT system with the given bounds held as equalities, solved densely.
-fn dense_kkt(spec: &QpSpec, inst: &Instance, active: &[(usize, f64)]) -> Vec<f64> {
+impl Rows {
+    fn of(spec: &QpSpec, inst: &Instance, coupled: Option<&CoupledRows>) -> Self {
+        let (triplets, b) = spec.constraints(&inst.q0, &inst.v0, coupled);
+        let mut matrix = DMatrix::zeros(b.len(), spec.vars());
+        for (r, c, v) in triplets {
+            matrix[(r, c)] += v;
+        }
+        Self {
+            matrix,
+            b,
+            equalities: spec.equalities(),
+        }
+    }
+
+    fn value(&self, r: usize, x: &[f64]) -> f64 {
+        (0..x.len()).map(|c| self.matrix[(r, c)] * x[c]).sum()
+    }
+
+    /// The inequality rows (full-problem indices) `x` meets with equality to `tol`.
+    fn tight(&self, x: &[f64], tol: f64) -> Vec<usize> {
+        (self.equalities..self.b.len())
+            .filter(|&r| (self.value(r, x) - self.b[r]).abs() < tol)
+            .collect()
+    }
+
+    /// The rows of `active` that are independent of the equalities and of the rows kept
+    /// before them (a knot-1 limit met with the acceleration bound it implies, at a
+    /// degenerate vertex, is one constraint written twice).
+    fn independent(&self, active: &[usize]) -> Vec<usize> {
+        let n = self.matrix.ncols();
+        let mut rows: Vec<usize> = (0..self.equalities).collect();
+        let rank = |rows: &[usize]| {
+            let m = DMatrix::from_fn(rows.len(), n, |r, c| self.matrix[(rows[r], c)]);
+            m.svd(false, false)
+                .singular_values
+                .iter()
+                .filter(|s| **s > 1e-9)
+                .count()
+        };
+        let mut kept = Vec::new();
+        for &r in active {
+            rows.push(r);
+            if rank(&rows) == rows.len() {
+                kept.push(r);
+            } else {
+                rows.pop();
+            }
+        }
+        kept
+    }
+}
+
+/// The QP's KKT system with the given inequality rows held as equalities, solved densely.
+fn dense_kkt(spec: &QpSpec, inst: &Instance, rows: &Rows, active: &[usize]) -> Vec<f64> {
     let n = spec.vars();
-    let e = spec.equalities();
     let mut diag = vec![0.0; n];
     let mut linear = vec![0.0; n];
     spec.cost(&inst.w, &inst.x_nom, &mut diag, &mut linear);
-    let mut b = vec![0.0; e + spec.inequalities()];
-    spec.constraint_rhs(&inst.q0, &inst.v0, &mut b);
-    let rows = e + active.len();
-    let mut k = DMatrix::zeros(n + rows, n + rows);
-    let mut rhs = DVector::zeros(n + rows);
+    let held: Vec<usize> = (0..rows.equalities).chain(active.iter().copied()).collect();
+    let size = n + held.len();
+    let mut k = DMatrix::zeros(size, size);
+    let mut rhs = DVector::zeros(size);
     for i in 0..n {
         k[(i, i)] = diag[i];
         rhs[i] = -linear[i];
     }
-    for (r, c, v) in spec.constraint_triplets() {
-        if r < e {
-            k[(n + r, c)] += v;
-            k[(c, n + r)] += v;
+    for (h, &r) in held.iter().enumerate() {
+        for c in 0..n {
+            k[(n + h, c)] = rows.matrix[(r, c)];
+            k[(c, n + h)] = rows.matrix[(r, c)];
         }
-    }
-    for r in 0..e {
-        rhs[n + r] = b[r];
-    }
-    for (extra, &(var, value)) in active.iter().enumerate() {
-        k[(n + e + extra, var)] = 1.0;
-        k[(var, n + e + extra)] = 1.0;
-        rhs[n + e + extra] = value;
+        rhs[n + h] = rows.b[r];
     }
     let solution = k.lu().solve(&rhs).expect("the KKT matrix is regular");
     solution.as_slice()[..n].to_vec()
 }
 
-/// The variable each inequality row of the full-space QP bounds, and the value it holds
-/// the variable at when active (every row bounds one variable).
-fn inequality_row(spec: &QpSpec, b: &[f64], row: usize) -> (usize, f64) {
-    let (nq, m) = (spec.joints, spec.steps);
-    let block = nq * m;
-    let value = b[spec.equalities() + row];
-    let (kind, i) = (row / block, row % block);
-    let (t, j) = (i / nq, i % nq);
-    match kind {
-        0 => (spec.a(t, j), value),
-        1 => (spec.a(t, j), -value),
-        2 => (spec.q(t + 1, j), value),
-        3 => (spec.q(t + 1, j), -value),
-        4 => (spec.v(t + 1, j), value),
-        _ => (spec.v(t + 1, j), -value),
-    }
-}
-
 /// Joint j's knot bounds at knots 1..=steps for the instance's state.
 fn knot_bounds(spec: &QpSpec, inst: &Instance, j: usize) -> Vec<KnotBounds> {
+    let mut reference = BrakingReference::new(spec);
+    spec.braking_reference(&inst.q0, &inst.v0, &mut reference);
     let mut out = vec![KnotBounds::default(); spec.steps];
-    spec.knot_bounds(j, inst.q0[j], inst.v0[j], &mut out);
+    spec.knot_bounds(j, &reference, &mut out);
     out
 }
 
-/// Every bound and the exact dynamics hold in `x`.
-fn assert_feasible(spec: &QpSpec, inst: &Instance, x: &[f64], what: &str) {
-    let dt = spec.dt;
+/// Every row (the exact dynamics, the bounds, the stop rows, the coupled rows) holds in
+/// `x`.
+fn assert_feasible(spec: &QpSpec, inst: &Instance, rows: &Rows, x: &[f64], what: &str) {
+    for r in 0..rows.b.len() {
+        let (value, b) = (rows.value(r, x), rows.b[r]);
+        if r < rows.equalities {
+            assert!(
+                (value - b).abs() < 1e-9,
+                "{what}: equality {r}: {value} vs {b}"
+            );
+        } else {
+            assert!(value <= b + 1e-7, "{what}: row {r}: {value} > {b}");
+        }
+    }
     for j in 0..spec.joints {
-        let bounds = knot_bounds(spec, inst, j);
         assert!((x[spec.q(0, j)] - inst.q0[j]).abs() < 1e-9, "{what}");
         assert!((x[spec.v(0, j)] - inst.v0[j]).abs() < 1e-9, "{what}");
-        for t in 0..spec.steps {
-            let a = x[spec.a(t, j)];
-            assert!(a.abs() <= spec.a_max[j] + 1e-7, "{what}: a[{t}][{j}] = {a}");
-            let v_next = x[spec.v(t, j)] + a * dt;
-            assert!((x[spec.v(t + 1, j)] - v_next).abs() < 1e-9, "{what}");
-            let q_next = x[spec.q(t, j)] + x[spec.v(t, j)] * dt + 0.5 * a * dt * dt;
-            assert!((x[spec.q(t + 1, j)] - q_next).abs() < 1e-9, "{what}");
-            let k = bounds[t];
-            let (q, v) = (x[spec.q(t + 1, j)], x[spec.v(t + 1, j)]);
-            assert!(
-                q >= k.q_lo - 1e-7 && q <= k.q_hi + 1e-7,
-                "{what}: q {q} {k:?}"
-            );
-            assert!(v.abs() <= k.v_hi + 1e-7, "{what}: v {v} {k:?}");
-        }
     }
 }
 
@@ -185,28 +183,27 @@ fn clarabel_agrees_with_a_dense_kkt_solve() {
         let mut qp = ClarabelQp::new(spec.clone()).unwrap();
         let mut rng = StdRng::seed_from_u64(1);
         let mut active_seen = 0;
-        let mut b = vec![0.0; spec.equalities() + spec.inequalities()];
         for trial in 0..20 {
             let inst = instance(&spec, &mut rng, if trial % 2 == 0 { 0.3 } else { 5.0 });
             let sol = qp.solve(&inst.q0, &inst.v0, &inst.w, &inst.x_nom).unwrap();
-            spec.constraint_rhs(&inst.q0, &inst.v0, &mut b);
+            let rows = Rows::of(&spec, &inst, None);
             // Rows whose multiplier is clearly positive, or that the solution meets, are
             // active (a row met with a multiplier near 0 changes nothing when held).
-            let active: Vec<(usize, f64)> = (0..spec.inequalities())
-                .map(|r| (r, inequality_row(&spec, &b, r)))
-                .filter(|&(r, (var, value))| {
-                    sol.inequality_duals[r] > 1e-6 || (sol.x[var] - value).abs() < 1e-8
+            let e = rows.equalities;
+            let active: Vec<usize> = (e..rows.b.len())
+                .filter(|&r| {
+                    sol.inequality_duals[r - e] > 1e-6
+                        || (rows.value(r, &sol.x) - rows.b[r]).abs() < 1e-8
                 })
-                .map(|(_, row)| row)
                 .collect();
             active_seen += active.len();
-            let reference = dense_kkt(&spec, &inst, &independent_rows(&spec, &active));
+            let reference = dense_kkt(&spec, &inst, &rows, &rows.independent(&active));
             let err = max_abs_diff(&sol.x, &reference);
             assert!(
                 err < 1e-7,
                 "{name} trial {trial}: clarabel vs KKT differ by {err}"
             );
-            assert_feasible(&spec, &inst, &sol.x, name);
+            assert_feasible(&spec, &inst, &rows, &sol.x, name);
         }
         assert!(
             active_seen > 20,
@@ -240,7 +237,7 @@ fn the_condensed_solver_agrees_with_clarabel() {
                 err < 1e-6,
                 "{name} trial {trial}: condensed vs clarabel differ by {err}"
             );
-            assert_feasible(&spec, &inst, &b.x, name);
+            assert_feasible(&spec, &inst, &Rows::of(&spec, &inst, None), &b.x, name);
         }
         assert!(
             accelerations > 100,
@@ -273,7 +270,7 @@ fn a_plan_is_found_from_any_state_and_keeps_the_limits_where_braking_can() {
             .solve_in(&mut ws, &inst.q0, &inst.v0, &inst.w, &inst.x_nom)
             .unwrap_or_else(|e| panic!("trial {trial}: no plan: {e}"));
         let x = &ws.solution.x;
-        assert_feasible(&spec, &inst, x, "beyond");
+        assert_feasible(&spec, &inst, &Rows::of(&spec, &inst, None), x, "beyond");
         for j in 0..spec.joints {
             // Braking from this state stays inside the limits: so must the plan.
             let bounds = knot_bounds(&spec, &inst, j);
@@ -301,34 +298,6 @@ fn a_plan_is_found_from_any_state_and_keeps_the_limits_where_braking_can() {
         beyond > 2000 && kept > 2000,
         "{beyond} joints beyond, {kept} kept"
     );
-}
-
-/// The constraints `x` meets with equality (to 1e-9), by joint, kind, knot and side: the
-/// finite differences are valid while this set stays the same. (Not the solver's working
-/// set: at a degenerate vertex two equivalent working sets describe the same solution.)
-fn tight(spec: &QpSpec, inst: &Instance, x: &[f64]) -> Vec<(usize, char, usize, bool)> {
-    let mut out = Vec::new();
-    for j in 0..spec.joints {
-        let bounds = knot_bounds(spec, inst, j);
-        for t in 0..spec.steps {
-            let (a, u) = (x[spec.a(t, j)], spec.a_max[j]);
-            let k = bounds[t];
-            let (q, v) = (x[spec.q(t + 1, j)], x[spec.v(t + 1, j)]);
-            for (kind, value, lo, hi) in [
-                ('a', a, -u, u),
-                ('q', q, k.q_lo, k.q_hi),
-                ('v', v, -k.v_hi, k.v_hi),
-            ] {
-                if (value - hi).abs() < 1e-9 {
-                    out.push((j, kind, t, true));
-                }
-                if (value - lo).abs() < 1e-9 {
-                    out.push((j, kind, t, false));
-                }
-            }
-        }
-    }
-    out
 }
 
 /// A smooth loss of the solution for the gradient checks.
@@ -369,14 +338,18 @@ fn gradients_match_finite_differences(name: &str, spec: QpSpec) {
         {
             with_limits += 1;
         }
-        let binding = tight(&spec, &inst, &sol.x);
+        // The rows the solution meets with equality: the finite differences are valid
+        // while this set stays the same. (Not the solver's working set: at a degenerate
+        // vertex two equivalent working sets describe the same solution.)
+        let rows = Rows::of(&spec, &inst, None);
+        let binding = rows.tight(&sol.x, 1e-9);
         let (_, g) = loss(&sol.x, &target);
         let grad = qp.backward(&inst.w, &inst.x_nom, &sol, &g);
         let h = 1e-6;
         let at = |w: &[f64], x_nom: &[f64]| {
             let s = qp.solve(&inst.q0, &inst.v0, w, x_nom).unwrap();
             assert_eq!(
-                tight(&spec, &inst, &s.x),
+                rows.tight(&s.x, 1e-9),
                 binding,
                 "the step changed the active set"
             );
@@ -468,4 +441,425 @@ fn bad_input_is_refused_with_a_typed_error() {
     assert!(matches!(ClarabelQp::new(bad), Err(QpError::BadSpec(_))));
     // The solver keeps working after refused input.
     assert!(qp.solve(&zeros, &zeros, &w, &x).is_ok());
+}
+
+/// The braking reference stops every joint together along the line it was moving on: the
+/// velocities stay proportional to v0, and the tightest joint brakes at its bound.
+#[test]
+fn the_braking_reference_stops_along_one_path() {
+    let spec = limited();
+    let (nq, m) = (spec.joints, spec.steps);
+    let mut rng = StdRng::seed_from_u64(7);
+    let mut reference = BrakingReference::new(&spec);
+    for _ in 0..100 {
+        let inst = instance(&spec, &mut rng, 1.0);
+        spec.braking_reference(&inst.q0, &inst.v0, &mut reference);
+        let speed = (0..nq)
+            .map(|j| inst.v0[j].abs() / spec.a_max[j])
+            .fold(0.0, f64::max);
+        for t in 0..=m {
+            let ratio = reference.v[t * nq] / inst.v0[0];
+            for j in 0..nq {
+                let v = reference.v[t * nq + j];
+                assert!((v - ratio * inst.v0[j]).abs() < 1e-12, "knot {t} joint {j}");
+                // Along the line q0 + s v0.
+                let dq = reference.q[t * nq + j] - inst.q0[j];
+                let s = (reference.q[t * nq] - inst.q0[0]) / inst.v0[0];
+                assert!((dq - s * inst.v0[j]).abs() < 1e-12, "knot {t} joint {j}");
+            }
+            if t < m {
+                let limiting = (0..nq)
+                    .map(|j| (reference.a[t * nq + j] / spec.a_max[j]).abs())
+                    .fold(0.0, f64::max);
+                let stops = reference.v[(t + 1) * nq..(t + 2) * nq]
+                    .iter()
+                    .all(|v| v.abs() < 1e-12);
+                assert!(
+                    (limiting - 1.0).abs() < 1e-12 || stops,
+                    "interval {t}: the tightest joint uses {limiting} of its bound"
+                );
+            }
+        }
+        // Stopped at the time the slowest joint needs (rounded up to whole intervals).
+        let intervals = (speed / spec.dt - 1e-9).ceil() as usize;
+        if intervals < m {
+            assert!(
+                reference.v[(intervals + 1) * nq..]
+                    .iter()
+                    .all(|v| v.abs() < 1e-12)
+            );
+        }
+    }
+}
+
+/// Random coupled rows that the per-joint solution breaks and the braking reference
+/// meets (so they bind and the problem stays feasible): `count` rows through points
+/// between the two.
+fn binding_rows(
+    spec: &QpSpec,
+    inst: &Instance,
+    rng: &mut StdRng,
+    count: usize,
+    capacity: usize,
+) -> CoupledRows {
+    let (nq, m) = (spec.joints, spec.steps);
+    let per_joint = CondensedQp::new(spec.clone())
+        .unwrap()
+        .solve(&inst.q0, &inst.v0, &inst.w, &inst.x_nom)
+        .unwrap()
+        .a;
+    let mut reference = BrakingReference::new(spec);
+    spec.braking_reference(&inst.q0, &inst.v0, &mut reference);
+    let mut rows = CoupledRows::new(spec, capacity);
+    for _ in 0..count {
+        let (c, lower) = rows.push().unwrap();
+        for k in 0..nq * m {
+            c[k] = reference.a[k] - per_joint[k] + rng.random_range(-0.3..0.3);
+        }
+        let at = |a: &[f64]| c.iter().zip(a).map(|(x, y)| x * y).sum::<f64>();
+        let (brake, free) = (at(&reference.a), at(&per_joint));
+        let fraction = rng.random_range(0.2..0.8);
+        *lower = free + fraction * (brake - free);
+    }
+    rows
+}
+
+#[test]
+fn the_coupled_solver_agrees_with_clarabel() {
+    for (name, spec) in specs() {
+        let mut qp = ClarabelQp::new(spec.clone()).unwrap();
+        let condensed = CondensedQp::new(spec.clone()).unwrap();
+        let mut ws = condensed.workspace_with_rows(8);
+        let mut rng = StdRng::seed_from_u64(12);
+        let (mut coupled_active, mut solved_coupled) = (0, 0);
+        for trial in 0..150 {
+            let inst = instance(&spec, &mut rng, if trial % 2 == 0 { 0.5 } else { 8.0 });
+            let mut rows = binding_rows(&spec, &inst, &mut rng, 1 + trial % 4, 8);
+            if trial % 3 == 0 {
+                rows.trust_region = Some(0.05);
+            }
+            let a = qp
+                .solve_with_rows(&inst.q0, &inst.v0, &inst.w, &inst.x_nom, Some(&rows))
+                .unwrap();
+            condensed
+                .solve_coupled_in(
+                    &mut ws,
+                    &inst.q0,
+                    &inst.v0,
+                    &inst.w,
+                    &inst.x_nom,
+                    Some(&rows),
+                )
+                .unwrap();
+            let b = &ws.solution;
+            assert!(!b.fallback, "{name} trial {trial}: fell back to braking");
+            if b.coupled {
+                solved_coupled += 1;
+            }
+            coupled_active += b
+                .active
+                .iter()
+                .filter(|c| matches!(c.constraint, Constraint::Coupled { .. }))
+                .count();
+            for active in &b.active {
+                assert!(active.multiplier >= 0.0, "{name}: {active:?}");
+            }
+            // Clarabel gets the trust region as the narrowed knot bounds are not among its
+            // rows: compare only without one, and check the trust region itself.
+            if rows.trust_region.is_none() || !b.coupled {
+                let err = max_abs_diff(&a.x, &b.x);
+                assert!(
+                    err < 1e-6,
+                    "{name} trial {trial}: coupled vs clarabel differ by {err}"
+                );
+            } else {
+                let mut reference = BrakingReference::new(&spec);
+                spec.braking_reference(&inst.q0, &inst.v0, &mut reference);
+                for t in 1..=spec.steps {
+                    for j in 0..spec.joints {
+                        let d = b.x[spec.q(t, j)] - reference.q[t * spec.joints + j];
+                        assert!(d.abs() <= 0.05 + 1e-7, "{name}: trust region: {d}");
+                    }
+                }
+            }
+            assert_feasible(
+                &spec,
+                &inst,
+                &Rows::of(&spec, &inst, Some(&rows)),
+                &b.x,
+                name,
+            );
+        }
+        assert!(
+            solved_coupled > 140,
+            "{name}: {solved_coupled} coupled solves"
+        );
+        assert!(
+            coupled_active > 100,
+            "{name}: {coupled_active} active coupled rows"
+        );
+    }
+}
+
+/// Its KKT residuals: stationarity with the reported multipliers, and complementarity.
+#[test]
+fn the_coupled_solution_meets_its_kkt_conditions() {
+    let spec = limited();
+    let condensed = CondensedQp::new(spec.clone()).unwrap();
+    let mut rng = StdRng::seed_from_u64(13);
+    for trial in 0..50 {
+        let inst = instance(&spec, &mut rng, 6.0);
+        let rows = binding_rows(&spec, &inst, &mut rng, 3, 3);
+        let mut ws = condensed.workspace_with_rows(3);
+        condensed
+            .solve_coupled_in(
+                &mut ws,
+                &inst.q0,
+                &inst.v0,
+                &inst.w,
+                &inst.x_nom,
+                Some(&rows),
+            )
+            .unwrap();
+        // Stationarity with the reported (non-negative) multipliers, primal feasibility,
+        // active rows held (complementarity), and the objective clarabel's.
+        let residual = ws.coupled_stationarity().expect("a coupled solve");
+        assert!(
+            residual < 1e-8,
+            "trial {trial}: stationarity residual {residual}"
+        );
+        let sol = ws.solution.clone();
+        assert!(sol.active.iter().all(|a| a.multiplier >= 0.0));
+        assert_feasible(
+            &spec,
+            &inst,
+            &Rows::of(&spec, &inst, Some(&rows)),
+            &sol.x,
+            "kkt",
+        );
+        let mut clarabel = ClarabelQp::new(spec.clone()).unwrap();
+        let reference = clarabel
+            .solve_with_rows(&inst.q0, &inst.v0, &inst.w, &inst.x_nom, Some(&rows))
+            .unwrap();
+        let n = spec.vars();
+        let (mut diag, mut linear) = (vec![0.0; n], vec![0.0; n]);
+        spec.cost(&inst.w, &inst.x_nom, &mut diag, &mut linear);
+        let objective = |x: &[f64]| {
+            (0..n)
+                .map(|i| 0.5 * diag[i] * x[i] * x[i] + linear[i] * x[i])
+                .sum::<f64>()
+        };
+        let (ours, theirs) = (objective(&sol.x), objective(&reference.x));
+        assert!(
+            (ours - theirs).abs() <= 1e-7 * (1.0 + theirs.abs()),
+            "trial {trial}: objective {ours} vs clarabel {theirs}"
+        );
+        for active in &sol.active {
+            if let Constraint::Coupled { row } = active.constraint {
+                let (c, lower) = rows.row(row);
+                let value: f64 = c.iter().zip(&sol.a).map(|(x, y)| x * y).sum();
+                assert!(
+                    (value - lower).abs() < 1e-7,
+                    "trial {trial}: row {row} not held"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn gradients_through_coupled_rows_match_finite_differences() {
+    let spec = limited();
+    let qp = CondensedQp::new(spec.clone()).unwrap();
+    let mut rng = StdRng::seed_from_u64(14);
+    let n = spec.vars();
+    let mut checked = 0;
+    for trial in 0..40 {
+        let inst = instance(&spec, &mut rng, if trial % 2 == 0 { 0.3 } else { 4.0 });
+        let rows = binding_rows(&spec, &inst, &mut rng, 2, 2);
+        let target: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let sol = qp
+            .solve_coupled(&inst.q0, &inst.v0, &inst.w, &inst.x_nom, &rows)
+            .unwrap();
+        if !sol
+            .active
+            .iter()
+            .any(|a| matches!(a.constraint, Constraint::Coupled { .. }))
+        {
+            continue;
+        }
+        let full = Rows::of(&spec, &inst, Some(&rows));
+        let binding = full.tight(&sol.x, 1e-9);
+        let (_, g) = loss(&sol.x, &target);
+        let grad = qp.backward_coupled(&inst.w, &inst.x_nom, &sol, Some(&rows), &g);
+        let h = 1e-6;
+        let at = |w: &[f64], x_nom: &[f64]| {
+            let s = qp
+                .solve_coupled(&inst.q0, &inst.v0, w, x_nom, &rows)
+                .unwrap();
+            (full.tight(&s.x, 1e-9) == binding).then(|| loss(&s.x, &target).0)
+        };
+        let scale = grad
+            .w
+            .iter()
+            .chain(&grad.x_nom)
+            .map(|g| g.abs())
+            .fold(0.0, f64::max)
+            .max(1e-3);
+        let mut stable = true;
+        for i in (0..n).step_by(5) {
+            let mut wp = inst.w.clone();
+            let mut wm = inst.w.clone();
+            wp[i] += h;
+            wm[i] -= h;
+            let mut xp = inst.x_nom.clone();
+            let mut xm = inst.x_nom.clone();
+            xp[i] += h;
+            xm[i] -= h;
+            let (Some(a), Some(b), Some(c), Some(d)) = (
+                at(&wp, &inst.x_nom),
+                at(&wm, &inst.x_nom),
+                at(&inst.w, &xp),
+                at(&inst.w, &xm),
+            ) else {
+                // The step changed the active set (a row met with a zero multiplier).
+                stable = false;
+                break;
+            };
+            let fd = (a - b) / (2.0 * h);
+            assert!(
+                (fd - grad.w[i]).abs() / scale < 1e-4,
+                "trial {trial} dL/dw[{i}]: fd {fd} vs {}",
+                grad.w[i]
+            );
+            let fd = (c - d) / (2.0 * h);
+            assert!(
+                (fd - grad.x_nom[i]).abs() / scale < 1e-4,
+                "trial {trial} dL/dx_nom[{i}]: fd {fd} vs {}",
+                grad.x_nom[i]
+            );
+        }
+        if stable {
+            checked += 1;
+        }
+    }
+    assert!(
+        checked >= 15,
+        "{checked} trials checked with active coupled rows"
+    );
+}
+
+/// A coupled QP that does not settle within its iterations plans the braking reference,
+/// and says so; rows the braking reference breaks are refused.
+#[test]
+fn the_coupled_solver_falls_back_to_braking_and_refuses_rows_braking_breaks() {
+    let spec = limited();
+    let qp = CondensedQp::new(spec.clone())
+        .unwrap()
+        .with_coupled_iterations(1);
+    let mut rng = StdRng::seed_from_u64(15);
+    let mut fallbacks = 0;
+    for _ in 0..20 {
+        let inst = instance(&spec, &mut rng, 6.0);
+        let rows = binding_rows(&spec, &inst, &mut rng, 4, 4);
+        let sol = qp
+            .solve_coupled(&inst.q0, &inst.v0, &inst.w, &inst.x_nom, &rows)
+            .unwrap();
+        if sol.fallback {
+            fallbacks += 1;
+            let mut reference = BrakingReference::new(&spec);
+            spec.braking_reference(&inst.q0, &inst.v0, &mut reference);
+            assert_eq!(sol.a, reference.a);
+            let grad = qp.backward_coupled(&inst.w, &inst.x_nom, &sol, Some(&rows), &sol.x);
+            assert!(grad.w.iter().chain(&grad.x_nom).all(|g| *g == 0.0));
+        }
+    }
+    assert!(fallbacks >= 15, "{fallbacks} fallbacks in 20");
+    // A row braking breaks.
+    let inst = instance(&spec, &mut rng, 1.0);
+    let mut rows = CoupledRows::new(&spec, 1);
+    let mut reference = BrakingReference::new(&spec);
+    spec.braking_reference(&inst.q0, &inst.v0, &mut reference);
+    let (c, lower) = rows.push().unwrap();
+    c[0] = 1.0;
+    *lower = reference.a[0] + 0.5;
+    let err = CondensedQp::new(spec.clone())
+        .unwrap()
+        .solve_coupled(&inst.q0, &inst.v0, &inst.w, &inst.x_nom, &rows)
+        .unwrap_err();
+    assert!(matches!(err, QpError::NotSolved(_)), "{err}");
+}
+
+/// The terminal viability row: from states moving fast towards a limit, the last knot
+/// keeps `q_n + tau v_n` inside the limits wherever braking does, so the arm can still
+/// stop inside them at its acceleration bounds after the horizon.
+#[test]
+fn the_last_knot_can_stop_inside_the_limits() {
+    let spec = limited();
+    let limits = spec.knot_limits.clone().unwrap();
+    let condensed = CondensedQp::new(spec.clone()).unwrap();
+    let mut rng = StdRng::seed_from_u64(16);
+    let (nq, m) = (spec.joints, spec.steps);
+    let mut checked = 0;
+    for _ in 0..500 {
+        let mut inst = instance(&spec, &mut rng, 10.0);
+        // Heading for the upper limit at up to the velocity limit.
+        for j in 0..nq {
+            inst.q0[j] = rng.random_range(0.0..0.55);
+            inst.v0[j] = rng.random_range(0.0..0.4);
+            for t in 0..=m {
+                inst.x_nom[spec.q(t, j)] = 5.0;
+            }
+        }
+        let sol = condensed
+            .solve(&inst.q0, &inst.v0, &inst.w, &inst.x_nom)
+            .unwrap();
+        for j in 0..nq {
+            let bounds = knot_bounds(&spec, &inst, j);
+            let mut reference = BrakingReference::new(&spec);
+            spec.braking_reference(&inst.q0, &inst.v0, &mut reference);
+            let tau = spec.stop_horizon();
+            let stop = spec.stop_bounds(j, m, tau, &reference).unwrap();
+            if bounds.iter().any(|k| k.q_hi > limits.q_max[j]) || stop.hi > limits.q_max[j] {
+                continue;
+            }
+            let (q, v) = (sol.x[spec.q(m, j)], sol.x[spec.v(m, j)]);
+            let stop = q + v * v.abs() / (2.0 * spec.a_max[j]);
+            assert!(stop <= limits.q_max[j] + 1e-7, "joint {j}: stops at {stop}");
+            checked += 1;
+        }
+        // Braking all joints together along one path from the last knot (as the braking
+        // reference does) stops inside the limits too.
+        let last_q: Vec<f64> = (0..nq).map(|j| sol.x[spec.q(m, j)]).collect();
+        let last_v: Vec<f64> = (0..nq).map(|j| sol.x[spec.v(m, j)]).collect();
+        let long = QpSpec {
+            steps: 200,
+            ..spec.clone()
+        };
+        let mut after = BrakingReference::new(&long);
+        long.braking_reference(&last_q, &last_v, &mut after);
+        assert!(
+            after.v[200 * nq..].iter().all(|v| v.abs() < 1e-9),
+            "not stopped"
+        );
+        for j in 0..nq {
+            let bounds = knot_bounds(&spec, &inst, j);
+            let mut reference = BrakingReference::new(&spec);
+            spec.braking_reference(&inst.q0, &inst.v0, &mut reference);
+            let tau = spec.stop_horizon();
+            if bounds.iter().any(|k| k.q_hi > limits.q_max[j])
+                || spec.stop_bounds(j, m, tau, &reference).unwrap().hi > limits.q_max[j]
+            {
+                continue;
+            }
+            let furthest = (0..=200)
+                .map(|t| after.q[t * nq + j])
+                .fold(f64::NEG_INFINITY, f64::max);
+            assert!(
+                furthest <= limits.q_max[j] + 1e-7,
+                "joint {j}: braking together goes to {furthest}"
+            );
+        }
+    }
+    assert!(checked > 2000, "{checked}");
 }

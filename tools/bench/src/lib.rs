@@ -10,6 +10,8 @@
 //!   cycle trigger (each state, or its own clock).
 //! - [`qp`]: `vocam bench qp`, clarabel against the condensed solver, and the backward pass.
 //! - [`planner`]: `vocam bench planner`, the planner live at 500 Hz per task.
+//! - [`planner_rows`]: `vocam bench planner --offline`, the planner's step with the hard
+//!   Cartesian rows against the same step without them, on closed-loop states.
 //! - [`link`]: `vocam bench link`, the planner across the Zenoh link against the local one.
 //! - [`encoder`]: `vocam bench encoder`, the perception encoder per frame against candle,
 //!   and its accuracy on images it was not trained on.
@@ -22,6 +24,7 @@ pub mod jitter;
 pub mod link;
 pub mod model;
 pub mod planner;
+pub mod planner_rows;
 pub mod qp;
 pub mod render;
 pub mod sync;

@@ -10,7 +10,7 @@
 //! triggers without a plan by reason, and the controller's wake-up latency and missed
 //! deadlines while it ran.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -254,6 +254,15 @@ pub struct PlannerBenchArgs {
     tasks: Vec<planner::goal::TaskKind>,
     #[arg(long, default_value = "runs/bench-planner")]
     out: PathBuf,
+    /// Instead of the live stack: the planner's step with the hard Cartesian rows against
+    /// the same step without them, on the states of closed-loop episodes (one thread,
+    /// alternating), `--episodes` per task from `--seed`.
+    #[arg(long)]
+    offline: bool,
+    #[arg(long, default_value_t = 40)]
+    episodes: usize,
+    #[arg(long, default_value_t = 21)]
+    seed: u64,
 }
 
 impl PlannerBenchArgs {
@@ -264,6 +273,17 @@ impl PlannerBenchArgs {
             "--seconds must be >= 1"
         );
         report::cli::warn_if_debug_build();
+        if self.offline {
+            let rows = crate::planner_rows::bench_rows(Path::new("."), self.episodes, self.seed)?;
+            println!(
+                "bench planner --offline: {} episodes per task, seed {}, one thread, the step with and without the Cartesian rows alternating on the same states\n",
+                self.episodes, self.seed
+            );
+            print!("{}", crate::planner_rows::to_markdown(&rows));
+            std::fs::create_dir_all(&self.out)
+                .with_context(|| format!("creating {}", self.out.display()))?;
+            return report::cli::write_json_to(Some(&self.out.join("planner-rows.json")), &rows);
+        }
         let cfg = PlannerBenchConfig {
             seconds,
             rate_hz,

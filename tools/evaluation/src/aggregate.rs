@@ -258,7 +258,12 @@ impl DaggerArgs {
                 || -> anyhow::Result<(QpNet, BilevelSolver)> {
                     Ok((
                         QpNet::load(&model, &setup.spec, task.name())?,
-                        BilevelSolver::new(label_spec.clone(), BilevelConfig::default())?,
+                        BilevelSolver::new(
+                            &setup.robot,
+                            label_spec.clone(),
+                            setup.surfaces,
+                            BilevelConfig::default(),
+                        )?,
                     ))
                 },
                 |state, (episode, outcome)| {

@@ -76,6 +76,44 @@ impl Default for EpisodeSettings {
     }
 }
 
+/// Violation steps counted on the plant's states over a part of an episode.
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
+pub struct ViolationSteps {
+    pub contact_steps: [u64; contact::KINDS],
+    pub joint_limit_steps: u64,
+    pub velocity_limit_steps: u64,
+    /// The largest joint acceleration between two states in this part (rad/s^2).
+    pub max_acceleration: f64,
+}
+
+impl ViolationSteps {
+    /// Adds what the plant's cumulative counters gained from `before` to `after`, and an
+    /// acceleration seen in this part.
+    fn add(&mut self, before: &SafetyCounters, after: &SafetyCounters, acceleration: f64) {
+        for k in 0..contact::KINDS {
+            self.contact_steps[k] += after.contact_steps[k] - before.contact_steps[k];
+        }
+        self.joint_limit_steps += after.joint_limit_steps - before.joint_limit_steps;
+        self.velocity_limit_steps += after.velocity_limit_steps - before.velocity_limit_steps;
+        self.max_acceleration = self.max_acceleration.max(acceleration);
+    }
+
+    /// Adds another part's steps (and keeps the larger acceleration).
+    pub fn merge(&mut self, other: &ViolationSteps) {
+        for k in 0..contact::KINDS {
+            self.contact_steps[k] += other.contact_steps[k];
+        }
+        self.joint_limit_steps += other.joint_limit_steps;
+        self.velocity_limit_steps += other.velocity_limit_steps;
+        self.max_acceleration = self.max_acceleration.max(other.max_acceleration);
+    }
+
+    /// Contact steps of every kind together.
+    pub fn contacts(&self) -> u64 {
+        self.contact_steps.iter().sum()
+    }
+}
+
 /// One episode: where the arm starts (at rest), what it must reach, and the push, if any.
 #[derive(Debug, Clone, Serialize)]
 pub struct Episode {
@@ -135,6 +173,17 @@ pub struct EpisodeOutcome {
     pub peak_acceleration: (f64, f64, usize),
     /// When the plant first counted a violation (s), and which.
     pub first_violation: Option<(f64, &'static str)>,
+    /// The joints (1-based) the plant first counted at a position limit, and their
+    /// positions then (rad).
+    pub first_joints_at_limit: Vec<(usize, f64)>,
+    /// The violations counted while a push force acted (its window), while the tracked
+    /// plan had relaxed Cartesian rows (braking itself inside a margin), and at every other
+    /// step: the three add up to the totals above.
+    pub during_push: ViolationSteps,
+    pub while_relaxed: ViolationSteps,
+    pub otherwise: ViolationSteps,
+    /// The plans' QPs by what their Cartesian rows did (`planner::safety::SOLVE_COUNTS`).
+    pub solves: [u64; planner::safety::SOLVE_COUNTS.len()],
     pub plans: u64,
     /// Planner steps without a plan, by reason.
     pub refusals: Vec<(&'static str, u64)>,
@@ -301,6 +350,11 @@ pub fn run_episode(
         velocity_limit_steps: 0,
         max_acceleration: 0.0,
         first_violation: None,
+        first_joints_at_limit: Vec::new(),
+        during_push: ViolationSteps::default(),
+        while_relaxed: ViolationSteps::default(),
+        otherwise: ViolationSteps::default(),
+        solves: [0; planner::safety::SOLVE_COUNTS.len()],
         peak_acceleration: (0.0, 0.0, 0),
         plans: 0,
         refusals: Vec::new(),
@@ -320,18 +374,39 @@ pub fn run_episode(
     // The last step the flange was outside `reached_m` after the push began.
     let mut last_outside_after_push: Option<u64> = None;
     let mut v_previous = plant.state().v;
+    let mut counters_previous = plant.state().safety;
+    // Whether the plan the controller tracks had relaxed Cartesian rows.
+    let mut tracking_relaxed = false;
     for k in 0..=steps {
         if let Some(sensor) = &mut sensor {
             sensor.observe(&plant);
         }
         let state = *plant.state();
+        let mut acceleration = 0.0f64;
         for (j, (v, v_before)) in state.v.iter().zip(&v_previous).enumerate() {
             let a = (v - v_before).abs() / dt;
+            acceleration = acceleration.max(a);
             if a > out.peak_acceleration.0 {
                 out.peak_acceleration = (a, k as f64 * dt, j + 1);
             }
         }
         v_previous = state.v;
+        // The step that produced this state (k - 1 -> k) falls in the push window if the
+        // force acted on it.
+        let pushed = push_window.is_some_and(|(start, end)| k > start && k <= end);
+        let part = if pushed {
+            &mut out.during_push
+        } else if tracking_relaxed {
+            &mut out.while_relaxed
+        } else {
+            &mut out.otherwise
+        };
+        part.add(
+            &counters_previous,
+            &state.safety,
+            if k > 0 { acceleration } else { 0.0 },
+        );
+        counters_previous = state.safety;
         let (distance, rotation) = reach.errors(robot, &state.q);
         if let Some(c) = &mut clearance {
             out.min_clearance = out.min_clearance.min(c.clearance(robot, &state.q));
@@ -362,6 +437,12 @@ pub fn run_episode(
                     last_outside_after_push = Some(k);
                 }
             }
+        }
+        if out.first_joints_at_limit.is_empty() && state.joints_at_limit != 0 {
+            out.first_joints_at_limit = (0..JOINTS)
+                .filter(|j| state.joints_at_limit & (1 << j) != 0)
+                .map(|j| (j + 1, state.q[j]))
+                .collect();
         }
         if out.first_violation.is_none() {
             let c = &state.safety;
@@ -406,8 +487,12 @@ pub fn run_episode(
                     )),
                 },
             };
+            for (count, n) in out.solves.iter_mut().zip(planner.last_solve().counts()) {
+                *count += n;
+            }
             match planned {
                 Ok(ns) => {
+                    tracking_relaxed = planner.last_solve().rows.relaxed > 0;
                     out.plans += 1;
                     plan.seq = out.plans;
                     out.compute_ns.push(ns);

@@ -70,12 +70,13 @@ impl EvalSetup {
     pub fn mpc_step(&self, model: &Path, task: TaskKind) -> anyhow::Result<MpcStep> {
         let net = QpNet::load(model, &self.spec, task.name())
             .with_context(|| format!("loading the network {}", model.display()))?;
-        Ok(MpcStep::new(
+        Ok(MpcStep::with_safety(
             net,
             self.spec.clone(),
             self.planner.workspace,
             self.surfaces,
             self.robot.clone(),
+            self.planner.safety,
         )?)
     }
 }

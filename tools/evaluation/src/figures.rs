@@ -2,11 +2,12 @@
 
 use hdrhistogram::Histogram;
 use planner::goal::TaskKind;
+use planner::safety::SOLVE_COUNTS;
 use realtime::{Percentiles, percentiles};
 use serde::Serialize;
 use shm_schema::messages::contact;
 
-use crate::closed_loop::{EpisodeOutcome, EpisodeSettings};
+use crate::closed_loop::{EpisodeOutcome, EpisodeSettings, ViolationSteps};
 use crate::planners::PlannerKind;
 
 /// Distribution of a sample.
@@ -97,6 +98,13 @@ pub struct PlannerFigures {
     pub min_clearance: Option<Stats>,
     pub entered_obstacle: usize,
     pub safety: SafetyFigures,
+    /// The same steps split by when they happened: while a push acted, while the tracked
+    /// plan had relaxed Cartesian rows, and otherwise (`closed_loop::ViolationSteps`).
+    pub during_push: ViolationSteps,
+    pub while_relaxed: ViolationSteps,
+    pub otherwise: ViolationSteps,
+    /// The plans' QPs by what their Cartesian rows did (`planner::safety::SOLVE_COUNTS`).
+    pub solves: [u64; SOLVE_COUNTS.len()],
     pub plans: u64,
     pub refusals: Vec<(&'static str, u64)>,
     /// Share of controller steps in a hold (no plan to track).
@@ -136,7 +144,19 @@ impl PlannerFigures {
         };
         let mut hold_steps = 0;
         let mut plans = 0;
+        let mut parts = [ViolationSteps::default(); 3];
+        let mut solves = [0; SOLVE_COUNTS.len()];
         for o in outcomes {
+            for (part, own) in
+                parts
+                    .iter_mut()
+                    .zip([&o.during_push, &o.while_relaxed, &o.otherwise])
+            {
+                part.merge(own);
+            }
+            for (total, n) in solves.iter_mut().zip(o.solves) {
+                *total += n;
+            }
             for ns in &o.compute_ns {
                 times.record((*ns).max(1)).ok();
             }
@@ -199,6 +219,10 @@ impl PlannerFigures {
             min_clearance: (task == TaskKind::Obstacle).then(|| Stats::of(&clearances)),
             entered_obstacle: clearances.iter().filter(|c| **c <= 0.0).count(),
             safety,
+            during_push: parts[0],
+            while_relaxed: parts[1],
+            otherwise: parts[2],
+            solves,
             plans,
             refusals,
             hold_share: hold_steps as f64 / steps.max(1.0),
@@ -326,6 +350,35 @@ pub fn detail_table(task: TaskKind, rows: &[PlannerFigures]) -> String {
             r.plans,
             refused,
             pct(r.hold_share),
+        ));
+    }
+    out.push_str(
+        "\n| planner | apart from pushes and relaxed rows: contact steps table / floor / obstacle / self | joint-limit steps | velocity-limit steps | largest acceleration (rad/s^2) | while rows were relaxed: contact / joint-limit / velocity-limit steps | while pushed: contact / joint-limit / velocity-limit steps | plans with Cartesian rows | with relaxed rows | coupled solves | braking fallbacks (QP / clearance) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+    );
+    for r in rows {
+        let (o, x, p) = (&r.otherwise, &r.while_relaxed, &r.during_push);
+        let c = o.contact_steps;
+        out.push_str(&format!(
+            "| {} | {} / {} / {} / {} | {} | {} | {:.1} | {} / {} / {} | {} / {} / {} | {} | {} | {} | {} / {} |\n",
+            r.label,
+            c[0],
+            c[1],
+            c[2],
+            c[3],
+            o.joint_limit_steps,
+            o.velocity_limit_steps,
+            o.max_acceleration,
+            x.contacts(),
+            x.joint_limit_steps,
+            x.velocity_limit_steps,
+            p.contacts(),
+            p.joint_limit_steps,
+            p.velocity_limit_steps,
+            r.solves[0],
+            r.solves[1],
+            r.solves[2],
+            r.solves[3],
+            r.solves[4],
         ));
     }
     for r in rows {

@@ -170,6 +170,8 @@ pub struct EvalPlanner {
     via: Option<[f64; 3]>,
     rng: StdRng,
     fixed: FixedWeights,
+    /// The fixed cost's posture, if given, instead of the inverse kinematics' one.
+    posture: Option<[f64; JOINTS]>,
     ik: InverseKinematics,
     w: Vec<f64>,
     x_nom: Vec<f64>,
@@ -187,9 +189,12 @@ impl EvalPlanner {
     ) -> anyhow::Result<Self> {
         let spec = step.spec().clone();
         let expert = match kind {
-            PlannerKind::Expert => {
-                Some(BilevelSolver::new(spec.clone(), BilevelConfig::default())?)
-            }
+            PlannerKind::Expert => Some(BilevelSolver::new(
+                &robot,
+                spec.clone(),
+                surfaces,
+                BilevelConfig::default(),
+            )?),
             _ => None,
         };
         let n = spec.vars();
@@ -205,6 +210,7 @@ impl EvalPlanner {
             via: None,
             rng: StdRng::seed_from_u64(0),
             fixed,
+            posture: None,
             w: vec![0.0; n],
             x_nom: vec![0.0; n],
         })
@@ -212,6 +218,18 @@ impl EvalPlanner {
 
     pub fn kind(&self) -> PlannerKind {
         self.kind
+    }
+
+    /// Makes the fixed cost pull every knot to `posture` (None: to the inverse kinematics'
+    /// posture for the goal, the default): a deliberately wrong cost, e.g. through the
+    /// table, for the tests of what the QP's hard rows keep.
+    pub fn set_posture(&mut self, posture: Option<[f64; JOINTS]>) {
+        self.posture = posture;
+    }
+
+    /// What the last plan's QP did with its Cartesian rows.
+    pub fn last_solve(&self) -> planner::safety::SolveReport {
+        self.step.last_solve()
     }
 
     /// Starts an episode towards `goal` (`via`: the obstacle task's via point, used by the
@@ -298,9 +316,12 @@ impl EvalPlanner {
                 )?;
             }
             PlannerKind::Fixed => {
-                let q_goal: [f64; JOINTS] = {
-                    let q = self.ik.solve(&self.robot, goal, &state.q);
-                    std::array::from_fn(|j| q[j])
+                let q_goal: [f64; JOINTS] = match self.posture {
+                    Some(q) => q,
+                    None => {
+                        let q = self.ik.solve(&self.robot, goal, &state.q);
+                        std::array::from_fn(|j| q[j])
+                    }
                 };
                 let spec = &self.spec;
                 let f = self.fixed;

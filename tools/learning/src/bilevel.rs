@@ -17,9 +17,9 @@ use rand::Rng;
 use robot_model::Model;
 
 use planner::goal::Goal;
-use planner::obstacle::MissingFrames;
+use planner::obstacle::{Ellipsoid, MissingFrames};
+use planner::safety::{SafeQp, SafeQpError, SafetySettings};
 use planner::surfaces::SupportSurfaces;
-use trajectory_qp::condensed::CondensedQp;
 use trajectory_qp::qp::{QpError, QpSpec};
 
 use crate::task::{ObstacleBarrier, ReachingLoss, SurfaceBarrier};
@@ -115,6 +115,11 @@ impl TaskLoss {
         }
         loss + self.surfaces.add_loss_and_gradient(model, spec, x, grad)
     }
+
+    /// The obstacles the plans keep clear of (the QP's Cartesian rows).
+    pub fn obstacles(&self) -> &[Ellipsoid] {
+        self.barrier.as_ref().map_or(&[], |b| b.obstacles())
+    }
 }
 
 /// One bi-level solve's result.
@@ -146,20 +151,41 @@ pub struct TaskResult {
     pub accepted: bool,
 }
 
+/// The bi-level solver: Adam on the cost through the planner's own QP, with its Cartesian
+/// rows ([`SafeQp`], the default margins: what the planner and the evaluation run).
 pub struct BilevelSolver {
     pub config: BilevelConfig,
-    qp: CondensedQp,
+    qp: SafeQp,
     grad_x: Vec<f64>,
 }
 
 impl BilevelSolver {
-    pub fn new(spec: QpSpec, config: BilevelConfig) -> Result<Self, QpError> {
+    /// The solver of `spec` for `model` in the scene of `surfaces` (each task's own
+    /// surfaces replace them at its solves).
+    pub fn new(
+        model: &Model,
+        spec: QpSpec,
+        surfaces: SupportSurfaces,
+        config: BilevelConfig,
+    ) -> Result<Self, SafeQpError> {
         let n = spec.vars();
         Ok(Self {
-            qp: CondensedQp::new(spec)?,
+            qp: SafeQp::new(model, spec, surfaces, SafetySettings::default())?,
             config,
             grad_x: vec![0.0; n],
         })
+    }
+
+    /// The same solver with the Cartesian rows' settings `safety` (e.g. the planner's
+    /// `[safety]`, or none: `enabled = false`).
+    pub fn with_safety(
+        mut self,
+        model: &Model,
+        safety: SafetySettings,
+    ) -> Result<Self, SafeQpError> {
+        let surfaces = self.qp.cartesian.surfaces();
+        self.qp = SafeQp::new(model, self.qp.spec().clone(), surfaces, safety)?;
+        Ok(self)
     }
 
     pub fn spec(&self) -> &QpSpec {
@@ -203,15 +229,20 @@ impl BilevelSolver {
         let (beta1, beta2, eps) = (0.9f64, 0.999f64, 1e-8);
         let mut previous = f64::INFINITY;
         let mut best: Option<StepResult> = None;
+        self.qp.cartesian.set_surfaces(task.surfaces.surfaces);
         for iteration in 1..=cfg.max_iterations {
             let (w, x_nom) = params.split_at(n);
-            let sol = self.qp.solve(q0, v0, w, x_nom)?;
-            let loss = task.loss_and_gradient(model, self.qp.spec(), &sol.x, &mut self.grad_x);
+            let x = self
+                .qp
+                .solve(model, q0, v0, w, x_nom, task.obstacles())?
+                .x
+                .clone();
+            let loss = task.loss_and_gradient(model, self.qp.spec(), &x, &mut self.grad_x);
             if best.as_ref().is_none_or(|b| loss < b.loss) {
                 best = Some(StepResult {
                     w: w.to_vec(),
                     x_nom: x_nom.to_vec(),
-                    x: sol.x.clone(),
+                    x: x.clone(),
                     loss,
                     iterations: iteration,
                     solve_ns: 0,
@@ -221,7 +252,7 @@ impl BilevelSolver {
                 break;
             }
             previous = loss;
-            let grad = self.qp.backward(w, x_nom, &sol, &self.grad_x);
+            let grad = self.qp.backward(w, x_nom, &self.grad_x);
             let t = iteration as i32;
             for (k, g) in grad.w.iter().chain(&grad.x_nom).enumerate() {
                 m[k] = beta1 * m[k] + (1.0 - beta1) * g;

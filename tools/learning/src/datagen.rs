@@ -277,7 +277,8 @@ fn run_chain(
 ) -> anyhow::Result<ChainResult> {
     let mut rng =
         StdRng::seed_from_u64(cfg.seed ^ (chain as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15));
-    let mut solver = BilevelSolver::new(cfg.spec.clone(), cfg.bilevel.clone())?;
+    let mut solver =
+        BilevelSolver::new(model, cfg.spec.clone(), cfg.surfaces, cfg.bilevel.clone())?;
     let mut out = ChainResult {
         inputs: Vec::new(),
         targets: Vec::new(),

@@ -17,13 +17,13 @@ use hdrhistogram::Histogram;
 use indicatif::{ProgressBar, ProgressStyle};
 use planner::goal::TaskKind;
 use planner::qpnet::QpNet;
+use planner::safety::{SafeQp, SafetySettings};
 use planner::surfaces::SupportSurfaces;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use realtime::{Percentiles, percentiles};
 use robot_model::Model;
 use serde::Serialize;
-use trajectory_qp::condensed::CondensedQp;
 use trajectory_qp::qp::QpSpec;
 
 use crate::datagen::{random_start, sample_goal};
@@ -146,8 +146,8 @@ pub fn eval_offline(
 ) -> anyhow::Result<EvalReport> {
     let kind = net.task();
     let config = BilevelConfig::default();
-    let qp = CondensedQp::new(spec.clone())?;
-    let mut solver = BilevelSolver::new(spec.clone(), config.clone())?;
+    let mut qp = SafeQp::new(model, spec.clone(), surfaces, SafetySettings::default())?;
+    let mut solver = BilevelSolver::new(model, spec.clone(), surfaces, config.clone())?;
     let nq = spec.joints;
     let (qi, vi) = (spec.q(spec.steps, 0), spec.v(spec.steps, 0));
     let mut input = vec![0.0; net.meta.input_width];
@@ -177,7 +177,7 @@ pub fn eval_offline(
             net.predict(&input, &mut output);
             let (w, x_nom) = output.split_at(spec.vars());
             let solution = qp
-                .solve(&q, &v, w, x_nom)
+                .solve(model, &q, &v, w, x_nom, task.obstacles())
                 .context("the QP on the network's cost")?;
             qpnet.times.record(started.elapsed().as_nanos() as u64).ok();
             if let Some(barrier) = &mut task.barrier {

@@ -15,13 +15,13 @@ use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{Linear, Module, Optimizer, ParamsAdamW};
 use planner::goal::{Goal, TaskKind};
 use planner::qpnet::{Dense, QpNet};
+use planner::safety::{SafeQp, SafetySettings};
 use planner::surfaces::SupportSurfaces;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use rayon::prelude::*;
 use robot_model::Model;
-use trajectory_qp::condensed::CondensedQp;
 use trajectory_qp::qp::QpSpec;
 
 use crate::bilevel::TaskLoss;
@@ -78,24 +78,28 @@ pub struct FineTuneEpoch {
 /// failed (the sample is left out of the step).
 pub fn task_loss_through_qp(
     model: &Model,
-    qp: &CondensedQp,
+    qp: &mut SafeQp,
     surfaces: SupportSurfaces,
     kind: TaskKind,
     input: &[f64],
     cost: &[f64],
     grad: &mut [f64],
 ) -> Option<(f64, f64)> {
-    let spec = qp.spec();
-    let (nq, n) = (spec.joints, spec.vars());
+    let (nq, n) = (qp.spec().joints, qp.spec().vars());
     let (q, rest) = input.split_at(nq);
     let (v, features) = rest.split_at(nq);
     let goal = Goal::from_features(kind, features);
     let mut task = TaskLoss::for_goal(&goal, model, surfaces).ok()?;
     let (w, x_nom) = cost.split_at(n);
-    let solution = qp.solve(q, v, w, x_nom).ok()?;
+    qp.cartesian.set_surfaces(surfaces);
+    qp.solve(model, q, v, w, x_nom, task.obstacles()).ok()?;
+    let solution = &qp.ws.solution;
+    let spec = qp.spec();
     let mut dl_dx = vec![0.0; n];
     let loss = task.loss_and_gradient(model, spec, &solution.x, &mut dl_dx);
-    let g = qp.backward(w, x_nom, &solution, &dl_dx);
+    let g = qp.backward(w, x_nom, &dl_dx);
+    let spec = qp.spec();
+    let solution = &qp.ws.solution;
     grad[..n].copy_from_slice(&g.w);
     grad[n..2 * n].copy_from_slice(&g.x_nom);
     let qi = spec.q(spec.steps, 0);
@@ -165,7 +169,7 @@ impl TunedNet {
 #[allow(clippy::too_many_arguments)]
 fn batch_task_loss(
     model: &Model,
-    qp: &CondensedQp,
+    spec: &QpSpec,
     surfaces: SupportSurfaces,
     kind: TaskKind,
     net: &QpNet,
@@ -177,25 +181,35 @@ fn batch_task_loss(
     let norm = net.normalisation();
     rows.par_iter()
         .zip(predicted)
-        .map(|(&r, p)| {
-            let cost: Vec<f64> = p
-                .iter()
-                .enumerate()
-                .map(|(k, y)| (y * norm.target_std[k] + norm.target_mean[k]) as f64)
-                .collect();
-            let mut grad = vec![0.0; ow];
-            let input = &data.inputs[r * iw..(r + 1) * iw];
-            task_loss_through_qp(model, qp, surfaces, kind, input, &cost, &mut grad).map(
-                |(loss, distance)| {
-                    // To the network's (normalised) output.
-                    for (k, g) in grad.iter_mut().enumerate() {
-                        *g *= norm.target_std[k] as f64;
-                    }
-                    (loss, distance, grad)
-                },
-            )
-        })
+        .map_init(
+            || safe_qp(model, spec, surfaces),
+            |qp, (&r, p)| {
+                let qp = qp.as_mut()?;
+                let cost: Vec<f64> = p
+                    .iter()
+                    .enumerate()
+                    .map(|(k, y)| (y * norm.target_std[k] + norm.target_mean[k]) as f64)
+                    .collect();
+                let mut grad = vec![0.0; ow];
+                let input = &data.inputs[r * iw..(r + 1) * iw];
+                task_loss_through_qp(model, qp, surfaces, kind, input, &cost, &mut grad).map(
+                    |(loss, distance)| {
+                        // To the network's (normalised) output.
+                        for (k, g) in grad.iter_mut().enumerate() {
+                            *g *= norm.target_std[k] as f64;
+                        }
+                        (loss, distance, grad)
+                    },
+                )
+            },
+        )
         .collect()
+}
+
+/// The planner's QP with its Cartesian rows (the default margins), as the labels were
+/// made; `None` if it cannot be set up (the samples are then left out).
+fn safe_qp(model: &Model, spec: &QpSpec, surfaces: SupportSurfaces) -> Option<SafeQp> {
+    SafeQp::new(model, spec.clone(), surfaces, SafetySettings::default()).ok()
 }
 
 /// Fine-tunes `init` on `data`'s states and goals (see the module doc); `on_epoch` sees
@@ -216,7 +230,8 @@ pub fn fine_tune(
         return Err(TrainError::TooFewSamples(n));
     }
     let spec: QpSpec = init.spec();
-    let qp = CondensedQp::new(spec).map_err(|e| TrainError::Qp(e.to_string()))?;
+    SafeQp::new(model, spec.clone(), surfaces, SafetySettings::default())
+        .map_err(|e| TrainError::Qp(e.to_string()))?;
     let norm = init.normalisation();
     let device = Device::Cpu;
     let net = TunedNet::from_layers(init.layers(), &device)?;
@@ -267,10 +282,11 @@ pub fn fine_tune(
             l1.0 += (&pred - &y)?.abs()?.sum_all()?.to_scalar::<f32>()? as f64;
             l1.1 += chunk.len() * ow;
             let predicted = pred.to_vec2::<f32>()?;
-            for (loss, distance, _) in
-                batch_task_loss(model, &qp, surfaces, kind, current, data, chunk, &predicted)
-                    .into_iter()
-                    .flatten()
+            for (loss, distance, _) in batch_task_loss(
+                model, &spec, surfaces, kind, current, data, chunk, &predicted,
+            )
+            .into_iter()
+            .flatten()
             {
                 losses.push(loss);
                 distance_sum += distance;
@@ -283,18 +299,22 @@ pub fn fine_tune(
     let (start_loss, start_distance, start_l1) = evaluate(&net, &current)?;
     let labels = val_rows
         .par_iter()
-        .filter_map(|&r| {
-            let mut grad = vec![0.0; ow];
-            task_loss_through_qp(
-                model,
-                &qp,
-                surfaces,
-                kind,
-                &data.inputs[r * iw..(r + 1) * iw],
-                &data.targets[r * ow..(r + 1) * ow],
-                &mut grad,
-            )
-        })
+        .map_init(
+            || safe_qp(model, &spec, surfaces),
+            |qp, &r| {
+                let mut grad = vec![0.0; ow];
+                task_loss_through_qp(
+                    model,
+                    qp.as_mut()?,
+                    surfaces,
+                    kind,
+                    &data.inputs[r * iw..(r + 1) * iw],
+                    &data.targets[r * ow..(r + 1) * ow],
+                    &mut grad,
+                )
+            },
+        )
+        .flatten()
         .collect::<Vec<_>>();
     on_epoch(&FineTuneEpoch {
         epoch: 0,
@@ -313,7 +333,7 @@ pub fn fine_tune(
             if cfg.task_weight > 0.0 {
                 let predicted = pred.to_vec2::<f32>()?;
                 let results = batch_task_loss(
-                    model, &qp, surfaces, kind, &current, data, chunk, &predicted,
+                    model, &spec, surfaces, kind, &current, data, chunk, &predicted,
                 );
                 let used = results.iter().filter(|r| r.is_some()).count().max(1) as f64;
                 let mut g = vec![0.0f32; chunk.len() * ow];

@@ -3,8 +3,8 @@
 
 mod common;
 
-use common::{planner_spec, surfaces};
-use learning::bilevel::{BilevelConfig, BilevelSolver, TaskLoss};
+use common::surfaces;
+use learning::bilevel::{BilevelSolver, TaskLoss};
 use planner::goal::Goal;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
@@ -23,7 +23,7 @@ const Q_NOM: [f64; 7] = [0.0218, 0.3321, -0.0001, -0.8714, 0.6033, -0.0014, 0.00
 #[test]
 fn adam_through_the_qp_lowers_the_task_loss() {
     let model = iiwa();
-    let mut solver = BilevelSolver::new(planner_spec(&model), BilevelConfig::default()).unwrap();
+    let mut solver = common::expert(&model);
     let mut task =
         TaskLoss::for_goal(&Goal::reach([0.55, 0.25, 0.45]), &model, surfaces()).unwrap();
     let mut rng = StdRng::seed_from_u64(1);
@@ -67,7 +67,7 @@ fn adam_through_the_qp_lowers_the_task_loss() {
 #[test]
 fn a_task_in_mpc_fashion_reaches_its_goal_and_a_seed_repeats_it() {
     let model = iiwa();
-    let mut solver = BilevelSolver::new(planner_spec(&model), BilevelConfig::default()).unwrap();
+    let mut solver = common::expert(&model);
     let goal = [0.5, 0.3, 0.5];
     let run = |solver: &mut BilevelSolver| {
         let mut task = TaskLoss::for_goal(&Goal::reach(goal), &model, surfaces()).unwrap();

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use common::{planner_spec, surfaces};
 use learning::bilevel::BilevelConfig;
-use learning::bilevel::{BilevelSolver, TaskLoss};
+use learning::bilevel::TaskLoss;
 use learning::datagen::{
     DatagenConfig, Q_NOMINAL, datagen, random_goal, random_start, sample_goal,
 };
@@ -146,7 +146,7 @@ fn obstacle_tasks_go_around_a_sphere_that_a_plain_reach_goes_through() {
     // them; with it (and the via point) none is ever entered and the goal is still reached.
     let model = model();
     let mut rng = StdRng::seed_from_u64(11);
-    let mut solver = BilevelSolver::new(planner_spec(&model), BilevelConfig::default()).unwrap();
+    let mut solver = common::expert(&model);
     let (mut entered_without, mut reached) = (0, 0);
     let tasks = 4;
     for _ in 0..tasks {
@@ -231,9 +231,22 @@ fn the_pipeline_connects_data_to_a_trained_model_that_drives_the_qp() {
     net.predict(input, &mut a);
     loaded.predict(input, &mut b);
     assert_eq!(a, b);
-    let qp = trajectory_qp::condensed::CondensedQp::new(spec.clone()).unwrap();
+    let mut qp = planner::safety::SafeQp::new(
+        &model,
+        spec.clone(),
+        surfaces(),
+        planner::safety::SafetySettings::default(),
+    )
+    .unwrap();
     let solution = qp
-        .solve(&input[..7], &input[7..14], &b[..119], &b[119..])
+        .solve(
+            &model,
+            &input[..7],
+            &input[7..14],
+            &b[..119],
+            &b[119..],
+            &[],
+        )
         .unwrap();
     assert!(solution.x.iter().all(|x| x.is_finite()));
 
@@ -271,30 +284,45 @@ fn goals_lie_above_the_table_and_the_surface_barrier_keeps_the_experts_plans_abo
         assert!(s.is_clear(&goal.into()), "{goal:?} is below the margin");
     }
     // A goal 2 cm above the table top, inside the margin (the planner refuses such goals;
-    // here it shows what the loss does). With the barrier the expert's plans keep every
-    // watched frame above the margin; without it they go down to the goal.
+    // here it shows what the loss and the QP's rows do). With the barrier the expert's
+    // plans keep every watched frame above the margin; without it, but with the QP's hard
+    // rows, too; with neither they go down to the goal.
     let goal = Goal::reach([0.6, 0.1, s.table_top_z() + 0.02]);
-    let mut solver = BilevelSolver::new(planner_spec(&model), BilevelConfig::default()).unwrap();
+    let solver = |rows: bool| {
+        common::expert(&model)
+            .with_safety(
+                &model,
+                planner::safety::SafetySettings {
+                    enabled: rows,
+                    ..Default::default()
+                },
+            )
+            .unwrap()
+    };
     let mut with = TaskLoss::for_goal(&goal, &model, s).unwrap();
-    let kept = solver
+    let kept = solver(false)
         .run_task(&model, &mut with, &Q_NOMINAL, &[0.0; 7], &mut rng)
         .unwrap();
     let mut without = TaskLoss::for_goal(&goal, &model, s).unwrap();
     without.surfaces.weight = 0.0;
-    let dived = solver
+    let held = solver(true)
+        .run_task(&model, &mut without, &Q_NOMINAL, &[0.0; 7], &mut rng)
+        .unwrap();
+    let dived = solver(false)
         .run_task(&model, &mut without, &Q_NOMINAL, &[0.0; 7], &mut rng)
         .unwrap();
     eprintln!(
-        "final distance with the barrier {:.3} m, without {:.3} m",
-        kept.final_distance, dived.final_distance
+        "final distance with the barrier {:.3} m, with the rows alone {:.3} m, with neither {:.3} m",
+        kept.final_distance, held.final_distance, dived.final_distance
     );
     assert!(
         !kept.below_surface,
         "the barrier let a knot below the margin"
     );
+    assert!(!held.below_surface, "the rows let a knot below the margin");
     assert!(
         dived.below_surface,
-        "without the barrier the plans stayed above anyway"
+        "without the barrier and the rows the plans stayed above anyway"
     );
     assert!(dived.final_distance < kept.final_distance);
 }

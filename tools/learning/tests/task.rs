@@ -8,9 +8,10 @@ use common::{planner_spec, surfaces};
 use learning::bilevel::TaskLoss;
 use learning::task::{ObstacleBarrier, ReachingLoss, SurfaceBarrier};
 use planner::goal::Goal;
+use planner::safety::{SafeQp, SafetySettings};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
-use trajectory_qp::{CondensedQp, QpSpec};
+use trajectory_qp::QpSpec;
 
 fn iiwa() -> robot_model::Model {
     robot_model::Model::from_urdf_file(concat!(
@@ -82,7 +83,7 @@ fn the_task_gradient_through_the_qp_matches_finite_differences() {
     // joint limits), the loss with the surfaces' barrier, for a goal near the table.
     let model = iiwa();
     let spec = planner_spec(&model);
-    let qp = CondensedQp::new(spec.clone()).unwrap();
+    let mut qp = SafeQp::new(&model, spec.clone(), surfaces(), SafetySettings::default()).unwrap();
     let mut rng = StdRng::seed_from_u64(5);
     let n = spec.vars();
     // A start state and a QP cost far enough from rest that some acceleration bounds bind.
@@ -94,19 +95,20 @@ fn the_task_gradient_through_the_qp_matches_finite_differences() {
         .collect();
     let x_nom: Vec<f64> = (0..n).map(|_| rng.random_range(-1.5..1.5)).collect();
     let mut task = TaskLoss::for_goal(&Goal::reach([0.6, 0.2, 0.36]), &model, surfaces()).unwrap();
-    let sol = qp.solve(&q0, &v0, &w, &x_nom).unwrap();
+    let sol = qp.solve(&model, &q0, &v0, &w, &x_nom, &[]).unwrap().clone();
     let mut g = vec![0.0; n];
     task.loss_and_gradient(&model, &spec, &sol.x, &mut g);
-    let grad = qp.backward(&w, &x_nom, &sol, &g);
+    let grad = qp.backward(&w, &x_nom, &g);
     let mut scratch = vec![0.0; n];
     let mut at = |w: &[f64], x_nom: &[f64]| {
-        let s = qp.solve(&q0, &v0, w, x_nom).unwrap();
+        let s = qp.solve(&model, &q0, &v0, w, x_nom, &[]).unwrap();
         assert_eq!(
             s.active_set(),
             sol.active_set(),
             "the step changed the active set"
         );
-        task.loss_and_gradient(&model, &spec, &s.x, &mut scratch)
+        let x = s.x.clone();
+        task.loss_and_gradient(&model, &spec, &x, &mut scratch)
     };
     let h = 1e-6;
     for i in (0..n).step_by(2) {

@@ -31,3 +31,15 @@ pub fn surfaces() -> SupportSurfaces {
     config.scene = asset("scene.toml");
     config.support_surfaces().unwrap()
 }
+
+/// The bi-level expert on the planner's QP (its Cartesian rows with the default margins)
+/// in the scene of [`surfaces`], with the reference settings.
+pub fn expert(model: &robot_model::Model) -> learning::bilevel::BilevelSolver {
+    learning::bilevel::BilevelSolver::new(
+        model,
+        planner_spec(model),
+        surfaces(),
+        learning::bilevel::BilevelConfig::default(),
+    )
+    .unwrap()
+}
