@@ -147,7 +147,7 @@ pub fn bench_qp(
     Ok(QpBenchReport {
         rows: [
             QpBenchRow {
-                what: "clarabel, full space (119 variables, setup reused)",
+                what: "clarabel, full space (119 variables, set up per solve: its rows depend on the state)",
                 calls,
                 time_ns: percentiles(&hc),
             },
