@@ -325,13 +325,6 @@ impl PlannerConfig {
             ));
         }
         if let Err((field, value, why)) = raw.safety.check() {
-            let field = match field {
-                "surface_margin_m" => "safety.surface_margin_m",
-                "obstacle_margin_m" => "safety.obstacle_margin_m",
-                "self_margin_m" => "safety.self_margin_m",
-                "linearisation_allowance_m" => "safety.linearisation_allowance_m",
-                _ => "safety.trust_region_rad",
-            };
             return Err(invalid(field, value.to_string(), why));
         }
         let model = raw.model.unwrap_or_else(|| match raw.goal_source {

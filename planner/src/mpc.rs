@@ -161,11 +161,6 @@ impl MpcStep {
         self.qp.last
     }
 
-    /// The QP with its Cartesian rows (for the evaluation's figures).
-    pub fn safe_qp(&self) -> &SafeQp {
-        &self.qp
-    }
-
     /// Plans from `state` towards `goal` into `plan` (its seq, times and source are the
     /// caller's to set): the network predicts the QP's cost. Allocation-free.
     pub fn plan(

@@ -70,20 +70,28 @@ impl Default for SafetySettings {
 }
 
 impl SafetySettings {
-    /// The field that is out of range, its value and why.
+    /// The field that is out of range (as the planner's settings name it), its value and
+    /// why.
     pub fn check(&self) -> Result<(), (&'static str, f64, &'static str)> {
         for (field, value) in [
-            ("surface_margin_m", self.surface_margin_m),
-            ("obstacle_margin_m", self.obstacle_margin_m),
-            ("self_margin_m", self.self_margin_m),
-            ("linearisation_allowance_m", self.linearisation_allowance_m),
+            ("safety.surface_margin_m", self.surface_margin_m),
+            ("safety.obstacle_margin_m", self.obstacle_margin_m),
+            ("safety.self_margin_m", self.self_margin_m),
+            (
+                "safety.linearisation_allowance_m",
+                self.linearisation_allowance_m,
+            ),
         ] {
             if !(value.is_finite() && (0.0..=0.5).contains(&value)) {
                 return Err((field, value, "must be in [0, 0.5] m"));
             }
         }
         if !(self.trust_region_rad.is_finite() && self.trust_region_rad > 0.0) {
-            return Err(("trust_region_rad", self.trust_region_rad, "must be > 0"));
+            return Err((
+                "safety.trust_region_rad",
+                self.trust_region_rad,
+                "must be > 0",
+            ));
         }
         Ok(())
     }
@@ -155,12 +163,9 @@ pub struct CartesianRows {
     candidate_rows: Vec<f64>,
     candidate_lower: Vec<f64>,
     candidate_relaxed: Vec<bool>,
-    /// The row's true clearance at the reference (less margin), for the verification.
-    candidate_reference: Vec<f64>,
     candidates: Vec<Candidate>,
     /// The rows handed to the QP.
     pub rows: CoupledRows,
-    pub last: RowCounts,
 }
 
 /// A link's clearance from something (less the margin) and its gradient in q.
@@ -285,10 +290,8 @@ impl CartesianRows {
             candidate_rows: vec![0.0; max_candidates * na],
             candidate_lower: vec![0.0; max_candidates],
             candidate_relaxed: vec![false; max_candidates],
-            candidate_reference: vec![0.0; max_candidates],
             candidates: Vec::with_capacity(max_candidates),
             rows: CoupledRows::new(spec, Self::CAPACITY),
-            last: RowCounts::default(),
         })
     }
 
@@ -461,8 +464,7 @@ impl CartesianRows {
         self.candidates.clear();
         self.rows.trust_region = Some(self.settings.trust_region_rad);
         if !self.settings.enabled {
-            self.last = RowCounts::default();
-            return self.last;
+            return RowCounts::default();
         }
         let obstacles = &obstacles[..obstacles.len().min(Self::MAX_OBSTACLES)];
         let (nq, m) = (spec.joints, spec.steps);
@@ -534,7 +536,6 @@ impl CartesianRows {
                 }
                 self.candidate_lower[slot] = target - c.value + at_reference;
                 self.candidate_relaxed[slot] = relaxed;
-                self.candidate_reference[slot] = c.value;
                 self.candidates.push(Candidate {
                     slack_bound: c.value - reach,
                     slot,
@@ -560,7 +561,6 @@ impl CartesianRows {
             counts.rows += 1;
             counts.relaxed += usize::from(self.candidate_relaxed[slot]);
         }
-        self.last = counts;
         counts
     }
 
@@ -696,15 +696,6 @@ impl SafeQp {
         self.qp.spec()
     }
 
-    pub fn qp(&self) -> &trajectory_qp::CondensedQp {
-        &self.qp
-    }
-
-    /// The braking reference of the last solve.
-    pub fn reference(&self) -> &BrakingReference {
-        &self.reference
-    }
-
     /// Solves from (q0, v0) for the cost (w, x_nom) with the rows for `obstacles`; the
     /// solution is in `self.ws.solution`, what happened in `self.last`. Allocation-free.
     pub fn solve(
@@ -790,7 +781,7 @@ pub enum SafeQpError {
     Qp(#[from] trajectory_qp::QpError),
     #[error(transparent)]
     MissingFrames(#[from] MissingFrames),
-    #[error("safety.{field} = {value}: {why}")]
+    #[error("{field} = {value}: {why}")]
     Settings {
         field: &'static str,
         value: f64,

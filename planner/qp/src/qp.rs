@@ -86,13 +86,6 @@ impl BrakingReference {
             v: vec![0.0; nq * (spec.steps + 1)],
         }
     }
-
-    /// Joint positions at knot t.
-    pub fn knot_q(&self, t: usize) -> &[f64] {
-        // (v holds one knot more than a has intervals: the difference is the joints.)
-        let joints = self.v.len() - self.a.len();
-        &self.q[t * joints..(t + 1) * joints]
-    }
 }
 
 /// A joint's terminal viability row ([`QpSpec::stop_bounds`]): `lo <= q_n + tau v_n <= hi`.

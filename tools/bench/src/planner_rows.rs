@@ -45,18 +45,15 @@ fn histogram() -> Histogram<u64> {
 /// Runs `episodes` closed-loop episodes per task (seed `seed`), then times both steps on
 /// every state they visited.
 pub fn bench_rows(repo: &Path, episodes: usize, seed: u64) -> anyhow::Result<Vec<RowsBenchRow>> {
-    let setup = EvalSetup::load(
-        &repo.join("assets/iiwa14.urdf"),
-        &repo.join("assets/planner.toml"),
-        &repo.join("assets/controller.toml"),
-        &repo.join("assets/scene.toml"),
-    )?;
-    let mut without = EvalSetup::load(
-        &repo.join("assets/iiwa14.urdf"),
-        &repo.join("assets/planner.toml"),
-        &repo.join("assets/controller.toml"),
-        &repo.join("assets/scene.toml"),
-    )?;
+    let load = || {
+        EvalSetup::load(
+            &repo.join("assets/iiwa14.urdf"),
+            &repo.join("assets/planner.toml"),
+            &repo.join("assets/controller.toml"),
+            &repo.join("assets/scene.toml"),
+        )
+    };
+    let (setup, mut without) = (load()?, load()?);
     without.planner.safety.enabled = false;
     let settings = EpisodeSettings {
         record_states: true,
