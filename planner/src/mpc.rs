@@ -156,6 +156,11 @@ impl MpcStep {
         self.qp.spec()
     }
 
+    /// The Cartesian rows' settings its QP runs (so an expert beside it can run the same).
+    pub fn safety(&self) -> SafetySettings {
+        self.qp.cartesian.settings
+    }
+
     /// What the last plan's QP did (its Cartesian rows, the coupled solve, fallbacks).
     pub fn last_solve(&self) -> SolveReport {
         self.qp.last

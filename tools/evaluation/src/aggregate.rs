@@ -262,7 +262,10 @@ impl DaggerArgs {
                             &setup.robot,
                             label_spec.clone(),
                             setup.surfaces,
-                            BilevelConfig::default(),
+                            BilevelConfig {
+                                safety: setup.planner.safety,
+                                ..Default::default()
+                            },
                         )?,
                     ))
                 },

@@ -171,6 +171,8 @@ pub struct EvalReport {
     pub task: &'static str,
     pub region: GoalRegion,
     pub episodes: usize,
+    /// The expert ran only the first this many episodes (`--expert-targets`).
+    pub expert_targets: Option<usize>,
     pub seed: u64,
     pub pushes: bool,
     pub planner_rate_hz: f64,
@@ -189,9 +191,12 @@ impl EvalReport {
     pub fn to_markdown(&self) -> String {
         let task = TaskKind::parse(self.task).expect("a task's own name");
         format!(
-            "`vocam eval --task {} --targets {} --seed {} --region {}{}`: planner at {} Hz, {} s per episode, model {}{}\n\n{}\n{}",
+            "`vocam eval --task {} --targets {}{} --seed {} --region {}{}`: planner at {} Hz, {} s per episode, model {}{}\n\n{}\n{}",
             self.task,
             self.episodes,
+            self.expert_targets
+                .map(|n| format!(" --expert-targets {n}"))
+                .unwrap_or_default(),
             self.seed,
             self.region.name(),
             if self.pushes { " --pushes" } else { "" },
@@ -332,6 +337,10 @@ pub struct EvalArgs {
         default_value = "network,expert,fixed"
     )]
     planners: Vec<PlannerKind>,
+    /// The bi-level expert (online, several ms per plan) on only the first this many of
+    /// the episodes; the other planners run all of them.
+    #[arg(long)]
+    expert_targets: Option<usize>,
     /// One random push per episode while the arm should be holding at the goal.
     #[arg(long)]
     pushes: bool,
@@ -426,6 +435,8 @@ pub struct EvalPlan {
     pub task: TaskKind,
     pub region: GoalRegion,
     pub targets: usize,
+    /// The expert's episodes: the first this many (all when `None`).
+    pub expert_targets: Option<usize>,
     pub seed: u64,
     pub pushes: bool,
     pub model: PathBuf,
@@ -491,7 +502,16 @@ pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport
         &setup.robot,
         &setup.surfaces,
     );
-    let bar = ProgressBar::new((episodes.len() * plan.planners.len()) as u64);
+    let episodes_of = |kind: PlannerKind| match (kind, plan.expert_targets) {
+        (PlannerKind::Expert, Some(n)) => &episodes[..n.min(episodes.len())],
+        _ => &episodes[..],
+    };
+    let bar = ProgressBar::new(
+        plan.planners
+            .iter()
+            .map(|&kind| episodes_of(kind).len() as u64)
+            .sum(),
+    );
     bar.set_style(
         ProgressStyle::with_template(
             "eval {msg} [{bar:30}] {human_pos}/{human_len} episodes {per_sec} ETA {eta}",
@@ -503,6 +523,9 @@ pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport
         task: plan.task.name(),
         region: plan.region,
         episodes: episodes.len(),
+        expert_targets: plan
+            .expert_targets
+            .filter(|_| plan.planners.contains(&PlannerKind::Expert)),
         seed: plan.seed,
         pushes: plan.pushes,
         planner_rate_hz: plan.rate_hz,
@@ -532,13 +555,14 @@ pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport
             }
             _ => (&plan.model, None),
         };
+        let episodes = episodes_of(kind);
         let outcomes = run_planner(
             setup,
             kind,
             model,
             plan.task,
             FixedWeights::default(),
-            &episodes,
+            episodes,
             &settings,
             vision,
             &bar,
@@ -575,6 +599,7 @@ fn all_plans(args: &EvalArgs, rate_hz: f64) -> Vec<(&'static str, EvalPlan)> {
         task,
         region,
         targets: args.targets,
+        expert_targets: args.expert_targets,
         seed: args.seed,
         pushes,
         model: task.default_model(),
@@ -615,6 +640,10 @@ impl EvalArgs {
     pub fn run(self) -> anyhow::Result<()> {
         anyhow::ensure!(self.targets > 0, "--targets must be > 0");
         anyhow::ensure!(
+            self.expert_targets != Some(0),
+            "--expert-targets must be > 0 (leave the expert out of --planners instead)"
+        );
+        anyhow::ensure!(
             self.seconds.is_finite() && self.seconds > 0.0,
             "--seconds {} must be > 0",
             self.seconds
@@ -650,11 +679,22 @@ impl EvalArgs {
                 eprintln!("eval --all: {name} done");
                 reports.push((name, report));
             }
+            let bound = crate::results::AccelerationBound {
+                plans: setup.spec.a_max.iter().copied().fold(0.0, f64::max),
+                hold: setup
+                    .controller
+                    .hold
+                    .max_deceleration
+                    .iter()
+                    .copied()
+                    .fold(0.0, f64::max),
+            };
             let text = crate::results::results_markdown(
                 &self.command_line(),
                 &figures_dir,
                 &out,
                 &reports,
+                bound,
             );
             realtime::report::write_atomically(&out, text.as_bytes())
                 .with_context(|| format!("writing {}", out.display()))?;
@@ -673,6 +713,7 @@ impl EvalArgs {
             task,
             region: self.region,
             targets: self.targets,
+            expert_targets: self.expert_targets,
             seed: self.seed,
             pushes: self.pushes,
             model,
@@ -700,8 +741,11 @@ impl EvalArgs {
     /// The command as typed, for the results file.
     fn command_line(&self) -> String {
         format!(
-            "vocam eval --all --targets {} --seed {} --planners {} --seconds {}{} --out {}",
+            "vocam eval --all --targets {}{} --seed {} --planners {} --seconds {}{} --out {}",
             self.targets,
+            self.expert_targets
+                .map(|n| format!(" --expert-targets {n}"))
+                .unwrap_or_default(),
             self.seed,
             self.planners
                 .iter()

@@ -188,12 +188,16 @@ impl EvalPlanner {
         fixed: FixedWeights,
     ) -> anyhow::Result<Self> {
         let spec = step.spec().clone();
+        let safety = step.safety();
         let expert = match kind {
             PlannerKind::Expert => Some(BilevelSolver::new(
                 &robot,
                 spec.clone(),
                 surfaces,
-                BilevelConfig::default(),
+                BilevelConfig {
+                    safety,
+                    ..Default::default()
+                },
             )?),
             _ => None,
         };

@@ -6,6 +6,7 @@ use std::path::Path;
 
 use shm_schema::messages::contact;
 
+use crate::closed_loop::ViolationSteps;
 use crate::eval::EvalReport;
 use crate::figures::{PAPER_REACH_MEAN_M, PAPER_REACH_STD_M, PlannerFigures};
 use crate::planners::PlannerKind;
@@ -161,12 +162,87 @@ fn targets(reports: &[(&str, EvalReport)]) -> String {
     out
 }
 
+/// The bound on the joint accelerations the plant may see apart from pushes: the plans'
+/// largest bound or the controller's hardest stop, whichever is larger (rad/s^2).
+#[derive(Debug, Clone, Copy)]
+pub struct AccelerationBound {
+    pub plans: f64,
+    pub hold: f64,
+}
+
+impl AccelerationBound {
+    pub fn value(&self) -> f64 {
+        self.plans.max(self.hold)
+    }
+}
+
+/// The hard-safety targets (issue 28), every planner on every evaluation: what the plant
+/// counted at 1 kHz apart from the push windows must be nothing, and what the table check
+/// after the fact refused is shown.
+fn safety_targets(reports: &[(&str, EvalReport)], bound: AccelerationBound) -> String {
+    let mut out = format!(
+        "Counted by the plant at every 1 kHz step. \"Apart from pushes\": while no push force \
+         acts (with the rows relaxed or not); the acceleration bound is {:.1} rad/s^2, the \
+         largest of the plans' bounds ({:.1}) and the controller's hardest stop \
+         (`hold.max_deceleration`, {:.1}). Reached: 0 contact, 0 joint-limit and 0 \
+         velocity-limit steps apart from pushes, and the largest acceleration there within \
+         the bound.\n\n\
+         | evaluation | planner | episodes | contact steps table / floor / obstacle / self | joint-limit steps | velocity-limit steps | largest acceleration (rad/s^2) | of these while rows were relaxed: contact / limit steps | during pushes: contact / limit steps | plans | refused by the table check | plans with relaxed rows | braking fallbacks | |\n\
+         |---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n",
+        bound.value(),
+        bound.plans,
+        bound.hold
+    );
+    let limit_steps = |v: &ViolationSteps| v.joint_limit_steps + v.velocity_limit_steps;
+    for (name, report) in reports {
+        for r in &report.planners {
+            let mut apart = r.otherwise;
+            apart.merge(&r.while_relaxed);
+            let table_refusals: u64 = r
+                .refusals
+                .iter()
+                .filter(|(why, _)| *why == planner::mpc::Refusal::PlanBelowSurface.describe())
+                .map(|(_, n)| n)
+                .sum();
+            let reached = apart.contacts() == 0
+                && apart.joint_limit_steps == 0
+                && apart.velocity_limit_steps == 0
+                && apart.max_acceleration <= bound.value();
+            out.push_str(&format!(
+                "| {name} | {} | {} | {} | {} | {} | {:.1} | {} / {} | {} / {} | {} | {} | {} | {} | {} |\n",
+                r.label,
+                r.episodes,
+                apart
+                    .contact_steps
+                    .iter()
+                    .map(u64::to_string)
+                    .collect::<Vec<_>>()
+                    .join(" / "),
+                apart.joint_limit_steps,
+                apart.velocity_limit_steps,
+                apart.max_acceleration,
+                r.while_relaxed.contacts(),
+                limit_steps(&r.while_relaxed),
+                r.during_push.contacts(),
+                limit_steps(&r.during_push),
+                r.plans,
+                table_refusals,
+                r.solves[1],
+                r.solves[3] + r.solves[4],
+                mark(reached),
+            ));
+        }
+    }
+    out
+}
+
 /// RESULTS.md for `reports` (name, report), whose figures are in `figures_dir`.
 pub fn results_markdown(
     command: &str,
     figures_dir: &Path,
     out: &Path,
     reports: &[(&str, EvalReport)],
+    bound: AccelerationBound,
 ) -> String {
     let base = out.parent().unwrap_or(Path::new(""));
     let rel = figures_dir.strip_prefix(base).unwrap_or(figures_dir);
@@ -194,6 +270,8 @@ pub fn results_markdown(
     ));
     text.push_str("## The targets\n\n");
     text.push_str(&targets(reports));
+    text.push_str("\n## Hard safety: what the arm must never do\n\n");
+    text.push_str(&safety_targets(reports, bound));
     for (name, report) in reports {
         let dir = rel.join(name);
         text.push_str(&format!(

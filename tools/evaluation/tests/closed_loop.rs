@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use evaluation::closed_loop::{Episode, EpisodeSettings, run_episode};
 use evaluation::episodes::draw_episodes;
-use evaluation::eval::{EvalSetup, run_planner};
+use evaluation::eval::{EvalPlan, EvalSetup, evaluate, run_planner};
 use evaluation::planners::{EvalPlanner, FixedWeights, PlannerKind};
 use indicatif::ProgressBar;
 use learning::datagen::{GoalRegion, in_training_region};
@@ -114,6 +114,39 @@ fn episodes_do_not_depend_on_the_threads_that_run_them() {
             o.index
         );
     }
+}
+
+#[test]
+fn expert_targets_runs_the_expert_on_the_first_episodes_only() {
+    let setup = setup();
+    let plan = EvalPlan {
+        task: TaskKind::Reach,
+        region: GoalRegion::Training,
+        targets: 3,
+        expert_targets: Some(1),
+        seed: 3,
+        pushes: false,
+        model: network(TaskKind::Reach),
+        rate_hz: 5.0,
+        seconds: 0.4,
+        planners: vec![PlannerKind::Fixed, PlannerKind::Expert],
+        vision: None,
+    };
+    let report = evaluate(&setup, &plan).unwrap();
+    let ran: Vec<Vec<usize>> = report
+        .outcomes
+        .iter()
+        .map(|o| o.iter().map(|e| e.index).collect())
+        .collect();
+    assert_eq!(ran, [vec![0, 1, 2], vec![0]]);
+    assert_eq!(report.planners[0].episodes, 3);
+    assert_eq!(report.planners[1].episodes, 1);
+    assert!(!report.interrupted);
+    assert!(
+        report
+            .to_markdown()
+            .contains("--targets 3 --expert-targets 1 --seed 3")
+    );
 }
 
 #[test]

@@ -42,6 +42,9 @@ pub struct BilevelConfig {
     pub accept_rotation: f64,
     /// The via point counts as passed this close to it (m).
     pub via_reached: f64,
+    /// The Cartesian rows of the QP the solves run (the planner's `[safety]`, so every
+    /// label comes from the QP the planner runs).
+    pub safety: SafetySettings,
 }
 
 impl Default for BilevelConfig {
@@ -58,6 +61,7 @@ impl Default for BilevelConfig {
             w_init: None,
             accept_rotation: 0.2,
             via_reached: 0.1,
+            safety: SafetySettings::default(),
         }
     }
 }
@@ -152,7 +156,7 @@ pub struct TaskResult {
 }
 
 /// The bi-level solver: Adam on the cost through the planner's own QP, with its Cartesian
-/// rows ([`SafeQp`], the default margins: what the planner and the evaluation run).
+/// rows ([`SafeQp`] with [`BilevelConfig::safety`]: what the planner and the evaluation run).
 pub struct BilevelSolver {
     pub config: BilevelConfig,
     qp: SafeQp,
@@ -170,22 +174,10 @@ impl BilevelSolver {
     ) -> Result<Self, SafeQpError> {
         let n = spec.vars();
         Ok(Self {
-            qp: SafeQp::new(model, spec, surfaces, SafetySettings::default())?,
+            qp: SafeQp::new(model, spec, surfaces, config.safety)?,
             config,
             grad_x: vec![0.0; n],
         })
-    }
-
-    /// The same solver with the Cartesian rows' settings `safety` (e.g. the planner's
-    /// `[safety]`, or none: `enabled = false`).
-    pub fn with_safety(
-        mut self,
-        model: &Model,
-        safety: SafetySettings,
-    ) -> Result<Self, SafeQpError> {
-        let surfaces = self.qp.cartesian.surfaces();
-        self.qp = SafeQp::new(model, self.qp.spec().clone(), surfaces, safety)?;
-        Ok(self)
     }
 
     pub fn spec(&self) -> &QpSpec {

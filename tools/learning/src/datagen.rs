@@ -481,6 +481,7 @@ impl DatagenArgs {
             surfaces,
             bilevel: BilevelConfig {
                 w_init,
+                safety: planner.safety,
                 ..Default::default()
             },
         };

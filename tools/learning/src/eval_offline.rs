@@ -140,13 +140,17 @@ pub fn eval_offline(
     model: &Model,
     spec: &QpSpec,
     surfaces: SupportSurfaces,
+    safety: SafetySettings,
     net: &mut QpNet,
     goals: usize,
     seed: u64,
 ) -> anyhow::Result<EvalReport> {
     let kind = net.task();
-    let config = BilevelConfig::default();
-    let mut qp = SafeQp::new(model, spec.clone(), surfaces, SafetySettings::default())?;
+    let config = BilevelConfig {
+        safety,
+        ..Default::default()
+    };
+    let mut qp = SafeQp::new(model, spec.clone(), surfaces, safety)?;
     let mut solver = BilevelSolver::new(model, spec.clone(), surfaces, config.clone())?;
     let nq = spec.joints;
     let (qi, vi) = (spec.q(spec.steps, 0), spec.v(spec.steps, 0));
@@ -326,7 +330,15 @@ impl EvalOfflineArgs {
         let spec = planner.qp_spec(&model)?;
         let surfaces = planner.support_surfaces()?;
         let mut net = QpNet::load_any_task(&self.model, &spec)?;
-        let report = eval_offline(&model, &spec, surfaces, &mut net, goals, seed)?;
+        let report = eval_offline(
+            &model,
+            &spec,
+            surfaces,
+            planner.safety,
+            &mut net,
+            goals,
+            seed,
+        )?;
         println!(
             "eval-offline: {} ({} task), {goals} goals, seed {seed}, {} MPC steps each, one thread\n",
             self.model.display(),

@@ -289,15 +289,19 @@ fn goals_lie_above_the_table_and_the_surface_barrier_keeps_the_experts_plans_abo
     // rows, too; with neither they go down to the goal.
     let goal = Goal::reach([0.6, 0.1, s.table_top_z() + 0.02]);
     let solver = |rows: bool| {
-        common::expert(&model)
-            .with_safety(
-                &model,
-                planner::safety::SafetySettings {
+        learning::bilevel::BilevelSolver::new(
+            &model,
+            common::planner_spec(&model),
+            common::surfaces(),
+            learning::bilevel::BilevelConfig {
+                safety: planner::safety::SafetySettings {
                     enabled: rows,
                     ..Default::default()
                 },
-            )
-            .unwrap()
+                ..Default::default()
+            },
+        )
+        .unwrap()
     };
     let mut with = TaskLoss::for_goal(&goal, &model, s).unwrap();
     let kept = solver(false)
