@@ -633,7 +633,17 @@ pub struct SolveReport {
     pub verify_failed: bool,
 }
 
-/// What [`SolveReport::counts`] counts, in its order.
+/// Where each counter sits in [`SolveReport::counts`] (and [`SOLVE_COUNTS`]).
+pub mod solve_count {
+    pub const WITH_ROWS: usize = 0;
+    pub const RELAXED: usize = 1;
+    pub const COUPLED: usize = 2;
+    pub const QP_FALLBACK: usize = 3;
+    pub const CLEARANCE_FALLBACK: usize = 4;
+    pub const DROPPED: usize = 5;
+}
+
+/// What [`SolveReport::counts`] counts, in its order ([`solve_count`]).
 pub const SOLVE_COUNTS: [&str; 6] = [
     "plans with Cartesian rows",
     "plans with relaxed Cartesian rows (braking inside a margin)",
@@ -646,14 +656,14 @@ pub const SOLVE_COUNTS: [&str; 6] = [
 impl SolveReport {
     /// This solve's share of each [`SOLVE_COUNTS`] counter.
     pub fn counts(&self) -> [u64; SOLVE_COUNTS.len()] {
-        [
-            u64::from(self.rows.rows > 0),
-            u64::from(self.rows.relaxed > 0),
-            u64::from(self.coupled),
-            u64::from(self.fallback),
-            u64::from(self.verify_failed),
-            self.rows.dropped as u64,
-        ]
+        let mut c = [0; SOLVE_COUNTS.len()];
+        c[solve_count::WITH_ROWS] = u64::from(self.rows.rows > 0);
+        c[solve_count::RELAXED] = u64::from(self.rows.relaxed > 0);
+        c[solve_count::COUPLED] = u64::from(self.coupled);
+        c[solve_count::QP_FALLBACK] = u64::from(self.fallback);
+        c[solve_count::CLEARANCE_FALLBACK] = u64::from(self.verify_failed);
+        c[solve_count::DROPPED] = self.rows.dropped as u64;
+        c
     }
 }
 

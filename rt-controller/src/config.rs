@@ -93,6 +93,18 @@ pub struct HoldSettings {
     pub limit_margin_rad: [f64; JOINTS],
     /// ...braking up to this hard where `deceleration` would not (rad/s^2).
     pub max_deceleration: [f64; JOINTS],
+    /// Whether the overspeed stop acts at all (off: only to see what it prevents).
+    pub overspeed_stop: bool,
+    /// A joint faster than this fraction of its URDF velocity limit (a push, a blow)
+    /// starts the overspeed stop...
+    pub overspeed_fraction: f64,
+    /// ...which goes on until every joint is below this fraction (and can stop inside its
+    /// position range at its `deceleration`): without the gap a push that goes on would
+    /// start a stop every few cycles.
+    pub overspeed_release_fraction: f64,
+    /// ...which brakes all joints together along one path, the fastest at up to this
+    /// (rad/s^2), afresh from every state while a joint is too fast.
+    pub overspeed_deceleration: [f64; JOINTS],
 }
 
 impl HoldSettings {
@@ -217,6 +229,37 @@ impl ControllerConfig {
                 "hold.max_deceleration",
                 format!("{:?}", config.hold.max_deceleration),
                 "must be finite and at least hold.deceleration",
+            ));
+        }
+        let h = &config.hold;
+        if !(h.overspeed_fraction.is_finite()
+            && h.overspeed_fraction > 0.0
+            && h.overspeed_fraction <= 1.0)
+        {
+            return Err(invalid(
+                "hold.overspeed_fraction",
+                h.overspeed_fraction.to_string(),
+                "must be in (0, 1]: the stop must start before a joint passes its velocity limit",
+            ));
+        }
+        if !(h.overspeed_release_fraction.is_finite()
+            && h.overspeed_release_fraction > 0.0
+            && h.overspeed_release_fraction < h.overspeed_fraction)
+        {
+            return Err(invalid(
+                "hold.overspeed_release_fraction",
+                h.overspeed_release_fraction.to_string(),
+                "must be > 0 and below hold.overspeed_fraction",
+            ));
+        }
+        if (0..JOINTS).any(|j| {
+            let m = h.overspeed_deceleration[j];
+            !(m.is_finite() && m >= h.max_deceleration[j])
+        }) {
+            return Err(invalid(
+                "hold.overspeed_deceleration",
+                format!("{:?}", h.overspeed_deceleration),
+                "must be finite and at least hold.max_deceleration",
             ));
         }
         let w = &config.watchdog;

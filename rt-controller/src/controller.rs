@@ -31,6 +31,18 @@
 //!   so the plan is dropped and the hold starts afresh from each braked state; a plan
 //!   planned from a state before the brakes let go no longer starts where the arm is and is
 //!   refused. When the brakes release the arm continues from the hold's controlled stop.
+//! - Overspeed (a state with a joint faster than `hold.overspeed_fraction` of its URDF
+//!   velocity limit: the plans keep 90%, so a push or a blow did it): the plan is dropped
+//!   and the hold stops the arm along one path at `hold.overspeed_deceleration`
+//!   ([`StopProfile::along_one_path`]), afresh from every such state and with no torque
+//!   blend, so it brakes against a push while the push lasts. Plans from those states are
+//!   refused: each starts at the pushed speed and may brake only at the plans' bound (a
+//!   pushed wrist joint at 8.7 rad/s, 3.7x its limit, took a second back under it and ran
+//!   into link 5; measured in `vocam eval --pushes`). Once every joint is below the
+//!   release threshold the stop made from the last fast state runs on to rest (a few ms;
+//!   the gentle hold from there took up to 2 s and, with the planner refusing plans near
+//!   the table, carried a pushed wrist onto it), and the first plan from a state after
+//!   the stop is tracked.
 //! - Stale state (no new state for `state_stale_cycles`): nothing is integrated from the
 //!   old state; the command is the hold at the last known position with zero velocity.
 //! - Rejected input: a state or plan with NaN/inf or impossible sizes is counted and
@@ -93,6 +105,10 @@ pub enum Reason {
     PlannedBeforeBrakes,
     /// Planned from a state older than `watchdog.max_plan_age_ms` when it arrived.
     PlanTooOld,
+    /// A joint faster than `hold.overspeed_fraction` of its velocity limit.
+    Overspeed,
+    /// Planned from a state of the overspeed stop (a joint too fast).
+    PlannedWhileOverspeed,
 }
 
 impl std::fmt::Display for Reason {
@@ -114,6 +130,10 @@ impl std::fmt::Display for Reason {
                 "planned from a state before the plant's brakes stopped the arm"
             }
             Reason::PlanTooOld => "planned from a state older than the plan age limit",
+            Reason::Overspeed => {
+                "a joint near its velocity limit (a push or a blow): stopping along one path"
+            }
+            Reason::PlannedWhileOverspeed => "planned from a state with a joint too fast",
         })
     }
 }
@@ -160,6 +180,8 @@ pub struct Counters {
     pub mode_changes: u64,
     /// Commands with a torque clamped to its effort limit.
     pub saturated_commands: u64,
+    /// Overspeed stops begun (a state with a joint too fast after one without).
+    pub overspeed_stops: u64,
 }
 
 /// The desired state read from a plan.
@@ -190,6 +212,25 @@ pub struct StopLimits {
     pub max_deceleration: [f64; JOINTS],
 }
 
+impl StopLimits {
+    /// The deceleration joint `j` needs to stop from `state` inside its position range
+    /// (0 at rest or moving away from the nearer limit's side), at most `at_most`.
+    fn needed_deceleration(&self, state: &RobotState, j: usize, at_most: f64) -> f64 {
+        let v0 = state.v[j];
+        let room = if v0 > 0.0 {
+            self.upper[j] - state.q[j]
+        } else {
+            state.q[j] - self.lower[j]
+        };
+        let needed = if room > 1e-6 {
+            v0 * v0 / (2.0 * room)
+        } else {
+            f64::INFINITY
+        };
+        needed.min(at_most)
+    }
+}
+
 impl StopProfile {
     /// The stop of the motion `state` shows: each joint at its `deceleration`, or harder
     /// (up to `limits.max_deceleration`) where that would carry it past its position
@@ -202,18 +243,40 @@ impl StopProfile {
         limits: &StopLimits,
     ) -> Self {
         let deceleration = std::array::from_fn(|j| {
-            let v0 = state.v[j];
-            let room = if v0 > 0.0 {
-                limits.upper[j] - state.q[j]
+            deceleration[j].max(limits.needed_deceleration(state, j, limits.max_deceleration[j]))
+        });
+        Self {
+            q0: state.q,
+            v0: state.v,
+            start_ns: state.sim_time_ns,
+            deceleration,
+        }
+    }
+
+    /// The overspeed stop of the motion `state` shows: all joints slow together and come
+    /// to rest at the same instant, so the arm stops on the joint-space line it was moving
+    /// along (the path the plans' braking reference takes, so within what their Cartesian
+    /// rows were written for), as fast as the tightest joint's `max_deceleration` allows
+    /// (also when only a position limit started it: a stop only as hard as the nearest
+    /// limit needed recovered 4-9 points fewer of the pushes on seed 7, the arm coasting
+    /// further). A joint whose stop would still end past its position limit brakes harder
+    /// (up to its bound), which bends the path only where a limit forces it.
+    pub fn along_one_path(
+        state: &RobotState,
+        max_deceleration: &[f64; JOINTS],
+        limits: &StopLimits,
+    ) -> Self {
+        let t_stop = (0..JOINTS)
+            .map(|j| state.v[j].abs() / max_deceleration[j])
+            .fold(0.0, f64::max);
+        let deceleration = std::array::from_fn(|j| {
+            let v0 = state.v[j].abs();
+            let along = if v0 > 0.0 {
+                v0 / t_stop
             } else {
-                state.q[j] - limits.lower[j]
+                max_deceleration[j]
             };
-            let needed = if room > 1e-6 {
-                v0 * v0 / (2.0 * room)
-            } else {
-                f64::INFINITY
-            };
-            deceleration[j].max(needed.min(limits.max_deceleration[j]))
+            along.max(limits.needed_deceleration(state, j, max_deceleration[j]))
         });
         Self {
             q0: state.q,
@@ -257,6 +320,11 @@ impl StopProfile {
         d
     }
 }
+
+/// Below this speed (rad/s) a joint beyond the hold's margin does not start the overspeed
+/// stop: its stop would take under 3e-5 rad, and an arm held at rest there would
+/// otherwise refuse every plan.
+pub const CREEP_SPEED: f64 = 0.05;
 
 /// Duration a plan covers: from its first to its last knot.
 pub fn horizon_s(plan: &Plan) -> f64 {
@@ -343,6 +411,11 @@ pub struct Controller {
     track_gains: ([f64; JOINTS], [f64; JOINTS]),
     hold_gains: ([f64; JOINTS], [f64; JOINTS]),
     stop_limits: StopLimits,
+    /// |v_j| above this starts the overspeed stop (`hold.overspeed_fraction` of the
+    /// URDF's velocity limits; infinite for a joint without one).
+    overspeed_above: [f64; JOINTS],
+    /// ...and ends when every joint is below this (`hold.overspeed_release_fraction`).
+    release_below: [f64; JOINTS],
     effort: [f64; JOINTS],
     period_ns: u64,
     max_plan_age_ns: u64,
@@ -357,6 +430,11 @@ pub struct Controller {
     /// from before it are refused (at a plant's start the arm is at rest on them, and the
     /// first plans come from the states after).
     braked_at_ns: Option<u64>,
+    /// Simulated time of the latest state with a joint too fast: plans from it or before
+    /// are refused.
+    overspeed_at_ns: Option<u64>,
+    /// Whether the latest state had a joint too fast.
+    overspeeding: bool,
     blend_from: [f64; JOINTS],
     blend_left: u64,
     tau_prev: Option<[f64; JOINTS]>,
@@ -377,6 +455,18 @@ impl Controller {
             upper: std::array::from_fn(|j| model.limits[j].upper - margin[j]),
             max_deceleration: config.hold.max_deceleration,
         };
+        let of_velocity_limits = |fraction: f64| {
+            std::array::from_fn(|j| {
+                let limit = model.limits[j].velocity;
+                if limit.is_finite() && limit > 0.0 {
+                    fraction * limit
+                } else {
+                    f64::INFINITY
+                }
+            })
+        };
+        let overspeed_above = of_velocity_limits(config.hold.overspeed_fraction);
+        let release_below = of_velocity_limits(config.hold.overspeed_release_fraction);
         Self {
             data: Data::new(&model),
             model,
@@ -385,6 +475,8 @@ impl Controller {
             track_gains: config.gains.kp_kd(),
             hold_gains: config.hold.gains().kp_kd(),
             stop_limits,
+            overspeed_above,
+            release_below,
             config,
             effort,
             state: None,
@@ -394,6 +486,8 @@ impl Controller {
             mode: Mode::Hold,
             hold: StopProfile::at_rest([0.0; JOINTS], 0),
             braked_at_ns: None,
+            overspeed_at_ns: None,
+            overspeeding: false,
             blend_from: [0.0; JOINTS],
             blend_left: 0,
             tau_prev: None,
@@ -465,6 +559,8 @@ impl Controller {
                         self.blend_left = 0;
                         self.mode = Mode::Hold;
                         self.braked_at_ns = None;
+                        self.overspeed_at_ns = None;
+                        self.overspeeding = false;
                     }
                     self.state = Some(*state);
                     self.rejecting_states = false;
@@ -491,6 +587,19 @@ impl Controller {
         if braked && let Some(s) = &self.state {
             self.braked_at_ns = Some(s.sim_time_ns);
         }
+        // A joint too fast on this state (a push, a blow): the overspeed stop, afresh.
+        let overspeed = fresh_state
+            && self.config.hold.overspeed_stop
+            && self
+                .state
+                .is_some_and(|s| self.too_fast(&s, self.overspeeding));
+        if fresh_state {
+            self.counters.overspeed_stops += u64::from(overspeed && !self.overspeeding);
+            self.overspeeding = overspeed;
+        }
+        if overspeed && let Some(s) = &self.state {
+            self.overspeed_at_ns = Some(s.sim_time_ns);
+        }
         self.cycles_since_state = if fresh_state {
             0
         } else {
@@ -507,8 +616,13 @@ impl Controller {
             let too_old = self.state.as_ref().is_some_and(|s| {
                 s.sim_time_ns.saturating_sub(plan.state_sim_time_ns) > self.max_plan_age_ns
             });
+            let while_overspeed = self
+                .overspeed_at_ns
+                .is_some_and(|o| plan.state_sim_time_ns <= o);
             let checked = validate_plan(plan).and(if before_brakes {
                 Err(Reason::PlannedBeforeBrakes)
+            } else if while_overspeed {
+                Err(Reason::PlannedWhileOverspeed)
             } else if too_old {
                 Err(Reason::PlanTooOld)
             } else {
@@ -557,6 +671,13 @@ impl Controller {
             self.plan = None;
             fresh_plan = false;
             stopped_by_brakes = true;
+        }
+        // So does one tracked into a joint's overspeed: the stop takes over at once.
+        let mut stopped_by_overspeed = false;
+        if overspeed && self.plan.is_some() {
+            self.plan = None;
+            fresh_plan = false;
+            stopped_by_overspeed = true;
         }
         if let Some(plan) = &self.plan
             && !stale
@@ -610,6 +731,8 @@ impl Controller {
                 Mode::Hold,
                 if stopped_by_brakes {
                     Reason::BrakesEngaged
+                } else if stopped_by_overspeed || overspeed {
+                    Reason::Overspeed
                 } else if dropped_plan {
                     Reason::PlanAheadOfState
                 } else if self.plan.is_some() {
@@ -621,11 +744,19 @@ impl Controller {
                 },
             ),
         };
-        if mode != self.mode || self.tau_prev.is_none() || (braked && mode == Mode::Hold) {
+        if mode != self.mode
+            || self.tau_prev.is_none()
+            || ((braked || overspeed) && mode == Mode::Hold)
+        {
             // The hold starts at this state: a controlled stop from its motion (from rest
             // at its position when the state is stale: its velocity is old news).
             self.hold = match mode {
                 Mode::Track => self.hold,
+                Mode::Hold if overspeed => StopProfile::along_one_path(
+                    &state,
+                    &self.config.hold.overspeed_deceleration,
+                    &self.stop_limits,
+                ),
                 Mode::Hold => StopProfile::from_state(
                     &state,
                     &self.config.hold.deceleration,
@@ -640,11 +771,12 @@ impl Controller {
                 // and blending from it would push the arm as it was pushed before the brakes.
                 // None into tracking from the hold either (see the module's doc).
                 self.blend_from = prev;
-                self.blend_left = if braked || (self.mode == Mode::Hold && mode == Mode::Track) {
-                    0
-                } else {
-                    self.config.watchdog.blend_cycles
-                };
+                self.blend_left =
+                    if braked || overspeed || (self.mode == Mode::Hold && mode == Mode::Track) {
+                        0
+                    } else {
+                        self.config.watchdog.blend_cycles
+                    };
                 self.counters.mode_changes += 1;
                 on_event(ControllerEvent::ModeChanged {
                     cycle,
@@ -654,6 +786,10 @@ impl Controller {
                 });
             }
             self.mode = mode;
+        }
+        if overspeed {
+            // The stop brakes now, whatever blend an earlier change began.
+            self.blend_left = 0;
         }
 
         let mut tau = match (self.mode, self.desired) {
@@ -699,6 +835,30 @@ impl Controller {
             saturated_commands: self.counters.saturated_commands,
         };
         Some(&self.command)
+    }
+
+    /// Whether `state` needs the overspeed stop: a joint faster than `overspeed_above`, or
+    /// one moving towards a position limit (faster than [`CREEP_SPEED`]) that braking at
+    /// `hold.max_deceleration` would carry past the hold's margin (the plans brake at most
+    /// at half that: a plan heading there was relaxed to "no worse than braking" after a
+    /// push, and would run the joint into its limit). A stop under way (`stopping`) goes
+    /// on while a joint is above `release_below`, or could not stop inside its range at
+    /// the hold's gentle `deceleration`.
+    fn too_fast(&self, state: &RobotState, stopping: bool) -> bool {
+        let (speeds, deceleration) = if stopping {
+            (&self.release_below, &self.config.hold.deceleration)
+        } else {
+            (&self.overspeed_above, &self.stop_limits.max_deceleration)
+        };
+        (0..JOINTS).any(|j| {
+            let speed = state.v[j].abs();
+            speed > speeds[j]
+                || (speed > CREEP_SPEED
+                    && self
+                        .stop_limits
+                        .needed_deceleration(state, j, f64::INFINITY)
+                        > deceleration[j])
+        })
     }
 
     /// The hold's torque at simulated time `now_ns` of its stop (`None`: where it began):

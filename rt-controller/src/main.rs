@@ -111,14 +111,15 @@ fn run_main() -> anyhow::Result<()> {
         eprintln!("rt-controller: {line}")
     })?;
     println!(
-        "rt-controller: stopped after {} cycles, {} commands ({} clamped to the effort limits), mode {}; {} plans and {} states rejected, {} mode changes",
+        "rt-controller: stopped after {} cycles, {} commands ({} clamped to the effort limits), mode {}; {} plans and {} states rejected, {} mode changes, {} overspeed stops",
         report.cycles,
         report.commands,
         report.saturated_commands,
         report.final_mode,
         report.rejected_plans,
         report.rejected_states,
-        report.mode_changes
+        report.mode_changes,
+        report.overspeed_stops
     );
     for line in realtime::metrics::summary_lines(&report.metrics_ns, &report.missed_deadlines) {
         println!("{line}");

@@ -91,6 +91,8 @@ pub struct ControllerReport {
     pub mode_changes: u64,
     /// Commands with a torque clamped to its effort limit.
     pub saturated_commands: u64,
+    /// Overspeed stops begun (a joint too fast: a push or a blow).
+    pub overspeed_stops: u64,
     pub final_mode: &'static str,
     pub missed_deadlines: MissedDeadlines,
     pub dropped_samples: u64,
@@ -317,6 +319,7 @@ pub fn run(
             rejected_states: counters.rejected_states,
             mode_changes: counters.mode_changes,
             saturated_commands: counters.saturated_commands,
+            overspeed_stops: counters.overspeed_stops,
             final_mode: mode_name(final_mode),
             missed_deadlines: missed,
             dropped_samples: link.dropped_samples.load(Ordering::Relaxed),

@@ -53,6 +53,21 @@ fn bad_settings_are_refused_by_field() {
             "max_plan_age_ms = nan",
             "watchdog.max_plan_age_ms",
         ),
+        (
+            "overspeed_fraction = 0.95",
+            "overspeed_fraction = 1.2",
+            "hold.overspeed_fraction",
+        ),
+        (
+            "overspeed_release_fraction = 0.85",
+            "overspeed_release_fraction = 0.95",
+            "hold.overspeed_release_fraction",
+        ),
+        (
+            "overspeed_deceleration = [60.0,",
+            "overspeed_deceleration = [2.0,",
+            "hold.overspeed_deceleration",
+        ),
     ];
     for (from, to, field) in cases {
         let text = shipped();

@@ -725,11 +725,14 @@ fn when_the_brakes_stop_a_moving_arm_the_hold_goes_on_from_there_and_the_release
 /// Joint 1 swung towards its upper limit at 1.3 rad/s, then no more plans: the hold's
 /// gentle stop (1.5 rad/s^2) would take 0.56 rad, past the limit; the stop brakes harder
 /// where it must, and the plant counts no step at the limit. With the stop held to its
-/// gentle deceleration the plant counts the joint at its limit (the check can fail).
+/// gentle deceleration (and no overspeed stop, which a joint running at its limit starts)
+/// the plant counts the joint at its limit (the check can fail).
 fn run_into_joint_1_limit(max_deceleration: Option<[f64; JOINTS]>) -> (u64, f64) {
     let mut w = world();
     if let Some(m) = max_deceleration {
         w.config.hold.max_deceleration = m;
+        w.config.hold.overspeed_deceleration = m;
+        w.config.hold.overspeed_stop = false;
     }
     let mut plant = w.plant();
     let mut controller = w.controller();
@@ -770,4 +773,170 @@ fn the_holds_stop_brakes_harder_rather_than_run_a_joint_into_its_limit() {
         limit_steps > 0,
         "the gentle stop ran joint 1 to {highest:.3} of {upper:.3} without a limit step counted"
     );
+}
+
+/// What a push did, counted by the plant: velocity-limit and joint-limit steps and contact
+/// steps after the push ended, the largest joint acceleration then (rad/s^2), the fastest
+/// joint speed over the run relative to its limit, and the controller's events.
+struct PushOutcome {
+    after: (u64, u64, u64),
+    max_acceleration_after: f64,
+    fastest: f64,
+    events: Vec<ControllerEvent>,
+    overspeed_stops: u64,
+}
+
+/// The arm holds its start posture on plans that coast from each measured state (the
+/// most yielding planner there is: whatever speed a push gives, it keeps), replanned at
+/// 50 Hz, and is pushed: 60 N on link 7 for 0.2 s. Then 1.5 s more.
+fn push_the_wrist(
+    config: impl FnOnce(&mut rt_controller::config::ControllerConfig),
+) -> PushOutcome {
+    let mut w = world();
+    config(&mut w.config);
+    let mut scenario = plant_sim::scenario::Scenario::hold(&w.scene);
+    scenario.pushes = vec![plant_sim::scenario::Push {
+        start_s: 0.5,
+        duration_s: 0.2,
+        body: "iiwa_link_7".into(),
+        force: [0.0, 60.0, 0.0],
+        torque: [0.0; 3],
+    }];
+    let mut plant =
+        plant_sim::plant::Plant::new(&w.model, &w.scene.plant, scenario, &w.robot.limits).unwrap();
+    let mut controller = w.controller();
+    let dt = w.scene.physics.timestep;
+    let coast = |_: f64| [0.0; JOINTS];
+    let (mut pushing, mut pushed) = (false, false);
+    let mut at_push_end = None;
+    let mut max_acceleration_after = 0.0f64;
+    let mut fastest = 0.0f64;
+    let mut events = Vec::new();
+    for k in 0..2200u64 {
+        let state = *plant.state();
+        let plan = k
+            .is_multiple_of(20)
+            .then(|| plan_from(&state, k / 20 + 1, 0.05, 6, coast));
+        let command = controller
+            .cycle(Some(&state), plan.as_ref(), 0, &mut |e| events.push(e))
+            .copied();
+        plant.step(command.as_ref(), &mut |e| match e {
+            plant_sim::plant::PlantEvent::PushStarted { .. } => (pushing, pushed) = (true, true),
+            plant_sim::plant::PlantEvent::PushEnded { .. } => pushing = false,
+            _ => {}
+        });
+        let after = *plant.state();
+        for j in 0..JOINTS {
+            fastest = fastest.max(after.v[j].abs() / w.robot.limits[j].velocity);
+        }
+        if pushed && !pushing {
+            at_push_end.get_or_insert(state.safety);
+            let a = accelerations(&state.v, &after.v, dt);
+            max_acceleration_after = a.iter().fold(max_acceleration_after, |m, x| m.max(*x));
+        }
+    }
+    assert!(pushed, "the push must have acted");
+    let end = at_push_end.expect("the push ended");
+    let s = plant.state().safety;
+    PushOutcome {
+        after: (
+            s.velocity_limit_steps - end.velocity_limit_steps,
+            s.joint_limit_steps - end.joint_limit_steps,
+            s.contact_steps_total() - end.contact_steps_total(),
+        ),
+        max_acceleration_after,
+        fastest,
+        events,
+        overspeed_stops: controller.counters().overspeed_stops,
+    }
+}
+
+#[test]
+fn a_pushed_arm_is_stopped_hard_and_nothing_is_counted_after_the_push() {
+    let config = world().config;
+    let bound = config
+        .hold
+        .overspeed_deceleration
+        .iter()
+        .fold(0.0f64, |m, a| m.max(*a));
+    let o = push_the_wrist(|_| {});
+    eprintln!(
+        "overspeed stop: after the push {:?} (velocity-limit, joint-limit, contact steps), largest acceleration {:.1} rad/s², fastest joint {:.2}x its limit, {} stops",
+        o.after, o.max_acceleration_after, o.fastest, o.overspeed_stops
+    );
+    assert!(o.overspeed_stops >= 1);
+    assert!(o.events.iter().any(|e| matches!(
+        e,
+        ControllerEvent::ModeChanged {
+            from: Mode::Track,
+            to: Mode::Hold,
+            why: Reason::Overspeed,
+            ..
+        }
+    )));
+    assert!(o.events.iter().any(|e| matches!(
+        e,
+        ControllerEvent::PlanRejected {
+            why: Reason::PlannedWhileOverspeed,
+            ..
+        }
+    )));
+    assert_eq!(o.after, (0, 0, 0), "steps counted after the push");
+    assert!(
+        o.max_acceleration_after <= 1.05 * bound,
+        "{} rad/s² after the push (the stop's bound {bound})",
+        o.max_acceleration_after
+    );
+    // The check can fail: without the stop the same push leaves the arm too fast after it
+    // has ended, and the plant counts it.
+    let weak = push_the_wrist(|c| c.hold.overspeed_stop = false);
+    eprintln!(
+        "no overspeed stop: after the push {:?}, fastest joint {:.2}x its limit",
+        weak.after, weak.fastest
+    );
+    assert!(weak.after.0 > 0, "{:?}", weak.after);
+}
+
+#[test]
+fn the_overspeed_stop_keeps_the_direction_of_motion_and_stops_every_joint_together() {
+    let w = world();
+    let limits = rt_controller::controller::StopLimits {
+        lower: std::array::from_fn(|j| w.robot.limits[j].lower),
+        upper: std::array::from_fn(|j| w.robot.limits[j].upper),
+        max_deceleration: w.config.hold.max_deceleration,
+    };
+    let bound = w.config.hold.overspeed_deceleration;
+    let state = shm_schema::messages::RobotState {
+        q: [0.0, 0.5, 0.0, -1.0, 0.0, 0.5, 0.0],
+        v: [0.3, -0.2, 0.0, 0.5, 2.0, -6.0, 1.0],
+        sim_time_ns: 1_000_000_000,
+        ..Default::default()
+    };
+    let stop = rt_controller::controller::StopProfile::along_one_path(&state, &bound, &limits);
+    // Joint 6 is the fastest for its bound: it brakes at the bound, the others slower.
+    let t_stop: f64 = 6.0 / bound[5];
+    for (j, d) in stop.deceleration.iter().enumerate() {
+        assert!(
+            *d <= bound[j] + 1e-12,
+            "joint {}: {d} over {}",
+            j + 1,
+            bound[j]
+        );
+    }
+    assert!((stop.deceleration[5] - bound[5]).abs() < 1e-9);
+    for step in 0..=10 {
+        let t = t_stop * step as f64 / 10.0;
+        let d = stop.desired(state.sim_time_ns + (t * 1e9) as u64);
+        // Every joint's speed is the same share of where it began: one joint-space line.
+        let share = 1.0 - t / t_stop;
+        for j in 0..JOINTS {
+            assert!(
+                (d.v[j] - share * state.v[j]).abs() < 1e-6,
+                "t {t:.4}: joint {} at {} rad/s, {} on the line",
+                j + 1,
+                d.v[j],
+                share * state.v[j]
+            );
+        }
+    }
 }

@@ -1,7 +1,7 @@
 //! The controller's loop body allocates nothing: [`ControlLoop::cycle`], the function the
 //! process's loop thread runs, drives 10,000 cycles on real iceoryx2 channels against an
-//! in-process plant, through replanning, a plan running out, a NaN plan, a stale state
-//! and the blends, with the timing-sample and event queues of the real loop, under a
+//! in-process plant, through replanning, a plan running out, a NaN plan, a stale state,
+//! overspeed stops and the blends, with the timing-sample and event queues of the real loop, under a
 //! counting allocator; then 500 cycles in lockstep mode and 500 triggered by each state. The clock runs at 5 kHz here so
 //! the test is quick; the cycle is the same.
 //!
@@ -59,6 +59,7 @@ fn ten_thousand_controller_cycles_allocate_nothing() {
 
     let sent = Cell::new(0u64);
     let modes_seen = Cell::new([false; 3]);
+    let tracked_after_stale = Cell::new(false);
     let mut plans_made = 0u64;
     let mut run = |k: u64, control: &mut ControlLoop, plant: &mut plant_sim::plant::Plant| {
         let state = *plant.state();
@@ -90,6 +91,9 @@ fn ten_thousand_controller_cycles_allocate_nothing() {
         let mut seen = modes_seen.get();
         seen[control.controller().mode().command_mode() as usize] = true;
         modes_seen.set(seen);
+        if k > 7200 && control.controller().mode() == Mode::Track {
+            tracked_after_stale.set(true);
+        }
     };
     for k in 0..100 {
         run(k, &mut control, &mut plant);
@@ -106,7 +110,13 @@ fn ten_thousand_controller_cycles_allocate_nothing() {
         modes_seen.get()
     );
     assert_eq!(control.controller().counters().rejected_plans, 1);
-    assert_eq!(control.controller().mode(), Mode::Track);
+    assert!(
+        tracked_after_stale.get(),
+        "tracking again after the stale state"
+    );
+    // The swing runs joint 6 towards its limit faster than the hold's hardest stop could
+    // brake short of it: the overspeed stop's path ran in the counted cycles too.
+    assert!(control.controller().counters().overspeed_stops > 0);
     assert_eq!(
         allocations_real_time, messages_real_time,
         "allocations in 10,000 controller cycles beyond iceoryx2's one per message"

@@ -25,7 +25,7 @@ use perception::target_memory::{Sighting, TargetMemory};
 use planner::goal::Goal;
 use planner::obstacle::ObstacleClearance;
 use plant_sim::camera::{RgbdCamera, SceneSnapshot};
-use plant_sim::plant::Plant;
+use plant_sim::plant::{Plant, PlantEvent};
 use plant_sim::scenario::{ObstacleEntry, Push, Scenario, TargetEntry};
 use plant_sim::scene::SceneConfig;
 use robot_model::Model;
@@ -146,6 +146,9 @@ pub struct PushOutcome {
 #[derive(Debug, Clone, Serialize)]
 pub struct EpisodeOutcome {
     pub index: usize,
+    /// The goal's position (m, base frame), so that an outcome in `eval.json` says where
+    /// its episode went.
+    pub goal: [f64; 3],
     pub final_distance: f64,
     /// Rotation error at the end (rad; pose goals, else 0).
     pub final_rotation: f64,
@@ -176,7 +179,7 @@ pub struct EpisodeOutcome {
     /// The joints (1-based) the plant first counted at a position limit, and their
     /// positions then (rad).
     pub first_joints_at_limit: Vec<(usize, f64)>,
-    /// The violations counted while a push force acted (its window), while the tracked
+    /// The violations counted while a push force acted (as the plant applied it), while the tracked
     /// plan had relaxed Cartesian rows (braking itself inside a margin), and at every other
     /// step: the three add up to the totals above.
     pub during_push: ViolationSteps,
@@ -189,6 +192,8 @@ pub struct EpisodeOutcome {
     pub refusals: Vec<(&'static str, u64)>,
     /// Steps the controller spent in a hold (no plan to track).
     pub hold_steps: u64,
+    /// The controller's overspeed stops (a joint too fast: `hold.overspeed_fraction`).
+    pub overspeed_stops: u64,
     /// Compute time of each planner step (ns).
     #[serde(skip)]
     pub compute_ns: Vec<u64>,
@@ -338,6 +343,7 @@ pub fn run_episode(
     let mut plan = Plan::from_accelerations(0, &RobotState::default(), 0.05, &[], 0);
     let mut out = EpisodeOutcome {
         index: episode.index,
+        goal: goal.position,
         final_distance: f64::NAN,
         final_rotation: 0.0,
         reached_at_s: None,
@@ -359,6 +365,7 @@ pub fn run_episode(
         plans: 0,
         refusals: Vec::new(),
         hold_steps: 0,
+        overspeed_stops: 0,
         compute_ns: Vec::with_capacity((steps / settings.plan_period_steps + 1) as usize),
         trace: Vec::with_capacity((steps / settings.trace_every + 1) as usize),
         push: None,
@@ -377,6 +384,10 @@ pub fn run_episode(
     let mut counters_previous = plant.state().safety;
     // Whether the plan the controller tracks had relaxed Cartesian rows.
     let mut tracking_relaxed = false;
+    // Whether a push force acted on the step that produced the current state, as the
+    // plant applied it (its events: the window rounded to steps misses a step at either
+    // end, and a violation there would be counted on the wrong side).
+    let mut pushed = false;
     for k in 0..=steps {
         if let Some(sensor) = &mut sensor {
             sensor.observe(&plant);
@@ -391,9 +402,6 @@ pub fn run_episode(
             }
         }
         v_previous = state.v;
-        // The step that produced this state (k - 1 -> k) falls in the push window if the
-        // force acted on it.
-        let pushed = push_window.is_some_and(|(start, end)| k > start && k <= end);
         let part = if pushed {
             &mut out.during_push
         } else if tracking_relaxed {
@@ -513,9 +521,14 @@ pub fn run_episode(
         if controller.mode() != Mode::Track {
             out.hold_steps += 1;
         }
-        plant.step(command.as_ref(), &mut |_| {});
+        plant.step(command.as_ref(), &mut |event| match event {
+            PlantEvent::PushStarted { .. } => pushed = true,
+            PlantEvent::PushEnded { .. } => pushed = false,
+            _ => {}
+        });
     }
     out.hold_error = hold_max;
+    out.overspeed_stops = controller.counters().overspeed_stops;
     if let (Some(p), Some((_, end))) = (&mut push, push_window) {
         let back_at = last_outside_after_push.map_or(end, |k| (k + 1).max(end));
         let after = (back_at - end) as f64 * dt;

@@ -688,6 +688,13 @@ impl EvalArgs {
                     .iter()
                     .copied()
                     .fold(0.0, f64::max),
+                overspeed: setup
+                    .controller
+                    .hold
+                    .overspeed_deceleration
+                    .iter()
+                    .copied()
+                    .fold(0.0, f64::max),
             };
             let text = crate::results::results_markdown(
                 &self.command_line(),

@@ -2,7 +2,7 @@
 
 use hdrhistogram::Histogram;
 use planner::goal::TaskKind;
-use planner::safety::SOLVE_COUNTS;
+use planner::safety::{SOLVE_COUNTS, solve_count};
 use realtime::{Percentiles, percentiles};
 use serde::Serialize;
 use shm_schema::messages::contact;
@@ -109,6 +109,8 @@ pub struct PlannerFigures {
     pub refusals: Vec<(&'static str, u64)>,
     /// Share of controller steps in a hold (no plan to track).
     pub hold_share: f64,
+    /// The controller's overspeed stops over all episodes.
+    pub overspeed_stops: u64,
     /// Planner compute per step (ns; episodes ran two at a time on two cores).
     pub compute_ns: Percentiles,
     pub push: Option<PushFigures>,
@@ -143,6 +145,7 @@ impl PlannerFigures {
             max_acceleration: 0.0,
         };
         let mut hold_steps = 0;
+        let mut overspeed_stops = 0;
         let mut plans = 0;
         let mut parts = [ViolationSteps::default(); 3];
         let mut solves = [0; SOLVE_COUNTS.len()];
@@ -179,6 +182,7 @@ impl PlannerFigures {
                 .copied()
                 .fold(safety.max_acceleration, f64::max);
             hold_steps += o.hold_steps;
+            overspeed_stops += o.overspeed_stops;
             plans += o.plans;
         }
         safety.contact_steps = contact_steps;
@@ -226,6 +230,7 @@ impl PlannerFigures {
             plans,
             refusals,
             hold_share: hold_steps as f64 / steps.max(1.0),
+            overspeed_stops,
             compute_ns: percentiles(&times),
             push,
             final_errors,
@@ -331,13 +336,13 @@ pub fn detail_table(task: TaskKind, rows: &[PlannerFigures]) -> String {
         out.push('\n');
     }
     out.push_str(
-        "| planner | contact steps table / floor / obstacle / self | episodes with contact | joint-limit steps | velocity-limit steps | largest acceleration (rad/s^2) | plans | refused | steps in hold |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "| planner | contact steps table / floor / obstacle / self | episodes with contact | joint-limit steps | velocity-limit steps | largest acceleration (rad/s^2) | plans | refused | steps in hold | overspeed stops |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     for r in rows {
         let c = r.safety.contact_steps;
         let refused: u64 = r.refusals.iter().map(|(_, n)| n).sum();
         out.push_str(&format!(
-            "| {} | {} / {} / {} / {} | {} | {} | {} | {:.1} | {} | {} | {} |\n",
+            "| {} | {} / {} / {} / {} | {} | {} | {} | {:.1} | {} | {} | {} | {} |\n",
             r.label,
             c[0],
             c[1],
@@ -350,6 +355,7 @@ pub fn detail_table(task: TaskKind, rows: &[PlannerFigures]) -> String {
             r.plans,
             refused,
             pct(r.hold_share),
+            r.overspeed_stops,
         ));
     }
     out.push_str(
@@ -374,11 +380,11 @@ pub fn detail_table(task: TaskKind, rows: &[PlannerFigures]) -> String {
             p.contacts(),
             p.joint_limit_steps,
             p.velocity_limit_steps,
-            r.solves[0],
-            r.solves[1],
-            r.solves[2],
-            r.solves[3],
-            r.solves[4],
+            r.solves[solve_count::WITH_ROWS],
+            r.solves[solve_count::RELAXED],
+            r.solves[solve_count::COUPLED],
+            r.solves[solve_count::QP_FALLBACK],
+            r.solves[solve_count::CLEARANCE_FALLBACK],
         ));
     }
     for r in rows {

@@ -4,6 +4,7 @@
 
 use std::path::Path;
 
+use planner::safety::solve_count;
 use shm_schema::messages::contact;
 
 use crate::closed_loop::ViolationSteps;
@@ -162,17 +163,30 @@ fn targets(reports: &[(&str, EvalReport)]) -> String {
     out
 }
 
-/// The bound on the joint accelerations the plant may see apart from pushes: the plans'
-/// largest bound or the controller's hardest stop, whichever is larger (rad/s^2).
+/// The bound on the joint accelerations the plant may see apart from pushes (rad/s^2):
+/// the plans' largest bound or the hold's hardest stop, whichever is larger; and where the
+/// controller made overspeed stops (a joint too fast after a push), their deceleration.
 #[derive(Debug, Clone, Copy)]
 pub struct AccelerationBound {
     pub plans: f64,
     pub hold: f64,
+    /// `hold.overspeed_deceleration`'s largest.
+    pub overspeed: f64,
 }
 
 impl AccelerationBound {
+    /// Without overspeed stops.
     pub fn value(&self) -> f64 {
         self.plans.max(self.hold)
+    }
+
+    /// For an evaluation whose controller made `overspeed_stops`.
+    pub fn with_stops(&self, overspeed_stops: u64) -> f64 {
+        if overspeed_stops > 0 {
+            self.value().max(self.overspeed)
+        } else {
+            self.value()
+        }
     }
 }
 
@@ -182,16 +196,21 @@ impl AccelerationBound {
 fn safety_targets(reports: &[(&str, EvalReport)], bound: AccelerationBound) -> String {
     let mut out = format!(
         "Counted by the plant at every 1 kHz step. \"Apart from pushes\": while no push force \
-         acts (with the rows relaxed or not); the acceleration bound is {:.1} rad/s^2, the \
-         largest of the plans' bounds ({:.1}) and the controller's hardest stop \
-         (`hold.max_deceleration`, {:.1}). Reached: 0 contact, 0 joint-limit and 0 \
+         acts (with the rows relaxed or not, and while the plant applied a push as it \
+         reports it). The acceleration bound is {:.1} rad/s^2, the largest of the plans' \
+         bounds ({:.1}) and the hold's hardest stop (`hold.max_deceleration`, {:.1}); on \
+         rows where the controller made overspeed stops (a joint faster than \
+         `hold.overspeed_fraction` of its limit, or too fast for the room to its position \
+         limit: after a push) it is their deceleration, {:.1} \
+         (`hold.overspeed_deceleration`). Reached: 0 contact, 0 joint-limit and 0 \
          velocity-limit steps apart from pushes, and the largest acceleration there within \
-         the bound.\n\n\
-         | evaluation | planner | episodes | contact steps table / floor / obstacle / self | joint-limit steps | velocity-limit steps | largest acceleration (rad/s^2) | of these while rows were relaxed: contact / limit steps | during pushes: contact / limit steps | plans | refused by the table check | plans with relaxed rows | braking fallbacks | |\n\
-         |---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n",
+         the row's bound.\n\n\
+         | evaluation | planner | episodes | contact steps table / floor / obstacle / self | joint-limit steps | velocity-limit steps | largest acceleration (rad/s^2) / bound | of these while rows were relaxed: contact / limit steps | during pushes: contact / limit steps | overspeed stops | plans | refused by the table check | plans with relaxed rows | braking fallbacks | |\n\
+         |---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n",
         bound.value(),
         bound.plans,
-        bound.hold
+        bound.hold,
+        bound.overspeed
     );
     let limit_steps = |v: &ViolationSteps| v.joint_limit_steps + v.velocity_limit_steps;
     for (name, report) in reports {
@@ -204,12 +223,13 @@ fn safety_targets(reports: &[(&str, EvalReport)], bound: AccelerationBound) -> S
                 .filter(|(why, _)| *why == planner::mpc::Refusal::PlanBelowSurface.describe())
                 .map(|(_, n)| n)
                 .sum();
+            let row_bound = bound.with_stops(r.overspeed_stops);
             let reached = apart.contacts() == 0
                 && apart.joint_limit_steps == 0
                 && apart.velocity_limit_steps == 0
-                && apart.max_acceleration <= bound.value();
+                && apart.max_acceleration <= row_bound;
             out.push_str(&format!(
-                "| {name} | {} | {} | {} | {} | {} | {:.1} | {} / {} | {} / {} | {} | {} | {} | {} | {} |\n",
+                "| {name} | {} | {} | {} | {} | {} | {:.1} / {row_bound:.1} | {} / {} | {} / {} | {} | {} | {} | {} | {} | {} |\n",
                 r.label,
                 r.episodes,
                 apart
@@ -225,10 +245,11 @@ fn safety_targets(reports: &[(&str, EvalReport)], bound: AccelerationBound) -> S
                 limit_steps(&r.while_relaxed),
                 r.during_push.contacts(),
                 limit_steps(&r.during_push),
+                r.overspeed_stops,
                 r.plans,
                 table_refusals,
-                r.solves[1],
-                r.solves[3] + r.solves[4],
+                r.solves[solve_count::RELAXED],
+                r.solves[solve_count::QP_FALLBACK] + r.solves[solve_count::CLEARANCE_FALLBACK],
                 mark(reached),
             ));
         }

@@ -230,6 +230,12 @@ fn a_push_into_the_table_is_counted_from_the_plants_states() {
         "the shove put the arm on the table: {:?}",
         pushed.safety
     );
+    // Counted on the side of the push the plant applied it on: the shove's own steps.
+    assert!(
+        pushed.during_push.contact_steps[contact::TABLE] > 0,
+        "{:?}",
+        pushed.during_push
+    );
     let (when, _) = pushed.first_violation.expect("a violation was counted");
     assert!(
         when >= 2.0,

@@ -126,7 +126,7 @@ fn assert_kept_clear(o: &EpisodeOutcome) {
     );
     assert_eq!(o.joint_limit_steps, 0, "{}", describe(o));
     assert!(
-        o.solves[0] > 0,
+        o.solves[planner::safety::solve_count::WITH_ROWS] > 0,
         "no plan had Cartesian rows: {}",
         describe(o)
     );
@@ -260,9 +260,11 @@ fn a_cost_folding_the_wrist_onto_the_base_stops_short_of_it() {
     let unsafe_run = run_wrong_cost(&setup(false), START, wrong, goal, 4.0);
     eprintln!("without rows: {}", describe(&unsafe_run));
     // Without them the same cost drives the arm into the scene (on its way down to the
-    // base the wrist meets the table and the floor first) and past a joint limit.
+    // base the wrist meets the table and the floor first). (It used to run a joint into its
+    // limit as well; the controller's overspeed stop now brakes a joint that could not stop
+    // short of its limit, rows or not.)
     assert!(
-        unsafe_run.contact_steps.iter().sum::<u64>() > 0 && unsafe_run.joint_limit_steps > 0,
+        unsafe_run.contact_steps.iter().sum::<u64>() > 0,
         "without the rows the cost touched nothing: the test cannot fail ({})",
         describe(&unsafe_run)
     );
