@@ -84,19 +84,22 @@ fn run_stack(tag: &str, scenario: &str, steps: u64) -> Run {
     let node = names.node().unwrap();
     let states = open_channel::<RobotState>(&node, &names, Channel::RobotState)
         .unwrap()
-        .subscriber()
+        .recording_subscriber()
         .unwrap();
     let refusal_sub = open_channel::<PlanRefusal>(&node, &names, Channel::PlanRefusal)
         .unwrap()
-        .subscriber()
+        .recording_subscriber()
         .unwrap();
     let command_sub = open_channel::<TorqueCommand>(&node, &names, Channel::TorqueCommand)
         .unwrap()
-        .subscriber()
+        .recording_subscriber()
         .unwrap();
+    // Recording subscribers (every message up to the channel's record buffer between two
+    // drains): with a latest-value buffer a lockstep run at full speed overwrote plans
+    // between the drains, and the repeatability test compared 4 of 13.
     let plan_sub = open_channel::<Plan>(&node, &names, Channel::Plan)
         .unwrap()
-        .subscriber()
+        .recording_subscriber()
         .unwrap();
     // The controller waits at each planning state for the plan made from it: the run is
     // deterministic whatever the processes' speeds.
