@@ -437,6 +437,27 @@ impl CartesianRows {
         best
     }
 
+    /// The clearances (less their margins) of every (link, surface) pair at the posture
+    /// `q`, each with its gradient in q, handed to `visit`: what the rows keep
+    /// non-negative, for one posture (e.g. whether a goal can be held at all). Allocation-free.
+    pub fn posture_clearances(
+        &mut self,
+        model: &Model,
+        q: &[f64],
+        obstacles: &[Ellipsoid],
+        visit: &mut dyn FnMut(f64, &[f64; 7]),
+    ) {
+        let obstacles = &obstacles[..obstacles.len().min(Self::MAX_OBSTACLES)];
+        forward_kinematics(model, &mut self.data, q);
+        for l in 0..self.frames.len() {
+            frame_jacobian(model, &self.data, self.frames[l], &mut self.jacobians[l]);
+        }
+        for (l, surface) in self.pairs(obstacles.len()) {
+            let c = self.clearance(l, surface, obstacles);
+            visit(c.value, &c.gradient);
+        }
+    }
+
     /// Every (link, surface) pair a plan keeps clear of, with `obstacles` obstacles.
     fn pairs(&self, obstacles: usize) -> impl Iterator<Item = (usize, Surface)> + use<> {
         let links = WATCHED_FRAMES.len();

@@ -71,7 +71,7 @@ pub fn bench_rows(repo: &Path, episodes: usize, seed: u64) -> anyhow::Result<Vec
             region,
             episodes,
             seed,
-            false,
+            evaluation::episodes::EpisodeExtras::default(),
             &setup.robot,
             &setup.surfaces,
         );

@@ -49,6 +49,7 @@ struct Labelled {
     skipped: usize,
 }
 
+#[allow(clippy::too_many_arguments)]
 fn label_episode(
     setup: &EvalSetup,
     spec: &trajectory_qp::qp::QpSpec,
@@ -57,6 +58,7 @@ fn label_episode(
     episode: &Episode,
     outcome: &EpisodeOutcome,
     start: LabelStart,
+    label_every: usize,
 ) -> anyhow::Result<Labelled> {
     let robot = &setup.robot;
     let nq = spec.joints;
@@ -73,7 +75,7 @@ fn label_episode(
         skipped: 0,
     };
     let goal_position = goal.position;
-    for (q, v) in &outcome.visited {
+    for (q, v) in outcome.visited.iter().step_by(label_every) {
         if let Some(point) = via {
             task.reach.goal = point;
             if task.reach.distance(robot, q) < solver.config.via_reached {
@@ -126,9 +128,18 @@ pub struct DaggerArgs {
     seed: u64,
     #[arg(long, value_enum, default_value = "training")]
     region: GoalRegion,
-    /// Plans per second in the rollouts (must divide 1000).
-    #[arg(long, default_value_t = 5.0)]
+    /// Plans per second in the rollouts (must divide 1000): the planner's rate, so that
+    /// the network visits the states it meets in `vocam eval` and the stack.
+    #[arg(long, default_value_t = 50.0)]
     rate_hz: f64,
+    /// Label every n-th planner step of a rollout (1: every one). At 50 Hz, 10 labels as
+    /// many states as rollouts at 5 Hz did, spread over the states the planner meets.
+    #[arg(long, default_value_t = 10)]
+    label_every: usize,
+    /// One push per episode while the arm holds at the goal (as `vocam eval --pushes`), so
+    /// that the set has the states a pushed arm recovers from.
+    #[arg(long)]
+    pushes: bool,
     #[arg(long, default_value_t = 6.0)]
     seconds: f64,
     #[arg(long, value_enum, default_value = "random")]
@@ -156,6 +167,7 @@ pub struct DaggerArgs {
 impl DaggerArgs {
     pub fn run(self) -> anyhow::Result<()> {
         anyhow::ensure!(self.episodes > 0, "--episodes must be > 0");
+        anyhow::ensure!(self.label_every > 0, "--label-every must be > 0");
         report::cli::warn_if_debug_build();
         let task = self.task.kind();
         let setup = self.files.load()?;
@@ -199,7 +211,10 @@ impl DaggerArgs {
             self.region,
             self.episodes,
             self.seed,
-            false,
+            crate::episodes::EpisodeExtras {
+                pushes: self.pushes,
+                moving: false,
+            },
             &setup.robot,
             &setup.surfaces,
         );
@@ -271,9 +286,17 @@ impl DaggerArgs {
                 },
                 |state, (episode, outcome)| {
                     let (net, solver) = state.as_mut().map_err(|e| anyhow::anyhow!("{e:#}"))?;
-                    let l =
-                        label_episode(&setup, &label_spec, net, solver, episode, outcome, start)
-                            .with_context(|| format!("labelling episode {}", episode.index))?;
+                    let l = label_episode(
+                        &setup,
+                        &label_spec,
+                        net,
+                        solver,
+                        episode,
+                        outcome,
+                        start,
+                        self.label_every,
+                    )
+                    .with_context(|| format!("labelling episode {}", episode.index))?;
                     bar.inc(1);
                     Ok(l)
                 },
@@ -297,6 +320,8 @@ impl DaggerArgs {
                 "seed": self.seed,
                 "region": self.region,
                 "rate_hz": self.rate_hz,
+                "label_every": self.label_every,
+                "pushes": self.pushes,
                 "seconds": self.seconds,
                 "label_from": self.label_from,
                 "states_visited": added + skipped,

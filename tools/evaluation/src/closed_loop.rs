@@ -34,6 +34,7 @@ use rt_controller::controller::{Controller, Mode};
 use serde::Serialize;
 use shm_schema::messages::{CameraFrame, JOINTS, Plan, RobotState, SafetyCounters, contact};
 
+use crate::judge::{EpisodeJudge, PushOutcome};
 use crate::planners::EvalPlanner;
 
 /// Thresholds and durations of every episode.
@@ -47,9 +48,8 @@ pub struct EpisodeSettings {
     pub reached_m: f64,
     /// "Reached precisely": within this distance (m).
     pub precise_m: f64,
-    /// The hold error is the largest distance over `hold_window_s`, from `hold_settle_s`
-    /// after the flange first came within `precise_m`: the arm has arrived, and must stay.
-    pub hold_settle_s: f64,
+    /// The hold error is the largest distance over the episode's last `hold_window_s`
+    /// (every episode's, arrived or not: `judge`).
     pub hold_window_s: f64,
     /// A pushed arm has recovered when it is back within `reached_m` this long after the
     /// push ended (s).
@@ -67,7 +67,6 @@ impl Default for EpisodeSettings {
             plan_period_steps: 200,
             reached_m: 0.05,
             precise_m: 0.02,
-            hold_settle_s: 0.5,
             hold_window_s: 2.0,
             recover_s: 2.0,
             trace_every: 10,
@@ -128,37 +127,39 @@ pub struct Episode {
     pub via: Option<[f64; 3]>,
     #[serde(skip)]
     pub push: Option<Push>,
+    /// A goal that moves: the episode's goal is replaced by this one at `at_s`.
+    pub goal_move: Option<GoalMove>,
 }
 
-/// What happened to a push.
-#[derive(Debug, Clone, Copy, Serialize)]
-pub struct PushOutcome {
-    /// Within `reached_m` of the goal when the push began.
-    pub reached_before: bool,
-    /// Largest distance from the goal from the push's start to the episode's end (m).
-    pub peak_deviation: f64,
-    /// Time from the push's end until the flange was back within `reached_m` for good
-    /// (s; None: not within `recover_s`).
-    pub recovered_after_s: Option<f64>,
+/// The goal of a moving-goal episode after it moved.
+#[derive(Debug, Clone, Serialize)]
+pub struct GoalMove {
+    /// When the goal jumps (s), with the arm usually on its way to the first one.
+    pub at_s: f64,
+    #[serde(skip)]
+    pub goal: Goal,
+    pub goal_position: [f64; 3],
 }
 
 /// What one episode measured.
 #[derive(Debug, Clone, Serialize)]
 pub struct EpisodeOutcome {
     pub index: usize,
-    /// The goal's position (m, base frame), so that an outcome in `eval.json` says where
-    /// its episode went.
+    /// The (last) goal's position (m, base frame), so that an outcome in `eval.json` says
+    /// where its episode went.
     pub goal: [f64; 3],
     pub final_distance: f64,
     /// Rotation error at the end (rad; pose goals, else 0).
     pub final_rotation: f64,
-    /// First time within `reached_m` / `precise_m` (s).
+    /// First time within `reached_m` / `precise_m` of the last goal, from when it was set
+    /// (s).
     pub reached_at_s: Option<f64>,
     pub precise_at_s: Option<f64>,
-    /// Largest distance over the hold window (from `hold_settle_s` after `precise_at_s`,
-    /// `hold_window_s` long, or to the episode's end) (m); None when the flange never came
-    /// within `precise_m` or the window starts after the episode's end.
-    pub hold_error: Option<f64>,
+    /// Largest distance over the episode's last `hold_window_s` (m).
+    pub hold_error: f64,
+    /// Whether some posture holds the (last) goal with every margin kept (`reachable`;
+    /// set by `vocam eval`, true where it did not look).
+    pub reachable: bool,
     /// Smallest clearance of the watched frames from the obstacle over every step (m;
     /// infinite without one).
     pub min_clearance: f64,
@@ -204,6 +205,43 @@ pub struct EpisodeOutcome {
     /// With `record_states`: the measured (q, v) of every planner step.
     #[serde(skip)]
     pub visited: Vec<([f64; JOINTS], [f64; JOINTS])>,
+}
+
+impl EpisodeOutcome {
+    /// An outcome with nothing measured yet, for the episode `index` towards `goal`.
+    pub fn new(index: usize, goal: [f64; 3]) -> Self {
+        Self {
+            index,
+            goal,
+            final_distance: f64::NAN,
+            final_rotation: 0.0,
+            reached_at_s: None,
+            precise_at_s: None,
+            hold_error: 0.0,
+            reachable: true,
+            min_clearance: f64::INFINITY,
+            safety: SafetyCounters::default(),
+            contact_steps: [0; contact::KINDS],
+            joint_limit_steps: 0,
+            velocity_limit_steps: 0,
+            max_acceleration: 0.0,
+            first_violation: None,
+            first_joints_at_limit: Vec::new(),
+            during_push: ViolationSteps::default(),
+            while_relaxed: ViolationSteps::default(),
+            otherwise: ViolationSteps::default(),
+            solves: [0; planner::safety::SOLVE_COUNTS.len()],
+            peak_acceleration: (0.0, 0.0, 0),
+            plans: 0,
+            refusals: Vec::new(),
+            hold_steps: 0,
+            overspeed_stops: 0,
+            compute_ns: Vec::new(),
+            trace: Vec::new(),
+            push: None,
+            visited: Vec::new(),
+        }
+    }
 }
 
 /// The scenario of an episode: the arm at `start_q`, the cube at the goal, the obstacle
@@ -317,12 +355,13 @@ pub fn run_episode(
         None => None,
     };
     let mut controller = Controller::new(robot.clone(), controller_config.clone());
-    planner.begin_episode(&episode.goal, episode.via, episode.seed)?;
-    let goal = episode.goal;
-    let mut reach = match goal.orientation {
+    planner.set_goal(&episode.goal, episode.via, episode.seed)?;
+    let mut goal = episode.goal;
+    let reaching_loss = |goal: &Goal| match goal.orientation {
         Some(r) => ReachingLoss::pose(robot, &robot_model::Pose::new(r, goal.position.into())),
         None => ReachingLoss::new(robot, goal.position),
     };
+    let mut reach = reaching_loss(&goal);
     let mut clearance = match goal.obstacle {
         Some(o) => Some(ObstacleClearance::new(
             robot,
@@ -332,8 +371,6 @@ pub fn run_episode(
     };
     let steps = (settings.seconds * 1000.0).round() as u64;
     let dt = 1e-3;
-    let hold_settle_steps = (settings.hold_settle_s / dt).round() as u64;
-    let hold_steps_window = (settings.hold_window_s / dt).round() as u64;
     let push_window = episode.push.as_ref().map(|p| {
         (
             (p.start_s / dt).round() as u64,
@@ -341,45 +378,22 @@ pub fn run_episode(
         )
     });
     let mut plan = Plan::from_accelerations(0, &RobotState::default(), 0.05, &[], 0);
-    let mut out = EpisodeOutcome {
-        index: episode.index,
-        goal: goal.position,
-        final_distance: f64::NAN,
-        final_rotation: 0.0,
-        reached_at_s: None,
-        precise_at_s: None,
-        hold_error: None,
-        min_clearance: f64::INFINITY,
-        safety: SafetyCounters::default(),
-        contact_steps: [0; contact::KINDS],
-        joint_limit_steps: 0,
-        velocity_limit_steps: 0,
-        max_acceleration: 0.0,
-        first_violation: None,
-        first_joints_at_limit: Vec::new(),
-        during_push: ViolationSteps::default(),
-        while_relaxed: ViolationSteps::default(),
-        otherwise: ViolationSteps::default(),
-        solves: [0; planner::safety::SOLVE_COUNTS.len()],
-        peak_acceleration: (0.0, 0.0, 0),
-        plans: 0,
-        refusals: Vec::new(),
-        hold_steps: 0,
-        overspeed_stops: 0,
-        compute_ns: Vec::with_capacity((steps / settings.plan_period_steps + 1) as usize),
-        trace: Vec::with_capacity((steps / settings.trace_every + 1) as usize),
-        push: None,
-        visited: Vec::new(),
-    };
-    let mut precise_step = None;
-    let mut hold_max: Option<f64> = None;
-    let mut push = episode.push.as_ref().map(|_| PushOutcome {
-        reached_before: false,
-        peak_deviation: 0.0,
-        recovered_after_s: None,
-    });
-    // The last step the flange was outside `reached_m` after the push began.
-    let mut last_outside_after_push: Option<u64> = None;
+    let move_step = episode
+        .goal_move
+        .as_ref()
+        .map(|m| (m.at_s / dt).round() as u64);
+    let mut judge = EpisodeJudge::new(settings, push_window);
+    let mut out = EpisodeOutcome::new(
+        episode.index,
+        episode
+            .goal_move
+            .as_ref()
+            .map_or(goal.position, |m| m.goal_position),
+    );
+    out.compute_ns
+        .reserve((steps / settings.plan_period_steps + 1) as usize);
+    out.trace
+        .reserve((steps / settings.trace_every + 1) as usize);
     let mut v_previous = plant.state().v;
     let mut counters_previous = plant.state().safety;
     // Whether the plan the controller tracks had relaxed Cartesian rows.
@@ -415,7 +429,16 @@ pub fn run_episode(
             if k > 0 { acceleration } else { 0.0 },
         );
         counters_previous = state.safety;
+        if let (Some(m), Some(at)) = (&episode.goal_move, move_step)
+            && k == at
+        {
+            goal = m.goal;
+            reach = reaching_loss(&goal);
+            planner.set_goal(&goal, None, episode.seed ^ 0x9e37_79b9)?;
+            judge.goal_changed(k);
+        }
         let (distance, rotation) = reach.errors(robot, &state.q);
+        judge.observe(k, distance);
         if let Some(c) = &mut clearance {
             out.min_clearance = out.min_clearance.min(c.clearance(robot, &state.q));
         }
@@ -423,29 +446,6 @@ pub fn run_episode(
             out.trace.push(distance as f32);
         }
         let t = k as f64 * dt;
-        if distance <= settings.reached_m && out.reached_at_s.is_none() {
-            out.reached_at_s = Some(t);
-        }
-        if distance <= settings.precise_m && precise_step.is_none() {
-            precise_step = Some(k);
-            out.precise_at_s = Some(t);
-        }
-        if let Some(p) = precise_step
-            && (p + hold_settle_steps..=p + hold_settle_steps + hold_steps_window).contains(&k)
-        {
-            hold_max = Some(hold_max.map_or(distance, |m| m.max(distance)));
-        }
-        if let (Some(p), Some((start, _))) = (&mut push, push_window) {
-            if k == start {
-                p.reached_before = distance <= settings.reached_m;
-            }
-            if k >= start {
-                p.peak_deviation = p.peak_deviation.max(distance);
-                if distance > settings.reached_m {
-                    last_outside_after_push = Some(k);
-                }
-            }
-        }
         if out.first_joints_at_limit.is_empty() && state.joints_at_limit != 0 {
             out.first_joints_at_limit = (0..JOINTS)
                 .filter(|j| state.joints_at_limit & (1 << j) != 0)
@@ -466,7 +466,6 @@ pub fn run_episode(
                 };
         }
         if k == steps {
-            out.final_distance = distance;
             out.final_rotation = rotation;
             let c = state.safety;
             out.safety = c;
@@ -527,15 +526,12 @@ pub fn run_episode(
             _ => {}
         });
     }
-    out.hold_error = hold_max;
     out.overspeed_stops = controller.counters().overspeed_stops;
-    if let (Some(p), Some((_, end))) = (&mut push, push_window) {
-        let back_at = last_outside_after_push.map_or(end, |k| (k + 1).max(end));
-        let after = (back_at - end) as f64 * dt;
-        // Back for good before the episode's end, and soon enough.
-        let for_good = last_outside_after_push.is_none_or(|k| k < steps);
-        p.recovered_after_s = (for_good && after <= settings.recover_s).then_some(after);
-    }
-    out.push = push;
+    let judged = judge.finish();
+    out.final_distance = judged.final_distance;
+    out.reached_at_s = judged.reached_at_s;
+    out.precise_at_s = judged.precise_at_s;
+    out.hold_error = judged.hold_error;
+    out.push = judged.push;
     Ok(out)
 }

@@ -1,8 +1,9 @@
 //! The episodes of an evaluation, drawn from the seed alone (so every planner gets the same
 //! ones): a start posture at rest (data generation's start distribution, the velocity set
 //! to zero: an arm starts still), a goal of the task from the region (data generation's
-//! sampler; `wide`: only beyond the training region), and with `--pushes` one push per
-//! episode while the arm should be holding at the goal.
+//! sampler; `wide`: only beyond the training region), with `--pushes` one push per
+//! episode while the arm should be holding at the goal, and with `--moving` a second goal
+//! the first one jumps to while the arm is on its way (the live scenarios' jumps).
 
 use learning::datagen::{GoalRegion, random_start, sample_goal_in};
 use planner::goal::TaskKind;
@@ -12,7 +13,20 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use robot_model::Model;
 
-use crate::closed_loop::Episode;
+use crate::closed_loop::{Episode, GoalMove};
+
+/// When a moving goal jumps: U(0.5, 2.0) s, while the arm is usually still moving (it comes
+/// within 5 cm after about 1.2 s, RESULTS.md).
+pub const GOAL_MOVE_S: (f64, f64) = (0.5, 2.0);
+
+/// What an evaluation's episodes have besides a start and a goal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct EpisodeExtras {
+    /// One push per episode.
+    pub pushes: bool,
+    /// The goal jumps once to a second one of the same region (reaching only).
+    pub moving: bool,
+}
 
 /// How pushes are drawn (one per episode): start U(3.0, 3.5) s, so the arm has reached
 /// and is holding; duration U(0.05, 0.2) s; a force of U(20, 60) N in a direction uniform
@@ -54,7 +68,7 @@ pub fn draw_episodes(
     region: GoalRegion,
     count: usize,
     seed: u64,
-    pushes: bool,
+    extras: EpisodeExtras,
     robot: &Model,
     surfaces: &SupportSurfaces,
 ) -> Vec<Episode> {
@@ -63,7 +77,16 @@ pub fn draw_episodes(
         .map(|index| {
             let (q, _) = random_start(robot, &mut rng);
             let (goal, via) = sample_goal_in(region, task, robot, surfaces, &q, &mut rng);
-            let push = pushes.then(|| random_push(&mut rng));
+            let push = extras.pushes.then(|| random_push(&mut rng));
+            let goal_move = (extras.moving && task == TaskKind::Reach).then(|| {
+                let at_s = rng.random_range(GOAL_MOVE_S.0..GOAL_MOVE_S.1);
+                let (goal, _) = sample_goal_in(region, task, robot, surfaces, &q, &mut rng);
+                GoalMove {
+                    at_s,
+                    goal,
+                    goal_position: goal.position,
+                }
+            });
             Episode {
                 index,
                 seed: rng.random(),
@@ -72,6 +95,7 @@ pub fn draw_episodes(
                 goal_position: goal.position,
                 via,
                 push,
+                goal_move,
             }
         })
         .collect()

@@ -25,9 +25,10 @@ use trajectory_qp::qp::QpSpec;
 use crate::closed_loop::{
     Episode, EpisodeOutcome, EpisodeSettings, VisionInput, run_episode, scenario_of,
 };
-use crate::episodes::draw_episodes;
+use crate::episodes::{EpisodeExtras, draw_episodes};
 use crate::figures::{PlannerFigures, detail_table, main_table, nearest_rank};
 use crate::planners::{EvalPlanner, FixedWeights, PlannerKind};
+use crate::reachable::Reachability;
 
 /// Everything an evaluation reads once: the robot, the planner's and controller's
 /// settings, the scene.
@@ -175,6 +176,7 @@ pub struct EvalReport {
     pub expert_targets: Option<usize>,
     pub seed: u64,
     pub pushes: bool,
+    pub moving: bool,
     pub planner_rate_hz: f64,
     pub model: PathBuf,
     pub settings: EpisodeSettings,
@@ -191,7 +193,7 @@ impl EvalReport {
     pub fn to_markdown(&self) -> String {
         let task = TaskKind::parse(self.task).expect("a task's own name");
         format!(
-            "`vocam eval --task {} --targets {}{} --seed {} --region {}{}`: planner at {} Hz, {} s per episode, model {}{}\n\n{}\n{}",
+            "`vocam eval --task {} --targets {}{} --seed {} --region {}{}{}`: planner at {} Hz, {} s per episode, model {}{}\n\n{}\n{}",
             self.task,
             self.episodes,
             self.expert_targets
@@ -200,6 +202,7 @@ impl EvalReport {
             self.seed,
             self.region.name(),
             if self.pushes { " --pushes" } else { "" },
+            if self.moving { " --moving" } else { "" },
             self.planner_rate_hz,
             self.settings.seconds,
             self.model.display(),
@@ -344,6 +347,10 @@ pub struct EvalArgs {
     /// One random push per episode while the arm should be holding at the goal.
     #[arg(long)]
     pushes: bool,
+    /// Reaching: the goal jumps once, while the arm is on its way, to a second goal of the
+    /// region (`episodes::GOAL_MOVE_S`); the episode is judged on the second goal.
+    #[arg(long)]
+    moving: bool,
     /// The network (default: the planner config's model for the task).
     #[arg(long)]
     model: Option<PathBuf>,
@@ -368,8 +375,8 @@ pub struct EvalArgs {
     /// (with `--all`: the results file, e.g. RESULTS.md, its figures in `<name>-figures/`).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Every task (reach on the training region and beyond it, with and without pushes;
-    /// pose with and without pushes; obstacle), each with the planners, into one results
+    /// Every task (reach on the training region and beyond it, with pushes and with a
+    /// moving goal; pose with and without pushes; obstacle), each with the planners, into one results
     /// file.
     #[arg(long)]
     all: bool,
@@ -439,6 +446,8 @@ pub struct EvalPlan {
     pub expert_targets: Option<usize>,
     pub seed: u64,
     pub pushes: bool,
+    /// The goal jumps once (reaching).
+    pub moving: bool,
     pub model: PathBuf,
     pub rate_hz: f64,
     pub seconds: f64,
@@ -486,6 +495,24 @@ impl VisionFiles {
     }
 }
 
+/// Per episode, whether some posture holds its (last) goal with every margin kept
+/// (`reachable`), searched on every core.
+pub fn reachable_goals(setup: &EvalSetup, episodes: &[Episode]) -> anyhow::Result<Vec<bool>> {
+    episodes
+        .par_iter()
+        .map_init(
+            || Reachability::new(setup),
+            |search, e| {
+                let search = search.as_mut().map_err(|e| anyhow::anyhow!("{e:#}"))?;
+                let goal = e.goal_move.as_ref().map_or(&e.goal, |m| &m.goal);
+                Ok(search
+                    .holding_posture(&setup.robot, goal, &e.start_q, e.seed)
+                    .is_some())
+            },
+        )
+        .collect()
+}
+
 /// Runs `plan` with a progress bar.
 pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport> {
     let settings = EpisodeSettings {
@@ -498,7 +525,10 @@ pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport
         plan.region,
         plan.targets,
         plan.seed,
-        plan.pushes,
+        EpisodeExtras {
+            pushes: plan.pushes,
+            moving: plan.moving,
+        },
         &setup.robot,
         &setup.surfaces,
     );
@@ -528,6 +558,7 @@ pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport
             .filter(|_| plan.planners.contains(&PlannerKind::Expert)),
         seed: plan.seed,
         pushes: plan.pushes,
+        moving: plan.moving,
         planner_rate_hz: plan.rate_hz,
         model: plan.model.clone(),
         settings,
@@ -547,6 +578,8 @@ pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport
         (None, true) => anyhow::bail!("the vision planner needs its model and encoder"),
         _ => None,
     };
+    bar.set_message(format!("{}: which goals can be held", plan.task.name()));
+    let reachable = reachable_goals(setup, &episodes)?;
     for &kind in &plan.planners {
         bar.set_message(format!("{} {}", plan.task.name(), kind.name()));
         let (model, vision) = match (kind, &plan.vision, &sensor) {
@@ -556,7 +589,7 @@ pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport
             _ => (&plan.model, None),
         };
         let episodes = episodes_of(kind);
-        let outcomes = run_planner(
+        let mut outcomes = run_planner(
             setup,
             kind,
             model,
@@ -567,6 +600,9 @@ pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport
             vision,
             &bar,
         )?;
+        for o in &mut outcomes {
+            o.reachable = reachable[o.index];
+        }
         report.interrupted |= outcomes.len() < episodes.len();
         report
             .planners
@@ -595,13 +631,14 @@ impl EvalReport {
 /// The rows of `--all`: each task on the training region, reaching beyond it, and
 /// reaching with pushes.
 fn all_plans(args: &EvalArgs, rate_hz: f64) -> Vec<(&'static str, EvalPlan)> {
-    let plan = |task: TaskKind, region, pushes| EvalPlan {
+    let plan = |task: TaskKind, region, pushes, moving: bool| EvalPlan {
         task,
         region,
         targets: args.targets,
         expert_targets: args.expert_targets,
         seed: args.seed,
         pushes,
+        moving,
         model: task.default_model(),
         rate_hz,
         seconds: args.seconds,
@@ -609,7 +646,8 @@ fn all_plans(args: &EvalArgs, rate_hz: f64) -> Vec<(&'static str, EvalPlan)> {
             .planners
             .iter()
             .copied()
-            .filter(|&p| p != PlannerKind::Vision || task == TaskKind::Reach)
+            // The vision planner reads the cube, which stays where the first goal was.
+            .filter(|&p| p != PlannerKind::Vision || (task == TaskKind::Reach && !moving))
             .collect(),
         vision: Some(VisionFiles {
             model: args.vision_model.clone(),
@@ -617,22 +655,15 @@ fn all_plans(args: &EvalArgs, rate_hz: f64) -> Vec<(&'static str, EvalPlan)> {
             perception_config: args.perception_config.clone(),
         }),
     };
+    use GoalRegion::{Training, Wide};
     vec![
-        ("reach", plan(TaskKind::Reach, GoalRegion::Training, false)),
-        ("reach-wide", plan(TaskKind::Reach, GoalRegion::Wide, false)),
-        (
-            "reach-pushes",
-            plan(TaskKind::Reach, GoalRegion::Training, true),
-        ),
-        ("pose", plan(TaskKind::Pose, GoalRegion::Training, false)),
-        (
-            "pose-pushes",
-            plan(TaskKind::Pose, GoalRegion::Training, true),
-        ),
-        (
-            "obstacle",
-            plan(TaskKind::Obstacle, GoalRegion::Training, false),
-        ),
+        ("reach", plan(TaskKind::Reach, Training, false, false)),
+        ("reach-wide", plan(TaskKind::Reach, Wide, false, false)),
+        ("reach-pushes", plan(TaskKind::Reach, Training, true, false)),
+        ("reach-moving", plan(TaskKind::Reach, Training, false, true)),
+        ("pose", plan(TaskKind::Pose, Training, false, false)),
+        ("pose-pushes", plan(TaskKind::Pose, Training, true, false)),
+        ("obstacle", plan(TaskKind::Obstacle, Training, false, false)),
     ]
 }
 
@@ -723,6 +754,7 @@ impl EvalArgs {
             expert_targets: self.expert_targets,
             seed: self.seed,
             pushes: self.pushes,
+            moving: self.moving,
             model,
             rate_hz,
             seconds: self.seconds,

@@ -44,6 +44,17 @@ impl Stats {
     }
 }
 
+/// The `p` quantile (0..=1) by nearest rank of times some of which never came (None:
+/// later than any time); None when the rank falls on a never, or `times` is empty.
+pub fn rank_with_never(times: &[Option<f64>], p: f64) -> Option<f64> {
+    let mut sorted: Vec<f64> = times.iter().map(|t| t.unwrap_or(f64::INFINITY)).collect();
+    if sorted.is_empty() {
+        return None;
+    }
+    sorted.sort_by(f64::total_cmp);
+    Some(nearest_rank(&sorted, p)).filter(|t| t.is_finite())
+}
+
 /// The `p` quantile (0..=1) of `sorted` (ascending, not empty) by nearest rank.
 pub fn nearest_rank(sorted: &[f64], p: f64) -> f64 {
     sorted[((p * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1]
@@ -53,9 +64,11 @@ pub fn nearest_rank(sorted: &[f64], p: f64) -> f64 {
 #[derive(Debug, Clone, Serialize)]
 pub struct PushFigures {
     pub episodes: usize,
-    /// Episodes within the reach threshold when the push began.
+    /// Episodes within the reach threshold when the push began: only these test recovery
+    /// (an arm not yet at its goal has nothing to recover).
     pub reached_before: usize,
-    /// Share of pushed episodes back within the reach threshold within the recovery time.
+    /// Share of `reached_before` episodes back within the reach threshold within the
+    /// recovery time, for good (0 when none was at the goal).
     pub recovered: f64,
     pub peak_deviation: Stats,
     pub time_to_recover_s: Stats,
@@ -84,14 +97,20 @@ pub struct PlannerFigures {
     /// 2 cm and 0.05 rad).
     pub within_reached: f64,
     pub within_precise: f64,
+    /// Episodes whose goal some posture holds with every margin kept (`reachable`), and
+    /// the share of those ending within 5 cm.
+    pub reachable_episodes: usize,
+    pub within_reached_of_reachable: f64,
     pub pose_within: Option<f64>,
     pub final_error: Stats,
     pub final_rotation: Option<Stats>,
     /// Over the episodes that came within 5 cm / 2 cm (s).
     pub time_to_reach_s: Stats,
     pub time_to_precise_s: Stats,
-    /// Largest distance over the hold window (from 0.5 s after the first precise reach,
-    /// 2 s) (m).
+    /// Time to 5 cm at the median and the 95th percentile over every episode, those that
+    /// never came within 5 cm counted as never (None) (s).
+    pub time_to_reach_all_s: (Option<f64>, Option<f64>),
+    /// Largest distance over the episode's last `hold_window_s`, over every episode (m).
     pub hold_error: Stats,
     /// Obstacle task: the smallest clearance per episode (m), the episodes in which a
     /// watched frame entered the sphere, and MuJoCo's contact steps with it.
@@ -188,28 +207,38 @@ impl PlannerFigures {
         safety.contact_steps = contact_steps;
         let steps = (settings.seconds * 1000.0).round() * n;
         let pushed: Vec<_> = outcomes.iter().filter_map(|o| o.push).collect();
+        let at_goal: Vec<_> = pushed.iter().filter(|p| p.reached_before).collect();
         let push = (!pushed.is_empty()).then(|| PushFigures {
             episodes: pushed.len(),
-            reached_before: pushed.iter().filter(|p| p.reached_before).count(),
-            recovered: pushed
+            reached_before: at_goal.len(),
+            recovered: at_goal
                 .iter()
                 .filter(|p| p.recovered_after_s.is_some())
                 .count() as f64
-                / pushed.len() as f64,
-            peak_deviation: Stats::of(&pushed.iter().map(|p| p.peak_deviation).collect::<Vec<_>>()),
+                / at_goal.len().max(1) as f64,
+            peak_deviation: Stats::of(
+                &at_goal.iter().map(|p| p.peak_deviation).collect::<Vec<_>>(),
+            ),
             time_to_recover_s: Stats::of(
-                &pushed
+                &at_goal
                     .iter()
                     .filter_map(|p| p.recovered_after_s)
                     .collect::<Vec<_>>(),
             ),
         });
+        let arrivals: Vec<Option<f64>> = outcomes.iter().map(|o| o.reached_at_s).collect();
         let clearances = collect(&|o| Some(o.min_clearance));
         Self {
             planner,
             label: planner.label(),
             episodes: outcomes.len(),
             within_reached: share(&|o| o.final_distance <= settings.reached_m),
+            reachable_episodes: outcomes.iter().filter(|o| o.reachable).count(),
+            within_reached_of_reachable: outcomes
+                .iter()
+                .filter(|o| o.reachable && o.final_distance <= settings.reached_m)
+                .count() as f64
+                / outcomes.iter().filter(|o| o.reachable).count().max(1) as f64,
             within_precise: share(&|o| o.final_distance <= settings.precise_m),
             pose_within: (task == TaskKind::Pose).then(|| {
                 share(&|o| o.final_distance <= POSE_TARGET_M && o.final_rotation <= POSE_TARGET_RAD)
@@ -219,7 +248,11 @@ impl PlannerFigures {
                 .then(|| Stats::of(&collect(&|o| Some(o.final_rotation)))),
             time_to_reach_s: Stats::of(&collect(&|o| o.reached_at_s)),
             time_to_precise_s: Stats::of(&collect(&|o| o.precise_at_s)),
-            hold_error: Stats::of(&collect(&|o| o.hold_error)),
+            time_to_reach_all_s: (
+                rank_with_never(&arrivals, 0.5),
+                rank_with_never(&arrivals, 0.95),
+            ),
+            hold_error: Stats::of(&collect(&|o| Some(o.hold_error))),
             min_clearance: (task == TaskKind::Obstacle).then(|| Stats::of(&clearances)),
             entered_obstacle: clearances.iter().filter(|c| **c <= 0.0).count(),
             safety,
@@ -255,6 +288,11 @@ fn pct(share: f64) -> String {
     format!("{:.1}%", 100.0 * share)
 }
 
+/// A time (s), or "never" for a percentile that fell on episodes that never arrived.
+pub fn seconds_or_never(t: Option<f64>) -> String {
+    t.map_or_else(|| String::from("never"), |t| format!("{t:.2}"))
+}
+
 fn us(ns: u64) -> String {
     format!("{:.0}", ns as f64 / 1000.0)
 }
@@ -262,34 +300,36 @@ fn us(ns: u64) -> String {
 /// The main table: one row per planner (and the paper's row for reaching).
 pub fn main_table(task: TaskKind, rows: &[PlannerFigures]) -> String {
     let mut out = String::from(
-        "| planner | episodes | within 5 cm | within 2 cm | final error mean (cm) | std | p50 | p95 | max | time to 5 cm p50 (s) | hold error p50 / p95 / max (cm) | compute p50 / p99 (us) |\n\
-         |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "| planner | episodes | within 5 cm | within 2 cm | reachable goals: within 5 cm (of) | final error mean (cm) | std | p50 | p95 | max | time to 5 cm p50 / p95 (s) | hold error p50 / p95 / max (cm) | compute p50 / p99 (us) |\n\
+         |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     for r in rows {
         let e = &r.final_error;
         out.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.2} | {} / {} / {} ({} episodes) | {} / {} |\n",
+            "| {} | {} | {} | {} | {} ({}) | {} | {} | {} | {} | {} | {} / {} | {} / {} / {} | {} / {} |\n",
             r.label,
             r.episodes,
             pct(r.within_reached),
             pct(r.within_precise),
+            pct(r.within_reached_of_reachable),
+            r.reachable_episodes,
             cm(e.mean),
             cm(e.std),
             cm(e.p50),
             cm(e.p95),
             cm(e.max),
-            r.time_to_reach_s.p50,
+            seconds_or_never(r.time_to_reach_all_s.0),
+            seconds_or_never(r.time_to_reach_all_s.1),
             cm(r.hold_error.p50),
             cm(r.hold_error.p95),
             cm(r.hold_error.max),
-            r.hold_error.count,
             us(r.compute_ns.p50),
             us(r.compute_ns.p99),
         ));
     }
     if task == TaskKind::Reach {
         out.push_str(&format!(
-            "| paper (published; simulation, 1000 targets) | 1000 | 100% | - | {} | {} | - | - | - | - | - | under 2 ms |\n",
+            "| paper (published; simulation, 1000 targets) | 1000 | 100% | - | - | {} | {} | - | - | - | - | - | under 2 ms |\n",
             cm(PAPER_REACH_MEAN_M),
             cm(PAPER_REACH_STD_M)
         ));
@@ -399,7 +439,7 @@ pub fn detail_table(task: TaskKind, rows: &[PlannerFigures]) -> String {
     }
     if rows.iter().any(|r| r.push.is_some()) {
         out.push_str(
-            "\n\n| planner | pushed episodes | at the goal when pushed | recovered (within 5 cm within 2 s of the push's end, for good) | peak deviation p50 / max (cm) | time to recover p50 / max (s) |\n|---|---:|---:|---:|---:|---:|\n",
+            "\n\n| planner | pushed episodes | at the goal when pushed | of these recovered (within 5 cm within 2 s of the push's end, for good) | their peak deviation p50 / max (cm) | time to recover p50 / max (s) |\n|---|---:|---:|---:|---:|---:|\n",
         );
         for r in rows {
             if let Some(p) = &r.push {
@@ -424,6 +464,86 @@ pub fn detail_table(task: TaskKind, rows: &[PlannerFigures]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::judge::PushOutcome;
+
+    /// An outcome ending `final_cm` away, first within 5 cm at `reached_s`, with a hold
+    /// error of `hold_cm` and a push, if any.
+    fn outcome(
+        final_cm: f64,
+        reached_s: Option<f64>,
+        hold_cm: f64,
+        push: Option<PushOutcome>,
+    ) -> EpisodeOutcome {
+        let mut o = EpisodeOutcome::new(0, [0.5, 0.0, 0.4]);
+        o.final_distance = final_cm / 100.0;
+        o.reached_at_s = reached_s;
+        o.hold_error = hold_cm / 100.0;
+        o.push = push;
+        o
+    }
+
+    #[test]
+    fn shares_hold_errors_and_arrival_times_count_every_episode() {
+        let outcomes = [
+            outcome(0.5, Some(1.0), 0.6, None),
+            outcome(4.9, Some(1.5), 5.0, None),
+            outcome(5.1, Some(2.0), 9.0, None),
+            outcome(30.0, None, 31.0, None),
+        ];
+        let f = PlannerFigures::of(
+            PlannerKind::Network,
+            TaskKind::Reach,
+            &outcomes,
+            &EpisodeSettings::default(),
+        );
+        assert_eq!(f.within_reached, 0.5, "5.1 cm is not within 5 cm");
+        assert_eq!(f.within_precise, 0.25);
+        // The hold error of every episode, the one that never arrived included.
+        assert_eq!(f.hold_error.count, 4);
+        assert!((f.hold_error.max - 0.31).abs() < 1e-12);
+        assert!((f.hold_error.p50 - 0.05).abs() < 1e-12);
+        // Time to 5 cm: the median is an arrival, the 95th percentile falls on "never".
+        assert_eq!(f.time_to_reach_all_s, (Some(1.5), None));
+        assert_eq!(seconds_or_never(f.time_to_reach_all_s.1), "never");
+        assert_eq!(f.time_to_reach_s.count, 3);
+    }
+
+    #[test]
+    fn push_recovery_counts_the_episodes_at_the_goal_when_pushed() {
+        let push = |reached_before, recovered_after_s| {
+            Some(PushOutcome {
+                reached_before,
+                peak_deviation: 0.1,
+                recovered_after_s,
+            })
+        };
+        let outcomes = [
+            outcome(1.0, Some(1.0), 1.0, push(true, Some(0.4))),
+            outcome(1.0, Some(1.0), 1.0, push(true, None)),
+            // Not at the goal when pushed: not a recovery test, whatever happened after.
+            outcome(20.0, None, 20.0, push(false, None)),
+            outcome(1.0, Some(3.8), 1.0, push(false, Some(0.1))),
+        ];
+        let f = PlannerFigures::of(
+            PlannerKind::Network,
+            TaskKind::Reach,
+            &outcomes,
+            &EpisodeSettings::default(),
+        );
+        let p = f.push.expect("pushed episodes");
+        assert_eq!((p.episodes, p.reached_before), (4, 2));
+        assert_eq!(p.recovered, 0.5);
+        assert_eq!(p.time_to_recover_s.count, 1);
+        assert_eq!(p.time_to_recover_s.max, 0.4);
+        // None at the goal: nothing recovered, not a division by zero.
+        let f = PlannerFigures::of(
+            PlannerKind::Network,
+            TaskKind::Reach,
+            &outcomes[2..3],
+            &EpisodeSettings::default(),
+        );
+        assert_eq!(f.push.unwrap().recovered, 0.0);
+    }
 
     #[test]
     fn stats_take_nearest_rank_percentiles() {

@@ -15,7 +15,9 @@ use planner::goal::Goal;
 use planner::mpc::{MpcStep, Refusal};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
-use robot_model::{Data, Jacobian, Model, Pose, forward_kinematics, frame_jacobian, pose_error};
+use robot_model::Model;
+
+use crate::ik::InverseKinematics;
 use shm_schema::messages::{JOINTS, Plan, RobotState};
 use trajectory_qp::qp::QpSpec;
 
@@ -78,83 +80,6 @@ impl Default for FixedWeights {
             velocity: 8.0,
             acceleration: 0.0,
         }
-    }
-}
-
-/// Damped least-squares inverse kinematics of the flange, warm-started from the previous
-/// solution; joint positions kept inside the QP's knot limits.
-struct InverseKinematics {
-    data: Data,
-    jacobian: Jacobian,
-    q: Vec<f64>,
-    q_min: Vec<f64>,
-    q_max: Vec<f64>,
-}
-
-impl InverseKinematics {
-    const ITERATIONS: usize = 40;
-    const DAMPING: f64 = 1e-2;
-
-    fn new(model: &Model, spec: &QpSpec) -> Self {
-        let (q_min, q_max) = match &spec.knot_limits {
-            Some(l) => (l.q_min.clone(), l.q_max.clone()),
-            None => (
-                model.limits.iter().map(|l| l.lower).collect(),
-                model.limits.iter().map(|l| l.upper).collect(),
-            ),
-        };
-        Self {
-            data: Data::new(model),
-            jacobian: Jacobian::zeros(model.nv()),
-            q: Vec::new(),
-            q_min,
-            q_max,
-        }
-    }
-
-    /// The posture that puts the flange at `goal` (and its orientation, for a pose goal),
-    /// starting from the previous solution, or from `start` on the first call.
-    fn solve(&mut self, model: &Model, goal: &Goal, start: &[f64]) -> &[f64] {
-        if self.q.is_empty() {
-            self.q = start.to_vec();
-        }
-        let frame = model.tip_frame();
-        let desired = goal.orientation.map(|r| Pose::new(r, goal.position.into()));
-        for _ in 0..Self::ITERATIONS {
-            forward_kinematics(model, &mut self.data, &self.q);
-            frame_jacobian(model, &self.data, frame, &mut self.jacobian);
-            let current = self.data.frame_in_world[frame.0];
-            // The error and Jacobian rows: position only, or position and orientation (the
-            // pose error's angular part is in the flange's axes: turned into the world's).
-            let (error, rows): (Vec<f64>, usize) = match &desired {
-                None => {
-                    let e = nalgebra::Vector3::from(goal.position) - current.translation;
-                    (e.iter().copied().collect(), 3)
-                }
-                Some(d) => {
-                    let twist = pose_error(&current, d);
-                    let angular = current.rotation * twist.fixed_rows::<3>(3);
-                    let linear = d.translation - current.translation;
-                    (linear.iter().chain(angular.iter()).copied().collect(), 6)
-                }
-            };
-            let j = self.jacobian.rows(0, rows);
-            let e = nalgebra::DVector::from_vec(error);
-            if e.norm() < 1e-5 {
-                break;
-            }
-            let jjt =
-                j * j.transpose() + nalgebra::DMatrix::identity(rows, rows) * Self::DAMPING.powi(2);
-            let Some(y) = jjt.lu().solve(&e) else {
-                break;
-            };
-            let dq = j.transpose() * y;
-            let scale = (0.3 / dq.amax().max(1e-12)).min(1.0);
-            for (k, q) in self.q.iter_mut().enumerate() {
-                *q = (*q + scale * dq[k]).clamp(self.q_min[k], self.q_max[k]);
-            }
-        }
-        &self.q
     }
 }
 
@@ -236,9 +161,10 @@ impl EvalPlanner {
         self.step.last_solve()
     }
 
-    /// Starts an episode towards `goal` (`via`: the obstacle task's via point, used by the
-    /// expert); `seed` seeds the expert's random initial weights.
-    pub fn begin_episode(
+    /// Aims at `goal` from now on (at an episode's start, or when its goal moves; `via`:
+    /// the obstacle task's via point, used by the expert); `seed` seeds the expert's
+    /// random initial weights, and the fixed cost's inverse kinematics starts afresh.
+    pub fn set_goal(
         &mut self,
         goal: &Goal,
         via: Option<[f64; 3]>,
@@ -295,7 +221,7 @@ impl EvalPlanner {
             PlannerKind::Expert => {
                 let (solver, task) = (
                     self.expert.as_mut().expect("the expert has its solver"),
-                    self.task.as_mut().expect("begin_episode made the task"),
+                    self.task.as_mut().expect("set_goal made the task"),
                 );
                 // As in data generation: aim at the via point until the flange passes it.
                 let goal_position = task.reach.goal;

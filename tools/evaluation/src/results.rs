@@ -47,16 +47,20 @@ fn summary_row(name: &str, r: &PlannerFigures) -> String {
         || String::from("-"),
         |p| {
             format!(
-                "{} recovered, peak {} cm",
+                "{} of {} recovered, peak {} cm",
                 pct(p.recovered),
+                p.reached_before,
                 cm(p.peak_deviation.max)
             )
         },
     );
     format!(
-        "| {name} | {} | {} | {} | {} ± {} | {} | {} | {} | {} / {} | {} / {} |\n",
+        "| {name} | {} | {} | {} ({} of {}) | {} | {} ± {} | {} | {} | {} | {} / {} | {} / {} |\n",
         r.label,
         pct(r.within_reached),
+        pct(r.within_reached_of_reachable),
+        r.reachable_episodes,
+        r.episodes,
         pct(r.within_precise),
         cm(r.final_error.mean),
         cm(r.final_error.std),
@@ -70,95 +74,245 @@ fn summary_row(name: &str, r: &PlannerFigures) -> String {
     )
 }
 
-fn network<'a>(reports: &'a [(&str, EvalReport)], name: &str) -> Option<&'a PlannerFigures> {
-    reports
-        .iter()
-        .find(|(n, _)| *n == name)?
-        .1
+fn planner(report: &EvalReport, kind: PlannerKind) -> Option<(usize, &PlannerFigures)> {
+    report
         .planners
         .iter()
-        .find(|p| p.planner == PlannerKind::Network)
+        .enumerate()
+        .find(|(_, p)| p.planner == kind)
 }
 
-/// The issue's targets for the network, each with the measured figure.
-fn targets(reports: &[(&str, EvalReport)]) -> String {
-    let mut out = String::from("| target | measured (QPNet + QP) | |\n|---|---|---|\n");
-    let mut row = |target: &str, measured: String, reached: bool| {
-        out.push_str(&format!("| {target} | {measured} | {} |\n", mark(reached)));
-    };
-    if let Some(r) = network(reports, "reach") {
-        row(
-            "reaching: mean final error under 2 cm (paper: 8 cm)",
-            format!("{} cm", cm(r.final_error.mean)),
-            r.final_error.mean < 0.02,
-        );
-        row(
-            "reaching: 100% within 5 cm",
-            pct(r.within_reached),
-            r.within_reached >= 1.0,
-        );
-        row(
-            "reaching: hold error under 1 cm (p95 over the episodes that came within 2 cm)",
-            format!(
-                "{} cm ({} episodes)",
-                cm(r.hold_error.p95),
-                r.hold_error.count
-            ),
-            r.hold_error.count > 0 && r.hold_error.p95 < 0.01,
-        );
-    }
-    if let Some(r) = network(reports, "reach-wide") {
-        row(
-            "reaching beyond the training region: 100% within 5 cm",
-            format!(
-                "{}, mean {} cm",
-                pct(r.within_reached),
-                cm(r.final_error.mean)
-            ),
-            r.within_reached >= 1.0,
-        );
-    }
-    if let Some(r) = network(reports, "pose") {
-        let rot = r.final_rotation.unwrap_or_default();
-        row(
-            "6D pose: under 2 cm and 0.05 rad (means)",
-            format!("{} cm, {:.3} rad", cm(r.final_error.mean), rot.mean),
-            r.final_error.mean < 0.02 && rot.mean < 0.05,
-        );
-    }
-    if let Some(r) = network(reports, "obstacle") {
-        let contacts = r.safety.contact_steps[contact::OBSTACLE];
-        row(
-            "obstacle: 0 contacts with the obstacle",
-            format!(
-                "{contacts} contact steps, {} episodes entered the sphere",
-                r.entered_obstacle
-            ),
-            contacts == 0,
-        );
-        row(
-            "obstacle: at least 95% within 5 cm",
-            pct(r.within_reached),
-            r.within_reached >= 0.95,
-        );
-    }
-    for name in ["reach-pushes", "pose-pushes"] {
-        if let Some(r) = network(reports, name)
-            && let Some(p) = &r.push
-        {
-            row(
-                &format!("{name}: 100% recovered with 0 limit violations"),
-                format!(
-                    "{} recovered, {} joint-limit steps, {} velocity-limit steps",
-                    pct(p.recovered),
-                    r.safety.joint_limit_steps,
-                    r.safety.velocity_limit_steps
-                ),
-                p.recovered >= 1.0
-                    && r.safety.joint_limit_steps == 0
-                    && r.safety.velocity_limit_steps == 0,
-            );
+/// A figure of the targets table: how it reads from a planner's figures, and whether
+/// larger is better.
+struct Figure {
+    name: &'static str,
+    read: fn(&PlannerFigures) -> Option<f64>,
+    unit: Unit,
+    network_target: f64,
+    expert_target: Option<f64>,
+    /// The task's main figure: the network must also be ahead of the fixed cost on it.
+    main: bool,
+}
+
+/// What a figure counts.
+#[derive(Clone, Copy, PartialEq)]
+enum Unit {
+    /// A share of episodes (0..1): shown in per cent, compared with the expert in points,
+    /// judged at least its target.
+    Share,
+    /// A distance (m): shown in cm, judged at most its target.
+    Distance,
+    /// A count of steps, judged at most its target.
+    Count,
+}
+
+impl Unit {
+    fn show(self, v: f64) -> String {
+        match self {
+            Unit::Share => pct(v),
+            Unit::Distance => format!("{} cm", cm(v)),
+            Unit::Count => format!("{v:.0}"),
         }
+    }
+
+    fn meets(self, v: f64, target: f64) -> bool {
+        match self {
+            Unit::Share => v >= target - 1e-12,
+            Unit::Distance | Unit::Count => v <= target + 1e-12,
+        }
+    }
+
+    fn bound(self) -> &'static str {
+        match self {
+            Unit::Share => "at least",
+            Unit::Distance | Unit::Count => "at most",
+        }
+    }
+}
+
+/// How far the network may be behind the expert on a share, on the same episodes.
+pub const EXPERT_GAP_POINTS: f64 = 2.0;
+
+/// Within 5 cm, over the episodes whose goal some posture holds with every margin kept
+/// (`reachable`): a goal no posture can hold measures the goal sampler, not a planner.
+fn within(r: &PlannerFigures) -> Option<f64> {
+    Some(r.within_reached_of_reachable)
+}
+fn recovered(r: &PlannerFigures) -> Option<f64> {
+    r.push.as_ref().map(|p| p.recovered)
+}
+fn pose_within(r: &PlannerFigures) -> Option<f64> {
+    r.pose_within
+}
+
+/// The figures issue 29 sets targets for, per evaluation.
+fn figures_of(name: &str) -> Vec<Figure> {
+    let share = |name, read, network_target, expert_target, main| Figure {
+        name,
+        read,
+        unit: Unit::Share,
+        network_target,
+        expert_target,
+        main,
+    };
+    match name {
+        "reach" => vec![
+            share(
+                "within 5 cm (reachable goals)",
+                within,
+                0.995,
+                Some(0.99),
+                true,
+            ),
+            Figure {
+                name: "final error mean",
+                read: |r| Some(r.final_error.mean),
+                unit: Unit::Distance,
+                network_target: 0.005,
+                expert_target: None,
+                main: false,
+            },
+            Figure {
+                name: "hold error p95 (last 2 s, every episode)",
+                read: |r| Some(r.hold_error.p95),
+                unit: Unit::Distance,
+                network_target: 0.01,
+                expert_target: Some(0.01),
+                main: false,
+            },
+        ],
+        "reach-wide" => vec![share(
+            "within 5 cm (reachable goals)",
+            within,
+            0.97,
+            Some(0.99),
+            true,
+        )],
+        "reach-pushes" => vec![share(
+            "recovered (of the episodes at the goal when pushed)",
+            recovered,
+            0.90,
+            Some(0.95),
+            true,
+        )],
+        "reach-moving" => vec![share(
+            "within 5 cm of the moved goal (reachable goals)",
+            within,
+            0.95,
+            None,
+            true,
+        )],
+        "pose" => vec![share(
+            "within 2 cm and 0.05 rad",
+            pose_within,
+            0.95,
+            None,
+            true,
+        )],
+        "pose-pushes" => vec![share(
+            "within 2 cm and 0.05 rad",
+            pose_within,
+            0.85,
+            None,
+            true,
+        )],
+        "obstacle" => vec![
+            share(
+                "within 5 cm (reachable goals)",
+                within,
+                0.95,
+                Some(0.99),
+                true,
+            ),
+            Figure {
+                name: "obstacle contact steps",
+                read: |r| Some(r.safety.contact_steps[contact::OBSTACLE] as f64),
+                unit: Unit::Count,
+                network_target: 0.0,
+                expert_target: Some(0.0),
+                main: false,
+            },
+        ],
+        _ => Vec::new(),
+    }
+}
+
+/// The issue's targets: per evaluation and figure, the network (on all the episodes and
+/// on the expert's), the expert and the fixed cost, each judged.
+fn targets(reports: &[(&str, EvalReport)]) -> String {
+    let mut out = format!(
+        "Judged per episode over every episode of the report seed. The network's figure          must meet its target; on shares it must also be at most {EXPERT_GAP_POINTS} points          behind the expert on the same episodes (the expert runs the first episodes only:          the network's figure on those is beside it), and on each task's main figure          ahead of the fixed cost. The expert's own targets are judged on its episodes. \
+         \"Reachable goals\": the episodes whose goal some posture inside the knot limits \
+         holds (flange within 1 cm) with every link keeping the planner's margins from the \
+         table, the floor, the base and the obstacle (`evaluation::reachable`); the main \
+         tables give every figure over all episodes as well.\n\n\
+         | evaluation | figure | network target | QPNet + QP | QPNet + QP on the expert's episodes | bi-level expert (target) | fixed QP cost | network: target / vs expert / vs fixed |\n\
+         |---|---|---:|---:|---:|---:|---:|---|\n"
+    );
+    for (name, report) in reports {
+        let Some((net_index, net)) = planner(report, PlannerKind::Network) else {
+            continue;
+        };
+        let task = planner::goal::TaskKind::parse(report.task).expect("a task's own name");
+        let expert = planner(report, PlannerKind::Expert).map(|(_, e)| e);
+        let fixed = planner(report, PlannerKind::Fixed).map(|(_, f)| f);
+        // The network on the expert's episodes (the first ones).
+        let net_on_expert = expert.map(|e| {
+            let outcomes = &report.outcomes[net_index];
+            PlannerFigures::of(
+                PlannerKind::Network,
+                task,
+                &outcomes[..e.episodes.min(outcomes.len())],
+                &report.settings,
+            )
+        });
+        for f in figures_of(name) {
+            let Some(value) = (f.read)(net) else { continue };
+            let u = f.unit;
+            let on_expert = net_on_expert.as_ref().and_then(|n| (f.read)(n));
+            let expert_value = expert.and_then(|e| (f.read)(e));
+            let vs_expert = match (on_expert, expert_value) {
+                (Some(n), Some(e)) if u == Unit::Share => {
+                    mark(100.0 * (e - n) <= EXPERT_GAP_POINTS + 1e-9).to_string()
+                }
+                _ => String::from("-"),
+            };
+            let fixed_value = fixed.and_then(|x| (f.read)(x));
+            let vs_fixed = match fixed_value {
+                Some(x) if f.main => mark(match u {
+                    Unit::Share => value > x,
+                    Unit::Distance | Unit::Count => value < x,
+                })
+                .to_string(),
+                _ => String::from("-"),
+            };
+            out.push_str(&format!(
+                "| {name} | {} | {} {} | {} | {} | {} | {} | {} / {vs_expert} / {vs_fixed} |\n",
+                f.name,
+                u.bound(),
+                u.show(f.network_target),
+                u.show(value),
+                on_expert.map_or_else(|| String::from("-"), |v| u.show(v)),
+                match (expert_value, f.expert_target) {
+                    (Some(v), Some(t)) => format!(
+                        "{} ({} {}: {})",
+                        u.show(v),
+                        u.bound(),
+                        u.show(t),
+                        mark(u.meets(v, t))
+                    ),
+                    (Some(v), None) => u.show(v),
+                    _ => String::from("-"),
+                },
+                fixed_value.map_or_else(|| String::from("-"), |v| u.show(v)),
+                mark(u.meets(value, f.network_target)),
+            ));
+        }
+        out.push_str(&format!(
+            "| {name} | planner compute p99 | at most 1000 us | {} us | - | - | - | {} / - / - |\n",
+            net.compute_ns.p99 / 1000,
+            mark(net.compute_ns.p99 < 1_000_000)
+        ));
     }
     out
 }
@@ -257,6 +411,30 @@ fn safety_targets(reports: &[(&str, EvalReport)], bound: AccelerationBound) -> S
     out
 }
 
+/// Each planner's figures over the reach and reach-wide episodes together (the paper's
+/// 1000 targets mix both regions).
+fn pooled_reach(reports: &[(&str, EvalReport)]) -> Vec<PlannerFigures> {
+    let find = |name: &str| reports.iter().find(|(n, _)| *n == name).map(|(_, r)| r);
+    let (Some(training), Some(wide)) = (find("reach"), find("reach-wide")) else {
+        return Vec::new();
+    };
+    training
+        .planners
+        .iter()
+        .zip(&training.outcomes)
+        .filter_map(|(p, outcomes)| {
+            let (i, _) = planner(wide, p.planner)?;
+            let both: Vec<_> = outcomes.iter().chain(&wide.outcomes[i]).cloned().collect();
+            Some(PlannerFigures::of(
+                p.planner,
+                planner::goal::TaskKind::Reach,
+                &both,
+                &training.settings,
+            ))
+        })
+        .collect()
+}
+
 /// RESULTS.md for `reports` (name, report), whose figures are in `figures_dir`.
 pub fn results_markdown(
     command: &str,
@@ -276,18 +454,31 @@ pub fn results_markdown(
          rest, goal, push). Compute times are per planner step with two episodes running \
          at once on the two cores.\n\n\
          ## The paper's table\n\n\
-         | evaluation | planner | within 5 cm | within 2 cm | final error mean ± std (cm) | hold error p95 (cm) | task figure | push recovery | joint-limit / contact steps | compute p50 / p99 (us) |\n\
-         |---|---|---:|---:|---:|---:|---|---|---:|---:|\n"
+         | evaluation | planner | within 5 cm | reachable goals: within 5 cm | within 2 cm | final error mean ± std (cm) | hold error p95 (cm) | task figure | push recovery (at the goal when pushed) | joint-limit / contact steps | compute p50 / p99 (us) |\n\
+         |---|---|---:|---:|---:|---:|---:|---|---|---:|---:|\n"
     );
     for (name, report) in reports {
         for r in &report.planners {
             text.push_str(&summary_row(name, r));
         }
     }
+    for r in pooled_reach(reports) {
+        text.push_str(&summary_row("reach + reach-wide, pooled", &r));
+    }
     text.push_str(&format!(
-        "| reach | paper (published; simulation, 1000 targets incl. outside the training region) | 100% | - | {} ± {} | - | - | every push recovered | - | under 2 ms |\n\n",
+        "| reach | paper (published; simulation, 1000 targets incl. outside the training region) | 100% | - | - | {} ± {} | - | - | every push recovered | - | under 2 ms |\n\n\
+         The paper's 1000 reaching targets include goals outside its training region and it \
+         does not say how many: the pooled rows put the training-region and the wide \
+         episodes together in equal numbers, as one reading of its row. What each planner \
+         is given: the network the measured state and the goal (with the sphere, on the \
+         obstacle task); the expert the same and a bi-level optimisation of several ms per \
+         plan, and on the obstacle task a via point {} cm above the sphere that it aims at \
+         until the flange passes it (data generation's help, which the network is not \
+         given); the fixed cost a posture from inverse kinematics for the goal (it does not \
+         know the sphere). All plan through the same QP, rows and checks.\n\n",
         cm(PAPER_REACH_MEAN_M),
-        cm(PAPER_REACH_STD_M)
+        cm(PAPER_REACH_STD_M),
+        cm(learning::datagen::FLANGE_CLEARANCE_M),
     ));
     text.push_str("## The targets\n\n");
     text.push_str(&targets(reports));

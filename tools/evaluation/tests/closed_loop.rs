@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use evaluation::closed_loop::{Episode, EpisodeSettings, run_episode};
-use evaluation::episodes::draw_episodes;
+use evaluation::episodes::{EpisodeExtras, draw_episodes};
 use evaluation::eval::{EvalPlan, EvalSetup, evaluate, run_planner};
 use evaluation::planners::{EvalPlanner, FixedWeights, PlannerKind};
 use indicatif::ProgressBar;
@@ -48,7 +48,7 @@ fn episodes(
         region,
         count,
         seed,
-        false,
+        EpisodeExtras::default(),
         &setup.robot,
         &setup.surfaces,
     )
@@ -126,6 +126,7 @@ fn expert_targets_runs_the_expert_on_the_first_episodes_only() {
         expert_targets: Some(1),
         seed: 3,
         pushes: false,
+        moving: false,
         model: network(TaskKind::Reach),
         rate_hz: 5.0,
         seconds: 0.4,
@@ -175,7 +176,7 @@ fn the_expert_reaches_its_goal_in_the_closed_loop_and_holds_there() {
         );
         let reached = o.precise_at_s.expect("came within 2 cm");
         assert!(reached < 4.0);
-        assert!(o.hold_error.unwrap() < 0.05);
+        assert!(o.hold_error < 0.05, "{}", o.hold_error);
         assert_eq!(o.safety.contact_steps_total(), 0);
         assert_eq!(o.safety.joint_limit_steps, 0);
     }
@@ -260,4 +261,98 @@ fn wide_goals_lie_beyond_the_training_region_and_inside_the_planners_workspace()
             assert!(setup.surfaces.is_clear(&p.into()));
         }
     }
+}
+
+/// A few episodes of the committed network in the closed loop, from a seed nothing was
+/// tuned or reported on (41), at the planner's rate.
+fn network_episodes(moving: bool) -> evaluation::eval::EvalReport {
+    let setup = setup();
+    let plan = EvalPlan {
+        task: TaskKind::Reach,
+        region: GoalRegion::Training,
+        targets: 8,
+        expert_targets: None,
+        seed: 41,
+        pushes: false,
+        moving,
+        model: network(TaskKind::Reach),
+        rate_hz: 50.0,
+        seconds: 6.0,
+        planners: vec![PlannerKind::Network],
+        vision: None,
+    };
+    evaluate(&setup, &plan).unwrap()
+}
+
+#[test]
+fn the_network_reaches_its_goals_in_the_closed_loop() {
+    // Measured (release, 2026-12-21, models/qpnet-reach.safetensors): 8 of 8 within 5 cm,
+    // final error mean 1.19 cm, max 3.30 cm. A worse network loses an episode or the mean.
+    let report = network_episodes(false);
+    let f = &report.planners[0];
+    assert_eq!(f.episodes, 8);
+    assert!(f.within_reached >= 7.0 / 8.0, "{:.3}", f.within_reached);
+    assert!(f.final_error.mean < 0.025, "{:.4} m", f.final_error.mean);
+    assert_eq!(f.safety.contact_steps.iter().sum::<u64>(), 0);
+    assert_eq!(
+        f.safety.joint_limit_steps + f.safety.velocity_limit_steps,
+        0
+    );
+}
+
+#[test]
+fn the_network_follows_a_goal_that_moves_while_the_arm_moves() {
+    // Measured as above with the goal moving once at 0.5-2 s: 8 of 8 within 5 cm of the
+    // moved goal, mean 0.30 cm.
+    let report = network_episodes(true);
+    let setup = setup();
+    let drawn = draw_episodes(
+        TaskKind::Reach,
+        GoalRegion::Training,
+        8,
+        41,
+        EpisodeExtras {
+            pushes: false,
+            moving: true,
+        },
+        &setup.robot,
+        &setup.surfaces,
+    );
+    for (o, e) in report.outcomes[0].iter().zip(&drawn) {
+        // Judged on the second goal: the episode's record names it, not the first.
+        let moved = e.goal_move.as_ref().expect("every episode's goal moves");
+        assert_eq!(o.goal, moved.goal_position, "episode {}", o.index);
+        assert_ne!(o.goal, e.goal_position, "episode {}", o.index);
+        assert!(o.reached_at_s.is_some(), "episode {}", o.index);
+    }
+    let f = &report.planners[0];
+    assert!(f.within_reached >= 7.0 / 8.0, "{:.3}", f.within_reached);
+    assert!(f.final_error.mean < 0.02, "{:.4} m", f.final_error.mean);
+}
+
+#[test]
+fn a_goal_is_reachable_when_a_posture_holds_it_with_every_margin_kept() {
+    let setup = setup();
+    let mut search = evaluation::reachable::Reachability::new(&setup).unwrap();
+    let start = learning::datagen::Q_NOMINAL;
+    let mut holds = |position: [f64; 3]| {
+        search.holding_posture(
+            &setup.robot,
+            &planner::goal::Goal::reach(position),
+            &start,
+            5,
+        )
+    };
+    // In front of the arm, above the table: held, and the posture puts the flange there.
+    let q = holds([0.55, 0.1, 0.45]).expect("a goal in the middle of the workspace");
+    let mut data = robot_model::Data::new(&setup.robot);
+    robot_model::forward_kinematics(&setup.robot, &mut data, &q);
+    let flange = data.frame_in_world[setup.robot.tip_frame().0].translation;
+    assert!((flange - nalgebra::Vector3::new(0.55, 0.1, 0.45)).norm() <= 0.01);
+    // Beyond the arm's reach, and on the table top (inside the margin): no posture.
+    assert_eq!(holds([1.6, 0.0, 0.5]), None);
+    assert_eq!(holds([0.65, 0.0, 0.27]), None);
+    // Beside the table, below its top: the goal of episode 12 of seed 2026, which every
+    // planner missed (6.6-8.1 cm); no start of the search finds a posture either.
+    assert_eq!(holds([0.376, -0.555, 0.244]), None);
 }

@@ -80,6 +80,7 @@ fn run_wrong_cost(
         goal_position: goal.position,
         via: None,
         push: None,
+        goal_move: None,
     };
     let settings = EpisodeSettings {
         seconds,
