@@ -110,8 +110,10 @@ pub struct PlannerFigures {
     /// Time to 5 cm at the median and the 95th percentile over every episode, those that
     /// never came within 5 cm counted as never (None) (s).
     pub time_to_reach_all_s: (Option<f64>, Option<f64>),
-    /// Largest distance over the episode's last `hold_window_s`, over every episode (m).
+    /// Largest distance over the episode's last `hold_window_s`, over every episode (m),
+    /// and over the episodes whose goal some posture holds (`reachable`).
     pub hold_error: Stats,
+    pub hold_error_reachable: Stats,
     /// Obstacle task: the smallest clearance per episode (m), the episodes in which a
     /// watched frame entered the sphere, and MuJoCo's contact steps with it.
     pub min_clearance: Option<Stats>,
@@ -253,6 +255,7 @@ impl PlannerFigures {
                 rank_with_never(&arrivals, 0.95),
             ),
             hold_error: Stats::of(&collect(&|o| Some(o.hold_error))),
+            hold_error_reachable: Stats::of(&collect(&|o| o.reachable.then_some(o.hold_error))),
             min_clearance: (task == TaskKind::Obstacle).then(|| Stats::of(&clearances)),
             entered_obstacle: clearances.iter().filter(|c| **c <= 0.0).count(),
             safety,
@@ -484,12 +487,14 @@ mod tests {
 
     #[test]
     fn shares_hold_errors_and_arrival_times_count_every_episode() {
-        let outcomes = [
+        let mut outcomes = [
             outcome(0.5, Some(1.0), 0.6, None),
             outcome(4.9, Some(1.5), 5.0, None),
             outcome(5.1, Some(2.0), 9.0, None),
             outcome(30.0, None, 31.0, None),
         ];
+        // No posture holds the last goal.
+        outcomes[3].reachable = false;
         let f = PlannerFigures::of(
             PlannerKind::Network,
             TaskKind::Reach,
@@ -506,6 +511,11 @@ mod tests {
         assert_eq!(f.time_to_reach_all_s, (Some(1.5), None));
         assert_eq!(seconds_or_never(f.time_to_reach_all_s.1), "never");
         assert_eq!(f.time_to_reach_s.count, 3);
+        // Over the goals some posture holds: 2 of 3 within 5 cm, the worst hold 9 cm.
+        assert_eq!(f.reachable_episodes, 3);
+        assert!((f.within_reached_of_reachable - 2.0 / 3.0).abs() < 1e-12);
+        assert_eq!(f.hold_error_reachable.count, 3);
+        assert!((f.hold_error_reachable.max - 0.09).abs() < 1e-12);
     }
 
     #[test]

@@ -173,8 +173,8 @@ fn figures_of(name: &str) -> Vec<Figure> {
                 main: false,
             },
             Figure {
-                name: "hold error p95 (last 2 s, every episode)",
-                read: |r| Some(r.hold_error.p95),
+                name: "hold error p95 (last 2 s of every episode, reachable goals)",
+                read: |r| Some(r.hold_error_reachable.p95),
                 unit: Unit::Distance,
                 network_target: 0.01,
                 expert_target: Some(0.01),
@@ -241,7 +241,11 @@ fn figures_of(name: &str) -> Vec<Figure> {
 /// on the expert's), the expert and the fixed cost, each judged.
 fn targets(reports: &[(&str, EvalReport)]) -> String {
     let mut out = format!(
-        "Judged per episode over every episode of the report seed. The network's figure          must meet its target; on shares it must also be at most {EXPERT_GAP_POINTS} points          behind the expert on the same episodes (the expert runs the first episodes only:          the network's figure on those is beside it), and on each task's main figure          ahead of the fixed cost. The expert's own targets are judged on its episodes. \
+        "Judged per episode over every episode of the report seed. The network's figure \
+         must meet its target; on shares it must also be at most {EXPERT_GAP_POINTS} points \
+         behind the expert on the same episodes (the expert runs the first episodes only: \
+         the network's figure on those is beside it), and on each task's main figure \
+         ahead of the fixed cost. The expert's own targets are judged on its episodes. \
          \"Reachable goals\": the episodes whose goal some posture inside the knot limits \
          holds (flange within 1 cm) with every link keeping the planner's margins from the \
          table, the floor, the base and the obstacle (`evaluation::reachable`); the main \
