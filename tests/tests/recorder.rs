@@ -245,6 +245,14 @@ fn every_channel_is_recorded_with_its_schema_and_a_killed_recorder_leaves_a_read
     let (seen, end) = recorded_states(&path);
     assert_eq!(end.cut_off, None);
     assert_eq!(seen.last().map(|s| s.seq), Some(450));
+    // The same file cut where its summary starts ends on a record's boundary, as a recorder
+    // killed just after a flush leaves it: every message reads, and it is still cut off.
+    let footer = mcap::read::footer(&bytes).unwrap();
+    let cut = dir.path("cut.mcap");
+    std::fs::write(&cut, &bytes[..footer.summary_start as usize]).unwrap();
+    let (cut_seen, cut_end) = recorded_states(&cut);
+    assert_eq!(cut_seen.len(), seen.len());
+    assert!(cut_end.cut_off.is_some(), "{cut_end:?}");
 
     // The first file's views: the link frames and joint states of a recorded state.
     let model = Model::from_urdf_file(asset("iiwa14.urdf")).unwrap();

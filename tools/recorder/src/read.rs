@@ -38,8 +38,9 @@ pub struct Recorded<'a> {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ReadEnd {
     pub messages: u64,
-    /// The file ended where a recording ends (summary and footer); `None`, or why it stops
-    /// where it does (a cut-off recording).
+    /// `None`: the file ended where a finished recording ends (its footer); otherwise why
+    /// it stops where it does (a cut-off recording: an error mid-record, or whole records
+    /// and no footer).
     pub cut_off: Option<String>,
     /// The visitor asked to stop before the end.
     pub stopped: bool,
@@ -95,7 +96,43 @@ pub fn for_each_message(
             }
         }
     }
+    // The reader ends without an error where the file ends on a record's boundary, footer
+    // or not: a recorder killed just after a flush leaves such a file. Only a footer says
+    // the recording was finished.
+    if end.cut_off.is_none() && !end.stopped && !ends_with_footer(path)? {
+        end.cut_off = Some(
+            "the file ends after a whole record, without the footer of a finished recording".into(),
+        );
+    }
     Ok(end)
+}
+
+/// The MCAP magic that opens and closes a recording.
+const MAGIC: [u8; 8] = *b"\x89MCAP0\r\n";
+/// A footer record: opcode, length (20) and its 20 bytes, before the closing magic.
+const FOOTER_RECORD_LEN: u64 = 1 + 8 + 20;
+const FOOTER_OPCODE: u8 = 0x02;
+
+/// Whether the file at `path` ends with a footer record and the closing magic.
+fn ends_with_footer(path: &Path) -> Result<bool, ReadError> {
+    use std::io::{Read, Seek, SeekFrom};
+    let open_error = |source| ReadError::Open {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut file = File::open(path).map_err(open_error)?;
+    let len = file.metadata().map_err(open_error)?.len();
+    let tail_len = FOOTER_RECORD_LEN + MAGIC.len() as u64;
+    if len < MAGIC.len() as u64 + tail_len {
+        return Ok(false);
+    }
+    let mut tail = [0u8; (FOOTER_RECORD_LEN as usize) + 8];
+    file.seek(SeekFrom::End(-(tail_len as i64)))
+        .map_err(open_error)?;
+    file.read_exact(&mut tail).map_err(open_error)?;
+    Ok(tail[0] == FOOTER_OPCODE
+        && tail[1..9] == 20u64.to_le_bytes()
+        && tail[FOOTER_RECORD_LEN as usize..] == MAGIC)
 }
 
 /// Per topic: schema name, message encoding and message count.
