@@ -220,6 +220,11 @@ pub struct PoseSettings {
 }
 
 impl PlannerConfig {
+    /// The turn from the cube's orientation to the flange's desired one (pose task).
+    pub fn pose_offset(&self) -> nalgebra::Matrix3<f64> {
+        robot_model::Pose::from_xyz_rpy([0.0; 3], self.pose.offset_rpy).rotation
+    }
+
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self, ConfigError> {
         let path = path.as_ref();
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {

@@ -4,6 +4,7 @@
 //! bi-level problem, data sets, training) is the `learning` crate; nothing here links a
 //! training framework.
 //!
+//! - [`cli`]: the process's command line and the settings it makes of it.
 //! - [`config`]: the planner process's settings (`assets/planner.toml`).
 //! - [`goal`]: the three tasks (reach, obstacle, pose), their goals and how a goal is
 //!   written into the network's input.
@@ -18,6 +19,7 @@
 //! - [`safety`]: the hard Cartesian rows of every plan (table, floor, obstacles, the
 //!   links' own pairs) and the QP with them ([`safety::SafeQp`]).
 
+pub mod cli;
 pub mod config;
 pub mod goal;
 pub mod input;

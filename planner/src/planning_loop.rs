@@ -288,7 +288,7 @@ impl PlanningLoop {
             step,
             ports,
             task: config.task,
-            pose_offset: robot_model::Pose::from_xyz_rpy([0.0; 3], config.pose.offset_rpy).rotation,
+            pose_offset: config.pose_offset(),
             budget_ns: config.budget_ns(),
             max_state_age_ns: (config.limits.max_state_age_ms * 1e6) as u64,
             max_goal_age_ns: (config.limits.max_measurement_age_ms * 1e6) as u64,

@@ -49,6 +49,9 @@ pub enum Interpolation {
 struct ScenarioFile {
     /// Simulated seconds after which the plant stops; absent: runs until stopped.
     duration_s: Option<f64>,
+    /// The planner task the scenario is written for (`reach`, `obstacle`, `pose`): the
+    /// supervisor starts the planner with it. The plant does not use it.
+    task: Option<String>,
     #[serde(default)]
     seed: u64,
     #[serde(default)]
@@ -157,6 +160,15 @@ pub struct RandomTargets {
     pub region_max: [f64; 3],
 }
 
+/// The part of a scenario the supervisor carries out ([`Scenario::directions_from_file`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SupervisorDirections {
+    /// In time order.
+    pub faults: Vec<FaultEntry>,
+    /// The planner task the scenario is written for, as the file names it.
+    pub task: Option<String>,
+}
+
 /// A loaded, checked scenario.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scenario {
@@ -170,6 +182,8 @@ pub struct Scenario {
     pub pushes: Vec<Push>,
     /// Sorted by time.
     pub faults: Vec<FaultEntry>,
+    /// The planner task it is written for, as the file names it (see [`ScenarioFile`]).
+    pub task: Option<String>,
 }
 
 impl Scenario {
@@ -188,6 +202,7 @@ impl Scenario {
             obstacle: None,
             pushes: Vec::new(),
             faults: Vec::new(),
+            task: None,
         }
     }
 
@@ -341,12 +356,14 @@ impl Scenario {
             obstacle: file.obstacle,
             pushes: file.push,
             faults,
+            task: file.task,
         })
     }
 
-    /// Only the faults of a scenario file, checked, in time order (for the supervisor,
-    /// which injects them; the plant checks the rest of the file when it starts).
-    pub fn faults_from_file(path: &Path) -> Result<Vec<FaultEntry>, ScenarioError> {
+    /// What the supervisor reads of a scenario file: its faults, checked, in time order
+    /// (the supervisor injects them), and the planner task it names. The plant checks the
+    /// rest of the file when it starts.
+    pub fn directions_from_file(path: &Path) -> Result<SupervisorDirections, ScenarioError> {
         let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
             path: path.to_path_buf(),
             source,
@@ -355,7 +372,10 @@ impl Scenario {
             path: path.to_path_buf(),
             message: e.to_string(),
         })?;
-        check_faults(file.fault, path)
+        Ok(SupervisorDirections {
+            faults: check_faults(file.fault, path)?,
+            task: file.task,
+        })
     }
 
     /// The scene with this scenario's obstacle (if any) put in.

@@ -28,7 +28,7 @@ pub use kinematics::{
     forward_kinematics, frame_jacobian, frame_linear_velocity_dq, frame_velocity,
 };
 pub use model::{Body, Collision, Data, Frame, FrameId, JointLimits, Model, Shape};
-pub use pose::{Pose, Twist, pose_error, se3_exp, se3_log, se3_log_jacobian};
+pub use pose::{Pose, Twist, pose_error, rotation_angle, se3_exp, se3_log, se3_log_jacobian};
 
 /// A 6 x nv Jacobian, rows `[linear; angular]`.
 pub type Jacobian = nalgebra::Matrix6xX<f64>;

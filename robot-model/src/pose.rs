@@ -102,6 +102,12 @@ fn so3_log(r: &Matrix3<f64>) -> Vector3<f64> {
     v * (angle / s)
 }
 
+/// The angle (rad, in [0, pi]) of the rotation that turns `desired` into `actual`: how far
+/// an orientation is from the one asked for, whichever the axis.
+pub fn rotation_angle(desired: &Matrix3<f64>, actual: &Matrix3<f64>) -> f64 {
+    so3_log(&(desired.transpose() * actual)).norm()
+}
+
 /// The SE(3) logarithm: the twist `[v; w]` that, applied for unit time, moves the identity
 /// to `pose` (`se3_exp(se3_log(T)) == T`).
 pub fn se3_log(pose: &Pose) -> Twist {
@@ -217,6 +223,30 @@ mod tests {
             let back = se3_log(&pose);
             assert!((back - t).abs().max() < 1e-9, "{t:?} -> {back:?}");
             assert!(close(&se3_exp(&back), &pose, 1e-12));
+        }
+    }
+
+    #[test]
+    fn rotation_angle_is_the_turn_between_two_orientations_whatever_its_axis() {
+        let a = Pose::from_xyz_rpy([0.0; 3], [0.3, -0.2, 1.0]).rotation;
+        assert!(rotation_angle(&a, &a) < 1e-12);
+        for (axis, angle) in [
+            (Vector3::x(), 0.05),
+            (Vector3::new(1.0, -2.0, 0.5).normalize(), 1.3),
+            (Vector3::z(), std::f64::consts::PI - 1e-6),
+        ] {
+            let turn = se3_exp(&Twist::new(
+                0.0,
+                0.0,
+                0.0,
+                axis.x * angle,
+                axis.y * angle,
+                axis.z * angle,
+            ))
+            .rotation;
+            let b = a * turn;
+            assert!((rotation_angle(&a, &b) - angle).abs() < 1e-9, "{angle}");
+            assert!((rotation_angle(&b, &a) - angle).abs() < 1e-9, "{angle}");
         }
     }
 

@@ -1,8 +1,10 @@
 //! The planner with plant-sim and rt-controller, all in lockstep as separate processes: the
 //! arm reaches a motion-capture target within the error the same network reaches offline
 //! (its QPNet + QP rolled out on the QP's own dynamics from the same start), every plan
-//! respects the acceleration limits, a moving target is followed, and a goal outside the
-//! workspace is refused, counted and survived.
+//! respects the acceleration limits, a moving target is followed, a goal outside the
+//! workspace is refused, counted and survived, and the committed obstacle and pose
+//! scenarios (the planner of each one's task, at the stack's 50 Hz) reach every target
+//! without a contact.
 //!
 //! The planner runs at 4 Hz of simulated time, so that each plan starts where the previous
 //! one ends (a horizon of 5 x 0.05 s), as in the offline rollout. The controller waits at
@@ -75,8 +77,27 @@ struct Run {
     controller_summary: serde_json::Value,
 }
 
-/// Runs the three processes in lockstep on `scenario` for `steps` plant steps.
+/// Runs the three processes in lockstep on `scenario` for `steps` plant steps, the planner
+/// with the reaching network at 4 Hz.
 fn run_stack(tag: &str, scenario: &str, steps: u64) -> Run {
+    run_planner_stack(
+        tag,
+        scenario,
+        steps,
+        &["--rate-hz", RATE_HZ, "--model", MODEL],
+        PLAN_PERIOD_S,
+    )
+}
+
+/// Runs the three processes in lockstep on `scenario` for `steps` plant steps, the planner
+/// with `planner_args` at a rate of one plan every `plan_period_s` of simulated time.
+fn run_planner_stack(
+    tag: &str,
+    scenario: &str,
+    steps: u64,
+    planner_args: &[&str],
+    plan_period_s: &str,
+) -> Run {
     let names = stack_names(tag);
     let dir = TempDir::new(&format!("planner-{tag}"));
     let scenario_path = dir.path("scenario.toml");
@@ -110,25 +131,15 @@ fn run_stack(tag: &str, scenario: &str, steps: u64) -> Run {
         &[
             "--lockstep",
             "--lockstep-plan-period-s",
-            PLAN_PERIOD_S,
+            plan_period_s,
             "--run-dir",
             controller_dir.to_str().unwrap(),
         ],
     );
     let run_dir = dir.path("planner");
-    let mut planner = StackProcess::start(
-        "planner",
-        &names,
-        &[
-            "--lockstep",
-            "--rate-hz",
-            RATE_HZ,
-            "--model",
-            MODEL,
-            "--run-dir",
-            run_dir.to_str().unwrap(),
-        ],
-    );
+    let mut args = vec!["--lockstep", "--run-dir", run_dir.to_str().unwrap()];
+    args.extend(planner_args);
+    let mut planner = StackProcess::start("planner", &names, &args);
     wait_for_heartbeats(&names, &["rt-controller", "planner"]);
     let steps_arg = steps.to_string();
     let plant_stats = dir.path("plant-stats.json");
@@ -454,4 +465,83 @@ fn a_goal_outside_the_workspace_is_refused_and_survived() {
         .map(|j| (last.q[j] - first.q[j]).abs())
         .fold(0.0, f64::max);
     assert!(moved < 0.01, "the arm moved {moved} rad");
+}
+
+#[test]
+fn the_committed_obstacle_and_pose_scenarios_reach_every_target_without_a_contact() {
+    // The scenarios `tools/stack up --scenario ...` runs, with the planner of the task each
+    // names at the stack's 50 Hz, in lockstep. Judged at the last state before each
+    // target gives way to the next (or the run ends): the flange within 5 cm (the stack's
+    // reach tolerance) and, for the pose task, turned within 0.05 rad of the goal
+    // orientation as the planner makes it; and no contact of any kind in the whole run.
+    let model = robot();
+    let config = PlannerConfig::from_file(repo().join("assets/planner.toml")).unwrap();
+    let scene = plant_sim::scene::SceneConfig::from_file(repo().join("assets/scene.toml")).unwrap();
+    for name in ["obstacle", "pose"] {
+        let path = repo().join(format!("scenarios/{name}.toml"));
+        let scenario = plant_sim::scenario::Scenario::from_file(&path, &scene).unwrap();
+        assert_eq!(scenario.task.as_deref(), Some(name));
+        let seconds = scenario.duration_s.unwrap();
+        let steps = (seconds * 1000.0).round() as u64;
+        let text = std::fs::read_to_string(&path).unwrap();
+        let run = run_planner_stack(
+            &format!("scenario-{name}"),
+            &text,
+            steps,
+            &["--task", name, "--rate-hz", "50"],
+            "0.02",
+        );
+        assert_eq!(run.controller_summary["lockstep_plan_timeouts"], 0);
+        let task = planner::goal::TaskKind::parse(name).unwrap();
+        let ends: Vec<f64> = scenario
+            .targets
+            .iter()
+            .skip(1)
+            .map(|t| t.t)
+            .chain([seconds])
+            .collect();
+        for (k, (target, end)) in scenario.targets.iter().zip(ends).enumerate() {
+            let end_ns = (end * 1e9).round() as u64;
+            let last = run.states.iter().rfind(|s| s.sim_time_ns < end_ns).unwrap();
+            // The pose goal as the planner makes it; the obstacle task's goal is a position.
+            let measurement = shm_schema::messages::TargetMeasurement {
+                seq: 0,
+                sim_time_ns: 0,
+                publish_time_ns: 0,
+                position: target.position,
+                orientation_wxyz: target.orientation_wxyz,
+                source: 0,
+                _reserved: 0,
+            };
+            let goal = match task {
+                planner::goal::TaskKind::Pose => {
+                    planner::input::goal_from(task, &measurement, None, &config.pose_offset())
+                        .unwrap()
+                }
+                _ => Goal::reach(target.position),
+            };
+            let mut data = robot_model::Data::new(&model);
+            robot_model::forward_kinematics(&model, &mut data, &last.q);
+            let pose = data.frame_in_world[model.tip_frame().0];
+            let error = (pose.translation - nalgebra::Vector3::from(goal.position)).norm();
+            let turn = goal
+                .orientation
+                .map_or(0.0, |r| robot_model::rotation_angle(&r, &pose.rotation));
+            eprintln!(
+                "{name} target {k}: {:.2} cm, {turn:.4} rad at {:.2} s",
+                error * 100.0,
+                last.sim_time_ns as f64 * 1e-9
+            );
+            assert!(error < 0.05, "{name} target {k}: {error} m from it");
+            assert!(turn < 0.05, "{name} target {k}: turned {turn} rad from it");
+        }
+        let safety = run.states.last().unwrap().safety;
+        assert_eq!(
+            safety.contact_steps,
+            [0; shm_schema::messages::contact::NAMES.len()],
+            "{name}: contact steps by kind {:?}",
+            shm_schema::messages::contact::NAMES
+        );
+        assert_within_limits(&run.plans);
+    }
 }

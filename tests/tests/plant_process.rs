@@ -419,6 +419,7 @@ fn the_observer_reports_the_contacts_and_limit_hits_the_plant_counted() {
                     &dir.path(""),
                     realtime::clock::monotonic_ns(),
                     0.02,
+                    None,
                 )
                 .unwrap()
             });

@@ -553,7 +553,7 @@ fn a_scenario_given_is_the_plants_even_when_the_stack_names_none() {
             .iter()
             .find(|p| p.name == "plant-sim")
             .unwrap();
-        o.process_args(p)
+        o.process_args(p, None)
     };
     // The stack's own scenario, replaced by the one given.
     let o = options(&text, Some("scenarios/push.toml"));
@@ -583,7 +583,7 @@ fn a_scenario_given_is_the_plants_even_when_the_stack_names_none() {
         .find(|p| p.name == "rt-controller")
         .unwrap();
     assert!(
-        o.process_args(controller).is_empty(),
+        o.process_args(controller, None).is_empty(),
         "only the plant runs the scenario"
     );
     assert!(plant(&options(&bare, None)).is_empty());
@@ -886,4 +886,167 @@ fn a_scheduled_fault_for_an_unknown_process_fails_the_start_naming_it() {
     assert!(text.contains("fault[0].process = 'perception'"), "{text}");
     // Nothing was started.
     assert!(!dir.path("run").join("events.log").exists(), "{text}");
+}
+
+#[test]
+fn a_scenarios_task_is_the_planners_and_a_bad_one_is_refused_naming_the_file() {
+    let bin_dir: PathBuf = binary("vocam").parent().unwrap().to_path_buf();
+    // The planner's settings by absolute path: the test's working directory is not the
+    // repository's.
+    let planner_config = repo().join("assets/planner.toml");
+    let text = std::fs::read_to_string(repo().join("assets/stack.toml"))
+        .unwrap()
+        .replace(
+            "args = [\"--task\", \"reach\"]",
+            &format!(
+                "args = [\"--task\", \"reach\", \"--config\", \"{}\"]",
+                planner_config.display()
+            ),
+        );
+    let options = |scenario: &Path| SuperviseOptions {
+        spec: StackSpec::from_toml(&text, Path::new("stack.toml"), &bin_dir).unwrap(),
+        bin_dir: bin_dir.clone(),
+        run_dir: PathBuf::from("runs/unused"),
+        scenario: Some(scenario.to_path_buf()),
+        duration: None,
+        urdf: repo().join("assets/iiwa14.urdf"),
+    };
+    let args_of = |o: &SuperviseOptions, name: &str, task| {
+        let p = o.spec.processes.iter().find(|p| p.name == name).unwrap();
+        o.process_args(p, task)
+    };
+    let task_flags = |args: &[String]| {
+        args.windows(2)
+            .filter(|w| w[0] == "--task")
+            .map(|w| w[1].clone())
+            .collect::<Vec<_>>()
+    };
+    // The pose scenario: the planner runs the pose task in place of the description's
+    // reach, and its settings (read as the planner reads them) say so.
+    let pose = options(&repo().join("scenarios/pose.toml"));
+    let directions = pose.scenario_directions().unwrap();
+    assert_eq!(directions.task, Some(planner::goal::TaskKind::Pose));
+    assert_eq!(
+        task_flags(&args_of(&pose, "planner", directions.task)),
+        ["pose"]
+    );
+    assert!(task_flags(&args_of(&pose, "plant-sim", directions.task)).is_empty());
+    let settings = pose.planner_settings(directions.task).unwrap().unwrap();
+    assert_eq!(settings.task, planner::goal::TaskKind::Pose);
+    // A scenario that names no task leaves the description's.
+    let reach = options(&repo().join("scenarios/reach.toml"));
+    let directions = reach.scenario_directions().unwrap();
+    assert_eq!(directions.task, None);
+    assert_eq!(task_flags(&args_of(&reach, "planner", None)), ["reach"]);
+    // A task no planner has: refused with the file and the field.
+    let dir = TempDir::new("supervisor-bad-task");
+    let bad = dir.path("bad-task.toml");
+    std::fs::write(
+        &bad,
+        "task = \"grasp\"\n[[target]]\nt = 0.0\nposition = [0.6, 0.0, 0.5]\n",
+    )
+    .unwrap();
+    let err = options(&bad).scenario_directions().unwrap_err().to_string();
+    assert!(
+        err.contains("bad-task.toml") && err.contains("task = 'grasp'"),
+        "{err}"
+    );
+}
+
+/// What the run observer, judging orientations as the pose task does (the cube turned by
+/// the planner's offset, 0.05 rad), makes of a cube placed where the flange is at `goal_q`
+/// and of the robot states at `states`, each published and polled in turn.
+fn observe_pose_target(
+    tag: &str,
+    goal_q: [f64; 7],
+    states: &[[f64; 7]],
+) -> report::outcome::Observation {
+    use nalgebra::UnitQuaternion;
+    use shm_schema::messages::TargetMeasurement;
+    use supervisor::observer::{Observer, OrientationJudgement};
+    let names = stack_names(tag);
+    let dir = TempDir::new(tag);
+    let node = names.node().unwrap();
+    let targets = open_channel::<TargetMeasurement>(&node, &names, Channel::Target)
+        .unwrap()
+        .publisher()
+        .unwrap();
+    let state_publisher = open_channel::<RobotState>(&node, &names, Channel::RobotState)
+        .unwrap()
+        .publisher()
+        .unwrap();
+    let urdf = repo().join("assets/iiwa14.urdf");
+    let model = robot_model::Model::from_urdf_file(&urdf).unwrap();
+    let offset =
+        robot_model::Pose::from_xyz_rpy([0.0; 3], [std::f64::consts::PI, 0.0, 0.0]).rotation;
+    let mut observer = Observer::new(
+        &node,
+        &names,
+        &urdf,
+        &dir.path(""),
+        realtime::clock::monotonic_ns(),
+        0.05,
+        Some(OrientationJudgement {
+            pose_offset: offset,
+            tolerance_rad: 0.05,
+        }),
+    )
+    .unwrap();
+    let mut data = robot_model::Data::new(&model);
+    robot_model::forward_kinematics(&model, &mut data, &goal_q);
+    let flange = data.frame_in_world[model.tip_frame().0];
+    // The goal orientation is the cube's turned by the offset: the flange's at goal_q.
+    let cube = UnitQuaternion::from_matrix(&(flange.rotation * offset.transpose()));
+    targets
+        .send_copy(TargetMeasurement {
+            seq: 1,
+            sim_time_ns: 0,
+            publish_time_ns: realtime::clock::monotonic_ns(),
+            position: flange.translation.into(),
+            orientation_wxyz: [cube.w, cube.i, cube.j, cube.k],
+            source: 0,
+            _reserved: 0,
+        })
+        .unwrap();
+    for (k, q) in states.iter().enumerate() {
+        let seq = k as u64 + 1;
+        state_publisher
+            .send_copy(RobotState {
+                seq,
+                sim_time_ns: seq * 1_000_000,
+                publish_time_ns: realtime::clock::monotonic_ns(),
+                q: *q,
+                ..Default::default()
+            })
+            .unwrap();
+        observer.poll().unwrap();
+    }
+    observer.finish(realtime::clock::monotonic_ns()).unwrap().0
+}
+
+#[test]
+fn the_observer_counts_a_pose_target_reached_only_with_the_flange_turned_to_it() {
+    let q = [0.3, 0.5, -0.2, -1.1, 0.4, 0.7, 0.1];
+    // The last joint turned 0.3 rad: it turns the flange about its own axis, so the flange
+    // is at the goal's position but not in its orientation.
+    let mut turned = q;
+    turned[6] += 0.3;
+    let o = observe_pose_target("observer-pose-turned", q, &[turned]);
+    assert_eq!(o.targets.len(), 1, "{:?}", o.targets);
+    let t = &o.targets[0];
+    assert!(!t.reached, "{t:?}");
+    assert!(t.final_error_m.unwrap() < 1e-9, "{t:?}");
+    assert!((t.final_rotation_rad.unwrap() - 0.3).abs() < 1e-6, "{t:?}");
+    // Turned to it afterwards: reached, at the second state.
+    let o = observe_pose_target("observer-pose", q, &[turned, q]);
+    assert_eq!((o.targets.len(), o.states_seen), (1, 2), "{:?}", o.targets);
+    let t = &o.targets[0];
+    assert!(t.reached, "{t:?}");
+    assert!(t.final_rotation_rad.unwrap() < 1e-6, "{t:?}");
+    assert!(t.min_rotation_rad.unwrap() < 1e-6, "{t:?}");
+    assert!(
+        o.reached_line().contains("0.05 rad"),
+        "{}",
+        o.reached_line()
+    );
 }

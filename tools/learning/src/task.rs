@@ -16,7 +16,7 @@
 use nalgebra::{Matrix3, Matrix3xX, Vector3};
 use robot_model::{
     Data, FrameId, Jacobian, Model, Pose, forward_kinematics, frame_jacobian,
-    frame_linear_velocity_dq, se3_log, se3_log_jacobian,
+    frame_linear_velocity_dq, rotation_angle, se3_log, se3_log_jacobian,
 };
 
 use planner::obstacle::{MissingFrames, ObstacleClearance, distance_outside};
@@ -113,10 +113,9 @@ impl ReachingLoss {
         forward_kinematics(model, &mut self.data, q);
         let pose = &self.data.frame_in_world[self.frame.0];
         let position = (pose.translation - Vector3::from(self.goal)).norm();
-        let rotation = self.orientation.map_or(0.0, |r| {
-            let e = se3_log(&Pose::new(r.transpose() * pose.rotation, Vector3::zeros()));
-            e.fixed_rows::<3>(3).norm()
-        });
+        let rotation = self
+            .orientation
+            .map_or(0.0, |r| rotation_angle(&r, &pose.rotation));
         (position, rotation)
     }
 

@@ -25,6 +25,12 @@ pub struct TargetOutcome {
     /// if no state came while it was shown.
     pub final_error_m: Option<f64>,
     pub min_error_m: Option<f64>,
+    /// The flange's orientation error at the same states (rad), when the run judged
+    /// orientations (the pose task).
+    #[serde(default)]
+    pub final_rotation_rad: Option<f64>,
+    #[serde(default)]
+    pub min_rotation_rad: Option<f64>,
 }
 
 /// Fields absent from an older run's `outcome.json` read as their defaults.
@@ -32,6 +38,9 @@ pub struct TargetOutcome {
 #[serde(default)]
 pub struct Observation {
     pub reach_tolerance_m: f64,
+    /// With the pose task: a target is reached only with the flange's orientation within
+    /// this too (rad), at the same state.
+    pub reach_tolerance_rad: Option<f64>,
     pub targets: Vec<TargetOutcome>,
     pub states_seen: u64,
     /// Plant instances seen (a restart starts its sequence numbers again).
@@ -70,21 +79,56 @@ impl Observation {
 
     /// The scenario outcome as a markdown table.
     pub fn outcome_markdown(&self) -> String {
+        let columns = self.outcome_columns();
+        let align: Vec<&str> = columns
+            .iter()
+            .map(|c| {
+                if *c == "target (m)" || *c == "reached" {
+                    "---"
+                } else {
+                    "---:"
+                }
+            })
+            .collect();
         let mut out = format!(
-            "{}\n\n| {} |\n|---:|---|---:|---:|---|---:|---:|---:|\n",
+            "{}\n\n| {} |\n|{}|\n",
             self.reached_line(),
-            OUTCOME_COLUMNS.join(" | ")
+            columns.join(" | "),
+            align.join("|")
         );
         for t in &self.targets {
-            out.push_str(&format!("| {} |\n", t.cells().join(" | ")));
+            out.push_str(&format!("| {} |\n", self.outcome_cells(t).join(" | ")));
         }
         out
     }
 
+    /// The columns of the scenario-outcome table: [`OUTCOME_COLUMNS`], and the rotation
+    /// errors when the run judged orientations.
+    pub fn outcome_columns(&self) -> Vec<&'static str> {
+        let mut columns = OUTCOME_COLUMNS.to_vec();
+        if self.reach_tolerance_rad.is_some() {
+            columns.extend(ROTATION_COLUMNS);
+        }
+        columns
+    }
+
+    /// `t`'s row of the scenario-outcome table, in the order of [`Self::outcome_columns`].
+    pub fn outcome_cells(&self, t: &TargetOutcome) -> Vec<String> {
+        let mut cells = t.cells().to_vec();
+        if self.reach_tolerance_rad.is_some() {
+            let rad = |r: Option<f64>| r.map_or("-".into(), |r| format!("{r:.3}"));
+            cells.extend([rad(t.final_rotation_rad), rad(t.min_rotation_rad)]);
+        }
+        cells
+    }
+
     /// "Targets reached (...): n of m."
     pub fn reached_line(&self) -> String {
+        let orientation = self.reach_tolerance_rad.map_or(String::new(), |r| {
+            format!(" and turned within {r} rad of the goal")
+        });
         format!(
-            "Targets reached (flange within {:.0} cm while shown): {} of {}.",
+            "Targets reached (flange within {:.0} cm{orientation} while shown): {} of {}.",
             self.reach_tolerance_m * 100.0,
             self.targets_reached(),
             self.targets.len()
@@ -147,6 +191,9 @@ pub const OUTCOME_COLUMNS: [&str; 8] = [
     "final error (cm)",
     "smallest error (cm)",
 ];
+
+/// The columns added when a run judged orientations (the pose task).
+pub const ROTATION_COLUMNS: [&str; 2] = ["final rotation (rad)", "smallest rotation (rad)"];
 
 impl TargetOutcome {
     /// Its row of the scenario-outcome table, in the order of [`OUTCOME_COLUMNS`].

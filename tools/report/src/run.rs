@@ -28,7 +28,7 @@ use realtime::{Percentiles, percentiles};
 use serde::Serialize;
 
 use crate::intervals::{histogram, read_intervals, read_total};
-use crate::outcome::{OUTCOME_COLUMNS, Observation, TrackingSample, read_tracking};
+use crate::outcome::{Observation, TrackingSample, read_tracking};
 use crate::timeline::{MarkerKind, TimelineEvent, timeline};
 
 /// One metric of one process.
@@ -632,10 +632,11 @@ impl RunReport {
                         .collect();
                     format!("<tr>{}</tr>\n", cells.concat())
                 };
-                let header: Vec<String> = OUTCOME_COLUMNS.iter().map(|c| c.to_string()).collect();
+                let header: Vec<String> =
+                    o.outcome_columns().iter().map(|c| c.to_string()).collect();
                 let mut table = format!("<table>{}", row(&header, "th"));
                 for t in &o.targets {
-                    table.push_str(&row(&t.cells(), "td"));
+                    table.push_str(&row(&o.outcome_cells(t), "td"));
                 }
                 format!(
                     "<p>{}</p>\n{table}</table>\n<p>{}</p>\n<p>{}</p>",

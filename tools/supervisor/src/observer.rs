@@ -7,7 +7,10 @@
 //! - the scenario outcome, per target shown (a new target is a jump of the cube by more
 //!   than 2 cm; a restarted plant starts its scenario again, so its targets count anew):
 //!   reached or not (flange within the tolerance while shown), time to reach, the final
-//!   error when the next target appeared, and the smallest error;
+//!   error when the next target appeared, and the smallest error; when the planner runs
+//!   the pose task, the flange's orientation too (against the cube's turned by the
+//!   planner's own pose offset, as the planner makes its goal), within its own tolerance
+//!   at the same state;
 //! - the flange's distance to the target over time (`tracking.csv`, 50 samples a second);
 //! - limit checks: commands the plant refused (summed over plant instances), commands seen
 //!   beyond the joints' effort limits, plans seen beyond the acceleration bounds, and the
@@ -26,8 +29,10 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use nalgebra::Matrix3;
+use planner::goal::TaskKind;
 use report::outcome::{Observation, RELEASE_WATCH_S, TargetOutcome, TrackingSample};
-use robot_model::{Data, Model, forward_kinematics};
+use robot_model::{Data, Model, forward_kinematics, rotation_angle};
 use shm_schema::messages::{
     JOINTS, Plan, RobotState, SafetyCounters, TargetMeasurement, TorqueCommand, contact, status,
 };
@@ -37,6 +42,16 @@ type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<iceoryx2::service::i
 
 /// A jump of the cube larger than this is a new target.
 const NEW_TARGET_M: f64 = 0.02;
+/// With orientations judged: a turn of the goal larger than this is a new target too.
+const NEW_TARGET_RAD: f64 = 0.1;
+
+/// How the pose task's orientation is judged: the planner's pose offset (the flange's
+/// desired orientation is the cube's turned by it) and the tolerance.
+#[derive(Debug, Clone, Copy)]
+pub struct OrientationJudgement {
+    pub pose_offset: Matrix3<f64>,
+    pub tolerance_rad: f64,
+}
 /// Tracking samples per second in `tracking.csv`.
 const TRACKING_PERIOD_S: f64 = 0.02;
 
@@ -55,6 +70,9 @@ pub struct Observer {
     observation: Observation,
     tracking: Vec<TrackingSample>,
     target: Option<[f64; 3]>,
+    orientation: Option<OrientationJudgement>,
+    /// The flange's desired orientation for the current target (pose task).
+    target_rotation: Option<Matrix3<f64>>,
     last_state: Option<RobotState>,
     rejected_this_plant: u64,
     /// The latest safety counters of the current plant instance, and the sum of earlier ones.
@@ -78,6 +96,7 @@ impl Observer {
         run_dir: &Path,
         origin_ns: u64,
         reach_tolerance_m: f64,
+        orientation: Option<OrientationJudgement>,
     ) -> anyhow::Result<Self> {
         let model = Model::from_urdf_file(urdf)
             .with_context(|| format!("the observer's robot model {}", urdf.display()))?;
@@ -101,10 +120,13 @@ impl Observer {
             outcome_path: run_dir.join("outcome.json"),
             observation: Observation {
                 reach_tolerance_m,
+                reach_tolerance_rad: orientation.map(|o| o.tolerance_rad),
                 ..Default::default()
             },
             tracking: Vec::new(),
             target: None,
+            orientation,
+            target_rotation: None,
             last_state: None,
             rejected_this_plant: 0,
             safety_this_plant: SafetyCounters::default(),
@@ -132,7 +154,21 @@ impl Observer {
             if !g.iter().all(|x| x.is_finite()) {
                 continue;
             }
-            if self.target.is_none_or(|t| distance(&t, &g) > NEW_TARGET_M) {
+            // The goal orientation as the planner makes it (none: not a rotation, skipped).
+            let rotation = match self.orientation {
+                None => None,
+                Some(o) => {
+                    match planner::input::goal_from(TaskKind::Pose, &m, None, &o.pose_offset) {
+                        Ok(goal) => goal.orientation,
+                        Err(_) => continue,
+                    }
+                }
+            };
+            let turned = match (rotation, self.target_rotation) {
+                (Some(r), Some(previous)) => rotation_angle(&previous, &r) > NEW_TARGET_RAD,
+                _ => false,
+            };
+            if turned || self.target.is_none_or(|t| distance(&t, &g) > NEW_TARGET_M) {
                 let t = self.seconds(m.publish_time_ns);
                 self.close_target(t);
                 self.observation.targets.push(TargetOutcome {
@@ -144,9 +180,12 @@ impl Observer {
                     time_to_reach_s: None,
                     final_error_m: None,
                     min_error_m: None,
+                    final_rotation_rad: None,
+                    min_rotation_rad: None,
                 });
             }
             self.target = Some(g);
+            self.target_rotation = rotation;
         }
         while let Some(s) = self
             .states
@@ -237,14 +276,27 @@ impl Observer {
             return;
         }
         forward_kinematics(&self.model, &mut self.data, &s.q);
-        let p = self.data.frame_in_world[self.model.tip_frame().0].translation;
+        let pose = &self.data.frame_in_world[self.model.tip_frame().0];
+        let p = pose.translation;
         let flange = [p.x, p.y, p.z];
         let d = distance(&flange, &g);
+        let rotation = self
+            .target_rotation
+            .map(|r| rotation_angle(&r, &pose.rotation));
         let t = self.seconds(s.publish_time_ns);
         if let Some(current) = self.observation.targets.last_mut() {
             current.final_error_m = Some(d);
             current.min_error_m = Some(current.min_error_m.map_or(d, |m| m.min(d)));
-            if !current.reached && d < self.observation.reach_tolerance_m {
+            if let Some(r) = rotation {
+                current.final_rotation_rad = Some(r);
+                current.min_rotation_rad = Some(current.min_rotation_rad.map_or(r, |m| m.min(r)));
+            }
+            let oriented = match (rotation, self.observation.reach_tolerance_rad) {
+                (Some(r), Some(tolerance)) => r < tolerance,
+                (None, Some(_)) => false,
+                _ => true,
+            };
+            if !current.reached && d < self.observation.reach_tolerance_m && oriented {
                 current.reached = true;
                 current.time_to_reach_s = Some((t - current.shown_at_s).max(0.0));
             }

@@ -27,13 +27,16 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
+use clap::Parser as _;
+use planner::config::PlannerConfig;
+use planner::goal::TaskKind;
 use plant_sim::scenario::FaultEntry;
 use realtime::clock::monotonic_ns;
 use report::outcome::Observation;
 use report::timeline::RunInfo;
 use serde::Deserialize;
 
-use crate::observer::Observer;
+use crate::observer::{Observer, OrientationJudgement};
 use shm_schema::messages::{Heartbeat, heartbeat_flags};
 use shm_schema::{Channel, StackNames, open_channel};
 
@@ -99,6 +102,10 @@ pub struct StackSpec {
     /// this close (m).
     #[serde(default = "default_reach_tolerance_m")]
     pub reach_tolerance_m: f64,
+    /// With the pose task, a target also needs the flange turned within this of the goal
+    /// orientation (rad).
+    #[serde(default = "default_reach_tolerance_rad")]
+    pub reach_tolerance_rad: f64,
     /// Further domains (`[[domain]]`), each a prefix of its own.
     #[serde(default, rename = "domain")]
     pub domains: Vec<DomainSpec>,
@@ -107,6 +114,10 @@ pub struct StackSpec {
 }
 
 fn default_reach_tolerance_m() -> f64 {
+    0.05
+}
+
+fn default_reach_tolerance_rad() -> f64 {
     0.05
 }
 
@@ -221,6 +232,12 @@ impl StackSpec {
                 format!("{}: must be > 0", spec.reach_tolerance_m),
             ));
         }
+        if !(spec.reach_tolerance_rad.is_finite() && spec.reach_tolerance_rad > 0.0) {
+            return Err(bad(
+                "reach_tolerance_rad".into(),
+                format!("{}: must be > 0", spec.reach_tolerance_rad),
+            ));
+        }
         for (field, value) in [
             ("start_timeout_ms", spec.start_timeout_ms),
             ("heartbeat_timeout_ms", spec.heartbeat_timeout_ms),
@@ -324,19 +341,36 @@ impl SuperviseOptions {
 
     /// `p`'s arguments from the stack description, with `scenario` (if given) as its
     /// `--scenario`: replacing the one there, or added when the plant's arguments have none
-    /// (the scenario given is then run, never silently ignored).
-    pub fn process_args(&self, p: &ProcessSpec) -> Vec<String> {
+    /// (the scenario given is then run, never silently ignored); and for the planner, the
+    /// scenario's `task` (if it names one) as its `--task`, replacing the description's.
+    pub fn process_args(&self, p: &ProcessSpec, task: Option<TaskKind>) -> Vec<String> {
         let mut args = p.args.clone();
         let takes_scenario = self.scenario_process().is_some_and(|s| s.name == p.name);
         if let Some(scenario) = self.scenario.as_ref().filter(|_| takes_scenario) {
-            let scenario = scenario.display().to_string();
-            match args.iter().position(|a| a == "--scenario") {
-                Some(k) if k + 1 < args.len() => args[k + 1] = scenario,
-                Some(_) => args.push(scenario),
-                None => args.extend(["--scenario".to_string(), scenario]),
-            }
+            set_flag(&mut args, "--scenario", &scenario.display().to_string());
+        }
+        if let Some(task) = task.filter(|_| is_planner(p)) {
+            set_flag(&mut args, "--task", task.name());
         }
         args
+    }
+
+    /// The settings the stack's planner runs with (its arguments as `process_args` gives
+    /// them, read by the planner's own command line), if the stack has a planner.
+    pub fn planner_settings(
+        &self,
+        task: Option<TaskKind>,
+    ) -> anyhow::Result<Option<PlannerConfig>> {
+        let Some(p) = self.spec.processes.iter().find(|p| is_planner(p)) else {
+            return Ok(None);
+        };
+        let args = self.process_args(p, task);
+        let parsed =
+            planner::cli::Args::try_parse_from(std::iter::once("planner".to_string()).chain(args))
+                .map_err(|e| anyhow::anyhow!("{}: its arguments: {e}", p.name))?;
+        planner::cli::settings(&parsed)
+            .with_context(|| format!("{}: its settings", p.name))
+            .map(Some)
     }
 
     /// Refuses a `scenario` that no process of the stack would run.
@@ -363,13 +397,14 @@ impl SuperviseOptions {
         })
     }
 
-    /// The scenario's scheduled faults, checked against the stack's process names.
-    pub fn scheduled_faults(&self) -> anyhow::Result<Vec<FaultEntry>> {
+    /// What the supervisor carries out of the scenario: its scheduled faults, checked
+    /// against the stack's process names, and the planner task it names, checked.
+    pub fn scenario_directions(&self) -> anyhow::Result<ScenarioDirections> {
         let Some(path) = self.scenario_path() else {
-            return Ok(Vec::new());
+            return Ok(ScenarioDirections::default());
         };
-        let faults = plant_sim::scenario::Scenario::faults_from_file(&path)?;
-        for (i, f) in faults.iter().enumerate() {
+        let directions = plant_sim::scenario::Scenario::directions_from_file(&path)?;
+        for (i, f) in directions.faults.iter().enumerate() {
             if !self.spec.processes.iter().any(|p| p.name == f.process) {
                 bail!(
                     "scenario file {}: fault[{i}].process = '{}': the stack has no such process (it has {})",
@@ -384,7 +419,42 @@ impl SuperviseOptions {
                 );
             }
         }
-        Ok(faults)
+        let task = match &directions.task {
+            None => None,
+            Some(name) => Some(TaskKind::parse(name).ok_or_else(|| {
+                anyhow::anyhow!(
+                    "scenario file {}: task = '{name}': must be reach, obstacle or pose",
+                    path.display()
+                )
+            })?),
+        };
+        Ok(ScenarioDirections {
+            faults: directions.faults,
+            task,
+        })
+    }
+}
+
+/// The scenario's part for the supervisor ([`SuperviseOptions::scenario_directions`]).
+#[derive(Debug, Clone, Default)]
+pub struct ScenarioDirections {
+    /// In time order.
+    pub faults: Vec<FaultEntry>,
+    /// The planner task the scenario is written for: the planner runs it.
+    pub task: Option<TaskKind>,
+}
+
+/// Whether `p` runs the planner binary.
+fn is_planner(p: &ProcessSpec) -> bool {
+    p.binary.as_deref().unwrap_or(&p.name) == "planner"
+}
+
+/// `flag value` in `args`: the value after the flag replaced, or the pair added.
+fn set_flag(args: &mut Vec<String>, flag: &str, value: &str) {
+    match args.iter().position(|a| a == flag) {
+        Some(k) if k + 1 < args.len() => args[k + 1] = value.to_string(),
+        Some(_) => args.push(value.to_string()),
+        None => args.extend([flag.to_string(), value.to_string()]),
     }
 }
 
@@ -704,7 +774,12 @@ pub fn clean_dead_nodes(names: &StackNames) -> anyhow::Result<u64> {
 /// Starts instance `instance` (0 first, then one per restart) of `p`; each instance has its
 /// own folder (`<name>`, then `<name>.restart<N>`), so a restart keeps what the dead one
 /// wrote, and all write to `<name>.log`.
-fn start(options: &SuperviseOptions, p: &ProcessSpec, instance: u32) -> anyhow::Result<Child> {
+fn start(
+    options: &SuperviseOptions,
+    directions: &ScenarioDirections,
+    p: &ProcessSpec,
+    instance: u32,
+) -> anyhow::Result<Child> {
     let names = options.spec.names_of(p);
     let dir = match instance {
         0 => options.run_dir.join(&p.name),
@@ -717,7 +792,7 @@ fn start(options: &SuperviseOptions, p: &ProcessSpec, instance: u32) -> anyhow::
         .append(true)
         .open(&log_path)
         .with_context(|| format!("opening {}", log_path.display()))?;
-    let mut args = options.process_args(p);
+    let mut args = options.process_args(p, directions.task);
     if let Some(cpu) = p.cpu {
         args.extend(["--cpu".into(), cpu.to_string()]);
     }
@@ -766,7 +841,9 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
     std::fs::create_dir_all(&options.run_dir)
         .with_context(|| format!("creating {}", options.run_dir.display()))?;
     options.check_scenario()?;
-    let faults = options.scheduled_faults()?;
+    let directions = options.scenario_directions()?;
+    let faults = &directions.faults;
+    let planner_settings = options.planner_settings(directions.task)?;
     let events_path = options.run_dir.join("events.log");
     let mut events = EventLog {
         file: File::create(&events_path)
@@ -815,6 +892,20 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
     let deadline = options.duration.map(|d| Instant::now() + d);
     let mut stop_reason = None;
 
+    if let (Some(task), Some(path)) = (directions.task, options.scenario_path()) {
+        events.say(&format!(
+            "planner: task {} (scenario {} names it)",
+            task.name(),
+            path.display()
+        ));
+    }
+    // The pose task is judged by orientation too, with the offset the planner plans for.
+    let orientation = planner_settings
+        .filter(|c| c.task == TaskKind::Pose)
+        .map(|c| OrientationJudgement {
+            pose_offset: c.pose_offset(),
+            tolerance_rad: spec.reach_tolerance_rad,
+        });
     // Created before any start, so that a bad robot description fails the run at once.
     let mut observer = Some(Observer::new(
         &node,
@@ -823,11 +914,12 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
         &options.run_dir,
         origin_ns,
         spec.reach_tolerance_m,
+        orientation,
     )?);
 
     // Start in order, each after the previous one's first heartbeat.
     for p in &spec.processes {
-        let child = start(options, p, 0)?;
+        let child = start(options, &directions, p, 0)?;
         events.say(&format!("{}: started, pid {}", p.name, child.id()));
         let now = Instant::now();
         procs.push(Supervised {
@@ -999,7 +1091,7 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
             } else if let Some(due) = s.restart_due
                 && now >= due
             {
-                let child = start(options, &s.spec, s.restarts_total + 1)?;
+                let child = start(options, &directions, &s.spec, s.restarts_total + 1)?;
                 events.say(&format!("{}: restarted, pid {}", s.spec.name, child.id()));
                 s.child = Some(child);
                 s.started = now;
