@@ -24,6 +24,7 @@ use planner::qpnet::QpNet;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rayon::prelude::*;
+use shm_schema::messages::RobotState;
 use trajectory_qp::qp::knot_limits_within;
 
 use crate::closed_loop::{Episode, EpisodeOutcome, EpisodeSettings};
@@ -65,7 +66,24 @@ fn label_episode(
     let goal = episode.goal;
     let mut task = TaskLoss::for_goal(&goal, robot, setup.surfaces)?;
     let mut rng = StdRng::seed_from_u64(episode.seed ^ 0x5bd1_e995);
-    let mut via = episode.via;
+    // The via point the online expert would choose from the episode's start.
+    let start_state = RobotState {
+        q: episode.start_q,
+        ..Default::default()
+    };
+    let mut via = match episode.via {
+        Some(_) => crate::planners::expert_via(
+            solver,
+            robot,
+            &mut task,
+            &goal,
+            &setup.surfaces,
+            &start_state,
+            episode.seed,
+        )
+        .context("the expert's choice of via point")?,
+        None => None,
+    };
     let iw = net.meta.input_width;
     let mut input = vec![0.0; iw];
     let mut prediction = vec![0.0; net.meta.output_width];
@@ -76,13 +94,7 @@ fn label_episode(
     };
     let goal_position = goal.position;
     for (q, v) in outcome.visited.iter().step_by(label_every) {
-        if let Some(point) = via {
-            task.reach.goal = point;
-            if task.reach.distance(robot, q) < solver.config.via_reached {
-                via = None;
-            }
-        }
-        task.reach.goal = via.unwrap_or(goal_position);
+        task.aim(robot, &mut via, goal_position, q, solver.config.via_reached);
         goal.write_input(q, v, &mut input);
         let result = match start {
             LabelStart::Random => solver.solve_step(robot, &mut task, q, v, &mut rng),

@@ -3,8 +3,10 @@
 //! the QP's cost comes from:
 //! - `network`: the task's QPNet predicts it (what the planner process runs);
 //! - `expert`: the bi-level optimiser finds it online from the measured state at every
-//!   planner step (the teacher the network imitates; with the obstacle task's via point, as
-//!   in data generation);
+//!   planner step (the teacher the network imitates). On the obstacle task it aims at a via
+//!   point first, as in data generation, but chooses it: among the reference's (over the
+//!   sphere) and eight square to the way, the one whose roll-out on the QP's dynamics ends
+//!   best ([`expert_via`]);
 //! - `fixed`: one hand-tuned cost (weights per kind of variable) pulling every knot to the
 //!   joint posture that inverse kinematics finds for the goal, at rest: what a QP-based MPC
 //!   does without a learned, state-dependent cost;
@@ -93,6 +95,9 @@ pub struct EvalPlanner {
     expert: Option<BilevelSolver>,
     task: Option<TaskLoss>,
     via: Option<[f64; 3]>,
+    /// The expert chooses its via point at its first plan after `set_goal` (it needs the
+    /// state): the seed of its roll-outs, until then.
+    via_to_choose: Option<u64>,
     rng: StdRng,
     fixed: FixedWeights,
     /// The fixed cost's posture, if given, instead of the inverse kinematics' one.
@@ -137,6 +142,7 @@ impl EvalPlanner {
             expert,
             task: None,
             via: None,
+            via_to_choose: None,
             rng: StdRng::seed_from_u64(0),
             fixed,
             posture: None,
@@ -172,6 +178,9 @@ impl EvalPlanner {
     ) -> anyhow::Result<()> {
         self.rng = StdRng::seed_from_u64(seed);
         self.via = via;
+        self.via_to_choose = via
+            .filter(|_| self.kind == PlannerKind::Expert)
+            .map(|_| seed);
         self.ik.q.clear();
         if self.kind == PlannerKind::Expert {
             self.task = Some(TaskLoss::for_goal(goal, &self.robot, self.surfaces)?);
@@ -223,15 +232,20 @@ impl EvalPlanner {
                     self.expert.as_mut().expect("the expert has its solver"),
                     self.task.as_mut().expect("set_goal made the task"),
                 );
+                if let Some(seed) = self.via_to_choose.take() {
+                    self.via =
+                        expert_via(solver, &self.robot, task, goal, &self.surfaces, state, seed)
+                            .map_err(|_| Refusal::SolveFailed)?;
+                }
                 // As in data generation: aim at the via point until the flange passes it.
                 let goal_position = task.reach.goal;
-                if let Some(point) = self.via {
-                    task.reach.goal = point;
-                    if task.reach.distance(&self.robot, &state.q) < solver.config.via_reached {
-                        self.via = None;
-                    }
-                }
-                task.reach.goal = self.via.unwrap_or(goal_position);
+                task.aim(
+                    &self.robot,
+                    &mut self.via,
+                    goal_position,
+                    &state.q,
+                    solver.config.via_reached,
+                );
                 let result =
                     solver.solve_step(&self.robot, task, &state.q, &state.v, &mut self.rng);
                 task.reach.goal = goal_position;
@@ -279,4 +293,32 @@ impl EvalPlanner {
         }
         Ok(realtime::clock::monotonic_ns() - started)
     }
+}
+
+/// The expert's via point for an obstacle `goal` from `state`: the one of
+/// [`learning::datagen::via_candidates`] (or none) whose roll-out ends best
+/// ([`BilevelSolver::best_via`], seeded by `seed`); none without an obstacle. The online
+/// expert and its DAgger labels choose alike.
+pub fn expert_via(
+    solver: &mut BilevelSolver,
+    robot: &Model,
+    task: &mut TaskLoss,
+    goal: &Goal,
+    surfaces: &SupportSurfaces,
+    state: &RobotState,
+    seed: u64,
+) -> Result<Option<[f64; 3]>, trajectory_qp::qp::QpError> {
+    let Some(sphere) = goal.obstacle else {
+        return Ok(None);
+    };
+    let mut data = robot_model::Data::new(robot);
+    robot_model::forward_kinematics(robot, &mut data, &state.q);
+    let start = data.frame_in_world[robot.tip_frame().0].translation;
+    let candidates = learning::datagen::via_candidates(
+        &start,
+        &nalgebra::Vector3::from(goal.position),
+        &sphere,
+        surfaces,
+    );
+    solver.best_via(robot, task, &state.q, &state.v, &candidates, seed)
 }

@@ -476,9 +476,12 @@ pub fn results_markdown(
          episodes together in equal numbers, as one reading of its row. What each planner \
          is given: the network the measured state and the goal (with the sphere, on the \
          obstacle task); the expert the same and a bi-level optimisation of several ms per \
-         plan, and on the obstacle task a via point {} cm above the sphere that it aims at \
+         plan, and on the obstacle task a via point {} cm outside the sphere that it aims at \
          until the flange passes it (data generation's help, which the network is not \
-         given); the fixed cost a posture from inverse kinematics for the goal (it does not \
+         given): data generation's over the sphere or one of eight square to the way, the \
+         one whose roll-out on the QP's dynamics from the episode's start ends best (about \
+         a second of compute at its first plan, counted in its compute figures); the \
+         fixed cost a posture from inverse kinematics for the goal (it does not \
          know the sphere). All plan through the same QP, rows and checks.\n\n",
         cm(PAPER_REACH_MEAN_M),
         cm(PAPER_REACH_STD_M),

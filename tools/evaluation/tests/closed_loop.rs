@@ -356,3 +356,93 @@ fn a_goal_is_reachable_when_a_posture_holds_it_with_every_margin_kept() {
     // planner missed (6.6-8.1 cm); no start of the search finds a posture either.
     assert_eq!(holds([0.376, -0.555, 0.244]), None);
 }
+
+#[test]
+fn the_obstacle_expert_goes_around_where_going_over_the_sphere_leads_nowhere() {
+    // Episode 1 of seed 7 (a selection seed): the flange starts above the sphere and the
+    // goal lies below it, so the reference's via point over the sphere is passed at once
+    // and the arm sits on the sphere (0.57 m from the goal at the end of the closed loop,
+    // measured). The expert's roll-outs choose another side, and the closed loop ends at
+    // the goal (measured 0.5 cm) without touching the sphere.
+    let setup = setup();
+    let episode = episodes(&setup, TaskKind::Obstacle, GoalRegion::Training, 2, 7)
+        .pop()
+        .unwrap();
+    let sphere = episode.goal.obstacle.expect("an obstacle task");
+    let reference = episode.via.expect("the reference's via point");
+    assert!(
+        (reference[2] - sphere.centre[2] - sphere.radius - learning::datagen::FLANGE_CLEARANCE_M)
+            .abs()
+            < 1e-12,
+        "the reference's via point is straight over the sphere"
+    );
+    let mut expert = planner(&setup, PlannerKind::Expert, TaskKind::Obstacle);
+    let model = scene_model(&setup.urdf, &setup.scene).unwrap();
+    let o = run_episode(
+        &model,
+        &setup.scene,
+        &setup.robot,
+        &setup.controller,
+        &settings(6.0),
+        &mut expert,
+        &episode,
+        None,
+    )
+    .unwrap();
+    assert!(
+        o.final_distance < 0.05,
+        "ended {:.3} m from the goal",
+        o.final_distance
+    );
+    assert!(o.min_clearance > 0.0, "clearance {}", o.min_clearance);
+    assert_eq!(o.safety.contact_steps_total(), 0);
+    // Its choice is not the reference's, and with the reference's alone its roll-out (the
+    // QP's dynamics) ends far from the goal.
+    // The expert's own solver: the planner's QP and Cartesian rows.
+    let step = setup
+        .mpc_step(&network(TaskKind::Obstacle), TaskKind::Obstacle)
+        .unwrap();
+    let mut solver = learning::bilevel::BilevelSolver::new(
+        &setup.robot,
+        step.spec().clone(),
+        setup.surfaces,
+        learning::bilevel::BilevelConfig {
+            safety: step.safety(),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let mut task =
+        learning::bilevel::TaskLoss::for_goal(&episode.goal, &setup.robot, setup.surfaces).unwrap();
+    let start = shm_schema::messages::RobotState {
+        q: episode.start_q,
+        ..Default::default()
+    };
+    let chosen = evaluation::planners::expert_via(
+        &mut solver,
+        &setup.robot,
+        &mut task,
+        &episode.goal,
+        &setup.surfaces,
+        &start,
+        episode.seed,
+    )
+    .unwrap();
+    assert_ne!(chosen, Some(reference));
+    task.via_point = Some(reference);
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(episode.seed);
+    let over = solver
+        .run_task(
+            &setup.robot,
+            &mut task,
+            &episode.start_q,
+            &[0.0; 7],
+            &mut rng,
+        )
+        .unwrap();
+    assert!(
+        over.final_distance > 0.2,
+        "over the sphere: {:.3} m",
+        over.final_distance
+    );
+}

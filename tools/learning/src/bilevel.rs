@@ -13,7 +13,7 @@
 //! it, and at the goal after that; the samples still record the real goal, so the network
 //! learns to go over the obstacle without being told the via point.
 
-use rand::Rng;
+use rand::{Rng, SeedableRng};
 use robot_model::Model;
 
 use planner::goal::Goal;
@@ -104,6 +104,27 @@ impl TaskLoss {
             surfaces: SurfaceBarrier::new(model, surfaces)?,
             via_point: None,
         })
+    }
+
+    /// Points the reaching loss at the via point `via` while the flange at posture `q` is
+    /// not yet within `reached` of it, and at `goal` once it has been (then `via` is
+    /// cleared for good): the obstacle task's help, the same in data generation, the
+    /// expert's online solves and the DAgger labels. Point it back at `goal` after the solve.
+    pub fn aim(
+        &mut self,
+        model: &Model,
+        via: &mut Option<[f64; 3]>,
+        goal: [f64; 3],
+        q: &[f64],
+        reached: f64,
+    ) {
+        if let Some(point) = *via {
+            self.reach.goal = point;
+            if self.reach.distance(model, q) < reached {
+                *via = None;
+            }
+        }
+        self.reach.goal = via.unwrap_or(goal);
     }
 
     pub fn loss_and_gradient(
@@ -259,6 +280,46 @@ impl BilevelSolver {
         Ok(best)
     }
 
+    /// The via point among `candidates` (or none) with which a task from (q0, v0) ends
+    /// best, each rolled out as [`Self::run_task`] does (on the QP's own dynamics, every
+    /// roll-out with a generator seeded by `seed`): the roll-outs that never enter the
+    /// obstacle and never take a frame below the surface margin first, then the smallest
+    /// final distance. The expert's way out of the local minima of a single via point
+    /// (from above an obstacle to below it, going over it leads nowhere).
+    pub fn best_via(
+        &mut self,
+        model: &Model,
+        task: &mut TaskLoss,
+        q0: &[f64],
+        v0: &[f64],
+        candidates: &[[f64; 3]],
+        seed: u64,
+    ) -> Result<Option<[f64; 3]>, QpError> {
+        let kept = task.via_point;
+        let mut best: Option<(bool, f64, Option<[f64; 3]>)> = None;
+        for via in candidates.iter().copied().map(Some).chain([None]) {
+            task.via_point = via;
+            let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+            let result = self.run_task(model, task, q0, v0, &mut rng);
+            let result = match result {
+                Ok(r) => r,
+                Err(e) => {
+                    task.via_point = kept;
+                    return Err(e);
+                }
+            };
+            let unsafe_run = result.min_clearance <= 0.0 || result.below_surface;
+            let better = best.as_ref().is_none_or(|(b_unsafe, b_distance, _)| {
+                (unsafe_run, result.final_distance) < (*b_unsafe, *b_distance)
+            });
+            if better {
+                best = Some((unsafe_run, result.final_distance, via));
+            }
+        }
+        task.via_point = kept;
+        Ok(best.and_then(|(_, _, via)| via))
+    }
+
     /// A task in MPC fashion from (q0, v0): each solve starts from the last knot of the
     /// previous one.
     pub fn run_task(
@@ -278,13 +339,7 @@ impl BilevelSolver {
         let mut min_clearance = f64::INFINITY;
         let mut below_surface = false;
         for _ in 0..self.config.mpc_steps {
-            if let Some(point) = via {
-                task.reach.goal = point;
-                if task.reach.distance(model, &q) < self.config.via_reached {
-                    via = None;
-                }
-            }
-            task.reach.goal = via.unwrap_or(goal);
+            task.aim(model, &mut via, goal, &q, self.config.via_reached);
             let result = self.solve_step(model, task, &q, &v, rng);
             task.reach.goal = goal;
             let result = result?;

@@ -12,7 +12,8 @@
 //!   straight line from the flange to the goal (+-3 cm), clear of the start posture's links
 //!   by 5 cm and of the goal by [`FLANGE_CLEARANCE_M`]; the solves aim at a via point that
 //!   far above the sphere until the flange passes it (the reference's help), and a task is
-//!   kept only if no watched link ever enters the sphere;
+//!   kept only if no watched link ever enters the sphere (the evaluation's expert chooses
+//!   among more via points, [`via_candidates`]);
 //! - `pose`: the pose of the flange at a random posture (nominal +-0.6 rad, joint 1
 //!   +-1.2), so that every goal is reachable, drawn until its position lies in the
 //!   reaching workspace; kept within 5 cm and 0.2 rad.
@@ -255,7 +256,45 @@ pub fn sample_goal_in(
     }
 }
 
-/// How far outside an obstacle sphere the flange's goal and the via point above it lie
+/// Via points an obstacle task from the flange at `start` to `goal` around `sphere` may
+/// aim at, for the expert to choose from by rolling each out
+/// ([`crate::bilevel::BilevelSolver::best_via`]): first the reference's, straight over the
+/// sphere, then eight square to the line from start to goal, every 45 degrees around it
+/// (where the line is steep, e.g. from above the sphere to below it, going over it leads
+/// nowhere). Each [`FLANGE_CLEARANCE_M`] outside the sphere; only points clear of the
+/// support surfaces and within the arm's reach are given.
+pub fn via_candidates(
+    start: &nalgebra::Vector3<f64>,
+    goal: &nalgebra::Vector3<f64>,
+    sphere: &Sphere,
+    surfaces: &SupportSurfaces,
+) -> Vec<[f64; 3]> {
+    use nalgebra::Vector3;
+    const SIDES: usize = 8;
+    let centre = Vector3::from(sphere.centre);
+    let mut sides = vec![Vector3::z()];
+    if let Some(line) = (goal - start).try_normalize(1e-9) {
+        let helper = if line.z.abs() < 0.9 {
+            Vector3::z()
+        } else {
+            Vector3::x()
+        };
+        let across = line.cross(&helper).normalize();
+        let across2 = line.cross(&across);
+        sides.extend((0..SIDES).map(|k| {
+            let angle = k as f64 * std::f64::consts::TAU / SIDES as f64;
+            across * angle.cos() + across2 * angle.sin()
+        }));
+    }
+    sides
+        .into_iter()
+        .map(|side| centre + side * (sphere.radius + FLANGE_CLEARANCE_M))
+        .filter(|p| surfaces.is_clear(p) && wide_reachable(p))
+        .map(Into::into)
+        .collect()
+}
+
+/// How far outside an obstacle sphere the flange's goal and the via points lie
 /// (m): the spheres covering link 7 and the flange reach about 6 cm from the flange (their
 /// collision cylinders), and 6 cm more keep them off the sphere.
 pub const FLANGE_CLEARANCE_M: f64 = 0.12;

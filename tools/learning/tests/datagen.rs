@@ -330,3 +330,46 @@ fn goals_lie_above_the_table_and_the_surface_barrier_keeps_the_experts_plans_abo
     );
     assert!(dived.final_distance < kept.final_distance);
 }
+
+#[test]
+fn via_candidates_lie_outside_the_sphere_over_it_first_then_square_to_the_way() {
+    use learning::datagen::{FLANGE_CLEARANCE_M, via_candidates};
+    use nalgebra::Vector3;
+    let surfaces = surfaces();
+    let sphere = planner::goal::Sphere {
+        centre: [0.6, 0.0, 0.6],
+        radius: 0.12,
+    };
+    let centre = Vector3::from(sphere.centre);
+    let distance = sphere.radius + FLANGE_CLEARANCE_M;
+    // A level way and a steep one (from above the sphere to below it).
+    for (start, goal) in [
+        (Vector3::new(0.6, 0.4, 0.6), Vector3::new(0.6, -0.4, 0.6)),
+        (Vector3::new(0.6, 0.0, 1.0), Vector3::new(0.6, 0.02, 0.35)),
+    ] {
+        let line = (goal - start).normalize();
+        let candidates = via_candidates(&start, &goal, &sphere, &surfaces);
+        assert!(candidates.len() >= 6, "{candidates:?}");
+        // The reference's first: straight over the sphere.
+        assert!((Vector3::from(candidates[0]) - (centre + Vector3::z() * distance)).norm() < 1e-12);
+        for c in &candidates {
+            let offset = Vector3::from(*c) - centre;
+            assert!((offset.norm() - distance).abs() < 1e-9, "{c:?}");
+            assert!(surfaces.is_clear(&Vector3::from(*c)), "{c:?}");
+        }
+        // The others square to the way, on every side of it.
+        for c in &candidates[1..] {
+            let offset = Vector3::from(*c) - centre;
+            assert!(offset.dot(&line).abs() < 1e-9, "{c:?}");
+        }
+        let spread = candidates[1..]
+            .iter()
+            .map(|c| (Vector3::from(*c) - centre).normalize())
+            .fold(Vector3::zeros(), |sum, d| sum + d)
+            .norm();
+        assert!(
+            spread < 0.5 * candidates.len() as f64,
+            "all on one side: {candidates:?}"
+        );
+    }
+}
