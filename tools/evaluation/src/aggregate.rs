@@ -361,7 +361,7 @@ impl DaggerArgs {
                 seed: self.seed,
                 accepted_tasks: 0,
                 rejected_tasks: 0,
-                mean_final_distance: f64::NAN,
+                mean_final_distance: None,
                 interrupted: false,
                 generation: serde_json::Value::Null,
                 embedding: None,

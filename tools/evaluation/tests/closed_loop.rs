@@ -446,3 +446,48 @@ fn the_obstacle_expert_goes_around_where_going_over_the_sphere_leads_nowhere() {
         over.final_distance
     );
 }
+
+#[test]
+fn a_dagger_set_made_without_merge_loads_back_for_training() {
+    // `vocam dagger` without `--merge` wrote NaN as the set's mean final distance (it has
+    // no bi-level tasks), JSON's null, and `vocam train` could not read the file back.
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        dagger: evaluation::aggregate::DaggerArgs,
+    }
+    let r = repo();
+    let out = std::env::temp_dir().join(format!("vocam-dagger-{}.safetensors", std::process::id()));
+    let path = |p: &str| r.join(p).display().to_string();
+    let cli = <Cli as clap::Parser>::try_parse_from([
+        "dagger".to_string(),
+        "--task".into(),
+        "reach".into(),
+        "--model".into(),
+        path("models/qpnet-reach.safetensors"),
+        "--episodes".into(),
+        "2".into(),
+        "--seconds".into(),
+        "0.4".into(),
+        "--seed".into(),
+        "5".into(),
+        "--out".into(),
+        out.display().to_string(),
+        "--urdf".into(),
+        path("assets/iiwa14.urdf"),
+        "--planner-config".into(),
+        path("assets/planner.toml"),
+        "--controller-config".into(),
+        path("assets/controller.toml"),
+        "--scene".into(),
+        path("assets/scene.toml"),
+    ])
+    .unwrap();
+    cli.dagger.run().unwrap();
+    let set = learning::dataset::Dataset::load(&out).unwrap();
+    std::fs::remove_file(&out).unwrap();
+    // 20 planner steps per episode at 50 Hz, every 10th labelled.
+    assert_eq!(set.meta.samples, 4);
+    assert_eq!(set.meta.mean_final_distance, None);
+    assert_eq!(set.meta.generation["dagger"]["episodes"], 2);
+}

@@ -62,7 +62,7 @@ fn reaching_set_at(samples: &[([f64; 7], [f64; 3])]) -> Dataset {
             seed: 0,
             accepted_tasks: 0,
             rejected_tasks: 0,
-            mean_final_distance: 0.0,
+            mean_final_distance: Some(0.0),
             interrupted: false,
             generation: serde_json::Value::Null,
             embedding: None,

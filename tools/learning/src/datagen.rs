@@ -424,7 +424,7 @@ pub fn datagen(model: &Model, cfg: &DatagenConfig, out: &Path) -> anyhow::Result
         seed: cfg.seed,
         accepted_tasks: summary.accepted_tasks,
         rejected_tasks: summary.rejected_tasks,
-        mean_final_distance: summary.mean_final_distance,
+        mean_final_distance: Some(summary.mean_final_distance),
         interrupted,
         generation: serde_json::json!({
             "samples_asked": cfg.samples,

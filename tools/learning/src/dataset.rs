@@ -39,8 +39,12 @@ pub struct DatasetMeta {
     pub seed: u64,
     pub accepted_tasks: usize,
     pub rejected_tasks: usize,
-    /// Mean distance of the flange from the goal at the end of accepted tasks (m).
-    pub mean_final_distance: f64,
+    /// Mean distance of the flange from the goal at the end of accepted tasks (m); none
+    /// when the set has no bi-level tasks (a DAgger set's labels: `generation` says how
+    /// its rollouts ended). A DAgger set without `--merge` once wrote NaN here, which
+    /// JSON holds as null: such files read as none.
+    #[serde(default)]
+    pub mean_final_distance: Option<f64>,
     /// The run was stopped early (by a signal); the samples are those finished.
     pub interrupted: bool,
     /// The generator's settings, for regeneration.

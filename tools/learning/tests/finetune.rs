@@ -50,7 +50,7 @@ fn fine_tuning_on_the_task_loss_lowers_it_on_the_states_it_is_trained_on() {
             seed: 4,
             accepted_tasks: 0,
             rejected_tasks: 0,
-            mean_final_distance: 0.0,
+            mean_final_distance: Some(0.0),
             interrupted: false,
             generation: serde_json::Value::Null,
             embedding: None,
