@@ -301,13 +301,10 @@ impl BilevelSolver {
             task.via_point = via;
             let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
             let result = self.run_task(model, task, q0, v0, &mut rng);
-            let result = match result {
-                Ok(r) => r,
-                Err(e) => {
-                    task.via_point = kept;
-                    return Err(e);
-                }
-            };
+            if result.is_err() {
+                task.via_point = kept;
+            }
+            let result = result?;
             let unsafe_run = result.min_clearance <= 0.0 || result.below_surface;
             let better = best.as_ref().is_none_or(|(b_unsafe, b_distance, _)| {
                 (unsafe_run, result.final_distance) < (*b_unsafe, *b_distance)

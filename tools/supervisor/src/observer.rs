@@ -44,6 +44,8 @@ type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<iceoryx2::service::i
 const NEW_TARGET_M: f64 = 0.02;
 /// With orientations judged: a turn of the goal larger than this is a new target too.
 const NEW_TARGET_RAD: f64 = 0.1;
+/// Tracking samples per second in `tracking.csv`.
+const TRACKING_PERIOD_S: f64 = 0.02;
 
 /// How the pose task's orientation is judged: the planner's pose offset (the flange's
 /// desired orientation is the cube's turned by it) and the tolerance.
@@ -52,8 +54,6 @@ pub struct OrientationJudgement {
     pub pose_offset: Matrix3<f64>,
     pub tolerance_rad: f64,
 }
-/// Tracking samples per second in `tracking.csv`.
-const TRACKING_PERIOD_S: f64 = 0.02;
 
 pub struct Observer {
     model: Model,
