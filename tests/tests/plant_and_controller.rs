@@ -324,9 +324,11 @@ fn the_stack_holds_tracks_hand_given_plans_and_holds_again_in_real_time() {
 fn in_lockstep_the_arm_tracks_a_plan_over_its_horizon_then_holds() {
     let names = stack_names("lockstep_ctl");
     let node = names.node().unwrap();
+    // A recording subscriber: with a latest-value buffer a lockstep run at full speed on a
+    // loaded machine outran this observer (2 states seen, in a fresh-clone CI).
     let states = open_channel::<RobotState>(&node, &names, Channel::RobotState)
         .unwrap()
-        .subscriber()
+        .recording_subscriber()
         .unwrap();
     let plans = open_channel::<Plan>(&node, &names, Channel::Plan)
         .unwrap()
