@@ -73,6 +73,7 @@ pub enum MpcError {
 /// Time the step's parts took (ns).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct StepTiming {
+    /// The checks on the way in and the network's prediction.
     pub network_ns: u64,
     pub qp_ns: u64,
 }
@@ -175,15 +176,8 @@ impl MpcStep {
         plan: &mut Plan,
         clock: &mut dyn FnMut() -> u64,
     ) -> Result<StepTiming, Refusal> {
-        self.check_inputs(state, goal)?;
-        if self.net.meta.embedding.is_some() {
-            return Err(Refusal::PlanCheckFailed(
-                "a vision network plans from an embedding",
-            ));
-        }
         let started = clock();
-        goal.write_input(&state.q, &state.v, &mut self.input);
-        self.net.predict(&self.input, &mut self.output);
+        self.predict_cost(state, goal)?;
         let predicted = clock();
         self.solve_and_check(state, goal, plan)?;
         let solved = clock();
@@ -191,6 +185,22 @@ impl MpcStep {
             network_ns: predicted - started,
             qp_ns: solved - predicted,
         })
+    }
+
+    /// The QP cost `[w, x_nom]` the network predicts for `state` and `goal`, after the
+    /// same checks on the way in as [`MpcStep::plan`], without solving the QP (a start for
+    /// a refinement of the cost, which then plans with [`MpcStep::plan_from_cost`]).
+    /// Allocation-free.
+    pub fn predict_cost(&mut self, state: &RobotState, goal: &Goal) -> Result<&[f64], Refusal> {
+        self.check_inputs(state, goal)?;
+        if self.net.meta.embedding.is_some() {
+            return Err(Refusal::PlanCheckFailed(
+                "a vision network plans from an embedding",
+            ));
+        }
+        goal.write_input(&state.q, &state.v, &mut self.input);
+        self.net.predict(&self.input, &mut self.output);
+        Ok(&self.output[..2 * self.qp.spec().vars()])
     }
 
     /// As [`MpcStep::plan`] for a vision network: it reads the perception encoder's image

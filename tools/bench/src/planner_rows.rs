@@ -12,7 +12,7 @@ use std::path::Path;
 use evaluation::closed_loop::EpisodeSettings;
 use evaluation::episodes::draw_episodes;
 use evaluation::eval::{EvalSetup, run_planner};
-use evaluation::planners::{FixedWeights, PlannerKind};
+use evaluation::planners::{PlannerKind, PlannerTuning};
 use hdrhistogram::Histogram;
 use indicatif::ProgressBar;
 use learning::datagen::GoalRegion;
@@ -81,7 +81,7 @@ pub fn bench_rows(repo: &Path, episodes: usize, seed: u64) -> anyhow::Result<Vec
             PlannerKind::Network,
             &model,
             task,
-            FixedWeights::default(),
+            PlannerTuning::default(),
             &drawn,
             &settings,
             None,

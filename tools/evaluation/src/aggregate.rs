@@ -31,7 +31,7 @@ use crate::closed_loop::{Episode, EpisodeOutcome, EpisodeSettings};
 use crate::episodes::draw_episodes;
 use crate::eval::{EvalSetup, SetupArgs, TaskArg, VisionFiles, plan_period_steps, run_planner};
 use crate::figures::Stats;
-use crate::planners::{FixedWeights, PlannerKind};
+use crate::planners::{PlannerKind, PlannerTuning, ViaRule, detour_via};
 
 /// Where each expert solve starts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
@@ -60,6 +60,7 @@ fn label_episode(
     outcome: &EpisodeOutcome,
     start: LabelStart,
     label_every: usize,
+    via_rule: ViaRule,
 ) -> anyhow::Result<Labelled> {
     let robot = &setup.robot;
     let nq = spec.joints;
@@ -72,7 +73,7 @@ fn label_episode(
         ..Default::default()
     };
     let mut via = match episode.via {
-        Some(_) => crate::planners::expert_via(
+        Some(_) if via_rule == ViaRule::Rollouts => crate::planners::expert_via(
             solver,
             robot,
             &mut task,
@@ -82,7 +83,7 @@ fn label_episode(
             episode.seed,
         )
         .context("the expert's choice of via point")?,
-        None => None,
+        _ => None,
     };
     let iw = net.meta.input_width;
     let mut input = vec![0.0; iw];
@@ -94,6 +95,9 @@ fn label_episode(
     };
     let goal_position = goal.position;
     for (q, v) in outcome.visited.iter().step_by(label_every) {
+        if via_rule == ViaRule::Detour {
+            via = detour_via(robot, &goal, &setup.surfaces, q);
+        }
         task.aim(robot, &mut via, goal_position, q, solver.config.via_reached);
         goal.write_input(q, v, &mut input);
         let result = match start {
@@ -156,6 +160,9 @@ pub struct DaggerArgs {
     seconds: f64,
     #[arg(long, value_enum, default_value = "random")]
     label_from: LabelStart,
+    /// How the obstacle labels choose their via point (as `vocam eval --via-rule`).
+    #[arg(long, value_enum, default_value = "rollouts")]
+    via_rule: ViaRule,
     /// A data set to add the new samples to (same task and QP).
     #[arg(long)]
     merge: Option<PathBuf>,
@@ -268,7 +275,7 @@ impl DaggerArgs {
             kind,
             rolled_out,
             task,
-            FixedWeights::default(),
+            PlannerTuning::default(),
             &episodes,
             &settings,
             vision.as_ref().map(|(_, sensor)| sensor.input()),
@@ -307,6 +314,7 @@ impl DaggerArgs {
                         outcome,
                         start,
                         self.label_every,
+                        self.via_rule,
                     )
                     .with_context(|| format!("labelling episode {}", episode.index))?;
                     bar.inc(1);
@@ -336,6 +344,7 @@ impl DaggerArgs {
                 "pushes": self.pushes,
                 "seconds": self.seconds,
                 "label_from": self.label_from,
+                "via_rule": self.via_rule,
                 "states_visited": added + skipped,
                 "labels_added": added,
                 "labels_skipped": skipped,

@@ -27,7 +27,7 @@ use crate::closed_loop::{
 };
 use crate::episodes::{EpisodeExtras, draw_episodes};
 use crate::figures::{PlannerFigures, detail_table, main_table, nearest_rank};
-use crate::planners::{EvalPlanner, FixedWeights, PlannerKind};
+use crate::planners::{EvalPlanner, PlannerKind, PlannerTuning, Refinement, ViaRule};
 use crate::reachable::Reachability;
 
 /// Everything an evaluation reads once: the robot, the planner's and controller's
@@ -104,7 +104,7 @@ pub fn run_planner(
     kind: PlannerKind,
     model: &Path,
     task: TaskKind,
-    fixed: FixedWeights,
+    tuning: PlannerTuning,
     episodes: &[Episode],
     settings: &EpisodeSettings,
     vision: Option<VisionInput>,
@@ -122,7 +122,7 @@ pub fn run_planner(
                 setup.mpc_step(model, task)?,
                 setup.robot.clone(),
                 setup.surfaces,
-                fixed,
+                tuning,
             )?,
         })
     };
@@ -172,8 +172,13 @@ pub struct EvalReport {
     pub task: &'static str,
     pub region: GoalRegion,
     pub episodes: usize,
-    /// The expert ran only the first this many episodes (`--expert-targets`).
+    /// The expert and the refined planner ran only the first this many episodes
+    /// (`--expert-targets`).
     pub expert_targets: Option<usize>,
+    /// The refined planner's bound, if it ran.
+    pub refinement: Option<Refinement>,
+    /// How the obstacle expert chose its via point.
+    pub via_rule: ViaRule,
     pub seed: u64,
     pub pushes: bool,
     pub moving: bool,
@@ -193,12 +198,18 @@ impl EvalReport {
     pub fn to_markdown(&self) -> String {
         let task = TaskKind::parse(self.task).expect("a task's own name");
         format!(
-            "`vocam eval --task {} --targets {}{} --seed {} --region {}{}{}`: planner at {} Hz, {} s per episode, model {}{}\n\n{}\n{}",
+            "`vocam eval --task {} --targets {}{}{}{} --seed {} --region {}{}{}`: planner at {} Hz, {} s per episode, model {}{}\n\n{}\n{}",
             self.task,
             self.episodes,
             self.expert_targets
                 .map(|n| format!(" --expert-targets {n}"))
                 .unwrap_or_default(),
+            self.refinement.map(|r| r.arguments()).unwrap_or_default(),
+            if self.via_rule == ViaRule::Detour {
+                " --via-rule detour"
+            } else {
+                ""
+            },
             self.seed,
             self.region.name(),
             if self.pushes { " --pushes" } else { "" },
@@ -340,10 +351,20 @@ pub struct EvalArgs {
         default_value = "network,expert,fixed"
     )]
     planners: Vec<PlannerKind>,
-    /// The bi-level expert (online, several ms per plan) on only the first this many of
-    /// the episodes; the other planners run all of them.
+    /// The bi-level optimiser online (the expert, several ms per plan, and the refined
+    /// planner) on only the first this many of the episodes; the other planners run all
+    /// of them.
     #[arg(long)]
     expert_targets: Option<usize>,
+    /// The refined planner's bound: bi-level iterations per plan from the network's cost.
+    #[arg(long, default_value_t = Refinement::default().iterations)]
+    refine_iterations: usize,
+    /// The refined planner's Adam step size.
+    #[arg(long, default_value_t = Refinement::default().learning_rate)]
+    refine_learning_rate: f64,
+    /// How the obstacle expert chooses its via point.
+    #[arg(long, value_enum, default_value = "rollouts")]
+    via_rule: ViaRule,
     /// One random push per episode while the arm should be holding at the goal.
     #[arg(long)]
     pushes: bool,
@@ -442,8 +463,11 @@ pub struct EvalPlan {
     pub task: TaskKind,
     pub region: GoalRegion,
     pub targets: usize,
-    /// The expert's episodes: the first this many (all when `None`).
+    /// The online optimisers' episodes (the expert's, the refined planner's): the first
+    /// this many (all when `None`).
     pub expert_targets: Option<usize>,
+    /// The fixed cost's weights and the refinement's bound.
+    pub tuning: PlannerTuning,
     pub seed: u64,
     pub pushes: bool,
     /// The goal jumps once (reaching).
@@ -533,7 +557,7 @@ pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport
         &setup.surfaces,
     );
     let episodes_of = |kind: PlannerKind| match (kind, plan.expert_targets) {
-        (PlannerKind::Expert, Some(n)) => &episodes[..n.min(episodes.len())],
+        (PlannerKind::Expert | PlannerKind::Refined, Some(n)) => &episodes[..n.min(episodes.len())],
         _ => &episodes[..],
     };
     let bar = ProgressBar::new(
@@ -553,9 +577,16 @@ pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport
         task: plan.task.name(),
         region: plan.region,
         episodes: episodes.len(),
-        expert_targets: plan
-            .expert_targets
-            .filter(|_| plan.planners.contains(&PlannerKind::Expert)),
+        expert_targets: plan.expert_targets.filter(|_| {
+            plan.planners
+                .iter()
+                .any(|p| matches!(p, PlannerKind::Expert | PlannerKind::Refined))
+        }),
+        refinement: plan
+            .planners
+            .contains(&PlannerKind::Refined)
+            .then_some(plan.tuning.refinement),
+        via_rule: plan.tuning.via_rule,
         seed: plan.seed,
         pushes: plan.pushes,
         moving: plan.moving,
@@ -594,7 +625,7 @@ pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport
             kind,
             model,
             plan.task,
-            FixedWeights::default(),
+            plan.tuning,
             episodes,
             &settings,
             vision,
@@ -636,6 +667,7 @@ fn all_plans(args: &EvalArgs, rate_hz: f64) -> Vec<(&'static str, EvalPlan)> {
         region,
         targets: args.targets,
         expert_targets: args.expert_targets,
+        tuning: args.tuning(),
         seed: args.seed,
         pushes,
         moving,
@@ -668,11 +700,31 @@ fn all_plans(args: &EvalArgs, rate_hz: f64) -> Vec<(&'static str, EvalPlan)> {
 }
 
 impl EvalArgs {
+    fn tuning(&self) -> PlannerTuning {
+        PlannerTuning {
+            refinement: Refinement {
+                iterations: self.refine_iterations,
+                learning_rate: self.refine_learning_rate,
+            },
+            via_rule: self.via_rule,
+            ..PlannerTuning::default()
+        }
+    }
+
     pub fn run(self) -> anyhow::Result<()> {
         anyhow::ensure!(self.targets > 0, "--targets must be > 0");
         anyhow::ensure!(
             self.expert_targets != Some(0),
             "--expert-targets must be > 0 (leave the expert out of --planners instead)"
+        );
+        anyhow::ensure!(
+            self.refine_iterations > 0,
+            "--refine-iterations must be > 0 (the first evaluates the network's own cost)"
+        );
+        anyhow::ensure!(
+            self.refine_learning_rate.is_finite() && self.refine_learning_rate > 0.0,
+            "--refine-learning-rate {} must be > 0",
+            self.refine_learning_rate
         );
         anyhow::ensure!(
             self.seconds.is_finite() && self.seconds > 0.0,
@@ -752,6 +804,7 @@ impl EvalArgs {
             region: self.region,
             targets: self.targets,
             expert_targets: self.expert_targets,
+            tuning: self.tuning(),
             seed: self.seed,
             pushes: self.pushes,
             moving: self.moving,
@@ -780,11 +833,21 @@ impl EvalArgs {
     /// The command as typed, for the results file.
     fn command_line(&self) -> String {
         format!(
-            "vocam eval --all --targets {}{} --seed {} --planners {} --seconds {}{} --out {}",
+            "vocam eval --all --targets {}{}{}{} --seed {} --planners {} --seconds {}{} --out {}",
             self.targets,
             self.expert_targets
                 .map(|n| format!(" --expert-targets {n}"))
                 .unwrap_or_default(),
+            if self.planners.contains(&PlannerKind::Refined) {
+                self.tuning().refinement.arguments()
+            } else {
+                String::new()
+            },
+            if self.via_rule == ViaRule::Detour {
+                " --via-rule detour"
+            } else {
+                ""
+            },
             self.seed,
             self.planners
                 .iter()

@@ -6,7 +6,13 @@
 //!   planner step (the teacher the network imitates). On the obstacle task it aims at a via
 //!   point first, as in data generation, but chooses it: among the reference's (over the
 //!   sphere) and eight square to the way, the one whose roll-out on the QP's dynamics ends
-//!   best ([`expert_via`]);
+//!   best ([`expert_via`]); or, with [`ViaRule::Detour`], one from the present positions
+//!   alone at every plan ([`detour_via`], what the obstacle network's labels use);
+//! - `refined`: the network's cost refined online by a few iterations of the expert's
+//!   bi-level optimiser on the task loss, warm-started from the prediction (anytime: the
+//!   best cost of the iterations is planned with, the network's own among them; bounded by
+//!   iterations, so the evaluation is repeatable). No via point: at run time the network
+//!   has none;
 //! - `fixed`: one hand-tuned cost (weights per kind of variable) pulling every knot to the
 //!   joint posture that inverse kinematics finds for the goal, at rest: what a QP-based MPC
 //!   does without a learned, state-dependent cost;
@@ -34,6 +40,8 @@ pub enum PlannerKind {
     Network,
     /// The bi-level optimiser online at every planner step.
     Expert,
+    /// The QPNet's cost refined by a few bi-level iterations (see the module doc).
+    Refined,
     /// A fixed hand-tuned QP cost towards the inverse-kinematics posture.
     Fixed,
     /// The vision QPNet + QP on the camera's image embeddings (reaching only).
@@ -45,6 +53,7 @@ impl PlannerKind {
         match self {
             PlannerKind::Network => "network",
             PlannerKind::Expert => "expert",
+            PlannerKind::Refined => "refined",
             PlannerKind::Fixed => "fixed",
             PlannerKind::Vision => "vision",
         }
@@ -55,6 +64,7 @@ impl PlannerKind {
         match self {
             PlannerKind::Network => "QPNet + QP",
             PlannerKind::Expert => "bi-level expert (online)",
+            PlannerKind::Refined => "QPNet + bi-level refinement",
             PlannerKind::Fixed => "fixed QP cost",
             PlannerKind::Vision => "vision QPNet + QP (camera)",
         }
@@ -85,6 +95,56 @@ impl Default for FixedWeights {
     }
 }
 
+/// The refined planner's bound: Adam iterations on the task loss from the network's cost
+/// (the first evaluates the prediction itself), and their step size.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Refinement {
+    pub iterations: usize,
+    pub learning_rate: f64,
+}
+
+impl Refinement {
+    /// As `vocam eval` takes it.
+    pub fn arguments(&self) -> String {
+        format!(
+            " --refine-iterations {} --refine-learning-rate {}",
+            self.iterations, self.learning_rate
+        )
+    }
+}
+
+impl Default for Refinement {
+    /// Chosen on the selection seed (MODELS.md, "The refined planner").
+    fn default() -> Self {
+        Self {
+            iterations: 5,
+            learning_rate: 0.1,
+        }
+    }
+}
+
+/// How the obstacle expert (and its DAgger labels) chooses the via point it aims at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ViaRule {
+    /// At its first plan, the candidate whose roll-out ends best ([`expert_via`]); aimed
+    /// at until the flange passes it.
+    #[default]
+    Rollouts,
+    /// At every plan, from the present positions alone
+    /// ([`learning::datagen::detour_point`]).
+    Detour,
+}
+
+/// How the baselines are set: the fixed cost's weights, the refinement's bound, the
+/// obstacle expert's via rule.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PlannerTuning {
+    pub fixed: FixedWeights,
+    pub refinement: Refinement,
+    pub via_rule: ViaRule,
+}
+
 /// One planner for an evaluation's episodes (one per worker thread).
 pub struct EvalPlanner {
     kind: PlannerKind,
@@ -100,6 +160,7 @@ pub struct EvalPlanner {
     via_to_choose: Option<u64>,
     rng: StdRng,
     fixed: FixedWeights,
+    via_rule: ViaRule,
     /// The fixed cost's posture, if given, instead of the inverse kinematics' one.
     posture: Option<[f64; JOINTS]>,
     ik: InverseKinematics,
@@ -115,21 +176,26 @@ impl EvalPlanner {
         step: MpcStep,
         robot: Model,
         surfaces: SupportSurfaces,
-        fixed: FixedWeights,
+        tuning: PlannerTuning,
     ) -> anyhow::Result<Self> {
         let spec = step.spec().clone();
         let safety = step.safety();
-        let expert = match kind {
-            PlannerKind::Expert => Some(BilevelSolver::new(
-                &robot,
-                spec.clone(),
-                surfaces,
-                BilevelConfig {
-                    safety,
-                    ..Default::default()
-                },
-            )?),
+        let expert_config = BilevelConfig {
+            safety,
+            ..Default::default()
+        };
+        let expert_config = match kind {
+            PlannerKind::Expert => Some(expert_config),
+            PlannerKind::Refined => Some(BilevelConfig {
+                max_iterations: tuning.refinement.iterations,
+                learning_rate: tuning.refinement.learning_rate,
+                ..expert_config
+            }),
             _ => None,
+        };
+        let expert = match expert_config {
+            Some(config) => Some(BilevelSolver::new(&robot, spec.clone(), surfaces, config)?),
+            None => None,
         };
         let n = spec.vars();
         Ok(Self {
@@ -144,7 +210,8 @@ impl EvalPlanner {
             via: None,
             via_to_choose: None,
             rng: StdRng::seed_from_u64(0),
-            fixed,
+            fixed: tuning.fixed,
+            via_rule: tuning.via_rule,
             posture: None,
             w: vec![0.0; n],
             x_nom: vec![0.0; n],
@@ -179,10 +246,10 @@ impl EvalPlanner {
         self.rng = StdRng::seed_from_u64(seed);
         self.via = via;
         self.via_to_choose = via
-            .filter(|_| self.kind == PlannerKind::Expert)
+            .filter(|_| self.kind == PlannerKind::Expert && self.via_rule == ViaRule::Rollouts)
             .map(|_| seed);
         self.ik.q.clear();
-        if self.kind == PlannerKind::Expert {
+        if self.expert.is_some() {
             self.task = Some(TaskLoss::for_goal(goal, &self.robot, self.surfaces)?);
         }
         Ok(())
@@ -227,29 +294,8 @@ impl EvalPlanner {
                     "the vision planner plans from embeddings",
                 ));
             }
-            PlannerKind::Expert => {
-                let (solver, task) = (
-                    self.expert.as_mut().expect("the expert has its solver"),
-                    self.task.as_mut().expect("set_goal made the task"),
-                );
-                if let Some(seed) = self.via_to_choose.take() {
-                    self.via =
-                        expert_via(solver, &self.robot, task, goal, &self.surfaces, state, seed)
-                            .map_err(|_| Refusal::SolveFailed)?;
-                }
-                // As in data generation: aim at the via point until the flange passes it.
-                let goal_position = task.reach.goal;
-                task.aim(
-                    &self.robot,
-                    &mut self.via,
-                    goal_position,
-                    &state.q,
-                    solver.config.via_reached,
-                );
-                let result =
-                    solver.solve_step(&self.robot, task, &state.q, &state.v, &mut self.rng);
-                task.reach.goal = goal_position;
-                let result = result.map_err(|_| Refusal::SolveFailed)?;
+            PlannerKind::Expert | PlannerKind::Refined => {
+                let result = self.online_cost(state, goal)?;
                 self.step.plan_from_cost(
                     state,
                     goal,
@@ -295,6 +341,49 @@ impl EvalPlanner {
     }
 }
 
+impl EvalPlanner {
+    /// The QP cost the bi-level optimiser finds online from `state`: the expert's from
+    /// random weights (aiming at its via point first on the obstacle task), or the
+    /// refinement's from the network's prediction.
+    fn online_cost(
+        &mut self,
+        state: &RobotState,
+        goal: &Goal,
+    ) -> Result<learning::bilevel::StepResult, Refusal> {
+        let (solver, task) = (
+            self.expert
+                .as_mut()
+                .expect("an online planner has its solver"),
+            self.task.as_mut().expect("set_goal made the task"),
+        );
+        if self.kind == PlannerKind::Refined {
+            let start = self.step.predict_cost(state, goal)?.to_vec();
+            return solver
+                .solve_step_from(&self.robot, task, &state.q, &state.v, start)
+                .map_err(|_| Refusal::SolveFailed);
+        }
+        if let Some(seed) = self.via_to_choose.take() {
+            self.via = expert_via(solver, &self.robot, task, goal, &self.surfaces, state, seed)
+                .map_err(|_| Refusal::SolveFailed)?;
+        }
+        if self.via_rule == ViaRule::Detour {
+            self.via = detour_via(&self.robot, goal, &self.surfaces, &state.q);
+        }
+        // As in data generation: aim at the via point until the flange passes it.
+        let goal_position = task.reach.goal;
+        task.aim(
+            &self.robot,
+            &mut self.via,
+            goal_position,
+            &state.q,
+            solver.config.via_reached,
+        );
+        let result = solver.solve_step(&self.robot, task, &state.q, &state.v, &mut self.rng);
+        task.reach.goal = goal_position;
+        result.map_err(|_| Refusal::SolveFailed)
+    }
+}
+
 /// The expert's via point for an obstacle `goal` from `state`: the one of
 /// [`learning::datagen::via_candidates`] (or none) whose roll-out ends best
 /// ([`BilevelSolver::best_via`], seeded by `seed`); none without an obstacle. The online
@@ -311,14 +400,33 @@ pub fn expert_via(
     let Some(sphere) = goal.obstacle else {
         return Ok(None);
     };
-    let mut data = robot_model::Data::new(robot);
-    robot_model::forward_kinematics(robot, &mut data, &state.q);
-    let start = data.frame_in_world[robot.tip_frame().0].translation;
     let candidates = learning::datagen::via_candidates(
-        &start,
+        &flange_position(robot, &state.q),
         &nalgebra::Vector3::from(goal.position),
         &sphere,
         surfaces,
     );
     solver.best_via(robot, task, &state.q, &state.v, &candidates, seed)
+}
+
+/// The via point of [`ViaRule::Detour`] for an obstacle `goal` with the arm at `q` (none
+/// without an obstacle or while the way is clear).
+pub fn detour_via(
+    robot: &Model,
+    goal: &Goal,
+    surfaces: &SupportSurfaces,
+    q: &[f64],
+) -> Option<[f64; 3]> {
+    learning::datagen::detour_point(
+        &flange_position(robot, q),
+        &nalgebra::Vector3::from(goal.position),
+        goal.obstacle.as_ref()?,
+        surfaces,
+    )
+}
+
+fn flange_position(robot: &Model, q: &[f64]) -> nalgebra::Vector3<f64> {
+    let mut data = robot_model::Data::new(robot);
+    robot_model::forward_kinematics(robot, &mut data, q);
+    data.frame_in_world[robot.tip_frame().0].translation
 }

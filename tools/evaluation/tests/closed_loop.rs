@@ -5,10 +5,10 @@
 
 use std::path::{Path, PathBuf};
 
-use evaluation::closed_loop::{Episode, EpisodeSettings, run_episode};
+use evaluation::closed_loop::{Episode, EpisodeSettings, run_episode, scenario_of};
 use evaluation::episodes::{EpisodeExtras, draw_episodes};
 use evaluation::eval::{EvalPlan, EvalSetup, evaluate, run_planner};
-use evaluation::planners::{EvalPlanner, FixedWeights, PlannerKind};
+use evaluation::planners::{EvalPlanner, PlannerKind, PlannerTuning};
 use indicatif::ProgressBar;
 use learning::datagen::{GoalRegion, in_training_region};
 use planner::goal::TaskKind;
@@ -67,7 +67,7 @@ fn planner(setup: &EvalSetup, kind: PlannerKind, task: TaskKind) -> EvalPlanner 
         setup.mpc_step(&network(task), task).unwrap(),
         setup.robot.clone(),
         setup.surfaces,
-        FixedWeights::default(),
+        PlannerTuning::default(),
     )
     .unwrap()
 }
@@ -87,7 +87,7 @@ fn episodes_do_not_depend_on_the_threads_that_run_them() {
                 PlannerKind::Network,
                 &network(TaskKind::Reach),
                 TaskKind::Reach,
-                FixedWeights::default(),
+                PlannerTuning::default(),
                 &episodes,
                 &settings(1.0),
                 None,
@@ -117,20 +117,25 @@ fn episodes_do_not_depend_on_the_threads_that_run_them() {
 }
 
 #[test]
-fn expert_targets_runs_the_expert_on_the_first_episodes_only() {
+fn expert_targets_runs_the_online_optimisers_on_the_first_episodes_only() {
     let setup = setup();
     let plan = EvalPlan {
         task: TaskKind::Reach,
         region: GoalRegion::Training,
         targets: 3,
         expert_targets: Some(1),
+        tuning: PlannerTuning::default(),
         seed: 3,
         pushes: false,
         moving: false,
         model: network(TaskKind::Reach),
         rate_hz: 5.0,
         seconds: 0.4,
-        planners: vec![PlannerKind::Fixed, PlannerKind::Expert],
+        planners: vec![
+            PlannerKind::Fixed,
+            PlannerKind::Expert,
+            PlannerKind::Refined,
+        ],
         vision: None,
     };
     let report = evaluate(&setup, &plan).unwrap();
@@ -139,15 +144,14 @@ fn expert_targets_runs_the_expert_on_the_first_episodes_only() {
         .iter()
         .map(|o| o.iter().map(|e| e.index).collect())
         .collect();
-    assert_eq!(ran, [vec![0, 1, 2], vec![0]]);
+    assert_eq!(ran, [vec![0, 1, 2], vec![0], vec![0]]);
     assert_eq!(report.planners[0].episodes, 3);
     assert_eq!(report.planners[1].episodes, 1);
+    assert_eq!(report.planners[2].episodes, 1);
     assert!(!report.interrupted);
-    assert!(
-        report
-            .to_markdown()
-            .contains("--targets 3 --expert-targets 1 --seed 3")
-    );
+    assert!(report.to_markdown().contains(
+        "--targets 3 --expert-targets 1 --refine-iterations 5 --refine-learning-rate 0.1 --seed 3"
+    ));
 }
 
 #[test]
@@ -266,22 +270,67 @@ fn wide_goals_lie_beyond_the_training_region_and_inside_the_planners_workspace()
 /// A few episodes of the committed network in the closed loop, from a seed nothing was
 /// tuned or reported on (41), at the planner's rate.
 fn network_episodes(moving: bool) -> evaluation::eval::EvalReport {
+    episodes_of(TaskKind::Reach, moving, vec![PlannerKind::Network])
+}
+
+/// Eight episodes of `task` on seed 41 at the planner's rate, with the task's committed
+/// network, for each of `planners`.
+fn episodes_of(
+    task: TaskKind,
+    moving: bool,
+    planners: Vec<PlannerKind>,
+) -> evaluation::eval::EvalReport {
     let setup = setup();
     let plan = EvalPlan {
-        task: TaskKind::Reach,
+        task,
         region: GoalRegion::Training,
         targets: 8,
         expert_targets: None,
+        tuning: PlannerTuning::default(),
         seed: 41,
         pushes: false,
         moving,
-        model: network(TaskKind::Reach),
+        model: network(task),
         rate_hz: 50.0,
         seconds: 6.0,
-        planners: vec![PlannerKind::Network],
+        planners,
         vision: None,
     };
     evaluate(&setup, &plan).unwrap()
+}
+
+#[test]
+fn the_refinement_brings_the_networks_pose_closer_on_the_same_episodes() {
+    // Measured (release, 2026-12-22, models/qpnet-pose.safetensors, 5 iterations at 0.1):
+    // both 8 of 8 within 2 cm and 0.05 rad; final error mean 0.54 cm for the network, 0.36
+    // for the refined planner; rotation mean 0.005 and 0.003 rad. A refinement that does
+    // nothing ties, one that harms loses.
+    let report = episodes_of(
+        TaskKind::Pose,
+        false,
+        vec![PlannerKind::Network, PlannerKind::Refined],
+    );
+    let (network, refined) = (&report.planners[0], &report.planners[1]);
+    assert_eq!((network.episodes, refined.episodes), (8, 8));
+    assert_eq!(
+        refined.plans, network.plans,
+        "one plan per planner step each"
+    );
+    assert_eq!(refined.pose_within, Some(1.0));
+    assert!(
+        refined.final_error.mean < 0.8 * network.final_error.mean,
+        "refined {:.4} m, network {:.4} m",
+        refined.final_error.mean,
+        network.final_error.mean
+    );
+    let rotation = |f: &evaluation::figures::PlannerFigures| f.final_rotation.unwrap().mean;
+    assert!(
+        rotation(refined) < 0.8 * rotation(network),
+        "refined {:.4} rad, network {:.4} rad",
+        rotation(refined),
+        rotation(network)
+    );
+    assert_eq!(refined.safety.contact_steps.iter().sum::<u64>(), 0);
 }
 
 #[test]
@@ -377,25 +426,7 @@ fn the_obstacle_expert_goes_around_where_going_over_the_sphere_leads_nowhere() {
         "the reference's via point is straight over the sphere"
     );
     let mut expert = planner(&setup, PlannerKind::Expert, TaskKind::Obstacle);
-    let model = scene_model(&setup.urdf, &setup.scene).unwrap();
-    let o = run_episode(
-        &model,
-        &setup.scene,
-        &setup.robot,
-        &setup.controller,
-        &settings(6.0),
-        &mut expert,
-        &episode,
-        None,
-    )
-    .unwrap();
-    assert!(
-        o.final_distance < 0.05,
-        "ended {:.3} m from the goal",
-        o.final_distance
-    );
-    assert!(o.min_clearance > 0.0, "clearance {}", o.min_clearance);
-    assert_eq!(o.safety.contact_steps_total(), 0);
+    assert_reaches_round_the_sphere(&setup, &mut expert, &episode);
     // Its choice is not the reference's, and with the reference's alone its roll-out (the
     // QP's dynamics) ends far from the goal.
     // The expert's own solver: the planner's QP and Cartesian rows.
@@ -445,6 +476,74 @@ fn the_obstacle_expert_goes_around_where_going_over_the_sphere_leads_nowhere() {
         "over the sphere: {:.3} m",
         over.final_distance
     );
+}
+
+#[test]
+fn the_detour_expert_goes_round_the_sphere_where_the_reference_via_point_leads_nowhere() {
+    // Episode 4 of seed 7 (a selection seed): with the reference's via point over the
+    // sphere the expert ended 0.56 m from the goal (measured, 2026-12-21); the detour rule,
+    // from the present positions alone, ended at the goal (measured 0.003 cm).
+    let setup = setup();
+    let episode = episodes(&setup, TaskKind::Obstacle, GoalRegion::Training, 5, 7)
+        .pop()
+        .unwrap();
+    assert_eq!(episode.index, 4);
+    let reference = episode.via.expect("the reference's via point");
+    let start_via = evaluation::planners::detour_via(
+        &setup.robot,
+        &episode.goal,
+        &setup.surfaces,
+        &episode.start_q,
+    )
+    .expect("the straight way crosses the sphere");
+    assert!(
+        (nalgebra::Vector3::from(start_via) - nalgebra::Vector3::from(reference)).norm() > 0.05,
+        "the detour starts over the sphere, as the reference does"
+    );
+    let mut expert = EvalPlanner::new(
+        PlannerKind::Expert,
+        setup
+            .mpc_step(&network(TaskKind::Obstacle), TaskKind::Obstacle)
+            .unwrap(),
+        setup.robot.clone(),
+        setup.surfaces,
+        PlannerTuning {
+            via_rule: evaluation::planners::ViaRule::Detour,
+            ..PlannerTuning::default()
+        },
+    )
+    .unwrap();
+    assert_reaches_round_the_sphere(&setup, &mut expert, &episode);
+}
+
+/// Runs the obstacle `episode` for 6 s in the plant's scene with its sphere in it (as
+/// `vocam eval` runs it) and asserts that the flange ends within 5 cm of the goal without
+/// a watched frame entering the sphere or a contact.
+fn assert_reaches_round_the_sphere(
+    setup: &EvalSetup,
+    planner: &mut EvalPlanner,
+    episode: &Episode,
+) {
+    let scene = scenario_of(episode, &setup.scene).apply_to_scene(&setup.scene);
+    let model = scene_model(&setup.urdf, &scene).unwrap();
+    let o = run_episode(
+        &model,
+        &scene,
+        &setup.robot,
+        &setup.controller,
+        &settings(6.0),
+        planner,
+        episode,
+        None,
+    )
+    .unwrap();
+    assert!(
+        o.final_distance < 0.05,
+        "ended {:.3} m from the goal",
+        o.final_distance
+    );
+    assert!(o.min_clearance > 0.0, "clearance {}", o.min_clearance);
+    assert_eq!(o.safety.contact_steps_total(), 0);
 }
 
 #[test]

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use evaluation::closed_loop::{Episode, EpisodeOutcome, EpisodeSettings, run_episode};
 use evaluation::eval::EvalSetup;
-use evaluation::planners::{EvalPlanner, FixedWeights, PlannerKind};
+use evaluation::planners::{EvalPlanner, PlannerKind, PlannerTuning};
 use planner::goal::{Goal, Sphere, TaskKind};
 use plant_sim::scene::scene_model;
 use robot_model::{Data, forward_kinematics};
@@ -68,7 +68,7 @@ fn run_wrong_cost(
         step,
         setup.robot.clone(),
         setup.surfaces,
-        FixedWeights::default(),
+        PlannerTuning::default(),
     )
     .unwrap();
     planner.set_posture(Some(wrong));

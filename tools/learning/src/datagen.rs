@@ -294,6 +294,60 @@ pub fn via_candidates(
         .collect()
 }
 
+/// The point the flange at `flange` aims at now to go around `sphere` on its way to
+/// `goal`, from the present positions alone (so that a network, which sees only those,
+/// can learn what it leads to; the roll-outs of [`crate::bilevel::BilevelSolver::best_via`]
+/// depend on the episode's start): none while the straight way keeps
+/// [`DETOUR_CLEAR_M`] off the sphere; otherwise a point on the circle
+/// [`FLANGE_CLEARANCE_M`] outside the sphere, in the plane of its centre, the flange and
+/// the goal, [`DETOUR_LEAD_RAD`] ahead of the flange round the side it is on. As the
+/// flange follows it the point moves on, until the way to the goal is clear. If that side
+/// is not clear of the support surfaces (under the sphere, towards the table) or out of
+/// reach, the point goes over the sphere instead; none if that is blocked too.
+pub fn detour_point(
+    flange: &nalgebra::Vector3<f64>,
+    goal: &nalgebra::Vector3<f64>,
+    sphere: &Sphere,
+    surfaces: &SupportSurfaces,
+) -> Option<[f64; 3]> {
+    use nalgebra::Vector3;
+    let centre = Vector3::from(sphere.centre);
+    let way = goal - flange;
+    let along = ((centre - flange).dot(&way) / way.norm_squared().max(1e-12)).clamp(0.0, 1.0);
+    if (flange + way * along - centre).norm() >= sphere.radius + DETOUR_CLEAR_M {
+        return None;
+    }
+    let to_goal = (goal - centre).try_normalize(1e-9)?;
+    let from_centre = flange - centre;
+    let across = |side: Vector3<f64>| (side - to_goal * side.dot(&to_goal)).try_normalize(1e-3);
+    let radius = sphere.radius + FLANGE_CLEARANCE_M;
+    // The flange's angle from the goal's direction, seen from the centre (the same in
+    // either plane, so that going over instead still makes progress).
+    let angle = from_centre
+        .try_normalize(1e-9)?
+        .dot(&to_goal)
+        .clamp(-1.0, 1.0)
+        .acos();
+    let point_on = |side: Vector3<f64>| {
+        let ahead = (angle - DETOUR_LEAD_RAD).max(0.0);
+        let p = centre + (to_goal * ahead.cos() + side * ahead.sin()) * radius;
+        (surfaces.is_clear(&p) && wide_reachable(&p)).then_some(p)
+    };
+    let upwards = across(Vector3::z()).or_else(|| across(Vector3::x()))?;
+    across(from_centre)
+        .and_then(point_on)
+        .or_else(|| point_on(upwards))
+        .map(Into::into)
+}
+
+/// [`detour_point`]: the straight way to the goal counts as clear this far outside the
+/// sphere (m); a little inside the detour's circle, so that from a point on the circle the
+/// way clears before the point reaches the goal's side.
+pub const DETOUR_CLEAR_M: f64 = 0.10;
+
+/// [`detour_point`]: how far ahead of the flange, round the sphere, the point lies (rad).
+pub const DETOUR_LEAD_RAD: f64 = std::f64::consts::FRAC_PI_4;
+
 /// How far outside an obstacle sphere the flange's goal and the via points lie
 /// (m): the spheres covering link 7 and the flange reach about 6 cm from the flange (their
 /// collision cylinders), and 6 cm more keep them off the sphere.

@@ -373,3 +373,76 @@ fn via_candidates_lie_outside_the_sphere_over_it_first_then_square_to_the_way() 
         );
     }
 }
+
+#[test]
+fn the_detour_point_leads_round_the_flanges_side_of_the_sphere_until_the_way_is_clear() {
+    use learning::datagen::{DETOUR_LEAD_RAD, FLANGE_CLEARANCE_M, detour_point};
+    use nalgebra::Vector3;
+    let surfaces = surfaces();
+    let sphere = planner::goal::Sphere {
+        centre: [0.6, 0.0, 0.5],
+        radius: 0.12,
+    };
+    let centre = Vector3::from(sphere.centre);
+    let radius = sphere.radius + FLANGE_CLEARANCE_M;
+    let goal = Vector3::new(0.6, -0.4, 0.5);
+    // A way that passes 30 cm over the sphere's centre is clear: aim at the goal.
+    assert_eq!(
+        detour_point(
+            &Vector3::new(0.6, 0.4, 0.8),
+            &Vector3::new(0.6, -0.4, 0.8),
+            &sphere,
+            &surfaces
+        ),
+        None
+    );
+    // From straight behind the sphere, a little to one side (+x): round that side.
+    let mut flange = Vector3::new(0.62, 0.4, 0.5);
+    let first = Vector3::from(detour_point(&flange, &goal, &sphere, &surfaces).unwrap());
+    assert!(((first - centre).norm() - radius).abs() < 1e-9, "{first:?}");
+    assert!(
+        first.x > centre.x + 0.1,
+        "not on the flange's side: {first:?}"
+    );
+    assert!(
+        (first.z - centre.z).abs() < 0.01,
+        "left the plane: {first:?}"
+    );
+    let to_goal = (goal - centre).normalize();
+    let angle = |p: &Vector3<f64>| (p - centre).normalize().dot(&to_goal).acos();
+    assert!(
+        (angle(&first) - (angle(&flange) - DETOUR_LEAD_RAD)).abs() < 1e-6,
+        "{} rad ahead, not {DETOUR_LEAD_RAD}",
+        angle(&flange) - angle(&first)
+    );
+    // Following it, the point moves on round the sphere and lets go within a few steps.
+    let mut steps = 0;
+    while let Some(p) = detour_point(&flange, &goal, &sphere, &surfaces) {
+        let p = Vector3::from(p);
+        assert!(
+            angle(&p) < angle(&flange) - 1e-3,
+            "no progress at {flange:?}"
+        );
+        flange = p;
+        steps += 1;
+        assert!(steps <= 4, "the detour never ends");
+    }
+    assert!(steps >= 1);
+    // Under the sphere near the table the flange's side is blocked: over the sphere instead.
+    let low = planner::goal::Sphere {
+        centre: [
+            0.6,
+            0.0,
+            surfaces.table_top_z() + surfaces.margin_m() + 0.15,
+        ],
+        radius: 0.12,
+    };
+    let (low_centre, low_goal) = (
+        Vector3::from(low.centre),
+        Vector3::new(0.6, -0.4, low.centre[2]),
+    );
+    let under = Vector3::new(0.6, 0.4, low.centre[2] - 0.02);
+    let p = Vector3::from(detour_point(&under, &low_goal, &low, &surfaces).unwrap());
+    assert!(p.z > low_centre.z, "went under: {p:?}");
+    assert!(surfaces.is_clear(&p));
+}
