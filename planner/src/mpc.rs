@@ -73,7 +73,6 @@ pub enum MpcError {
 /// Time the step's parts took (ns).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct StepTiming {
-    /// The checks on the way in and the network's prediction.
     pub network_ns: u64,
     pub qp_ns: u64,
 }
@@ -176,8 +175,9 @@ impl MpcStep {
         plan: &mut Plan,
         clock: &mut dyn FnMut() -> u64,
     ) -> Result<StepTiming, Refusal> {
+        self.check_state_inputs(state, goal)?;
         let started = clock();
-        self.predict_cost(state, goal)?;
+        self.predict_checked(state, goal);
         let predicted = clock();
         self.solve_and_check(state, goal, plan)?;
         let solved = clock();
@@ -192,15 +192,26 @@ impl MpcStep {
     /// a refinement of the cost, which then plans with [`MpcStep::plan_from_cost`]).
     /// Allocation-free.
     pub fn predict_cost(&mut self, state: &RobotState, goal: &Goal) -> Result<&[f64], Refusal> {
+        self.check_state_inputs(state, goal)?;
+        Ok(self.predict_checked(state, goal))
+    }
+
+    /// The checks on the way in of a network that reads the state and the goal.
+    fn check_state_inputs(&mut self, state: &RobotState, goal: &Goal) -> Result<(), Refusal> {
         self.check_inputs(state, goal)?;
         if self.net.meta.embedding.is_some() {
             return Err(Refusal::PlanCheckFailed(
                 "a vision network plans from an embedding",
             ));
         }
+        Ok(())
+    }
+
+    /// The network's prediction into `self.output`, after [`Self::check_state_inputs`].
+    fn predict_checked(&mut self, state: &RobotState, goal: &Goal) -> &[f64] {
         goal.write_input(&state.q, &state.v, &mut self.input);
         self.net.predict(&self.input, &mut self.output);
-        Ok(&self.output[..2 * self.qp.spec().vars()])
+        &self.output[..2 * self.qp.spec().vars()]
     }
 
     /// As [`MpcStep::plan`] for a vision network: it reads the perception encoder's image

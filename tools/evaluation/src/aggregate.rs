@@ -67,7 +67,8 @@ fn label_episode(
     let goal = episode.goal;
     let mut task = TaskLoss::for_goal(&goal, robot, setup.surfaces)?;
     let mut rng = StdRng::seed_from_u64(episode.seed ^ 0x5bd1_e995);
-    // The via point the online expert would choose from the episode's start.
+    // With the roll-outs rule, the via point the online expert would choose from the
+    // episode's start; with the detour rule, chosen again at every labelled state below.
     let start_state = RobotState {
         q: episode.start_q,
         ..Default::default()

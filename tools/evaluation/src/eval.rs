@@ -323,11 +323,13 @@ impl EvalReport {
     }
 }
 
-const PALETTE: [plotters::style::RGBColor; 4] = [
+/// One colour per planner kind, so that no planner of a run drops out of its plots.
+const PALETTE: [plotters::style::RGBColor; 5] = [
     plotters::style::BLUE,
     plotters::style::RED,
     plotters::style::RGBColor(0, 150, 0),
     plotters::style::RGBColor(200, 120, 0),
+    plotters::style::RGBColor(130, 0, 160),
 ];
 
 /// Runs the closed-loop evaluation of a task's planners in MuJoCo.

@@ -170,7 +170,7 @@ pub struct EvalPlanner {
 
 impl EvalPlanner {
     /// `step` is the planner's step (its network, QP and checks; the network is used by
-    /// `network` only).
+    /// `network` and `refined` only).
     pub fn new(
         kind: PlannerKind,
         step: MpcStep,
@@ -295,15 +295,9 @@ impl EvalPlanner {
                 ));
             }
             PlannerKind::Expert | PlannerKind::Refined => {
-                let result = self.online_cost(state, goal)?;
-                self.step.plan_from_cost(
-                    state,
-                    goal,
-                    &result.w,
-                    &result.x_nom,
-                    plan,
-                    &mut clock,
-                )?;
+                let (w, x_nom) = self.online_cost(state, goal)?;
+                self.step
+                    .plan_from_cost(state, goal, &w, &x_nom, plan, &mut clock)?;
             }
             PlannerKind::Fixed => {
                 let q_goal: [f64; JOINTS] = match self.posture {
@@ -342,14 +336,14 @@ impl EvalPlanner {
 }
 
 impl EvalPlanner {
-    /// The QP cost the bi-level optimiser finds online from `state`: the expert's from
-    /// random weights (aiming at its via point first on the obstacle task), or the
-    /// refinement's from the network's prediction.
+    /// The QP cost `(w, x_nom)` the bi-level optimiser finds online from `state`: the
+    /// expert's from random weights (aiming at its via point first on the obstacle task),
+    /// or the refinement's from the network's prediction.
     fn online_cost(
         &mut self,
         state: &RobotState,
         goal: &Goal,
-    ) -> Result<learning::bilevel::StepResult, Refusal> {
+    ) -> Result<(Vec<f64>, Vec<f64>), Refusal> {
         let (solver, task) = (
             self.expert
                 .as_mut()
@@ -358,9 +352,15 @@ impl EvalPlanner {
         );
         if self.kind == PlannerKind::Refined {
             let start = self.step.predict_cost(state, goal)?.to_vec();
-            return solver
-                .solve_step_from(&self.robot, task, &state.q, &state.v, start)
-                .map_err(|_| Refusal::SolveFailed);
+            let n = start.len() / 2;
+            let refined =
+                solver.solve_step_from(&self.robot, task, &state.q, &state.v, start.clone());
+            return Ok(match refined {
+                Ok(result) => (result.w, result.x_nom),
+                // Anytime: an iteration whose QP fails leaves the network's own cost (its
+                // plan then passes or fails the checks as the network's does).
+                Err(_) => (start[..n].to_vec(), start[n..].to_vec()),
+            });
         }
         if let Some(seed) = self.via_to_choose.take() {
             self.via = expert_via(solver, &self.robot, task, goal, &self.surfaces, state, seed)
@@ -380,7 +380,9 @@ impl EvalPlanner {
         );
         let result = solver.solve_step(&self.robot, task, &state.q, &state.v, &mut self.rng);
         task.reach.goal = goal_position;
-        result.map_err(|_| Refusal::SolveFailed)
+        result
+            .map(|r| (r.w, r.x_nom))
+            .map_err(|_| Refusal::SolveFailed)
     }
 }
 
