@@ -205,11 +205,7 @@ impl EvalReport {
                 .map(|n| format!(" --expert-targets {n}"))
                 .unwrap_or_default(),
             self.refinement.map(|r| r.arguments()).unwrap_or_default(),
-            if self.via_rule == ViaRule::Detour {
-                " --via-rule detour"
-            } else {
-                ""
-            },
+            self.via_rule.arguments(),
             self.seed,
             self.region.name(),
             if self.pushes { " --pushes" } else { "" },
@@ -845,11 +841,7 @@ impl EvalArgs {
             } else {
                 String::new()
             },
-            if self.via_rule == ViaRule::Detour {
-                " --via-rule detour"
-            } else {
-                ""
-            },
+            self.via_rule.arguments(),
             self.seed,
             self.planners
                 .iter()

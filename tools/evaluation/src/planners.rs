@@ -136,6 +136,16 @@ pub enum ViaRule {
     Detour,
 }
 
+impl ViaRule {
+    /// As `vocam eval` takes it (nothing for the default).
+    pub fn arguments(self) -> &'static str {
+        match self {
+            ViaRule::Rollouts => "",
+            ViaRule::Detour => " --via-rule detour",
+        }
+    }
+}
+
 /// How the baselines are set: the fixed cost's weights, the refinement's bound, the
 /// obstacle expert's via rule.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -184,7 +194,7 @@ impl EvalPlanner {
             safety,
             ..Default::default()
         };
-        let expert_config = match kind {
+        let expert = match kind {
             PlannerKind::Expert => Some(expert_config),
             PlannerKind::Refined => Some(BilevelConfig {
                 max_iterations: tuning.refinement.iterations,
@@ -192,11 +202,9 @@ impl EvalPlanner {
                 ..expert_config
             }),
             _ => None,
-        };
-        let expert = match expert_config {
-            Some(config) => Some(BilevelSolver::new(&robot, spec.clone(), surfaces, config)?),
-            None => None,
-        };
+        }
+        .map(|config| BilevelSolver::new(&robot, spec.clone(), surfaces, config))
+        .transpose()?;
         let n = spec.vars();
         Ok(Self {
             kind,
