@@ -6,6 +6,8 @@
 //! channels at a time, each an axpy along the image row (contiguous). It is compiled twice,
 //! for the baseline x86-64 and with AVX2 + FMA, and the faster one is chosen at run time
 //! (`is_x86_feature_detected!`), as gemm and candle do; no thread pool is involved.
+//! Training runs the same layer as a candle custom op on gemm (`learning::conv_op`), with
+//! its own backward pass; the export check compares the two.
 
 /// Which compiled kernel runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -2,15 +2,18 @@
 //! kernels the process picks (AVX2+FMA where the CPU has them), with the baseline x86-64
 //! kernels, and through candle (the framework it was trained with), on the same images in
 //! one run; and the encoder's cube-position error on those images (an image set the
-//! encoder was not trained on), for an unoccluded and a partly hidden cube.
+//! encoder was not trained on), for an unoccluded and a partly hidden cube, beside the
+//! classical baseline's on the same images (`perception::colour_locator`: the cube found
+//! by colour, placed by its depth through the set's nominal camera).
 
 use std::hint::black_box;
 use std::path::PathBuf;
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
-use learning::encoder_train::{CandleEncoder, POSITION_MIN_VISIBLE};
+use learning::encoder_train::{CandleEncoder, POSITION_MIN_VISIBLE, camera_of, position_error_cm};
 use learning::image_set::ImageSet;
+use perception::colour_locator::{CameraModel, ColourLocator, ColourTarget};
 use perception::conv::Kernel;
 use perception::encoder::{Encoder, EncoderData, encode};
 use realtime::clock::monotonic_ns;
@@ -44,6 +47,41 @@ pub struct EncoderBenchReport {
     pub partly_hidden: PositionErrors,
     /// Largest difference between the perception kernels' and candle's head outputs.
     pub max_difference_to_candle: f64,
+    /// The classical baseline on the same images: unoccluded, partly hidden, and the
+    /// images (of either group) in which it found nothing of the cube's colour.
+    pub colour_unoccluded: PositionErrors,
+    pub colour_partly_hidden: PositionErrors,
+    pub colour_not_found: usize,
+}
+
+/// The classical baseline's errors (cm) on `set`: [unoccluded, partly hidden], and how many
+/// images of those groups it found nothing in (counted as not placed, not as an error).
+pub fn bench_colour_baseline(
+    set: &ImageSet,
+    camera: &CameraModel,
+    target: ColourTarget,
+) -> ([PositionErrors; 2], usize) {
+    let mut locator = ColourLocator::new(target, set.pixels());
+    let (mut unoccluded, mut partly, mut not_found) = (Vec::new(), Vec::new(), 0);
+    for i in 0..set.meta.count {
+        let f = set.visible_fraction[i];
+        if f < POSITION_MIN_VISIBLE {
+            continue;
+        }
+        let (rgb, depth) = set.image(i);
+        let Some(found) = locator.locate(camera, set.meta.width, set.meta.height, rgb, depth)
+        else {
+            not_found += 1;
+            continue;
+        };
+        let cm = position_error_cm(&found.position, &set.cube_position[i]);
+        if f >= 0.9 {
+            unoccluded.push(cm);
+        } else {
+            partly.push(cm);
+        }
+    }
+    ([errors(unoccluded), errors(partly)], not_found)
 }
 
 fn histogram() -> hdrhistogram::Histogram<u64> {
@@ -108,12 +146,7 @@ pub fn bench_encoder(
                     / meta.position_std[axis];
                 worst = worst.max((ours - trained).abs() as f64);
             }
-            let truth = set.cube_position[i];
-            let cm = 100.0
-                * (0..3)
-                    .map(|a| (decoded.position[a] - truth[a] as f64).powi(2))
-                    .sum::<f64>()
-                    .sqrt();
+            let cm = position_error_cm(&decoded.position, &set.cube_position[i]);
             let f = set.visible_fraction[i];
             if f >= 0.9 {
                 unoccluded.push(cm);
@@ -166,8 +199,19 @@ pub fn to_markdown(report: &EncoderBenchReport) -> String {
     out +=
         "\n| cube | images | error mean (cm) | p50 | p95 | max |\n|---|---:|---:|---:|---:|---:|\n";
     for (name, e) in [
-        ("at least 90% in view", &report.unoccluded),
-        ("10-90% in view (partly hidden)", &report.partly_hidden),
+        ("encoder, at least 90% in view", &report.unoccluded),
+        (
+            "encoder, 10-90% in view (partly hidden)",
+            &report.partly_hidden,
+        ),
+        (
+            "colour + depth baseline, at least 90% in view",
+            &report.colour_unoccluded,
+        ),
+        (
+            "colour + depth baseline, 10-90% in view",
+            &report.colour_partly_hidden,
+        ),
     ] {
         out += &format!(
             "| {name} | {} | {:.2} | {:.2} | {:.2} | {:.2} |\n",
@@ -175,10 +219,48 @@ pub fn to_markdown(report: &EncoderBenchReport) -> String {
         );
     }
     out += &format!(
+        "\nThe colour + depth baseline found nothing of the cube's colour in {} of those images.\n",
+        report.colour_not_found
+    );
+    out += &format!(
         "\nLargest difference between the perception kernels' and candle's outputs: {:.1e}\n",
         report.max_difference_to_candle
     );
     out
+}
+
+/// The nominal camera and the cube's colour and size of the scene an image set was
+/// rendered in (its metadata names both).
+pub fn colour_baseline_of(
+    set: &ImageSet,
+    path: &std::path::Path,
+) -> anyhow::Result<(CameraModel, ColourTarget)> {
+    let camera = camera_of(set)
+        .with_context(|| format!("image set {}: no camera in its metadata", path.display()))?;
+    let scene_path: PathBuf = set
+        .meta
+        .generation
+        .get("scene")
+        .and_then(|s| s.as_str())
+        .map(PathBuf::from)
+        .with_context(|| format!("image set {}: no scene in its metadata", path.display()))?;
+    let scene = plant_sim::scene::SceneConfig::from_file(&scene_path).with_context(|| {
+        format!(
+            "image set {}: its scene {}",
+            path.display(),
+            scene_path.display()
+        )
+    })?;
+    let t = &scene.target;
+    Ok((
+        CameraModel::from_axes(
+            camera.position,
+            camera.x_axis,
+            camera.y_axis,
+            [camera.fx, camera.fy, camera.cx, camera.cy],
+        ),
+        ColourTarget::new([t.rgba[0], t.rgba[1], t.rgba[2]], t.half_size as f32),
+    ))
 }
 
 /// Time the perception encoder per frame (one core) against candle, and its accuracy on
@@ -224,6 +306,9 @@ impl EncoderBenchArgs {
         }
         let (rows, [unoccluded, partly_hidden], worst) =
             bench_encoder(&encoder, &set, self.frames)?;
+        let (camera, target) = colour_baseline_of(&set, &self.images)?;
+        let ([colour_unoccluded, colour_partly_hidden], colour_not_found) =
+            bench_colour_baseline(&set, &camera, target);
         let report = EncoderBenchReport {
             encoder: self.encoder.clone(),
             images: self.images.clone(),
@@ -231,6 +316,9 @@ impl EncoderBenchArgs {
             unoccluded,
             partly_hidden,
             max_difference_to_candle: worst,
+            colour_unoccluded,
+            colour_partly_hidden,
+            colour_not_found,
         };
         println!("{}", to_markdown(&report));
         if let Some(path) = &self.json {

@@ -13,10 +13,13 @@
 //! - [`planner_rows`]: `vocam bench planner --offline`, the planner's step with the hard
 //!   Cartesian rows against the same step without them, on closed-loop states.
 //! - [`link`]: `vocam bench link`, the planner across the Zenoh link against the local one.
+//! - [`conv`]: `vocam bench conv`, the encoder's training convolutions, candle's against
+//!   the perception kernels' custom op, forward and backward, and a training epoch with each.
 //! - [`encoder`]: `vocam bench encoder`, the perception encoder per frame against candle,
 //!   and its accuracy on images it was not trained on.
 //! - [`hand_plan`]: `vocam hand-plan`, swing plans in place of the planner.
 
+pub mod conv;
 pub mod encoder;
 pub mod hand_plan;
 pub mod ipc;
@@ -44,6 +47,7 @@ pub enum BenchCommand {
     Render(render::RenderBenchArgs),
     Sync(sync::SyncBenchArgs),
     Encoder(encoder::EncoderBenchArgs),
+    Conv(conv::ConvBenchArgs),
     Link(link::LinkBenchArgs),
 }
 
@@ -60,6 +64,7 @@ impl BenchCommand {
             BenchCommand::Render(a) => a.run(),
             BenchCommand::Sync(a) => a.run(),
             BenchCommand::Encoder(a) => a.run(),
+            BenchCommand::Conv(a) => a.run(),
             BenchCommand::Link(a) => a.run(),
         }
     }

@@ -16,10 +16,12 @@
 //! publishes from, on the plant's own MuJoCo data), the perception encoder encodes it, and
 //! the planner plans from the newest frame's embedding: the goal reaches it only through
 //! the camera. Frames are encoded at once (in the live stack an embedding comes a few ms
-//! after its frame).
+//! after its frame). The classical baseline (`perception::colour_locator`) places the cube
+//! in the same frames instead, and the motion-capture network plans to its estimate.
 
 use learning::task::ReachingLoss;
 use mujoco_rs::prelude::MjModel;
+use perception::colour_locator::{CameraModel, ColourLocator, ColourTarget};
 use perception::encoder::{Decoded, Encoder, EncoderData, encode};
 use perception::target_memory::{Sighting, TargetMemory};
 use planner::goal::Goal;
@@ -262,23 +264,37 @@ pub fn scenario_of(episode: &Episode, scene: &SceneConfig) -> Scenario {
     scenario
 }
 
-/// The vision planner's sensor: the encoder, the visibility below which an embedding is
+/// What places the cube in a camera frame: the learned encoder (the vision planner plans
+/// from its embedding) or the classical baseline (the motion-capture network plans to its
+/// estimate as the goal).
+#[derive(Clone, Copy)]
+pub enum CubeEstimator<'e> {
+    Encoder(&'e Encoder),
+    Colour(ColourTarget),
+}
+
+/// A camera planner's sensor: what places the cube, the visibility below which a frame is
 /// refused (as the perception process marks it not valid) and how long a hidden target is
 /// remembered (perception's settings).
 #[derive(Clone, Copy)]
 pub struct VisionInput<'e> {
-    pub encoder: &'e Encoder,
+    pub estimator: CubeEstimator<'e>,
     pub min_visibility: f32,
     pub remember_hidden_ns: u64,
 }
 
-/// The camera and encoder of one episode, and the newest frame's result, judged as the
+/// The estimator's working state.
+enum Estimating<'e> {
+    Encoder(&'e Encoder, EncoderData),
+    Colour(ColourLocator),
+}
+
+/// The camera and estimator of one episode, and the newest frame's result, judged as the
 /// perception process judges it ([`TargetMemory`]).
 struct VisionSensor<'m, 'e> {
-    input: VisionInput<'e>,
+    estimating: Estimating<'e>,
     camera: RgbdCamera<'m>,
     frame: Box<CameraFrame>,
-    buffers: EncoderData,
     memory: TargetMemory,
     period_ns: u64,
     next_frame_ns: u64,
@@ -293,20 +309,25 @@ impl<'m, 'e> VisionSensor<'m, 'e> {
         input: VisionInput<'e>,
         seed: u64,
     ) -> anyhow::Result<Self> {
+        let pixels = scene.camera.width as usize * scene.camera.height as usize;
         Ok(Self {
+            estimating: match input.estimator {
+                CubeEstimator::Encoder(e) => Estimating::Encoder(e, EncoderData::new(e)),
+                CubeEstimator::Colour(target) => {
+                    Estimating::Colour(ColourLocator::new(target, pixels))
+                }
+            },
             camera: RgbdCamera::new(model, &scene.camera, seed)?,
             frame: CameraFrame::boxed(),
-            buffers: EncoderData::new(input.encoder),
             memory: TargetMemory::new(input.min_visibility, input.remember_hidden_ns),
             period_ns: (1e9 / scene.camera.rate_hz).round() as u64,
             next_frame_ns: 0,
             latest: None,
             frames: 0,
-            input,
         })
     }
 
-    /// Renders and encodes a frame if the camera's next instant has come.
+    /// Renders a frame and places the cube in it if the camera's next instant has come.
     fn observe(&mut self, plant: &Plant) {
         let now = plant.state().sim_time_ns;
         if now < self.next_frame_ns {
@@ -316,22 +337,38 @@ impl<'m, 'e> VisionSensor<'m, 'e> {
         self.frames += 1;
         let snapshot = SceneSnapshot::capture(plant.data(), now);
         self.camera.render(&snapshot, self.frames, &mut self.frame);
-        let n = self.frame.width as usize * self.frame.height as usize;
-        let mut decoded = encode(
-            self.input.encoder,
-            &mut self.buffers,
-            &self.frame.rgb[..3 * n],
-            &self.frame.depth_m[..n],
-        );
-        let sighting = self
-            .memory
-            .judge(now, &mut decoded, &mut self.buffers.embedding);
+        let (w, h) = (self.frame.width as usize, self.frame.height as usize);
+        let (rgb, depth) = (&self.frame.rgb[..3 * w * h], &self.frame.depth_m[..w * h]);
+        let sighting;
+        let decoded = match &mut self.estimating {
+            Estimating::Encoder(encoder, buffers) => {
+                let mut decoded = encode(encoder, buffers, rgb, depth);
+                sighting = self.memory.judge(now, &mut decoded, &mut buffers.embedding);
+                decoded
+            }
+            Estimating::Colour(locator) => {
+                let camera = CameraModel::of_frame(&self.frame);
+                let mut decoded = match locator.locate(&camera, w, h, rgb, depth) {
+                    Some(found) => Decoded {
+                        position: found.position,
+                        visible: 1.0,
+                    },
+                    None => Decoded {
+                        position: [f64::NAN; 3],
+                        visible: 0.0,
+                    },
+                };
+                sighting = self.memory.judge(now, &mut decoded, &mut []);
+                decoded
+            }
+        };
         self.latest = Some((decoded, sighting));
     }
 }
 
 /// Runs `episode` on `model` (the scene built with the episode's obstacle, if any); with
-/// `vision`, the planner plans from the camera's embeddings.
+/// `vision`, the planner plans from the camera: the vision network from the encoder's
+/// embeddings, or the motion-capture network to the classical baseline's estimate.
 #[allow(clippy::too_many_arguments)]
 pub fn run_episode(
     model: &MjModel,
@@ -482,13 +519,18 @@ pub fn run_episode(
             }
             let planned = match &sensor {
                 None => planner.plan(&state, &goal, &mut plan),
-                Some(s) => match s.latest {
-                    Some((d, sighting)) if sighting.valid() => planner.plan_from_embedding(
-                        &state,
-                        &s.buffers.embedding,
-                        d.position,
-                        &mut plan,
-                    ),
+                Some(s) => match (s.latest, &s.estimating) {
+                    (Some((d, sighting)), Estimating::Encoder(_, buffers)) if sighting.valid() => {
+                        planner.plan_from_embedding(
+                            &state,
+                            &buffers.embedding,
+                            d.position,
+                            &mut plan,
+                        )
+                    }
+                    (Some((d, sighting)), Estimating::Colour(_)) if sighting.valid() => {
+                        planner.plan(&state, &Goal::reach(d.position), &mut plan)
+                    }
                     _ => Err(planner::mpc::Refusal::PlanCheckFailed(
                         "embedding not valid (target not visible)",
                     )),

@@ -10,6 +10,7 @@ use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use learning::datagen::GoalRegion;
 use mujoco_rs::prelude::MjModel;
+use perception::colour_locator::ColourTarget;
 use planner::config::PlannerConfig;
 use planner::goal::TaskKind;
 use planner::mpc::MpcStep;
@@ -23,7 +24,7 @@ use serde::Serialize;
 use trajectory_qp::qp::QpSpec;
 
 use crate::closed_loop::{
-    Episode, EpisodeOutcome, EpisodeSettings, VisionInput, run_episode, scenario_of,
+    CubeEstimator, Episode, EpisodeOutcome, EpisodeSettings, VisionInput, run_episode, scenario_of,
 };
 use crate::episodes::{EpisodeExtras, draw_episodes};
 use crate::figures::{PlannerFigures, detail_table, main_table, nearest_rank};
@@ -111,8 +112,8 @@ pub fn run_planner(
     bar: &ProgressBar,
 ) -> anyhow::Result<Vec<EpisodeOutcome>> {
     anyhow::ensure!(
-        (kind == PlannerKind::Vision) == vision.is_some(),
-        "the vision planner, and only it, needs the camera's encoder"
+        kind.uses_camera() == vision.is_some(),
+        "the camera planners (vision, colour), and only they, need the camera's sensor"
     );
     let make_worker = || -> anyhow::Result<Worker> {
         Ok(Worker {
@@ -496,9 +497,24 @@ pub struct VisionSensorFiles {
 }
 
 impl VisionSensorFiles {
+    /// The vision planner's sensor: the encoder.
     pub fn input(&self) -> VisionInput<'_> {
         VisionInput {
-            encoder: &self.encoder,
+            estimator: CubeEstimator::Encoder(&self.encoder),
+            min_visibility: self.min_visibility,
+            remember_hidden_ns: self.remember_hidden_ns,
+        }
+    }
+
+    /// The classical baseline's sensor: the cube of `scene` found by its colour, judged
+    /// and remembered as the encoder's sightings are.
+    pub fn colour_input(&self, scene: &SceneConfig) -> VisionInput<'_> {
+        let t = &scene.target;
+        VisionInput {
+            estimator: CubeEstimator::Colour(ColourTarget::new(
+                [t.rgba[0], t.rgba[1], t.rgba[2]],
+                t.half_size as f32,
+            )),
             min_visibility: self.min_visibility,
             remember_hidden_ns: self.remember_hidden_ns,
         }
@@ -596,15 +612,18 @@ pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport
         traces: Vec::new(),
         outcomes: Vec::new(),
     };
-    let sensor = match (&plan.vision, plan.planners.contains(&PlannerKind::Vision)) {
+    let cameras = plan.planners.iter().any(|p| p.uses_camera());
+    let sensor = match (&plan.vision, cameras) {
         (Some(files), true) => {
             anyhow::ensure!(
                 plan.task == TaskKind::Reach,
-                "the vision planner is a reaching network: --task reach"
+                "the camera planners (vision, colour) reach a still cube: --task reach"
             );
             Some(files.load_sensor()?)
         }
-        (None, true) => anyhow::bail!("the vision planner needs its model and encoder"),
+        (None, true) => anyhow::bail!(
+            "the camera planners need the vision model, encoder and perception settings"
+        ),
         _ => None,
     };
     bar.set_message(format!("{}: which goals can be held", plan.task.name()));
@@ -614,6 +633,9 @@ pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport
         let (model, vision) = match (kind, &plan.vision, &sensor) {
             (PlannerKind::Vision, Some(files), Some(sensor)) => {
                 (&files.model, Some(sensor.input()))
+            }
+            (PlannerKind::Colour, _, Some(sensor)) => {
+                (&plan.model, Some(sensor.colour_input(&setup.scene)))
             }
             _ => (&plan.model, None),
         };
@@ -676,8 +698,8 @@ fn all_plans(args: &EvalArgs, rate_hz: f64) -> Vec<(&'static str, EvalPlan)> {
             .planners
             .iter()
             .copied()
-            // The vision planner reads the cube, which stays where the first goal was.
-            .filter(|&p| p != PlannerKind::Vision || (task == TaskKind::Reach && !moving))
+            // The camera planners read the cube, which stays where the first goal was.
+            .filter(|&p| !p.uses_camera() || (task == TaskKind::Reach && !moving))
             .collect(),
         vision: Some(VisionFiles {
             model: args.vision_model.clone(),

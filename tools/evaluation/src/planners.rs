@@ -17,7 +17,10 @@
 //!   joint posture that inverse kinematics finds for the goal, at rest: what a QP-based MPC
 //!   does without a learned, state-dependent cost;
 //! - `vision`: the vision QPNet reads the image embedding of the newest camera frame (the
-//!   plant's camera, the perception encoder) instead of the goal: the goal never reaches it.
+//!   plant's camera, the perception encoder) instead of the goal: the goal never reaches it;
+//! - `colour`: the classical baseline to `vision`: the cube found by colour in the same
+//!   frames and placed by its depth (`perception::colour_locator`), and the motion-capture
+//!   QPNet planning to that estimate as its goal.
 
 use planner::goal::Goal;
 use planner::mpc::{MpcStep, Refusal};
@@ -46,6 +49,9 @@ pub enum PlannerKind {
     Fixed,
     /// The vision QPNet + QP on the camera's image embeddings (reaching only).
     Vision,
+    /// The QPNet + QP to the cube the classical baseline places in the camera's frames
+    /// (reaching only).
+    Colour,
 }
 
 impl PlannerKind {
@@ -56,6 +62,7 @@ impl PlannerKind {
             PlannerKind::Refined => "refined",
             PlannerKind::Fixed => "fixed",
             PlannerKind::Vision => "vision",
+            PlannerKind::Colour => "colour",
         }
     }
 
@@ -67,7 +74,13 @@ impl PlannerKind {
             PlannerKind::Refined => "QPNet + bi-level refinement",
             PlannerKind::Fixed => "fixed QP cost",
             PlannerKind::Vision => "vision QPNet + QP (camera)",
+            PlannerKind::Colour => "colour + depth baseline, QPNet + QP (camera)",
         }
+    }
+
+    /// Whether it sees the cube through the camera (reaching a still cube only).
+    pub fn uses_camera(self) -> bool {
+        matches!(self, PlannerKind::Vision | PlannerKind::Colour)
     }
 }
 
@@ -294,7 +307,8 @@ impl EvalPlanner {
         let started = realtime::clock::monotonic_ns();
         let mut clock = realtime::clock::monotonic_ns;
         match self.kind {
-            PlannerKind::Network => {
+            // The colour baseline's goal is its estimate of the cube: the network plans to it.
+            PlannerKind::Network | PlannerKind::Colour => {
                 self.step.plan(state, goal, plan, &mut clock)?;
             }
             PlannerKind::Vision => {

@@ -22,6 +22,7 @@ use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use serde::Serialize;
 
+use crate::conv_op;
 use crate::image_set::ImageSet;
 
 /// The cube counts as visible (label 1) when at least this share of it is in view.
@@ -47,6 +48,19 @@ pub const KEYPOINT_INITIAL_SCALE: f64 = 1.0;
 pub const PAPER_CHANNELS: [usize; 9] = [8, 8, 16, 16, 32, 32, 32, 64, 64];
 pub const PAPER_POOL_AFTER: [usize; 5] = [1, 3, 4, 5, 6];
 
+/// How training runs the convolution layers (convolution, bias, ReLU, pooling): the same
+/// functions either way, gradients included (`tests/conv_op.rs`); `vocam bench conv`
+/// measures both.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum ConvBackend {
+    /// Fused custom ops on gemm with their own backward passes ([`crate::conv_op`]).
+    #[default]
+    Gemm,
+    /// candle's conv2d, ReLU and max_pool2d (the conv2d's backward through
+    /// conv_transpose2d): the reference.
+    Candle,
+}
+
 #[derive(Debug, Clone)]
 pub struct EncoderTrainConfig {
     pub epochs: usize,
@@ -62,6 +76,7 @@ pub struct EncoderTrainConfig {
     pub keypoint_initial_scale: f64,
     /// An encoder to go on training (its architecture and normalisation replace these).
     pub init: Option<Encoder>,
+    pub conv: ConvBackend,
 }
 
 impl Default for EncoderTrainConfig {
@@ -78,6 +93,7 @@ impl Default for EncoderTrainConfig {
             readout: Readout::Keypoints,
             keypoint_initial_scale: KEYPOINT_INITIAL_SCALE,
             init: None,
+            conv: ConvBackend::default(),
         }
     }
 }
@@ -85,6 +101,7 @@ impl Default for EncoderTrainConfig {
 /// The network as candle trains it.
 struct EncoderNet {
     convs: Vec<Conv2d>,
+    conv_backend: ConvBackend,
     /// Per convolution: followed by a ReLU ([`EncoderMeta::relu_after`]).
     relu_after: Vec<bool>,
     pool_after: Vec<usize>,
@@ -169,7 +186,12 @@ impl DepthCells {
 }
 
 impl EncoderNet {
-    fn new(vb: VarBuilder, meta: &EncoderMeta, initial_scale: f64) -> candle_core::Result<Self> {
+    fn new(
+        vb: VarBuilder,
+        meta: &EncoderMeta,
+        initial_scale: f64,
+        conv_backend: ConvBackend,
+    ) -> candle_core::Result<Self> {
         let config = Conv2dConfig {
             padding: 1,
             ..Default::default()
@@ -197,6 +219,7 @@ impl EncoderNet {
         Ok(Self {
             relu_after: (0..convs.len()).map(|i| meta.relu_after(i)).collect(),
             convs,
+            conv_backend,
             pool_after: meta.pool_after.clone(),
             readout: meta.readout,
             keypoint_log_scale,
@@ -216,12 +239,26 @@ impl EncoderNet {
     ) -> candle_core::Result<(Tensor, Tensor, Option<Tensor>)> {
         let mut h = x.clone();
         for (i, conv) in self.convs.iter().enumerate() {
-            h = conv.forward(&h)?;
-            if self.relu_after[i] {
-                h = h.relu()?;
-            }
-            if self.pool_after.contains(&i) {
-                h = h.max_pool2d(2)?;
+            let pool = self.pool_after.contains(&i);
+            match self.conv_backend {
+                ConvBackend::Candle => {
+                    h = conv.forward(&h)?;
+                    if self.relu_after[i] {
+                        h = h.relu()?;
+                    }
+                    if pool {
+                        h = h.max_pool2d(2)?;
+                    }
+                }
+                ConvBackend::Gemm => {
+                    let bias = conv.bias().ok_or_else(|| {
+                        candle_core::Error::Msg("convolution without bias".into())
+                    })?;
+                    h = conv_op::conv_layer(&h, conv.weight(), bias, self.relu_after[i])?;
+                    if pool {
+                        h = conv_op::max_pool2(&h)?;
+                    }
+                }
             }
         }
         let (embedding, logits) = match self.readout {
@@ -322,7 +359,8 @@ impl CandleEncoder {
         );
         let vb = VarBuilder::from_tensors(tensors, DType::F32, &device);
         Ok(Self {
-            net: EncoderNet::new(vb, meta, 1.0)?,
+            // candle's own convolution: this is the reference the kernels are measured by.
+            net: EncoderNet::new(vb, meta, 1.0, ConvBackend::Candle)?,
             meta: meta.clone(),
             input: vec![0.0; INPUT_CHANNELS * meta.width * meta.height],
         })
@@ -340,6 +378,27 @@ impl CandleEncoder {
         let (_, head, _) = self.net.forward(&x, &cells)?;
         Ok(head.flatten_all()?.to_vec1::<f32>()?)
     }
+}
+
+/// The nominal camera an image set was rendered with (`vocam datagen images` records it;
+/// sets made before keypoints have none).
+pub fn camera_of(set: &ImageSet) -> Option<PinholeCamera> {
+    set.meta
+        .generation
+        .get("camera")
+        .cloned()
+        .and_then(|c| serde_json::from_value(c).ok())
+}
+
+/// How far (cm) an estimate of the cube's centre is from the image set's label.
+pub fn position_error_cm(estimate: &[f64; 3], truth: &[f32; 3]) -> f64 {
+    100.0
+        * estimate
+            .iter()
+            .zip(truth)
+            .map(|(e, t)| (e - *t as f64).powi(2))
+            .sum::<f64>()
+            .sqrt()
 }
 
 /// Position errors (cm) of a group of validation images.
@@ -390,7 +449,11 @@ pub struct EpochReport {
     pub epoch: usize,
     pub train_loss: f64,
     pub validation_loss: f64,
+    /// Since training began.
     pub seconds: f64,
+    /// This epoch's training pass alone (forward, backward and step over its images).
+    pub train_seconds: f64,
+    pub train_images: usize,
 }
 
 /// Builds the normalised inputs [n, 4, H, W] of `rows` through the encoder's own
@@ -508,13 +571,7 @@ pub fn train_encoder(
     let cube_cells: Option<Vec<Option<u32>>> = match meta.readout {
         Readout::Flatten => None,
         Readout::Keypoints => {
-            let camera: PinholeCamera = set
-                .meta
-                .generation
-                .get("camera")
-                .cloned()
-                .and_then(|c| serde_json::from_value(c).ok())
-                .with_context(|| {
+            let camera = camera_of(set).with_context(|| {
                     format!(
                         "image set {}: no camera in its metadata (made before keypoints; make it again with vocam datagen images)",
                         source.display()
@@ -603,7 +660,7 @@ pub fn train_encoder(
         };
     let mut varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
-    let net = EncoderNet::new(vb, &meta, cfg.keypoint_initial_scale)?;
+    let net = EncoderNet::new(vb, &meta, cfg.keypoint_initial_scale, cfg.conv)?;
     if let Some(init) = &cfg.init {
         // Its keypoint scale is folded into its last convolution: the scale starts at 1.
         let last = meta.channels.last().copied().unwrap_or(0);
@@ -650,6 +707,7 @@ pub fn train_encoder(
         let cosine = 0.5 * (1.0 + (std::f64::consts::PI * progress).cos());
         opt.set_learning_rate(cfg.learning_rate * (0.05 + 0.95 * cosine));
         order.shuffle(&mut rng);
+        let epoch_started = std::time::Instant::now();
         let (mut sum, mut batches) = (0.0, 0);
         for chunk in order.chunks(cfg.batch_size.max(1)) {
             let b = batch(chunk)?;
@@ -659,12 +717,15 @@ pub fn train_encoder(
             sum += loss.to_scalar::<f32>()? as f64;
             batches += 1;
         }
+        let train_seconds = epoch_started.elapsed().as_secs_f64();
         let (validation_loss, _) = evaluate(val_rows)?;
         on_epoch(&EpochReport {
             epoch,
             train_loss: sum / batches.max(1) as f64,
             validation_loss,
             seconds: started.elapsed().as_secs_f64(),
+            train_seconds,
+            train_images: order.len(),
         });
     }
     let (_, heads) = evaluate(val_rows)?;
@@ -685,12 +746,7 @@ pub fn train_encoder(
         if (decoded.visible >= 0.5) == (f >= VISIBLE_LABEL) {
             right += 1;
         }
-        let truth = set.cube_position[r];
-        let error_cm = 100.0
-            * (0..3)
-                .map(|i| (decoded.position[i] - truth[i] as f64).powi(2))
-                .sum::<f64>()
-                .sqrt();
+        let error_cm = position_error_cm(&decoded.position, &set.cube_position[r]);
         if f >= 0.9 {
             unoccluded.push(error_cm);
         } else if f >= POSITION_MIN_VISIBLE {
@@ -710,6 +766,7 @@ pub fn train_encoder(
         "validation_images": n_val,
         "epochs": cfg.epochs,
         "batch_size": cfg.batch_size,
+        "conv": format!("{:?}", cfg.conv),
         "learning_rate": cfg.learning_rate,
         "seed": cfg.seed,
         "init": cfg.init.as_ref().map(|e| e.meta.training.clone()),
@@ -744,6 +801,10 @@ pub struct TrainEncoderArgs {
     /// then ignored).
     #[arg(long)]
     init: Option<PathBuf>,
+    /// How training runs the convolution layers: gemm (fused custom ops with their own
+    /// backward passes, fast) or candle (candle's conv2d, ReLU and pooling, the reference).
+    #[arg(long, default_value = "gemm")]
+    conv: String,
 }
 
 impl TrainEncoderArgs {
@@ -758,8 +819,14 @@ impl TrainEncoderArgs {
             ),
             other => anyhow::bail!("--readout {other}: expected keypoints or flatten"),
         };
+        let conv = match self.conv.as_str() {
+            "gemm" => ConvBackend::Gemm,
+            "candle" => ConvBackend::Candle,
+            other => anyhow::bail!("--conv {other}: expected gemm or candle"),
+        };
         let set = ImageSet::load(&self.data)?;
         let cfg = EncoderTrainConfig {
+            conv,
             epochs: self.epochs,
             batch_size: self.batch_size,
             learning_rate: self.learning_rate,
@@ -787,8 +854,12 @@ impl TrainEncoderArgs {
             // would drop it).
             bar.suspend(|| {
                 eprintln!(
-                    "epoch {}: train loss {:.4}, validation loss {:.4} ({:.0} s)",
-                    e.epoch, e.train_loss, e.validation_loss, e.seconds
+                    "epoch {}: train loss {:.4}, validation loss {:.4} ({:.0} s; {:.0} training images/s)",
+                    e.epoch,
+                    e.train_loss,
+                    e.validation_loss,
+                    e.seconds,
+                    e.train_images as f64 / e.train_seconds
                 )
             });
         })?;

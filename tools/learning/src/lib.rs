@@ -16,6 +16,7 @@
 //!   the same random goals.
 
 pub mod bilevel;
+pub mod conv_op;
 pub mod datagen;
 pub mod dataset;
 pub mod encoder_train;
