@@ -217,20 +217,24 @@ impl CustomOp3 for ConvLayer {
         let back = ConvShape {
             in_channels: outputs,
             out_channels: channels,
-            height,
-            width,
+            ..shape
         };
         let n = shape.pixels();
-        let (xs, out, mut g) = (host(x)?, host(res)?, host(grad)?);
+        let (xs, mut g) = (host(x)?, host(grad)?);
         if self.relu {
+            let out = host(res)?;
             g.par_iter_mut().zip(out.par_iter()).for_each(|(g, &y)| {
                 if y <= 0.0 {
                     *g = 0.0
                 }
             });
         }
-        let flipped = flipped_transposed(&host(weight)?, outputs, channels);
         let input_gradient = x.track_op();
+        let flipped = if input_gradient {
+            flipped_transposed(&host(weight)?, outputs, channels)
+        } else {
+            Vec::new()
+        };
         let mut grad_x = vec![0.0f32; if input_gradient { xs.len() } else { 0 }];
         let (wlen, patch) = (outputs * shape.patch(), shape.patch().max(back.patch()));
         // Per rayon task: scratch im2col, weight and bias gradient sums.
