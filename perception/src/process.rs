@@ -20,7 +20,7 @@ use std::time::Duration;
 use realtime::Percentiles;
 use realtime::clock::monotonic_ns;
 use realtime::events::{EventFile, event_log_name};
-use realtime::metrics::MetricsLog;
+use realtime::metrics::{MetricsLog, log_grown_counts, nonzero_counts};
 use realtime::setup::{RealtimeGrants, lock_memory, prepare_loop_thread};
 use serde::Serialize;
 use shm_schema::messages::{Heartbeat, command_mode, heartbeat_flags};
@@ -178,16 +178,13 @@ pub fn run(
         let report_skips = |logged: &mut [u64; SKIP_REASONS.len()],
                             logged_missed: &mut u64,
                             log: &mut dyn FnMut(&str)| {
-            for (k, reason) in SKIP_REASONS.iter().enumerate() {
-                let now = link.skipped[k].load(Ordering::Relaxed);
-                if now > logged[k] {
-                    log(&format!(
-                        "{} frame(s) skipped: {reason} ({now} in all)",
-                        now - logged[k]
-                    ));
-                    logged[k] = now;
-                }
-            }
+            log_grown_counts(
+                "frame(s) skipped",
+                &SKIP_REASONS,
+                &link.skipped,
+                logged,
+                log,
+            );
             let missed = link.missed_frames.load(Ordering::Relaxed);
             if missed > *logged_missed {
                 log(&format!(
@@ -257,12 +254,7 @@ pub fn run(
             embeddings: link.embeddings.load(Ordering::Relaxed),
             not_visible: link.not_visible.load(Ordering::Relaxed),
             remembered: link.remembered.load(Ordering::Relaxed),
-            skipped: SKIP_REASONS
-                .iter()
-                .zip(&link.skipped)
-                .map(|(r, c)| (*r, c.load(Ordering::Relaxed)))
-                .filter(|(_, c)| *c > 0)
-                .collect(),
+            skipped: nonzero_counts(&SKIP_REASONS, &link.skipped),
             dropped_samples: link.dropped_samples.load(Ordering::Relaxed),
             transfer_errors: link.transfers.total() + heartbeat_errors,
             realtime_refusals: grants.map(|g| g.refusals()).unwrap_or_default(),

@@ -11,6 +11,7 @@ use serde::Deserialize;
 use trajectory_qp::qp::{KnotLimits, QpSpec};
 
 use crate::goal::TaskKind;
+use crate::plausibility::PlausibilitySettings;
 use crate::safety::SafetySettings;
 use crate::surfaces::{SupportSurfaces, SurfacesError};
 
@@ -69,6 +70,8 @@ struct RawConfig {
     pose: PoseSettings,
     #[serde(default)]
     safety: SafetySettings,
+    #[serde(default)]
+    vision: PlausibilitySettings,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -87,6 +90,8 @@ pub struct PlannerConfig {
     pub pose: PoseSettings,
     /// The Cartesian rows' margins (`[safety]`; defaults when absent).
     pub safety: SafetySettings,
+    /// The camera planners' goal plausibility check (`[vision]`; defaults when absent).
+    pub vision: PlausibilitySettings,
 }
 
 /// How far inside the joint limits every knot of a plan stays (the trajectory QP's knot
@@ -329,7 +334,7 @@ impl PlannerConfig {
                 "must be finite",
             ));
         }
-        if let Err((field, value, why)) = raw.safety.check() {
+        if let Err((field, value, why)) = raw.safety.check().and(raw.vision.check()) {
             return Err(invalid(field, value.to_string(), why));
         }
         let model = raw.model.unwrap_or_else(|| match raw.goal_source {
@@ -352,6 +357,7 @@ impl PlannerConfig {
             joint_limits: raw.joint_limits,
             pose: raw.pose,
             safety: raw.safety,
+            vision: raw.vision,
         })
     }
 

@@ -14,6 +14,8 @@
 //! - [`planning_loop`]: the loop thread's body ([`planning_loop::PlanningLoop::step`]:
 //!   trigger, inputs, refusals, plan, publication), run by the process and by the
 //!   allocation test.
+//! - [`plausibility`]: the camera planners' goal plausibility check (implausible cube
+//!   estimates refused, the last accepted goal held).
 //! - [`process`]: the planner process: threads, metrics, refusal lines, heartbeat, summary.
 //! - [`qpnet`]: QPNet inference (folded batch norms, plain f32) and its model file.
 //! - [`safety`]: the hard Cartesian rows of every plan (table, floor, obstacles, the
@@ -26,6 +28,7 @@ pub mod input;
 pub mod mpc;
 pub mod obstacle;
 pub mod planning_loop;
+pub mod plausibility;
 pub mod process;
 pub mod qpnet;
 pub mod safety;

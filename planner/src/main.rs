@@ -42,6 +42,9 @@ fn run_main() -> anyhow::Result<()> {
     for (reason, count) in &report.skipped {
         println!("  without a plan: {count} x {reason}");
     }
+    for (reason, count) in &report.implausible {
+        println!("  embeddings refused, last accepted goal held: {count} x {reason}");
+    }
     for line in realtime::metrics::summary_lines(&report.metrics_ns, &report.missed_deadlines) {
         println!("{line}");
     }

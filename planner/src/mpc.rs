@@ -283,6 +283,12 @@ impl MpcStep {
         Ok(clock() - started)
     }
 
+    /// Whether `p` lies below the margin over the table top or the floor (where a goal is
+    /// refused as too low).
+    pub fn below_surface_margin(&self, p: &[f64; 3]) -> bool {
+        !self.surfaces.is_clear(&(*p).into())
+    }
+
     /// The checks on the way in: a finite state, a finite goal inside the workspace. (Also
     /// forgets the last solve's report: a step refused here solves nothing.)
     fn check_inputs(&mut self, state: &RobotState, goal: &Goal) -> Result<(), Refusal> {
@@ -302,7 +308,7 @@ impl MpcStep {
         self.workspace
             .check(&goal.position)
             .map_err(Refusal::GoalOutsideWorkspace)?;
-        if !self.surfaces.is_clear(&goal.position.into()) {
+        if self.below_surface_margin(&goal.position) {
             return Err(Refusal::GoalOutsideWorkspace(crate::config::TOO_LOW));
         }
         Ok(())

@@ -9,7 +9,9 @@
 //! the encoder's cube estimate, an embedding that is stale (by its camera frame's time),
 //! not valid (target not visible), of the wrong size or from another encoder than the
 //! network's is refused and counted, and the plan's measurement time is the camera frame's
-//! publication, so measurement-to-plan is camera-to-plan.
+//! publication, so measurement-to-plan is camera-to-plan. Each new embedding's estimate is
+//! judged once by the goal plausibility check ([`crate::plausibility`]): an implausible
+//! one is counted by its reason and the plan goes on from the last accepted embedding.
 //!
 //! Nothing here allocates, locks or formats: refusals are counted in atomics and the
 //! timing samples leave through a bounded queue that is only `try_send`-ed to.
@@ -38,6 +40,7 @@ use crate::config::{GoalSource, PlannerConfig};
 use crate::goal::{Goal, TaskKind};
 use crate::input::{NoGoal, goal_from};
 use crate::mpc::{MpcStep, Refusal};
+use crate::plausibility::{GoalPlausibility, IMPLAUSIBLE_REASONS, Verdict};
 use crate::safety::SOLVE_COUNTS;
 
 /// The planner's timing metrics (ns), in the order of a sample.
@@ -66,7 +69,7 @@ pub const LOCKSTEP_EMBEDDING_PATIENCE_NS: u64 = 500_000_000;
 pub type Sample = [u64; PLANNER_METRICS.len()];
 
 /// Why a trigger published no plan; one counter each.
-pub const SKIP_REASONS: [&str; 17] = [
+pub const SKIP_REASONS: [&str; 18] = [
     "no robot state yet",
     "no goal measurement yet",
     "no obstacle description yet",
@@ -84,6 +87,7 @@ pub const SKIP_REASONS: [&str; 17] = [
     "embedding not valid (target not visible)",
     "embedding from another encoder than the network's",
     "embedding of the wrong size",
+    crate::plausibility::NO_PLAUSIBLE_GOAL,
 ];
 const NO_STATE: usize = 0;
 const NO_GOAL: usize = 1;
@@ -100,6 +104,7 @@ const BELOW_SURFACE: usize = 13;
 const EMBEDDING_NOT_VALID: usize = 14;
 const OTHER_ENCODER: usize = 15;
 const EMBEDDING_SIZE: usize = 16;
+const NO_PLAUSIBLE_GOAL: usize = 17;
 
 fn reason_index(refusal: &Refusal) -> usize {
     match refusal {
@@ -142,6 +147,9 @@ pub struct PlannerLink {
     pub embedding_waits_timed_out: AtomicU64,
     /// Triggers without a plan, by [`SKIP_REASONS`] index.
     pub skipped: [AtomicU64; SKIP_REASONS.len()],
+    /// Vision: embeddings whose estimate the plausibility check refused, by
+    /// [`IMPLAUSIBLE_REASONS`] index (the plans went on to the last accepted goal).
+    pub implausible: [AtomicU64; IMPLAUSIBLE_REASONS.len()],
     /// Solves by what their Cartesian rows did, by [`SOLVE_COUNTS`] index.
     pub cartesian: [AtomicU64; SOLVE_COUNTS.len()],
     /// Transfers that failed and were survived (the step went on with the data it had).
@@ -174,6 +182,7 @@ impl PlannerLink {
                 dropped_samples: AtomicU64::new(0),
                 embedding_waits_timed_out: AtomicU64::new(0),
                 skipped: std::array::from_fn(|_| AtomicU64::new(0)),
+                implausible: std::array::from_fn(|_| AtomicU64::new(0)),
                 cartesian: std::array::from_fn(|_| AtomicU64::new(0)),
                 transfers,
                 grants,
@@ -262,6 +271,11 @@ pub struct PlanningLoop {
     target: Option<TargetMeasurement>,
     obstacles: Option<ObstacleDescription>,
     embedding: Option<ImageEmbedding>,
+    /// Vision: the plausibility check, the seq of the newest embedding it judged, and the
+    /// last accepted embedding (what the network plans from).
+    plausibility: GoalPlausibility,
+    judged_seq: Option<u64>,
+    accepted: Option<ImageEmbedding>,
     last_target_seq: Option<u64>,
     /// Lockstep with a rate: the simulated time of the next planning state.
     next_sim_ns: u64,
@@ -301,6 +315,9 @@ impl PlanningLoop {
             target: None,
             obstacles: None,
             embedding: None,
+            plausibility: GoalPlausibility::new(config.vision),
+            judged_seq: None,
+            accepted: None,
             last_target_seq: None,
             next_sim_ns: 0,
             camera_period_ns: None,
@@ -484,7 +501,7 @@ impl PlanningLoop {
             return Some(STALE_STATE);
         }
         let measured = if self.ports.embeddings.is_some() {
-            self.vision_goal(&s, started)
+            self.vision_goal(&s, started, link)
         } else {
             self.motion_capture_goal(&s, started)
         };
@@ -492,7 +509,7 @@ impl PlanningLoop {
             Ok(m) => m,
             Err(reason) => return Some(reason),
         };
-        let planned = match &self.embedding {
+        let planned = match &self.accepted {
             Some(e) if self.ports.embeddings.is_some() => self.step.plan_from_embedding(
                 &s,
                 &goal,
@@ -594,10 +611,17 @@ impl PlanningLoop {
         Ok((goal, t.publish_time_ns))
     }
 
-    /// The goal from the newest image embedding (the encoder's cube estimate, for the
-    /// checks; the network reads the embedding), with its camera frame's publication
-    /// time, or the [`SKIP_REASONS`] index of why it is refused.
-    fn vision_goal(&mut self, s: &RobotState, started: u64) -> Result<(Goal, u64), usize> {
+    /// The goal from the image embeddings (the encoder's cube estimate, for the checks;
+    /// the network reads the embedding): the newest is checked (age, encoder, size,
+    /// validity) and its estimate judged for plausibility once; the goal is the last
+    /// accepted embedding's, with the newest camera frame's publication time. Or the
+    /// [`SKIP_REASONS`] index of why there is none.
+    fn vision_goal(
+        &mut self,
+        s: &RobotState,
+        started: u64,
+        link: &PlannerLink,
+    ) -> Result<(Goal, u64), usize> {
         let e = self.embedding.as_ref().ok_or(NO_GOAL)?;
         let age = self.age(s, started, e.frame_publish_time_ns, e.frame_sim_time_ns);
         if age > self.max_goal_age_ns {
@@ -613,7 +637,22 @@ impl PlanningLoop {
         if e.flags & embedding_flags::VALID == 0 {
             return Err(EMBEDDING_NOT_VALID);
         }
-        Ok((Goal::reach(e.cube_position), e.frame_publish_time_ns))
+        if !e.cube_position.iter().all(|x| x.is_finite()) {
+            return Err(GOAL_NOT_FINITE);
+        }
+        let frame_publish_time_ns = e.frame_publish_time_ns;
+        if self.judged_seq != Some(e.seq) {
+            self.judged_seq = Some(e.seq);
+            let below = self.step.below_surface_margin(&e.cube_position);
+            match self.plausibility.judge(e.cube_position, below) {
+                Verdict::Accepted => self.accepted = self.embedding,
+                Verdict::Refused(reason) => {
+                    link.implausible[reason].fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        }
+        let accepted = self.accepted.as_ref().ok_or(NO_PLAUSIBLE_GOAL)?;
+        Ok((Goal::reach(accepted.cube_position), frame_publish_time_ns))
     }
 
     /// Takes the newest of each input channel.

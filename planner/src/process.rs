@@ -20,7 +20,7 @@ use std::time::Duration;
 
 use realtime::clock::monotonic_ns;
 use realtime::events::{EventFile, event_log_name};
-use realtime::metrics::MetricsLog;
+use realtime::metrics::{MetricsLog, log_grown_counts, nonzero_counts};
 use realtime::setup::{RealtimeGrants, lock_memory, prepare_loop_thread};
 use realtime::{MissedDeadlines, Percentiles};
 use serde::Serialize;
@@ -34,6 +34,7 @@ use crate::planning_loop::{
     OVER_BUDGET, PlannerLink, PlannerPorts, PlannerReceivers, PlanningLoop,
 };
 pub use crate::planning_loop::{PLANNER_METRICS, SKIP_REASONS};
+pub use crate::plausibility::IMPLAUSIBLE_REASONS;
 use crate::qpnet::{QpNet, QpNetError};
 use crate::safety::SOLVE_COUNTS;
 
@@ -109,6 +110,9 @@ pub struct PlannerReport {
     pub plans: u64,
     /// Triggers without a plan, by reason (only reasons that occurred).
     pub skipped: Vec<(&'static str, u64)>,
+    /// Vision: embeddings whose estimate the plausibility check refused (the plans went on
+    /// to the last accepted goal), by reason (only reasons that occurred).
+    pub implausible: Vec<(&'static str, u64)>,
     /// What the plans' QPs did with their Cartesian rows (every counter, 0 too).
     pub cartesian: Vec<(&'static str, u64)>,
     pub budget_ns: u64,
@@ -224,7 +228,7 @@ pub fn run(
             .map_err(PlannerProcessError::Spawn)?;
         let mut grants: Option<RealtimeGrants> = None;
         let mut hb = Heartbeat::of_this_process("planner", command_mode::HOLD);
-        let mut logged = [0u64; SKIP_REASONS.len()];
+        let mut logged = [0u64; SKIP_REASONS.len() + IMPLAUSIBLE_REASONS.len()];
         let mut next_second = 0;
         let mut heartbeat_errors = 0;
         let housekeeping = |grants: &mut Option<RealtimeGrants>,
@@ -244,17 +248,23 @@ pub fn run(
             }
         };
         // Rate-limited: once a second, one line per reason that grew.
-        let report_skips = |logged: &mut [u64; SKIP_REASONS.len()], log: &mut dyn FnMut(&str)| {
-            for (k, reason) in SKIP_REASONS.iter().enumerate() {
-                let now = link.skipped[k].load(Ordering::Relaxed);
-                if now > logged[k] {
-                    log(&format!(
-                        "{} trigger(s) without a plan: {reason} ({now} in all)",
-                        now - logged[k]
-                    ));
-                    logged[k] = now;
-                }
-            }
+        let report_skips = |logged: &mut [u64; SKIP_REASONS.len() + IMPLAUSIBLE_REASONS.len()],
+                            log: &mut dyn FnMut(&str)| {
+            let (skips, implausible) = logged.split_at_mut(SKIP_REASONS.len());
+            log_grown_counts(
+                "trigger(s) without a plan",
+                &SKIP_REASONS,
+                &link.skipped,
+                skips,
+                log,
+            );
+            log_grown_counts(
+                "embedding(s) refused, last accepted goal held",
+                &IMPLAUSIBLE_REASONS,
+                &link.implausible,
+                implausible,
+                log,
+            );
         };
         while !handle.is_finished() {
             housekeeping(&mut grants, &mut metrics, log);
@@ -310,12 +320,8 @@ pub fn run(
             task: options.config.task.name(),
             triggers: link.triggers.load(Ordering::Relaxed),
             plans: link.plans.load(Ordering::Relaxed),
-            skipped: SKIP_REASONS
-                .iter()
-                .zip(&link.skipped)
-                .map(|(r, c)| (*r, c.load(Ordering::Relaxed)))
-                .filter(|(_, c)| *c > 0)
-                .collect(),
+            skipped: nonzero_counts(&SKIP_REASONS, &link.skipped),
+            implausible: nonzero_counts(&IMPLAUSIBLE_REASONS, &link.implausible),
             cartesian: SOLVE_COUNTS
                 .iter()
                 .zip(&link.cartesian)

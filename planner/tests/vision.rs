@@ -3,7 +3,9 @@
 //! encoder is planned from (the plan says vision, and its measurement time is the camera
 //! frame's publication); embeddings that are not valid, from another encoder, of the wrong
 //! size, not finite or stale are refused, each counted under its reason and answered with
-//! a refusal. A motion-capture network is refused in vision mode and a vision network in
+//! a refusal. An estimate the goal plausibility check refuses (a jump, under the table) is
+//! counted and the plans go on to the last accepted goal until a jump persists. A
+//! motion-capture network is refused in vision mode and a vision network in
 //! motion-capture mode, with the model named.
 //!
 //! The vision network here is made in the test: every weight zero, so it predicts its
@@ -12,10 +14,13 @@
 
 use std::path::{Path, PathBuf};
 
+use std::sync::atomic::Ordering;
+
 use planner::config::{GoalSource, PlannerConfig};
 use planner::planning_loop::{
     PlannerLink, PlannerPorts, PlannerReceivers, PlanningLoop, SKIP_REASONS,
 };
+use planner::plausibility;
 use planner::process::{PlannerProcessError, load_step};
 use planner::qpnet::{
     Dense, EmbeddingInput, MODEL_FORMAT, ModelMeta, Normalisation, QPNET_IO_VERSION, QpNet,
@@ -228,9 +233,51 @@ fn embeddings_are_planned_from_or_refused_by_reason() {
     }
     let (plan, _) = send_and_step(&|_| {});
     good(plan, "after the bad ones");
+    let spoiled_position = |e: &mut ImageEmbedding| e.cube_position[1] = f64::NAN;
+    let (plan, refusal) = send_and_step(&spoiled_position);
+    assert!(plan.is_none(), "planned from a non-finite estimate");
+    assert_eq!(
+        SKIP_REASONS[refusal.expect("a refusal").reason as usize],
+        "goal not finite"
+    );
+
+    // The plausibility check: an estimate 50 cm from the last accepted one is refused and
+    // counted, and the plans go on to the last accepted goal, until the same new estimate
+    // has persisted for `persist_frames` frames (the cube moved): then it is the goal.
+    let implausible = |reason: usize| link.implausible[reason].load(Ordering::Relaxed);
+    let persist = config.vision.persist_frames as u64;
+    assert!(
+        persist >= 2,
+        "the test needs a refusal before the acceptance"
+    );
+    let moved = |e: &mut ImageEmbedding| e.cube_position = [0.5, 0.3, 0.4];
+    for k in 1..persist {
+        let (plan, refusal) = send_and_step(&moved);
+        good(plan, "a jumped estimate: the last accepted goal held");
+        assert!(refusal.is_none());
+        assert_eq!(implausible(plausibility::JUMPED), k);
+    }
+    let (plan, _) = send_and_step(&moved);
+    good(plan, "the jump persisted");
+    assert_eq!(implausible(plausibility::JUMPED), persist - 1);
+    let (plan, _) = send_and_step(&moved);
+    good(plan, "at the new goal");
+    assert_eq!(
+        implausible(plausibility::JUMPED),
+        persist - 1,
+        "the new goal was accepted"
+    );
+    // Under the table's margin: held too (without the check: "goal too low", no plan).
+    let (plan, refusal) = send_and_step(&|e| e.cube_position = [0.5, 0.3, 0.0]);
+    good(
+        plan,
+        "an estimate under the table: the last accepted goal held",
+    );
+    assert!(refusal.is_none());
+    assert_eq!(implausible(plausibility::BELOW_SURFACE), 1);
     let count = |reason: &str| {
         let k = SKIP_REASONS.iter().position(|r| *r == reason).unwrap();
-        link.skipped[k].load(std::sync::atomic::Ordering::Relaxed)
+        link.skipped[k].load(Ordering::Relaxed)
     };
     assert_eq!(count("embedding not valid (target not visible)"), 1);
     assert_eq!(
@@ -238,9 +285,10 @@ fn embeddings_are_planned_from_or_refused_by_reason() {
         1
     );
     assert_eq!(count("embedding of the wrong size"), 2);
-    assert_eq!(count("goal not finite"), 1);
+    assert_eq!(count("goal not finite"), 2);
     assert_eq!(count("goal measurement too old"), 1);
-    assert_eq!(planning.published(), 2);
+    assert_eq!(count("goal too low"), 0);
+    assert_eq!(planning.published(), 2 + persist + 2);
     drop((
         planning,
         state_pub,

@@ -168,6 +168,39 @@ impl<const N: usize> MetricsLog<N> {
     }
 }
 
+/// The counters that are not zero, with their reasons (a process's summary of what it
+/// refused or skipped, by reason).
+pub fn nonzero_counts(
+    reasons: &[&'static str],
+    counters: &[std::sync::atomic::AtomicU64],
+) -> Vec<(&'static str, u64)> {
+    reasons
+        .iter()
+        .zip(counters)
+        .map(|(r, c)| (*r, c.load(std::sync::atomic::Ordering::Relaxed)))
+        .filter(|(_, c)| *c > 0)
+        .collect()
+}
+
+/// A process's rate-limited refusal lines: for each reason whose counter grew since
+/// `logged` (the counts last logged, updated here), one line "N {what}: {reason} (M in all)".
+/// Called by a process's main thread once a second, off the real-time path.
+pub fn log_grown_counts(
+    what: &str,
+    reasons: &[&str],
+    counters: &[std::sync::atomic::AtomicU64],
+    logged: &mut [u64],
+    log: &mut dyn FnMut(&str),
+) {
+    for ((reason, counter), seen) in reasons.iter().zip(counters).zip(logged) {
+        let now = counter.load(std::sync::atomic::Ordering::Relaxed);
+        if now > *seen {
+            log(&format!("{} {what}: {reason} ({now} in all)", now - *seen));
+            *seen = now;
+        }
+    }
+}
+
 /// The exit report's timing lines: one per metric that has samples, then the missed
 /// deadlines.
 pub fn summary_lines(

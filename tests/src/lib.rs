@@ -1,14 +1,19 @@
 //! Integration tests of vocam that run several crates and processes together; this library
 //! holds what those tests share: paths, the stack's binaries, a guard for a running
 //! process that cleans up after it, the wait for processes' heartbeats, the lockstep
-//! planner and controller, the flange's distance from a point, and the waits on a
-//! supervised run's event logs.
+//! planner and controller, the flange's distance from a point, the waits on a
+//! supervised run's event logs, and the committed encoder's measured accuracy.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use shm_schema::StackNames;
+
+/// The committed encoder's p95 cube-position error on held-out unoccluded images (m):
+/// 8.72 cm (MODELS.md, "Issue 30, second part"). The bound of every unoccluded frame's
+/// estimate in the process tests, and of the vision stack's reach.
+pub const ENCODER_P95_M: f64 = 0.09;
 
 /// The repository's root.
 pub fn repo() -> PathBuf {

@@ -17,14 +17,11 @@ use shm_schema::messages::{
     CameraFrame, Heartbeat, ImageEmbedding, TargetMeasurement, embedding_flags, pixel_format,
 };
 use shm_schema::{Channel, open_channel};
-use vocam_tests::{StackProcess, TempDir, repo, stack_names};
+use vocam_tests::{ENCODER_P95_M, StackProcess, TempDir, repo, stack_names};
 
 /// Far beyond what a healthy process needs; a failure guard, not a timing check.
 const PATIENCE: Duration = Duration::from_secs(60);
 
-/// The encoder's cube-position error bound for an unoccluded cube (m): the committed
-/// encoder's p95 on held-out unoccluded images (MODELS.md).
-const CUBE_ERROR_BOUND_M: f64 = 0.22;
 /// Embeddings checked against the test's own encoding of their frame.
 const CHECKED: usize = 20;
 
@@ -201,7 +198,7 @@ fn bad_frames_are_counted_and_skipped_and_the_plants_frames_find_the_cube() {
                 .sum::<f64>()
                 .sqrt();
             assert!(
-                error < CUBE_ERROR_BOUND_M,
+                error < ENCODER_P95_M,
                 "embedding of frame {} puts the cube {error:.3} m from the motion capture's {truth:?}: {:?}",
                 e.frame_seq,
                 e.cube_position

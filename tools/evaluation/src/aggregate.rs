@@ -234,6 +234,7 @@ impl DaggerArgs {
             crate::episodes::EpisodeExtras {
                 pushes: self.pushes,
                 moving: false,
+                moving_cube: false,
             },
             &setup.robot,
             &setup.surfaces,
@@ -279,7 +280,9 @@ impl DaggerArgs {
             PlannerTuning::default(),
             &episodes,
             &settings,
-            vision.as_ref().map(|(_, sensor)| sensor.input()),
+            vision
+                .as_ref()
+                .map(|(_, sensor)| sensor.input(setup.planner.vision)),
             &bar,
         )?;
         let finals: Vec<f64> = outcomes.iter().map(|o| o.final_distance).collect();

@@ -17,7 +17,10 @@
 //! the planner plans from the newest frame's embedding: the goal reaches it only through
 //! the camera. Frames are encoded at once (in the live stack an embedding comes a few ms
 //! after its frame). The classical baseline (`perception::colour_locator`) places the cube
-//! in the same frames instead, and the motion-capture network plans to its estimate.
+//! in the same frames instead, and the motion-capture network plans to its estimate; the
+//! `encoder-goal` planner plans with that network to the encoder's own estimate. Every
+//! camera planner's estimates pass the planner's plausibility check
+//! (`planner::plausibility`), which holds the last accepted one.
 
 use learning::task::ReachingLoss;
 use mujoco_rs::prelude::MjModel;
@@ -26,9 +29,12 @@ use perception::encoder::{Decoded, Encoder, EncoderData, encode};
 use perception::target_memory::{Sighting, TargetMemory};
 use planner::goal::Goal;
 use planner::obstacle::ObstacleClearance;
+use planner::plausibility::{
+    GoalPlausibility, IMPLAUSIBLE_REASONS, NO_PLAUSIBLE_GOAL, PlausibilitySettings, Verdict,
+};
 use plant_sim::camera::{RgbdCamera, SceneSnapshot};
 use plant_sim::plant::{Plant, PlantEvent};
-use plant_sim::scenario::{ObstacleEntry, Push, Scenario, TargetEntry};
+use plant_sim::scenario::{Interpolation, ObstacleEntry, Push, Scenario, TargetEntry};
 use plant_sim::scene::SceneConfig;
 use robot_model::Model;
 use rt_controller::config::ControllerConfig;
@@ -136,8 +142,13 @@ pub struct Episode {
 /// The goal of a moving-goal episode after it moved.
 #[derive(Debug, Clone, Serialize)]
 pub struct GoalMove {
-    /// When the goal jumps (s), with the arm usually on its way to the first one.
+    /// When the goal jumps or the cube starts to glide (s), with the arm usually on its
+    /// way to the first one.
     pub at_s: f64,
+    /// 0: the goal jumps (the planner's goal only). Otherwise the cube itself glides to
+    /// the second goal in this long (s), in a straight line at a constant speed: the
+    /// camera sees it move, the motion-capture planners are given its position.
+    pub duration_s: f64,
     #[serde(skip)]
     pub goal: Goal,
     pub goal_position: [f64; 3],
@@ -193,6 +204,11 @@ pub struct EpisodeOutcome {
     pub plans: u64,
     /// Planner steps without a plan, by reason.
     pub refusals: Vec<(&'static str, u64)>,
+    /// Camera planners: frames whose estimate the plausibility check refused (the plans
+    /// went on to the last accepted goal), by `planner::plausibility::IMPLAUSIBLE_REASONS`.
+    pub implausible_frames: [u64; IMPLAUSIBLE_REASONS.len()],
+    /// Camera planners: frames whose estimate was judged (valid sightings).
+    pub judged_frames: u64,
     /// Steps the controller spent in a hold (no plan to track).
     pub hold_steps: u64,
     /// The controller's overspeed stops (a joint too fast: `hold.overspeed_fraction`).
@@ -236,6 +252,8 @@ impl EpisodeOutcome {
             peak_acceleration: (0.0, 0.0, 0),
             plans: 0,
             refusals: Vec::new(),
+            implausible_frames: [0; IMPLAUSIBLE_REASONS.len()],
+            judged_frames: 0,
             hold_steps: 0,
             overspeed_stops: 0,
             compute_ns: Vec::new(),
@@ -246,16 +264,24 @@ impl EpisodeOutcome {
     }
 }
 
-/// The scenario of an episode: the arm at `start_q`, the cube at the goal, the obstacle
-/// and the push, if any.
+/// The scenario of an episode: the arm at `start_q`, the cube at the goal (gliding to
+/// the second goal if it moves), the obstacle and the push, if any.
 pub fn scenario_of(episode: &Episode, scene: &SceneConfig) -> Scenario {
     let mut scenario = Scenario::hold(scene);
     scenario.initial_q = episode.start_q;
-    scenario.targets = vec![TargetEntry {
-        t: 0.0,
-        position: episode.goal.position,
+    let at = |t: f64, position: [f64; 3]| TargetEntry {
+        t,
+        position,
         orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
-    }];
+    };
+    scenario.targets = vec![at(0.0, episode.goal.position)];
+    if let Some(m) = episode.goal_move.as_ref().filter(|m| m.duration_s > 0.0) {
+        scenario.interpolation = Interpolation::Linear;
+        scenario.targets.push(at(m.at_s, episode.goal.position));
+        scenario
+            .targets
+            .push(at(m.at_s + m.duration_s, m.goal_position));
+    }
     scenario.obstacle = episode.goal.obstacle.map(|o| ObstacleEntry {
         position: o.centre,
         radius: o.radius,
@@ -264,9 +290,13 @@ pub fn scenario_of(episode: &Episode, scene: &SceneConfig) -> Scenario {
     scenario
 }
 
+/// Why a camera planner's step made no plan (beside the planner's own refusals).
+const TARGET_NOT_VISIBLE: &str = "target not visible (neither seen nor remembered)";
+const NO_FRAME_YET: &str = "no camera frame yet";
+
 /// What places the cube in a camera frame: the learned encoder (the vision planner plans
 /// from its embedding) or the classical baseline (the motion-capture network plans to its
-/// estimate as the goal).
+/// estimate as the goal). Either's estimates pass the planner's plausibility check.
 #[derive(Clone, Copy)]
 pub enum CubeEstimator<'e> {
     Encoder(&'e Encoder),
@@ -281,6 +311,8 @@ pub struct VisionInput<'e> {
     pub estimator: CubeEstimator<'e>,
     pub min_visibility: f32,
     pub remember_hidden_ns: u64,
+    /// The planner's goal plausibility check (`[vision]` of its settings).
+    pub plausibility: PlausibilitySettings,
 }
 
 /// The estimator's working state.
@@ -300,6 +332,12 @@ struct VisionSensor<'m, 'e> {
     next_frame_ns: u64,
     latest: Option<(Decoded, Sighting)>,
     frames: u64,
+    plausibility: GoalPlausibility,
+    /// The last accepted estimate and (encoder) its embedding: what the planner plans to.
+    accepted: Option<[f64; 3]>,
+    accepted_embedding: Vec<f32>,
+    implausible_frames: [u64; IMPLAUSIBLE_REASONS.len()],
+    judged_frames: u64,
 }
 
 impl<'m, 'e> VisionSensor<'m, 'e> {
@@ -310,7 +348,16 @@ impl<'m, 'e> VisionSensor<'m, 'e> {
         seed: u64,
     ) -> anyhow::Result<Self> {
         let pixels = scene.camera.width as usize * scene.camera.height as usize;
+        let embedding_len = match input.estimator {
+            CubeEstimator::Encoder(e) => e.meta.embedding_len(),
+            CubeEstimator::Colour(_) => 0,
+        };
         Ok(Self {
+            plausibility: GoalPlausibility::new(input.plausibility),
+            accepted: None,
+            accepted_embedding: vec![0.0; embedding_len],
+            implausible_frames: [0; IMPLAUSIBLE_REASONS.len()],
+            judged_frames: 0,
             estimating: match input.estimator {
                 CubeEstimator::Encoder(e) => Estimating::Encoder(e, EncoderData::new(e)),
                 CubeEstimator::Colour(target) => {
@@ -327,8 +374,10 @@ impl<'m, 'e> VisionSensor<'m, 'e> {
         })
     }
 
-    /// Renders a frame and places the cube in it if the camera's next instant has come.
-    fn observe(&mut self, plant: &Plant) {
+    /// Renders a frame and places the cube in it if the camera's next instant has come; a
+    /// valid sighting's estimate is judged for plausibility (`planner` says what is below
+    /// its surfaces' margin) and, if accepted, becomes the goal.
+    fn observe(&mut self, plant: &Plant, planner: &EvalPlanner) {
         let now = plant.state().sim_time_ns;
         if now < self.next_frame_ns {
             return;
@@ -363,6 +412,19 @@ impl<'m, 'e> VisionSensor<'m, 'e> {
             }
         };
         self.latest = Some((decoded, sighting));
+        if sighting.valid() {
+            self.judged_frames += 1;
+            let below = planner.below_surface_margin(&decoded.position);
+            match self.plausibility.judge(decoded.position, below) {
+                Verdict::Accepted => {
+                    self.accepted = Some(decoded.position);
+                    if let Estimating::Encoder(_, buffers) = &self.estimating {
+                        self.accepted_embedding.copy_from_slice(&buffers.embedding);
+                    }
+                }
+                Verdict::Refused(reason) => self.implausible_frames[reason] += 1,
+            }
+        }
     }
 }
 
@@ -415,10 +477,12 @@ pub fn run_episode(
         )
     });
     let mut plan = Plan::from_accelerations(0, &RobotState::default(), 0.05, &[], 0);
-    let move_step = episode
-        .goal_move
-        .as_ref()
-        .map(|m| (m.at_s / dt).round() as u64);
+    // When the goal starts to move and when it is at the second goal (the same step for a
+    // jump).
+    let move_steps = episode.goal_move.as_ref().map(|m| {
+        let at = (m.at_s / dt).round() as u64;
+        (at, at + (m.duration_s / dt).round() as u64)
+    });
     let mut judge = EpisodeJudge::new(settings, push_window);
     let mut out = EpisodeOutcome::new(
         episode.index,
@@ -441,7 +505,7 @@ pub fn run_episode(
     let mut pushed = false;
     for k in 0..=steps {
         if let Some(sensor) = &mut sensor {
-            sensor.observe(&plant);
+            sensor.observe(&plant, planner);
         }
         let state = *plant.state();
         let mut acceleration = 0.0f64;
@@ -466,13 +530,21 @@ pub fn run_episode(
             if k > 0 { acceleration } else { 0.0 },
         );
         counters_previous = state.safety;
-        if let (Some(m), Some(at)) = (&episode.goal_move, move_step)
-            && k == at
+        if let (Some(m), Some((at, end))) = (&episode.goal_move, move_steps)
+            && (at..=end).contains(&k)
+            && (k == at || k == end || k % settings.plan_period_steps == 0)
         {
-            goal = m.goal;
+            // A jump sets the second goal at once; a gliding cube is the goal where the
+            // scene has it at each planning step (what motion capture would measure), and
+            // the second goal once it has arrived, when its arrival is timed from.
+            if k == end {
+                goal = m.goal;
+                judge.goal_changed(k);
+            } else {
+                goal.position = plant.scenario().target_at(k as f64 * dt).0;
+            }
             reach = reaching_loss(&goal);
             planner.set_goal(&goal, None, episode.seed ^ 0x9e37_79b9)?;
-            judge.goal_changed(k);
         }
         let (distance, rotation) = reach.errors(robot, &state.q);
         judge.observe(k, distance);
@@ -519,21 +591,19 @@ pub fn run_episode(
             }
             let planned = match &sensor {
                 None => planner.plan(&state, &goal, &mut plan),
-                Some(s) => match (s.latest, &s.estimating) {
-                    (Some((d, sighting)), Estimating::Encoder(_, buffers)) if sighting.valid() => {
-                        planner.plan_from_embedding(
-                            &state,
-                            &buffers.embedding,
-                            d.position,
-                            &mut plan,
-                        )
+                // The newest sighting must be valid (the target seen or remembered); the
+                // goal is then the last accepted estimate.
+                Some(s) => match (s.latest, s.accepted) {
+                    (Some((_, sighting)), _) if !sighting.valid() => {
+                        Err(planner::mpc::Refusal::PlanCheckFailed(TARGET_NOT_VISIBLE))
                     }
-                    (Some((d, sighting)), Estimating::Colour(_)) if sighting.valid() => {
-                        planner.plan(&state, &Goal::reach(d.position), &mut plan)
+                    (Some(_), Some(goal)) => {
+                        planner.plan_from_camera(&state, &s.accepted_embedding, goal, &mut plan)
                     }
-                    _ => Err(planner::mpc::Refusal::PlanCheckFailed(
-                        "embedding not valid (target not visible)",
-                    )),
+                    (Some(_), None) => {
+                        Err(planner::mpc::Refusal::PlanCheckFailed(NO_PLAUSIBLE_GOAL))
+                    }
+                    (None, _) => Err(planner::mpc::Refusal::PlanCheckFailed(NO_FRAME_YET)),
                 },
             };
             for (count, n) in out.solves.iter_mut().zip(planner.last_solve().counts()) {
@@ -569,6 +639,10 @@ pub fn run_episode(
         });
     }
     out.overspeed_stops = controller.counters().overspeed_stops;
+    if let Some(s) = &sensor {
+        out.implausible_frames = s.implausible_frames;
+        out.judged_frames = s.judged_frames;
+    }
     let judged = judge.finish();
     out.final_distance = judged.final_distance;
     out.reached_at_s = judged.reached_at_s;

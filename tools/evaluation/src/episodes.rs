@@ -2,8 +2,10 @@
 //! ones): a start posture at rest (data generation's start distribution, the velocity set
 //! to zero: an arm starts still), a goal of the task from the region (data generation's
 //! sampler; `wide`: only beyond the training region), with `--pushes` one push per
-//! episode while the arm should be holding at the goal, and with `--moving` a second goal
-//! the first one jumps to while the arm is on its way (the live scenarios' jumps).
+//! episode while the arm should be holding at the goal, with `--moving` a second goal
+//! the first one jumps to while the arm is on its way (the live scenarios' jumps), and
+//! with `--moving-cube` the same second goal, the cube itself gliding there in the scene
+//! (what the camera sees and motion capture measures).
 
 use learning::datagen::{GoalRegion, random_start, sample_goal_in};
 use planner::goal::TaskKind;
@@ -18,6 +20,11 @@ use crate::closed_loop::{Episode, GoalMove};
 /// When a moving goal jumps: U(0.5, 2.0) s, while the arm is usually still moving (it comes
 /// within 5 cm after about 1.2 s, RESULTS.md).
 pub const GOAL_MOVE_S: (f64, f64) = (0.5, 2.0);
+/// How fast a moving cube glides to its second goal (m/s), as a hand carries it ...
+pub const CUBE_SPEED_M_S: f64 = 0.3;
+/// ... or faster, so that it arrives within this (s) and the arm has time to settle
+/// (it starts by 2 s; an episode lasts 6 s).
+pub const CUBE_GLIDE_MAX_S: f64 = 2.5;
 
 /// What an evaluation's episodes have besides a start and a goal.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -26,6 +33,8 @@ pub struct EpisodeExtras {
     pub pushes: bool,
     /// The goal jumps once to a second one of the same region (reaching only).
     pub moving: bool,
+    /// The cube glides to a second goal of the same region (reaching only).
+    pub moving_cube: bool,
 }
 
 /// How pushes are drawn (one per episode): start U(3.0, 3.5) s, so the arm has reached
@@ -78,15 +87,23 @@ pub fn draw_episodes(
             let (q, _) = random_start(robot, &mut rng);
             let (goal, via) = sample_goal_in(region, task, robot, surfaces, &q, &mut rng);
             let push = extras.pushes.then(|| random_push(&mut rng));
-            let goal_move = (extras.moving && task == TaskKind::Reach).then(|| {
-                let at_s = rng.random_range(GOAL_MOVE_S.0..GOAL_MOVE_S.1);
-                let (goal, _) = sample_goal_in(region, task, robot, surfaces, &q, &mut rng);
-                GoalMove {
-                    at_s,
-                    goal,
-                    goal_position: goal.position,
-                }
-            });
+            let goal_move = ((extras.moving || extras.moving_cube) && task == TaskKind::Reach)
+                .then(|| {
+                    let at_s = rng.random_range(GOAL_MOVE_S.0..GOAL_MOVE_S.1);
+                    let (second, _) = sample_goal_in(region, task, robot, surfaces, &q, &mut rng);
+                    let way = nalgebra::Vector3::from(second.position)
+                        - nalgebra::Vector3::from(goal.position);
+                    GoalMove {
+                        at_s,
+                        duration_s: if extras.moving_cube {
+                            (way.norm() / CUBE_SPEED_M_S).min(CUBE_GLIDE_MAX_S)
+                        } else {
+                            0.0
+                        },
+                        goal: second,
+                        goal_position: second.position,
+                    }
+                });
             Episode {
                 index,
                 seed: rng.random(),

@@ -14,6 +14,7 @@ use perception::colour_locator::ColourTarget;
 use planner::config::PlannerConfig;
 use planner::goal::TaskKind;
 use planner::mpc::MpcStep;
+use planner::plausibility::PlausibilitySettings;
 use planner::qpnet::QpNet;
 use planner::surfaces::SupportSurfaces;
 use plant_sim::scene::{SceneConfig, scene_model};
@@ -113,7 +114,7 @@ pub fn run_planner(
 ) -> anyhow::Result<Vec<EpisodeOutcome>> {
     anyhow::ensure!(
         kind.uses_camera() == vision.is_some(),
-        "the camera planners (vision, colour), and only they, need the camera's sensor"
+        "the camera planners (vision, colour, encoder-goal), and only they, need the camera's sensor"
     );
     let make_worker = || -> anyhow::Result<Worker> {
         Ok(Worker {
@@ -183,6 +184,7 @@ pub struct EvalReport {
     pub seed: u64,
     pub pushes: bool,
     pub moving: bool,
+    pub moving_cube: bool,
     pub planner_rate_hz: f64,
     pub model: PathBuf,
     pub settings: EpisodeSettings,
@@ -199,7 +201,7 @@ impl EvalReport {
     pub fn to_markdown(&self) -> String {
         let task = TaskKind::parse(self.task).expect("a task's own name");
         format!(
-            "`vocam eval --task {} --targets {}{}{}{} --seed {} --region {}{}{}`: planner at {} Hz, {} s per episode, model {}{}\n\n{}\n{}",
+            "`vocam eval --task {} --targets {}{}{}{} --seed {} --region {}{}{}{}`: planner at {} Hz, {} s per episode, model {}{}\n\n{}\n{}",
             self.task,
             self.episodes,
             self.expert_targets
@@ -211,6 +213,11 @@ impl EvalReport {
             self.region.name(),
             if self.pushes { " --pushes" } else { "" },
             if self.moving { " --moving" } else { "" },
+            if self.moving_cube {
+                " --moving-cube"
+            } else {
+                ""
+            },
             self.planner_rate_hz,
             self.settings.seconds,
             self.model.display(),
@@ -321,12 +328,14 @@ impl EvalReport {
 }
 
 /// One colour per planner kind, so that no planner of a run drops out of its plots.
-const PALETTE: [plotters::style::RGBColor; 5] = [
+const PALETTE: [plotters::style::RGBColor; 7] = [
     plotters::style::BLUE,
     plotters::style::RED,
     plotters::style::RGBColor(0, 150, 0),
     plotters::style::RGBColor(200, 120, 0),
     plotters::style::RGBColor(130, 0, 160),
+    plotters::style::RGBColor(0, 150, 170),
+    plotters::style::RGBColor(90, 90, 90),
 ];
 
 /// Runs the closed-loop evaluation of a task's planners in MuJoCo.
@@ -371,6 +380,12 @@ pub struct EvalArgs {
     /// region (`episodes::GOAL_MOVE_S`); the episode is judged on the second goal.
     #[arg(long)]
     moving: bool,
+    /// Reaching: the cube itself glides, while the arm is on its way, to a second goal of
+    /// the region (the same goals as `--moving`; at `episodes::CUBE_SPEED_M_S`, arriving
+    /// within `episodes::CUBE_GLIDE_MAX_S`): the camera planners see it move, the
+    /// motion-capture ones are given its position; judged on the second goal.
+    #[arg(long, conflicts_with = "moving")]
+    moving_cube: bool,
     /// The network (default: the planner config's model for the task).
     #[arg(long)]
     model: Option<PathBuf>,
@@ -471,6 +486,8 @@ pub struct EvalPlan {
     pub pushes: bool,
     /// The goal jumps once (reaching).
     pub moving: bool,
+    /// The cube glides to a second goal (reaching).
+    pub moving_cube: bool,
     pub model: PathBuf,
     pub rate_hz: f64,
     pub seconds: f64,
@@ -497,18 +514,23 @@ pub struct VisionSensorFiles {
 }
 
 impl VisionSensorFiles {
-    /// The vision planner's sensor: the encoder.
-    pub fn input(&self) -> VisionInput<'_> {
+    /// The vision planner's sensor: the encoder, its estimates judged by `plausibility`.
+    pub fn input(&self, plausibility: PlausibilitySettings) -> VisionInput<'_> {
         VisionInput {
             estimator: CubeEstimator::Encoder(&self.encoder),
             min_visibility: self.min_visibility,
             remember_hidden_ns: self.remember_hidden_ns,
+            plausibility,
         }
     }
 
     /// The classical baseline's sensor: the cube of `scene` found by its colour, judged
     /// and remembered as the encoder's sightings are.
-    pub fn colour_input(&self, scene: &SceneConfig) -> VisionInput<'_> {
+    pub fn colour_input(
+        &self,
+        scene: &SceneConfig,
+        plausibility: PlausibilitySettings,
+    ) -> VisionInput<'_> {
         let t = &scene.target;
         VisionInput {
             estimator: CubeEstimator::Colour(ColourTarget::new(
@@ -517,6 +539,7 @@ impl VisionSensorFiles {
             )),
             min_visibility: self.min_visibility,
             remember_hidden_ns: self.remember_hidden_ns,
+            plausibility,
         }
     }
 }
@@ -566,6 +589,7 @@ pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport
         EpisodeExtras {
             pushes: plan.pushes,
             moving: plan.moving,
+            moving_cube: plan.moving_cube,
         },
         &setup.robot,
         &setup.surfaces,
@@ -604,6 +628,7 @@ pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport
         seed: plan.seed,
         pushes: plan.pushes,
         moving: plan.moving,
+        moving_cube: plan.moving_cube,
         planner_rate_hz: plan.rate_hz,
         model: plan.model.clone(),
         settings,
@@ -616,8 +641,8 @@ pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport
     let sensor = match (&plan.vision, cameras) {
         (Some(files), true) => {
             anyhow::ensure!(
-                plan.task == TaskKind::Reach,
-                "the camera planners (vision, colour) reach a still cube: --task reach"
+                plan.task == TaskKind::Reach && !plan.moving,
+                "the camera planners (vision, colour, encoder-goal) reach the cube the camera sees: --task reach, and --moving-cube rather than --moving (a jumping goal leaves the cube where it was)"
             );
             Some(files.load_sensor()?)
         }
@@ -632,11 +657,15 @@ pub fn evaluate(setup: &EvalSetup, plan: &EvalPlan) -> anyhow::Result<EvalReport
         bar.set_message(format!("{} {}", plan.task.name(), kind.name()));
         let (model, vision) = match (kind, &plan.vision, &sensor) {
             (PlannerKind::Vision, Some(files), Some(sensor)) => {
-                (&files.model, Some(sensor.input()))
+                (&files.model, Some(sensor.input(setup.planner.vision)))
             }
-            (PlannerKind::Colour, _, Some(sensor)) => {
-                (&plan.model, Some(sensor.colour_input(&setup.scene)))
+            (PlannerKind::EncoderGoal, _, Some(sensor)) => {
+                (&plan.model, Some(sensor.input(setup.planner.vision)))
             }
+            (PlannerKind::Colour, _, Some(sensor)) => (
+                &plan.model,
+                Some(sensor.colour_input(&setup.scene, setup.planner.vision)),
+            ),
             _ => (&plan.model, None),
         };
         let episodes = episodes_of(kind);
@@ -691,6 +720,7 @@ fn all_plans(args: &EvalArgs, rate_hz: f64) -> Vec<(&'static str, EvalPlan)> {
         seed: args.seed,
         pushes,
         moving,
+        moving_cube: false,
         model: task.default_model(),
         rate_hz,
         seconds: args.seconds,
@@ -828,6 +858,7 @@ impl EvalArgs {
             seed: self.seed,
             pushes: self.pushes,
             moving: self.moving,
+            moving_cube: self.moving_cube,
             model,
             rate_hz,
             seconds: self.seconds,

@@ -2,6 +2,7 @@
 
 use hdrhistogram::Histogram;
 use planner::goal::TaskKind;
+use planner::plausibility::IMPLAUSIBLE_REASONS;
 use planner::safety::{SOLVE_COUNTS, solve_count};
 use realtime::{Percentiles, percentiles};
 use serde::Serialize;
@@ -128,6 +129,10 @@ pub struct PlannerFigures {
     pub solves: [u64; SOLVE_COUNTS.len()],
     pub plans: u64,
     pub refusals: Vec<(&'static str, u64)>,
+    /// Camera planners: frames judged by the plausibility check, and those it refused by
+    /// reason (`planner::plausibility::IMPLAUSIBLE_REASONS`).
+    pub judged_frames: u64,
+    pub implausible_frames: [u64; IMPLAUSIBLE_REASONS.len()],
     /// Share of controller steps in a hold (no plan to track).
     pub hold_share: f64,
     /// The controller's overspeed stops over all episodes.
@@ -157,6 +162,8 @@ impl PlannerFigures {
         let mut times =
             Histogram::<u64>::new_with_bounds(1, 100_000_000_000, 3).expect("constant bounds");
         let mut refusals: Vec<(&'static str, u64)> = Vec::new();
+        let mut judged_frames = 0;
+        let mut implausible_frames = [0; IMPLAUSIBLE_REASONS.len()];
         let mut contact_steps = [0; contact::KINDS];
         let mut safety = SafetyFigures {
             contact_steps,
@@ -183,6 +190,10 @@ impl PlannerFigures {
             }
             for ns in &o.compute_ns {
                 times.record((*ns).max(1)).ok();
+            }
+            judged_frames += o.judged_frames;
+            for (total, n) in implausible_frames.iter_mut().zip(o.implausible_frames) {
+                *total += n;
             }
             for (why, count) in &o.refusals {
                 match refusals.iter_mut().find(|(r, _)| r == why) {
@@ -266,6 +277,8 @@ impl PlannerFigures {
             plans,
             refusals,
             hold_share: hold_steps as f64 / steps.max(1.0),
+            judged_frames,
+            implausible_frames,
             overspeed_stops,
             compute_ns: percentiles(&times),
             push,
@@ -439,6 +452,20 @@ pub fn detail_table(task: TaskKind, rows: &[PlannerFigures]) -> String {
                 .collect();
             out.push_str(&format!("\n{} refused: {}", r.label, reasons.join(", ")));
         }
+    }
+    for r in rows.iter().filter(|r| r.judged_frames > 0) {
+        let refused: Vec<String> = IMPLAUSIBLE_REASONS
+            .iter()
+            .zip(r.implausible_frames)
+            .map(|(why, n)| format!("{why}: {n}"))
+            .collect();
+        out.push_str(&format!(
+            "\n{} goal plausibility: {} of {} judged frames refused, the last accepted goal held ({})",
+            r.label,
+            r.implausible_frames.iter().sum::<u64>(),
+            r.judged_frames,
+            refused.join(", ")
+        ));
     }
     if rows.iter().any(|r| r.push.is_some()) {
         out.push_str(

@@ -52,6 +52,9 @@ pub enum PlannerKind {
     /// The QPNet + QP to the cube the classical baseline places in the camera's frames
     /// (reaching only).
     Colour,
+    /// The QPNet + QP to the cube the encoder's head places in the camera's frames: the
+    /// encoder as a cube locator, the motion-capture network planning (reaching only).
+    EncoderGoal,
 }
 
 impl PlannerKind {
@@ -63,6 +66,7 @@ impl PlannerKind {
             PlannerKind::Fixed => "fixed",
             PlannerKind::Vision => "vision",
             PlannerKind::Colour => "colour",
+            PlannerKind::EncoderGoal => "encoder-goal",
         }
     }
 
@@ -75,12 +79,16 @@ impl PlannerKind {
             PlannerKind::Fixed => "fixed QP cost",
             PlannerKind::Vision => "vision QPNet + QP (camera)",
             PlannerKind::Colour => "colour + depth baseline, QPNet + QP (camera)",
+            PlannerKind::EncoderGoal => "encoder's cube estimate, QPNet + QP (camera)",
         }
     }
 
     /// Whether it sees the cube through the camera (reaching a still cube only).
     pub fn uses_camera(self) -> bool {
-        matches!(self, PlannerKind::Vision | PlannerKind::Colour)
+        matches!(
+            self,
+            PlannerKind::Vision | PlannerKind::Colour | PlannerKind::EncoderGoal
+        )
     }
 }
 
@@ -276,16 +284,25 @@ impl EvalPlanner {
         Ok(())
     }
 
-    /// The vision planner's step: plans from `state` with the newest camera frame's
-    /// `embedding` and the encoder's cube estimate (for the planner's checks); returns the
-    /// compute time (ns).
-    pub fn plan_from_embedding(
+    /// Whether `p` lies below the planner's margin over the table or floor.
+    pub fn below_surface_margin(&self, p: &[f64; 3]) -> bool {
+        self.step.below_surface_margin(p)
+    }
+
+    /// A camera planner's step from `state`, given a camera frame's cube `estimate` (and
+    /// the encoder's `embedding` of it; empty for the colour baseline): the vision network
+    /// plans from the embedding (the estimate for the planner's checks), the others plan
+    /// to the estimate as the goal. Returns the compute time (ns).
+    pub fn plan_from_camera(
         &mut self,
         state: &RobotState,
         embedding: &[f32],
         estimate: [f64; 3],
         plan: &mut Plan,
     ) -> Result<u64, Refusal> {
+        if self.kind != PlannerKind::Vision {
+            return self.plan(state, &Goal::reach(estimate), plan);
+        }
         let started = realtime::clock::monotonic_ns();
         self.step.plan_from_embedding(
             state,
@@ -307,8 +324,8 @@ impl EvalPlanner {
         let started = realtime::clock::monotonic_ns();
         let mut clock = realtime::clock::monotonic_ns;
         match self.kind {
-            // The colour baseline's goal is its estimate of the cube: the network plans to it.
-            PlannerKind::Network | PlannerKind::Colour => {
+            // A camera locator's goal is its estimate of the cube: the network plans to it.
+            PlannerKind::Network | PlannerKind::Colour | PlannerKind::EncoderGoal => {
                 self.step.plan(state, goal, plan, &mut clock)?;
             }
             PlannerKind::Vision => {

@@ -2,7 +2,9 @@
 //! cube in the plant's rendered frames by colour and depth, and the motion-capture network
 //! planning to that estimate ends where the same network ends with the true goal, to about
 //! the pixel grid's resolution; it plans from the camera (refusing while the cube is hidden
-//! and not remembered), not from the goal.
+//! and not remembered), not from the goal, and follows a cube that moves while the arm
+//! reaches. The network planning to the committed encoder's estimate (`encoder-goal`) ends
+//! within the encoder's measured accuracy.
 
 use std::path::{Path, PathBuf};
 
@@ -15,36 +17,60 @@ fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
-#[test]
-fn the_colour_baseline_reaches_where_the_network_reaches_with_the_true_goal() {
+fn setup() -> EvalSetup {
     let r = repo();
-    let setup = EvalSetup::load(
+    EvalSetup::load(
         &r.join("assets/iiwa14.urdf"),
         &r.join("assets/planner.toml"),
         &r.join("assets/controller.toml"),
         &r.join("assets/scene.toml"),
     )
-    .unwrap();
-    let plan = EvalPlan {
+    .unwrap()
+}
+
+/// `planners` on `targets` reaching episodes of seed 41.
+fn plan_of(
+    planners: Vec<PlannerKind>,
+    targets: usize,
+    moving_cube: bool,
+    seconds: f64,
+) -> EvalPlan {
+    let r = repo();
+    EvalPlan {
         task: TaskKind::Reach,
         region: GoalRegion::Training,
-        targets: 8,
+        targets,
         expert_targets: None,
         tuning: PlannerTuning::default(),
         seed: 41,
         pushes: false,
         moving: false,
+        moving_cube,
         model: r.join(TaskKind::Reach.default_model()),
         rate_hz: 50.0,
-        seconds: 4.0,
-        planners: vec![PlannerKind::Network, PlannerKind::Colour],
+        seconds,
+        planners,
         vision: Some(VisionFiles {
             model: r.join("models/qpnet-vision.safetensors"),
             encoder: r.join("models/encoder.safetensors"),
             perception_config: r.join("assets/perception.toml"),
         }),
-    };
-    let report = evaluate(&setup, &plan).unwrap();
+    }
+}
+
+/// The network and the colour baseline on `targets` reaching episodes of seed 41.
+fn plan(targets: usize, moving_cube: bool, seconds: f64) -> EvalPlan {
+    plan_of(
+        vec![PlannerKind::Network, PlannerKind::Colour],
+        targets,
+        moving_cube,
+        seconds,
+    )
+}
+
+#[test]
+fn the_colour_baseline_reaches_where_the_network_reaches_with_the_true_goal() {
+    let report = evaluate(&setup(), &plan(8, false, 4.0)).unwrap();
     let (network, colour) = (&report.outcomes[0], &report.outcomes[1]);
     assert_eq!(colour.len(), 8);
     let mut sum_cm = 0.0;
@@ -69,4 +95,79 @@ fn the_colour_baseline_reaches_where_the_network_reaches_with_the_true_goal() {
         .sum();
     assert!(refused > 0, "the baseline never lost sight of the cube");
     assert!(network.iter().all(|o| o.refusals.is_empty()));
+}
+
+#[test]
+fn the_colour_baseline_follows_a_moving_cube_it_sees() {
+    // The cube glides to a second goal while the arm reaches: the baseline can end there
+    // only by seeing it move (the plan's goal comes from the frames alone).
+    let report = evaluate(&setup(), &plan(4, true, 6.0)).unwrap();
+    let (network, colour) = (&report.outcomes[0], &report.outcomes[1]);
+    // Measured on this seed: 1.71, 3.68, 1.23 and 0.71 cm from the moved cube (the network
+    // given its position: 0.89, 0.11, 0.61, 0.05), each second goal at least 9.8 cm from
+    // the first. A baseline that kept the first sighting, or lost the cube, ends far off.
+    let mut sum_cm = 0.0;
+    for (n, c) in network.iter().zip(colour) {
+        let (n_cm, c_cm) = (100.0 * n.final_distance, 100.0 * c.final_distance);
+        assert!(
+            c_cm < 5.0,
+            "episode {}: the baseline ends {c_cm:.2} cm from the moved cube (the network {n_cm:.2} cm)",
+            c.index
+        );
+        assert!(c.judged_frames > 0);
+        sum_cm += c_cm;
+    }
+    assert!(sum_cm / 4.0 < 3.0, "mean {:.2} cm", sum_cm / 4.0);
+    let first_goals = evaluation::episodes::draw_episodes(
+        TaskKind::Reach,
+        GoalRegion::Training,
+        4,
+        41,
+        evaluation::episodes::EpisodeExtras {
+            moving_cube: true,
+            ..Default::default()
+        },
+        &setup().robot,
+        &setup().surfaces,
+    );
+    for (c, e) in colour.iter().zip(&first_goals) {
+        let moved = nalgebra::Vector3::from(c.goal) - nalgebra::Vector3::from(e.goal_position);
+        assert!(
+            moved.norm() > 0.09,
+            "episode {}: the cube moved only {:.3} m",
+            c.index,
+            moved.norm()
+        );
+    }
+}
+
+#[test]
+fn the_network_reaches_the_encoders_estimate_to_the_encoders_accuracy() {
+    // `encoder-goal`: the motion-capture network planning to the committed encoder's cube
+    // estimate. Measured on this seed (release): 1.90-5.43 cm from the goal, mean 3.57 cm
+    // (the network with the true goal: 0.06-5.42 cm). Each end is bound by the network's
+    // own plus the encoder's p95 on held-out unoccluded images (8.72 cm, MODELS.md).
+    let report = evaluate(
+        &setup(),
+        &plan_of(
+            vec![PlannerKind::Network, PlannerKind::EncoderGoal],
+            8,
+            false,
+            4.0,
+        ),
+    )
+    .unwrap();
+    let (network, estimate) = (&report.outcomes[0], &report.outcomes[1]);
+    let mut sum_cm = 0.0;
+    for (n, e) in network.iter().zip(estimate) {
+        let (n_cm, e_cm) = (100.0 * n.final_distance, 100.0 * e.final_distance);
+        assert!(
+            e_cm < n_cm + 8.72,
+            "episode {}: {e_cm:.2} cm from the goal through the encoder, the network {n_cm:.2} cm",
+            e.index
+        );
+        assert!(e.plans > 0 && e.judged_frames > 0, "episode {}", e.index);
+        sum_cm += e_cm;
+    }
+    assert!(sum_cm / 8.0 < 5.0, "mean {:.2} cm", sum_cm / 8.0);
 }

@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use evaluation::closed_loop::{Episode, EpisodeSettings, run_episode, scenario_of};
-use evaluation::episodes::{EpisodeExtras, draw_episodes};
+use evaluation::episodes::{CUBE_GLIDE_MAX_S, CUBE_SPEED_M_S, EpisodeExtras, draw_episodes};
 use evaluation::eval::{EvalPlan, EvalSetup, evaluate, run_planner};
 use evaluation::planners::{EvalPlanner, PlannerKind, PlannerTuning};
 use indicatif::ProgressBar;
@@ -128,6 +128,7 @@ fn expert_targets_runs_the_online_optimisers_on_the_first_episodes_only() {
         seed: 3,
         pushes: false,
         moving: false,
+        moving_cube: false,
         model: network(TaskKind::Reach),
         rate_hz: 5.0,
         seconds: 0.4,
@@ -290,6 +291,7 @@ fn episodes_of(
         seed: 41,
         pushes: false,
         moving,
+        moving_cube: false,
         model: network(task),
         rate_hz: 50.0,
         seconds: 6.0,
@@ -363,6 +365,7 @@ fn the_network_follows_a_goal_that_moves_while_the_arm_moves() {
         EpisodeExtras {
             pushes: false,
             moving: true,
+            moving_cube: false,
         },
         &setup.robot,
         &setup.surfaces,
@@ -377,6 +380,56 @@ fn the_network_follows_a_goal_that_moves_while_the_arm_moves() {
     let f = &report.planners[0];
     assert!(f.within_reached >= 7.0 / 8.0, "{:.3}", f.within_reached);
     assert!(f.final_error.mean < 0.02, "{:.4} m", f.final_error.mean);
+}
+
+#[test]
+fn a_moving_cube_glides_in_the_scene_from_the_first_goal_to_the_second() {
+    let setup = setup();
+    let draw = |moving, moving_cube| {
+        draw_episodes(
+            TaskKind::Reach,
+            GoalRegion::Training,
+            16,
+            41,
+            EpisodeExtras {
+                pushes: false,
+                moving,
+                moving_cube,
+            },
+            &setup.robot,
+            &setup.surfaces,
+        )
+    };
+    let (jumps, glides) = (draw(true, false), draw(false, true));
+    for (jump, glide) in jumps.iter().zip(&glides) {
+        let (j, g) = (
+            jump.goal_move.as_ref().unwrap(),
+            glide.goal_move.as_ref().unwrap(),
+        );
+        // The same goals and start as `--moving`: only how the goal gets there differs.
+        assert_eq!(glide.goal_position, jump.goal_position);
+        assert_eq!((g.at_s, g.goal_position), (j.at_s, j.goal_position));
+        assert_eq!(j.duration_s, 0.0);
+        let way =
+            nalgebra::Vector3::from(g.goal_position) - nalgebra::Vector3::from(glide.goal_position);
+        assert!(g.duration_s > 0.0 && g.duration_s <= CUBE_GLIDE_MAX_S);
+        assert!(way.norm() / g.duration_s >= CUBE_SPEED_M_S - 1e-9);
+        // In the plant's scene: still at the first goal until the start, then on the
+        // straight line, at the second goal from the end on.
+        let scenario = scenario_of(glide, &setup.scene);
+        let at = |t: f64| nalgebra::Vector3::from(scenario.target_at(t).0);
+        let first = nalgebra::Vector3::from(glide.goal_position);
+        assert_eq!(at(0.0), first);
+        assert_eq!(at(g.at_s), first);
+        let halfway = at(g.at_s + 0.5 * g.duration_s);
+        assert!((halfway - (first + 0.5 * way)).norm() < 1e-9);
+        let second = nalgebra::Vector3::from(g.goal_position);
+        assert_eq!(at(g.at_s + g.duration_s), second);
+        assert_eq!(at(100.0), second);
+        // A jump leaves the scene's cube where it was (the planner's goal jumps).
+        let still = scenario_of(jump, &setup.scene);
+        assert_eq!(still.target_at(100.0).0, jump.goal_position);
+    }
 }
 
 #[test]
