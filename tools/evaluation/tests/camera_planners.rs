@@ -6,27 +6,13 @@
 //! reaches. The network planning to the committed encoder's estimate (`encoder-goal`) ends
 //! within the encoder's measured accuracy.
 
-use std::path::{Path, PathBuf};
-
-use evaluation::eval::{EvalPlan, EvalSetup, VisionFiles, evaluate};
+use evaluation::eval::{EvalPlan, VisionFiles, evaluate};
 use evaluation::planners::{PlannerKind, PlannerTuning};
 use learning::datagen::GoalRegion;
 use planner::goal::TaskKind;
 
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn setup() -> EvalSetup {
-    let r = repo();
-    EvalSetup::load(
-        &r.join("assets/iiwa14.urdf"),
-        &r.join("assets/planner.toml"),
-        &r.join("assets/controller.toml"),
-        &r.join("assets/scene.toml"),
-    )
-    .unwrap()
-}
+mod common;
+use common::{repo, setup};
 
 /// `planners` on `targets` reaching episodes of seed 41.
 fn plan_of(

@@ -3,7 +3,7 @@
 //! into the table is counted where it happens (the plant's states), and the closed-loop
 //! aggregation labels the states the network visited.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use evaluation::closed_loop::{Episode, EpisodeSettings, run_episode, scenario_of};
 use evaluation::episodes::{CUBE_GLIDE_MAX_S, CUBE_SPEED_M_S, EpisodeExtras, draw_episodes};
@@ -16,20 +16,8 @@ use plant_sim::scenario::Push;
 use plant_sim::scene::scene_model;
 use shm_schema::messages::contact;
 
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn setup() -> EvalSetup {
-    let r = repo();
-    EvalSetup::load(
-        &r.join("assets/iiwa14.urdf"),
-        &r.join("assets/planner.toml"),
-        &r.join("assets/controller.toml"),
-        &r.join("assets/scene.toml"),
-    )
-    .unwrap()
-}
+mod common;
+use common::{repo, setup};
 
 fn network(task: TaskKind) -> PathBuf {
     repo().join(task.default_model())

@@ -5,8 +5,6 @@
 //! the plant. The same episodes with the rows switched off touch, or plan into the table
 //! and are refused after the fact, so the tests can fail.
 
-use std::path::{Path, PathBuf};
-
 use evaluation::closed_loop::{Episode, EpisodeOutcome, EpisodeSettings, run_episode};
 use evaluation::eval::EvalSetup;
 use evaluation::planners::{EvalPlanner, PlannerKind, PlannerTuning};
@@ -15,19 +13,11 @@ use plant_sim::scene::scene_model;
 use robot_model::{Data, forward_kinematics};
 use shm_schema::messages::contact;
 
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
+mod common;
+use common::repo;
 
 fn setup(rows: bool) -> EvalSetup {
-    let r = repo();
-    let mut setup = EvalSetup::load(
-        &r.join("assets/iiwa14.urdf"),
-        &r.join("assets/planner.toml"),
-        &r.join("assets/controller.toml"),
-        &r.join("assets/scene.toml"),
-    )
-    .unwrap();
+    let mut setup = common::setup();
     setup.planner.safety.enabled = rows;
     setup
 }
