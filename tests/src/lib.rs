@@ -11,9 +11,9 @@ use std::time::{Duration, Instant};
 use shm_schema::StackNames;
 
 /// The committed encoder's p95 cube-position error on held-out unoccluded images (m):
-/// 8.72 cm (MODELS.md, "Issue 30, second part"). The bound of every unoccluded frame's
+/// 7.46 cm (MODELS.md, "Issue 30, third part"). The bound of every unoccluded frame's
 /// estimate in the process tests, and of the vision stack's reach.
-pub const ENCODER_P95_M: f64 = 0.09;
+pub const ENCODER_P95_M: f64 = 0.075;
 
 /// The repository's root.
 pub fn repo() -> PathBuf {

@@ -4,8 +4,10 @@
 //! workspace, the arm in random postures (so it sometimes hides the cube), distractor
 //! objects of other colours and shapes (a red sphere and a red cylinder among them, so the
 //! cube is not the only red thing), the light's colour and strength, and the camera's pose
-//! off by a few mm and mrad. Each image is labelled with the cube's true position and the
-//! share of it that is visible.
+//! off by a few mm and mrad; and, with `--near-hand-fraction`, a share of the images with the
+//! cube put by the hand, as the closed loop sees it at the end of a reach (the hand hiding
+//! part of it). Each image is labelled with the cube's true position and the share of it
+//! that is visible.
 //!
 //! `vocam datagen images --count N --seed S --out FILE`: parallel (rayon), and image `i`
 //! depends on the seed and `i` only, not on the threads. `vocam datagen vision`
@@ -82,7 +84,14 @@ pub struct Variation {
     /// Ranges of the ambient light share and of the light's gain per channel.
     pub ambient: (f32, f32),
     pub light_gain: (f32, f32),
+    /// Share of the images whose cube is put near the hand (within
+    /// [`NEAR_HAND_MAX_M`] of the flange) instead of anywhere: the closed loop's view at
+    /// the end of a reach, where the hand and the cube meet and the hand hides it in part.
+    pub near_hand_fraction: f64,
 }
+
+/// The farthest a near-hand cube is from the flange (m).
+pub const NEAR_HAND_MAX_M: f64 = 0.25;
 
 impl Default for Variation {
     fn default() -> Self {
@@ -93,6 +102,7 @@ impl Default for Variation {
             camera_rotation_sigma_rad: 0.003,
             ambient: (0.15, 0.45),
             light_gain: (0.75, 1.15),
+            near_hand_fraction: 0.0,
         }
     }
 }
@@ -152,6 +162,33 @@ fn random_clear_posture(
     }
 }
 
+/// A clear posture and a cube in the training goals' region within [`NEAR_HAND_MAX_M`] of
+/// its flange, in any direction, nearer more often (the distance's square root uniform: half
+/// within a quarter of the range), as the closed loop spends much of an episode with the
+/// hand at the cube. The posture is drawn first and the cube put by it, which needs no
+/// inverse kinematics.
+fn posture_with_cube_near_hand(
+    robot: &Model,
+    data: &mut Data,
+    surfaces: &SupportSurfaces,
+    rng: &mut impl Rng,
+) -> ([f64; JOINTS], [f64; 3]) {
+    loop {
+        let q = random_clear_posture(robot, data, surfaces, rng);
+        // random_clear_posture leaves `data` at q.
+        let flange = data.frame_in_world[robot.tip_frame().0].translation;
+        let direction = Vector3::new(gaussian(rng), gaussian(rng), gaussian(rng));
+        if direction.norm() < 1e-9 {
+            continue;
+        }
+        let cube = flange
+            + direction.normalize() * NEAR_HAND_MAX_M * rng.random_range(0.0..1.0f64).powi(2);
+        if learning::datagen::in_training_region(&cube) && surfaces.is_clear(&cube) {
+            return (q, cube.into());
+        }
+    }
+}
+
 fn draw_scene(
     i: usize,
     cfg: &ImageConfig,
@@ -161,11 +198,19 @@ fn draw_scene(
 ) -> SceneDraw {
     let mut rng = StdRng::seed_from_u64(cfg.seed ^ (i as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
     let v = &cfg.variation;
-    let qpos = random_clear_posture(robot, data, &cfg.surfaces, &mut rng);
-    let cube = if rng.random_bool(v.wide_goal_fraction) {
-        wide_goal(&cfg.surfaces, &mut rng)
+    // Drawn only when asked for, so that a set without near-hand cubes is the same image
+    // for image as before they existed (the held-out sets stay reproducible).
+    let near_hand = v.near_hand_fraction > 0.0 && rng.random_bool(v.near_hand_fraction);
+    let (qpos, cube) = if near_hand {
+        posture_with_cube_near_hand(robot, data, &cfg.surfaces, &mut rng)
     } else {
-        random_goal(&cfg.surfaces, &mut rng)
+        let qpos = random_clear_posture(robot, data, &cfg.surfaces, &mut rng);
+        let cube = if rng.random_bool(v.wide_goal_fraction) {
+            wide_goal(&cfg.surfaces, &mut rng)
+        } else {
+            random_goal(&cfg.surfaces, &mut rng)
+        };
+        (qpos, cube)
     };
     let mut snapshot = SceneSnapshot {
         sim_time_ns: 0,
@@ -335,12 +380,21 @@ pub struct ImageDatagenArgs {
     /// name with `.preview.png`.
     #[arg(long)]
     preview: Option<PathBuf>,
+    /// Share of the images with the cube near the hand (within 25 cm of the flange), as
+    /// the closed loop sees it at the end of a reach; the rest anywhere in the workspace.
+    #[arg(long, default_value_t = 0.0)]
+    near_hand_fraction: f64,
 }
 
 impl ImageDatagenArgs {
     pub fn run(self) -> anyhow::Result<()> {
         report::cli::warn_if_debug_build();
         anyhow::ensure!(self.count > 0, "--count must be at least 1");
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&self.near_hand_fraction),
+            "--near-hand-fraction {} is not a share between 0 and 1",
+            self.near_hand_fraction
+        );
         let scene = SceneConfig::from_file(&self.scene)?;
         let planner = planner::config::PlannerConfig::from_file(&self.planner_config)?;
         let cfg = ImageConfig {
@@ -350,7 +404,10 @@ impl ImageDatagenArgs {
             scene,
             urdf: self.urdf.clone(),
             surfaces: planner.support_surfaces()?,
-            variation: Variation::default(),
+            variation: Variation {
+                near_hand_fraction: self.near_hand_fraction,
+                ..Variation::default()
+            },
         };
         if let Some(dir) = self.out.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;

@@ -152,3 +152,34 @@ fn a_trained_encoder_exports_to_the_perception_kernels_unchanged() {
         "{e}"
     );
 }
+
+#[test]
+fn near_hand_images_put_the_cube_by_the_flange_where_the_hand_hides_it_more_often() {
+    let count = 200;
+    let anywhere = render_images(&config(count, 5), || ()).unwrap();
+    let mut cfg = config(count, 5);
+    cfg.variation.near_hand_fraction = 1.0;
+    let near = render_images(&cfg, || ()).unwrap();
+    let robot = robot_model::Model::from_urdf_file(repo().join("assets/iiwa14.urdf")).unwrap();
+    let mut data = robot_model::Data::new(&robot);
+    for i in 0..count {
+        let q = near.qpos[i].map(|x| x as f64);
+        robot_model::forward_kinematics(&robot, &mut data, &q);
+        let flange = data.frame_in_world[robot.tip_frame().0].translation;
+        let cube = nalgebra::Vector3::from(near.cube_position[i].map(|x| x as f64));
+        // f32 labels: a few micrometres of rounding.
+        assert!(
+            (cube - flange).norm() <= imaging::NEAR_HAND_MAX_M + 1e-5,
+            "image {i}: the cube is {:.3} m from the flange",
+            (cube - flange).norm()
+        );
+        assert!(learning::datagen::in_training_region(&cube), "image {i}");
+    }
+    let hidden = |set: &ImageSet| set.visible_fraction.iter().filter(|&&f| f < 0.9).count();
+    assert!(
+        hidden(&near) > 2 * hidden(&anywhere),
+        "the hand hides a near-hand cube in {} of {count} images, a cube anywhere in {}",
+        hidden(&near),
+        hidden(&anywhere)
+    );
+}

@@ -12,6 +12,9 @@ use learning::dataset::{DATASET_FORMAT, Dataset, DatasetMeta};
 use perception::encoder::Encoder;
 use plant_sim::scene::SceneConfig;
 use trajectory_qp::qp::QpSpec;
+// The committed encoder's p95 on held-out unoccluded images: its estimates of cubes in
+// view lie within this of the goal.
+use vocam_tests::ENCODER_P95_M;
 
 /// Seed 1, perception's threshold 0.5, `remember_attempts` postures for a hidden cube.
 fn settings(remember_attempts: usize) -> VisionSetSettings {
@@ -21,10 +24,6 @@ fn settings(remember_attempts: usize) -> VisionSetSettings {
         remember_attempts,
     }
 }
-
-/// The committed encoder's p95 cube-position error on held-out unoccluded images
-/// (MODELS.md): its estimates of cubes in view lie within this of the goal.
-const ENCODER_P95_M: f64 = 0.22;
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
@@ -135,11 +134,15 @@ fn a_cube_the_hand_hides_is_seen_with_the_arm_at_another_posture() {
     let scene = SceneConfig::from_file(repo().join("assets/scene.toml")).unwrap();
     let urdf = repo().join("assets/iiwa14.urdf");
     let robot = robot_model::Model::from_urdf_file(&urdf).unwrap();
-    // The arm turned to the left, the cube 3 cm inside its hand: the camera sees none of
-    // it (0% of its pixels). With the arm at the default posture, all of it.
+    // The arm turned to the left and leaning forward, the cube 3 cm inside its hand (in the
+    // training region): the camera sees none of it (0% of its pixels). With the arm at the
+    // default posture, all of it. (Leaning forward: upright, the hand holds the cube at
+    // z = 0.60 m, the region's top edge, where the encoder of 2026-12-24 judges the whole
+    // cube hidden, visibility 0.36; MODELS.md, issue 30, third part.)
     let q0 = plant_sim::scenario::DEFAULT_INITIAL_Q;
     let mut turned = q0;
     turned[0] += 1.0;
+    turned[1] += 0.3;
     let mut data = robot_model::Data::new(&robot);
     robot_model::forward_kinematics(&robot, &mut data, &turned);
     let hand = data.frame_in_world[robot.tip_frame().0];

@@ -797,6 +797,15 @@ pub struct TrainEncoderArgs {
     /// The keypoint softmax's starting inverse temperature.
     #[arg(long, default_value_t = KEYPOINT_INITIAL_SCALE)]
     keypoint_scale: f64,
+    /// The convolutions' output channels, comma-separated (default: the readout's
+    /// architecture, [`CHANNELS`] or [`PAPER_CHANNELS`]).
+    #[arg(long, value_delimiter = ',')]
+    channels: Option<Vec<usize>>,
+    /// After which convolutions (0-based, comma-separated) a 2x2 max pooling halves the
+    /// map (default: the readout's, [`POOL_AFTER`] or [`PAPER_POOL_AFTER`]); e.g. `0,1,3`
+    /// for 128x128 frames read out on the same 16x16 map as 64x64 ones.
+    #[arg(long, value_delimiter = ',')]
+    pool_after: Option<Vec<usize>>,
     /// Go on training this encoder (its architecture and normalisation; `--readout` is
     /// then ignored).
     #[arg(long)]
@@ -819,6 +828,14 @@ impl TrainEncoderArgs {
             ),
             other => anyhow::bail!("--readout {other}: expected keypoints or flatten"),
         };
+        let channels = self.channels.unwrap_or(channels);
+        let pool_after = self.pool_after.unwrap_or(pool_after);
+        if let Some(i) = pool_after.iter().find(|&&i| i >= channels.len()) {
+            anyhow::bail!(
+                "--pool-after {pool_after:?}: there is no convolution {i} to pool after ({} convolutions)",
+                channels.len()
+            );
+        }
         let conv = match self.conv.as_str() {
             "gemm" => ConvBackend::Gemm,
             "candle" => ConvBackend::Candle,
