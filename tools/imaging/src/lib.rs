@@ -71,7 +71,9 @@ pub const DISTRACTORS: [Distractor; 6] = [
     },
 ];
 
-/// How the images vary (see the module doc); defaults are those of the committed encoder.
+/// How the images vary (see the module doc). The defaults are the committed encoder's but
+/// for `near_hand_fraction`: 0 here (the held-out sets), 0.35 for its training set
+/// (MODELS.md).
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Variation {
     /// Share of cube positions drawn beyond the training region (the rest inside it).

@@ -2,7 +2,7 @@
 //! where the cube is in the picture and how much of it shows, and an encoder trained on
 //! them exports to the perception kernels unchanged.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use imaging::{ImageConfig, Variation, render_images};
 use learning::encoder_train::{
@@ -11,10 +11,7 @@ use learning::encoder_train::{
 use learning::image_set::ImageSet;
 use perception::encoder::{KEYPOINT_FEATURES, Readout};
 use plant_sim::scene::SceneConfig;
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
+use vocam_tests::repo;
 
 fn config(count: usize, seed: u64) -> ImageConfig {
     let scene_path = repo().join("assets/scene.toml");

@@ -5,8 +5,6 @@
 //! seen with the arm at another posture), the set records the encoder's hash and saves and loads as a
 //! vision set; a vision set is refused as the input of another.
 
-use std::path::{Path, PathBuf};
-
 use imaging::vision_set::{VisionSetSettings, vision_set};
 use learning::dataset::{DATASET_FORMAT, Dataset, DatasetMeta};
 use perception::encoder::Encoder;
@@ -14,7 +12,7 @@ use plant_sim::scene::SceneConfig;
 use trajectory_qp::qp::QpSpec;
 // The committed encoder's p95 on held-out unoccluded images: its estimates of cubes in
 // view lie within this of the goal.
-use vocam_tests::ENCODER_P95_M;
+use vocam_tests::{ENCODER_P95_M, repo};
 
 /// Seed 1, perception's threshold 0.5, `remember_attempts` postures for a hidden cube.
 fn settings(remember_attempts: usize) -> VisionSetSettings {
@@ -23,10 +21,6 @@ fn settings(remember_attempts: usize) -> VisionSetSettings {
         min_visibility: 0.5,
         remember_attempts,
     }
-}
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
 /// A reaching set of `goals` from the plant's default posture, with recognisable targets.
