@@ -104,7 +104,7 @@ fn bad_scene_files_are_named_with_the_field() {
         matches!(err, SceneError::Parse { .. }) && err.to_string().contains("colour"),
         "{err}"
     );
-    let err = refused("look_at = [0.5, 0.0, 0.45]", "look_at = [1.4, -0.9, 0.2]");
+    let err = refused("look_at = [0.45, 0.0, 0.35]", "look_at = [1.8, -0.2, 0.2]");
     assert_eq!(field(&err), "camera.look_at", "{err}");
     let err = refused("width = 64", "width = 0");
     assert_eq!(field(&err), "camera.width/height", "{err}");

@@ -11,8 +11,9 @@ use std::time::{Duration, Instant};
 use shm_schema::StackNames;
 
 /// The committed encoder's p95 cube-position error on held-out unoccluded images (m):
-/// 7.46 cm (MODELS.md, "Issue 30, third part"). The bound of every unoccluded frame's
-/// estimate in the process tests, and of the vision stack's reach.
+/// 7.39 cm (MODELS.md, "Issue 30, fourth part"). The bound of every unoccluded frame's
+/// estimate in the process tests, of the vision-set test's mean estimate, and of the
+/// evaluation's reach to the encoder's estimate beyond the network's own.
 pub const ENCODER_P95_M: f64 = 0.075;
 
 /// The repository's root.

@@ -132,7 +132,23 @@ fn bad_frames_are_counted_and_skipped_and_the_plants_frames_find_the_cube() {
     drop(rogue);
 
     // The plant's camera: the arm held by its brakes (no controller), the cube at the
-    // scene's target.
+    // scene's target moved 10 cm to the side. (At the scene's own target, (0.55, 0, 0.55),
+    // the hand of the arm at rest hides two thirds of the cube from the camera in front
+    // of the table: 3 of its 9 pixels in view, too few for the encoder to call it seen.)
+    let default_scene = repo().join("assets/scene.toml");
+    let text = std::fs::read_to_string(&default_scene).unwrap();
+    let at_rest_target = "[target]\nposition = [0.55, 0.0, 0.55]";
+    assert!(
+        text.contains(at_rest_target),
+        "the default scene's target moved"
+    );
+    let scene = run.path("scene.toml");
+    std::fs::write(
+        &scene,
+        text.replace(at_rest_target, "[target]\nposition = [0.55, -0.1, 0.55]"),
+    )
+    .unwrap();
+    let scene_arg = scene.display().to_string();
     let targets = open_channel::<TargetMeasurement>(&node, &names, Channel::Target)
         .unwrap()
         .subscriber()
@@ -146,7 +162,11 @@ fn bad_frames_are_counted_and_skipped_and_the_plants_frames_find_the_cube() {
     let mut buffers = perception::encoder::EncoderData::new(&encoder);
     // The frames the test saw, by seq: what the encoder makes of each.
     let mut encoded: Vec<(u64, Vec<f32>)> = Vec::new();
-    let mut plant = StackProcess::start("plant-sim", &names, &["--max-steps", "60000"]);
+    let mut plant = StackProcess::start(
+        "plant-sim",
+        &names,
+        &["--max-steps", "60000", "--scene", &scene_arg],
+    );
     let start = Instant::now();
     let mut target = None;
     let (mut checked, mut compared) = (0, 0);

@@ -1,11 +1,10 @@
 //! The vision stack in lockstep as separate processes: plant-sim (its camera rendering at
 //! 30 Hz of simulated time, inline), perception, the planner with `goal_source = vision`
 //! and the controller. The planner never reads the motion capture: the arm reaches the
-//! cube from images only, to within a bound from the encoder's measured accuracy (near the
-//! cube the arm hides it from the camera; perception remembers the last sighting, and the
-//! planner's plausibility check holds the last accepted goal against estimates under the
-//! table or jumped away). Issue 30 asks for 3 cm; the committed pair ends 5.9 cm off
-//! (measured 2026-12-23), so the bound is the encoder's. Then
+//! cube from images only, to within 3 cm, as issue 30 asks (near the cube the arm hides it
+//! from the camera; perception remembers the last sighting, and the planner's plausibility
+//! check holds the last accepted goal against estimates under the table or jumped away).
+//! Then
 //! perception is killed mid-reach: no embedding is new, the planner refuses the stale ones
 //! and the controller holds the arm short of the cube; perception restarted, the arm goes
 //! on and reaches it.
@@ -21,13 +20,14 @@ use robot_model::Model;
 use shm_schema::messages::{PlanRefusal, RobotState, TorqueCommand, command_mode};
 use shm_schema::{Channel, StackNames, open_channel};
 use vocam_tests::{
-    ENCODER_P95_M, StackProcess, TempDir, asset, distance, flange, stack_names, wait_for_heartbeats,
+    StackProcess, TempDir, asset, distance, flange, stack_names, wait_for_heartbeats,
 };
 
-/// Bound on the reaching error from images (m): the committed encoder's p95 cube-position
-/// error on held-out unoccluded images plus the 2 cm the motion-capture network reaches
-/// 95% of its targets within.
-const REACH_BOUND_M: f64 = 0.02 + ENCODER_P95_M;
+/// Bound on the reaching error from images (m): issue 30's target. The committed pair
+/// (the camera in front of the table, 2026-12-24) ended 1.79-2.18 cm off in 8 runs; the
+/// outage's length, which depends on how fast perception restarts, makes the spread. The
+/// pair before it, with the corner camera, ended 4.5 cm off.
+const REACH_BOUND_M: f64 = 0.03;
 const GOAL: [f64; 3] = [0.6, -0.25, 0.45];
 /// Perception is killed at this simulated time (mid-reach) ...
 const KILL_AT_S: f64 = 0.25;
