@@ -3,8 +3,8 @@
 //! planning to that estimate ends where the same network ends with the true goal, to about
 //! the pixel grid's resolution (except where a cube just over the goals' surface margin is
 //! estimated under it and refused); it plans from the camera, not from the goal, and
-//! follows a cube that moves while the arm reaches. The network planning to the committed encoder's estimate (`encoder-goal`) ends
-//! within the encoder's measured accuracy.
+//! follows a cube that moves while the arm reaches. The network planning to the committed
+//! encoder's estimate (`encoder-goal`) ends within the encoder's measured accuracy.
 
 use evaluation::eval::{EvalPlan, EvalSetup, VisionFiles, evaluate};
 use evaluation::planners::{PlannerKind, PlannerTuning};
@@ -58,8 +58,9 @@ fn plan(targets: usize, moving_cube: bool, seconds: f64) -> EvalPlan {
 /// The width (m) of one pixel of the scene's camera at the distance of `p`.
 fn pixel_at(setup: &EvalSetup, p: &[f64; 3]) -> f64 {
     let c = &setup.scene.camera;
-    let d = nalgebra::Vector3::from(*p) - nalgebra::Vector3::from(c.position);
-    2.0 * d.norm() * (0.5 * c.fovy_deg.to_radians()).tan() / c.height as f64
+    let k =
+        plant_sim::camera::Intrinsics::from_fovy(c.width as usize, c.height as usize, c.fovy_deg);
+    (nalgebra::Vector3::from(*p) - nalgebra::Vector3::from(c.position)).norm() / k.fy
 }
 
 #[test]
