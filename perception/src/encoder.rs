@@ -1,6 +1,8 @@
 //! The image encoder: a CNN shaped like the paper's (3x3 convolutions with ReLU, 2x2 max
 //! pooling after some of them, then two fully connected layers), scaled down to encode a
-//! 64x64 RGB-D frame in about a millisecond on one core. Its convolution layers' output is
+//! 64x64 RGB-D frame in about a millisecond on one core; a 128x128 frame enters it folded
+//! into 2x2 pixel blocks ([`EncoderMeta::input_block`]) at about the same cost. Its
+//! convolution layers' output is
 //! the image embedding the vision QPNet reads, read out one of two ways ([`Readout`]):
 //! flattened, or as learned keypoints (a spatial softmax per channel: where the channel
 //! fires, the depth there and how strongly it fires). The fully connected head decodes the
@@ -54,6 +56,13 @@ pub struct EncoderMeta {
     pub format: String,
     pub width: usize,
     pub height: usize,
+    /// Side of the pixel blocks the frame is folded into before the first convolution
+    /// (space to depth): a `b x b` block of the 4 input channels becomes `4 b^2` channels
+    /// of one cell, so a 128x128 frame enters the convolutions as 16 x 64 x 64. The first
+    /// layer then reads every pixel at the cost of a 64x64 network's. 1: no folding (the
+    /// files written before it have none).
+    #[serde(default = "one")]
+    pub input_block: usize,
     /// Output channels of each convolution.
     pub channels: Vec<usize>,
     /// Convolutions (0-based) followed by a 2x2 max pool.
@@ -73,10 +82,21 @@ pub struct EncoderMeta {
     pub training: serde_json::Value,
 }
 
+fn one() -> usize {
+    1
+}
+
 impl EncoderMeta {
+    /// The first convolution's input: (channels, height, width) after the frame is folded
+    /// into [`EncoderMeta::input_block`]s.
+    pub fn input_shape(&self) -> (usize, usize, usize) {
+        let b = self.input_block.max(1);
+        (INPUT_CHANNELS * b * b, self.height / b, self.width / b)
+    }
+
     /// The convolutions' shapes, and the spatial size after the last one.
     pub fn conv_shapes(&self) -> (Vec<ConvShape>, usize, usize) {
-        let (mut h, mut w, mut c) = (self.height, self.width, INPUT_CHANNELS);
+        let (mut c, mut h, mut w) = self.input_shape();
         let mut shapes = Vec::with_capacity(self.channels.len());
         for (i, &out) in self.channels.iter().enumerate() {
             shapes.push(ConvShape {
@@ -117,7 +137,8 @@ impl EncoderMeta {
             .filter(|i| self.pool_after.contains(i))
             .count() as u32;
         let shrink = |x: usize| x.checked_shr(pools).unwrap_or(0);
-        (shrink(self.height), shrink(self.width))
+        let (_, h, w) = self.input_shape();
+        (shrink(h), shrink(w))
     }
 
     /// The keypoint cells' side in input pixels (the image over the last feature map).
@@ -302,17 +323,31 @@ impl EncoderData {
     }
 }
 
-/// The normalised network input of one frame: channel-major [4, H, W] from the camera's
-/// interleaved RGB bytes and depths (`pixel_format::RGB8_DEPTH_F32`). Training and the
-/// perception process both go through this.
+/// The normalised network input of one frame, from the camera's interleaved RGB bytes
+/// and depths (`pixel_format::RGB8_DEPTH_F32`): channel-major [4, H, W], or with an
+/// [`EncoderMeta::input_block`] b > 1 folded to [4 b^2, H / b, W / b], channel
+/// `(c * b + dy) * b + dx` holding pixel (b y + dy, b x + dx) of colour/depth channel c.
+/// Training and the perception process both go through this.
 pub fn frame_input(meta: &EncoderMeta, rgb: &[u8], depth_m: &[f32], out: &mut [f32]) {
-    let n = meta.width * meta.height;
-    for p in 0..n {
-        for c in 0..3 {
-            out[c * n + p] =
-                (rgb[3 * p + c] as f32 / 255.0 - meta.input_mean[c]) / meta.input_std[c];
+    let b = meta.input_block.max(1);
+    let (_, h, w) = meta.input_shape();
+    let cells = h * w;
+    for y in 0..h * b {
+        let (cy, dy) = (y / b, y % b);
+        for x in 0..w * b {
+            let (cx, dx) = (x / b, x % b);
+            let p = y * meta.width + x;
+            let cell = cy * w + cx;
+            for c in 0..INPUT_CHANNELS {
+                let raw = if c < 3 {
+                    rgb[3 * p + c] as f32 / 255.0
+                } else {
+                    depth_m[p]
+                };
+                let channel = (c * b + dy) * b + dx;
+                out[channel * cells + cell] = (raw - meta.input_mean[c]) / meta.input_std[c];
+            }
         }
-        out[3 * n + p] = (depth_m[p] - meta.input_mean[3]) / meta.input_std[3];
     }
 }
 
@@ -403,6 +438,14 @@ impl Encoder {
                 meta.channels.len()
             ));
         }
+        let b = meta.input_block;
+        if !(1..=4).contains(&b) || !meta.width.is_multiple_of(b) || !meta.height.is_multiple_of(b)
+        {
+            return Err(format!(
+                "input_block {b}: must be 1 to 4 and divide the {}x{} image",
+                meta.width, meta.height
+            ));
+        }
         if let Some(c) = meta.channels.iter().find(|c| **c == 0 || **c % 4 != 0) {
             return Err(format!(
                 "channels {:?}: {c} is not a positive multiple of 4",
@@ -472,6 +515,48 @@ impl Encoder {
     }
 
     /// The same encoder running the baseline kernel (to compare kernels).
+    /// The same network for frames `block` times larger on each side, folded into
+    /// `block x block` pixel blocks ([`EncoderMeta::input_block`]): the first convolution's
+    /// weight for each pixel of a block is the old weight over `block^2`, so on a frame
+    /// whose blocks are uniform it computes exactly what `self` computes on the frame
+    /// shrunk by block means. The start for training at a finer picture without
+    /// losing what was learned at the coarser one. Only an unfolded encoder folds.
+    pub fn folded_for_larger_frames(&self, block: usize) -> Result<Self, String> {
+        if self.meta.input_block != 1 {
+            return Err(format!(
+                "the encoder is already folded (input_block {})",
+                self.meta.input_block
+            ));
+        }
+        let meta = EncoderMeta {
+            width: self.meta.width * block,
+            height: self.meta.height * block,
+            input_block: block,
+            ..self.meta.clone()
+        };
+        let mut convs = self.convs.clone();
+        let first = &self.shapes[0];
+        let (outputs, inputs, taps) = (first.out_channels, first.in_channels, 9);
+        let folded_inputs = inputs * block * block;
+        let scale = 1.0 / (block * block) as f32;
+        let mut weight = vec![0.0; outputs * folded_inputs * taps];
+        for o in 0..outputs {
+            for c in 0..inputs {
+                let old = &self.convs[0].weight[(o * inputs + c) * taps..][..taps];
+                for sub in 0..block * block {
+                    let channel = c * block * block + sub;
+                    weight[(o * folded_inputs + channel) * taps..][..taps]
+                        .iter_mut()
+                        .zip(old)
+                        .for_each(|(w, v)| *w = v * scale);
+                }
+            }
+        }
+        convs[0].weight = weight;
+        Self::from_parts(meta, convs, self.fc1.clone(), self.fc2.clone())
+            .map(|e| e.with_kernel(self.kernel))
+    }
+
     pub fn with_kernel(mut self, kernel: Kernel) -> Self {
         self.kernel = kernel;
         self

@@ -1,14 +1,15 @@
 //! The encoder's kernels compute the convolution they claim (against a direct sum), the
 //! keypoint readout finds where a channel fires and the depth there, the vectorised and
-//! baseline kernels agree, files round-trip with their identity, and bad files are refused
-//! naming the file and what is wrong.
+//! baseline kernels agree, a frame folded into pixel blocks lands where the first layer
+//! reads it and a folded encoder computes what the unfolded one does, files round-trip
+//! with their identity, and bad files are refused naming the file and what is wrong.
 
 mod common;
 
 use perception::conv::{ConvShape, Kernel, conv3x3};
 use perception::encoder::{
     ENCODER_FORMAT, Encoder, EncoderData, EncoderMeta, HEAD_OUTPUTS, KEYPOINT_FEATURES, Layer,
-    Readout, encode,
+    Readout, encode, frame_input,
 };
 use shm_schema::messages::content_hash;
 
@@ -72,6 +73,7 @@ fn the_keypoint_readout_finds_where_a_channel_fires_and_the_depth_there() {
         format: ENCODER_FORMAT.into(),
         width: 8,
         height: 8,
+        input_block: 1,
         channels: vec![4],
         pool_after: vec![0],
         hidden: 4,
@@ -156,6 +158,79 @@ fn the_vectorised_and_baseline_kernels_encode_alike() {
             for k in 0..3 {
                 assert!((x.position[k] - y.position[k]).abs() < 1e-4);
             }
+        }
+    }
+}
+
+#[test]
+fn a_frame_folded_into_blocks_puts_each_pixel_in_its_block_channel() {
+    // A 4x4 frame folded into 2x2 blocks: 16 channels of a 2x2 map. Pixel (y, x) of colour
+    // channel c goes to channel (c * 2 + y % 2) * 2 + x % 2, cell (y / 2, x / 2).
+    let meta = EncoderMeta {
+        width: 4,
+        height: 4,
+        input_block: 2,
+        input_mean: [0.0; 4],
+        input_std: [1.0; 4],
+        ..common::meta()
+    };
+    assert_eq!(meta.input_shape(), (16, 2, 2));
+    let rgb: Vec<u8> = (0..48).map(|i| i as u8).collect();
+    let depth: Vec<f32> = (0..16).map(|p| 10.0 + p as f32).collect();
+    let mut out = vec![f32::NAN; 64];
+    frame_input(&meta, &rgb, &depth, &mut out);
+    for y in 0..4 {
+        for x in 0..4 {
+            let p = y * 4 + x;
+            let cell = (y / 2) * 2 + x / 2;
+            for c in 0..4 {
+                let channel = (c * 2 + y % 2) * 2 + x % 2;
+                let want = if c < 3 {
+                    rgb[3 * p + c] as f32 / 255.0
+                } else {
+                    depth[p]
+                };
+                assert_eq!(
+                    out[channel * 4 + cell],
+                    want,
+                    "pixel ({y}, {x}) channel {c}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn a_folded_encoder_on_a_frame_of_uniform_blocks_computes_what_the_unfolded_one_does() {
+    let encoder = common::random_encoder_of(common::meta(), 9);
+    let folded = encoder.folded_for_larger_frames(2).unwrap();
+    assert_eq!((folded.meta.width, folded.meta.height), (128, 128));
+    assert_eq!(folded.meta.input_shape(), (16, 64, 64));
+    assert_eq!(folded.meta.embedding_len(), encoder.meta.embedding_len());
+    assert!(folded.folded_for_larger_frames(2).is_err(), "folded twice");
+    let (mut a, mut b) = (EncoderData::new(&encoder), EncoderData::new(&folded));
+    for seed in 0..3 {
+        let (rgb, depth) = common::random_frame(seed);
+        // Each pixel repeated over a 2x2 block.
+        let (mut rgb2, mut depth2) = (vec![0u8; 4 * rgb.len()], vec![0f32; 4 * depth.len()]);
+        for y in 0..128 {
+            for x in 0..128 {
+                let (p, q) = ((y / 2) * 64 + x / 2, y * 128 + x);
+                rgb2[3 * q..3 * q + 3].copy_from_slice(&rgb[3 * p..3 * p + 3]);
+                depth2[q] = depth[p];
+            }
+        }
+        let x = encode(&encoder, &mut a, &rgb, &depth);
+        let y = encode(&folded, &mut b, &rgb2, &depth2);
+        let scale = a.embedding.iter().fold(1e-6f32, |m, v| m.max(v.abs()));
+        for (p, q) in a.embedding.iter().zip(&b.embedding) {
+            assert!(
+                (p - q).abs() <= 1e-4 * scale,
+                "{p} against {q} (scale {scale})"
+            );
+        }
+        for k in 0..3 {
+            assert!((x.position[k] - y.position[k]).abs() < 1e-4);
         }
     }
 }

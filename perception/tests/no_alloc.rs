@@ -27,18 +27,33 @@ fn the_encoder_and_the_loop_allocate_nothing() {
 
 fn encoding_frames_allocates_nothing() {
     let encoder = common::random_encoder(1);
-    let mut data = EncoderData::new(&encoder);
+    // The same network folded into 2x2 blocks for 128x128 frames (the committed one's
+    // shape), fed each frame's pixels twice over.
+    let folded = encoder.folded_for_larger_frames(2).unwrap();
     let frames: Vec<_> = (0..3).map(common::random_frame).collect();
-    encode(&encoder, &mut data, &frames[0].0, &frames[0].1);
-    let before = allocations();
-    let mut sum = 0.0;
-    for i in 0..30 {
-        let (rgb, depth) = &frames[i % 3];
-        sum += encode(&encoder, &mut data, rgb, depth).position[0];
+    let larger: Vec<_> = frames
+        .iter()
+        .map(|(rgb, depth)| (rgb.repeat(4), depth.repeat(4)))
+        .collect();
+    for (encoder, frames) in [(&encoder, &frames), (&folded, &larger)] {
+        let mut data = EncoderData::new(encoder);
+        encode(encoder, &mut data, &frames[0].0, &frames[0].1);
+        let before = allocations();
+        let mut sum = 0.0;
+        for i in 0..30 {
+            let (rgb, depth) = &frames[i % 3];
+            sum += encode(encoder, &mut data, rgb, depth).position[0];
+        }
+        let after = allocations();
+        assert!(sum.is_finite());
+        assert_eq!(
+            after - before,
+            0,
+            "allocations while encoding 30 frames of {}x{}",
+            encoder.meta.width,
+            encoder.meta.height
+        );
     }
-    let after = allocations();
-    assert!(sum.is_finite());
-    assert_eq!(after - before, 0, "allocations while encoding 30 frames");
 }
 
 fn two_hundred_perception_steps_allocate_only_their_messages() {

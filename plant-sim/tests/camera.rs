@@ -18,6 +18,9 @@ fn asset(name: &str) -> PathBuf {
 
 fn clean_scene() -> SceneConfig {
     let mut scene = SceneConfig::from_file(asset("scene.toml")).unwrap();
+    // The checks below count pixels of a 64x64 frame; the renderer is the same at any
+    // size (the default scene's is 128x128).
+    (scene.camera.width, scene.camera.height) = (64, 64);
     scene.camera.depth_noise_m = 0.0;
     scene.camera.depth_noise_quadratic = 0.0;
     scene.camera.invalid_fraction = 0.0;

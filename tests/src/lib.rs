@@ -21,6 +21,12 @@ pub fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
+/// Width and height (pixels) of the frames the default scene's camera renders.
+pub fn camera_size() -> (u32, u32) {
+    let scene = plant_sim::scene::SceneConfig::from_file(asset("scene.toml")).unwrap();
+    (scene.camera.width, scene.camera.height)
+}
+
 /// Absolute path of a file under the repository's `assets/` folder.
 pub fn asset(name: &str) -> PathBuf {
     repo().join("assets").join(name)

@@ -17,7 +17,7 @@ use shm_schema::messages::{
     CameraFrame, Heartbeat, ImageEmbedding, TargetMeasurement, embedding_flags, pixel_format,
 };
 use shm_schema::{Channel, open_channel};
-use vocam_tests::{ENCODER_P95_M, StackProcess, TempDir, repo, stack_names};
+use vocam_tests::{ENCODER_P95_M, StackProcess, TempDir, camera_size, repo, stack_names};
 
 /// Far beyond what a healthy process needs; a failure guard, not a timing check.
 const PATIENCE: Duration = Duration::from_secs(60);
@@ -40,10 +40,9 @@ fn send_frame(
     let mut sample = unsafe { sample.assume_init() };
     let f = sample.payload_mut();
     f.seq = seq;
-    f.width = 64;
-    f.height = 64;
+    (f.width, f.height) = camera_size();
     f.pixel_format = pixel_format::RGB8_DEPTH_F32;
-    for p in 0..64 * 64 {
+    for p in 0..f.pixels() {
         f.rgb[3 * p..3 * p + 3].copy_from_slice(&[90, 90, 100]);
         f.depth_m[p] = 1.5;
     }
@@ -159,6 +158,11 @@ fn bad_frames_are_counted_and_skipped_and_the_plants_frames_find_the_cube() {
         .unwrap();
     let encoder =
         perception::encoder::Encoder::load(&repo().join("models/encoder.safetensors")).unwrap();
+    assert_eq!(
+        (encoder.meta.width as u32, encoder.meta.height as u32),
+        camera_size(),
+        "the committed encoder reads the default camera's frames"
+    );
     let mut buffers = perception::encoder::EncoderData::new(&encoder);
     // The frames the test saw, by seq: what the encoder makes of each.
     let mut encoded: Vec<(u64, Vec<f32>)> = Vec::new();

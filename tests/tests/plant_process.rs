@@ -14,7 +14,7 @@ use shm_schema::messages::{
     status,
 };
 use shm_schema::{Channel, StackNames, open_channel};
-use vocam_tests::{StackProcess, TempDir, repo, stack_names as names};
+use vocam_tests::{StackProcess, TempDir, camera_size, repo, stack_names as names};
 
 struct ControllerPorts {
     states: Subscriber<ipc::Service, RobotState, ()>,
@@ -526,7 +526,7 @@ fn two_stacks_with_different_prefixes_run_side_by_side() {
                 seen[k].1 += 1;
             }
             while let Some(f) = frames.receive().unwrap() {
-                assert_eq!((f.width, f.height), (64, 64));
+                assert_eq!((f.width, f.height), camera_size());
                 assert!(f.depth_m[..f.pixels()].iter().any(|d| *d > 0.0));
                 seen[k].2 += 1;
             }

@@ -25,6 +25,7 @@ pub fn meta() -> EncoderMeta {
         format: ENCODER_FORMAT.into(),
         width: 64,
         height: 64,
+        input_block: 1,
         channels: vec![8, 8, 16, 16, 32, 32],
         pool_after: vec![1, 3],
         hidden: 32,

@@ -45,7 +45,7 @@ fn image_sets_repeat_with_the_seed_whatever_their_size() {
         );
     }
     assert_eq!(large.cube_position.len(), 70);
-    assert_eq!(large.depth_m.len(), 70 * 64 * 64);
+    assert_eq!(large.depth_m.len(), 70 * large.pixels());
 }
 
 #[test]
@@ -53,7 +53,9 @@ fn the_labels_say_where_the_cube_shows_and_how_much_of_it() {
     let cfg = config(200, 1);
     let set = render_images(&cfg, || ()).unwrap();
     let cam = &cfg.scene.camera;
-    let k = plant_sim::camera::Intrinsics::from_fovy(64, 64, cam.fovy_deg);
+    let (w, h) = (cam.width as i64, cam.height as i64);
+    assert_eq!((set.meta.width, set.meta.height), (w as usize, h as usize));
+    let k = plant_sim::camera::Intrinsics::from_fovy(w as usize, h as usize, cam.fovy_deg);
     let axes = plant_sim::scene::camera_xy_axes(cam.position, cam.look_at);
     let x = nalgebra::Vector3::new(axes[0], axes[1], axes[2]);
     let y = nalgebra::Vector3::new(axes[3], axes[4], axes[5]);
@@ -76,7 +78,7 @@ fn the_labels_say_where_the_cube_shows_and_how_much_of_it() {
             k.cx + k.fx * d.dot(&x) / depth,
             k.cy - k.fy * d.dot(&y) / depth,
         );
-        if !(1.0..63.0).contains(&u) || !(1.0..63.0).contains(&v) {
+        if !(1.0..(w - 1) as f64).contains(&u) || !(1.0..(h - 1) as f64).contains(&v) {
             // The fraction is of the cube inside the frame: one at its edge is not checked.
             continue;
         }
@@ -84,10 +86,10 @@ fn the_labels_say_where_the_cube_shows_and_how_much_of_it() {
         let red_near = (-1..=1).any(|dv: i64| {
             (-1..=1).any(|du: i64| {
                 let (pu, pv) = (u.floor() as i64 + du, v.floor() as i64 + dv);
-                if !(0..64).contains(&pu) || !(0..64).contains(&pv) {
+                if !(0..w).contains(&pu) || !(0..h).contains(&pv) {
                     return false;
                 }
-                let p = (pv * 64 + pu) as usize;
+                let p = (pv * w + pu) as usize;
                 let [r, g, b] = [rgb[3 * p], rgb[3 * p + 1], rgb[3 * p + 2]];
                 r as u32 > 2 * g.max(b) as u32 && (depths[p] as f64 - depth).abs() < 0.1
             })
@@ -105,10 +107,12 @@ fn the_labels_say_where_the_cube_shows_and_how_much_of_it() {
 #[test]
 fn a_trained_encoder_exports_to_the_perception_kernels_unchanged() {
     let set: ImageSet = render_images(&config(48, 2), || ()).unwrap();
-    // Both readouts: keypoints (the default) and the paper's layers flattened.
+    // Both readouts: keypoints (the default) and the paper's layers flattened, each on
+    // the default camera's frames folded to the 64x64 map the architectures are made for.
     let keypoints = EncoderTrainConfig {
         epochs: 1,
         batch_size: 16,
+        input_block: set.meta.width / 64,
         ..Default::default()
     };
     let flatten = EncoderTrainConfig {

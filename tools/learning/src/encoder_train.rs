@@ -74,7 +74,12 @@ pub struct EncoderTrainConfig {
     pub readout: Readout,
     /// The keypoint softmax's starting inverse temperature.
     pub keypoint_initial_scale: f64,
-    /// An encoder to go on training (its architecture and normalisation replace these).
+    /// Fold the frame into blocks of this side before the first convolution
+    /// ([`EncoderMeta::input_block`]; 1: none).
+    pub input_block: usize,
+    /// An encoder to go on training (its architecture and normalisation replace these). If
+    /// its frames are a whole factor smaller than the set's, it is folded into blocks of
+    /// that factor ([`Encoder::folded_for_larger_frames`]).
     pub init: Option<Encoder>,
     pub conv: ConvBackend,
 }
@@ -92,6 +97,7 @@ impl Default for EncoderTrainConfig {
             hidden: HIDDEN,
             readout: Readout::Keypoints,
             keypoint_initial_scale: KEYPOINT_INITIAL_SCALE,
+            input_block: 1,
             init: None,
             conv: ConvBackend::default(),
         }
@@ -197,7 +203,7 @@ impl EncoderNet {
             ..Default::default()
         };
         let mut convs = Vec::new();
-        let mut inputs = INPUT_CHANNELS;
+        let mut inputs = meta.input_shape().0;
         for (i, &out) in meta.channels.iter().enumerate() {
             convs.push(candle_nn::conv2d(
                 inputs,
@@ -369,11 +375,8 @@ impl CandleEncoder {
     /// The head's outputs (normalised position, visibility logit) for one frame.
     pub fn forward(&mut self, rgb: &[u8], depth_m: &[f32]) -> anyhow::Result<Vec<f32>> {
         frame_input(&self.meta, rgb, depth_m, &mut self.input);
-        let x = Tensor::from_slice(
-            &self.input,
-            (1, INPUT_CHANNELS, self.meta.height, self.meta.width),
-            &Device::Cpu,
-        )?;
+        let x =
+            Tensor::from_slice(&self.input, self.meta.input_shape(), &Device::Cpu)?.unsqueeze(0)?;
         let cells = DepthCells::of(&self.meta, &[depth_m])?;
         let (_, head, _) = self.net.forward(&x, &cells)?;
         Ok(head.flatten_all()?.to_vec1::<f32>()?)
@@ -533,38 +536,65 @@ pub fn train_encoder(
             .sqrt()
             .max(1e-3)
     });
-    let mut meta = match &cfg.init {
-        Some(init) => {
+    // An unfolded encoder of frames a whole factor smaller goes on at the set's frames,
+    // folded into blocks of that factor (it starts computing what it did on the block
+    // means).
+    let init = match &cfg.init {
+        Some(init) if init.meta.width != set.meta.width || init.meta.height != set.meta.height => {
+            let block = set.meta.width / init.meta.width.max(1);
             anyhow::ensure!(
-                init.meta.width == set.meta.width && init.meta.height == set.meta.height,
-                "--init: an encoder of {}x{} images, the set's are {}x{}",
+                init.meta.input_block == 1
+                    && block > 1
+                    && init.meta.width * block == set.meta.width
+                    && init.meta.height * block == set.meta.height,
+                "--init: an encoder of {}x{} images (input block {}), the set's are {}x{}: \
+                 an unfolded encoder of the same frames or of frames a whole factor smaller is needed",
                 init.meta.width,
                 init.meta.height,
+                init.meta.input_block,
+                set.meta.width,
+                set.meta.height
+            );
+            Some(
+                init.folded_for_larger_frames(block)
+                    .map_err(|e| anyhow::anyhow!("--init: {e}"))?,
+            )
+        }
+        other => other.clone(),
+    };
+    let mut meta = match &init {
+        Some(init) => EncoderMeta {
+            training: serde_json::Value::Null,
+            ..init.meta.clone()
+        },
+        None => {
+            let b = cfg.input_block;
+            anyhow::ensure!(
+                (1..=4).contains(&b)
+                    && set.meta.width.is_multiple_of(b)
+                    && set.meta.height.is_multiple_of(b),
+                "--input-block {b}: must be 1 to 4 and divide the set's {}x{} frames",
                 set.meta.width,
                 set.meta.height
             );
             EncoderMeta {
+                format: ENCODER_FORMAT.into(),
+                width: set.meta.width,
+                height: set.meta.height,
+                input_block: cfg.input_block,
+                channels: cfg.channels.clone(),
+                pool_after: cfg.pool_after.clone(),
+                hidden: cfg.hidden,
+                readout: cfg.readout,
+                input_mean,
+                input_std,
+                position_mean,
+                position_std,
                 training: serde_json::Value::Null,
-                ..init.meta.clone()
             }
         }
-        None => EncoderMeta {
-            format: ENCODER_FORMAT.into(),
-            width: set.meta.width,
-            height: set.meta.height,
-            channels: cfg.channels.clone(),
-            pool_after: cfg.pool_after.clone(),
-            hidden: cfg.hidden,
-            readout: cfg.readout,
-            input_mean,
-            input_std,
-            position_mean,
-            position_std,
-            training: serde_json::Value::Null,
-        },
     };
     let (position_mean, position_std) = (meta.position_mean, meta.position_std);
-    let (h, w) = (set.meta.height, set.meta.width);
     let device = Device::Cpu;
     // Keypoint readout: channel 0 is taught to fire at the cube (the cell its centre
     // projects to through the image set's nominal camera).
@@ -595,11 +625,8 @@ pub fn train_encoder(
         }
     };
     let batch = |rows: &[usize]| -> candle_core::Result<Batch> {
-        let x = Tensor::from_vec(
-            inputs_of(set, &meta, rows),
-            (rows.len(), INPUT_CHANNELS, h, w),
-            &device,
-        )?;
+        let (c, h, w) = meta.input_shape();
+        let x = Tensor::from_vec(inputs_of(set, &meta, rows), (rows.len(), c, h, w), &device)?;
         let depths: Vec<&[f32]> = rows.iter().map(|&r| set.image(r).1).collect();
         let cells = DepthCells::of(&meta, &depths)?;
         let mut y = Vec::with_capacity(3 * rows.len());
@@ -661,7 +688,7 @@ pub fn train_encoder(
     let mut varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
     let net = EncoderNet::new(vb, &meta, cfg.keypoint_initial_scale, cfg.conv)?;
-    if let Some(init) = &cfg.init {
+    if let Some(init) = &init {
         // Its keypoint scale is folded into its last convolution: the scale starts at 1.
         let last = meta.channels.last().copied().unwrap_or(0);
         varmap.set_one(
@@ -770,6 +797,10 @@ pub fn train_encoder(
         "learning_rate": cfg.learning_rate,
         "seed": cfg.seed,
         "init": cfg.init.as_ref().map(|e| e.meta.training.clone()),
+        "init_folded_into_blocks": init
+            .as_ref()
+            .filter(|e| cfg.init.as_ref().is_some_and(|i| i.meta.width != e.meta.width))
+            .map(|e| e.meta.input_block),
         "figures": figures,
     });
     Ok((encoder, figures))
@@ -806,8 +837,13 @@ pub struct TrainEncoderArgs {
     /// for 128x128 frames read out on the same 16x16 map as 64x64 ones.
     #[arg(long, value_delimiter = ',')]
     pool_after: Option<Vec<usize>>,
-    /// Go on training this encoder (its architecture and normalisation; `--readout` is
-    /// then ignored).
+    /// Fold each b x b block of pixels into channels before the first convolution
+    /// (space to depth): `2` reads 128x128 frames at the first layer's cost at 64x64.
+    #[arg(long, default_value_t = 1)]
+    input_block: usize,
+    /// Go on training this encoder (its architecture and normalisation; `--readout` and
+    /// `--input-block` are then ignored). An encoder of frames a whole factor smaller than
+    /// the set's is folded into blocks of that factor first.
     #[arg(long)]
     init: Option<PathBuf>,
     /// How training runs the convolution layers: gemm (fused custom ops with their own
@@ -852,6 +888,7 @@ impl TrainEncoderArgs {
             channels,
             pool_after,
             keypoint_initial_scale: self.keypoint_scale,
+            input_block: self.input_block,
             init: self.init.as_deref().map(Encoder::load).transpose()?,
             ..Default::default()
         };
