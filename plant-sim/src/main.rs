@@ -121,9 +121,15 @@ fn run_main() -> anyhow::Result<()> {
     let stop = AtomicBool::new(false);
     let report = run(&options, &stop, &mut |line| eprintln!("plant-sim: {line}"))?;
     print_report(&report);
-    if let Some(path) = &args.stats_out {
-        let json = serde_json::to_string_pretty(&report_json(&report))?;
-        realtime::report::write_atomically(path, json.as_bytes())
+    // The exit summary: `--stats-out` where asked, and `plant-sim-summary.json` in the run
+    // folder (`vocam report` reads the simulated-to-wall-time ratio and the missed
+    // deadlines from it).
+    let summary = args
+        .run_dir
+        .as_ref()
+        .map(|dir| dir.join("plant-sim-summary.json"));
+    for path in args.stats_out.iter().chain(&summary) {
+        realtime::report::write_json(path, &report_json(&report))
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
@@ -131,10 +137,12 @@ fn run_main() -> anyhow::Result<()> {
 
 fn print_report(r: &RunReport) {
     println!(
-        "plant-sim: stopped ({:?}) after {} steps ({:.3} s simulated): {} frames, {} motion-capture measurements, {} rejected commands, brakes engaged {} times",
+        "plant-sim: stopped ({:?}) after {} steps ({:.3} s simulated in {:.3} s of wall time, {:.3}x real time): {} frames, {} motion-capture measurements, {} rejected commands, brakes engaged {} times",
         r.stop,
         r.steps,
         r.sim_time_s,
+        r.wall_time_s,
+        sim_to_wall(r),
         r.frames,
         r.mocap_measurements,
         r.rejected_commands,
@@ -193,11 +201,22 @@ fn safety_line(s: &SafetyCounters) -> String {
     )
 }
 
+/// Simulated over wall time (1: real time; 0 without wall time).
+fn sim_to_wall(r: &RunReport) -> f64 {
+    if r.wall_time_s > 0.0 {
+        r.sim_time_s / r.wall_time_s
+    } else {
+        0.0
+    }
+}
+
 fn report_json(r: &RunReport) -> serde_json::Value {
     serde_json::json!({
         "stop": format!("{:?}", r.stop),
         "steps": r.steps,
         "sim_time_s": r.sim_time_s,
+        "wall_time_s": r.wall_time_s,
+        "sim_to_wall": sim_to_wall(r),
         "frames": r.frames,
         "mocap_measurements": r.mocap_measurements,
         "rejected_commands": r.rejected_commands,

@@ -226,6 +226,11 @@ pub struct PhysicsReport {
     /// Frames rendered on the physics thread.
     pub frames: u64,
     pub missed_deadlines: MissedDeadlines,
+    /// Wall-clock time from the loop's start to this report (s). Against `sim_time_s` it
+    /// says how far the simulation fell behind real time: a step whose deadline passed is
+    /// skipped, not caught up ([`realtime::cycle`]), so every missed deadline is a
+    /// millisecond of wall time the simulation did not live.
+    pub wall_time_s: f64,
 }
 
 /// Publish times of recent states, by sequence number, for the command round trip.
@@ -240,6 +245,8 @@ pub struct PhysicsLoop<'m> {
     ports: PhysicsPorts,
     settings: LoopSettings,
     clock: LoopClock,
+    /// When [`PhysicsLoop::start`] ran (monotonic ns; 0 before).
+    started_ns: u64,
     state_published_ns: [u64; PUBLISHED_RING],
     next_frame_ns: u64,
     frames: u64,
@@ -274,6 +281,7 @@ impl<'m> PhysicsLoop<'m> {
             ports,
             settings,
             clock: LoopClock::new(settings.timestep_ns),
+            started_ns: 0,
             state_published_ns: [0; PUBLISHED_RING],
             next_frame_ns: 0,
             frames: 0,
@@ -294,6 +302,7 @@ impl<'m> PhysicsLoop<'m> {
 
     /// Publishes the sensors and the initial state (before the first step).
     pub fn start(&mut self, link: &LoopLink) -> Result<(), TransferError> {
+        self.started_ns = monotonic_ns();
         self.sense_and_publish(link);
         self.faults.close_cycle(monotonic_ns(), &link.transfers)
     }
@@ -437,6 +446,11 @@ impl<'m> PhysicsLoop<'m> {
             safety: self.plant.state().safety,
             frames: self.frames,
             missed_deadlines: self.clock.missed(),
+            wall_time_s: if self.started_ns == 0 {
+                0.0
+            } else {
+                monotonic_ns().saturating_sub(self.started_ns) as f64 * 1e-9
+            },
         }
     }
 

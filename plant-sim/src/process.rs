@@ -109,6 +109,8 @@ pub struct RunReport {
     pub stop: StopReason,
     pub steps: u64,
     pub sim_time_s: f64,
+    /// Wall time of the physics loop (see [`PhysicsReport::wall_time_s`]).
+    pub wall_time_s: f64,
     pub frames: u64,
     pub mocap_measurements: u64,
     pub rejected_commands: u64,
@@ -312,6 +314,7 @@ pub fn run(
             stop,
             steps: physics.steps,
             sim_time_s: physics.sim_time_s,
+            wall_time_s: physics.wall_time_s,
             frames,
             mocap_measurements: physics.mocap_measurements,
             rejected_commands: physics.rejected_commands,

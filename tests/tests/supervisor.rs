@@ -281,6 +281,34 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
     assert!(row("rt-controller", "wake_latency").ns.count > 1000);
     assert!(row("planner", "compute").ns.count > 0);
     assert_eq!(row("planner", "compute").budget_ns, Some(2_000_000));
+    // The plant's exit summary (the restarted instance's; the killed one wrote none) and
+    // the budgets judged at the top, the command lag's among them.
+    assert!(
+        report
+            .plant
+            .iter()
+            .any(|p| p.steps > 0 && p.wall_time_s > 0.0),
+        "{:?}",
+        report.plant
+    );
+    assert!(row("plant-sim", "command_lag").ns.count > 1000);
+    for budget in [
+        "controller wake-up",
+        "plant steps",
+        "commands answered",
+        "planner compute",
+    ] {
+        assert!(
+            report
+                .budgets
+                .iter()
+                .any(|b| b.name.starts_with(budget) && b.met.is_some()),
+            "no verdict on '{budget}': {:?}",
+            report.budgets
+        );
+    }
+    let markdown = std::fs::read_to_string(run.join("report.md")).unwrap();
+    assert!(markdown.contains("## Budgets"), "{markdown}");
     assert!(
         report.deaths.contains(&("planner".to_string(), 2)),
         "{:?}",

@@ -157,14 +157,12 @@ pub fn bench_sync(
     let mut plots = Vec::new();
     for (trigger, s) in triggers.iter().zip(sums) {
         let s = s.expect("at least one round");
-        // The lag is 0 (recorded as 1 ns) when the command answered the latest state.
-        let steps = s.lag.len();
+        let lag = report::run::CommandLag::of(&s.lag, step_ns);
         rows.push(SyncRow {
             trigger,
-            steps,
-            answered_within_one_step: s.lag.count_between(0, step_ns / 2) as f64
-                / steps.max(1) as f64,
-            largest_lag_steps: (s.lag.max() + step_ns / 2) / step_ns,
+            steps: lag.steps,
+            answered_within_one_step: lag.on_time_share(),
+            largest_lag_steps: lag.largest_steps,
             round_trip_ns: percentiles(&s.round_trip),
             state_age_ns: percentiles(&s.state_age),
             controller_compute_ns: percentiles(&s.compute),

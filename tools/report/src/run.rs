@@ -45,10 +45,34 @@ pub struct MetricRow {
     pub verdict: String,
 }
 
+/// One budget of the run, met or not, in a line: the report's summary at the top.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct BudgetLine {
+    pub name: String,
+    /// None: not judged in this run (no samples, or a process that did not run).
+    pub met: Option<bool>,
+    pub detail: String,
+}
+
+impl BudgetLine {
+    /// "met", "NOT MET" or "not judged".
+    pub fn mark(&self) -> &'static str {
+        match self.met {
+            Some(true) => "met",
+            Some(false) => "NOT MET",
+            None => "not judged",
+        }
+    }
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct RunReport {
     pub run_dir: PathBuf,
+    /// Each budget met or not (see [`budget_lines`]).
+    pub budgets: Vec<BudgetLine>,
     pub rows: Vec<MetricRow>,
+    /// Each plant instance's exit summary (`plant-sim-summary.json`), in instance order.
+    pub plant: Vec<crate::summaries::PlantSummary>,
     /// From events.log: deaths and restarts per process.
     pub deaths: Vec<(String, usize)>,
     pub restarts: Vec<(String, usize)>,
@@ -59,7 +83,7 @@ pub struct RunReport {
 }
 
 /// The metrics reported: process, log file, tag, description, budget (ns).
-const METRICS: [(&str, &str, &str, &str, Option<u64>); 17] = [
+const METRICS: [(&str, &str, &str, &str, Option<u64>); 18] = [
     (
         "rt-controller",
         "rt-controller.hlog",
@@ -106,8 +130,15 @@ const METRICS: [(&str, &str, &str, &str, Option<u64>); 17] = [
         "plant-sim",
         "plant-sim.hlog",
         "command_round_trip",
-        "state to command round trip",
-        Some(1_000_000),
+        "state to command round trip (as the plant's next step receives it)",
+        None,
+    ),
+    (
+        "plant-sim",
+        "plant-sim.hlog",
+        COMMAND_LAG,
+        "command lag: steps the applied command is behind the newest state",
+        Some(COMMAND_ON_TIME_NS),
     ),
     (
         "plant-sim",
@@ -178,6 +209,22 @@ const METRICS: [(&str, &str, &str, &str, Option<u64>); 17] = [
 /// The vision path's budget: camera frame to plan.
 pub const VISION_BUDGET_NS: u64 = 10_000_000;
 
+/// The plant's command lag: per step, how many steps older than the newest state the state
+/// is that the applied command answers, times the step; 1 ns (the histograms' floor) for
+/// a command that answered the newest state, within one step.
+const COMMAND_LAG: &str = "command_lag";
+/// The command lag row's budget: its values over this are late steps.
+const COMMAND_ON_TIME_NS: u64 = PLANT_STEP_NS / 2;
+/// The plant's step (ns): the command lag's unit.
+const PLANT_STEP_NS: u64 = 1_000_000;
+/// Commands answered within one step in at least this share of steps (issue 31).
+pub const COMMANDS_ON_TIME_TARGET: f64 = 0.999;
+/// A latency budget is met when at most this share of its samples is over it (its p99.9
+/// is within the budget).
+pub const BUDGET_MET_OVER_SHARE: f64 = 0.001;
+/// The plant's steps on time: at most this share of its deadlines missed.
+pub const PLANT_MISSED_SHARE: f64 = 0.001;
+
 /// Metrics of one goal source only: a run of the other leaves them empty, and they are
 /// not reported.
 const ONE_MODE_ONLY: [&str; 2] = ["measurement_to_plan", "camera_to_plan"];
@@ -214,12 +261,15 @@ pub fn latest_run(runs: &Path) -> anyhow::Result<PathBuf> {
         .with_context(|| format!("no run directory with an events.log in {}", runs.display()))
 }
 
-fn verdict(h: &Histogram<u64>, budget: Option<u64>) -> (u64, String) {
+fn verdict(tag: &str, h: &Histogram<u64>, budget: Option<u64>) -> (u64, String) {
     let Some(b) = budget else {
         return (0, String::new());
     };
     if h.is_empty() {
         return (0, "no samples".into());
+    }
+    if tag == COMMAND_LAG {
+        return command_lag_verdict(h);
     }
     let over = h.count_between(b + 1, h.max().max(b + 1));
     let total = h.len();
@@ -232,6 +282,205 @@ fn verdict(h: &Histogram<u64>, budget: Option<u64>) -> (u64, String) {
         )
     };
     (over, text)
+}
+
+/// What the plant's command lag histogram says (its values are 1 ns for a command that
+/// answered the newest state, else whole steps): shared by the report's verdict and
+/// `vocam bench sync`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CommandLag {
+    pub steps: u64,
+    /// Steps whose command answered the newest state (applied within one step).
+    pub on_time: u64,
+    /// Steps whose command was one step behind.
+    pub late_by_one: u64,
+    /// The most steps a command in force lagged the newest state by.
+    pub largest_steps: u64,
+}
+
+impl CommandLag {
+    /// Of a `command_lag` histogram of a plant stepping every `step_ns`.
+    pub fn of(h: &Histogram<u64>, step_ns: u64) -> Self {
+        let half = step_ns / 2;
+        let steps = h.len();
+        let on_time = if steps == 0 {
+            0
+        } else {
+            h.count_between(0, half)
+        };
+        Self {
+            steps,
+            on_time,
+            late_by_one: if steps == 0 {
+                0
+            } else {
+                h.count_between(half + 1, step_ns + half)
+            },
+            largest_steps: if steps == 0 {
+                0
+            } else {
+                (h.max() + half) / step_ns
+            },
+        }
+    }
+
+    /// The share of steps answered within one step.
+    pub fn on_time_share(&self) -> f64 {
+        self.on_time as f64 / self.steps.max(1) as f64
+    }
+}
+
+/// The command lag's verdict: the steps whose applied command answered the newest state
+/// (within one step), and the late ones by how many steps. Returns the late steps.
+pub fn command_lag_verdict(h: &Histogram<u64>) -> (u64, String) {
+    let lag = CommandLag::of(h, PLANT_STEP_NS);
+    let late = lag.steps - lag.on_time;
+    let mut text = format!(
+        "answered within one step in {:.3}% of steps ({} of {})",
+        100.0 * lag.on_time_share(),
+        lag.on_time,
+        lag.steps
+    );
+    if late > 0 {
+        text.push_str(&format!(
+            "; late in {late}: by 1 step {}, by more {} (at most {} steps)",
+            lag.late_by_one,
+            late - lag.late_by_one,
+            lag.largest_steps
+        ));
+    }
+    (late, text)
+}
+
+/// The summary at the top of the report: each budget met or not, by the rules stated with
+/// each constant above. Judged from the rows and the plants' exit summaries.
+pub fn budget_lines(
+    rows: &[MetricRow],
+    plant: &[crate::summaries::PlantSummary],
+) -> Vec<BudgetLine> {
+    let row = |process: &str, metric: &str| {
+        rows.iter()
+            .find(|r| r.process == process && r.metric == metric && r.ns.count > 0)
+    };
+    let pct = |x: f64| format!("{:.3}%", 100.0 * x);
+    let latency = |name: &str, process: &str, metric: &str| -> BudgetLine {
+        match row(process, metric) {
+            Some(r) => {
+                let share = r.over_budget as f64 / r.ns.count as f64;
+                let budget_ms = r.budget_ns.unwrap_or(0) as f64 * 1e-6;
+                BudgetLine {
+                    name: name.into(),
+                    met: Some(share <= BUDGET_MET_OVER_SHARE),
+                    detail: format!(
+                        "p99.9 {:.3} ms against {budget_ms} ms; {} of {} over ({})",
+                        r.ns.p99_9 as f64 * 1e-6,
+                        r.over_budget,
+                        r.ns.count,
+                        pct(share)
+                    ),
+                }
+            }
+            None => BudgetLine {
+                name: name.into(),
+                met: None,
+                detail: "no samples in this run".into(),
+            },
+        }
+    };
+    let mut lines = vec![
+        latency(
+            "controller wake-up within its 1 ms cycle",
+            "rt-controller",
+            "wake_latency",
+        ),
+        latency(
+            "controller compute within its 1 ms cycle",
+            "rt-controller",
+            "cycle_compute",
+        ),
+    ];
+    let (steps, missed, streak) = plant.iter().fold((0, 0, 0), |(s, m, l), p| {
+        (
+            s + p.steps,
+            m + p.missed_deadlines.total,
+            l.max(p.missed_deadlines.longest_streak),
+        )
+    });
+    let (sim, wall) = plant.iter().fold((0.0, 0.0), |(s, w), p| {
+        (s + p.sim_time_s, w + p.wall_time_s)
+    });
+    lines.push(if plant.is_empty() {
+        BudgetLine {
+            name: "plant steps on their 1 ms deadlines".into(),
+            met: None,
+            detail: "no plant exit summary in this run".into(),
+        }
+    } else {
+        let share = missed as f64 / (steps + missed).max(1) as f64;
+        BudgetLine {
+            name: "plant steps on their 1 ms deadlines".into(),
+            met: Some(share <= PLANT_MISSED_SHARE),
+            detail: format!(
+                "{missed} of {} deadlines missed ({}, longest streak {streak}; a missed step is skipped, not caught up); {sim:.3} s simulated in {wall:.3} s of wall time ({:.3}x real time)",
+                steps + missed,
+                pct(share),
+                if wall > 0.0 { sim / wall } else { 0.0 }
+            ),
+        }
+    });
+    lines.push(match row("plant-sim", COMMAND_LAG) {
+        Some(r) => {
+            let on_time = 1.0 - r.over_budget as f64 / r.ns.count as f64;
+            BudgetLine {
+                name: format!(
+                    "commands answered within one plant step in at least {} of steps",
+                    pct(COMMANDS_ON_TIME_TARGET)
+                ),
+                met: Some(on_time >= COMMANDS_ON_TIME_TARGET),
+                detail: r.verdict.clone(),
+            }
+        }
+        None => BudgetLine {
+            name: "commands answered within one plant step".into(),
+            met: None,
+            detail: "no samples in this run".into(),
+        },
+    });
+    lines.push(latency(
+        "planner compute (QPNet + QP + checks) within 2 ms",
+        "planner",
+        "compute",
+    ));
+    lines.push(latency(
+        "motion-capture measurement to plan within 2 ms",
+        "planner",
+        "measurement_to_plan",
+    ));
+    lines.push(latency(
+        "camera frame to plan within 10 ms (vision)",
+        "planner",
+        "camera_to_plan",
+    ));
+    // A stack runs one goal source: the other's line says nothing.
+    lines.retain(|l| {
+        l.met.is_some()
+            || !(l.name.starts_with("motion-capture") || l.name.starts_with("camera frame"))
+    });
+    lines
+}
+
+/// Each plant instance's `plant-sim-summary.json` (an instance that died has none).
+fn read_plant_summaries(run_dir: &Path) -> anyhow::Result<Vec<crate::summaries::PlantSummary>> {
+    let mut out = Vec::new();
+    for dir in instance_dirs(run_dir, "plant-sim") {
+        if dir.join("plant-sim-summary.json").is_file() {
+            out.push(crate::summaries::read_summary(
+                &dir,
+                "plant-sim-summary.json",
+            )?);
+        }
+    }
+    Ok(out)
 }
 
 pub fn run_report(run_dir: &Path) -> anyhow::Result<RunReport> {
@@ -250,8 +499,8 @@ pub fn run_report(run_dir: &Path) -> anyhow::Result<RunReport> {
         if !found || (total.is_empty() && ONE_MODE_ONLY.contains(&tag)) {
             continue;
         }
-        let (over_budget, verdict) = verdict(&total, budget);
-        if budget.is_some() && !total.is_empty() {
+        let (over_budget, verdict) = verdict(tag, &total, budget);
+        if budget.is_some() && !total.is_empty() && tag != COMMAND_LAG {
             plotted.push((format!("{process}: {what}"), total.clone()));
         }
         rows.push(MetricRow {
@@ -286,8 +535,11 @@ pub fn run_report(run_dir: &Path) -> anyhow::Result<RunReport> {
         counts
     };
     let observation = read_observation(run_dir)?;
+    let plant = read_plant_summaries(run_dir)?;
     let report = RunReport {
         run_dir: run_dir.to_path_buf(),
+        budgets: budget_lines(&rows, &plant),
+        plant,
         rows,
         deaths: count(": died"),
         restarts: count(": restarted"),
@@ -553,7 +805,11 @@ impl MetricRow {
             us(self.ns.p99),
             us(self.ns.p99_9),
             us(self.ns.max),
-            self.budget_ns.map_or("-".into(), us),
+            if self.metric == COMMAND_LAG {
+                "1 step".into()
+            } else {
+                self.budget_ns.map_or("-".into(), us)
+            },
             self.verdict.clone(),
         ]
     }
@@ -562,8 +818,9 @@ impl MetricRow {
 impl RunReport {
     pub fn to_markdown(&self) -> String {
         let mut out = format!(
-            "Run {}\n\n| process | metric | count | p50 (us) | p90 | p99 | p99.9 | max | budget (us) | verdict |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---|\n",
-            self.run_dir.display()
+            "Run {}\n\n## Budgets\n\n{}\n| process | metric | count | p50 (us) | p90 | p99 | p99.9 | max | budget (us) | verdict |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---|\n",
+            self.run_dir.display(),
+            self.budgets_markdown()
         );
         for r in &self.rows {
             out.push_str(&format!("| {} |\n", r.cells().join(" | ")));
@@ -598,8 +855,22 @@ impl RunReport {
         }
         out.push('\n');
         out.push_str(
-            "Measurement to plan includes the measurement's age when the planner's clock triggers (up to one motion-capture period, 5 ms at 200 Hz); with rate_hz = 0 the planner plans on each new measurement instead.\nThe round trip is held to the plant's 1 ms step: a command that takes longer is applied one step late (zero-order hold).\n",
+            "Measurement to plan includes the measurement's age when the planner's clock triggers (up to one motion-capture period, 5 ms at 200 Hz); with rate_hz = 0 the planner plans on each new measurement instead.\nThe round trip is measured when the plant's next step receives the command, so it shows that step's wake-up as well; whether the command was in time is the command lag's verdict: a command that answered the newest state was applied within one step (zero-order hold), a later one a step or more late.\n",
         );
+        out
+    }
+
+    /// The budgets as a list, each met or not, and the rule behind "met".
+    pub fn budgets_markdown(&self) -> String {
+        let mut out = String::new();
+        for b in &self.budgets {
+            out.push_str(&format!("- **{}**: {}: {}\n", b.mark(), b.name, b.detail));
+        }
+        out.push_str(&format!(
+            "\nA latency budget is met when at most {}% of its samples are over it (its p99.9 within it); the plant's steps when at most {}% of their deadlines are missed.\n",
+            100.0 * BUDGET_MET_OVER_SHARE,
+            100.0 * PLANT_MISSED_SHARE
+        ));
         out
     }
 
@@ -649,8 +920,18 @@ impl RunReport {
         };
         let timeline: Vec<String> = self.timeline.iter().map(|e| e.line()).collect();
         format!(
-            "<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>vocam run {dir}</title>\n<style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse}}td,th{{border:1px solid #bbb;padding:2px 8px;text-align:right}}td:nth-child(-n+2){{text-align:left}}pre{{background:#f4f4f4;padding:1em}}</style></head><body>\n<h1>vocam run {dir}</h1>\n<h2>Latencies (µs)</h2>\n<table><tr><th>process</th><th>metric</th><th>count</th><th>p50</th><th>p90</th><th>p99</th><th>p99.9</th><th>max</th><th>budget</th><th>verdict</th></tr>\n{rows}</table>\n<p>{vision}</p>\n<h2>Scenario outcome</h2>\n{outcome}\n<h2>Plots</h2>\n{figures}\n<h2>Timeline</h2>\n<pre>{timeline}</pre>\n</body></html>\n",
+            "<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>vocam run {dir}</title>\n<style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse}}td,th{{border:1px solid #bbb;padding:2px 8px;text-align:right}}td:nth-child(-n+2){{text-align:left}}pre{{background:#f4f4f4;padding:1em}}</style></head><body>\n<h1>vocam run {dir}</h1>\n<h2>Budgets</h2>\n<ul>{budgets}</ul>\n<h2>Latencies (µs)</h2>\n<table><tr><th>process</th><th>metric</th><th>count</th><th>p50</th><th>p90</th><th>p99</th><th>p99.9</th><th>max</th><th>budget</th><th>verdict</th></tr>\n{rows}</table>\n<p>{vision}</p>\n<h2>Scenario outcome</h2>\n{outcome}\n<h2>Plots</h2>\n{figures}\n<h2>Timeline</h2>\n<pre>{timeline}</pre>\n</body></html>\n",
             dir = escape(&self.run_dir.display().to_string()),
+            budgets = self
+                .budgets
+                .iter()
+                .map(|b| format!(
+                    "<li><b>{}</b>: {}: {}</li>",
+                    b.mark(),
+                    escape(&b.name),
+                    escape(&b.detail)
+                ))
+                .collect::<String>(),
             timeline = escape(&timeline.join("\n")),
             vision = escape(&self.vision_verdict()),
         )

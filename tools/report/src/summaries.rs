@@ -1,5 +1,6 @@
 //! The exit summaries the processes write into their run folders
-//! (`rt-controller-summary.json`, `planner-summary.json`, `link-summary.json`), read back
+//! (`rt-controller-summary.json`, `planner-summary.json`, `plant-sim-summary.json`,
+//! `link-summary.json`), read back
 //! typed: a missing or mistyped field is an error naming the file, never a silent zero.
 
 use std::path::Path;
@@ -30,6 +31,16 @@ pub struct PlannerSummary {
     pub skipped: Vec<(String, u64)>,
     pub transfer_errors: u64,
     pub realtime_refusals: Vec<String>,
+}
+
+/// What the report reads from `plant-sim-summary.json`.
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
+pub struct PlantSummary {
+    pub steps: u64,
+    pub sim_time_s: f64,
+    /// The physics loop's wall time: simulated time falls behind it by the skipped steps.
+    pub wall_time_s: f64,
+    pub missed_deadlines: MissedDeadlines,
 }
 
 /// What the benchmarks read from `link-summary.json` (a link process's orderly end).
