@@ -317,7 +317,8 @@ impl EncoderData {
         }
     }
 
-    /// The network's input of the last frame, channel-major [4, H, W], normalised.
+    /// The network's input of the last frame, normalised, as [`frame_input`] lays it out:
+    /// [4, H, W], or [4 b^2, H / b, W / b] folded into blocks.
     pub fn input(&self) -> &[f32] {
         &self.input
     }
@@ -514,7 +515,6 @@ impl Encoder {
         })
     }
 
-    /// The same encoder running the baseline kernel (to compare kernels).
     /// The same network for frames `block` times larger on each side, folded into
     /// `block x block` pixel blocks ([`EncoderMeta::input_block`]): the first convolution's
     /// weight for each pixel of a block is the old weight over `block^2`, so on a frame
@@ -557,6 +557,7 @@ impl Encoder {
             .map(|e| e.with_kernel(self.kernel))
     }
 
+    /// The same encoder running `kernel` (to compare kernels).
     pub fn with_kernel(mut self, kernel: Kernel) -> Self {
         self.kernel = kernel;
         self

@@ -1,6 +1,7 @@
 //! plant-sim binary: runs the simulated arm and its sensors on the stack's channels until
 //! stopped (SIGINT/SIGTERM), a step count, or the scenario's end; then prints its timing
-//! report (and writes it as JSON with --stats-out).
+//! report, and writes it as JSON: `plant-sim-summary.json` in its run folder
+//! (`--run-dir`) and the file `--stats-out` names.
 
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;

@@ -228,8 +228,8 @@ pub struct PhysicsReport {
     pub missed_deadlines: MissedDeadlines,
     /// Wall-clock time from the loop's start to this report (s). Against `sim_time_s` it
     /// says how far the simulation fell behind real time: a step whose deadline passed is
-    /// skipped, not caught up ([`realtime::cycle`]), so every missed deadline is a
-    /// millisecond of wall time the simulation did not live.
+    /// skipped, not caught up ([`realtime::cycle`]), so every missed deadline is a step of
+    /// wall time the simulation did not live.
     pub wall_time_s: f64,
 }
 

@@ -459,8 +459,8 @@ pub struct EpochReport {
     pub train_images: usize,
 }
 
-/// Builds the normalised inputs [n, 4, H, W] of `rows` through the encoder's own
-/// preprocessing.
+/// Builds the normalised inputs of `rows` through the encoder's own preprocessing:
+/// [n, 4, H, W], or [n, 4 b^2, H / b, W / b] folded into blocks ([`frame_input`]).
 fn inputs_of(set: &ImageSet, meta: &EncoderMeta, rows: &[usize]) -> Vec<f32> {
     let per = INPUT_CHANNELS * set.pixels();
     let mut v = vec![0.0; rows.len() * per];

@@ -114,12 +114,13 @@ impl ImageSet {
             path: path.to_path_buf(),
             source,
         })?;
+        // Widest elements first: every tensor starts aligned to its element size.
         let tensors = [
-            ("rgb", Dtype::U8, vec![n, h, w, 3]),
-            ("depth_mm", Dtype::U16, vec![n, h, w]),
             ("cube_position", Dtype::F32, vec![n, 3]),
             ("visible_fraction", Dtype::F32, vec![n]),
             ("qpos", Dtype::F32, vec![n, JOINTS]),
+            ("depth_mm", Dtype::U16, vec![n, h, w]),
+            ("rgb", Dtype::U8, vec![n, h, w, 3]),
         ];
         let header = safetensors_header(&tensors, &meta);
         let floats =
@@ -129,14 +130,14 @@ impl ImageSet {
         write_atomically_with(path, |out| {
             out.write_all(&(header.len() as u64).to_le_bytes())?;
             out.write_all(&header)?;
-            out.write_all(&self.rgb)?;
+            floats(out, &mut self.cube_position.iter().flatten().copied())?;
+            floats(out, &mut self.visible_fraction.iter().copied())?;
+            floats(out, &mut self.qpos.iter().flatten().copied())?;
             write_chunked(
                 out,
                 self.depth_m.iter().map(|&d| depth_to_mm(d).to_le_bytes()),
             )?;
-            floats(out, &mut self.cube_position.iter().flatten().copied())?;
-            floats(out, &mut self.visible_fraction.iter().copied())?;
-            floats(out, &mut self.qpos.iter().flatten().copied())
+            out.write_all(&self.rgb)
         })
         .map_err(|source| ImageSetError::Write {
             path: path.to_path_buf(),
@@ -207,13 +208,22 @@ impl ImageSet {
                     t.dtype, t.shape
                 )));
             }
-            let want = shape.iter().product::<usize>() * size;
-            if end < begin || end - begin != want as u64 || data_start + end > file_len {
+            // Sizes and offsets come from the file: checked, never wrapped.
+            let want = shape
+                .iter()
+                .try_fold(size, |acc, &d| acc.checked_mul(d))
+                .filter(|&w| (w as u64) <= file_len);
+            let inside = data_start
+                .checked_add(end)
+                .is_some_and(|last| last <= file_len);
+            let fits = want.filter(|&w| end >= begin && end - begin == w as u64 && inside);
+            let Some(want) = fits else {
                 return Err(invalid(format!(
-                    "tensor '{name}': bytes {begin}..{end} of the data, expected {want} inside the file's {} (truncated?)",
+                    "tensor '{name}': bytes {begin}..{end} of the data, expected {} inside the file's {} (truncated?)",
+                    want.map_or("more than the file holds".to_string(), |w| format!("{w}")),
                     file_len.saturating_sub(data_start)
                 )));
-            }
+            };
             file.seek(SeekFrom::Start(data_start + begin))
                 .map_err(read_error)?;
             let mut bytes = vec![0u8; want];

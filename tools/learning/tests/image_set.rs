@@ -62,9 +62,11 @@ fn an_image_set_round_trips_with_depth_to_the_millimetre() {
         );
         assert_eq!(*a == 0.0, *b == 0.0, "pixel {i}: a missing return changed");
     }
-    // Five bytes a pixel, not seven.
-    let bytes = std::fs::metadata(&path).unwrap().len() as usize;
-    assert!(bytes < 5 * set.depth_m.len() + 2000, "{bytes} bytes");
+    // Five bytes a pixel (not seven), beside the labels and the header.
+    let file = std::fs::read(&path).unwrap();
+    let header = u64::from_le_bytes(file[..8].try_into().unwrap()) as usize;
+    let labels = 4 * (3 + 1 + 7) * set.meta.count;
+    assert_eq!(file.len(), 8 + header + labels + 5 * set.depth_m.len());
 }
 
 #[test]
@@ -127,8 +129,9 @@ fn truncated_or_mislabelled_image_set_files_are_refused_naming_the_file() {
     let truncated = temp_path("truncated");
     std::fs::write(&truncated, &bytes[..bytes.len() - 10]).unwrap();
     let err = ImageSet::load(&truncated).unwrap_err().to_string();
+    // The last tensor in the file, the colour, is the one cut short.
     assert!(
-        err.contains("truncated.safetensors") && err.contains("qpos"),
+        err.contains("truncated.safetensors") && err.contains("'rgb'"),
         "{err}"
     );
     let tiny = temp_path("tiny");

@@ -215,15 +215,22 @@ pub const VISION_BUDGET_NS: u64 = 10_000_000;
 const COMMAND_LAG: &str = "command_lag";
 /// The command lag row's budget: its values over this are late steps.
 const COMMAND_ON_TIME_NS: u64 = PLANT_STEP_NS / 2;
-/// The plant's step (ns): the command lag's unit.
+/// The plant's default step (ns): the command lag's unit where no plant summary says
+/// otherwise.
 const PLANT_STEP_NS: u64 = 1_000_000;
-/// Commands answered within one step in at least this share of steps (issue 31).
-pub const COMMANDS_ON_TIME_TARGET: f64 = 0.999;
-/// A latency budget is met when at most this share of its samples is over it (its p99.9
-/// is within the budget).
-pub const BUDGET_MET_OVER_SHARE: f64 = 0.001;
-/// The plant's steps on time: at most this share of its deadlines missed.
-pub const PLANT_MISSED_SHARE: f64 = 0.001;
+/// The rules behind "met", in parts per thousand (counted in integers, so a figure exactly
+/// at its rule meets it): commands answered later than within one step in at most this
+/// share of steps (issue 31: 99.9% answered in time);
+pub const COMMANDS_LATE_PER_MILLE: u64 = 1;
+/// a latency budget's samples over it (its p99.9 within the budget);
+pub const BUDGET_OVER_PER_MILLE: u64 = 1;
+/// the plant's deadlines missed.
+pub const PLANT_MISSED_PER_MILLE: u64 = 1;
+
+/// Whether `part` of `whole` is at most `per_mille` thousandths of it.
+fn within_per_mille(part: u64, whole: u64, per_mille: u64) -> bool {
+    part.saturating_mul(1000) <= whole.saturating_mul(per_mille)
+}
 
 /// Metrics of one goal source only: a run of the other leaves them empty, and they are
 /// not reported.
@@ -261,7 +268,7 @@ pub fn latest_run(runs: &Path) -> anyhow::Result<PathBuf> {
         .with_context(|| format!("no run directory with an events.log in {}", runs.display()))
 }
 
-fn verdict(tag: &str, h: &Histogram<u64>, budget: Option<u64>) -> (u64, String) {
+fn verdict(tag: &str, h: &Histogram<u64>, budget: Option<u64>, step_ns: u64) -> (u64, String) {
     let Some(b) = budget else {
         return (0, String::new());
     };
@@ -269,7 +276,7 @@ fn verdict(tag: &str, h: &Histogram<u64>, budget: Option<u64>) -> (u64, String) 
         return (0, "no samples".into());
     }
     if tag == COMMAND_LAG {
-        return command_lag_verdict(h);
+        return command_lag_verdict(h, step_ns);
     }
     let over = h.count_between(b + 1, h.max().max(b + 1));
     let total = h.len();
@@ -316,10 +323,12 @@ impl CommandLag {
             } else {
                 h.count_between(half + 1, step_ns + half)
             },
+            // The top bucket's middle, not its upper edge: above a few hundred steps a
+            // bucket is wider than half a step.
             largest_steps: if steps == 0 {
                 0
             } else {
-                (h.max() + half) / step_ns
+                (h.median_equivalent(h.max()) + half) / step_ns
             },
         }
     }
@@ -332,8 +341,8 @@ impl CommandLag {
 
 /// The command lag's verdict: the steps whose applied command answered the newest state
 /// (within one step), and the late ones by how many steps. Returns the late steps.
-pub fn command_lag_verdict(h: &Histogram<u64>) -> (u64, String) {
-    let lag = CommandLag::of(h, PLANT_STEP_NS);
+pub fn command_lag_verdict(h: &Histogram<u64>, step_ns: u64) -> (u64, String) {
+    let lag = CommandLag::of(h, step_ns);
     let late = lag.steps - lag.on_time;
     let mut text = format!(
         "answered within one step in {:.3}% of steps ({} of {})",
@@ -370,7 +379,11 @@ pub fn budget_lines(
                 let budget_ms = r.budget_ns.unwrap_or(0) as f64 * 1e-6;
                 BudgetLine {
                     name: name.into(),
-                    met: Some(share <= BUDGET_MET_OVER_SHARE),
+                    met: Some(within_per_mille(
+                        r.over_budget,
+                        r.ns.count,
+                        BUDGET_OVER_PER_MILLE,
+                    )),
                     detail: format!(
                         "p99.9 {:.3} ms against {budget_ms} ms; {} of {} over ({})",
                         r.ns.p99_9 as f64 * 1e-6,
@@ -419,7 +432,7 @@ pub fn budget_lines(
         let share = missed as f64 / (steps + missed).max(1) as f64;
         BudgetLine {
             name: "plant steps on their 1 ms deadlines".into(),
-            met: Some(share <= PLANT_MISSED_SHARE),
+            met: Some(within_per_mille(missed, steps + missed, PLANT_MISSED_PER_MILLE)),
             detail: format!(
                 "{missed} of {} deadlines missed ({}, longest streak {streak}; a missed step is skipped, not caught up); {sim:.3} s simulated in {wall:.3} s of wall time ({:.3}x real time)",
                 steps + missed,
@@ -429,17 +442,18 @@ pub fn budget_lines(
         }
     });
     lines.push(match row("plant-sim", COMMAND_LAG) {
-        Some(r) => {
-            let on_time = 1.0 - r.over_budget as f64 / r.ns.count as f64;
-            BudgetLine {
-                name: format!(
-                    "commands answered within one plant step in at least {} of steps",
-                    pct(COMMANDS_ON_TIME_TARGET)
-                ),
-                met: Some(on_time >= COMMANDS_ON_TIME_TARGET),
-                detail: r.verdict.clone(),
-            }
-        }
+        Some(r) => BudgetLine {
+            name: format!(
+                "commands answered within one plant step in at least {}% of steps",
+                100.0 - COMMANDS_LATE_PER_MILLE as f64 / 10.0
+            ),
+            met: Some(within_per_mille(
+                r.over_budget,
+                r.ns.count,
+                COMMANDS_LATE_PER_MILLE,
+            )),
+            detail: r.verdict.clone(),
+        },
         None => BudgetLine {
             name: "commands answered within one plant step".into(),
             met: None,
@@ -484,6 +498,16 @@ fn read_plant_summaries(run_dir: &Path) -> anyhow::Result<Vec<crate::summaries::
 }
 
 pub fn run_report(run_dir: &Path) -> anyhow::Result<RunReport> {
+    let plant = read_plant_summaries(run_dir)?;
+    // The command lag's unit: the plant's step as its summary says (simulated time over
+    // steps), else the default 1 ms.
+    let step_ns = plant
+        .iter()
+        .find(|p| p.steps > 0)
+        .map_or(PLANT_STEP_NS, |p| {
+            (p.sim_time_s / p.steps as f64 * 1e9).round() as u64
+        })
+        .max(1);
     let mut rows = Vec::new();
     let mut plotted = Vec::new();
     for (process, file, tag, what, budget) in METRICS {
@@ -499,7 +523,7 @@ pub fn run_report(run_dir: &Path) -> anyhow::Result<RunReport> {
         if !found || (total.is_empty() && ONE_MODE_ONLY.contains(&tag)) {
             continue;
         }
-        let (over_budget, verdict) = verdict(tag, &total, budget);
+        let (over_budget, verdict) = verdict(tag, &total, budget, step_ns);
         if budget.is_some() && !total.is_empty() && tag != COMMAND_LAG {
             plotted.push((format!("{process}: {what}"), total.clone()));
         }
@@ -535,7 +559,6 @@ pub fn run_report(run_dir: &Path) -> anyhow::Result<RunReport> {
         counts
     };
     let observation = read_observation(run_dir)?;
-    let plant = read_plant_summaries(run_dir)?;
     let report = RunReport {
         run_dir: run_dir.to_path_buf(),
         budgets: budget_lines(&rows, &plant),
@@ -868,8 +891,8 @@ impl RunReport {
         }
         out.push_str(&format!(
             "\nA latency budget is met when at most {}% of its samples are over it (its p99.9 within it); the plant's steps when at most {}% of their deadlines are missed.\n",
-            100.0 * BUDGET_MET_OVER_SHARE,
-            100.0 * PLANT_MISSED_SHARE
+            BUDGET_OVER_PER_MILLE as f64 / 10.0,
+            PLANT_MISSED_PER_MILLE as f64 / 10.0
         ));
         out
     }

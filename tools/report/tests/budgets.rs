@@ -19,7 +19,7 @@ fn lag_histogram(on_time: u64, late_steps: &[(u64, u64)]) -> Histogram<u64> {
 
 fn row(process: &str, metric: &'static str, h: &Histogram<u64>, budget: u64) -> MetricRow {
     let (over_budget, verdict) = if metric == "command_lag" {
-        command_lag_verdict(h)
+        command_lag_verdict(h, 1_000_000)
     } else {
         let over = h.count_between(budget + 1, h.max().max(budget + 1));
         (over, format!("{over} over"))
@@ -47,14 +47,24 @@ fn plant(steps: u64, missed: u64) -> PlantSummary {
 
 #[test]
 fn the_command_lag_counts_late_commands_by_how_many_steps() {
-    let (late, text) = command_lag_verdict(&lag_histogram(9_990, &[(1, 7), (21, 3)]));
+    let (late, text) = command_lag_verdict(&lag_histogram(9_990, &[(1, 7), (21, 3)]), 1_000_000);
     assert_eq!(late, 10);
     assert!(text.contains("99.900% of steps (9990 of 10000)"), "{text}");
     assert!(
         text.contains("by 1 step 7, by more 3 (at most 21 steps)"),
         "{text}"
     );
-    let (late, text) = command_lag_verdict(&lag_histogram(500, &[]));
+    // A long stall: the largest lag is read from its bucket's middle, not its upper edge.
+    let (_, text) = command_lag_verdict(&lag_histogram(10, &[(600, 1)]), 1_000_000);
+    assert!(text.contains("at most 600 steps"), "{text}");
+    // A plant stepping every 2 ms: a 2 ms lag is one step.
+    let (late, text) = command_lag_verdict(&lag_histogram(10, &[(2, 4)]), 2_000_000);
+    assert_eq!(late, 4);
+    assert!(
+        text.contains("by 1 step 4, by more 0 (at most 1 steps)"),
+        "{text}"
+    );
+    let (late, text) = command_lag_verdict(&lag_histogram(500, &[]), 1_000_000);
     assert_eq!(late, 0);
     assert_eq!(
         text,
