@@ -9,6 +9,7 @@
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 
+use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
@@ -18,7 +19,9 @@ use shm_schema::messages::{
     CameraFrame, EMBEDDING_MAX, ImageEmbedding, embedding_flags, pixel_format,
 };
 use shm_schema::transfer::{SurvivedTransfers, TRANSFER_GIVE_UP_NS, TransferFaults};
-use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
+use shm_schema::{
+    Channel, ChannelError, Signal, StackNames, TransferError, open_channel, open_signal,
+};
 
 use crate::config::PerceptionConfig;
 use crate::encoder::{Encoder, EncoderData, encode};
@@ -126,6 +129,8 @@ impl PerceptionLink {
 pub struct PerceptionPorts {
     frames: Subscriber<ipc::Service, CameraFrame, ()>,
     embeddings: Publisher<ipc::Service, ImageEmbedding, ()>,
+    /// Tells the vision planner an embedding was published (its plan starts from it).
+    embedding_ready: Notifier<ipc::Service>,
 }
 
 impl PerceptionPorts {
@@ -134,6 +139,7 @@ impl PerceptionPorts {
             frames: open_channel::<CameraFrame>(node, names, Channel::CameraFrame)?.subscriber()?,
             embeddings: open_channel::<ImageEmbedding>(node, names, Channel::ImageEmbedding)?
                 .publisher()?,
+            embedding_ready: open_signal(node, names, Signal::EmbeddingReady)?.notifier()?,
         })
     }
 }
@@ -307,7 +313,14 @@ impl PerceptionLoop {
             .embeddings
             .send_copy(*e)
             .map_err(TransferError::send(Channel::ImageEmbedding));
-        self.faults.absorb(sent);
+        if self.faults.absorb(sent).is_some() {
+            let notified = self
+                .ports
+                .embedding_ready
+                .notify()
+                .map_err(TransferError::notify(Signal::EmbeddingReady));
+            self.faults.absorb(notified);
+        }
         link.embeddings.store(e.seq, Ordering::Relaxed);
         link.publishing.store(true, Ordering::Relaxed);
         let sample: Sample = [

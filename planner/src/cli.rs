@@ -28,6 +28,10 @@ pub struct Args {
     /// Plans per second, 0 for one per new measurement (overrides loop.rate_hz).
     #[arg(long)]
     pub rate_hz: Option<f64>,
+    /// What starts a plan: measurement (each published goal measurement on the rate's
+    /// grid) or clock (the loop's own clock at the rate) (overrides loop.trigger).
+    #[arg(long)]
+    pub trigger: Option<String>,
     /// iceoryx2 prefix of the stack's shared-memory files.
     #[arg(long, default_value = "vocam_")]
     pub prefix: String,
@@ -81,6 +85,9 @@ pub fn settings(args: &Args) -> anyhow::Result<PlannerConfig> {
     if let Some(toml::Value::Table(timing)) = table.get_mut("loop") {
         if let Some(rate) = args.rate_hz {
             timing.insert("rate_hz".into(), rate.into());
+        }
+        if let Some(trigger) = &args.trigger {
+            timing.insert("trigger".into(), trigger.clone().into());
         }
         if let Some(cpu) = args.cpu {
             timing.insert("cpu".into(), (cpu as i64).into());

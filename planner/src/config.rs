@@ -62,6 +62,8 @@ struct RawConfig {
     urdf: Option<PathBuf>,
     scene: Option<PathBuf>,
     goal_source: GoalSource,
+    #[serde(default)]
+    network_weights: NetworkWeights,
     #[serde(rename = "loop")]
     timing: LoopSettings,
     limits: Limits,
@@ -83,6 +85,8 @@ pub struct PlannerConfig {
     /// The plant's scene file, for the support surfaces (the table top, the floor).
     pub scene: PathBuf,
     pub goal_source: GoalSource,
+    /// How the network's weights are held in memory at inference.
+    pub network_weights: NetworkWeights,
     pub timing: LoopSettings,
     pub limits: Limits,
     pub workspace: Workspace,
@@ -165,11 +169,40 @@ impl JointLimitMargins {
     }
 }
 
+/// How the network's weights are held at inference (`network_weights`): the trained f32
+/// values, or rounded to bfloat16 (half the bytes to read per inference, the outputs
+/// moved by the rounding).
+#[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum NetworkWeights {
+    #[default]
+    F32,
+    Bf16,
+}
+
+/// What wakes the planner's loop (`[loop] trigger`).
+#[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum PlanTrigger {
+    /// The goal's measurements: the loop sleeps until the event service of its goal
+    /// channel (`target_ready`, or `image_embedding_ready` for vision) says one was
+    /// published, and plans on the first measurement at or after each multiple of the
+    /// period on the measurements' simulated clock (every one with `rate_hz = 0`), so a
+    /// plan starts as its measurement arrives.
+    #[default]
+    Measurement,
+    /// The loop's own wall clock at `rate_hz`: each plan from the newest measurement, which
+    /// waits for the next tick (up to a period).
+    Clock,
+}
+
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct LoopSettings {
     /// Plans per second; 0: one per new measurement.
     pub rate_hz: f64,
+    #[serde(default)]
+    pub trigger: PlanTrigger,
     pub cpu: Option<usize>,
     pub priority: i32,
     pub lock_memory: bool,
@@ -225,6 +258,13 @@ pub struct PoseSettings {
 }
 
 impl PlannerConfig {
+    /// Holds `net`'s weights as `network_weights` says.
+    pub fn hold_weights(&self, net: &mut crate::qpnet::QpNet) {
+        if self.network_weights == NetworkWeights::Bf16 {
+            net.use_bf16_weights();
+        }
+    }
+
     /// The turn from the cube's orientation to the flange's desired one (pose task).
     pub fn pose_offset(&self) -> nalgebra::Matrix3<f64> {
         robot_model::Pose::from_xyz_rpy([0.0; 3], self.pose.offset_rpy).rotation
@@ -265,6 +305,13 @@ impl PlannerConfig {
                 "loop.rate_hz",
                 t.rate_hz.to_string(),
                 "must be 0 (every measurement) or 1..1000",
+            ));
+        }
+        if t.trigger == PlanTrigger::Clock && t.rate_hz == 0.0 {
+            return Err(invalid(
+                "loop.trigger",
+                "clock".into(),
+                "a clock needs a rate: rate_hz > 0, or trigger = \"measurement\"",
             ));
         }
         if !(0..=99).contains(&t.priority) {
@@ -351,6 +398,7 @@ impl PlannerConfig {
                 .scene
                 .unwrap_or_else(|| PathBuf::from("assets/scene.toml")),
             goal_source: raw.goal_source,
+            network_weights: raw.network_weights,
             timing: raw.timing,
             limits: raw.limits,
             workspace: raw.workspace,

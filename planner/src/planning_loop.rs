@@ -19,11 +19,12 @@
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use nalgebra::Matrix3;
-use realtime::clock::{PollBackoff, monotonic_ns, sleep_ns};
+use realtime::clock::{PollBackoff, monotonic_ns, wait_readable_until};
 use realtime::metrics::NO_VALUE;
 use realtime::setup::RealtimeGrants;
 use realtime::{LoopClock, MissedDeadlines};
@@ -34,9 +35,11 @@ use shm_schema::messages::{
 use shm_schema::transfer::{
     SurvivedTransfers, TRANSFER_GIVE_UP_NS, TransferFaults, receive_newest,
 };
-use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
+use shm_schema::{
+    Channel, ChannelError, Signal, StackNames, TransferError, open_channel, open_signal,
+};
 
-use crate::config::{GoalSource, PlannerConfig};
+use crate::config::{GoalSource, PlanTrigger, PlannerConfig};
 use crate::goal::{Goal, TaskKind};
 use crate::input::{NoGoal, goal_from};
 use crate::mpc::{MpcStep, Refusal};
@@ -64,6 +67,38 @@ pub const PLANNER_METRICS: [&str; 6] = [
 /// the controller's patience for the plan, so a missing perception never times the
 /// controller out).
 pub const LOCKSTEP_EMBEDDING_PATIENCE_NS: u64 = 500_000_000;
+
+/// The measurement trigger's longest sleep without a notification: passes go on (the
+/// heartbeat counts them, the stop flag is read) when measurements stop.
+pub const GOAL_WAIT_NS: u64 = 10_000_000;
+/// With a foreign clock the measurements come through the link's tunnel, which does not
+/// notify: the measurement trigger looks this often.
+pub const FOREIGN_GOAL_POLL_NS: u64 = 1_000_000;
+
+/// A grid of multiples of a period on a simulated clock, from time 0: [`SimTimeGrid::due`]
+/// says yes to the first time at or after each multiple. A time earlier than the last one
+/// seen (a restarted plant) starts the grid afresh.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SimTimeGrid {
+    next_ns: u64,
+    last_ns: u64,
+}
+
+impl SimTimeGrid {
+    /// Whether `sim_ns` is the first time at or after the grid's next point (which then
+    /// moves past it).
+    pub fn due(&mut self, sim_ns: u64, period_ns: u64) -> bool {
+        if sim_ns < self.last_ns {
+            self.next_ns = 0;
+        }
+        self.last_ns = sim_ns;
+        if sim_ns < self.next_ns {
+            return false;
+        }
+        self.next_ns = (sim_ns / period_ns.max(1) + 1) * period_ns.max(1);
+        true
+    }
+}
 
 /// One timing sample: a value per [`PLANNER_METRICS`] entry.
 pub type Sample = [u64; PLANNER_METRICS.len()];
@@ -216,6 +251,11 @@ pub struct PlannerPorts {
     embeddings: Option<Subscriber<ipc::Service, ImageEmbedding, ()>>,
     plans: Publisher<ipc::Service, Plan, ()>,
     refusals: Publisher<ipc::Service, PlanRefusal, ()>,
+    /// The event service of the goal's channel (`target_ready`, or `image_embedding_ready`
+    /// for vision) that the measurement trigger sleeps on; dropped by the other triggers,
+    /// which do not read it.
+    goal_ready: Option<Listener<ipc::Service>>,
+    goal_signal: Signal,
 }
 
 impl PlannerPorts {
@@ -230,7 +270,16 @@ impl PlannerPorts {
         names: &StackNames,
         source: GoalSource,
     ) -> Result<Self, ChannelError> {
+        let goal_channel = match source {
+            GoalSource::Vision => Channel::ImageEmbedding,
+            GoalSource::MotionCapture => Channel::Target,
+        };
+        let goal_signal = goal_channel
+            .ready_signal()
+            .expect("goal channels have an event service");
         Ok(Self {
+            goal_ready: Some(open_signal(node, names, goal_signal)?.listener()?),
+            goal_signal,
             embeddings: match source {
                 GoalSource::Vision => Some(
                     open_channel::<ImageEmbedding>(node, names, Channel::ImageEmbedding)?
@@ -277,8 +326,14 @@ pub struct PlanningLoop {
     judged_seq: Option<u64>,
     accepted: Option<ImageEmbedding>,
     last_target_seq: Option<u64>,
-    /// Lockstep with a rate: the simulated time of the next planning state.
-    next_sim_ns: u64,
+    /// Lockstep with a rate: the grid of planning states' simulated times.
+    state_grid: SimTimeGrid,
+    /// The measurement trigger with a rate: the grid of planned measurements' simulated
+    /// times.
+    goal_grid: SimTimeGrid,
+    /// How long the measurement trigger sleeps at most for a notification (then a pass
+    /// looks anyway).
+    goal_wait_ns: u64,
     /// Lockstep vision: the plant's camera period, and since when (wall clock) a due plan
     /// waits for the embedding of the newest frame (see [`PlanningLoop::with_camera_period`]).
     camera_period_ns: Option<u64>,
@@ -296,8 +351,17 @@ pub struct PlanningLoop {
 impl PlanningLoop {
     /// The loop for `config` (its task, pose offset, limits, rate); `lockstep` plans on the
     /// simulated clock of a lockstep plant instead of the wall clock.
-    pub fn new(step: MpcStep, ports: PlannerPorts, config: &PlannerConfig, lockstep: bool) -> Self {
+    pub fn new(
+        step: MpcStep,
+        mut ports: PlannerPorts,
+        config: &PlannerConfig,
+        lockstep: bool,
+    ) -> Self {
         let period_ns = config.period_ns();
+        let on_clock = config.timing.trigger == PlanTrigger::Clock && period_ns.is_some();
+        if lockstep || on_clock {
+            ports.goal_ready = None;
+        }
         Self {
             step,
             ports,
@@ -310,7 +374,9 @@ impl PlanningLoop {
             lockstep,
             foreign_clock: false,
             state_arrived_ns: 0,
-            clock: period_ns.filter(|_| !lockstep).map(LoopClock::new),
+            clock: period_ns
+                .filter(|_| on_clock && !lockstep)
+                .map(LoopClock::new),
             state: None,
             target: None,
             obstacles: None,
@@ -319,7 +385,9 @@ impl PlanningLoop {
             judged_seq: None,
             accepted: None,
             last_target_seq: None,
-            next_sim_ns: 0,
+            state_grid: SimTimeGrid::default(),
+            goal_grid: SimTimeGrid::default(),
+            goal_wait_ns: GOAL_WAIT_NS,
             camera_period_ns: None,
             awaiting_embedding_since: None,
             timed_out_at_seq: None,
@@ -339,6 +407,9 @@ impl PlanningLoop {
     /// (`watchdog.max_plan_age_ms`, on the plant's clock), which covers both ways.
     pub fn with_foreign_clock(mut self) -> Self {
         self.foreign_clock = true;
+        // The link's tunnel publishes the measurements here without notifying: the
+        // measurement trigger then looks every millisecond.
+        self.goal_wait_ns = FOREIGN_GOAL_POLL_NS;
         self
     }
 
@@ -402,13 +473,18 @@ impl PlanningLoop {
             .map_or_else(MissedDeadlines::default, LoopClock::missed)
     }
 
-    /// One pass of the loop: waits for the trigger (the rate's deadline), or polls once
-    /// for it (a new measurement, or in lockstep the simulated clock passing the next
-    /// planning instant; 20 us of sleep if it is not due). On a trigger: plans from the
-    /// newest inputs and publishes the plan if it passed its checks within the budget;
-    /// every trigger without a plan is counted by its reason. A failed transfer is counted
-    /// and the pass goes on with the data it had; an error only when transfers have failed
-    /// in every pass for [`TRANSFER_GIVE_UP_NS`].
+    /// One pass of the loop: waits for the trigger, or looks once for it.
+    /// - The clock trigger waits for its rate's deadline.
+    /// - The measurement trigger takes the goal channel's notifications, then the newest
+    ///   inputs: a new measurement on the rate's grid of simulated time is due; if none is,
+    ///   it sleeps until the next notification (at most [`GOAL_WAIT_NS`]).
+    /// - In lockstep it looks for the simulated clock passing the next planning instant
+    ///   (or a new measurement without a rate), pausing between looks.
+    ///
+    /// On a trigger: plans from the newest inputs and publishes the plan if it passed its
+    /// checks within the budget; every trigger without a plan is counted by its reason. A
+    /// failed transfer is counted and the pass goes on with the data it had; an error only
+    /// when transfers have failed in every pass for [`TRANSFER_GIVE_UP_NS`].
     pub fn step(&mut self, link: &PlannerLink) -> Result<(), TransferError> {
         link.passes.fetch_add(1, Ordering::Relaxed);
         let triggered = if let Some(clock) = &mut self.clock {
@@ -416,31 +492,37 @@ impl PlanningLoop {
             link.missed.store(clock.missed().total, Ordering::Relaxed);
             self.receive();
             true
+        } else if self.ports.goal_ready.is_some() {
+            // Notifications first, then the channels: one that comes after the take is
+            // still pending at the sleep below, so no measurement waits for the timeout.
+            self.take_goal_notifications();
+            self.receive();
+            let due = self.measurement_due();
+            if !due && let Some(listener) = &self.ports.goal_ready {
+                // SAFETY: the descriptor is the listener's, which outlives this wait.
+                let fd = unsafe { listener.file_descriptor().native_handle() };
+                wait_readable_until(fd, monotonic_ns() + self.goal_wait_ns);
+            }
+            due
         } else {
             self.receive();
             let due = match (self.period_ns, self.lockstep) {
                 // The grid of multiples of the period, from simulated time 0: the states a
                 // lockstep controller waits at for their plans.
-                (Some(p), true) => self.state.is_some_and(|s| {
-                    if s.sim_time_ns >= self.next_sim_ns {
-                        self.next_sim_ns = (s.sim_time_ns / p + 1) * p;
-                        true
-                    } else {
-                        false
-                    }
-                }),
+                (Some(p), true) => {
+                    let grid = &mut self.state_grid;
+                    self.state.is_some_and(|s| grid.due(s.sim_time_ns, p))
+                }
                 _ => self
-                    .newest_goal_seq()
-                    .is_some_and(|seq| Some(seq) != self.last_target_seq),
+                    .newest_goal()
+                    .is_some_and(|(seq, _)| Some(seq) != self.last_target_seq),
             };
             let due = self.plan_now(due, link);
             if due {
                 self.backoff.reset();
-            } else if self.lockstep {
+            } else {
                 // Planning states are rare (one per period): no need to wake every 20 us.
                 self.backoff.pause();
-            } else {
-                sleep_ns(20_000);
             }
             due
         };
@@ -485,7 +567,7 @@ impl PlanningLoop {
         let Some(s) = self.state else {
             return Some(NO_STATE);
         };
-        let Some(goal_seq) = self.newest_goal_seq() else {
+        let Some((goal_seq, _)) = self.newest_goal() else {
             return Some(NO_GOAL);
         };
         self.last_target_seq = Some(goal_seq);
@@ -573,12 +655,39 @@ impl PlanningLoop {
         None
     }
 
-    /// The sequence number of the newest goal measurement (the target, or in vision mode
-    /// the embedding): a new one triggers a plan when the planner has no rate.
-    fn newest_goal_seq(&self) -> Option<u64> {
+    /// The sequence number and simulated time of the newest goal measurement (the target,
+    /// or in vision mode the embedding and its camera frame's time).
+    fn newest_goal(&self) -> Option<(u64, u64)> {
         match &self.ports.embeddings {
-            Some(_) => self.embedding.map(|e| e.seq),
-            None => self.target.map(|t| t.seq),
+            Some(_) => self.embedding.map(|e| (e.seq, e.frame_sim_time_ns)),
+            None => self.target.map(|t| (t.seq, t.sim_time_ns)),
+        }
+    }
+
+    /// The measurement trigger: whether the newest goal measurement is new and, with a
+    /// rate, the first at or after the next multiple of the period on its simulated clock.
+    fn measurement_due(&mut self) -> bool {
+        let Some((seq, sim_ns)) = self.newest_goal() else {
+            return false;
+        };
+        if Some(seq) == self.last_target_seq {
+            return false;
+        }
+        // Off the grid it stays off: a later pass asks again and gets the same answer.
+        self.period_ns.is_none_or(|p| self.goal_grid.due(sim_ns, p))
+    }
+
+    /// Takes the goal channel's pending notifications without waiting (what they say is
+    /// read from the channels).
+    fn take_goal_notifications(&mut self) {
+        if let Some(listener) = &self.ports.goal_ready {
+            match listener.try_wait(|_| {}) {
+                Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+                Err(e) => {
+                    let failed = Err(TransferError::wait(self.ports.goal_signal)(e));
+                    self.faults.absorb::<()>(failed);
+                }
+            }
         }
     }
 

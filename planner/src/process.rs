@@ -137,7 +137,8 @@ pub fn load_step(config: &PlannerConfig) -> Result<MpcStep, PlannerProcessError>
         }
     })?;
     let spec = config.qp_spec(&robot)?;
-    let net = QpNet::load_any_task(&config.model, &spec)?;
+    let mut net = QpNet::load_any_task(&config.model, &spec)?;
+    config.hold_weights(&mut net);
     if net.task() != config.task {
         return Err(PlannerProcessError::WrongTask {
             path: config.model.clone(),

@@ -161,28 +161,112 @@ pub struct QpNet {
     target_mean: Vec<f32>,
     target_std: Vec<f32>,
     buffers: [Vec<f32>; 2],
+    /// The layers run in the kernel compiled for AVX2 (chosen at load where the CPU has
+    /// it): the same operations in the same order as the baseline x86-64 one, 8 lanes wide
+    /// instead of 4, so both give the same bits (no fused multiply-add is formed).
+    avx2: bool,
+    /// The weights rounded to bfloat16, run instead of the f32 ones when present (the
+    /// planner's `network_weights = "bf16"`: half the bytes to read).
+    bf16: Option<Vec<Vec<u16>>>,
 }
 
 /// Dot product in eight independent lanes, so the compiler can vectorise it (a single
-/// running sum forces one addition after another).
-fn dot(w: &[f32], x: &[f32]) -> f32 {
+/// running sum forces one addition after another); `value` reads a weight (an f32 as it
+/// is, a bfloat16 widened).
+#[inline(always)]
+fn dot<W: Copy>(w: &[W], x: &[f32], value: impl Fn(W) -> f32) -> f32 {
     let mut lanes = [0.0f32; 8];
     let (wc, wr) = w.split_at(w.len() / 8 * 8);
     let (xc, xr) = x[..w.len()].split_at(wc.len());
     for (wk, xk) in wc.chunks_exact(8).zip(xc.chunks_exact(8)) {
         for l in 0..8 {
-            lanes[l] += wk[l] * xk[l];
+            lanes[l] += value(wk[l]) * xk[l];
         }
     }
     let mut sum: f32 = lanes.iter().sum();
     for (a, b) in wr.iter().zip(xr) {
-        sum += a * b;
+        sum += value(*a) * b;
     }
     sum
 }
 
+#[inline(always)]
 fn silu(x: f32) -> f32 {
     x / (1.0 + (-x).exp())
+}
+
+/// A bfloat16's value (the upper half of an f32's bits).
+#[inline(always)]
+fn bf16_value(w: u16) -> f32 {
+    f32::from_bits(u32::from(w) << 16)
+}
+
+/// `x` rounded to the nearest bfloat16 (ties to even).
+fn to_bf16(x: f32) -> u16 {
+    let bits = x.to_bits();
+    let rounded = bits.wrapping_add(0x7fff + ((bits >> 16) & 1));
+    (rounded >> 16) as u16
+}
+
+/// The layers on `a` (the normalised input), leaving the output in `a`; `b` is scratch.
+/// `weights(k)` are layer k's weights, read by `value`.
+#[inline(always)]
+fn run_layers<'w, W: Copy + 'w>(
+    layers: &[Dense],
+    weights: impl Fn(usize) -> &'w [W],
+    value: impl Fn(W) -> f32 + Copy,
+    a: &mut Vec<f32>,
+    b: &mut Vec<f32>,
+) {
+    let last = layers.len() - 1;
+    for (i, layer) in layers.iter().enumerate() {
+        let w = weights(i);
+        b.clear();
+        for r in 0..layer.rows {
+            let row = &w[r * layer.cols..(r + 1) * layer.cols];
+            let sum = layer.bias[r] + dot(row, a, value);
+            b.push(if i < last { silu(sum) } else { sum });
+        }
+        std::mem::swap(a, b);
+    }
+}
+
+/// The layers with their f32 weights.
+#[inline(always)]
+fn run_f32(layers: &[Dense], a: &mut Vec<f32>, b: &mut Vec<f32>) {
+    run_layers(layers, |k| &layers[k].weight[..], |w: f32| w, a, b)
+}
+
+/// The layers with bfloat16 weights.
+#[inline(always)]
+fn run_bf16(layers: &[Dense], weights: &[Vec<u16>], a: &mut Vec<f32>, b: &mut Vec<f32>) {
+    run_layers(layers, |k| &weights[k][..], bf16_value, a, b)
+}
+
+/// [`run_f32`] compiled for AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn run_f32_avx2(layers: &[Dense], a: &mut Vec<f32>, b: &mut Vec<f32>) {
+    run_f32(layers, a, b)
+}
+
+/// [`run_bf16`] compiled for AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn run_bf16_avx2(layers: &[Dense], weights: &[Vec<u16>], a: &mut Vec<f32>, b: &mut Vec<f32>) {
+    run_bf16(layers, weights, a, b)
+}
+
+/// Whether this CPU runs the AVX2 kernel.
+fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 impl QpNet {
@@ -198,7 +282,54 @@ impl QpNet {
             target_mean: norm.target_mean,
             target_std: norm.target_std,
             buffers: [Vec::with_capacity(width), Vec::with_capacity(width)],
+            avx2: has_avx2(),
+            bf16: None,
         }
+    }
+
+    /// The kernel the layers run in: "AVX2" or "baseline x86-64".
+    pub fn kernel_name(&self) -> &'static str {
+        if self.avx2 { "AVX2" } else { "baseline x86-64" }
+    }
+
+    /// Runs the baseline kernel even where the CPU has AVX2 (`vocam bench qpnet` compares
+    /// the two; both give the same bits).
+    pub fn use_baseline_kernel(&mut self) {
+        self.avx2 = false;
+    }
+
+    /// Runs with the weights rounded to bfloat16 from now on (`vocam bench qpnet`
+    /// measures its speed and how far its outputs move).
+    pub fn use_bf16_weights(&mut self) {
+        self.bf16 = Some(
+            self.layers
+                .iter()
+                .map(|l| l.weight.iter().map(|w| to_bf16(*w)).collect())
+                .collect(),
+        );
+    }
+
+    /// Reads one value from every cache line of the weights, so that the next inference
+    /// finds them in the cache (`vocam bench qpnet`'s "warmed" case: the planner warming
+    /// them 5 ms before a plan at 50 Hz made no difference live; BENCHMARKS.md).
+    /// Allocation-free.
+    pub fn warm(&self) {
+        const PER_LINE: usize = 64 / std::mem::size_of::<f32>();
+        let mut sum = 0.0f32;
+        for (k, layer) in self.layers.iter().enumerate() {
+            match &self.bf16 {
+                Some(w) => {
+                    sum += w[k]
+                        .iter()
+                        .step_by(2 * PER_LINE)
+                        .map(|x| bf16_value(*x))
+                        .sum::<f32>()
+                }
+                None => sum += layer.weight.iter().step_by(PER_LINE).sum::<f32>(),
+            }
+            sum += layer.bias.iter().step_by(PER_LINE).sum::<f32>();
+        }
+        std::hint::black_box(sum);
     }
 
     /// The layers (batch norms folded).
@@ -254,15 +385,19 @@ impl QpNet {
                 .enumerate()
                 .map(|(k, x)| (*x as f32 - self.input_mean[k]) / self.input_std[k]),
         );
-        let last = self.layers.len() - 1;
-        for (i, layer) in self.layers.iter().enumerate() {
-            b.clear();
-            for r in 0..layer.rows {
-                let row = &layer.weight[r * layer.cols..(r + 1) * layer.cols];
-                let sum = layer.bias[r] + dot(row, a);
-                b.push(if i < last { silu(sum) } else { sum });
+        let layers = &self.layers;
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2 {
+            // SAFETY: `avx2` is only set where the CPU has AVX2 (`has_avx2`).
+            match &self.bf16 {
+                Some(weights) => unsafe { run_bf16_avx2(layers, weights, a, b) },
+                None => unsafe { run_f32_avx2(layers, a, b) },
             }
-            std::mem::swap(a, b);
+            return;
+        }
+        match &self.bf16 {
+            Some(weights) => run_bf16(layers, weights, a, b),
+            None => run_f32(layers, a, b),
         }
     }
 
@@ -455,6 +590,8 @@ impl QpNet {
             target_std: read("norm.target_std", &[meta.output_width])?,
             layers,
             buffers: [Vec::with_capacity(width), Vec::with_capacity(width)],
+            avx2: has_avx2(),
+            bf16: None,
             meta,
         })
     }

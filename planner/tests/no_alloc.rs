@@ -5,6 +5,10 @@
 //! lean over the table, so the coupled QP is solved), the plan and its checks, the
 //! publication and the timing sample.
 //!
+//! The targets are announced as the plant announces them (an event after each), and every
+//! tenth step comes without a new target, so the measurement trigger's sleep on its event
+//! is counted too.
+//!
 //! iceoryx2 0.10 allocates one small handle per loaned message (measured apart in
 //! plant-sim's allocation test); so the allocations counted here must be exactly the
 //! messages sent: the test's states and targets and the loop's plans. The budget and the
@@ -16,7 +20,7 @@ use planner::process::load_step;
 use realtime::alloc_count::{CountingAllocator, allocations};
 use realtime::clock::monotonic_ns;
 use shm_schema::messages::{Plan, RobotState, TargetMeasurement};
-use shm_schema::{Channel, StackNames, open_channel};
+use shm_schema::{Channel, Signal, StackNames, open_channel, open_signal};
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
@@ -47,6 +51,10 @@ fn three_hundred_planning_steps_allocate_nothing() {
     let plan_sub = open_channel::<Plan>(&node, &names, Channel::Plan)
         .unwrap()
         .subscriber()
+        .unwrap();
+    let target_ready = open_signal(&node, &names, Signal::TargetReady)
+        .unwrap()
+        .notifier()
         .unwrap();
     let (link, PlannerReceivers { samples, .. }) = PlannerLink::new();
     let ports = PlannerPorts::open(&node, &names).unwrap();
@@ -91,7 +99,12 @@ fn three_hundred_planning_steps_allocate_nothing() {
         ];
         target.publish_time_ns = monotonic_ns();
         target_pub.send_copy(target).unwrap();
+        target_ready.notify().unwrap();
         planning.step(&link).unwrap();
+        if k.is_multiple_of(10) {
+            // Nothing new: the trigger sleeps on its event (until its timeout).
+            planning.step(&link).unwrap();
+        }
         while plan_sub.receive().unwrap().is_some() {
             plans_seen += 1;
         }

@@ -168,6 +168,8 @@ pub struct PhysicsPorts {
     frames: Option<CameraPublisher>,
     /// Tells the controller a state was published (its cycle starts from it).
     state_ready: Notifier<ipc::Service>,
+    /// Tells the planner a target measurement was published (its plan starts from it).
+    target_ready: Notifier<ipc::Service>,
 }
 
 impl PhysicsPorts {
@@ -189,6 +191,7 @@ impl PhysicsPorts {
                 None
             },
             state_ready: open_signal(node, names, Signal::StateReady)?.notifier()?,
+            target_ready: open_signal(node, names, Signal::TargetReady)?.notifier()?,
         })
     }
 }
@@ -464,19 +467,24 @@ impl<'m> PhysicsLoop<'m> {
     fn sense_and_publish(&mut self, link: &LoopLink) {
         let sim_ns = self.plant.state().sim_time_ns;
         let (position, orientation) = self.plant.target_pose();
-        let (target, count, faults) = (
+        let (target, target_ready, count, faults) = (
             &self.ports.target,
+            &self.ports.target_ready,
             &mut self.mocap_measurements,
             &mut self.faults,
         );
         self.mocap.on_step(sim_ns, position, orientation, |m| {
             let mut m = *m;
             m.publish_time_ns = monotonic_ns();
-            faults.absorb(
-                target
-                    .send_copy(m)
-                    .map_err(TransferError::send(Channel::Target)),
-            );
+            let sent = target
+                .send_copy(m)
+                .map_err(TransferError::send(Channel::Target));
+            if faults.absorb(sent).is_some() {
+                let notified = target_ready
+                    .notify()
+                    .map_err(TransferError::notify(Signal::TargetReady));
+                faults.absorb(notified);
+            }
             *count += 1;
         });
         if self.settings.camera && sim_ns >= self.next_frame_ns {

@@ -20,7 +20,7 @@ use realtime::clock::{PollBackoff, monotonic_ns, wait_readable_until};
 use realtime::metrics::NO_VALUE;
 use realtime::setup::RealtimeGrants;
 use realtime::{LoopClock, MissedDeadlines};
-use shm_schema::messages::{Plan, PlanRefusal, RobotState, TorqueCommand, command_mode};
+use shm_schema::messages::{Plan, PlanRefusal, RobotState, TorqueCommand, command_mode, source};
 use shm_schema::transfer::{
     SurvivedTransfers, TRANSFER_GIVE_UP_NS, TransferFaults, receive_newest,
 };
@@ -31,7 +31,7 @@ use shm_schema::{
 use crate::controller::{Controller, ControllerEvent};
 
 /// The controller's timing metrics (ns), in the order of a sample.
-pub const CONTROLLER_METRICS: [&str; 6] = [
+pub const CONTROLLER_METRICS: [&str; 8] = [
     // How late after its deadline a cycle started (a state-triggered cycle: after the
     // state's publication).
     "wake_latency",
@@ -47,6 +47,11 @@ pub const CONTROLLER_METRICS: [&str; 6] = [
     // frame's publication, on this host's clock) to the cycle that first takes it:
     // measurement-to-plan as the arm sees it, a link to another domain included.
     "measurement_to_controller",
+    // Motion capture: from the target measurement a plan came from to the first torque
+    // command that follows that plan, as it is sent (sensor to torque).
+    "sensor_to_torque",
+    // Vision: the same from the camera frame's publication (camera to torque).
+    "camera_to_torque",
 ];
 const WAKE: usize = 0;
 const PERIOD: usize = 1;
@@ -54,6 +59,8 @@ const COMPUTE: usize = 2;
 const STATE_AGE: usize = 3;
 const PLAN_AGE: usize = 4;
 const MEASUREMENT_TO_CONTROLLER: usize = 5;
+const SENSOR_TO_TORQUE: usize = 6;
+const CAMERA_TO_TORQUE: usize = 7;
 /// One timing sample: a value per [`CONTROLLER_METRICS`] entry, [`NO_VALUE`] where none.
 pub type Sample = [u64; CONTROLLER_METRICS.len()];
 
@@ -185,6 +192,9 @@ pub struct ControlLoop {
     last_started_ns: Option<u64>,
     fallback_ns: u64,
     state_misses: MissedDeadlines,
+    /// The plan the latest command followed (0: none), so only a plan's first command is
+    /// measured.
+    last_followed_plan_seq: u64,
     faults: TransferFaults,
 }
 
@@ -204,6 +214,7 @@ impl ControlLoop {
             last_started_ns: None,
             fallback_ns: (period_ns as f64 * STATE_FALLBACK_PERIODS) as u64,
             state_misses: MissedDeadlines::default(),
+            last_followed_plan_seq: 0,
             faults: TransferFaults::new(TRANSFER_GIVE_UP_NS),
         }
     }
@@ -342,6 +353,18 @@ impl ControlLoop {
         if let Some(command) = command {
             let mut command = *command;
             command.publish_time_ns = monotonic_ns();
+            // The first command that follows a plan: its measurement's way to the torque.
+            if command.plan_seq != 0 && command.plan_seq != self.last_followed_plan_seq {
+                self.last_followed_plan_seq = command.plan_seq;
+                let metric = match self.controller.plan().map(|p| p.source) {
+                    Some(source::VISION) => CAMERA_TO_TORQUE,
+                    _ => SENSOR_TO_TORQUE,
+                };
+                sample[metric] = command
+                    .publish_time_ns
+                    .saturating_sub(command.plan_measurement_time_ns)
+                    .max(1);
+            }
             let sent = self
                 .ports
                 .commands

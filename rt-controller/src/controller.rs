@@ -506,6 +506,11 @@ impl Controller {
         }
     }
 
+    /// The plan being tracked or held to, if any.
+    pub fn plan(&self) -> Option<&Plan> {
+        self.plan.as_ref()
+    }
+
     pub fn mode(&self) -> Mode {
         self.mode
     }
@@ -825,10 +830,14 @@ impl Controller {
         self.counters.saturated_commands += u64::from(saturated_joints != 0);
         self.tau_prev = Some(tau);
         self.counters.commands += 1;
+        // The plan this torque follows: only while tracking (the hold's torque follows none).
+        let followed = self.plan.as_ref().filter(|_| self.mode == Mode::Track);
         self.command = TorqueCommand {
             seq: self.counters.commands,
             state_seq: state.seq,
             publish_time_ns,
+            plan_seq: followed.map_or(0, |p| p.seq),
+            plan_measurement_time_ns: followed.map_or(0, |p| p.measurement_time_ns),
             tau,
             mode: self.mode.command_mode(),
             saturated_joints,

@@ -173,19 +173,29 @@ fn a_plan_that_runs_out_ends_in_a_blended_hold_and_a_fresh_plan_is_tracked_at_on
     let mut modes = Vec::new();
     let mut blending = Vec::new();
     let mut taus: Vec<[f64; JOINTS]> = Vec::new();
+    let mut followed = Vec::new();
     for k in 0..1500u64 {
-        // The plan arrives once; a second one at cycle 1200.
+        // The plan arrives once; a second one at cycle 1200, each from its own measurement.
         let fresh = if k == 1200 {
-            Some(plan_from(plant.state(), 2, 0.05, 16, swing))
+            let mut p = plan_from(plant.state(), 2, 0.05, 16, swing);
+            p.measurement_time_ns = 2_000;
+            Some(p)
         } else {
             None
         };
-        let offered = if k == 0 { Some(plan) } else { fresh };
+        let mut first = plan;
+        first.measurement_time_ns = 1_000;
+        let offered = if k == 0 { Some(first) } else { fresh };
         let command = cycle(&mut controller, &mut plant, offered.as_ref(), &mut events).unwrap();
         modes.push(controller.mode());
         blending.push(controller.blending());
         taus.push(command.tau);
+        followed.push((command.plan_seq, command.plan_measurement_time_ns));
     }
+    // Each command names the plan it followed and its measurement; a hold follows none.
+    assert!(followed[..=750].iter().all(|f| *f == (1, 1_000)));
+    assert!(followed[751..1200].iter().all(|f| *f == (0, 0)));
+    assert!(followed[1200..].iter().all(|f| *f == (2, 2_000)));
     // Track while the plan lasts (states 0..=750 are within its 0.75 s), then hold.
     assert!(modes[..=750].iter().all(|m| *m == Mode::Track));
     assert!(modes[751..1200].iter().all(|m| *m == Mode::Hold));

@@ -58,6 +58,8 @@ fn ten_thousand_controller_cycles_allocate_nothing() {
     let mut control = ControlLoop::new(w.controller(), ports, 200_000, Trigger::Clock);
 
     let sent = Cell::new(0u64);
+    let (last_followed, first_commands, sensor_samples) =
+        (Cell::new(0u64), Cell::new(0u64), Cell::new(0u64));
     let modes_seen = Cell::new([false; 3]);
     let tracked_after_stale = Cell::new(false);
     let mut plans_made = 0u64;
@@ -85,8 +87,19 @@ fn ten_thousand_controller_cycles_allocate_nothing() {
             command = Some(*c.payload());
             sent.set(sent.get() + 1);
         }
+        // A plan's first command: the loop measures its way from the measurement once.
+        if let Some(c) = command.filter(|c| c.plan_seq != 0 && c.plan_seq != last_followed.get()) {
+            last_followed.set(c.plan_seq);
+            first_commands.set(first_commands.get() + 1);
+        }
         plant.step(command.as_ref(), &mut |_| {});
-        while samples.try_recv().is_ok() {}
+        while let Ok(sample) = samples.try_recv() {
+            let sensor_to_torque = sample[6];
+            if sensor_to_torque != realtime::metrics::NO_VALUE {
+                assert_eq!(sample[7], realtime::metrics::NO_VALUE, "motion capture");
+                sensor_samples.set(sensor_samples.get() + 1);
+            }
+        }
         while messages.try_recv().is_ok() {}
         let mut seen = modes_seen.get();
         seen[control.controller().mode().command_mode() as usize] = true;
@@ -110,6 +123,16 @@ fn ten_thousand_controller_cycles_allocate_nothing() {
         modes_seen.get()
     );
     assert_eq!(control.controller().counters().rejected_plans, 1);
+    assert_eq!(
+        rt_controller::control_loop::CONTROLLER_METRICS[6..],
+        ["sensor_to_torque", "camera_to_torque"]
+    );
+    assert!(first_commands.get() > 100, "{}", first_commands.get());
+    assert_eq!(
+        sensor_samples.get(),
+        first_commands.get(),
+        "one sensor-to-torque sample per plan followed, at its first command"
+    );
     assert!(
         tracked_after_stale.get(),
         "tracking again after the stale state"

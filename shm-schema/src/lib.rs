@@ -26,7 +26,7 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use iceoryx2::service::service_name::ServiceNameError;
 
 /// Version of the message layouts in [`messages`]; bump it with every layout change.
-pub const SCHEMA_VERSION: &str = "3";
+pub const SCHEMA_VERSION: &str = "4";
 /// Service attribute holding [`SCHEMA_VERSION`].
 pub const SCHEMA_VERSION_KEY: &str = "vocam.schema_version";
 
@@ -72,6 +72,17 @@ impl Channel {
         }
     }
 
+    /// The event service notified after each message published on this channel, for the
+    /// channels a loop wakes on.
+    pub fn ready_signal(self) -> Option<Signal> {
+        match self {
+            Channel::RobotState => Some(Signal::StateReady),
+            Channel::Target => Some(Signal::TargetReady),
+            Channel::ImageEmbedding => Some(Signal::EmbeddingReady),
+            _ => None,
+        }
+    }
+
     /// Heartbeats come from every process, so that channel has room for many publishers and
     /// keeps one message per publisher; the others have one publisher and keep only the
     /// latest value.
@@ -109,6 +120,10 @@ impl Channel {
 pub enum Signal {
     /// The plant published a robot state (the controller's cycle starts from it).
     StateReady,
+    /// A motion-capture target measurement was published (the planner wakes on it).
+    TargetReady,
+    /// Perception published an image embedding (the vision planner wakes on it).
+    EmbeddingReady,
 }
 
 impl Signal {
@@ -116,6 +131,8 @@ impl Signal {
     pub fn leaf(self) -> &'static str {
         match self {
             Signal::StateReady => "robot_state_ready",
+            Signal::TargetReady => "target_ready",
+            Signal::EmbeddingReady => "image_embedding_ready",
         }
     }
 }

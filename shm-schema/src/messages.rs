@@ -107,12 +107,17 @@ pub mod command_mode {
 /// Joint torques from the controller, answering one robot state.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("vocam.TorqueCommand/v2")]
+#[type_name("vocam.TorqueCommand/v3")]
 pub struct TorqueCommand {
     pub seq: u64,
     /// `seq` of the robot state this command answers.
     pub state_seq: u64,
     pub publish_time_ns: u64,
+    /// `seq` of the plan this command tracked, 0 when it tracked none (a hold).
+    pub plan_seq: u64,
+    /// That plan's [`Plan::measurement_time_ns`] (0 with no plan): the first command of a
+    /// plan, less this, is the sensor-to-torque latency.
+    pub plan_measurement_time_ns: u64,
     pub tau: [f64; JOINTS],
     /// [`command_mode`] value.
     pub mode: u32,

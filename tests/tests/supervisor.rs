@@ -292,11 +292,15 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
         report.plant
     );
     assert!(row("plant-sim", "command_lag").ns.count > 1000);
+    // Plans followed have their sensor-to-torque samples (one at each plan's first command;
+    // a killed planner's last plans are in no planner.hlog, so the counts are not compared).
+    assert!(row("rt-controller", "sensor_to_torque").ns.count > 0);
     for budget in [
         "controller wake-up",
         "plant steps",
         "commands answered",
         "planner compute",
+        "motion-capture measurement to torque",
     ] {
         assert!(
             report

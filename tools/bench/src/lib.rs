@@ -9,6 +9,7 @@
 //! - [`sync`]: `vocam bench sync`, the controller's cycle against the plant's step, per
 //!   cycle trigger (each state, or its own clock).
 //! - [`qp`]: `vocam bench qp`, clarabel against the condensed solver, and the backward pass.
+//! - [`qpnet`]: `vocam bench qpnet`, QPNet inference per kernel, warm, cold and warmed.
 //! - [`planner`]: `vocam bench planner`, the planner live at 500 Hz per task.
 //! - [`planner_rows`]: `vocam bench planner --offline`, the planner's step with the hard
 //!   Cartesian rows against the same step without them, on closed-loop states.
@@ -29,6 +30,7 @@ pub mod model;
 pub mod planner;
 pub mod planner_rows;
 pub mod qp;
+pub mod qpnet;
 pub mod render;
 pub mod sync;
 
@@ -44,6 +46,7 @@ pub enum BenchCommand {
     #[command(hide = true)]
     Burn(jitter::BurnArgs),
     Qp(qp::QpBenchArgs),
+    Qpnet(qpnet::QpNetBenchArgs),
     Render(render::RenderBenchArgs),
     Sync(sync::SyncBenchArgs),
     Encoder(encoder::EncoderBenchArgs),
@@ -61,6 +64,7 @@ impl BenchCommand {
             BenchCommand::Jitter(a) => a.run(),
             BenchCommand::Burn(a) => a.run(),
             BenchCommand::Qp(a) => a.run(),
+            BenchCommand::Qpnet(a) => a.run(),
             BenchCommand::Render(a) => a.run(),
             BenchCommand::Sync(a) => a.run(),
             BenchCommand::Encoder(a) => a.run(),

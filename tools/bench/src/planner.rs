@@ -1,14 +1,15 @@
 //! `vocam bench planner`: the planner in the live stack (plant-sim, rt-controller and the
-//! planner in real time, the planner at `rate_hz`), one run per task model, beside a
-//! reference run in the same invocation with the stand-in planner (`vocam hand-plan`),
-//! whose controller jitter is the baseline, and one run of the first task planning on every
-//! new measurement (at a fixed rate the measurement-to-plan latency includes the
-//! measurement's age at the trigger: up to one motion-capture period, 5 ms at 200 Hz).
+//! planner in real time, the planner at `rate_hz`, woken by each measurement), one run per
+//! task model, beside a reference run in the same invocation with the stand-in planner
+//! (`vocam hand-plan`), whose controller jitter is the baseline; then the first task
+//! planning on every new measurement, and on its own clock at the rate (`trigger =
+//! "clock"`: each measurement then waits for the next tick, up to a period).
 //!
 //! Reported per run: the planner's network, QP and total compute time and its
-//! measurement-to-plan latency (p50/p99/p99.9/max, from its `planner.hlog`), plans made and
-//! triggers without a plan by reason, and the controller's wake-up latency and missed
-//! deadlines while it ran.
+//! measurement-to-plan latency (p50/p99/p99.9/max, from its `planner.hlog`), sensor to
+//! torque (the controller's: from the measurement to the first torque command following
+//! its plan), plans made and triggers without a plan by reason, and the controller's
+//! wake-up latency and missed deadlines while it ran.
 
 use std::path::{Path, PathBuf};
 
@@ -43,6 +44,7 @@ pub struct PlannerBenchRow {
     pub qp_ns: Option<Percentiles>,
     pub compute_ns: Option<Percentiles>,
     pub measurement_to_plan_ns: Option<Percentiles>,
+    pub sensor_to_torque_ns: Option<Percentiles>,
     pub controller_wake_latency_ns: Percentiles,
     pub controller_missed_deadlines: u64,
     pub realtime_refusals: Vec<String>,
@@ -55,6 +57,7 @@ enum Run {
     HandPlan,
     Planner(planner::goal::TaskKind),
     OnMeasurement(planner::goal::TaskKind),
+    OnClock(planner::goal::TaskKind),
 }
 
 /// The scenario each run uses, copied into `dir` with its duration stretched past the run
@@ -81,6 +84,7 @@ fn run(cfg: &PlannerBenchConfig, what: Run, bar: &ProgressBar) -> anyhow::Result
         Run::HandPlan => "hand-plan".to_string(),
         Run::Planner(t) => t.name().to_string(),
         Run::OnMeasurement(t) => format!("{}-on-measurement", t.name()),
+        Run::OnClock(t) => format!("{}-on-clock", t.name()),
     };
     let run_dir = cfg.out_dir.join(&tag);
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
@@ -90,12 +94,16 @@ fn run(cfg: &PlannerBenchConfig, what: Run, bar: &ProgressBar) -> anyhow::Result
     let dir = run_dir.to_string_lossy().into_owned();
     let scenario_path = scenario(what, cfg.seconds, &run_dir)?;
     let scenario_arg = scenario_path.to_string_lossy().into_owned();
-    let (task, rate) = match what {
-        Run::HandPlan => (None, String::new()),
-        Run::Planner(t) => (Some(t), cfg.rate_hz.to_string()),
-        Run::OnMeasurement(t) => (Some(t), "0".to_string()),
+    let (task, rate, trigger) = match what {
+        Run::HandPlan => (None, String::new(), ""),
+        Run::Planner(t) => (Some(t), cfg.rate_hz.to_string(), "measurement"),
+        Run::OnMeasurement(t) => (Some(t), "0".to_string(), "measurement"),
+        Run::OnClock(t) => (Some(t), cfg.rate_hz.to_string(), "clock"),
     };
     let mut children = Children(Vec::new());
+    // As the stack runs it (assets/stack.toml): the plant on the controller's core, below
+    // it. Unpinned at normal priority it shared CPU 0 with the planner, which then
+    // preempted it at the plant's own measurements and made the controller's states late.
     children.0.push(spawn(
         "plant-sim",
         &[
@@ -103,6 +111,10 @@ fn run(cfg: &PlannerBenchConfig, what: Run, bar: &ProgressBar) -> anyhow::Result
             &prefix,
             "--scenario",
             &scenario_arg,
+            "--cpu",
+            "1",
+            "--priority",
+            "70",
             "--run-dir",
             &dir,
         ],
@@ -121,6 +133,8 @@ fn run(cfg: &PlannerBenchConfig, what: Run, bar: &ProgressBar) -> anyhow::Result
                 t.name(),
                 "--rate-hz",
                 &rate,
+                "--trigger",
+                trigger,
                 "--run-dir",
                 &dir,
             ],
@@ -136,6 +150,7 @@ fn run(cfg: &PlannerBenchConfig, what: Run, bar: &ProgressBar) -> anyhow::Result
             Run::HandPlan => "hand-plan (reference)".into(),
             Run::Planner(t) => format!("{} at {} Hz", t.name(), cfg.rate_hz),
             Run::OnMeasurement(t) => format!("{}, one plan per measurement", t.name()),
+            Run::OnClock(t) => format!("{} at {} Hz on its clock", t.name(), cfg.rate_hz),
         },
         plans: 0,
         triggers: 0,
@@ -144,6 +159,7 @@ fn run(cfg: &PlannerBenchConfig, what: Run, bar: &ProgressBar) -> anyhow::Result
         qp_ns: None,
         compute_ns: None,
         measurement_to_plan_ns: None,
+        sensor_to_torque_ns: None,
         controller_wake_latency_ns: percentiles(&read_total(
             &run_dir.join("rt-controller.hlog"),
             "wake_latency",
@@ -162,6 +178,10 @@ fn run(cfg: &PlannerBenchConfig, what: Run, bar: &ProgressBar) -> anyhow::Result
         row.qp_ns = metric("qp")?;
         row.compute_ns = metric("compute")?;
         row.measurement_to_plan_ns = metric("measurement_to_plan")?;
+        row.sensor_to_torque_ns = Some(percentiles(&read_total(
+            &run_dir.join("rt-controller.hlog"),
+            "sensor_to_torque",
+        )?));
         for line in summary.realtime_refusals {
             row.realtime_refusals.push(format!("planner: {line}"));
         }
@@ -172,11 +192,12 @@ fn run(cfg: &PlannerBenchConfig, what: Run, bar: &ProgressBar) -> anyhow::Result
 pub fn bench_planner(cfg: &PlannerBenchConfig) -> anyhow::Result<Vec<PlannerBenchRow>> {
     std::fs::create_dir_all(&cfg.out_dir)
         .with_context(|| format!("creating {}", cfg.out_dir.display()))?;
-    // The reference, each task at the rate, and the first task on every measurement (its
-    // measurement-to-plan latency without the wait for the next trigger).
+    // The reference, each task at the rate, and the first task on every measurement and on
+    // its own clock at the rate (the measurement's wait for the tick).
     let mut runs = vec![Run::HandPlan];
     runs.extend(cfg.tasks.iter().map(|t| Run::Planner(*t)));
     runs.extend(cfg.tasks.first().map(|t| Run::OnMeasurement(*t)));
+    runs.extend(cfg.tasks.first().map(|t| Run::OnClock(*t)));
     let bar = ProgressBar::new(runs.len() as u64 * (cfg.seconds * 1000.0) as u64);
     bar.set_style(
         ProgressStyle::with_template("{msg:24} [{bar:30}] {elapsed}/{duration} ETA {eta}")
@@ -205,18 +226,19 @@ pub fn to_markdown(rows: &[PlannerBenchRow]) -> String {
         None => "-".into(),
     };
     let mut out = String::from(
-        "| run | plans | network p50/p99/p99.9/max (us) | QP | total compute | measurement to plan | controller wake p50/p99/p99.9/max (us) | missed deadlines |\n|---|---:|---|---|---|---|---|---:|\n",
+        "| run | plans | network p50/p99/p99.9/max (us) | QP | total compute | measurement to plan | sensor to torque | controller wake p50/p99/p99.9/max (us) | missed deadlines |\n|---|---:|---|---|---|---|---|---|---:|\n",
     );
     for r in rows {
         let c = &r.controller_wake_latency_ns;
         out.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {} | {} / {} / {} / {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {} | {} | {} / {} / {} / {} | {} |\n",
             r.what,
             r.plans,
             cells(&r.network_ns),
             cells(&r.qp_ns),
             cells(&r.compute_ns),
             cells(&r.measurement_to_plan_ns),
+            cells(&r.sensor_to_torque_ns),
             us(c.p50),
             us(c.p99),
             us(c.p99_9),

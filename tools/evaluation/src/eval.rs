@@ -71,8 +71,9 @@ impl EvalSetup {
 
     /// The planner's step with the network at `model` (checked against the QP and task).
     pub fn mpc_step(&self, model: &Path, task: TaskKind) -> anyhow::Result<MpcStep> {
-        let net = QpNet::load(model, &self.spec, task.name())
+        let mut net = QpNet::load(model, &self.spec, task.name())
             .with_context(|| format!("loading the network {}", model.display()))?;
+        self.planner.hold_weights(&mut net);
         Ok(MpcStep::with_safety(
             net,
             self.spec.clone(),

@@ -26,7 +26,7 @@ use shm_schema::messages::{
     CameraFrame, Heartbeat, ImageEmbedding, ObstacleDescription, Plan, PlanRefusal, RobotState,
     TargetMeasurement, TorqueCommand,
 };
-use shm_schema::{Channel, StackNames, open_channel};
+use shm_schema::{Channel, StackNames, open_channel, open_signal};
 
 use crate::raw::{CHANNEL_KEY, MESSAGE_ENCODING, RawMessage, check_channel};
 use crate::read::{for_each_message, topics};
@@ -332,6 +332,13 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<ReplayReport> {
         embeddings: publisher(&node, &names, &chosen)?,
         heartbeats: publisher(&node, &names, &chosen)?,
     };
+    // Each replayed state, target or embedding is announced on its event service, as its
+    // process does, so the loops that sleep on them wake for it.
+    let notifiers = chosen
+        .iter()
+        .filter_map(|c| c.ready_signal().map(|signal| (*c, signal)))
+        .map(|(c, signal)| Ok((c, open_signal(&node, &names, signal)?.notifier()?)))
+        .collect::<anyhow::Result<Vec<_>>>()?;
     let answer_subs = if lockstep {
         Some((
             open_channel::<Plan>(&node, &names, Channel::Plan)?.recording_subscriber()?,
@@ -391,6 +398,11 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<ReplayReport> {
         };
         if !sent {
             return Ok(());
+        }
+        if let Some((_, notifier)) = notifiers.iter().find(|(c, _)| *c == p.channel) {
+            notifier
+                .notify()
+                .map_err(|e| anyhow::anyhow!("notifying after {topic}: {e:?}"))?;
         }
         *report.published.entry(p.channel.leaf()).or_default() += 1;
         if let (Channel::RobotState, Some(answers), Some((plans, refusals)), Some(c)) =

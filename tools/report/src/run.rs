@@ -83,7 +83,7 @@ pub struct RunReport {
 }
 
 /// The metrics reported: process, log file, tag, description, budget (ns).
-const METRICS: [(&str, &str, &str, &str, Option<u64>); 18] = [
+const METRICS: [(&str, &str, &str, &str, Option<u64>); 20] = [
     (
         "rt-controller",
         "rt-controller.hlog",
@@ -118,6 +118,20 @@ const METRICS: [(&str, &str, &str, &str, Option<u64>); 18] = [
         "measurement_to_controller",
         "measurement to the plan's first use (a link to another domain included)",
         None,
+    ),
+    (
+        "rt-controller",
+        "rt-controller.hlog",
+        "sensor_to_torque",
+        "motion-capture measurement to the first torque command following its plan",
+        Some(SENSOR_TO_TORQUE_P99_NS),
+    ),
+    (
+        "rt-controller",
+        "rt-controller.hlog",
+        "camera_to_torque",
+        "camera frame to the first torque command following its plan (vision path)",
+        Some(CAMERA_TO_TORQUE_P99_NS),
     ),
     (
         "plant-sim",
@@ -208,6 +222,13 @@ const METRICS: [(&str, &str, &str, &str, Option<u64>); 18] = [
 
 /// The vision path's budget: camera frame to plan.
 pub const VISION_BUDGET_NS: u64 = 10_000_000;
+/// Sensor to torque, the end-to-end targets (issue 31), judged on percentiles rather than
+/// the 0.1% rule of the budgets: the median within this,
+pub const SENSOR_TO_TORQUE_P50_NS: u64 = 1_500_000;
+/// and the p99 within this (motion capture)
+pub const SENSOR_TO_TORQUE_P99_NS: u64 = 3_000_000;
+/// or this (from the camera frame, through perception).
+pub const CAMERA_TO_TORQUE_P99_NS: u64 = 6_000_000;
 
 /// The plant's command lag: per step, how many steps older than the newest state the state
 /// is that the applied command answers, times the step; 1 ns (the histograms' floor) for
@@ -234,7 +255,12 @@ fn within_per_mille(part: u64, whole: u64, per_mille: u64) -> bool {
 
 /// Metrics of one goal source only: a run of the other leaves them empty, and they are
 /// not reported.
-const ONE_MODE_ONLY: [&str; 2] = ["measurement_to_plan", "camera_to_plan"];
+const ONE_MODE_ONLY: [&str; 4] = [
+    "measurement_to_plan",
+    "camera_to_plan",
+    "sensor_to_torque",
+    "camera_to_torque",
+];
 
 /// The folders of every instance of `process` in `run_dir`.
 fn instance_dirs(run_dir: &Path, process: &str) -> Vec<PathBuf> {
@@ -475,7 +501,39 @@ pub fn budget_lines(
         "planner",
         "camera_to_plan",
     ));
-    // A stack runs one goal source: the other's line says nothing.
+    let end_to_end = |name: &str, metric: &str| -> BudgetLine {
+        match row("rt-controller", metric) {
+            Some(r) => {
+                let p99_target = r.budget_ns.unwrap_or(0);
+                BudgetLine {
+                    name: name.into(),
+                    met: Some(r.ns.p50 <= SENSOR_TO_TORQUE_P50_NS && r.ns.p99 <= p99_target),
+                    detail: format!(
+                        "p50 {:.3} ms against {} ms, p99 {:.3} ms against {} ms ({} plans)",
+                        r.ns.p50 as f64 * 1e-6,
+                        SENSOR_TO_TORQUE_P50_NS as f64 * 1e-6,
+                        r.ns.p99 as f64 * 1e-6,
+                        p99_target as f64 * 1e-6,
+                        r.ns.count
+                    ),
+                }
+            }
+            None => BudgetLine {
+                name: name.into(),
+                met: None,
+                detail: "no samples in this run".into(),
+            },
+        }
+    };
+    lines.push(end_to_end(
+        "motion-capture measurement to torque: p50 within 1.5 ms, p99 within 3 ms",
+        "sensor_to_torque",
+    ));
+    lines.push(end_to_end(
+        "camera frame to torque: p50 within 1.5 ms, p99 within 6 ms (vision)",
+        "camera_to_torque",
+    ));
+    // A stack runs one goal source: the other's lines say nothing.
     lines.retain(|l| {
         l.met.is_some()
             || !(l.name.starts_with("motion-capture") || l.name.starts_with("camera frame"))
@@ -878,7 +936,7 @@ impl RunReport {
         }
         out.push('\n');
         out.push_str(
-            "Measurement to plan includes the measurement's age when the planner's clock triggers (up to one motion-capture period, 5 ms at 200 Hz); with rate_hz = 0 the planner plans on each new measurement instead.\nThe round trip is measured when the plant's next step receives the command, so it shows that step's wake-up as well; whether the command was in time is the command lag's verdict: a command that answered the newest state was applied within one step (zero-order hold), a later one a step or more late.\n",
+            "Measurement to plan: the planner wakes on each measurement's notification (trigger = \"measurement\", the default) and plans on those on its rate's grid; with trigger = \"clock\" it includes the measurement's wait for the planner's next tick (up to a period).\nThe round trip is measured when the plant's next step receives the command, so it shows that step's wake-up as well; whether the command was in time is the command lag's verdict: a command that answered the newest state was applied within one step (zero-order hold), a later one a step or more late.\n",
         );
         out
     }
@@ -890,7 +948,7 @@ impl RunReport {
             out.push_str(&format!("- **{}**: {}: {}\n", b.mark(), b.name, b.detail));
         }
         out.push_str(&format!(
-            "\nA latency budget is met when at most {}% of its samples are over it (its p99.9 within it); the plant's steps when at most {}% of their deadlines are missed.\n",
+            "\nA latency budget is met when at most {}% of its samples are over it (its p99.9 within it); the plant's steps when at most {}% of their deadlines are missed; sensor to torque (from a measurement's publication to the first torque command computed from a plan made from it) by its p50 and p99.\n",
             BUDGET_OVER_PER_MILLE as f64 / 10.0,
             PLANT_MISSED_PER_MILLE as f64 / 10.0
         ));

@@ -130,3 +130,45 @@ fn each_budget_is_met_or_not_by_its_rule() {
     assert_eq!(line("commands answered").met, Some(false));
     assert_eq!(line("plant steps").met, None);
 }
+
+#[test]
+fn sensor_to_torque_is_judged_on_its_median_and_p99() {
+    // 98.5% at 1.2 ms, 1.5% at 2.9 ms: p50 and p99 within 1.5 / 3 ms.
+    let mut h = report::intervals::histogram();
+    h.record_n(1_200_000, 985).unwrap();
+    h.record_n(2_900_000, 15).unwrap();
+    let mut late = report::intervals::histogram();
+    late.record_n(1_200_000, 980).unwrap();
+    late.record_n(3_500_000, 20).unwrap(); // 2% over 3 ms: the p99 over
+    let line = |rows: &[MetricRow]| {
+        budget_lines(rows, &[])
+            .into_iter()
+            .find(|l| l.name.starts_with("motion-capture measurement to torque"))
+            .unwrap()
+    };
+    let ok = line(&[row("rt-controller", "sensor_to_torque", &h, 3_000_000)]);
+    assert_eq!(ok.met, Some(true), "{ok:?}");
+    assert!(ok.detail.contains("1000 plans"), "{}", ok.detail);
+    let over = line(&[row("rt-controller", "sensor_to_torque", &late, 3_000_000)]);
+    assert_eq!(over.met, Some(false), "{over:?}");
+    // A median over 1.5 ms is not met either, whatever the tail.
+    let mut slow = report::intervals::histogram();
+    slow.record_n(1_700_000, 1000).unwrap();
+    let slow = line(&[row("rt-controller", "sensor_to_torque", &slow, 3_000_000)]);
+    assert_eq!(slow.met, Some(false), "{slow:?}");
+    // The camera path's line is judged against its own 6 ms, and only in a vision run.
+    let camera = budget_lines(
+        &[row("rt-controller", "camera_to_torque", &late, 6_000_000)],
+        &[],
+    );
+    let camera_line = camera
+        .iter()
+        .find(|l| l.name.starts_with("camera frame to torque"))
+        .unwrap();
+    assert_eq!(camera_line.met, Some(true), "{camera_line:?}");
+    assert!(
+        !camera
+            .iter()
+            .any(|l| l.name.starts_with("motion-capture measurement to torque"))
+    );
+}
