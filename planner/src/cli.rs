@@ -25,7 +25,8 @@ pub struct Args {
     /// model follows unless --model is given).
     #[arg(long)]
     pub goal_source: Option<String>,
-    /// Plans per second, 0 for one per new measurement (overrides loop.rate_hz).
+    /// Plans per second, 0 for one per new measurement (overrides loop.rate_hz); woken by
+    /// measurements, at most one per measurement.
     #[arg(long)]
     pub rate_hz: Option<f64>,
     /// What starts a plan: measurement (each published goal measurement on the rate's

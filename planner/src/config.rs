@@ -199,7 +199,8 @@ pub enum PlanTrigger {
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct LoopSettings {
-    /// Plans per second; 0: one per new measurement.
+    /// Plans per second (the measurement trigger: at most one per measurement); 0: one per
+    /// new measurement.
     pub rate_hz: f64,
     #[serde(default)]
     pub trigger: PlanTrigger,
@@ -258,6 +259,13 @@ pub struct PoseSettings {
 }
 
 impl PlannerConfig {
+    /// Whether the loop sleeps on its goal measurements' event (the measurement trigger,
+    /// not in lockstep).
+    pub fn wakes_on_measurements(&self, lockstep: bool) -> bool {
+        let on_clock = self.timing.trigger == PlanTrigger::Clock && self.period_ns().is_some();
+        !(lockstep || on_clock)
+    }
+
     /// Holds `net`'s weights as `network_weights` says.
     pub fn hold_weights(&self, net: &mut crate::qpnet::QpNet) {
         if self.network_weights == NetworkWeights::Bf16 {

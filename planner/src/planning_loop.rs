@@ -264,11 +264,24 @@ impl PlannerPorts {
         Self::open_for(node, names, GoalSource::MotionCapture)
     }
 
-    /// The ports for `source`: vision adds the image embeddings.
+    /// The ports for `source`: vision adds the image embeddings; with the listener the
+    /// measurement trigger sleeps on.
     pub fn open_for(
         node: &Node<ipc::Service>,
         names: &StackNames,
         source: GoalSource,
+    ) -> Result<Self, ChannelError> {
+        Self::open_with(node, names, source, true)
+    }
+
+    /// The ports for `source`, with the goal channel's listener if `listen` (only the
+    /// measurement trigger reads it: a listener coming or going makes the notifying
+    /// process re-read its listeners, an allocation in its loop).
+    pub fn open_with(
+        node: &Node<ipc::Service>,
+        names: &StackNames,
+        source: GoalSource,
+        listen: bool,
     ) -> Result<Self, ChannelError> {
         let goal_channel = match source {
             GoalSource::Vision => Channel::ImageEmbedding,
@@ -278,7 +291,11 @@ impl PlannerPorts {
             .ready_signal()
             .expect("goal channels have an event service");
         Ok(Self {
-            goal_ready: Some(open_signal(node, names, goal_signal)?.listener()?),
+            goal_ready: if listen {
+                Some(open_signal(node, names, goal_signal)?.listener()?)
+            } else {
+                None
+            },
             goal_signal,
             embeddings: match source {
                 GoalSource::Vision => Some(
@@ -359,7 +376,7 @@ impl PlanningLoop {
     ) -> Self {
         let period_ns = config.period_ns();
         let on_clock = config.timing.trigger == PlanTrigger::Clock && period_ns.is_some();
-        if lockstep || on_clock {
+        if !config.wakes_on_measurements(lockstep) {
             ports.goal_ready = None;
         }
         Self {
@@ -493,12 +510,18 @@ impl PlanningLoop {
             self.receive();
             true
         } else if self.ports.goal_ready.is_some() {
-            // Notifications first, then the channels: one that comes after the take is
-            // still pending at the sleep below, so no measurement waits for the timeout.
-            self.take_goal_notifications();
+            // Notifications first, then the channels: one that comes after the take wakes
+            // the sleep below.
+            let taken = self.take_goal_notifications();
             self.receive();
             let due = self.measurement_due();
-            if !due && let Some(listener) = &self.ports.goal_ready {
+            // Only a pass that took no notification sleeps: iceoryx2's listener can be left
+            // marked as notified with its socket empty when a notification comes while it
+            // is taken, and then no later one writes to the socket until the next take.
+            if !due
+                && taken == 0
+                && let Some(listener) = &self.ports.goal_ready
+            {
                 // SAFETY: the descriptor is the listener's, which outlives this wait.
                 let fd = unsafe { listener.file_descriptor().native_handle() };
                 wait_readable_until(fd, monotonic_ns() + self.goal_wait_ns);
@@ -564,13 +587,18 @@ impl PlanningLoop {
     /// published (it was made; the controller keeps the previous one until the next).
     fn try_plan(&mut self, link: &PlannerLink) -> Option<usize> {
         let started = monotonic_ns();
+        // The measurement is used up whatever follows (else a trigger without a state
+        // would fire again at once on the same measurement).
+        let goal = self.newest_goal();
+        if let Some((seq, _)) = goal {
+            self.last_target_seq = Some(seq);
+        }
         let Some(s) = self.state else {
             return Some(NO_STATE);
         };
-        let Some((goal_seq, _)) = self.newest_goal() else {
+        if goal.is_none() {
             return Some(NO_GOAL);
-        };
-        self.last_target_seq = Some(goal_seq);
+        }
         // The state's age counts on the wall clock only: in lockstep the controller waits
         // for the plan of this very state. Another host's publication time means nothing
         // here: then the age since it arrived.
@@ -678,15 +706,18 @@ impl PlanningLoop {
     }
 
     /// Takes the goal channel's pending notifications without waiting (what they say is
-    /// read from the channels).
-    fn take_goal_notifications(&mut self) {
-        if let Some(listener) = &self.ports.goal_ready {
-            match listener.try_wait(|_| {}) {
-                Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
-                Err(e) => {
-                    let failed = Err(TransferError::wait(self.ports.goal_signal)(e));
-                    self.faults.absorb::<()>(failed);
-                }
+    /// read from the channels); returns how many there were.
+    fn take_goal_notifications(&mut self) -> u64 {
+        let Some(listener) = &self.ports.goal_ready else {
+            return 0;
+        };
+        match listener.try_wait(|_| {}) {
+            Ok(n) => n,
+            Err(ListenerWaitError::InterruptSignal) => 0,
+            Err(e) => {
+                let failed = Err(TransferError::wait(self.ports.goal_signal)(e));
+                self.faults.absorb::<()>(failed);
+                0
             }
         }
     }

@@ -357,7 +357,12 @@ fn loop_thread(
         memory_lock,
     ));
     let node = options.names.node()?;
-    let ports = PlannerPorts::open_for(&node, &options.names, config.goal_source)?;
+    let ports = PlannerPorts::open_with(
+        &node,
+        &options.names,
+        config.goal_source,
+        config.wakes_on_measurements(options.lockstep),
+    )?;
     let mut planning = PlanningLoop::new(step, ports, config, options.lockstep);
     if options.foreign_clock {
         planning = planning.with_foreign_clock();

@@ -3,7 +3,8 @@
 //! keeps its rate by planning on the first measurement at or after each multiple of its
 //! period on their simulated clock (every fourth of 200 Hz motion capture at 50 Hz); a
 //! restarted plant's clock starts the grid again; with `rate_hz = 0` every measurement is
-//! planned. And the grid itself ([`SimTimeGrid`]).
+//! planned; a measurement with no state to plan from is one refused trigger, not a loop
+//! spinning on it. And the grid itself ([`SimTimeGrid`]).
 
 use std::path::{Path, PathBuf};
 
@@ -156,4 +157,48 @@ fn the_planner_plans_on_the_measurements_on_its_rates_grid() {
     // No rate: every measurement.
     let planned = plans_from_targets(0.0, None);
     assert_eq!(planned, (1000..1200).step_by(5).collect::<Vec<u64>>());
+}
+
+#[test]
+fn a_measurement_without_a_state_is_one_trigger_not_a_spin() {
+    let mut config = PlannerConfig::from_file(repo().join("assets/planner.toml")).unwrap();
+    config.model = repo().join(&config.model);
+    config.urdf = repo().join(&config.urdf);
+    config.scene = repo().join(&config.scene);
+    config.timing.rate_hz = 0.0;
+    let names = StackNames::new(format!("vt{}_plan_nostate_", std::process::id()), "vocam");
+    let node = names.node().unwrap();
+    let target_pub = open_channel::<TargetMeasurement>(&node, &names, Channel::Target)
+        .unwrap()
+        .publisher()
+        .unwrap();
+    let target_ready = open_signal(&node, &names, Signal::TargetReady)
+        .unwrap()
+        .notifier()
+        .unwrap();
+    let (link, _receivers) = PlannerLink::new();
+    let ports = PlannerPorts::open(&node, &names).unwrap();
+    let mut planning = PlanningLoop::new(load_step(&config).unwrap(), ports, &config, false);
+    target_pub
+        .send_copy(TargetMeasurement {
+            seq: 1,
+            sim_time_ns: 0,
+            publish_time_ns: monotonic_ns(),
+            position: [0.55, 0.1, 0.5],
+            orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
+            source: 0,
+            _reserved: 0,
+        })
+        .unwrap();
+    target_ready.notify().unwrap();
+    for _ in 0..3 {
+        planning.step(&link).unwrap();
+    }
+    let count = |c: &std::sync::atomic::AtomicU64| c.load(std::sync::atomic::Ordering::Relaxed);
+    // One trigger, refused for want of a state; the later passes wait for a new one.
+    assert_eq!(count(&link.triggers), 1);
+    assert_eq!(count(&link.skipped[0]), 1, "no robot state yet");
+    assert_eq!(count(&link.passes), 3);
+    drop((planning, target_pub, target_ready, node));
+    names.remove_shared_memory_files();
 }

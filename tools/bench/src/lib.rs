@@ -10,7 +10,8 @@
 //!   cycle trigger (each state, or its own clock).
 //! - [`qp`]: `vocam bench qp`, clarabel against the condensed solver, and the backward pass.
 //! - [`qpnet`]: `vocam bench qpnet`, QPNet inference per kernel, warm, cold and warmed.
-//! - [`planner`]: `vocam bench planner`, the planner live at 500 Hz per task.
+//! - [`planner`]: `vocam bench planner`, the planner live per task, woken by its
+//!   measurements, on every one and on its own clock, with sensor to torque.
 //! - [`planner_rows`]: `vocam bench planner --offline`, the planner's step with the hard
 //!   Cartesian rows against the same step without them, on closed-loop states.
 //! - [`link`]: `vocam bench link`, the planner across the Zenoh link against the local one.

@@ -184,7 +184,14 @@ fn stack(cfg: &LinkBenchConfig, run: &Run, k: usize) -> anyhow::Result<StackSpec
         if p.name == "planner"
             && let Some(r) = run.rate_hz
         {
-            p.args.extend(["--rate-hz".into(), r.to_string()]);
+            // At its own clock: woken by measurements it would plan at most at their
+            // 200 Hz, and the link's cost is measured at this rate.
+            p.args.extend([
+                "--rate-hz".into(),
+                r.to_string(),
+                "--trigger".into(),
+                "clock".into(),
+            ]);
         }
     }
     Ok(spec)

@@ -269,7 +269,9 @@ pub struct PlannerBenchArgs {
     /// Seconds per run.
     #[arg(long, default_value_t = 60.0)]
     seconds: f64,
-    #[arg(long, default_value_t = 500.0)]
+    /// The planner's rate (the stack's default: 50); woken by 200 Hz motion capture it
+    /// plans at most once per measurement (the clock run plans at the rate itself).
+    #[arg(long, default_value_t = 50.0)]
     rate_hz: f64,
     /// Task models to run, comma separated.
     #[arg(long, value_delimiter = ',', default_value = "reach,obstacle,pose")]

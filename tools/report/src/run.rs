@@ -255,6 +255,9 @@ fn within_per_mille(part: u64, whole: u64, per_mille: u64) -> bool {
 
 /// Metrics of one goal source only: a run of the other leaves them empty, and they are
 /// not reported.
+/// The end-to-end rows, judged on their p50 and p99.
+const END_TO_END: [&str; 2] = ["sensor_to_torque", "camera_to_torque"];
+
 const ONE_MODE_ONLY: [&str; 4] = [
     "measurement_to_plan",
     "camera_to_plan",
@@ -303,6 +306,21 @@ fn verdict(tag: &str, h: &Histogram<u64>, budget: Option<u64>, step_ns: u64) -> 
     }
     if tag == COMMAND_LAG {
         return command_lag_verdict(h, step_ns);
+    }
+    if END_TO_END.contains(&tag) {
+        // Judged on its percentiles (the budget line), not the 0.1% rule.
+        let over = h.count_between(b + 1, h.max().max(b + 1));
+        let ms = |ns: u64| ns as f64 * 1e-6;
+        return (
+            over,
+            format!(
+                "p50 {:.3} ms against {}, p99 {:.3} ms against {}",
+                ms(h.value_at_quantile(0.5)),
+                ms(SENSOR_TO_TORQUE_P50_NS),
+                ms(h.value_at_quantile(0.99)),
+                ms(b)
+            ),
+        );
     }
     let over = h.count_between(b + 1, h.max().max(b + 1));
     let total = h.len();
