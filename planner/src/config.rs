@@ -259,11 +259,15 @@ pub struct PoseSettings {
 }
 
 impl PlannerConfig {
+    /// Whether the loop plans on its own clock (`trigger = "clock"` with a rate).
+    pub fn plans_on_clock(&self) -> bool {
+        self.timing.trigger == PlanTrigger::Clock && self.period_ns().is_some()
+    }
+
     /// Whether the loop sleeps on its goal measurements' event (the measurement trigger,
     /// not in lockstep).
     pub fn wakes_on_measurements(&self, lockstep: bool) -> bool {
-        let on_clock = self.timing.trigger == PlanTrigger::Clock && self.period_ns().is_some();
-        !(lockstep || on_clock)
+        !(lockstep || self.plans_on_clock())
     }
 
     /// Holds `net`'s weights as `network_weights` says.

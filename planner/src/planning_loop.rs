@@ -39,7 +39,7 @@ use shm_schema::{
     Channel, ChannelError, Signal, StackNames, TransferError, open_channel, open_signal,
 };
 
-use crate::config::{GoalSource, PlanTrigger, PlannerConfig};
+use crate::config::{GoalSource, PlannerConfig};
 use crate::goal::{Goal, TaskKind};
 use crate::input::{NoGoal, goal_from};
 use crate::mpc::{MpcStep, Refusal};
@@ -375,7 +375,7 @@ impl PlanningLoop {
         lockstep: bool,
     ) -> Self {
         let period_ns = config.period_ns();
-        let on_clock = config.timing.trigger == PlanTrigger::Clock && period_ns.is_some();
+        let on_clock = config.plans_on_clock();
         if !config.wakes_on_measurements(lockstep) {
             ports.goal_ready = None;
         }

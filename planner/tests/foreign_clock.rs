@@ -5,9 +5,10 @@
 //! simulated clock; and a state that stops coming (a dead plant or link) is refused once
 //! its arrival here is older than the limit.
 
-use std::path::{Path, PathBuf};
+mod common;
 
-use planner::config::PlannerConfig;
+use common::settings;
+
 use planner::planning_loop::{
     PlannerLink, PlannerPorts, PlannerReceivers, PlanningLoop, SKIP_REASONS,
 };
@@ -19,16 +20,9 @@ const Q: [f64; 7] = [0.0, 0.5, 0.0, -1.2, 0.0, 0.8, 0.0];
 /// A publication time of another host's clock: long before anything on this one.
 const HOURS_AGO_NS: u64 = 5;
 
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
 #[test]
 fn another_hosts_clock_is_not_compared_with_this_ones() {
-    let mut config = PlannerConfig::from_file(repo().join("assets/planner.toml")).unwrap();
-    config.model = repo().join(&config.model);
-    config.urdf = repo().join(&config.urdf);
-    config.scene = repo().join(&config.scene);
+    let mut config = settings();
     config.timing.rate_hz = 0.0; // one plan per new measurement
     config.limits.budget_ms = 60_000.0; // this test times nothing
     let max_state_age = std::time::Duration::from_secs_f64(config.limits.max_state_age_ms * 1e-3);

@@ -3,7 +3,11 @@
 //! plan; bad states and goals are refused with the reason;
 //! a model for another task and bad settings are refused with the file and field named.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use common::{repo, settings};
+
+use std::path::Path;
 
 use planner::config::{BEYOND_REACH, PlannerConfig, TOO_CLOSE, TOO_LOW};
 use planner::goal::{Goal, Sphere};
@@ -15,18 +19,6 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use shm_schema::messages::{Plan, RobotState};
 use trajectory_qp::qp::{RELAXATION_SLACK_Q, RELAXATION_SLACK_V};
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn settings() -> PlannerConfig {
-    let mut config = PlannerConfig::from_file(repo().join("assets/planner.toml")).unwrap();
-    config.model = repo().join(&config.model);
-    config.urdf = repo().join(&config.urdf);
-    config.scene = repo().join(&config.scene);
-    config
-}
 
 fn state(q: [f64; 7], v: [f64; 7]) -> RobotState {
     RobotState {

@@ -14,7 +14,10 @@
 //! messages sent: the test's states and targets and the loop's plans. The budget and the
 //! age limits are widened: the test counts allocations, it does not time anything.
 
-use planner::config::PlannerConfig;
+mod common;
+
+use common::settings;
+
 use planner::planning_loop::{PlannerLink, PlannerPorts, PlannerReceivers, PlanningLoop};
 use planner::process::load_step;
 use realtime::alloc_count::{CountingAllocator, allocations};
@@ -27,11 +30,7 @@ static GLOBAL: CountingAllocator = CountingAllocator;
 
 #[test]
 fn three_hundred_planning_steps_allocate_nothing() {
-    let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let mut config = PlannerConfig::from_file(repo.join("assets/planner.toml")).unwrap();
-    config.model = repo.join(&config.model);
-    config.urdf = repo.join(&config.urdf);
-    config.scene = repo.join(&config.scene);
+    let mut config = settings();
     config.timing.rate_hz = 0.0; // one plan per new measurement
     config.limits.budget_ms = 60_000.0;
     config.limits.max_state_age_ms = 60_000.0;

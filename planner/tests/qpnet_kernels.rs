@@ -4,19 +4,19 @@
 //! changes nothing either. The bf16 weights (`network_weights = "bf16"`) do move the
 //! outputs, a little.
 
-use std::path::Path;
+mod common;
+
+use common::{repo, settings};
 
 use planner::config::{NetworkWeights, PlannerConfig};
 use planner::qpnet::QpNet;
 
 /// The planner's settings and the committed reaching network loaded for them.
 fn reach_net() -> (PlannerConfig, QpNet) {
-    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let mut config = PlannerConfig::from_file(repo.join("assets/planner.toml")).unwrap();
-    config.urdf = repo.join(&config.urdf);
+    let config = settings();
     let robot = robot_model::Model::from_urdf_file(&config.urdf).unwrap();
     let spec = config.qp_spec(&robot).unwrap();
-    let net = QpNet::load_any_task(&repo.join("models/qpnet-reach.safetensors"), &spec).unwrap();
+    let net = QpNet::load_any_task(&repo().join("models/qpnet-reach.safetensors"), &spec).unwrap();
     (config, net)
 }
 

@@ -6,9 +6,11 @@
 //! planned; a measurement with no state to plan from is one refused trigger, not a loop
 //! spinning on it. And the grid itself ([`SimTimeGrid`]).
 
-use std::path::{Path, PathBuf};
+mod common;
 
-use planner::config::{PlanTrigger, PlannerConfig};
+use common::settings;
+
+use planner::config::PlanTrigger;
 use planner::planning_loop::{
     PlannerLink, PlannerPorts, PlannerReceivers, PlanningLoop, SimTimeGrid,
 };
@@ -16,10 +18,6 @@ use planner::process::load_step;
 use realtime::clock::monotonic_ns;
 use shm_schema::messages::{Plan, RobotState, TargetMeasurement};
 use shm_schema::{Channel, Signal, StackNames, open_channel, open_signal};
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
 
 #[test]
 fn the_grid_says_yes_to_the_first_time_at_or_after_each_multiple() {
@@ -49,10 +47,7 @@ fn the_grid_says_yes_to_the_first_time_at_or_after_each_multiple() {
 /// announced, with the planner at `rate_hz` on the measurement trigger; and the simulated
 /// times of the targets they were made from.
 fn plans_from_targets(rate_hz: f64, restart_at: Option<usize>) -> Vec<u64> {
-    let mut config = PlannerConfig::from_file(repo().join("assets/planner.toml")).unwrap();
-    config.model = repo().join(&config.model);
-    config.urdf = repo().join(&config.urdf);
-    config.scene = repo().join(&config.scene);
+    let mut config = settings();
     assert_eq!(
         config.timing.trigger,
         PlanTrigger::Measurement,
@@ -161,10 +156,7 @@ fn the_planner_plans_on_the_measurements_on_its_rates_grid() {
 
 #[test]
 fn a_measurement_without_a_state_is_one_trigger_not_a_spin() {
-    let mut config = PlannerConfig::from_file(repo().join("assets/planner.toml")).unwrap();
-    config.model = repo().join(&config.model);
-    config.urdf = repo().join(&config.urdf);
-    config.scene = repo().join(&config.scene);
+    let mut config = settings();
     config.timing.rate_hz = 0.0;
     let names = StackNames::new(format!("vt{}_plan_nostate_", std::process::id()), "vocam");
     let node = names.node().unwrap();
