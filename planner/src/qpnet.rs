@@ -1,6 +1,7 @@
 //! QPNet inference: the network that predicts the QP's cost (w, x_nom) from the state and
 //! the goal, read from its model file. The reference's architecture: 17 -> 512 -> 1024 ->
-//! 512 -> 238, each hidden layer Linear -> BatchNorm -> SiLU (trained with candle by the
+//! 512 -> 238 (the committed reaching network is a student of a quarter of that, 256 ->
+//! 512 -> 256: the layers are the model file's), each hidden layer Linear -> BatchNorm -> SiLU (trained with candle by the
 //! `learning` crate, which hands its folded layers to [`QpNet::from_parts`]).
 //!
 //! Here the batch norms are already folded into their linear layers and the network runs

@@ -31,6 +31,9 @@ pub struct PlannerBenchConfig {
     /// Folder with the release binaries (plant-sim, rt-controller, planner, vocam).
     pub bin_dir: PathBuf,
     pub out_dir: PathBuf,
+    /// The network the planner runs (`--model`; one task only); the task's default model if
+    /// none.
+    pub model: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -123,10 +126,10 @@ fn run(cfg: &PlannerBenchConfig, what: Run, bar: &ProgressBar) -> anyhow::Result
         "rt-controller",
         &["--prefix", &prefix, "--run-dir", &dir],
     )?);
+    let model = cfg.model.as_ref().map(|p| p.display().to_string());
     match task {
-        Some(t) => children.0.push(spawn(
-            "planner",
-            &[
+        Some(t) => {
+            let mut args = vec![
                 "--prefix",
                 &prefix,
                 "--task",
@@ -137,8 +140,12 @@ fn run(cfg: &PlannerBenchConfig, what: Run, bar: &ProgressBar) -> anyhow::Result
                 trigger,
                 "--run-dir",
                 &dir,
-            ],
-        )?),
+            ];
+            if let Some(model) = &model {
+                args.extend(["--model", model.as_str()]);
+            }
+            children.0.push(spawn("planner", &args)?)
+        }
         None => children
             .0
             .push(spawn("vocam", &["hand-plan", "--prefix", &prefix])?),
@@ -287,6 +294,10 @@ pub struct PlannerBenchArgs {
     episodes: usize,
     #[arg(long, default_value_t = 21)]
     seed: u64,
+    /// The network the planner runs instead of the task's default model (with one task in
+    /// `--tasks`).
+    #[arg(long)]
+    model: Option<PathBuf>,
 }
 
 impl PlannerBenchArgs {
@@ -295,6 +306,15 @@ impl PlannerBenchArgs {
         anyhow::ensure!(
             seconds.is_finite() && seconds >= 1.0,
             "--seconds must be >= 1"
+        );
+        anyhow::ensure!(
+            !(self.offline && self.model.is_some()),
+            "--model is for the live runs (--offline runs the tasks' default models)"
+        );
+        anyhow::ensure!(
+            self.model.is_none() || self.tasks.len() == 1,
+            "--model is one task's network: give one task in --tasks, not {:?}",
+            self.tasks
         );
         report::cli::warn_if_debug_build();
         if self.offline {
@@ -314,6 +334,7 @@ impl PlannerBenchArgs {
             tasks: self.tasks,
             bin_dir: report::cli::bin_dir()?,
             out_dir: self.out.clone(),
+            model: self.model,
         };
         let rows = bench_planner(&cfg)?;
         println!(

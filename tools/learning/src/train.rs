@@ -42,6 +42,8 @@ pub struct TrainConfig {
     /// Lower the learning rate along a cosine to `final_lr_fraction` of its start by the
     /// last epoch (1 keeps it constant, as the reference does).
     pub final_lr_fraction: f64,
+    /// The hidden layers' widths (the reference: [`HIDDEN`]).
+    pub hidden: Vec<usize>,
 }
 
 impl Default for TrainConfig {
@@ -54,6 +56,7 @@ impl Default for TrainConfig {
             seed: 1,
             dropout: 0.5,
             final_lr_fraction: 1.0,
+            hidden: HIDDEN.to_vec(),
         }
     }
 }
@@ -163,6 +166,28 @@ pub struct EpochReport {
     pub validation_l1: f64,
 }
 
+/// Distillation's labels: each sample's targets replaced by what `teacher` predicts for its
+/// inputs, so that a smaller network learns the teacher's function (consistent labels, no
+/// expert's noise) rather than the expert's labels. The teacher must have been made for
+/// the set's QP and task (`QpNet::load` checks both).
+pub fn relabel_with_teacher(set: &mut Dataset, teacher: &mut QpNet) -> Result<(), TrainError> {
+    let (iw, ow) = (set.meta.input_width(), set.meta.target_width());
+    if teacher.meta.input_width != iw || teacher.meta.output_width != ow {
+        return Err(TrainError::Qp(format!(
+            "the teacher maps {} inputs to {} outputs, the data set has {iw} and {ow}",
+            teacher.meta.input_width, teacher.meta.output_width
+        )));
+    }
+    for (input, target) in set
+        .inputs
+        .chunks_exact(iw)
+        .zip(set.targets.chunks_exact_mut(ow))
+    {
+        teacher.predict(input, target);
+    }
+    Ok(())
+}
+
 /// Trains QPNet on `data`; `on_epoch` sees each epoch's losses. Returns the folded model.
 pub fn train(
     data: &Dataset,
@@ -207,7 +232,7 @@ pub fn train(
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
     let mut dims = vec![iw];
-    dims.extend(HIDDEN);
+    dims.extend(&cfg.hidden);
     dims.push(ow);
     let net = TrainNet::new(vb, &dims)?;
     let mut opt = candle_nn::AdamW::new(
@@ -271,7 +296,7 @@ pub fn train(
         knot_limits: meta.knot_limits.clone(),
         input_width: iw,
         output_width: ow,
-        hidden: HIDDEN.to_vec(),
+        hidden: cfg.hidden.clone(),
         epochs: cfg.epochs,
         train_samples: train_rows.len(),
         validation_samples: n_val,
@@ -367,6 +392,14 @@ pub struct TrainQpnetArgs {
     /// vision`: image embeddings for goals); without it, it must not be.
     #[arg(long)]
     vision: bool,
+    /// The hidden layers' widths, comma-separated (regression from fresh weights; the
+    /// reference's 512,1024,512 by default).
+    #[arg(long, value_delimiter = ',', default_values_t = HIDDEN)]
+    hidden: Vec<usize>,
+    /// Distil this trained model: train (or fine-tune `--init`) on its predictions for the
+    /// data set's inputs instead of the set's labels (`relabel_with_teacher`).
+    #[arg(long)]
+    teacher: Option<std::path::PathBuf>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -394,6 +427,8 @@ impl TrainQpnetArgs {
             urdf,
             planner_config,
             vision,
+            hidden,
+            teacher,
         } = self;
         anyhow::ensure!(
             epochs > 0 && batch_size >= 2,
@@ -408,8 +443,24 @@ impl TrainQpnetArgs {
             final_lr_fraction > 0.0 && final_lr_fraction <= 1.0,
             "--final-lr-fraction must be in (0, 1]"
         );
+        anyhow::ensure!(
+            !hidden.is_empty() && hidden.iter().all(|&w| w > 0),
+            "--hidden must list one or more widths > 0, not {hidden:?}"
+        );
         report::cli::warn_if_debug_build();
-        let set = Dataset::load(&data)?;
+        let mut set = Dataset::load(&data)?;
+        if let Some(teacher) = &teacher {
+            let mut net = QpNet::load(teacher, &set.meta.spec(), &set.meta.task)
+                .with_context(|| format!("the teacher, for data set {}", data.display()))?;
+            relabel_with_teacher(&mut set, &mut net)
+                .with_context(|| format!("the teacher {}", teacher.display()))?;
+            println!(
+                "{}: {} samples relabelled by the teacher {}",
+                data.display(),
+                set.meta.samples,
+                teacher.display()
+            );
+        }
         match (vision, set.meta.embedding.is_some()) {
             (true, false) => anyhow::bail!(
                 "--vision: {} has goal features, not image embeddings (make a vision set with `vocam datagen vision`)",
@@ -426,6 +477,10 @@ impl TrainQpnetArgs {
             "--vision trains by regression: the task loss needs the goal, which a vision set does not hold"
         );
         if objective == Objective::Task {
+            anyhow::ensure!(
+                hidden == HIDDEN,
+                "--hidden is for --objective regression (fine-tuning keeps --init's layers)"
+            );
             let init = init.context("--objective task fine-tunes a trained model: give --init")?;
             anyhow::ensure!(
                 regression_weight.is_finite()
@@ -467,7 +522,7 @@ impl TrainQpnetArgs {
                 bar.suspend(|| {
                     if e.epoch == 0 {
                         println!(
-                            "start: validation task loss {:.4}, last-knot distance {:.4} m, L1 {:.4} (the expert's labels: task loss {:.4})",
+                            "start: validation task loss {:.4}, last-knot distance {:.4} m, L1 {:.4} (the set's labels: task loss {:.4})",
                             e.validation_task_loss, e.validation_final_distance, e.validation_l1, e.train_task_loss
                         )
                     } else {
@@ -490,6 +545,7 @@ impl TrainQpnetArgs {
             init.is_none(),
             "--init is for --objective task (regression trains from fresh weights)"
         );
+
         let cfg = TrainConfig {
             epochs,
             batch_size,
@@ -498,6 +554,7 @@ impl TrainQpnetArgs {
             seed,
             dropout,
             final_lr_fraction,
+            hidden,
         };
         let bar = indicatif::ProgressBar::new(epochs as u64);
         bar.set_style(

@@ -207,6 +207,7 @@ fn the_pipeline_connects_data_to_a_trained_model_that_drives_the_qp() {
         seed: 1,
         dropout: 0.5,
         final_lr_fraction: 0.1,
+        ..Default::default()
     };
     let mut epochs = Vec::new();
     let mut net = learning::train::train(&set, &train_cfg, |e| epochs.push(*e)).unwrap();
@@ -249,6 +250,41 @@ fn the_pipeline_connects_data_to_a_trained_model_that_drives_the_qp() {
         )
         .unwrap();
     assert!(solution.x.iter().all(|x| x.is_finite()));
+
+    // Distillation: a smaller student trained on the teacher's predictions for the same
+    // inputs, saved with its own layers and loaded by the planner as any model is.
+    let mut relabelled = set.clone();
+    learning::train::relabel_with_teacher(&mut relabelled, &mut loaded).unwrap();
+    assert_ne!(
+        relabelled.targets, set.targets,
+        "the labels are the teacher's now"
+    );
+    for (input, target) in relabelled
+        .inputs
+        .chunks(17)
+        .zip(relabelled.targets.chunks(238))
+    {
+        loaded.predict(input, &mut b);
+        assert_eq!(target, &b[..]);
+    }
+    let student_cfg = learning::train::TrainConfig {
+        hidden: vec![24, 16],
+        ..train_cfg.clone()
+    };
+    let student = learning::train::train(&relabelled, &student_cfg, |_| {}).unwrap();
+    assert_eq!(student.meta.hidden, vec![24, 16]);
+    let dims: Vec<(usize, usize)> = student.layers().iter().map(|l| (l.rows, l.cols)).collect();
+    assert_eq!(dims, vec![(24, 17), (16, 24), (238, 16)]);
+    let student_path = dir.join("student.safetensors");
+    student.save(&student_path).unwrap();
+    let mut student_loaded = planner::qpnet::QpNet::load(&student_path, &spec, "reach").unwrap();
+    student_loaded.predict(input, &mut a);
+    assert!(a.iter().all(|x| x.is_finite()));
+    // A teacher for other inputs is refused with both widths named.
+    let mut narrow = relabelled.clone();
+    narrow.meta.task = "pose".into();
+    let err = learning::train::relabel_with_teacher(&mut narrow, &mut loaded).unwrap_err();
+    assert!(err.to_string().contains("17 inputs"), "{err}");
 
     // A model for another QP is refused with the field named.
     let other = QpSpec {
