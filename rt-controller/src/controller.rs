@@ -782,6 +782,10 @@ impl Controller {
                     } else {
                         self.config.watchdog.blend_cycles
                     };
+            }
+            // A change at the first command too: a controller started beside a planner
+            // may find a plan of its first state and track from its first cycle.
+            if mode != self.mode {
                 self.counters.mode_changes += 1;
                 on_event(ControllerEvent::ModeChanged {
                     cycle,

@@ -207,9 +207,12 @@ fn a_plan_that_runs_out_ends_in_a_blended_hold_and_a_fresh_plan_is_tracked_at_on
             _ => None,
         })
         .collect();
+    // The first cycle tracks the plan it is offered: a change from the hold the controller
+    // starts in, logged like any other (a restarted controller beside a running planner).
     assert_eq!(
         changes,
         vec![
+            (0, Mode::Track, Reason::FreshPlan),
             (751, Mode::Hold, Reason::PlanRanOut),
             (1200, Mode::Track, Reason::FreshPlan)
         ]
