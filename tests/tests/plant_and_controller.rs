@@ -388,8 +388,9 @@ fn in_lockstep_the_arm_tracks_a_plan_over_its_horizon_then_holds() {
     plant.finish();
     controller.terminate();
     let out = controller.finish();
-    // Tracked from the first cycle: no hold before it.
-    assert!(!out.contains("hold -> track"), "{out}");
+    // Tracked from the first cycle: its one change into tracking is the first cycle's.
+    assert_eq!(out.matches("hold -> track").count(), 1, "{out}");
+    assert!(out.contains("cycle 0: hold -> track"), "{out}");
     // The plant and the controller run in lockstep; this observer is not part of it and
     // may miss states, but sees the run to its last step.
     assert_eq!(seen.last().unwrap().seq, 1500);
