@@ -449,18 +449,6 @@ impl TrainQpnetArgs {
         );
         report::cli::warn_if_debug_build();
         let mut set = Dataset::load(&data)?;
-        if let Some(teacher) = &teacher {
-            let mut net = QpNet::load(teacher, &set.meta.spec(), &set.meta.task)
-                .with_context(|| format!("the teacher, for data set {}", data.display()))?;
-            relabel_with_teacher(&mut set, &mut net)
-                .with_context(|| format!("the teacher {}", teacher.display()))?;
-            println!(
-                "{}: {} samples relabelled by the teacher {}",
-                data.display(),
-                set.meta.samples,
-                teacher.display()
-            );
-        }
         match (vision, set.meta.embedding.is_some()) {
             (true, false) => anyhow::bail!(
                 "--vision: {} has goal features, not image embeddings (make a vision set with `vocam datagen vision`)",
@@ -476,6 +464,19 @@ impl TrainQpnetArgs {
             !(vision && objective == Objective::Task),
             "--vision trains by regression: the task loss needs the goal, which a vision set does not hold"
         );
+        // Relabelled once the set is known to suit the command (a refusal costs no pass).
+        if let Some(teacher) = &teacher {
+            let mut net = QpNet::load(teacher, &set.meta.spec(), &set.meta.task)
+                .with_context(|| format!("the teacher, for data set {}", data.display()))?;
+            relabel_with_teacher(&mut set, &mut net)
+                .with_context(|| format!("the teacher {}", teacher.display()))?;
+            println!(
+                "{}: {} samples relabelled by the teacher {}",
+                data.display(),
+                set.meta.samples,
+                teacher.display()
+            );
+        }
         if objective == Objective::Task {
             anyhow::ensure!(
                 hidden == HIDDEN,
@@ -545,7 +546,6 @@ impl TrainQpnetArgs {
             init.is_none(),
             "--init is for --objective task (regression trains from fresh weights)"
         );
-
         let cfg = TrainConfig {
             epochs,
             batch_size,
