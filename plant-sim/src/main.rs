@@ -13,7 +13,7 @@ use plant_sim::process::{PlantOptions, RunReport, run};
 use plant_sim::scenario::Scenario;
 use plant_sim::scene::{SceneConfig, scene_model};
 use shm_schema::StackNames;
-use shm_schema::messages::{SafetyCounters, contact};
+use shm_schema::messages::{RELEASE_WATCH_NS, SafetyCounters, contact};
 
 #[derive(Parser)]
 #[command(
@@ -193,12 +193,16 @@ fn safety_line(s: &SafetyCounters) -> String {
         .map(|(name, n)| format!("{name} {n}"))
         .collect();
     let (joint, a) = realtime::largest(&s.max_acceleration);
+    let (release_joint, release_a) = realtime::largest(&s.release_max_acceleration);
     format!(
-        "safety: contact steps {}; {} steps at a joint limit, {} above a velocity limit; largest joint acceleration {a:.1} rad/s^2 (joint {})",
+        "safety: contact steps {}; {} steps at a joint limit, {} above a velocity limit; largest joint acceleration {a:.1} rad/s^2 (joint {}); {} brake releases, largest acceleration in the {} s after one {release_a:.2} rad/s^2 (joint {})",
         contacts.join(", "),
         s.joint_limit_steps,
         s.velocity_limit_steps,
-        joint + 1
+        joint + 1,
+        s.brake_releases,
+        RELEASE_WATCH_NS as f64 * 1e-9,
+        release_joint + 1
     )
 }
 
@@ -229,6 +233,8 @@ fn report_json(r: &RunReport) -> serde_json::Value {
             "joint_limit_steps": r.safety.joint_limit_steps,
             "velocity_limit_steps": r.safety.velocity_limit_steps,
             "max_acceleration": r.safety.max_acceleration,
+            "brake_releases": r.safety.brake_releases,
+            "release_max_acceleration": r.safety.release_max_acceleration,
         },
         "dropped_events": r.dropped_events,
         "dropped_samples": r.dropped_samples,

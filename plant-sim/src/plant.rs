@@ -19,7 +19,9 @@
 use mujoco_rs::mujoco_c;
 use mujoco_rs::prelude::*;
 use robot_model::JointLimits;
-use shm_schema::messages::{JOINTS, RobotState, SafetyCounters, TorqueCommand, contact, status};
+use shm_schema::messages::{
+    JOINTS, RELEASE_WATCH_NS, RobotState, SafetyCounters, TorqueCommand, contact, status,
+};
 
 use crate::scenario::Scenario;
 use crate::scene::{FLOOR_GEOM, OBSTACLE_BODY, PlantSettings, TABLE_GEOM, TARGET_BODY};
@@ -184,6 +186,8 @@ pub struct Plant<'m> {
     last_command_seq: Option<u64>,
     steps_since_fresh: u64,
     brake_hold: Option<[f64; JOINTS]>,
+    /// Steps left of the watch after the last brake release (`RELEASE_WATCH_NS`).
+    release_watch_steps: u64,
     rejected_total: u64,
     rejected_in_episode: u64,
     latest_rejected: bool,
@@ -288,6 +292,7 @@ impl<'m> Plant<'m> {
             last_command_seq: None,
             steps_since_fresh: 0,
             brake_hold: Some(scenario.initial_q),
+            release_watch_steps: 0,
             rejected_total: 0,
             rejected_in_episode: 0,
             latest_rejected: false,
@@ -395,6 +400,8 @@ impl<'m> Plant<'m> {
         if fresh {
             self.steps_since_fresh = 0;
             if self.brake_hold.take().is_some() {
+                self.state.safety.brake_releases += 1;
+                self.release_watch_steps = RELEASE_WATCH_NS.div_ceil(self.timestep_ns);
                 on_event(PlantEvent::BrakesReleased {
                     step,
                     command_seq: self.last_command_seq.unwrap_or(0),
@@ -406,6 +413,8 @@ impl<'m> Plant<'m> {
                 let mut hold = [0.0; JOINTS];
                 hold.copy_from_slice(self.data.qpos());
                 self.brake_hold = Some(hold);
+                // The brakes' own stop is not a jump at a release.
+                self.release_watch_steps = 0;
                 on_event(PlantEvent::BrakesEngaged {
                     step,
                     steps_without_command: self.steps_since_fresh,
@@ -483,6 +492,8 @@ impl<'m> Plant<'m> {
         let mut at_limit = 0u32;
         let mut too_fast = false;
         let dt = self.timestep_ns as f64 * 1e-9;
+        let watching_release = self.release_watch_steps > 0;
+        self.release_watch_steps = self.release_watch_steps.saturating_sub(1);
         for j in 0..JOINTS {
             if s.q[j] <= self.lower_watch[j] || s.q[j] >= self.upper_watch[j] {
                 at_limit |= 1 << j;
@@ -492,6 +503,10 @@ impl<'m> Plant<'m> {
                 let a = ((s.v[j] - self.v_previous[j]) / dt).abs();
                 let max = &mut s.safety.max_acceleration[j];
                 *max = max.max(a);
+                if watching_release {
+                    let max = &mut s.safety.release_max_acceleration[j];
+                    *max = max.max(a);
+                }
             }
         }
         s.contacts = contacts;

@@ -712,3 +712,90 @@ fn joints_faster_than_their_velocity_limit_are_counted_and_slower_ones_not() {
         slow.max_acceleration
     );
 }
+
+/// Steps the plant `steps` times with a stiff (`kp`) computed-torque command towards `q_ref`,
+/// numbering the commands on from `seq` (each one fresh); returns the next number.
+fn command_towards(
+    w: &World,
+    plant: &mut Plant,
+    q_ref: &[f64; JOINTS],
+    kp: f64,
+    steps: u64,
+    seq: u64,
+) -> u64 {
+    let mut data = robot_model::Data::new(&w.robot);
+    for k in 0..steps {
+        let s = *plant.state();
+        let a: [f64; JOINTS] =
+            std::array::from_fn(|j| kp * (q_ref[j] - s.q[j]) - 2.0 * kp.sqrt() * s.v[j]);
+        let tau = robot_model::rnea(&w.robot, &mut data, &s.q, &s.v, &a);
+        let command = TorqueCommand {
+            seq: seq + k,
+            state_seq: s.seq,
+            tau: std::array::from_fn(|j| tau[j]),
+            mode: command_mode::TRACK,
+            ..Default::default()
+        };
+        plant.step(Some(&command), &mut |_| {});
+    }
+    seq + steps
+}
+
+#[test]
+fn a_jump_when_the_brakes_let_go_is_counted_in_the_release_window_and_nothing_later() {
+    let w = world();
+    let q0 = plant_sim::scenario::DEFAULT_INITIAL_Q;
+    let mut turned = q0;
+    turned[0] += 1.0;
+    let window = shm_schema::messages::RELEASE_WATCH_NS / 1_000_000; // steps at 1 kHz
+
+    // A stiff command at the release: its first step's acceleration (kp * 1 rad) is the
+    // release's jump.
+    let mut jump = plant(&w, Scenario::hold(&w.scene));
+    command_towards(&w, &mut jump, &turned, 100.0, 50, 1);
+    let s = jump.state().safety;
+    assert_eq!(s.brake_releases, 1, "{s:?}");
+    assert!(
+        (s.release_max_acceleration[0] - 100.0).abs() < 5.0,
+        "{:?}",
+        s.release_max_acceleration
+    );
+
+    // The same jump once the window has passed: counted at any time, not at the release.
+    let mut later = plant(&w, Scenario::hold(&w.scene));
+    let next = command_towards(&w, &mut later, &q0, 100.0, window + 10, 1);
+    command_towards(&w, &mut later, &turned, 100.0, 50, next);
+    let s = later.state().safety;
+    assert_eq!(s.brake_releases, 1);
+    assert!(s.max_acceleration[0] > 95.0, "{:?}", s.max_acceleration);
+    assert!(
+        s.release_max_acceleration[0] < 1.0,
+        "{:?}",
+        s.release_max_acceleration
+    );
+
+    // Brakes that engage again inside the window end it: their stop of a moving arm is not a
+    // jump at the release, and the next release opens a window of its own.
+    let mut braked = plant(&w, Scenario::hold(&w.scene));
+    let next = command_towards(&w, &mut braked, &turned, 4.0, 60, 1);
+    let moving = braked.state().v[0];
+    for _ in 0..braked.brake_steps() + 20 {
+        braked.step(None, &mut |_| {});
+    }
+    let s = braked.state().safety;
+    assert_ne!(braked.state().status & status::BRAKES_ENGAGED, 0);
+    eprintln!(
+        "joint 1 at {moving:.3} rad/s when the commands stopped; release window {:?}, any time {:?}",
+        s.release_max_acceleration, s.max_acceleration
+    );
+    assert!(
+        s.max_acceleration[0] > 2.0 * s.release_max_acceleration[0],
+        "the brakes' stop: {:?} against the release's {:?}",
+        s.max_acceleration,
+        s.release_max_acceleration
+    );
+    command_towards(&w, &mut braked, &turned, 100.0, 20, next);
+    let s = braked.state().safety;
+    assert_eq!(s.brake_releases, 2);
+    assert!(s.release_max_acceleration[0] > 50.0, "{s:?}");
+}

@@ -38,12 +38,36 @@ fn deadlines_stay_on_the_grid_and_overruns_are_skipped_not_bursted() {
     }
 }
 
+/// The calling thread's voluntary context switches: how many times it gave up its CPU to
+/// wait (a sleep that blocks adds one; one that returns at once adds none).
+fn voluntary_switches() -> i64 {
+    // SAFETY: `usage` is a valid rusage for getrusage to fill.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    let rc = unsafe { libc::getrusage(libc::RUSAGE_THREAD, &mut usage) };
+    assert_eq!(rc, 0, "getrusage(RUSAGE_THREAD)");
+    usage.ru_nvcsw
+}
+
 #[test]
 fn sleeping_to_a_past_deadline_returns_at_once_and_the_clock_moves_forward() {
-    let a = monotonic_ns();
-    realtime::clock::sleep_until_ns(a.saturating_sub(1_000_000));
-    let b = monotonic_ns();
-    assert!(b >= a);
+    // Past deadlines (1 ms ago, and the clock's zero) never block: not one of 2000 sleeps
+    // gives up the CPU. Counted by the kernel, not timed.
+    let before = voluntary_switches();
+    for _ in 0..1000 {
+        realtime::clock::sleep_until_ns(monotonic_ns().saturating_sub(1_000_000));
+        realtime::clock::sleep_until_ns(0);
+    }
+    assert_eq!(voluntary_switches() - before, 0, "a past deadline blocked");
+    // The count can fail: a deadline 1 ms ahead blocks, and the clock reads at least the
+    // deadline afterwards (it moves forward and the sleep never ends early).
+    let before = voluntary_switches();
+    let deadline = monotonic_ns() + 1_000_000;
+    realtime::clock::sleep_until_ns(deadline);
+    assert!(monotonic_ns() >= deadline, "woke before the deadline");
+    assert!(
+        voluntary_switches() > before,
+        "a future deadline did not block"
+    );
 }
 
 #[test]

@@ -7,6 +7,7 @@
 //! [`open_signal`]; nothing else in vocam names an iceoryx2 service.
 
 pub mod messages;
+pub mod raw;
 pub mod transfer;
 
 use iceoryx2::node::NodeCreationFailure;
@@ -26,7 +27,7 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use iceoryx2::service::service_name::ServiceNameError;
 
 /// Version of the message layouts in [`messages`]; bump it with every layout change.
-pub const SCHEMA_VERSION: &str = "4";
+pub const SCHEMA_VERSION: &str = "5";
 /// Service attribute holding [`SCHEMA_VERSION`].
 pub const SCHEMA_VERSION_KEY: &str = "vocam.schema_version";
 

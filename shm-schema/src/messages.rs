@@ -42,11 +42,15 @@ pub mod contact {
     pub const NAMES: [&str; KINDS] = ["table", "floor", "obstacle", "self"];
 }
 
+/// How long after a brake release the plant watches the arm's acceleration
+/// ([`SafetyCounters::release_max_acceleration`]), in simulated nanoseconds.
+pub const RELEASE_WATCH_NS: u64 = 200_000_000;
+
 /// What the arm must never do, counted by the plant at every physics step since it started,
 /// so that an observer polling the states now and then loses nothing.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("vocam.SafetyCounters/v1")]
+#[type_name("vocam.SafetyCounters/v2")]
 pub struct SafetyCounters {
     /// Steps with an arm geom in contact, by [`contact`] kind.
     pub contact_steps: [u64; contact::KINDS],
@@ -56,6 +60,12 @@ pub struct SafetyCounters {
     pub velocity_limit_steps: u64,
     /// Largest |acceleration| of each joint over one step, (v_k - v_{k-1}) / dt (rad/s^2).
     pub max_acceleration: [f64; JOINTS],
+    /// Times the brakes let go (the first fresh command after they held the arm).
+    pub brake_releases: u64,
+    /// Largest |acceleration| of each joint over one step in the [`RELEASE_WATCH_NS`] after
+    /// a release, while the commands drive the arm (the window ends if the brakes engage
+    /// again): a jump when the brakes let go, measured at every step, not sampled.
+    pub release_max_acceleration: [f64; JOINTS],
 }
 
 impl SafetyCounters {
@@ -67,7 +77,7 @@ impl SafetyCounters {
 /// Measured state of the arm, published by the plant after every physics step.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("vocam.RobotState/v2")]
+#[type_name("vocam.RobotState/v3")]
 pub struct RobotState {
     pub seq: u64,
     pub sim_time_ns: u64,

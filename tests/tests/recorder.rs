@@ -10,12 +10,14 @@ use std::time::{Duration, Instant};
 
 use foxglove::Decode;
 use iceoryx2::prelude::*;
-use recorder::raw::{RawMessage, check_channel};
 use recorder::read::for_each_message;
 use recorder::recorder::raw_topic;
 use recorder::views::topic;
 use robot_model::Model;
-use shm_schema::messages::{CameraFrame, Heartbeat, JOINTS, Plan, RobotState, TargetMeasurement};
+use shm_schema::messages::{
+    CameraFrame, Heartbeat, JOINTS, Plan, RobotState, TargetMeasurement, TorqueCommand,
+};
+use shm_schema::raw::{RawMessage, check_channel};
 use shm_schema::{Channel, StackNames, open_channel};
 use vocam_tests::{StackProcess, TempDir, asset, stack_names};
 
@@ -315,6 +317,54 @@ fn every_channel_is_recorded_with_its_schema_and_a_killed_recorder_leaves_a_read
     }
 }
 
+#[test]
+fn a_recorder_that_falls_a_whole_buffer_behind_counts_what_was_overwritten() {
+    // The recorder's taps keep the newest `record_buffer` messages (iceoryx2's safe
+    // overflow): a stall longer than that overwrites the oldest without an error, and the
+    // sequence numbers name what was lost. The largest backlog shows it was the buffer.
+    let names = stack_names("rec-overflow");
+    let dir = TempDir::new("rec-overflow");
+    let node = names.node().unwrap();
+    let commands = open_channel::<TorqueCommand>(&node, &names, Channel::TorqueCommand)
+        .unwrap()
+        .publisher()
+        .unwrap();
+    let recording = recorder::recording::Recording::create(&dir.path("run.mcap")).unwrap();
+    let model = Model::from_urdf_file(asset("iiwa14.urdf")).unwrap();
+    let mut rec = recorder::recorder::Recorder::new(&node, &names, model, recording, 10.0).unwrap();
+    let command = |seq| TorqueCommand {
+        seq,
+        publish_time_ns: seq * 1_000_000,
+        ..TorqueCommand::default()
+    };
+    let buffer = Channel::TorqueCommand.record_buffer() as u64;
+    let tap = |rec: &recorder::recorder::Recorder| {
+        rec.counts()
+            .taps
+            .into_iter()
+            .find(|t| t.channel == Channel::TorqueCommand.leaf())
+            .unwrap()
+    };
+    // Polled after each one: nothing missed, one waiting at a time.
+    for seq in 1..=10 {
+        commands.send_copy(command(seq)).unwrap();
+        rec.poll().unwrap();
+    }
+    let t = tap(&rec);
+    assert_eq!((t.received, t.missed, t.largest_backlog), (10, 0, 1));
+    // A stall of a buffer and 14: the 14 oldest are gone, counted, and the poll after it
+    // found the buffer full.
+    for seq in 11..=10 + buffer + 14 {
+        commands.send_copy(command(seq)).unwrap();
+    }
+    rec.poll().unwrap();
+    let t = tap(&rec);
+    assert_eq!(t.received, 10 + buffer, "{t:?}");
+    assert_eq!(t.missed, 14, "{t:?}");
+    assert_eq!((t.largest_backlog, t.buffer), (buffer, buffer), "{t:?}");
+    rec.finish().unwrap();
+}
+
 /// A summary file of a process, as JSON.
 fn json(path: &std::path::Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
@@ -372,6 +422,8 @@ fn a_recorded_lockstep_run_replayed_into_a_fresh_planner_gives_the_same_plans_bi
     );
     let summary = json(&rec_dir.join("recorder-summary.json"));
     for tap in summary["counts"]["taps"].as_array().unwrap() {
+        // On a miss the tap says how many one poll found waiting (`largest_backlog`, of its
+        // `buffer`): a full buffer is a recorder that fell behind, anything less a lost send.
         assert_eq!(tap["missed"], 0, "the recorder missed messages: {tap}");
     }
 

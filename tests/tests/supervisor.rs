@@ -75,8 +75,9 @@ fn supervise_reaching(
     (config, run, supervisor)
 }
 
-/// The arm did not jump when the brakes let go: its acceleration over the 0.2 s after each
-/// release stayed within the plans' largest bound. The plans may command that bound from
+/// The arm did not jump when the brakes let go: its acceleration over one plant step, at
+/// every step of the 0.2 s after each release (the plant's own count, not the observer's
+/// samples), stayed within the plans' largest bound. The plans may command that bound from
 /// their first knot, and an arm on such a plan follows it to within 0.2% (MuJoCo's
 /// integration; `rt-controller/tests/controller.rs` holds tracking at the bound to 1%):
 /// hence 1% over it. The defects this guards against made 4.1 and 4.26 rad/s^2 (a blend
@@ -85,11 +86,12 @@ fn assert_no_jump_at_a_release(o: &report::outcome::Observation) {
     let a_max = trajectory_qp::qp::REFERENCE_A_MAX
         .iter()
         .fold(0.0f64, |m, a| m.max(*a));
+    let (joint, a) = realtime::largest(&o.release_max_acceleration);
     assert!(
-        o.max_release_acceleration < 1.01 * a_max,
-        "jump at a release: {} rad/s² at {} s (plans allow {a_max})",
-        o.max_release_acceleration,
-        o.max_release_acceleration_at_s
+        a < 1.01 * a_max,
+        "jump at a release: {a} rad/s² at joint {} (plans allow {a_max}): {:?}",
+        joint + 1,
+        o.release_max_acceleration
     );
 }
 
@@ -331,8 +333,8 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
     // afresh on a restarted plant), and no limit was broken.
     let o = report.observation.as_ref().expect("outcome.json");
     eprintln!(
-        "{} brake releases, largest acceleration after one {:.3} rad/s²",
-        o.brake_releases, o.max_release_acceleration
+        "{} brake releases, largest acceleration after one {:?} rad/s²",
+        o.brake_releases, o.release_max_acceleration
     );
     assert!(o.brake_releases >= 2, "{o:?}");
     assert_no_jump_at_a_release(o);

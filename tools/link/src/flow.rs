@@ -9,12 +9,12 @@
 use iceoryx2::node::Node;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::ipc;
-use recorder::raw::RawMessage;
 use serde::Serialize;
 use shm_schema::messages::{
     CameraFrame, ImageEmbedding, ObstacleDescription, Plan, PlanRefusal, RobotState,
     TargetMeasurement,
 };
+use shm_schema::raw::RawMessage;
 use shm_schema::{Channel, ChannelError, StackNames, open_channel};
 
 /// Which way a forwarded channel's messages go, seen from this domain.

@@ -1,6 +1,7 @@
 //! recorder: a run of the stack into an MCAP file, and reading it back.
 //!
-//! - [`raw`]: the stack's own messages as a recording holds them (bytes + schema version);
+//! - `shm_schema::raw` (not here: the link carries the same bytes): the stack's own
+//!   messages as a recording holds them (bytes + schema version);
 //! - [`views`]: the same messages as Foxglove's well-known types (link frames, joint
 //!   states, target, obstacles, plan path, images);
 //! - [`recording`]: the MCAP file being written (chunked, flushed, renamed when done);
@@ -10,7 +11,6 @@
 //! - [`replay`]: `vocam replay`, a recording published again into a stack.
 
 pub mod process;
-pub mod raw;
 pub mod read;
 pub mod recorder;
 pub mod recording;

@@ -151,8 +151,8 @@ pub fn run(
     metrics.write_interval()?;
     for tap in counts.taps.iter().filter(|t| t.missed > 0) {
         log(&format!(
-            "{}: {} message(s) missed (the recorder fell behind its buffer)",
-            tap.channel, tap.missed
+            "{}: {} message(s) missed (the most waiting at one poll: {} of a buffer of {})",
+            tap.channel, tap.missed, tap.largest_backlog, tap.buffer
         ));
     }
     log(&format!("wrote {}", recording.display()));

@@ -19,9 +19,9 @@ use shm_schema::messages::{
 };
 use shm_schema::{Channel, ChannelError, StackNames, open_channel};
 
-use crate::raw::RawMessage;
 use crate::recording::{ChannelId, Recording, RecordingError};
 use crate::views::{self, Views, topic};
+use shm_schema::raw::RawMessage;
 
 /// The topic of a stack channel's own messages, e.g. `/vocam/robot_state`.
 pub fn raw_topic(channel: Channel) -> String {
@@ -44,6 +44,10 @@ pub struct TapCount {
     /// Messages the sequence numbers say were published but never reached the recorder.
     pub missed: u64,
     pub receive_errors: u64,
+    /// The most messages one poll found waiting: at the subscriber's buffer size
+    /// (`buffer`), the buffer was full and the oldest were overwritten.
+    pub largest_backlog: u64,
+    pub buffer: u64,
 }
 
 struct Tap<T: RawMessage> {
@@ -65,6 +69,7 @@ impl<T: RawMessage> Tap<T> {
             channel: recording.raw_channel::<T>(&raw_topic(T::CHANNEL))?,
             count: TapCount {
                 channel: T::CHANNEL.leaf(),
+                buffer: T::CHANNEL.record_buffer() as u64,
                 ..TapCount::default()
             },
             last_seq: None,
@@ -77,6 +82,7 @@ impl<T: RawMessage> Tap<T> {
         recording: &mut Recording,
         mut view: impl FnMut(&mut Recording, &T) -> Result<(), RecordingError>,
     ) -> Result<(), RecordingError> {
+        let mut backlog = 0u64;
         loop {
             let sample = match self.subscriber.receive() {
                 Ok(Some(sample)) => sample,
@@ -87,6 +93,8 @@ impl<T: RawMessage> Tap<T> {
                     return Ok(());
                 }
             };
+            backlog += 1;
+            self.count.largest_backlog = self.count.largest_backlog.max(backlog);
             let message = sample.payload();
             self.count.received += 1;
             // Heartbeats come from many processes, each counting its own.

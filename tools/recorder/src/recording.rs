@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 
 use mcap::records::MessageHeader;
 
-use crate::raw::{MESSAGE_ENCODING, RawMessage, channel_metadata, schema_name, schema_text};
+use shm_schema::raw::{MESSAGE_ENCODING, RawMessage, channel_metadata, schema_name, schema_text};
 
 /// The MCAP profile of vocam's recordings.
 pub const PROFILE: &str = "vocam";

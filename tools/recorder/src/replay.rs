@@ -28,8 +28,8 @@ use shm_schema::messages::{
 };
 use shm_schema::{Channel, StackNames, open_channel, open_signal};
 
-use crate::raw::{CHANNEL_KEY, MESSAGE_ENCODING, RawMessage, check_channel};
 use crate::read::{for_each_message, topics};
+use shm_schema::raw::{CHANNEL_KEY, MESSAGE_ENCODING, RawMessage, check_channel};
 
 /// Messages are put back in log-time order within this much log time.
 pub const REORDER_WINDOW_NS: u64 = 1_000_000_000;

@@ -8,9 +8,6 @@ use std::path::Path;
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
-/// How long after a brake release the arm's acceleration is watched (s).
-pub const RELEASE_WATCH_S: f64 = 0.2;
-
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct TargetOutcome {
     pub index: usize,
@@ -51,14 +48,13 @@ pub struct Observation {
     pub commands_beyond_effort: u64,
     pub plans_seen: u64,
     pub plans_beyond_bounds: u64,
+    /// Brake releases, as the plant counted them (summed over plant instances).
     pub brake_releases: u64,
-    /// Largest joint acceleration estimated in the 0.2 s after a brake release (rad/s²),
-    /// and when.
-    pub max_release_acceleration: f64,
-    pub max_release_acceleration_at_s: f64,
-    /// Largest joint acceleration estimated at any time (rad/s²), for comparison, and when.
-    pub max_acceleration: f64,
-    pub max_acceleration_at_s: f64,
+    /// Each joint's largest acceleration over one plant step in the `release_watch_s` after
+    /// a release (rad/s²), as the plant measured it, over all instances.
+    pub release_max_acceleration: Vec<f64>,
+    /// How long after a release the plant watches (s; `shm_schema`'s `RELEASE_WATCH_NS`).
+    pub release_watch_s: f64,
     /// What the arm must never do, as the plant counted it at every step (summed over
     /// plant instances): steps with an arm geom in contact, by what it touched.
     pub contact_steps: BTreeMap<String, u64>,
@@ -163,8 +159,10 @@ impl Observation {
     }
 
     pub fn limits_markdown(&self) -> String {
+        let (release_joint, release_a) = realtime::largest(&self.release_max_acceleration);
+        let (any_joint, any_a) = realtime::largest(&self.plant_max_acceleration);
         format!(
-            "Limits: {} commands refused by the plant ({} plant instance(s)); {} of {} commands seen beyond the effort limits; {} of {} plans seen beyond the acceleration bounds. Brake releases: {}, largest joint acceleration within {RELEASE_WATCH_S} s after one {:.2} rad/s² (at {:.1} s; largest at any time {:.2}, at {:.1} s).\n",
+            "Limits: {} commands refused by the plant ({} plant instance(s)); {} of {} commands seen beyond the effort limits; {} of {} plans seen beyond the acceleration bounds. Brake releases: {}; largest joint acceleration over one plant step within {} s after one {:.2} rad/s² (joint {}; at any time {:.2}, joint {}).\n",
             self.rejected_commands,
             self.plant_instances,
             self.commands_beyond_effort,
@@ -172,10 +170,11 @@ impl Observation {
             self.plans_beyond_bounds,
             self.plans_seen,
             self.brake_releases,
-            self.max_release_acceleration,
-            self.max_release_acceleration_at_s,
-            self.max_acceleration,
-            self.max_acceleration_at_s,
+            self.release_watch_s,
+            release_a,
+            release_joint + 1,
+            any_a,
+            any_joint + 1,
         )
     }
 }

@@ -31,7 +31,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use nalgebra::Matrix3;
 use planner::goal::TaskKind;
-use report::outcome::{Observation, RELEASE_WATCH_S, TargetOutcome, TrackingSample};
+use report::outcome::{Observation, TargetOutcome, TrackingSample};
 use robot_model::{Data, Model, forward_kinematics, rotation_angle};
 use shm_schema::messages::{
     JOINTS, Plan, RobotState, SafetyCounters, TargetMeasurement, TorqueCommand, contact, status,
@@ -81,7 +81,6 @@ pub struct Observer {
     /// The latest command and the saturation count of earlier controller instances.
     last_command: Option<TorqueCommand>,
     saturated_before: u64,
-    release_watch_until_ns: Option<u64>,
     // The tracking samples' clock.
     next_sample_s: f64,
 }
@@ -133,7 +132,6 @@ impl Observer {
             safety_before: SafetyCounters::default(),
             last_command: None,
             saturated_before: 0,
-            release_watch_until_ns: None,
             next_sample_s: 0.0,
         })
     }
@@ -228,46 +226,17 @@ impl Observer {
         let o = &mut self.observation;
         o.states_seen += 1;
         let previous = self.last_state.filter(|p| p.seq < s.seq);
-        let brakes = s.status & status::BRAKES_ENGAGED != 0;
         if previous.is_none() {
-            // The first state, or a new plant instance (its count starts again). A plant
-            // starts on its brakes; if they are off already, the release was just now.
+            // The first state, or a new plant instance (its count starts again).
             o.plant_instances += 1;
             o.rejected_commands += self.rejected_this_plant;
             self.rejected_this_plant = 0;
             self.safety_before = add(&self.safety_before, &self.safety_this_plant);
-            if !brakes {
-                o.brake_releases += 1;
-                self.release_watch_until_ns = Some(s.sim_time_ns + (RELEASE_WATCH_S * 1e9) as u64);
-            }
         }
         self.rejected_this_plant = self.rejected_this_plant.max(s.rejected_commands);
+        // Brake releases and the arm's accelerations are the plant's own, counted at every
+        // step (`SafetyCounters`); the states seen here are samples of them.
         self.safety_this_plant = s.safety;
-        if let Some(p) = previous {
-            if p.status & status::BRAKES_ENGAGED != 0 && !brakes {
-                o.brake_releases += 1;
-                self.release_watch_until_ns = Some(s.sim_time_ns + (RELEASE_WATCH_S * 1e9) as u64);
-            }
-            let dt = (s.sim_time_ns - p.sim_time_ns.min(s.sim_time_ns)) as f64 * 1e-9;
-            if dt > 0.0 {
-                let a = (0..JOINTS)
-                    .map(|j| (s.v[j] - p.v[j]).abs() / dt)
-                    .fold(0.0, f64::max);
-                let t = s.publish_time_ns.saturating_sub(self.origin_ns) as f64 * 1e-9;
-                if a > o.max_acceleration {
-                    o.max_acceleration = a;
-                    o.max_acceleration_at_s = t;
-                }
-                if self
-                    .release_watch_until_ns
-                    .is_some_and(|until| s.sim_time_ns <= until)
-                    && a > o.max_release_acceleration
-                {
-                    o.max_release_acceleration = a;
-                    o.max_release_acceleration_at_s = t;
-                }
-            }
-        }
         self.last_state = Some(*s);
         let Some(g) = self.target else {
             return;
@@ -307,7 +276,7 @@ impl Observer {
                 target: g,
                 flange,
                 distance_m: d,
-                brakes,
+                brakes: s.status & status::BRAKES_ENGAGED != 0,
             });
             self.next_sample_s = t + TRACKING_PERIOD_S;
         }
@@ -336,6 +305,9 @@ impl Observer {
         o.joint_limit_steps = safety.joint_limit_steps;
         o.velocity_limit_steps = safety.velocity_limit_steps;
         o.plant_max_acceleration = safety.max_acceleration.to_vec();
+        o.brake_releases = safety.brake_releases;
+        o.release_max_acceleration = safety.release_max_acceleration.to_vec();
+        o.release_watch_s = shm_schema::messages::RELEASE_WATCH_NS as f64 * 1e-9;
         o.saturated_commands =
             self.saturated_before + self.last_command.map_or(0, |c| c.saturated_commands);
         realtime::report::write_json(&self.outcome_path, &self.observation)
@@ -370,6 +342,10 @@ fn add(a: &SafetyCounters, b: &SafetyCounters) -> SafetyCounters {
         joint_limit_steps: a.joint_limit_steps + b.joint_limit_steps,
         velocity_limit_steps: a.velocity_limit_steps + b.velocity_limit_steps,
         max_acceleration: std::array::from_fn(|j| a.max_acceleration[j].max(b.max_acceleration[j])),
+        brake_releases: a.brake_releases + b.brake_releases,
+        release_max_acceleration: std::array::from_fn(|j| {
+            a.release_max_acceleration[j].max(b.release_max_acceleration[j])
+        }),
     }
 }
 

@@ -1,5 +1,6 @@
-//! This project's own messages in a recording: each message as the bytes it has in shared
-//! memory (the `repr(C)` struct, little-endian), under its iceoryx2 type name as the
+//! This project's own messages as bytes outside shared memory: in a recording (the
+//! recorder and replay) and through the Zenoh link. Each message is the bytes it has in
+//! shared memory (the `repr(C)` struct, little-endian), under its iceoryx2 type name as the
 //! schema name and the schema version in the channel's metadata, so that replay puts back
 //! exactly what was published and refuses a recording of another layout by name.
 //!
@@ -9,12 +10,12 @@
 
 use std::mem::{offset_of, size_of};
 
-use iceoryx2::prelude::ZeroCopySend;
-use shm_schema::messages::{
+use crate::messages::{
     CameraFrame, Heartbeat, IMAGE_MAX_PIXELS, ImageEmbedding, ObstacleDescription, Plan,
     PlanRefusal, RobotState, TargetMeasurement, TorqueCommand,
 };
-use shm_schema::{Channel, SCHEMA_VERSION, SCHEMA_VERSION_KEY};
+use crate::{Channel, SCHEMA_VERSION, SCHEMA_VERSION_KEY};
+use iceoryx2::prelude::ZeroCopySend;
 
 /// The message encoding of this project's channels in a recording.
 pub const MESSAGE_ENCODING: &str = "vocam-repr-c";
@@ -259,7 +260,7 @@ impl RawMessage for CameraFrame {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use shm_schema::messages::JOINTS;
+    use crate::messages::JOINTS;
 
     #[test]
     fn messages_come_back_bit_for_bit() {
