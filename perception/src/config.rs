@@ -14,8 +14,12 @@ pub enum ConfigError {
         #[source]
         source: std::io::Error,
     },
-    #[error("perception settings {path}: {message}")]
-    Parse { path: PathBuf, message: String },
+    #[error("perception settings {path}: {source}")]
+    Parse {
+        path: PathBuf,
+        #[source]
+        source: toml::de::Error,
+    },
     #[error("perception settings {path}: {field} = {value}: {why}")]
     Invalid {
         path: PathBuf,
@@ -83,9 +87,9 @@ impl PerceptionConfig {
 
     /// Parses and checks settings; `path` names them in errors.
     pub fn from_toml(text: &str, path: &Path) -> Result<Self, ConfigError> {
-        let raw: RawConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+        let raw: RawConfig = toml::from_str(text).map_err(|source| ConfigError::Parse {
             path: path.to_path_buf(),
-            message: e.to_string(),
+            source,
         })?;
         let invalid = |field: &'static str, value: f64, why: &'static str| ConfigError::Invalid {
             path: path.to_path_buf(),

@@ -23,8 +23,12 @@ pub enum ConfigError {
         #[source]
         source: std::io::Error,
     },
-    #[error("planner settings {path}: {message}")]
-    Parse { path: PathBuf, message: String },
+    #[error("planner settings {path}: {source}")]
+    Parse {
+        path: PathBuf,
+        #[source]
+        source: toml::de::Error,
+    },
     #[error("planner settings {path}: {field} = {value}: {why}")]
     Invalid {
         path: PathBuf,
@@ -292,9 +296,9 @@ impl PlannerConfig {
     }
 
     pub fn from_toml(text: &str, path: &Path) -> Result<Self, ConfigError> {
-        let raw: RawConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+        let raw: RawConfig = toml::from_str(text).map_err(|source| ConfigError::Parse {
             path: path.to_path_buf(),
-            message: e.to_string(),
+            source,
         })?;
         let invalid = |field, value: String, why| ConfigError::Invalid {
             path: path.to_path_buf(),
@@ -448,9 +452,9 @@ impl PlannerConfig {
             path: self.scene.clone(),
             source,
         })?;
-        let scene: SceneCamera = toml::from_str(&text).map_err(|e| ConfigError::Parse {
+        let scene: SceneCamera = toml::from_str(&text).map_err(|source| ConfigError::Parse {
             path: self.scene.clone(),
-            message: e.to_string(),
+            source,
         })?;
         match scene.camera.rate_hz {
             Some(r) if r.is_finite() && r > 0.0 => Ok((1e9 / r).round() as u64),

@@ -27,8 +27,12 @@ pub enum SurfacesError {
         path: PathBuf,
         source: std::io::Error,
     },
-    #[error("the scene {path}: {message}")]
-    Parse { path: PathBuf, message: String },
+    #[error("the scene {path}: {source}")]
+    Parse {
+        path: PathBuf,
+        #[source]
+        source: toml::de::Error,
+    },
     #[error("the scene {path}: table.{field} is {value}: {why}")]
     Invalid {
         path: PathBuf,
@@ -57,9 +61,9 @@ impl SupportSurfaces {
             path: path.to_path_buf(),
             source,
         })?;
-        let scene: SceneTable = toml::from_str(&text).map_err(|e| SurfacesError::Parse {
+        let scene: SceneTable = toml::from_str(&text).map_err(|source| SurfacesError::Parse {
             path: path.to_path_buf(),
-            message: e.to_string(),
+            source,
         })?;
         let TableBox { center, half_size } = scene.table;
         let invalid = |field, value: &[f64; 3], why| SurfacesError::Invalid {

@@ -11,12 +11,21 @@
 //! - [`physics_loop`]: the bodies of the loop threads ([`physics_loop::PhysicsLoop::step`],
 //!   [`physics_loop::render_pending`]), run by the process and by the allocation test.
 //! - [`process`]: the process: threads, channels, heartbeat, logs, exit report.
+//!
+//! Without the `simulation` feature (on by default) only what needs no MuJoCo is built:
+//! [`scene`]'s description, [`scenario`] and [`mocap`]. The supervisor reads scenarios
+//! and their faults that way, without linking MuJoCo.
 
+#[cfg(feature = "simulation")]
 pub mod camera;
+#[cfg(feature = "simulation")]
 pub mod mailbox;
 pub mod mocap;
+#[cfg(feature = "simulation")]
 pub mod physics_loop;
+#[cfg(feature = "simulation")]
 pub mod plant;
+#[cfg(feature = "simulation")]
 pub mod process;
 pub mod scenario;
 pub mod scene;

@@ -22,8 +22,12 @@ pub enum ScenarioError {
         #[source]
         source: std::io::Error,
     },
-    #[error("scenario file {path}: {message}")]
-    Parse { path: PathBuf, message: String },
+    #[error("scenario file {path}: {source}")]
+    Parse {
+        path: PathBuf,
+        #[source]
+        source: toml::de::Error,
+    },
     #[error("scenario file {path}: {field} = {value}: {why}")]
     Invalid {
         path: PathBuf,
@@ -218,9 +222,9 @@ impl Scenario {
     /// Parses and checks a scenario; `path` names it in errors. Without scripted targets the
     /// scene's target position holds from t = 0.
     pub fn from_toml(text: &str, path: &Path, scene: &SceneConfig) -> Result<Self, ScenarioError> {
-        let file: ScenarioFile = toml::from_str(text).map_err(|e| ScenarioError::Parse {
+        let file: ScenarioFile = toml::from_str(text).map_err(|source| ScenarioError::Parse {
             path: path.to_path_buf(),
-            message: e.to_string(),
+            source,
         })?;
         let invalid = |field: String, value: String, why| ScenarioError::Invalid {
             path: path.to_path_buf(),
@@ -368,9 +372,9 @@ impl Scenario {
             path: path.to_path_buf(),
             source,
         })?;
-        let file: ScenarioFile = toml::from_str(&text).map_err(|e| ScenarioError::Parse {
+        let file: ScenarioFile = toml::from_str(&text).map_err(|source| ScenarioError::Parse {
             path: path.to_path_buf(),
-            message: e.to_string(),
+            source,
         })?;
         Ok(SupervisorDirections {
             faults: check_faults(file.fault, path)?,

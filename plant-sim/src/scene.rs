@@ -5,11 +5,16 @@
 
 use std::path::{Path, PathBuf};
 
-use mujoco_rs::prelude::*;
-use mujoco_rs::wrappers::mj_editing::MjsBody;
 use nalgebra::Vector3;
 use serde::Deserialize;
 use shm_schema::messages::{IMAGE_MAX_HEIGHT, IMAGE_MAX_WIDTH};
+
+/// Building the MuJoCo model from the URDF and this description: only with MuJoCo (the
+/// `simulation` feature; the supervisor reads scenes without it).
+#[cfg(feature = "simulation")]
+mod build;
+#[cfg(feature = "simulation")]
+pub use build::{robot_model, robot_spec, scene_model, scene_model_with_distractors};
 
 /// Name of the mocap body of the target cube, and of the obstacle body, in the MuJoCo model.
 pub const TARGET_BODY: &str = "target";
@@ -31,8 +36,12 @@ pub enum SceneError {
         #[source]
         source: std::io::Error,
     },
-    #[error("scene file {path}: {message}")]
-    Parse { path: PathBuf, message: String },
+    #[error("scene file {path}: {source}")]
+    Parse {
+        path: PathBuf,
+        #[source]
+        source: toml::de::Error,
+    },
     #[error("scene file {path}: {field} = {value}: {why}")]
     Invalid {
         path: PathBuf,
@@ -227,9 +236,9 @@ impl SceneConfig {
 
     /// Parses and checks scene TOML; `path` names it in errors.
     pub fn from_toml(text: &str, path: &Path) -> Result<Self, SceneError> {
-        let config: SceneConfig = toml::from_str(text).map_err(|e| SceneError::Parse {
+        let config: SceneConfig = toml::from_str(text).map_err(|source| SceneError::Parse {
             path: path.to_path_buf(),
-            message: e.to_string(),
+            source,
         })?;
         config.validate(path)?;
         Ok(config)
@@ -351,41 +360,6 @@ impl SceneConfig {
     }
 }
 
-/// The robot URDF as a MuJoCo spec, with the options every vocam model uses: fixed-joint
-/// links kept as bodies (so the flange frame keeps its name), radians, and the physics
-/// settings of `physics`.
-pub fn robot_spec(urdf: &Path, physics: &Physics) -> Result<MjSpec, SceneError> {
-    let mut spec = MjSpec::from_xml(urdf).map_err(|e| SceneError::LoadRobot {
-        path: urdf.to_path_buf(),
-        message: e.to_string(),
-    })?;
-    // MuJoCo's URDF reader turns fusestatic on; off keeps every URDF link as a named body.
-    spec.compiler_mut().set_fusestatic(false);
-    // Keep geoms that do not collide (the target cube): MuJoCo's URDF reader would drop them.
-    spec.compiler_mut().set_discardvisual(false);
-    let option = spec.option_mut();
-    option.timestep = physics.timestep;
-    option.gravity = [0.0, 0.0, -9.81];
-    option.integrator = match physics.integrator {
-        Integrator::Euler => MjtIntegrator::mjINT_EULER,
-        Integrator::Implicit => MjtIntegrator::mjINT_IMPLICIT,
-        Integrator::Implicitfast => MjtIntegrator::mjINT_IMPLICITFAST,
-        Integrator::Rk4 => MjtIntegrator::mjINT_RK4,
-    } as i32;
-    Ok(spec)
-}
-
-/// The robot alone (no scene), as MuJoCo compiles it from the URDF.
-pub fn robot_model(urdf: &Path, physics: &Physics) -> Result<MjModel, SceneError> {
-    let mut spec = robot_spec(urdf, physics)?;
-    compile(&mut spec, urdf)
-}
-
-/// The robot in its scene.
-pub fn scene_model(urdf: &Path, scene: &SceneConfig) -> Result<MjModel, SceneError> {
-    scene_model_with_distractors(urdf, scene, &[])
-}
-
 /// Shapes of [`Distractor`]s.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DistractorShape {
@@ -407,101 +381,6 @@ pub struct Distractor {
 /// Name of distractor `i`'s body.
 pub fn distractor_body(i: usize) -> String {
     format!("distractor_{i}")
-}
-
-/// The robot in its scene with `distractors` added (parked where the scene's own
-/// position for the target is, until a snapshot moves them).
-pub fn scene_model_with_distractors(
-    urdf: &Path,
-    scene: &SceneConfig,
-    distractors: &[Distractor],
-) -> Result<MjModel, SceneError> {
-    let mut spec = robot_spec(urdf, &scene.physics)?;
-    let world = spec.world_body_mut();
-    add_scene(world, scene);
-    for (i, d) in distractors.iter().enumerate() {
-        let shape = match d.shape {
-            DistractorShape::Box => MjtGeomBase::mjGEOM_BOX,
-            DistractorShape::Sphere => MjtGeomBase::mjGEOM_SPHERE,
-            DistractorShape::Cylinder => MjtGeomBase::mjGEOM_CYLINDER,
-        };
-        world
-            .add_body()
-            .with_name(&distractor_body(i))
-            .with_mocap(true)
-            .with_pos(scene.target.position)
-            .add_geom()
-            .with_type(shape)
-            .with_size(d.size)
-            .with_rgba(d.rgba)
-            .with_contype(0)
-            .with_conaffinity(0);
-    }
-    compile(&mut spec, urdf)
-}
-
-fn compile(spec: &mut MjSpec, urdf: &Path) -> Result<MjModel, SceneError> {
-    spec.compile().map_err(|e| SceneError::Compile {
-        path: urdf.to_path_buf(),
-        message: e.to_string(),
-    })
-}
-
-fn add_scene(world: &mut MjsBody, scene: &SceneConfig) {
-    let [fx, fy] = scene.floor.half_size;
-    world
-        .add_geom()
-        .with_name(FLOOR_GEOM)
-        .with_type(MjtGeomBase::mjGEOM_PLANE)
-        .with_size([fx, fy, 0.05])
-        .with_rgba(scene.floor.rgba);
-    world
-        .add_geom()
-        .with_name(TABLE_GEOM)
-        .with_type(MjtGeomBase::mjGEOM_BOX)
-        .with_pos(scene.table.center)
-        .with_size(scene.table.half_size)
-        .with_rgba(scene.table.rgba);
-
-    let target = world
-        .add_body()
-        .with_name(TARGET_BODY)
-        .with_mocap(true)
-        .with_pos(scene.target.position);
-    let h = scene.target.half_size;
-    target
-        .add_geom()
-        .with_name(TARGET_GEOM)
-        .with_type(MjtGeomBase::mjGEOM_BOX)
-        .with_size([h, h, h])
-        .with_rgba(scene.target.rgba)
-        .with_group(TARGET_GEOM_GROUP as i32)
-        .with_contype(0)
-        .with_conaffinity(0);
-
-    if scene.obstacle.enabled {
-        let obstacle = world
-            .add_body()
-            .with_name(OBSTACLE_BODY)
-            .with_mocap(true)
-            .with_pos(scene.obstacle.position);
-        obstacle
-            .add_geom()
-            .with_name("obstacle_sphere")
-            .with_type(MjtGeomBase::mjGEOM_SPHERE)
-            .with_size([scene.obstacle.radius, 0.0, 0.0])
-            .with_rgba(scene.obstacle.rgba);
-    }
-
-    let c = &scene.camera;
-    let camera = world
-        .add_camera()
-        .with_name(CAMERA)
-        .with_pos(c.position)
-        .with_fovy(c.fovy_deg);
-    camera
-        .alt_mut()
-        .set_xy_axis(&camera_xy_axes(c.position, c.look_at));
 }
 
 /// MuJoCo camera axes (x right, y up; the camera looks along its -z) for a camera at

@@ -3,9 +3,11 @@
 //! cycle timer that never drifts ([`CycleTimer`]), the real-time set-up of a loop thread
 //! ([`setup`]: memory lock, pinning, SCHED_FIFO), and timing metrics recorded off the
 //! loop and saved as interval logs ([`metrics`]), and the event log every process keeps in
-//! its run folder ([`events`]).
+//! its run folder ([`events`]); and what the commands share ([`cli`]: JSON figures to a
+//! named file, the debug-build warning, the folder of sibling binaries).
 
 pub mod alloc_count;
+pub mod cli;
 pub mod clock;
 mod cycle;
 pub mod events;

@@ -14,8 +14,12 @@ pub enum ConfigError {
         #[source]
         source: std::io::Error,
     },
-    #[error("controller settings {path}: {message}")]
-    Parse { path: PathBuf, message: String },
+    #[error("controller settings {path}: {source}")]
+    Parse {
+        path: PathBuf,
+        #[source]
+        source: toml::de::Error,
+    },
     #[error("controller settings {path}: {field} = {value}: {why}")]
     Invalid {
         path: PathBuf,
@@ -141,9 +145,9 @@ impl ControllerConfig {
     }
 
     pub fn from_toml(text: &str, path: &Path) -> Result<Self, ConfigError> {
-        let config: Self = toml::from_str(text).map_err(|e| ConfigError::Parse {
+        let config: Self = toml::from_str(text).map_err(|source| ConfigError::Parse {
             path: path.to_path_buf(),
-            message: e.to_string(),
+            source,
         })?;
         let invalid = |field, value: String, why| ConfigError::Invalid {
             path: path.to_path_buf(),

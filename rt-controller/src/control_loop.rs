@@ -69,6 +69,16 @@ pub enum LoopMessage {
     Started(RealtimeGrants),
     /// An event and when it happened (monotonic ns).
     Event(ControllerEvent, u64),
+    /// The number of subscribers a torque command reached changed (iceoryx2's `send`
+    /// counts them), from the command numbered `command_seq` on, at monotonic `at_ns`. A
+    /// subscriber whose connection the publisher lost misses commands without any send
+    /// failing: this is what tells it apart from one that fell behind.
+    Deliveries {
+        command_seq: u64,
+        from: usize,
+        to: usize,
+        at_ns: u64,
+    },
 }
 
 /// What the loop thread shares with the main thread: the stop flag, counters for the
@@ -121,6 +131,14 @@ impl ControlLink {
                 transfer_failures,
             },
         )
+    }
+
+    /// Hands `message` to the main thread without waiting: counted as dropped when its
+    /// queue is full.
+    fn tell(&self, message: LoopMessage) {
+        if self.messages.try_send(message).is_err() {
+            self.dropped_events.fetch_add(1, Ordering::Relaxed);
+        }
     }
 
     /// Hands the loop thread's real-time grants to the main thread (once, at start).
@@ -195,6 +213,8 @@ pub struct ControlLoop {
     /// The plan the latest command followed (0: none), so only a plan's first command is
     /// measured.
     last_followed_plan_seq: u64,
+    /// The subscribers the latest command reached (None before the first).
+    deliveries: Option<usize>,
     faults: TransferFaults,
 }
 
@@ -215,6 +235,7 @@ impl ControlLoop {
             fallback_ns: (period_ns as f64 * STATE_FALLBACK_PERIODS) as u64,
             state_misses: MissedDeadlines::default(),
             last_followed_plan_seq: 0,
+            deliveries: None,
             faults: TransferFaults::new(TRANSFER_GIVE_UP_NS),
         }
     }
@@ -340,15 +361,7 @@ impl ControlLoop {
             new_state.as_ref(),
             new_plan.as_ref(),
             monotonic_ns(),
-            &mut |event| {
-                if link
-                    .messages
-                    .try_send(LoopMessage::Event(event, monotonic_ns()))
-                    .is_err()
-                {
-                    link.dropped_events.fetch_add(1, Ordering::Relaxed);
-                }
-            },
+            &mut |event| link.tell(LoopMessage::Event(event, monotonic_ns())),
         );
         if let Some(command) = command {
             let mut command = *command;
@@ -370,7 +383,18 @@ impl ControlLoop {
                 .commands
                 .send_copy(command)
                 .map_err(TransferError::send(Channel::TorqueCommand));
-            self.faults.absorb(sent);
+            if let Some(reached) = self.faults.absorb(sent)
+                && self.deliveries != Some(reached)
+            {
+                let change = LoopMessage::Deliveries {
+                    command_seq: command.seq,
+                    from: self.deliveries.unwrap_or(0),
+                    to: reached,
+                    at_ns: command.publish_time_ns,
+                };
+                self.deliveries = Some(reached);
+                link.tell(change);
+            }
         }
         sample[COMPUTE] = monotonic_ns() - started;
         if link.samples.try_send(sample).is_err() {

@@ -352,6 +352,17 @@ fn drain(
                 *grants = Some(g);
             }
             LoopMessage::Event(event, at_ns) => say(Some(at_ns), &describe(&event)),
+            LoopMessage::Deliveries {
+                command_seq,
+                from,
+                to,
+                at_ns,
+            } => say(
+                Some(at_ns),
+                &format!(
+                    "torque commands reach {to} subscribers (were {from}) from command {command_seq}"
+                ),
+            ),
         }
     }
 }

@@ -361,6 +361,7 @@ fn a_recorder_that_falls_a_whole_buffer_behind_counts_what_was_overwritten() {
     let t = tap(&rec);
     assert_eq!(t.received, 10 + buffer, "{t:?}");
     assert_eq!(t.missed, 14, "{t:?}");
+    assert_eq!(t.first_gap, Some([10, 25]), "{t:?}");
     assert_eq!((t.largest_backlog, t.buffer), (buffer, buffer), "{t:?}");
     rec.finish().unwrap();
 }
@@ -369,6 +370,9 @@ fn a_recorder_that_falls_a_whole_buffer_behind_counts_what_was_overwritten() {
 fn json(path: &std::path::Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
+
+/// The recorded lockstep run's length.
+const PLANT_STEPS: u64 = 2000;
 
 #[test]
 fn a_recorded_lockstep_run_replayed_into_a_fresh_planner_gives_the_same_plans_bit_for_bit() {
@@ -403,16 +407,41 @@ fn a_recorded_lockstep_run_replayed_into_a_fresh_planner_gives_the_same_plans_bi
             "--scenario",
             scenario.to_str().unwrap(),
             "--max-steps",
-            "2000",
+            &PLANT_STEPS.to_string(),
         ],
     );
     plant.finish();
     planner.terminate();
     planner.finish();
     controller.terminate();
-    controller.finish();
+    let controller_out = controller.finish();
     recorder.terminate();
-    recorder.finish();
+    let recorder_out = recorder.finish();
+    // The controller's commands reached the plant and the recorder from the first to the
+    // plant's last step (after it, the plant is gone): a publisher that loses a
+    // subscriber's connection sends on without an error, and only the count of subscribers
+    // a send reached says so.
+    let deliveries: Vec<&str> = controller_out
+        .lines()
+        .filter(|l| l.contains("torque commands reach"))
+        .collect();
+    let from_command = |line: &str| -> u64 {
+        line.rsplit("from command ")
+            .next()
+            .unwrap()
+            .trim()
+            .parse()
+            .unwrap()
+    };
+    assert!(
+        deliveries
+            .first()
+            .is_some_and(|l| l.contains("reach 2 subscribers (were 0) from command 1"))
+            && deliveries[1..]
+                .iter()
+                .all(|l| from_command(l) > PLANT_STEPS),
+        "the controller's commands did not reach plant and recorder throughout: {deliveries:?}"
+    );
     let recorded_plans = json(&dir.path("planner").join("planner-summary.json"))["plans"]
         .as_u64()
         .unwrap();
@@ -424,7 +453,10 @@ fn a_recorded_lockstep_run_replayed_into_a_fresh_planner_gives_the_same_plans_bi
     for tap in summary["counts"]["taps"].as_array().unwrap() {
         // On a miss the tap says how many one poll found waiting (`largest_backlog`, of its
         // `buffer`): a full buffer is a recorder that fell behind, anything less a lost send.
-        assert_eq!(tap["missed"], 0, "the recorder missed messages: {tap}");
+        assert_eq!(
+            tap["missed"], 0,
+            "the recorder missed messages: {tap}\nrecorder:\n{recorder_out}\ncontroller:\n{controller_out}"
+        );
     }
 
     // The replay: a fresh lockstep planner, the recorded states and targets.

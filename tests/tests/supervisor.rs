@@ -129,7 +129,7 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
         "tracking after the restart",
     );
     // `vocam status` shows the restart and each process's last saved latency.
-    let spec = StackSpec::from_file(&config, binary("vocam").parent().unwrap()).unwrap();
+    let spec = StackSpec::from_file(&config).unwrap();
     let table = supervisor::supervise::status(&spec, Some(&run)).unwrap();
     let row = |process: &str| {
         table
@@ -481,9 +481,23 @@ fn bad_stack_descriptions_are_refused_with_file_line_and_field() {
     let text = std::fs::read_to_string(repo().join("assets/stack.toml")).unwrap();
     let bin_dir: PathBuf = binary("vocam").parent().unwrap().to_path_buf();
     let path = Path::new("stack.toml");
-    assert!(StackSpec::from_toml(&text, path, &bin_dir).is_ok());
+    StackSpec::from_toml(&text, path)
+        .unwrap()
+        .check_binaries(&bin_dir)
+        .unwrap();
+    // A binary is checked once the processes to start are chosen (the view's only with
+    // --view): the description itself reads.
+    let misnamed = StackSpec::from_toml(
+        &text.replacen("name = \"planner\"", "name = \"plannr\"", 1),
+        path,
+    )
+    .unwrap();
+    let err = misnamed.check_binaries(&bin_dir).unwrap_err().to_string();
+    assert!(
+        err.contains("stack.toml") && err.contains("'plannr'") && err.contains("no such program"),
+        "{err}"
+    );
     for (from, to, expect) in [
-        ("name = \"planner\"", "name = \"plannr\"", "no such program"),
         ("cpu = 1", "cpu = 64", "process[1] ('plant-sim').cpu: 64"),
         ("priority = 60", "priority = 150", "priority: 150"),
         (
@@ -499,7 +513,7 @@ fn bad_stack_descriptions_are_refused_with_file_line_and_field() {
         ),
     ] {
         assert!(text.contains(from), "{from}");
-        let err = StackSpec::from_toml(&text.replacen(from, to, 1), path, &bin_dir)
+        let err = StackSpec::from_toml(&text.replacen(from, to, 1), path)
             .err()
             .unwrap_or_else(|| panic!("{to} accepted"))
             .to_string();
@@ -511,9 +525,8 @@ fn bad_stack_descriptions_are_refused_with_file_line_and_field() {
 #[test]
 fn stacks_on_two_domains_are_checked_and_split_by_domain() {
     let text = std::fs::read_to_string(repo().join("assets/stack-link.toml")).unwrap();
-    let bin_dir: PathBuf = binary("vocam").parent().unwrap().to_path_buf();
     let path = Path::new("stack-link.toml");
-    let spec = StackSpec::from_toml(&text, path, &bin_dir).unwrap();
+    let spec = StackSpec::from_toml(&text, path).unwrap();
     let planner = spec.processes.iter().find(|p| p.name == "planner").unwrap();
     assert_eq!(spec.names_of(planner).prefix, "vocamremote_");
     let domains: Vec<String> = spec.domain_names().into_iter().map(|n| n.prefix).collect();
@@ -556,7 +569,7 @@ fn stacks_on_two_domains_are_checked_and_split_by_domain() {
         ),
     ] {
         assert!(text.contains(from), "{from}");
-        let err = StackSpec::from_toml(&text.replacen(from, to, 1), path, &bin_dir)
+        let err = StackSpec::from_toml(&text.replacen(from, to, 1), path)
             .err()
             .unwrap_or_else(|| panic!("{to} accepted"))
             .to_string();
@@ -573,7 +586,7 @@ fn a_scenario_given_is_the_plants_even_when_the_stack_names_none() {
     let bin_dir: PathBuf = binary("vocam").parent().unwrap().to_path_buf();
     let path = Path::new("stack.toml");
     let options = |text: &str, scenario: Option<&str>| SuperviseOptions {
-        spec: StackSpec::from_toml(text, path, &bin_dir).unwrap(),
+        spec: StackSpec::from_toml(text, path).unwrap(),
         bin_dir: bin_dir.clone(),
         run_dir: PathBuf::from("runs/unused"),
         scenario: scenario.map(PathBuf::from),
@@ -938,7 +951,7 @@ fn a_scenarios_task_is_the_planners_and_a_bad_one_is_refused_naming_the_file() {
             ),
         );
     let options = |scenario: &Path| SuperviseOptions {
-        spec: StackSpec::from_toml(&text, Path::new("stack.toml"), &bin_dir).unwrap(),
+        spec: StackSpec::from_toml(&text, Path::new("stack.toml")).unwrap(),
         bin_dir: bin_dir.clone(),
         run_dir: PathBuf::from("runs/unused"),
         scenario: Some(scenario.to_path_buf()),

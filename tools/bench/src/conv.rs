@@ -265,7 +265,7 @@ pub struct ConvBenchArgs {
 
 impl ConvBenchArgs {
     pub fn run(self) -> anyhow::Result<()> {
-        report::cli::warn_if_debug_build();
+        realtime::cli::warn_if_debug_build();
         anyhow::ensure!(self.rounds > 0, "--rounds must be at least 1");
         anyhow::ensure!(self.batch > 0, "--batch must be at least 1");
         for &s in &self.sizes {

@@ -282,7 +282,7 @@ pub struct EncoderBenchArgs {
 
 impl EncoderBenchArgs {
     pub fn run(self) -> anyhow::Result<()> {
-        report::cli::warn_if_debug_build();
+        realtime::cli::warn_if_debug_build();
         anyhow::ensure!(self.frames > 0, "--frames must be at least 1");
         let encoder = Encoder::load(&self.encoder)?;
         let set = ImageSet::load(&self.images).with_context(|| {

@@ -504,7 +504,7 @@ impl IpcBenchArgs {
     pub fn run(self) -> anyhow::Result<()> {
         let (messages, warmup) = (self.messages, self.warmup);
         anyhow::ensure!(messages > 0, "--messages must be > 0");
-        report::cli::warn_if_debug_build();
+        realtime::cli::warn_if_debug_build();
         let kinds = self
             .kinds
             .iter()
@@ -521,7 +521,7 @@ impl IpcBenchArgs {
             "bench ipc: {messages} messages per kind after {warmup} warm-up, ping-pong between two processes, busy-polling; microseconds\n"
         );
         print!("{}", to_markdown(&rows));
-        report::cli::write_json_to(self.json.as_deref(), &rows)
+        Ok(realtime::cli::write_json_to(self.json.as_deref(), &rows)?)
     }
 }
 

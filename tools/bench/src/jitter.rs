@@ -584,14 +584,14 @@ impl JitterBenchArgs {
             "--seconds must be >= 1"
         );
         anyhow::ensure!((1..=99).contains(&priority), "--priority must be 1..=99");
-        report::cli::warn_if_debug_build();
+        realtime::cli::warn_if_debug_build();
         anyhow::ensure!(rounds >= 1, "--rounds must be >= 1");
         let cfg = JitterConfig {
             seconds,
             rounds,
             cpu,
             priority,
-            bin_dir: report::cli::bin_dir()?,
+            bin_dir: realtime::cli::bin_dir().context("locating the running binary")?,
             out_dir: out.clone(),
         };
         let result = bench_jitter(&cfg)?;
@@ -613,7 +613,7 @@ impl JitterBenchArgs {
                 println!("WARNING ({}): {line}", row.what);
             }
         }
-        report::cli::write_json_to(Some(&out.join("jitter.json")), &result.rows)?;
+        realtime::cli::write_json_to(Some(&out.join("jitter.json")), &result.rows)?;
         report::svg::plot_latency_distributions(
             "1 kHz loop wake-up latency after the deadline",
             &result.histograms,

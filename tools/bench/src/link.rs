@@ -167,7 +167,7 @@ fn stack(cfg: &LinkBenchConfig, run: &Run, k: usize) -> anyhow::Result<StackSpec
         Where::LocalVision => "assets/stack-vision.toml",
         Where::LinkVision => "assets/stack-link-vision.toml",
     };
-    let mut spec = StackSpec::from_file(Path::new(file), &cfg.bin_dir)?;
+    let mut spec = StackSpec::from_file(Path::new(file))?;
     let pid = std::process::id();
     spec.prefix = format!("vb{pid}_{k}_");
     for d in &mut spec.domains {
@@ -433,9 +433,9 @@ pub struct LinkBenchArgs {
 
 impl LinkBenchArgs {
     pub fn run(self) -> anyhow::Result<()> {
-        report::cli::warn_if_debug_build();
+        realtime::cli::warn_if_debug_build();
         let cfg = LinkBenchConfig {
-            bin_dir: report::cli::bin_dir()?,
+            bin_dir: realtime::cli::bin_dir().context("locating the running binary")?,
             out_dir: self.out.clone(),
             scenario: self.scenario,
             port: self.port,
@@ -447,6 +447,9 @@ impl LinkBenchArgs {
             cfg.scenario.display()
         );
         print!("{}", to_markdown(&rows));
-        report::cli::write_json_to(Some(&self.out.join("link.json")), &rows)
+        Ok(realtime::cli::write_json_to(
+            Some(&self.out.join("link.json")),
+            &rows,
+        )?)
     }
 }

@@ -336,7 +336,7 @@ impl ModelBenchArgs {
     pub fn run(self) -> anyhow::Result<()> {
         let (states, batch, seed) = (self.states, self.batch, self.seed);
         anyhow::ensure!(states > 0 && batch > 0, "--states and --batch must be > 0");
-        report::cli::warn_if_debug_build();
+        realtime::cli::warn_if_debug_build();
         let model = Model::from_urdf_file(&self.urdf)?;
         let physics = plant_sim::scene::Physics {
             timestep: 0.001,
@@ -354,6 +354,6 @@ impl ModelBenchArgs {
             report.mujoco_version
         );
         print!("{}", report.to_markdown());
-        report::cli::write_json_to(self.json.as_deref(), &report)
+        Ok(realtime::cli::write_json_to(self.json.as_deref(), &report)?)
     }
 }

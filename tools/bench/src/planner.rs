@@ -316,7 +316,7 @@ impl PlannerBenchArgs {
             "--model is one task's network: give one task in --tasks, not {:?}",
             self.tasks
         );
-        report::cli::warn_if_debug_build();
+        realtime::cli::warn_if_debug_build();
         if self.offline {
             let rows = crate::planner_rows::bench_rows(Path::new("."), self.episodes, self.seed)?;
             println!(
@@ -326,13 +326,16 @@ impl PlannerBenchArgs {
             print!("{}", crate::planner_rows::to_markdown(&rows));
             std::fs::create_dir_all(&self.out)
                 .with_context(|| format!("creating {}", self.out.display()))?;
-            return report::cli::write_json_to(Some(&self.out.join("planner-rows.json")), &rows);
+            return Ok(realtime::cli::write_json_to(
+                Some(&self.out.join("planner-rows.json")),
+                &rows,
+            )?);
         }
         let cfg = PlannerBenchConfig {
             seconds,
             rate_hz,
             tasks: self.tasks,
-            bin_dir: report::cli::bin_dir()?,
+            bin_dir: realtime::cli::bin_dir().context("locating the running binary")?,
             out_dir: self.out.clone(),
             model: self.model,
         };
@@ -346,6 +349,9 @@ impl PlannerBenchArgs {
                 println!("WARNING ({}): {line}", row.what);
             }
         }
-        report::cli::write_json_to(Some(&self.out.join("planner.json")), &rows)
+        Ok(realtime::cli::write_json_to(
+            Some(&self.out.join("planner.json")),
+            &rows,
+        )?)
     }
 }

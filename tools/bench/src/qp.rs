@@ -234,7 +234,7 @@ impl QpBenchArgs {
         let (calls, seed, reach) = (self.calls, self.seed, self.reach);
         anyhow::ensure!(calls > 0, "--calls must be > 0");
         anyhow::ensure!(reach.is_finite() && reach > 0.0, "--reach must be > 0");
-        report::cli::warn_if_debug_build();
+        realtime::cli::warn_if_debug_build();
         let robot = robot_model::Model::from_urdf_file(&self.urdf)?;
         let spec =
             planner::config::PlannerConfig::from_file(&self.planner_config)?.qp_spec(&robot)?;
@@ -245,6 +245,6 @@ impl QpBenchArgs {
         let report = bench_qp(&spec, calls, seed, reach, qpnet)?;
         println!("bench qp: {calls} random instances, seed {seed}, reach {reach}\n");
         print!("{}", to_markdown(&report));
-        report::cli::write_json_to(self.json.as_deref(), &report)
+        Ok(realtime::cli::write_json_to(self.json.as_deref(), &report)?)
     }
 }

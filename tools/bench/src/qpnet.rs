@@ -51,7 +51,7 @@ pub struct QpNetBenchArgs {
 
 impl QpNetBenchArgs {
     pub fn run(self) -> anyhow::Result<()> {
-        report::cli::warn_if_debug_build();
+        realtime::cli::warn_if_debug_build();
         anyhow::ensure!(self.samples >= 10, "--samples must be >= 10");
         let _ = core_affinity::set_for_current(core_affinity::CoreId { id: self.cpu });
         let config = planner::config::PlannerConfig::from_file(&self.config)?;
@@ -168,6 +168,9 @@ impl QpNetBenchArgs {
             "\nbf16 weights: largest change of an output {largest_change:.3e} (the largest output is {largest_value:.3e})"
         );
         std::fs::create_dir_all(&self.out)?;
-        report::cli::write_json_to(Some(&self.out.join("qpnet.json")), &rows)
+        Ok(realtime::cli::write_json_to(
+            Some(&self.out.join("qpnet.json")),
+            &rows,
+        )?)
     }
 }

@@ -130,11 +130,11 @@ impl RenderBenchArgs {
     pub fn run(self) -> anyhow::Result<()> {
         let (frames, steps) = (self.frames, self.steps);
         anyhow::ensure!(frames > 0 && steps > 0, "--frames and --steps must be > 0");
-        report::cli::warn_if_debug_build();
+        realtime::cli::warn_if_debug_build();
         let scene = SceneConfig::from_file(&self.scene)?;
         let rows = bench_render(&self.urdf, &scene, &self.sizes, frames, steps)?;
         println!("bench render: {frames} frames per size, {steps} physics steps\n");
         print!("{}", to_markdown(&rows));
-        report::cli::write_json_to(self.json.as_deref(), &rows)
+        Ok(realtime::cli::write_json_to(self.json.as_deref(), &rows)?)
     }
 }

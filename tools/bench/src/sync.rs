@@ -223,9 +223,9 @@ impl SyncBenchArgs {
             "--seconds must be >= 2"
         );
         anyhow::ensure!(self.rounds >= 1, "--rounds must be >= 1");
-        report::cli::warn_if_debug_build();
+        realtime::cli::warn_if_debug_build();
         let (rows, plots) = bench_sync(
-            &report::cli::bin_dir()?,
+            &realtime::cli::bin_dir().context("locating the running binary")?,
             &self.out,
             self.plant_cpu,
             self.seconds,
@@ -237,7 +237,7 @@ impl SyncBenchArgs {
             self.seconds, self.rounds, self.plant_cpu
         );
         print!("{}", to_markdown(&rows));
-        report::cli::write_json_to(Some(&self.out.join("sync.json")), &rows)?;
+        realtime::cli::write_json_to(Some(&self.out.join("sync.json")), &rows)?;
         report::svg::plot_latency_distributions(
             "state-to-command round trip at the plant",
             &plots,

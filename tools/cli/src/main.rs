@@ -25,11 +25,8 @@ enum Command {
     EvalOffline(learning::eval_offline::EvalOfflineArgs),
     Eval(evaluation::eval::EvalArgs),
     Dagger(evaluation::aggregate::DaggerArgs),
-    Supervise(supervisor::cli::SuperviseArgs),
-    Soak(supervisor::cli::SoakArgs),
-    Report(report::cli::ReportArgs),
-    Status(supervisor::cli::StatusArgs),
-    Kill(supervisor::cli::KillArgs),
+    #[command(flatten)]
+    Stack(supervisor::cli::StackCommand),
     Replay(recorder::replay::ReplayArgs),
     /// Train a network.
     #[command(subcommand)]
@@ -76,11 +73,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::EvalOffline(a) => a.run(),
         Command::Eval(a) => a.run(),
         Command::Dagger(a) => a.run(),
-        Command::Supervise(a) => a.run(),
-        Command::Soak(a) => a.run(),
-        Command::Report(a) => a.run(),
-        Command::Status(a) => a.run(),
-        Command::Kill(a) => a.run(),
+        Command::Stack(c) => c.run(),
         Command::Replay(a) => a.run(),
         Command::Train(c) => c.run(),
         Command::Bench(c) => c.run(),

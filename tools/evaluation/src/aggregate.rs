@@ -188,7 +188,7 @@ impl DaggerArgs {
     pub fn run(self) -> anyhow::Result<()> {
         anyhow::ensure!(self.episodes > 0, "--episodes must be > 0");
         anyhow::ensure!(self.label_every > 0, "--label-every must be > 0");
-        report::cli::warn_if_debug_build();
+        realtime::cli::warn_if_debug_build();
         let task = self.task.kind();
         let setup = self.files.load()?;
         let model = self.model.clone().unwrap_or_else(|| task.default_model());

@@ -703,7 +703,7 @@ impl EvalReport {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         realtime::report::write_atomically(&dir.join("eval.md"), self.to_markdown().as_bytes())
             .with_context(|| format!("writing {}", dir.join("eval.md").display()))?;
-        report::cli::write_json_to(Some(&dir.join("eval.json")), self)?;
+        realtime::cli::write_json_to(Some(&dir.join("eval.json")), self)?;
         self.plot_errors(&dir.join("errors.svg"))?;
         self.plot_error_against_time(&dir.join("error-time.svg"))
     }
@@ -783,7 +783,7 @@ impl EvalArgs {
             self.seconds
         );
         anyhow::ensure!(!self.planners.is_empty(), "--planners names none");
-        report::cli::warn_if_debug_build();
+        realtime::cli::warn_if_debug_build();
         let setup = self.files.load()?;
         let rate_hz = self.rate_hz.unwrap_or(setup.planner.timing.rate_hz);
         // SAFETY: the handler only stores to an atomic.

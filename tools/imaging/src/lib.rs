@@ -390,7 +390,7 @@ pub struct ImageDatagenArgs {
 
 impl ImageDatagenArgs {
     pub fn run(self) -> anyhow::Result<()> {
-        report::cli::warn_if_debug_build();
+        realtime::cli::warn_if_debug_build();
         anyhow::ensure!(self.count > 0, "--count must be at least 1");
         anyhow::ensure!(
             (0.0..=1.0).contains(&self.near_hand_fraction),

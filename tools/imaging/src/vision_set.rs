@@ -229,7 +229,7 @@ fn remembered_posture(seed: u64, r: usize, attempt: usize, samples: usize) -> us
 
 impl VisionDatagenArgs {
     pub fn run(self) -> anyhow::Result<()> {
-        report::cli::warn_if_debug_build();
+        realtime::cli::warn_if_debug_build();
         let data = Dataset::load(&self.data)?;
         let encoder = Encoder::load(&self.encoder)?;
         let scene = SceneConfig::from_file(&self.scene)?;

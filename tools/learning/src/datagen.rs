@@ -555,7 +555,7 @@ impl DatagenArgs {
             out,
             w_init,
         } = self;
-        report::cli::warn_if_debug_build();
+        realtime::cli::warn_if_debug_build();
         let model = Model::from_urdf_file(&urdf)?;
         let planner = planner::config::PlannerConfig::from_file(&planner_config)?;
         let surfaces = planner.support_surfaces()?;

@@ -854,7 +854,7 @@ pub struct TrainEncoderArgs {
 
 impl TrainEncoderArgs {
     pub fn run(self) -> anyhow::Result<()> {
-        report::cli::warn_if_debug_build();
+        realtime::cli::warn_if_debug_build();
         let (readout, channels, pool_after) = match self.readout.as_str() {
             "keypoints" => (Readout::Keypoints, CHANNELS.to_vec(), POOL_AFTER.to_vec()),
             "flatten" => (

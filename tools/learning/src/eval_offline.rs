@@ -324,7 +324,7 @@ impl EvalOfflineArgs {
     pub fn run(self) -> anyhow::Result<()> {
         let (goals, seed) = (self.goals, self.seed);
         anyhow::ensure!(goals > 0, "--goals must be > 0");
-        report::cli::warn_if_debug_build();
+        realtime::cli::warn_if_debug_build();
         let model = Model::from_urdf_file(&self.urdf)?;
         let planner = planner::config::PlannerConfig::from_file(&self.planner_config)?;
         let spec = planner.qp_spec(&model)?;
@@ -346,7 +346,7 @@ impl EvalOfflineArgs {
             report.mpc_steps
         );
         println!("{}", report.to_markdown());
-        report::cli::write_json_to(self.json.as_deref(), &report)?;
+        realtime::cli::write_json_to(self.json.as_deref(), &report)?;
         if let Some(path) = self.plot {
             report.plot(&path)?;
         }

@@ -447,7 +447,7 @@ impl TrainQpnetArgs {
             !hidden.is_empty() && hidden.iter().all(|&w| w > 0),
             "--hidden must list one or more widths > 0, not {hidden:?}"
         );
-        report::cli::warn_if_debug_build();
+        realtime::cli::warn_if_debug_build();
         let mut set = Dataset::load(&data)?;
         match (vision, set.meta.embedding.is_some()) {
             (true, false) => anyhow::bail!(

@@ -151,8 +151,12 @@ pub fn run(
     metrics.write_interval()?;
     for tap in counts.taps.iter().filter(|t| t.missed > 0) {
         log(&format!(
-            "{}: {} message(s) missed (the most waiting at one poll: {} of a buffer of {})",
-            tap.channel, tap.missed, tap.largest_backlog, tap.buffer
+            "{}: {} message(s) missed, the first after {:?} (the most waiting at one poll: {} of a buffer of {})",
+            tap.channel,
+            tap.missed,
+            tap.first_gap.map(|g| g[0]),
+            tap.largest_backlog,
+            tap.buffer
         ));
     }
     log(&format!("wrote {}", recording.display()));

@@ -48,6 +48,9 @@ pub struct TapCount {
     /// (`buffer`), the buffer was full and the oldest were overwritten.
     pub largest_backlog: u64,
     pub buffer: u64,
+    /// The first gap in the sequence numbers: the last number received before it and the
+    /// first after.
+    pub first_gap: Option<[u64; 2]>,
 }
 
 struct Tap<T: RawMessage> {
@@ -104,6 +107,7 @@ impl<T: RawMessage> Tap<T> {
                     && seq > last + 1
                 {
                     self.count.missed += seq - last - 1;
+                    self.count.first_gap.get_or_insert([last, seq]);
                 }
                 // A lower number is a restarted publisher counting anew.
                 self.last_seq = Some(seq);

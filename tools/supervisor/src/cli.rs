@@ -1,13 +1,38 @@
-//! The supervisor's commands: `vocam supervise` (what `tools/stack up` runs), `soak`,
-//! `status` and `kill`, and the run folder's default name.
+//! The supervisor's commands: `supervise` (what `tools/stack up` runs), `soak`, `status`,
+//! `kill` and `report`, as [`StackCommand`]: the `vocam-stack` binary's, and the same in
+//! the `vocam` command. And the run folder's default name.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use report::cli::{bin_dir, print_run_report};
+use realtime::cli::bin_dir;
+use report::cli::print_run_report;
 use report::run::latest_run;
 
 use crate::supervise::{StackSpec, SuperviseOptions, status, supervise, verified_pid};
+
+/// The commands that run a stack and look at it: all a stack needs, without the tools
+/// that train and evaluate networks (and link candle).
+#[derive(Debug, clap::Subcommand)]
+pub enum StackCommand {
+    Supervise(SuperviseArgs),
+    Soak(SoakArgs),
+    Status(StatusArgs),
+    Kill(KillArgs),
+    Report(report::cli::ReportArgs),
+}
+
+impl StackCommand {
+    pub fn run(self) -> anyhow::Result<()> {
+        match self {
+            StackCommand::Supervise(a) => a.run(),
+            StackCommand::Soak(a) => a.run(),
+            StackCommand::Status(a) => a.run(),
+            StackCommand::Kill(a) => a.run(),
+            StackCommand::Report(a) => a.run(),
+        }
+    }
+}
 
 /// Start the stack of a stack description and keep it running (restarts by policy,
 /// event log, orderly stop); `tools/stack up` runs this.
@@ -38,6 +63,10 @@ pub struct SuperviseArgs {
     /// stack's own, or a `[[domain]]`'s name): one host's share of a stack that spans two.
     #[arg(long)]
     domain: Option<String>,
+    /// Print the binaries the chosen processes run, one per line, and start nothing
+    /// (what `tools/stack up` builds).
+    #[arg(long)]
+    list_binaries: bool,
 }
 
 /// The name of the recorder process in a stack description.
@@ -45,8 +74,7 @@ pub const RECORDER: &str = "recorder";
 
 impl SuperviseArgs {
     pub fn run(self) -> anyhow::Result<()> {
-        let bin_dir = bin_dir()?;
-        let mut spec = StackSpec::from_file(&self.config, &bin_dir)?;
+        let mut spec = StackSpec::from_file(&self.config)?;
         if self.no_record {
             spec.processes.retain(|p| p.name != RECORDER);
         }
@@ -54,6 +82,14 @@ impl SuperviseArgs {
         if let Some(domain) = &self.domain {
             spec.select_domain(domain)?;
         }
+        if self.list_binaries {
+            let mut binaries = spec.binaries();
+            binaries.sort_unstable();
+            binaries.dedup();
+            println!("{}", binaries.join("\n"));
+            return Ok(());
+        }
+        let bin_dir = bin_dir()?;
         if let Some(d) = self.duration {
             anyhow::ensure!(d.is_finite() && d > 0.0, "--duration must be > 0 s");
         }
@@ -110,7 +146,7 @@ impl SoakArgs {
             "--mean-interval-s must be >= 1"
         );
         let bin_dir = bin_dir()?;
-        let mut spec = StackSpec::from_file(&self.config, &bin_dir)?;
+        let mut spec = StackSpec::from_file(&self.config)?;
         spec.select(&[]);
         if self.print_schedule {
             let names: Vec<&str> = spec.processes.iter().map(|p| p.name.as_str()).collect();
@@ -158,7 +194,7 @@ pub struct StatusArgs {
 
 impl StatusArgs {
     pub fn run(self) -> anyhow::Result<()> {
-        let spec = StackSpec::from_file(&self.config, &bin_dir()?)?;
+        let spec = StackSpec::from_file(&self.config)?;
         let run_dir = self.run_dir.or_else(|| latest_run(Path::new("runs")).ok());
         print!("{}", status(&spec, run_dir.as_deref())?);
         Ok(())

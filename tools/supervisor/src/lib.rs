@@ -8,7 +8,8 @@
 //! - [`observer`]: the run observer the supervisor polls: per-target outcome,
 //!   `tracking.csv`, limit checks and the acceleration after brake releases.
 //! - [`soak`]: `vocam soak`, seeded random SIGKILLs; its figures come from the observer.
-//! - [`cli`]: the commands `supervise`, `soak`, `status`, `kill`.
+//! - [`cli`]: the commands `supervise`, `soak`, `status`, `kill`, `report`
+//!   ([`cli::StackCommand`]), and `main.rs` the `vocam-stack` binary that runs them.
 
 pub mod cli;
 pub mod observer;

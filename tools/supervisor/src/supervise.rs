@@ -75,6 +75,13 @@ pub struct ProcessSpec {
     pub domain: Option<String>,
 }
 
+impl ProcessSpec {
+    /// The binary it runs: its `binary`, or its name.
+    pub fn binary(&self) -> &str {
+        self.binary.as_deref().unwrap_or(&self.name)
+    }
+}
+
 /// A second iceoryx2 domain of the stack (another host's, or another prefix on this
 /// machine), joined to the stack's own by link processes.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -111,6 +118,9 @@ pub struct StackSpec {
     pub domains: Vec<DomainSpec>,
     #[serde(rename = "process")]
     pub processes: Vec<ProcessSpec>,
+    /// The file it was read from (for errors found after reading).
+    #[serde(skip)]
+    pub file: PathBuf,
 }
 
 fn default_reach_tolerance_m() -> f64 {
@@ -122,16 +132,17 @@ fn default_reach_tolerance_rad() -> f64 {
 }
 
 impl StackSpec {
-    /// Reads and checks a stack description; `bin_dir` holds the binaries.
-    pub fn from_file(path: &Path, bin_dir: &Path) -> anyhow::Result<Self> {
+    /// Reads and checks a stack description (its binaries are checked apart, once the
+    /// processes to run are chosen: [`Self::check_binaries`]).
+    pub fn from_file(path: &Path) -> anyhow::Result<Self> {
         let text =
             std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        Self::from_toml(&text, path, bin_dir)
+        Self::from_toml(&text, path)
     }
 
-    pub fn from_toml(text: &str, path: &Path, bin_dir: &Path) -> anyhow::Result<Self> {
+    pub fn from_toml(text: &str, path: &Path) -> anyhow::Result<Self> {
         // toml's message names the line, the column and the field.
-        let spec: Self =
+        let mut spec: Self =
             toml::from_str(text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         let bad =
             |field: String, why: String| anyhow::anyhow!("{}: {field}: {why}", path.display());
@@ -170,13 +181,6 @@ impl StackSpec {
                 return Err(bad(field("name"), "named twice".into()));
             }
             names.push(p.name.clone());
-            let binary = bin_dir.join(p.binary.as_deref().unwrap_or(&p.name));
-            if !binary.is_file() {
-                return Err(bad(
-                    field("binary"),
-                    format!("no such program {} (built?)", binary.display()),
-                ));
-            }
             if let Some(cpu) = p.cpu
                 && cpu >= cores
             {
@@ -247,7 +251,29 @@ impl StackSpec {
                 return Err(bad(field.into(), "must be > 0".into()));
             }
         }
+        spec.file = path.to_path_buf();
         Ok(spec)
+    }
+
+    /// The binary each process runs (its `binary`, or its name), in start order.
+    pub fn binaries(&self) -> Vec<&str> {
+        self.processes.iter().map(ProcessSpec::binary).collect()
+    }
+
+    /// That every process's binary is in `bin_dir` (built): an error names the first that
+    /// is not, with its process.
+    pub fn check_binaries(&self, bin_dir: &Path) -> anyhow::Result<()> {
+        for (k, p) in self.processes.iter().enumerate() {
+            let binary = bin_dir.join(p.binary());
+            anyhow::ensure!(
+                binary.is_file(),
+                "{}: process '{}' ({k} of those to start).binary: no such program {} (built?)",
+                self.file.display(),
+                p.name,
+                binary.display()
+            );
+        }
+        Ok(())
     }
 
     /// Keeps the processes to start with `flags` given: those without `only_with`, and
@@ -332,11 +358,7 @@ impl SuperviseOptions {
         processes
             .iter()
             .find(|p| p.args.iter().any(|a| a == "--scenario"))
-            .or_else(|| {
-                processes
-                    .iter()
-                    .find(|p| p.binary.as_deref().unwrap_or(&p.name) == "plant-sim")
-            })
+            .or_else(|| processes.iter().find(|p| p.binary() == "plant-sim"))
     }
 
     /// `p`'s arguments from the stack description, with `scenario` (if given) as its
@@ -446,7 +468,7 @@ pub struct ScenarioDirections {
 
 /// Whether `p` runs the planner binary.
 fn is_planner(p: &ProcessSpec) -> bool {
-    p.binary.as_deref().unwrap_or(&p.name) == "planner"
+    p.binary() == "planner"
 }
 
 /// `flag value` in `args`: the value after the flag replaced, or the pair added.
@@ -807,7 +829,7 @@ fn start(
         "--run-dir".into(),
         dir.display().to_string(),
     ]);
-    let binary = options.bin_dir.join(p.binary.as_deref().unwrap_or(&p.name));
+    let binary = options.bin_dir.join(p.binary());
     let mut command = Command::new(&binary);
     command
         .args(&args)
@@ -840,6 +862,7 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
     let names = StackNames::new(spec.prefix.clone(), spec.root.clone());
     std::fs::create_dir_all(&options.run_dir)
         .with_context(|| format!("creating {}", options.run_dir.display()))?;
+    spec.check_binaries(&options.bin_dir)?;
     options.check_scenario()?;
     let directions = options.scenario_directions()?;
     let faults = &directions.faults;
