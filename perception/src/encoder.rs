@@ -15,9 +15,8 @@
 
 use std::path::{Path, PathBuf};
 
-use safetensors::SafeTensorError;
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
+use tensor_file::{TensorFileError, TensorReader, TensorWriter};
 
 use crate::conv::{ConvShape, Kernel, conv3x3, dense, max_pool2};
 
@@ -213,33 +212,14 @@ fn keypoints(
 
 #[derive(Debug, thiserror::Error)]
 pub enum EncoderError {
-    #[error("cannot read encoder {path}: {source}")]
-    Read {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("cannot write encoder {path}: {source}")]
-    Write {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("encoder {path} is not a readable safetensors file (truncated or corrupt?): {source}")]
-    Corrupt {
-        path: PathBuf,
-        #[source]
-        source: SafeTensorError,
-    },
-    #[error("encoder {path}: its metadata header is not readable: {source}")]
-    Metadata {
-        path: PathBuf,
-        #[source]
-        source: serde_json::Error,
-    },
+    #[error(transparent)]
+    File(#[from] TensorFileError),
     #[error("encoder {path}: {why}")]
     Invalid { path: PathBuf, why: String },
 }
+
+/// What an encoder is called in errors.
+const WHAT: &str = "encoder";
 
 /// One layer's weights, row-major.
 #[derive(Debug, Clone, PartialEq)]
@@ -592,40 +572,19 @@ impl Encoder {
 
     /// Writes the encoder to `path` (temporary file, then rename).
     pub fn save(&self, path: &Path) -> Result<(), EncoderError> {
-        let invalid = |why: String| EncoderError::Invalid {
-            path: path.to_path_buf(),
-            why,
-        };
-        let bytes = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
-        let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+        let mut file = TensorWriter::new();
         for (name, shape, layer) in self.tensors() {
             let rows = shape[0];
-            owned.push((format!("{name}.weight"), shape, bytes(&layer.weight)));
-            owned.push((format!("{name}.bias"), vec![rows], bytes(&layer.bias)));
+            file.f32(format!("{name}.weight"), shape, &layer.weight)
+                .f32(format!("{name}.bias"), vec![rows], &layer.bias);
         }
-        let views = owned
-            .iter()
-            .map(|(name, shape, b)| {
-                TensorView::new(Dtype::F32, shape.clone(), b)
-                    .map(|v| (name.clone(), v))
-                    .map_err(|e| invalid(e.to_string()))
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        let meta = serde_json::to_string(&self.meta).map_err(|source| EncoderError::Metadata {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let header = std::collections::HashMap::from([("vocam".to_string(), meta)]);
-        let out =
-            safetensors::serialize(views, Some(header)).map_err(|e| invalid(e.to_string()))?;
-        realtime::report::write_atomically(path, &out).map_err(|source| EncoderError::Write {
-            path: path.to_path_buf(),
-            source,
-        })
+        file.write(WHAT, path, &self.meta)?;
+        Ok(())
     }
 
     pub fn load(path: &Path) -> Result<Self, EncoderError> {
-        let bytes = std::fs::read(path).map_err(|source| EncoderError::Read {
+        let bytes = std::fs::read(path).map_err(|source| TensorFileError::Read {
+            what: WHAT,
             path: path.to_path_buf(),
             source,
         })?;
@@ -633,44 +592,21 @@ impl Encoder {
             path: path.to_path_buf(),
             why,
         };
-        let corrupt = |source| EncoderError::Corrupt {
-            path: path.to_path_buf(),
-            source,
-        };
-        let tensors = SafeTensors::deserialize(&bytes).map_err(corrupt)?;
-        let (_, header) = SafeTensors::read_metadata(&bytes).map_err(corrupt)?;
-        let meta_json = header
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get("vocam"))
-            .ok_or_else(|| invalid("no 'vocam' metadata: not a vocam encoder".into()))?;
-        let meta: EncoderMeta =
-            serde_json::from_str(meta_json).map_err(|source| EncoderError::Metadata {
-                path: path.to_path_buf(),
-                source,
-            })?;
+        let file_hash = shm_schema::messages::content_hash(&bytes);
+        let mut file = TensorReader::from_bytes(WHAT, path, bytes)?;
+        let meta: EncoderMeta = file.metadata()?;
         if meta.format != ENCODER_FORMAT {
             return Err(invalid(format!(
                 "format '{}', this build reads '{ENCODER_FORMAT}'",
                 meta.format
             )));
         }
-        let read = |name: String| -> Result<Vec<f32>, EncoderError> {
-            let t = tensors
-                .tensor(&name)
-                .map_err(|e| invalid(format!("tensor '{name}': {e}")))?;
-            if t.dtype() != Dtype::F32 {
-                return Err(invalid(format!(
-                    "tensor '{name}' is {:?}, expected F32",
-                    t.dtype()
-                )));
-            }
-            Ok(t.data()
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect())
-        };
-        let layer = |name: &str| -> Result<Layer, EncoderError> {
+        // The shapes are the file's own; `from_parts` checks them against the metadata.
+        let mut layer = |name: &str| -> Result<Layer, EncoderError> {
+            let mut read = |name: String| -> Result<Vec<f32>, EncoderError> {
+                let shape = file.shape(&name)?.to_vec();
+                Ok(file.f32(&name, &shape)?)
+            };
             Ok(Layer {
                 weight: read(format!("{name}.weight"))?,
                 bias: read(format!("{name}.bias"))?,
@@ -681,7 +617,7 @@ impl Encoder {
             .collect::<Result<Vec<_>, _>>()?;
         let (fc1, fc2) = (layer("fc1")?, layer("fc2")?);
         let mut encoder = Self::from_parts(meta, convs, fc1, fc2).map_err(invalid)?;
-        encoder.file_hash = shm_schema::messages::content_hash(&bytes);
+        encoder.file_hash = file_hash;
         Ok(encoder)
     }
 }

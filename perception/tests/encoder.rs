@@ -309,7 +309,8 @@ fn bad_encoder_files_are_refused_naming_the_file_and_the_fault() {
     nan.save(&path).unwrap();
     let e = Encoder::load(&path).unwrap_err().to_string();
     assert!(
-        e.contains("nan.safetensors") && e.contains("conv4: not finite"),
+        e.contains("nan.safetensors")
+            && e.contains("tensor 'conv4.weight' holds NaN or infinite values (element 17)"),
         "{e}"
     );
 

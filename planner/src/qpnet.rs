@@ -14,9 +14,8 @@
 
 use std::path::{Path, PathBuf};
 
-use safetensors::SafeTensorError;
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
+use tensor_file::{TensorFileError, TensorReader, TensorWriter};
 use trajectory_qp::qp::{KnotLimits, QpSpec, knot_limits_within};
 
 use crate::goal::TaskKind;
@@ -84,43 +83,8 @@ impl ModelMeta {
 
 #[derive(Debug, thiserror::Error)]
 pub enum QpNetError {
-    #[error("cannot read model {path}: {source}")]
-    Read {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("cannot write model {path}: {source}")]
-    Write {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("model {path} is not a readable safetensors file (truncated or corrupt?): {source}")]
-    Corrupt {
-        path: PathBuf,
-        #[source]
-        source: SafeTensorError,
-    },
-    #[error("model {path}: tensor '{name}': {source}")]
-    Tensor {
-        path: PathBuf,
-        name: String,
-        #[source]
-        source: SafeTensorError,
-    },
-    #[error("model {path}: its metadata header is not readable: {source}")]
-    Metadata {
-        path: PathBuf,
-        #[source]
-        source: serde_json::Error,
-    },
-    #[error("model {path}: cannot encode it as safetensors: {source}")]
-    Encode {
-        path: PathBuf,
-        #[source]
-        source: SafeTensorError,
-    },
+    #[error(transparent)]
+    File(#[from] TensorFileError),
     #[error(
         "model {path}: {field} is {found} in the model, {expected} here: it was trained for another QP; retrain it"
     )]
@@ -133,6 +97,9 @@ pub enum QpNetError {
     #[error("model {path}: {why}")]
     Invalid { path: PathBuf, why: String },
 }
+
+/// What a QPNet file is called in errors.
+const WHAT: &str = "model";
 
 /// A dense layer `y = W x + b` (row-major W, rows = outputs).
 #[derive(Debug, Clone, PartialEq)]
@@ -403,19 +370,10 @@ impl QpNet {
     }
 
     pub fn save(&self, path: &Path) -> Result<(), QpNetError> {
-        let encode = |source| QpNetError::Encode {
-            path: path.to_path_buf(),
-            source,
-        };
-        let bytes = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
-        let mut named: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+        let mut file = TensorWriter::new();
         for (k, l) in self.layers.iter().enumerate() {
-            named.push((
-                format!("layer{k}.weight"),
-                vec![l.rows, l.cols],
-                bytes(&l.weight),
-            ));
-            named.push((format!("layer{k}.bias"), vec![l.rows], bytes(&l.bias)));
+            file.f32(format!("layer{k}.weight"), vec![l.rows, l.cols], &l.weight)
+                .f32(format!("layer{k}.bias"), vec![l.rows], &l.bias);
         }
         for (name, v) in [
             ("norm.input_mean", &self.input_mean),
@@ -423,26 +381,10 @@ impl QpNet {
             ("norm.target_mean", &self.target_mean),
             ("norm.target_std", &self.target_std),
         ] {
-            named.push((name.to_string(), vec![v.len()], bytes(v)));
+            file.f32(name, vec![v.len()], v);
         }
-        let views = named
-            .iter()
-            .map(|(n, shape, data)| {
-                TensorView::new(Dtype::F32, shape.clone(), data)
-                    .map(|v| (n.clone(), v))
-                    .map_err(encode)
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        let meta = serde_json::to_string(&self.meta).map_err(|source| QpNetError::Metadata {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let header = std::collections::HashMap::from([("vocam".to_string(), meta)]);
-        let data = safetensors::serialize(views, Some(header)).map_err(encode)?;
-        realtime::report::write_atomically(path, &data).map_err(|source| QpNetError::Write {
-            path: path.to_path_buf(),
-            source,
-        })
+        file.write(WHAT, path, &self.meta)?;
+        Ok(())
     }
 
     /// Loads a model and checks it was made for `spec` and `task`.
@@ -462,31 +404,12 @@ impl QpNet {
     }
 
     fn load_checked(path: &Path, spec: &QpSpec, task: Option<&str>) -> Result<Self, QpNetError> {
-        let data = std::fs::read(path).map_err(|source| QpNetError::Read {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let corrupt = |source| QpNetError::Corrupt {
-            path: path.to_path_buf(),
-            source,
-        };
         let invalid = |why: String| QpNetError::Invalid {
             path: path.to_path_buf(),
             why,
         };
-        let tensors = SafeTensors::deserialize(&data).map_err(corrupt)?;
-        let (_, header) = SafeTensors::read_metadata(&data).map_err(corrupt)?;
-        let meta: ModelMeta = header
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get("vocam"))
-            .ok_or_else(|| invalid("no 'vocam' metadata: not a vocam model".into()))
-            .and_then(|j| {
-                serde_json::from_str(j).map_err(|source| QpNetError::Metadata {
-                    path: path.to_path_buf(),
-                    source,
-                })
-            })?;
+        let mut file = TensorReader::open(WHAT, path)?;
+        let meta: ModelMeta = file.metadata()?;
         let mismatch = |field, found: String, expected: String| QpNetError::Mismatch {
             path: path.to_path_buf(),
             field,
@@ -545,31 +468,7 @@ impl QpNet {
                 format!("{:?}", spec.knot_limits),
             ));
         }
-        let read = |name: &str, shape: &[usize]| -> Result<Vec<f32>, QpNetError> {
-            let view = tensors.tensor(name).map_err(|source| QpNetError::Tensor {
-                path: path.to_path_buf(),
-                name: name.to_string(),
-                source,
-            })?;
-            if view.dtype() != Dtype::F32 || view.shape() != shape {
-                return Err(invalid(format!(
-                    "tensor '{name}' is {:?} {:?}, expected F32 {shape:?}",
-                    view.dtype(),
-                    view.shape()
-                )));
-            }
-            let v: Vec<f32> = view
-                .data()
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
-                .collect();
-            if v.iter().any(|x| !x.is_finite()) {
-                return Err(invalid(format!(
-                    "tensor '{name}' holds NaN or infinite values"
-                )));
-            }
-            Ok(v)
-        };
+        let mut read = |name: &str, shape: &[usize]| file.f32(name, shape);
         let mut dims = vec![meta.input_width];
         dims.extend(&meta.hidden);
         dims.push(meta.output_width);

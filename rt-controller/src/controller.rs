@@ -403,9 +403,10 @@ fn validate_state(state: &RobotState) -> Result<(), Reason> {
     }
 }
 
-pub struct Controller {
+/// What a controller is made of and never changes: the robot model, the configuration and
+/// what is derived from them (Pinocchio's `Model`; the per-cycle rest is [`Controller`]'s).
+struct Settings {
     model: Model,
-    data: Data,
     config: ControllerConfig,
     /// `kp`, `kd` (1/s^2, 1/s) of tracking and of the hold.
     track_gains: ([f64; JOINTS], [f64; JOINTS]),
@@ -419,6 +420,94 @@ pub struct Controller {
     effort: [f64; JOINTS],
     period_ns: u64,
     max_plan_age_ns: u64,
+}
+
+impl Settings {
+    fn new(model: Model, config: ControllerConfig) -> Self {
+        let effort = std::array::from_fn(|j| model.limits[j].effort);
+        let margin = config.hold.limit_margin_rad;
+        let stop_limits = StopLimits {
+            lower: std::array::from_fn(|j| model.limits[j].lower + margin[j]),
+            upper: std::array::from_fn(|j| model.limits[j].upper - margin[j]),
+            max_deceleration: config.hold.max_deceleration,
+        };
+        let of_velocity_limits = |fraction: f64| {
+            std::array::from_fn(|j| {
+                let limit = model.limits[j].velocity;
+                if limit.is_finite() && limit > 0.0 {
+                    fraction * limit
+                } else {
+                    f64::INFINITY
+                }
+            })
+        };
+        Self {
+            overspeed_above: of_velocity_limits(config.hold.overspeed_fraction),
+            release_below: of_velocity_limits(config.hold.overspeed_release_fraction),
+            period_ns: config.period_ns(),
+            max_plan_age_ns: (config.watchdog.max_plan_age_ms * 1e6).round() as u64,
+            track_gains: config.gains.kp_kd(),
+            hold_gains: config.hold.gains().kp_kd(),
+            stop_limits,
+            effort,
+            model,
+            config,
+        }
+    }
+
+    /// Whether `state` needs the overspeed stop: a joint faster than `overspeed_above`, or
+    /// one moving towards a position limit (faster than [`CREEP_SPEED`]) that braking at
+    /// `hold.max_deceleration` would carry past the hold's margin (the plans brake at most
+    /// at half that: a plan heading there was relaxed to "no worse than braking" after a
+    /// push, and would run the joint into its limit). A stop under way (`stopping`) goes
+    /// on while a joint is above `release_below`, or could not stop inside its range at
+    /// the hold's gentle `deceleration`.
+    fn too_fast(&self, state: &RobotState, stopping: bool) -> bool {
+        let (speeds, deceleration) = if stopping {
+            (&self.release_below, &self.config.hold.deceleration)
+        } else {
+            (&self.overspeed_above, &self.stop_limits.max_deceleration)
+        };
+        (0..JOINTS).any(|j| {
+            let speed = state.v[j].abs();
+            speed > speeds[j]
+                || (speed > CREEP_SPEED
+                    && self
+                        .stop_limits
+                        .needed_deceleration(state, j, f64::INFINITY)
+                        > deceleration[j])
+        })
+    }
+}
+
+/// What a new, valid state taken this cycle says (all false without one).
+#[derive(Debug, Clone, Copy, Default)]
+struct StateNews {
+    /// The brakes hold the arm on it: they, not the commands, moved it.
+    braked: bool,
+    /// A joint too fast on it (a push, a blow): the overspeed stop, afresh.
+    overspeed: bool,
+}
+
+/// Why the plan was let go this cycle, if it was.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum PlanDropped {
+    Kept,
+    /// Made before the brakes moved the arm: it no longer starts where the arm is.
+    ByBrakes,
+    /// Tracked into a joint's overspeed: the stop takes over at once.
+    ByOverspeed,
+    /// From a later point of the simulated clock than the state: another run's.
+    AheadOfState,
+}
+
+/// The 1 kHz torque controller: one [`Controller::cycle`] per robot state, in phases
+/// (take the state, take the plan, choose the mode, enter it, compute the torque,
+/// publish), on immutable [`Settings`] and the per-cycle data below.
+pub struct Controller {
+    settings: Settings,
+    /// RNEA's workspace.
+    data: Data,
     state: Option<RobotState>,
     cycles_since_state: u64,
     plan: Option<Plan>,
@@ -448,37 +537,9 @@ pub struct Controller {
 impl Controller {
     /// A controller for `model` (its URDF's effort limits bound every command).
     pub fn new(model: Model, config: ControllerConfig) -> Self {
-        let effort = std::array::from_fn(|j| model.limits[j].effort);
-        let margin = config.hold.limit_margin_rad;
-        let stop_limits = StopLimits {
-            lower: std::array::from_fn(|j| model.limits[j].lower + margin[j]),
-            upper: std::array::from_fn(|j| model.limits[j].upper - margin[j]),
-            max_deceleration: config.hold.max_deceleration,
-        };
-        let of_velocity_limits = |fraction: f64| {
-            std::array::from_fn(|j| {
-                let limit = model.limits[j].velocity;
-                if limit.is_finite() && limit > 0.0 {
-                    fraction * limit
-                } else {
-                    f64::INFINITY
-                }
-            })
-        };
-        let overspeed_above = of_velocity_limits(config.hold.overspeed_fraction);
-        let release_below = of_velocity_limits(config.hold.overspeed_release_fraction);
         Self {
             data: Data::new(&model),
-            model,
-            period_ns: config.period_ns(),
-            max_plan_age_ns: (config.watchdog.max_plan_age_ms * 1e6).round() as u64,
-            track_gains: config.gains.kp_kd(),
-            hold_gains: config.hold.gains().kp_kd(),
-            stop_limits,
-            overspeed_above,
-            release_below,
-            config,
-            effort,
+            settings: Settings::new(model, config),
             state: None,
             cycles_since_state: 0,
             plan: None,
@@ -540,8 +601,24 @@ impl Controller {
     ) -> Option<&TorqueCommand> {
         let cycle = self.counters.cycles;
         self.counters.cycles += 1;
+        let news = self.take_state(new_state, cycle, on_event);
+        let fresh_plan = self.take_plan(new_plan, cycle, on_event);
+        let state = self.state?;
+        let (mode, why) = self.choose_mode(&state, news, fresh_plan, cycle, on_event);
+        self.enter_mode(mode, why, &state, news, cycle, on_event);
+        let (tau, saturated_joints) = self.torque(&state);
+        Some(self.publish(tau, saturated_joints, &state, publish_time_ns))
+    }
 
-        let mut fresh_state = false;
+    /// Phase 1: takes a new state (checked; a plant restarted is a new start) and says what
+    /// it brought.
+    fn take_state(
+        &mut self,
+        new_state: Option<&RobotState>,
+        cycle: u64,
+        on_event: &mut impl FnMut(ControllerEvent),
+    ) -> StateNews {
+        let mut fresh = false;
         if let Some(state) = new_state
             && self.state.is_none_or(|s| s.seq != state.seq)
         {
@@ -569,7 +646,7 @@ impl Controller {
                     }
                     self.state = Some(*state);
                     self.rejecting_states = false;
-                    fresh_state = true;
+                    fresh = true;
                 }
                 Err(why) => {
                     self.counters.rejected_states += 1;
@@ -584,126 +661,106 @@ impl Controller {
                 }
             }
         }
-        // The brakes hold the arm on this state: they, not the commands, moved it.
-        let braked = fresh_state
+        let braked = fresh
             && self
                 .state
                 .is_some_and(|s| s.status & status::BRAKES_ENGAGED != 0);
         if braked && let Some(s) = &self.state {
             self.braked_at_ns = Some(s.sim_time_ns);
         }
-        // A joint too fast on this state (a push, a blow): the overspeed stop, afresh.
-        let overspeed = fresh_state
-            && self.config.hold.overspeed_stop
+        let overspeed = fresh
+            && self.settings.config.hold.overspeed_stop
             && self
                 .state
-                .is_some_and(|s| self.too_fast(&s, self.overspeeding));
-        if fresh_state {
+                .is_some_and(|s| self.settings.too_fast(&s, self.overspeeding));
+        if fresh {
             self.counters.overspeed_stops += u64::from(overspeed && !self.overspeeding);
             self.overspeeding = overspeed;
         }
         if overspeed && let Some(s) = &self.state {
             self.overspeed_at_ns = Some(s.sim_time_ns);
         }
-        self.cycles_since_state = if fresh_state {
+        self.cycles_since_state = if fresh {
             0
         } else {
             self.cycles_since_state + 1
         };
-        let mut fresh_plan = false;
-        if let Some(plan) = new_plan
-            && self.plan.is_none_or(|p| p.seq != plan.seq)
-        {
-            let before_brakes = self
-                .braked_at_ns
-                .is_some_and(|b| plan.state_sim_time_ns < b);
-            // Its age on the plant's clock: valid whichever host planned it.
-            let too_old = self.state.as_ref().is_some_and(|s| {
-                s.sim_time_ns.saturating_sub(plan.state_sim_time_ns) > self.max_plan_age_ns
-            });
-            let while_overspeed = self
-                .overspeed_at_ns
-                .is_some_and(|o| plan.state_sim_time_ns <= o);
-            let checked = validate_plan(plan).and(if before_brakes {
-                Err(Reason::PlannedBeforeBrakes)
-            } else if while_overspeed {
-                Err(Reason::PlannedWhileOverspeed)
-            } else if too_old {
-                Err(Reason::PlanTooOld)
-            } else {
-                Ok(())
-            });
-            match checked {
-                Ok(()) => {
-                    self.plan = Some(*plan);
-                    self.plan_clock_shift_ns = 0;
-                    self.rejecting_plans = false;
-                    fresh_plan = true;
+        StateNews { braked, overspeed }
+    }
+
+    /// Phase 2: takes a new plan if it may be tracked (checked, not made before the
+    /// brakes or during an overspeed, not too old); whether one was taken.
+    fn take_plan(
+        &mut self,
+        new_plan: Option<&Plan>,
+        cycle: u64,
+        on_event: &mut impl FnMut(ControllerEvent),
+    ) -> bool {
+        let Some(plan) = new_plan.filter(|plan| self.plan.is_none_or(|p| p.seq != plan.seq)) else {
+            return false;
+        };
+        let before_brakes = self
+            .braked_at_ns
+            .is_some_and(|b| plan.state_sim_time_ns < b);
+        // Its age on the plant's clock: valid whichever host planned it.
+        let too_old = self.state.as_ref().is_some_and(|s| {
+            s.sim_time_ns.saturating_sub(plan.state_sim_time_ns) > self.settings.max_plan_age_ns
+        });
+        let while_overspeed = self
+            .overspeed_at_ns
+            .is_some_and(|o| plan.state_sim_time_ns <= o);
+        let checked = validate_plan(plan).and(if before_brakes {
+            Err(Reason::PlannedBeforeBrakes)
+        } else if while_overspeed {
+            Err(Reason::PlannedWhileOverspeed)
+        } else if too_old {
+            Err(Reason::PlanTooOld)
+        } else {
+            Ok(())
+        });
+        match checked {
+            Ok(()) => {
+                self.plan = Some(*plan);
+                self.plan_clock_shift_ns = 0;
+                self.rejecting_plans = false;
+                true
+            }
+            Err(why) => {
+                self.counters.rejected_plans += 1;
+                self.counters.old_plans += u64::from(why == Reason::PlanTooOld);
+                if !self.rejecting_plans {
+                    self.rejecting_plans = true;
+                    on_event(ControllerEvent::PlanRejected {
+                        cycle,
+                        plan_seq: plan.seq,
+                        why,
+                    });
                 }
-                Err(why) => {
-                    self.counters.rejected_plans += 1;
-                    self.counters.old_plans += u64::from(why == Reason::PlanTooOld);
-                    if !self.rejecting_plans {
-                        self.rejecting_plans = true;
-                        on_event(ControllerEvent::PlanRejected {
-                            cycle,
-                            plan_seq: plan.seq,
-                            why,
-                        });
-                    }
-                }
+                false
             }
         }
+    }
 
-        let state = self.state?;
-        let stale = self.cycles_since_state >= self.config.watchdog.state_stale_cycles;
-        // A plan from a later point of the simulated clock than a fresh state belongs to
-        // another run of the plant: reading it "before its first knot" would pull the arm
-        // to where the old plant's arm was. It is dropped. A plan ahead by less than the
-        // stale-state bound (plus two cycles) is the normal race between the planner's and
-        // the controller's reads, or states the controller missed; while the state is
-        // stale nothing is tracked anyway.
-        let ahead_tolerance_ns =
-            ((self.config.watchdog.state_stale_cycles + 2) * self.period_ns) as i64;
-        let mut dropped_plan = false;
-        // A plan made before the brakes moved the arm no longer starts where it is.
-        let mut stopped_by_brakes = false;
-        if braked
-            && self
-                .plan
-                .is_some_and(|p| p.state_sim_time_ns < state.sim_time_ns)
-        {
-            self.plan = None;
-            fresh_plan = false;
-            stopped_by_brakes = true;
-        }
-        // So does one tracked into a joint's overspeed: the stop takes over at once.
-        let mut stopped_by_overspeed = false;
-        if overspeed && self.plan.is_some() {
-            self.plan = None;
-            fresh_plan = false;
-            stopped_by_overspeed = true;
-        }
-        if let Some(plan) = &self.plan
-            && !stale
-            && (plan.state_sim_time_ns as i64 - state.sim_time_ns as i64) > ahead_tolerance_ns
-        {
-            self.counters.rejected_plans += 1;
-            on_event(ControllerEvent::PlanRejected {
-                cycle,
-                plan_seq: plan.seq,
-                why: Reason::PlanAheadOfState,
-            });
-            self.plan = None;
-            fresh_plan = false;
-            dropped_plan = true;
-        }
+    /// Phase 3: lets go of a plan the state outdates, reads the one kept at the state's
+    /// time, and chooses the mode that follows, with why.
+    fn choose_mode(
+        &mut self,
+        state: &RobotState,
+        news: StateNews,
+        mut fresh_plan: bool,
+        cycle: u64,
+        on_event: &mut impl FnMut(ControllerEvent),
+    ) -> (Mode, Reason) {
+        let stale = self.cycles_since_state >= self.settings.config.watchdog.state_stale_cycles;
+        let dropped = self.drop_outdated_plan(state, news, stale, cycle, on_event);
+        fresh_plan &= dropped == PlanDropped::Kept;
         if fresh_plan
             && !stale
             && self.mode == Mode::Hold
             && let Some(plan) = &self.plan
         {
-            self.plan_clock_shift_ns = clock_shift_closer_to(plan, &state, self.track_gains);
+            self.plan_clock_shift_ns =
+                clock_shift_closer_to(plan, state, self.settings.track_gains);
         }
         // The plan, read at the time of the state it is tracked against.
         self.desired = if stale {
@@ -715,14 +772,15 @@ impl Controller {
                     - plan.state_sim_time_ns as i64
                     - self.plan_clock_shift_ns;
                 let horizon_ns = (horizon_s(plan) * 1e9).round() as i64;
-                let grace_ns = (self.config.watchdog.plan_grace_cycles * self.period_ns) as i64;
+                let grace_ns = (self.settings.config.watchdog.plan_grace_cycles
+                    * self.settings.period_ns) as i64;
                 // Within the grace period past the horizon, the last knot is held.
                 (elapsed_ns <= horizon_ns + grace_ns)
                     .then(|| interpolate(plan, elapsed_ns.min(horizon_ns) as f64 * 1e-9))
                     .flatten()
             })
         };
-        let (mode, why) = match (stale, self.desired.is_some()) {
+        match (stale, self.desired.is_some()) {
             (true, _) => (Mode::StaleStateHold, Reason::StateStale),
             (false, true) => (
                 Mode::Track,
@@ -734,21 +792,76 @@ impl Controller {
             ),
             (false, false) => (
                 Mode::Hold,
-                if stopped_by_brakes {
-                    Reason::BrakesEngaged
-                } else if stopped_by_overspeed || overspeed {
-                    Reason::Overspeed
-                } else if dropped_plan {
-                    Reason::PlanAheadOfState
-                } else if self.plan.is_some() {
-                    Reason::PlanRanOut
-                } else if self.mode == Mode::StaleStateHold {
-                    Reason::StateBack
-                } else {
-                    Reason::NoPlanYet
+                match dropped {
+                    PlanDropped::ByBrakes => Reason::BrakesEngaged,
+                    PlanDropped::ByOverspeed => Reason::Overspeed,
+                    _ if news.overspeed => Reason::Overspeed,
+                    PlanDropped::AheadOfState => Reason::PlanAheadOfState,
+                    PlanDropped::Kept if self.plan.is_some() => Reason::PlanRanOut,
+                    PlanDropped::Kept if self.mode == Mode::StaleStateHold => Reason::StateBack,
+                    PlanDropped::Kept => Reason::NoPlanYet,
                 },
             ),
+        }
+    }
+
+    /// Lets go of the plan if the state outdates it: made before the brakes moved the
+    /// arm, tracked into an overspeed, or from another run of the plant.
+    fn drop_outdated_plan(
+        &mut self,
+        state: &RobotState,
+        news: StateNews,
+        stale: bool,
+        cycle: u64,
+        on_event: &mut impl FnMut(ControllerEvent),
+    ) -> PlanDropped {
+        let Some(plan) = self.plan else {
+            return PlanDropped::Kept;
         };
+        if news.braked && plan.state_sim_time_ns < state.sim_time_ns {
+            self.plan = None;
+            return PlanDropped::ByBrakes;
+        }
+        if news.overspeed {
+            self.plan = None;
+            return PlanDropped::ByOverspeed;
+        }
+        // A plan from a later point of the simulated clock than a fresh state belongs to
+        // another run of the plant: reading it "before its first knot" would pull the arm
+        // to where the old plant's arm was. It is dropped. A plan ahead by less than the
+        // stale-state bound (plus two cycles) is the normal race between the planner's and
+        // the controller's reads, or states the controller missed; while the state is
+        // stale nothing is tracked anyway.
+        let ahead_tolerance_ns = ((self.settings.config.watchdog.state_stale_cycles + 2)
+            * self.settings.period_ns) as i64;
+        if !stale && (plan.state_sim_time_ns as i64 - state.sim_time_ns as i64) > ahead_tolerance_ns
+        {
+            self.counters.rejected_plans += 1;
+            on_event(ControllerEvent::PlanRejected {
+                cycle,
+                plan_seq: plan.seq,
+                why: Reason::PlanAheadOfState,
+            });
+            self.plan = None;
+            return PlanDropped::AheadOfState;
+        }
+        PlanDropped::Kept
+    }
+
+    /// Phase 4: enters `mode`: a hold begins its controlled stop at this state, a change
+    /// blends the torque from the last command (or not, see the module's doc) and is an
+    /// event.
+    fn enter_mode(
+        &mut self,
+        mode: Mode,
+        why: Reason,
+        state: &RobotState,
+        news: StateNews,
+        cycle: u64,
+        on_event: &mut impl FnMut(ControllerEvent),
+    ) {
+        let (braked, overspeed) = (news.braked, news.overspeed);
+        let hold = &self.settings.config.hold;
         if mode != self.mode
             || self.tau_prev.is_none()
             || ((braked || overspeed) && mode == Mode::Hold)
@@ -758,15 +871,13 @@ impl Controller {
             self.hold = match mode {
                 Mode::Track => self.hold,
                 Mode::Hold if overspeed => StopProfile::along_one_path(
-                    &state,
-                    &self.config.hold.overspeed_deceleration,
-                    &self.stop_limits,
+                    state,
+                    &hold.overspeed_deceleration,
+                    &self.settings.stop_limits,
                 ),
-                Mode::Hold => StopProfile::from_state(
-                    &state,
-                    &self.config.hold.deceleration,
-                    &self.stop_limits,
-                ),
+                Mode::Hold => {
+                    StopProfile::from_state(state, &hold.deceleration, &self.settings.stop_limits)
+                }
                 Mode::StaleStateHold => StopProfile::at_rest(state.q, state.sim_time_ns),
             };
         }
@@ -780,7 +891,7 @@ impl Controller {
                     if braked || overspeed || (self.mode == Mode::Hold && mode == Mode::Track) {
                         0
                     } else {
-                        self.config.watchdog.blend_cycles
+                        self.settings.config.watchdog.blend_cycles
                     };
             }
             // A change at the first command too: a controller started beside a planner
@@ -800,24 +911,31 @@ impl Controller {
             // The stop brakes now, whatever blend an earlier change began.
             self.blend_left = 0;
         }
+    }
 
+    /// Phase 5: the mode's torque (inverse dynamics of the plan or of the hold's stop, plus
+    /// the gains on the error), blended after a change and clamped to the effort limits;
+    /// with the joints that were clamped (a bit each).
+    fn torque(&mut self, state: &RobotState) -> ([f64; JOINTS], u32) {
         let mut tau = match (self.mode, self.desired) {
             (Mode::Track, Some(d)) => {
-                let (kp, kd) = self.track_gains;
+                let (kp, kd) = self.settings.track_gains;
                 let a: [f64; JOINTS] = std::array::from_fn(|j| {
                     d.a[j] + kp[j] * (d.q[j] - state.q[j]) + kd[j] * (d.v[j] - state.v[j])
                 });
-                let id = rnea_with_damping(&self.model, &mut self.data, &state.q, &state.v, &a);
+                let id =
+                    rnea_with_damping(&self.settings.model, &mut self.data, &state.q, &state.v, &a);
                 std::array::from_fn(|j| id[j])
             }
             (Mode::StaleStateHold, _) => self.hold_torque(&state.q, &[0.0; JOINTS], None),
             _ => self.hold_torque(&state.q, &state.v, Some(state.sim_time_ns)),
         };
         if self.blend_left > 0 {
-            let n = self.config.watchdog.blend_cycles as f64;
+            let watchdog = &self.settings.config.watchdog;
+            let n = watchdog.blend_cycles as f64;
             let alpha = 1.0 - (self.blend_left - 1) as f64 / n;
             let prev = self.tau_prev.unwrap_or(self.blend_from);
-            let step = &self.config.watchdog.max_torque_step;
+            let step = &watchdog.max_torque_step;
             for j in 0..JOINTS {
                 let blended = (1.0 - alpha) * self.blend_from[j] + alpha * tau[j];
                 tau[j] = blended.clamp(prev[j] - step[j], prev[j] + step[j]);
@@ -825,12 +943,23 @@ impl Controller {
             self.blend_left -= 1;
         }
         let mut saturated_joints = 0;
-        for (j, (t, e)) in tau.iter_mut().zip(&self.effort).enumerate() {
+        for (j, (t, e)) in tau.iter_mut().zip(&self.settings.effort).enumerate() {
             if t.abs() > *e {
                 saturated_joints |= 1 << j;
             }
             *t = t.clamp(-e, *e);
         }
+        (tau, saturated_joints)
+    }
+
+    /// Phase 6: the command of this cycle's torque, stamped `publish_time_ns`.
+    fn publish(
+        &mut self,
+        tau: [f64; JOINTS],
+        saturated_joints: u32,
+        state: &RobotState,
+        publish_time_ns: u64,
+    ) -> &TorqueCommand {
         self.counters.saturated_commands += u64::from(saturated_joints != 0);
         self.tau_prev = Some(tau);
         self.counters.commands += 1;
@@ -847,31 +976,7 @@ impl Controller {
             saturated_joints,
             saturated_commands: self.counters.saturated_commands,
         };
-        Some(&self.command)
-    }
-
-    /// Whether `state` needs the overspeed stop: a joint faster than `overspeed_above`, or
-    /// one moving towards a position limit (faster than [`CREEP_SPEED`]) that braking at
-    /// `hold.max_deceleration` would carry past the hold's margin (the plans brake at most
-    /// at half that: a plan heading there was relaxed to "no worse than braking" after a
-    /// push, and would run the joint into its limit). A stop under way (`stopping`) goes
-    /// on while a joint is above `release_below`, or could not stop inside its range at
-    /// the hold's gentle `deceleration`.
-    fn too_fast(&self, state: &RobotState, stopping: bool) -> bool {
-        let (speeds, deceleration) = if stopping {
-            (&self.release_below, &self.config.hold.deceleration)
-        } else {
-            (&self.overspeed_above, &self.stop_limits.max_deceleration)
-        };
-        (0..JOINTS).any(|j| {
-            let speed = state.v[j].abs();
-            speed > speeds[j]
-                || (speed > CREEP_SPEED
-                    && self
-                        .stop_limits
-                        .needed_deceleration(state, j, f64::INFINITY)
-                        > deceleration[j])
-        })
+        &self.command
     }
 
     /// The hold's torque at simulated time `now_ns` of its stop (`None`: where it began):
@@ -887,10 +992,10 @@ impl Controller {
             Some(now) => self.hold.desired(now),
             None => self.hold.desired(self.hold.start_ns),
         };
-        let (kp, kd) = self.hold_gains;
+        let (kp, kd) = self.settings.hold_gains;
         let a: [f64; JOINTS] =
             std::array::from_fn(|j| d.a[j] + kp[j] * (d.q[j] - q[j]) + kd[j] * (d.v[j] - v[j]));
-        let id = rnea_with_damping(&self.model, &mut self.data, q, v, &a);
+        let id = rnea_with_damping(&self.settings.model, &mut self.data, q, v, &a);
         std::array::from_fn(|j| id[j])
     }
 }

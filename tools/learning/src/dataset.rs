@@ -11,11 +11,8 @@
 
 use std::path::{Path, PathBuf};
 
-use safetensors::SafeTensorError;
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
-
-use realtime::report::write_atomically;
+use tensor_file::{TensorFileError, TensorReader, TensorWriter};
 
 use planner::goal::TaskKind;
 use trajectory_qp::qp::{KnotLimits, QpSpec};
@@ -95,110 +92,33 @@ pub struct Dataset {
 
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
-    #[error("cannot read data set {path}: {source}")]
-    Read {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("cannot write data set {path}: {source}")]
-    Write {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("data set {path} is not a readable safetensors file (truncated or corrupt?): {source}")]
-    Corrupt {
-        path: PathBuf,
-        #[source]
-        source: SafeTensorError,
-    },
-    #[error("data set {path}: cannot encode it as safetensors: {source}")]
-    Encode {
-        path: PathBuf,
-        #[source]
-        source: SafeTensorError,
-    },
-    #[error("data set {path}: its metadata header is not readable: {source}")]
-    Metadata {
-        path: PathBuf,
-        #[source]
-        source: serde_json::Error,
-    },
-    #[error("data set {path}: tensor '{name}': {source}")]
-    Tensor {
-        path: PathBuf,
-        name: String,
-        #[source]
-        source: SafeTensorError,
-    },
+    #[error(transparent)]
+    File(#[from] TensorFileError),
     #[error("data set {path}: {why}")]
     Invalid { path: PathBuf, why: String },
 }
 
-fn bytes_of(values: &[f64]) -> Vec<u8> {
-    values.iter().flat_map(|v| v.to_le_bytes()).collect()
-}
+/// What a data set is called in errors.
+const WHAT: &str = "data set";
 
 impl Dataset {
     /// Writes the data set to `path` (temporary file, then rename).
     pub fn save(&self, path: &Path) -> Result<(), DatasetError> {
         let n = self.meta.samples;
-        let inputs = bytes_of(&self.inputs);
-        let targets = bytes_of(&self.targets);
-        let encode = |source| DatasetError::Encode {
-            path: path.to_path_buf(),
-            source,
-        };
-        let views = [
-            (
-                "inputs",
-                TensorView::new(Dtype::F64, vec![n, self.meta.input_width()], &inputs)
-                    .map_err(encode)?,
-            ),
-            (
-                "targets",
-                TensorView::new(Dtype::F64, vec![n, self.meta.target_width()], &targets)
-                    .map_err(encode)?,
-            ),
-        ];
-        let meta = serde_json::to_string(&self.meta).map_err(|source| DatasetError::Metadata {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let header = std::collections::HashMap::from([("vocam".to_string(), meta)]);
-        let bytes = safetensors::serialize(views, Some(header)).map_err(encode)?;
-        write_atomically(path, &bytes).map_err(|source| DatasetError::Write {
-            path: path.to_path_buf(),
-            source,
-        })
+        TensorWriter::new()
+            .f64("inputs", vec![n, self.meta.input_width()], &self.inputs)
+            .f64("targets", vec![n, self.meta.target_width()], &self.targets)
+            .write(WHAT, path, &self.meta)?;
+        Ok(())
     }
 
     pub fn load(path: &Path) -> Result<Self, DatasetError> {
-        let bytes = std::fs::read(path).map_err(|source| DatasetError::Read {
-            path: path.to_path_buf(),
-            source,
-        })?;
         let invalid = |why: String| DatasetError::Invalid {
             path: path.to_path_buf(),
             why,
         };
-        let corrupt = |source| DatasetError::Corrupt {
-            path: path.to_path_buf(),
-            source,
-        };
-        let tensors = SafeTensors::deserialize(&bytes).map_err(corrupt)?;
-        let (_, header) = SafeTensors::read_metadata(&bytes).map_err(corrupt)?;
-        let meta_json = header
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get("vocam"))
-            .ok_or_else(|| invalid("no 'vocam' metadata: not a vocam data set".into()))?;
-        let meta: DatasetMeta =
-            serde_json::from_str(meta_json).map_err(|source| DatasetError::Metadata {
-                path: path.to_path_buf(),
-                source,
-            })?;
+        let mut file = TensorReader::open(WHAT, path)?;
+        let meta: DatasetMeta = file.metadata()?;
         if meta.format != DATASET_FORMAT {
             return Err(invalid(format!(
                 "format '{}', this build reads '{DATASET_FORMAT}'",
@@ -214,33 +134,8 @@ impl Dataset {
         meta.spec()
             .validate()
             .map_err(|e| invalid(format!("QP dimensions: {e}")))?;
-        let read = |name: &str, width: usize| -> Result<Vec<f64>, DatasetError> {
-            let view = tensors
-                .tensor(name)
-                .map_err(|source| DatasetError::Tensor {
-                    path: path.to_path_buf(),
-                    name: name.to_string(),
-                    source,
-                })?;
-            if view.dtype() != Dtype::F64 || view.shape() != [meta.samples, width] {
-                return Err(invalid(format!(
-                    "tensor '{name}' is {:?} {:?}, expected F64 [{}, {width}]",
-                    view.dtype(),
-                    view.shape(),
-                    meta.samples
-                )));
-            }
-            Ok(view
-                .data()
-                .chunks_exact(8)
-                .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
-                .collect())
-        };
-        let inputs = read("inputs", meta.input_width())?;
-        let targets = read("targets", meta.target_width())?;
-        if inputs.iter().chain(&targets).any(|v| !v.is_finite()) {
-            return Err(invalid("NaN or infinite values".into()));
-        }
+        let inputs = file.f64("inputs", &[meta.samples, meta.input_width()])?;
+        let targets = file.f64("targets", &[meta.samples, meta.target_width()])?;
         Ok(Self {
             meta,
             inputs,

@@ -18,6 +18,7 @@ use planner::goal::Goal;
 use planner::goal::TaskKind;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
+use tensor_file::TensorFileError;
 use trajectory_qp::qp::QpSpec;
 
 fn model() -> robot_model::Model {
@@ -84,16 +85,19 @@ fn a_tiny_data_set_is_generated_loaded_and_repeated() {
     let cut = dir.join("cut.safetensors");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
     let err = Dataset::load(&cut).unwrap_err();
-    assert!(matches!(err, DatasetError::Corrupt { .. }), "{err}");
+    assert!(
+        matches!(err, DatasetError::File(TensorFileError::Place { .. })),
+        "{err}"
+    );
     assert!(err.to_string().contains("cut.safetensors"));
     std::fs::write(&cut, b"not a data set").unwrap();
     assert!(matches!(
         Dataset::load(&cut).unwrap_err(),
-        DatasetError::Corrupt { .. }
+        DatasetError::File(TensorFileError::NotSafetensors { .. })
     ));
     assert!(matches!(
         Dataset::load(&dir.join("missing.safetensors")).unwrap_err(),
-        DatasetError::Read { .. }
+        DatasetError::File(TensorFileError::Read { .. })
     ));
     // Another format tag is refused by name.
     let mut other = set.clone();
