@@ -4,11 +4,10 @@
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 
-use anyhow::Context;
 use clap::Parser;
 use perception::config::PerceptionConfig;
 use perception::process::{PerceptionOptions, run};
-use shm_schema::StackNames;
+use realtime::cli::{LoopArgs, StackArgs};
 
 #[derive(Parser)]
 #[command(about = "The perception process of the vocam stack: RGB-D frames to image embeddings")]
@@ -19,12 +18,10 @@ struct Args {
     /// The encoder (overrides `encoder`).
     #[arg(long)]
     encoder: Option<PathBuf>,
-    /// iceoryx2 prefix of the stack's shared-memory files.
-    #[arg(long, default_value = "vocam_")]
-    prefix: String,
-    /// Root of the stack's service names.
-    #[arg(long, default_value = "vocam")]
-    root: String,
+    #[command(flatten)]
+    stack: StackArgs,
+    #[command(flatten)]
+    placement: LoopArgs,
     /// The plant runs in lockstep (frame ages on the wall clock are not checked).
     #[arg(long)]
     lockstep: bool,
@@ -36,25 +33,10 @@ struct Args {
     /// Stop after this many embeddings.
     #[arg(long)]
     max_embeddings: Option<u64>,
-    /// Pin the encoding thread to this CPU (overrides loop.cpu).
-    #[arg(long)]
-    cpu: Option<usize>,
-    /// SCHED_FIFO priority, 0 for none (overrides loop.priority).
-    #[arg(long)]
-    priority: Option<i32>,
-    /// Folder for perception.hlog (timing, one interval a second), events and the summary.
-    #[arg(long)]
-    run_dir: Option<PathBuf>,
 }
 
 fn main() -> std::process::ExitCode {
-    match run_main() {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("perception: error: {e:#}");
-            std::process::ExitCode::FAILURE
-        }
-    }
+    realtime::cli::main_of("perception", run_main)
 }
 
 fn run_main() -> anyhow::Result<()> {
@@ -63,25 +45,20 @@ fn run_main() -> anyhow::Result<()> {
     if let Some(encoder) = &args.encoder {
         config.encoder = encoder.clone();
     }
-    if args.cpu.is_some() {
-        config.timing.cpu = args.cpu;
+    if args.placement.cpu.is_some() {
+        config.timing.cpu = args.placement.cpu;
     }
-    if let Some(priority) = args.priority {
-        if !(0..=99).contains(&priority) {
-            anyhow::bail!("--priority {priority}: must lie in 0..=99 (0: no SCHED_FIFO)");
-        }
+    if let Some(priority) = args.placement.priority {
         config.timing.priority = priority;
     }
-    if let Some(dir) = &args.run_dir {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
+    args.stack.create_run_dir()?;
     let options = PerceptionOptions {
         config,
-        names: StackNames::new(args.prefix.clone(), args.root.clone()),
+        names: args.stack.names(),
         lockstep: args.lockstep,
         foreign_clock: args.foreign_clock,
         max_embeddings: args.max_embeddings,
-        run_dir: args.run_dir.clone(),
+        run_dir: args.stack.run_dir.clone(),
     };
     let stop = AtomicBool::new(false);
     let report = run(&options, &stop, &mut |line| eprintln!("perception: {line}"))?;

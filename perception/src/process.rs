@@ -21,11 +21,12 @@ use realtime::Percentiles;
 use realtime::clock::monotonic_ns;
 use realtime::events::{EventFile, event_log_name};
 use realtime::metrics::{MetricsLog, log_grown_counts, nonzero_counts};
-use realtime::setup::{RealtimeGrants, lock_memory, prepare_loop_thread};
+use realtime::process::{HeartbeatPort, lock_memory_if, loop_flags};
+use realtime::setup::{RealtimeGrants, prepare_loop_thread};
 use serde::Serialize;
-use shm_schema::messages::{Heartbeat, command_mode, heartbeat_flags};
+use shm_schema::messages::command_mode;
 use shm_schema::transfer::survived_line;
-use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
+use shm_schema::{ChannelError, StackNames, TransferError};
 
 use crate::config::PerceptionConfig;
 use crate::encoder::{Encoder, EncoderError};
@@ -119,14 +120,15 @@ pub fn run(
         PERCEPTION_METRICS,
         &format!("perception pid {}", std::process::id()),
     )?;
-    let memory_lock = if options.config.timing.lock_memory {
-        lock_memory()
-    } else {
-        Err("not asked for (loop.lock_memory = false)".into())
-    };
+    let memory_lock = lock_memory_if(options.config.timing.lock_memory);
     let node = options.names.node()?;
-    let heartbeat =
-        open_channel::<Heartbeat>(&node, &options.names, Channel::Heartbeat)?.publisher()?;
+    let mut heartbeat = HeartbeatPort::open(
+        &node,
+        &options.names,
+        "perception",
+        command_mode::HOLD,
+        1_000_000_000,
+    )?;
     let (
         link,
         PerceptionReceivers {
@@ -153,11 +155,9 @@ pub fn run(
             .spawn_scoped(s, move || loop_thread(options, encoder, memory_lock, link))
             .map_err(PerceptionProcessError::Spawn)?;
         let mut grants: Option<RealtimeGrants> = None;
-        let mut hb = Heartbeat::of_this_process("perception", command_mode::HOLD);
         let mut logged = [0u64; SKIP_REASONS.len()];
         let mut logged_missed = 0;
-        let mut next_second = 0;
-        let mut heartbeat_errors = 0;
+        let mut first_beat = true;
         let housekeeping = |grants: &mut Option<RealtimeGrants>,
                             metrics: &mut MetricsLog<3>,
                             log: &mut dyn FnMut(&str)| {
@@ -197,42 +197,27 @@ pub fn run(
         while !handle.is_finished() {
             housekeeping(&mut grants, &mut metrics, log);
             let now = monotonic_ns();
-            if now >= next_second {
-                if next_second > 0 {
+            if heartbeat.due(now) {
+                if !first_beat {
                     metrics.write_interval()?;
                     report_skips(&mut logged, &mut logged_missed, log);
                 }
+                first_beat = false;
                 let publishing = link.publishing.load(Ordering::Relaxed);
-                hb.seq += 1;
-                hb.publish_time_ns = now;
-                hb.mode = if publishing {
-                    command_mode::TRACK
-                } else {
-                    command_mode::HOLD
-                };
-                hb.cycles = link.embeddings.load(Ordering::Relaxed);
-                hb.loop_passes = link.passes.load(Ordering::Relaxed);
-                hb.overruns = link.skipped_total();
-                hb.flags = grants.as_ref().map_or(0, |g| {
-                    heartbeat_flags::realtime_refusals(
-                        g.fifo.is_some(),
-                        g.pinning.is_some(),
-                        g.memory_lock.is_some(),
-                    )
-                }) | if publishing {
-                    0
-                } else {
-                    heartbeat_flags::DEGRADED
-                } | if options.lockstep {
-                    heartbeat_flags::LOCKSTEP
-                } else {
-                    0
-                };
-                if let Err(e) = heartbeat.send_copy(hb) {
-                    heartbeat_errors += 1;
-                    log(&survived_line(&TransferError::send(Channel::Heartbeat)(e)));
+                let failed = heartbeat.send(now, |hb| {
+                    hb.mode = if publishing {
+                        command_mode::TRACK
+                    } else {
+                        command_mode::HOLD
+                    };
+                    hb.cycles = link.embeddings.load(Ordering::Relaxed);
+                    hb.loop_passes = link.passes.load(Ordering::Relaxed);
+                    hb.overruns = link.skipped_total();
+                    hb.flags = loop_flags(grants.as_ref(), !publishing, options.lockstep);
+                });
+                if let Some(line) = failed {
+                    log(&line);
                 }
-                next_second = now + 1_000_000_000;
             }
             if stop.load(Ordering::Relaxed) || node.wait(Duration::from_millis(10)).is_err() {
                 link.stop.store(true, Ordering::Relaxed);
@@ -256,7 +241,7 @@ pub fn run(
             remembered: link.remembered.load(Ordering::Relaxed),
             skipped: nonzero_counts(&SKIP_REASONS, &link.skipped),
             dropped_samples: link.dropped_samples.load(Ordering::Relaxed),
-            transfer_errors: link.transfers.total() + heartbeat_errors,
+            transfer_errors: link.transfers.total() + heartbeat.errors(),
             realtime_refusals: grants.map(|g| g.refusals()).unwrap_or_default(),
             metrics_ns: metrics.summary(),
         };

@@ -7,6 +7,8 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Parser;
 
+use realtime::cli::{LoopArgs, StackArgs};
+
 use crate::config::PlannerConfig;
 
 #[derive(Parser)]
@@ -33,12 +35,11 @@ pub struct Args {
     /// grid) or clock (the loop's own clock at the rate) (overrides loop.trigger).
     #[arg(long)]
     pub trigger: Option<String>,
-    /// iceoryx2 prefix of the stack's shared-memory files.
-    #[arg(long, default_value = "vocam_")]
-    pub prefix: String,
-    /// Root of the stack's service names.
-    #[arg(long, default_value = "vocam")]
-    pub root: String,
+    #[command(flatten)]
+    pub stack: StackArgs,
+    /// The planning thread's core and priority (overriding loop.cpu, loop.priority).
+    #[command(flatten)]
+    pub placement: LoopArgs,
     /// Plan on the simulated clock of a lockstep plant.
     #[arg(long)]
     pub lockstep: bool,
@@ -50,15 +51,6 @@ pub struct Args {
     /// Stop after this many plans.
     #[arg(long)]
     pub max_plans: Option<u64>,
-    /// Pin the planning thread to this CPU (overrides loop.cpu).
-    #[arg(long)]
-    pub cpu: Option<usize>,
-    /// SCHED_FIFO priority, 0 for none (overrides loop.priority).
-    #[arg(long)]
-    pub priority: Option<i32>,
-    /// Folder for planner.hlog (timing, one interval a second) and the summary.
-    #[arg(long)]
-    pub run_dir: Option<PathBuf>,
 }
 
 /// The settings file with the command line's overrides, checked again as a whole.
@@ -90,10 +82,10 @@ pub fn settings(args: &Args) -> anyhow::Result<PlannerConfig> {
         if let Some(trigger) = &args.trigger {
             timing.insert("trigger".into(), trigger.clone().into());
         }
-        if let Some(cpu) = args.cpu {
+        if let Some(cpu) = args.placement.cpu {
             timing.insert("cpu".into(), (cpu as i64).into());
         }
-        if let Some(priority) = args.priority {
+        if let Some(priority) = args.placement.priority {
             timing.insert("priority".into(), i64::from(priority).into());
         }
     }

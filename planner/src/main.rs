@@ -3,35 +3,25 @@
 
 use std::sync::atomic::AtomicBool;
 
-use anyhow::Context;
 use clap::Parser;
 use planner::cli::{Args, settings};
 use planner::process::{PlannerOptions, run};
-use shm_schema::StackNames;
 
 fn main() -> std::process::ExitCode {
-    match run_main() {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("planner: error: {e:#}");
-            std::process::ExitCode::FAILURE
-        }
-    }
+    realtime::cli::main_of("planner", run_main)
 }
 
 fn run_main() -> anyhow::Result<()> {
     let args = Args::parse();
     let config = settings(&args)?;
-    if let Some(dir) = &args.run_dir {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
+    args.stack.create_run_dir()?;
     let options = PlannerOptions {
         config,
-        names: StackNames::new(args.prefix.clone(), args.root.clone()),
+        names: args.stack.names(),
         lockstep: args.lockstep,
         foreign_clock: args.foreign_clock,
         max_plans: args.max_plans,
-        run_dir: args.run_dir.clone(),
+        run_dir: args.stack.run_dir.clone(),
     };
     let stop = AtomicBool::new(false);
     let report = run(&options, &stop, &mut |line| eprintln!("planner: {line}"))?;

@@ -21,12 +21,13 @@ use std::time::Duration;
 use realtime::clock::monotonic_ns;
 use realtime::events::{EventFile, event_log_name};
 use realtime::metrics::{MetricsLog, log_grown_counts, nonzero_counts};
-use realtime::setup::{RealtimeGrants, lock_memory, prepare_loop_thread};
+use realtime::process::{HeartbeatPort, lock_memory_if, loop_flags};
+use realtime::setup::{RealtimeGrants, prepare_loop_thread};
 use realtime::{MissedDeadlines, Percentiles};
 use serde::Serialize;
-use shm_schema::messages::{Heartbeat, command_mode, heartbeat_flags};
+use shm_schema::messages::command_mode;
 use shm_schema::transfer::survived_line;
-use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
+use shm_schema::{ChannelError, StackNames, TransferError};
 
 use crate::config::{GoalSource, PlannerConfig};
 use crate::mpc::MpcStep;
@@ -194,14 +195,15 @@ pub fn run(
         PLANNER_METRICS,
         &format!("planner pid {}", std::process::id()),
     )?;
-    let memory_lock = if options.config.timing.lock_memory {
-        lock_memory()
-    } else {
-        Err("not asked for (loop.lock_memory = false)".into())
-    };
+    let memory_lock = lock_memory_if(options.config.timing.lock_memory);
     let node = options.names.node()?;
-    let heartbeat =
-        open_channel::<Heartbeat>(&node, &options.names, Channel::Heartbeat)?.publisher()?;
+    let mut heartbeat = HeartbeatPort::open(
+        &node,
+        &options.names,
+        "planner",
+        command_mode::HOLD,
+        1_000_000_000,
+    )?;
     let (
         link,
         PlannerReceivers {
@@ -228,10 +230,8 @@ pub fn run(
             .spawn_scoped(s, move || loop_thread(options, step, memory_lock, link))
             .map_err(PlannerProcessError::Spawn)?;
         let mut grants: Option<RealtimeGrants> = None;
-        let mut hb = Heartbeat::of_this_process("planner", command_mode::HOLD);
         let mut logged = [0u64; SKIP_REASONS.len() + IMPLAUSIBLE_REASONS.len()];
-        let mut next_second = 0;
-        let mut heartbeat_errors = 0;
+        let mut first_beat = true;
         let housekeeping = |grants: &mut Option<RealtimeGrants>,
                             metrics: &mut MetricsLog<{ PLANNER_METRICS.len() }>,
                             log: &mut dyn FnMut(&str)| {
@@ -270,43 +270,27 @@ pub fn run(
         while !handle.is_finished() {
             housekeeping(&mut grants, &mut metrics, log);
             let now = monotonic_ns();
-            if now >= next_second {
-                if next_second > 0 {
+            if heartbeat.due(now) {
+                if !first_beat {
                     metrics.write_interval()?;
                     report_skips(&mut logged, log);
                 }
+                first_beat = false;
                 let published = link.last_published.load(Ordering::Relaxed);
-                hb.seq += 1;
-                hb.publish_time_ns = now;
-                hb.mode = if published {
-                    command_mode::TRACK
-                } else {
-                    command_mode::HOLD
-                };
-                hb.cycles = link.plans.load(Ordering::Relaxed);
-                hb.loop_passes = link.passes.load(Ordering::Relaxed);
-                hb.overruns = link.skipped[OVER_BUDGET].load(Ordering::Relaxed);
-                hb.flags = grants.as_ref().map_or(0, |g| {
-                    heartbeat_flags::realtime_refusals(
-                        g.fifo.is_some(),
-                        g.pinning.is_some(),
-                        g.memory_lock.is_some(),
-                    )
-                }) | if published {
-                    0
-                } else {
-                    heartbeat_flags::DEGRADED
-                } | if options.lockstep {
-                    heartbeat_flags::LOCKSTEP
-                } else {
-                    0
-                };
-                if let Err(e) = heartbeat.send_copy(hb) {
-                    // The supervisor misses one beat; the next may go through.
-                    heartbeat_errors += 1;
-                    log(&survived_line(&TransferError::send(Channel::Heartbeat)(e)));
+                let failed = heartbeat.send(now, |hb| {
+                    hb.mode = if published {
+                        command_mode::TRACK
+                    } else {
+                        command_mode::HOLD
+                    };
+                    hb.cycles = link.plans.load(Ordering::Relaxed);
+                    hb.loop_passes = link.passes.load(Ordering::Relaxed);
+                    hb.overruns = link.skipped[OVER_BUDGET].load(Ordering::Relaxed);
+                    hb.flags = loop_flags(grants.as_ref(), !published, options.lockstep);
+                });
+                if let Some(line) = failed {
+                    log(&line);
                 }
-                next_second = now + 1_000_000_000;
             }
             if stop.load(Ordering::Relaxed) || node.wait(Duration::from_millis(10)).is_err() {
                 link.stop.store(true, Ordering::Relaxed);
@@ -332,7 +316,7 @@ pub fn run(
             missed_deadlines: missed,
             dropped_samples: link.dropped_samples.load(Ordering::Relaxed),
             embedding_waits_timed_out: link.embedding_waits_timed_out.load(Ordering::Relaxed),
-            transfer_errors: link.transfers.total() + heartbeat_errors,
+            transfer_errors: link.transfers.total() + heartbeat.errors(),
             realtime_refusals: grants.map(|g| g.refusals()).unwrap_or_default(),
             metrics_ns: metrics.summary(),
         };

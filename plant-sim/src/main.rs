@@ -12,7 +12,7 @@ use mujoco_rs::prelude::*;
 use plant_sim::process::{PlantOptions, RunReport, run};
 use plant_sim::scenario::Scenario;
 use plant_sim::scene::{SceneConfig, scene_model};
-use shm_schema::StackNames;
+use realtime::cli::{LoopArgs, StackArgs};
 use shm_schema::messages::{RELEASE_WATCH_NS, SafetyCounters, contact};
 
 #[derive(Parser)]
@@ -29,12 +29,12 @@ struct Args {
     /// Scenario script (TOML); without one the cube holds still where the scene puts it.
     #[arg(long)]
     scenario: Option<PathBuf>,
-    /// iceoryx2 prefix of the stack's shared-memory files.
-    #[arg(long, default_value = "vocam_")]
-    prefix: String,
-    /// Root of the stack's service names.
-    #[arg(long, default_value = "vocam")]
-    root: String,
+    #[command(flatten)]
+    stack: StackArgs,
+    /// The physics thread's core and SCHED_FIFO priority (real-time mode: memory locked
+    /// too; without them the plant runs at normal priority, wherever the kernel puts it).
+    #[command(flatten)]
+    placement: LoopArgs,
     /// Step only when the command answering the latest state arrived (or after the
     /// scene's lockstep timeout): deterministic and as fast as the stack can go.
     #[arg(long)]
@@ -51,29 +51,13 @@ struct Args {
     /// Write the run report (timing percentiles, counts) as JSON to this file.
     #[arg(long)]
     stats_out: Option<PathBuf>,
-    /// Folder for the timing interval log (`plant-sim.hlog`, one interval a second).
-    #[arg(long)]
-    run_dir: Option<PathBuf>,
-    /// Pin the physics thread to this core (real-time mode; with --priority, and memory
-    /// locked).
-    #[arg(long)]
-    cpu: Option<usize>,
-    /// SCHED_FIFO priority of the physics thread, 1..99 (0: none).
-    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(i32).range(0..=99))]
-    priority: i32,
     /// Describe the MuJoCo scene and exit.
     #[arg(long)]
     describe: bool,
 }
 
 fn main() -> std::process::ExitCode {
-    match run_main() {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("plant-sim: error: {e:#}");
-            std::process::ExitCode::FAILURE
-        }
-    }
+    realtime::cli::main_of("plant-sim", run_main)
 }
 
 fn run_main() -> anyhow::Result<()> {
@@ -94,17 +78,15 @@ fn run_main() -> anyhow::Result<()> {
         seed: scenario.seed,
         scene,
         scenario,
-        names: StackNames::new(args.prefix.clone(), args.root.clone()),
+        names: args.stack.names(),
         lockstep: args.lockstep,
         max_steps: args.max_steps,
         camera: !args.no_camera,
-        run_dir: args.run_dir.clone(),
-        cpu: args.cpu,
-        priority: args.priority,
+        run_dir: args.stack.run_dir.clone(),
+        cpu: args.placement.cpu,
+        priority: args.placement.priority.unwrap_or(0),
     };
-    if let Some(dir) = &args.run_dir {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
+    args.stack.create_run_dir()?;
     eprintln!(
         "plant-sim: {} mode, prefix '{}', root '{}'{}",
         if args.lockstep {
@@ -112,8 +94,8 @@ fn run_main() -> anyhow::Result<()> {
         } else {
             "real-time 1 kHz"
         },
-        args.prefix,
-        args.root,
+        args.stack.prefix,
+        args.stack.root,
         args.scenario
             .as_ref()
             .map(|p| format!(", scenario {}", p.display()))
@@ -126,6 +108,7 @@ fn run_main() -> anyhow::Result<()> {
     // folder (`vocam report` reads the simulated-to-wall-time ratio and the missed
     // deadlines from it).
     let summary = args
+        .stack
         .run_dir
         .as_ref()
         .map(|dir| dir.join("plant-sim-summary.json"));

@@ -24,10 +24,10 @@ use mujoco_rs::prelude::*;
 use realtime::clock::{monotonic_ns, sleep_ns};
 use realtime::events::EventFile;
 use realtime::metrics::MetricsLog;
+use realtime::process::{HeartbeatPort, loop_flags};
 use realtime::{MissedDeadlines, Percentiles};
 use shm_schema::messages::{
-    CameraFrame, Heartbeat, OBSTACLES_MAX, ObstacleDescription, SafetyCounters, contact,
-    heartbeat_flags,
+    CameraFrame, OBSTACLES_MAX, ObstacleDescription, SafetyCounters, contact,
 };
 use shm_schema::transfer::{TRANSFER_GIVE_UP_NS, TransferFaults, survived_line};
 use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
@@ -175,8 +175,17 @@ pub fn run(
     }
 
     let node = options.names.node()?;
-    let heartbeat =
-        open_channel::<Heartbeat>(&node, &options.names, Channel::Heartbeat)?.publisher()?;
+    let mut heartbeat = HeartbeatPort::open(
+        &node,
+        &options.names,
+        "plant-sim",
+        if options.lockstep {
+            heartbeat_mode::LOCKSTEP
+        } else {
+            heartbeat_mode::REAL_TIME
+        },
+        1_000_000_000,
+    )?;
     let obstacles = open_channel::<ObstacleDescription>(&node, &options.names, Channel::Obstacles)?
         .publisher()?;
     obstacles
@@ -224,19 +233,6 @@ pub fn run(
             None
         };
 
-        let mut hb = Heartbeat::of_this_process(
-            "plant-sim",
-            if options.lockstep {
-                heartbeat_mode::LOCKSTEP
-            } else {
-                heartbeat_mode::REAL_TIME
-            },
-        );
-        if options.lockstep {
-            hb.flags = heartbeat_flags::LOCKSTEP;
-        }
-        let mut next_heartbeat = 0;
-        let mut heartbeat_errors = 0;
         let mut missed_logged = 0;
         let mut render = render;
         let mut render_report = None;
@@ -272,21 +268,16 @@ pub fn run(
                 }
             }
             let now = monotonic_ns();
-            if now >= next_heartbeat {
-                hb.seq += 1;
-                hb.publish_time_ns = now;
-                hb.cycles = link.steps.load(Ordering::Relaxed);
-                hb.loop_passes = hb.cycles;
-                hb.overruns = link.missed.load(Ordering::Relaxed);
-                if let Err(e) = heartbeat.send_copy(hb) {
-                    // The supervisor misses one beat; the next may go through.
-                    heartbeat_errors += 1;
-                    say(
-                        None,
-                        &survived_line(&TransferError::send(Channel::Heartbeat)(e)),
-                    );
+            if heartbeat.due(now) {
+                let failed = heartbeat.send(now, |hb| {
+                    hb.cycles = link.steps.load(Ordering::Relaxed);
+                    hb.loop_passes = hb.cycles;
+                    hb.overruns = link.missed.load(Ordering::Relaxed);
+                    hb.flags = loop_flags(None, false, options.lockstep);
+                });
+                if let Some(line) = failed {
+                    say(None, &line);
                 }
-                next_heartbeat = now + 1_000_000_000;
             }
             let _ = obstacles.update_connections();
             if stop.load(Ordering::Relaxed) || node.wait(Duration::from_millis(10)).is_err() {
@@ -324,7 +315,7 @@ pub fn run(
             safety: physics.safety,
             dropped_events: link.dropped_events.load(Ordering::Relaxed),
             dropped_samples: link.dropped_samples.load(Ordering::Relaxed),
-            transfer_errors: link.transfers.total() + heartbeat_errors,
+            transfer_errors: link.transfers.total() + heartbeat.errors(),
             missed_deadlines: physics.missed_deadlines,
             metrics: metrics.summary(),
         })

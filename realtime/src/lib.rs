@@ -4,7 +4,9 @@
 //! ([`setup`]: memory lock, pinning, SCHED_FIFO), and timing metrics recorded off the
 //! loop and saved as interval logs ([`metrics`]), and the event log every process keeps in
 //! its run folder ([`events`]); and what the commands share ([`cli`]: JSON figures to a
-//! named file, the debug-build warning, the folder of sibling binaries).
+//! named file, the debug-build warning, the folder of sibling binaries, every process's
+//! `StackArgs`, `LoopArgs` and `main`); and what every process repeats around its loop
+//! ([`process`]: its heartbeat, its memory lock).
 
 pub mod alloc_count;
 pub mod cli;
@@ -12,6 +14,7 @@ pub mod clock;
 mod cycle;
 pub mod events;
 pub mod metrics;
+pub mod process;
 pub mod report;
 pub mod setup;
 mod stats;

@@ -4,11 +4,10 @@
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 
-use anyhow::Context;
 use clap::Parser;
+use realtime::cli::{LoopArgs, StackArgs};
 use rt_controller::config::{ControllerConfig, CycleTrigger};
 use rt_controller::process::{ControllerOptions, run};
-use shm_schema::StackNames;
 
 #[derive(Parser)]
 #[command(about = "The 1 kHz inverse-dynamics torque loop of the vocam stack")]
@@ -19,12 +18,10 @@ struct Args {
     /// Controller settings (TOML).
     #[arg(long, default_value = "assets/controller.toml")]
     config: PathBuf,
-    /// iceoryx2 prefix of the stack's shared-memory files.
-    #[arg(long, default_value = "vocam_")]
-    prefix: String,
-    /// Root of the stack's service names.
-    #[arg(long, default_value = "vocam")]
-    root: String,
+    #[command(flatten)]
+    stack: StackArgs,
+    #[command(flatten)]
+    placement: LoopArgs,
     /// One cycle per new robot state (with `plant-sim --lockstep`) instead of on the clock.
     #[arg(long)]
     lockstep: bool,
@@ -36,40 +33,23 @@ struct Args {
     /// Stop after this many cycles.
     #[arg(long)]
     max_cycles: Option<u64>,
-    /// Pin the loop to this CPU (overrides loop.cpu).
-    #[arg(long)]
-    cpu: Option<usize>,
-    /// SCHED_FIFO priority, 0 for none (overrides loop.priority).
-    #[arg(long)]
-    priority: Option<i32>,
     /// What starts a real-time cycle: each robot state, or the clock (overrides
     /// loop.trigger).
     #[arg(long, value_parser = ["state", "clock"])]
     trigger: Option<String>,
-    /// Folder for rt-controller.hlog (timing, one interval a second), the event log and
-    /// the summary.
-    #[arg(long)]
-    run_dir: Option<PathBuf>,
 }
 
 fn main() -> std::process::ExitCode {
-    match run_main() {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("rt-controller: error: {e:#}");
-            std::process::ExitCode::FAILURE
-        }
-    }
+    realtime::cli::main_of("rt-controller", run_main)
 }
 
 fn run_main() -> anyhow::Result<()> {
     let args = Args::parse();
     let mut config = ControllerConfig::from_file(&args.config)?;
-    if let Some(cpu) = args.cpu {
+    if let Some(cpu) = args.placement.cpu {
         config.timing.cpu = Some(cpu);
     }
-    if let Some(priority) = args.priority {
-        anyhow::ensure!((0..=99).contains(&priority), "--priority must be 0..=99");
+    if let Some(priority) = args.placement.priority {
         config.timing.priority = priority;
     }
     match args.trigger.as_deref() {
@@ -77,9 +57,7 @@ fn run_main() -> anyhow::Result<()> {
         Some("clock") => config.timing.trigger = CycleTrigger::Clock,
         _ => {}
     }
-    if let Some(dir) = &args.run_dir {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
+    args.stack.create_run_dir()?;
     let lockstep_plan_period_ns = match args.lockstep_plan_period_s {
         Some(p) if p.is_finite() && p >= 1e-3 => Some((p * 1e9).round() as u64),
         Some(p) => anyhow::bail!("--lockstep-plan-period-s {p}: must be at least 0.001 s"),
@@ -88,11 +66,11 @@ fn run_main() -> anyhow::Result<()> {
     let options = ControllerOptions {
         urdf: args.urdf.clone(),
         config,
-        names: StackNames::new(args.prefix.clone(), args.root.clone()),
+        names: args.stack.names(),
         lockstep: args.lockstep,
         lockstep_plan_period_ns,
         max_cycles: args.max_cycles,
-        run_dir: args.run_dir.clone(),
+        run_dir: args.stack.run_dir.clone(),
     };
     eprintln!(
         "rt-controller: {} mode, prefix '{}', root '{}'",
@@ -103,8 +81,8 @@ fn run_main() -> anyhow::Result<()> {
         } else {
             "real-time, on its own clock"
         },
-        args.prefix,
-        args.root
+        args.stack.prefix,
+        args.stack.root
     );
     let stop = AtomicBool::new(false);
     let report = run(&options, &stop, &mut |line| {

@@ -21,12 +21,13 @@ use std::time::Duration;
 use realtime::clock::monotonic_ns;
 use realtime::events::{EventFile, event_log_name};
 use realtime::metrics::MetricsLog;
-use realtime::setup::{RealtimeGrants, lock_memory, prepare_loop_thread};
+use realtime::process::{HeartbeatPort, lock_memory_if, loop_flags};
+use realtime::setup::{RealtimeGrants, prepare_loop_thread};
 use realtime::{MissedDeadlines, Percentiles};
 use serde::Serialize;
-use shm_schema::messages::{Heartbeat, command_mode, heartbeat_flags};
+use shm_schema::messages::command_mode;
 use shm_schema::transfer::survived_line;
-use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
+use shm_schema::{ChannelError, StackNames, TransferError};
 
 use crate::config::{ControllerConfig, CycleTrigger};
 pub use crate::control_loop::CONTROLLER_METRICS;
@@ -198,15 +199,16 @@ pub fn run(
                 source,
             }
         })?;
-    let memory_lock = if options.config.timing.lock_memory {
-        lock_memory()
-    } else {
-        Err("not asked for (loop.lock_memory = false)".into())
-    };
+    let memory_lock = lock_memory_if(options.config.timing.lock_memory);
 
     let node = options.names.node()?;
-    let heartbeat =
-        open_channel::<Heartbeat>(&node, &options.names, Channel::Heartbeat)?.publisher()?;
+    let mut heartbeat = HeartbeatPort::open(
+        &node,
+        &options.names,
+        "rt-controller",
+        command_mode::HOLD,
+        1_000_000_000,
+    )?;
     let (
         link,
         ControlReceivers {
@@ -228,9 +230,6 @@ pub fn run(
             .map_err(ControllerProcessError::Spawn)?;
 
         let mut grants = None;
-        let mut hb = Heartbeat::of_this_process("rt-controller", command_mode::HOLD);
-        let mut next_heartbeat = 0;
-        let mut heartbeat_errors = 0;
         let mut events_file = events_file;
         // Every event line goes to the process's log and to its event file, stamped when
         // it happened (loop events) or now.
@@ -268,36 +267,18 @@ pub fn run(
                 }
             }
             let now = monotonic_ns();
-            if now >= next_heartbeat {
+            if heartbeat.due(now) {
                 let mode = mode_of(link.mode.load(Ordering::Relaxed));
-                hb.seq += 1;
-                hb.publish_time_ns = now;
-                hb.mode = mode.command_mode();
-                hb.cycles = link.cycles.load(Ordering::Relaxed);
-                hb.loop_passes = hb.cycles;
-                hb.overruns = link.missed.load(Ordering::Relaxed);
-                hb.flags = grants.as_ref().map_or(0, |g| {
-                    heartbeat_flags::realtime_refusals(
-                        g.fifo.is_some(),
-                        g.pinning.is_some(),
-                        g.memory_lock.is_some(),
-                    )
-                }) | if mode == Mode::Track {
-                    0
-                } else {
-                    heartbeat_flags::DEGRADED
-                } | if options.lockstep {
-                    heartbeat_flags::LOCKSTEP
-                } else {
-                    0
-                };
-                if let Err(e) = heartbeat.send_copy(hb) {
-                    // The supervisor misses one beat; the next may go through.
-                    heartbeat_errors += 1;
-                    let e = TransferError::send(Channel::Heartbeat)(e);
-                    say(None, &survived_line(&e), &mut events_file);
+                let failed = heartbeat.send(now, |hb| {
+                    hb.mode = mode.command_mode();
+                    hb.cycles = link.cycles.load(Ordering::Relaxed);
+                    hb.loop_passes = hb.cycles;
+                    hb.overruns = link.missed.load(Ordering::Relaxed);
+                    hb.flags = loop_flags(grants.as_ref(), mode != Mode::Track, options.lockstep);
+                });
+                if let Some(line) = failed {
+                    say(None, &line, &mut events_file);
                 }
-                next_heartbeat = now + 1_000_000_000;
             }
             if stop.load(Ordering::Relaxed) || node.wait(Duration::from_millis(10)).is_err() {
                 link.stop.store(true, Ordering::Relaxed);
@@ -325,7 +306,7 @@ pub fn run(
             dropped_samples: link.dropped_samples.load(Ordering::Relaxed),
             dropped_events: link.dropped_events.load(Ordering::Relaxed),
             lockstep_plan_timeouts: link.lockstep_plan_timeouts.load(Ordering::Relaxed),
-            transfer_errors: link.transfers.total() + heartbeat_errors,
+            transfer_errors: link.transfers.total() + heartbeat.errors(),
             realtime_refusals: grants.map(|g| g.refusals()).unwrap_or_default(),
             metrics_ns: metrics.summary(),
         };

@@ -10,8 +10,10 @@
 //! and settings, which the tunnel's mirrors do not carry), writes the tunnel's iceoryx2
 //! and Zenoh configurations, starts it as a child that dies with it, sees its node come
 //! up in the right domain before the first heartbeat, counts what crosses, and reports
-//! the tunnel's CPU time per message at the end ([`tunnel`], [`flow`]).
+//! the tunnel's CPU time per message at the end ([`tunnel`], [`flow`]; the process
+//! itself: [`process`]).
 
 pub mod delay;
 pub mod flow;
+pub mod process;
 pub mod tunnel;

@@ -14,7 +14,7 @@ use foxglove::messages::{
     PoseInFrame, Quaternion, RawImage, SceneEntity, SceneUpdate, SpherePrimitive, Timestamp,
     Vector3, line_primitive,
 };
-use nalgebra::{Matrix3, Rotation3, UnitQuaternion};
+use glam::{DMat3, DQuat, DVec3};
 use robot_model::{Data, Model, forward_kinematics};
 use shm_schema::messages::{
     CameraFrame, JOINTS, ObstacleDescription, Plan, RobotState, TargetMeasurement,
@@ -40,20 +40,16 @@ pub fn timestamp(ns: u64) -> Timestamp {
     Timestamp::new((ns / 1_000_000_000) as u32, (ns % 1_000_000_000) as u32)
 }
 
-fn vector(v: &nalgebra::Vector3<f64>) -> Vector3 {
-    Vector3 {
-        x: v.x,
-        y: v.y,
-        z: v.z,
-    }
+fn vector([x, y, z]: [f64; 3]) -> Vector3 {
+    Vector3 { x, y, z }
 }
 
-fn quaternion(r: &Matrix3<f64>) -> Quaternion {
-    let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*r));
+fn quaternion(r: DMat3) -> Quaternion {
+    let q = DQuat::from_mat3(&r);
     Quaternion {
-        x: q.i,
-        y: q.j,
-        z: q.k,
+        x: q.x,
+        y: q.y,
+        z: q.z,
         w: q.w,
     }
 }
@@ -105,8 +101,9 @@ impl Views {
                     timestamp: Some(stamp),
                     parent_frame_id: WORLD.into(),
                     child_frame_id: frame.name.clone(),
-                    translation: Some(vector(&pose.translation)),
-                    rotation: Some(quaternion(&pose.rotation)),
+                    translation: Some(vector(pose.translation.into())),
+                    // Column-major, as the kinematics store it.
+                    rotation: Some(quaternion(DMat3::from_cols_slice(pose.rotation.as_slice()))),
                 })
                 .collect(),
         }
@@ -158,7 +155,7 @@ pub fn target_pose(target: &TargetMeasurement) -> PoseInFrame {
         timestamp: Some(timestamp(target.publish_time_ns)),
         frame_id: WORLD.into(),
         pose: Some(Pose {
-            position: Some(vector(&target.position.into())),
+            position: Some(vector(target.position)),
             orientation: Some(Quaternion { x, y, z, w }),
         }),
     }
@@ -176,7 +173,7 @@ pub fn obstacles(obstacles: &ObstacleDescription) -> SceneUpdate {
             spheres: (0..count)
                 .map(|i| SpherePrimitive {
                     pose: Some(Pose {
-                        position: Some(vector(&obstacles.centers[i].into())),
+                        position: Some(vector(obstacles.centers[i])),
                         orientation: Some(Quaternion {
                             x: 0.0,
                             y: 0.0,
@@ -185,7 +182,7 @@ pub fn obstacles(obstacles: &ObstacleDescription) -> SceneUpdate {
                         }),
                     }),
                     size: Some(vector(
-                        &(2.0 * nalgebra::Vector3::from(obstacles.semi_axes[i])),
+                        (2.0 * DVec3::from_array(obstacles.semi_axes[i])).to_array(),
                     )),
                     color: Some(Color {
                         r: 1.0,
@@ -228,14 +225,14 @@ pub fn camera(frame: &CameraFrame) -> (RawImage, RawImage, FrameTransform) {
             .into(),
     };
     // MuJoCo's camera axes (y up, z back) to the optical ones (y down, z forward).
-    let r = Matrix3::from_row_slice(&frame.camera_rotation)
-        * Matrix3::from_diagonal(&nalgebra::Vector3::new(1.0, -1.0, -1.0));
+    let r = DMat3::from_cols_array(&frame.camera_rotation).transpose()
+        * DMat3::from_diagonal(DVec3::new(1.0, -1.0, -1.0));
     let pose = FrameTransform {
         timestamp: stamp,
         parent_frame_id: WORLD.into(),
         child_frame_id: CAMERA.into(),
-        translation: Some(vector(&frame.camera_position.into())),
-        rotation: Some(quaternion(&r)),
+        translation: Some(vector(frame.camera_position)),
+        rotation: Some(quaternion(r)),
     };
     (rgb, depth, pose)
 }
