@@ -20,12 +20,12 @@ fn the_live_view_shows_the_arm_of_a_lockstep_run_in_a_headless_browser() {
     let node_modules = repo().join(".deps/npm/node_modules");
     assert!(
         node_modules.join("puppeteer-core").is_dir() && node_modules.join("three").is_dir(),
-        "the view's npm packages are not installed in {}: run tools/setup",
+        "the view's npm packages are not installed in {}: run tools/setup view",
         node_modules.display()
     );
     assert!(
         std::path::Path::new(CHROMIUM).is_file(),
-        "{CHROMIUM} is missing: run tools/setup (as root it installs Debian's chromium)"
+        "{CHROMIUM} is missing: run tools/setup view (as root it installs Debian's chromium)"
     );
     let names = stack_names("view");
     let dir = TempDir::new("view");

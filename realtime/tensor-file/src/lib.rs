@@ -364,8 +364,29 @@ impl TensorSpec {
         }
     }
 
-    fn bytes(&self) -> usize {
-        self.shape.iter().product::<usize>() * self.dtype.size()
+    /// Its size in bytes (None: beyond `usize`).
+    fn bytes(&self) -> Option<usize> {
+        self.shape
+            .iter()
+            .try_fold(self.dtype.size(), |acc, &d| acc.checked_mul(d))
+    }
+}
+
+/// Counts what passes through to `inner`.
+struct Counting<'a> {
+    inner: &'a mut dyn Write,
+    written: u64,
+}
+
+impl Write for Counting<'_> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.inner.write(buf)?;
+        self.written += n as u64;
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
     }
 }
 
@@ -390,9 +411,21 @@ pub fn write_tensors(
         "__metadata__".into(),
         serde_json::json!({ METADATA_KEY: meta }),
     );
+    let shape_error = |t: &TensorSpec, found: String| TensorFileError::Shape {
+        what,
+        path: path.to_path_buf(),
+        name: t.name.clone(),
+        found,
+        expected: "a tensor of its own name, of a size that fits in memory".into(),
+    };
     let mut offset = 0usize;
     for t in tensors {
-        let size = t.bytes();
+        if t.name == "__metadata__" || map.contains_key(&t.name) {
+            return Err(shape_error(t, "named twice (or '__metadata__')".into()));
+        }
+        let size = t
+            .bytes()
+            .ok_or_else(|| shape_error(t, format!("{} {:?}", t.dtype.name(), t.shape)))?;
         map.insert(
             t.name.clone(),
             serde_json::json!({
@@ -406,10 +439,24 @@ pub fn write_tensors(
     let mut header = serde_json::to_vec(&map).expect("a JSON map serialises");
     // safetensors pads its header with spaces to a multiple of 8 bytes.
     header.resize(header.len().next_multiple_of(8), b' ');
+    // Exactly the bytes the header promises, or the file would be refused (or misread)
+    // by every reader: checked before the rename makes it the file.
+    let promised = offset as u64;
     realtime::report::write_atomically_with(path, |out| {
         out.write_all(&(header.len() as u64).to_le_bytes())?;
         out.write_all(&header)?;
-        data(out)
+        let mut counting = Counting {
+            inner: out,
+            written: 0,
+        };
+        data(&mut counting)?;
+        if counting.written != promised {
+            return Err(std::io::Error::other(format!(
+                "{} bytes of tensor data written, the header says {promised}",
+                counting.written
+            )));
+        }
+        Ok(())
     })
     .map_err(|source| TensorFileError::Write {
         what,
@@ -456,18 +503,13 @@ impl TensorWriter {
         meta: &impl serde::Serialize,
     ) -> Result<(), TensorFileError> {
         for (spec, bytes) in self.specs.iter().zip(&self.bytes) {
-            if spec.bytes() != bytes.len() {
+            if spec.bytes() != Some(bytes.len()) {
                 return Err(TensorFileError::Shape {
                     what,
                     path: path.to_path_buf(),
                     name: spec.name.clone(),
                     found: format!("{} bytes", bytes.len()),
-                    expected: format!(
-                        "{} {:?} ({} bytes)",
-                        spec.dtype.name(),
-                        spec.shape,
-                        spec.bytes()
-                    ),
+                    expected: format!("{} {:?}", spec.dtype.name(), spec.shape),
                 });
             }
         }

@@ -191,6 +191,25 @@ fn bad_files_are_refused_naming_the_file() {
         .write("model", &dir.path("no/such/dir/m.safetensors"), &meta())
         .unwrap_err();
     assert!(matches!(e, TensorFileError::Write { .. }), "{e}");
+    // A stream that writes less than its header promises, a name given twice: refused,
+    // and nothing left at the path.
+    let short = dir.path("short.safetensors");
+    let spec = [TensorSpec::new("w", Dtype::F32, vec![2])];
+    let e = write_tensors("model", &short, &meta(), &spec, |out| {
+        out.write_all(&[0; 4])
+    })
+    .unwrap_err();
+    assert!(
+        matches!(e, TensorFileError::Write { .. }) && e.to_string().contains("the header says 8"),
+        "{e}"
+    );
+    assert!(!short.exists());
+    let twice = [spec[0].clone(), spec[0].clone()];
+    let e = write_tensors("model", &short, &meta(), &twice, |out| {
+        out.write_all(&[0; 16])
+    })
+    .unwrap_err();
+    assert!(e.to_string().contains("named twice"), "{e}");
     // A writer given fewer values than its shape says.
     let mut w = TensorWriter::new();
     w.f32("w", vec![4], &[1.0]);

@@ -860,9 +860,10 @@ fn signal(child: &Child, sig: i32) {
 pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSummary> {
     let spec = &options.spec;
     let names = StackNames::new(spec.prefix.clone(), spec.root.clone());
+    // Before the run folder: a stack that cannot start leaves none behind.
+    spec.check_binaries(&options.bin_dir)?;
     std::fs::create_dir_all(&options.run_dir)
         .with_context(|| format!("creating {}", options.run_dir.display()))?;
-    spec.check_binaries(&options.bin_dir)?;
     options.check_scenario()?;
     let directions = options.scenario_directions()?;
     let faults = &directions.faults;

@@ -29,7 +29,7 @@ fn what_it_cannot_serve_is_named() {
     let packages = concat!(env!("CARGO_MANIFEST_DIR"), "/../../.deps/npm/node_modules");
     assert!(
         std::path::Path::new(packages).join("three").is_dir(),
-        "{packages}: run tools/setup"
+        "{packages}: run tools/setup view"
     );
     let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
     let port = taken.local_addr().unwrap().port().to_string();
