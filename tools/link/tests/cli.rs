@@ -59,6 +59,12 @@ fn what_must_not_cross_or_cannot_start_is_named() {
         "{err}"
     );
     assert!(!err.contains("panicked"), "{err}");
+    // The refused starts leave the domain's management file behind: this test's own.
+    for entry in std::fs::read_dir("/dev/shm").unwrap().flatten() {
+        if entry.file_name().to_string_lossy().starts_with(&p) {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
 }
 
 #[test]

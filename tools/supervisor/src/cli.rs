@@ -148,8 +148,6 @@ impl SoakArgs {
         let bin_dir = bin_dir()?;
         let mut spec = StackSpec::from_file(&self.config)?;
         spec.select(&[]);
-        // Here, not only in the supervisor's thread: its error is this command's.
-        spec.check_binaries(&bin_dir)?;
         if self.print_schedule {
             let names: Vec<&str> = spec.processes.iter().map(|p| p.name.as_str()).collect();
             println!("| kill | at (s after all processes up) | process |\n|---:|---:|---|");

@@ -175,9 +175,23 @@ pub fn soak(
         .unwrap_or_default()
         .contains("all processes up")
     {
+        if supervisor.is_finished() {
+            // The supervisor's own error says why (a binary missing, a process that failed
+            // at its start).
+            let ended = supervisor
+                .join()
+                .map_err(|_| anyhow::anyhow!("the supervisor thread panicked"))?;
+            return Err(match ended {
+                Err(e) => e.context("the stack did not come up"),
+                Ok(_) => anyhow::anyhow!(
+                    "the stack ended before it was up (see {})",
+                    events_path.display()
+                ),
+            });
+        }
         anyhow::ensure!(
-            Instant::now() < give_up && !supervisor.is_finished(),
-            "the stack did not come up (see {})",
+            Instant::now() < give_up,
+            "the stack did not come up within 60 s (see {})",
             events_path.display()
         );
         std::thread::sleep(Duration::from_millis(20));

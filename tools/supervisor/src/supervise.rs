@@ -263,11 +263,11 @@ impl StackSpec {
     /// That every process's binary is in `bin_dir` (built): an error names the first that
     /// is not, with its process.
     pub fn check_binaries(&self, bin_dir: &Path) -> anyhow::Result<()> {
-        for (k, p) in self.processes.iter().enumerate() {
+        for p in &self.processes {
             let binary = bin_dir.join(p.binary());
             anyhow::ensure!(
                 binary.is_file(),
-                "{}: process '{}' ({k} of those to start).binary: no such program {} (built?)",
+                "{}: process '{}'.binary: no such program {} (built?)",
                 self.file.display(),
                 p.name,
                 binary.display()
