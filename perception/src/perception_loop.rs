@@ -7,18 +7,17 @@
 //! leave through a bounded queue that is only `try_send`-ed to.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use realtime::clock::{PollBackoff, monotonic_ns};
-use realtime::setup::RealtimeGrants;
+use realtime::process::{LoopReceivers, LoopShared};
 use shm_schema::messages::{
     CameraFrame, EMBEDDING_MAX, ImageEmbedding, embedding_flags, pixel_format,
 };
-use shm_schema::transfer::{SurvivedTransfers, TRANSFER_GIVE_UP_NS, TransferFaults};
+use shm_schema::transfer::{TRANSFER_GIVE_UP_NS, TransferFaults};
 use shm_schema::{
     Channel, ChannelError, Signal, StackNames, TransferError, open_channel, open_signal,
 };
@@ -53,10 +52,10 @@ const SIZE: usize = 2;
 const DEPTH_NOT_FINITE: usize = 3;
 const FEW_DEPTH: usize = 4;
 
-/// What the loop thread shares with the main thread: the stop flag, the counters and the
-/// bounded grants and sample queues.
+/// What the loop thread shares with the main thread: the skeleton's part (the stop flag,
+/// the grants and sample queues) and perception's counters.
 pub struct PerceptionLink {
-    pub stop: AtomicBool,
+    pub shared: LoopShared<{ PERCEPTION_METRICS.len() }>,
     /// Passes of the loop (each [`PerceptionLoop::step`]), for the heartbeat's liveness.
     pub passes: AtomicU64,
     /// Frames taken from the channel.
@@ -70,29 +69,19 @@ pub struct PerceptionLink {
     pub remembered: AtomicU64,
     /// Whether an embedding went out within the silence time (the heartbeat's health).
     pub publishing: AtomicBool,
-    pub dropped_samples: AtomicU64,
     /// Frames without an embedding, by [`SKIP_REASONS`] index.
     pub skipped: [AtomicU64; SKIP_REASONS.len()],
-    pub transfers: SurvivedTransfers,
-    grants: SyncSender<RealtimeGrants>,
-    samples: SyncSender<Sample>,
 }
 
 /// The main thread's ends of [`PerceptionLink`]'s queues.
-pub struct PerceptionReceivers {
-    pub grants: Receiver<RealtimeGrants>,
-    pub samples: Receiver<Sample>,
-    pub transfer_failures: Receiver<(TransferError, u64)>,
-}
+pub type PerceptionReceivers = LoopReceivers<{ PERCEPTION_METRICS.len() }>;
 
 impl PerceptionLink {
     pub fn new() -> (Self, PerceptionReceivers) {
-        let (grants, grants_rx) = sync_channel(1);
-        let (samples, samples_rx) = sync_channel(4096);
-        let (transfers, transfer_failures) = SurvivedTransfers::new();
+        let (shared, receivers) = LoopShared::new(4096, 1);
         (
             Self {
-                stop: AtomicBool::new(false),
+                shared,
                 passes: AtomicU64::new(0),
                 frames: AtomicU64::new(0),
                 missed_frames: AtomicU64::new(0),
@@ -100,23 +89,10 @@ impl PerceptionLink {
                 not_visible: AtomicU64::new(0),
                 remembered: AtomicU64::new(0),
                 publishing: AtomicBool::new(false),
-                dropped_samples: AtomicU64::new(0),
                 skipped: std::array::from_fn(|_| AtomicU64::new(0)),
-                transfers,
-                grants,
-                samples,
             },
-            PerceptionReceivers {
-                grants: grants_rx,
-                samples: samples_rx,
-                transfer_failures,
-            },
+            receivers,
         )
-    }
-
-    /// Hands the loop thread's real-time grants to the main thread (once, at start).
-    pub fn started(&self, grants: RealtimeGrants) {
-        let _ = self.grants.try_send(grants);
     }
 
     /// Frames skipped so far, all reasons.
@@ -255,7 +231,8 @@ impl PerceptionLoop {
                 self.backoff.pause();
             }
         }
-        self.faults.close_cycle(monotonic_ns(), &link.transfers)
+        self.faults
+            .close_cycle(monotonic_ns(), &link.shared.transfers)
     }
 
     fn take_frame(&mut self, frame: &CameraFrame, taken: u64, link: &PerceptionLink) {
@@ -328,9 +305,7 @@ impl PerceptionLoop {
             e.publish_time_ns.saturating_sub(frame.publish_time_ns),
             age.max(1),
         ];
-        if link.samples.try_send(sample).is_err() {
-            link.dropped_samples.fetch_add(1, Ordering::Relaxed);
-        }
+        link.shared.sample(sample);
     }
 
     /// `Err(reason)` ([`SKIP_REASONS`] index) for a frame the encoder must not see.

@@ -13,27 +13,24 @@
 //!   reason; publishes the heartbeat (loop passes, embeddings); turns SIGINT/SIGTERM into
 //!   an orderly stop; at the end writes `perception-summary.json`.
 
+use std::convert::Infallible;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Duration;
 
 use realtime::Percentiles;
-use realtime::clock::monotonic_ns;
-use realtime::events::{EventFile, event_log_name};
-use realtime::metrics::{MetricsLog, log_grown_counts, nonzero_counts};
-use realtime::process::{HeartbeatPort, lock_memory_if, loop_flags};
+use realtime::metrics::{log_grown_counts, nonzero_counts};
+use realtime::process::{
+    LoopHooks, ProcessBuilder, ProcessError, lock_memory_if, loop_flags, spawn_named,
+};
 use realtime::setup::{RealtimeGrants, prepare_loop_thread};
 use serde::Serialize;
-use shm_schema::messages::command_mode;
-use shm_schema::transfer::survived_line;
+use shm_schema::messages::{Heartbeat, command_mode};
 use shm_schema::{ChannelError, StackNames, TransferError};
 
 use crate::config::PerceptionConfig;
 use crate::encoder::{Encoder, EncoderError};
 pub use crate::perception_loop::{PERCEPTION_METRICS, SKIP_REASONS};
-use crate::perception_loop::{
-    PerceptionLink, PerceptionLoop, PerceptionPorts, PerceptionReceivers,
-};
+use crate::perception_loop::{PerceptionLink, PerceptionLoop, PerceptionPorts};
 
 #[derive(Debug, Clone)]
 pub struct PerceptionOptions {
@@ -58,17 +55,7 @@ pub enum PerceptionProcessError {
     #[error(transparent)]
     Transfer(#[from] TransferError),
     #[error(transparent)]
-    Metrics(#[from] realtime::metrics::MetricsLogError),
-    #[error("cannot write {path}: {source}")]
-    Write {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("cannot start the perception thread: {0}")]
-    Spawn(std::io::Error),
-    #[error("the perception thread panicked")]
-    Panicked,
+    Process(#[from] ProcessError),
 }
 
 /// What a run did.
@@ -92,7 +79,54 @@ pub struct PerceptionReport {
     pub metrics_ns: Vec<(&'static str, Percentiles)>,
 }
 
-const THREAD_STACK: usize = 8 << 20;
+/// Perception's part of the skeleton's supervision: its heartbeat, its rate-limited skip
+/// lines.
+struct PerceptionHooks<'a> {
+    link: &'a PerceptionLink,
+    lockstep: bool,
+    logged: [u64; SKIP_REASONS.len()],
+    logged_missed: u64,
+}
+
+impl LoopHooks<Infallible> for PerceptionHooks<'_> {
+    fn describe(&mut self, event: &Infallible) -> String {
+        match *event {}
+    }
+
+    fn beat(&mut self, hb: &mut Heartbeat, grants: Option<&RealtimeGrants>) {
+        let link = self.link;
+        let publishing = link.publishing.load(Ordering::Relaxed);
+        hb.mode = if publishing {
+            command_mode::TRACK
+        } else {
+            command_mode::HOLD
+        };
+        hb.cycles = link.embeddings.load(Ordering::Relaxed);
+        hb.loop_passes = link.passes.load(Ordering::Relaxed);
+        hb.overruns = link.skipped_total();
+        hb.flags = loop_flags(grants, !publishing, self.lockstep);
+    }
+
+    // Once a second, one line per reason that grew.
+    fn each_second(&mut self, say: &mut dyn FnMut(&str)) {
+        let link = self.link;
+        log_grown_counts(
+            "frame(s) skipped",
+            &SKIP_REASONS,
+            &link.skipped,
+            &mut self.logged,
+            say,
+        );
+        let missed = link.missed_frames.load(Ordering::Relaxed);
+        if missed > self.logged_missed {
+            say(&format!(
+                "{} frame(s) never reached perception ({missed} in all)",
+                missed - self.logged_missed
+            ));
+            self.logged_missed = missed;
+        }
+    }
+}
 
 /// Runs perception until `max_embeddings`, `stop`, or SIGINT/SIGTERM. `log` gets the
 /// human-readable lines.
@@ -102,134 +136,34 @@ pub fn run(
     log: &mut dyn FnMut(&str),
 ) -> Result<PerceptionReport, PerceptionProcessError> {
     let encoder = Encoder::load(&options.config.encoder)?;
-    let file = |name: &str| options.run_dir.as_ref().map(|dir| dir.join(name));
-    let mut events =
-        EventFile::create(options.run_dir.as_deref(), "perception").map_err(|source| {
-            PerceptionProcessError::Write {
-                path: file(&event_log_name("perception")).unwrap_or_default(),
-                source,
-            }
-        })?;
-    let outer_log = log;
-    let log = &mut |line: &str| {
-        outer_log(line);
-        events.say(line);
-    };
-    let mut metrics = MetricsLog::create(
-        file("perception.hlog").as_deref(),
-        PERCEPTION_METRICS,
-        &format!("perception pid {}", std::process::id()),
-    )?;
+    let mut process = ProcessBuilder::new("perception", &options.names)
+        .run_dir(options.run_dir.as_deref())
+        .heartbeat_mode(command_mode::HOLD)
+        .create(PERCEPTION_METRICS, log)?;
     let memory_lock = lock_memory_if(options.config.timing.lock_memory);
-    let node = options.names.node()?;
-    let mut heartbeat = HeartbeatPort::open(
-        &node,
-        &options.names,
-        "perception",
-        command_mode::HOLD,
-        1_000_000_000,
-    )?;
-    let (
-        link,
-        PerceptionReceivers {
-            grants: grants_rx,
-            samples: sample_rx,
-            transfer_failures,
-        },
-    ) = PerceptionLink::new();
+    let (link, receivers) = PerceptionLink::new();
     let link = &link;
     let encoder_hash = format!("{:016x}", encoder.file_hash);
     let kernel = encoder.kernel().name();
-    log(&format!(
+    process.say(&format!(
         "encoder {} ({}x{} RGB-D -> {} floats, hash {encoder_hash}, {kernel} kernels)",
         options.config.encoder.display(),
         encoder.meta.width,
         encoder.meta.height,
         encoder.meta.embedding_len(),
     ));
-
+    let mut hooks = PerceptionHooks {
+        link,
+        lockstep: options.lockstep,
+        logged: [0; SKIP_REASONS.len()],
+        logged_missed: 0,
+    };
     std::thread::scope(|s| {
-        let handle = std::thread::Builder::new()
-            .name("perception-loop".into())
-            .stack_size(THREAD_STACK)
-            .spawn_scoped(s, move || loop_thread(options, encoder, memory_lock, link))
-            .map_err(PerceptionProcessError::Spawn)?;
-        let mut grants: Option<RealtimeGrants> = None;
-        let mut logged = [0u64; SKIP_REASONS.len()];
-        let mut logged_missed = 0;
-        let mut first_beat = true;
-        let housekeeping = |grants: &mut Option<RealtimeGrants>,
-                            metrics: &mut MetricsLog<3>,
-                            log: &mut dyn FnMut(&str)| {
-            if let Ok(g) = grants_rx.try_recv() {
-                for line in g.start_up_lines() {
-                    log(&line);
-                }
-                *grants = Some(g);
-            }
-            while let Ok(sample) = sample_rx.try_recv() {
-                metrics.record(&sample);
-            }
-            while let Ok((e, _)) = transfer_failures.try_recv() {
-                log(&survived_line(&e));
-            }
-        };
-        // Rate-limited: once a second, one line per reason that grew.
-        let report_skips = |logged: &mut [u64; SKIP_REASONS.len()],
-                            logged_missed: &mut u64,
-                            log: &mut dyn FnMut(&str)| {
-            log_grown_counts(
-                "frame(s) skipped",
-                &SKIP_REASONS,
-                &link.skipped,
-                logged,
-                log,
-            );
-            let missed = link.missed_frames.load(Ordering::Relaxed);
-            if missed > *logged_missed {
-                log(&format!(
-                    "{} frame(s) never reached perception ({missed} in all)",
-                    missed - *logged_missed
-                ));
-                *logged_missed = missed;
-            }
-        };
-        while !handle.is_finished() {
-            housekeeping(&mut grants, &mut metrics, log);
-            let now = monotonic_ns();
-            if heartbeat.due(now) {
-                if !first_beat {
-                    metrics.write_interval()?;
-                    report_skips(&mut logged, &mut logged_missed, log);
-                }
-                first_beat = false;
-                let publishing = link.publishing.load(Ordering::Relaxed);
-                let failed = heartbeat.send(now, |hb| {
-                    hb.mode = if publishing {
-                        command_mode::TRACK
-                    } else {
-                        command_mode::HOLD
-                    };
-                    hb.cycles = link.embeddings.load(Ordering::Relaxed);
-                    hb.loop_passes = link.passes.load(Ordering::Relaxed);
-                    hb.overruns = link.skipped_total();
-                    hb.flags = loop_flags(grants.as_ref(), !publishing, options.lockstep);
-                });
-                if let Some(line) = failed {
-                    log(&line);
-                }
-            }
-            if stop.load(Ordering::Relaxed) || node.wait(Duration::from_millis(10)).is_err() {
-                link.stop.store(true, Ordering::Relaxed);
-            }
-        }
-        link.stop.store(true, Ordering::Relaxed);
-        handle
-            .join()
-            .map_err(|_| PerceptionProcessError::Panicked)??;
-        housekeeping(&mut grants, &mut metrics, log);
-        report_skips(&mut logged, &mut logged_missed, log);
-        metrics.write_interval()?;
+        let thread = "perception-loop";
+        let handle = spawn_named(s, thread, move || {
+            loop_thread(options, encoder, memory_lock, link)
+        })?;
+        process.supervise(thread, handle, &link.shared, &receivers, stop, &mut hooks)??;
         let report = PerceptionReport {
             encoder: options.config.encoder.clone(),
             encoder_hash,
@@ -240,15 +174,12 @@ pub fn run(
             not_visible: link.not_visible.load(Ordering::Relaxed),
             remembered: link.remembered.load(Ordering::Relaxed),
             skipped: nonzero_counts(&SKIP_REASONS, &link.skipped),
-            dropped_samples: link.dropped_samples.load(Ordering::Relaxed),
-            transfer_errors: link.transfers.total() + heartbeat.errors(),
-            realtime_refusals: grants.map(|g| g.refusals()).unwrap_or_default(),
-            metrics_ns: metrics.summary(),
+            dropped_samples: link.shared.dropped_samples.load(Ordering::Relaxed),
+            transfer_errors: process.transfer_errors(&link.shared),
+            realtime_refusals: process.realtime_refusals(),
+            metrics_ns: process.metrics_summary(),
         };
-        if let Some(path) = file("perception-summary.json") {
-            realtime::report::write_json(&path, &report)
-                .map_err(|source| PerceptionProcessError::Write { path, source })?;
-        }
+        process.write_summary(&report)?;
         Ok(report)
     })
 }
@@ -260,7 +191,7 @@ fn loop_thread(
     link: &PerceptionLink,
 ) -> Result<(), PerceptionProcessError> {
     let timing = &options.config.timing;
-    link.started(prepare_loop_thread(
+    link.shared.started(prepare_loop_thread(
         timing.cpu,
         timing.priority,
         memory_lock,
@@ -271,7 +202,7 @@ fn loop_thread(
     if options.foreign_clock {
         perception = perception.with_foreign_clock();
     }
-    while !link.stop.load(Ordering::Relaxed)
+    while !link.shared.stopping()
         && options
             .max_embeddings
             .is_none_or(|m| perception.published() < m)

@@ -17,7 +17,6 @@
 //! timing samples leave through a bounded queue that is only `try_send`-ed to.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::publisher::Publisher;
@@ -26,15 +25,13 @@ use iceoryx2::prelude::*;
 use nalgebra::Matrix3;
 use realtime::clock::{PollBackoff, monotonic_ns, wait_readable_until};
 use realtime::metrics::NO_VALUE;
-use realtime::setup::RealtimeGrants;
+use realtime::process::{LoopReceivers, LoopShared};
 use realtime::{LoopClock, MissedDeadlines};
 use shm_schema::messages::{
     ImageEmbedding, ObstacleDescription, Plan, PlanRefusal, RobotState, TargetMeasurement,
     embedding_flags,
 };
-use shm_schema::transfer::{
-    SurvivedTransfers, TRANSFER_GIVE_UP_NS, TransferFaults, receive_newest,
-};
+use shm_schema::transfer::{TRANSFER_GIVE_UP_NS, TransferFaults, receive_newest};
 use shm_schema::{
     Channel, ChannelError, Signal, StackNames, TransferError, open_channel, open_signal,
 };
@@ -165,10 +162,11 @@ fn count_solve(counts: &[AtomicU64; SOLVE_COUNTS.len()], r: &crate::safety::Solv
     }
 }
 
-/// What the loop thread shares with the main thread: the stop flag, the counters (plans,
-/// refusals by reason) and the bounded grants and sample queues.
+/// What the loop thread shares with the main thread: the skeleton's part (the stop flag,
+/// the grants and sample queues, survived transfers) and the planner's counters (plans,
+/// refusals by reason).
 pub struct PlannerLink {
-    pub stop: AtomicBool,
+    pub shared: LoopShared<{ PLANNER_METRICS.len() }>,
     /// Passes of the loop (each [`PlanningLoop::step`]), for the heartbeat's liveness.
     pub passes: AtomicU64,
     pub triggers: AtomicU64,
@@ -176,7 +174,6 @@ pub struct PlannerLink {
     pub missed: AtomicU64,
     /// Whether the latest trigger published a plan.
     pub last_published: AtomicBool,
-    pub dropped_samples: AtomicU64,
     /// Lockstep vision: plans made without their frame's embedding (it did not come within
     /// [`LOCKSTEP_EMBEDDING_PATIENCE_NS`]).
     pub embedding_waits_timed_out: AtomicU64,
@@ -187,53 +184,29 @@ pub struct PlannerLink {
     pub implausible: [AtomicU64; IMPLAUSIBLE_REASONS.len()],
     /// Solves by what their Cartesian rows did, by [`SOLVE_COUNTS`] index.
     pub cartesian: [AtomicU64; SOLVE_COUNTS.len()],
-    /// Transfers that failed and were survived (the step went on with the data it had).
-    pub transfers: SurvivedTransfers,
-    grants: SyncSender<RealtimeGrants>,
-    samples: SyncSender<Sample>,
 }
 
 /// The main thread's ends of [`PlannerLink`]'s queues.
-pub struct PlannerReceivers {
-    pub grants: Receiver<RealtimeGrants>,
-    pub samples: Receiver<Sample>,
-    /// Each run of failed transfers' first failure (see [`SurvivedTransfers`]).
-    pub transfer_failures: Receiver<(TransferError, u64)>,
-}
+pub type PlannerReceivers = LoopReceivers<{ PLANNER_METRICS.len() }>;
 
 impl PlannerLink {
     pub fn new() -> (Self, PlannerReceivers) {
-        let (grants, grants_rx) = sync_channel(1);
-        let (samples, sample_rx) = sync_channel(8192);
-        let (transfers, transfer_failures) = SurvivedTransfers::new();
+        let (shared, receivers) = LoopShared::new(8192, 1);
         (
             Self {
-                stop: AtomicBool::new(false),
+                shared,
                 passes: AtomicU64::new(0),
                 triggers: AtomicU64::new(0),
                 plans: AtomicU64::new(0),
                 missed: AtomicU64::new(0),
                 last_published: AtomicBool::new(false),
-                dropped_samples: AtomicU64::new(0),
                 embedding_waits_timed_out: AtomicU64::new(0),
                 skipped: std::array::from_fn(|_| AtomicU64::new(0)),
                 implausible: std::array::from_fn(|_| AtomicU64::new(0)),
                 cartesian: std::array::from_fn(|_| AtomicU64::new(0)),
-                transfers,
-                grants,
-                samples,
             },
-            PlannerReceivers {
-                grants: grants_rx,
-                samples: sample_rx,
-                transfer_failures,
-            },
+            receivers,
         )
-    }
-
-    /// Hands the loop thread's real-time grants to the main thread (once, at start).
-    pub fn started(&self, grants: RealtimeGrants) {
-        let _ = self.grants.try_send(grants);
     }
 
     fn skip(&self, reason: usize) {
@@ -552,7 +525,8 @@ impl PlanningLoop {
         if triggered {
             self.plan_and_publish(link);
         }
-        self.faults.close_cycle(monotonic_ns(), &link.transfers)
+        self.faults
+            .close_cycle(monotonic_ns(), &link.shared.transfers)
     }
 
     /// Plans on a trigger; a trigger without a plan is counted by its reason and, if there
@@ -677,9 +651,7 @@ impl PlanningLoop {
                 NO_VALUE
             },
         ];
-        if link.samples.try_send(sample).is_err() {
-            link.dropped_samples.fetch_add(1, Ordering::Relaxed);
-        }
+        link.shared.sample(sample);
         None
     }
 

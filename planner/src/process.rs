@@ -14,26 +14,23 @@
 //!   with their counts; publishes the heartbeat; turns SIGINT/SIGTERM into an orderly
 //!   stop; at the end writes `planner-summary.json`.
 
+use std::convert::Infallible;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Duration;
 
-use realtime::clock::monotonic_ns;
-use realtime::events::{EventFile, event_log_name};
-use realtime::metrics::{MetricsLog, log_grown_counts, nonzero_counts};
-use realtime::process::{HeartbeatPort, lock_memory_if, loop_flags};
+use realtime::metrics::{log_grown_counts, nonzero_counts};
+use realtime::process::{
+    LoopHooks, ProcessBuilder, ProcessError, lock_memory_if, loop_flags, spawn_named,
+};
 use realtime::setup::{RealtimeGrants, prepare_loop_thread};
 use realtime::{MissedDeadlines, Percentiles};
 use serde::Serialize;
-use shm_schema::messages::command_mode;
-use shm_schema::transfer::survived_line;
+use shm_schema::messages::{Heartbeat, command_mode};
 use shm_schema::{ChannelError, StackNames, TransferError};
 
 use crate::config::{GoalSource, PlannerConfig};
 use crate::mpc::MpcStep;
-use crate::planning_loop::{
-    OVER_BUDGET, PlannerLink, PlannerPorts, PlannerReceivers, PlanningLoop,
-};
+use crate::planning_loop::{OVER_BUDGET, PlannerLink, PlannerPorts, PlanningLoop};
 pub use crate::planning_loop::{PLANNER_METRICS, SKIP_REASONS};
 pub use crate::plausibility::IMPLAUSIBLE_REASONS;
 use crate::qpnet::{QpNet, QpNetError};
@@ -90,17 +87,7 @@ pub enum PlannerProcessError {
     #[error(transparent)]
     Transfer(#[from] TransferError),
     #[error(transparent)]
-    Metrics(#[from] realtime::metrics::MetricsLogError),
-    #[error("cannot write {path}: {source}")]
-    Write {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("cannot start the planning thread: {0}")]
-    Spawn(std::io::Error),
-    #[error("the planning thread panicked")]
-    Panicked,
+    Process(#[from] ProcessError),
 }
 
 /// What a run did.
@@ -126,8 +113,6 @@ pub struct PlannerReport {
     pub realtime_refusals: Vec<String>,
     pub metrics_ns: Vec<(&'static str, Percentiles)>,
 }
-
-const THREAD_STACK: usize = 8 << 20;
 
 /// Loads the configured model and builds the planning step.
 pub fn load_step(config: &PlannerConfig) -> Result<MpcStep, PlannerProcessError> {
@@ -168,6 +153,53 @@ pub fn load_step(config: &PlannerConfig) -> Result<MpcStep, PlannerProcessError>
     )?)
 }
 
+/// The planner's part of the skeleton's supervision: its heartbeat, its rate-limited
+/// refusal lines.
+struct PlannerHooks<'a> {
+    link: &'a PlannerLink,
+    lockstep: bool,
+    logged_skips: [u64; SKIP_REASONS.len()],
+    logged_implausible: [u64; IMPLAUSIBLE_REASONS.len()],
+}
+
+impl LoopHooks<Infallible> for PlannerHooks<'_> {
+    fn describe(&mut self, event: &Infallible) -> String {
+        match *event {}
+    }
+
+    fn beat(&mut self, hb: &mut Heartbeat, grants: Option<&RealtimeGrants>) {
+        let link = self.link;
+        let published = link.last_published.load(Ordering::Relaxed);
+        hb.mode = if published {
+            command_mode::TRACK
+        } else {
+            command_mode::HOLD
+        };
+        hb.cycles = link.plans.load(Ordering::Relaxed);
+        hb.loop_passes = link.passes.load(Ordering::Relaxed);
+        hb.overruns = link.skipped[OVER_BUDGET].load(Ordering::Relaxed);
+        hb.flags = loop_flags(grants, !published, self.lockstep);
+    }
+
+    // Once a second, one line per reason that grew.
+    fn each_second(&mut self, say: &mut dyn FnMut(&str)) {
+        log_grown_counts(
+            "trigger(s) without a plan",
+            &SKIP_REASONS,
+            &self.link.skipped,
+            &mut self.logged_skips,
+            say,
+        );
+        log_grown_counts(
+            "embedding(s) refused, last accepted goal held",
+            &IMPLAUSIBLE_REASONS,
+            &self.link.implausible,
+            &mut self.logged_implausible,
+            say,
+        );
+    }
+}
+
 /// Runs the planner until `max_plans`, `stop`, or SIGINT/SIGTERM. `log` gets the
 /// human-readable lines.
 pub fn run(
@@ -176,44 +208,14 @@ pub fn run(
     log: &mut dyn FnMut(&str),
 ) -> Result<PlannerReport, PlannerProcessError> {
     let step = load_step(&options.config)?;
-    let file = |name: &str| options.run_dir.as_ref().map(|dir| dir.join(name));
-    // Every event line goes to the process's log and to its event file.
-    let mut events =
-        EventFile::create(options.run_dir.as_deref(), "planner").map_err(|source| {
-            PlannerProcessError::Write {
-                path: file(&event_log_name("planner")).unwrap_or_default(),
-                source,
-            }
-        })?;
-    let outer_log = log;
-    let log = &mut |line: &str| {
-        outer_log(line);
-        events.say(line);
-    };
-    let mut metrics = MetricsLog::create(
-        file("planner.hlog").as_deref(),
-        PLANNER_METRICS,
-        &format!("planner pid {}", std::process::id()),
-    )?;
+    let mut process = ProcessBuilder::new("planner", &options.names)
+        .run_dir(options.run_dir.as_deref())
+        .heartbeat_mode(command_mode::HOLD)
+        .create(PLANNER_METRICS, log)?;
     let memory_lock = lock_memory_if(options.config.timing.lock_memory);
-    let node = options.names.node()?;
-    let mut heartbeat = HeartbeatPort::open(
-        &node,
-        &options.names,
-        "planner",
-        command_mode::HOLD,
-        1_000_000_000,
-    )?;
-    let (
-        link,
-        PlannerReceivers {
-            grants: grants_rx,
-            samples: sample_rx,
-            transfer_failures,
-        },
-    ) = PlannerLink::new();
+    let (link, receivers) = PlannerLink::new();
     let link = &link;
-    log(&format!(
+    process.say(&format!(
         "task {}, model {}, {}",
         options.config.task.name(),
         options.config.model.display(),
@@ -222,85 +224,19 @@ pub fn run(
             None => "one plan per new measurement".into(),
         }
     ));
-
+    let mut hooks = PlannerHooks {
+        link,
+        lockstep: options.lockstep,
+        logged_skips: [0; SKIP_REASONS.len()],
+        logged_implausible: [0; IMPLAUSIBLE_REASONS.len()],
+    };
     std::thread::scope(|s| {
-        let handle = std::thread::Builder::new()
-            .name("planner-loop".into())
-            .stack_size(THREAD_STACK)
-            .spawn_scoped(s, move || loop_thread(options, step, memory_lock, link))
-            .map_err(PlannerProcessError::Spawn)?;
-        let mut grants: Option<RealtimeGrants> = None;
-        let mut logged = [0u64; SKIP_REASONS.len() + IMPLAUSIBLE_REASONS.len()];
-        let mut first_beat = true;
-        let housekeeping = |grants: &mut Option<RealtimeGrants>,
-                            metrics: &mut MetricsLog<{ PLANNER_METRICS.len() }>,
-                            log: &mut dyn FnMut(&str)| {
-            if let Ok(g) = grants_rx.try_recv() {
-                for line in g.start_up_lines() {
-                    log(&line);
-                }
-                *grants = Some(g);
-            }
-            while let Ok(sample) = sample_rx.try_recv() {
-                metrics.record(&sample);
-            }
-            while let Ok((e, _)) = transfer_failures.try_recv() {
-                log(&survived_line(&e));
-            }
-        };
-        // Rate-limited: once a second, one line per reason that grew.
-        let report_skips = |logged: &mut [u64; SKIP_REASONS.len() + IMPLAUSIBLE_REASONS.len()],
-                            log: &mut dyn FnMut(&str)| {
-            let (skips, implausible) = logged.split_at_mut(SKIP_REASONS.len());
-            log_grown_counts(
-                "trigger(s) without a plan",
-                &SKIP_REASONS,
-                &link.skipped,
-                skips,
-                log,
-            );
-            log_grown_counts(
-                "embedding(s) refused, last accepted goal held",
-                &IMPLAUSIBLE_REASONS,
-                &link.implausible,
-                implausible,
-                log,
-            );
-        };
-        while !handle.is_finished() {
-            housekeeping(&mut grants, &mut metrics, log);
-            let now = monotonic_ns();
-            if heartbeat.due(now) {
-                if !first_beat {
-                    metrics.write_interval()?;
-                    report_skips(&mut logged, log);
-                }
-                first_beat = false;
-                let published = link.last_published.load(Ordering::Relaxed);
-                let failed = heartbeat.send(now, |hb| {
-                    hb.mode = if published {
-                        command_mode::TRACK
-                    } else {
-                        command_mode::HOLD
-                    };
-                    hb.cycles = link.plans.load(Ordering::Relaxed);
-                    hb.loop_passes = link.passes.load(Ordering::Relaxed);
-                    hb.overruns = link.skipped[OVER_BUDGET].load(Ordering::Relaxed);
-                    hb.flags = loop_flags(grants.as_ref(), !published, options.lockstep);
-                });
-                if let Some(line) = failed {
-                    log(&line);
-                }
-            }
-            if stop.load(Ordering::Relaxed) || node.wait(Duration::from_millis(10)).is_err() {
-                link.stop.store(true, Ordering::Relaxed);
-            }
-        }
-        link.stop.store(true, Ordering::Relaxed);
-        let missed = handle.join().map_err(|_| PlannerProcessError::Panicked)??;
-        housekeeping(&mut grants, &mut metrics, log);
-        report_skips(&mut logged, log);
-        metrics.write_interval()?;
+        let thread = "planner-loop";
+        let handle = spawn_named(s, thread, move || {
+            loop_thread(options, step, memory_lock, link)
+        })?;
+        let missed =
+            process.supervise(thread, handle, &link.shared, &receivers, stop, &mut hooks)??;
         let report = PlannerReport {
             task: options.config.task.name(),
             triggers: link.triggers.load(Ordering::Relaxed),
@@ -314,16 +250,13 @@ pub fn run(
                 .collect(),
             budget_ns: options.config.budget_ns(),
             missed_deadlines: missed,
-            dropped_samples: link.dropped_samples.load(Ordering::Relaxed),
+            dropped_samples: link.shared.dropped_samples.load(Ordering::Relaxed),
             embedding_waits_timed_out: link.embedding_waits_timed_out.load(Ordering::Relaxed),
-            transfer_errors: link.transfers.total() + heartbeat.errors(),
-            realtime_refusals: grants.map(|g| g.refusals()).unwrap_or_default(),
-            metrics_ns: metrics.summary(),
+            transfer_errors: process.transfer_errors(&link.shared),
+            realtime_refusals: process.realtime_refusals(),
+            metrics_ns: process.metrics_summary(),
         };
-        if let Some(path) = file("planner-summary.json") {
-            realtime::report::write_json(&path, &report)
-                .map_err(|source| PlannerProcessError::Write { path, source })?;
-        }
+        process.write_summary(&report)?;
         Ok(report)
     })
 }
@@ -335,7 +268,7 @@ fn loop_thread(
     link: &PlannerLink,
 ) -> Result<MissedDeadlines, PlannerProcessError> {
     let config = &options.config;
-    link.started(prepare_loop_thread(
+    link.shared.started(prepare_loop_thread(
         config.timing.cpu,
         config.timing.priority,
         memory_lock,
@@ -354,9 +287,7 @@ fn loop_thread(
     if options.lockstep && config.goal_source == GoalSource::Vision {
         planning = planning.with_camera_period(config.camera_period_ns()?);
     }
-    while !link.stop.load(Ordering::Relaxed)
-        && options.max_plans.is_none_or(|m| planning.published() < m)
-    {
+    while !link.shared.stopping() && options.max_plans.is_none_or(|m| planning.published() < m) {
         planning.step(link)?;
     }
     Ok(planning.missed_deadlines())

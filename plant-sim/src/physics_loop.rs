@@ -8,8 +8,7 @@
 //! bounded queues of [`LoopLink`], which are only `try_send`-ed to (a full queue drops and
 //! counts).
 
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -18,6 +17,7 @@ use iceoryx2::port::update_connections::UpdateConnections as _;
 use iceoryx2::prelude::*;
 use realtime::clock::{PollBackoff, monotonic_ns};
 use realtime::metrics::NO_VALUE;
+use realtime::process::{LoopReceivers, LoopShared};
 use realtime::{LoopClock, MissedDeadlines};
 use shm_schema::messages::{
     CameraFrame, RobotState, SafetyCounters, TargetMeasurement, TorqueCommand,
@@ -26,9 +26,7 @@ use shm_schema::{
     Channel, ChannelError, Signal, StackNames, TransferError, open_channel, open_signal,
 };
 
-use shm_schema::transfer::{
-    SurvivedTransfers, TRANSFER_GIVE_UP_NS, TransferFaults, receive_newest,
-};
+use shm_schema::transfer::{TRANSFER_GIVE_UP_NS, TransferFaults, receive_newest};
 
 use crate::camera::{RgbdCamera, SceneSnapshot};
 use crate::mailbox::SnapshotMailbox;
@@ -92,68 +90,38 @@ pub enum StopReason {
     Requested,
 }
 
-/// What the loop threads share with the main thread: the stop flag, counters, the snapshot
-/// mailbox, and the bounded event and sample queues.
+/// What the loop threads share with the main thread: the skeleton's part (the stop flag,
+/// the grants, event and sample queues, survived transfers of both threads), counters and
+/// the snapshot mailbox.
 pub struct LoopLink {
+    pub shared: LoopShared<{ PLANT_METRICS.len() }, LogEvent>,
     /// When this run started (monotonic): older commands belong to another run.
     pub run_start_ns: u64,
-    pub stop: AtomicBool,
     pub steps: AtomicU64,
     pub missed: AtomicU64,
-    pub dropped_events: AtomicU64,
-    pub dropped_samples: AtomicU64,
     pub mailbox: SnapshotMailbox,
-    /// Transfers that failed and were survived (physics and render threads).
-    pub transfers: SurvivedTransfers,
-    events: SyncSender<(LogEvent, u64)>,
-    samples: SyncSender<Sample>,
 }
 
-/// The main thread's ends of [`LoopLink`]'s queues: events with the time they happened
-/// (monotonic ns), and timing samples.
-pub struct LoopReceivers {
-    pub events: Receiver<(LogEvent, u64)>,
-    pub samples: Receiver<Sample>,
-    /// Each run of failed transfers' first failure (see [`SurvivedTransfers`]).
-    pub transfer_failures: Receiver<(TransferError, u64)>,
-}
+/// The main thread's ends of [`LoopLink`]'s queues.
+pub type PlantReceivers = LoopReceivers<{ PLANT_METRICS.len() }, LogEvent>;
 
 impl LoopLink {
-    pub fn new(run_start_ns: u64) -> (Self, LoopReceivers) {
-        let (events, event_rx) = sync_channel(256);
-        let (samples, sample_rx) = sync_channel(8192);
-        let (transfers, transfer_failures) = SurvivedTransfers::new();
+    pub fn new(run_start_ns: u64) -> (Self, PlantReceivers) {
+        let (shared, receivers) = LoopShared::new(8192, 256);
         (
             Self {
+                shared,
                 run_start_ns,
-                stop: AtomicBool::new(false),
                 steps: AtomicU64::new(0),
                 missed: AtomicU64::new(0),
-                dropped_events: AtomicU64::new(0),
-                dropped_samples: AtomicU64::new(0),
                 mailbox: SnapshotMailbox::default(),
-                transfers,
-                events,
-                samples,
             },
-            LoopReceivers {
-                events: event_rx,
-                samples: sample_rx,
-                transfer_failures,
-            },
+            receivers,
         )
     }
 
-    fn send_sample(&self, sample: Sample) {
-        if self.samples.try_send(sample).is_err() {
-            self.dropped_samples.fetch_add(1, Ordering::Relaxed);
-        }
-    }
-
     fn send_event(&self, event: LogEvent) {
-        if self.events.try_send((event, monotonic_ns())).is_err() {
-            self.dropped_events.fetch_add(1, Ordering::Relaxed);
-        }
+        self.shared.tell(event, monotonic_ns());
     }
 }
 
@@ -307,7 +275,8 @@ impl<'m> PhysicsLoop<'m> {
     pub fn start(&mut self, link: &LoopLink) -> Result<(), TransferError> {
         self.started_ns = monotonic_ns();
         self.sense_and_publish(link);
-        self.faults.close_cycle(monotonic_ns(), &link.transfers)
+        self.faults
+            .close_cycle(monotonic_ns(), &link.shared.transfers)
     }
 
     /// One step of the loop: returns why it stops instead if it must (nothing stepped).
@@ -317,7 +286,7 @@ impl<'m> PhysicsLoop<'m> {
     /// on with the data it had (a failed send is lost; the next step publishes afresh); an
     /// error only when transfers have failed in every step for [`TRANSFER_GIVE_UP_NS`].
     pub fn step(&mut self, link: &LoopLink) -> Result<Option<StopReason>, TransferError> {
-        if link.stop.load(Ordering::Relaxed) {
+        if link.shared.stopping() {
             return Ok(Some(StopReason::Requested));
         }
         if self
@@ -352,15 +321,13 @@ impl<'m> PhysicsLoop<'m> {
                 if new_command.is_some_and(|c: TorqueCommand| c.state_seq >= waiting_for) {
                     break true;
                 }
-                if link.stop.load(Ordering::Relaxed)
-                    || (self.any_command && monotonic_ns() >= give_up)
-                {
+                if link.shared.stopping() || (self.any_command && monotonic_ns() >= give_up) {
                     break false;
                 }
                 let _ = self.ports.state.update_connections();
                 backoff.pause();
             };
-            if !answered && !link.stop.load(Ordering::Relaxed) {
+            if !answered && !link.shared.stopping() {
                 self.lockstep_steps_unanswered += 1;
                 if !self.controller_missing {
                     self.controller_missing = true;
@@ -424,9 +391,10 @@ impl<'m> PhysicsLoop<'m> {
         });
         self.sense_and_publish(link);
         sample[COMPUTE] = monotonic_ns() - started;
-        link.send_sample(sample);
+        link.shared.sample(sample);
         link.steps.store(self.plant.steps(), Ordering::Relaxed);
-        self.faults.close_cycle(monotonic_ns(), &link.transfers)?;
+        self.faults
+            .close_cycle(monotonic_ns(), &link.shared.transfers)?;
         Ok(None)
     }
 
@@ -497,7 +465,7 @@ impl<'m> PhysicsLoop<'m> {
                     if let Some(ns) = self.faults.absorb(rendered) {
                         let mut sample = [NO_VALUE; PLANT_METRICS.len()];
                         sample[RENDER] = ns;
-                        link.send_sample(sample);
+                        link.shared.sample(sample);
                         self.frames += 1;
                     }
                 }
@@ -570,8 +538,8 @@ pub fn render_pending(
     let sent = faults.absorb(rendered).map(|ns| {
         let mut sample = [NO_VALUE; PLANT_METRICS.len()];
         sample[RENDER] = ns;
-        link.send_sample(sample);
+        link.shared.sample(sample);
     });
-    faults.close_cycle(monotonic_ns(), &link.transfers)?;
+    faults.close_cycle(monotonic_ns(), &link.shared.transfers)?;
     Ok(sent.is_some())
 }

@@ -16,27 +16,27 @@
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{Receiver, TryRecvError};
-use std::time::Duration;
+use std::thread::ScopedJoinHandle;
 
+use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::update_connections::UpdateConnections as _;
+use iceoryx2::prelude::ipc;
 use mujoco_rs::prelude::*;
 use realtime::clock::{monotonic_ns, sleep_ns};
-use realtime::events::EventFile;
-use realtime::metrics::MetricsLog;
-use realtime::process::{HeartbeatPort, loop_flags};
+use realtime::process::{LoopHooks, ProcessBuilder, ProcessError, loop_flags, spawn_named};
+use realtime::setup::RealtimeGrants;
 use realtime::{MissedDeadlines, Percentiles};
 use shm_schema::messages::{
-    CameraFrame, OBSTACLES_MAX, ObstacleDescription, SafetyCounters, contact,
+    CameraFrame, Heartbeat, OBSTACLES_MAX, ObstacleDescription, SafetyCounters, contact,
 };
-use shm_schema::transfer::{TRANSFER_GIVE_UP_NS, TransferFaults, survived_line};
+use shm_schema::transfer::{TRANSFER_GIVE_UP_NS, TransferFaults};
 use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
 
 use crate::camera::{CameraError, RgbdCamera};
 use crate::mocap::{MocapLatencyTooLong, MotionCaptureEmulator};
 pub use crate::physics_loop::{LogEvent, PLANT_METRICS, StopReason};
 use crate::physics_loop::{
-    LoopLink, LoopReceivers, LoopSettings, PhysicsLoop, PhysicsPorts, PhysicsReport, render_pending,
+    LoopLink, LoopSettings, PhysicsLoop, PhysicsPorts, PhysicsReport, render_pending,
 };
 use crate::plant::{Plant, PlantError, PlantEvent};
 use crate::scenario::Scenario;
@@ -91,14 +91,8 @@ pub enum PlantProcessError {
     Channel(#[from] ChannelError),
     #[error(transparent)]
     Transfer(#[from] TransferError),
-    #[error("cannot start the {0} thread: {1}")]
-    Spawn(&'static str, std::io::Error),
-    #[error("the {0} thread panicked")]
-    Panicked(&'static str),
     #[error(transparent)]
-    Metrics(#[from] realtime::metrics::MetricsLogError),
-    #[error("event log: {0}")]
-    Events(std::io::Error),
+    Process(#[from] ProcessError),
     #[error("{0}")]
     TestHook(String),
 }
@@ -134,8 +128,57 @@ struct RenderReport {
     frames: u64,
 }
 
-/// Stack size of threads that create iceoryx2 nodes (creation alone needs > 230 KiB).
-const THREAD_STACK: usize = 8 << 20;
+type RenderHandle<'scope> = ScopedJoinHandle<'scope, Result<RenderReport, PlantProcessError>>;
+
+/// The plant's part of the skeleton's supervision: its events' lines, its heartbeat, its
+/// missed step deadlines once a second, and on every pass the obstacle description's new
+/// subscribers and the render thread (a camera that failed is said; the arm goes on).
+struct PlantHooks<'a, 'scope> {
+    link: &'a LoopLink,
+    model: &'a MjModel,
+    lockstep: bool,
+    missed_logged: u64,
+    obstacles: Publisher<ipc::Service, ObstacleDescription, ()>,
+    render: Option<RenderHandle<'scope>>,
+    render_report: Option<RenderReport>,
+}
+
+impl LoopHooks<LogEvent> for PlantHooks<'_, '_> {
+    fn describe(&mut self, event: &LogEvent) -> String {
+        describe(event, self.model)
+    }
+
+    fn beat(&mut self, hb: &mut Heartbeat, grants: Option<&RealtimeGrants>) {
+        hb.cycles = self.link.steps.load(Ordering::Relaxed);
+        hb.loop_passes = hb.cycles;
+        hb.overruns = self.link.missed.load(Ordering::Relaxed);
+        hb.flags = loop_flags(grants, false, self.lockstep);
+    }
+
+    fn each_second(&mut self, say: &mut dyn FnMut(&str)) {
+        let missed = self.link.missed.load(Ordering::Relaxed);
+        if missed > self.missed_logged {
+            say(&format!(
+                "{} missed step deadline(s) in the last second ({missed} in all)",
+                missed - self.missed_logged
+            ));
+            self.missed_logged = missed;
+        }
+    }
+
+    fn each_pass(&mut self, say: &mut dyn FnMut(&str)) {
+        let _ = self.obstacles.update_connections();
+        if self.render.as_ref().is_some_and(|h| h.is_finished()) {
+            // The camera failed; the arm must not stop for it. Say so and go on.
+            match self.render.take().map(|h| h.join()) {
+                Some(Ok(Err(e))) => say(&format!("camera stopped, no more frames: {e}")),
+                Some(Err(_)) => say("camera stopped, no more frames: the render thread panicked"),
+                Some(Ok(Ok(report))) => self.render_report = Some(report),
+                None => {}
+            }
+        }
+    }
+}
 
 /// Runs the plant until `max_steps`, the scenario's end, `stop`, or SIGINT/SIGTERM.
 /// `log` receives the human-readable event lines.
@@ -145,15 +188,6 @@ pub fn run(
     log: &mut dyn FnMut(&str),
 ) -> Result<RunReport, PlantProcessError> {
     let run_start_ns = monotonic_ns();
-    // Every event line goes to the process's log and to its event file.
-    let mut events = EventFile::create(options.run_dir.as_deref(), "plant-sim")
-        .map_err(PlantProcessError::Events)?;
-    // Stamped when it happened (physics events) or now.
-    let outer_log = log;
-    let say = &mut |at_ns: Option<u64>, line: &str| {
-        outer_log(line);
-        events.say_at(at_ns.unwrap_or_else(monotonic_ns), line);
-    };
     let scene = options.scenario.apply_to_scene(&options.scene);
     let model = scene_model(&options.urdf, &scene)?;
     let robot = robot_model::Model::from_urdf_file(&options.urdf).map_err(|source| {
@@ -173,134 +207,54 @@ pub fn run(
     if options.camera {
         RgbdCamera::new(&model, &scene.camera, options.seed)?;
     }
-
-    let node = options.names.node()?;
-    let mut heartbeat = HeartbeatPort::open(
-        &node,
-        &options.names,
-        "plant-sim",
-        if options.lockstep {
+    let mut process = ProcessBuilder::new("plant-sim", &options.names)
+        .run_dir(options.run_dir.as_deref())
+        .heartbeat_mode(if options.lockstep {
             heartbeat_mode::LOCKSTEP
         } else {
             heartbeat_mode::REAL_TIME
-        },
-        1_000_000_000,
-    )?;
-    let obstacles = open_channel::<ObstacleDescription>(&node, &options.names, Channel::Obstacles)?
-        .publisher()?;
+        })
+        .create(PLANT_METRICS, log)?;
+    let obstacles =
+        open_channel::<ObstacleDescription>(process.node(), &options.names, Channel::Obstacles)?
+            .publisher()?;
     obstacles
         .send_copy(obstacle_description(&scene))
         .map_err(TransferError::send(Channel::Obstacles))?;
-
-    let (
-        link,
-        LoopReceivers {
-            events: event_rx,
-            samples: sample_rx,
-            transfer_failures,
-        },
-    ) = LoopLink::new(run_start_ns);
-    let mut metrics = MetricsLog::create(
-        options
-            .run_dir
-            .as_ref()
-            .map(|dir| dir.join("plant-sim.hlog"))
-            .as_deref(),
-        PLANT_METRICS,
-        &format!("plant-sim pid {}", std::process::id()),
-    )?;
+    let (link, receivers) = LoopLink::new(run_start_ns);
     let model = &model;
     let scene = &scene;
     let link = &link;
 
     std::thread::scope(|s| {
-        let physics = std::thread::Builder::new()
-            .name("plant-physics".into())
-            .stack_size(THREAD_STACK)
-            .spawn_scoped(s, move || {
-                physics_thread(options, model, scene, &robot.limits, link)
-            })
-            .map_err(|e| PlantProcessError::Spawn("physics", e))?;
+        let thread = "plant-physics";
+        let physics = spawn_named(s, thread, move || {
+            physics_thread(options, model, scene, &robot.limits, link)
+        })?;
         let render = if options.camera && !options.lockstep {
-            Some(
-                std::thread::Builder::new()
-                    .name("plant-render".into())
-                    .stack_size(THREAD_STACK)
-                    .spawn_scoped(s, move || render_thread(options, model, scene, link))
-                    .map_err(|e| PlantProcessError::Spawn("render", e))?,
-            )
+            Some(spawn_named(s, "plant-render", move || {
+                render_thread(options, model, scene, link)
+            })?)
         } else {
             None
         };
-
-        let mut missed_logged = 0;
-        let mut render = render;
-        let mut render_report = None;
-        while !physics.is_finished() {
-            drain_events(&event_rx, &transfer_failures, model, say);
-            while let Ok(sample) = sample_rx.try_recv() {
-                metrics.record(&sample);
-            }
-            if metrics.interval_due(Duration::from_secs(1)) {
-                metrics.write_interval()?;
-                let missed = link.missed.load(Ordering::Relaxed);
-                if missed > missed_logged {
-                    say(
-                        None,
-                        &format!(
-                            "{} missed step deadline(s) in the last second ({missed} in all)",
-                            missed - missed_logged
-                        ),
-                    );
-                    missed_logged = missed;
-                }
-            }
-            if render.as_ref().is_some_and(|h| h.is_finished()) {
-                // The camera failed; the arm must not stop for it. Say so and go on.
-                match render.take().map(|h| h.join()) {
-                    Some(Ok(Err(e))) => say(None, &format!("camera stopped, no more frames: {e}")),
-                    Some(Err(_)) => say(
-                        None,
-                        "camera stopped, no more frames: the render thread panicked",
-                    ),
-                    Some(Ok(Ok(report))) => render_report = Some(report),
-                    None => {}
-                }
-            }
-            let now = monotonic_ns();
-            if heartbeat.due(now) {
-                let failed = heartbeat.send(now, |hb| {
-                    hb.cycles = link.steps.load(Ordering::Relaxed);
-                    hb.loop_passes = hb.cycles;
-                    hb.overruns = link.missed.load(Ordering::Relaxed);
-                    hb.flags = loop_flags(None, false, options.lockstep);
-                });
-                if let Some(line) = failed {
-                    say(None, &line);
-                }
-            }
-            let _ = obstacles.update_connections();
-            if stop.load(Ordering::Relaxed) || node.wait(Duration::from_millis(10)).is_err() {
-                link.stop.store(true, Ordering::Relaxed);
-            }
+        let mut hooks = PlantHooks {
+            link,
+            model,
+            lockstep: options.lockstep,
+            missed_logged: 0,
+            obstacles,
+            render,
+            render_report: None,
+        };
+        let (stop, physics) =
+            process.supervise(thread, physics, &link.shared, &receivers, stop, &mut hooks)??;
+        if let Some(handle) = hooks.render.take() {
+            hooks.render_report = Some(handle.join().map_err(|_| ProcessError::Panicked {
+                thread: "plant-render",
+            })??);
         }
-        link.stop.store(true, Ordering::Relaxed);
-        let (stop, physics) = physics
-            .join()
-            .map_err(|_| PlantProcessError::Panicked("physics"))??;
-        if let Some(handle) = render {
-            render_report = Some(
-                handle
-                    .join()
-                    .map_err(|_| PlantProcessError::Panicked("render"))??,
-            );
-        }
-        drain_events(&event_rx, &transfer_failures, model, say);
-        while let Ok(sample) = sample_rx.try_recv() {
-            metrics.record(&sample);
-        }
-        metrics.write_interval()?;
-        let frames = render_report.map_or(physics.frames, |r| r.frames);
+        let frames = hooks.render_report.map_or(physics.frames, |r| r.frames);
         Ok(RunReport {
             stop,
             steps: physics.steps,
@@ -313,30 +267,13 @@ pub fn run(
             brake_engagements: physics.brake_engagements,
             lockstep_steps_unanswered: physics.lockstep_steps_unanswered,
             safety: physics.safety,
-            dropped_events: link.dropped_events.load(Ordering::Relaxed),
-            dropped_samples: link.dropped_samples.load(Ordering::Relaxed),
-            transfer_errors: link.transfers.total() + heartbeat.errors(),
+            dropped_events: link.shared.dropped_events.load(Ordering::Relaxed),
+            dropped_samples: link.shared.dropped_samples.load(Ordering::Relaxed),
+            transfer_errors: process.transfer_errors(&link.shared),
             missed_deadlines: physics.missed_deadlines,
-            metrics: metrics.summary(),
+            metrics: process.metrics_summary(),
         })
     })
-}
-
-fn drain_events(
-    events: &Receiver<(LogEvent, u64)>,
-    transfer_failures: &Receiver<(TransferError, u64)>,
-    model: &MjModel,
-    say: &mut dyn FnMut(Option<u64>, &str),
-) {
-    while let Ok((e, at_ns)) = transfer_failures.try_recv() {
-        say(Some(at_ns), &survived_line(&e));
-    }
-    loop {
-        match events.try_recv() {
-            Ok((event, at_ns)) => say(Some(at_ns), &describe(&event, model)),
-            Err(TryRecvError::Empty | TryRecvError::Disconnected) => return,
-        }
-    }
 }
 
 /// The log line of an event (`model` names the bodies of a contact).
@@ -440,7 +377,7 @@ fn render_thread(
     let mut seen = 0;
     let mut frames = 0;
     let mut faults = TransferFaults::new(TRANSFER_GIVE_UP_NS);
-    while !link.stop.load(Ordering::Relaxed) {
+    while !link.shared.stopping() {
         if render_pending(
             &mut camera,
             &publisher,
@@ -465,15 +402,13 @@ fn physics_thread(
     link: &LoopLink,
 ) -> Result<(StopReason, PhysicsReport), PlantProcessError> {
     if options.cpu.is_some() || options.priority > 0 {
-        // Set-up, before the loop: the grants (or refusals) go to the log once.
+        // Set-up, before the loop: the grants (or refusals) go to the main thread's log.
         let grants = realtime::setup::prepare_loop_thread(
             options.cpu,
             options.priority,
             realtime::setup::lock_memory(),
         );
-        for line in grants.start_up_lines() {
-            eprintln!("plant-sim: {line}");
-        }
+        link.shared.started(grants);
     } else {
         // Best effort: a larger slack only makes wake-ups later, it breaks nothing.
         let _ = realtime::setup::set_timer_slack_ns(1_000);

@@ -22,7 +22,7 @@ use std::sync::atomic::Ordering;
 use plant_sim::camera::RgbdCamera;
 use plant_sim::mocap::MotionCaptureEmulator;
 use plant_sim::physics_loop::{
-    LoopLink, LoopReceivers, LoopSettings, PhysicsLoop, PhysicsPorts, render_pending,
+    LoopLink, LoopSettings, PhysicsLoop, PhysicsPorts, PlantReceivers, render_pending,
 };
 use plant_sim::plant::Plant;
 use plant_sim::scenario::Scenario;
@@ -68,7 +68,7 @@ fn the_plant_loop_bodies_allocate_nothing() {
     let node = names.node().unwrap();
     let (
         link,
-        LoopReceivers {
+        PlantReceivers {
             events, samples, ..
         },
     ) = LoopLink::new(0);

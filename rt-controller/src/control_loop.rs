@@ -9,8 +9,7 @@
 //! non-blocking take has an uncontended lock inside iceoryx2): events and samples leave through the
 //! bounded queues of [`ControlLink`], which are only `try_send`-ed to.
 
-use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::publisher::Publisher;
@@ -18,12 +17,10 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use realtime::clock::{PollBackoff, monotonic_ns, wait_readable_until};
 use realtime::metrics::NO_VALUE;
-use realtime::setup::RealtimeGrants;
+use realtime::process::{LoopReceivers, LoopShared};
 use realtime::{LoopClock, MissedDeadlines};
 use shm_schema::messages::{Plan, PlanRefusal, RobotState, TorqueCommand, command_mode, source};
-use shm_schema::transfer::{
-    SurvivedTransfers, TRANSFER_GIVE_UP_NS, TransferFaults, receive_newest,
-};
+use shm_schema::transfer::{TRANSFER_GIVE_UP_NS, TransferFaults, receive_newest};
 use shm_schema::{
     Channel, ChannelError, Signal, StackNames, TransferError, open_channel, open_signal,
 };
@@ -64,86 +61,49 @@ const CAMERA_TO_TORQUE: usize = 7;
 /// One timing sample: a value per [`CONTROLLER_METRICS`] entry, [`NO_VALUE`] where none.
 pub type Sample = [u64; CONTROLLER_METRICS.len()];
 
-/// What the loop thread tells the main thread.
-pub enum LoopMessage {
-    Started(RealtimeGrants),
-    /// An event and when it happened (monotonic ns).
-    Event(ControllerEvent, u64),
+/// What the loop thread tells the main thread (with the time it happened, monotonic ns).
+pub enum LoopEvent {
+    Controller(ControllerEvent),
     /// The number of subscribers a torque command reached changed (iceoryx2's `send`
-    /// counts them), from the command numbered `command_seq` on, at monotonic `at_ns`. A
-    /// subscriber whose connection the publisher lost misses commands without any send
-    /// failing: this is what tells it apart from one that fell behind.
+    /// counts them), from the command numbered `command_seq` on. A subscriber whose
+    /// connection the publisher lost misses commands without any send failing: this is
+    /// what tells it apart from one that fell behind.
     Deliveries {
         command_seq: u64,
         from: usize,
         to: usize,
-        at_ns: u64,
     },
 }
 
-/// What the loop thread shares with the main thread: the stop flag, counters for the
-/// heartbeat, and the bounded message and sample queues.
+/// What the loop thread shares with the main thread: the skeleton's part (the stop flag,
+/// the grants, sample and event queues, survived transfers) and counters for the
+/// heartbeat.
 pub struct ControlLink {
-    pub stop: AtomicBool,
+    pub shared: LoopShared<{ CONTROLLER_METRICS.len() }, LoopEvent>,
     pub cycles: AtomicU64,
     pub missed: AtomicU64,
     pub mode: AtomicU32,
-    pub dropped_samples: AtomicU64,
-    pub dropped_events: AtomicU64,
     /// Lockstep planning states at which neither a plan nor a refusal came within
     /// [`LOCKSTEP_PLAN_TIMEOUT_NS`] (the planner is missing): the cycle went on without.
     pub lockstep_plan_timeouts: AtomicU64,
-    /// Transfers that failed and were survived (the cycle went on with the data it had).
-    pub transfers: SurvivedTransfers,
-    messages: SyncSender<LoopMessage>,
-    samples: SyncSender<Sample>,
 }
 
 /// The main thread's ends of [`ControlLink`]'s queues.
-pub struct ControlReceivers {
-    pub messages: Receiver<LoopMessage>,
-    pub samples: Receiver<Sample>,
-    /// Each run of failed transfers' first failure (see [`SurvivedTransfers`]).
-    pub transfer_failures: Receiver<(TransferError, u64)>,
-}
+pub type ControlReceivers = LoopReceivers<{ CONTROLLER_METRICS.len() }, LoopEvent>;
 
 impl ControlLink {
     pub fn new() -> (Self, ControlReceivers) {
-        let (messages, message_rx) = sync_channel(256);
-        let (samples, sample_rx) = sync_channel(8192);
-        let (transfers, transfer_failures) = SurvivedTransfers::new();
+        let (shared, receivers) = LoopShared::new(8192, 256);
         (
             Self {
-                stop: AtomicBool::new(false),
+                shared,
                 cycles: AtomicU64::new(0),
                 missed: AtomicU64::new(0),
                 mode: AtomicU32::new(command_mode::HOLD),
-                dropped_samples: AtomicU64::new(0),
-                dropped_events: AtomicU64::new(0),
                 lockstep_plan_timeouts: AtomicU64::new(0),
-                transfers,
-                messages,
-                samples,
             },
-            ControlReceivers {
-                messages: message_rx,
-                samples: sample_rx,
-                transfer_failures,
-            },
+            receivers,
         )
-    }
-
-    /// Hands `message` to the main thread without waiting: counted as dropped when its
-    /// queue is full.
-    fn tell(&self, message: LoopMessage) {
-        if self.messages.try_send(message).is_err() {
-            self.dropped_events.fetch_add(1, Ordering::Relaxed);
-        }
-    }
-
-    /// Hands the loop thread's real-time grants to the main thread (once, at start).
-    pub fn started(&self, grants: RealtimeGrants) {
-        let _ = self.messages.try_send(LoopMessage::Started(grants));
     }
 }
 
@@ -272,7 +232,7 @@ impl ControlLoop {
                 if let Some(s) = new_state.filter(|s| Some(s.seq) != self.last_state_seq) {
                     break s;
                 }
-                if link.stop.load(Ordering::Relaxed) {
+                if link.shared.stopping() {
                     return Ok(false);
                 }
                 backoff.pause();
@@ -284,7 +244,7 @@ impl ControlLoop {
                     self.receive_newest_plan(&mut new_plan);
                     if new_plan.is_some_and(|p: Plan| p.state_seq == state.seq)
                         || self.refused(state.seq)
-                        || link.stop.load(Ordering::Relaxed)
+                        || link.shared.stopping()
                     {
                         break;
                     }
@@ -303,7 +263,7 @@ impl ControlLoop {
                 if new_state.is_some_and(|s| Some(s.seq) != self.last_state_seq) {
                     break true;
                 }
-                if link.stop.load(Ordering::Relaxed) {
+                if link.shared.stopping() {
                     return Ok(false);
                 }
                 let now = monotonic_ns();
@@ -361,7 +321,10 @@ impl ControlLoop {
             new_state.as_ref(),
             new_plan.as_ref(),
             monotonic_ns(),
-            &mut |event| link.tell(LoopMessage::Event(event, monotonic_ns())),
+            &mut |event| {
+                link.shared
+                    .tell(LoopEvent::Controller(event), monotonic_ns())
+            },
         );
         if let Some(command) = command {
             let mut command = *command;
@@ -386,25 +349,23 @@ impl ControlLoop {
             if let Some(reached) = self.faults.absorb(sent)
                 && self.deliveries != Some(reached)
             {
-                let change = LoopMessage::Deliveries {
+                let change = LoopEvent::Deliveries {
                     command_seq: command.seq,
                     from: self.deliveries.unwrap_or(0),
                     to: reached,
-                    at_ns: command.publish_time_ns,
                 };
                 self.deliveries = Some(reached);
-                link.tell(change);
+                link.shared.tell(change, command.publish_time_ns);
             }
         }
         sample[COMPUTE] = monotonic_ns() - started;
-        if link.samples.try_send(sample).is_err() {
-            link.dropped_samples.fetch_add(1, Ordering::Relaxed);
-        }
+        link.shared.sample(sample);
         link.cycles
             .store(self.controller.counters().cycles, Ordering::Relaxed);
         link.mode
             .store(self.controller.mode().command_mode(), Ordering::Relaxed);
-        self.faults.close_cycle(monotonic_ns(), &link.transfers)?;
+        self.faults
+            .close_cycle(monotonic_ns(), &link.shared.transfers)?;
         Ok(true)
     }
 
@@ -412,7 +373,7 @@ impl ControlLoop {
     /// state and, holding the sample, ends the process with SIGKILL (or stops waiting when
     /// the link says stop).
     pub fn die_in_transfer(&self, link: &ControlLink) {
-        while !link.stop.load(Ordering::Relaxed) {
+        while !link.shared.stopping() {
             if let Ok(Some(_held)) = self.ports.states.receive() {
                 realtime::setup::die_by_sigkill();
             }

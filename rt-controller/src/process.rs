@@ -15,25 +15,19 @@
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::Receiver;
-use std::time::Duration;
 
-use realtime::clock::monotonic_ns;
-use realtime::events::{EventFile, event_log_name};
-use realtime::metrics::MetricsLog;
-use realtime::process::{HeartbeatPort, lock_memory_if, loop_flags};
+use realtime::process::{
+    LoopHooks, ProcessBuilder, ProcessError, lock_memory_if, loop_flags, spawn_named,
+};
 use realtime::setup::{RealtimeGrants, prepare_loop_thread};
 use realtime::{MissedDeadlines, Percentiles};
 use serde::Serialize;
-use shm_schema::messages::command_mode;
-use shm_schema::transfer::survived_line;
+use shm_schema::messages::{Heartbeat, command_mode};
 use shm_schema::{ChannelError, StackNames, TransferError};
 
 use crate::config::{ControllerConfig, CycleTrigger};
 pub use crate::control_loop::CONTROLLER_METRICS;
-use crate::control_loop::{
-    ControlLink, ControlLoop, ControlReceivers, ControllerPorts, LoopMessage, Trigger,
-};
+use crate::control_loop::{ControlLink, ControlLoop, ControllerPorts, LoopEvent, Trigger};
 use crate::controller::{Controller, ControllerEvent, Counters, Mode, Reason};
 
 #[derive(Debug, Clone)]
@@ -67,17 +61,7 @@ pub enum ControllerProcessError {
     #[error(transparent)]
     Transfer(#[from] TransferError),
     #[error(transparent)]
-    Metrics(#[from] realtime::metrics::MetricsLogError),
-    #[error("cannot write {path}: {source}")]
-    Write {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("cannot start the loop thread: {0}")]
-    Spawn(std::io::Error),
-    #[error("the loop thread panicked")]
-    Panicked,
+    Process(#[from] ProcessError),
 }
 
 /// What a run did.
@@ -105,8 +89,6 @@ pub struct ControllerReport {
     pub realtime_refusals: Vec<String>,
     pub metrics_ns: Vec<(&'static str, Percentiles)>,
 }
-
-const THREAD_STACK: usize = 8 << 20;
 
 fn mode_name(mode: Mode) -> &'static str {
     match mode {
@@ -169,6 +151,50 @@ pub fn describe(event: &ControllerEvent) -> String {
     }
 }
 
+/// The controller's part of the skeleton's supervision: its events' lines, its heartbeat,
+/// its missed deadlines once a second.
+struct ControllerHooks<'a> {
+    link: &'a ControlLink,
+    lockstep: bool,
+    missed_logged: u64,
+}
+
+impl LoopHooks<LoopEvent> for ControllerHooks<'_> {
+    fn describe(&mut self, event: &LoopEvent) -> String {
+        match event {
+            LoopEvent::Controller(event) => describe(event),
+            LoopEvent::Deliveries {
+                command_seq,
+                from,
+                to,
+            } => format!(
+                "torque commands reach {to} subscribers (were {from}) from command {command_seq}"
+            ),
+        }
+    }
+
+    fn beat(&mut self, hb: &mut Heartbeat, grants: Option<&RealtimeGrants>) {
+        let mode = mode_of(self.link.mode.load(Ordering::Relaxed));
+        hb.mode = mode.command_mode();
+        hb.cycles = self.link.cycles.load(Ordering::Relaxed);
+        hb.loop_passes = hb.cycles;
+        hb.overruns = self.link.missed.load(Ordering::Relaxed);
+        hb.flags = loop_flags(grants, mode != Mode::Track, self.lockstep);
+    }
+
+    // Missed deadlines, once a second when there were any, for the run's timeline.
+    fn each_second(&mut self, say: &mut dyn FnMut(&str)) {
+        let missed = self.link.missed.load(Ordering::Relaxed);
+        if missed > self.missed_logged {
+            say(&format!(
+                "{} missed deadline(s) in the last second ({missed} in all)",
+                missed - self.missed_logged
+            ));
+            self.missed_logged = missed;
+        }
+    }
+}
+
 /// Runs the controller until `max_cycles`, `stop`, or SIGINT/SIGTERM. `log` gets the
 /// human-readable lines (start-up warnings, events).
 pub fn run(
@@ -182,116 +208,26 @@ pub fn run(
             source: Box::new(source),
         }
     })?;
-    let file = |name: &str| options.run_dir.as_ref().map(|dir| dir.join(name));
-    let mut metrics = MetricsLog::create(
-        file("rt-controller.hlog").as_deref(),
-        CONTROLLER_METRICS,
-        &format!("rt-controller pid {}", std::process::id()),
-    )?;
-    let events_file =
-        EventFile::create(options.run_dir.as_deref(), "rt-controller").map_err(|source| {
-            ControllerProcessError::Write {
-                path: options
-                    .run_dir
-                    .clone()
-                    .unwrap_or_default()
-                    .join(event_log_name("rt-controller")),
-                source,
-            }
-        })?;
+    let mut process = ProcessBuilder::new("rt-controller", &options.names)
+        .run_dir(options.run_dir.as_deref())
+        .heartbeat_mode(command_mode::HOLD)
+        .create(CONTROLLER_METRICS, log)?;
     let memory_lock = lock_memory_if(options.config.timing.lock_memory);
-
-    let node = options.names.node()?;
-    let mut heartbeat = HeartbeatPort::open(
-        &node,
-        &options.names,
-        "rt-controller",
-        command_mode::HOLD,
-        1_000_000_000,
-    )?;
-    let (
-        link,
-        ControlReceivers {
-            messages: message_rx,
-            samples: sample_rx,
-            transfer_failures,
-        },
-    ) = ControlLink::new();
+    let (link, receivers) = ControlLink::new();
     let link = &link;
     let controller = Controller::new(model, options.config.clone());
-
+    let mut hooks = ControllerHooks {
+        link,
+        lockstep: options.lockstep,
+        missed_logged: 0,
+    };
     std::thread::scope(|s| {
-        let handle = std::thread::Builder::new()
-            .name("rt-loop".into())
-            .stack_size(THREAD_STACK)
-            .spawn_scoped(s, move || {
-                loop_thread(options, controller, memory_lock, link)
-            })
-            .map_err(ControllerProcessError::Spawn)?;
-
-        let mut grants = None;
-        let mut events_file = events_file;
-        // Every event line goes to the process's log and to its event file, stamped when
-        // it happened (loop events) or now.
-        let mut say = |at_ns: Option<u64>, line: &str, events_file: &mut EventFile| {
-            log(line);
-            events_file.say_at(at_ns.unwrap_or_else(monotonic_ns), line);
-        };
-        let housekeeping = |grants: &mut Option<RealtimeGrants>,
-                            metrics: &mut MetricsLog<{ CONTROLLER_METRICS.len() }>,
-                            say: &mut dyn FnMut(Option<u64>, &str)| {
-            drain(&message_rx, grants, say);
-            while let Ok((e, at_ns)) = transfer_failures.try_recv() {
-                say(Some(at_ns), &survived_line(&e));
-            }
-            while let Ok(sample) = sample_rx.try_recv() {
-                metrics.record(&sample);
-            }
-        };
-        // Missed deadlines, once a second when there were any, for the run's timeline.
-        let mut missed_logged = 0;
-        while !handle.is_finished() {
-            housekeeping(&mut grants, &mut metrics, &mut |at, line| {
-                say(at, line, &mut events_file)
-            });
-            if metrics.interval_due(Duration::from_secs(1)) {
-                metrics.write_interval()?;
-                let missed = link.missed.load(Ordering::Relaxed);
-                if missed > missed_logged {
-                    let line = format!(
-                        "{} missed deadline(s) in the last second ({missed} in all)",
-                        missed - missed_logged
-                    );
-                    say(None, &line, &mut events_file);
-                    missed_logged = missed;
-                }
-            }
-            let now = monotonic_ns();
-            if heartbeat.due(now) {
-                let mode = mode_of(link.mode.load(Ordering::Relaxed));
-                let failed = heartbeat.send(now, |hb| {
-                    hb.mode = mode.command_mode();
-                    hb.cycles = link.cycles.load(Ordering::Relaxed);
-                    hb.loop_passes = hb.cycles;
-                    hb.overruns = link.missed.load(Ordering::Relaxed);
-                    hb.flags = loop_flags(grants.as_ref(), mode != Mode::Track, options.lockstep);
-                });
-                if let Some(line) = failed {
-                    say(None, &line, &mut events_file);
-                }
-            }
-            if stop.load(Ordering::Relaxed) || node.wait(Duration::from_millis(10)).is_err() {
-                link.stop.store(true, Ordering::Relaxed);
-            }
-        }
-        link.stop.store(true, Ordering::Relaxed);
-        let (counters, missed, final_mode) = handle
-            .join()
-            .map_err(|_| ControllerProcessError::Panicked)??;
-        housekeeping(&mut grants, &mut metrics, &mut |at, line| {
-            say(at, line, &mut events_file)
-        });
-        metrics.write_interval()?;
+        let thread = "rt-loop";
+        let handle = spawn_named(s, thread, move || {
+            loop_thread(options, controller, memory_lock, link)
+        })?;
+        let (counters, missed, final_mode) =
+            process.supervise(thread, handle, &link.shared, &receivers, stop, &mut hooks)??;
         let report = ControllerReport {
             cycles: counters.cycles,
             commands: counters.commands,
@@ -303,49 +239,16 @@ pub fn run(
             overspeed_stops: counters.overspeed_stops,
             final_mode: mode_name(final_mode),
             missed_deadlines: missed,
-            dropped_samples: link.dropped_samples.load(Ordering::Relaxed),
-            dropped_events: link.dropped_events.load(Ordering::Relaxed),
+            dropped_samples: link.shared.dropped_samples.load(Ordering::Relaxed),
+            dropped_events: link.shared.dropped_events.load(Ordering::Relaxed),
             lockstep_plan_timeouts: link.lockstep_plan_timeouts.load(Ordering::Relaxed),
-            transfer_errors: link.transfers.total() + heartbeat.errors(),
-            realtime_refusals: grants.map(|g| g.refusals()).unwrap_or_default(),
-            metrics_ns: metrics.summary(),
+            transfer_errors: process.transfer_errors(&link.shared),
+            realtime_refusals: process.realtime_refusals(),
+            metrics_ns: process.metrics_summary(),
         };
-        if let Some(path) = file("rt-controller-summary.json") {
-            realtime::report::write_json(&path, &report)
-                .map_err(|source| ControllerProcessError::Write { path, source })?;
-        }
+        process.write_summary(&report)?;
         Ok(report)
     })
-}
-
-/// Hands the loop's messages to `say` (with the time an event happened, if it has one).
-fn drain(
-    messages: &Receiver<LoopMessage>,
-    grants: &mut Option<RealtimeGrants>,
-    say: &mut dyn FnMut(Option<u64>, &str),
-) {
-    while let Ok(message) = messages.try_recv() {
-        match message {
-            LoopMessage::Started(g) => {
-                for line in g.start_up_lines() {
-                    say(None, &line);
-                }
-                *grants = Some(g);
-            }
-            LoopMessage::Event(event, at_ns) => say(Some(at_ns), &describe(&event)),
-            LoopMessage::Deliveries {
-                command_seq,
-                from,
-                to,
-                at_ns,
-            } => say(
-                Some(at_ns),
-                &format!(
-                    "torque commands reach {to} subscribers (were {from}) from command {command_seq}"
-                ),
-            ),
-        }
-    }
 }
 
 fn loop_thread(
@@ -355,7 +258,7 @@ fn loop_thread(
     link: &ControlLink,
 ) -> Result<(Counters, MissedDeadlines, Mode), ControllerProcessError> {
     let config = &options.config;
-    link.started(prepare_loop_thread(
+    link.shared.started(prepare_loop_thread(
         config.timing.cpu,
         config.timing.priority,
         memory_lock,
@@ -377,7 +280,7 @@ fn loop_thread(
         .map_err(ControllerProcessError::TestHook)?;
     let die_at = realtime::setup::die_in_transfer_at("rt-controller")
         .map_err(ControllerProcessError::TestHook)?;
-    while !link.stop.load(Ordering::Relaxed)
+    while !link.shared.stopping()
         && options
             .max_cycles
             .is_none_or(|m| control.controller().counters().cycles < m)

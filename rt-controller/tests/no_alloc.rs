@@ -51,7 +51,7 @@ fn ten_thousand_controller_cycles_allocate_nothing() {
     let (
         link,
         ControlReceivers {
-            messages, samples, ..
+            events, samples, ..
         },
     ) = ControlLink::new();
     let ports = ControllerPorts::open(&node, &names).unwrap();
@@ -100,7 +100,7 @@ fn ten_thousand_controller_cycles_allocate_nothing() {
                 sensor_samples.set(sensor_samples.get() + 1);
             }
         }
-        while messages.try_recv().is_ok() {}
+        while events.try_recv().is_ok() {}
         let mut seen = modes_seen.get();
         seen[control.controller().mode().command_mode() as usize] = true;
         modes_seen.set(seen);

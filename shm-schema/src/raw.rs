@@ -66,6 +66,13 @@ pub trait RawMessage: ZeroCopySend + std::fmt::Debug + Sized + 'static {
     }
 }
 
+/// An all-zero message to decode into.
+pub fn zeroed<T: RawMessage + Copy>() -> T {
+    // SAFETY: the stack's messages are plain data (integers, floats, arrays of them): all
+    // zero bits is a valid value of each.
+    unsafe { std::mem::zeroed() }
+}
+
 /// The schema name of `T`: its iceoryx2 type name (e.g. `vocam.RobotState/v2`).
 pub fn schema_name<T: RawMessage>() -> &'static str {
     // SAFETY: `type_name` is unsafe only to implement; calling it reads a constant.

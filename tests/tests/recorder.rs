@@ -323,47 +323,58 @@ fn a_recorder_that_falls_a_whole_buffer_behind_counts_what_was_overwritten() {
     // overflow): a stall longer than that overwrites the oldest without an error, and the
     // sequence numbers name what was lost. The largest backlog shows it was the buffer.
     let names = stack_names("rec-overflow");
-    let dir = TempDir::new("rec-overflow");
     let node = names.node().unwrap();
     let commands = open_channel::<TorqueCommand>(&node, &names, Channel::TorqueCommand)
         .unwrap()
         .publisher()
         .unwrap();
-    let recording = recorder::recording::Recording::create(&dir.path("run.mcap")).unwrap();
-    let model = Model::from_urdf_file(asset("iiwa14.urdf")).unwrap();
-    let mut rec = recorder::recorder::Recorder::new(&node, &names, model, recording, 10.0).unwrap();
+    let mut taps = recorder::taps::Taps::open(&node, &names).unwrap();
     let command = |seq| TorqueCommand {
         seq,
         publish_time_ns: seq * 1_000_000,
         ..TorqueCommand::default()
     };
     let buffer = Channel::TorqueCommand.record_buffer() as u64;
-    let tap = |rec: &recorder::recorder::Recorder| {
-        rec.counts()
-            .taps
-            .into_iter()
-            .find(|t| t.channel == Channel::TorqueCommand.leaf())
-            .unwrap()
-    };
+    let tap =
+        |taps: &recorder::taps::Taps| taps.counts().tap(Channel::TorqueCommand).unwrap().clone();
+    let mut kept = Vec::new();
     // Polled after each one: nothing missed, one waiting at a time.
     for seq in 1..=10 {
         commands.send_copy(command(seq)).unwrap();
-        rec.poll().unwrap();
+        taps.poll(&mut |m| {
+            kept.push(m.seq);
+            true
+        });
     }
-    let t = tap(&rec);
+    let t = tap(&taps);
     assert_eq!((t.received, t.missed, t.largest_backlog), (10, 0, 1));
+    assert_eq!(kept, (1..=10).collect::<Vec<_>>());
     // A stall of a buffer and 14: the 14 oldest are gone, counted, and the poll after it
     // found the buffer full.
     for seq in 11..=10 + buffer + 14 {
         commands.send_copy(command(seq)).unwrap();
     }
-    rec.poll().unwrap();
-    let t = tap(&rec);
+    taps.poll(&mut |m| {
+        kept.push(m.seq);
+        true
+    });
+    let t = tap(&taps);
     assert_eq!(t.received, 10 + buffer, "{t:?}");
     assert_eq!(t.missed, 14, "{t:?}");
     assert_eq!(t.first_gap, Some([10, 25]), "{t:?}");
     assert_eq!((t.largest_backlog, t.buffer), (buffer, buffer), "{t:?}");
-    rec.finish().unwrap();
+    assert_eq!(kept.last(), Some(&(10 + buffer + 14)));
+    // A writer with no room: received, and counted as dropped, not as missed.
+    for seq in 10 + buffer + 15..10 + buffer + 18 {
+        commands.send_copy(command(seq)).unwrap();
+    }
+    taps.poll(&mut |_| false);
+    let t = tap(&taps);
+    assert_eq!(
+        (t.received, t.missed, t.dropped),
+        (10 + buffer + 3, 14, 3),
+        "{t:?}"
+    );
 }
 
 /// A summary file of a process, as JSON.
@@ -454,7 +465,8 @@ fn a_recorded_lockstep_run_replayed_into_a_fresh_planner_gives_the_same_plans_bi
         // On a miss the tap says how many one poll found waiting (`largest_backlog`, of its
         // `buffer`): a full buffer is a recorder that fell behind, anything less a lost send.
         assert_eq!(
-            tap["missed"], 0,
+            (&tap["missed"], &tap["dropped"]),
+            (&serde_json::json!(0), &serde_json::json!(0)),
             "the recorder missed messages: {tap}\nrecorder:\n{recorder_out}\ncontroller:\n{controller_out}"
         );
     }

@@ -1,25 +1,32 @@
-//! The recorder process: a [`Recorder`] polled on the main thread at normal priority (no
-//! pinning, no SCHED_FIFO: it runs where the OS puts it, below every loop of the stack),
-//! the file flushed every `flush_ms` so a killed recorder loses at most that much, its
-//! heartbeat once a second (loop passes: its polls), its own timing (poll and flush
-//! durations) in `recorder.hlog`, and at the end the summary and the renamed file.
+//! The recorder process, at normal priority (no pinning, no SCHED_FIFO: it runs where the
+//! OS puts it, below every loop of the stack), on two threads: the [`Taps`] drain the
+//! stack's channels every `poll_ms` into a byte-bounded queue and send the heartbeat once
+//! a second (loop passes: its polls); the [`Recorder`] on the main thread writes what is
+//! queued, flushed every `flush_ms` so a killed recorder loses at most that much, its own
+//! timing (write and flush durations) in `recorder.hlog`, and at the end the summary and
+//! the renamed file. Apart, a writer delayed by the disk or the CPU does not make the taps
+//! fall behind the stack's buffers.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::RecvTimeoutError;
 use std::time::Duration;
 
 use realtime::Percentiles;
 use realtime::clock::monotonic_ns;
-use realtime::events::{EventFile, event_log_name};
 use realtime::metrics::{MetricsLog, NO_VALUE};
+use realtime::process::ProcessLog;
 use serde::Serialize;
 use shm_schema::messages::{Heartbeat, command_mode};
 use shm_schema::{Channel, StackNames, open_channel};
 
-use crate::recorder::{Recorder, RecorderCounts};
+use crate::queue::{QUEUE_BUDGET_BYTES, QueueReceiver, QueueSender, queue};
+use crate::recorder::Recorder;
 use crate::recording::{ChannelCount, Recording, partial_path};
+use crate::taps::{RecorderCounts, Taps};
 
-pub const RECORDER_METRICS: [&str; 2] = ["poll", "flush"];
+/// The writer's timing: one message written (with its views), one flush.
+pub const RECORDER_METRICS: [&str; 2] = ["write", "flush"];
 
 #[derive(Debug, Clone)]
 pub struct RecorderOptions {
@@ -43,6 +50,9 @@ pub struct RecorderReport {
     pub counts: RecorderCounts,
     pub channels: Vec<ChannelCount>,
     pub flushes: u64,
+    /// The most bytes waiting for the writer at once, of its budget.
+    pub largest_queue_bytes: u64,
+    pub queue_budget_bytes: u64,
     pub metrics_ns: Vec<(&'static str, Percentiles)>,
 }
 
@@ -61,20 +71,16 @@ pub fn fresh_path(path: &Path) -> PathBuf {
         .expect("some number is free")
 }
 
-/// Records until `max_seconds`, `stop`, or SIGINT/SIGTERM.
+/// Records until `max_seconds`, `stop`, or SIGINT/SIGTERM: the taps drain on a thread of
+/// their own (and send the heartbeat), the writer runs on this one.
 pub fn run(
     options: &RecorderOptions,
     stop: &AtomicBool,
     log: &mut dyn FnMut(&str),
 ) -> anyhow::Result<RecorderReport> {
     use anyhow::Context;
-    let mut events = EventFile::create(options.run_dir.as_deref(), "recorder")
-        .with_context(|| format!("creating {}", event_log_name("recorder")))?;
-    let outer_log = log;
-    let log = &mut |line: &str| {
-        outer_log(line);
-        events.say(line);
-    };
+    let mut events = ProcessLog::create(options.run_dir.as_deref(), "recorder", log)?;
+    let log = &mut |line: &str| events.say(line);
     let file = |name: &str| options.run_dir.as_ref().map(|dir| dir.join(name));
     let mut metrics = MetricsLog::create(
         file("recorder.hlog").as_deref(),
@@ -87,76 +93,55 @@ pub fn run(
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let out = fresh_path(&options.out);
-    let recording = Recording::create(&out)?;
-    let node = options.names.node()?;
-    let heartbeat =
-        open_channel::<Heartbeat>(&node, &options.names, Channel::Heartbeat)?.publisher()?;
-    let mut recorder = Recorder::new(
-        &node,
-        &options.names,
-        model,
-        recording,
-        options.view_rate_hz,
-    )?;
-    log(&format!(
-        "recording {} into {} (flushed every {} ms)",
-        options.names.prefix,
-        recorder.recording_path().display(),
-        options.flush_period.as_millis()
-    ));
-    let mut hb = Heartbeat::of_this_process("recorder", command_mode::TRACK);
-    let start = monotonic_ns();
-    let end = options
-        .max_seconds
-        .map(|s| start + (s.max(0.0) * 1e9) as u64);
-    let flush_ns = options.flush_period.as_nanos() as u64;
-    let (mut next_flush, mut next_second, mut flushes) = (start + flush_ns, start, 0u64);
-    loop {
-        let t0 = monotonic_ns();
-        recorder.poll()?;
-        let t1 = monotonic_ns();
-        let mut flush = NO_VALUE;
-        if t1 >= next_flush {
-            recorder.flush()?;
-            flushes += 1;
-            flush = monotonic_ns() - t1;
-            next_flush = t1 + flush_ns;
-        }
-        metrics.record(&[t1 - t0, flush]);
-        if t1 >= next_second {
-            if hb.seq > 0 {
-                metrics.write_interval()?;
+    let mut recorder = Recorder::new(model, Recording::create(&out)?, options.view_rate_hz)?;
+    let (sender, receiver) = queue(QUEUE_BUDGET_BYTES);
+    let writer_ended = AtomicBool::new(false);
+    let (subscribed_tx, subscribed_rx) = std::sync::mpsc::channel::<anyhow::Result<()>>();
+    let (written, counts) = std::thread::scope(|scope| {
+        let taps = std::thread::Builder::new()
+            .name("recorder-taps".into())
+            .spawn_scoped(scope, || {
+                let stopped =
+                    || stop.load(Ordering::Relaxed) || writer_ended.load(Ordering::Relaxed);
+                drain(options, sender, &subscribed_tx, &stopped)
+            })
+            .context("starting the recorder's taps thread")?;
+        let written = match subscribed_rx.recv() {
+            Ok(Ok(())) => {
+                log(&format!(
+                    "recording {} into {} (flushed every {} ms)",
+                    options.names.prefix,
+                    recorder.recording_path().display(),
+                    options.flush_period.as_millis()
+                ));
+                write(&mut recorder, &receiver, &mut metrics, options.flush_period)
             }
-            hb.seq += 1;
-            hb.publish_time_ns = t1;
-            // cycles: the stack's messages recorded; overruns: those missed.
-            let counts = recorder.counts();
-            hb.cycles = counts.taps.iter().map(|t| t.received).sum();
-            hb.loop_passes = counts.polls;
-            hb.overruns = counts.taps.iter().map(|t| t.missed).sum();
-            // A heartbeat lost while a peer restarts is sent again next second.
-            let _ = heartbeat.send_copy(hb);
-            next_second = t1 + 1_000_000_000;
-        }
-        if end.is_some_and(|e| t1 >= e)
-            || stop.load(Ordering::Relaxed)
-            || node.wait(options.poll_period).is_err()
-        {
-            break;
-        }
-    }
-    recorder.poll()?;
-    let counts = recorder.counts();
+            Ok(Err(e)) => Err(e),
+            Err(_) => Err(anyhow::anyhow!(
+                "the recorder's taps thread ended before subscribing"
+            )),
+        };
+        writer_ended.store(true, Ordering::Relaxed);
+        // Unblocks the taps at once if the writer failed; they end at their next poll.
+        drop(receiver);
+        let counts = taps
+            .join()
+            .map_err(|_| anyhow::anyhow!("the recorder's taps thread panicked"))?;
+        anyhow::Ok((written, counts))
+    })?;
+    let flushes = written?;
+    let (counts, largest_queue_bytes) = counts?;
     let (recording, channels) = recorder.finish()?;
     metrics.write_interval()?;
-    for tap in counts.taps.iter().filter(|t| t.missed > 0) {
+    for tap in counts.taps.iter().filter(|t| t.missed + t.dropped > 0) {
         log(&format!(
-            "{}: {} message(s) missed, the first after {:?} (the most waiting at one poll: {} of a buffer of {})",
+            "{}: {} message(s) missed, the first after {:?} (the most waiting at one poll: {} of a buffer of {}); {} dropped for a full writer queue",
             tap.channel,
             tap.missed,
             tap.first_gap.map(|g| g[0]),
             tap.largest_backlog,
-            tap.buffer
+            tap.buffer,
+            tap.dropped
         ));
     }
     log(&format!("wrote {}", recording.display()));
@@ -165,6 +150,8 @@ pub fn run(
         counts,
         channels,
         flushes,
+        largest_queue_bytes,
+        queue_budget_bytes: QUEUE_BUDGET_BYTES,
         metrics_ns: metrics.summary(),
     };
     if let Some(path) = file("recorder-summary.json") {
@@ -172,4 +159,103 @@ pub fn run(
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(report)
+}
+
+/// The taps' thread: subscribes (said on `subscribed`), then polls every `poll_period`
+/// into `queue` and sends the heartbeat once a second, until `max_seconds` or `stopped`;
+/// a last poll after. Its counts, and the queue's largest fill, at the end.
+fn drain(
+    options: &RecorderOptions,
+    queue: QueueSender,
+    subscribed: &std::sync::mpsc::Sender<anyhow::Result<()>>,
+    stopped: &dyn Fn() -> bool,
+) -> anyhow::Result<(RecorderCounts, u64)> {
+    let opened = (|| {
+        let node = options.names.node()?;
+        let heartbeat =
+            open_channel::<Heartbeat>(&node, &options.names, Channel::Heartbeat)?.publisher()?;
+        let taps = Taps::open(&node, &options.names)?;
+        anyhow::Ok((node, heartbeat, taps))
+    })();
+    let (node, heartbeat, mut taps) = match opened {
+        Ok(opened) => {
+            let _ = subscribed.send(Ok(()));
+            opened
+        }
+        Err(e) => {
+            let _ = subscribed.send(Err(e));
+            anyhow::bail!("the recorder did not subscribe");
+        }
+    };
+    let keep = &mut |m| queue.try_push(m);
+    let mut hb = Heartbeat::of_this_process("recorder", command_mode::TRACK);
+    let start = monotonic_ns();
+    let end = options
+        .max_seconds
+        .map(|s| start + (s.max(0.0) * 1e9) as u64);
+    let mut next_second = start;
+    loop {
+        taps.poll(keep);
+        let now = monotonic_ns();
+        if now >= next_second {
+            hb.seq += 1;
+            hb.publish_time_ns = now;
+            // cycles: the stack's messages received; overruns: those missed or dropped.
+            let counts = taps.counts();
+            let (received, lost) = counts.totals();
+            hb.cycles = received;
+            hb.loop_passes = counts.polls;
+            hb.overruns = lost;
+            // A heartbeat lost while a peer restarts is sent again next second.
+            let _ = heartbeat.send_copy(hb);
+            next_second = now + 1_000_000_000;
+        }
+        if end.is_some_and(|e| now >= e) || stopped() || node.wait(options.poll_period).is_err() {
+            break;
+        }
+    }
+    taps.poll(keep);
+    Ok((taps.counts(), queue.largest_fill()))
+}
+
+/// The writer: every queued message into the recording, a flush every `flush_period`,
+/// its own timing into `metrics` (an interval a second), until the taps have ended and
+/// their queue is empty. The number of flushes.
+fn write(
+    recorder: &mut Recorder,
+    queue: &QueueReceiver,
+    metrics: &mut MetricsLog<2>,
+    flush_period: Duration,
+) -> anyhow::Result<u64> {
+    let flush_ns = flush_period.as_nanos() as u64;
+    let start = monotonic_ns();
+    let (mut next_flush, mut next_interval, mut flushes) =
+        (start + flush_ns, start + 1_000_000_000, 0u64);
+    loop {
+        let wait = Duration::from_nanos(next_flush.saturating_sub(monotonic_ns()));
+        let ended = match queue.recv_timeout(wait) {
+            Ok(message) => {
+                let t0 = monotonic_ns();
+                recorder.write(&message)?;
+                metrics.record(&[monotonic_ns() - t0, NO_VALUE]);
+                false
+            }
+            Err(RecvTimeoutError::Timeout) => false,
+            Err(RecvTimeoutError::Disconnected) => true,
+        };
+        let now = monotonic_ns();
+        if now >= next_flush || ended {
+            recorder.flush()?;
+            flushes += 1;
+            metrics.record(&[NO_VALUE, monotonic_ns() - now]);
+            next_flush = now + flush_ns;
+        }
+        if now >= next_interval {
+            metrics.write_interval()?;
+            next_interval = now + 1_000_000_000;
+        }
+        if ended {
+            return Ok(flushes);
+        }
+    }
 }

@@ -29,7 +29,7 @@ use shm_schema::messages::{
 use shm_schema::{Channel, StackNames, open_channel, open_signal};
 
 use crate::read::{for_each_message, topics};
-use shm_schema::raw::{CHANNEL_KEY, MESSAGE_ENCODING, RawMessage, check_channel};
+use shm_schema::raw::{CHANNEL_KEY, MESSAGE_ENCODING, RawMessage, check_channel, zeroed};
 
 /// Messages are put back in log-time order within this much log time.
 pub const REORDER_WINDOW_NS: u64 = 1_000_000_000;
@@ -132,13 +132,6 @@ fn publisher<T: RawMessage>(
     Ok(Some(
         open_channel::<T>(node, names, T::CHANNEL)?.publisher()?,
     ))
-}
-
-/// An all-zero message to decode into.
-fn zeroed<T: RawMessage + Copy>() -> T {
-    // SAFETY: the stack's messages are plain data (integers, floats, arrays of them): all
-    // zero bits is a valid value of each.
-    unsafe { std::mem::zeroed() }
 }
 
 fn send<T: RawMessage + Copy>(

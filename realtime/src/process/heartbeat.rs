@@ -1,7 +1,7 @@
-//! What every process of a stack repeats around its loop, once: its heartbeat
-//! ([`HeartbeatPort`]: the beat's number and time, the flags of its real-time set-up, a
-//! failed send counted and told), and its memory lock as its settings ask
-//! ([`lock_memory_if`]). Each process fills in only what is its own (its mode and counts).
+//! A process's heartbeat ([`HeartbeatPort`]: the beat's number and time, a failed send
+//! counted and told), the flags of its loop's real-time set-up ([`loop_flags`]) and its
+//! memory lock as its settings ask ([`lock_memory_if`]). Each process fills in only what is
+//! its own (its mode and counts).
 
 use iceoryx2::node::Node;
 use iceoryx2::port::publisher::Publisher;

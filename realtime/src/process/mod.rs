@@ -1,0 +1,22 @@
+//! What every process of a stack repeats around its loop, once, so that each process says
+//! only what is its own (its loop body, its channels, its counts and its summary):
+//! - [`LoopShared`] / [`LoopReceivers`]: what a loop thread hands its main thread without
+//!   waiting (its real-time grants, timing samples, events, survived transfers) and the
+//!   stop flag;
+//! - [`ProcessBuilder`] -> [`LoopProcess`]: the main thread's side: the event log (teed to
+//!   the process's own log), the metrics log `<name>.hlog`, the node and the heartbeat,
+//!   the loop thread's start and supervision ([`LoopProcess::supervise`], with the
+//!   process's [`LoopHooks`]), and the summary `<name>-summary.json`;
+//! - [`HeartbeatPort`], [`loop_flags`], [`lock_memory_if`]: the heartbeat and the set-up
+//!   flags, also for the processes without a real-time loop (recorder, link, view).
+
+mod heartbeat;
+mod loop_shared;
+mod skeleton;
+
+pub use heartbeat::{HeartbeatPort, lock_memory_if, loop_flags};
+pub use loop_shared::{LoopReceivers, LoopShared};
+pub use skeleton::{
+    LOOP_THREAD_STACK, LoopHooks, LoopProcess, ProcessBuilder, ProcessError, ProcessLog,
+    spawn_named,
+};
