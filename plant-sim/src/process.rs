@@ -11,8 +11,10 @@
 //!   thread posts at the camera rate, so a 1-3 ms ray cast never delays a physics step. In
 //!   lockstep mode frames are rendered on the physics thread at their simulated time, which
 //!   keeps runs deterministic.
-//! - main: logs events, publishes the heartbeat and the obstacle description, and turns
-//!   SIGINT/SIGTERM into an orderly stop.
+//! - main: the process skeleton's ([`realtime::process::LoopProcess`]): logs events and
+//!   the physics thread's real-time grants, records the timing samples into
+//!   `plant-sim.hlog`, publishes the heartbeat and the obstacle description, watches the
+//!   render thread, and turns SIGINT/SIGTERM into an orderly stop.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -141,6 +143,8 @@ struct PlantHooks<'a, 'scope> {
     obstacles: Publisher<ipc::Service, ObstacleDescription, ()>,
     render: Option<RenderHandle<'scope>>,
     render_report: Option<RenderReport>,
+    /// The render thread as the end of the run joined it.
+    render_joined: Option<std::thread::Result<Result<RenderReport, PlantProcessError>>>,
 }
 
 impl LoopHooks<LogEvent> for PlantHooks<'_, '_> {
@@ -163,6 +167,13 @@ impl LoopHooks<LogEvent> for PlantHooks<'_, '_> {
                 missed - self.missed_logged
             ));
             self.missed_logged = missed;
+        }
+    }
+
+    // The render thread's last samples and events are drained after this.
+    fn loop_ended(&mut self) {
+        if let Some(handle) = self.render.take() {
+            self.render_joined = Some(handle.join());
         }
     }
 
@@ -246,13 +257,16 @@ pub fn run(
             obstacles,
             render,
             render_report: None,
+            render_joined: None,
         };
         let (stop, physics) =
             process.supervise(thread, physics, &link.shared, &receivers, stop, &mut hooks)??;
-        if let Some(handle) = hooks.render.take() {
-            hooks.render_report = Some(handle.join().map_err(|_| ProcessError::Panicked {
+        match hooks.render_joined.take() {
+            Some(Ok(report)) => hooks.render_report = Some(report?),
+            Some(Err(_)) => Err(ProcessError::Panicked {
                 thread: "plant-render",
-            })??);
+            })?,
+            None => {}
         }
         let frames = hooks.render_report.map_or(physics.frames, |r| r.frames);
         Ok(RunReport {

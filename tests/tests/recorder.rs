@@ -109,6 +109,9 @@ fn every_channel_is_recorded_with_its_schema_and_a_killed_recorder_leaves_a_read
                 "100",
                 "--poll-ms",
                 "2",
+                // As the stack descriptions place it: off the controller's and plant's core.
+                "--cpu",
+                "0",
             ],
         )
     };
@@ -403,7 +406,16 @@ fn a_recorded_lockstep_run_replayed_into_a_fresh_planner_gives_the_same_plans_bi
     let mut recorder = StackProcess::start(
         "recorder",
         &names,
-        &["--run-dir", rec_dir.to_str().unwrap(), "--poll-ms", "2"],
+        // As the stack descriptions place it: off the core where the lockstep controller
+        // and plant run flat out at SCHED_FIFO (a thread at normal priority there gets 5%).
+        &[
+            "--run-dir",
+            rec_dir.to_str().unwrap(),
+            "--poll-ms",
+            "2",
+            "--cpu",
+            "0",
+        ],
     );
     vocam_tests::wait_for_heartbeats(&names, &["recorder"]);
     let mut planner = vocam_tests::start_lockstep_planner(&names, Some(&dir.path("planner")));
@@ -461,15 +473,20 @@ fn a_recorded_lockstep_run_replayed_into_a_fresh_planner_gives_the_same_plans_bi
         "{recorded_plans} plans in the recorded run"
     );
     let summary = json(&rec_dir.join("recorder-summary.json"));
-    for tap in summary["counts"]["taps"].as_array().unwrap() {
-        // On a miss the tap says how many one poll found waiting (`largest_backlog`, of its
+    let taps = &summary["counts"]["taps"];
+    for tap in taps.as_array().unwrap() {
+        // On a miss the tap says how many one poll took (`largest_backlog`, of its
         // `buffer`): a full buffer is a recorder that fell behind, anything less a lost send.
         assert_eq!(
             (&tap["missed"], &tap["dropped"]),
             (&serde_json::json!(0), &serde_json::json!(0)),
-            "the recorder missed messages: {tap}\nrecorder:\n{recorder_out}\ncontroller:\n{controller_out}"
+            "the recorder missed messages: {tap}\nall taps: {taps}\nrecorder:\n{recorder_out}\ncontroller:\n{controller_out}"
         );
     }
+    assert_eq!(
+        summary["unwritten"], 0,
+        "queued but not written at the stop"
+    );
 
     // The replay: a fresh lockstep planner, the recorded states and targets.
     let fresh = names.beside("replayed");

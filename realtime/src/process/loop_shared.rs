@@ -41,6 +41,9 @@ impl<const N: usize, E> LoopShared<N, E> {
     /// Queues of `sample_queue` samples (a few seconds of the loop's rate) and
     /// `event_queue` events.
     pub fn new(sample_queue: usize, event_queue: usize) -> (Self, LoopReceivers<N, E>) {
+        // A queue of 0 is a rendezvous: its try_send would fail whenever the main thread is
+        // not waiting in a receive, which it never is.
+        assert!(sample_queue > 0 && event_queue > 0, "loop queues need room");
         let (grants, grants_rx) = sync_channel(1);
         let (samples, samples_rx) = sync_channel(sample_queue);
         let (events, events_rx) = sync_channel(event_queue);

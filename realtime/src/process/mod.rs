@@ -8,7 +8,8 @@
 //!   the loop thread's start and supervision ([`LoopProcess::supervise`], with the
 //!   process's [`LoopHooks`]), and the summary `<name>-summary.json`;
 //! - [`HeartbeatPort`], [`loop_flags`], [`lock_memory_if`]: the heartbeat and the set-up
-//!   flags, also for the processes without a real-time loop (recorder, link, view).
+//!   flags; the heartbeat also for the processes without a real-time loop (link, view);
+//! - [`ProcessLog`]: the event log alone (the recorder's).
 
 mod heartbeat;
 mod loop_shared;

@@ -114,6 +114,10 @@ pub trait LoopHooks<E> {
 
     /// Every pass of the main thread (about every 10 ms): what else it watches.
     fn each_pass(&mut self, _say: &mut dyn FnMut(&str)) {}
+
+    /// The loop thread has been joined; the last drain comes next: where the process
+    /// joins its other threads, so that what they queued is drained too.
+    fn loop_ended(&mut self) {}
 }
 
 /// How to set up a process's main thread.
@@ -211,7 +215,8 @@ impl<const N: usize> LoopProcess<'_, N> {
 
     /// Supervises the loop thread `thread` (`handle`) until it ends: drains what it
     /// shares, writes an interval a second, beats, runs `hooks`, and sets the loop's stop
-    /// on `stop` or SIGINT/SIGTERM; then joins it and drains what it left. Its result.
+    /// on `stop` or SIGINT/SIGTERM (or on an error of its own); then joins it, tells
+    /// `hooks` ([`LoopHooks::loop_ended`]) and drains what was left. The loop's result.
     pub fn supervise<T, E>(
         &mut self,
         thread: &'static str,
@@ -221,6 +226,28 @@ impl<const N: usize> LoopProcess<'_, N> {
         stop: &AtomicBool,
         hooks: &mut dyn LoopHooks<E>,
     ) -> Result<T, ProcessError> {
+        let watched = self.watch(&handle, shared, receivers, stop, hooks);
+        // Whatever ended the watch (an error too), the loop stops before it is joined.
+        shared.stop.store(true, Ordering::Relaxed);
+        let result = handle
+            .join()
+            .map_err(|_| ProcessError::Panicked { thread })?;
+        hooks.loop_ended();
+        watched?;
+        self.drain(receivers, hooks);
+        hooks.each_second(&mut |line| self.log.say(line));
+        self.metrics.write_interval()?;
+        Ok(result)
+    }
+
+    fn watch<T, E>(
+        &mut self,
+        handle: &ScopedJoinHandle<'_, T>,
+        shared: &LoopShared<N, E>,
+        receivers: &LoopReceivers<N, E>,
+        stop: &AtomicBool,
+        hooks: &mut dyn LoopHooks<E>,
+    ) -> Result<(), ProcessError> {
         while !handle.is_finished() {
             self.drain(receivers, hooks);
             if self.metrics.interval_due(Duration::from_secs(1)) {
@@ -239,14 +266,7 @@ impl<const N: usize> LoopProcess<'_, N> {
                 shared.stop.store(true, Ordering::Relaxed);
             }
         }
-        shared.stop.store(true, Ordering::Relaxed);
-        let result = handle
-            .join()
-            .map_err(|_| ProcessError::Panicked { thread })?;
-        self.drain(receivers, hooks);
-        hooks.each_second(&mut |line| self.log.say(line));
-        self.metrics.write_interval()?;
-        Ok(result)
+        Ok(())
     }
 
     /// Everything the loop has queued: its grants (their start-up lines), its survived

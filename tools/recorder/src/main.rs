@@ -6,7 +6,7 @@ use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
 use clap::Parser;
-use realtime::cli::{IgnoredLoopArgs, StackArgs};
+use realtime::cli::StackArgs;
 use recorder::process::{RecorderOptions, run};
 
 #[derive(Parser)]
@@ -14,9 +14,14 @@ use recorder::process::{RecorderOptions, run};
 struct Args {
     #[command(flatten)]
     stack: StackArgs,
-    /// It runs at normal priority wherever the kernel puts it.
-    #[command(flatten)]
-    _placement: IgnoredLoopArgs,
+    /// Pin the recorder (both its threads) to this core, at normal priority: off the
+    /// cores of SCHED_FIFO loops, which leave a thread at normal priority 5% of the time
+    /// when they run flat out (lockstep).
+    #[arg(long)]
+    cpu: Option<usize>,
+    /// It runs at normal priority (a priority given is ignored).
+    #[arg(long = "priority", hide = true)]
+    _priority: Option<i32>,
     /// The recording (default: run.mcap in --run-dir, else in the current folder).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -66,6 +71,7 @@ fn run_main() -> anyhow::Result<()> {
         view_rate_hz: args.view_rate_hz,
         max_seconds: args.max_seconds,
         run_dir,
+        cpu: args.cpu,
     };
     let stop = AtomicBool::new(false);
     let report = run(&options, &stop, &mut |line| eprintln!("recorder: {line}"))?;

@@ -1,11 +1,12 @@
-//! The recorder process, at normal priority (no pinning, no SCHED_FIFO: it runs where the
-//! OS puts it, below every loop of the stack), on two threads: the [`Taps`] drain the
+//! The recorder process, at normal priority (no SCHED_FIFO: below every loop of the
+//! stack; pinned with `cpu`, else where the OS puts it), on two threads: the [`Taps`] drain the
 //! stack's channels every `poll_ms` into a byte-bounded queue and send the heartbeat once
 //! a second (loop passes: its polls); the [`Recorder`] on the main thread writes what is
 //! queued, flushed every `flush_ms` so a killed recorder loses at most that much, its own
 //! timing (write and flush durations) in `recorder.hlog`, and at the end the summary and
 //! the renamed file. Apart, a writer delayed by the disk or the CPU does not make the taps
-//! fall behind the stack's buffers.
+//! fall behind the stack's buffers. At the stop the writer goes on with what is queued
+//! for at most `WRITE_AFTER_STOP`, then counts the rest as unwritten and finishes.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -42,6 +43,9 @@ pub struct RecorderOptions {
     pub max_seconds: Option<f64>,
     /// Folder for the event log, `recorder.hlog` and the summary.
     pub run_dir: Option<PathBuf>,
+    /// The core both threads are pinned to (normal priority); none: where the kernel puts
+    /// them.
+    pub cpu: Option<usize>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -50,6 +54,8 @@ pub struct RecorderReport {
     pub counts: RecorderCounts,
     pub channels: Vec<ChannelCount>,
     pub flushes: u64,
+    /// Messages still queued [`WRITE_AFTER_STOP`] after the stop: not written.
+    pub unwritten: u64,
     /// The most bytes waiting for the writer at once, of its budget.
     pub largest_queue_bytes: u64,
     pub queue_budget_bytes: u64,
@@ -94,18 +100,23 @@ pub fn run(
     }
     let out = fresh_path(&options.out);
     let mut recorder = Recorder::new(model, Recording::create(&out)?, options.view_rate_hz)?;
+    // Before the taps thread starts: it inherits the affinity.
+    if let Some(cpu) = options.cpu {
+        match realtime::setup::pin_to_cpu(cpu) {
+            Ok(()) => log(&format!("pinned to core {cpu}, at normal priority")),
+            Err(why) => log(&format!("pinning refused: {why}")),
+        }
+    }
     let (sender, receiver) = queue(QUEUE_BUDGET_BYTES);
     let writer_ended = AtomicBool::new(false);
     let (subscribed_tx, subscribed_rx) = std::sync::mpsc::channel::<anyhow::Result<()>>();
     let (written, counts) = std::thread::scope(|scope| {
-        let taps = std::thread::Builder::new()
-            .name("recorder-taps".into())
-            .spawn_scoped(scope, || {
-                let stopped =
-                    || stop.load(Ordering::Relaxed) || writer_ended.load(Ordering::Relaxed);
-                drain(options, sender, &subscribed_tx, &stopped)
-            })
-            .context("starting the recorder's taps thread")?;
+        let taps = realtime::process::spawn_named(scope, "recorder-taps", || {
+            // Moved in: a taps thread that ends before it said anything ends the wait.
+            let subscribed = subscribed_tx;
+            let stopped = || stop.load(Ordering::Relaxed) || writer_ended.load(Ordering::Relaxed);
+            drain(options, sender, &subscribed, &stopped)
+        })?;
         let written = match subscribed_rx.recv() {
             Ok(Ok(())) => {
                 log(&format!(
@@ -114,7 +125,13 @@ pub fn run(
                     recorder.recording_path().display(),
                     options.flush_period.as_millis()
                 ));
-                write(&mut recorder, &receiver, &mut metrics, options.flush_period)
+                write(
+                    &mut recorder,
+                    &receiver,
+                    &mut metrics,
+                    options.flush_period,
+                    stop,
+                )
             }
             Ok(Err(e)) => Err(e),
             Err(_) => Err(anyhow::anyhow!(
@@ -129,7 +146,7 @@ pub fn run(
             .map_err(|_| anyhow::anyhow!("the recorder's taps thread panicked"))?;
         anyhow::Ok((written, counts))
     })?;
-    let flushes = written?;
+    let Written { flushes, unwritten } = written?;
     let (counts, largest_queue_bytes) = counts?;
     let (recording, channels) = recorder.finish()?;
     metrics.write_interval()?;
@@ -144,12 +161,19 @@ pub fn run(
             tap.dropped
         ));
     }
+    if unwritten > 0 {
+        log(&format!(
+            "{unwritten} queued message(s) not written: still waiting {} s after the stop",
+            WRITE_AFTER_STOP.as_secs()
+        ));
+    }
     log(&format!("wrote {}", recording.display()));
     let report = RecorderReport {
         recording,
         counts,
         channels,
         flushes,
+        unwritten,
         largest_queue_bytes,
         queue_budget_bytes: QUEUE_BUDGET_BYTES,
         metrics_ns: metrics.summary(),
@@ -195,7 +219,7 @@ fn drain(
         .map(|s| start + (s.max(0.0) * 1e9) as u64);
     let mut next_second = start;
     loop {
-        taps.poll(keep);
+        let drained = taps.poll(keep);
         let now = monotonic_ns();
         if now >= next_second {
             hb.seq += 1;
@@ -210,7 +234,16 @@ fn drain(
             let _ = heartbeat.send_copy(hb);
             next_second = now + 1_000_000_000;
         }
-        if end.is_some_and(|e| now >= e) || stopped() || node.wait(options.poll_period).is_err() {
+        if end.is_some_and(|e| now >= e) || stopped() {
+            break;
+        }
+        // Messages still coming in: poll again at once (SIGINT/SIGTERM still heard).
+        let wait = if drained {
+            options.poll_period
+        } else {
+            Duration::ZERO
+        };
+        if node.wait(wait).is_err() {
             break;
         }
     }
@@ -218,19 +251,32 @@ fn drain(
     Ok((taps.counts(), queue.largest_fill()))
 }
 
+/// How long the writer goes on after the stop with what is queued (the supervisor's
+/// SIGKILL comes 3 s after its SIGTERM): a writer stalled on the disk then counts the rest
+/// as unwritten and finishes its file.
+const WRITE_AFTER_STOP: Duration = Duration::from_secs(1);
+
+/// What the writer did: its flushes, and the messages left unwritten at the stop.
+struct Written {
+    flushes: u64,
+    unwritten: u64,
+}
+
 /// The writer: every queued message into the recording, a flush every `flush_period`,
 /// its own timing into `metrics` (an interval a second), until the taps have ended and
-/// their queue is empty. The number of flushes.
+/// their queue is empty, or [`WRITE_AFTER_STOP`] after `stop`.
 fn write(
     recorder: &mut Recorder,
     queue: &QueueReceiver,
     metrics: &mut MetricsLog<2>,
     flush_period: Duration,
-) -> anyhow::Result<u64> {
+    stop: &AtomicBool,
+) -> anyhow::Result<Written> {
     let flush_ns = flush_period.as_nanos() as u64;
     let start = monotonic_ns();
     let (mut next_flush, mut next_interval, mut flushes) =
         (start + flush_ns, start + 1_000_000_000, 0u64);
+    let mut stopped_at = None;
     loop {
         let wait = Duration::from_nanos(next_flush.saturating_sub(monotonic_ns()));
         let ended = match queue.recv_timeout(wait) {
@@ -255,7 +301,29 @@ fn write(
             next_interval = now + 1_000_000_000;
         }
         if ended {
-            return Ok(flushes);
+            return Ok(Written {
+                flushes,
+                unwritten: 0,
+            });
+        }
+        if stop.load(Ordering::Relaxed) {
+            let since = *stopped_at.get_or_insert(now);
+            if now - since >= WRITE_AFTER_STOP.as_nanos() as u64 {
+                // The taps end at their next poll; what they queued until then is counted.
+                let mut unwritten = 0;
+                loop {
+                    match queue.recv_timeout(Duration::from_millis(10)) {
+                        Ok(_) => unwritten += 1,
+                        Err(RecvTimeoutError::Timeout) => {}
+                        Err(RecvTimeoutError::Disconnected) => break,
+                    }
+                }
+                recorder.flush()?;
+                return Ok(Written {
+                    flushes: flushes + 1,
+                    unwritten,
+                });
+            }
         }
     }
 }

@@ -57,10 +57,8 @@ impl QueueSender {
         if before + size > self.budget {
             return false;
         }
-        self.fill.bytes.fetch_add(size, Ordering::AcqRel);
-        self.fill
-            .largest
-            .fetch_max(before + size, Ordering::Relaxed);
+        let after = self.fill.bytes.fetch_add(size, Ordering::AcqRel) + size;
+        self.fill.largest.fetch_max(after, Ordering::Relaxed);
         if self.sender.send(message).is_err() {
             self.fill.bytes.fetch_sub(size, Ordering::AcqRel);
             return false;

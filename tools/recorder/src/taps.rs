@@ -5,7 +5,10 @@
 //! shared memory, so they keep up while the writer (views, MCAP, flushes to disk) is
 //! delayed. A tap's buffer is about a second of its channel (`Channel::record_buffer`);
 //! when it is not drained for longer, the oldest messages are overwritten (the publishers
-//! never wait for the recorder) and the sequence gaps are counted as missed. It publishes
+//! never wait for the recorder) and the sequence gaps are counted as missed. The taps take
+//! turns of at most [`TURN`] messages each: a channel that streams in as fast as the taps
+//! drain it (a lockstep stack runs flat out, and the recorder runs at normal priority)
+//! would otherwise keep one poll on it while the channels after it overflow. It publishes
 //! nothing on the stack's channels.
 
 use iceoryx2::port::subscriber::Subscriber;
@@ -37,8 +40,8 @@ pub struct TapCount {
     /// Messages received but not recorded: the writer's queue was full.
     pub dropped: u64,
     pub receive_errors: u64,
-    /// The most messages one poll found waiting: at the subscriber's buffer size
-    /// (`buffer`), the buffer was full and the oldest were overwritten.
+    /// The most messages one poll took (over its turns): at the subscriber's buffer size
+    /// (`buffer`) or more, the buffer was full and the oldest were overwritten.
     pub largest_backlog: u64,
     pub buffer: u64,
     /// The first gap in the sequence numbers: the last number received before it and the
@@ -66,10 +69,18 @@ impl RecorderCounts {
     }
 }
 
+/// The most messages one tap hands over before the next tap's turn.
+pub const TURN: usize = 64;
+/// The most turns of every tap in one poll, before it returns to beat and check for the
+/// stop (a second of the fastest channels in lockstep, many times more than in real time).
+const TURNS_PER_POLL: usize = 64;
+
 struct Tap<T: RawMessage> {
     subscriber: Subscriber<ipc::Service, T, ()>,
     count: TapCount,
     last_seq: Option<u64>,
+    /// Messages taken in the current poll (over its turns).
+    this_poll: u64,
 }
 
 impl<T: RawMessage> Tap<T> {
@@ -83,24 +94,25 @@ impl<T: RawMessage> Tap<T> {
                 ..TapCount::default()
             },
             last_seq: None,
+            this_poll: 0,
         })
     }
 
-    /// Hands every waiting message to `keep` (false: no room, counted as dropped).
-    fn drain(&mut self, keep: &mut dyn FnMut(Received) -> bool) {
-        let mut backlog = 0u64;
-        loop {
+    /// One turn: hands up to [`TURN`] waiting messages to `keep` (false: no room, counted
+    /// as dropped). Whether it took a whole turn (more may be waiting).
+    fn take_turn(&mut self, keep: &mut dyn FnMut(Received) -> bool) -> bool {
+        for _ in 0..TURN {
             let sample = match self.subscriber.receive() {
                 Ok(Some(sample)) => sample,
-                Ok(None) => return,
+                Ok(None) => return false,
                 // A peer's restart tears its segments down under us: over by the next poll.
                 Err(_) => {
                     self.count.receive_errors += 1;
-                    return;
+                    return false;
                 }
             };
-            backlog += 1;
-            self.count.largest_backlog = self.count.largest_backlog.max(backlog);
+            self.this_poll += 1;
+            self.count.largest_backlog = self.count.largest_backlog.max(self.this_poll);
             let message = sample.payload();
             self.count.received += 1;
             let seq = message.seq();
@@ -127,6 +139,23 @@ impl<T: RawMessage> Tap<T> {
                 self.count.dropped += 1;
             }
         }
+        true
+    }
+}
+
+/// A tap, whatever its message type.
+trait AnyTap {
+    fn start_poll(&mut self);
+    fn take_turn(&mut self, keep: &mut dyn FnMut(Received) -> bool) -> bool;
+}
+
+impl<T: RawMessage> AnyTap for Tap<T> {
+    fn start_poll(&mut self) {
+        self.this_poll = 0;
+    }
+
+    fn take_turn(&mut self, keep: &mut dyn FnMut(Received) -> bool) -> bool {
+        Tap::take_turn(self, keep)
     }
 }
 
@@ -162,19 +191,33 @@ impl Taps {
         })
     }
 
-    /// Hands everything published since the last poll to `keep`, channel by channel
+    /// Hands what was published since the last poll to `keep`, the channels taking turns
     /// (`keep` returns false when it has no room: the message is counted as dropped).
-    pub fn poll(&mut self, keep: &mut dyn FnMut(Received) -> bool) {
+    /// Whether every channel was drained; false after [`TURNS_PER_POLL`] turns with
+    /// messages still coming (poll again at once).
+    pub fn poll(&mut self, keep: &mut dyn FnMut(Received) -> bool) -> bool {
         self.polls += 1;
-        self.states.drain(keep);
-        self.commands.drain(keep);
-        self.plans.drain(keep);
-        self.refusals.drain(keep);
-        self.targets.drain(keep);
-        self.obstacles.drain(keep);
-        self.frames.drain(keep);
-        self.embeddings.drain(keep);
-        self.heartbeats.drain(keep);
+        self.for_each_tap(&mut |tap| tap.start_poll());
+        for _ in 0..TURNS_PER_POLL {
+            let mut more = false;
+            self.for_each_tap(&mut |tap| more |= tap.take_turn(keep));
+            if !more {
+                return true;
+            }
+        }
+        false
+    }
+
+    fn for_each_tap(&mut self, f: &mut dyn FnMut(&mut dyn AnyTap)) {
+        f(&mut self.states);
+        f(&mut self.commands);
+        f(&mut self.plans);
+        f(&mut self.refusals);
+        f(&mut self.targets);
+        f(&mut self.obstacles);
+        f(&mut self.frames);
+        f(&mut self.embeddings);
+        f(&mut self.heartbeats);
     }
 
     pub fn counts(&self) -> RecorderCounts {
