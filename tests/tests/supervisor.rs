@@ -82,16 +82,19 @@ fn supervise_reaching(
 /// integration; `rt-controller/tests/controller.rs` holds tracking at the bound to 1%):
 /// hence 1% over it. The defects this guards against made 4.1 and 4.26 rad/s^2 (a blend
 /// into tracking, a blend from the old arm's holding torque), 1.6x the bound.
-fn assert_no_jump_at_a_release(o: &report::outcome::Observation) {
+/// On a failure it prints the run's timeline (`run`'s `timeline.log`, every process's
+/// events merged): which release it was, and what the controller did around it.
+fn assert_no_jump_at_a_release(o: &report::outcome::Observation, run: &Path) {
     let a_max = trajectory_qp::qp::REFERENCE_A_MAX
         .iter()
         .fold(0.0f64, |m, a| m.max(*a));
     let (joint, a) = realtime::largest(&o.release_max_acceleration);
     assert!(
         a < 1.01 * a_max,
-        "jump at a release: {a} rad/s² at joint {} (plans allow {a_max}): {:?}",
+        "jump at a release: {a} rad/s² at joint {} (plans allow {a_max}): {:?}\ntimeline:\n{}",
         joint + 1,
-        o.release_max_acceleration
+        o.release_max_acceleration,
+        std::fs::read_to_string(run.join("timeline.log")).unwrap_or_default()
     );
 }
 
@@ -337,7 +340,7 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
         o.brake_releases, o.release_max_acceleration
     );
     assert!(o.brake_releases >= 2, "{o:?}");
-    assert_no_jump_at_a_release(o);
+    assert_no_jump_at_a_release(o, &run);
     assert_eq!(o.rejected_commands, 0);
     assert_eq!(o.commands_beyond_effort, 0);
     assert_eq!(o.plans_beyond_bounds, 0);
@@ -885,7 +888,7 @@ fn scheduled_faults_are_injected_and_the_run_records_timeline_outcome_and_plots(
     assert_eq!(o.plans_beyond_bounds, 0);
     assert!(o.plans_seen > 20, "{o:?}");
     assert!(o.brake_releases >= 1, "{o:?}");
-    assert_no_jump_at_a_release(o);
+    assert_no_jump_at_a_release(o, &run);
     let md = std::fs::read_to_string(run.join("report.md")).unwrap();
     assert!(md.contains("## Scenario outcome"), "{md}");
     for file in [
