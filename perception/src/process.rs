@@ -18,7 +18,7 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use realtime::Percentiles;
-use realtime::metrics::{log_grown_counts, nonzero_counts};
+use realtime::metrics::{log_grown_count, log_grown_counts, nonzero_counts};
 use realtime::process::{
     LoopHooks, ProcessBuilder, ProcessError, lock_memory_if, loop_flags, spawn_named,
 };
@@ -117,14 +117,12 @@ impl LoopHooks<Infallible> for PerceptionHooks<'_> {
             &mut self.logged,
             say,
         );
-        let missed = link.missed_frames.load(Ordering::Relaxed);
-        if missed > self.logged_missed {
-            say(&format!(
-                "{} frame(s) never reached perception ({missed} in all)",
-                missed - self.logged_missed
-            ));
-            self.logged_missed = missed;
-        }
+        log_grown_count(
+            "frame(s) never reached perception",
+            &link.missed_frames,
+            &mut self.logged_missed,
+            say,
+        );
     }
 }
 

@@ -25,6 +25,7 @@ use iceoryx2::port::update_connections::UpdateConnections as _;
 use iceoryx2::prelude::ipc;
 use mujoco_rs::prelude::*;
 use realtime::clock::{monotonic_ns, sleep_ns};
+use realtime::metrics::log_grown_count;
 use realtime::process::{LoopHooks, ProcessBuilder, ProcessError, loop_flags, spawn_named};
 use realtime::setup::RealtimeGrants;
 use realtime::{MissedDeadlines, Percentiles};
@@ -160,14 +161,12 @@ impl LoopHooks<LogEvent> for PlantHooks<'_, '_> {
     }
 
     fn each_second(&mut self, say: &mut dyn FnMut(&str)) {
-        let missed = self.link.missed.load(Ordering::Relaxed);
-        if missed > self.missed_logged {
-            say(&format!(
-                "{} missed step deadline(s) in the last second ({missed} in all)",
-                missed - self.missed_logged
-            ));
-            self.missed_logged = missed;
-        }
+        log_grown_count(
+            "missed step deadline(s) in the last second",
+            &self.link.missed,
+            &mut self.missed_logged,
+            say,
+        );
     }
 
     // The render thread's last samples and events are drained after this.

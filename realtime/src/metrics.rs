@@ -201,6 +201,21 @@ pub fn log_grown_counts(
     }
 }
 
+/// One count's rate-limited line: if `counter` grew since `logged` (the count last logged,
+/// updated here), "N {what} (M in all)". Off the real-time path, like [`log_grown_counts`].
+pub fn log_grown_count(
+    what: &str,
+    counter: &std::sync::atomic::AtomicU64,
+    logged: &mut u64,
+    log: &mut dyn FnMut(&str),
+) {
+    let now = counter.load(std::sync::atomic::Ordering::Relaxed);
+    if now > *logged {
+        log(&format!("{} {what} ({now} in all)", now - *logged));
+        *logged = now;
+    }
+}
+
 /// The exit report's timing lines: one per metric that has samples, then the missed
 /// deadlines.
 pub fn summary_lines(

@@ -16,6 +16,7 @@
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use realtime::metrics::log_grown_count;
 use realtime::process::{
     LoopHooks, ProcessBuilder, ProcessError, lock_memory_if, loop_flags, spawn_named,
 };
@@ -184,14 +185,12 @@ impl LoopHooks<LoopEvent> for ControllerHooks<'_> {
 
     // Missed deadlines, once a second when there were any, for the run's timeline.
     fn each_second(&mut self, say: &mut dyn FnMut(&str)) {
-        let missed = self.link.missed.load(Ordering::Relaxed);
-        if missed > self.missed_logged {
-            say(&format!(
-                "{} missed deadline(s) in the last second ({missed} in all)",
-                missed - self.missed_logged
-            ));
-            self.missed_logged = missed;
-        }
+        log_grown_count(
+            "missed deadline(s) in the last second",
+            &self.link.missed,
+            &mut self.missed_logged,
+            say,
+        );
     }
 }
 

@@ -16,10 +16,10 @@ use std::time::Duration;
 use realtime::Percentiles;
 use realtime::clock::monotonic_ns;
 use realtime::metrics::{MetricsLog, NO_VALUE};
-use realtime::process::ProcessLog;
+use realtime::process::{HeartbeatPort, ProcessLog};
 use serde::Serialize;
-use shm_schema::messages::{Heartbeat, command_mode};
-use shm_schema::{Channel, StackNames, open_channel};
+use shm_schema::StackNames;
+use shm_schema::messages::command_mode;
 
 use crate::queue::{QUEUE_BUDGET_BYTES, QueueReceiver, QueueSender, queue};
 use crate::recorder::Recorder;
@@ -196,12 +196,17 @@ fn drain(
 ) -> anyhow::Result<(RecorderCounts, u64)> {
     let opened = (|| {
         let node = options.names.node()?;
-        let heartbeat =
-            open_channel::<Heartbeat>(&node, &options.names, Channel::Heartbeat)?.publisher()?;
+        let heartbeat = HeartbeatPort::open(
+            &node,
+            &options.names,
+            "recorder",
+            command_mode::TRACK,
+            1_000_000_000,
+        )?;
         let taps = Taps::open(&node, &options.names)?;
         anyhow::Ok((node, heartbeat, taps))
     })();
-    let (node, heartbeat, mut taps) = match opened {
+    let (node, mut heartbeat, mut taps) = match opened {
         Ok(opened) => {
             let _ = subscribed.send(Ok(()));
             opened
@@ -212,27 +217,23 @@ fn drain(
         }
     };
     let keep = &mut |m| queue.try_push(m);
-    let mut hb = Heartbeat::of_this_process("recorder", command_mode::TRACK);
     let start = monotonic_ns();
     let end = options
         .max_seconds
         .map(|s| start + (s.max(0.0) * 1e9) as u64);
-    let mut next_second = start;
     loop {
         let drained = taps.poll(keep);
         let now = monotonic_ns();
-        if now >= next_second {
-            hb.seq += 1;
-            hb.publish_time_ns = now;
+        if heartbeat.due(now) {
             // cycles: the stack's messages received; overruns: those missed or dropped.
             let counts = taps.counts();
             let (received, lost) = counts.totals();
-            hb.cycles = received;
-            hb.loop_passes = counts.polls;
-            hb.overruns = lost;
-            // A heartbeat lost while a peer restarts is sent again next second.
-            let _ = heartbeat.send_copy(hb);
-            next_second = now + 1_000_000_000;
+            // A beat lost while a peer restarts is counted; the next goes out a second on.
+            let _ = heartbeat.send(now, |hb| {
+                hb.cycles = received;
+                hb.loop_passes = counts.polls;
+                hb.overruns = lost;
+            });
         }
         if end.is_some_and(|e| now >= e) || stopped() {
             break;
