@@ -106,6 +106,8 @@ impl Drop for TestStack {
 pub struct StackProcess {
     pub child: Child,
     names: StackNames,
+    /// The binary's name, for the post-mortem of a failed test.
+    name: String,
 }
 
 impl StackProcess {
@@ -146,6 +148,7 @@ impl StackProcess {
         Self {
             child,
             names: names.clone(),
+            name: name.to_string(),
         }
     }
 
@@ -157,6 +160,30 @@ impl StackProcess {
     pub fn terminate(&self) {
         // SAFETY: kill(2) with a pid we own and a valid signal.
         unsafe { libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM) };
+    }
+
+    /// What the process's stdout and stderr hold now, without waiting: a child it started
+    /// may still hold the pipes open after it ended.
+    fn available_output(&mut self) -> String {
+        use std::os::fd::AsRawFd as _;
+        let mut out = Vec::new();
+        let mut read = |pipe: &mut dyn std::io::Read, fd: i32| {
+            // SAFETY: fcntl(2) on a pipe this struct owns.
+            unsafe { libc::fcntl(fd, libc::F_SETFL, libc::O_NONBLOCK) };
+            let mut buf = [0u8; 4096];
+            while let Ok(n @ 1..) = pipe.read(&mut buf) {
+                out.extend_from_slice(&buf[..n]);
+            }
+        };
+        if let Some(stdout) = self.child.stdout.as_mut() {
+            let fd = stdout.as_raw_fd();
+            read(stdout, fd);
+        }
+        if let Some(stderr) = self.child.stderr.as_mut() {
+            let fd = stderr.as_raw_fd();
+            read(stderr, fd);
+        }
+        String::from_utf8_lossy(&out).into_owned()
     }
 
     /// Waits for a clean exit; returns stdout followed by stderr.
@@ -177,8 +204,24 @@ impl StackProcess {
 
 impl Drop for StackProcess {
     fn drop(&mut self) {
+        // A failed test says how each of its processes had ended, or that it still ran,
+        // and what it wrote (it may have said why it stopped, or where it hung).
+        let ended = std::thread::panicking().then(|| self.child.try_wait());
         let _ = self.child.kill();
         let _ = self.child.wait();
+        if let Some(ended) = ended {
+            let ended = match ended {
+                Ok(Some(status)) => format!("had ended ({status})"),
+                Ok(None) => "still ran: killed".to_string(),
+                Err(e) => format!("unknown ({e})"),
+            };
+            let output = self.available_output();
+            eprintln!(
+                "{} (pid {}) {ended}; its output:\n{output}",
+                self.name,
+                self.child.id()
+            );
+        }
         // A failing test leaves no shared memory behind. A passing one may go on using
         // the stack (its own ports, a restarted process): removing the files now would
         // break the services under it.
@@ -208,7 +251,8 @@ pub fn start_supervisor(
     StackProcess::start_raw_with_env("vocam", names, &args, env)
 }
 
-/// A temporary folder removed when dropped.
+/// A temporary folder removed when dropped, unless the test failed or
+/// `VOCAM_KEEP_TEST_DIRS` is set (to read a passing run's logs beside a failing one's).
 pub struct TempDir(pub PathBuf);
 
 impl TempDir {
@@ -226,7 +270,7 @@ impl TempDir {
 impl Drop for TempDir {
     fn drop(&mut self) {
         // A failed test keeps its files (run folders, logs) for the post-mortem.
-        if std::thread::panicking() {
+        if std::thread::panicking() || std::env::var_os("VOCAM_KEEP_TEST_DIRS").is_some() {
             eprintln!("kept for inspection: {}", self.0.display());
         } else {
             let _ = std::fs::remove_dir_all(&self.0);

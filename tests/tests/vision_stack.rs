@@ -11,8 +11,11 @@
 //!
 //! In lockstep the planner waits at each planning state for the embedding of the newest
 //! frame (`PlanningLoop::with_camera_period`), so until the kill a run sees the same
-//! embeddings whatever the processes' speeds; after it, what is checked holds for any
-//! length of the outage.
+//! embeddings whatever the processes' speeds. The outage's length in simulated time is
+//! not fixed: the lockstep runs on while perception restarts, for as long as its start
+//! takes on the wall clock. The hold holds for any length; the final error does not (it is
+//! the same for the same length, and over 3 cm for some lengths: see `REACH_BOUND_M`, and
+//! the ignored `reach_error_over_outage_lengths`, which measures it over a range of them).
 
 use std::time::{Duration, Instant};
 
@@ -24,8 +27,12 @@ use vocam_tests::{
 };
 
 /// Bound on the reaching error from images (m): issue 30's target. The committed pair
-/// (the camera in front of the table, 2026-12-24) ended 1.79-2.18 cm off in 8 runs; the
-/// outage's length, which depends on how fast perception restarts, makes the spread. The
+/// (the camera in front of the table, 2026-12-24) ended 1.5-3.6 cm off as the outage's
+/// length varied (the arm never comes to rest from images: it wanders 1-4 cm around the
+/// cube at up to 0.07 rad/s, and how depends on where it resumed); over 3 cm for 4 of 46
+/// lengths from 0.85 to 3.1 s after the first refusal, all between 0.9 and 1.45 s, where
+/// this test's restarts land (it failed 3 times in 100 soak runs). Not reached for every
+/// outage: a defect of the vision models' accuracy, not of this test (BENCHMARKS.md). The
 /// pair before it, with the corner camera, ended 4.5 cm off.
 const REACH_BOUND_M: f64 = 0.03;
 const GOAL: [f64; 3] = [0.6, -0.25, 0.45];
@@ -33,7 +40,7 @@ const GOAL: [f64; 3] = [0.6, -0.25, 0.45];
 const KILL_AT_S: f64 = 0.25;
 /// ... and the arm must stand still this long after the first stale refusal (the last
 /// plan's 0.25 s run out, and the controller's stop done), until perception restarts at
-/// `RESTART_AFTER_S`.
+/// `RESTART_AFTER_S` (simulated, from the first stale refusal).
 const STILL_AFTER_S: f64 = 0.8;
 const RESTART_AFTER_S: f64 = 1.0;
 const RUN_S: f64 = 30.0;
@@ -55,6 +62,69 @@ fn start_perception(names: &StackNames, dir: &TempDir, instance: &str) -> StackP
 
 #[test]
 fn the_arm_reaches_the_cube_from_images_and_holds_while_perception_is_down() {
+    let reach = reach_with_an_outage(RESTART_AFTER_S);
+    assert!(
+        reach.final_error_m < REACH_BOUND_M,
+        "final error {:.4} m from images (start {:.3} m), bound {REACH_BOUND_M} m\n{}",
+        reach.final_error_m,
+        reach.start_distance_m,
+        reach.planner_log
+    );
+}
+
+/// The final error over outages of 0.85-3.1 s (restarts after the first stale refusal, in
+/// steps of 50 ms), each with the hold checked as in the test above; prints a table of the
+/// errors and the states tracking resumed at, then checks the bound on each. About 8 min.
+#[test]
+#[ignore = "8 min; known to fail: 4 of 46 outage lengths ended 3.06-3.59 cm off (BENCHMARKS.md)"]
+fn reach_error_over_outage_lengths() {
+    let rows: Vec<(f64, Reach)> = (0..46)
+        .map(|k| {
+            let restart_after_s = 0.85 + 0.05 * k as f64;
+            (restart_after_s, reach_with_an_outage(restart_after_s))
+        })
+        .collect();
+    eprintln!(
+        "| restart after (s) | tracking again from state | final error (cm) |\n|---:|---:|---:|"
+    );
+    for (restart_after_s, r) in &rows {
+        eprintln!(
+            "| {restart_after_s:.2} | {} | {:.2} |",
+            r.resumed_at_state,
+            r.final_error_m * 100.0
+        );
+    }
+    let over: Vec<String> = rows
+        .iter()
+        .filter(|(_, r)| r.final_error_m >= REACH_BOUND_M)
+        .map(|(restart_after_s, r)| format!("{restart_after_s:.2} s: {:.4} m", r.final_error_m))
+        .collect();
+    assert!(
+        over.is_empty(),
+        "{} of {} outage lengths ended beyond {REACH_BOUND_M} m: {over:?}",
+        over.len(),
+        rows.len()
+    );
+}
+
+/// What one run with an outage achieved.
+struct Reach {
+    final_error_m: f64,
+    start_distance_m: f64,
+    /// The robot state (its `seq`: one per 1 ms plant step) the first torque command
+    /// tracking a plan after the restart answered.
+    resumed_at_state: u64,
+    planner_log: String,
+}
+
+/// One lockstep run: perception killed mid-reach, restarted `restart_after_s` of simulated
+/// time after the planner's first stale refusal; checks the hold and the planner's summary,
+/// and returns where the arm ended.
+fn reach_with_an_outage(restart_after_s: f64) -> Reach {
+    assert!(
+        restart_after_s > STILL_AFTER_S,
+        "no hold to check before the restart"
+    );
     let model = Model::from_urdf_file(asset("iiwa14.urdf")).unwrap();
     let names = stack_names("vision");
     let dir = TempDir::new("vision-stack");
@@ -131,6 +201,7 @@ fn the_arm_reaches_the_cube_from_images_and_holds_while_perception_is_down() {
     // From the first stale refusal: the states and commands of the hold.
     let mut first_stale_s = None::<f64>;
     let (mut hold_states, mut hold_modes) = (Vec::new(), Vec::new());
+    let mut resumed_at_state = None::<u64>;
     while !plant.exited() {
         assert!(Instant::now() < give_up, "the lockstep run did not finish");
         while let Some(s) = states.receive().unwrap() {
@@ -149,7 +220,7 @@ fn the_arm_reaches_the_cube_from_images_and_holds_while_perception_is_down() {
             if let Some(t0) = first_stale_s
                 && restarted.is_none()
             {
-                if t < t0 + RESTART_AFTER_S {
+                if t < t0 + restart_after_s {
                     hold_states.push(s);
                 } else {
                     restarted = Some(start_perception(&names, &dir, "perception.restart1"));
@@ -165,6 +236,9 @@ fn the_arm_reaches_the_cube_from_images_and_holds_while_perception_is_down() {
         while let Some(c) = commands.receive().unwrap() {
             if first_stale_s.is_some() && restarted.is_none() {
                 hold_modes.push(c.mode);
+            }
+            if restarted.is_some() && resumed_at_state.is_none() && c.mode == command_mode::TRACK {
+                resumed_at_state = Some(c.state_seq);
             }
         }
         std::thread::sleep(Duration::from_micros(200));
@@ -204,14 +278,11 @@ fn the_arm_reaches_the_cube_from_images_and_holds_while_perception_is_down() {
     );
     // Restarted, perception's embeddings took the arm on to the cube.
     let last = last.unwrap();
-    let live = distance(flange(&model, &last.q), GOAL);
+    let final_error_m = distance(flange(&model, &last.q), GOAL);
+    let resumed_at_state = resumed_at_state.expect("tracking after the restart");
     eprintln!(
-        "vision reach {GOAL:?}: start {start_distance:.3} m, final {live:.4} m (bound {REACH_BOUND_M} m); killed at {:.2} s, stale from {t0:.2} s",
+        "vision reach {GOAL:?}: start {start_distance:.3} m, final {final_error_m:.4} m (bound {REACH_BOUND_M} m); killed at {:.2} s, stale from {t0:.2} s, restarted {restart_after_s:.2} s later, tracking again from state {resumed_at_state}",
         killed_at.unwrap()
-    );
-    assert!(
-        live < REACH_BOUND_M,
-        "final error {live:.4} m from images (start {start_distance:.3} m), bound {REACH_BOUND_M} m\n{planner_log}"
     );
     let summary: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(planner_dir.join("planner-summary.json")).unwrap(),
@@ -224,4 +295,10 @@ fn the_arm_reaches_the_cube_from_images_and_holds_while_perception_is_down() {
         summary["embedding_waits_timed_out"].as_u64().unwrap() <= 1,
         "{summary}"
     );
+    Reach {
+        final_error_m,
+        start_distance_m: start_distance,
+        resumed_at_state,
+        planner_log,
+    }
 }
