@@ -165,23 +165,20 @@ impl StackProcess {
     /// What the process's stdout and stderr hold now, without waiting: a child it started
     /// may still hold the pipes open after it ended.
     fn available_output(&mut self) -> String {
-        use std::os::fd::AsRawFd as _;
-        let mut out = Vec::new();
-        let mut read = |pipe: &mut dyn std::io::Read, fd: i32| {
-            // SAFETY: fcntl(2) on a pipe this struct owns.
-            unsafe { libc::fcntl(fd, libc::F_SETFL, libc::O_NONBLOCK) };
+        fn drain(pipe: &mut (impl std::io::Read + std::os::fd::AsRawFd), out: &mut Vec<u8>) {
+            // SAFETY: fcntl(2) on a pipe the caller owns.
+            unsafe { libc::fcntl(pipe.as_raw_fd(), libc::F_SETFL, libc::O_NONBLOCK) };
             let mut buf = [0u8; 4096];
             while let Ok(n @ 1..) = pipe.read(&mut buf) {
                 out.extend_from_slice(&buf[..n]);
             }
-        };
+        }
+        let mut out = Vec::new();
         if let Some(stdout) = self.child.stdout.as_mut() {
-            let fd = stdout.as_raw_fd();
-            read(stdout, fd);
+            drain(stdout, &mut out);
         }
         if let Some(stderr) = self.child.stderr.as_mut() {
-            let fd = stderr.as_raw_fd();
-            read(stderr, fd);
+            drain(stderr, &mut out);
         }
         String::from_utf8_lossy(&out).into_owned()
     }
