@@ -178,14 +178,15 @@ fn safety_line(s: &SafetyCounters) -> String {
     let (joint, a) = realtime::largest(&s.max_acceleration);
     let (release_joint, release_a) = realtime::largest(&s.release_max_acceleration);
     format!(
-        "safety: contact steps {}; {} steps at a joint limit, {} above a velocity limit; largest joint acceleration {a:.1} rad/s^2 (joint {}); {} brake releases, largest acceleration in the {} s after one {release_a:.2} rad/s^2 (joint {})",
+        "safety: contact steps {}; {} steps at a joint limit, {} above a velocity limit; largest joint acceleration {a:.1} rad/s^2 (joint {}); {} brake releases, largest acceleration in the {} s after one {release_a:.2} rad/s^2 (joint {}), {} steps there without a fresh command",
         contacts.join(", "),
         s.joint_limit_steps,
         s.velocity_limit_steps,
         joint + 1,
         s.brake_releases,
         RELEASE_WATCH_NS as f64 * 1e-9,
-        release_joint + 1
+        release_joint + 1,
+        s.release_steps_without_command
     )
 }
 
@@ -218,6 +219,7 @@ fn report_json(r: &RunReport) -> serde_json::Value {
             "max_acceleration": r.safety.max_acceleration,
             "brake_releases": r.safety.brake_releases,
             "release_max_acceleration": r.safety.release_max_acceleration,
+            "release_steps_without_command": r.safety.release_steps_without_command,
         },
         "dropped_events": r.dropped_events,
         "dropped_samples": r.dropped_samples,

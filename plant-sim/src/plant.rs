@@ -422,6 +422,10 @@ impl<'m> Plant<'m> {
             }
         }
 
+        if !fresh && self.release_watch_steps > 0 {
+            self.state.safety.release_steps_without_command += 1;
+        }
+
         let t = self.sim_time();
         self.apply_scenario(t, step, on_event);
         // step1 evaluates the current state (mass matrix, bias forces) for the brakes; the

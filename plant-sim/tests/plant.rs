@@ -799,3 +799,43 @@ fn a_jump_when_the_brakes_let_go_is_counted_in_the_release_window_and_nothing_la
     assert_eq!(s.brake_releases, 2);
     assert!(s.release_max_acceleration[0] > 50.0, "{s:?}");
 }
+
+#[test]
+fn steps_without_a_fresh_command_in_a_release_window_are_counted_and_none_outside_it() {
+    let w = world();
+    let q0 = plant_sim::scenario::DEFAULT_INITIAL_Q;
+    let window = shm_schema::messages::RELEASE_WATCH_NS / 1_000_000; // steps at 1 kHz
+    let mut arm = plant(&w, Scenario::hold(&w.scene));
+    // Every step fresh after the release: nothing counted.
+    let next = command_towards(&w, &mut arm, &q0, 100.0, 20, 1);
+    assert_eq!(arm.state().safety.brake_releases, 1);
+    assert_eq!(arm.state().safety.release_steps_without_command, 0);
+    // A controller 3 cycles late inside the window (fewer than the brakes wait for): the
+    // plant applies the last command again 3 times, and counts each.
+    let late = 3;
+    assert!(late < arm.brake_steps());
+    for _ in 0..late {
+        arm.step(None, &mut |_| {});
+    }
+    let next = command_towards(&w, &mut arm, &q0, 100.0, window, next);
+    let s = arm.state().safety;
+    assert_eq!(s.brake_releases, 1, "{s:?}");
+    assert_eq!(s.release_steps_without_command, late, "{s:?}");
+    // The same lateness once the window has passed is not the release's.
+    for _ in 0..late {
+        arm.step(None, &mut |_| {});
+    }
+    command_towards(&w, &mut arm, &q0, 100.0, 10, next);
+    assert_eq!(arm.state().safety.release_steps_without_command, late);
+    // Commands that stop inside the window: counted until the brakes engage, which ends it.
+    let mut braked = plant(&w, Scenario::hold(&w.scene));
+    command_towards(&w, &mut braked, &q0, 100.0, 20, 1);
+    for _ in 0..braked.brake_steps() + 20 {
+        braked.step(None, &mut |_| {});
+    }
+    assert_ne!(braked.state().status & status::BRAKES_ENGAGED, 0);
+    assert_eq!(
+        braked.state().safety.release_steps_without_command,
+        braked.brake_steps() - 1
+    );
+}

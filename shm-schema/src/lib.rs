@@ -27,7 +27,7 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use iceoryx2::service::service_name::ServiceNameError;
 
 /// Version of the message layouts in [`messages`]; bump it with every layout change.
-pub const SCHEMA_VERSION: &str = "5";
+pub const SCHEMA_VERSION: &str = "6";
 /// Service attribute holding [`SCHEMA_VERSION`].
 pub const SCHEMA_VERSION_KEY: &str = "vocam.schema_version";
 
@@ -320,14 +320,36 @@ impl StackNames {
     /// tests, or a supervisor's final cleanup): iceoryx2 leaves one management file per
     /// prefix, and the files of processes killed with SIGKILL.
     pub fn remove_shared_memory_files(&self) -> usize {
-        let Ok(entries) = std::fs::read_dir("/dev/shm") else {
-            return 0;
-        };
-        entries
-            .flatten()
-            .filter(|e| e.file_name().to_string_lossy().starts_with(&self.prefix))
+        self.shared_memory_files()
             .filter(|e| std::fs::remove_file(e.path()).is_ok())
             .count()
+    }
+
+    /// Removes the shared-memory objects of this stack whose creation never finished and
+    /// returns how many went: empty and still in the owner-write-only mode iceoryx2 creates
+    /// them in (`shm_open`, then `ftruncate` and the final mode), as a process killed
+    /// between the two leaves them. Opened by root (whom the mode does not stop), such an
+    /// object makes iceoryx2 0.10 wait for its size without end, as the clean-up of the
+    /// dead node that created it does. Only for when no process of the stack runs: a live
+    /// one's object is in this state for the moment between the two calls.
+    pub fn remove_half_created_shared_memory(&self) -> usize {
+        use std::os::unix::fs::PermissionsExt as _;
+        self.shared_memory_files()
+            .filter(|e| {
+                e.metadata()
+                    .is_ok_and(|m| m.len() == 0 && m.permissions().mode() & 0o777 == 0o200)
+            })
+            .filter(|e| std::fs::remove_file(e.path()).is_ok())
+            .count()
+    }
+
+    /// This stack's entries in `/dev/shm` (none if it cannot be read).
+    fn shared_memory_files(&self) -> impl Iterator<Item = std::fs::DirEntry> + '_ {
+        std::fs::read_dir("/dev/shm")
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with(&self.prefix))
     }
 
     /// A node of this stack (one per process).

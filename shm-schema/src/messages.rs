@@ -66,6 +66,10 @@ pub struct SafetyCounters {
     /// a release, while the commands drive the arm (the window ends if the brakes engage
     /// again): a jump when the brakes let go, measured at every step, not sampled.
     pub release_max_acceleration: [f64; JOINTS],
+    /// Steps in those windows the plant took without a fresh command (it applied the last
+    /// one again): the controller was late while the arm left the brakes, so a jump there
+    /// comes with its missed deadlines.
+    pub release_steps_without_command: u64,
 }
 
 impl SafetyCounters {
@@ -77,7 +81,7 @@ impl SafetyCounters {
 /// Measured state of the arm, published by the plant after every physics step.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("vocam.RobotState/v3")]
+#[type_name("vocam.RobotState/v4")]
 pub struct RobotState {
     pub seq: u64,
     pub sim_time_ns: u64,

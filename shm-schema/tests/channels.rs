@@ -198,3 +198,31 @@ fn bad_prefixes_are_refused_with_the_value() {
     let err = names.config().unwrap_err();
     assert!(err.to_string().contains("bad/prefix"), "{err}");
 }
+
+#[test]
+fn only_empty_objects_in_the_creation_mode_count_as_half_created() {
+    use std::os::unix::fs::PermissionsExt as _;
+    let names = stack("half");
+    let _cleanup = cleanup(&names);
+    let file = |name: &str, bytes: &[u8], mode: u32| {
+        let path = std::path::Path::new("/dev/shm").join(format!("{}{name}", names.prefix));
+        std::fs::write(&path, bytes).unwrap();
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(mode)).unwrap();
+        path
+    };
+    // What a kill between `shm_open` and `ftruncate` leaves, and three that are not that:
+    // created and sized (final mode), empty in the final mode, sized in the creation mode.
+    let half = file("a.connection", b"", 0o200);
+    let whole = file("b.connection", b"data", 0o600);
+    let empty = file("c.connection", b"", 0o600);
+    let sized = file("d.connection", b"data", 0o200);
+    let other_stack = std::path::Path::new("/dev/shm").join(format!("x{}e", names.prefix));
+    std::fs::write(&other_stack, b"").unwrap();
+    std::fs::set_permissions(&other_stack, std::fs::Permissions::from_mode(0o200)).unwrap();
+    assert_eq!(names.remove_half_created_shared_memory(), 1);
+    assert!(!half.exists());
+    for kept in [&whole, &empty, &sized, &other_stack] {
+        assert!(kept.exists(), "{}", kept.display());
+    }
+    std::fs::remove_file(&other_stack).unwrap();
+}

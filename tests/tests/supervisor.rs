@@ -91,9 +91,10 @@ fn assert_no_jump_at_a_release(o: &report::outcome::Observation, run: &Path) {
     let (joint, a) = realtime::largest(&o.release_max_acceleration);
     assert!(
         a < 1.01 * a_max,
-        "jump at a release: {a} rad/s² at joint {} (plans allow {a_max}): {:?}\ntimeline:\n{}",
+        "jump at a release: {a} rad/s² at joint {} (plans allow {a_max}): {:?}; {} steps in the release windows without a fresh command\ntimeline:\n{}",
         joint + 1,
         o.release_max_acceleration,
+        o.release_steps_without_command,
         std::fs::read_to_string(run.join("timeline.log")).unwrap_or_default()
     );
 }
@@ -336,8 +337,8 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
     // afresh on a restarted plant), and no limit was broken.
     let o = report.observation.as_ref().expect("outcome.json");
     eprintln!(
-        "{} brake releases, largest acceleration after one {:?} rad/s²",
-        o.brake_releases, o.release_max_acceleration
+        "{} brake releases, largest acceleration after one {:?} rad/s², {} steps there without a fresh command",
+        o.brake_releases, o.release_max_acceleration, o.release_steps_without_command
     );
     assert!(o.brake_releases >= 2, "{o:?}");
     assert_no_jump_at_a_release(o, &run);
@@ -729,6 +730,29 @@ fn after_a_crashed_run_the_next_starts_cleanly() {
     crashed.child.wait().unwrap();
     all_gone(&pids, "after SIGKILL");
     assert!(shm_files() > 1, "the crash left nothing to clean");
+    // And one shared-memory object as a kill between its creation's `shm_open` and its
+    // `ftruncate` leaves it: empty, owner-write only. Opened by root, iceoryx2 0.10 waits
+    // on it for its size without end, and so would the dead node's clean-up.
+    let connection = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| {
+            let name = p.file_name().unwrap().to_string_lossy();
+            name.starts_with(&names.prefix) && name.ends_with(".connection")
+        })
+        .expect("a connection of the crashed run");
+    std::fs::File::options()
+        .write(true)
+        .open(&connection)
+        .unwrap()
+        .set_len(0)
+        .unwrap();
+    std::fs::set_permissions(
+        &connection,
+        std::os::unix::fs::PermissionsExt::from_mode(0o200),
+    )
+    .unwrap();
     // The next run on the same stack removes the dead nodes and starts cleanly.
     let third = dir.path("run3");
     let mut next = start(&third);
@@ -746,6 +770,11 @@ fn after_a_crashed_run_the_next_starts_cleanly() {
         .and_then(|n| n.parse().ok())
         .unwrap();
     assert!(cleaned >= 3, "{events}");
+    assert!(
+        events.contains("removed 1 shared-memory object(s) a kill left half-created"),
+        "{events}"
+    );
+    assert!(!connection.exists());
     next.terminate();
     next.finish();
     assert_eq!(shm_files(), 0, "files left after the orderly stop");

@@ -55,6 +55,9 @@ pub struct Observation {
     pub release_max_acceleration: Vec<f64>,
     /// How long after a release the plant watches (s; `shm_schema`'s `RELEASE_WATCH_NS`).
     pub release_watch_s: f64,
+    /// Steps in those windows the plant took without a fresh command (the controller late
+    /// while the arm left the brakes), over all instances.
+    pub release_steps_without_command: u64,
     /// What the arm must never do, as the plant counted it at every step (summed over
     /// plant instances): steps with an arm geom in contact, by what it touched.
     pub contact_steps: BTreeMap<String, u64>,
@@ -162,7 +165,7 @@ impl Observation {
         let (release_joint, release_a) = realtime::largest(&self.release_max_acceleration);
         let (any_joint, any_a) = realtime::largest(&self.plant_max_acceleration);
         format!(
-            "Limits: {} commands refused by the plant ({} plant instance(s)); {} of {} commands seen beyond the effort limits; {} of {} plans seen beyond the acceleration bounds. Brake releases: {}; largest joint acceleration over one plant step within {} s after one {:.2} rad/s² (joint {}; at any time {:.2}, joint {}).\n",
+            "Limits: {} commands refused by the plant ({} plant instance(s)); {} of {} commands seen beyond the effort limits; {} of {} plans seen beyond the acceleration bounds. Brake releases: {}; largest joint acceleration over one plant step within {} s after one {:.2} rad/s² (joint {}; at any time {:.2}, joint {}), {} of those steps without a fresh command.\n",
             self.rejected_commands,
             self.plant_instances,
             self.commands_beyond_effort,
@@ -175,6 +178,7 @@ impl Observation {
             release_joint + 1,
             any_a,
             any_joint + 1,
+            self.release_steps_without_command,
         )
     }
 }

@@ -308,6 +308,7 @@ impl Observer {
         o.brake_releases = safety.brake_releases;
         o.release_max_acceleration = safety.release_max_acceleration.to_vec();
         o.release_watch_s = shm_schema::messages::RELEASE_WATCH_NS as f64 * 1e-9;
+        o.release_steps_without_command = safety.release_steps_without_command;
         o.saturated_commands =
             self.saturated_before + self.last_command.map_or(0, |c| c.saturated_commands);
         realtime::report::write_json(&self.outcome_path, &self.observation)
@@ -346,6 +347,8 @@ fn add(a: &SafetyCounters, b: &SafetyCounters) -> SafetyCounters {
         release_max_acceleration: std::array::from_fn(|j| {
             a.release_max_acceleration[j].max(b.release_max_acceleration[j])
         }),
+        release_steps_without_command: a.release_steps_without_command
+            + b.release_steps_without_command,
     }
 }
 

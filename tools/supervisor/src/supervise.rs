@@ -770,27 +770,82 @@ fn parent_pid(pid: i32) -> Option<i32> {
     fields.next()?.parse().ok()
 }
 
+/// What a start removed of earlier runs of a stack ([`clean_dead_nodes`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct EarlierRunsCleaned {
+    /// Dead iceoryx2 nodes (processes killed in an earlier run) whose resources went.
+    pub dead_nodes: u64,
+    /// Shared-memory objects whose creation a kill interrupted
+    /// ([`StackNames::remove_half_created_shared_memory`]).
+    pub half_created: usize,
+}
+
+/// How long the clean-up of earlier runs may take before the start fails: it takes
+/// milliseconds, and a start that waits on it without end says nothing.
+pub const CLEAN_UP_TIMEOUT: Duration = Duration::from_secs(20);
+
 /// Removes what dead iceoryx2 nodes of this stack (processes killed in an earlier run)
-/// left behind, before any node of this run exists; returns how many were cleaned.
-pub fn clean_dead_nodes(names: &StackNames) -> anyhow::Result<u64> {
+/// left behind, before any node of this run exists. First, when no node of the stack is
+/// alive, the shared-memory objects a kill left half-created (iceoryx2 would wait on one
+/// without end); then each dead node's resources. Fails, naming the stack, if that does
+/// not end within [`CLEAN_UP_TIMEOUT`] or iceoryx2 panics in it, instead of hanging.
+pub fn clean_dead_nodes(names: &StackNames) -> anyhow::Result<EarlierRunsCleaned> {
+    let stack = names.clone();
+    let (done, result) = std::sync::mpsc::channel();
+    std::thread::Builder::new()
+        .name("clean-up".into())
+        .spawn(move || {
+            let _ = done.send(clean_dead_nodes_now(&stack));
+        })
+        .context("starting the clean-up of earlier runs")?;
+    match result.recv_timeout(CLEAN_UP_TIMEOUT) {
+        Ok(cleaned) => cleaned,
+        Err(std::sync::mpsc::RecvTimeoutError::Timeout) => bail!(
+            "stack '{}{}': removing what dead iceoryx2 nodes of earlier runs left did not end within {} s; once no process of the stack runs, remove /dev/shm/{}* and start again",
+            names.prefix,
+            names.root,
+            CLEAN_UP_TIMEOUT.as_secs(),
+            names.prefix
+        ),
+        Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => bail!(
+            "stack '{}{}': iceoryx2 panicked removing what dead nodes of earlier runs left (its message is above); once no process of the stack runs, remove /dev/shm/{}* and start again",
+            names.prefix,
+            names.root,
+            names.prefix
+        ),
+    }
+}
+
+fn clean_dead_nodes_now(names: &StackNames) -> anyhow::Result<EarlierRunsCleaned> {
     use iceoryx2::node::{Node, NodeState};
     use iceoryx2::prelude::CallbackProgression;
     let config = names.config()?;
     let mut dead = Vec::new();
+    let mut alive = 0;
     Node::<iceoryx2::service::ipc::Service>::list(&config, |state| {
-        if let NodeState::Dead(view) = state {
-            dead.push(view);
+        match state {
+            NodeState::Dead(view) => dead.push(view),
+            NodeState::Alive(_) => alive += 1,
+            _ => {}
         }
         CallbackProgression::Continue
     })
     .context("listing the stack's iceoryx2 nodes")?;
-    let mut cleaned = 0;
+    let half_created = if alive == 0 {
+        names.remove_half_created_shared_memory()
+    } else {
+        0
+    };
+    let mut dead_nodes = 0;
     for view in dead {
         if view.try_remove_stale_resources().is_ok() {
-            cleaned += 1;
+            dead_nodes += 1;
         }
     }
-    Ok(cleaned)
+    Ok(EarlierRunsCleaned {
+        dead_nodes,
+        half_created,
+    })
 }
 
 /// Starts instance `instance` (0 first, then one per restart) of `p`; each instance has its
@@ -893,11 +948,17 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
         .with_context(|| format!("writing {}", info_path.display()))?;
     let domains = spec.domain_names();
     for d in &domains {
-        let cleaned = clean_dead_nodes(d)?;
+        let cleaned = clean_dead_nodes(d).inspect_err(|e| events.say(&format!("{e:#}")))?;
         events.say(&format!(
-            "stack '{}{}': removed the resources of {cleaned} dead node(s) of earlier runs",
-            d.prefix, d.root
+            "stack '{}{}': removed the resources of {} dead node(s) of earlier runs",
+            d.prefix, d.root, cleaned.dead_nodes
         ));
+        if cleaned.half_created > 0 {
+            events.say(&format!(
+                "stack '{}{}': removed {} shared-memory object(s) a kill left half-created",
+                d.prefix, d.root, cleaned.half_created
+            ));
+        }
     }
     // The stack's own domain: the observer's, and where the stop signals are waited for.
     let node = names.node()?;
