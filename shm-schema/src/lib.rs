@@ -326,21 +326,35 @@ impl StackNames {
     }
 
     /// Removes the shared-memory objects of this stack whose creation never finished and
-    /// returns how many went: empty and still in the owner-write-only mode iceoryx2 creates
-    /// them in (`shm_open`, then `ftruncate` and the final mode), as a process killed
-    /// between the two leaves them. Opened by root (whom the mode does not stop), such an
-    /// object makes iceoryx2 0.10 wait for its size without end, as the clean-up of the
-    /// dead node that created it does. Only for when no process of the stack runs: a live
-    /// one's object is in this state for the moment between the two calls.
+    /// returns how many went: the empty ones. iceoryx2 creates an object in two steps
+    /// (`shm_open`, then `ftruncate` to its size), and no finished object is empty (an
+    /// empty one cannot be mapped); a process killed between the two leaves one. Opened by
+    /// root (whom the creation's owner-write-only mode does not stop), such an object makes
+    /// iceoryx2 0.10 wait for its size without end, as the clean-up of the dead node that
+    /// created it does. Only for when no process of the stack runs: a live one's object is
+    /// empty for the moment between the two calls.
     pub fn remove_half_created_shared_memory(&self) -> usize {
-        use std::os::unix::fs::PermissionsExt as _;
         self.shared_memory_files()
-            .filter(|e| {
-                e.metadata()
-                    .is_ok_and(|m| m.len() == 0 && m.permissions().mode() & 0o777 == 0o200)
-            })
+            .filter(|e| e.metadata().is_ok_and(|m| m.len() == 0))
             .filter(|e| std::fs::remove_file(e.path()).is_ok())
             .count()
+    }
+
+    /// What this stack has in `/dev/shm`: each entry's name, size and mode (octal), one per
+    /// line, for an error that needs to say what a clean-up faced.
+    pub fn describe_shared_memory(&self) -> String {
+        use std::os::unix::fs::PermissionsExt as _;
+        self.shared_memory_files()
+            .map(|e| match e.metadata() {
+                Ok(m) => format!(
+                    "{} {} bytes {:o}\n",
+                    e.file_name().to_string_lossy(),
+                    m.len(),
+                    m.permissions().mode() & 0o7777
+                ),
+                Err(err) => format!("{} ({err})\n", e.file_name().to_string_lossy()),
+            })
+            .collect()
     }
 
     /// This stack's entries in `/dev/shm` (none if it cannot be read).

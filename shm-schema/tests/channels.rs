@@ -200,7 +200,7 @@ fn bad_prefixes_are_refused_with_the_value() {
 }
 
 #[test]
-fn only_empty_objects_in_the_creation_mode_count_as_half_created() {
+fn only_empty_objects_count_as_half_created_and_the_listing_says_size_and_mode() {
     use std::os::unix::fs::PermissionsExt as _;
     let names = stack("half");
     let _cleanup = cleanup(&names);
@@ -210,18 +210,23 @@ fn only_empty_objects_in_the_creation_mode_count_as_half_created() {
         std::fs::set_permissions(&path, std::fs::Permissions::from_mode(mode)).unwrap();
         path
     };
-    // What a kill between `shm_open` and `ftruncate` leaves, and three that are not that:
-    // created and sized (final mode), empty in the final mode, sized in the creation mode.
+    // What a kill between `shm_open` and `ftruncate` leaves (empty, in the creation mode or,
+    // for an object made with other permissions, in another), and two that are not that:
+    // created and sized, sized still in the creation mode (bounded by iceoryx2's timeout).
     let half = file("a.connection", b"", 0o200);
     let whole = file("b.connection", b"data", 0o600);
-    let empty = file("c.connection", b"", 0o600);
+    let empty = file("c.global_mgmt", b"", 0o666);
     let sized = file("d.connection", b"data", 0o200);
     let other_stack = std::path::Path::new("/dev/shm").join(format!("x{}e", names.prefix));
     std::fs::write(&other_stack, b"").unwrap();
     std::fs::set_permissions(&other_stack, std::fs::Permissions::from_mode(0o200)).unwrap();
-    assert_eq!(names.remove_half_created_shared_memory(), 1);
-    assert!(!half.exists());
-    for kept in [&whole, &empty, &sized, &other_stack] {
+    let listed = names.describe_shared_memory();
+    assert!(listed.contains("a.connection 0 bytes 200\n"), "{listed}");
+    assert!(listed.contains("b.connection 4 bytes 600\n"), "{listed}");
+    assert!(!listed.contains(&format!("x{}", names.prefix)), "{listed}");
+    assert_eq!(names.remove_half_created_shared_memory(), 2);
+    assert!(!half.exists() && !empty.exists());
+    for kept in [&whole, &sized, &other_stack] {
         assert!(kept.exists(), "{}", kept.display());
     }
     std::fs::remove_file(&other_stack).unwrap();

@@ -786,8 +786,8 @@ pub const CLEAN_UP_TIMEOUT: Duration = Duration::from_secs(20);
 
 /// Removes what dead iceoryx2 nodes of this stack (processes killed in an earlier run)
 /// left behind, before any node of this run exists. First, when no node of the stack is
-/// alive, the shared-memory objects a kill left half-created (iceoryx2 would wait on one
-/// without end); then each dead node's resources. Fails, naming the stack, if that does
+/// alive, the shared-memory objects a kill left half-created (empty: iceoryx2 would wait on
+/// one without end); then each dead node's resources. Fails, naming the stack, if that does
 /// not end within [`CLEAN_UP_TIMEOUT`] or iceoryx2 panics in it, instead of hanging.
 pub fn clean_dead_nodes(names: &StackNames) -> anyhow::Result<EarlierRunsCleaned> {
     let stack = names.clone();
@@ -801,11 +801,12 @@ pub fn clean_dead_nodes(names: &StackNames) -> anyhow::Result<EarlierRunsCleaned
     match result.recv_timeout(CLEAN_UP_TIMEOUT) {
         Ok(cleaned) => cleaned,
         Err(std::sync::mpsc::RecvTimeoutError::Timeout) => bail!(
-            "stack '{}{}': removing what dead iceoryx2 nodes of earlier runs left did not end within {} s; once no process of the stack runs, remove /dev/shm/{}* and start again",
+            "stack '{}{}': removing what dead iceoryx2 nodes of earlier runs left did not end within {} s; once no process of the stack runs, remove /dev/shm/{}* and start again; /dev/shm holds (name, size, mode):\n{}",
             names.prefix,
             names.root,
             CLEAN_UP_TIMEOUT.as_secs(),
-            names.prefix
+            names.prefix,
+            names.describe_shared_memory()
         ),
         Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => bail!(
             "stack '{}{}': iceoryx2 panicked removing what dead nodes of earlier runs left (its message is above); once no process of the stack runs, remove /dev/shm/{}* and start again",
