@@ -771,7 +771,7 @@ fn parent_pid(pid: i32) -> Option<i32> {
 }
 
 /// What a start removed of earlier runs of a stack ([`clean_dead_nodes`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct EarlierRunsCleaned {
     /// Dead iceoryx2 nodes (processes killed in an earlier run) whose resources went.
     pub dead_nodes: u64,
@@ -790,29 +790,28 @@ pub const CLEAN_UP_TIMEOUT: Duration = Duration::from_secs(20);
 /// one without end); then each dead node's resources. Fails, naming the stack, if that does
 /// not end within [`CLEAN_UP_TIMEOUT`] or iceoryx2 panics in it, instead of hanging.
 pub fn clean_dead_nodes(names: &StackNames) -> anyhow::Result<EarlierRunsCleaned> {
-    let stack = names.clone();
+    let names_of_thread = names.clone();
     let (done, result) = std::sync::mpsc::channel();
     std::thread::Builder::new()
         .name("clean-up".into())
         .spawn(move || {
-            let _ = done.send(clean_dead_nodes_now(&stack));
+            let _ = done.send(clean_dead_nodes_now(&names_of_thread));
         })
         .context("starting the clean-up of earlier runs")?;
+    let stack = format!("stack '{}{}'", names.prefix, names.root);
+    let remedy = format!(
+        "once no process of the stack runs, remove /dev/shm/{}* and start again",
+        names.prefix
+    );
     match result.recv_timeout(CLEAN_UP_TIMEOUT) {
         Ok(cleaned) => cleaned,
         Err(std::sync::mpsc::RecvTimeoutError::Timeout) => bail!(
-            "stack '{}{}': removing what dead iceoryx2 nodes of earlier runs left did not end within {} s; once no process of the stack runs, remove /dev/shm/{}* and start again; /dev/shm holds (name, size, mode):\n{}",
-            names.prefix,
-            names.root,
+            "{stack}: removing what dead iceoryx2 nodes of earlier runs left did not end within {} s; {remedy}; /dev/shm holds (name, size, mode):\n{}",
             CLEAN_UP_TIMEOUT.as_secs(),
-            names.prefix,
             names.describe_shared_memory()
         ),
         Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => bail!(
-            "stack '{}{}': iceoryx2 panicked removing what dead nodes of earlier runs left (its message is above); once no process of the stack runs, remove /dev/shm/{}* and start again",
-            names.prefix,
-            names.root,
-            names.prefix
+            "{stack}: iceoryx2 panicked removing what dead nodes of earlier runs left (its message is above); {remedy}"
         ),
     }
 }
