@@ -21,7 +21,12 @@
 //!   catch-up would accelerate the arm beyond the plan (measured: 6% beyond a plan at its
 //!   bound, for 1.5 ms of latency). Of the two readings, the one closer to the arm (the
 //!   smaller PD correction) is kept for that plan; plans that arrive while tracking follow
-//!   their own clock, as the arm did.
+//!   their own clock, as the arm did. The choice is made again at each new state until one
+//!   says the plant applied a tracking command (`RobotState::last_command_seq`): a command
+//!   can come too late for its step (a cycle that overran answers its state twice, the
+//!   second time, with the plan, after the plant stepped on the first), and until then the
+//!   hold's torque, not the plan's, moved the arm (measured: 2.60 rad/s^2 against a plan
+//!   at its 2.5 bound, in 2 of 26 soak runs of the supervisor's test on a loaded machine).
 //! - Hold (no plan, or the plan has run out): a controlled stop. From the position and
 //!   velocity the hold began with, each joint slows at its `hold.deceleration` to rest
 //!   ([`StopProfile`]), tracked with inverse dynamics and the hold gains; then a damped
@@ -513,6 +518,9 @@ pub struct Controller {
     plan: Option<Plan>,
     /// How much later than its own clock the plan is read (ns): see the module's doc.
     plan_clock_shift_ns: i64,
+    /// Into tracking from the hold: the first tracking command's seq, until a state says
+    /// the plant applied it or a later one (the plan's clock is chosen again meanwhile).
+    track_entry_command: Option<u64>,
     mode: Mode,
     hold: StopProfile,
     /// Simulated time of the latest state on which the plant's brakes held the arm: plans
@@ -544,6 +552,7 @@ impl Controller {
             cycles_since_state: 0,
             plan: None,
             plan_clock_shift_ns: 0,
+            track_entry_command: None,
             mode: Mode::Hold,
             hold: StopProfile::at_rest([0.0; JOINTS], 0),
             braked_at_ns: None,
@@ -754,9 +763,25 @@ impl Controller {
         let stale = self.cycles_since_state >= self.settings.config.watchdog.state_stale_cycles;
         let dropped = self.drop_outdated_plan(state, news, stale, cycle, on_event);
         fresh_plan &= dropped == PlanDropped::Kept;
-        if fresh_plan
+        // A state that says the plant applied a tracking command of this entry from the
+        // hold settles the plan's clock; until then the hold's torque moved the arm, and
+        // the clock is chosen again (at each new state, and for each new plan).
+        if self.cycles_since_state == 0
+            && self
+                .track_entry_command
+                .is_some_and(|first| state.last_command_seq >= first)
+        {
+            self.track_entry_command = None;
+        }
+        let entering = match self.mode {
+            Mode::Hold => fresh_plan,
+            Mode::Track => {
+                self.track_entry_command.is_some() && (fresh_plan || self.cycles_since_state == 0)
+            }
+            Mode::StaleStateHold => false,
+        };
+        if entering
             && !stale
-            && self.mode == Mode::Hold
             && let Some(plan) = &self.plan
         {
             self.plan_clock_shift_ns =
@@ -896,6 +921,8 @@ impl Controller {
             }
             // A change at the first command too: a controller started beside a planner
             // may find a plan of its first state and track from its first cycle.
+            self.track_entry_command = (self.mode == Mode::Hold && mode == Mode::Track)
+                .then_some(self.counters.commands + 1);
             if mode != self.mode {
                 self.counters.mode_changes += 1;
                 on_event(ControllerEvent::ModeChanged {

@@ -282,6 +282,62 @@ fn an_arm_at_rest_follows_a_plan_at_its_acceleration_bound_without_overshooting_
     }
 }
 
+/// The same entry when the command that entered tracking came too late for its step: a
+/// cycle that overran answered its state with the hold, the plant stepped on that, and a
+/// second cycle on the same state (no new one yet) found the plan and tracked it. The plan's
+/// clock chosen at that state put it a step ahead of the arm the hold kept at rest, and the
+/// PD's catch-up took joints 1 and 3 to 2.60 rad/s^2 against the plan's 2.5 (2 of 26 soak
+/// runs of the supervisor's test, on a loaded machine); the next state, which says the
+/// plant applied the hold's command, chooses the clock again.
+#[test]
+fn a_tracking_command_too_late_for_its_step_does_not_put_the_plan_ahead_of_the_arm() {
+    let w = world();
+    let mut plant = w.plant();
+    let mut controller = w.controller();
+    let mut events = Vec::new();
+    for _ in 0..200 {
+        cycle(&mut controller, &mut plant, None, &mut events);
+    }
+    let planned_from = *plant.state();
+    let a_plan = [2.5, -2.5, 2.5, 1.5, 0.0, 0.0, 0.0];
+    let plan = plan_from(&planned_from, 1, 0.05, 6, |_| a_plan);
+    // The overrun: the hold's answer is applied; the tracking one to the same state is not.
+    let hold = controller
+        .cycle(Some(&planned_from), None, 0, &mut |e| events.push(e))
+        .copied();
+    plant.step(hold.as_ref(), &mut |_| {});
+    let late = *controller
+        .cycle(None, Some(&plan), 0, &mut |e| events.push(e))
+        .unwrap();
+    assert_eq!(
+        (late.state_seq, late.mode),
+        (planned_from.seq, command_mode::TRACK),
+        "tracking entered on the state already answered"
+    );
+    assert!(plant.state().last_command_seq < late.seq, "not applied");
+    let mut worst = [0.0f64; JOINTS];
+    let mut previous = *plant.state();
+    for _ in 0..240 {
+        cycle(&mut controller, &mut plant, Some(&plan), &mut events);
+        let state = *plant.state();
+        for (w, (v, v_before)) in worst.iter_mut().zip(state.v.iter().zip(&previous.v)) {
+            *w = w.max((v - v_before).abs() / 1e-3);
+        }
+        previous = state;
+    }
+    assert_eq!(controller.mode(), Mode::Track, "{events:?}");
+    eprintln!("largest acceleration per joint: {worst:.3?} rad/s^2 (plan {a_plan:?})");
+    for j in 0..JOINTS {
+        assert!(
+            worst[j] <= a_plan[j].abs() * 1.01 + 0.01,
+            "joint {}: {} rad/s^2 against the plan's {}",
+            j + 1,
+            worst[j],
+            a_plan[j]
+        );
+    }
+}
+
 /// A plan that first arrives after its horizon (a planner that stalled mid-publish) has run
 /// out: the hold reads plans from their first knot only while they still last.
 #[test]

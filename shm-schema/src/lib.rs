@@ -331,11 +331,20 @@ impl StackNames {
     /// empty one cannot be mapped); a process killed between the two leaves one. Opened by
     /// root (whom the creation's owner-write-only mode does not stop), such an object makes
     /// iceoryx2 0.10 wait for its size without end, as the clean-up of the dead node that
-    /// created it does. Only for when no process of the stack runs: a live one's object is
-    /// empty for the moment between the two calls.
-    pub fn remove_half_created_shared_memory(&self) -> usize {
+    /// created it does. A live process's object is empty for the moment between the two
+    /// calls: so only objects last changed at least `unchanged_for` ago are removed (zero:
+    /// every empty one, for when no process of the stack runs).
+    pub fn remove_half_created_shared_memory(&self, unchanged_for: std::time::Duration) -> usize {
         self.shared_memory_files()
-            .filter(|e| e.metadata().is_ok_and(|m| m.len() == 0))
+            .filter(|e| {
+                e.metadata().is_ok_and(|m| {
+                    m.len() == 0
+                        && m.modified()
+                            .ok()
+                            .and_then(|t| t.elapsed().ok())
+                            .is_some_and(|age| age >= unchanged_for)
+                })
+            })
             .filter(|e| std::fs::remove_file(e.path()).is_ok())
             .count()
     }

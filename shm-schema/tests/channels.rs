@@ -224,8 +224,30 @@ fn only_empty_objects_count_as_half_created_and_the_listing_says_size_and_mode()
     assert!(listed.contains("a.connection 0 bytes 200\n"), "{listed}");
     assert!(listed.contains("b.connection 4 bytes 600\n"), "{listed}");
     assert!(!listed.contains(&format!("x{}", names.prefix)), "{listed}");
-    assert_eq!(names.remove_half_created_shared_memory(), 2);
-    assert!(!half.exists() && !empty.exists());
+    // Changed just now: as a live process's object between its two calls, kept while
+    // only objects unchanged for a while may go.
+    assert_eq!(
+        names.remove_half_created_shared_memory(std::time::Duration::from_secs(60)),
+        0
+    );
+    // Unchanged for two minutes, as an earlier run's kill left it.
+    let earlier = std::time::SystemTime::now() - std::time::Duration::from_secs(120);
+    std::fs::File::options()
+        .write(true)
+        .open(&half)
+        .unwrap()
+        .set_modified(earlier)
+        .unwrap();
+    assert_eq!(
+        names.remove_half_created_shared_memory(std::time::Duration::from_secs(60)),
+        1
+    );
+    assert!(!half.exists() && empty.exists());
+    assert_eq!(
+        names.remove_half_created_shared_memory(std::time::Duration::ZERO),
+        1
+    );
+    assert!(!empty.exists());
     for kept in [&whole, &sized, &other_stack] {
         assert!(kept.exists(), "{}", kept.display());
     }

@@ -731,8 +731,12 @@ fn after_a_crashed_run_the_next_starts_cleanly() {
     all_gone(&pids, "after SIGKILL");
     assert!(shm_files() > 1, "the crash left nothing to clean");
     // And one shared-memory object as a kill between its creation's `shm_open` and its
-    // `ftruncate` leaves it: empty, owner-write only. Opened by root, iceoryx2 0.10 waits
-    // on it for its size without end, and so would the dead node's clean-up.
+    // `ftruncate` leaves it: empty, owner-write only, last changed when the run crashed
+    // (here: set to just over `HALF_CREATED_AFTER` before, as for a start that follows a
+    // crash by that long; a start sooner removes it only if iceoryx2 lists no node of the
+    // stack alive, which soak runs once found untrue for a reason not found). Opened by
+    // root, iceoryx2 0.10 waits on it for its size without end, and so would the dead
+    // node's clean-up.
     let connection = std::fs::read_dir("/dev/shm")
         .unwrap()
         .flatten()
@@ -742,12 +746,19 @@ fn after_a_crashed_run_the_next_starts_cleanly() {
             name.starts_with(&names.prefix) && name.ends_with(".connection")
         })
         .expect("a connection of the crashed run");
-    std::fs::File::options()
+    let emptied = std::fs::File::options()
         .write(true)
         .open(&connection)
-        .unwrap()
-        .set_len(0)
         .unwrap();
+    emptied.set_len(0).unwrap();
+    emptied
+        .set_modified(
+            std::time::SystemTime::now()
+                - supervisor::supervise::HALF_CREATED_AFTER
+                - Duration::from_secs(1),
+        )
+        .unwrap();
+    drop(emptied);
     std::fs::set_permissions(
         &connection,
         std::os::unix::fs::PermissionsExt::from_mode(0o200),

@@ -785,17 +785,22 @@ pub struct EarlierRunsCleaned {
 pub const CLEAN_UP_TIMEOUT: Duration = Duration::from_secs(20);
 
 /// Removes what dead iceoryx2 nodes of this stack (processes killed in an earlier run)
-/// left behind, before any node of this run exists. First, when no node of the stack is
-/// alive, the shared-memory objects a kill left half-created (empty: iceoryx2 would wait on
-/// one without end); then each dead node's resources. Fails, naming the stack, if that does
+/// left behind, before any node of this run exists. First the shared-memory objects a kill
+/// left half-created (empty: iceoryx2 would wait on one without end): those unchanged for
+/// [`HALF_CREATED_AFTER`], and when no node of the stack is alive every empty one; then
+/// each dead node's resources. Fails, naming the stack, if that does
 /// not end within [`CLEAN_UP_TIMEOUT`] or iceoryx2 panics in it, instead of hanging.
 pub fn clean_dead_nodes(names: &StackNames) -> anyhow::Result<EarlierRunsCleaned> {
     let names_of_thread = names.clone();
     let (done, result) = std::sync::mpsc::channel();
+    // How far the clean-up got, for the error if it does not end: the listing's count of
+    // live nodes once it is done.
+    let alive = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(LISTING_UNFINISHED));
+    let alive_of_thread = alive.clone();
     std::thread::Builder::new()
         .name("clean-up".into())
         .spawn(move || {
-            let _ = done.send(clean_dead_nodes_now(&names_of_thread));
+            let _ = done.send(clean_dead_nodes_now(&names_of_thread, &alive_of_thread));
         })
         .context("starting the clean-up of earlier runs")?;
     let stack = format!("stack '{}{}'", names.prefix, names.root);
@@ -806,8 +811,16 @@ pub fn clean_dead_nodes(names: &StackNames) -> anyhow::Result<EarlierRunsCleaned
     match result.recv_timeout(CLEAN_UP_TIMEOUT) {
         Ok(cleaned) => cleaned,
         Err(std::sync::mpsc::RecvTimeoutError::Timeout) => bail!(
-            "{stack}: removing what dead iceoryx2 nodes of earlier runs left did not end within {} s; {remedy}; /dev/shm holds (name, size, mode):\n{}",
+            "{stack}: removing what dead iceoryx2 nodes of earlier runs left did not end within {} s ({}); {remedy}; /dev/shm holds (name, size, mode):\n{}",
             CLEAN_UP_TIMEOUT.as_secs(),
+            match alive.load(std::sync::atomic::Ordering::Relaxed) {
+                LISTING_UNFINISHED => String::from("listing the stack's nodes did not end"),
+                0 => String::from("no node was alive, half-created objects were removed first"),
+                n => format!(
+                    "{n} node(s) of the stack were alive, so only the half-created objects unchanged for {} s were removed",
+                    HALF_CREATED_AFTER.as_secs()
+                ),
+            },
             names.describe_shared_memory()
         ),
         Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => bail!(
@@ -816,10 +829,23 @@ pub fn clean_dead_nodes(names: &StackNames) -> anyhow::Result<EarlierRunsCleaned
     }
 }
 
-fn clean_dead_nodes_now(names: &StackNames) -> anyhow::Result<EarlierRunsCleaned> {
+/// An empty shared-memory object of the stack unchanged for this long is one a kill left
+/// half-created, even while a node of the stack is alive ([`clean_dead_nodes`]).
+pub const HALF_CREATED_AFTER: Duration = Duration::from_secs(10);
+
+/// [`clean_dead_nodes`]'s count of live nodes before the listing has ended.
+const LISTING_UNFINISHED: usize = usize::MAX;
+
+fn clean_dead_nodes_now(
+    names: &StackNames,
+    alive_nodes: &std::sync::atomic::AtomicUsize,
+) -> anyhow::Result<EarlierRunsCleaned> {
     use iceoryx2::node::{Node, NodeState};
     use iceoryx2::prelude::CallbackProgression;
     let config = names.config()?;
+    // No creation takes this long between its two calls: an empty object unchanged for
+    // this long was left by a kill, whatever runs now.
+    let earlier_half_created = names.remove_half_created_shared_memory(HALF_CREATED_AFTER);
     let mut dead = Vec::new();
     let mut alive = 0;
     Node::<iceoryx2::service::ipc::Service>::list(&config, |state| {
@@ -831,11 +857,17 @@ fn clean_dead_nodes_now(names: &StackNames) -> anyhow::Result<EarlierRunsCleaned
         CallbackProgression::Continue
     })
     .context("listing the stack's iceoryx2 nodes")?;
-    let half_created = if alive == 0 {
-        names.remove_half_created_shared_memory()
-    } else {
-        0
-    };
+    alive_nodes.store(alive, std::sync::atomic::Ordering::Relaxed);
+    // With a live node of the stack (a process of another start, or one that iceoryx2 says
+    // is alive for a reason not found: soak runs saw the clean-up wait on an empty object
+    // once in 36, with the test's object still there), the objects unchanged for long
+    // went before the listing; with none, every empty one goes.
+    let half_created = earlier_half_created
+        + if alive == 0 {
+            names.remove_half_created_shared_memory(Duration::ZERO)
+        } else {
+            0
+        };
     let mut dead_nodes = 0;
     for view in dead {
         if view.try_remove_stale_resources().is_ok() {
