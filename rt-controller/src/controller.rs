@@ -26,7 +26,7 @@
 //!   can come too late for its step (a cycle that overran answers its state twice, the
 //!   second time, with the plan, after the plant stepped on the first), and until then the
 //!   hold's torque, not the plan's, moved the arm (measured: 2.60 rad/s^2 against a plan
-//!   at its 2.5 bound, in 2 of 26 soak runs of the supervisor's test on a loaded machine).
+//!   at its 2.5 bound, in 2 of 44 soak runs of the supervisor's test on a loaded machine).
 //! - Hold (no plan, or the plan has run out): a controlled stop. From the position and
 //!   velocity the hold began with, each joint slows at its `hold.deceleration` to rest
 //!   ([`StopProfile`]), tracked with inverse dynamics and the hold gains; then a damped

@@ -236,6 +236,38 @@ fn a_plan_that_runs_out_ends_in_a_blended_hold_and_a_fresh_plan_is_tracked_at_on
     assert!(blending[1200..].iter().all(|b| !*b));
 }
 
+/// Tracks `plan` (constant accelerations `a_plan`) for 240 cycles and checks that the arm,
+/// measured step by step, accelerated no more than 1% beyond it on any joint.
+fn track_without_overshooting(
+    controller: &mut rt_controller::controller::Controller,
+    plant: &mut plant_sim::plant::Plant,
+    plan: &shm_schema::messages::Plan,
+    a_plan: [f64; JOINTS],
+    events: &mut Vec<ControllerEvent>,
+) {
+    let mut worst = [0.0f64; JOINTS];
+    let mut previous = *plant.state();
+    for _ in 0..240 {
+        cycle(controller, plant, Some(plan), events);
+        let state = *plant.state();
+        for (w, (v, v_before)) in worst.iter_mut().zip(state.v.iter().zip(&previous.v)) {
+            *w = w.max((v - v_before).abs() / 1e-3);
+        }
+        previous = state;
+    }
+    assert_eq!(controller.mode(), Mode::Track, "{events:?}");
+    eprintln!("largest acceleration per joint: {worst:.3?} rad/s^2 (plan {a_plan:?})");
+    for j in 0..JOINTS {
+        assert!(
+            worst[j] <= a_plan[j].abs() * 1.01 + 0.01,
+            "joint {}: {} rad/s^2 against the plan's {}",
+            j + 1,
+            worst[j],
+            a_plan[j]
+        );
+    }
+}
+
 /// Right after a hold (a brake release, a restarted planner) the first plan often asks for
 /// the whole acceleration bound from rest. The arm follows it: a blend from the hold's torque
 /// made it lag the plan, and the PD's catch-up then accelerated it well beyond the plan
@@ -259,34 +291,14 @@ fn an_arm_at_rest_follows_a_plan_at_its_acceleration_bound_without_overshooting_
     // The bounds of the planner's reference QP on joints 1, 2 and 4, away from the table.
     let a_plan = [2.5, -2.5, 0.0, 1.5, 0.0, 0.0, 0.0];
     let plan = plan_from(&planned_from, 1, 0.05, 6, |_| a_plan); // 0.25 s
-    let mut worst = [0.0f64; JOINTS];
-    let mut previous = *plant.state();
-    for _ in 0..240 {
-        cycle(&mut controller, &mut plant, Some(&plan), &mut events);
-        let state = *plant.state();
-        for (w, (v, v_before)) in worst.iter_mut().zip(state.v.iter().zip(&previous.v)) {
-            *w = w.max((v - v_before).abs() / 1e-3);
-        }
-        previous = state;
-    }
-    assert_eq!(controller.mode(), Mode::Track, "{events:?}");
-    eprintln!("largest acceleration per joint: {worst:.3?} rad/s^2 (plan {a_plan:?})");
-    for j in 0..JOINTS {
-        assert!(
-            worst[j] <= a_plan[j].abs() * 1.01 + 0.01,
-            "joint {}: {} rad/s^2 against the plan's {}",
-            j + 1,
-            worst[j],
-            a_plan[j]
-        );
-    }
+    track_without_overshooting(&mut controller, &mut plant, &plan, a_plan, &mut events);
 }
 
 /// The same entry when the command that entered tracking came too late for its step: a
 /// cycle that overran answered its state with the hold, the plant stepped on that, and a
 /// second cycle on the same state (no new one yet) found the plan and tracked it. The plan's
 /// clock chosen at that state put it a step ahead of the arm the hold kept at rest, and the
-/// PD's catch-up took joints 1 and 3 to 2.60 rad/s^2 against the plan's 2.5 (2 of 26 soak
+/// PD's catch-up took joints 1 and 3 to 2.60 rad/s^2 against the plan's 2.5 (2 of 44 soak
 /// runs of the supervisor's test, on a loaded machine); the next state, which says the
 /// plant applied the hold's command, chooses the clock again.
 #[test]
@@ -315,27 +327,7 @@ fn a_tracking_command_too_late_for_its_step_does_not_put_the_plan_ahead_of_the_a
         "tracking entered on the state already answered"
     );
     assert!(plant.state().last_command_seq < late.seq, "not applied");
-    let mut worst = [0.0f64; JOINTS];
-    let mut previous = *plant.state();
-    for _ in 0..240 {
-        cycle(&mut controller, &mut plant, Some(&plan), &mut events);
-        let state = *plant.state();
-        for (w, (v, v_before)) in worst.iter_mut().zip(state.v.iter().zip(&previous.v)) {
-            *w = w.max((v - v_before).abs() / 1e-3);
-        }
-        previous = state;
-    }
-    assert_eq!(controller.mode(), Mode::Track, "{events:?}");
-    eprintln!("largest acceleration per joint: {worst:.3?} rad/s^2 (plan {a_plan:?})");
-    for j in 0..JOINTS {
-        assert!(
-            worst[j] <= a_plan[j].abs() * 1.01 + 0.01,
-            "joint {}: {} rad/s^2 against the plan's {}",
-            j + 1,
-            worst[j],
-            a_plan[j]
-        );
-    }
+    track_without_overshooting(&mut controller, &mut plant, &plan, a_plan, &mut events);
 }
 
 /// A plan that first arrives after its horizon (a planner that stalled mid-publish) has run
