@@ -766,10 +766,12 @@ impl Controller {
         // A state that says the plant applied a tracking command of this entry from the
         // hold settles the plan's clock; until then the hold's torque moved the arm, and
         // the clock is chosen again (at each new state, and for each new plan).
+        // Only this controller's commands count: a plant that outlived an earlier
+        // controller reports that one's (larger) seqs until it applies one of these.
         if self.cycles_since_state == 0
-            && self
-                .track_entry_command
-                .is_some_and(|first| state.last_command_seq >= first)
+            && self.track_entry_command.is_some_and(|first| {
+                (first..=self.counters.commands).contains(&state.last_command_seq)
+            })
         {
             self.track_entry_command = None;
         }

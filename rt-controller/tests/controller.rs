@@ -330,6 +330,34 @@ fn a_tracking_command_too_late_for_its_step_does_not_put_the_plan_ahead_of_the_a
     track_without_overshooting(&mut controller, &mut plant, &plan, a_plan, &mut events);
 }
 
+/// A restarted controller whose first command (tracking at once: the planner's plan was
+/// there) came too late for its step: the plant, which outlived the old controller, still
+/// reports the old one's last command, a larger seq than any of the new one's. That is not
+/// one of this entry's commands, and the clock is chosen again at the next state.
+#[test]
+fn a_restarted_controllers_late_first_command_is_not_taken_for_one_the_plant_applied() {
+    let w = world();
+    let mut plant = w.plant();
+    let mut events = Vec::new();
+    let mut old = w.controller();
+    for _ in 0..200 {
+        cycle(&mut old, &mut plant, None, &mut events);
+    }
+    let planned_from = *plant.state();
+    assert_eq!(planned_from.last_command_seq, 200);
+    let a_plan = [2.5, -2.5, 2.5, 1.5, 0.0, 0.0, 0.0];
+    let plan = plan_from(&planned_from, 1, 0.05, 6, |_| a_plan);
+    let mut restarted = w.controller();
+    let first = *restarted
+        .cycle(Some(&planned_from), Some(&plan), 0, &mut |e| events.push(e))
+        .unwrap();
+    assert_eq!((first.seq, first.mode), (1, command_mode::TRACK));
+    // Too late: the plant steps on the old controller's last torque (the hold's).
+    plant.step(None, &mut |_| {});
+    assert_eq!(plant.state().last_command_seq, 200);
+    track_without_overshooting(&mut restarted, &mut plant, &plan, a_plan, &mut events);
+}
+
 /// A plan that first arrives after its horizon (a planner that stalled mid-publish) has run
 /// out: the hold reads plans from their first knot only while they still last.
 #[test]

@@ -338,11 +338,14 @@ impl StackNames {
         self.shared_memory_files()
             .filter(|e| {
                 e.metadata().is_ok_and(|m| {
+                    // Zero takes every empty one, even one dated ahead of the clock (a
+                    // clock set back since the kill).
                     m.len() == 0
-                        && m.modified()
-                            .ok()
-                            .and_then(|t| t.elapsed().ok())
-                            .is_some_and(|age| age >= unchanged_for)
+                        && (unchanged_for.is_zero()
+                            || m.modified()
+                                .ok()
+                                .and_then(|t| t.elapsed().ok())
+                                .is_some_and(|age| age >= unchanged_for))
                 })
             })
             .filter(|e| std::fs::remove_file(e.path()).is_ok())

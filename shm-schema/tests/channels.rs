@@ -230,19 +230,25 @@ fn only_empty_objects_count_as_half_created_and_the_listing_says_size_and_mode()
         names.remove_half_created_shared_memory(std::time::Duration::from_secs(60)),
         0
     );
-    // Unchanged for two minutes, as an earlier run's kill left it.
-    let earlier = std::time::SystemTime::now() - std::time::Duration::from_secs(120);
-    std::fs::File::options()
-        .write(true)
-        .open(&half)
-        .unwrap()
-        .set_modified(earlier)
-        .unwrap();
+    // Unchanged for two minutes, as an earlier run's kill left it; and one dated an hour
+    // ahead (the clock set back since).
+    let dated = |path: &std::path::Path, t: std::time::SystemTime| {
+        std::fs::File::options()
+            .write(true)
+            .open(path)
+            .unwrap()
+            .set_modified(t)
+            .unwrap();
+    };
+    let now = std::time::SystemTime::now();
+    dated(&half, now - std::time::Duration::from_secs(120));
+    dated(&empty, now + std::time::Duration::from_secs(3600));
     assert_eq!(
         names.remove_half_created_shared_memory(std::time::Duration::from_secs(60)),
         1
     );
     assert!(!half.exists() && empty.exists());
+    // With no process of the stack running, every empty one goes, whatever its date.
     assert_eq!(
         names.remove_half_created_shared_memory(std::time::Duration::ZERO),
         1
