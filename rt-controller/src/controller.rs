@@ -765,8 +765,8 @@ impl Controller {
         fresh_plan &= dropped == PlanDropped::Kept;
         // A state that says the plant applied a tracking command of this entry from the
         // hold settles the plan's clock; until then the hold's torque moved the arm, and
-        // the clock is chosen again (at each new state, and for each new plan).
-        // Only this controller's commands count: a plant that outlived an earlier
+        // the clock is chosen again (at each new state, and for each new plan). Only this
+        // controller's commands of the entry count: a plant that outlived an earlier
         // controller reports that one's (larger) seqs until it applies one of these.
         if self.cycles_since_state == 0
             && self.track_entry_command.is_some_and(|first| {

@@ -860,7 +860,7 @@ fn clean_dead_nodes_now(
     alive_nodes.store(alive, std::sync::atomic::Ordering::Relaxed);
     // With a live node of the stack (a process of another start, or one that iceoryx2 says
     // is alive for a reason not found: soak runs saw the clean-up wait on an empty object
-    // once in 36, with the test's object still there), the objects unchanged for long
+    // once in 44, with the test's object still there), the objects unchanged for long
     // went before the listing; with none, every empty one goes.
     let half_created = earlier_half_created
         + if alive == 0 {
