@@ -4,30 +4,14 @@
 
 use std::path::{Path, PathBuf};
 
+use realtime::settings::{SettingsError, SettingsFile};
 use serde::Deserialize;
 
-#[derive(Debug, thiserror::Error)]
-pub enum ConfigError {
-    #[error("cannot read perception settings {path}: {source}")]
-    Read {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("perception settings {path}: {source}")]
-    Parse {
-        path: PathBuf,
-        #[source]
-        source: toml::de::Error,
-    },
-    #[error("perception settings {path}: {field} = {value}: {why}")]
-    Invalid {
-        path: PathBuf,
-        field: &'static str,
-        value: String,
-        why: &'static str,
-    },
-}
+/// Why perception's settings were refused.
+pub type ConfigError = SettingsError;
+
+/// What the errors call the file.
+const KIND: &str = "perception settings";
 
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -78,25 +62,14 @@ pub const DEFAULT_ENCODER: &str = "models/encoder.safetensors";
 
 impl PerceptionConfig {
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::from_toml(&text, path)
+        Self::from_toml(&SettingsFile::new(KIND, path).read()?, path)
     }
 
     /// Parses and checks settings; `path` names them in errors.
     pub fn from_toml(text: &str, path: &Path) -> Result<Self, ConfigError> {
-        let raw: RawConfig = toml::from_str(text).map_err(|source| ConfigError::Parse {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let invalid = |field: &'static str, value: f64, why: &'static str| ConfigError::Invalid {
-            path: path.to_path_buf(),
-            field,
-            value: value.to_string(),
-            why,
-        };
+        let file = SettingsFile::new(KIND, path);
+        let raw: RawConfig = file.parse(text)?;
+        let invalid = |field: &str, value: f64, why| file.invalid(field, value.to_string(), why);
         let f = raw.frames;
         for (field, value) in [
             ("frames.max_frame_age_ms", f.max_frame_age_ms),

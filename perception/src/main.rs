@@ -73,11 +73,8 @@ fn run_main() -> anyhow::Result<()> {
     for (reason, count) in &report.skipped {
         println!("  skipped: {count} x {reason}");
     }
-    for (name, p) in report.metrics_ns.iter().filter(|(_, p)| p.count > 0) {
-        println!("  {name:18} {p}");
-    }
-    for line in &report.realtime_refusals {
-        println!("  WARNING: {line}");
+    for line in report.totals.lines(None) {
+        println!("{line}");
     }
     Ok(())
 }

@@ -17,10 +17,7 @@ use realtime::process::{LoopReceivers, LoopShared};
 use shm_schema::messages::{
     CameraFrame, EMBEDDING_MAX, ImageEmbedding, embedding_flags, pixel_format,
 };
-use shm_schema::transfer::{TRANSFER_GIVE_UP_NS, TransferFaults};
-use shm_schema::{
-    Channel, ChannelError, Signal, StackNames, TransferError, open_channel, open_signal,
-};
+use shm_schema::prelude::*;
 
 use crate::config::PerceptionConfig;
 use crate::encoder::{Encoder, EncoderData, encode};
@@ -112,9 +109,8 @@ pub struct PerceptionPorts {
 impl PerceptionPorts {
     pub fn open(node: &Node<ipc::Service>, names: &StackNames) -> Result<Self, ChannelError> {
         Ok(Self {
-            frames: open_channel::<CameraFrame>(node, names, Channel::CameraFrame)?.subscriber()?,
-            embeddings: open_channel::<ImageEmbedding>(node, names, Channel::ImageEmbedding)?
-                .publisher()?,
+            frames: subscriber::<CameraFrame>(node, names, Channel::CameraFrame)?,
+            embeddings: publisher::<ImageEmbedding>(node, names, Channel::ImageEmbedding)?,
             embedding_ready: open_signal(node, names, Signal::EmbeddingReady)?.notifier()?,
         })
     }

@@ -17,15 +17,10 @@ use std::convert::Infallible;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use realtime::Percentiles;
 use realtime::metrics::{log_grown_count, log_grown_counts, nonzero_counts};
-use realtime::process::{
-    LoopHooks, ProcessBuilder, ProcessError, lock_memory_if, loop_flags, spawn_named,
-};
-use realtime::setup::{RealtimeGrants, prepare_loop_thread};
+use realtime::process::prelude::*;
 use serde::Serialize;
-use shm_schema::messages::{Heartbeat, command_mode};
-use shm_schema::{ChannelError, StackNames, TransferError};
+use shm_schema::prelude::*;
 
 use crate::config::PerceptionConfig;
 use crate::encoder::{Encoder, EncoderError};
@@ -73,10 +68,9 @@ pub struct PerceptionReport {
     pub remembered: u64,
     /// Frames without an embedding, by reason (only reasons that occurred).
     pub skipped: Vec<(&'static str, u64)>,
-    pub dropped_samples: u64,
-    pub transfer_errors: u64,
-    pub realtime_refusals: Vec<String>,
-    pub metrics_ns: Vec<(&'static str, Percentiles)>,
+    /// Samples lost, transfers survived, real-time refusals, metrics.
+    #[serde(flatten)]
+    pub totals: ProcessTotals,
 }
 
 /// Perception's part of the skeleton's supervision: its heartbeat, its rate-limited skip
@@ -172,10 +166,7 @@ pub fn run(
             not_visible: link.not_visible.load(Ordering::Relaxed),
             remembered: link.remembered.load(Ordering::Relaxed),
             skipped: nonzero_counts(&SKIP_REASONS, &link.skipped),
-            dropped_samples: link.shared.dropped_samples.load(Ordering::Relaxed),
-            transfer_errors: process.transfer_errors(&link.shared),
-            realtime_refusals: process.realtime_refusals(),
-            metrics_ns: process.metrics_summary(),
+            totals: process.totals(&link.shared),
         };
         process.write_summary(&report)?;
         Ok(report)
@@ -189,11 +180,8 @@ fn loop_thread(
     link: &PerceptionLink,
 ) -> Result<(), PerceptionProcessError> {
     let timing = &options.config.timing;
-    link.shared.started(prepare_loop_thread(
-        timing.cpu,
-        timing.priority,
-        memory_lock,
-    ));
+    link.shared
+        .prepare_this_thread(timing.cpu, timing.priority, memory_lock);
     let node = options.names.node()?;
     let ports = PerceptionPorts::open(&node, &options.names)?;
     let mut perception = PerceptionLoop::new(encoder, ports, &options.config, options.lockstep);

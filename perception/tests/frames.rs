@@ -10,7 +10,7 @@ use std::sync::atomic::Ordering;
 use perception::encoder::{EncoderData, encode};
 use perception::perception_loop::{PerceptionLink, PerceptionLoop, PerceptionPorts, SKIP_REASONS};
 use shm_schema::messages::{CameraFrame, ImageEmbedding, embedding_flags};
-use shm_schema::{Channel, StackNames, open_channel};
+use shm_schema::{Channel, StackNames, publisher, subscriber};
 
 /// What a bad frame changes in a well-formed one.
 type Spoil = dyn Fn(&mut CameraFrame);
@@ -24,14 +24,8 @@ fn skipped(link: &PerceptionLink, reason: &str) -> u64 {
 fn bad_frames_are_counted_and_skipped_and_good_ones_encoded() {
     let names = StackNames::new(format!("vt{}_perc_frames_", std::process::id()), "vocam");
     let node = names.node().unwrap();
-    let frames = open_channel::<CameraFrame>(&node, &names, Channel::CameraFrame)
-        .unwrap()
-        .publisher()
-        .unwrap();
-    let embeddings = open_channel::<ImageEmbedding>(&node, &names, Channel::ImageEmbedding)
-        .unwrap()
-        .subscriber()
-        .unwrap();
+    let frames = publisher::<CameraFrame>(&node, &names, Channel::CameraFrame).unwrap();
+    let embeddings = subscriber::<ImageEmbedding>(&node, &names, Channel::ImageEmbedding).unwrap();
     let encoder = common::random_encoder(3);
     let hash = 0x1234_5678_9abc_def0;
     let mut reference = EncoderData::new(&encoder);

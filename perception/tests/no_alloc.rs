@@ -13,7 +13,7 @@ use perception::encoder::{EncoderData, encode};
 use perception::perception_loop::{PerceptionLink, PerceptionLoop, PerceptionPorts};
 use realtime::alloc_count::{CountingAllocator, allocations};
 use shm_schema::messages::{CameraFrame, ImageEmbedding};
-use shm_schema::{Channel, StackNames, open_channel};
+use shm_schema::{Channel, StackNames, publisher, subscriber};
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
@@ -59,14 +59,8 @@ fn encoding_frames_allocates_nothing() {
 fn two_hundred_perception_steps_allocate_only_their_messages() {
     let names = StackNames::new(format!("vt{}_perc_noalloc_", std::process::id()), "vocam");
     let node = names.node().unwrap();
-    let frames = open_channel::<CameraFrame>(&node, &names, Channel::CameraFrame)
-        .unwrap()
-        .publisher()
-        .unwrap();
-    let embeddings = open_channel::<ImageEmbedding>(&node, &names, Channel::ImageEmbedding)
-        .unwrap()
-        .subscriber()
-        .unwrap();
+    let frames = publisher::<CameraFrame>(&node, &names, Channel::CameraFrame).unwrap();
+    let embeddings = subscriber::<ImageEmbedding>(&node, &names, Channel::ImageEmbedding).unwrap();
     let (link, receivers) = PerceptionLink::new();
     let ports = PerceptionPorts::open(&node, &names).unwrap();
     let config = common::test_config();

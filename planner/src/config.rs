@@ -6,6 +6,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use realtime::settings::{SettingsError, SettingsFile};
 use robot_model::Model;
 use serde::Deserialize;
 use trajectory_qp::qp::{KnotLimits, QpSpec};
@@ -15,27 +16,13 @@ use crate::plausibility::PlausibilitySettings;
 use crate::safety::SafetySettings;
 use crate::surfaces::{SupportSurfaces, SurfacesError};
 
+/// What the errors call the settings file.
+const KIND: &str = "planner settings";
+
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("cannot read planner settings {path}: {source}")]
-    Read {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("planner settings {path}: {source}")]
-    Parse {
-        path: PathBuf,
-        #[source]
-        source: toml::de::Error,
-    },
-    #[error("planner settings {path}: {field} = {value}: {why}")]
-    Invalid {
-        path: PathBuf,
-        field: &'static str,
-        value: String,
-        why: &'static str,
-    },
+    #[error(transparent)]
+    Settings(#[from] SettingsError),
     #[error(
         "planner settings: joint_limits.position_overrides.{joint} = [{lower}, {upper}]: {why} (robot description {urdf})"
     )]
@@ -288,24 +275,14 @@ impl PlannerConfig {
 
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self, ConfigError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::from_toml(&text, path)
+        Self::from_toml(&SettingsFile::new(KIND, path).read()?, path)
     }
 
     pub fn from_toml(text: &str, path: &Path) -> Result<Self, ConfigError> {
-        let raw: RawConfig = toml::from_str(text).map_err(|source| ConfigError::Parse {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let invalid = |field, value: String, why| ConfigError::Invalid {
-            path: path.to_path_buf(),
-            field,
-            value,
-            why,
-        };
+        let file = SettingsFile::new(KIND, path);
+        let raw: RawConfig = file.parse(text)?;
+        let invalid =
+            |field: &str, value: String, why| ConfigError::from(file.invalid(field, value, why));
         let task = TaskKind::parse(&raw.task)
             .ok_or_else(|| invalid("task", raw.task.clone(), "must be reach, obstacle or pose"))?;
         if raw.goal_source == GoalSource::Vision && task != TaskKind::Reach {
@@ -448,22 +425,17 @@ impl PlannerConfig {
         struct CameraRate {
             rate_hz: Option<f64>,
         }
-        let text = std::fs::read_to_string(&self.scene).map_err(|source| ConfigError::Read {
-            path: self.scene.clone(),
-            source,
-        })?;
-        let scene: SceneCamera = toml::from_str(&text).map_err(|source| ConfigError::Parse {
-            path: self.scene.clone(),
-            source,
-        })?;
+        let file = SettingsFile::new("scene file", &self.scene);
+        let scene: SceneCamera = file.parse(&file.read()?)?;
         match scene.camera.rate_hz {
             Some(r) if r.is_finite() && r > 0.0 => Ok((1e9 / r).round() as u64),
-            r => Err(ConfigError::Invalid {
-                path: self.scene.clone(),
-                field: "camera.rate_hz",
-                value: format!("{r:?}"),
-                why: "lockstep vision needs the camera's rate, finite and > 0, in the scene file",
-            }),
+            r => Err(file
+                .invalid(
+                    "camera.rate_hz",
+                    format!("{r:?}"),
+                    "lockstep vision needs the camera's rate, finite and > 0, in the scene file",
+                )
+                .into()),
         }
     }
 

@@ -35,11 +35,8 @@ fn run_main() -> anyhow::Result<()> {
     for (reason, count) in &report.implausible {
         println!("  embeddings refused, last accepted goal held: {count} x {reason}");
     }
-    for line in realtime::metrics::summary_lines(&report.metrics_ns, &report.missed_deadlines) {
+    for line in report.totals.lines(Some(&report.missed_deadlines)) {
         println!("{line}");
-    }
-    for line in &report.realtime_refusals {
-        println!("  WARNING: {line}");
     }
     Ok(())
 }

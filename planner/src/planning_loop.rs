@@ -31,10 +31,7 @@ use shm_schema::messages::{
     ImageEmbedding, ObstacleDescription, Plan, PlanRefusal, RobotState, TargetMeasurement,
     embedding_flags,
 };
-use shm_schema::transfer::{TRANSFER_GIVE_UP_NS, TransferFaults, receive_newest};
-use shm_schema::{
-    Channel, ChannelError, Signal, StackNames, TransferError, open_channel, open_signal,
-};
+use shm_schema::prelude::*;
 
 use crate::config::{GoalSource, PlannerConfig};
 use crate::goal::{Goal, TaskKind};
@@ -271,20 +268,18 @@ impl PlannerPorts {
             },
             goal_signal,
             embeddings: match source {
-                GoalSource::Vision => Some(
-                    open_channel::<ImageEmbedding>(node, names, Channel::ImageEmbedding)?
-                        .subscriber()?,
-                ),
+                GoalSource::Vision => Some(subscriber::<ImageEmbedding>(
+                    node,
+                    names,
+                    Channel::ImageEmbedding,
+                )?),
                 GoalSource::MotionCapture => None,
             },
-            states: open_channel::<RobotState>(node, names, Channel::RobotState)?.subscriber()?,
-            targets: open_channel::<TargetMeasurement>(node, names, Channel::Target)?
-                .subscriber()?,
-            obstacles: open_channel::<ObstacleDescription>(node, names, Channel::Obstacles)?
-                .subscriber()?,
-            plans: open_channel::<Plan>(node, names, Channel::Plan)?.publisher()?,
-            refusals: open_channel::<PlanRefusal>(node, names, Channel::PlanRefusal)?
-                .publisher()?,
+            states: subscriber::<RobotState>(node, names, Channel::RobotState)?,
+            targets: subscriber::<TargetMeasurement>(node, names, Channel::Target)?,
+            obstacles: subscriber::<ObstacleDescription>(node, names, Channel::Obstacles)?,
+            plans: publisher::<Plan>(node, names, Channel::Plan)?,
+            refusals: publisher::<PlanRefusal>(node, names, Channel::PlanRefusal)?,
         })
     }
 }

@@ -19,14 +19,9 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use realtime::metrics::{log_grown_counts, nonzero_counts};
-use realtime::process::{
-    LoopHooks, ProcessBuilder, ProcessError, lock_memory_if, loop_flags, spawn_named,
-};
-use realtime::setup::{RealtimeGrants, prepare_loop_thread};
-use realtime::{MissedDeadlines, Percentiles};
+use realtime::process::prelude::*;
 use serde::Serialize;
-use shm_schema::messages::{Heartbeat, command_mode};
-use shm_schema::{ChannelError, StackNames, TransferError};
+use shm_schema::prelude::*;
 
 use crate::config::{GoalSource, PlannerConfig};
 use crate::mpc::MpcStep;
@@ -62,12 +57,9 @@ pub enum PlannerProcessError {
     Config(#[from] crate::config::ConfigError),
     #[error(transparent)]
     Surfaces(#[from] crate::surfaces::SurfacesError),
-    #[error("robot description {path}: {source}")]
-    Robot {
-        path: PathBuf,
-        #[source]
-        source: Box<robot_model::ModelError>,
-    },
+    /// The URDF (its errors name the file).
+    #[error(transparent)]
+    Robot(#[from] Box<robot_model::ModelError>),
     #[error("the model {path} was trained for the {found} task; the settings ask for {expected}")]
     WrongTask {
         path: PathBuf,
@@ -105,23 +97,16 @@ pub struct PlannerReport {
     pub cartesian: Vec<(&'static str, u64)>,
     pub budget_ns: u64,
     pub missed_deadlines: MissedDeadlines,
-    pub dropped_samples: u64,
     /// Lockstep vision: plans made without waiting out their frame's embedding.
     pub embedding_waits_timed_out: u64,
-    /// Failed iceoryx2 transfers the process survived (the loop's and the heartbeat's).
-    pub transfer_errors: u64,
-    pub realtime_refusals: Vec<String>,
-    pub metrics_ns: Vec<(&'static str, Percentiles)>,
+    /// Samples lost, transfers survived, real-time refusals, metrics.
+    #[serde(flatten)]
+    pub totals: ProcessTotals,
 }
 
 /// Loads the configured model and builds the planning step.
 pub fn load_step(config: &PlannerConfig) -> Result<MpcStep, PlannerProcessError> {
-    let robot = robot_model::Model::from_urdf_file(&config.urdf).map_err(|source| {
-        PlannerProcessError::Robot {
-            path: config.urdf.clone(),
-            source: Box::new(source),
-        }
-    })?;
+    let robot = robot_model::Model::from_urdf_file(&config.urdf).map_err(Box::new)?;
     let spec = config.qp_spec(&robot)?;
     let mut net = QpNet::load_any_task(&config.model, &spec)?;
     config.hold_weights(&mut net);
@@ -250,11 +235,8 @@ pub fn run(
                 .collect(),
             budget_ns: options.config.budget_ns(),
             missed_deadlines: missed,
-            dropped_samples: link.shared.dropped_samples.load(Ordering::Relaxed),
             embedding_waits_timed_out: link.embedding_waits_timed_out.load(Ordering::Relaxed),
-            transfer_errors: process.transfer_errors(&link.shared),
-            realtime_refusals: process.realtime_refusals(),
-            metrics_ns: process.metrics_summary(),
+            totals: process.totals(&link.shared),
         };
         process.write_summary(&report)?;
         Ok(report)
@@ -268,11 +250,8 @@ fn loop_thread(
     link: &PlannerLink,
 ) -> Result<MissedDeadlines, PlannerProcessError> {
     let config = &options.config;
-    link.shared.started(prepare_loop_thread(
-        config.timing.cpu,
-        config.timing.priority,
-        memory_lock,
-    ));
+    link.shared
+        .prepare_this_thread(config.timing.cpu, config.timing.priority, memory_lock);
     let node = options.names.node()?;
     let ports = PlannerPorts::open_with(
         &node,

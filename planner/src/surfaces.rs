@@ -3,9 +3,10 @@
 //! (`[table]` center and half-size), so the numbers exist once. Goals must lie, and every
 //! knot of a plan must keep the watched link frames, above them by a margin.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use nalgebra::Vector3;
+use realtime::settings::{SettingsError, SettingsFile};
 use serde::Deserialize;
 
 /// The table (an axis-aligned box resting on the floor) and the floor plane, with the
@@ -20,27 +21,7 @@ pub struct SupportSurfaces {
 }
 
 /// Why the scene file's surfaces could not be read.
-#[derive(Debug, thiserror::Error)]
-pub enum SurfacesError {
-    #[error("reading the scene {path}: {source}")]
-    Read {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("the scene {path}: {source}")]
-    Parse {
-        path: PathBuf,
-        #[source]
-        source: toml::de::Error,
-    },
-    #[error("the scene {path}: table.{field} is {value}: {why}")]
-    Invalid {
-        path: PathBuf,
-        field: &'static str,
-        value: String,
-        why: &'static str,
-    },
-}
+pub type SurfacesError = SettingsError;
 
 /// The part of the scene file the planner reads (the plant checks the rest).
 #[derive(Deserialize)]
@@ -57,20 +38,11 @@ struct TableBox {
 impl SupportSurfaces {
     /// The surfaces of the scene file `path`; points must stay `margin_m` above them.
     pub fn from_scene_file(path: &Path, margin_m: f64) -> Result<Self, SurfacesError> {
-        let text = std::fs::read_to_string(path).map_err(|source| SurfacesError::Read {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let scene: SceneTable = toml::from_str(&text).map_err(|source| SurfacesError::Parse {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let file = SettingsFile::new("scene file", path);
+        let scene: SceneTable = file.parse(&file.read()?)?;
         let TableBox { center, half_size } = scene.table;
-        let invalid = |field, value: &[f64; 3], why| SurfacesError::Invalid {
-            path: path.to_path_buf(),
-            field,
-            value: format!("{value:?}"),
-            why,
+        let invalid = |field: &str, value: &[f64; 3], why| {
+            file.invalid(format!("table.{field}"), format!("{value:?}"), why)
         };
         if !center.iter().all(|x| x.is_finite()) {
             return Err(invalid("center", &center, "must be finite"));

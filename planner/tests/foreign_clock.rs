@@ -14,7 +14,7 @@ use planner::planning_loop::{
 };
 use planner::process::load_step;
 use shm_schema::messages::{Plan, PlanRefusal, RobotState, TargetMeasurement};
-use shm_schema::{Channel, StackNames, open_channel};
+use shm_schema::{Channel, StackNames, publisher, subscriber};
 
 const Q: [f64; 7] = [0.0, 0.5, 0.0, -1.2, 0.0, 0.8, 0.0];
 /// A publication time of another host's clock: long before anything on this one.
@@ -28,22 +28,10 @@ fn another_hosts_clock_is_not_compared_with_this_ones() {
     let max_state_age = std::time::Duration::from_secs_f64(config.limits.max_state_age_ms * 1e-3);
     let names = StackNames::new(format!("vt{}_plan_foreign_", std::process::id()), "vocam");
     let node = names.node().unwrap();
-    let state_pub = open_channel::<RobotState>(&node, &names, Channel::RobotState)
-        .unwrap()
-        .publisher()
-        .unwrap();
-    let target_pub = open_channel::<TargetMeasurement>(&node, &names, Channel::Target)
-        .unwrap()
-        .publisher()
-        .unwrap();
-    let plan_sub = open_channel::<Plan>(&node, &names, Channel::Plan)
-        .unwrap()
-        .subscriber()
-        .unwrap();
-    let refusal_sub = open_channel::<PlanRefusal>(&node, &names, Channel::PlanRefusal)
-        .unwrap()
-        .subscriber()
-        .unwrap();
+    let state_pub = publisher::<RobotState>(&node, &names, Channel::RobotState).unwrap();
+    let target_pub = publisher::<TargetMeasurement>(&node, &names, Channel::Target).unwrap();
+    let plan_sub = subscriber::<Plan>(&node, &names, Channel::Plan).unwrap();
+    let refusal_sub = subscriber::<PlanRefusal>(&node, &names, Channel::PlanRefusal).unwrap();
     let (link, PlannerReceivers { samples, .. }) = PlannerLink::new();
     let planning = |foreign: bool| {
         let ports = PlannerPorts::open(&node, &names).unwrap();

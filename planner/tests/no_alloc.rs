@@ -23,7 +23,7 @@ use planner::process::load_step;
 use realtime::alloc_count::{CountingAllocator, allocations};
 use realtime::clock::monotonic_ns;
 use shm_schema::messages::{Plan, RobotState, TargetMeasurement};
-use shm_schema::{Channel, Signal, StackNames, open_channel, open_signal};
+use shm_schema::{Channel, Signal, StackNames, open_signal, publisher, subscriber};
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
@@ -39,18 +39,9 @@ fn three_hundred_planning_steps_allocate_nothing() {
 
     let names = StackNames::new(format!("vt{}_plan_noalloc_", std::process::id()), "vocam");
     let node = names.node().unwrap();
-    let state_pub = open_channel::<RobotState>(&node, &names, Channel::RobotState)
-        .unwrap()
-        .publisher()
-        .unwrap();
-    let target_pub = open_channel::<TargetMeasurement>(&node, &names, Channel::Target)
-        .unwrap()
-        .publisher()
-        .unwrap();
-    let plan_sub = open_channel::<Plan>(&node, &names, Channel::Plan)
-        .unwrap()
-        .subscriber()
-        .unwrap();
+    let state_pub = publisher::<RobotState>(&node, &names, Channel::RobotState).unwrap();
+    let target_pub = publisher::<TargetMeasurement>(&node, &names, Channel::Target).unwrap();
+    let plan_sub = subscriber::<Plan>(&node, &names, Channel::Plan).unwrap();
     let target_ready = open_signal(&node, &names, Signal::TargetReady)
         .unwrap()
         .notifier()

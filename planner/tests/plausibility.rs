@@ -7,6 +7,7 @@ use planner::config::{ConfigError, PlannerConfig};
 use planner::plausibility::{
     BEHIND_ARM, BELOW_SURFACE, GoalPlausibility, JUMPED, PlausibilitySettings, Verdict,
 };
+use realtime::settings::SettingsError;
 
 const GOAL: [f64; 3] = [0.5, -0.2, 0.4];
 
@@ -130,7 +131,7 @@ fn its_settings_are_checked_with_the_field_named() {
     ] {
         let err = PlannerConfig::from_toml(&with(line), path).expect_err(line);
         assert!(
-            matches!(&err, ConfigError::Invalid { field: f, .. } if *f == field),
+            matches!(&err, ConfigError::Settings(SettingsError::Invalid { field: f, .. }) if f == field),
             "{line}: {err}"
         );
     }

@@ -17,7 +17,7 @@ use planner::planning_loop::{
 use planner::process::load_step;
 use realtime::clock::monotonic_ns;
 use shm_schema::messages::{Plan, RobotState, TargetMeasurement};
-use shm_schema::{Channel, Signal, StackNames, open_channel, open_signal};
+use shm_schema::{Channel, Signal, StackNames, open_signal, publisher, subscriber};
 
 #[test]
 fn the_grid_says_yes_to_the_first_time_at_or_after_each_multiple() {
@@ -61,22 +61,13 @@ fn plans_from_targets(rate_hz: f64, restart_at: Option<usize>) -> Vec<u64> {
         "vocam",
     );
     let node = names.node().unwrap();
-    let state_pub = open_channel::<RobotState>(&node, &names, Channel::RobotState)
-        .unwrap()
-        .publisher()
-        .unwrap();
-    let target_pub = open_channel::<TargetMeasurement>(&node, &names, Channel::Target)
-        .unwrap()
-        .publisher()
-        .unwrap();
+    let state_pub = publisher::<RobotState>(&node, &names, Channel::RobotState).unwrap();
+    let target_pub = publisher::<TargetMeasurement>(&node, &names, Channel::Target).unwrap();
     let target_ready = open_signal(&node, &names, Signal::TargetReady)
         .unwrap()
         .notifier()
         .unwrap();
-    let plan_sub = open_channel::<Plan>(&node, &names, Channel::Plan)
-        .unwrap()
-        .subscriber()
-        .unwrap();
+    let plan_sub = subscriber::<Plan>(&node, &names, Channel::Plan).unwrap();
     let (link, PlannerReceivers { samples, .. }) = PlannerLink::new();
     let ports = PlannerPorts::open(&node, &names).unwrap();
     let mut planning = PlanningLoop::new(load_step(&config).unwrap(), ports, &config, false);
@@ -160,10 +151,7 @@ fn a_measurement_without_a_state_is_one_trigger_not_a_spin() {
     config.timing.rate_hz = 0.0;
     let names = StackNames::new(format!("vt{}_plan_nostate_", std::process::id()), "vocam");
     let node = names.node().unwrap();
-    let target_pub = open_channel::<TargetMeasurement>(&node, &names, Channel::Target)
-        .unwrap()
-        .publisher()
-        .unwrap();
+    let target_pub = publisher::<TargetMeasurement>(&node, &names, Channel::Target).unwrap();
     let target_ready = open_signal(&node, &names, Signal::TargetReady)
         .unwrap()
         .notifier()

@@ -29,7 +29,7 @@ use realtime::clock::monotonic_ns;
 use shm_schema::messages::{
     EMBEDDING_MAX, ImageEmbedding, Plan, PlanRefusal, RobotState, embedding_flags, source,
 };
-use shm_schema::{Channel, StackNames, open_channel};
+use shm_schema::{Channel, StackNames, publisher, subscriber};
 
 const WIDTH: usize = 256;
 const ENCODER_HASH: u64 = 0x5eed_cafe;
@@ -161,22 +161,11 @@ fn embeddings_are_planned_from_or_refused_by_reason() {
     let step = load_step(&config).unwrap();
     let names = StackNames::new(format!("vt{}_plan_vision_", std::process::id()), "vocam");
     let node = names.node().unwrap();
-    let state_pub = open_channel::<RobotState>(&node, &names, Channel::RobotState)
-        .unwrap()
-        .publisher()
-        .unwrap();
-    let embedding_pub = open_channel::<ImageEmbedding>(&node, &names, Channel::ImageEmbedding)
-        .unwrap()
-        .publisher()
-        .unwrap();
-    let plan_sub = open_channel::<Plan>(&node, &names, Channel::Plan)
-        .unwrap()
-        .subscriber()
-        .unwrap();
-    let refusal_sub = open_channel::<PlanRefusal>(&node, &names, Channel::PlanRefusal)
-        .unwrap()
-        .subscriber()
-        .unwrap();
+    let state_pub = publisher::<RobotState>(&node, &names, Channel::RobotState).unwrap();
+    let embedding_pub =
+        publisher::<ImageEmbedding>(&node, &names, Channel::ImageEmbedding).unwrap();
+    let plan_sub = subscriber::<Plan>(&node, &names, Channel::Plan).unwrap();
+    let refusal_sub = subscriber::<PlanRefusal>(&node, &names, Channel::PlanRefusal).unwrap();
     let (link, PlannerReceivers { samples, .. }) = PlannerLink::new();
     let ports = PlannerPorts::open_for(&node, &names, GoalSource::Vision).unwrap();
     let mut planning = PlanningLoop::new(step, ports, &config, false);

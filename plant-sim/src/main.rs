@@ -132,9 +132,6 @@ fn print_report(r: &RunReport) {
         r.rejected_commands,
         r.brake_engagements
     );
-    for line in realtime::metrics::summary_lines(&r.metrics, &r.missed_deadlines) {
-        println!("{line}");
-    }
     println!("  {}", safety_line(&r.safety));
     if r.foreign_commands > 0 {
         println!(
@@ -148,23 +145,14 @@ fn print_report(r: &RunReport) {
             r.lockstep_steps_unanswered
         );
     }
-    if r.transfer_errors > 0 {
-        println!(
-            "  {} failed transfers survived (the loop went on with the data it had)",
-            r.transfer_errors
-        );
-    }
-    if r.dropped_samples > 0 {
-        println!(
-            "  {} timing samples dropped (metrics queue full)",
-            r.dropped_samples
-        );
-    }
     if r.dropped_events > 0 {
         println!(
             "  {} log events dropped (event queue full)",
             r.dropped_events
         );
+    }
+    for line in r.totals.lines(Some(&r.missed_deadlines)) {
+        println!("{line}");
     }
 }
 
@@ -222,10 +210,11 @@ fn report_json(r: &RunReport) -> serde_json::Value {
             "release_steps_without_command": r.safety.release_steps_without_command,
         },
         "dropped_events": r.dropped_events,
-        "dropped_samples": r.dropped_samples,
-        "transfer_errors": r.transfer_errors,
+        "dropped_samples": r.totals.dropped_samples,
+        "transfer_errors": r.totals.transfer_errors,
+        "realtime_refusals": r.totals.realtime_refusals,
         "missed_deadlines": r.missed_deadlines,
-        "metrics_ns": r.metrics.iter().map(|(name, p)| (name.to_string(), serde_json::to_value(p).unwrap_or_default())).collect::<serde_json::Map<_, _>>(),
+        "metrics_ns": r.totals.metrics_ns.iter().map(|(name, p)| (name.to_string(), serde_json::to_value(p).unwrap_or_default())).collect::<serde_json::Map<_, _>>(),
     })
 }
 

@@ -22,11 +22,7 @@ use realtime::{LoopClock, MissedDeadlines};
 use shm_schema::messages::{
     CameraFrame, RobotState, SafetyCounters, TargetMeasurement, TorqueCommand,
 };
-use shm_schema::{
-    Channel, ChannelError, Signal, StackNames, TransferError, open_channel, open_signal,
-};
-
-use shm_schema::transfer::{TRANSFER_GIVE_UP_NS, TransferFaults, receive_newest};
+use shm_schema::prelude::*;
 
 use crate::camera::{RgbdCamera, SceneSnapshot};
 use crate::mailbox::SnapshotMailbox;
@@ -149,12 +145,11 @@ impl PhysicsPorts {
         inline_camera: bool,
     ) -> Result<Self, ChannelError> {
         Ok(Self {
-            state: open_channel::<RobotState>(node, names, Channel::RobotState)?.publisher()?,
-            commands: open_channel::<TorqueCommand>(node, names, Channel::TorqueCommand)?
-                .subscriber()?,
-            target: open_channel::<TargetMeasurement>(node, names, Channel::Target)?.publisher()?,
+            state: publisher::<RobotState>(node, names, Channel::RobotState)?,
+            commands: subscriber::<TorqueCommand>(node, names, Channel::TorqueCommand)?,
+            target: publisher::<TargetMeasurement>(node, names, Channel::Target)?,
             frames: if inline_camera {
-                Some(open_channel::<CameraFrame>(node, names, Channel::CameraFrame)?.publisher()?)
+                Some(publisher::<CameraFrame>(node, names, Channel::CameraFrame)?)
             } else {
                 None
             },

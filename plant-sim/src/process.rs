@@ -26,14 +26,11 @@ use iceoryx2::prelude::ipc;
 use mujoco_rs::prelude::*;
 use realtime::clock::{monotonic_ns, sleep_ns};
 use realtime::metrics::log_grown_count;
-use realtime::process::{LoopHooks, ProcessBuilder, ProcessError, loop_flags, spawn_named};
-use realtime::setup::RealtimeGrants;
-use realtime::{MissedDeadlines, Percentiles};
+use realtime::process::prelude::*;
 use shm_schema::messages::{
-    CameraFrame, Heartbeat, OBSTACLES_MAX, ObstacleDescription, SafetyCounters, contact,
+    CameraFrame, OBSTACLES_MAX, ObstacleDescription, SafetyCounters, contact,
 };
-use shm_schema::transfer::{TRANSFER_GIVE_UP_NS, TransferFaults};
-use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
+use shm_schema::prelude::*;
 
 use crate::camera::{CameraError, RgbdCamera};
 use crate::mocap::{MocapLatencyTooLong, MotionCaptureEmulator};
@@ -78,12 +75,9 @@ pub struct PlantOptions {
 pub enum PlantProcessError {
     #[error(transparent)]
     Scene(#[from] SceneError),
-    #[error("robot description {path}: {source}")]
-    Robot {
-        path: PathBuf,
-        #[source]
-        source: Box<robot_model::ModelError>,
-    },
+    /// The URDF (its errors name the file).
+    #[error(transparent)]
+    Robot(#[from] Box<robot_model::ModelError>),
     #[error(transparent)]
     Plant(#[from] PlantError),
     #[error(transparent)]
@@ -118,13 +112,10 @@ pub struct RunReport {
     pub lockstep_steps_unanswered: u64,
     pub safety: SafetyCounters,
     pub dropped_events: u64,
-    /// Samples lost because the metrics queue was full.
-    pub dropped_samples: u64,
-    /// Failed iceoryx2 transfers the process survived (its loops' and the heartbeat's).
-    pub transfer_errors: u64,
     pub missed_deadlines: MissedDeadlines,
-    /// Percentiles over the run of each of [`PLANT_METRICS`].
-    pub metrics: Vec<(&'static str, Percentiles)>,
+    /// Samples lost, transfers survived (its loops' and the heartbeat's), real-time
+    /// refusals, and the percentiles of each of [`PLANT_METRICS`].
+    pub totals: ProcessTotals,
 }
 
 struct RenderReport {
@@ -200,12 +191,7 @@ pub fn run(
     let run_start_ns = monotonic_ns();
     let scene = options.scenario.apply_to_scene(&options.scene);
     let model = scene_model(&options.urdf, &scene)?;
-    let robot = robot_model::Model::from_urdf_file(&options.urdf).map_err(|source| {
-        PlantProcessError::Robot {
-            path: options.urdf.clone(),
-            source: Box::new(source),
-        }
-    })?;
+    let robot = robot_model::Model::from_urdf_file(&options.urdf).map_err(Box::new)?;
     // Fail before any thread starts: bad settings are reported, not half-run.
     Plant::new(
         &model,
@@ -281,10 +267,8 @@ pub fn run(
             lockstep_steps_unanswered: physics.lockstep_steps_unanswered,
             safety: physics.safety,
             dropped_events: link.shared.dropped_events.load(Ordering::Relaxed),
-            dropped_samples: link.shared.dropped_samples.load(Ordering::Relaxed),
-            transfer_errors: process.transfer_errors(&link.shared),
             missed_deadlines: physics.missed_deadlines,
-            metrics: process.metrics_summary(),
+            totals: process.totals(&link.shared),
         })
     })
 }
@@ -383,8 +367,7 @@ fn render_thread(
     link: &LoopLink,
 ) -> Result<RenderReport, PlantProcessError> {
     let node = options.names.node()?;
-    let publisher =
-        open_channel::<CameraFrame>(&node, &options.names, Channel::CameraFrame)?.publisher()?;
+    let publisher = publisher::<CameraFrame>(&node, &options.names, Channel::CameraFrame)?;
     let mut camera = RgbdCamera::new(model, &scene.camera, options.seed)?;
     let frame_period_ns = (1e9 / scene.camera.rate_hz).round() as u64;
     let mut seen = 0;

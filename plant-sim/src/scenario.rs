@@ -4,8 +4,9 @@
 //! the stack's processes at given times; the plant itself only checks them). Everything is resolved at load time into plain arrays,
 //! so querying a scenario in the 1 kHz loop allocates nothing.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
+use realtime::settings::{SettingsError, SettingsFile};
 use serde::Deserialize;
 use shm_schema::messages::JOINTS;
 
@@ -14,28 +15,11 @@ use crate::scene::SceneConfig;
 /// A comfortable start posture, clear of the table and of the joint limits.
 pub const DEFAULT_INITIAL_Q: [f64; JOINTS] = [0.0, 0.5, 0.0, -1.2, 0.0, 0.8, 0.0];
 
-#[derive(Debug, thiserror::Error)]
-pub enum ScenarioError {
-    #[error("cannot read scenario file {path}: {source}")]
-    Read {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("scenario file {path}: {source}")]
-    Parse {
-        path: PathBuf,
-        #[source]
-        source: toml::de::Error,
-    },
-    #[error("scenario file {path}: {field} = {value}: {why}")]
-    Invalid {
-        path: PathBuf,
-        field: String,
-        value: String,
-        why: &'static str,
-    },
-}
+/// Why a scenario file was refused.
+pub type ScenarioError = SettingsError;
+
+/// What the errors call the file.
+const KIND: &str = "scenario file";
 
 /// How the cube moves between two scripted target entries.
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
@@ -212,26 +196,15 @@ impl Scenario {
 
     pub fn from_file(path: impl AsRef<Path>, scene: &SceneConfig) -> Result<Self, ScenarioError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::from_toml(&text, path, scene)
+        Self::from_toml(&SettingsFile::new(KIND, path).read()?, path, scene)
     }
 
     /// Parses and checks a scenario; `path` names it in errors. Without scripted targets the
     /// scene's target position holds from t = 0.
     pub fn from_toml(text: &str, path: &Path, scene: &SceneConfig) -> Result<Self, ScenarioError> {
-        let file: ScenarioFile = toml::from_str(text).map_err(|source| ScenarioError::Parse {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let invalid = |field: String, value: String, why| ScenarioError::Invalid {
-            path: path.to_path_buf(),
-            field,
-            value,
-            why,
-        };
+        let settings = SettingsFile::new(KIND, path);
+        let file: ScenarioFile = settings.parse(text)?;
+        let invalid = |field: String, value: String, why| settings.invalid(field, value, why);
         let finite = |field: String, values: &[f64]| {
             if values.iter().all(|v| v.is_finite()) {
                 Ok(())
@@ -368,14 +341,8 @@ impl Scenario {
     /// (the supervisor injects them), and the planner task it names. The plant checks the
     /// rest of the file when it starts.
     pub fn directions_from_file(path: &Path) -> Result<SupervisorDirections, ScenarioError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let file: ScenarioFile = toml::from_str(&text).map_err(|source| ScenarioError::Parse {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let settings = SettingsFile::new(KIND, path);
+        let file: ScenarioFile = settings.parse(&settings.read()?)?;
         Ok(SupervisorDirections {
             faults: check_faults(file.fault, path)?,
             task: file.task,
@@ -423,12 +390,8 @@ fn check_faults(
     mut faults: Vec<FaultEntry>,
     path: &Path,
 ) -> Result<Vec<FaultEntry>, ScenarioError> {
-    let invalid = |field: String, value: String, why| ScenarioError::Invalid {
-        path: path.to_path_buf(),
-        field,
-        value,
-        why,
-    };
+    let settings = SettingsFile::new(KIND, path);
+    let invalid = |field: String, value: String, why| settings.invalid(field, value, why);
     for (i, fault) in faults.iter().enumerate() {
         if !(fault.at_s.is_finite() && fault.at_s >= 0.0) {
             return Err(invalid(

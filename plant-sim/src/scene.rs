@@ -6,6 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use nalgebra::Vector3;
+use realtime::settings::{SettingsError, SettingsFile};
 use serde::Deserialize;
 use shm_schema::messages::{IMAGE_MAX_HEIGHT, IMAGE_MAX_WIDTH};
 
@@ -28,27 +29,13 @@ pub const FLOOR_GEOM: &str = "floor";
 pub const CAMERA: &str = "rgbd";
 
 /// Why the scene could not be built: each names the file or the part at fault.
+/// What the errors call the file.
+const KIND: &str = "scene file";
+
 #[derive(Debug, thiserror::Error)]
 pub enum SceneError {
-    #[error("cannot read scene file {path}: {source}")]
-    Read {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("scene file {path}: {source}")]
-    Parse {
-        path: PathBuf,
-        #[source]
-        source: toml::de::Error,
-    },
-    #[error("scene file {path}: {field} = {value}: {why}")]
-    Invalid {
-        path: PathBuf,
-        field: &'static str,
-        value: String,
-        why: &'static str,
-    },
+    #[error(transparent)]
+    File(#[from] SettingsError),
     #[error("MuJoCo could not load robot description {path}: {message}")]
     LoadRobot { path: PathBuf, message: String },
     #[error("MuJoCo could not compile the scene around {path}: {message}")]
@@ -227,30 +214,21 @@ mod defaults {
 impl SceneConfig {
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self, SceneError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| SceneError::Read {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text = SettingsFile::new(KIND, path).read()?;
         Self::from_toml(&text, path)
     }
 
     /// Parses and checks scene TOML; `path` names it in errors.
     pub fn from_toml(text: &str, path: &Path) -> Result<Self, SceneError> {
-        let config: SceneConfig = toml::from_str(text).map_err(|source| SceneError::Parse {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let config: SceneConfig = SettingsFile::new(KIND, path).parse(text)?;
         config.validate(path)?;
         Ok(config)
     }
 
     fn validate(&self, path: &Path) -> Result<(), SceneError> {
-        let invalid = |field, value: String, why| SceneError::Invalid {
-            path: path.to_path_buf(),
-            field,
-            value,
-            why,
-        };
+        let file = SettingsFile::new(KIND, path);
+        let invalid =
+            |field: &str, value: String, why| SceneError::from(file.invalid(field, value, why));
         let positive = |field, values: &[f64]| {
             if values.iter().all(|v| v.is_finite() && *v > 0.0) {
                 Ok(())

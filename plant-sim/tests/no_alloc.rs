@@ -29,7 +29,7 @@ use plant_sim::scenario::Scenario;
 use plant_sim::scene::{SceneConfig, scene_model};
 use shm_schema::messages::{CameraFrame, JOINTS, RobotState, TorqueCommand, command_mode};
 use shm_schema::transfer::{TRANSFER_GIVE_UP_NS, TransferFaults};
-use shm_schema::{Channel, StackNames, open_channel};
+use shm_schema::{Channel, StackNames, open_channel, publisher, subscriber};
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
@@ -77,22 +77,13 @@ fn the_plant_loop_bodies_allocate_nothing() {
     let plant = Plant::new(&model, &scene.plant, scenario.clone(), &robot.limits).unwrap();
     let mocap = MotionCaptureEmulator::new(&scene.motion_capture, 1).unwrap();
     let mut real_time = PhysicsLoop::new(plant, mocap, None, ports, settings(false));
-    let frame_pub = open_channel::<CameraFrame>(&node, &names, Channel::CameraFrame)
-        .unwrap()
-        .publisher()
-        .unwrap();
+    let frame_pub = publisher::<CameraFrame>(&node, &names, Channel::CameraFrame).unwrap();
     let mut render_camera = RgbdCamera::new(&model, &scene.camera, 1).unwrap();
     let command_chan =
         open_channel::<TorqueCommand>(&node, &names, Channel::TorqueCommand).unwrap();
     let command_pub = command_chan.publisher().unwrap();
-    let state_sub = open_channel::<RobotState>(&node, &names, Channel::RobotState)
-        .unwrap()
-        .subscriber()
-        .unwrap();
-    let frame_sub = open_channel::<CameraFrame>(&node, &names, Channel::CameraFrame)
-        .unwrap()
-        .subscriber()
-        .unwrap();
+    let state_sub = subscriber::<RobotState>(&node, &names, Channel::RobotState).unwrap();
+    let frame_sub = subscriber::<CameraFrame>(&node, &names, Channel::CameraFrame).unwrap();
 
     let mut gravity = robot_model::Data::new(&robot);
     let mut nan = [0.0; JOINTS];

@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use mujoco_rs::prelude::*;
 use plant_sim::scene::{CAMERA, OBSTACLE_BODY, SceneConfig, SceneError, TARGET_BODY, scene_model};
+use realtime::settings::SettingsError;
 
 fn asset(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -94,14 +95,15 @@ fn refused(from: &str, to: &str) -> SceneError {
 fn bad_scene_files_are_named_with_the_field() {
     let err = refused("timestep = 0.001", "timestep = -1.0");
     let field = |e: &SceneError| match e {
-        SceneError::Invalid { field, .. } => *field,
-        _ => "",
+        SceneError::File(SettingsError::Invalid { field, .. }) => field.clone(),
+        _ => String::new(),
     };
     assert_eq!(field(&err), "physics.timestep", "{err}");
     assert!(err.to_string().contains("bad.toml"), "{err}");
     let err = refused("radius = 0.08", "radius = 0.08\ncolour = 1");
     assert!(
-        matches!(err, SceneError::Parse { .. }) && err.to_string().contains("colour"),
+        matches!(err, SceneError::File(SettingsError::Parse { .. }))
+            && err.to_string().contains("colour"),
         "{err}"
     );
     let err = refused("look_at = [0.45, 0.0, 0.35]", "look_at = [1.8, -0.2, 0.2]");
@@ -173,7 +175,10 @@ fn bad_scene_files_are_named_with_the_field() {
     assert_eq!(scene.plant.brake_timeout_s, 0.010);
     assert_eq!(scene.motion_capture.rate_hz, 200.0);
     let err = SceneConfig::from_file("/no/such/scene.toml").unwrap_err();
-    assert!(matches!(err, SceneError::Read { .. }), "{err}");
+    assert!(
+        matches!(err, SceneError::File(SettingsError::Read { .. })),
+        "{err}"
+    );
 }
 
 #[test]

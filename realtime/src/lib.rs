@@ -3,7 +3,8 @@
 //! cycle timer that never drifts ([`CycleTimer`]), the real-time set-up of a loop thread
 //! ([`setup`]: memory lock, pinning, SCHED_FIFO), and timing metrics recorded off the
 //! loop and saved as interval logs ([`metrics`]), and the event log every process keeps in
-//! its run folder ([`events`]); and what the commands share ([`cli`]: JSON figures to a
+//! its run folder ([`events`]); reading a settings file with its path in every error
+//! ([`settings`]); and what the commands share ([`cli`]: JSON figures to a
 //! named file, the debug-build warning, the folder of sibling binaries, every process's
 //! `StackArgs`, `LoopArgs` and `main`); and what every process repeats around its loop
 //! ([`process`]: its heartbeat, its memory lock).
@@ -16,6 +17,7 @@ pub mod events;
 pub mod metrics;
 pub mod process;
 pub mod report;
+pub mod settings;
 pub mod setup;
 mod stats;
 

@@ -215,22 +215,3 @@ pub fn log_grown_count(
         *logged = now;
     }
 }
-
-/// The exit report's timing lines: one per metric that has samples, then the missed
-/// deadlines.
-pub fn summary_lines(
-    metrics: &[(&'static str, Percentiles)],
-    missed: &crate::MissedDeadlines,
-) -> Vec<String> {
-    let width = metrics.iter().map(|(n, _)| n.len()).max().unwrap_or(0);
-    let mut lines: Vec<String> = metrics
-        .iter()
-        .filter(|(_, p)| p.count > 0)
-        .map(|(name, p)| format!("  {name:width$} {p}"))
-        .collect();
-    lines.push(format!(
-        "  missed deadlines {} (longest streak {})",
-        missed.total, missed.longest_streak
-    ));
-    lines
-}

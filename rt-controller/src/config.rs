@@ -1,33 +1,17 @@
 //! The controller's settings (`assets/controller.toml`): loop timing and real-time set-up,
 //! tracking and hold gains, and the watchdogs, all checked with the field named.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
+use realtime::settings::{SettingsError, SettingsFile};
 use serde::Deserialize;
 use shm_schema::messages::JOINTS;
 
-#[derive(Debug, thiserror::Error)]
-pub enum ConfigError {
-    #[error("cannot read controller settings {path}: {source}")]
-    Read {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("controller settings {path}: {source}")]
-    Parse {
-        path: PathBuf,
-        #[source]
-        source: toml::de::Error,
-    },
-    #[error("controller settings {path}: {field} = {value}: {why}")]
-    Invalid {
-        path: PathBuf,
-        field: &'static str,
-        value: String,
-        why: &'static str,
-    },
-}
+/// Why the controller's settings were refused.
+pub type ConfigError = SettingsError;
+
+/// What the errors call the file.
+const KIND: &str = "controller settings";
 
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -137,24 +121,13 @@ pub struct Watchdog {
 impl ControllerConfig {
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self, ConfigError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::from_toml(&text, path)
+        Self::from_toml(&SettingsFile::new(KIND, path).read()?, path)
     }
 
     pub fn from_toml(text: &str, path: &Path) -> Result<Self, ConfigError> {
-        let config: Self = toml::from_str(text).map_err(|source| ConfigError::Parse {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let invalid = |field, value: String, why| ConfigError::Invalid {
-            path: path.to_path_buf(),
-            field,
-            value,
-            why,
-        };
+        let file = SettingsFile::new(KIND, path);
+        let config: Self = file.parse(text)?;
+        let invalid = |field: &str, value: String, why| file.invalid(field, value, why);
         let t = &config.timing;
         if !(t.period_s.is_finite() && t.period_s >= 1e-4 && t.period_s <= 0.1) {
             return Err(invalid(

@@ -20,10 +20,7 @@ use realtime::metrics::NO_VALUE;
 use realtime::process::{LoopReceivers, LoopShared};
 use realtime::{LoopClock, MissedDeadlines};
 use shm_schema::messages::{Plan, PlanRefusal, RobotState, TorqueCommand, command_mode, source};
-use shm_schema::transfer::{TRANSFER_GIVE_UP_NS, TransferFaults, receive_newest};
-use shm_schema::{
-    Channel, ChannelError, Signal, StackNames, TransferError, open_channel, open_signal,
-};
+use shm_schema::prelude::*;
 
 use crate::controller::{Controller, ControllerEvent};
 
@@ -120,12 +117,10 @@ pub struct ControllerPorts {
 impl ControllerPorts {
     pub fn open(node: &Node<ipc::Service>, names: &StackNames) -> Result<Self, ChannelError> {
         Ok(Self {
-            states: open_channel::<RobotState>(node, names, Channel::RobotState)?.subscriber()?,
-            plans: open_channel::<Plan>(node, names, Channel::Plan)?.subscriber()?,
-            refusals: open_channel::<PlanRefusal>(node, names, Channel::PlanRefusal)?
-                .subscriber()?,
-            commands: open_channel::<TorqueCommand>(node, names, Channel::TorqueCommand)?
-                .publisher()?,
+            states: subscriber::<RobotState>(node, names, Channel::RobotState)?,
+            plans: subscriber::<Plan>(node, names, Channel::Plan)?,
+            refusals: subscriber::<PlanRefusal>(node, names, Channel::PlanRefusal)?,
+            commands: publisher::<TorqueCommand>(node, names, Channel::TorqueCommand)?,
             state_ready: open_signal(node, names, Signal::StateReady)?.listener()?,
         })
     }

@@ -99,9 +99,6 @@ fn run_main() -> anyhow::Result<()> {
         report.mode_changes,
         report.overspeed_stops
     );
-    for line in realtime::metrics::summary_lines(&report.metrics_ns, &report.missed_deadlines) {
-        println!("{line}");
-    }
     if report.lockstep_plan_timeouts > 0 {
         println!(
             "  {} lockstep planning states left without their plan (waited {} s each)",
@@ -109,8 +106,8 @@ fn run_main() -> anyhow::Result<()> {
             rt_controller::control_loop::LOCKSTEP_PLAN_TIMEOUT_NS as f64 * 1e-9
         );
     }
-    for line in &report.realtime_refusals {
-        println!("  WARNING: {line}");
+    for line in report.totals.lines(Some(&report.missed_deadlines)) {
+        println!("{line}");
     }
     Ok(())
 }

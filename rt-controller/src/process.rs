@@ -17,14 +17,9 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use realtime::metrics::log_grown_count;
-use realtime::process::{
-    LoopHooks, ProcessBuilder, ProcessError, lock_memory_if, loop_flags, spawn_named,
-};
-use realtime::setup::{RealtimeGrants, prepare_loop_thread};
-use realtime::{MissedDeadlines, Percentiles};
+use realtime::process::prelude::*;
 use serde::Serialize;
-use shm_schema::messages::{Heartbeat, command_mode};
-use shm_schema::{ChannelError, StackNames, TransferError};
+use shm_schema::prelude::*;
 
 use crate::config::{ControllerConfig, CycleTrigger};
 pub use crate::control_loop::CONTROLLER_METRICS;
@@ -51,12 +46,9 @@ pub struct ControllerOptions {
 pub enum ControllerProcessError {
     #[error("{0}")]
     TestHook(String),
-    #[error("robot description {path}: {source}")]
-    Robot {
-        path: PathBuf,
-        #[source]
-        source: Box<robot_model::ModelError>,
-    },
+    /// The URDF (its errors name the file).
+    #[error(transparent)]
+    Robot(#[from] Box<robot_model::ModelError>),
     #[error(transparent)]
     Channel(#[from] ChannelError),
     #[error(transparent)]
@@ -81,14 +73,12 @@ pub struct ControllerReport {
     pub overspeed_stops: u64,
     pub final_mode: &'static str,
     pub missed_deadlines: MissedDeadlines,
-    pub dropped_samples: u64,
     pub dropped_events: u64,
     /// Lockstep planning states left without their plan (see [`ControlLink`]).
     pub lockstep_plan_timeouts: u64,
-    /// Failed iceoryx2 transfers the process survived (the loop's and the heartbeat's).
-    pub transfer_errors: u64,
-    pub realtime_refusals: Vec<String>,
-    pub metrics_ns: Vec<(&'static str, Percentiles)>,
+    /// Samples lost, transfers survived, real-time refusals, metrics.
+    #[serde(flatten)]
+    pub totals: ProcessTotals,
 }
 
 fn mode_name(mode: Mode) -> &'static str {
@@ -201,12 +191,7 @@ pub fn run(
     stop: &AtomicBool,
     log: &mut dyn FnMut(&str),
 ) -> Result<ControllerReport, ControllerProcessError> {
-    let model = robot_model::Model::from_urdf_file(&options.urdf).map_err(|source| {
-        ControllerProcessError::Robot {
-            path: options.urdf.clone(),
-            source: Box::new(source),
-        }
-    })?;
+    let model = robot_model::Model::from_urdf_file(&options.urdf).map_err(Box::new)?;
     let mut process = ProcessBuilder::new("rt-controller", &options.names)
         .run_dir(options.run_dir.as_deref())
         .heartbeat_mode(command_mode::HOLD)
@@ -238,12 +223,9 @@ pub fn run(
             overspeed_stops: counters.overspeed_stops,
             final_mode: mode_name(final_mode),
             missed_deadlines: missed,
-            dropped_samples: link.shared.dropped_samples.load(Ordering::Relaxed),
             dropped_events: link.shared.dropped_events.load(Ordering::Relaxed),
             lockstep_plan_timeouts: link.lockstep_plan_timeouts.load(Ordering::Relaxed),
-            transfer_errors: process.transfer_errors(&link.shared),
-            realtime_refusals: process.realtime_refusals(),
-            metrics_ns: process.metrics_summary(),
+            totals: process.totals(&link.shared),
         };
         process.write_summary(&report)?;
         Ok(report)
@@ -257,11 +239,8 @@ fn loop_thread(
     link: &ControlLink,
 ) -> Result<(Counters, MissedDeadlines, Mode), ControllerProcessError> {
     let config = &options.config;
-    link.shared.started(prepare_loop_thread(
-        config.timing.cpu,
-        config.timing.priority,
-        memory_lock,
-    ));
+    link.shared
+        .prepare_this_thread(config.timing.cpu, config.timing.priority, memory_lock);
     let node = options.names.node()?;
     let ports = ControllerPorts::open(&node, &options.names)?;
     let trigger = if options.lockstep {

@@ -20,7 +20,7 @@ use rt_controller::control_loop::{
 };
 use rt_controller::controller::Mode;
 use shm_schema::messages::{Plan, RobotState, TorqueCommand};
-use shm_schema::{Channel, Signal, StackNames, open_channel, open_signal};
+use shm_schema::{Channel, Signal, StackNames, open_signal, publisher, subscriber};
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
@@ -31,18 +31,9 @@ fn ten_thousand_controller_cycles_allocate_nothing() {
     let mut plant = w.plant();
     let names = StackNames::new(format!("vt{}_ctl_noalloc_", std::process::id()), "vocam");
     let node = names.node().unwrap();
-    let state_pub = open_channel::<RobotState>(&node, &names, Channel::RobotState)
-        .unwrap()
-        .publisher()
-        .unwrap();
-    let plan_pub = open_channel::<Plan>(&node, &names, Channel::Plan)
-        .unwrap()
-        .publisher()
-        .unwrap();
-    let command_sub = open_channel::<TorqueCommand>(&node, &names, Channel::TorqueCommand)
-        .unwrap()
-        .subscriber()
-        .unwrap();
+    let state_pub = publisher::<RobotState>(&node, &names, Channel::RobotState).unwrap();
+    let plan_pub = publisher::<Plan>(&node, &names, Channel::Plan).unwrap();
+    let command_sub = subscriber::<TorqueCommand>(&node, &names, Channel::TorqueCommand).unwrap();
     // As the plant does: a notification after each state.
     let state_ready = open_signal(&node, &names, Signal::StateReady)
         .unwrap()

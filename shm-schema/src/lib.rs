@@ -10,6 +10,16 @@ pub mod messages;
 pub mod raw;
 pub mod transfer;
 
+/// What a process's loop uses of the contract to open its ports and move messages through
+/// them: `use shm_schema::prelude::*;`.
+pub mod prelude {
+    pub use crate::transfer::{TRANSFER_GIVE_UP_NS, TransferFaults, receive_newest};
+    pub use crate::{
+        Channel, ChannelError, Signal, StackNames, TransferError, open_channel, open_signal,
+        publisher, subscriber,
+    };
+}
+
 use iceoryx2::node::NodeCreationFailure;
 use iceoryx2::port::listener::{Listener, ListenerCreateError, ListenerWaitError};
 use iceoryx2::port::notifier::{Notifier, NotifierCreateError, NotifierNotifyError};
@@ -508,6 +518,25 @@ pub fn open_channel<T: std::fmt::Debug + ZeroCopySend + 'static>(
     channel: Channel,
 ) -> Result<ChannelPort<T>, ChannelError> {
     open_with_version(node, names, channel, SCHEMA_VERSION)
+}
+
+/// A publisher on `channel` (opened as [`open_channel`] opens it): what a process that
+/// only sends on a channel needs of it.
+pub fn publisher<T: std::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    names: &StackNames,
+    channel: Channel,
+) -> Result<Publisher<ipc::Service, T, ()>, ChannelError> {
+    open_channel::<T>(node, names, channel)?.publisher()
+}
+
+/// A 'latest value wins' subscriber on `channel` (see [`ChannelPort::subscriber`]).
+pub fn subscriber<T: std::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    names: &StackNames,
+    channel: Channel,
+) -> Result<Subscriber<ipc::Service, T, ()>, ChannelError> {
+    open_channel::<T>(node, names, channel)?.subscriber()
 }
 
 /// [`open_channel`] with an explicit schema version (tests use it to play an old process).

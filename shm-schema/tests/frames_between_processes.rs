@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use iceoryx2::port::update_connections::UpdateConnections as _;
 use iceoryx2::prelude::*;
 use shm_schema::messages::{CameraFrame, IMAGE_MAX_HEIGHT, IMAGE_MAX_WIDTH};
-use shm_schema::{Channel, StackNames, open_channel};
+use shm_schema::{Channel, StackNames, publisher, subscriber};
 
 const PEER_ENV: &str = "VOCAM_FRAME_ECHO_PREFIX";
 const STOP: u64 = u64::MAX;
@@ -72,14 +72,8 @@ fn frame_echo_peer() {
     };
     let (ping, pong) = names(&prefix);
     let node = ping.node().unwrap();
-    let inbox = open_channel::<CameraFrame>(&node, &ping, Channel::CameraFrame)
-        .unwrap()
-        .subscriber()
-        .unwrap();
-    let outbox = open_channel::<CameraFrame>(&node, &pong, Channel::CameraFrame)
-        .unwrap()
-        .publisher()
-        .unwrap();
+    let inbox = subscriber::<CameraFrame>(&node, &ping, Channel::CameraFrame).unwrap();
+    let outbox = publisher::<CameraFrame>(&node, &pong, Channel::CameraFrame).unwrap();
     let give_up = Instant::now() + Duration::from_secs(60);
     while Instant::now() < give_up {
         let Some(sample) = inbox.receive().unwrap() else {
@@ -116,14 +110,8 @@ fn camera_frames_round_trip_between_two_processes_intact() {
     }
     let _cleanup = Cleanup(ping.clone());
     let node = ping.node().unwrap();
-    let outbox = open_channel::<CameraFrame>(&node, &ping, Channel::CameraFrame)
-        .unwrap()
-        .publisher()
-        .unwrap();
-    let inbox = open_channel::<CameraFrame>(&node, &pong, Channel::CameraFrame)
-        .unwrap()
-        .subscriber()
-        .unwrap();
+    let outbox = publisher::<CameraFrame>(&node, &ping, Channel::CameraFrame).unwrap();
+    let inbox = subscriber::<CameraFrame>(&node, &pong, Channel::CameraFrame).unwrap();
     let mut peer = Command::new(std::env::current_exe().unwrap())
         .args(["frame_echo_peer", "--exact", "--ignored", "--nocapture"])
         .env(PEER_ENV, &prefix)

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use shm_schema::StackNames;
+use shm_schema::{StackNames, subscriber};
 
 /// The committed encoder's p95 cube-position error on held-out unoccluded images (m):
 /// 7.39 cm (MODELS.md, "Issue 30, fourth part"). The bound of every unoccluded frame's
@@ -228,6 +228,17 @@ impl Drop for StackProcess {
     }
 }
 
+/// The arguments of `vocam supervise` on stack description `config`, run folder `run`.
+pub fn supervise_args<'a>(config: &'a Path, run: &'a Path) -> [&'a str; 5] {
+    [
+        "supervise",
+        "--config",
+        config.to_str().expect("a UTF-8 path"),
+        "--run-dir",
+        run.to_str().expect("a UTF-8 path"),
+    ]
+}
+
 /// `vocam supervise --config CONFIG --run-dir RUN` and `extra`, from the repository's root,
 /// with `env` set for it and its children (`names`: the stack it runs, cleaned up at the end).
 pub fn start_supervisor(
@@ -237,13 +248,7 @@ pub fn start_supervisor(
     extra: &[&str],
     env: &[(&str, &str)],
 ) -> StackProcess {
-    let mut args = vec![
-        "supervise",
-        "--config",
-        config.to_str().expect("a UTF-8 path"),
-        "--run-dir",
-        run.to_str().expect("a UTF-8 path"),
-    ];
+    let mut args = supervise_args(config, run).to_vec();
     args.extend_from_slice(extra);
     StackProcess::start_raw_with_env("vocam", names, &args, env)
 }
@@ -277,13 +282,10 @@ impl Drop for TempDir {
 
 /// Waits (at most 60 s) until each of `processes` has sent a heartbeat on `names`' stack.
 pub fn wait_for_heartbeats(names: &StackNames, processes: &[&str]) {
+    use shm_schema::Channel;
     use shm_schema::messages::Heartbeat;
-    use shm_schema::{Channel, open_channel};
     let node = names.node().unwrap();
-    let beats = open_channel::<Heartbeat>(&node, names, Channel::Heartbeat)
-        .unwrap()
-        .subscriber()
-        .unwrap();
+    let beats = subscriber::<Heartbeat>(&node, names, Channel::Heartbeat).unwrap();
     let mut seen = vec![false; processes.len()];
     let give_up = std::time::Instant::now() + std::time::Duration::from_secs(60);
     while seen.iter().any(|s| !s) {

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use link::delay::DelayProxy;
 use shm_schema::messages::{Plan, RobotState, source};
-use shm_schema::{Channel, StackNames, open_channel};
+use shm_schema::{Channel, StackNames, subscriber};
 use vocam_tests::{
     StackProcess, TempDir, alive, distance, flange, last_pid, repo, stack_names, start_supervisor,
     wait_for, wait_for_sequence,
@@ -98,10 +98,7 @@ fn supervise(dir: &TempDir, main: &StackNames, config: &Path) -> (PathBuf, Stack
 fn wait_until_near(main: &StackNames, goal: [f64; 3], tolerance: f64, what: &str) {
     let model = robot_model::Model::from_urdf_file(repo().join("assets/iiwa14.urdf")).unwrap();
     let node = main.node().unwrap();
-    let states = open_channel::<RobotState>(&node, main, Channel::RobotState)
-        .unwrap()
-        .subscriber()
-        .unwrap();
+    let states = subscriber::<RobotState>(&node, main, Channel::RobotState).unwrap();
     let give_up = Instant::now() + Duration::from_secs(90);
     let mut closest = f64::INFINITY;
     loop {
@@ -352,10 +349,7 @@ fn perception_in_another_domain_gets_the_frames_and_its_embeddings_drive_the_pla
     );
     let (run, main) = (&stack.run, &stack.main);
     let node = main.node().unwrap();
-    let plans = open_channel::<Plan>(&node, main, Channel::Plan)
-        .unwrap()
-        .subscriber()
-        .unwrap();
+    let plans = subscriber::<Plan>(&node, main, Channel::Plan).unwrap();
     let controller_events = run.join("rt-controller/rt-controller-events.log");
     wait_for_sequence(
         &controller_events,

@@ -16,7 +16,7 @@ use iceoryx2::prelude::*;
 use shm_schema::messages::{
     CameraFrame, Heartbeat, ImageEmbedding, TargetMeasurement, embedding_flags, pixel_format,
 };
-use shm_schema::{Channel, open_channel};
+use shm_schema::{Channel, publisher, subscriber};
 use vocam_tests::{ENCODER_P95_M, StackProcess, TempDir, camera_size, repo, stack_names};
 
 /// Far beyond what a healthy process needs; a failure guard, not a timing check.
@@ -58,18 +58,9 @@ fn bad_frames_are_counted_and_skipped_and_the_plants_frames_find_the_cube() {
     let run_dir = run.path("run");
     let run_dir_arg = run_dir.display().to_string();
     let node = names.node().unwrap();
-    let heartbeats = open_channel::<Heartbeat>(&node, &names, Channel::Heartbeat)
-        .unwrap()
-        .subscriber()
-        .unwrap();
-    let embeddings = open_channel::<ImageEmbedding>(&node, &names, Channel::ImageEmbedding)
-        .unwrap()
-        .subscriber()
-        .unwrap();
-    let rogue = open_channel::<CameraFrame>(&node, &names, Channel::CameraFrame)
-        .unwrap()
-        .publisher()
-        .unwrap();
+    let heartbeats = subscriber::<Heartbeat>(&node, &names, Channel::Heartbeat).unwrap();
+    let embeddings = subscriber::<ImageEmbedding>(&node, &names, Channel::ImageEmbedding).unwrap();
+    let rogue = publisher::<CameraFrame>(&node, &names, Channel::CameraFrame).unwrap();
     let mut perception = StackProcess::start(
         "perception",
         &names,
@@ -148,14 +139,8 @@ fn bad_frames_are_counted_and_skipped_and_the_plants_frames_find_the_cube() {
     )
     .unwrap();
     let scene_arg = scene.display().to_string();
-    let targets = open_channel::<TargetMeasurement>(&node, &names, Channel::Target)
-        .unwrap()
-        .subscriber()
-        .unwrap();
-    let frames = open_channel::<CameraFrame>(&node, &names, Channel::CameraFrame)
-        .unwrap()
-        .subscriber()
-        .unwrap();
+    let targets = subscriber::<TargetMeasurement>(&node, &names, Channel::Target).unwrap();
+    let frames = subscriber::<CameraFrame>(&node, &names, Channel::CameraFrame).unwrap();
     let encoder =
         perception::encoder::Encoder::load(&repo().join("models/encoder.safetensors")).unwrap();
     assert_eq!(

@@ -15,7 +15,7 @@ use rt_controller::controller::interpolate;
 use shm_schema::messages::{
     Heartbeat, Plan, RobotState, TorqueCommand, command_mode, heartbeat_flags, status,
 };
-use shm_schema::{Channel, open_channel};
+use shm_schema::{Channel, open_channel, publisher, subscriber};
 use vocam_tests::{StackProcess, TempDir, asset, stack_names};
 
 /// Counts per tag in an interval log, and the number of intervals per tag.
@@ -52,22 +52,10 @@ fn the_stack_holds_tracks_hand_given_plans_and_holds_again_in_real_time() {
     let names = stack_names("stack");
     let dir = TempDir::new("stack");
     let node = names.node().unwrap();
-    let states = open_channel::<RobotState>(&node, &names, Channel::RobotState)
-        .unwrap()
-        .subscriber()
-        .unwrap();
-    let plans = open_channel::<Plan>(&node, &names, Channel::Plan)
-        .unwrap()
-        .subscriber()
-        .unwrap();
-    let beats = open_channel::<Heartbeat>(&node, &names, Channel::Heartbeat)
-        .unwrap()
-        .subscriber()
-        .unwrap();
-    let commands = open_channel::<TorqueCommand>(&node, &names, Channel::TorqueCommand)
-        .unwrap()
-        .subscriber()
-        .unwrap();
+    let states = subscriber::<RobotState>(&node, &names, Channel::RobotState).unwrap();
+    let plans = subscriber::<Plan>(&node, &names, Channel::Plan).unwrap();
+    let beats = subscriber::<Heartbeat>(&node, &names, Channel::Heartbeat).unwrap();
+    let commands = subscriber::<TorqueCommand>(&node, &names, Channel::TorqueCommand).unwrap();
     let plant_dir = dir.path("plant");
     let controller_dir = dir.path("controller");
     // On the controller's core below it, as `assets/stack.toml` places them.
@@ -330,14 +318,8 @@ fn in_lockstep_the_arm_tracks_a_plan_over_its_horizon_then_holds() {
         .unwrap()
         .recording_subscriber()
         .unwrap();
-    let plans = open_channel::<Plan>(&node, &names, Channel::Plan)
-        .unwrap()
-        .publisher()
-        .unwrap();
-    let beats = open_channel::<Heartbeat>(&node, &names, Channel::Heartbeat)
-        .unwrap()
-        .subscriber()
-        .unwrap();
+    let plans = publisher::<Plan>(&node, &names, Channel::Plan).unwrap();
+    let beats = subscriber::<Heartbeat>(&node, &names, Channel::Heartbeat).unwrap();
     // The plan is made from the plant's known first state (the start posture, at rest, at
     // t = 0) and is in place before the plant starts: lockstep runs far faster than this
     // test could answer the first state.
@@ -425,10 +407,7 @@ fn in_lockstep_the_arm_tracks_a_plan_over_its_horizon_then_holds() {
 fn a_refused_real_time_set_up_is_said_loudly_and_flagged_in_the_heartbeat() {
     let names = stack_names("refused");
     let node = names.node().unwrap();
-    let beats = open_channel::<Heartbeat>(&node, &names, Channel::Heartbeat)
-        .unwrap()
-        .subscriber()
-        .unwrap();
+    let beats = subscriber::<Heartbeat>(&node, &names, Channel::Heartbeat).unwrap();
     // No CPU 99 to pin to, and no SCHED_FIFO asked for: the loop runs anyway.
     let mut controller = StackProcess::start(
         "rt-controller",

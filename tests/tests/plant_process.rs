@@ -13,7 +13,7 @@ use shm_schema::messages::{
     CameraFrame, Heartbeat, JOINTS, RobotState, TargetMeasurement, TorqueCommand, command_mode,
     status,
 };
-use shm_schema::{Channel, StackNames, open_channel};
+use shm_schema::{Channel, StackNames, publisher, subscriber};
 use vocam_tests::{StackProcess, TempDir, camera_size, repo, stack_names as names};
 
 struct ControllerPorts {
@@ -24,14 +24,8 @@ struct ControllerPorts {
 
 fn controller_ports(names: &StackNames) -> ControllerPorts {
     let node = names.node().unwrap();
-    let states = open_channel::<RobotState>(&node, names, Channel::RobotState)
-        .unwrap()
-        .subscriber()
-        .unwrap();
-    let commands = open_channel::<TorqueCommand>(&node, names, Channel::TorqueCommand)
-        .unwrap()
-        .publisher()
-        .unwrap();
+    let states = subscriber::<RobotState>(&node, names, Channel::RobotState).unwrap();
+    let commands = publisher::<TorqueCommand>(&node, names, Channel::TorqueCommand).unwrap();
     ControllerPorts {
         states,
         commands,
@@ -222,14 +216,8 @@ fn lockstep_run(tag: &str, scene: &Path, scenario: &Path) -> (Vec<u64>, Vec<u64>
     let names = names(tag);
     let ports = controller_ports(&names);
     let node = names.node().unwrap();
-    let targets = open_channel::<TargetMeasurement>(&node, &names, Channel::Target)
-        .unwrap()
-        .subscriber()
-        .unwrap();
-    let frames = open_channel::<CameraFrame>(&node, &names, Channel::CameraFrame)
-        .unwrap()
-        .subscriber()
-        .unwrap();
+    let targets = subscriber::<TargetMeasurement>(&node, &names, Channel::Target).unwrap();
+    let frames = subscriber::<CameraFrame>(&node, &names, Channel::CameraFrame).unwrap();
     let scene = scene.to_str().unwrap();
     let scenario = scenario.to_str().unwrap();
     let mut plant = StackProcess::start(
@@ -482,18 +470,9 @@ fn two_stacks_with_different_prefixes_run_side_by_side() {
         )
         .unwrap();
         let node = names.node().unwrap();
-        let targets = open_channel::<TargetMeasurement>(&node, &names, Channel::Target)
-            .unwrap()
-            .subscriber()
-            .unwrap();
-        let frames = open_channel::<CameraFrame>(&node, &names, Channel::CameraFrame)
-            .unwrap()
-            .subscriber()
-            .unwrap();
-        let beats = open_channel::<Heartbeat>(&node, &names, Channel::Heartbeat)
-            .unwrap()
-            .subscriber()
-            .unwrap();
+        let targets = subscriber::<TargetMeasurement>(&node, &names, Channel::Target).unwrap();
+        let frames = subscriber::<CameraFrame>(&node, &names, Channel::CameraFrame).unwrap();
+        let beats = subscriber::<Heartbeat>(&node, &names, Channel::Heartbeat).unwrap();
         let ports = controller_ports(&names);
         let plant = StackProcess::start(
             "plant-sim",

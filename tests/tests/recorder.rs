@@ -18,7 +18,7 @@ use shm_schema::messages::{
     CameraFrame, Heartbeat, JOINTS, Plan, RobotState, TargetMeasurement, TorqueCommand,
 };
 use shm_schema::raw::{RawMessage, check_channel};
-use shm_schema::{Channel, StackNames, open_channel};
+use shm_schema::{Channel, StackNames, publisher, subscriber};
 use vocam_tests::{StackProcess, TempDir, asset, stack_names};
 
 fn state(seq: u64) -> RobotState {
@@ -37,10 +37,7 @@ fn state(seq: u64) -> RobotState {
 /// beats, so everything recorded by the first has been flushed by the second.
 fn wait_until_recorded_and_flushed(names: &StackNames, at_least: u64) {
     let node = names.node().unwrap();
-    let beats = open_channel::<Heartbeat>(&node, names, Channel::Heartbeat)
-        .unwrap()
-        .subscriber()
-        .unwrap();
+    let beats = subscriber::<Heartbeat>(&node, names, Channel::Heartbeat).unwrap();
     let give_up = Instant::now() + Duration::from_secs(60);
     let mut recorded_at: Option<u64> = None;
     loop {
@@ -82,22 +79,10 @@ fn every_channel_is_recorded_with_its_schema_and_a_killed_recorder_leaves_a_read
     let dir = TempDir::new("recorder");
     let run_dir = dir.path("rec");
     let node = names.node().unwrap();
-    let states = open_channel::<RobotState>(&node, &names, Channel::RobotState)
-        .unwrap()
-        .publisher()
-        .unwrap();
-    let targets = open_channel::<TargetMeasurement>(&node, &names, Channel::Target)
-        .unwrap()
-        .publisher()
-        .unwrap();
-    let plans = open_channel::<Plan>(&node, &names, Channel::Plan)
-        .unwrap()
-        .publisher()
-        .unwrap();
-    let frames = open_channel::<CameraFrame>(&node, &names, Channel::CameraFrame)
-        .unwrap()
-        .publisher()
-        .unwrap();
+    let states = publisher::<RobotState>(&node, &names, Channel::RobotState).unwrap();
+    let targets = publisher::<TargetMeasurement>(&node, &names, Channel::Target).unwrap();
+    let plans = publisher::<Plan>(&node, &names, Channel::Plan).unwrap();
+    let frames = publisher::<CameraFrame>(&node, &names, Channel::CameraFrame).unwrap();
     let start = |names: &StackNames| {
         StackProcess::start(
             "recorder",
@@ -327,10 +312,7 @@ fn a_recorder_that_falls_a_whole_buffer_behind_counts_what_was_overwritten() {
     // sequence numbers name what was lost. The largest backlog shows it was the buffer.
     let names = stack_names("rec-overflow");
     let node = names.node().unwrap();
-    let commands = open_channel::<TorqueCommand>(&node, &names, Channel::TorqueCommand)
-        .unwrap()
-        .publisher()
-        .unwrap();
+    let commands = publisher::<TorqueCommand>(&node, &names, Channel::TorqueCommand).unwrap();
     let mut taps = recorder::taps::Taps::open(&node, &names).unwrap();
     let command = |seq| TorqueCommand {
         seq,

@@ -8,11 +8,11 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use shm_schema::messages::RobotState;
-use shm_schema::{Channel, StackNames, open_channel};
+use shm_schema::{Channel, StackNames, publisher, subscriber};
 use supervisor::supervise::{StackSpec, SuperviseOptions};
 use vocam_tests::{
-    StackProcess, TempDir, alive, binary, last_pid, repo, stack_names, start_supervisor, wait_for,
-    wait_for_sequence,
+    StackProcess, TempDir, alive, binary, last_pid, repo, stack_names, start_supervisor,
+    supervise_args, wait_for, wait_for_sequence,
 };
 
 fn stack_config(prefix: &str, scenario: &Path, planner_args: &str) -> String {
@@ -30,12 +30,13 @@ fn stack_config(prefix: &str, scenario: &Path, planner_args: &str) -> String {
 fn reaching_stack(dir: &TempDir, prefix: &str, file: &str, text: &str) -> PathBuf {
     let scenario = dir.path(file);
     std::fs::write(&scenario, text).unwrap();
+    write_stack(dir, prefix, &scenario, "args = [\"--task\", \"reach\"]")
+}
+
+/// [`stack_config`] written to `stack.toml` in `dir`; returns its path.
+fn write_stack(dir: &TempDir, prefix: &str, scenario: &Path, planner_args: &str) -> PathBuf {
     let config = dir.path("stack.toml");
-    std::fs::write(
-        &config,
-        stack_config(prefix, &scenario, "args = [\"--task\", \"reach\"]"),
-    )
-    .unwrap();
+    std::fs::write(&config, stack_config(prefix, scenario, planner_args)).unwrap();
     config
 }
 
@@ -107,10 +108,7 @@ fn killed_processes_are_restarted_and_the_stack_recovers() {
     let events_path = run.join("events.log");
     let events = wait_for(&events_path, "all processes up", 1, "start");
     let node = names.node().unwrap();
-    let states = open_channel::<RobotState>(&node, &names, Channel::RobotState)
-        .unwrap()
-        .subscriber()
-        .unwrap();
+    let states = subscriber::<RobotState>(&node, &names, Channel::RobotState).unwrap();
     let controller_events = run.join("rt-controller/rt-controller-events.log");
     wait_for_sequence(&controller_events, 0, &["-> track"], "first plan tracked");
 
@@ -444,26 +442,16 @@ fn peers_killed_in_the_middle_of_a_transfer_take_none_of_their_neighbours_with_t
 fn a_process_that_fails_at_start_fails_the_start_with_its_error() {
     let names = stack_names("supbad");
     let dir = TempDir::new("supervisor-bad");
-    let config = dir.path("stack.toml");
-    std::fs::write(
-        &config,
-        stack_config(
-            &names.prefix,
-            &repo().join("scenarios/reach.toml"),
-            "args = [\"--model\", \"models/missing.safetensors\"]",
-        ),
-    )
-    .unwrap();
+    let config = write_stack(
+        &dir,
+        &names.prefix,
+        &repo().join("scenarios/reach.toml"),
+        "args = [\"--model\", \"models/missing.safetensors\"]",
+    );
     let run = dir.path("run");
     let out = std::process::Command::new(binary("vocam"))
         .current_dir(repo())
-        .args([
-            "supervise",
-            "--config",
-            config.to_str().unwrap(),
-            "--run-dir",
-            run.to_str().unwrap(),
-        ])
+        .args(supervise_args(&config, &run))
         .output()
         .unwrap();
     let text = String::from_utf8_lossy(&out.stderr);
@@ -656,29 +644,14 @@ fn a_scenario_given_is_the_plants_even_when_the_stack_names_none() {
 fn after_a_crashed_run_the_next_starts_cleanly() {
     let names = stack_names("supcrash");
     let dir = TempDir::new("supervisor-crash");
-    let config = dir.path("stack.toml");
-    std::fs::write(
-        &config,
-        stack_config(
-            &names.prefix,
-            &repo().join("scenarios/reach.toml"),
-            "args = [\"--task\", \"reach\"]",
-        ),
-    )
-    .unwrap();
-    let start = |run: &Path| {
-        StackProcess::start_raw(
-            "vocam",
-            &names,
-            &[
-                "supervise",
-                "--config",
-                config.to_str().unwrap(),
-                "--run-dir",
-                run.to_str().unwrap(),
-            ],
-        )
-    };
+    let config = write_stack(
+        &dir,
+        &names.prefix,
+        &repo().join("scenarios/reach.toml"),
+        "args = [\"--task\", \"reach\"]",
+    );
+    let start =
+        |run: &Path| StackProcess::start_raw("vocam", &names, &supervise_args(&config, run));
     let pids_of = |events: &str| -> Vec<i32> {
         ["recorder", "plant-sim", "rt-controller", "planner"]
             .iter()
@@ -961,13 +934,7 @@ fn a_scheduled_fault_for_an_unknown_process_fails_the_start_naming_it() {
     );
     let out = std::process::Command::new(binary("vocam"))
         .current_dir(repo())
-        .args([
-            "supervise",
-            "--config",
-            config.to_str().unwrap(),
-            "--run-dir",
-            dir.path("run").to_str().unwrap(),
-        ])
+        .args(supervise_args(&config, &dir.path("run")))
         .output()
         .unwrap();
     let text = String::from_utf8_lossy(&out.stderr);
@@ -1057,14 +1024,8 @@ fn observe_pose_target(
     let names = stack_names(tag);
     let dir = TempDir::new(tag);
     let node = names.node().unwrap();
-    let targets = open_channel::<TargetMeasurement>(&node, &names, Channel::Target)
-        .unwrap()
-        .publisher()
-        .unwrap();
-    let state_publisher = open_channel::<RobotState>(&node, &names, Channel::RobotState)
-        .unwrap()
-        .publisher()
-        .unwrap();
+    let targets = publisher::<TargetMeasurement>(&node, &names, Channel::Target).unwrap();
+    let state_publisher = publisher::<RobotState>(&node, &names, Channel::RobotState).unwrap();
     let urdf = repo().join("assets/iiwa14.urdf");
     let model = robot_model::Model::from_urdf_file(&urdf).unwrap();
     let offset =

@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 
 use robot_model::Model;
 use shm_schema::messages::{PlanRefusal, RobotState, TorqueCommand, command_mode};
-use shm_schema::{Channel, StackNames, open_channel};
+use shm_schema::{Channel, StackNames, subscriber};
 use vocam_tests::{
     StackProcess, TempDir, asset, distance, flange, stack_names, wait_for_heartbeats,
 };
@@ -137,18 +137,9 @@ fn reach_with_an_outage(restart_after_s: f64) -> Reach {
     )
     .unwrap();
     let node = names.node().unwrap();
-    let states = open_channel::<RobotState>(&node, &names, Channel::RobotState)
-        .unwrap()
-        .subscriber()
-        .unwrap();
-    let refusals = open_channel::<PlanRefusal>(&node, &names, Channel::PlanRefusal)
-        .unwrap()
-        .subscriber()
-        .unwrap();
-    let commands = open_channel::<TorqueCommand>(&node, &names, Channel::TorqueCommand)
-        .unwrap()
-        .subscriber()
-        .unwrap();
+    let states = subscriber::<RobotState>(&node, &names, Channel::RobotState).unwrap();
+    let refusals = subscriber::<PlanRefusal>(&node, &names, Channel::PlanRefusal).unwrap();
+    let commands = subscriber::<TorqueCommand>(&node, &names, Channel::TorqueCommand).unwrap();
     let controller_dir = dir.path("controller");
     let mut controller = StackProcess::start(
         "rt-controller",

@@ -8,7 +8,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::prelude::ipc;
 use shm_schema::messages::{Heartbeat, heartbeat_flags};
 use shm_schema::transfer::survived_line;
-use shm_schema::{Channel, ChannelError, StackNames, TransferError, open_channel};
+use shm_schema::{Channel, ChannelError, StackNames, TransferError, publisher};
 
 use crate::setup::RealtimeGrants;
 
@@ -33,7 +33,7 @@ impl HeartbeatPort {
         period_ns: u64,
     ) -> Result<Self, ChannelError> {
         Ok(Self {
-            publisher: open_channel::<Heartbeat>(node, names, Channel::Heartbeat)?.publisher()?,
+            publisher: publisher::<Heartbeat>(node, names, Channel::Heartbeat)?,
             beat: Heartbeat::of_this_process(name, mode),
             period_ns,
             next_ns: 0,

@@ -11,7 +11,7 @@ use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use shm_schema::TransferError;
 use shm_schema::transfer::SurvivedTransfers;
 
-use crate::setup::RealtimeGrants;
+use crate::setup::{RealtimeGrants, prepare_loop_thread};
 
 /// The loop thread's side. `N` metrics per sample; `E` its events (none: `Infallible`).
 pub struct LoopShared<const N: usize, E = std::convert::Infallible> {
@@ -70,6 +70,18 @@ impl<const N: usize, E> LoopShared<N, E> {
     /// Hands the loop thread's real-time grants to the main thread (once, at start).
     pub fn started(&self, grants: RealtimeGrants) {
         let _ = self.grants.try_send(grants);
+    }
+
+    /// On the loop thread, at its start: pins it to `cpu`, asks for SCHED_FIFO `priority`
+    /// ([`prepare_loop_thread`], with the process's `memory_lock`) and hands what was
+    /// granted to the main thread.
+    pub fn prepare_this_thread(
+        &self,
+        cpu: Option<usize>,
+        priority: i32,
+        memory_lock: Result<(), String>,
+    ) {
+        self.started(prepare_loop_thread(cpu, priority, memory_lock));
     }
 
     /// Hands one timing sample to the main thread, counted as dropped if its queue is full.

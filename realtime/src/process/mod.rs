@@ -19,5 +19,17 @@ pub use heartbeat::{HeartbeatPort, lock_memory_if, loop_flags};
 pub use loop_shared::{LoopReceivers, LoopShared};
 pub use skeleton::{
     LOOP_THREAD_STACK, LoopHooks, LoopProcess, ProcessBuilder, ProcessError, ProcessLog,
-    spawn_named,
+    ProcessTotals, spawn_named,
 };
+
+/// What a process's main thread uses of the skeleton, with the heartbeat's vocabulary its
+/// [`LoopHooks`] fill in: `use realtime::process::prelude::*;`.
+pub mod prelude {
+    pub use super::{
+        LoopHooks, ProcessBuilder, ProcessError, ProcessTotals, lock_memory_if, loop_flags,
+        spawn_named,
+    };
+    pub use crate::MissedDeadlines;
+    pub use crate::setup::RealtimeGrants;
+    pub use shm_schema::messages::{Heartbeat, command_mode};
+}

@@ -20,11 +20,11 @@ use shm_schema::{ChannelError, StackNames};
 
 use super::heartbeat::HeartbeatPort;
 use super::loop_shared::{LoopReceivers, LoopShared};
-use crate::Percentiles;
 use crate::clock::monotonic_ns;
 use crate::events::EventFile;
 use crate::metrics::{MetricsLog, MetricsLogError};
 use crate::setup::RealtimeGrants;
+use crate::{MissedDeadlines, Percentiles};
 
 /// Stack of a thread that creates an iceoryx2 node (creation alone needs > 230 KiB).
 pub const LOOP_THREAD_STACK: usize = 8 << 20;
@@ -55,6 +55,56 @@ pub enum ProcessError {
         #[source]
         source: std::io::Error,
     },
+}
+
+/// What every loop process's summary says of the process itself (flattened into it).
+#[derive(Debug, Clone, Serialize)]
+pub struct ProcessTotals {
+    /// Timing samples lost because the metrics queue was full.
+    pub dropped_samples: u64,
+    /// Failed iceoryx2 transfers the process survived (the loop's and the heartbeat's).
+    pub transfer_errors: u64,
+    /// What the loop thread's real-time set-up was refused.
+    pub realtime_refusals: Vec<String>,
+    /// Percentiles over the run of each metric (ns).
+    pub metrics_ns: Vec<(&'static str, Percentiles)>,
+}
+
+impl ProcessTotals {
+    /// The lines a binary prints under its own: each metric that has samples, the missed
+    /// deadlines (of a loop that has deadlines), what was lost or survived, and each
+    /// real-time refusal as a warning.
+    pub fn lines(&self, missed: Option<&MissedDeadlines>) -> Vec<String> {
+        let metrics = self.metrics_ns.iter().filter(|(_, p)| p.count > 0);
+        let width = metrics.clone().map(|(n, _)| n.len()).max().unwrap_or(0);
+        let mut lines: Vec<String> = metrics
+            .map(|(name, p)| format!("  {name:width$} {p}"))
+            .collect();
+        if let Some(missed) = missed {
+            lines.push(format!(
+                "  missed deadlines {} (longest streak {})",
+                missed.total, missed.longest_streak
+            ));
+        }
+        if self.transfer_errors > 0 {
+            lines.push(format!(
+                "  {} failed transfers survived (the loop went on with the data it had)",
+                self.transfer_errors
+            ));
+        }
+        if self.dropped_samples > 0 {
+            lines.push(format!(
+                "  {} timing samples dropped (metrics queue full)",
+                self.dropped_samples
+            ));
+        }
+        lines.extend(
+            self.realtime_refusals
+                .iter()
+                .map(|r| format!("  WARNING: {r}")),
+        );
+        lines
+    }
 }
 
 /// Starts `f` on a thread named `thread` in `scope`, with [`LOOP_THREAD_STACK`].
@@ -295,22 +345,20 @@ impl<const N: usize> LoopProcess<'_, N> {
         self.grants.as_ref()
     }
 
-    /// What the loop thread's real-time set-up was refused (none said: none).
-    pub fn realtime_refusals(&self) -> Vec<String> {
-        self.grants
-            .as_ref()
-            .map(|g| g.refusals())
-            .unwrap_or_default()
-    }
-
-    /// Failed transfers the process survived: the loop's (`shared`) and the heartbeat's.
-    pub fn transfer_errors<E>(&self, shared: &LoopShared<N, E>) -> u64 {
-        shared.transfers.total() + self.heartbeat.errors()
-    }
-
-    /// Percentiles over the run of each metric.
-    pub fn metrics_summary(&self) -> Vec<(&'static str, Percentiles)> {
-        self.metrics.summary()
+    /// What every summary says of the process, whatever its loop did: its samples lost,
+    /// its survived transfers (the loop's, `shared`, and the heartbeat's), its real-time
+    /// refusals and its metrics' percentiles.
+    pub fn totals<E>(&self, shared: &LoopShared<N, E>) -> ProcessTotals {
+        ProcessTotals {
+            dropped_samples: shared.dropped_samples.load(Ordering::Relaxed),
+            transfer_errors: shared.transfers.total() + self.heartbeat.errors(),
+            realtime_refusals: self
+                .grants
+                .as_ref()
+                .map(|g| g.refusals())
+                .unwrap_or_default(),
+            metrics_ns: self.metrics.summary(),
+        }
     }
 
     /// Writes `report` as `<run_dir>/<name>-summary.json` (atomically; nothing without a

@@ -121,7 +121,7 @@ struct Outputs {
     heartbeats: Option<Publisher<ipc::Service, Heartbeat, ()>>,
 }
 
-fn publisher<T: RawMessage>(
+fn publisher_if_chosen<T: RawMessage>(
     node: &Node<ipc::Service>,
     names: &StackNames,
     chosen: &[Channel],
@@ -129,9 +129,7 @@ fn publisher<T: RawMessage>(
     if !chosen.contains(&T::CHANNEL) {
         return Ok(None);
     }
-    Ok(Some(
-        open_channel::<T>(node, names, T::CHANNEL)?.publisher()?,
-    ))
+    Ok(Some(shm_schema::publisher::<T>(node, names, T::CHANNEL)?))
 }
 
 fn send<T: RawMessage + Copy>(
@@ -315,15 +313,15 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<ReplayReport> {
     let names = StackNames::new(args.prefix.clone(), args.root.clone());
     let node = names.node()?;
     let out = Outputs {
-        states: publisher(&node, &names, &chosen)?,
-        commands: publisher(&node, &names, &chosen)?,
-        plans: publisher(&node, &names, &chosen)?,
-        refusals: publisher(&node, &names, &chosen)?,
-        targets: publisher(&node, &names, &chosen)?,
-        obstacles: publisher(&node, &names, &chosen)?,
-        frames: publisher(&node, &names, &chosen)?,
-        embeddings: publisher(&node, &names, &chosen)?,
-        heartbeats: publisher(&node, &names, &chosen)?,
+        states: publisher_if_chosen(&node, &names, &chosen)?,
+        commands: publisher_if_chosen(&node, &names, &chosen)?,
+        plans: publisher_if_chosen(&node, &names, &chosen)?,
+        refusals: publisher_if_chosen(&node, &names, &chosen)?,
+        targets: publisher_if_chosen(&node, &names, &chosen)?,
+        obstacles: publisher_if_chosen(&node, &names, &chosen)?,
+        frames: publisher_if_chosen(&node, &names, &chosen)?,
+        embeddings: publisher_if_chosen(&node, &names, &chosen)?,
+        heartbeats: publisher_if_chosen(&node, &names, &chosen)?,
     };
     // Each replayed state, target or embedding is announced on its event service, as its
     // process does, so the loops that sleep on them wake for it.

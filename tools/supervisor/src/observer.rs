@@ -36,7 +36,7 @@ use robot_model::{Data, Model, forward_kinematics, rotation_angle};
 use shm_schema::messages::{
     JOINTS, Plan, RobotState, SafetyCounters, TargetMeasurement, TorqueCommand, contact, status,
 };
-use shm_schema::{Channel, StackNames, open_channel};
+use shm_schema::{Channel, StackNames, subscriber};
 
 type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<iceoryx2::service::ipc::Service, T, ()>;
 
@@ -109,12 +109,10 @@ impl Observer {
             effort,
             a_max: trajectory_qp::qp::REFERENCE_A_MAX,
             origin_ns,
-            states: open_channel::<RobotState>(node, names, Channel::RobotState)?.subscriber()?,
-            targets: open_channel::<TargetMeasurement>(node, names, Channel::Target)?
-                .subscriber()?,
-            plans: open_channel::<Plan>(node, names, Channel::Plan)?.subscriber()?,
-            commands: open_channel::<TorqueCommand>(node, names, Channel::TorqueCommand)?
-                .subscriber()?,
+            states: subscriber::<RobotState>(node, names, Channel::RobotState)?,
+            targets: subscriber::<TargetMeasurement>(node, names, Channel::Target)?,
+            plans: subscriber::<Plan>(node, names, Channel::Plan)?,
+            commands: subscriber::<TorqueCommand>(node, names, Channel::TorqueCommand)?,
             tracking_path: run_dir.join("tracking.csv"),
             outcome_path: run_dir.join("outcome.json"),
             observation: Observation {

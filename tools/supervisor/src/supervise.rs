@@ -38,7 +38,7 @@ use serde::Deserialize;
 
 use crate::observer::{Observer, OrientationJudgement};
 use shm_schema::messages::{Heartbeat, heartbeat_flags};
-use shm_schema::{Channel, StackNames, open_channel};
+use shm_schema::{Channel, StackNames, subscriber};
 
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "kebab-case")]
@@ -612,7 +612,7 @@ pub fn status(spec: &StackSpec, run_dir: Option<&Path>) -> anyhow::Result<String
     let mut domains = Vec::new();
     for names in spec.domain_names() {
         let node = names.node()?;
-        let beats = open_channel::<Heartbeat>(&node, &names, Channel::Heartbeat)?.subscriber()?;
+        let beats = subscriber::<Heartbeat>(&node, &names, Channel::Heartbeat)?;
         domains.push((node, beats));
     }
     let mut latest: BTreeMap<(String, u32), (Heartbeat, Instant)> = BTreeMap::new();
@@ -999,7 +999,7 @@ pub fn supervise(options: &SuperviseOptions, echo: bool) -> anyhow::Result<RunSu
     let mut beats = Vec::new();
     for d in &domains {
         let n = d.node()?;
-        beats.push(open_channel::<Heartbeat>(&n, d, Channel::Heartbeat)?.subscriber()?);
+        beats.push(subscriber::<Heartbeat>(&n, d, Channel::Heartbeat)?);
         domain_nodes.push(n);
     }
     let heartbeat_timeout = Duration::from_millis(spec.heartbeat_timeout_ms);
