@@ -13,7 +13,7 @@ use planner::planning_loop::{
     PlannerLink, PlannerPorts, PlannerReceivers, PlanningLoop, SKIP_REASONS,
 };
 use planner::process::load_step;
-use shm_schema::messages::{Plan, PlanRefusal, RobotState, TargetMeasurement};
+use shm_schema::messages::{NO_ROTATION_WXYZ, Plan, PlanRefusal, RobotState, TargetMeasurement};
 use shm_schema::{Channel, StackNames, publisher, subscriber};
 
 const Q: [f64; 7] = [0.0, 0.5, 0.0, -1.2, 0.0, 0.8, 0.0];
@@ -51,14 +51,14 @@ fn another_hosts_clock_is_not_compared_with_this_ones() {
         q: Q,
         ..RobotState::default()
     };
-    let target = |seq: u64, sim_ms: u64| TargetMeasurement {
-        seq,
-        sim_time_ns: sim_ms * 1_000_000,
-        publish_time_ns: HOURS_AGO_NS,
-        position: [0.55, 0.1, 0.5],
-        orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
-        source: 0,
-        _reserved: 0,
+    let target = |seq: u64, sim_ms: u64| {
+        TargetMeasurement::motion_capture(
+            seq,
+            sim_ms * 1_000_000,
+            HOURS_AGO_NS,
+            [0.55, 0.1, 0.5],
+            NO_ROTATION_WXYZ,
+        )
     };
     let step = |planning: &mut PlanningLoop| {
         planning.step(&link).unwrap();

@@ -22,7 +22,7 @@ use planner::planning_loop::{PlannerLink, PlannerPorts, PlannerReceivers, Planni
 use planner::process::load_step;
 use realtime::alloc_count::{CountingAllocator, allocations};
 use realtime::clock::monotonic_ns;
-use shm_schema::messages::{Plan, RobotState, TargetMeasurement};
+use shm_schema::messages::{NO_ROTATION_WXYZ, Plan, RobotState, TargetMeasurement};
 use shm_schema::{Channel, Signal, StackNames, open_signal, publisher, subscriber};
 
 #[global_allocator]
@@ -58,15 +58,7 @@ fn three_hundred_planning_steps_allocate_nothing() {
         v: [0.0; 7],
         ..RobotState::default()
     };
-    let mut target = TargetMeasurement {
-        seq: 0,
-        sim_time_ns: 0,
-        publish_time_ns: 0,
-        position: [0.5, -0.2, 0.4],
-        orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
-        source: shm_schema::messages::source::MOTION_CAPTURE,
-        _reserved: 0,
-    };
+    let mut target = TargetMeasurement::motion_capture(0, 0, 0, [0.5, -0.2, 0.4], NO_ROTATION_WXYZ);
     let mut plans_seen = 0u64;
     let mut run = |k: usize, planning: &mut PlanningLoop| {
         state.seq += 1;

@@ -16,7 +16,7 @@ use planner::planning_loop::{
 };
 use planner::process::load_step;
 use realtime::clock::monotonic_ns;
-use shm_schema::messages::{Plan, RobotState, TargetMeasurement};
+use shm_schema::messages::{NO_ROTATION_WXYZ, Plan, RobotState, TargetMeasurement};
 use shm_schema::{Channel, Signal, StackNames, open_signal, publisher, subscriber};
 
 #[test]
@@ -92,15 +92,13 @@ fn plans_from_targets(rate_hz: f64, restart_at: Option<usize>) -> Vec<u64> {
             })
             .unwrap();
         target_pub
-            .send_copy(TargetMeasurement {
-                seq: k as u64 + 1,
+            .send_copy(TargetMeasurement::motion_capture(
+                k as u64 + 1,
                 sim_time_ns,
-                publish_time_ns: now,
-                position: [0.55, 0.1, 0.5],
-                orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
-                source: 0,
-                _reserved: 0,
-            })
+                now,
+                [0.55, 0.1, 0.5],
+                NO_ROTATION_WXYZ,
+            ))
             .unwrap();
         target_ready.notify().unwrap();
         sent.push((now, sim_ms));
@@ -160,15 +158,13 @@ fn a_measurement_without_a_state_is_one_trigger_not_a_spin() {
     let ports = PlannerPorts::open(&node, &names).unwrap();
     let mut planning = PlanningLoop::new(load_step(&config).unwrap(), ports, &config, false);
     target_pub
-        .send_copy(TargetMeasurement {
-            seq: 1,
-            sim_time_ns: 0,
-            publish_time_ns: monotonic_ns(),
-            position: [0.55, 0.1, 0.5],
-            orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
-            source: 0,
-            _reserved: 0,
-        })
+        .send_copy(TargetMeasurement::motion_capture(
+            1,
+            0,
+            monotonic_ns(),
+            [0.55, 0.1, 0.5],
+            NO_ROTATION_WXYZ,
+        ))
         .unwrap();
     target_ready.notify().unwrap();
     for _ in 0..3 {

@@ -2,7 +2,7 @@
 //! rate (simulated time), adds Gaussian noise, and releases each sample after a latency, as
 //! a real tracker's pipeline does. Samples wait in a fixed ring, so nothing allocates.
 
-use shm_schema::messages::{TargetMeasurement, source};
+use shm_schema::messages::{NO_ROTATION_WXYZ, TargetMeasurement};
 
 use crate::scenario::SplitMix64;
 use crate::scene::MotionCapture;
@@ -45,15 +45,7 @@ impl MotionCaptureEmulator {
                 pending: in_flight,
             });
         }
-        let empty = TargetMeasurement {
-            seq: 0,
-            sim_time_ns: 0,
-            publish_time_ns: 0,
-            position: [0.0; 3],
-            orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
-            source: source::MOTION_CAPTURE,
-            _reserved: 0,
-        };
+        let empty = TargetMeasurement::motion_capture(0, 0, 0, [0.0; 3], NO_ROTATION_WXYZ);
         Ok(Self {
             period_ns,
             latency_ns,
@@ -121,15 +113,7 @@ impl MotionCaptureEmulator {
         } else {
             q
         };
-        TargetMeasurement {
-            seq: self.seq,
-            sim_time_ns,
-            publish_time_ns: 0,
-            position,
-            orientation_wxyz,
-            source: source::MOTION_CAPTURE,
-            _reserved: 0,
-        }
+        TargetMeasurement::motion_capture(self.seq, sim_time_ns, 0, position, orientation_wxyz)
     }
 }
 

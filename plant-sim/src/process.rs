@@ -212,8 +212,7 @@ pub fn run(
         })
         .create(PLANT_METRICS, log)?;
     let obstacles =
-        open_channel::<ObstacleDescription>(process.node(), &options.names, Channel::Obstacles)?
-            .publisher()?;
+        publisher::<ObstacleDescription>(process.node(), &options.names, Channel::Obstacles)?;
     obstacles
         .send_copy(obstacle_description(&scene))
         .map_err(TransferError::send(Channel::Obstacles))?;

@@ -8,6 +8,7 @@ use plant_sim::mocap::MotionCaptureEmulator;
 use plant_sim::plant::{Plant, PlantEvent, RejectReason};
 use plant_sim::scenario::{Scenario, ScenarioError};
 use plant_sim::scene::{MotionCapture, SceneConfig, scene_model};
+use realtime::max_abs_diff;
 use shm_schema::messages::{JOINTS, TorqueCommand, command_mode, contact, status};
 
 fn asset(name: &str) -> PathBuf {
@@ -66,13 +67,6 @@ impl Controller {
             ..Default::default()
         }
     }
-}
-
-fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
 }
 
 #[test]

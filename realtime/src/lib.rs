@@ -22,4 +22,4 @@ pub mod setup;
 mod stats;
 
 pub use cycle::{CycleTimer, LoopClock, MissedDeadlines, Tick, Wake};
-pub use stats::{Percentiles, largest, percentiles};
+pub use stats::{Percentiles, largest, max_abs_diff, percentiles};

@@ -63,3 +63,12 @@ pub fn largest(values: &[f64]) -> (usize, f64) {
         |best, (i, &v)| if v > best.1 { (i, v) } else { best },
     )
 }
+
+/// The largest absolute difference between `a` and `b`, element by element (over the
+/// shorter; 0 when empty), e.g. how far one joint vector is from another.
+pub fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}

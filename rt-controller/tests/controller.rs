@@ -5,15 +5,9 @@
 mod common;
 
 use common::{cycle, plan_from, swing, world};
+use realtime::max_abs_diff;
 use rt_controller::controller::{ControllerEvent, Mode, Reason, interpolate};
 use shm_schema::messages::{JOINTS, command_mode, status};
-
-fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
-}
 
 #[test]
 fn gravity_compensation_holds_a_static_posture() {

@@ -16,7 +16,7 @@ pub mod prelude {
     pub use crate::transfer::{TRANSFER_GIVE_UP_NS, TransferFaults, receive_newest};
     pub use crate::{
         Channel, ChannelError, Signal, StackNames, TransferError, open_channel, open_signal,
-        publisher, subscriber,
+        publisher, recording_subscriber, subscriber,
     };
 }
 
@@ -537,6 +537,16 @@ pub fn subscriber<T: std::fmt::Debug + ZeroCopySend + 'static>(
     channel: Channel,
 ) -> Result<Subscriber<ipc::Service, T, ()>, ChannelError> {
     open_channel::<T>(node, names, channel)?.subscriber()
+}
+
+/// A subscriber on `channel` that keeps every message up to its record buffer between two
+/// receives (see [`ChannelPort::recording_subscriber`]).
+pub fn recording_subscriber<T: std::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    names: &StackNames,
+    channel: Channel,
+) -> Result<Subscriber<ipc::Service, T, ()>, ChannelError> {
+    open_channel::<T>(node, names, channel)?.recording_subscriber()
 }
 
 /// [`open_channel`] with an explicit schema version (tests use it to play an old process).

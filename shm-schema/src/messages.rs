@@ -234,6 +234,31 @@ pub struct TargetMeasurement {
     pub _reserved: u32,
 }
 
+/// The orientation of a target not turned from the base frame (w, x, y, z).
+pub const NO_ROTATION_WXYZ: [f64; 4] = [1.0, 0.0, 0.0, 0.0];
+
+impl TargetMeasurement {
+    /// A motion-capture measurement: the pose (`position`, `orientation_wxyz`) true at
+    /// `sim_time_ns`, published at `publish_time_ns`.
+    pub const fn motion_capture(
+        seq: u64,
+        sim_time_ns: u64,
+        publish_time_ns: u64,
+        position: [f64; 3],
+        orientation_wxyz: [f64; 4],
+    ) -> Self {
+        Self {
+            seq,
+            sim_time_ns,
+            publish_time_ns,
+            position,
+            orientation_wxyz,
+            source: source::MOTION_CAPTURE,
+            _reserved: 0,
+        }
+    }
+}
+
 /// Ellipsoidal obstacles in world coordinates (a sphere has three equal semi-axes).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]

@@ -331,15 +331,20 @@ pub fn start_lockstep_planner(names: &StackNames, run_dir: Option<&Path>) -> Sta
     StackProcess::start("planner", names, &args)
 }
 
-/// The lockstep controller that waits at each planning state of
-/// [`start_lockstep_planner`] for its plan: with a lockstep plant, a run is the same
-/// whatever the machine's speed.
-pub fn start_lockstep_controller(names: &StackNames) -> StackProcess {
-    StackProcess::start(
-        "rt-controller",
-        names,
-        &["--lockstep", "--lockstep-plan-period-s", "0.25"],
-    )
+/// The controller in lockstep with the plant: at each state on the planner's
+/// `plan_period_s` grid (0.25 s: [`start_lockstep_planner`]'s) it waits for the plan made
+/// from that state, so a run is the same whatever the machine's speed; its files in
+/// `run_dir` if given.
+pub fn start_lockstep_controller(
+    names: &StackNames,
+    plan_period_s: &str,
+    run_dir: Option<&Path>,
+) -> StackProcess {
+    let mut args = vec!["--lockstep", "--lockstep-plan-period-s", plan_period_s];
+    if let Some(dir) = run_dir {
+        args.extend(["--run-dir", dir.to_str().expect("a UTF-8 path")]);
+    }
+    StackProcess::start("rt-controller", names, &args)
 }
 
 /// Polls `path` until it contains `needle` `count` times; returns the text.

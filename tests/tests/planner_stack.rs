@@ -19,10 +19,11 @@ use planner::qpnet::QpNet;
 use planner::safety::{SafeQp, SafetySettings};
 use robot_model::Model;
 use shm_schema::messages::{Plan, PlanRefusal, RobotState, TorqueCommand};
-use shm_schema::{Channel, open_channel};
+use shm_schema::{Channel, recording_subscriber};
 use trajectory_qp::qp::QpSpec;
 use vocam_tests::{
-    StackProcess, TempDir, asset, distance, flange, repo, stack_names, wait_for_heartbeats,
+    StackProcess, TempDir, asset, distance, flange, repo, stack_names, start_lockstep_controller,
+    wait_for_heartbeats,
 };
 
 const MODEL: &str = "models/qpnet-reach.safetensors";
@@ -103,39 +104,17 @@ fn run_planner_stack(
     let scenario_path = dir.path("scenario.toml");
     std::fs::write(&scenario_path, scenario).unwrap();
     let node = names.node().unwrap();
-    let states = open_channel::<RobotState>(&node, &names, Channel::RobotState)
-        .unwrap()
-        .recording_subscriber()
-        .unwrap();
-    let refusal_sub = open_channel::<PlanRefusal>(&node, &names, Channel::PlanRefusal)
-        .unwrap()
-        .recording_subscriber()
-        .unwrap();
-    let command_sub = open_channel::<TorqueCommand>(&node, &names, Channel::TorqueCommand)
-        .unwrap()
-        .recording_subscriber()
-        .unwrap();
+    let states = recording_subscriber::<RobotState>(&node, &names, Channel::RobotState).unwrap();
+    let refusal_sub =
+        recording_subscriber::<PlanRefusal>(&node, &names, Channel::PlanRefusal).unwrap();
+    let command_sub =
+        recording_subscriber::<TorqueCommand>(&node, &names, Channel::TorqueCommand).unwrap();
     // Recording subscribers (every message up to the channel's record buffer between two
     // drains): with a latest-value buffer a lockstep run at full speed overwrote plans
     // between the drains, and the repeatability test compared 4 of 13.
-    let plan_sub = open_channel::<Plan>(&node, &names, Channel::Plan)
-        .unwrap()
-        .recording_subscriber()
-        .unwrap();
-    // The controller waits at each planning state for the plan made from it: the run is
-    // deterministic whatever the processes' speeds.
+    let plan_sub = recording_subscriber::<Plan>(&node, &names, Channel::Plan).unwrap();
     let controller_dir = dir.path("controller");
-    let mut controller = StackProcess::start(
-        "rt-controller",
-        &names,
-        &[
-            "--lockstep",
-            "--lockstep-plan-period-s",
-            plan_period_s,
-            "--run-dir",
-            controller_dir.to_str().unwrap(),
-        ],
-    );
+    let mut controller = start_lockstep_controller(&names, plan_period_s, Some(&controller_dir));
     let run_dir = dir.path("planner");
     let mut args = vec!["--lockstep", "--run-dir", run_dir.to_str().unwrap()];
     args.extend(planner_args);
@@ -504,15 +483,13 @@ fn the_committed_obstacle_and_pose_scenarios_reach_every_target_without_a_contac
             let end_ns = (end * 1e9).round() as u64;
             let last = run.states.iter().rfind(|s| s.sim_time_ns < end_ns).unwrap();
             // The pose goal as the planner makes it; the obstacle task's goal is a position.
-            let measurement = shm_schema::messages::TargetMeasurement {
-                seq: 0,
-                sim_time_ns: 0,
-                publish_time_ns: 0,
-                position: target.position,
-                orientation_wxyz: target.orientation_wxyz,
-                source: 0,
-                _reserved: 0,
-            };
+            let measurement = shm_schema::messages::TargetMeasurement::motion_capture(
+                0,
+                0,
+                0,
+                target.position,
+                target.orientation_wxyz,
+            );
             let goal = match task {
                 planner::goal::TaskKind::Pose => {
                     planner::input::goal_from(task, &measurement, None, &config.pose_offset())

@@ -10,12 +10,13 @@ use hdrhistogram::Histogram;
 use hdrhistogram::serialization::Deserializer;
 use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
 use iceoryx2::port::update_connections::UpdateConnections as _;
+use realtime::max_abs_diff;
 use rt_controller::config::ControllerConfig;
 use rt_controller::controller::interpolate;
 use shm_schema::messages::{
     Heartbeat, Plan, RobotState, TorqueCommand, command_mode, heartbeat_flags, status,
 };
-use shm_schema::{Channel, open_channel, publisher, subscriber};
+use shm_schema::{Channel, publisher, recording_subscriber, subscriber};
 use vocam_tests::{StackProcess, TempDir, asset, stack_names};
 
 /// Counts per tag in an interval log, and the number of intervals per tag.
@@ -38,13 +39,6 @@ fn interval_counts(path: &std::path::Path) -> Vec<(String, u64, u64)> {
         }
     }
     out
-}
-
-fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
 }
 
 #[test]
@@ -314,10 +308,7 @@ fn in_lockstep_the_arm_tracks_a_plan_over_its_horizon_then_holds() {
     let node = names.node().unwrap();
     // A recording subscriber: with a latest-value buffer a lockstep run at full speed on a
     // loaded machine outran this observer (2 states seen, in a fresh-clone CI).
-    let states = open_channel::<RobotState>(&node, &names, Channel::RobotState)
-        .unwrap()
-        .recording_subscriber()
-        .unwrap();
+    let states = recording_subscriber::<RobotState>(&node, &names, Channel::RobotState).unwrap();
     let plans = publisher::<Plan>(&node, &names, Channel::Plan).unwrap();
     let beats = subscriber::<Heartbeat>(&node, &names, Channel::Heartbeat).unwrap();
     // The plan is made from the plant's known first state (the start posture, at rest, at

@@ -15,7 +15,8 @@ use recorder::recorder::raw_topic;
 use recorder::views::topic;
 use robot_model::Model;
 use shm_schema::messages::{
-    CameraFrame, Heartbeat, JOINTS, Plan, RobotState, TargetMeasurement, TorqueCommand,
+    CameraFrame, Heartbeat, JOINTS, NO_ROTATION_WXYZ, Plan, RobotState, TargetMeasurement,
+    TorqueCommand,
 };
 use shm_schema::raw::{RawMessage, check_channel};
 use shm_schema::{Channel, StackNames, publisher, subscriber};
@@ -109,15 +110,13 @@ fn every_channel_is_recorded_with_its_schema_and_a_killed_recorder_leaves_a_read
     }
     for seq in 1..=10 {
         targets
-            .send_copy(TargetMeasurement {
+            .send_copy(TargetMeasurement::motion_capture(
                 seq,
-                publish_time_ns: 1_000_000_000 + seq * 30_000_000,
-                position: [0.5, 0.1 * seq as f64, 0.4],
-                orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
-                sim_time_ns: seq * 30_000_000,
-                source: 0,
-                _reserved: 0,
-            })
+                seq * 30_000_000,
+                1_000_000_000 + seq * 30_000_000,
+                [0.5, 0.1 * seq as f64, 0.4],
+                NO_ROTATION_WXYZ,
+            ))
             .unwrap();
     }
     let mut plan = Plan::from_accelerations(1, &state(0), 0.05, &[[0.0; JOINTS]; 3], 0);
@@ -401,7 +400,7 @@ fn a_recorded_lockstep_run_replayed_into_a_fresh_planner_gives_the_same_plans_bi
     );
     vocam_tests::wait_for_heartbeats(&names, &["recorder"]);
     let mut planner = vocam_tests::start_lockstep_planner(&names, Some(&dir.path("planner")));
-    let mut controller = vocam_tests::start_lockstep_controller(&names);
+    let mut controller = vocam_tests::start_lockstep_controller(&names, "0.25", None);
     vocam_tests::wait_for_heartbeats(&names, &["recorder", "planner", "rt-controller"]);
     let mut plant = StackProcess::start(
         "plant-sim",

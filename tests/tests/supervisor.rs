@@ -1049,15 +1049,13 @@ fn observe_pose_target(
     // The goal orientation is the cube's turned by the offset: the flange's at goal_q.
     let cube = UnitQuaternion::from_matrix(&(flange.rotation * offset.transpose()));
     targets
-        .send_copy(TargetMeasurement {
-            seq: 1,
-            sim_time_ns: 0,
-            publish_time_ns: realtime::clock::monotonic_ns(),
-            position: flange.translation.into(),
-            orientation_wxyz: [cube.w, cube.i, cube.j, cube.k],
-            source: 0,
-            _reserved: 0,
-        })
+        .send_copy(TargetMeasurement::motion_capture(
+            1,
+            0,
+            realtime::clock::monotonic_ns(),
+            flange.translation.into(),
+            [cube.w, cube.i, cube.j, cube.k],
+        ))
         .unwrap();
     for (k, q) in states.iter().enumerate() {
         let seq = k as u64 + 1;

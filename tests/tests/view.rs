@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use shm_schema::messages::RobotState;
-use shm_schema::{Channel, open_channel};
+use shm_schema::{Channel, recording_subscriber};
 use vocam_tests::{StackProcess, TempDir, repo, stack_names, wait_for_heartbeats};
 
 const CHROMIUM: &str = "/usr/bin/chromium";
@@ -38,12 +38,9 @@ fn the_live_view_shows_the_arm_of_a_lockstep_run_in_a_headless_browser() {
     )
     .unwrap();
     let node = names.node().unwrap();
-    let states = open_channel::<RobotState>(&node, &names, Channel::RobotState)
-        .unwrap()
-        .recording_subscriber()
-        .unwrap();
+    let states = recording_subscriber::<RobotState>(&node, &names, Channel::RobotState).unwrap();
     let mut planner = vocam_tests::start_lockstep_planner(&names, None);
-    let mut controller = vocam_tests::start_lockstep_controller(&names);
+    let mut controller = vocam_tests::start_lockstep_controller(&names, "0.25", None);
     let view_dir = dir.path("view");
     let mut view = StackProcess::start(
         "view",

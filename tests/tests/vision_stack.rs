@@ -23,7 +23,8 @@ use robot_model::Model;
 use shm_schema::messages::{PlanRefusal, RobotState, TorqueCommand, command_mode};
 use shm_schema::{Channel, StackNames, subscriber};
 use vocam_tests::{
-    StackProcess, TempDir, asset, distance, flange, stack_names, wait_for_heartbeats,
+    StackProcess, TempDir, asset, distance, flange, stack_names, start_lockstep_controller,
+    wait_for_heartbeats,
 };
 
 /// Bound on the reaching error from images (m): issue 30's target. The committed pair
@@ -141,17 +142,7 @@ fn reach_with_an_outage(restart_after_s: f64) -> Reach {
     let refusals = subscriber::<PlanRefusal>(&node, &names, Channel::PlanRefusal).unwrap();
     let commands = subscriber::<TorqueCommand>(&node, &names, Channel::TorqueCommand).unwrap();
     let controller_dir = dir.path("controller");
-    let mut controller = StackProcess::start(
-        "rt-controller",
-        &names,
-        &[
-            "--lockstep",
-            "--lockstep-plan-period-s",
-            "0.02",
-            "--run-dir",
-            controller_dir.to_str().unwrap(),
-        ],
-    );
+    let mut controller = start_lockstep_controller(&names, "0.02", Some(&controller_dir));
     let planner_dir = dir.path("planner");
     let mut planner = StackProcess::start(
         "planner",

@@ -28,7 +28,7 @@ use realtime::clock::monotonic_ns;
 use realtime::{Percentiles, percentiles};
 use serde::Serialize;
 use shm_schema::messages::{CameraFrame, RobotState};
-use shm_schema::{Channel, StackNames, open_channel};
+use shm_schema::{Channel, StackNames, publisher, subscriber};
 
 /// A robot state's worth of bytes, for the raw reference.
 #[repr(C)]
@@ -138,41 +138,38 @@ macro_rules! raw_probe {
 
 raw_probe!(RawState, RawImage);
 
-impl Probe for RobotState {
-    fn stamp(p: &mut std::mem::MaybeUninit<Self>, seq: u64, stamp_ns: u64, _: u32) {
-        let s = p.as_mut_ptr();
-        // SAFETY: field writes through the raw pointer into the loaned payload.
-        unsafe {
-            (*s).seq = seq;
-            (*s).publish_time_ns = stamp_ns;
+/// The schema's messages carry seq and the stamp in their header fields; `$header` writes
+/// what else a probe's header needs.
+macro_rules! schema_probe {
+    ($($message:ty => |$m:ident, $width:ident| $header:block),*) => {$(
+        impl Probe for $message {
+            fn stamp(p: &mut std::mem::MaybeUninit<Self>, seq: u64, stamp_ns: u64, $width: u32) {
+                let $m = p.as_mut_ptr();
+                // SAFETY: header field writes through the raw pointer into the loaned
+                // payload (a frame's pixels stay as the renderer left them in place).
+                unsafe {
+                    (*$m).seq = seq;
+                    (*$m).publish_time_ns = stamp_ns;
+                    $header
+                }
+            }
+            fn seq(&self) -> u64 {
+                self.seq
+            }
+            fn stamp_ns(&self) -> u64 {
+                self.publish_time_ns
+            }
         }
-    }
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn stamp_ns(&self) -> u64 {
-        self.publish_time_ns
-    }
+    )*};
 }
 
-impl Probe for CameraFrame {
-    fn stamp(p: &mut std::mem::MaybeUninit<Self>, seq: u64, stamp_ns: u64, width: u32) {
-        let f = p.as_mut_ptr();
-        // SAFETY: header writes only: the pixels stay as the renderer left them in place.
-        unsafe {
-            (*f).seq = seq;
-            (*f).publish_time_ns = stamp_ns;
-            (*f).width = width;
-            (*f).height = width;
-        }
+schema_probe!(
+    RobotState => |_state, _width| {},
+    CameraFrame => |frame, width| {
+        (*frame).width = width;
+        (*frame).height = width;
     }
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn stamp_ns(&self) -> u64 {
-        self.publish_time_ns
-    }
-}
+);
 
 /// Sends a probe through a loan, writing only its header.
 fn send_probe<T: Probe>(
@@ -217,6 +214,32 @@ fn raw_service<T: Probe>(
         .context("raw service")
 }
 
+/// The raw kinds' ports of the pinging side: pings out, pongs in.
+fn raw_ports<T: Probe, A: Probe>(node: &Node<ipc::Service>) -> anyhow::Result<Ports<T, A>> {
+    Ok(Ports {
+        ping: raw_service(node, "bench/raw_ping")?
+            .publisher_builder()
+            .create()?,
+        pong: raw_service(node, "bench/raw_pong")?
+            .subscriber_builder()
+            .create()?,
+    })
+}
+
+/// The raw kinds' ports of the peer: pings in, pongs out.
+fn raw_peer_ports<T: Probe, A: Probe>(
+    node: &Node<ipc::Service>,
+) -> anyhow::Result<PeerPorts<T, A>> {
+    Ok(PeerPorts {
+        ping: raw_service(node, "bench/raw_ping")?
+            .subscriber_builder()
+            .create()?,
+        pong: raw_service(node, "bench/raw_pong")?
+            .publisher_builder()
+            .create()?,
+    })
+}
+
 fn stack(prefix: &str) -> (StackNames, StackNames) {
     (
         StackNames::new(prefix, "bench_ping"),
@@ -252,38 +275,24 @@ pub fn bench_ipc(cfg: &IpcBenchConfig) -> anyhow::Result<Vec<IpcRow>> {
             let node = ping.node()?;
             match kind {
                 Kind::RawState => {
-                    let ports = Ports::<RawState, RawState> {
-                        ping: raw_service(&node, "bench/raw_ping")?
-                            .publisher_builder()
-                            .create()?,
-                        pong: raw_service(&node, "bench/raw_pong")?
-                            .subscriber_builder()
-                            .create()?,
-                    };
+                    let ports: Ports<RawState, RawState> = raw_ports(&node)?;
                     run_ping(cfg, kind, 0, &ports, &prefix, &bar)
                 }
                 Kind::RawImage => {
-                    let ports = Ports::<RawImage, RawState> {
-                        ping: raw_service(&node, "bench/raw_ping")?
-                            .publisher_builder()
-                            .create()?,
-                        pong: raw_service(&node, "bench/raw_pong")?
-                            .subscriber_builder()
-                            .create()?,
-                    };
+                    let ports: Ports<RawImage, RawState> = raw_ports(&node)?;
                     run_ping(cfg, kind, 0, &ports, &prefix, &bar)
                 }
                 Kind::SchemaState => {
                     let ports = Ports::<RobotState, RobotState> {
-                        ping: open_channel(&node, &ping, Channel::RobotState)?.publisher()?,
-                        pong: open_channel(&node, &pong, Channel::RobotState)?.subscriber()?,
+                        ping: publisher(&node, &ping, Channel::RobotState)?,
+                        pong: subscriber(&node, &pong, Channel::RobotState)?,
                     };
                     run_ping(cfg, kind, 0, &ports, &prefix, &bar)
                 }
                 Kind::SchemaImage(w) => {
                     let ports = Ports::<CameraFrame, RobotState> {
-                        ping: open_channel(&node, &ping, Channel::CameraFrame)?.publisher()?,
-                        pong: open_channel(&node, &pong, Channel::RobotState)?.subscriber()?,
+                        ping: publisher(&node, &ping, Channel::CameraFrame)?,
+                        pong: subscriber(&node, &pong, Channel::RobotState)?,
                     };
                     run_ping(cfg, kind, w, &ports, &prefix, &bar)
                 }
@@ -397,29 +406,15 @@ pub fn ipc_peer(kind: Kind, prefix: &str) -> anyhow::Result<()> {
     let (ping, pong) = stack(prefix);
     let node = ping.node()?;
     match kind {
-        Kind::RawState => peer_loop(&PeerPorts::<RawState, RawState> {
-            ping: raw_service(&node, "bench/raw_ping")?
-                .subscriber_builder()
-                .create()?,
-            pong: raw_service(&node, "bench/raw_pong")?
-                .publisher_builder()
-                .create()?,
-        }),
-        Kind::RawImage => peer_loop(&PeerPorts::<RawImage, RawState> {
-            ping: raw_service(&node, "bench/raw_ping")?
-                .subscriber_builder()
-                .create()?,
-            pong: raw_service(&node, "bench/raw_pong")?
-                .publisher_builder()
-                .create()?,
-        }),
+        Kind::RawState => peer_loop(&raw_peer_ports::<RawState, RawState>(&node)?),
+        Kind::RawImage => peer_loop(&raw_peer_ports::<RawImage, RawState>(&node)?),
         Kind::SchemaState => peer_loop(&PeerPorts::<RobotState, RobotState> {
-            ping: open_channel(&node, &ping, Channel::RobotState)?.subscriber()?,
-            pong: open_channel(&node, &pong, Channel::RobotState)?.publisher()?,
+            ping: subscriber(&node, &ping, Channel::RobotState)?,
+            pong: publisher(&node, &pong, Channel::RobotState)?,
         }),
         Kind::SchemaImage(_) => peer_loop(&PeerPorts::<CameraFrame, RobotState> {
-            ping: open_channel(&node, &ping, Channel::CameraFrame)?.subscriber()?,
-            pong: open_channel(&node, &pong, Channel::RobotState)?.publisher()?,
+            ping: subscriber(&node, &ping, Channel::CameraFrame)?,
+            pong: publisher(&node, &pong, Channel::RobotState)?,
         }),
     }
 }

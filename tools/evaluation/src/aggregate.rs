@@ -17,7 +17,7 @@ use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use learning::bilevel::{BilevelConfig, BilevelSolver, TaskLoss};
 use learning::datagen::GoalRegion;
-use learning::dataset::{DATASET_FORMAT, Dataset, DatasetMeta};
+use learning::dataset::{Dataset, DatasetMeta};
 use planner::goal::TaskKind;
 use planner::obstacle::knot_enters;
 use planner::qpnet::QpNet;
@@ -362,23 +362,7 @@ impl DaggerArgs {
         });
         let spec = &label_spec;
         let mut set = base.unwrap_or_else(|| Dataset {
-            meta: DatasetMeta {
-                format: DATASET_FORMAT.to_string(),
-                task: task.name().to_string(),
-                samples: 0,
-                joints: spec.joints,
-                steps: spec.steps,
-                dt: spec.dt,
-                a_max: spec.a_max.clone(),
-                knot_limits: spec.knot_limits.clone(),
-                seed: self.seed,
-                accepted_tasks: 0,
-                rejected_tasks: 0,
-                mean_final_distance: None,
-                interrupted: false,
-                generation: serde_json::Value::Null,
-                embedding: None,
-            },
+            meta: DatasetMeta::new(task.name(), &spec, self.seed),
             inputs: Vec::new(),
             targets: Vec::new(),
         });

@@ -38,38 +38,20 @@ use learning::image_set::{IMAGE_SET_FORMAT, ImageSet, ImageSetMeta};
 
 /// The distractors of every training scene. Two share the cube's red, one its shape and
 /// size; each is in view in about half the images.
+#[rustfmt::skip]
 pub const DISTRACTORS: [Distractor; 6] = [
-    Distractor {
-        shape: DistractorShape::Sphere,
-        size: [0.03, 0.0, 0.0],
-        rgba: [0.85, 0.15, 0.12, 1.0],
-    },
-    Distractor {
-        shape: DistractorShape::Cylinder,
-        size: [0.02, 0.05, 0.0],
-        rgba: [0.8, 0.2, 0.15, 1.0],
-    },
-    Distractor {
-        shape: DistractorShape::Box,
-        size: [0.025, 0.025, 0.025],
-        rgba: [0.15, 0.7, 0.2, 1.0],
-    },
-    Distractor {
-        shape: DistractorShape::Box,
-        size: [0.06, 0.02, 0.015],
-        rgba: [0.95, 0.8, 0.1, 1.0],
-    },
-    Distractor {
-        shape: DistractorShape::Sphere,
-        size: [0.04, 0.0, 0.0],
-        rgba: [0.2, 0.35, 0.9, 1.0],
-    },
-    Distractor {
-        shape: DistractorShape::Cylinder,
-        size: [0.03, 0.02, 0.0],
-        rgba: [0.9, 0.9, 0.9, 1.0],
-    },
+    distractor(DistractorShape::Sphere, [0.03, 0.0, 0.0], [0.85, 0.15, 0.12, 1.0]),
+    distractor(DistractorShape::Cylinder, [0.02, 0.05, 0.0], [0.8, 0.2, 0.15, 1.0]),
+    distractor(DistractorShape::Box, [0.025, 0.025, 0.025], [0.15, 0.7, 0.2, 1.0]),
+    distractor(DistractorShape::Box, [0.06, 0.02, 0.015], [0.95, 0.8, 0.1, 1.0]),
+    distractor(DistractorShape::Sphere, [0.04, 0.0, 0.0], [0.2, 0.35, 0.9, 1.0]),
+    distractor(DistractorShape::Cylinder, [0.03, 0.02, 0.0], [0.9, 0.9, 0.9, 1.0]),
 ];
+
+/// One of [`DISTRACTORS`]: its shape, size (MuJoCo's geom sizes, m) and colour.
+const fn distractor(shape: DistractorShape, size: [f64; 3], rgba: [f32; 4]) -> Distractor {
+    Distractor { shape, size, rgba }
+}
 
 /// How the images vary (see the module doc). The defaults are the committed encoder's but
 /// for `near_hand_fraction`: 0 here (the held-out sets), 0.35 for its training set

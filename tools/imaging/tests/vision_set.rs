@@ -6,7 +6,7 @@
 //! vision set; a vision set is refused as the input of another.
 
 use imaging::vision_set::{VisionSetSettings, vision_set};
-use learning::dataset::{DATASET_FORMAT, Dataset, DatasetMeta};
+use learning::dataset::{Dataset, DatasetMeta};
 use perception::encoder::Encoder;
 use plant_sim::scene::SceneConfig;
 use trajectory_qp::qp::QpSpec;
@@ -44,21 +44,9 @@ fn reaching_set_at(samples: &[([f64; 7], [f64; 3])]) -> Dataset {
     }
     Dataset {
         meta: DatasetMeta {
-            format: DATASET_FORMAT.into(),
-            task: "reach".into(),
             samples: samples.len(),
-            joints: spec.joints,
-            steps: spec.steps,
-            dt: spec.dt,
-            a_max: spec.a_max.clone(),
-            knot_limits: spec.knot_limits.clone(),
-            seed: 0,
-            accepted_tasks: 0,
-            rejected_tasks: 0,
             mean_final_distance: Some(0.0),
-            interrupted: false,
-            generation: serde_json::Value::Null,
-            embedding: None,
+            ..DatasetMeta::new("reach", &spec, 0)
         },
         inputs,
         targets,

@@ -28,7 +28,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use crate::bilevel::{BilevelConfig, BilevelSolver, TaskLoss};
-use crate::dataset::{DATASET_FORMAT, Dataset, DatasetMeta};
+use crate::dataset::{Dataset, DatasetMeta};
 use crate::task::ObstacleBarrier;
 use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -467,15 +467,7 @@ pub fn datagen(model: &Model, cfg: &DatagenConfig, out: &Path) -> anyhow::Result
     summary.seconds = started.elapsed().as_secs_f64();
     let b = &cfg.bilevel;
     let meta = DatasetMeta {
-        format: DATASET_FORMAT.to_string(),
-        task: cfg.task.name().to_string(),
         samples,
-        joints: cfg.spec.joints,
-        steps: cfg.spec.steps,
-        dt: cfg.spec.dt,
-        a_max: cfg.spec.a_max.clone(),
-        knot_limits: cfg.spec.knot_limits.clone(),
-        seed: cfg.seed,
         accepted_tasks: summary.accepted_tasks,
         rejected_tasks: summary.rejected_tasks,
         mean_final_distance: Some(summary.mean_final_distance),
@@ -494,7 +486,7 @@ pub fn datagen(model: &Model, cfg: &DatagenConfig, out: &Path) -> anyhow::Result
             "accept_rotation": b.accept_rotation,
             "via_reached": b.via_reached,
         }),
-        embedding: None,
+        ..DatasetMeta::new(cfg.task.name(), &cfg.spec, cfg.seed)
     };
     Dataset {
         meta,

@@ -53,6 +53,28 @@ pub struct DatasetMeta {
 }
 
 impl DatasetMeta {
+    /// The header of an empty `task` set made on the QP `spec` from `seed`: no samples,
+    /// no bi-level tasks, no generator settings, goal features.
+    pub fn new(task: &str, spec: &QpSpec, seed: u64) -> Self {
+        Self {
+            format: DATASET_FORMAT.to_string(),
+            task: task.to_string(),
+            samples: 0,
+            joints: spec.joints,
+            steps: spec.steps,
+            dt: spec.dt,
+            a_max: spec.a_max.clone(),
+            knot_limits: spec.knot_limits.clone(),
+            seed,
+            accepted_tasks: 0,
+            rejected_tasks: 0,
+            mean_final_distance: None,
+            interrupted: false,
+            generation: serde_json::Value::Null,
+            embedding: None,
+        }
+    }
+
     pub fn spec(&self) -> QpSpec {
         QpSpec {
             joints: self.joints,

@@ -6,7 +6,7 @@ mod common;
 
 use common::surfaces;
 use learning::datagen::{random_goal, random_start};
-use learning::dataset::{DATASET_FORMAT, Dataset, DatasetMeta};
+use learning::dataset::{Dataset, DatasetMeta};
 use learning::finetune::{FineTuneConfig, fine_tune};
 use planner::goal::Goal;
 use planner::qpnet::QpNet;
@@ -39,21 +39,9 @@ fn fine_tuning_on_the_task_loss_lowers_it_on_the_states_it_is_trained_on() {
     let learned = net.spec();
     let data = Dataset {
         meta: DatasetMeta {
-            format: DATASET_FORMAT.into(),
-            task: "reach".into(),
-            samples,
-            joints: learned.joints,
-            steps: learned.steps,
-            dt: learned.dt,
-            a_max: learned.a_max.clone(),
-            knot_limits: learned.knot_limits.clone(),
-            seed: 4,
-            accepted_tasks: 0,
-            rejected_tasks: 0,
+            samples: samples,
             mean_final_distance: Some(0.0),
-            interrupted: false,
-            generation: serde_json::Value::Null,
-            embedding: None,
+            ..DatasetMeta::new("reach", &learned, 4)
         },
         inputs,
         targets,

@@ -15,7 +15,7 @@ use shm_schema::messages::{
     TargetMeasurement,
 };
 use shm_schema::raw::RawMessage;
-use shm_schema::{Channel, ChannelError, StackNames, open_channel};
+use shm_schema::{Channel, ChannelError, StackNames, recording_subscriber};
 
 /// Which way a forwarded channel's messages go, seen from this domain.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -130,7 +130,7 @@ fn watch<T: RawMessage>(
 ) -> Result<Box<dyn Watch>, ChannelError> {
     Ok(Box::new(Watched::<T> {
         // A deep buffer: every message between two polls is counted.
-        subscriber: open_channel::<T>(node, names, T::CHANNEL)?.recording_subscriber()?,
+        subscriber: recording_subscriber::<T>(node, names, T::CHANNEL)?,
         flow: ChannelFlow {
             channel: T::CHANNEL.leaf(),
             direction,

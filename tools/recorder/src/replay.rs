@@ -26,7 +26,7 @@ use shm_schema::messages::{
     CameraFrame, Heartbeat, ImageEmbedding, ObstacleDescription, Plan, PlanRefusal, RobotState,
     TargetMeasurement, TorqueCommand,
 };
-use shm_schema::{Channel, StackNames, open_channel, open_signal};
+use shm_schema::{Channel, StackNames, open_signal, recording_subscriber};
 
 use crate::read::{for_each_message, topics};
 use shm_schema::raw::{CHANNEL_KEY, MESSAGE_ENCODING, RawMessage, check_channel, zeroed};
@@ -332,9 +332,8 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<ReplayReport> {
         .collect::<anyhow::Result<Vec<_>>>()?;
     let answer_subs = if lockstep {
         Some((
-            open_channel::<Plan>(&node, &names, Channel::Plan)?.recording_subscriber()?,
-            open_channel::<PlanRefusal>(&node, &names, Channel::PlanRefusal)?
-                .recording_subscriber()?,
+            recording_subscriber::<Plan>(&node, &names, Channel::Plan)?,
+            recording_subscriber::<PlanRefusal>(&node, &names, Channel::PlanRefusal)?,
         ))
     } else {
         None

@@ -19,7 +19,7 @@ use shm_schema::messages::{
     TargetMeasurement, TorqueCommand,
 };
 use shm_schema::raw::RawMessage;
-use shm_schema::{Channel, ChannelError, StackNames, open_channel};
+use shm_schema::{Channel, ChannelError, StackNames, recording_subscriber};
 
 /// One message as a tap took it: its channel, publication time and recorded bytes.
 #[derive(Debug, Clone, PartialEq)]
@@ -85,7 +85,7 @@ struct Tap<T: RawMessage> {
 
 impl<T: RawMessage> Tap<T> {
     fn open(node: &Node<ipc::Service>, names: &StackNames) -> Result<Self, ChannelError> {
-        let subscriber = open_channel::<T>(node, names, T::CHANNEL)?.recording_subscriber()?;
+        let subscriber = recording_subscriber::<T>(node, names, T::CHANNEL)?;
         Ok(Self {
             subscriber,
             count: TapCount {

@@ -17,7 +17,7 @@ use shm_schema::messages::{
     Heartbeat, JOINTS, ObstacleDescription, Plan, RobotState, TargetMeasurement, TorqueCommand,
     command_mode,
 };
-use shm_schema::{Channel, ChannelError, StackNames, open_channel};
+use shm_schema::{Channel, ChannelError, StackNames, recording_subscriber, subscriber};
 
 /// One process as its heartbeats show it.
 #[derive(Debug, Clone, Serialize)]
@@ -104,12 +104,12 @@ impl Sampler {
             data: Data::new(&model),
             joint_names: model.joint_names().map(str::to_string).collect(),
             model,
-            states: open_channel(node, names, Channel::RobotState)?.recording_subscriber()?,
-            commands: open_channel(node, names, Channel::TorqueCommand)?.recording_subscriber()?,
-            plans: open_channel(node, names, Channel::Plan)?.subscriber()?,
-            targets: open_channel(node, names, Channel::Target)?.subscriber()?,
-            obstacles: open_channel(node, names, Channel::Obstacles)?.subscriber()?,
-            heartbeats: open_channel(node, names, Channel::Heartbeat)?.recording_subscriber()?,
+            states: recording_subscriber(node, names, Channel::RobotState)?,
+            commands: recording_subscriber(node, names, Channel::TorqueCommand)?,
+            plans: subscriber(node, names, Channel::Plan)?,
+            targets: subscriber(node, names, Channel::Target)?,
+            obstacles: subscriber(node, names, Channel::Obstacles)?,
+            heartbeats: recording_subscriber(node, names, Channel::Heartbeat)?,
             recent_states: BTreeMap::new(),
             state: None,
             plan: None,
