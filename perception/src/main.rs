@@ -45,12 +45,8 @@ fn run_main() -> anyhow::Result<()> {
     if let Some(encoder) = &args.encoder {
         config.encoder = encoder.clone();
     }
-    if args.placement.cpu.is_some() {
-        config.timing.cpu = args.placement.cpu;
-    }
-    if let Some(priority) = args.placement.priority {
-        config.timing.priority = priority;
-    }
+    args.placement
+        .override_settings(&mut config.timing.cpu, &mut config.timing.priority);
     args.stack.create_run_dir()?;
     let options = PerceptionOptions {
         config,

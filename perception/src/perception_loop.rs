@@ -35,19 +35,16 @@ pub const PERCEPTION_METRICS: [&str; 3] = [
 /// One timing sample: a value per [`PERCEPTION_METRICS`] entry.
 pub type Sample = [u64; PERCEPTION_METRICS.len()];
 
-/// Why a frame gave no embedding; one counter each.
-pub const SKIP_REASONS: [&str; 5] = [
-    "frame too old",
-    "unknown pixel format",
-    "image size is not the encoder's",
-    "depth not finite or negative",
-    "too few valid depth pixels",
-];
-const TOO_OLD: usize = 0;
-const PIXEL_FORMAT: usize = 1;
-const SIZE: usize = 2;
-const DEPTH_NOT_FINITE: usize = 3;
-const FEW_DEPTH: usize = 4;
+realtime::name_table! {
+    /// Why a frame gave no embedding; one counter each.
+    pub const SKIP_REASONS = [
+        TOO_OLD => "frame too old",
+        PIXEL_FORMAT => "unknown pixel format",
+        SIZE => "image size is not the encoder's",
+        DEPTH_NOT_FINITE => "depth not finite or negative",
+        FEW_DEPTH => "too few valid depth pixels",
+    ];
+}
 
 /// What the loop thread shares with the main thread: the skeleton's part (the stop flag,
 /// the grants and sample queues) and perception's counters.

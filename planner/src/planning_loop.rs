@@ -97,52 +97,39 @@ impl SimTimeGrid {
 /// One timing sample: a value per [`PLANNER_METRICS`] entry.
 pub type Sample = [u64; PLANNER_METRICS.len()];
 
-/// Why a trigger published no plan; one counter each.
-pub const SKIP_REASONS: [&str; 18] = [
-    "no robot state yet",
-    "no goal measurement yet",
-    "no obstacle description yet",
-    "robot state too old",
-    "goal measurement too old",
-    "robot state not finite",
-    "goal not finite",
-    "goal too close to the base axis",
-    "goal beyond the arm's reach",
-    "goal too low",
-    "QP not solved or plan failed its checks",
-    "over the compute budget",
-    "plan would enter the obstacle",
-    "plan would go below the table or floor margin",
-    "embedding not valid (target not visible)",
-    "embedding from another encoder than the network's",
-    "embedding of the wrong size",
-    crate::plausibility::NO_PLAUSIBLE_GOAL,
-];
-const NO_STATE: usize = 0;
-const NO_GOAL: usize = 1;
-const NO_OBSTACLE: usize = 2;
-const STALE_STATE: usize = 3;
-const STALE_GOAL: usize = 4;
-const STATE_NOT_FINITE: usize = 5;
-const GOAL_NOT_FINITE: usize = 6;
-const SOLVE_OR_CHECK: usize = 10;
-/// Index of "over the compute budget" in [`SKIP_REASONS`] (the heartbeat's overruns).
-pub const OVER_BUDGET: usize = 11;
-const ENTERS_OBSTACLE: usize = 12;
-const BELOW_SURFACE: usize = 13;
-const EMBEDDING_NOT_VALID: usize = 14;
-const OTHER_ENCODER: usize = 15;
-const EMBEDDING_SIZE: usize = 16;
-const NO_PLAUSIBLE_GOAL: usize = 17;
+realtime::name_table! {
+    /// Why a trigger published no plan; one counter each.
+    pub const SKIP_REASONS = [
+        NO_STATE => "no robot state yet",
+        NO_GOAL => "no goal measurement yet",
+        NO_OBSTACLE => "no obstacle description yet",
+        STALE_STATE => "robot state too old",
+        STALE_GOAL => "goal measurement too old",
+        STATE_NOT_FINITE => "robot state not finite",
+        GOAL_NOT_FINITE => "goal not finite",
+        GOAL_TOO_CLOSE => "goal too close to the base axis",
+        GOAL_BEYOND_REACH => "goal beyond the arm's reach",
+        GOAL_TOO_LOW => "goal too low",
+        SOLVE_OR_CHECK => "QP not solved or plan failed its checks",
+        /// The heartbeat's overruns.
+        pub OVER_BUDGET => "over the compute budget",
+        ENTERS_OBSTACLE => "plan would enter the obstacle",
+        BELOW_SURFACE => "plan would go below the table or floor margin",
+        EMBEDDING_NOT_VALID => "embedding not valid (target not visible)",
+        OTHER_ENCODER => "embedding from another encoder than the network's",
+        EMBEDDING_SIZE => "embedding of the wrong size",
+        NO_PLAUSIBLE_GOAL => crate::plausibility::NO_PLAUSIBLE_GOAL,
+    ];
+}
 
 fn reason_index(refusal: &Refusal) -> usize {
     match refusal {
         Refusal::StateNotFinite => STATE_NOT_FINITE,
         Refusal::GoalNotFinite => GOAL_NOT_FINITE,
         Refusal::GoalOutsideWorkspace(why) => match *why {
-            crate::config::TOO_CLOSE => 7,
-            crate::config::BEYOND_REACH => 8,
-            _ => 9,
+            crate::config::TOO_CLOSE => GOAL_TOO_CLOSE,
+            crate::config::BEYOND_REACH => GOAL_BEYOND_REACH,
+            _ => GOAL_TOO_LOW,
         },
         Refusal::SolveFailed | Refusal::PlanCheckFailed(_) => SOLVE_OR_CHECK,
         Refusal::PlanEntersObstacle => ENTERS_OBSTACLE,

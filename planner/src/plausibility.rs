@@ -11,18 +11,17 @@
 
 use serde::Deserialize;
 
-/// Why an estimate was refused, one counter each (indices of [`GoalPlausibility::judge`]'s
-/// refusals).
-pub const IMPLAUSIBLE_REASONS: [&str; 3] = [
-    "estimate below the table or floor margin",
-    "estimate behind the arm",
-    "estimate jumped from the last accepted goal",
-];
+realtime::name_table! {
+    /// Why an estimate was refused, one counter each (indices of
+    /// [`GoalPlausibility::judge`]'s refusals).
+    pub const IMPLAUSIBLE_REASONS = [
+        pub BELOW_SURFACE => "estimate below the table or floor margin",
+        pub BEHIND_ARM => "estimate behind the arm",
+        pub JUMPED => "estimate jumped from the last accepted goal",
+    ];
+}
 /// Why there is no goal while every estimate so far was refused.
 pub const NO_PLAUSIBLE_GOAL: &str = "no plausible goal yet (every estimate so far refused)";
-pub const BELOW_SURFACE: usize = 0;
-pub const BEHIND_ARM: usize = 1;
-pub const JUMPED: usize = 2;
 
 /// `[vision]` in the planner's settings.
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq)]

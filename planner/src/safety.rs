@@ -656,23 +656,21 @@ pub struct SolveReport {
 
 /// Where each counter sits in [`SolveReport::counts`] (and [`SOLVE_COUNTS`]).
 pub mod solve_count {
-    pub const WITH_ROWS: usize = 0;
-    pub const RELAXED: usize = 1;
-    pub const COUPLED: usize = 2;
-    pub const QP_FALLBACK: usize = 3;
-    pub const CLEARANCE_FALLBACK: usize = 4;
-    pub const DROPPED: usize = 5;
+    realtime::name_table! {
+        /// What [`super::SolveReport::counts`] counts, in its order.
+        pub const NAMES = [
+            pub WITH_ROWS => "plans with Cartesian rows",
+            pub RELAXED => "plans with relaxed Cartesian rows (braking inside a margin)",
+            pub COUPLED => "coupled QP solves",
+            pub QP_FALLBACK => "braking fallbacks (the coupled QP did not settle)",
+            pub CLEARANCE_FALLBACK => "braking fallbacks (a true clearance broke a margin)",
+            pub DROPPED => "Cartesian rows left out (buffer full)",
+        ];
+    }
 }
 
 /// What [`SolveReport::counts`] counts, in its order ([`solve_count`]).
-pub const SOLVE_COUNTS: [&str; 6] = [
-    "plans with Cartesian rows",
-    "plans with relaxed Cartesian rows (braking inside a margin)",
-    "coupled QP solves",
-    "braking fallbacks (the coupled QP did not settle)",
-    "braking fallbacks (a true clearance broke a margin)",
-    "Cartesian rows left out (buffer full)",
-];
+pub use solve_count::NAMES as SOLVE_COUNTS;
 
 impl SolveReport {
     /// This solve's share of each [`SOLVE_COUNTS`] counter.

@@ -259,24 +259,7 @@ impl<'m> RgbdCamera<'m> {
         let min_cos_z = self.rays_camera.iter().map(|r| -r[2]).fold(1.0, f64::min);
         self.last_origin = origin;
         self.last_cutoff = self.settings.max_range_m / min_cos_z;
-        // SAFETY: every buffer holds n rays (3 values each for vectors); the model and data
-        // belong together; null geomgroup means all groups.
-        unsafe {
-            mujoco_c::mj_multiRay(
-                self.model.ffi(),
-                self.data.ffi_mut(),
-                &origin,
-                self.rays_world.as_ptr(),
-                std::ptr::null(),
-                true,
-                -1,
-                self.geom_ids.as_mut_ptr(),
-                self.distances.as_mut_ptr(),
-                self.normals.as_mut_ptr(),
-                n as i32,
-                self.last_cutoff,
-            );
-        }
+        self.cast_rays(None);
 
         let mut rng = SplitMix64::new(self.seed ^ seq.wrapping_mul(0x9e37_79b9_7f4a_7c15));
         let rgba = self.model.geom_rgba();
@@ -330,6 +313,31 @@ impl<'m> RgbdCamera<'m> {
 }
 
 impl RgbdCamera<'_> {
+    /// Casts the rays of `rays_world` from `last_origin` out to `last_cutoff` against the
+    /// geoms of `groups` (MuJoCo's mjNGROUP flags; none: every group), into `geom_ids`,
+    /// `distances` and `normals`.
+    fn cast_rays(&mut self, groups: Option<&[u8; 6]>) {
+        let n = self.rays_camera.len();
+        // SAFETY: every buffer holds n rays (3 values each for vectors); the model and data
+        // belong together; `groups` has mjNGROUP (6) entries, and null means all groups.
+        unsafe {
+            mujoco_c::mj_multiRay(
+                self.model.ffi(),
+                self.data.ffi_mut(),
+                &self.last_origin,
+                self.rays_world.as_ptr(),
+                groups.map_or(std::ptr::null(), |g| g.as_ptr()),
+                true,
+                -1,
+                self.geom_ids.as_mut_ptr(),
+                self.distances.as_mut_ptr(),
+                self.normals.as_mut_ptr(),
+                n as i32,
+                self.last_cutoff,
+            );
+        }
+    }
+
     /// How much of the target cube the last rendered frame shows: its pixels, against a
     /// second ray cast along the same rays that sees only the cube's geom group.
     /// Allocation-free; it reuses the render's buffers, so call it after [`Self::render`].
@@ -341,25 +349,7 @@ impl RgbdCamera<'_> {
             .count();
         let mut groups = [0u8; 6];
         groups[TARGET_GEOM_GROUP] = 1;
-        let origin = self.last_origin;
-        let n = self.rays_camera.len();
-        // SAFETY: as in render_with; `groups` has MuJoCo's mjNGROUP (6) entries.
-        unsafe {
-            mujoco_c::mj_multiRay(
-                self.model.ffi(),
-                self.data.ffi_mut(),
-                &origin,
-                self.rays_world.as_ptr(),
-                groups.as_ptr(),
-                true,
-                -1,
-                self.geom_ids.as_mut_ptr(),
-                self.distances.as_mut_ptr(),
-                self.normals.as_mut_ptr(),
-                n as i32,
-                self.last_cutoff,
-            );
-        }
+        self.cast_rays(Some(&groups));
         let unoccluded = self
             .geom_ids
             .iter()

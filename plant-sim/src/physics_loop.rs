@@ -29,32 +29,28 @@ use crate::mailbox::SnapshotMailbox;
 use crate::mocap::MotionCaptureEmulator;
 use crate::plant::{Plant, PlantEvent};
 
-/// The plant's timing metrics (ns), in the order of a sample.
-pub const PLANT_METRICS: [&str; 7] = [
-    // How late after its deadline a step started (real-time mode).
-    "wake_latency",
-    // Time between the starts of consecutive steps (real-time mode).
-    "step_period",
-    // Receive command, step, sensors, publish state.
-    "step_compute",
-    // From publishing a state to receiving the command that answers it.
-    "command_round_trip",
-    // From publishing a state to the answering command's own publish stamp.
-    "command_response",
-    // One RGB-D frame, on whichever thread renders it.
-    "frame_render",
-    // Each step: how many steps older than the latest state the state is that the newest
-    // command answers, times the timestep (1 ns, the histograms' floor, for 0: the command
-    // answered the state just published, within one step).
-    "command_lag",
-];
-const WAKE: usize = 0;
-const PERIOD: usize = 1;
-const COMPUTE: usize = 2;
-const ROUND_TRIP: usize = 3;
-const RESPONSE: usize = 4;
-const RENDER: usize = 5;
-const LAG: usize = 6;
+realtime::name_table! {
+    /// The plant's timing metrics (ns), in the order of a sample.
+    pub const PLANT_METRICS = [
+        /// How late after its deadline a step started (real-time mode).
+        WAKE => "wake_latency",
+        /// Time between the starts of consecutive steps (real-time mode).
+        PERIOD => "step_period",
+        /// Receive command, step, sensors, publish state.
+        COMPUTE => "step_compute",
+        /// From publishing a state to receiving the command that answers it.
+        ROUND_TRIP => "command_round_trip",
+        /// From publishing a state to the answering command's own publish stamp.
+        RESPONSE => "command_response",
+        /// One RGB-D frame, on whichever thread renders it.
+        RENDER => "frame_render",
+        /// Each step: how many steps older than the latest state the state is that the
+        /// newest command answers, times the timestep (1 ns, the histograms' floor, for 0:
+        /// the command answered the state just published, within one step).
+        LAG => "command_lag",
+    ];
+}
+
 /// One timing sample: a value per [`PLANT_METRICS`] entry, [`NO_VALUE`] where none.
 pub type Sample = [u64; PLANT_METRICS.len()];
 

@@ -85,6 +85,18 @@ pub struct LoopArgs {
     pub priority: Option<i32>,
 }
 
+impl LoopArgs {
+    /// Puts the arguments given over the settings' core and priority.
+    pub fn override_settings(&self, cpu: &mut Option<usize>, priority: &mut i32) {
+        if self.cpu.is_some() {
+            *cpu = self.cpu;
+        }
+        if let Some(p) = self.priority {
+            *priority = p;
+        }
+    }
+}
+
 /// [`LoopArgs`] accepted and ignored (hidden from the help): for the processes that run at
 /// normal priority wherever the kernel puts them (the recorder, the view, the link), which
 /// the supervisor may still start with a core and a priority.

@@ -215,3 +215,42 @@ pub fn log_grown_count(
         *logged = now;
     }
 }
+
+/// Declares a table of names, `TABLE: [&str; N]` (a loop's metrics, a process's refusal
+/// reasons), and for each entry a `usize` constant holding its index: the names and the
+/// indices a loop counts or times by are written once, side by side, and cannot drift
+/// apart. Each entry is `INDEX => name,` with its own doc and visibility.
+///
+/// ```
+/// realtime::name_table! {
+///     /// Why a frame was skipped.
+///     pub const REASONS = [
+///         /// Older than the limit.
+///         TOO_OLD => "frame too old",
+///         pub WRONG_SIZE => "image of the wrong size",
+///     ];
+/// }
+/// assert_eq!(REASONS[WRONG_SIZE], "image of the wrong size");
+/// assert_eq!((TOO_OLD, REASONS.len()), (0, 2));
+/// ```
+#[macro_export]
+macro_rules! name_table {
+    (@count) => { 0usize };
+    (@count $head:ident $($tail:ident)*) => { 1usize + $crate::name_table!(@count $($tail)*) };
+    (@indices $n:expr; ) => {};
+    (@indices $n:expr; $(#[$meta:meta])* $index_vis:vis $index:ident, $($rest:tt)*) => {
+        $(#[$meta])*
+        $index_vis const $index: usize = $n;
+        $crate::name_table!(@indices $n + 1usize; $($rest)*);
+    };
+    (
+        $(#[$table_meta:meta])*
+        $table_vis:vis const $table:ident = [
+            $( $(#[$meta:meta])* $index_vis:vis $index:ident => $name:expr, )+
+        ];
+    ) => {
+        $(#[$table_meta])*
+        $table_vis const $table: [&str; $crate::name_table!(@count $($index)+)] = [$($name),+];
+        $crate::name_table!(@indices 0usize; $( $(#[$meta])* $index_vis $index, )+);
+    };
+}

@@ -24,37 +24,31 @@ use shm_schema::prelude::*;
 
 use crate::controller::{Controller, ControllerEvent};
 
-/// The controller's timing metrics (ns), in the order of a sample.
-pub const CONTROLLER_METRICS: [&str; 8] = [
-    // How late after its deadline a cycle started (a state-triggered cycle: after the
-    // state's publication).
-    "wake_latency",
-    // Time between the starts of consecutive cycles.
-    "cycle_period",
-    // Receive, control law, send.
-    "cycle_compute",
-    // Age of the robot state used, from its publication to the cycle's start.
-    "state_age",
-    // Age of a new plan when the controller first takes it (publication to cycle start).
-    "plan_age",
-    // From the measurement a new plan's goal came from (the target's or the camera
-    // frame's publication, on this host's clock) to the cycle that first takes it:
-    // measurement-to-plan as the arm sees it, a link to another domain included.
-    "measurement_to_controller",
-    // Motion capture: from the target measurement a plan came from to the first torque
-    // command that follows that plan, as it is sent (sensor to torque).
-    "sensor_to_torque",
-    // Vision: the same from the camera frame's publication (camera to torque).
-    "camera_to_torque",
-];
-const WAKE: usize = 0;
-const PERIOD: usize = 1;
-const COMPUTE: usize = 2;
-const STATE_AGE: usize = 3;
-const PLAN_AGE: usize = 4;
-const MEASUREMENT_TO_CONTROLLER: usize = 5;
-const SENSOR_TO_TORQUE: usize = 6;
-const CAMERA_TO_TORQUE: usize = 7;
+realtime::name_table! {
+    /// The controller's timing metrics (ns), in the order of a sample.
+    pub const CONTROLLER_METRICS = [
+        /// How late after its deadline a cycle started (a state-triggered cycle: after the
+        /// state's publication).
+        WAKE => "wake_latency",
+        /// Time between the starts of consecutive cycles.
+        PERIOD => "cycle_period",
+        /// Receive, control law, send.
+        COMPUTE => "cycle_compute",
+        /// Age of the robot state used, from its publication to the cycle's start.
+        STATE_AGE => "state_age",
+        /// Age of a new plan when the controller first takes it (publication to cycle start).
+        PLAN_AGE => "plan_age",
+        /// From the measurement a new plan's goal came from (the target's or the camera
+        /// frame's publication, on this host's clock) to the cycle that first takes it:
+        /// measurement-to-plan as the arm sees it, a link to another domain included.
+        MEASUREMENT_TO_CONTROLLER => "measurement_to_controller",
+        /// Motion capture: from the target measurement a plan came from to the first torque
+        /// command that follows that plan, as it is sent (sensor to torque).
+        SENSOR_TO_TORQUE => "sensor_to_torque",
+        /// Vision: the same from the camera frame's publication (camera to torque).
+        CAMERA_TO_TORQUE => "camera_to_torque",
+    ];
+}
 /// One timing sample: a value per [`CONTROLLER_METRICS`] entry, [`NO_VALUE`] where none.
 pub type Sample = [u64; CONTROLLER_METRICS.len()];
 

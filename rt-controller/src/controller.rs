@@ -174,7 +174,7 @@ pub enum ControllerEvent {
 }
 
 /// Counters since start.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct Counters {
     pub cycles: u64,
     pub commands: u64,
@@ -185,7 +185,8 @@ pub struct Counters {
     pub mode_changes: u64,
     /// Commands with a torque clamped to its effort limit.
     pub saturated_commands: u64,
-    /// Overspeed stops begun (a state with a joint too fast after one without).
+    /// Overspeed stops begun (a state with a joint too fast after one without: a push or
+    /// a blow).
     pub overspeed_stops: u64,
 }
 

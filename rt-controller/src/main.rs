@@ -46,12 +46,8 @@ fn main() -> std::process::ExitCode {
 fn run_main() -> anyhow::Result<()> {
     let args = Args::parse();
     let mut config = ControllerConfig::from_file(&args.config)?;
-    if let Some(cpu) = args.placement.cpu {
-        config.timing.cpu = Some(cpu);
-    }
-    if let Some(priority) = args.placement.priority {
-        config.timing.priority = priority;
-    }
+    args.placement
+        .override_settings(&mut config.timing.cpu, &mut config.timing.priority);
     match args.trigger.as_deref() {
         Some("state") => config.timing.trigger = CycleTrigger::State,
         Some("clock") => config.timing.trigger = CycleTrigger::Clock,
@@ -88,16 +84,17 @@ fn run_main() -> anyhow::Result<()> {
     let report = run(&options, &stop, &mut |line| {
         eprintln!("rt-controller: {line}")
     })?;
+    let c = &report.counters;
     println!(
         "rt-controller: stopped after {} cycles, {} commands ({} clamped to the effort limits), mode {}; {} plans and {} states rejected, {} mode changes, {} overspeed stops",
-        report.cycles,
-        report.commands,
-        report.saturated_commands,
+        c.cycles,
+        c.commands,
+        c.saturated_commands,
         report.final_mode,
-        report.rejected_plans,
-        report.rejected_states,
-        report.mode_changes,
-        report.overspeed_stops
+        c.rejected_plans,
+        c.rejected_states,
+        c.mode_changes,
+        c.overspeed_stops
     );
     if report.lockstep_plan_timeouts > 0 {
         println!(

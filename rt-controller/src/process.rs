@@ -60,17 +60,9 @@ pub enum ControllerProcessError {
 /// What a run did.
 #[derive(Debug, Clone, Serialize)]
 pub struct ControllerReport {
-    pub cycles: u64,
-    pub commands: u64,
-    pub rejected_plans: u64,
-    /// Of those, refused as older than `watchdog.max_plan_age_ms` when they arrived.
-    pub old_plans: u64,
-    pub rejected_states: u64,
-    pub mode_changes: u64,
-    /// Commands with a torque clamped to its effort limit.
-    pub saturated_commands: u64,
-    /// Overspeed stops begun (a joint too fast: a push or a blow).
-    pub overspeed_stops: u64,
+    /// The controller's counters at the end.
+    #[serde(flatten)]
+    pub counters: Counters,
     pub final_mode: &'static str,
     pub missed_deadlines: MissedDeadlines,
     pub dropped_events: u64,
@@ -213,14 +205,7 @@ pub fn run(
         let (counters, missed, final_mode) =
             process.supervise(thread, handle, &link.shared, &receivers, stop, &mut hooks)??;
         let report = ControllerReport {
-            cycles: counters.cycles,
-            commands: counters.commands,
-            rejected_plans: counters.rejected_plans,
-            old_plans: counters.old_plans,
-            rejected_states: counters.rejected_states,
-            mode_changes: counters.mode_changes,
-            saturated_commands: counters.saturated_commands,
-            overspeed_stops: counters.overspeed_stops,
+            counters,
             final_mode: mode_name(final_mode),
             missed_deadlines: missed,
             dropped_events: link.shared.dropped_events.load(Ordering::Relaxed),

@@ -362,7 +362,7 @@ impl DaggerArgs {
         });
         let spec = &label_spec;
         let mut set = base.unwrap_or_else(|| Dataset {
-            meta: DatasetMeta::new(task.name(), &spec, self.seed),
+            meta: DatasetMeta::new(task.name(), spec, self.seed),
             inputs: Vec::new(),
             targets: Vec::new(),
         });

@@ -137,11 +137,20 @@ fn wide_reachable(p: &nalgebra::Vector3<f64>) -> bool {
 
 /// Whether `p` lies in the training goals' region (that of [`random_goal`]).
 pub fn in_training_region(p: &nalgebra::Vector3<f64>) -> bool {
-    let r = (p.x * p.x + p.y * p.y).sqrt();
-    let theta = p.x.atan2(p.y);
-    (0.5..=0.9).contains(&r)
-        && (0.15..=0.6).contains(&p.z)
-        && (0.15 * std::f64::consts::PI..=0.9 * std::f64::consts::PI).contains(&theta)
+    in_sector(p, 0.5..=0.9, 0.15..=0.6)
+}
+
+/// Whether `p` lies `r` from the base's axis, at height `z`, and in the goals' azimuths
+/// (0.15 pi to 0.9 pi from +y towards +x).
+fn in_sector(
+    p: &nalgebra::Vector3<f64>,
+    r: std::ops::RangeInclusive<f64>,
+    z: std::ops::RangeInclusive<f64>,
+) -> bool {
+    let azimuth = p.x.atan2(p.y);
+    r.contains(&(p.x * p.x + p.y * p.y).sqrt())
+        && z.contains(&p.z)
+        && (0.15 * std::f64::consts::PI..=0.9 * std::f64::consts::PI).contains(&azimuth)
 }
 
 /// A goal position of `region`.
@@ -176,11 +185,7 @@ pub fn random_start(model: &Model, rng: &mut impl Rng) -> (Vec<f64>, Vec<f64>) {
 
 /// Whether a point lies in the reference's goal workspace (a little wider in r and z).
 fn in_workspace(p: &nalgebra::Vector3<f64>) -> bool {
-    let r = (p.x * p.x + p.y * p.y).sqrt();
-    let theta = p.x.atan2(p.y);
-    (0.45..=0.9).contains(&r)
-        && (0.1..=0.65).contains(&p.z)
-        && (0.15 * std::f64::consts::PI..=0.9 * std::f64::consts::PI).contains(&theta)
+    in_sector(p, 0.45..=0.9, 0.1..=0.65)
 }
 
 /// A goal of `kind` for a task starting at posture `q` (see the module doc), and for an

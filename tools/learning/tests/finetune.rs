@@ -39,7 +39,7 @@ fn fine_tuning_on_the_task_loss_lowers_it_on_the_states_it_is_trained_on() {
     let learned = net.spec();
     let data = Dataset {
         meta: DatasetMeta {
-            samples: samples,
+            samples,
             mean_final_distance: Some(0.0),
             ..DatasetMeta::new("reach", &learned, 4)
         },
