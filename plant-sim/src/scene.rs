@@ -28,10 +28,10 @@ pub const TABLE_GEOM: &str = "table";
 pub const FLOOR_GEOM: &str = "floor";
 pub const CAMERA: &str = "rgbd";
 
-/// Why the scene could not be built: each names the file or the part at fault.
 /// What the errors call the file.
 const KIND: &str = "scene file";
 
+/// Why the scene could not be built: each names the file or the part at fault.
 #[derive(Debug, thiserror::Error)]
 pub enum SceneError {
     #[error(transparent)]

@@ -57,7 +57,8 @@ pub enum ProcessError {
     },
 }
 
-/// What every loop process's summary says of the process itself (flattened into it).
+/// What every loop process's summary says of the process itself (the controller's, the
+/// planner's and perception's flatten it in; the plant's writes its fields out by hand).
 #[derive(Debug, Clone, Serialize)]
 pub struct ProcessTotals {
     /// Timing samples lost because the metrics queue was full.
