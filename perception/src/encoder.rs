@@ -13,7 +13,7 @@
 //! and a preallocated [`EncoderData`] workspace; [`encode`] allocates nothing. The file is
 //! safetensors with a `vocam` metadata header ([`EncoderMeta`]), checked at load.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 use tensor_file::{TensorFileError, TensorReader, TensorWriter};
@@ -210,13 +210,8 @@ fn keypoints(
     }
 }
 
-#[derive(Debug, thiserror::Error)]
-pub enum EncoderError {
-    #[error(transparent)]
-    File(#[from] TensorFileError),
-    #[error("encoder {path}: {why}")]
-    Invalid { path: PathBuf, why: String },
-}
+/// Why an encoder file could not be read or written (its `Invalid`: what it holds is not valid).
+pub type EncoderError = TensorFileError;
 
 /// What an encoder is called in errors.
 const WHAT: &str = "encoder";
@@ -588,10 +583,7 @@ impl Encoder {
             path: path.to_path_buf(),
             source,
         })?;
-        let invalid = |why: String| EncoderError::Invalid {
-            path: path.to_path_buf(),
-            why,
-        };
+        let invalid = TensorFileError::invalid(WHAT, path);
         let file_hash = shm_schema::messages::content_hash(&bytes);
         let mut file = TensorReader::from_bytes(WHAT, path, bytes)?;
         let meta: EncoderMeta = file.metadata()?;
@@ -605,7 +597,7 @@ impl Encoder {
         let mut layer = |name: &str| -> Result<Layer, EncoderError> {
             let mut read = |name: String| -> Result<Vec<f32>, EncoderError> {
                 let shape = file.shape(&name)?.to_vec();
-                Ok(file.f32(&name, &shape)?)
+                file.f32(&name, &shape)
             };
             Ok(Layer {
                 weight: read(format!("{name}.weight"))?,

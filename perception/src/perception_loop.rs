@@ -108,7 +108,7 @@ impl PerceptionPorts {
         Ok(Self {
             frames: subscriber::<CameraFrame>(node, names, Channel::CameraFrame)?,
             embeddings: publisher::<ImageEmbedding>(node, names, Channel::ImageEmbedding)?,
-            embedding_ready: open_signal(node, names, Signal::EmbeddingReady)?.notifier()?,
+            embedding_ready: notifier(node, names, Signal::EmbeddingReady)?,
         })
     }
 }
@@ -278,19 +278,13 @@ impl PerceptionLoop {
             }
         };
         e.publish_time_ns = monotonic_ns();
-        let sent = self
-            .ports
-            .embeddings
-            .send_copy(*e)
-            .map_err(TransferError::send(Channel::ImageEmbedding));
-        if self.faults.absorb(sent).is_some() {
-            let notified = self
-                .ports
-                .embedding_ready
-                .notify()
-                .map_err(TransferError::notify(Signal::EmbeddingReady));
-            self.faults.absorb(notified);
-        }
+        self.faults.send_and_notify(
+            &self.ports.embeddings,
+            *e,
+            Channel::ImageEmbedding,
+            &self.ports.embedding_ready,
+            Signal::EmbeddingReady,
+        );
         link.embeddings.store(e.seq, Ordering::Relaxed);
         link.publishing.store(true, Ordering::Relaxed);
         let sample: Sample = [

@@ -13,7 +13,7 @@ use perception::encoder::{EncoderData, encode};
 use perception::perception_loop::{PerceptionLink, PerceptionLoop, PerceptionPorts};
 use realtime::alloc_count::{CountingAllocator, allocations};
 use shm_schema::messages::{CameraFrame, ImageEmbedding};
-use shm_schema::{Channel, StackNames, publisher, subscriber};
+use shm_schema::{Channel, StackNames, loan_default_frame, publisher, subscriber};
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
@@ -103,12 +103,7 @@ fn common_send(
     >,
     seq: u64,
 ) {
-    use iceoryx2::prelude::PlacementDefault;
-    let mut sample = publisher.loan_uninit().unwrap();
-    // SAFETY: placement_default initialises every field of the frame in place.
-    unsafe { CameraFrame::placement_default(sample.payload_mut().as_mut_ptr()) };
-    // SAFETY: initialised just above.
-    let mut sample = unsafe { sample.assume_init() };
+    let mut sample = loan_default_frame(publisher).unwrap();
     let f = sample.payload_mut();
     f.seq = seq;
     f.width = 64;

@@ -249,7 +249,7 @@ impl PlannerPorts {
             .expect("goal channels have an event service");
         Ok(Self {
             goal_ready: if listen {
-                Some(open_signal(node, names, goal_signal)?.listener()?)
+                Some(listener(node, names, goal_signal)?)
             } else {
                 None
             },

@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use tensor_file::{TensorFileError, TensorReader, TensorWriter};
-use trajectory_qp::qp::{KnotLimits, QpSpec, knot_limits_within};
+use trajectory_qp::qp::{QpSpec, knot_limits_within};
 
 use crate::goal::TaskKind;
 
@@ -33,12 +33,9 @@ pub struct ModelMeta {
     pub format: String,
     pub schema_version: String,
     pub task: String,
-    pub joints: usize,
-    pub steps: usize,
-    pub dt: f64,
-    pub a_max: Vec<f64>,
-    /// The QP's joint limits at the knots (none: unlimited).
-    pub knot_limits: Option<KnotLimits>,
+    /// The QP it was made for (its fields at the top level of the metadata).
+    #[serde(flatten)]
+    pub qp: QpSpec,
     pub input_width: usize,
     pub output_width: usize,
     pub hidden: Vec<usize>,
@@ -94,8 +91,6 @@ pub enum QpNetError {
         found: String,
         expected: String,
     },
-    #[error("model {path}: {why}")]
-    Invalid { path: PathBuf, why: String },
 }
 
 /// What a QPNet file is called in errors.
@@ -317,13 +312,7 @@ impl QpNet {
 
     /// The QP the model was trained for (from its metadata).
     pub fn spec(&self) -> QpSpec {
-        QpSpec {
-            joints: self.meta.joints,
-            steps: self.meta.steps,
-            dt: self.meta.dt,
-            a_max: self.meta.a_max.clone(),
-            knot_limits: self.meta.knot_limits.clone(),
-        }
+        self.meta.qp.clone()
     }
 
     /// The network's output on `input` before the targets' normalisation is undone.
@@ -404,10 +393,7 @@ impl QpNet {
     }
 
     fn load_checked(path: &Path, spec: &QpSpec, task: Option<&str>) -> Result<Self, QpNetError> {
-        let invalid = |why: String| QpNetError::Invalid {
-            path: path.to_path_buf(),
-            why,
-        };
+        let invalid = |why| QpNetError::File(TensorFileError::invalid(WHAT, path)(why));
         let mut file = TensorReader::open(WHAT, path)?;
         let meta: ModelMeta = file.metadata()?;
         let mismatch = |field, found: String, expected: String| QpNetError::Mismatch {
@@ -436,8 +422,8 @@ impl QpNet {
             )));
         };
         for (field, found, expected) in [
-            ("joints", meta.joints, spec.joints),
-            ("steps", meta.steps, spec.steps),
+            ("joints", meta.qp.joints, spec.joints),
+            ("steps", meta.qp.steps, spec.steps),
             (
                 "input_width",
                 meta.input_width,
@@ -449,22 +435,22 @@ impl QpNet {
                 return Err(mismatch(field, found.to_string(), expected.to_string()));
             }
         }
-        if (meta.dt - spec.dt).abs() > 1e-12 {
-            return Err(mismatch("dt", meta.dt.to_string(), spec.dt.to_string()));
+        if (meta.qp.dt - spec.dt).abs() > 1e-12 {
+            return Err(mismatch("dt", meta.qp.dt.to_string(), spec.dt.to_string()));
         }
-        if meta.a_max != spec.a_max {
+        if meta.qp.a_max != spec.a_max {
             return Err(mismatch(
                 "a_max",
-                format!("{:?}", meta.a_max),
+                format!("{:?}", meta.qp.a_max),
                 format!("{:?}", spec.a_max),
             ));
         }
         // Limits inside the trained ones are safe to plan with (the QP enforces them
         // exactly); wider ones would send the network where it was never trained.
-        if !knot_limits_within(spec.knot_limits.as_ref(), meta.knot_limits.as_ref()) {
+        if !knot_limits_within(spec.knot_limits.as_ref(), meta.qp.knot_limits.as_ref()) {
             return Err(mismatch(
                 "knot_limits (the settings' must lie inside the model's)",
-                format!("{:?}", meta.knot_limits),
+                format!("{:?}", meta.qp.knot_limits),
                 format!("{:?}", spec.knot_limits),
             ));
         }

@@ -23,7 +23,7 @@ use planner::process::load_step;
 use realtime::alloc_count::{CountingAllocator, allocations};
 use realtime::clock::monotonic_ns;
 use shm_schema::messages::{NO_ROTATION_WXYZ, Plan, RobotState, TargetMeasurement};
-use shm_schema::{Channel, Signal, StackNames, open_signal, publisher, subscriber};
+use shm_schema::{Channel, Signal, StackNames, notifier, publisher, subscriber};
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
@@ -42,10 +42,7 @@ fn three_hundred_planning_steps_allocate_nothing() {
     let state_pub = publisher::<RobotState>(&node, &names, Channel::RobotState).unwrap();
     let target_pub = publisher::<TargetMeasurement>(&node, &names, Channel::Target).unwrap();
     let plan_sub = subscriber::<Plan>(&node, &names, Channel::Plan).unwrap();
-    let target_ready = open_signal(&node, &names, Signal::TargetReady)
-        .unwrap()
-        .notifier()
-        .unwrap();
+    let target_ready = notifier(&node, &names, Signal::TargetReady).unwrap();
     let (link, PlannerReceivers { samples, .. }) = PlannerLink::new();
     let ports = PlannerPorts::open(&node, &names).unwrap();
     let mut planning = PlanningLoop::new(step, ports, &config, false);

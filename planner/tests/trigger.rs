@@ -17,7 +17,7 @@ use planner::planning_loop::{
 use planner::process::load_step;
 use realtime::clock::monotonic_ns;
 use shm_schema::messages::{NO_ROTATION_WXYZ, Plan, RobotState, TargetMeasurement};
-use shm_schema::{Channel, Signal, StackNames, open_signal, publisher, subscriber};
+use shm_schema::{Channel, Signal, StackNames, notifier, publisher, subscriber};
 
 #[test]
 fn the_grid_says_yes_to_the_first_time_at_or_after_each_multiple() {
@@ -63,10 +63,7 @@ fn plans_from_targets(rate_hz: f64, restart_at: Option<usize>) -> Vec<u64> {
     let node = names.node().unwrap();
     let state_pub = publisher::<RobotState>(&node, &names, Channel::RobotState).unwrap();
     let target_pub = publisher::<TargetMeasurement>(&node, &names, Channel::Target).unwrap();
-    let target_ready = open_signal(&node, &names, Signal::TargetReady)
-        .unwrap()
-        .notifier()
-        .unwrap();
+    let target_ready = notifier(&node, &names, Signal::TargetReady).unwrap();
     let plan_sub = subscriber::<Plan>(&node, &names, Channel::Plan).unwrap();
     let (link, PlannerReceivers { samples, .. }) = PlannerLink::new();
     let ports = PlannerPorts::open(&node, &names).unwrap();
@@ -150,10 +147,7 @@ fn a_measurement_without_a_state_is_one_trigger_not_a_spin() {
     let names = StackNames::new(format!("vt{}_plan_nostate_", std::process::id()), "vocam");
     let node = names.node().unwrap();
     let target_pub = publisher::<TargetMeasurement>(&node, &names, Channel::Target).unwrap();
-    let target_ready = open_signal(&node, &names, Signal::TargetReady)
-        .unwrap()
-        .notifier()
-        .unwrap();
+    let target_ready = notifier(&node, &names, Signal::TargetReady).unwrap();
     let (link, _receivers) = PlannerLink::new();
     let ports = PlannerPorts::open(&node, &names).unwrap();
     let mut planning = PlanningLoop::new(load_step(&config).unwrap(), ports, &config, false);

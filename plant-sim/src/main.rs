@@ -123,26 +123,26 @@ fn print_report(r: &RunReport) {
     println!(
         "plant-sim: stopped ({:?}) after {} steps ({:.3} s simulated in {:.3} s of wall time, {:.3}x real time): {} frames, {} motion-capture measurements, {} rejected commands, brakes engaged {} times",
         r.stop,
-        r.steps,
-        r.sim_time_s,
-        r.wall_time_s,
+        r.physics.steps,
+        r.physics.sim_time_s,
+        r.physics.wall_time_s,
         sim_to_wall(r),
-        r.frames,
-        r.mocap_measurements,
-        r.rejected_commands,
-        r.brake_engagements
+        r.physics.frames,
+        r.physics.mocap_measurements,
+        r.physics.rejected_commands,
+        r.physics.brake_engagements
     );
-    println!("  {}", safety_line(&r.safety));
-    if r.foreign_commands > 0 {
+    println!("  {}", safety_line(&r.physics.safety));
+    if r.physics.foreign_commands > 0 {
         println!(
             "  {} commands ignored as meant for another run",
-            r.foreign_commands
+            r.physics.foreign_commands
         );
     }
-    if r.lockstep_steps_unanswered > 0 {
+    if r.physics.lockstep_steps_unanswered > 0 {
         println!(
             "  {} lockstep steps taken without the answering command (not deterministic)",
-            r.lockstep_steps_unanswered
+            r.physics.lockstep_steps_unanswered
         );
     }
     if r.dropped_events > 0 {
@@ -151,7 +151,7 @@ fn print_report(r: &RunReport) {
             r.dropped_events
         );
     }
-    for line in r.totals.lines(Some(&r.missed_deadlines)) {
+    for line in r.totals.lines(Some(&r.physics.missed_deadlines)) {
         println!("{line}");
     }
 }
@@ -180,8 +180,8 @@ fn safety_line(s: &SafetyCounters) -> String {
 
 /// Simulated over wall time (1: real time; 0 without wall time).
 fn sim_to_wall(r: &RunReport) -> f64 {
-    if r.wall_time_s > 0.0 {
-        r.sim_time_s / r.wall_time_s
+    if r.physics.wall_time_s > 0.0 {
+        r.physics.sim_time_s / r.physics.wall_time_s
     } else {
         0.0
     }
@@ -190,30 +190,30 @@ fn sim_to_wall(r: &RunReport) -> f64 {
 fn report_json(r: &RunReport) -> serde_json::Value {
     serde_json::json!({
         "stop": format!("{:?}", r.stop),
-        "steps": r.steps,
-        "sim_time_s": r.sim_time_s,
-        "wall_time_s": r.wall_time_s,
+        "steps": r.physics.steps,
+        "sim_time_s": r.physics.sim_time_s,
+        "wall_time_s": r.physics.wall_time_s,
         "sim_to_wall": sim_to_wall(r),
-        "frames": r.frames,
-        "mocap_measurements": r.mocap_measurements,
-        "rejected_commands": r.rejected_commands,
-        "foreign_commands": r.foreign_commands,
-        "brake_engagements": r.brake_engagements,
-        "lockstep_steps_unanswered": r.lockstep_steps_unanswered,
+        "frames": r.physics.frames,
+        "mocap_measurements": r.physics.mocap_measurements,
+        "rejected_commands": r.physics.rejected_commands,
+        "foreign_commands": r.physics.foreign_commands,
+        "brake_engagements": r.physics.brake_engagements,
+        "lockstep_steps_unanswered": r.physics.lockstep_steps_unanswered,
         "safety": {
-            "contact_steps": contact::NAMES.iter().zip(&r.safety.contact_steps).map(|(k, n)| (k.to_string(), serde_json::json!(n))).collect::<serde_json::Map<_, _>>(),
-            "joint_limit_steps": r.safety.joint_limit_steps,
-            "velocity_limit_steps": r.safety.velocity_limit_steps,
-            "max_acceleration": r.safety.max_acceleration,
-            "brake_releases": r.safety.brake_releases,
-            "release_max_acceleration": r.safety.release_max_acceleration,
-            "release_steps_without_command": r.safety.release_steps_without_command,
+            "contact_steps": contact::NAMES.iter().zip(&r.physics.safety.contact_steps).map(|(k, n)| (k.to_string(), serde_json::json!(n))).collect::<serde_json::Map<_, _>>(),
+            "joint_limit_steps": r.physics.safety.joint_limit_steps,
+            "velocity_limit_steps": r.physics.safety.velocity_limit_steps,
+            "max_acceleration": r.physics.safety.max_acceleration,
+            "brake_releases": r.physics.safety.brake_releases,
+            "release_max_acceleration": r.physics.safety.release_max_acceleration,
+            "release_steps_without_command": r.physics.safety.release_steps_without_command,
         },
         "dropped_events": r.dropped_events,
         "dropped_samples": r.totals.dropped_samples,
         "transfer_errors": r.totals.transfer_errors,
         "realtime_refusals": r.totals.realtime_refusals,
-        "missed_deadlines": r.missed_deadlines,
+        "missed_deadlines": r.physics.missed_deadlines,
         "metrics_ns": r.totals.metrics_ns.iter().map(|(name, p)| (name.to_string(), serde_json::to_value(p).unwrap_or_default())).collect::<serde_json::Map<_, _>>(),
     })
 }

@@ -149,8 +149,8 @@ impl PhysicsPorts {
             } else {
                 None
             },
-            state_ready: open_signal(node, names, Signal::StateReady)?.notifier()?,
-            target_ready: open_signal(node, names, Signal::TargetReady)?.notifier()?,
+            state_ready: notifier(node, names, Signal::StateReady)?,
+            target_ready: notifier(node, names, Signal::TargetReady)?,
         })
     }
 }
@@ -435,15 +435,13 @@ impl<'m> PhysicsLoop<'m> {
         self.mocap.on_step(sim_ns, position, orientation, |m| {
             let mut m = *m;
             m.publish_time_ns = monotonic_ns();
-            let sent = target
-                .send_copy(m)
-                .map_err(TransferError::send(Channel::Target));
-            if faults.absorb(sent).is_some() {
-                let notified = target_ready
-                    .notify()
-                    .map_err(TransferError::notify(Signal::TargetReady));
-                faults.absorb(notified);
-            }
+            faults.send_and_notify(
+                target,
+                m,
+                Channel::Target,
+                target_ready,
+                Signal::TargetReady,
+            );
             *count += 1;
         });
         if self.settings.camera && sim_ns >= self.next_frame_ns {
@@ -467,19 +465,13 @@ impl<'m> PhysicsLoop<'m> {
         state.publish_time_ns = monotonic_ns();
         self.state_published_ns[(state.seq % PUBLISHED_RING as u64) as usize] =
             state.publish_time_ns;
-        let sent = self
-            .ports
-            .state
-            .send_copy(state)
-            .map_err(TransferError::send(Channel::RobotState));
-        if self.faults.absorb(sent).is_some() {
-            let notified = self
-                .ports
-                .state_ready
-                .notify()
-                .map_err(TransferError::notify(Signal::StateReady));
-            self.faults.absorb(notified);
-        }
+        self.faults.send_and_notify(
+            &self.ports.state,
+            state,
+            Channel::RobotState,
+            &self.ports.state_ready,
+            Signal::StateReady,
+        );
     }
 }
 
@@ -492,13 +484,8 @@ fn render_and_send(
     seq: u64,
 ) -> Result<u64, TransferError> {
     let t0 = monotonic_ns();
-    let mut sample = publisher
-        .loan_uninit()
-        .map_err(TransferError::loan(Channel::CameraFrame))?;
-    // SAFETY: placement_default initialises every field of the frame in place.
-    unsafe { CameraFrame::placement_default(sample.payload_mut().as_mut_ptr()) };
-    // SAFETY: initialised just above.
-    let mut sample = unsafe { sample.assume_init() };
+    let mut sample =
+        loan_default_frame(publisher).map_err(TransferError::loan(Channel::CameraFrame))?;
     camera.render(snapshot, seq, sample.payload_mut());
     let render_ns = monotonic_ns() - t0;
     sample.payload_mut().publish_time_ns = monotonic_ns();

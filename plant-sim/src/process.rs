@@ -27,9 +27,7 @@ use mujoco_rs::prelude::*;
 use realtime::clock::{monotonic_ns, sleep_ns};
 use realtime::metrics::log_grown_count;
 use realtime::process::prelude::*;
-use shm_schema::messages::{
-    CameraFrame, OBSTACLES_MAX, ObstacleDescription, SafetyCounters, contact,
-};
+use shm_schema::messages::{CameraFrame, OBSTACLES_MAX, ObstacleDescription, contact};
 use shm_schema::prelude::*;
 
 use crate::camera::{CameraError, RgbdCamera};
@@ -98,21 +96,10 @@ pub enum PlantProcessError {
 #[derive(Debug, Clone)]
 pub struct RunReport {
     pub stop: StopReason,
-    pub steps: u64,
-    pub sim_time_s: f64,
-    /// Wall time of the physics loop (see [`PhysicsReport::wall_time_s`]).
-    pub wall_time_s: f64,
-    pub frames: u64,
-    pub mocap_measurements: u64,
-    pub rejected_commands: u64,
-    /// Commands ignored as meant for another run.
-    pub foreign_commands: u64,
-    pub brake_engagements: u64,
-    /// Lockstep steps taken without the answering command (see [`PhysicsReport`]).
-    pub lockstep_steps_unanswered: u64,
-    pub safety: SafetyCounters,
+    /// The physics loop's report, its `frames` those of the render thread when frames
+    /// were rendered there.
+    pub physics: PhysicsReport,
     pub dropped_events: u64,
-    pub missed_deadlines: MissedDeadlines,
     /// Samples lost, transfers survived (its loops' and the heartbeat's), real-time
     /// refusals, and the percentiles of each of [`PLANT_METRICS`].
     pub totals: ProcessTotals,
@@ -255,18 +242,8 @@ pub fn run(
         let frames = hooks.render_report.map_or(physics.frames, |r| r.frames);
         Ok(RunReport {
             stop,
-            steps: physics.steps,
-            sim_time_s: physics.sim_time_s,
-            wall_time_s: physics.wall_time_s,
-            frames,
-            mocap_measurements: physics.mocap_measurements,
-            rejected_commands: physics.rejected_commands,
-            foreign_commands: physics.foreign_commands,
-            brake_engagements: physics.brake_engagements,
-            lockstep_steps_unanswered: physics.lockstep_steps_unanswered,
-            safety: physics.safety,
+            physics: PhysicsReport { frames, ..physics },
             dropped_events: link.shared.dropped_events.load(Ordering::Relaxed),
-            missed_deadlines: physics.missed_deadlines,
             totals: process.totals(&link.shared),
         })
     })

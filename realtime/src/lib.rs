@@ -22,4 +22,6 @@ pub mod setup;
 mod stats;
 
 pub use cycle::{CycleTimer, LoopClock, MissedDeadlines, Tick, Wake};
-pub use stats::{Percentiles, largest, max_abs_diff, percentiles};
+pub use stats::{
+    HISTOGRAM_MAX_NS, Percentiles, histogram, histogram_up_to, largest, max_abs_diff, percentiles,
+};

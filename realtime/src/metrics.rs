@@ -20,18 +20,11 @@ use hdrhistogram::serialization::interval_log::{
 };
 use hdrhistogram::serialization::{V2DeflateSerializeError, V2DeflateSerializer};
 
+use crate::stats::{HISTOGRAM_MAX_NS, histogram};
 use crate::{Percentiles, percentiles};
 
 /// A sample entry without a value this cycle.
 pub const NO_VALUE: u64 = u64::MAX;
-
-const MAX_NS: u64 = 10_000_000_000;
-
-fn histogram() -> Histogram<u64> {
-    let mut h = Histogram::new_with_bounds(1, MAX_NS, 3).expect("constant bounds are valid");
-    h.auto(false);
-    h
-}
 
 #[derive(Debug, thiserror::Error)]
 pub enum MetricsLogError {
@@ -108,7 +101,7 @@ impl<const N: usize> MetricsLog<N> {
     pub fn record(&mut self, sample: &[u64; N]) {
         for (k, &value) in sample.iter().enumerate() {
             if value != NO_VALUE {
-                let v = value.clamp(1, MAX_NS);
+                let v = value.clamp(1, HISTOGRAM_MAX_NS);
                 self.interval[k].saturating_record(v);
                 self.total[k].saturating_record(v);
             }

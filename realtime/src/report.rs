@@ -17,8 +17,8 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 }
 
 /// Writes to `path` atomically what `write` streams into the (buffered) temporary file:
-/// for outputs too large to build in memory first. On any error the temporary file is
-/// removed and `path` is left as it was.
+/// for outputs too large to build in memory first. A missing folder of `path` is made. On
+/// any error the temporary file is removed and `path` is left as it was.
 pub fn write_atomically_with(
     path: &Path,
     write: impl FnOnce(&mut dyn Write) -> std::io::Result<()>,
@@ -27,6 +27,7 @@ pub fn write_atomically_with(
         .parent()
         .filter(|d| !d.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir)?;
     let name = path
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())

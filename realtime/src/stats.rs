@@ -3,6 +3,23 @@
 use hdrhistogram::Histogram;
 use serde::Serialize;
 
+/// The largest value of a vocam timing histogram (ns): 10 s.
+pub const HISTOGRAM_MAX_NS: u64 = 10_000_000_000;
+
+/// An empty histogram with the range every vocam timing uses: 1 ns to
+/// [`HISTOGRAM_MAX_NS`], 3 significant digits, not resizing (a value beyond it is refused,
+/// never a reallocation on a loop's path).
+pub fn histogram() -> Histogram<u64> {
+    histogram_up_to(HISTOGRAM_MAX_NS)
+}
+
+/// As [`histogram`], up to `max_ns` (an offline run's longer timings).
+pub fn histogram_up_to(max_ns: u64) -> Histogram<u64> {
+    let mut h = Histogram::new_with_bounds(1, max_ns, 3).expect("bounds of 1 ns and more");
+    h.auto(false);
+    h
+}
+
 /// Percentiles of one histogram, in nanoseconds.
 #[derive(Debug, Clone, Copy, Serialize, PartialEq)]
 pub struct Percentiles {

@@ -1,4 +1,5 @@
-//! Report files are written whole or not at all: a temporary name, then a rename.
+//! Report files are written whole or not at all: a temporary name, then a rename; a
+//! missing folder is made.
 
 use realtime::report::write_atomically;
 
@@ -15,7 +16,16 @@ fn atomic_write_replaces_whole_files_and_leaves_no_temporaries() {
         .map(|e| e.unwrap().file_name())
         .collect();
     assert_eq!(names.len(), 1, "{names:?}");
-    let missing = dir.join("no/such/dir/out.json");
-    assert!(write_atomically(&missing, b"x").is_err());
+    // A missing folder is made; one that cannot be (under a file) is an error.
+    let nested = dir.join("new/folder/out.json");
+    write_atomically(&nested, b"x").unwrap();
+    assert_eq!(std::fs::read(&nested).unwrap(), b"x");
+    let under_a_file = dir.join("out.json/below/out.json");
+    assert!(write_atomically(&under_a_file, b"x").is_err());
+    assert_eq!(
+        std::fs::read(&path).unwrap(),
+        b"second",
+        "the file stays as it was"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -115,7 +115,7 @@ impl ControllerPorts {
             plans: subscriber::<Plan>(node, names, Channel::Plan)?,
             refusals: subscriber::<PlanRefusal>(node, names, Channel::PlanRefusal)?,
             commands: publisher::<TorqueCommand>(node, names, Channel::TorqueCommand)?,
-            state_ready: open_signal(node, names, Signal::StateReady)?.listener()?,
+            state_ready: listener(node, names, Signal::StateReady)?,
         })
     }
 }

@@ -12,15 +12,17 @@
 mod common;
 
 use std::cell::Cell;
+use std::ops::Range;
 
 use common::{plan_from, swing, world};
+use plant_sim::plant::Plant;
 use realtime::alloc_count::{CountingAllocator, allocations};
 use rt_controller::control_loop::{
     ControlLink, ControlLoop, ControlReceivers, ControllerPorts, Trigger,
 };
 use rt_controller::controller::Mode;
 use shm_schema::messages::{Plan, RobotState, TorqueCommand};
-use shm_schema::{Channel, Signal, StackNames, open_signal, publisher, subscriber};
+use shm_schema::{Channel, Signal, StackNames, notifier, publisher, subscriber};
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
@@ -35,10 +37,7 @@ fn ten_thousand_controller_cycles_allocate_nothing() {
     let plan_pub = publisher::<Plan>(&node, &names, Channel::Plan).unwrap();
     let command_sub = subscriber::<TorqueCommand>(&node, &names, Channel::TorqueCommand).unwrap();
     // As the plant does: a notification after each state.
-    let state_ready = open_signal(&node, &names, Signal::StateReady)
-        .unwrap()
-        .notifier()
-        .unwrap();
+    let state_ready = notifier(&node, &names, Signal::StateReady).unwrap();
     let (
         link,
         ControlReceivers {
@@ -54,7 +53,7 @@ fn ten_thousand_controller_cycles_allocate_nothing() {
     let modes_seen = Cell::new([false; 3]);
     let tracked_after_stale = Cell::new(false);
     let mut plans_made = 0u64;
-    let mut run = |k: u64, control: &mut ControlLoop, plant: &mut plant_sim::plant::Plant| {
+    let mut run = |k: u64, control: &mut ControlLoop, plant: &mut Plant| {
         let state = *plant.state();
         // Replan at 20 Hz, except from 2000 to 3500 (the plan runs out: hold); a NaN plan
         // at 5000; the state freezes from 7000 to 7200 (stale-state hold).
@@ -99,15 +98,13 @@ fn ten_thousand_controller_cycles_allocate_nothing() {
             tracked_after_stale.set(true);
         }
     };
-    for k in 0..100 {
-        run(k, &mut control, &mut plant);
-    }
-    let (before, sent_before) = (allocations() as u64, sent.get());
-    for k in 100..10_100 {
-        run(k, &mut control, &mut plant);
-    }
-    let allocations_real_time = allocations() as u64 - before;
-    let messages_real_time = sent.get() - sent_before;
+    let (allocations_real_time, messages_real_time) = counted_cycles(
+        &mut run,
+        &sent,
+        (&mut control, &mut plant),
+        0..100,
+        100..10_100,
+    );
     assert!(
         modes_seen.get().iter().all(|m| *m),
         "every mode was exercised: {:?}",
@@ -143,16 +140,15 @@ fn ten_thousand_controller_cycles_allocate_nothing() {
         plan_period_ns: Some(50_000_000),
     };
     let mut control = ControlLoop::new(w.controller(), ports, 200_000, trigger);
-    for k in 10_100..10_200 {
-        run(k, &mut control, &mut plant);
-    }
-    let (before, sent_before) = (allocations() as u64, sent.get());
-    for k in 10_200..10_700 {
-        run(k, &mut control, &mut plant);
-    }
+    let (allocated, messages) = counted_cycles(
+        &mut run,
+        &sent,
+        (&mut control, &mut plant),
+        10_100..10_200,
+        10_200..10_700,
+    );
     assert_eq!(
-        allocations() as u64 - before,
-        sent.get() - sent_before,
+        allocated, messages,
         "allocations in 500 lockstep cycles beyond iceoryx2's one per message"
     );
     assert_eq!(control.controller().counters().cycles, 600);
@@ -164,16 +160,15 @@ fn ten_thousand_controller_cycles_allocate_nothing() {
     drop(control);
     let ports = ControllerPorts::open(&node, &names).unwrap();
     let mut control = ControlLoop::new(w.controller(), ports, 200_000, Trigger::State);
-    for k in 6900..7000 {
-        run(k, &mut control, &mut plant);
-    }
-    let (before, sent_before) = (allocations() as u64, sent.get());
-    for k in 7000..7500 {
-        run(k, &mut control, &mut plant);
-    }
+    let (allocated, messages) = counted_cycles(
+        &mut run,
+        &sent,
+        (&mut control, &mut plant),
+        6900..7000,
+        7000..7500,
+    );
     assert_eq!(
-        allocations() as u64 - before,
-        sent.get() - sent_before,
+        allocated, messages,
         "allocations in 500 state-triggered cycles beyond iceoryx2's one per message"
     );
     assert_eq!(
@@ -183,4 +178,23 @@ fn ten_thousand_controller_cycles_allocate_nothing() {
     );
     drop((control, state_pub, plan_pub, command_sub, state_ready, node));
     names.remove_shared_memory_files();
+}
+
+/// Runs the cycles `warm_up`, then `counted`; returns the allocations in the counted cycles
+/// and the messages sent meanwhile (iceoryx2 allocates once per message).
+fn counted_cycles(
+    run: &mut dyn FnMut(u64, &mut ControlLoop, &mut Plant),
+    sent: &Cell<u64>,
+    (control, plant): (&mut ControlLoop, &mut Plant),
+    warm_up: Range<u64>,
+    counted: Range<u64>,
+) -> (u64, u64) {
+    for k in warm_up {
+        run(k, control, plant);
+    }
+    let (before, sent_before) = (allocations() as u64, sent.get());
+    for k in counted {
+        run(k, control, plant);
+    }
+    (allocations() as u64 - before, sent.get() - sent_before)
 }

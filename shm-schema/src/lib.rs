@@ -15,8 +15,8 @@ pub mod transfer;
 pub mod prelude {
     pub use crate::transfer::{TRANSFER_GIVE_UP_NS, TransferFaults, receive_newest};
     pub use crate::{
-        Channel, ChannelError, Signal, StackNames, TransferError, open_channel, open_signal,
-        publisher, recording_subscriber, subscriber,
+        Channel, ChannelError, Signal, StackNames, TransferError, listener, loan_default_frame,
+        notifier, open_channel, open_signal, publisher, recording_subscriber, subscriber,
     };
 }
 
@@ -27,6 +27,7 @@ use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
 use iceoryx2::port::subscriber::{Subscriber, SubscriberCreateError};
 use iceoryx2::port::{LoanError, ReceiveError, SendError};
 use iceoryx2::prelude::*;
+use iceoryx2::sample_mut::SampleMut;
 use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
 use iceoryx2::service::builder::event::EventOpenOrCreateError;
 use iceoryx2::service::builder::publish_subscribe::{
@@ -547,6 +548,36 @@ pub fn recording_subscriber<T: std::fmt::Debug + ZeroCopySend + 'static>(
     channel: Channel,
 ) -> Result<Subscriber<ipc::Service, T, ()>, ChannelError> {
     open_channel::<T>(node, names, channel)?.recording_subscriber()
+}
+
+/// A notifier of `signal` (see [`open_signal`]).
+pub fn notifier(
+    node: &Node<ipc::Service>,
+    names: &StackNames,
+    signal: Signal,
+) -> Result<Notifier<ipc::Service>, ChannelError> {
+    open_signal(node, names, signal)?.notifier()
+}
+
+/// A listener of `signal` (see [`open_signal`]).
+pub fn listener(
+    node: &Node<ipc::Service>,
+    names: &StackNames,
+    signal: Signal,
+) -> Result<Listener<ipc::Service>, ChannelError> {
+    open_signal(node, names, signal)?.listener()
+}
+
+/// A camera frame loaned from `publisher`, every field at its default, built in place (a
+/// frame is too large to pass through the stack).
+pub fn loan_default_frame(
+    publisher: &Publisher<ipc::Service, messages::CameraFrame, ()>,
+) -> Result<SampleMut<ipc::Service, messages::CameraFrame, ()>, LoanError> {
+    let mut sample = publisher.loan_uninit()?;
+    // SAFETY: placement_default initialises every field of the frame in place.
+    unsafe { messages::CameraFrame::placement_default(sample.payload_mut().as_mut_ptr()) };
+    // SAFETY: initialised just above.
+    Ok(unsafe { sample.assume_init() })
 }
 
 /// [`open_channel`] with an explicit schema version (tests use it to play an old process).

@@ -16,10 +16,12 @@
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
-use crate::{Channel, TransferError};
+use crate::{Channel, Signal, TransferError};
 
 /// Takes every sample waiting on `subscriber`, keeping the newest in `newest` (left as it
 /// was if none came); returns how many came. On an error, `newest` keeps what had come
@@ -91,6 +93,28 @@ impl TransferFaults {
                 None
             }
         }
+    }
+
+    /// Sends `value` on `channel` and, once it went, notifies `signal`'s listeners; a
+    /// failure of either is absorbed. Whether the value went.
+    #[inline]
+    pub fn send_and_notify<T: Copy + std::fmt::Debug + ZeroCopySend>(
+        &mut self,
+        publisher: &Publisher<ipc::Service, T, ()>,
+        value: T,
+        channel: Channel,
+        notifier: &Notifier<ipc::Service>,
+        signal: Signal,
+    ) -> bool {
+        let sent = publisher
+            .send_copy(value)
+            .map_err(TransferError::send(channel));
+        if self.absorb(sent).is_none() {
+            return false;
+        }
+        let notified = notifier.notify().map_err(TransferError::notify(signal));
+        self.absorb(notified);
+        true
     }
 
     /// Closes the cycle (at monotonic `now_ns`). An error when every cycle for

@@ -4,10 +4,10 @@
 //! camera frames written in place arrive intact.
 
 use iceoryx2::port::update_connections::UpdateConnections;
-use iceoryx2::prelude::*;
 use shm_schema::messages::{CameraFrame, IMAGE_MAX_PIXELS, JOINTS, RobotState, TorqueCommand};
 use shm_schema::{
-    Channel, ChannelError, SCHEMA_VERSION, StackNames, open_channel, open_with_version,
+    Channel, ChannelError, SCHEMA_VERSION, StackNames, loan_default_frame, open_channel,
+    open_with_version,
 };
 
 /// A stack of its own per test (parallel tests must not share shared memory).
@@ -157,10 +157,7 @@ fn camera_frames_written_in_place_arrive_intact() {
     let publisher = channel.publisher().unwrap();
     let subscriber = channel.subscriber().unwrap();
     let pattern = |i: usize| (i.wrapping_mul(2654435761) >> 7) as u8;
-    let mut sample = publisher.loan_uninit().unwrap();
-    // In place: the frame (~250 KB) never passes through the stack.
-    unsafe { CameraFrame::placement_default(sample.payload_mut().as_mut_ptr()) };
-    let mut sample = unsafe { sample.assume_init() };
+    let mut sample = loan_default_frame(&publisher).unwrap();
     let frame = sample.payload_mut();
     frame.seq = 42;
     frame.width = 128;

@@ -7,9 +7,8 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::update_connections::UpdateConnections as _;
-use iceoryx2::prelude::*;
 use shm_schema::messages::{CameraFrame, IMAGE_MAX_HEIGHT, IMAGE_MAX_WIDTH};
-use shm_schema::{Channel, StackNames, publisher, subscriber};
+use shm_schema::{Channel, StackNames, loan_default_frame, publisher, subscriber};
 
 const PEER_ENV: &str = "VOCAM_FRAME_ECHO_PREFIX";
 const STOP: u64 = u64::MAX;
@@ -129,10 +128,7 @@ fn camera_frames_round_trip_between_two_processes_intact() {
     let mut returned = 0;
     for seq in 1..=100u64 {
         let (w, h) = sizes[seq as usize % sizes.len()];
-        let mut sample = outbox.loan_uninit().unwrap();
-        // SAFETY: placement_default initialises the frame in place.
-        unsafe { CameraFrame::placement_default(sample.payload_mut().as_mut_ptr()) };
-        let mut sample = unsafe { sample.assume_init() };
+        let mut sample = loan_default_frame(&outbox).unwrap();
         fill(sample.payload_mut(), seq, w, h);
         let sent = checksum(sample.payload());
         sample.send().unwrap();
@@ -156,9 +152,7 @@ fn camera_frames_round_trip_between_two_processes_intact() {
             std::thread::sleep(Duration::from_micros(50));
         }
     }
-    let mut stop = outbox.loan_uninit().unwrap();
-    unsafe { CameraFrame::placement_default(stop.payload_mut().as_mut_ptr()) };
-    let mut stop = unsafe { stop.assume_init() };
+    let mut stop = loan_default_frame(&outbox).unwrap();
     stop.seq = STOP;
     stop.send().unwrap();
     assert!(peer.wait().unwrap().success());

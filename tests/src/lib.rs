@@ -347,48 +347,69 @@ pub fn start_lockstep_controller(
     StackProcess::start("rt-controller", names, &args)
 }
 
-/// Polls `path` until it contains `needle` `count` times; returns the text.
-pub fn wait_for(path: &Path, needle: &str, count: usize, what: &str) -> String {
+/// The plant in lockstep without its camera (no rendering thread), then `args`.
+pub fn start_lockstep_plant(names: &StackNames, args: &[&str]) -> StackProcess {
+    let mut all = vec!["--lockstep", "--no-camera"];
+    all.extend_from_slice(args);
+    StackProcess::start("plant-sim", names, &all)
+}
+
+/// The stack tests' scenario of two targets, the second reached for at `second_at_s`
+/// (linear interpolation between them), `duration_s` long.
+pub fn two_targets(duration_s: f64, second_at_s: f64) -> String {
+    format!(
+        "duration_s = {duration_s:?}\nseed = 4\ninterpolation = \"linear\"\n\
+         [[target]]\nt = 0.0\nposition = [0.55, -0.25, 0.45]\n\
+         [[target]]\nt = {second_at_s:?}\nposition = [0.6, 0.15, 0.5]\n"
+    )
+}
+
+/// Polls `path` (every 20 ms, for up to 90 s) until `found` accepts its text; returns the
+/// text. Fails with `what` and `missing` (what never appeared) once the time is up.
+fn poll_file(
+    path: &Path,
+    what: &str,
+    missing: &dyn Fn() -> String,
+    found: &dyn Fn(&str) -> bool,
+) -> String {
     let give_up = Instant::now() + Duration::from_secs(90);
     loop {
         let text = std::fs::read_to_string(path).unwrap_or_default();
-        if text.matches(needle).count() >= count {
+        if found(&text) {
             return text;
         }
         assert!(
             Instant::now() < give_up,
-            "{what}: '{needle}' x{count} never appeared in {}:\n{text}",
+            "{what}: {} never appeared in {}:\n{text}",
+            missing(),
             path.display()
         );
         std::thread::sleep(Duration::from_millis(20));
     }
 }
 
+/// Polls `path` until it contains `needle` `count` times; returns the text.
+pub fn wait_for(path: &Path, needle: &str, count: usize, what: &str) -> String {
+    poll_file(path, what, &|| format!("'{needle}' x{count}"), &|text| {
+        text.matches(needle).count() >= count
+    })
+}
+
 /// Polls `path` until `needles` appear in that order after byte `from` of it; returns the
 /// text. Mode changes may pass through other modes (a stale state for a cycle or two), so
 /// the tests look for the transitions that matter in order, not for exact neighbours.
 pub fn wait_for_sequence(path: &Path, from: usize, needles: &[&str], what: &str) -> String {
-    let give_up = Instant::now() + Duration::from_secs(90);
-    loop {
-        let text = std::fs::read_to_string(path).unwrap_or_default();
+    let missing = || format!("{needles:?} in order after byte {from}");
+    poll_file(path, what, &missing, &|text| {
         let mut at = from.min(text.len());
-        let found = needles.iter().all(|needle| match text[at..].find(needle) {
+        needles.iter().all(|needle| match text[at..].find(needle) {
             Some(k) => {
                 at += k + needle.len();
                 true
             }
             None => false,
-        });
-        if found {
-            return text;
-        }
-        assert!(
-            Instant::now() < give_up,
-            "{what}: {needles:?} never appeared in order after byte {from} of {}:\n{text}",
-            path.display()
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+        })
+    })
 }
 
 /// The pid of the last start of `process` in the events log.

@@ -10,7 +10,30 @@ use plant_sim::plant::Plant;
 use plant_sim::scenario::Scenario;
 use plant_sim::scene::{SceneConfig, scene_model};
 use shm_schema::messages::contact;
+use trajectory_qp::qp::KnotLimits;
 use vocam_tests::repo;
+
+/// The shipped scene, its MuJoCo model, the robot and the planner's knot limits.
+struct Shipped {
+    scene: SceneConfig,
+    model: mujoco_rs::wrappers::MjModel,
+    robot: robot_model::Model,
+    limits: KnotLimits,
+}
+
+fn shipped() -> Shipped {
+    let scene = SceneConfig::from_file(repo().join("assets/scene.toml")).unwrap();
+    let model = scene_model(&repo().join("assets/iiwa14.urdf"), &scene).unwrap();
+    let robot = robot_model::Model::from_urdf_file(repo().join("assets/iiwa14.urdf")).unwrap();
+    let config = PlannerConfig::from_file(repo().join("assets/planner.toml")).unwrap();
+    let limits = config.qp_spec(&robot).unwrap().knot_limits.unwrap();
+    Shipped {
+        scene,
+        model,
+        robot,
+        limits,
+    }
+}
 
 /// How far past a knot limit the tracked arm may get (rad): the controller's tracking
 /// error and a brake stop's overshoot are a few mrad here.
@@ -18,11 +41,12 @@ const TRACKING_TOLERANCE: f64 = 0.03;
 
 #[test]
 fn the_planners_joint_6_range_keeps_link_7_off_link_5() {
-    let scene = SceneConfig::from_file(repo().join("assets/scene.toml")).unwrap();
-    let model = scene_model(&repo().join("assets/iiwa14.urdf"), &scene).unwrap();
-    let robot = robot_model::Model::from_urdf_file(repo().join("assets/iiwa14.urdf")).unwrap();
-    let config = PlannerConfig::from_file(repo().join("assets/planner.toml")).unwrap();
-    let limits = config.qp_spec(&robot).unwrap().knot_limits.unwrap();
+    let Shipped {
+        scene,
+        model,
+        robot,
+        limits,
+    } = shipped();
     let self_contact = |posture: [f64; 7]| {
         let mut scenario = Scenario::hold(&scene);
         scenario.initial_q = posture;
@@ -68,11 +92,7 @@ fn every_link_pair_that_can_touch_is_kept_apart_by_the_planner() {
     use planner::safety::{BASE_FRAME, BASE_LINKS};
     use rand::{Rng, SeedableRng};
 
-    let scene = SceneConfig::from_file(repo().join("assets/scene.toml")).unwrap();
-    let model = scene_model(&repo().join("assets/iiwa14.urdf"), &scene).unwrap();
-    let robot = robot_model::Model::from_urdf_file(repo().join("assets/iiwa14.urdf")).unwrap();
-    let config = PlannerConfig::from_file(repo().join("assets/planner.toml")).unwrap();
-    let limits = config.qp_spec(&robot).unwrap().knot_limits.unwrap();
+    let Shipped { model, limits, .. } = shipped();
     let mut data = model.make_data();
     let arm_body = |name: &str| name.starts_with("iiwa_link_");
     let body_name = |b: i32| {

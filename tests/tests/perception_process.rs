@@ -16,11 +16,26 @@ use iceoryx2::prelude::*;
 use shm_schema::messages::{
     CameraFrame, Heartbeat, ImageEmbedding, TargetMeasurement, embedding_flags, pixel_format,
 };
-use shm_schema::{Channel, publisher, subscriber};
+use shm_schema::{Channel, loan_default_frame, publisher, subscriber};
 use vocam_tests::{ENCODER_P95_M, StackProcess, TempDir, camera_size, repo, stack_names};
 
 /// Far beyond what a healthy process needs; a failure guard, not a timing check.
 const PATIENCE: Duration = Duration::from_secs(60);
+
+/// Fails if perception has exited, or if `PATIENCE` has run out since `start` (saying
+/// `waited_for`).
+fn keep_waiting(
+    perception: &mut StackProcess,
+    start: Instant,
+    waited_for: impl FnOnce() -> String,
+) {
+    assert!(
+        !perception.exited(),
+        "perception exited: {}",
+        perception.finish()
+    );
+    assert!(start.elapsed() < PATIENCE, "{}", waited_for());
+}
 
 /// Embeddings checked against the test's own encoding of their frame.
 const CHECKED: usize = 20;
@@ -33,11 +48,7 @@ fn send_frame(
     seq: u64,
     spoil: &Spoil,
 ) {
-    let mut sample = publisher.loan_uninit().unwrap();
-    // SAFETY: placement_default initialises every field of the frame in place.
-    unsafe { CameraFrame::placement_default(sample.payload_mut().as_mut_ptr()) };
-    // SAFETY: initialised just above.
-    let mut sample = unsafe { sample.assume_init() };
+    let mut sample = loan_default_frame(publisher).unwrap();
     let f = sample.payload_mut();
     f.seq = seq;
     (f.width, f.height) = camera_size();
@@ -81,15 +92,9 @@ fn bad_frames_are_counted_and_skipped_and_the_plants_frames_find_the_cube() {
                     }
                 }
             }
-            assert!(
-                !perception.exited(),
-                "perception exited: {}",
-                perception.finish()
-            );
-            assert!(
-                start.elapsed() < PATIENCE,
-                "no such heartbeat from perception"
-            );
+            keep_waiting(perception, start, || {
+                "no such heartbeat from perception".into()
+            });
             std::thread::sleep(Duration::from_millis(20));
         }
     };
@@ -214,15 +219,11 @@ fn bad_frames_are_counted_and_skipped_and_the_plants_frames_find_the_cube() {
             );
             checked += 1;
         }
-        assert!(
-            !perception.exited(),
-            "perception exited: {}",
-            perception.finish()
-        );
-        assert!(
-            start.elapsed() < PATIENCE,
-            "{checked} embeddings of the plant's frames, {compared} compared with the test's own encoding"
-        );
+        keep_waiting(&mut perception, start, || {
+            format!(
+                "{checked} embeddings of the plant's frames, {compared} compared with the test's own encoding"
+            )
+        });
         std::thread::sleep(Duration::from_millis(5));
     }
     plant.terminate();

@@ -23,7 +23,7 @@ use shm_schema::{Channel, recording_subscriber};
 use trajectory_qp::qp::QpSpec;
 use vocam_tests::{
     StackProcess, TempDir, asset, distance, flange, repo, stack_names, start_lockstep_controller,
-    wait_for_heartbeats,
+    start_lockstep_plant, two_targets, wait_for_heartbeats,
 };
 
 const MODEL: &str = "models/qpnet-reach.safetensors";
@@ -122,12 +122,9 @@ fn run_planner_stack(
     wait_for_heartbeats(&names, &["rt-controller", "planner"]);
     let steps_arg = steps.to_string();
     let plant_stats = dir.path("plant-stats.json");
-    let mut plant = StackProcess::start(
-        "plant-sim",
+    let mut plant = start_lockstep_plant(
         &names,
         &[
-            "--lockstep",
-            "--no-camera",
             "--stats-out",
             plant_stats.to_str().unwrap(),
             "--scenario",
@@ -314,11 +311,9 @@ fn a_moving_target_is_followed() {
 fn a_lockstep_run_is_repeatable() {
     // The same scenario twice: every state and every plan the same, bit for bit, whatever
     // the processes' speeds (the controller waits at each planning state for its plan).
-    let scenario = "duration_s = 3.0\nseed = 4\ninterpolation = \"linear\"\n\
-        [[target]]\nt = 0.0\nposition = [0.55, -0.25, 0.45]\n\
-        [[target]]\nt = 3.0\nposition = [0.6, 0.15, 0.5]\n";
-    let first = run_stack("repeat-a", scenario, 3000);
-    let second = run_stack("repeat-b", scenario, 3000);
+    let scenario = two_targets(3.0, 3.0);
+    let first = run_stack("repeat-a", &scenario, 3000);
+    let second = run_stack("repeat-b", &scenario, 3000);
     // Nobody's patience ran out (the wall-clock fallbacks that would break the lockstep).
     for run in [&first, &second] {
         assert_eq!(

@@ -17,7 +17,7 @@ use shm_schema::messages::{
     Heartbeat, Plan, RobotState, TorqueCommand, command_mode, heartbeat_flags, status,
 };
 use shm_schema::{Channel, publisher, recording_subscriber, subscriber};
-use vocam_tests::{StackProcess, TempDir, asset, stack_names};
+use vocam_tests::{StackProcess, TempDir, asset, stack_names, start_lockstep_plant};
 
 /// Counts per tag in an interval log, and the number of intervals per tag.
 fn interval_counts(path: &std::path::Path) -> Vec<(String, u64, u64)> {
@@ -341,11 +341,7 @@ fn in_lockstep_the_arm_tracks_a_plan_over_its_horizon_then_holds() {
         let _ = plans.update_connections();
         std::thread::sleep(Duration::from_millis(1));
     }
-    let mut plant = StackProcess::start(
-        "plant-sim",
-        &names,
-        &["--lockstep", "--no-camera", "--max-steps", "1500"],
-    );
+    let mut plant = start_lockstep_plant(&names, &["--max-steps", "1500"]);
     let mut seen: Vec<RobotState> = Vec::new();
     let give_up = Instant::now() + Duration::from_secs(60);
     while !plant.exited() {

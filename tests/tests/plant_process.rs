@@ -14,7 +14,9 @@ use shm_schema::messages::{
     status,
 };
 use shm_schema::{Channel, StackNames, publisher, subscriber};
-use vocam_tests::{StackProcess, TempDir, camera_size, repo, stack_names as names};
+use vocam_tests::{
+    StackProcess, TempDir, camera_size, repo, stack_names as names, start_lockstep_plant,
+};
 
 struct ControllerPorts {
     states: Subscriber<ipc::Service, RobotState, ()>,
@@ -328,12 +330,9 @@ fn a_lockstep_plant_whose_controller_goes_quiet_steps_on_braked_and_counts_it() 
     let stats = dir.path("stats.json");
     let names = names("lockstep_quiet");
     let ports = controller_ports(&names);
-    let mut plant = StackProcess::start(
-        "plant-sim",
+    let mut plant = start_lockstep_plant(
         &names,
         &[
-            "--lockstep",
-            "--no-camera",
             "--max-steps",
             "600",
             "--scene",
@@ -383,12 +382,9 @@ fn the_observer_reports_the_contacts_and_limit_hits_the_plant_counted() {
     let mut stats = Vec::new();
     for (run, q_ref) in [into_table, past_limit].iter().enumerate() {
         let stats_path = dir.path(&format!("stats-{run}.json"));
-        let mut plant = StackProcess::start(
-            "plant-sim",
+        let mut plant = start_lockstep_plant(
             &names,
             &[
-                "--lockstep",
-                "--no-camera",
                 "--max-steps",
                 "1500",
                 "--stats-out",

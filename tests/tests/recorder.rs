@@ -9,7 +9,6 @@ use std::ops::ControlFlow;
 use std::time::{Duration, Instant};
 
 use foxglove::Decode;
-use iceoryx2::prelude::*;
 use recorder::read::for_each_message;
 use recorder::recorder::raw_topic;
 use recorder::views::topic;
@@ -19,8 +18,8 @@ use shm_schema::messages::{
     TorqueCommand,
 };
 use shm_schema::raw::{RawMessage, check_channel};
-use shm_schema::{Channel, StackNames, publisher, subscriber};
-use vocam_tests::{StackProcess, TempDir, asset, stack_names};
+use shm_schema::{Channel, StackNames, loan_default_frame, publisher, subscriber};
+use vocam_tests::{StackProcess, TempDir, asset, stack_names, start_lockstep_plant, two_targets};
 
 fn state(seq: u64) -> RobotState {
     RobotState {
@@ -126,10 +125,7 @@ fn every_channel_is_recorded_with_its_schema_and_a_killed_recorder_leaves_a_read
         plan.q[k] = state(100 * k as u64).q;
     }
     plans.send_copy(plan).unwrap();
-    let mut sample = frames.loan_uninit().unwrap();
-    // SAFETY: placement_default initialises the whole frame in place.
-    unsafe { CameraFrame::placement_default(sample.payload_mut().as_mut_ptr()) };
-    let mut sample = unsafe { sample.assume_init() };
+    let mut sample = loan_default_frame(&frames).unwrap();
     let frame = sample.payload_mut();
     frame.seq = 1;
     frame.publish_time_ns = 1_100_000_000;
@@ -376,13 +372,7 @@ fn a_recorded_lockstep_run_replayed_into_a_fresh_planner_gives_the_same_plans_bi
     let names = stack_names("record-run");
     let dir = TempDir::new("record-run");
     let scenario = dir.path("scenario.toml");
-    std::fs::write(
-        &scenario,
-        "duration_s = 2.0\nseed = 4\ninterpolation = \"linear\"\n\
-         [[target]]\nt = 0.0\nposition = [0.55, -0.25, 0.45]\n\
-         [[target]]\nt = 2.0\nposition = [0.6, 0.15, 0.5]\n",
-    )
-    .unwrap();
+    std::fs::write(&scenario, two_targets(2.0, 2.0)).unwrap();
     let rec_dir = dir.path("rec");
     let mut recorder = StackProcess::start(
         "recorder",
@@ -402,12 +392,9 @@ fn a_recorded_lockstep_run_replayed_into_a_fresh_planner_gives_the_same_plans_bi
     let mut planner = vocam_tests::start_lockstep_planner(&names, Some(&dir.path("planner")));
     let mut controller = vocam_tests::start_lockstep_controller(&names, "0.25", None);
     vocam_tests::wait_for_heartbeats(&names, &["recorder", "planner", "rt-controller"]);
-    let mut plant = StackProcess::start(
-        "plant-sim",
+    let mut plant = start_lockstep_plant(
         &names,
         &[
-            "--lockstep",
-            "--no-camera",
             "--scenario",
             scenario.to_str().unwrap(),
             "--max-steps",

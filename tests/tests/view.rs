@@ -30,13 +30,7 @@ fn the_live_view_shows_the_arm_of_a_lockstep_run_in_a_headless_browser() {
     let names = stack_names("view");
     let dir = TempDir::new("view");
     let scenario = dir.path("scenario.toml");
-    std::fs::write(
-        &scenario,
-        "duration_s = 600.0\nseed = 4\ninterpolation = \"linear\"\n\
-         [[target]]\nt = 0.0\nposition = [0.55, -0.25, 0.45]\n\
-         [[target]]\nt = 20.0\nposition = [0.6, 0.15, 0.5]\n",
-    )
-    .unwrap();
+    std::fs::write(&scenario, vocam_tests::two_targets(600.0, 20.0)).unwrap();
     let node = names.node().unwrap();
     let states = recording_subscriber::<RobotState>(&node, &names, Channel::RobotState).unwrap();
     let mut planner = vocam_tests::start_lockstep_planner(&names, None);
@@ -52,16 +46,8 @@ fn the_live_view_shows_the_arm_of_a_lockstep_run_in_a_headless_browser() {
         serde_json::from_str(&std::fs::read_to_string(view_dir.join("view.json")).unwrap())
             .unwrap();
     let url = address["url"].as_str().unwrap().to_string();
-    let mut plant = StackProcess::start(
-        "plant-sim",
-        &names,
-        &[
-            "--lockstep",
-            "--no-camera",
-            "--scenario",
-            scenario.to_str().unwrap(),
-        ],
-    );
+    let mut plant =
+        vocam_tests::start_lockstep_plant(&names, &["--scenario", scenario.to_str().unwrap()]);
 
     // The browser, while the run goes on; every state of the run recorded meanwhile.
     let out_dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("view");

@@ -94,13 +94,9 @@ pub fn send_frame(
     seq: u64,
     fill: impl FnOnce(&mut shm_schema::messages::CameraFrame),
 ) {
-    use iceoryx2::prelude::PlacementDefault;
-    use shm_schema::messages::{CameraFrame, pixel_format};
-    let mut sample = publisher.loan_uninit().unwrap();
-    // SAFETY: placement_default initialises every field of the frame in place.
-    unsafe { CameraFrame::placement_default(sample.payload_mut().as_mut_ptr()) };
-    // SAFETY: initialised just above.
-    let mut sample = unsafe { sample.assume_init() };
+    use shm_schema::loan_default_frame;
+    use shm_schema::messages::pixel_format;
+    let mut sample = loan_default_frame(publisher).unwrap();
     let frame = sample.payload_mut();
     let (rgb, depth) = random_frame(seq);
     frame.seq = seq;

@@ -35,8 +35,9 @@ pub const COST_EPS: f64 = 1.0;
 pub const RELAXATION_SLACK_Q: f64 = 1e-4;
 pub const RELAXATION_SLACK_V: f64 = 1e-3;
 
-/// Dimensions and limits of the trajectory QP.
-#[derive(Debug, Clone, PartialEq)]
+/// Dimensions and limits of the trajectory QP (serialised into the networks' and data sets'
+/// metadata, which say what QP they were made for).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct QpSpec {
     pub joints: usize,
     /// Knot intervals (each with an acceleration); the plan has `steps + 1` knots.

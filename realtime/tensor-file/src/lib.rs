@@ -114,6 +114,25 @@ pub enum TensorFileError {
         name: String,
         index: usize,
     },
+    /// The file reads, but what it holds is not a valid `what` (its metadata's format,
+    /// sizes that do not agree, values out of range); or what is to be saved is not.
+    #[error("{what} {path}: {why}")]
+    Invalid {
+        what: &'static str,
+        path: PathBuf,
+        why: String,
+    },
+}
+
+impl TensorFileError {
+    /// The [`TensorFileError::Invalid`] of the `what` at `path`, for each reason given.
+    pub fn invalid<'a>(what: &'static str, path: &'a Path) -> impl Fn(String) -> Self + 'a {
+        move |why| Self::Invalid {
+            what,
+            path: path.to_path_buf(),
+            why,
+        }
+    }
 }
 
 /// A safetensors header: each tensor's type, shape and byte range in the data, and the

@@ -187,8 +187,9 @@ fn bad_files_are_refused_naming_the_file() {
         e.to_string().contains("NaN or infinite values (element 1)"),
         "{e}"
     );
+    // A folder that cannot be made (under a file): refused as a write.
     let e = w
-        .write("model", &dir.path("no/such/dir/m.safetensors"), &meta())
+        .write("model", &nan.join("below/m.safetensors"), &meta())
         .unwrap_err();
     assert!(matches!(e, TensorFileError::Write { .. }), "{e}");
     // A stream that writes less than its header promises, a name given twice: refused,

@@ -11,13 +11,15 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
-use learning::encoder_train::{CandleEncoder, POSITION_MIN_VISIBLE, camera_of, position_error_cm};
+use learning::encoder_train::{
+    CandleEncoder, ErrorFigures, POSITION_MIN_VISIBLE, camera_of, position_error_cm,
+};
 use learning::image_set::ImageSet;
 use perception::colour_locator::{CameraModel, ColourLocator, ColourTarget};
 use perception::conv::Kernel;
 use perception::encoder::{Encoder, EncoderData, encode};
 use realtime::clock::monotonic_ns;
-use realtime::{Percentiles, percentiles};
+use realtime::{Percentiles, histogram, percentiles};
 use serde::Serialize;
 
 #[derive(Debug, Clone, Serialize)]
@@ -27,14 +29,8 @@ pub struct EncoderBenchRow {
     pub time_ns: Percentiles,
 }
 
-#[derive(Debug, Clone, Serialize)]
-pub struct PositionErrors {
-    pub images: usize,
-    pub mean_cm: f64,
-    pub p50_cm: f64,
-    pub p95_cm: f64,
-    pub max_cm: f64,
-}
+/// Position errors (cm) of a group of images, as training measures them.
+pub type PositionErrors = ErrorFigures;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct EncoderBenchReport {
@@ -81,27 +77,10 @@ pub fn bench_colour_baseline(
             partly.push(cm);
         }
     }
-    ([errors(unoccluded), errors(partly)], not_found)
-}
-
-fn histogram() -> hdrhistogram::Histogram<u64> {
-    hdrhistogram::Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("constant bounds")
-}
-
-fn errors(mut cm: Vec<f64>) -> PositionErrors {
-    cm.sort_by(f64::total_cmp);
-    let at = |q: f64| {
-        cm.get(((cm.len() as f64 - 1.0) * q).round() as usize)
-            .copied()
-            .unwrap_or(f64::NAN)
-    };
-    PositionErrors {
-        images: cm.len(),
-        mean_cm: cm.iter().sum::<f64>() / cm.len().max(1) as f64,
-        p50_cm: at(0.5),
-        p95_cm: at(0.95),
-        max_cm: cm.last().copied().unwrap_or(f64::NAN),
-    }
+    (
+        [ErrorFigures::of(unoccluded), ErrorFigures::of(partly)],
+        not_found,
+    )
 }
 
 /// Encodes each of the first `frames` images of `set` (cycling) with each kernel and with
@@ -177,7 +156,11 @@ pub fn bench_encoder(
             time_ns: percentiles(&hc),
         },
     ];
-    Ok((rows, [errors(unoccluded), errors(partly)], worst))
+    Ok((
+        rows,
+        [ErrorFigures::of(unoccluded), ErrorFigures::of(partly)],
+        worst,
+    ))
 }
 
 pub fn to_markdown(report: &EncoderBenchReport) -> String {

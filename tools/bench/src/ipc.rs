@@ -25,7 +25,7 @@ use iceoryx2::port::update_connections::UpdateConnections as _;
 use iceoryx2::prelude::*;
 use indicatif::{ProgressBar, ProgressStyle};
 use realtime::clock::monotonic_ns;
-use realtime::{Percentiles, percentiles};
+use realtime::{Percentiles, histogram, percentiles};
 use serde::Serialize;
 use shm_schema::messages::{CameraFrame, RobotState};
 use shm_schema::{Channel, StackNames, publisher, subscriber};
@@ -395,10 +395,6 @@ fn wait_for<T: Probe, A: Probe>(
         }
         std::hint::spin_loop();
     }
-}
-
-fn histogram() -> hdrhistogram::Histogram<u64> {
-    hdrhistogram::Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("constant bounds")
 }
 
 /// The peer side: echo acknowledgements until the stop message.

@@ -95,6 +95,78 @@ impl Children {
     }
 }
 
+/// One benchmark run's stack: its folder `<out>/<tag>`, an iceoryx2 prefix of its own, and
+/// the processes started on it (killed if the run is abandoned).
+pub(crate) struct BenchStack<'a> {
+    bin_dir: &'a Path,
+    run_dir: PathBuf,
+    run_dir_arg: String,
+    prefix: String,
+    tag: String,
+    children: Children,
+}
+
+impl<'a> BenchStack<'a> {
+    /// Run `tag` of the benchmark whose prefixes start with `bench`; makes its folder.
+    pub(crate) fn new(
+        bin_dir: &'a Path,
+        out_dir: &Path,
+        bench: &str,
+        tag: &str,
+    ) -> anyhow::Result<Self> {
+        let run_dir = out_dir.join(tag);
+        std::fs::create_dir_all(&run_dir)
+            .with_context(|| format!("creating {}", run_dir.display()))?;
+        Ok(Self {
+            bin_dir,
+            run_dir_arg: run_dir.to_string_lossy().into_owned(),
+            run_dir,
+            prefix: format!("{bench}{}_{tag}_", std::process::id()),
+            tag: tag.to_string(),
+            children: Children(Vec::new()),
+        })
+    }
+
+    pub(crate) fn run_dir(&self) -> &Path {
+        &self.run_dir
+    }
+
+    /// Starts process `bin` on the stack: `--prefix`, then `args`, then `--run-dir`.
+    pub(crate) fn start(&mut self, bin: &str, args: &[&str]) -> anyhow::Result<()> {
+        let mut all = vec!["--prefix", self.prefix.as_str()];
+        all.extend_from_slice(args);
+        all.extend(["--run-dir", self.run_dir_arg.as_str()]);
+        let child = spawn_logged(self.bin_dir, &self.run_dir, bin, &all)?;
+        self.children.0.push(child);
+        Ok(())
+    }
+
+    /// Starts `vocam <command>` on the stack (hand-plan: no files of its own).
+    pub(crate) fn start_vocam(&mut self, command: &str) -> anyhow::Result<()> {
+        let child = spawn_logged(
+            self.bin_dir,
+            &self.run_dir,
+            "vocam",
+            &[command, "--prefix", &self.prefix],
+        )?;
+        self.children.0.push(child);
+        Ok(())
+    }
+
+    /// Lets the stack run for `seconds`, stops it ([`Children::run_then_stop`]); returns
+    /// its folder.
+    pub(crate) fn run_then_stop(
+        mut self,
+        bar: &ProgressBar,
+        seconds: f64,
+    ) -> anyhow::Result<PathBuf> {
+        let names = shm_schema::StackNames::new(self.prefix.clone(), "vocam");
+        self.children
+            .run_then_stop(bar, seconds, &self.tag, &names)?;
+        Ok(self.run_dir)
+    }
+}
+
 /// Starts `bin` from `bin_dir` with `args`, its stderr (where the processes log) going to
 /// `<bin>.log` in `run_dir` (`<subcommand>.log` for `vocam`), so a failed run can be read
 /// afterwards.
@@ -221,31 +293,13 @@ fn stack(
     tag: &str,
     bar: &ProgressBar,
 ) -> anyhow::Result<(JitterRow, Histogram<u64>)> {
-    let run_dir = cfg.out_dir.join(tag);
-    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-    let prefix = format!("vjitter{}_{tag}_", std::process::id());
-    let names = shm_schema::StackNames::new(prefix.clone(), "vocam");
-    let spawn = |bin: &str, args: &[&str]| spawn_logged(&cfg.bin_dir, &run_dir, bin, args);
-    let run_dir_s = run_dir.to_string_lossy().into_owned();
+    let mut stack = BenchStack::new(&cfg.bin_dir, &cfg.out_dir, "vjitter", tag)?;
     let cpu = cfg.cpu.to_string();
     let priority = cfg.priority.to_string();
-    let mut children = Children(Vec::new());
-    children.0.push(spawn(
-        "plant-sim",
-        &[
-            "--prefix",
-            &prefix,
-            "--scenario",
-            "scenarios/reach.toml",
-            "--run-dir",
-            &run_dir_s,
-        ],
-    )?);
-    children.0.push(spawn(
+    stack.start("plant-sim", &["--scenario", "scenarios/reach.toml"])?;
+    stack.start(
         "rt-controller",
         &[
-            "--prefix",
-            &prefix,
             // The loop's lateness after its own deadlines, what the floor measures too
             // (`vocam bench sync` compares it with the state-triggered cycle).
             "--trigger",
@@ -254,14 +308,10 @@ fn stack(
             &cpu,
             "--priority",
             &priority,
-            "--run-dir",
-            &run_dir_s,
         ],
-    )?);
-    children
-        .0
-        .push(spawn("vocam", &["hand-plan", "--prefix", &prefix])?);
-    children.run_then_stop(bar, seconds, tag, &names)?;
+    )?;
+    stack.start_vocam("hand-plan")?;
+    let run_dir = stack.run_then_stop(bar, seconds)?;
     let summary: ControllerSummary = read_summary(&run_dir, "rt-controller-summary.json")?;
     let h = read_total(&run_dir.join("rt-controller.hlog"), "wake_latency")?;
     Ok((

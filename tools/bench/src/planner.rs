@@ -21,7 +21,7 @@ use serde::Serialize;
 use report::intervals::read_total;
 use report::summaries::{ControllerSummary, PlannerSummary, read_summary};
 
-use crate::jitter::{Children, spawn_logged};
+use crate::jitter::BenchStack;
 
 #[derive(Debug, Clone)]
 pub struct PlannerBenchConfig {
@@ -89,13 +89,8 @@ fn run(cfg: &PlannerBenchConfig, what: Run, bar: &ProgressBar) -> anyhow::Result
         Run::OnMeasurement(t) => format!("{}-on-measurement", t.name()),
         Run::OnClock(t) => format!("{}-on-clock", t.name()),
     };
-    let run_dir = cfg.out_dir.join(&tag);
-    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-    let prefix = format!("vbplan{}_{tag}_", std::process::id());
-    let names = shm_schema::StackNames::new(prefix.clone(), "vocam");
-    let spawn = |bin: &str, args: &[&str]| spawn_logged(&cfg.bin_dir, &run_dir, bin, args);
-    let dir = run_dir.to_string_lossy().into_owned();
-    let scenario_path = scenario(what, cfg.seconds, &run_dir)?;
+    let mut stack = BenchStack::new(&cfg.bin_dir, &cfg.out_dir, "vbplan", &tag)?;
+    let scenario_path = scenario(what, cfg.seconds, stack.run_dir())?;
     let scenario_arg = scenario_path.to_string_lossy().into_owned();
     let (task, rate, trigger) = match what {
         Run::HandPlan => (None, String::new(), ""),
@@ -103,54 +98,33 @@ fn run(cfg: &PlannerBenchConfig, what: Run, bar: &ProgressBar) -> anyhow::Result
         Run::OnMeasurement(t) => (Some(t), "0".to_string(), "measurement"),
         Run::OnClock(t) => (Some(t), cfg.rate_hz.to_string(), "clock"),
     };
-    let mut children = Children(Vec::new());
     // As the stack runs it (assets/stack.toml): the plant on the controller's core, below
     // it. Unpinned at normal priority it shared CPU 0 with the planner, which then
     // preempted it at the plant's own measurements and made the controller's states late.
-    children.0.push(spawn(
+    stack.start(
         "plant-sim",
         &[
-            "--prefix",
-            &prefix,
             "--scenario",
             &scenario_arg,
             "--cpu",
             "1",
             "--priority",
             "70",
-            "--run-dir",
-            &dir,
         ],
-    )?);
-    children.0.push(spawn(
-        "rt-controller",
-        &["--prefix", &prefix, "--run-dir", &dir],
-    )?);
+    )?;
+    stack.start("rt-controller", &[])?;
     let model = cfg.model.as_ref().map(|p| p.display().to_string());
     match task {
         Some(t) => {
-            let mut args = vec![
-                "--prefix",
-                &prefix,
-                "--task",
-                t.name(),
-                "--rate-hz",
-                &rate,
-                "--trigger",
-                trigger,
-                "--run-dir",
-                &dir,
-            ];
+            let mut args = vec!["--task", t.name(), "--rate-hz", &rate, "--trigger", trigger];
             if let Some(model) = &model {
                 args.extend(["--model", model.as_str()]);
             }
-            children.0.push(spawn("planner", &args)?)
+            stack.start("planner", &args)?
         }
-        None => children
-            .0
-            .push(spawn("vocam", &["hand-plan", "--prefix", &prefix])?),
+        None => stack.start_vocam("hand-plan")?,
     }
-    children.run_then_stop(bar, cfg.seconds, &tag, &names)?;
+    let run_dir = stack.run_then_stop(bar, cfg.seconds)?;
     let controller: ControllerSummary = read_summary(&run_dir, "rt-controller-summary.json")?;
     let mut row = PlannerBenchRow {
         what: match what {

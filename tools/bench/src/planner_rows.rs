@@ -13,11 +13,10 @@ use evaluation::closed_loop::EpisodeSettings;
 use evaluation::episodes::draw_episodes;
 use evaluation::eval::{EvalSetup, run_planner};
 use evaluation::planners::{PlannerKind, PlannerTuning};
-use hdrhistogram::Histogram;
 use indicatif::ProgressBar;
 use learning::datagen::GoalRegion;
 use planner::goal::{Goal, TaskKind};
-use realtime::{Percentiles, percentiles};
+use realtime::{Percentiles, histogram, percentiles};
 use serde::Serialize;
 use shm_schema::messages::{Plan, RobotState};
 
@@ -36,10 +35,6 @@ pub struct RowsBenchRow {
     /// Plans refused (by either step) on these states, with and without the rows.
     pub refused_with: usize,
     pub refused_without: usize,
-}
-
-fn histogram() -> Histogram<u64> {
-    Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("constant bounds")
 }
 
 /// Runs `episodes` closed-loop episodes per task (seed `seed`), then times both steps on

@@ -13,7 +13,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use realtime::clock::monotonic_ns;
-use realtime::{Percentiles, percentiles};
+use realtime::{Percentiles, histogram, percentiles};
 use serde::Serialize;
 use trajectory_qp::condensed::{CondensedQp, Constraint};
 use trajectory_qp::qp::{ClarabelQp, QpSpec};
@@ -36,10 +36,6 @@ pub struct QpBenchReport {
     pub max_solver_difference: f64,
     /// Instances clarabel did not solve to its tolerances.
     pub clarabel_unsolved: usize,
-}
-
-fn histogram() -> hdrhistogram::Histogram<u64> {
-    hdrhistogram::Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("constant bounds")
 }
 
 pub fn bench_qp(

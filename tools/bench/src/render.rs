@@ -10,7 +10,7 @@ use plant_sim::plant::Plant;
 use plant_sim::scenario::Scenario;
 use plant_sim::scene::{SceneConfig, scene_model};
 use realtime::clock::monotonic_ns;
-use realtime::{Percentiles, percentiles};
+use realtime::{Percentiles, histogram, percentiles};
 use serde::Serialize;
 use shm_schema::messages::CameraFrame;
 
@@ -19,10 +19,6 @@ pub struct RenderRow {
     pub what: String,
     pub samples: usize,
     pub time_ns: Percentiles,
-}
-
-fn histogram() -> hdrhistogram::Histogram<u64> {
-    hdrhistogram::Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("constant bounds")
 }
 
 pub fn bench_render(

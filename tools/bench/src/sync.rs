@@ -21,7 +21,7 @@ use realtime::{Percentiles, percentiles};
 use report::intervals::read_total;
 use serde::Serialize;
 
-use crate::jitter::{Children, spawn_logged};
+use crate::jitter::BenchStack;
 
 /// The stack's layout (`assets/stack.toml`): the plant below the controller on one core
 /// (`--plant-cpu` moves the plant).
@@ -62,47 +62,31 @@ fn round(
     tag: &str,
     bar: &ProgressBar,
 ) -> anyhow::Result<Sums> {
-    let run_dir = out_dir.join(tag);
-    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-    let prefix = format!("vsync{}_{tag}_", std::process::id());
-    let names = shm_schema::StackNames::new(prefix.clone(), "vocam");
-    let run_dir_s = run_dir.to_string_lossy().into_owned();
+    let mut stack = BenchStack::new(bin_dir, out_dir, "vsync", tag)?;
     let plant_cpu = plant_cpu.to_string();
-    let spawn = |bin: &str, args: &[&str]| spawn_logged(bin_dir, &run_dir, bin, args);
-    let mut children = Children(Vec::new());
-    children.0.push(spawn(
+    stack.start(
         "plant-sim",
         &[
-            "--prefix",
-            &prefix,
             "--no-camera",
-            "--run-dir",
-            &run_dir_s,
             "--cpu",
             &plant_cpu,
             "--priority",
             PLANT_PRIORITY,
         ],
-    )?);
-    children.0.push(spawn(
+    )?;
+    stack.start(
         "rt-controller",
         &[
-            "--prefix",
-            &prefix,
             "--trigger",
             trigger,
             "--cpu",
             CPU,
             "--priority",
             CONTROLLER_PRIORITY,
-            "--run-dir",
-            &run_dir_s,
         ],
-    )?);
-    children
-        .0
-        .push(spawn("vocam", &["hand-plan", "--prefix", &prefix])?);
-    children.run_then_stop(bar, seconds, tag, &names)?;
+    )?;
+    stack.start_vocam("hand-plan")?;
+    let run_dir = stack.run_then_stop(bar, seconds)?;
     Ok(Sums {
         lag: read_total(&run_dir.join("plant-sim.hlog"), "command_lag")?,
         round_trip: read_total(&run_dir.join("plant-sim.hlog"), "command_round_trip")?,

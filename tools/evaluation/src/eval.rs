@@ -136,31 +136,28 @@ pub fn run_planner(
                 return Ok(None);
             }
             let worker = worker.as_mut().map_err(|e| anyhow::anyhow!("{e:#}"))?;
-            let outcome = if episode.goal.obstacle.is_some() {
-                let scene = scenario_of(episode, &setup.scene).apply_to_scene(&setup.scene);
-                let model = scene_model(&setup.urdf, &scene)?;
-                run_episode(
-                    &model,
-                    &scene,
-                    &setup.robot,
-                    &setup.controller,
-                    settings,
-                    &mut worker.planner,
-                    episode,
-                    vision,
-                )
-            } else {
-                run_episode(
-                    &worker.model,
-                    &setup.scene,
-                    &setup.robot,
-                    &setup.controller,
-                    settings,
-                    &mut worker.planner,
-                    episode,
-                    vision,
-                )
-            }
+            // An obstacle episode has its own scene (the sphere placed) and model of it.
+            let own = match episode.goal.obstacle {
+                Some(_) => {
+                    let scene = scenario_of(episode, &setup.scene).apply_to_scene(&setup.scene);
+                    Some((scene_model(&setup.urdf, &scene)?, scene))
+                }
+                None => None,
+            };
+            let (model, scene) = match &own {
+                Some((model, scene)) => (model, scene),
+                None => (&worker.model, &setup.scene),
+            };
+            let outcome = run_episode(
+                model,
+                scene,
+                &setup.robot,
+                &setup.controller,
+                settings,
+                &mut worker.planner,
+                episode,
+                vision,
+            )
             .with_context(|| format!("episode {}", episode.index))?;
             bar.inc(1);
             Ok(Some(outcome))

@@ -1,6 +1,5 @@
 //! The figures of one planner over an evaluation's episodes, and the tables they make.
 
-use hdrhistogram::Histogram;
 use planner::goal::TaskKind;
 use planner::plausibility::IMPLAUSIBLE_REASONS;
 use planner::safety::{SOLVE_COUNTS, solve_count};
@@ -159,8 +158,7 @@ impl PlannerFigures {
             outcomes.iter().filter_map(f).collect()
         };
         let final_errors = collect(&|o| Some(o.final_distance));
-        let mut times =
-            Histogram::<u64>::new_with_bounds(1, 100_000_000_000, 3).expect("constant bounds");
+        let mut times = realtime::histogram_up_to(100_000_000_000);
         let mut refusals: Vec<(&'static str, u64)> = Vec::new();
         let mut judged_frames = 0;
         let mut implausible_frames = [0; IMPLAUSIBLE_REASONS.len()];

@@ -266,9 +266,6 @@ impl VisionDatagenArgs {
             data.meta.samples,
             self.encoder.display()
         );
-        if let Some(dir) = self.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        }
         set.save(&self.out)?;
         eprintln!(
             "vocam datagen vision: {} -> {}: {} samples kept ({} of them with a remembered sighting), {} left out (cube not visible to the encoder); encoder's cube estimate {:.2} cm from the goal on average; {:.1} s",

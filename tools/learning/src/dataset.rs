@@ -9,13 +9,13 @@
 //! Files are written atomically; loading checks the format, the dimensions and the
 //! shapes, and every failure names the file.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 use tensor_file::{TensorFileError, TensorReader, TensorWriter};
 
 use planner::goal::TaskKind;
-use trajectory_qp::qp::{KnotLimits, QpSpec};
+use trajectory_qp::qp::QpSpec;
 
 /// The format tag every data-set file carries. v2: targets from the QP with exact
 /// integration and knot limits (v1 sets were made on the semi-implicit QP).
@@ -27,12 +27,9 @@ pub struct DatasetMeta {
     /// "reach", "obstacle" or "pose" ([`TaskKind`]).
     pub task: String,
     pub samples: usize,
-    pub joints: usize,
-    pub steps: usize,
-    pub dt: f64,
-    pub a_max: Vec<f64>,
-    /// The QP's joint limits at the knots (none: unlimited).
-    pub knot_limits: Option<KnotLimits>,
+    /// The QP it was made for (its fields at the top level of the metadata).
+    #[serde(flatten)]
+    pub qp: QpSpec,
     pub seed: u64,
     pub accepted_tasks: usize,
     pub rejected_tasks: usize,
@@ -60,11 +57,7 @@ impl DatasetMeta {
             format: DATASET_FORMAT.to_string(),
             task: task.to_string(),
             samples: 0,
-            joints: spec.joints,
-            steps: spec.steps,
-            dt: spec.dt,
-            a_max: spec.a_max.clone(),
-            knot_limits: spec.knot_limits.clone(),
+            qp: spec.clone(),
             seed,
             accepted_tasks: 0,
             rejected_tasks: 0,
@@ -76,13 +69,7 @@ impl DatasetMeta {
     }
 
     pub fn spec(&self) -> QpSpec {
-        QpSpec {
-            joints: self.joints,
-            steps: self.steps,
-            dt: self.dt,
-            a_max: self.a_max.clone(),
-            knot_limits: self.knot_limits.clone(),
-        }
+        self.qp.clone()
     }
 
     pub fn kind(&self) -> Option<TaskKind> {
@@ -93,8 +80,8 @@ impl DatasetMeta {
     pub fn input_width(&self) -> usize {
         match (self.kind(), self.embedding) {
             (None, _) => 0,
-            (Some(_), Some(e)) => 2 * self.joints + e.width,
-            (Some(k), None) => k.input_width(self.joints),
+            (Some(_), Some(e)) => 2 * self.qp.joints + e.width,
+            (Some(k), None) => k.input_width(self.qp.joints),
         }
     }
 
@@ -112,13 +99,8 @@ pub struct Dataset {
     pub targets: Vec<f64>,
 }
 
-#[derive(Debug, thiserror::Error)]
-pub enum DatasetError {
-    #[error(transparent)]
-    File(#[from] TensorFileError),
-    #[error("data set {path}: {why}")]
-    Invalid { path: PathBuf, why: String },
-}
+/// Why a data set file could not be read or written (its `Invalid`: what it holds is not valid).
+pub type DatasetError = TensorFileError;
 
 /// What a data set is called in errors.
 const WHAT: &str = "data set";
@@ -135,10 +117,7 @@ impl Dataset {
     }
 
     pub fn load(path: &Path) -> Result<Self, DatasetError> {
-        let invalid = |why: String| DatasetError::Invalid {
-            path: path.to_path_buf(),
-            why,
-        };
+        let invalid = TensorFileError::invalid(WHAT, path);
         let mut file = TensorReader::open(WHAT, path)?;
         let meta: DatasetMeta = file.metadata()?;
         if meta.format != DATASET_FORMAT {

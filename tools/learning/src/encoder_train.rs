@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, Linear, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use candle_nn::{Conv2d, Conv2dConfig, Linear, Optimizer, VarBuilder, VarMap};
 use perception::encoder::{
     ENCODER_FORMAT, Encoder, EncoderData, EncoderMeta, HEAD_OUTPUTS, INPUT_CHANNELS,
     KEYPOINT_DEPTH_EPS, Layer, Readout, cell_centre, depth_cells, encode, frame_input,
@@ -404,7 +404,7 @@ pub fn position_error_cm(estimate: &[f64; 3], truth: &[f32; 3]) -> f64 {
             .sqrt()
 }
 
-/// Position errors (cm) of a group of validation images.
+/// Position errors (cm) of a group of images (training's validation images, the bench's).
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct ErrorFigures {
     pub images: usize,
@@ -415,7 +415,8 @@ pub struct ErrorFigures {
 }
 
 impl ErrorFigures {
-    fn of(mut errors: Vec<f64>) -> Self {
+    /// The figures of `errors` (cm): percentiles by nearest rank, NaN for none.
+    pub fn of(mut errors: Vec<f64>) -> Self {
         errors.sort_by(f64::total_cmp);
         let at = |p: f64| {
             if errors.is_empty() {
@@ -707,14 +708,7 @@ pub fn train_encoder(
             )?;
         }
     }
-    let mut opt = candle_nn::AdamW::new(
-        varmap.all_vars(),
-        ParamsAdamW {
-            lr: cfg.learning_rate,
-            weight_decay: 0.0,
-            ..ParamsAdamW::default()
-        },
-    )?;
+    let mut opt = crate::train::adam(varmap.all_vars(), cfg.learning_rate)?;
     let mut order = train_rows.to_vec();
     let started = std::time::Instant::now();
     let evaluate = |rows: &[usize]| -> candle_core::Result<(f64, Vec<Vec<f32>>)> {
@@ -918,9 +912,6 @@ impl TrainEncoderArgs {
             });
         })?;
         bar.finish_and_clear();
-        if let Some(dir) = self.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        }
         encoder.save(&self.out)?;
         eprintln!(
             "vocam train encoder: {} -> {}\n  cube position error on validation images: unoccluded {:.2} cm mean, p50 {:.2}, p95 {:.2} ({} images); partly hidden {:.2} cm mean, p95 {:.2} ({} images)\n  visibility judged right in {:.1}%; exported encoder within {:.1e} of candle",

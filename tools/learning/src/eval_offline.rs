@@ -80,8 +80,9 @@ pub struct EvalReport {
     pub bilevel: PlannerResult,
 }
 
+/// Timings of offline rollouts, up to 100 s.
 fn histogram() -> Histogram<u64> {
-    Histogram::new_with_bounds(1, 100_000_000_000, 3).expect("constant bounds")
+    realtime::histogram_up_to(100_000_000_000)
 }
 
 /// What one rollout records.

@@ -12,7 +12,7 @@
 //! from a trained model; its normalisation is kept.
 
 use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::{Linear, Module, Optimizer, ParamsAdamW};
+use candle_nn::{Linear, Module, Optimizer};
 use planner::goal::{Goal, TaskKind};
 use planner::qpnet::{Dense, QpNet};
 use planner::safety::{SafeQp, SafetySettings};
@@ -235,14 +235,7 @@ pub fn fine_tune(
     let norm = init.normalisation();
     let device = Device::Cpu;
     let net = TunedNet::from_layers(init.layers(), &device)?;
-    let mut opt = candle_nn::AdamW::new(
-        net.vars(),
-        ParamsAdamW {
-            lr: cfg.learning_rate,
-            weight_decay: 0.0,
-            ..ParamsAdamW::default()
-        },
-    )?;
+    let mut opt = crate::train::adam(net.vars(), cfg.learning_rate)?;
     let mut order: Vec<usize> = (0..n).collect();
     let mut rng = StdRng::seed_from_u64(cfg.seed);
     order.shuffle(&mut rng);

@@ -14,7 +14,7 @@
 //! file, and reads tensor by tensor, so neither holds the file whole beside the set.
 
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 use tensor_file::{Dtype, TensorFileError, TensorReader, TensorSpec, write_tensors};
@@ -47,13 +47,8 @@ pub struct ImageSet {
     pub qpos: Vec<[f32; JOINTS]>,
 }
 
-#[derive(Debug, thiserror::Error)]
-pub enum ImageSetError {
-    #[error(transparent)]
-    File(#[from] TensorFileError),
-    #[error("image set {path}: {why}")]
-    Invalid { path: PathBuf, why: String },
-}
+/// Why an image set file could not be read or written (its `Invalid`: what it holds is not valid).
+pub type ImageSetError = TensorFileError;
 
 /// What an image set is called in errors.
 const WHAT: &str = "image set";
@@ -76,10 +71,7 @@ impl ImageSet {
     /// of the set is built in memory beside it. Depth is stored as whole millimetres.
     pub fn save(&self, path: &Path) -> Result<(), ImageSetError> {
         let (n, h, w) = (self.meta.count, self.meta.height, self.meta.width);
-        let invalid = |why: String| ImageSetError::Invalid {
-            path: path.to_path_buf(),
-            why,
-        };
+        let invalid = TensorFileError::invalid(WHAT, path);
         if self.rgb.len() != 3 * n * h * w
             || self.depth_m.len() != n * h * w
             || self.cube_position.len() != n
@@ -123,10 +115,7 @@ impl ImageSet {
     /// depth in f32 metres), tensor by tensor from the file: the file is never held in
     /// memory whole beside the set.
     pub fn load(path: &Path) -> Result<Self, ImageSetError> {
-        let invalid = |why: String| ImageSetError::Invalid {
-            path: path.to_path_buf(),
-            why,
-        };
+        let invalid = TensorFileError::invalid(WHAT, path);
         let mut file = TensorReader::open(WHAT, path)?;
         let meta: ImageSetMeta = file.metadata()?;
         let depth_in_mm = match meta.format.as_str() {

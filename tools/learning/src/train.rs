@@ -166,6 +166,22 @@ pub struct EpochReport {
     pub validation_l1: f64,
 }
 
+/// The optimiser of every training here: plain Adam (AdamW without weight decay), as in
+/// the paper's reference code.
+pub fn adam(
+    vars: Vec<candle_core::Var>,
+    learning_rate: f64,
+) -> candle_core::Result<candle_nn::AdamW> {
+    candle_nn::AdamW::new(
+        vars,
+        ParamsAdamW {
+            lr: learning_rate,
+            weight_decay: 0.0,
+            ..ParamsAdamW::default()
+        },
+    )
+}
+
 /// Distillation's labels: each sample's targets replaced by what `teacher` predicts for its
 /// inputs, so that a smaller network learns the teacher's function (consistent labels, no
 /// expert's noise) rather than the expert's labels. The teacher must have been made for
@@ -235,14 +251,7 @@ pub fn train(
     dims.extend(&cfg.hidden);
     dims.push(ow);
     let net = TrainNet::new(vb, &dims)?;
-    let mut opt = candle_nn::AdamW::new(
-        varmap.all_vars(),
-        ParamsAdamW {
-            lr: cfg.learning_rate,
-            weight_decay: 0.0, // plain Adam, as in the reference
-            ..ParamsAdamW::default()
-        },
-    )?;
+    let mut opt = crate::train::adam(varmap.all_vars(), cfg.learning_rate)?;
     let mut train_order = train_rows.to_vec();
     let mut validation_l1 = f64::INFINITY;
     for epoch in 1..=cfg.epochs {
@@ -289,11 +298,7 @@ pub fn train(
         format: MODEL_FORMAT.into(),
         schema_version: planner::qpnet::QPNET_IO_VERSION.into(),
         task: meta.task.clone(),
-        joints: meta.joints,
-        steps: meta.steps,
-        dt: meta.dt,
-        a_max: meta.a_max.clone(),
-        knot_limits: meta.knot_limits.clone(),
+        qp: meta.qp.clone(),
         input_width: iw,
         output_width: ow,
         hidden: cfg.hidden.clone(),
@@ -538,7 +543,7 @@ impl TrainQpnetArgs {
                 }
             })?;
             bar.finish_and_clear();
-            save_model(&model, &out)?;
+            model.save(&out)?;
             println!("{}: fine-tuned from {}", out.display(), init.display());
             return Ok(());
         }
@@ -577,7 +582,7 @@ impl TrainQpnetArgs {
             bar.inc(1);
         })?;
         bar.finish_and_clear();
-        save_model(&model, &out)?;
+        model.save(&out)?;
         println!(
             "{}: {} samples ({} validation), validation L1 {:.4} (normalised), batch-norm folding error {:.1e}",
             out.display(),
@@ -588,14 +593,4 @@ impl TrainQpnetArgs {
         );
         Ok(())
     }
-}
-
-/// Writes `model` to `out`, making its folder.
-fn save_model(model: &QpNet, out: &std::path::Path) -> anyhow::Result<()> {
-    use anyhow::Context as _;
-    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
-    model.save(out)?;
-    Ok(())
 }

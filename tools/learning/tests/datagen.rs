@@ -12,7 +12,7 @@ use learning::bilevel::TaskLoss;
 use learning::datagen::{
     DatagenConfig, Q_NOMINAL, datagen, random_goal, random_start, sample_goal,
 };
-use learning::dataset::{Dataset, DatasetError};
+use learning::dataset::Dataset;
 use learning::task::ObstacleBarrier;
 use planner::goal::Goal;
 use planner::goal::TaskKind;
@@ -85,19 +85,16 @@ fn a_tiny_data_set_is_generated_loaded_and_repeated() {
     let cut = dir.join("cut.safetensors");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
     let err = Dataset::load(&cut).unwrap_err();
-    assert!(
-        matches!(err, DatasetError::File(TensorFileError::Place { .. })),
-        "{err}"
-    );
+    assert!(matches!(err, TensorFileError::Place { .. }), "{err}");
     assert!(err.to_string().contains("cut.safetensors"));
     std::fs::write(&cut, b"not a data set").unwrap();
     assert!(matches!(
         Dataset::load(&cut).unwrap_err(),
-        DatasetError::File(TensorFileError::NotSafetensors { .. })
+        TensorFileError::NotSafetensors { .. }
     ));
     assert!(matches!(
         Dataset::load(&dir.join("missing.safetensors")).unwrap_err(),
-        DatasetError::File(TensorFileError::Read { .. })
+        TensorFileError::Read { .. }
     ));
     // Another format tag is refused by name.
     let mut other = set.clone();

@@ -26,7 +26,7 @@ use shm_schema::messages::{
     CameraFrame, Heartbeat, ImageEmbedding, ObstacleDescription, Plan, PlanRefusal, RobotState,
     TargetMeasurement, TorqueCommand,
 };
-use shm_schema::{Channel, StackNames, open_signal, recording_subscriber};
+use shm_schema::{Channel, StackNames, loan_default_frame, notifier, recording_subscriber};
 
 use crate::read::{for_each_message, topics};
 use shm_schema::raw::{CHANNEL_KEY, MESSAGE_ENCODING, RawMessage, check_channel, zeroed};
@@ -328,7 +328,7 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<ReplayReport> {
     let notifiers = chosen
         .iter()
         .filter_map(|c| c.ready_signal().map(|signal| (*c, signal)))
-        .map(|(c, signal)| Ok((c, open_signal(&node, &names, signal)?.notifier()?)))
+        .map(|(c, signal)| Ok((c, notifier(&node, &names, signal)?)))
         .collect::<anyhow::Result<Vec<_>>>()?;
     let answer_subs = if lockstep {
         Some((
@@ -370,14 +370,8 @@ pub fn replay(args: &ReplayArgs) -> anyhow::Result<ReplayReport> {
             Channel::CameraFrame => match &out.frames {
                 None => false,
                 Some(publisher) => {
-                    // In place: a frame is too large to pass through the stack.
-                    let mut sample = publisher
-                        .loan_uninit()
+                    let mut sample = loan_default_frame(publisher)
                         .map_err(|e| anyhow::anyhow!("loaning a camera frame: {e:?}"))?;
-                    // SAFETY: placement_default initialises every field of the frame.
-                    unsafe { CameraFrame::placement_default(sample.payload_mut().as_mut_ptr()) };
-                    // SAFETY: initialised just above.
-                    let mut sample = unsafe { sample.assume_init() };
                     CameraFrame::decode_into(&p.data, sample.payload_mut(), topic)?;
                     sample
                         .send()

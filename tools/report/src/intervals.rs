@@ -9,10 +9,7 @@ use hdrhistogram::Histogram;
 use hdrhistogram::serialization::Deserializer;
 use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
 
-/// An empty histogram with the range every vocam metric uses (1 ns to 10 s, 3 digits).
-pub fn histogram() -> Histogram<u64> {
-    Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("constant bounds")
-}
+pub use realtime::histogram;
 
 /// The histograms of metric `tag` in an interval log, each with its interval's start in
 /// Unix seconds (the log's base time plus the interval's offset).

@@ -27,9 +27,10 @@ use hdrhistogram::Histogram;
 use realtime::{Percentiles, percentiles};
 use serde::Serialize;
 
-use crate::intervals::{histogram, read_intervals, read_total};
+use crate::intervals::{read_intervals, read_total};
 use crate::outcome::{Observation, TrackingSample, read_tracking};
 use crate::timeline::{MarkerKind, TimelineEvent, timeline};
+use realtime::histogram;
 
 /// One metric of one process.
 #[derive(Debug, Clone, Serialize)]

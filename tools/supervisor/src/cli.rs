@@ -93,9 +93,7 @@ impl SuperviseArgs {
         if let Some(d) = self.duration {
             anyhow::ensure!(d.is_finite() && d > 0.0, "--duration must be > 0 s");
         }
-        let run_dir = self
-            .run_dir
-            .unwrap_or_else(|| PathBuf::from(format!("runs/{}", utc_stamp(unix_now()))));
+        let run_dir = self.run_dir.unwrap_or_else(|| stamped_run_dir(""));
         let options = SuperviseOptions {
             spec,
             bin_dir,
@@ -162,9 +160,7 @@ impl SoakArgs {
             }
             return Ok(());
         }
-        let run_dir = self
-            .run_dir
-            .unwrap_or_else(|| PathBuf::from(format!("runs/soak-{}", utc_stamp(unix_now()))));
+        let run_dir = self.run_dir.unwrap_or_else(|| stamped_run_dir("soak-"));
         let options = SuperviseOptions {
             spec,
             bin_dir,
@@ -273,4 +269,9 @@ fn utc_stamp(secs: u64) -> String {
         rem % 3600 / 60,
         rem % 60
     )
+}
+
+/// `runs/<prefix><the UTC time now>`: a run's folder when none is given.
+fn stamped_run_dir(prefix: &str) -> PathBuf {
+    PathBuf::from(format!("runs/{prefix}{}", utc_stamp(unix_now())))
 }
