@@ -363,6 +363,23 @@ impl StackNames {
             .count()
     }
 
+    /// How long the youngest empty object of this stack has been unchanged (`None`: no empty
+    /// object). One dated ahead of the clock counts as changed just now. For a clean-up that
+    /// waits until every empty object has been unchanged long enough to be a kill's
+    /// leftover ([`StackNames::remove_half_created_shared_memory`]).
+    pub fn youngest_empty_object_age(&self) -> Option<std::time::Duration> {
+        self.shared_memory_files()
+            .filter_map(|e| e.metadata().ok())
+            .filter(|m| m.len() == 0)
+            .map(|m| {
+                m.modified()
+                    .ok()
+                    .and_then(|t| t.elapsed().ok())
+                    .unwrap_or_default()
+            })
+            .min()
+    }
+
     /// What this stack has in `/dev/shm`: each entry's name, size and mode (octal), one per
     /// line, for an error that needs to say what a clean-up faced.
     pub fn describe_shared_memory(&self) -> String {

@@ -221,6 +221,9 @@ fn only_empty_objects_count_as_half_created_and_the_listing_says_size_and_mode()
     assert!(listed.contains("a.connection 0 bytes 200\n"), "{listed}");
     assert!(listed.contains("b.connection 4 bytes 600\n"), "{listed}");
     assert!(!listed.contains(&format!("x{}", names.prefix)), "{listed}");
+    // Both empty ones changed just now.
+    let age = names.youngest_empty_object_age().unwrap();
+    assert!(age < std::time::Duration::from_secs(60), "{age:?}");
     // Changed just now: as a live process's object between its two calls, kept while
     // only objects unchanged for a while may go.
     assert_eq!(
@@ -240,6 +243,11 @@ fn only_empty_objects_count_as_half_created_and_the_listing_says_size_and_mode()
     let now = std::time::SystemTime::now();
     dated(&half, now - std::time::Duration::from_secs(120));
     dated(&empty, now + std::time::Duration::from_secs(3600));
+    // The youngest: the one dated ahead, counted as changed just now.
+    assert_eq!(
+        names.youngest_empty_object_age(),
+        Some(std::time::Duration::ZERO)
+    );
     assert_eq!(
         names.remove_half_created_shared_memory(std::time::Duration::from_secs(60)),
         1
@@ -251,6 +259,11 @@ fn only_empty_objects_count_as_half_created_and_the_listing_says_size_and_mode()
         1
     );
     assert!(!empty.exists());
+    assert_eq!(
+        names.youngest_empty_object_age(),
+        None,
+        "no empty object left"
+    );
     for kept in [&whole, &sized, &other_stack] {
         assert!(kept.exists(), "{}", kept.display());
     }

@@ -706,10 +706,10 @@ fn after_a_crashed_run_the_next_starts_cleanly() {
     // And one shared-memory object as a kill between its creation's `shm_open` and its
     // `ftruncate` leaves it: empty, owner-write only, last changed when the run crashed
     // (here: set to just over `HALF_CREATED_AFTER` before, as for a start that follows a
-    // crash by that long; a start sooner removes it only if iceoryx2 lists no node of the
-    // stack alive, which soak runs once found untrue for a reason not found). Opened by
-    // root, iceoryx2 0.10 waits on it for its size without end, and so would the dead
-    // node's clean-up.
+    // crash by that long; a start sooner removes it at once if iceoryx2 lists no node of
+    // the stack alive, and otherwise waits until it is that old:
+    // tools/supervisor/tests/clean_up.rs). Opened by root, iceoryx2 0.10 waits on it for
+    // its size without end, and so would the dead node's clean-up.
     let connection = std::fs::read_dir("/dev/shm")
         .unwrap()
         .flatten()

@@ -45,6 +45,8 @@ const KILL_AT_S: f64 = 0.25;
 const STILL_AFTER_S: f64 = 0.8;
 const RESTART_AFTER_S: f64 = 1.0;
 const RUN_S: f64 = 30.0;
+/// Names a vision network for the planner in place of `models/qpnet-vision.safetensors`.
+const VISION_MODEL_ENV: &str = "VOCAM_TEST_VISION_MODEL";
 
 fn start_perception(names: &StackNames, dir: &TempDir, instance: &str) -> StackProcess {
     let run_dir = dir.path(instance);
@@ -144,19 +146,22 @@ fn reach_with_an_outage(restart_after_s: f64) -> Reach {
     let controller_dir = dir.path("controller");
     let mut controller = start_lockstep_controller(&names, "0.02", Some(&controller_dir));
     let planner_dir = dir.path("planner");
-    let mut planner = StackProcess::start(
-        "planner",
-        &names,
-        &[
-            "--lockstep",
-            "--goal-source",
-            "vision",
-            "--rate-hz",
-            "50",
-            "--run-dir",
-            planner_dir.to_str().unwrap(),
-        ],
-    );
+    let mut planner_args = vec![
+        "--lockstep".to_string(),
+        "--goal-source".into(),
+        "vision".into(),
+        "--rate-hz".into(),
+        "50".into(),
+        "--run-dir".into(),
+        planner_dir.to_str().unwrap().into(),
+    ];
+    // A candidate vision network to measure in place of the committed one (the ignored
+    // sweep below, run by hand: `VOCAM_TEST_VISION_MODEL=path cargo test ... -- --ignored`).
+    if let Some(model) = std::env::var_os(VISION_MODEL_ENV) {
+        planner_args.extend(["--model".into(), model.to_string_lossy().into_owned()]);
+    }
+    let planner_args: Vec<&str> = planner_args.iter().map(String::as_str).collect();
+    let mut planner = StackProcess::start("planner", &names, &planner_args);
     let mut perception = start_perception(&names, &dir, "perception");
     wait_for_heartbeats(&names, &["rt-controller", "planner", "perception"]);
     let mut plant = StackProcess::start(

@@ -787,8 +787,9 @@ pub const CLEAN_UP_TIMEOUT: Duration = Duration::from_secs(20);
 /// Removes what dead iceoryx2 nodes of this stack (processes killed in an earlier run)
 /// left behind, before any node of this run exists. First the shared-memory objects a kill
 /// left half-created (empty: iceoryx2 would wait on one without end): those unchanged for
-/// [`HALF_CREATED_AFTER`], and when no node of the stack is alive every empty one; then
-/// each dead node's resources. Fails, naming the stack, if that does
+/// [`HALF_CREATED_AFTER`]; then, when no node of the stack is alive, every empty one, and
+/// when one is, the younger ones once they are that old (the start waits for them, at most
+/// that long); then each dead node's resources. Fails, naming the stack, if that does
 /// not end within [`CLEAN_UP_TIMEOUT`] or iceoryx2 panics in it, instead of hanging.
 pub fn clean_dead_nodes(names: &StackNames) -> anyhow::Result<EarlierRunsCleaned> {
     let names_of_thread = names.clone();
@@ -817,7 +818,7 @@ pub fn clean_dead_nodes(names: &StackNames) -> anyhow::Result<EarlierRunsCleaned
                 LISTING_UNFINISHED => String::from("listing the stack's nodes did not end"),
                 0 => String::from("no node was alive, half-created objects were removed first"),
                 n => format!(
-                    "{n} node(s) of the stack were alive, so only the half-created objects unchanged for {} s were removed",
+                    "{n} node(s) of the stack were alive, so half-created objects were removed once unchanged for {} s",
                     HALF_CREATED_AFTER.as_secs()
                 ),
             },
@@ -858,13 +859,18 @@ fn clean_dead_nodes_now(
     })
     .context("listing the stack's iceoryx2 nodes")?;
     alive_nodes.store(alive, std::sync::atomic::Ordering::Relaxed);
-    // With a live node of the stack (a process of another start, or one that iceoryx2 says
-    // is alive for a reason not found: soak runs saw the clean-up wait on an empty object
-    // once in 44, with the test's object still there), the objects unchanged for long
-    // went before the listing; with none, every empty one goes.
+    // With no live node, every empty one goes. With one (a process of another start, or
+    // one that iceoryx2 says is alive for a reason not found: soak runs saw the clean-up
+    // wait on an empty object once in 44, with the test's object still there), an empty
+    // object younger than `HALF_CREATED_AFTER` may be one a live process is creating: wait
+    // until the youngest is that old (at most that long), then remove those still empty,
+    // so a start soon after a crash does not rest on the listing.
     let half_created = earlier_half_created
         + if alive == 0 {
             names.remove_half_created_shared_memory(Duration::ZERO)
+        } else if let Some(age) = names.youngest_empty_object_age() {
+            std::thread::sleep(HALF_CREATED_AFTER.saturating_sub(age));
+            names.remove_half_created_shared_memory(HALF_CREATED_AFTER)
         } else {
             0
         };
