@@ -146,21 +146,22 @@ fn reach_with_an_outage(restart_after_s: f64) -> Reach {
     let controller_dir = dir.path("controller");
     let mut controller = start_lockstep_controller(&names, "0.02", Some(&controller_dir));
     let planner_dir = dir.path("planner");
+    let planner_dir_arg = planner_dir.to_str().unwrap();
     let mut planner_args = vec![
-        "--lockstep".to_string(),
-        "--goal-source".into(),
-        "vision".into(),
-        "--rate-hz".into(),
-        "50".into(),
-        "--run-dir".into(),
-        planner_dir.to_str().unwrap().into(),
+        "--lockstep",
+        "--goal-source",
+        "vision",
+        "--rate-hz",
+        "50",
+        "--run-dir",
+        planner_dir_arg,
     ];
     // A candidate vision network to measure in place of the committed one (the ignored
     // sweep below, run by hand: `VOCAM_TEST_VISION_MODEL=path cargo test ... -- --ignored`).
-    if let Some(model) = std::env::var_os(VISION_MODEL_ENV) {
-        planner_args.extend(["--model".into(), model.to_string_lossy().into_owned()]);
+    let candidate = std::env::var(VISION_MODEL_ENV).ok();
+    if let Some(model) = &candidate {
+        planner_args.extend(["--model", model]);
     }
-    let planner_args: Vec<&str> = planner_args.iter().map(String::as_str).collect();
     let mut planner = StackProcess::start("planner", &names, &planner_args);
     let mut perception = start_perception(&names, &dir, "perception");
     wait_for_heartbeats(&names, &["rt-controller", "planner", "perception"]);

@@ -27,11 +27,7 @@ fn a_fresh_half_created_object_goes_while_a_node_is_alive() {
     let cleaned = clean_dead_nodes(&names).unwrap();
     let gone = !half.exists();
     // The live node's own objects are whole: none of them went.
-    let node_objects_left = std::fs::read_dir("/dev/shm")
-        .unwrap()
-        .flatten()
-        .filter(|e| e.file_name().to_string_lossy().starts_with(&names.prefix))
-        .count();
+    let node_objects_left = names.describe_shared_memory().lines().count();
     drop(node);
     names.remove_shared_memory_files();
     assert!(gone, "the half-created object is still there");
